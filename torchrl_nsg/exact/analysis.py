@@ -1,0 +1,389 @@
+"""Exact policy-gradient quantities of finite ergodic MDPs (thesis ch. 2, 4.1, 5.2).
+
+Shapes (``...`` are broadcast batch dims: MDPs, seeds, hyper-parameters):
+
+* ``P[..., S, A, S]``  transition probabilities p(s'|s, a)
+* ``R[..., S, A, S]``  rewards r(s, a, s')
+* ``pi[..., S, A]``    policy π(a|s)
+* ``score[..., S, A, n]``  ψ(s, a) = ∇θ ln π(a|s)
+
+Everything is pure torch and differentiable; use float64 (the solves near saturated policies need
+it).  Natural-gradient solves are done as weighted least-squares problems (Theorem 3 and the
+compatible-function form of Kakade's NPG) on the weighted design matrix X (metric F = XᵀX), whose
+condition number is the square root of the metric's; see :func:`weighted_least_squares`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+
+from torchrl_nsg.exact.markov import fundamental_solve, stationary_distribution
+
+__all__ = [
+    "DEFAULT_RCOND",
+    "analyze",
+    "average_reward",
+    "differential_action_values",
+    "discounted",
+    "expected_reward",
+    "hessian",
+    "log_stationary_derivative",
+    "policy_chain",
+    "solve_metric",
+    "weighted_least_squares",
+]
+
+#: Relative singular-value cutoff of the weighted design matrix X (metric F = XᵀX), i.e. 1e-24 on
+#: the metric's eigenvalues; applied to the column-scaled X to decide full rank, and to X itself
+#: for the pseudo-inverse. Exactly redundant directions of X have σ ≈ 1e-16·σ_max (rounding), so
+#: 1e-12 removes them with four orders of margin while keeping every genuine direction of metrics
+#: with condition numbers up to ~1e22 after column scaling (in logit coordinates the scaled X of
+#: saturated policies, |θᵀφ| ≤ 50, stays below ~1e3).
+DEFAULT_RCOND = 1e-12
+
+
+def _broadcast_batch(*shapes: torch.Size) -> torch.Size:
+    return torch.broadcast_shapes(*shapes)
+
+
+def policy_chain(P: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
+    """State chain of a policy: ``P_pi[..., s, s'] = Σ_a π(a|s) p(s'|s, a)``."""
+    return torch.einsum("...sa,...sat->...st", pi, P)
+
+
+def expected_reward(P: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """``r̄(s, a) = Σ_s' p(s'|s, a) r(s, a, s')`` -> ``[..., S, A]`` (does not depend on θ)."""
+    return (P * R).sum(-1)
+
+
+def average_reward(P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
+    """Average reward ``R(θ) = Σ d(s) π(a|s) r̄(s, a)`` (eq 2.6) -> ``[...]``; differentiable."""
+    d = stationary_distribution(policy_chain(P, pi))
+    return torch.einsum("...s,...sa,...sa->...", d, pi, expected_reward(P, R))
+
+
+def log_stationary_derivative(
+    P: torch.Tensor, pi: torch.Tensor, score: torch.Tensor, d: torch.Tensor | None = None
+) -> torch.Tensor:
+    """LSD ``∇θ ln d(s)`` -> ``[..., S, n]`` from the backward chain (ch. 4.2, Proposition 5).
+
+    Differentiating the balance equation (eq 2.2) and dividing by d(s') gives the backward-chain
+    fixed point ``L(s') = Σ_s q(s|s') L(s) + g(s')`` with ``q(s|s') = d(s) p_π(s'|s) / d(s')`` and
+    ``g(s') = Σ_{s,a} d(s) π(a|s) p(s'|s,a) ψ(s,a) / d(s')``, plus the constraint ``Σ d L = 0``.
+    It is solved as ``(I - Q + 1 dᵀ) L = g`` (d is stationary for Q and dᵀg = 0). Working with the
+    ratios avoids dividing an absolutely-accurate ∇d by a tiny d.
+    """
+    P_pi = policy_chain(P, pi)
+    if d is None:
+        d = stationary_distribution(P_pi)
+    dc = d.clamp_min(torch.finfo(d.dtype).tiny)
+    Q_back = (dc.unsqueeze(-1) * P_pi).transpose(-1, -2) / dc.unsqueeze(-1)  # [..., s', s]
+    g = torch.einsum("...s,...sa,...sat,...san->...tn", dc, pi, P, score) / dc.unsqueeze(-1)
+    return fundamental_solve(Q_back, d, g)
+
+
+def differential_action_values(
+    P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, d: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Average-reward (differential) values: ``(rho[...], h[..., S], Q[..., S, A])`` with
+    ``h = (I - P_π + 1dᵀ)⁻¹(r_π - ρ1)`` (so dᵀh = 0) and ``Q = r̄ - ρ + P h``."""
+    P_pi = policy_chain(P, pi)
+    if d is None:
+        d = stationary_distribution(P_pi)
+    rbar = expected_reward(P, R)
+    r_pi = (pi * rbar).sum(-1)
+    rho = (d * r_pi).sum(-1)
+    h = fundamental_solve(P_pi, d, (r_pi - rho.unsqueeze(-1)).unsqueeze(-1)).squeeze(-1)
+    Q = rbar - rho[..., None, None] + torch.einsum("...sat,...t->...sa", P, h)
+    return rho, h, Q
+
+
+def weighted_least_squares(
+    weights: torch.Tensor,
+    basis: torch.Tensor,
+    target: torch.Tensor,
+    rcond: float = DEFAULT_RCOND,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Minimum-norm solution of ``min_w Σ_i weights_i (target_i - basis_iᵀ w)²``.
+
+    The columns of ``X = sqrt(weights)·basis`` are first scaled to unit norm. Where the scaled X
+    has full column rank (by the cutoff below) the least-squares solution is unique and is taken
+    from the scaled problem, refined by one step of the corrected semi-normal equations (see
+    :func:`_seminormal_refinement`): ill-conditioning that is only a column scaling — the metric
+    in logit coordinates near a saturated policy, where d(s)π(a|s) spans tens of orders of
+    magnitude — then costs no accuracy. Elsewhere (redundant features, F_s with n ≥ |S|) the
+    minimum-norm (pseudo-inverse) solution of the unscaled X is returned.
+
+    Args:
+        weights: ``[..., m]`` non-negative sample weights (here d(s)π(a|s), flattened over (s, a)).
+        basis: ``[..., m, n]``.
+        target: ``[..., m]``.
+        rcond: relative rank cutoff: directions with singular values below about ``rcond·σ_max``
+            (of the column-scaled X for the full-rank test, of X for the pseudo-inverse) are
+            treated as zero. See :data:`DEFAULT_RCOND`. On CPU LAPACK's ``gelsy`` (column-pivoted
+            QR) is used, on other devices an SVD.
+
+    Returns:
+        ``(w[..., n], rank[...])``. ``w`` solves the normal equations ``(XᵀX) w = Xᵀy`` — the
+        natural-gradient equation ``F w = ∇R`` — with a residual at rounding level in the kept
+        directions, because the factorization works on X (condition √cond(F)) rather than on F.
+    """
+    sw = weights.clamp_min(0).sqrt()
+    X = sw.unsqueeze(-1) * basis
+    y = sw * target
+    m, n = X.shape[-2], X.shape[-1]
+    col = X.norm(dim=-2)  # [..., n]
+    col = torch.where(col > 0, col, torch.ones_like(col))
+    Xs = X / col.unsqueeze(-2)
+    z, rank = _min_norm_lstsq(Xs, y, rcond)
+    full = rank == n
+    if m >= n and bool(full.any()):
+        z = _seminormal_refinement(Xs, y, z, full)
+    if bool(full.all()):
+        return z / col, rank
+    w0, rank0 = _min_norm_lstsq(X, y, rcond)
+    return torch.where(full.unsqueeze(-1), z / col, w0), torch.where(full, rank, rank0)
+
+
+def _seminormal_refinement(
+    Xs: torch.Tensor, y: torch.Tensor, z: torch.Tensor, full: torch.Tensor
+) -> torch.Tensor:
+    """One step of the corrected semi-normal equations: ``z + R⁻¹R⁻ᵀ(Xsᵀy - XsᵀXs z)`` with
+    ``Xs = QR``, kept where ``full`` and where it lowers the normal-equation residual.
+
+    The orthogonal factorization has a normwise backward error, which moves components of z that
+    are small because their columns only meet rows of tiny weight (rare states of a saturated
+    policy, logit coordinates) by ~ε‖y‖. ``Xsᵀy`` and ``XsᵀXs``, formed directly, are accurate
+    relative to the rows each component touches; the correction restores those components (to
+    ~1e-14 on logit-coordinate NSG with d(s) down to 1e-25, where the QR alone is off by 1e-5).
+    """
+    R = torch.linalg.qr(Xs, mode="reduced").R  # (reduced: differentiable)
+    eye = torch.eye(R.shape[-1], dtype=R.dtype, device=R.device)
+    R = torch.where(full[..., None, None], R, eye)  # no division by a rank-deficient R
+    XsT = Xs.transpose(-1, -2)
+    b = (XsT @ y.unsqueeze(-1)).squeeze(-1)
+    G = XsT @ Xs
+
+    def residual(v: torch.Tensor) -> torch.Tensor:
+        return b - (G @ v.unsqueeze(-1)).squeeze(-1)
+
+    r0 = residual(z)
+    t = torch.linalg.solve_triangular(R.transpose(-1, -2), r0.unsqueeze(-1), upper=False)
+    z1 = z + torch.linalg.solve_triangular(R, t, upper=True).squeeze(-1)
+    better = full & (residual(z1).norm(dim=-1) < r0.norm(dim=-1))
+    return torch.where(better.unsqueeze(-1), z1, z)
+
+
+def _min_norm_lstsq(
+    X: torch.Tensor, y: torch.Tensor, rcond: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Minimum-norm ``argmin ‖X w - y‖`` with relative rank cutoff ``rcond`` -> ``(w, rank)``."""
+    if X.device.type == "cpu":
+        # LAPACK gelsy: rank-revealing (column-pivoted) QR, minimum-norm solution, ~8x faster
+        # than an SVD on population batches; effective rank from the R factor's condition
+        # estimate with the same relative cutoff.
+        sol = torch.linalg.lstsq(X, y.unsqueeze(-1), rcond=rcond, driver="gelsy")
+        return sol.solution.squeeze(-1), sol.rank
+    U, s, Vh = torch.linalg.svd(X, full_matrices=False)
+    keep = s > rcond * s[..., :1]
+    inv = torch.where(keep, 1.0 / torch.where(keep, s, torch.ones_like(s)), torch.zeros_like(s))
+    coef = torch.einsum("...mk,...m->...k", U, y) * inv
+    w = torch.einsum("...kn,...k->...n", Vh, coef)
+    return w, keep.sum(-1)
+
+
+def solve_metric(G: torch.Tensor, g: torch.Tensor, rcond: float = 1e-12) -> torch.Tensor:
+    """Pseudo-inverse solve ``G⁺ g`` for a symmetric positive semi-definite ``G[..., n, n]`` given
+    explicitly (e.g. the pseudo-Newton metric -H̃).
+
+    Eigenvalues below ``rcond·λ_max`` are dropped. ``eigh`` resolves eigenvalues to about
+    ``n·1e-16·λ_max``, so the default 1e-12 keeps three orders of margin above rounding noise.
+    Prefer :func:`weighted_least_squares` when the metric is a weighted Gram matrix XᵀX: it works
+    on X and resolves eigenvalues of G down to ~1e-24·λ_max.
+    """
+    evals, evecs = torch.linalg.eigh(G)
+    keep = evals > rcond * evals[..., -1:].clamp_min(torch.finfo(G.dtype).tiny)
+    inv = torch.where(keep, 1.0 / torch.where(keep, evals, torch.ones_like(evals)), 0.0)
+    return torch.einsum("...ij,...j->...i", evecs, inv * torch.einsum("...ji,...j->...i", evecs, g))
+
+
+def _flatten_sa(t: torch.Tensor, tail: int) -> torch.Tensor:
+    """Merge the (S, A) dims that sit just before the last ``tail`` dims."""
+    shape = t.shape
+    cut = len(shape) - tail
+    return t.reshape(*shape[: cut - 2], shape[cut - 2] * shape[cut - 1], *shape[cut:])
+
+
+def analyze(
+    P: torch.Tensor,
+    R: torch.Tensor,
+    pi: torch.Tensor,
+    score: torch.Tensor,
+    *,
+    rcond: float = DEFAULT_RCOND,
+    natural: tuple[str, ...] = ("kakade_npg", "nsg"),
+    check: bool = True,
+) -> TensorDict:
+    """All average-reward quantities of a parameterized policy on a finite MDP.
+
+    Returns a TensorDict with batch size the broadcast batch shape ``[...]`` and keys
+
+    * ``stationary`` ``[..., S]`` — d(s) (eq 2.2, GTH),
+    * ``average_reward`` ``[...]`` — R(θ) (eq 2.6),
+    * ``policy_gradient`` ``[..., n]`` — ∇R (eq 2.8, evaluated as Σ dπ ψ (Q - V)),
+    * ``lsd`` ``[..., S, n]`` — ∇θ ln d(s) (ch. 4),
+    * ``fisher_state`` ``[..., n, n]`` — F_s (eq 5.5),
+    * ``fisher_action`` ``[..., n, n]`` — Kakade's F̄_a (eq 5.7),
+    * ``fisher_state_action`` ``[..., n, n]`` — F_sa = F_s + F̄_a (eq 5.4),
+    * ``kakade_npg`` ``[..., n]`` — F̄_a⁺∇R, computed as the compatible least-squares fit of the
+      differential advantage, ``argmin Σ dπ (Q(s,a) - V(s) - ψᵀw)²``,
+    * ``nsg`` ``[..., n]`` — F_sa⁺∇R, computed as Theorem 3's regression
+      ``argmin Σ dπ (r̄(s,a) - (ψ + ∇ln d)ᵀω)²`` with the advantage in place of r̄ (same normal
+      equations, see the comment in the code),
+    * ``kakade_residual``, ``nsg_residual`` ``[...]`` — ``‖F w - ∇R‖ / ‖∇R‖``.
+
+    ``check=False`` skips the single-recurrent-class check of :func:`stationary_distribution`
+    (for callers that have checked already). ``natural`` selects which natural gradients (and
+    residuals) are solved for — each is one least-squares solve per learner, the dominant cost on
+    populations; pass ``()`` for none.
+
+    Singular metrics (F_s always when n ≥ |S|; F̄_a and F_sa with redundant features) get the
+    minimum-norm least-squares (pseudo-inverse) solution with cutoff ``rcond`` on the singular
+    values of the weighted design matrix (see :func:`weighted_least_squares`).
+
+    Near saturated policies pass scores in logit coordinates when the features Φ are square and
+    invertible (sigmoid policy: ψ_u(s, a) = (1{a=0} - π(a₀|s)) e_s, with π(a₁|s) rather than
+    1 - π(a₀|s) for the first entry) and map back with w_θ = Φ⁻¹ w_u: there the metric's
+    ill-conditioning is a column scaling, solved to ~1e-14, while in θ coordinates float64
+    cannot represent its small directions (errors of O(1) and more with residuals still ~1e-15).
+    """
+    unknown = set(natural) - {"kakade_npg", "nsg"}
+    if unknown:
+        raise ValueError(f"natural: unknown entries {sorted(unknown)}; use 'kakade_npg', 'nsg'")
+    batch = _broadcast_batch(P.shape[:-3], R.shape[:-3], pi.shape[:-2], score.shape[:-3])
+    S, A, n = score.shape[-3], score.shape[-2], score.shape[-1]
+    P = P.expand(*batch, S, A, S)
+    R = R.expand(*batch, S, A, S)
+    pi = pi.expand(*batch, S, A)
+    score = score.expand(*batch, S, A, n)
+
+    d = stationary_distribution(policy_chain(P, pi), check=check)
+    L = log_stationary_derivative(P, pi, score, d)
+    rho, _, Q = differential_action_values(P, R, pi, d)
+    dpi = d.unsqueeze(-1) * pi  # [..., S, A]
+    phi = score + L.unsqueeze(-2)  # ψ + ∇ ln d, eq 5.13
+    adv = Q - (pi * Q).sum(-1, keepdim=True)  # differential advantage, Σ_a π A = 0
+
+    # ∇R = Σ dπ ψ A: equal to eq 2.8, Σ dπ (ψ + ∇ln d) r̄, since Σ_a π ψ = 0 and
+    # Σ d ∇ln d = 0, but without ∇ln d, whose rows for rare states carry absolute errors that
+    # eq 2.8 turns into a relative error of ~1e-4 near saturated policies.
+    grad = torch.einsum("...sa,...san,...sa->...n", dpi, score, adv)
+    F_s = torch.einsum("...s,...sm,...sn->...mn", d, L, L)
+    F_a = torch.einsum("...sa,...sam,...san->...mn", dpi, score, score)
+    F_sa = F_s + F_a
+
+    out = TensorDict(
+        {
+            "stationary": d,
+            "average_reward": rho,
+            "policy_gradient": grad,
+            "lsd": L,
+            "fisher_state": F_s,
+            "fisher_action": F_a,
+            "fisher_state_action": F_sa,
+        },
+        batch_size=batch,
+    )
+    w_flat = _flatten_sa(dpi, 0)
+    gnorm = grad.norm(dim=-1).clamp_min(torch.finfo(grad.dtype).tiny)
+
+    def residual(F: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        return (torch.einsum("...mn,...n->...m", F, w) - grad).norm(dim=-1) / gnorm
+
+    adv_flat = _flatten_sa(adv, 0)
+    if "kakade_npg" in natural:
+        w, _ = weighted_least_squares(w_flat, _flatten_sa(score, 1), adv_flat, rcond)
+        out["kakade_npg"] = w
+        out["kakade_residual"] = residual(F_a, w)
+    if "nsg" in natural:
+        # Theorem 3 regresses r̄ on φ = ψ + ∇ln d; regressing A instead gives the same normal
+        # equations (Σ dπ φ (r̄ - A) = 0), and errors in ∇ln d then meet Σ_a π A = 0.
+        w, _ = weighted_least_squares(w_flat, _flatten_sa(phi, 1), adv_flat, rcond)
+        out["nsg"] = w
+        out["nsg_residual"] = residual(F_sa, w)
+    return out
+
+
+def discounted(
+    P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, score: torch.Tensor, gamma: float
+) -> TensorDict:
+    """Discounted quantities (eq 2.9–2.11) for ``γ ∈ [0, 1)``.
+
+    ``V_γ(s) = E[Σ_{k≥1} γ^{k-1} r_{t+k} | s_t = s]`` (the reward r_{t+1} is earned from s_t), so
+    ``V = (I - γP_π)⁻¹ r_π`` and ``Q_γ(s,a) = r̄(s,a) + γ Σ_s' p(s'|s,a) V(s')``.
+
+    Keys: ``value`` ``[..., S]``, ``action_value`` ``[..., S, A]``, ``biased_gradient`` ``[..., n]``
+    (eq 2.10, the first term of eq 2.9), ``lsd_term`` ``[..., n]`` (the second term of eq 2.9,
+    ``(1-γ) Σ d ∇ln d V``; ``biased_gradient + lsd_term = ∇R``) and ``epsilon`` ``[...]`` (Lemma 1,
+    eq 2.11; for ε ≤ 1 the angle to ∇R is at most ``acos((1-ε)/(1+ε))`` — the thesis's proof,
+    appendix 1.2, needs ε ≤ 1 — and ε = O(1-γ) as γ → 1).
+    """
+    from torchrl_nsg._validation import check_in_range
+
+    gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
+    batch = _broadcast_batch(P.shape[:-3], R.shape[:-3], pi.shape[:-2], score.shape[:-3])
+    S, A, n = score.shape[-3], score.shape[-2], score.shape[-1]
+    P = P.expand(*batch, S, A, S)
+    R = R.expand(*batch, S, A, S)
+    pi = pi.expand(*batch, S, A)
+    score = score.expand(*batch, S, A, n)
+
+    P_pi = policy_chain(P, pi)
+    d = stationary_distribution(P_pi)
+    L = log_stationary_derivative(P, pi, score, d)
+    rbar = expected_reward(P, R)
+    r_pi = (pi * rbar).sum(-1)
+    eye = torch.eye(S, dtype=P.dtype, device=P.device)
+    V = torch.linalg.solve(eye - gamma * P_pi, r_pi.unsqueeze(-1)).squeeze(-1)
+    Qg = rbar + gamma * torch.einsum("...sat,...t->...sa", P, V)
+    biased = torch.einsum("...s,...sa,...san,...sa->...n", d, pi, score, Qg)
+    lsd_term = (1.0 - gamma) * torch.einsum("...s,...sn,...s->...n", d, L, V)
+    eps = lsd_term.norm(dim=-1) / biased.norm(dim=-1).clamp_min(torch.finfo(P.dtype).tiny)
+    return TensorDict(
+        {
+            "value": V,
+            "action_value": Qg,
+            "biased_gradient": biased,
+            "lsd_term": lsd_term,
+            "epsilon": eps,
+        },
+        batch_size=batch,
+    )
+
+
+def hessian(
+    P: torch.Tensor,
+    R: torch.Tensor,
+    policy: Callable[[torch.Tensor], torch.Tensor],
+    theta: torch.Tensor,
+) -> torch.Tensor:
+    """Hessian ``∇²θ R(θ)`` (eq 5.10) -> ``[..., n, n]`` by double back-propagation.
+
+    Args:
+        policy: maps ``theta[..., n]`` to ``pi[..., S, A]``; learners in the leading dims must be
+            independent (the Hessian of the summed rewards is then block diagonal and each block is
+            read off with one backward pass per parameter: n passes in all, batched over ``...``).
+        theta: ``[..., n]``.
+    """
+    theta = theta.detach().requires_grad_(True)
+    with torch.enable_grad():
+        Rval = average_reward(P, R, policy(theta))
+        (g,) = torch.autograd.grad(Rval.sum(), theta, create_graph=True)
+        rows = []
+        for k in range(theta.shape[-1]):
+            (row,) = torch.autograd.grad(g[..., k].sum(), theta, retain_graph=True)
+            rows.append(row)
+    return torch.stack(rows, dim=-2).detach()

@@ -1,0 +1,199 @@
+"""Markov-chain primitives: reachability, ergodicity, stationary distributions, limiting matrices.
+
+All functions accept arbitrary leading batch dims ``[...]`` and work in the dtype they are given
+(float64 is what the exact layer uses).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = [
+    "fundamental_solve",
+    "has_unique_recurrent_class",
+    "is_ergodic",
+    "limiting_matrix",
+    "reachability",
+    "stationary_distribution",
+]
+
+
+def _bool_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a.double() @ b.double()) > 0
+
+
+def reachability(P: torch.Tensor) -> torch.Tensor:
+    """Reflexive-transitive closure of the support of ``P[..., S, S]``: ``out[..., i, j]`` is True
+    iff ``j`` can be reached from ``i`` in zero or more steps. Cost O(S³ log S)."""
+    S = P.shape[-1]
+    eye = torch.eye(S, dtype=torch.bool, device=P.device)
+    reach = (P > 0) | eye
+    for _ in range(max(1, math.ceil(math.log2(max(S, 2))))):
+        reach = _bool_matmul(reach, reach)
+    return reach
+
+
+def has_unique_recurrent_class(P: torch.Tensor) -> torch.Tensor:
+    """True where ``P[..., S, S]`` has exactly one recurrent class (transient states allowed).
+
+    A finite chain has a single closed class iff some state is reachable from every state.
+    """
+    return reachability(P).all(-2).any(-1)
+
+
+def is_ergodic(P: torch.Tensor) -> torch.Tensor:
+    """True where ``P[..., S, S]`` is irreducible and aperiodic (primitive).
+
+    A non-negative matrix is primitive iff its power ``(S-1)² + 1`` (Wielandt's bound) is positive;
+    the support is squared until the exponent passes that bound (powers of a primitive matrix stay
+    positive past it).
+    """
+    S = P.shape[-1]
+    B = P > 0
+    bound = (S - 1) ** 2 + 1
+    k = 1
+    while k < bound:
+        B = _bool_matmul(B, B)
+        k *= 2
+    return B.all(-1).all(-1)
+
+
+def _gth(P: torch.Tensor) -> torch.Tensor:
+    """Grassmann–Taksar–Heyman state reduction; no subtractions, so small d(s) keep full relative
+    precision. ``P[..., S, S]`` (one recurrent class, transient states allowed) -> ``d[..., S]``.
+    Not differentiable (in-place).
+
+    State ``n`` is eliminated (censored) from the chain on ``{0..n}``; its exit mass
+    ``s_n = Σ_{j<n} A[n, j]`` is computed as a sum, never as ``1 - A[n, n]``. Back substitution
+    ``x_n = Σ_{i<n} x_i A[i, n] / s_n`` is kept at ``max x ≤ 1`` by rescaling the earlier entries
+    whenever ``x_n`` would exceed 1, so nothing overflows. ``s_n = 0`` (exactly, structural zeros
+    stay zero without subtractions) means ``n`` cannot reach ``{0..n-1}``: those states are then
+    transient, and the rescaling sets them to exactly 0.
+    """
+    A = P.detach().clone()
+    S = A.shape[-1]
+    tiny = torch.finfo(A.dtype).tiny
+    exit_mass = torch.ones(A.shape[:-1], dtype=A.dtype, device=A.device)  # s_n, [..., S]
+    for n in range(S - 1, 0, -1):
+        s = A[..., n, :n].sum(-1)  # [...]
+        exit_mass[..., n] = s
+        row = A[..., n, :n] / s.clamp_min(tiny).unsqueeze(-1)  # exit distribution (0 if s = 0)
+        A[..., :n, :n] = A[..., :n, :n] + A[..., :n, n : n + 1] * row.unsqueeze(-2)
+    x = torch.zeros(A.shape[:-1], dtype=A.dtype, device=A.device)
+    x[..., 0] = 1.0
+    for j in range(1, S):
+        num = (x[..., :j] * A[..., :j, j]).sum(-1)
+        s = exit_mass[..., j]
+        big = num > s  # x_j = num / s > 1 (or s = 0): rescale so that x_j = 1
+        scale = torch.where(big, s / num.clamp_min(tiny), torch.ones_like(s))
+        x[..., :j] = x[..., :j] * scale.unsqueeze(-1)
+        x[..., j] = torch.where(big, torch.ones_like(s), num / s.clamp_min(tiny))
+    return x / x.sum(-1, keepdim=True)
+
+
+def _reduction_solve(P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Solve ``(I - P) x = b`` with ``x[..., 0, :] = 0`` by GTH state reduction, for a stochastic
+    irreducible ``P[..., S, S]`` and a consistent ``b[..., S, k]`` (``dᵀb = 0``). Not
+    differentiable (in-place).
+
+    Each equation is used in the form ``Σ_{j≠i} P_ij (x_i - x_j) = b_i``, which needs only the
+    off-diagonal entries (``1 - P_ii`` is never formed). Eliminating the last state gives the same
+    form on the remaining states, with GTH's weights ``P_ij + P_in P_nj / s_n`` and
+    ``b_i + P_in b_n / s_n`` (``s_n = Σ_{j<n} P_nj``), so a nearly decomposable chain (e.g.
+    self-loops of probability 1 - 1e-22, where ``I - P + 1dᵀ`` is singular in float64) is solved
+    as accurately as a well-mixing one.
+    """
+    A = P.detach().clone()
+    b = b.detach().clone()
+    S = A.shape[-1]
+    tiny = torch.finfo(A.dtype).tiny
+    exit_mass = torch.ones(A.shape[:-1], dtype=A.dtype, device=A.device)  # s_n, [..., S]
+    for n in range(S - 1, 0, -1):
+        s = A[..., n, :n].sum(-1).clamp_min(tiny)  # [...]
+        exit_mass[..., n] = s
+        col = A[..., :n, n : n + 1]  # P_in, [..., n, 1]
+        A[..., :n, :n] = A[..., :n, :n] + col * (A[..., n : n + 1, :n] / s[..., None, None])
+        b[..., :n, :] = b[..., :n, :] + col * (b[..., n : n + 1, :] / s[..., None, None])
+    x = torch.zeros_like(b)
+    for n in range(1, S):
+        acc = (A[..., n, :n].unsqueeze(-1) * x[..., :n, :]).sum(-2)  # Σ_{j<n} P_nj x_j
+        x[..., n, :] = (b[..., n, :] + acc) / exit_mass[..., n, None]
+    return x
+
+
+def fundamental_solve(P: torch.Tensor, d: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve ``(I - P + 1 dᵀ) x = rhs`` for ``P[..., S, S]``, ``d[..., S]``, ``rhs[..., S, k]``.
+
+    For an ergodic chain with stationary ``d`` the matrix is nonsingular; if ``dᵀ rhs = 0`` and
+    ``d`` is stationary for ``P``, the solution satisfies ``dᵀx = 0`` and ``(I - P) x = rhs``.
+
+    The value is computed by GTH state reduction (see :func:`_reduction_solve`) as
+    ``x = y - 1 dᵀy + 1 dᵀrhs`` with ``(I - P) y = rhs - 1 dᵀrhs``, which stays accurate for
+    nearly decomposable chains (saturated policies); when an input requires grad the derivatives
+    are those of the dense solve (which does need ``I - P + 1dᵀ`` to be numerically nonsingular).
+    """
+    with torch.no_grad():
+        dd, bb = d.detach().unsqueeze(-1), rhs.detach()
+        c = (dd * bb).sum(-2, keepdim=True)  # dᵀrhs, [..., 1, k]
+        y = _reduction_solve(P, bb - c)
+        x = y - (dd * y).sum(-2, keepdim=True) + c
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (P, d, rhs)):
+        S = P.shape[-1]
+        eye = torch.eye(S, dtype=P.dtype, device=P.device)
+        M = eye - P + d.unsqueeze(-2).expand(P.shape)
+        x_solve = torch.linalg.solve(M, rhs)
+        x = x + (x_solve - x_solve.detach())
+    return x
+
+
+def stationary_distribution(P_pi: torch.Tensor, *, check: bool = True) -> torch.Tensor:
+    """Stationary distribution ``d[..., S]`` of the chain ``P_pi[..., S, S]`` (eq 2.2: dᵀP = dᵀ).
+
+    The value comes from the GTH algorithm (accurate in relative terms also for d(s) ~ 1e-9 and far
+    below); when ``P_pi`` requires grad, the derivatives (of any order) are those of the linear
+    solve ``dᵀ(I - P + 11ᵀ) = 1ᵀ``, which defines the same function, so autograd (Hessians
+    included) works while the value keeps GTH's accuracy. (Derivatives therefore need that matrix
+    to be numerically nonsingular: a nearly decomposable chain, e.g. two self-loops of
+    probability 1 - 1e-22, has an exact value but no derivatives.) Transient states get d = 0.
+
+    Raises:
+        ValueError: ``P_pi`` has more than one recurrent class (no unique stationary distribution),
+            when ``check`` is true.
+    """
+    if P_pi.shape[-1] != P_pi.shape[-2]:
+        raise ValueError(f"P_pi: expected [..., S, S], got {tuple(P_pi.shape)}")
+    if check:
+        ok = has_unique_recurrent_class(P_pi.detach())
+        if not bool(ok.all()):
+            bad = (~ok).nonzero()[:5].tolist()
+            raise ValueError(
+                "P_pi: chain has more than one recurrent class, so its stationary distribution is "
+                f"not unique (first failing batch indices: {bad})"
+            )
+    d = _gth(P_pi)
+    if P_pi.requires_grad and torch.is_grad_enabled():
+        S = P_pi.shape[-1]
+        eye = torch.eye(S, dtype=P_pi.dtype, device=P_pi.device)
+        M = eye - P_pi + 1.0
+        ones = torch.ones(P_pi.shape[:-1], dtype=P_pi.dtype, device=P_pi.device)
+        d_solve = torch.linalg.solve(M.transpose(-1, -2), ones.unsqueeze(-1)).squeeze(-1)
+        d = d + (d_solve - d_solve.detach())
+    return d
+
+
+def limiting_matrix(P: torch.Tensor, squarings: int = 64) -> torch.Tensor:
+    """Cesàro limit ``P* = lim_N (1/N) Σ_k P^k`` of ``P[..., S, S]`` (multichain and periodic chains
+    allowed), as ``lim_k ((I + P)/2)^k`` by repeated squaring: the lazy chain has the same recurrent
+    classes and stationary distributions and is aperiodic. ``2^squarings`` steps of the lazy chain
+    resolve spectral gaps down to ~1e-17. Rows are renormalized after each squaring.
+
+    Used for gains of deterministic policies, whose chains may have several recurrent classes.
+    """
+    S = P.shape[-1]
+    M = 0.5 * (P + torch.eye(S, dtype=P.dtype, device=P.device))
+    for _ in range(squarings):
+        M = M @ M
+        M = M / M.sum(-1, keepdim=True)
+    return M
