@@ -1,0 +1,245 @@
+"""Policies for finite action sets with analytic scores.
+
+Both policies are TorchRL actors (``TensorDictModuleBase``: reads ``observation``, writes
+``action`` and ``action_log_prob``) and also give the tables the exact layer needs:
+``pi[..., S, A]`` and ``score[..., S, A, n]`` = ∇θ ln π(a|s).
+
+**Populations.** ``theta`` has shape ``[*population, n]``: each leading index is an independent
+learner with its own θ. An actor input of batch shape ``[*population, *rest]`` (e.g. ``[N]`` for N
+chains, ``[N, T]`` for a collected slice) is matched to the learners by its leading dims; with an
+empty population (``population_shape=()``) any batch shape works and the policy is an ordinary
+TorchRL actor. Tables (:meth:`table`) broadcast θ ``[*pop, 1, n]`` against features ``[..., S, n]``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModuleBase
+from tensordict.nn.probabilistic import interaction_type
+from torch import nn
+
+__all__ = ["FinitePolicy", "SigmoidPolicy", "SoftmaxPolicy"]
+
+
+class FinitePolicy(TensorDictModuleBase):
+    """Base class: a linear-in-θ policy over ``n_actions`` actions with analytic scores.
+
+    Subclasses implement :meth:`log_probs` ``[*batch, A]`` and :meth:`scores` ``[*batch, A, n]``
+    for features of shape ``[*batch, *feature_shape]``.
+    """
+
+    n_actions: int
+    feature_shape: tuple[int, ...]
+
+    def __init__(
+        self,
+        n_features: int,
+        *,
+        population_shape: Sequence[int] = (),
+        theta0: torch.Tensor | None = None,
+        dtype: torch.dtype = torch.float64,
+        observation_key: str = "observation",
+        action_key: str = "action",
+        log_prob_key: str = "action_log_prob",
+    ) -> None:
+        super().__init__()
+        if int(n_features) < 1:
+            raise ValueError(f"n_features: must be a positive integer, got {n_features!r}")
+        self.n_features = int(n_features)
+        self.population_shape = torch.Size(population_shape)
+        if any(int(p) < 1 for p in self.population_shape):
+            raise ValueError(
+                f"population_shape: sizes must be positive, got {tuple(population_shape)}"
+            )
+        shape = (*self.population_shape, self.n_features)
+        if theta0 is None:
+            theta = torch.zeros(shape, dtype=dtype)
+        else:
+            try:
+                theta0 = torch.as_tensor(theta0, dtype=dtype)
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(
+                    f"theta0: expected a tensor [..., n_features], got {theta0!r}"
+                ) from None
+            if theta0.ndim == 0 or theta0.shape[-1] != self.n_features:
+                raise ValueError(
+                    f"theta0: last dim must be n_features={self.n_features}, "
+                    f"got {tuple(theta0.shape)}"
+                )
+            try:
+                theta = theta0.expand(shape).clone()
+            except RuntimeError:
+                raise ValueError(
+                    f"theta0: shape {tuple(theta0.shape)} does not broadcast to {shape}"
+                ) from None
+        if not torch.isfinite(theta).all():
+            raise ValueError("theta0: contains NaN or infinite entries")
+        self.theta = nn.Parameter(theta)
+        self.observation_key = observation_key
+        self.action_key = action_key
+        self.log_prob_key = log_prob_key
+        self.in_keys = [observation_key]
+        self.out_keys = [action_key, log_prob_key]
+
+    # ----- to be implemented by subclasses -------------------------------------------------
+    def log_probs(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def scores(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        raise NotImplementedError
+
+    # ----- helpers ---------------------------------------------------------------------------
+    def _theta_for(
+        self, features: torch.Tensor, table: bool = False, theta: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """θ (or the given ``theta[*pop, n]``) reshaped to broadcast against
+        ``features[*batch, *feature_shape]``."""
+        theta = self.theta if theta is None else theta
+        nb = features.ndim - len(self.feature_shape)  # number of batch dims of the input
+        if features.shape[nb:] != torch.Size(self.feature_shape):
+            raise ValueError(
+                f"{self.observation_key}: expected trailing feature shape {self.feature_shape}, "
+                f"got {tuple(features.shape)}"
+            )
+        npop = len(self.population_shape)
+        if table:
+            # features [..., S, *feature_shape]; θ [*pop, n] -> [*pop, 1, n]
+            if nb < 1:
+                raise ValueError(
+                    f"features: expected a table [..., S, *{self.feature_shape}], "
+                    f"got {tuple(features.shape)}"
+                )
+            try:
+                torch.broadcast_shapes(features.shape[: nb - 1], self.population_shape)
+            except RuntimeError:
+                raise ValueError(
+                    f"features: leading dims {tuple(features.shape[: nb - 1])} of the table do "
+                    f"not broadcast with the population shape {tuple(self.population_shape)}"
+                ) from None
+            return theta.unsqueeze(-2)
+        if npop == 0:
+            return theta
+        batch = features.shape[:nb]
+        if batch[:npop] != self.population_shape:
+            raise ValueError(
+                f"{self.observation_key}: batch shape {tuple(batch)} must start with the "
+                f"population shape {tuple(self.population_shape)}"
+            )
+        return theta.reshape(*self.population_shape, *([1] * (nb - npop)), self.n_features)
+
+    def probs(self, features: torch.Tensor) -> torch.Tensor:
+        """π(·|s) ``[*batch, A]``.
+
+        Actor-style input: ``features[*population, *rest, *feature_shape]``.
+        """
+        return self.log_probs(features, self._theta_for(features)).exp()
+
+    def log_prob(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """ln π(a|s) ``[*batch]`` (actor-style input)."""
+        lp = self.log_probs(features, self._theta_for(features))
+        return torch.gather(lp, -1, action.long().unsqueeze(-1)).squeeze(-1)
+
+    def score(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """ψ = ∇θ ln π(a|s) ``[*batch, n]`` for the taken actions (actor-style input)."""
+        sc = self.scores(features, self._theta_for(features))
+        idx = action.long()[..., None, None].expand(*action.shape, 1, self.n_features)
+        return torch.gather(sc, -2, idx).squeeze(-2)
+
+    def table(
+        self, features: torch.Tensor, theta: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(pi[..., S, A], score[..., S, A, n])`` for a feature table ``[..., S, *feature_shape]``
+        (for :func:`torchrl_nsg.exact.analyze`); differentiable in θ. ``theta`` (``[*pop, n]``)
+        replaces the module's parameter when given."""
+        theta = self._theta_for(features, table=True, theta=theta)
+        return self.log_probs(features, theta).exp(), self.scores(features, theta)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Sample ``action`` ~ π(·|observation) (long, ``[*batch]``) and write it with its
+        ``action_log_prob``. Under ``tensordict.nn.set_interaction_type`` with ``MODE``,
+        ``DETERMINISTIC``, ``MEDIAN`` or ``MEAN`` (no mean exists on a finite action set) the
+        action is the most probable one; otherwise (``RANDOM`` or unset) it is sampled with the
+        global torch RNG."""
+        features = tensordict.get(self.observation_key)
+        lp = self.log_probs(features, self._theta_for(features))
+        itype = interaction_type()
+        if itype in (
+            InteractionType.MODE,
+            InteractionType.DETERMINISTIC,
+            InteractionType.MEDIAN,
+            InteractionType.MEAN,
+        ):
+            action = lp.argmax(-1)
+        else:
+            u = torch.rand(lp.shape[:-1], dtype=lp.dtype, device=lp.device).unsqueeze(-1)
+            cdf = lp.exp().cumsum(-1)
+            action = (u > cdf[..., :-1]).sum(-1)
+        tensordict.set(self.action_key, action)
+        tensordict.set(self.log_prob_key, torch.gather(lp, -1, action.unsqueeze(-1)).squeeze(-1))
+        return tensordict
+
+
+class SigmoidPolicy(FinitePolicy):
+    """Two-action sigmoid policy π(a₀|s) = σ(θᵀφ(s)), π(a₁|s) = 1 − σ(θᵀφ(s)).
+
+    Features ``φ(s)`` have shape ``[n]``. Scores: ψ(s, a₀) = (1 − π(a₀|s)) φ(s) and
+    ψ(s, a₁) = −π(a₀|s) φ(s). This is the thesis's policy for every finite MDP (ch. 3, 4, 5).
+    """
+
+    n_actions = 2
+
+    def __init__(self, n_features: int, **kwargs) -> None:
+        self.feature_shape = (int(n_features),)
+        super().__init__(n_features, **kwargs)
+
+    def logits(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        """θᵀφ(s) ``[*batch]`` — the log-odds ln(π(a₀|s)/π(a₁|s))."""
+        if theta is None:
+            theta = self._theta_for(features)
+        return (features * theta).sum(-1)
+
+    def log_probs(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        u = self.logits(features, theta)
+        return torch.stack([nn.functional.logsigmoid(u), nn.functional.logsigmoid(-u)], -1)
+
+    def scores(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        u = self.logits(features, theta)
+        f = features.expand(*u.shape, self.n_features).unsqueeze(-2)  # [*batch, 1, n]
+        # 1 - π(a₀|s) as σ(-u): keeps its relative accuracy when the policy saturates
+        coef = torch.stack([torch.sigmoid(-u), -torch.sigmoid(u)], -1).unsqueeze(
+            -1
+        )  # [*batch, 2, 1]
+        return coef * f
+
+
+class SoftmaxPolicy(FinitePolicy):
+    """Softmax (Gibbs) policy on per-action features: π(a|s) ∝ exp(θᵀφ(s, a)).
+
+    Features ``φ(s, ·)`` have shape ``[A, n]``; ψ(s, a) = φ(s, a) − Σ_b π(b|s) φ(s, b).
+    """
+
+    def __init__(self, n_actions: int, n_features: int, **kwargs) -> None:
+        if int(n_actions) < 2:
+            raise ValueError(f"n_actions: must be at least 2, got {n_actions!r}")
+        self.n_actions = int(n_actions)
+        self.feature_shape = (self.n_actions, int(n_features))
+        super().__init__(n_features, **kwargs)
+
+    def _theta_for(
+        self, features: torch.Tensor, table: bool = False, theta: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        # one more feature dim (actions) than the sigmoid case: θ [.., n] -> [.., 1, n]
+        return super()._theta_for(features, table, theta).unsqueeze(-2)
+
+    def log_probs(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        if theta is None:
+            theta = self._theta_for(features)
+        return torch.log_softmax((features * theta).sum(-1), -1)
+
+    def scores(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        p = self.log_probs(features, theta).exp()  # [*batch, A]
+        mean = (p.unsqueeze(-1) * features).sum(-2, keepdim=True)
+        return features - mean
