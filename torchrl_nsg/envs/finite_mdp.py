@@ -1,0 +1,381 @@
+"""Finite MDPs as batched TorchRL environments.
+
+:class:`FiniteMDPEnv` runs ``prod(batch_size)`` independent Markov chains of a finite MDP (thesis
+ch. 2.1: states S, actions A, transition probabilities p(s'|s, a), rewards r(s, a, s')) in one
+tensor step. Every chain may share one MDP or have its own, so that a population of learners
+(DESIGN.md, *Populations*) each acting in its own random MDP is one environment.
+
+The task is continuing (average-reward setting, eq 2.6): ``done`` and ``terminated`` are always
+``False``; they exist only because TorchRL requires the entries.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_nsg._validation import (
+    check_distribution_tensor,
+    check_features,
+    check_transition_tensor,
+)
+from torchrl_nsg.envs.generators import FiniteMDP
+
+__all__ = ["FiniteMDPEnv", "MDPTensors", "check_mdp_tensors"]
+
+
+def _as_tensor(name: str, value, device: torch.device) -> torch.Tensor:
+    """``value`` as a tensor on ``device`` (array-likes are converted); ValueError naming it."""
+    if torch.is_tensor(value):
+        return value.to(device)
+    try:
+        return torch.as_tensor(value, device=device)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{name}: expected a tensor, got {type(value).__name__}") from None
+
+
+def _leading(name: str, t: torch.Tensor, trailing: int, batch_size: torch.Size, what: str) -> bool:
+    """Whether ``t``'s leading dims (all but ``trailing``) are the batch (``True``) or empty.
+
+    Raises ValueError naming ``name`` when they are neither.
+    """
+    lead = t.shape[: t.ndim - trailing] if t.ndim >= trailing else None
+    if lead is None:
+        raise ValueError(f"{name}: expected a tensor {what}, got shape {tuple(t.shape)}")
+    if len(lead) == 0:
+        return False
+    if lead == batch_size:
+        return True
+    raise ValueError(
+        f"{name}: leading dims {tuple(lead)} of {what} must be empty (one MDP shared by all "
+        f"chains) or equal batch_size={tuple(batch_size)} (one MDP per chain); got shape "
+        f"{tuple(t.shape)}"
+    )
+
+
+class MDPTensors(NamedTuple):
+    """Checked inputs of a finite-MDP environment (see :func:`check_mdp_tensors`)."""
+
+    P: torch.Tensor  # [*M, S, A, S]
+    R: torch.Tensor  # [*M, S, A, S]
+    features: torch.Tensor  # [*M, S, *feature_shape]
+    d0: torch.Tensor  # [*M, S] or [S]
+    batch_size: torch.Size
+    feature_shape: torch.Size
+    n_states: int
+    n_actions: int
+    batched: tuple[bool, bool, bool, bool]  # per-chain (True) or shared: P, R, features, d0
+
+
+def check_mdp_tensors(
+    P,
+    R,
+    features,
+    *,
+    batch_size: Sequence[int] | int | torch.Size = (),
+    initial_distribution=None,
+    feature_ndim: int = 1,
+    device: torch.device | str = "cpu",
+    validate: bool = True,
+) -> MDPTensors:
+    """Check (and convert to tensors on ``device``) the tables of a finite MDP.
+
+    Shapes: ``P``, ``R`` ``[*M, S, A, S]``, ``features`` ``[*M, S, *feature_shape]``
+    (``feature_ndim`` trailing dims), ``initial_distribution`` ``[*M, S]`` (default uniform
+    ``[S]``), where each tensor's ``*M`` is either empty or ``batch_size``. With ``validate``
+    also the values: ``P`` stochastic, finite, non-negative and ergodic (thesis Assumption 1),
+    ``R`` and ``features`` finite. Shapes are always checked. Every failure is a ValueError whose
+    message starts with the offending field.
+    """
+    device = torch.device(device)
+    if isinstance(batch_size, int):
+        batch_size = (batch_size,)
+    try:
+        batch_size = torch.Size([int(b) for b in batch_size])
+    except (TypeError, ValueError):
+        raise ValueError(f"batch_size: expected a sequence of ints, got {batch_size!r}") from None
+    if any(b < 1 for b in batch_size):
+        raise ValueError(f"batch_size: sizes must be positive, got {tuple(batch_size)}")
+    if int(feature_ndim) != feature_ndim or int(feature_ndim) < 1:
+        raise ValueError(f"feature_ndim: must be a positive integer, got {feature_ndim!r}")
+    feature_ndim = int(feature_ndim)
+
+    P = _as_tensor("P", P, device)
+    R = _as_tensor("R", R, device)
+    features = _as_tensor("features", features, device)
+    if P.ndim < 3 or P.shape[-1] != P.shape[-3]:
+        raise ValueError(f"P: expected a tensor [*M, S, A, S], got shape {tuple(P.shape)}")
+    S, A = P.shape[-1], P.shape[-2]
+    if A < 1:
+        raise ValueError(f"P: needs at least one action, got shape {tuple(P.shape)}")
+    p_batched = _leading("P", P, 3, batch_size, "[*M, S, A, S]")
+    if validate:
+        check_transition_tensor("P", P, ergodic=True)
+    elif not torch.is_floating_point(P):
+        raise ValueError(f"P: expected a floating point tensor, got dtype {P.dtype}")
+
+    if R.ndim < 3 or R.shape[-3:] != P.shape[-3:]:
+        raise ValueError(
+            f"R: expected shape [*M, S={S}, A={A}, S={S}] like P, got {tuple(R.shape)}"
+        )
+    r_batched = _leading("R", R, 3, batch_size, "[*M, S, A, S]")
+    if not torch.is_floating_point(R):
+        raise ValueError(f"R: expected a floating point tensor, got dtype {R.dtype}")
+    if validate and not torch.isfinite(R).all():
+        raise ValueError("R: contains NaN or infinite entries")
+
+    ntrail = 1 + feature_ndim
+    if features.ndim < ntrail or features.shape[features.ndim - ntrail] != S:
+        raise ValueError(
+            f"features: expected shape [*M, S={S}, *feature_shape] with {feature_ndim} "
+            f"feature dim(s), got {tuple(features.shape)}"
+        )
+    f_batched = _leading("features", features, ntrail, batch_size, "[*M, S, *feature_shape]")
+    feature_shape = features.shape[features.ndim - feature_ndim :]
+    if validate:
+        check_features("features", features.flatten(-feature_ndim), S)
+    elif not torch.is_floating_point(features):
+        raise ValueError(f"features: expected a floating point tensor, got dtype {features.dtype}")
+
+    if initial_distribution is None:
+        d0 = torch.full((S,), 1.0 / S, dtype=P.dtype, device=device)
+    else:
+        d0 = _as_tensor("initial_distribution", initial_distribution, device)
+        if d0.ndim < 1:
+            raise ValueError(
+                "initial_distribution: expected shape [S] or [*batch_size, S], got "
+                f"{tuple(d0.shape)}"
+            )
+        check_distribution_tensor("initial_distribution", d0, S)
+    d_batched = _leading("initial_distribution", d0, 1, batch_size, "[*batch_size, S]")
+    return MDPTensors(
+        P,
+        R,
+        features,
+        d0,
+        batch_size,
+        torch.Size(feature_shape),
+        S,
+        A,
+        (p_batched, r_batched, f_batched, d_batched),
+    )
+
+
+class FiniteMDPEnv(EnvBase):
+    """A batch of independent chains of finite MDPs (continuing task).
+
+    Args:
+        P: ``[*M, S, A, S]`` transition probabilities p(s'|s, a), where ``*M`` is empty (one MDP
+            shared by every chain) or equal to ``batch_size`` (one MDP per chain).
+        R: ``[*M, S, A, S]`` rewards r(s, a, s') (its ``*M`` may differ from ``P``'s: empty or
+            ``batch_size``).
+        features: ``[*M, S, *feature_shape]`` observation of each state, φ(s); ``feature_shape``
+            has ``feature_ndim`` dims (``(n,)`` for :class:`~torchrl_nsg.modules.SigmoidPolicy`,
+            ``(A, n)`` with ``feature_ndim=2`` for the per-action features of
+            :class:`~torchrl_nsg.modules.SoftmaxPolicy`).
+
+    Keyword Args:
+        batch_size: number of chains, any shape (``()`` = a single chain).
+        initial_distribution: ``[S]`` or ``[*batch_size, S]`` distribution of s₀ (default
+            uniform). The average-reward quantities do not depend on it (ergodicity).
+        feature_ndim: number of trailing feature dims of ``features`` (default 1).
+        dtype: dtype of ``observation`` and ``reward`` (default float64, like the exact layer).
+        seed: seed of the environment's own ``torch.Generator``; ``None`` draws one from torch's
+            global RNG (so ``torch.manual_seed`` makes construction reproducible).
+        device: device of every tensor.
+        validate: check the inputs (finite, non-negative stochastic ``P`` of an ergodic MDP —
+            thesis Assumption 1 —, finite ``R`` and features, a proper initial distribution) and
+            actions (in ``[0, A)``) at each step. Shapes are always checked.
+
+    Keys:
+        ``observation`` ``[*batch, *feature_shape]`` (φ(s), Unbounded spec), ``state``
+        ``[*batch]`` (int64 index, Categorical(S)); input ``action`` ``[*batch]`` (int64 index,
+        Categorical(A)); ``("next", "reward")`` ``[*batch, 1]``; ``done``/``terminated``
+        ``[*batch, 1]``, always ``False``.
+
+    The environment is stateful (like a gym environment): :meth:`step` moves each chain from its
+    current state, kept internally, whatever ``state`` the input tensordict holds. Next states are
+    drawn for all chains at once by inverting a precomputed cumulative table of P with one uniform
+    draw per chain. ``_reset`` in the reset tensordict (shape ``[*batch, 1]``) resets only the
+    selected chains; a ``_step`` mask steps only the selected chains.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        P: torch.Tensor,
+        R: torch.Tensor,
+        features: torch.Tensor,
+        *,
+        batch_size: Sequence[int] | int | torch.Size = (),
+        initial_distribution: torch.Tensor | None = None,
+        feature_ndim: int = 1,
+        dtype: torch.dtype = torch.float64,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+        validate: bool = True,
+    ) -> None:
+        device = torch.device(device)
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ValueError(f"dtype: expected a floating point torch.dtype, got {dtype!r}")
+        m = check_mdp_tensors(
+            P,
+            R,
+            features,
+            batch_size=batch_size,
+            initial_distribution=initial_distribution,
+            feature_ndim=feature_ndim,
+            device=device,
+            validate=validate,
+        )
+        batch_size, S, A = m.batch_size, m.n_states, m.n_actions
+        P, R, features, d0, feature_shape = m.P, m.R, m.features, m.d0, m.feature_shape
+        p_batched, r_batched, f_batched, d_batched = m.batched
+
+        super().__init__(device=device, batch_size=batch_size)
+        self.n_states = S
+        self.n_actions = A
+        self.feature_shape = torch.Size(feature_shape)
+        self.validate = bool(validate)
+        self._dtype = dtype
+        self.P, self.R, self.features, self.initial_distribution = P, R, features, d0
+
+        # ---- precomputed flat tables -----------------------------------------------------
+        # cumulative rows of P, normalized so that the last entry is exactly 1: a zero-probability
+        # trailing state then has cdf == 1 and is never drawn (u < 1).
+        cdf = P.cumsum(-1)
+        cdf = cdf / cdf[..., -1:]
+        self._cdf = cdf.reshape(-1, S)[:, :-1].contiguous()  # [Mp*S*A, S-1]
+        self._rew = R.reshape(-1)  # [Mr*S*A*S]
+        self._feat = features.to(dtype).reshape(-1, *feature_shape)  # [Mf*S, *feature_shape]
+        cdf0 = d0.cumsum(-1)
+        cdf0 = cdf0 / cdf0[..., -1:]
+        self._cdf0 = cdf0.reshape(-1, S)[:, :-1].contiguous()  # [Md, S-1]
+        n = math.prod(batch_size)
+        chain = torch.arange(n, device=device).reshape(batch_size)  # [*batch]
+        zero = torch.zeros(batch_size, dtype=torch.long, device=device)
+        self._p_base = chain * (S * A) if p_batched else zero  # row offset of each chain's P
+        self._r_base = chain * (S * A) if r_batched else zero
+        self._f_base = chain * S if f_batched else zero
+        self._d_row = chain if d_batched else zero
+        self._state: torch.Tensor | None = None  # [*batch] current states
+
+        # ---- specs ---------------------------------------------------------------------------
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*batch_size, *feature_shape), dtype=dtype, device=device),
+            state=Categorical(S, shape=batch_size, dtype=torch.long, device=device),
+            shape=batch_size,
+            device=device,
+        )
+        self.action_spec = Categorical(A, shape=batch_size, dtype=torch.long, device=device)
+        self.reward_spec = Unbounded(shape=(*batch_size, 1), dtype=dtype, device=device)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(*batch_size, 1), dtype=torch.bool, device=device),
+            terminated=Categorical(2, shape=(*batch_size, 1), dtype=torch.bool, device=device),
+            shape=batch_size,
+            device=device,
+        )
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self.set_seed(seed)
+
+    # ----- construction ------------------------------------------------------------------------
+    @classmethod
+    def from_mdp(
+        cls, mdp: FiniteMDP, batch_size: Sequence[int] | int | None = None, **kwargs
+    ) -> FiniteMDPEnv:
+        """Environment of a :class:`~torchrl_nsg.envs.FiniteMDP` (``P``, ``R``, ``features``).
+
+        ``batch_size`` defaults to the MDP's batch shape (one chain per MDP); an unbatched MDP
+        with a ``batch_size`` is shared by all chains. Other keywords go to the constructor.
+        """
+        if batch_size is None:
+            batch_size = mdp.batch_shape
+        return cls(mdp.P, mdp.R, mdp.features, batch_size=batch_size, **kwargs)
+
+    # ----- EnvBase API ---------------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        rng = torch.Generator(device=self.device)
+        if seed is None:
+            rng.seed()
+        else:
+            rng.manual_seed(int(seed))
+        self._rng = rng
+
+    def _draw(self, table: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """Inverse-CDF draw, one uniform per chain from the env's generator.
+
+        ``table[K, S-1]`` holds cumulative probabilities (without the final 1), ``rows[*batch]``
+        the row of each chain; returns indices ``[*batch]`` in ``[0, S)``: the number of entries
+        of the row that are <= u.
+        """
+        cdf = torch.index_select(table, 0, rows.reshape(-1))  # [n, S-1]
+        u = torch.rand((cdf.shape[0], 1), generator=self._rng, dtype=cdf.dtype, device=self.device)
+        return torch.searchsorted(cdf, u, right=True).reshape(self.batch_size)
+
+    def _output(self, state: torch.Tensor, **extra: torch.Tensor) -> TensorDict:
+        """Observation entries (and ``extra``) of ``state[*batch]`` as a TensorDict."""
+        shape = (*self.batch_size, 1)
+        source = {
+            "observation": torch.index_select(
+                self._feat, 0, (self._f_base + state).reshape(-1)
+            ).reshape(*self.batch_size, *self.feature_shape),
+            "state": state,
+            "done": torch.zeros(shape, dtype=torch.bool, device=self.device),
+            "terminated": torch.zeros(shape, dtype=torch.bool, device=self.device),
+            **extra,
+        }
+        # every entry is built here with the right batch shape and device: skip the checks
+        return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
+
+    def _set_state(self, state: torch.Tensor) -> None:
+        # plain attribute write: nn.Module.__setattr__ costs more than the rest of a step
+        self.__dict__["_state"] = state
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        """Draw s₀ ~ ``initial_distribution`` for every chain (or those flagged by ``_reset``)."""
+        s0 = self._draw(self._cdf0, self._d_row)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is not None and self._state is not None:
+            s0 = torch.where(mask.reshape(self.batch_size), s0, self._state)
+        self._set_state(s0)
+        return self._output(s0)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """One transition s' ~ p(·|s, a) per chain, reward r(s, a, s')."""
+        if self._state is None:
+            raise RuntimeError("FiniteMDPEnv: call reset() before step()")
+        s = self._state
+        a = tensordict.get("action")
+        if a.dtype != torch.long:
+            a = a.long()
+        if a.shape != self.batch_size:
+            a = a.reshape(self.batch_size)
+        if self.validate:
+            lo, hi = (int(x) for x in torch.aminmax(a))  # one pass over the batch
+            if lo < 0 or hi >= self.n_actions:
+                raise ValueError(
+                    f"action: entries must lie in [0, {self.n_actions}), got min {lo}, max {hi}"
+                )
+        sa = s * self.n_actions + a
+        s_next = self._draw(self._cdf, self._p_base + sa)
+        r_idx = (self._r_base + sa) * self.n_states + s_next
+        reward = torch.index_select(self._rew, 0, r_idx.reshape(-1)).reshape(self.batch_size)
+        mask = tensordict.get("_step", None)
+        if mask is not None:
+            s_next = torch.where(mask.reshape(self.batch_size), s_next, s)
+        self._set_state(s_next)
+        return self._output(s_next, reward=reward.to(self._dtype).unsqueeze(-1))
+
+    # ----- helpers -------------------------------------------------------------------------------
+    @property
+    def state(self) -> torch.Tensor | None:
+        """Current states ``[*batch]`` (``None`` before the first reset)."""
+        return self._state
