@@ -1,0 +1,5 @@
+"""Layer 4: TorchRL loss modules, one algorithm per file."""
+
+from torchrl_nsg.objectives.exact_metric import METRICS, STEP_RULES, ExactMetricLoss
+
+__all__ = ["METRICS", "STEP_RULES", "ExactMetricLoss"]

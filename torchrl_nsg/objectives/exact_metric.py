@@ -1,0 +1,275 @@
+"""Exact-metric policy gradient learners (thesis ch. 5.5): θ := θ + α G(θ)⁺ ∇R(θ).
+
+The direction is computed exactly by :func:`torchrl_nsg.exact.analyze` on a finite MDP for
+G ∈ {I (ordinary PG), F̄_a (Kakade's NPG, eq 5.7), F_sa (the natural stationary policy gradient,
+eq 5.4)}. This is the chapter-5 comparison; it needs no samples, so ``forward`` ignores its input
+tensordict (it may be empty).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+from torchrl_nsg._validation import check_features, check_positive, check_transition_tensor
+from torchrl_nsg.exact import (
+    DEFAULT_RCOND,
+    analyze,
+    expected_reward,
+    has_unique_recurrent_class,
+    policy_chain,
+    stationary_distribution,
+)
+from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
+
+__all__ = ["METRICS", "STEP_RULES", "ExactMetricLoss"]
+
+#: metric name -> key of :func:`analyze`'s output holding G⁺∇R.
+METRICS = {"identity": "policy_gradient", "kakade": "kakade_npg", "nsg": "nsg"}
+STEP_RULES = ("fixed", "metric_length")
+
+
+class ExactMetricLoss(LossModule):
+    """Loss whose gradient w.r.t. the policy parameters is minus the exact direction G⁺∇R.
+
+    With ``torch.optim.SGD(policy.parameters(), lr=α)`` one optimizer step is exactly
+    θ := θ + α·Δ, where Δ is
+
+    * ``step_rule="fixed"``: Δ = G⁺∇R,
+    * ``step_rule="metric_length"``: Δ = G⁺∇R / ‖G⁺∇R‖_G, so that ‖αΔ‖_G = α
+      (‖w‖_G² = wᵀGw = ∇Rᵀw for w = G⁺∇R).
+
+    Args:
+        policy: a :class:`~torchrl_nsg.modules.FinitePolicy` whose ``theta`` is ``[*pop, n]``.
+        P, R: ``[*M, S, A, S]`` with ``*M`` broadcastable to the population shape (one MDP per
+            learner, or one shared MDP).
+        features: ``[*M, S, *feature_shape]`` feature table of the policy.
+        metric: ``"identity"``, ``"kakade"`` or ``"nsg"``.
+        step_rule: ``"fixed"`` or ``"metric_length"``.
+        logit_bound: after each optimizer step :meth:`after_step` projects θ so that every
+            |θᵀφ(s)| ≤ ``logit_bound`` (keeps every chain numerically ergodic and the metrics
+            solvable; DESIGN.md). ``None`` disables it.
+        rcond: least-squares cutoff of the natural-gradient solves (see
+            :data:`torchrl_nsg.exact.DEFAULT_RCOND`).
+        coordinates: where the natural-gradient equation is solved. ``"logit"``: in the logit
+            coordinates u = Φθ of a :class:`SigmoidPolicy` with square invertible features Φ (the
+            thesis's random MDPs), then mapped back, w_θ = Φ⁻¹w_u — exact by the invariance of
+            the natural gradient, and F·w = ∇R then holds to ~1e-10 relative even with condition
+            numbers of 1e10 and beyond near saturated policies; ``"theta"``: directly on ψ_θ;
+            ``"auto"``: logit when possible.
+        monotone: safeguard every step by backtracking on the exact R: a learner's step is halved
+            until R(θ_new) ≥ R(θ_old) − 1e-12(|R|+1), at most ``max_backtracks`` times, else
+            rejected (counted in ``rejected_steps``). Near saturated policies the exact LSD loses
+            accuracy (the chain mixes in ~e^|logit| steps) and a natural-gradient direction can be
+            noise along nearly null metric directions; a clipped logit can also turn the rest of
+            the step into a descent. The safeguard keeps the learners monotone without changing
+            steps that ascend (all of them away from saturation). ``False``: plain updates.
+
+    Output keys of ``forward``: ``loss_actor`` (scalar), and per learner ``average_reward``,
+    ``grad_norm`` (‖∇R‖), ``direction_norm`` (‖Δ‖), ``diverged`` (bool: a non-finite direction was
+    met; that learner's step is zero from then on and the others are unaffected).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """No tensordict input is read: the exact direction comes from the MDP tensors."""
+
+    def __init__(
+        self,
+        policy: FinitePolicy,
+        P: torch.Tensor,
+        R: torch.Tensor,
+        features: torch.Tensor,
+        *,
+        metric: str = "nsg",
+        step_rule: str = "fixed",
+        logit_bound: float | None = 50.0,
+        rcond: float = DEFAULT_RCOND,
+        coordinates: str = "auto",
+        monotone: bool = True,
+        max_backtracks: int = 10,
+    ) -> None:
+        super().__init__()
+        if metric not in METRICS:
+            raise ValueError(f"metric: must be one of {sorted(METRICS)}, got {metric!r}")
+        if step_rule not in STEP_RULES:
+            raise ValueError(f"step_rule: must be one of {list(STEP_RULES)}, got {step_rule!r}")
+        if logit_bound is not None:
+            logit_bound = check_positive("logit_bound", logit_bound)
+        check_positive("rcond", rcond)
+        check_transition_tensor("P", P)
+        if R.shape != P.shape or not torch.isfinite(R).all():
+            raise ValueError(
+                f"R: expected finite tensor of shape {tuple(P.shape)}, got {tuple(R.shape)}"
+            )
+        check_features("features", features, P.shape[-1])
+        try:
+            torch.broadcast_shapes(P.shape[:-3], policy.population_shape)
+        except RuntimeError:
+            raise ValueError(
+                f"P: batch shape {tuple(P.shape[:-3])} does not broadcast with the policy "
+                f"population {tuple(policy.population_shape)}"
+            ) from None
+        self.actor_network = policy
+        self.metric = metric
+        self.step_rule = step_rule
+        self.logit_bound = logit_bound
+        self.rcond = rcond
+        dtype = policy.theta.dtype
+        self.register_buffer("P", P.to(dtype))
+        self.register_buffer("R", R.to(dtype))
+        self.register_buffer("features", features.to(dtype))
+        self.register_buffer("diverged", torch.zeros(policy.population_shape, dtype=torch.bool))
+        feats = self.features
+        sigmoid = isinstance(policy, SigmoidPolicy)
+        self.features_pinv = torch.linalg.pinv(feats) if sigmoid else None
+        self.features_lu = self.features_piv = None
+        self._theta_before: torch.Tensor | None = None
+        self._reward_before: torch.Tensor | None = None
+        self.monotone = bool(monotone)
+        if int(max_backtracks) < 0:
+            raise ValueError(f"max_backtracks: must be >= 0, got {max_backtracks!r}")
+        self.max_backtracks = int(max_backtracks)
+        self.register_buffer(
+            "rejected_steps", torch.zeros(policy.population_shape, dtype=torch.long)
+        )
+        S, n = feats.shape[-2], feats.shape[-1]
+        if coordinates not in ("auto", "theta", "logit"):
+            raise ValueError(
+                f"coordinates: must be 'auto', 'theta' or 'logit', got {coordinates!r}"
+            )
+        square = sigmoid and S == n
+        if square and coordinates != "theta":
+            cond = torch.linalg.cond(feats)
+            if bool((cond < 1e10).all()):
+                self.features_lu, self.features_piv = torch.linalg.lu_factor(feats)
+        if coordinates == "logit" and self.features_lu is None:
+            raise ValueError(
+                "coordinates: 'logit' needs a SigmoidPolicy with square, well-conditioned features "
+                f"(cond < 1e10); got features {tuple(feats.shape)}"
+            )
+
+    def _analyze(self) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
+        """Returns ``(analysis, ∇R[..., n], direction G⁺∇R[..., n])`` in θ coordinates."""
+        policy = self.actor_network
+        key = METRICS[self.metric]
+        natural = () if self.metric == "identity" else (key,)
+        with torch.no_grad():
+            # learners that diverged are analysed at θ = 0 and get a zero step
+            theta = policy.theta.detach()
+            pi, _ = policy.table(self.features, torch.nan_to_num(theta))
+            healthy = torch.isfinite(theta).all(-1) & has_unique_recurrent_class(
+                policy_chain(self.P, pi)
+            )
+            self.diverged |= ~healthy
+            theta = torch.where(self.diverged.unsqueeze(-1), torch.zeros_like(theta), theta)
+            pi, score = policy.table(self.features, theta)
+            if self.features_lu is None:
+                out = analyze(
+                    self.P, self.R, pi, score, rcond=self.rcond, natural=natural, check=False
+                )
+                return out, out["policy_gradient"], out[key]
+            # Logit coordinates u = Φθ (Φ square, invertible): ψ_u(s, a) = (1{a=0} - π(a0|s)) e_s.
+            # The natural gradient is invariant under the reparameterization: w_θ = Φ⁻¹ w_u, and
+            # ∇_θR = Φᵀ ∇_uR. In u coordinates F̄_a is diagonal and the ill-conditioning of
+            # saturated states is a column scaling, which the least-squares solve is immune to.
+            S = self.features.shape[-2]
+            # 1 - π(a0|s) is π(a1|s): no cancellation when the policy saturates
+            coef = torch.stack([pi[..., 1], -pi[..., 0]], -1)  # [..., S, 2]
+            eye = torch.eye(S, dtype=pi.dtype, device=pi.device)
+            score_u = coef.unsqueeze(-1) * eye.unsqueeze(-2)  # [..., S, 2, S]
+            out = analyze(
+                self.P, self.R, pi, score_u, rcond=self.rcond, natural=natural, check=False
+            )
+            grad = torch.einsum("...sk,...s->...k", self.features, out["policy_gradient"])
+            if self.metric == "identity":
+                return out, grad, grad
+            w_u = out[key]
+            batch = torch.broadcast_shapes(w_u.shape[:-1], self.features_lu.shape[:-2])
+            LU = self.features_lu.expand(*batch, S, S)
+            piv = self.features_piv.expand(*batch, S)
+            w = torch.linalg.lu_solve(LU, piv, w_u.expand(*batch, S).unsqueeze(-1)).squeeze(-1)
+            return out, grad, w
+
+    def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
+        out, grad, w = self._analyze()
+        bad = ~torch.isfinite(w).all(-1) | ~torch.isfinite(out["average_reward"])
+        self.diverged |= bad.expand(self.diverged.shape)
+        if self.step_rule == "metric_length":
+            # at a stationary point (∇R = 0 to rounding) the unit direction is undefined: no step
+            unit = w / (grad * w).sum(-1, keepdim=True).clamp_min(0).sqrt()
+            w = torch.where(torch.isfinite(unit), unit, torch.zeros_like(unit))
+        w = torch.where(self.diverged.unsqueeze(-1), torch.zeros_like(w), w)
+        theta = self.actor_network.theta
+        self._theta_before = theta.detach().clone()
+        self._reward_before = out["average_reward"].detach().expand(self.diverged.shape)
+        loss = -(theta * w.detach()).sum()
+        return TensorDict(
+            {
+                "loss_actor": loss,
+                "average_reward": out["average_reward"],
+                "grad_norm": grad.norm(dim=-1),
+                "direction_norm": w.norm(dim=-1),
+                "diverged": self.diverged.clone(),
+                "rejected_steps": self.rejected_steps.clone(),
+            },
+            batch_size=[],
+        )
+
+    @torch.no_grad()
+    def after_step(self) -> None:
+        """Project θ so that every logit satisfies |θᵀφ(s)| ≤ ``logit_bound``.
+
+        With θ₀ the parameters of the last ``forward`` and θ₁ the optimizer's result, the new
+        logits are clip(u₀ + Φ(θ₁ − θ₀)) and θ = θ₀ + Φ⁺(clip(·) − u₀): the correction is computed
+        from bounded quantities (no cancellation even for enormous natural-gradient steps near
+        saturation), exact when Φ is square and invertible, and learners whose logits stay inside
+        keep θ₁ exactly. States at the bound stay there while the others keep learning. Only for
+        :class:`SigmoidPolicy` (otherwise only the divergence check runs). A learner whose step
+        produced NaN is restored to θ₀ and marked ``diverged``.
+        """
+        theta = self.actor_network.theta
+        t0, self._theta_before = self._theta_before, None
+        if t0 is None:
+            return
+        if self.logit_bound is not None and self.features_pinv is not None:
+            u0 = torch.einsum("...sk,...k->...s", self.features, t0)
+            du = torch.einsum("...sk,...k->...s", self.features, theta - t0)
+            target = (u0 + du).clamp(-self.logit_bound, self.logit_bound)
+            outside = ((u0 + du).abs() > self.logit_bound).any(-1)
+            if bool(outside.any()):
+                projected = t0 + torch.einsum("...ks,...s->...k", self.features_pinv, target - u0)
+                theta.copy_(torch.where(outside.unsqueeze(-1), projected, theta))
+        bad = ~torch.isfinite(theta).all(-1)
+        if bool(bad.any()):  # contain: restore the learner, stop it, report it
+            self.diverged |= bad
+            theta.copy_(torch.where(bad.unsqueeze(-1), t0, theta))
+        if self.monotone and self._reward_before is not None:
+            self._backtrack(theta, t0, self._reward_before)
+        self._reward_before = None
+
+    def _reward(self, theta: torch.Tensor) -> torch.Tensor:
+        pi, _ = self.actor_network.table(self.features, theta)
+        d = stationary_distribution(policy_chain(self.P, pi), check=False)
+        return torch.einsum("...s,...sa,...sa->...", d, pi, expected_reward(self.P, self.R))
+
+    def _backtrack(self, theta: torch.Tensor, t0: torch.Tensor, R0: torch.Tensor) -> None:
+        """Halve each learner's step until the exact R does not decrease (at most
+        ``max_backtracks`` times; then the step is rejected and counted in ``rejected_steps``)."""
+        step = theta - t0
+        t = torch.ones(R0.shape, dtype=theta.dtype, device=theta.device)
+        accepted = torch.zeros(R0.shape, dtype=torch.bool, device=theta.device)
+        tol = 1e-12 * (R0.abs() + 1.0)
+        for _ in range(self.max_backtracks + 1):
+            cand = t0 + t.unsqueeze(-1) * step
+            ok = ~accepted & (self._reward(cand) >= R0 - tol)
+            accepted |= ok
+            if bool(accepted.all()):
+                break
+            t = torch.where(accepted, t, 0.5 * t)
+        t = torch.where(accepted, t, torch.zeros_like(t))
+        self.rejected_steps += (~accepted).long()
+        theta.copy_(t0 + t.unsqueeze(-1) * step)
