@@ -1,0 +1,4 @@
+defaults:
+  - base_logger
+backend: csv
+log_every: 10

@@ -1,0 +1,161 @@
+"""Structured (dataclass) configs of the Hydra experiments, stored in Hydra's ConfigStore.
+
+Hydra merges ``conf/*.yaml`` and command-line overrides into these schemas in struct mode, so an
+unknown key fails at composition. :func:`to_config` then builds the dataclasses, whose
+``__post_init__`` checks every range and names the offending field — all before any work starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_nsg._validation import check_in_range, check_positive
+
+__all__ = [
+    "AlgoConfig",
+    "EnvConfig",
+    "LoggerConfig",
+    "TrainConfig",
+    "register_configs",
+    "to_config",
+]
+
+ENV_NAMES = ("kakade_two_state", "three_state", "torus", "random_mdp", "gamma_trap_three_state")
+METRIC_NAMES = ("identity", "kakade", "nsg")
+STEP_RULE_NAMES = ("fixed", "metric_length")
+LOGGER_NAMES = ("csv", "none")
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name}: must be one of {list(choices)}, got {value!r}")
+
+
+def _check_int(name: str, value: int, low: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+
+
+@dataclass
+class EnvConfig:
+    """A finite MDP task and its population.
+
+    ``population`` independent learners; for random generators each learner gets its own MDP draw
+    (and θ0), for fixed MDPs the learners are copies (useful only with a perturbed ``theta0_std``).
+    """
+
+    name: str = "kakade_two_state"
+    n_states: int = 10
+    population: int = 1
+    seed: int = 0
+    steps: int = 1000
+    #: std of a Gaussian perturbation added to the generator's θ0 (0: the thesis's θ0).
+    theta0_std: float = 0.0
+    #: success: normalized final reward (R − min R)/(max R − min R) above this (thesis: 0.95).
+    success_threshold: float = 0.95
+
+    def __post_init__(self) -> None:
+        _check_choice("env.name", self.name, ENV_NAMES)
+        _check_int("env.n_states", self.n_states, 2)
+        _check_int("env.population", self.population, 1)
+        _check_int("env.steps", self.steps, 1)
+        _check_int("env.seed", self.seed, 0)
+        check_in_range("env.theta0_std", self.theta0_std, 0.0, float("inf"), high_inclusive=False)
+        check_in_range("env.success_threshold", self.success_threshold, 0.0, 1.0)
+
+
+@dataclass
+class AlgoConfig:
+    """An exact-metric learner θ := θ + α·G⁺∇R (see ``ExactMetricLoss``)."""
+
+    metric: str = "nsg"
+    lr: float = 0.1
+    step_rule: str = "fixed"
+    logit_bound: float = 50.0
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        _check_choice("algo.metric", self.metric, METRIC_NAMES)
+        _check_choice("algo.step_rule", self.step_rule, STEP_RULE_NAMES)
+        check_positive("algo.lr", self.lr)
+        check_in_range("algo.logit_bound", self.logit_bound, 1.0, 700.0)
+
+
+@dataclass
+class LoggerConfig:
+    """``csv`` writes TorchRL's CSVLogger scalars under ``<run dir>/logs``; ``none`` disables it."""
+
+    backend: str = "csv"
+    log_every: int = 10
+
+    def __post_init__(self) -> None:
+        _check_choice("logger.backend", self.backend, LOGGER_NAMES)
+        _check_int("logger.log_every", self.log_every, 1)
+
+
+@dataclass
+class TrainConfig:
+    """Top-level config of ``trainers/train.py``: every algo runs on every env."""
+
+    envs: dict[str, EnvConfig] = field(default_factory=dict)
+    algos: dict[str, AlgoConfig] = field(default_factory=dict)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    record_every: int = 1
+    progress: bool = True
+    plot: bool = True
+    #: torch intra-op threads (0: leave torch's default). One thread is fastest for the small
+    #: per-learner tensors of finite MDPs; raise it for populations of large MDPs.
+    threads: int = 1
+    checkpoint_every: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.envs:
+            raise ValueError("envs: at least one env is needed")
+        if not self.algos:
+            raise ValueError("algos: at least one algo is needed")
+        _check_int("record_every", self.record_every, 1)
+        _check_int("threads", self.threads, 0)
+        _check_int("checkpoint_every", self.checkpoint_every, 0)
+
+
+def register_configs() -> None:
+    """Store the schemas in Hydra's ConfigStore (``base_train``, ``env/base``, ``algo/base``)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="base_train", node=TrainConfig)
+    cs.store(group="env", name="base_env", node=EnvConfig)
+    cs.store(group="algo", name="base_algo", node=AlgoConfig)
+    cs.store(group="logger", name="base_logger", node=LoggerConfig)
+
+
+_SCHEMAS = {"envs": EnvConfig, "algos": AlgoConfig}
+
+
+def _check_keys(node: DictConfig, schema: type, path: str) -> None:
+    """Refuse keys the schema does not have (Hydra's ``+key=value`` can slip them in)."""
+    names = {f.name for f in dataclasses.fields(schema)}
+    for key in node.keys():
+        where = f"{path}{key}"
+        if key not in names:
+            raise ValueError(f"{where}: unknown config key (allowed: {sorted(names)})")
+    for key in names & set(node.keys()):
+        value = node[key]
+        if key in _SCHEMAS and schema is TrainConfig and isinstance(value, DictConfig):
+            for name, item in value.items():
+                if isinstance(item, DictConfig):
+                    _check_keys(item, _SCHEMAS[key], f"{path}{key}.{name}.")
+        elif key == "logger" and isinstance(value, DictConfig):
+            _check_keys(value, LoggerConfig, f"{path}logger.")
+
+
+def to_config(cfg: DictConfig) -> TrainConfig:
+    """Build and validate the dataclasses (raises ``ValueError`` naming the field)."""
+    _check_keys(cfg, TrainConfig, "")
+    obj = OmegaConf.to_object(cfg)
+    if not isinstance(obj, TrainConfig):
+        raise ValueError(f"config: expected a TrainConfig, got {type(obj).__name__}")
+    return obj

@@ -1,0 +1,1 @@
+"""Experiment drivers behind the Hydra entry points in ``trainers/``."""
