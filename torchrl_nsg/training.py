@@ -113,7 +113,7 @@ def train_online(
 
     bar = progress if isinstance(progress, tqdm) else None
     if bar is None and progress:
-        bar = tqdm(total=steps, initial=start, desc=desc, leave=False)
+        bar = tqdm(total=steps, initial=start, desc=desc, leave=False, mininterval=0.5)
     it = iter(data) if data is not None else None
     for step in range(start, steps):
         td = next(it) if it is not None else TensorDict({}, batch_size=[])
