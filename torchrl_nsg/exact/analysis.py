@@ -45,8 +45,18 @@ __all__ = [
 DEFAULT_RCOND = 1e-12
 
 
-def _broadcast_batch(*shapes: torch.Size) -> torch.Size:
-    return torch.broadcast_shapes(*shapes)
+def _expand_inputs(P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, score: torch.Tensor):
+    """Broadcast the batch dims of ``P, R [..., S, A, S]``, ``pi [..., S, A]`` and
+    ``score [..., S, A, n]``; returns ``(batch, P, R, pi, score)`` expanded to ``batch``."""
+    batch = torch.broadcast_shapes(P.shape[:-3], R.shape[:-3], pi.shape[:-2], score.shape[:-3])
+    S, A, n = score.shape[-3], score.shape[-2], score.shape[-1]
+    return (
+        batch,
+        P.expand(*batch, S, A, S),
+        R.expand(*batch, S, A, S),
+        pi.expand(*batch, S, A),
+        score.expand(*batch, S, A, n),
+    )
 
 
 def policy_chain(P: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
@@ -263,12 +273,7 @@ def analyze(
     unknown = set(natural) - {"kakade_npg", "nsg"}
     if unknown:
         raise ValueError(f"natural: unknown entries {sorted(unknown)}; use 'kakade_npg', 'nsg'")
-    batch = _broadcast_batch(P.shape[:-3], R.shape[:-3], pi.shape[:-2], score.shape[:-3])
-    S, A, n = score.shape[-3], score.shape[-2], score.shape[-1]
-    P = P.expand(*batch, S, A, S)
-    R = R.expand(*batch, S, A, S)
-    pi = pi.expand(*batch, S, A)
-    score = score.expand(*batch, S, A, n)
+    batch, P, R, pi, score = _expand_inputs(P, R, pi, score)
 
     d = stationary_distribution(policy_chain(P, pi), check=check)
     L = log_stationary_derivative(P, pi, score, d)
@@ -334,19 +339,14 @@ def discounted(
     from torchrl_nsg._validation import check_in_range
 
     gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
-    batch = _broadcast_batch(P.shape[:-3], R.shape[:-3], pi.shape[:-2], score.shape[:-3])
-    S, A, n = score.shape[-3], score.shape[-2], score.shape[-1]
-    P = P.expand(*batch, S, A, S)
-    R = R.expand(*batch, S, A, S)
-    pi = pi.expand(*batch, S, A)
-    score = score.expand(*batch, S, A, n)
+    batch, P, R, pi, score = _expand_inputs(P, R, pi, score)
 
     P_pi = policy_chain(P, pi)
     d = stationary_distribution(P_pi)
     L = log_stationary_derivative(P, pi, score, d)
     rbar = expected_reward(P, R)
     r_pi = (pi * rbar).sum(-1)
-    eye = torch.eye(S, dtype=P.dtype, device=P.device)
+    eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
     V = torch.linalg.solve(eye - gamma * P_pi, r_pi.unsqueeze(-1)).squeeze(-1)
     Qg = rbar + gamma * torch.einsum("...sat,...t->...sa", P, V)
     biased = torch.einsum("...s,...sa,...san,...sa->...n", d, pi, score, Qg)
