@@ -174,3 +174,49 @@ def test_bad_max_backtracks():
     m = random_mdp(3, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match="max_backtracks"):
         ExactMetricLoss(SigmoidPolicy(3), m.P, m.R, m.features, max_backtracks=-1)
+
+
+def test_pseudo_newton_direction():
+    """metric='newton': w = (-H̃)⁻¹∇R with -H̃ the spectral absolute value of -H (eigenvalue
+    floor 1e-8·max); checked against an independent Hessian from finite differences of the exact
+    gradient (central differences, h = 1e-5: error O(h²) ≈ 1e-10 relative)."""
+    from torchrl_nsg.exact import pseudo_newton_direction
+
+    m = random_mdp(4, batch_shape=(3,), generator=torch.Generator().manual_seed(8))
+    pol = SigmoidPolicy(4, population_shape=(3,), theta0=m.theta0)
+    loss = ExactMetricLoss(pol, m.P, m.R, m.features, metric="newton", coordinates="theta")
+    _, grad, w = loss._analyze()
+
+    def exact_grad(theta):
+        pi, sc = pol.table(m.features, theta)
+        return analyze(m.P, m.R, pi.detach(), sc.detach(), natural=())["policy_gradient"]
+
+    theta = pol.theta.detach()
+    h = 1e-5
+    cols = []
+    for k in range(4):
+        e = torch.zeros(4, dtype=theta.dtype)
+        e[k] = h
+        cols.append((exact_grad(theta + e) - exact_grad(theta - e)) / (2 * h))
+    H = torch.stack(cols, -1)
+    H = 0.5 * (H + H.transpose(-1, -2))
+    evals, evecs = torch.linalg.eigh(-H)
+    ref = evecs @ (
+        (evecs.transpose(-1, -2) @ grad.unsqueeze(-1)).squeeze(-1) / evals.abs()
+    ).unsqueeze(-1)
+    torch.testing.assert_close(w, ref.squeeze(-1), rtol=1e-6, atol=1e-9)
+    w2, G = pseudo_newton_direction(H, grad)
+    torch.testing.assert_close(
+        torch.einsum("...ij,...j->...i", G, w2), grad, rtol=1e-10, atol=1e-14
+    )
+    assert (torch.linalg.eigvalsh(G) > 0).all()
+
+
+def test_newton_learner_ascends():
+    m = random_mdp(4, batch_shape=(8,), generator=torch.Generator().manual_seed(9))
+    pol = SigmoidPolicy(4, population_shape=(8,), theta0=m.theta0)
+    loss = ExactMetricLoss(pol, m.P, m.R, m.features, metric="newton")
+    hist = train_online(loss, torch.optim.SGD(pol.parameters(), lr=0.5), steps=60)
+    R = hist["average_reward"]
+    assert (R[1:] >= R[:-1] - 1e-11).all()  # monotone safeguard
+    assert R[-1].mean() > R[0].mean() + 0.05

@@ -24,7 +24,7 @@ __all__ = [
 ]
 
 ENV_NAMES = ("kakade_two_state", "three_state", "torus", "random_mdp", "gamma_trap_three_state")
-METRIC_NAMES = ("identity", "kakade", "nsg")
+METRIC_NAMES = ("identity", "kakade", "nsg", "newton")
 STEP_RULE_NAMES = ("fixed", "metric_length")
 LOGGER_NAMES = ("csv", "none")
 

@@ -10,6 +10,7 @@ from torchrl_nsg.exact.analysis import (
     hessian,
     log_stationary_derivative,
     policy_chain,
+    pseudo_newton_direction,
     solve_metric,
     weighted_least_squares,
 )
@@ -37,6 +38,7 @@ __all__ = [
     "log_stationary_derivative",
     "optimal_gain",
     "policy_chain",
+    "pseudo_newton_direction",
     "reachability",
     "reward_range",
     "solve_metric",

@@ -32,6 +32,7 @@ __all__ = [
     "hessian",
     "log_stationary_derivative",
     "policy_chain",
+    "pseudo_newton_direction",
     "solve_metric",
     "weighted_least_squares",
 ]
@@ -387,3 +388,35 @@ def hessian(
             (row,) = torch.autograd.grad(g[..., k].sum(), theta, retain_graph=True)
             rows.append(row)
     return torch.stack(rows, dim=-2).detach()
+
+
+def pseudo_newton_direction(
+    H: torch.Tensor, grad: torch.Tensor, rel_floor: float = 1e-8
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pseudo-Newton ascent direction ``(-H̃)⁻¹ ∇R`` of thesis ch. 5.5.1 (iv).
+
+    The thesis does not say how the Hessian is made definite. We take the spectral absolute value:
+    with ``-H = V Λ Vᵀ``, ``-H̃ = V max(|Λ|, rel_floor·max|Λ|) Vᵀ``. Far from the optimum H is
+    often indefinite (ch. 5.2.3); flipping the sign of its positive-curvature eigenvalues (instead
+    of clipping them to a floor) keeps the step an ascent direction that also moves away from
+    saddles along those directions, with the Newton step length where the curvature is large, and
+    equals the Newton step wherever H is negative definite. The floor bounds the step along
+    (nearly) flat directions.
+
+    Args:
+        H: ``[..., n, n]`` Hessian ∇²R (symmetric).
+        grad: ``[..., n]`` ∇R.
+        rel_floor: relative eigenvalue floor (> 0).
+
+    Returns:
+        ``(w[..., n], G[..., n, n])`` with ``G = -H̃`` positive definite and ``G w = ∇R``.
+    """
+    from torchrl_nsg._validation import check_positive
+
+    check_positive("rel_floor", rel_floor)
+    evals, evecs = torch.linalg.eigh(-0.5 * (H + H.transpose(-1, -2)))
+    mag = evals.abs()
+    mag = torch.maximum(mag, rel_floor * mag.amax(-1, keepdim=True).clamp_min(1e-300))
+    w = torch.einsum("...ij,...j->...i", evecs, torch.einsum("...ji,...j->...i", evecs, grad) / mag)
+    G = torch.einsum("...ij,...j,...kj->...ik", evecs, mag, evecs)
+    return w, G

@@ -2,7 +2,7 @@
 
 The direction is computed exactly by :func:`torchrl_nsg.exact.analyze` on a finite MDP for
 G ∈ {I (ordinary PG), F̄_a (Kakade's NPG, eq 5.7), F_sa (the natural stationary policy gradient,
-eq 5.4)}. This is the chapter-5 comparison; it needs no samples, so ``forward`` ignores its input
+eq 5.4), -H̃ (the pseudo-Newton method of ch. 5.5.1 (iv))}. This is the chapter-5 comparison; it needs no samples, so ``forward`` ignores its input
 tensordict (it may be empty).
 """
 
@@ -20,7 +20,9 @@ from torchrl_nsg.exact import (
     analyze,
     expected_reward,
     has_unique_recurrent_class,
+    hessian,
     policy_chain,
+    pseudo_newton_direction,
     stationary_distribution,
 )
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
@@ -28,7 +30,14 @@ from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
 __all__ = ["METRICS", "STEP_RULES", "ExactMetricLoss"]
 
 #: metric name -> key of :func:`analyze`'s output holding G⁺∇R.
-METRICS = {"identity": "policy_gradient", "kakade": "kakade_npg", "nsg": "nsg"}
+METRICS = {
+    "identity": "policy_gradient",
+    "kakade": "kakade_npg",
+    "nsg": "nsg",
+    "newton": "pseudo_newton",
+}
+#: metrics solved by :func:`analyze`'s weighted least squares.
+_NATURAL = ("kakade", "nsg")
 STEP_RULES = ("fixed", "metric_length")
 
 
@@ -47,11 +56,14 @@ class ExactMetricLoss(LossModule):
         P, R: ``[*M, S, A, S]`` with ``*M`` broadcastable to the population shape (one MDP per
             learner, or one shared MDP).
         features: ``[*M, S, *feature_shape]`` feature table of the policy.
-        metric: ``"identity"``, ``"kakade"`` or ``"nsg"``.
+        metric: ``"identity"``, ``"kakade"``, ``"nsg"`` or ``"newton"`` (the pseudo-Newton metric
+            -H̃ of ch. 5.5.1 (iv), see :func:`torchrl_nsg.exact.pseudo_newton_direction`; the
+            Hessian costs n backward passes per step).
         step_rule: ``"fixed"`` or ``"metric_length"``.
         logit_bound: after each optimizer step :meth:`after_step` projects θ so that every
             |θᵀφ(s)| ≤ ``logit_bound`` (keeps every chain numerically ergodic and the metrics
             solvable; DESIGN.md). ``None`` disables it.
+        newton_floor: relative eigenvalue floor of the pseudo-Newton metric.
         rcond: least-squares cutoff of the natural-gradient solves (see
             :data:`torchrl_nsg.exact.DEFAULT_RCOND`).
         coordinates: where the natural-gradient equation is solved. ``"logit"``: in the logit
@@ -91,6 +103,7 @@ class ExactMetricLoss(LossModule):
         coordinates: str = "auto",
         monotone: bool = True,
         max_backtracks: int = 10,
+        newton_floor: float = 1e-8,
     ) -> None:
         super().__init__()
         if metric not in METRICS:
@@ -130,6 +143,7 @@ class ExactMetricLoss(LossModule):
         self._theta_before: torch.Tensor | None = None
         self._reward_before: torch.Tensor | None = None
         self.monotone = bool(monotone)
+        self.newton_floor = check_positive("newton_floor", newton_floor)
         if int(max_backtracks) < 0:
             raise ValueError(f"max_backtracks: must be >= 0, got {max_backtracks!r}")
         self.max_backtracks = int(max_backtracks)
@@ -156,7 +170,7 @@ class ExactMetricLoss(LossModule):
         """Returns ``(analysis, ∇R[..., n], direction G⁺∇R[..., n])`` in θ coordinates."""
         policy = self.actor_network
         key = METRICS[self.metric]
-        natural = () if self.metric == "identity" else (key,)
+        natural = (key,) if self.metric in _NATURAL else ()
         with torch.no_grad():
             # learners that diverged are analysed at θ = 0 and get a zero step
             theta = policy.theta.detach()
@@ -171,7 +185,10 @@ class ExactMetricLoss(LossModule):
                 out = analyze(
                     self.P, self.R, pi, score, rcond=self.rcond, natural=natural, check=False
                 )
-                return out, out["policy_gradient"], out[key]
+                grad = out["policy_gradient"]
+                if self.metric == "newton":
+                    return out, grad, self._newton(theta, grad)
+                return out, grad, out[key]
             # Logit coordinates u = Φθ (Φ square, invertible): ψ_u(s, a) = (1{a=0} - π(a0|s)) e_s.
             # The natural gradient is invariant under the reparameterization: w_θ = Φ⁻¹ w_u, and
             # ∇_θR = Φᵀ ∇_uR. In u coordinates F̄_a is diagonal and the ill-conditioning of
@@ -187,12 +204,22 @@ class ExactMetricLoss(LossModule):
             grad = torch.einsum("...sk,...s->...k", self.features, out["policy_gradient"])
             if self.metric == "identity":
                 return out, grad, grad
+            if self.metric == "newton":
+                return out, grad, self._newton(theta, grad)
             w_u = out[key]
             batch = torch.broadcast_shapes(w_u.shape[:-1], self.features_lu.shape[:-2])
             LU = self.features_lu.expand(*batch, S, S)
             piv = self.features_piv.expand(*batch, S)
             w = torch.linalg.lu_solve(LU, piv, w_u.expand(*batch, S).unsqueeze(-1)).squeeze(-1)
             return out, grad, w
+
+    def _newton(self, theta: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+        """Pseudo-Newton direction (-H̃)⁻¹∇R with the Hessian of R at ``theta`` (θ coordinates;
+        the spectral modification is not reparameterization invariant)."""
+        policy = self.actor_network
+        H = hessian(self.P, self.R, lambda th: policy.table(self.features, th)[0], theta)
+        w, _ = pseudo_newton_direction(H, grad.expand(H.shape[:-1]), self.newton_floor)
+        return w
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         out, grad, w = self._analyze()
