@@ -2,8 +2,8 @@
 
 The direction is computed exactly by :func:`torchrl_nsg.exact.analyze` on a finite MDP for
 G ∈ {I (ordinary PG), F̄_a (Kakade's NPG, eq 5.7), F_sa (the natural stationary policy gradient,
-eq 5.4), -H̃ (the pseudo-Newton method of ch. 5.5.1 (iv))}. This is the chapter-5 comparison; it needs no samples, so ``forward`` ignores its input
-tensordict (it may be empty).
+eq 5.4), -H̃ (the pseudo-Newton method of ch. 5.5.1 (iv))}. This is the chapter-5 comparison;
+it needs no samples, so ``forward`` ignores its input tensordict (it may be empty).
 """
 
 from __future__ import annotations
