@@ -45,7 +45,7 @@ def test_unknown_keys_fail_before_work():
     [
         ("algos.nsg.lr=-0.1", "algo.lr"),
         ("envs.random10.population=0", "env.population"),
-        ("algos.pg.metric=newton", "algo.metric"),
+        ("algos.pg.metric=hessian", "algo.metric"),
         ("envs.random10.name=nope", "env.name"),
         ("envs.random10.success_threshold=1.5", "env.success_threshold"),
     ],

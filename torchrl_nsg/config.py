@@ -8,6 +8,7 @@ unknown key fails at composition. :func:`to_config` then builds the dataclasses,
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 
 from omegaconf import DictConfig, OmegaConf
@@ -19,8 +20,10 @@ __all__ = [
     "EnvConfig",
     "LoggerConfig",
     "TrainConfig",
+    "check_keys",
     "register_configs",
     "to_config",
+    "to_dataclass",
 ]
 
 ENV_NAMES = ("kakade_two_state", "three_state", "torus", "random_mdp", "gamma_trap_three_state")
@@ -132,30 +135,38 @@ def register_configs() -> None:
     cs.store(group="logger", name="base_logger", node=LoggerConfig)
 
 
-_SCHEMAS = {"envs": EnvConfig, "algos": AlgoConfig}
-
-
-def _check_keys(node: DictConfig, schema: type, path: str) -> None:
-    """Refuse keys the schema does not have (Hydra's ``+key=value`` can slip them in)."""
+def check_keys(node: DictConfig, schema: type, path: str = "") -> None:
+    """Refuse keys that the dataclass ``schema`` does not have, recursively through dataclass
+    fields and ``dict[str, Dataclass]`` fields (Hydra's ``+key=value`` can slip them past struct
+    mode). The message names the full dotted key."""
+    hints = typing.get_type_hints(schema)
     names = {f.name for f in dataclasses.fields(schema)}
     for key in node.keys():
-        where = f"{path}{key}"
         if key not in names:
-            raise ValueError(f"{where}: unknown config key (allowed: {sorted(names)})")
-    for key in names & set(node.keys()):
+            raise ValueError(f"{path}{key}: unknown config key (allowed: {sorted(names)})")
         value = node[key]
-        if key in _SCHEMAS and schema is TrainConfig and isinstance(value, DictConfig):
-            for name, item in value.items():
-                if isinstance(item, DictConfig):
-                    _check_keys(item, _SCHEMAS[key], f"{path}{key}.{name}.")
-        elif key == "logger" and isinstance(value, DictConfig):
-            _check_keys(value, LoggerConfig, f"{path}logger.")
+        if not isinstance(value, DictConfig):
+            continue
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            check_keys(value, hint, f"{path}{key}.")
+        elif typing.get_origin(hint) is dict:
+            item_type = typing.get_args(hint)[1]
+            if dataclasses.is_dataclass(item_type):
+                for name, item in value.items():
+                    if isinstance(item, DictConfig):
+                        check_keys(item, item_type, f"{path}{key}.{name}.")
+
+
+def to_dataclass(cfg: DictConfig, schema: type):
+    """Check the keys, then build and validate the dataclasses (``ValueError`` naming the field)."""
+    check_keys(cfg, schema)
+    obj = OmegaConf.to_object(cfg)
+    if not isinstance(obj, schema):
+        raise ValueError(f"config: expected a {schema.__name__}, got {type(obj).__name__}")
+    return obj
 
 
 def to_config(cfg: DictConfig) -> TrainConfig:
-    """Build and validate the dataclasses (raises ``ValueError`` naming the field)."""
-    _check_keys(cfg, TrainConfig, "")
-    obj = OmegaConf.to_object(cfg)
-    if not isinstance(obj, TrainConfig):
-        raise ValueError(f"config: expected a TrainConfig, got {type(obj).__name__}")
-    return obj
+    """:func:`to_dataclass` for the main job's :class:`TrainConfig`."""
+    return to_dataclass(cfg, TrainConfig)

@@ -1,0 +1,4 @@
+# Figure 5.1 (ch. 5.4): metric ellipses on Kakade's two-state MDP with one-hot features.
+defaults:
+  - base_fig5_1
+  - _self_
