@@ -453,3 +453,20 @@ def test_torchrl_gymenv():
     feats = three_state().features
     torch.testing.assert_close(td["next", "observation"], feats[td["next", "state"]])
     torch.testing.assert_close(td["observation"], feats[td["state"]])
+
+
+def test_env_seed_and_global_seed_do_not_collide():
+    """FiniteMDPEnv(seed=k) beside torch.manual_seed(k): the env's transition uniforms and the
+    policy's action uniforms must be different streams, else π(a|s) is sampled as 0/1. With 4000
+    chains × 20 steps (~40 000 draws per state) the binomial s.e. is < 0.005; allow 0.03."""
+    from torchrl_nsg.envs import kakade_two_state
+    from torchrl_nsg.modules import SigmoidPolicy
+
+    m = kakade_two_state()
+    env = FiniteMDPEnv.from_mdp(m, batch_size=(4000,), seed=3)
+    torch.manual_seed(3)
+    theta = torch.tensor([0.3, -1.0], dtype=torch.float64)
+    td = env.rollout(20, SigmoidPolicy(2, theta0=theta))
+    for s in (0, 1):
+        freq = (td["action"][td["state"] == s] == 0).double().mean()
+        assert abs(freq - torch.sigmoid(theta[s])) < 0.03

@@ -302,11 +302,14 @@ class FiniteMDPEnv(EnvBase):
 
     # ----- EnvBase API ---------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
+        """Seed the env's own generator. The seed is mixed (splitmix64 constants) so that
+        ``FiniteMDPEnv(seed=k)`` next to ``torch.manual_seed(k)`` does not draw the same uniforms
+        for transitions as the policy does for actions (which silently biases the samples)."""
         rng = torch.Generator(device=self.device)
         if seed is None:
             rng.seed()
         else:
-            rng.manual_seed(int(seed))
+            rng.manual_seed((int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) % (1 << 63))
         self._rng = rng
 
     def _draw(self, table: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
