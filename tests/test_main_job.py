@@ -91,3 +91,14 @@ def test_main_job_refuses_bad_value_before_work(tmp_path):
     assert proc.returncode == 2
     assert "algo.lr" in proc.stderr
     assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_plateau_extent_is_the_discrete_curvature_sum():
+    import torch
+
+    from torchrl_nsg.experiments.exact_metrics import plateau_extent
+
+    curve = torch.tensor([[0.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
+    # learner 0: 0,0,1,1 -> |1-0+0| + |1-2+0| = 2; learner 1: 0,1,1,1 -> |1-2+0| + |1-2+1| = 1
+    assert plateau_extent(curve).tolist() == [2.0, 1.0]
+    assert plateau_extent(curve[:2]).tolist() == [0.0, 0.0]

@@ -22,7 +22,7 @@ from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 from torchrl_nsg.training import train_online
 
-__all__ = ["build_population", "format_table", "run"]
+__all__ = ["build_population", "format_table", "plateau_extent", "run"]
 
 
 def build_population(env: EnvConfig) -> tuple[FiniteMDP, torch.Tensor, tuple[float, float]]:
@@ -54,6 +54,15 @@ def _steps_to(normalized: torch.Tensor, steps: torch.Tensor, threshold: float) -
     first = torch.where(hit.any(0), hit.float().argmax(0), -1)
     out = steps[first.clamp_min(0)].double()
     return torch.where(first >= 0, out, torch.nan)
+
+
+def plateau_extent(curve: torch.Tensor) -> torch.Tensor:
+    """Plateau extent PE = Σ_t |R(θ_{t+1}) − 2R(θ_t) + R(θ_{t−1})| (thesis ch. 5.5.2) of
+    ``curve[K, ...]`` (recorded values; with ``record_every > 1`` it is the PE of the subsampled
+    curve) -> ``[...]``."""
+    if curve.shape[0] < 3:
+        return torch.zeros(curve.shape[1:], dtype=curve.dtype)
+    return (curve[2:] - 2 * curve[1:-1] + curve[:-2]).abs().sum(0)
 
 
 def run_pair(env: EnvConfig, algo: AlgoConfig, cfg: TrainConfig, logger=None, tag: str = ""):
@@ -96,6 +105,7 @@ def run_pair(env: EnvConfig, algo: AlgoConfig, cfg: TrainConfig, logger=None, ta
         if bool(torch.isfinite(to_success).any())
         else None,
         "reached_success": int(torch.isfinite(to_success).sum().item()),
+        "plateau_extent_mean": plateau_extent(normalized).mean().item(),
         "diverged": int(hist["diverged"][-1].sum().item()),
         "population": env.population,
         "steps": env.steps,
@@ -106,7 +116,7 @@ def run_pair(env: EnvConfig, algo: AlgoConfig, cfg: TrainConfig, logger=None, ta
 
 
 def format_table(summary: dict) -> str:
-    rows = [("env", "algo", "final R", "norm R", "success", "steps to success", "diverged")]
+    rows = [("env", "algo", "final R", "norm R", "success", "steps to success", "PE", "diverged")]
     for env_name, algos in summary.items():
         for algo_name, s in algos.items():
             med = s["steps_to_success_median"]
@@ -120,6 +130,7 @@ def format_table(summary: dict) -> str:
                     "never"
                     if med is None
                     else f"{med:.0f} ({s['reached_success']}/{s['population']})",
+                    f"{s['plateau_extent_mean']:.3f}",
                     str(s["diverged"]),
                 )
             )
