@@ -1,0 +1,390 @@
+"""Linear state-value critics V̂(s) = vᵀφ(s): TD(λ) and LSTD(λ).
+
+These are the value estimators of the thesis's actor-critic algorithms: the V̂ of NTD (Table 3.1,
+``v := v + α_v δ_v z_v``), and the state-value baseline of GPOMDP and Konda's actor-critic in
+chapter 4 (LSTD(0)). One implementation serves all of them.
+
+**Time convention** (thesis ch. 2, eq 2.9): the reward r_{t+1} is earned on the transition
+s_t → s_{t+1}, and V_γ(s) = E[Σ_{k≥1} γ^{k-1} r_{t+k} | s_t = s] (as
+:func:`torchrl_nsg.exact.discounted` defines it). The TD error is
+δ_t = r_{t+1} + γV̂(s_{t+1}) − V̂(s_t).
+
+**Shapes.** ``v`` is ``[*population, e]`` (``population_shape=()`` for a single learner). An input
+slice has batch shape ``[*population, *rest, T]``: ``observation`` and ``("next", "observation")``
+are ``[*population, *rest, T, e]``, ``("next", "reward")`` is ``[*population, *rest, T, 1]`` (or
+``[..., T]``). The ``*rest`` dims are chains shared by one learner (e.g. ``[N]`` chains per learner,
+or any env batch for a population of one): every chain has its own eligibility trace z, and the
+per-step increments of one learner are averaged over its chains (with one chain this is exactly
+the thesis's per-step update; with N chains a step size means the same as with one). Steps are
+consumed in time order, one at a time, so feeding a slice of T steps or T slices of one step gives
+the same state (bit for bit in practice).
+
+**Streaming state.** Parameters and statistics (v, z, A, b, step counts) are buffers: they are in
+``state_dict`` and are restored by ``load_state_dict`` even when the trace's chain shape differs
+from a freshly constructed critic's. The task is continuing (no ``done`` handling: the traces run
+on; call :meth:`reset_traces` between independent trajectories).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from torchrl_nsg._validation import check_in_range, check_positive
+
+__all__ = ["LSTDLambdaValueCritic", "LinearValueCritic", "TDLambdaValueCritic"]
+
+
+def _population(shape: Sequence[int]) -> torch.Size:
+    try:
+        size = torch.Size([int(p) for p in shape])
+    except (TypeError, ValueError):
+        raise ValueError(f"population_shape: expected a sequence of ints, got {shape!r}") from None
+    if any(p < 1 for p in size):
+        raise ValueError(f"population_shape: sizes must be positive, got {tuple(size)}")
+    return size
+
+
+def mean_over_chains(x: torch.Tensor, npop: int, ntrail: int) -> torch.Tensor:
+    """Average ``x[*pop, *rest, *trail]`` over its ``*rest`` dims -> ``[*pop, *trail]``.
+
+    ``npop`` is the number of population dims, ``ntrail`` the number of trailing (feature) dims.
+    """
+    nrest = x.ndim - npop - ntrail
+    if nrest == 0:
+        return x
+    return x.flatten(npop, npop + nrest - 1).mean(npop)
+
+
+class LinearValueCritic(nn.Module):
+    """Base class: linear value V̂(s) = vᵀφ(s) with a per-chain eligibility trace.
+
+    Args:
+        n_features: e, the length of φ(s).
+        gamma: discount rate γ ∈ [0, 1).
+        lam: eligibility decay rate λ ∈ [0, 1] (thesis λ_v).
+        population_shape: leading shape of independent learners (``()``: one learner).
+        v0: initial value parameter, broadcastable to ``[*population, e]`` (default zeros).
+        frozen: if ``True``, :meth:`update` only computes TD errors and changes no state (e.g.
+            to run an NPG estimator against a known V̂).
+        dtype: dtype of the parameters and statistics (default float64, like the exact layer).
+        observation_key, next_observation_key, reward_key: tensordict keys read by
+            :meth:`update`.
+
+    Subclasses implement :meth:`_step_impl` (one time step) and may override :meth:`_finish`
+    (called once at the end of every :meth:`update`).
+    """
+
+    def __init__(
+        self,
+        n_features: int,
+        *,
+        gamma: float,
+        lam: float = 0.0,
+        population_shape: Sequence[int] = (),
+        v0: torch.Tensor | None = None,
+        frozen: bool = False,
+        dtype: torch.dtype = torch.float64,
+        observation_key: NestedKey = "observation",
+        next_observation_key: NestedKey = ("next", "observation"),
+        reward_key: NestedKey = ("next", "reward"),
+    ) -> None:
+        super().__init__()
+        if isinstance(n_features, bool) or int(n_features) != n_features or int(n_features) < 1:
+            raise ValueError(f"n_features: must be a positive integer, got {n_features!r}")
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ValueError(f"dtype: expected a floating point torch.dtype, got {dtype!r}")
+        self.n_features = int(n_features)
+        self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
+        self.lam = check_in_range("lam", lam, 0.0, 1.0)
+        self.population_shape = _population(population_shape)
+        self.frozen = bool(frozen)
+        self.observation_key = observation_key
+        self.next_observation_key = next_observation_key
+        self.reward_key = reward_key
+        shape = (*self.population_shape, self.n_features)
+        if v0 is None:
+            v = torch.zeros(shape, dtype=dtype)
+        else:
+            try:
+                v = torch.as_tensor(v0, dtype=dtype).expand(shape).clone()
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(
+                    f"v0: expected a tensor broadcastable to {tuple(shape)}, got "
+                    f"{tuple(v0.shape) if torch.is_tensor(v0) else type(v0).__name__}"
+                ) from None
+            if not torch.isfinite(v).all():
+                raise ValueError("v0: contains NaN or infinite entries")
+        self.register_buffer("v", v)
+        #: eligibility traces ``[*population, *rest, e]``; the chain dims are fixed by the first
+        #: update (or by a loaded state_dict).
+        self.register_buffer("z", torch.zeros(shape, dtype=dtype))
+        #: number of time steps consumed (all learners step together).
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+        #: time steps since the traces were last reset (the chain shape is fixed while > 0).
+        self.register_buffer("trace_steps", torch.zeros((), dtype=torch.long))
+        self._resizable = ("z",)
+
+    # ----- state handling ------------------------------------------------------------------
+    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
+        # traces carry the chain shape of the run that saved them: adopt it before loading
+        for name in self._resizable:
+            key = prefix + name
+            if key in state_dict and getattr(self, name).shape != state_dict[key].shape:
+                setattr(self, name, torch.zeros_like(state_dict[key], dtype=self.v.dtype))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _ensure_trace(self, batch: torch.Size) -> None:
+        """Give the trace z the chain shape ``batch`` = ``[*population, *rest]`` of the input."""
+        npop = len(self.population_shape)
+        if batch[:npop] != self.population_shape:
+            raise ValueError(
+                f"{self.observation_key}: batch shape {tuple(batch)} must start with the "
+                f"population shape {tuple(self.population_shape)}"
+            )
+        want = (*batch, self.n_features)
+        if self.z.shape == want:
+            return
+        if int(self.trace_steps) != 0:
+            raise ValueError(
+                f"{self.observation_key}: the chain shape changed from "
+                f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.trace_steps)} "
+                "steps; "
+                "call reset_traces() first"
+            )
+        self.z = torch.zeros(want, dtype=self.v.dtype, device=self.v.device)
+
+    def reset_traces(self) -> None:
+        """Forget the eligibility traces (e.g. before a new, independent trajectory); the next
+        update may then use another chain shape."""
+        self.z = torch.zeros(
+            (*self.population_shape, self.n_features), dtype=self.v.dtype, device=self.v.device
+        )
+        self.trace_steps.zero_()
+
+    def _v_for(self, features: torch.Tensor) -> torch.Tensor:
+        """``v`` reshaped to broadcast against ``features[*pop, *rest, e]``."""
+        if features.shape[-1] != self.n_features:
+            raise ValueError(
+                f"{self.observation_key}: expected {self.n_features} features in the last dim, "
+                f"got {tuple(features.shape)}"
+            )
+        npop = len(self.population_shape)
+        nb = features.ndim - 1
+        if npop == 0:
+            return self.v
+        if features.shape[:npop] != self.population_shape:
+            raise ValueError(
+                f"{self.observation_key}: batch shape {tuple(features.shape[:-1])} must start "
+                f"with the population shape {tuple(self.population_shape)}"
+            )
+        return self.v.reshape(*self.population_shape, *([1] * (nb - npop)), self.n_features)
+
+    # ----- evaluation ------------------------------------------------------------------------
+    def value(self, features: torch.Tensor) -> torch.Tensor:
+        """V̂(s) = vᵀφ(s) ``[*batch]`` for ``features[*population, *rest, e]``."""
+        return (features.to(self.v.dtype) * self._v_for(features)).sum(-1)
+
+    def td_error(
+        self, features: torch.Tensor, next_features: torch.Tensor, reward: torch.Tensor
+    ) -> torch.Tensor:
+        """δ = r_{t+1} + γV̂(s_{t+1}) − V̂(s_t) ``[*batch]`` with the current v.
+
+        ``reward`` is ``[*batch]`` or ``[*batch, 1]``.
+        """
+        reward = self._reward(reward, features.shape[:-1])
+        return reward + self.gamma * self.value(next_features) - self.value(features)
+
+    @staticmethod
+    def _reward(reward: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+        if reward.shape == (*batch, 1):
+            reward = reward.squeeze(-1)
+        if reward.shape != batch:
+            raise ValueError(
+                f"reward: expected shape {tuple(batch)} or {(*batch, 1)}, got {tuple(reward.shape)}"
+            )
+        return reward
+
+    # ----- learning ----------------------------------------------------------------------------
+    @torch.no_grad()
+    def step(
+        self, features: torch.Tensor, next_features: torch.Tensor, reward: torch.Tensor
+    ) -> torch.Tensor:
+        """Consume one time step of every chain (``features[*pop, *rest, e]``); returns the TD
+        errors δ_t ``[*pop, *rest]`` computed with v *before* this step's update. Unlike
+        :meth:`update` it does not call :meth:`_finish` (see :meth:`finish`)."""
+        dtype = self.v.dtype
+        features = features.to(dtype)
+        next_features = next_features.to(dtype)
+        reward = self._reward(reward.to(dtype), features.shape[:-1])
+        delta = reward + self.gamma * self.value(next_features) - self.value(features)
+        if self.frozen:
+            return delta
+        self._ensure_trace(features.shape[:-1])
+        self._step_impl(features, next_features, reward, delta)
+        self.steps += 1
+        self.trace_steps += 1
+        return delta
+
+    def finish(self) -> None:
+        """End of a batch of :meth:`step` calls (LSTD solves here unless ``solve="step"``)."""
+        if not self.frozen:
+            self._finish()
+
+    @torch.no_grad()
+    def update(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Consume a ``[*population, *rest, T]`` slice in time order; returns the TD errors
+        ``[*population, *rest, T]`` (each with the v in force at its step)."""
+        if tensordict.batch_dims < 1:
+            raise ValueError(
+                "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
+                f"got batch size {tuple(tensordict.batch_size)}"
+            )
+        obs = tensordict.get(self.observation_key)
+        nxt = tensordict.get(self.next_observation_key)
+        rew = tensordict.get(self.reward_key)
+        T = tensordict.batch_size[-1]
+        deltas = [
+            self.step(obs[..., t, :], nxt[..., t, :], self._time_slice(rew, obs.shape[:-1], t))
+            for t in range(T)
+        ]
+        self.finish()
+        if not deltas:
+            return torch.zeros(tensordict.batch_size, dtype=self.v.dtype, device=self.v.device)
+        return torch.stack(deltas, -1)
+
+    @staticmethod
+    def _time_slice(reward: torch.Tensor, batch: torch.Size, t: int) -> torch.Tensor:
+        if reward.shape == (*batch, 1):
+            return reward[..., t, :]
+        return reward[..., t]
+
+    def _step_impl(
+        self,
+        features: torch.Tensor,
+        next_features: torch.Tensor,
+        reward: torch.Tensor,
+        delta: torch.Tensor,
+    ) -> None:
+        raise NotImplementedError
+
+    def _finish(self) -> None:
+        pass
+
+    def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
+        return mean_over_chains(x, len(self.population_shape), ntrail)
+
+
+class TDLambdaValueCritic(LinearValueCritic):
+    """TD(λ) with a linear value function (thesis Table 3.1, the value-function update).
+
+    Per time step t, in the thesis's order (Table 3.1, b):
+
+    * δ_v = r_{t+1} + γV̂(s_{t+1}) − V̂(s_t)   (with the current v),
+    * z_v := γλ_v z_v + ∇_v V̂(s_t) = γλ_v z_v + φ(s_t),
+    * v := v + α_v δ_v z_v   (averaged over the chains of one learner).
+
+    Args:
+        alpha_v: learning rate α_v > 0.
+        Others: see :class:`LinearValueCritic`.
+
+    Cost O(e) per step and chain.
+    """
+
+    def __init__(self, n_features: int, *, alpha_v: float, gamma: float, **kwargs) -> None:
+        super().__init__(n_features, gamma=gamma, **kwargs)
+        self.alpha_v = check_positive("alpha_v", alpha_v)
+
+    def _step_impl(
+        self,
+        features: torch.Tensor,
+        next_features: torch.Tensor,
+        reward: torch.Tensor,
+        delta: torch.Tensor,
+    ) -> None:
+        self.z.mul_(self.gamma * self.lam).add_(features)
+        self.v.add_(self.alpha_v * self._mean(delta.unsqueeze(-1) * self.z, 1))
+
+
+class LSTDLambdaValueCritic(LinearValueCritic):
+    """LSTD(λ) (Boyan 1999) with forgetting β on the statistics.
+
+    Per time step t:
+
+    * z := γλ z + φ(s_t),
+    * A := βA + z (φ(s_t) − γφ(s_{t+1}))ᵀ   ``[*population, e, e]``,
+    * b := βb + z r_{t+1}                      ``[*population, e]``,
+    * n := βn + 1 (the effective sample count Σβᵏ, a diagnostic),
+
+    each increment averaged over the chains of one learner. The trace itself is not forgotten
+    (β only on the statistics, as DESIGN.md prescribes for all least-squares critics; at λ = 0 the
+    placements coincide). β = 1 is plain LSTD(λ); β < 1 lets the statistics follow a changing
+    policy.
+
+    **Solve.** v = (A + ϱI)⁻¹ b with a fixed absolute ridge ϱ = ``ridge`` (default 1e-8). It makes
+    the early statistics solvable (before every state has been visited A is singular: unvisited
+    features give zero rows; their v entries then stay 0), and its influence decays like ϱ/n as
+    the statistics grow (β = 1), or is ϱ(1 − β) relative with forgetting. A learner whose solve
+    fails or is not finite keeps its previous v (contained to that learner). ``ridge=0`` gives the
+    plain A⁻¹b.
+
+    ``solve="update"`` (default) solves once at the end of every :meth:`update` (O(e³) per
+    update, O(e²) per step); ``solve="step"`` solves after every step, so that a caller that
+    reads V̂ step by step (e.g. :class:`~torchrl_nsg.objectives.NTDLoss`) sees the per-step
+    algorithm whatever the slice length (O(e³) per step: only when asked for).
+    """
+
+    def __init__(
+        self,
+        n_features: int,
+        *,
+        gamma: float,
+        beta: float = 1.0,
+        ridge: float = 1e-8,
+        solve: str = "update",
+        **kwargs,
+    ) -> None:
+        super().__init__(n_features, gamma=gamma, **kwargs)
+        self.beta = check_in_range("beta", beta, 0.0, 1.0)
+        self.ridge = check_positive("ridge", ridge, allow_zero=True)
+        if solve not in ("update", "step"):
+            raise ValueError(f"solve: must be 'update' or 'step', got {solve!r}")
+        self.solve_every = solve
+        e, pop, dtype = self.n_features, self.population_shape, self.v.dtype
+        self.register_buffer("A", torch.zeros((*pop, e, e), dtype=dtype))
+        self.register_buffer("b", torch.zeros((*pop, e), dtype=dtype))
+        self.register_buffer("n", torch.zeros(pop, dtype=dtype))
+        #: per learner: the last solve failed (v kept from before).
+        self.register_buffer("solve_failed", torch.zeros(pop, dtype=torch.bool))
+
+    def _step_impl(
+        self,
+        features: torch.Tensor,
+        next_features: torch.Tensor,
+        reward: torch.Tensor,
+        delta: torch.Tensor,
+    ) -> None:
+        self.z.mul_(self.gamma * self.lam).add_(features)
+        diff = features - self.gamma * next_features
+        self.A.mul_(self.beta).add_(self._mean(self.z.unsqueeze(-1) * diff.unsqueeze(-2), 2))
+        self.b.mul_(self.beta).add_(self._mean(self.z * reward.unsqueeze(-1), 1))
+        self.n.mul_(self.beta).add_(1.0)
+        if self.solve_every == "step":
+            self._solve()
+
+    def _finish(self) -> None:
+        if self.solve_every == "update" and int(self.steps) > 0:
+            self._solve()
+
+    @torch.no_grad()
+    def _solve(self) -> None:
+        eye = torch.eye(self.n_features, dtype=self.A.dtype, device=self.A.device)
+        v, info = torch.linalg.solve_ex(self.A + self.ridge * eye, self.b.unsqueeze(-1))
+        v = v.squeeze(-1)
+        ok = (info == 0) & torch.isfinite(v).all(-1)
+        self.solve_failed.copy_(~ok)
+        self.v.copy_(torch.where(ok.unsqueeze(-1), v, self.v))
