@@ -1,0 +1,270 @@
+"""GPOMDP (Baxter & Bartlett 2001): the online biased policy-gradient estimate, a thesis comparator.
+
+The thesis compares LSLSD-PG with GPOMDP using a state-value baseline estimated by LSTD(0)
+(ch. 4.4.2, fig 4.3–4.5: "GPOMDP:V(s)"). Per time step t, with ψ_t = ∇θ ln π(a_t|s_t) and the
+reward r_{t+1} earned on s_t → s_{t+1}:
+
+1. z := βz + ψ_t                                    (score trace, β ∈ [0, 1]),
+2. δ_t = r_{t+1}                                     (``baseline=None``, the original), or
+   δ_t = r_{t+1} + βV̂(s_{t+1}) − V̂(s_t)              (``baseline="value"``, V̂ before its update),
+3. n := ρn + 1,  Δ := Δ + (z δ_t − Δ)/n              (ρ = 1: n = t + 1, the running mean of
+   Baxter & Bartlett; ρ < 1 forgets, Δ = Σρᵏ z δ / Σρᵏ).
+
+**Limit.** For a fixed policy, Δ → E[z_t r_{t+1}] = Σ_s d(s) Σ_a π ψ Q_β(s, a) = ∇^βR, the
+biased gradient of eq 2.10 with γ = β (``exact.discounted(..., gamma=β)["biased_gradient"]``);
+∇^βR → ∇R as β → 1 (Lemma 1; the variance grows like 1/(1 − β)).
+
+**Reading of the baseline taken here** (DESIGN.md): the trace z_t = Σ_k βᵏψ_{t−k} holds earlier
+actions that influenced s_t, so z_t(r_{t+1} − V(s_t)) is biased. The TD form with the same
+discount as the trace is unbiased for *any* V: in stationarity
+E[z_t(βV(s_{t+1}) − V(s_t))] = E[(z_{t+1} − ψ_{t+1})V(s_{t+1})] − E[z_tV(s_t)] = −E[ψ_tV(s_t)] = 0.
+So the value critic must discount with γ = β (checked), and a good V̂ only lowers the variance.
+The default critic is LSTD(0) (:class:`~torchrl_nsg.modules.LSTDLambdaValueCritic`, λ = 0,
+``solve="step"`` so that every step sees the per-step algorithm's V̂ whatever the slice length;
+O(e³) per step, e the feature count — small on the thesis's tasks; pass
+``LSTDLambdaValueCritic(..., solve="update")`` for O(e²) per step, which then uses the V̂ of the
+previous slice within a slice).
+
+**Names.** ``beta`` is Baxter & Bartlett's trace discount β (the brief's and GPOMDP's β); the
+thesis's forgetting rate of sufficient statistics (also β there) is ``forgetting`` ρ here.
+
+**Shapes.** θ and Δ are ``[*population, d]``; a slice is ``[*population, *rest, T]``: ``*rest``
+are chains of one learner, each with its own trace z ``[*population, *rest, d]``; the per-step
+increments z δ are averaged over the chains (one chain: exactly the per-step algorithm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_nsg._validation import check_in_range
+from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.value_critic import (
+    LinearValueCritic,
+    LSTDLambdaValueCritic,
+    mean_over_chains,
+)
+from torchrl_nsg.objectives._exact_reference import ExactReference
+
+__all__ = ["BASELINES", "GPOMDPLoss"]
+
+BASELINES = (None, "value")
+
+
+class GPOMDPLoss(LossModule):
+    """GPOMDP's online estimate Δ of ∇^βR (eq 2.10) as a TorchRL loss.
+
+    ``forward(td)`` consumes the slice in time order (unless ``update=False``) and returns
+    ``loss_actor = −Σ θ·Δ`` (Δ detached), so ``torch.optim.SGD(policy.parameters(), lr=α)``
+    performs θ := θ + αΔ.
+
+    Args:
+        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` with ``theta [*pop, d]``.
+        value_critic: the baseline's :class:`~torchrl_nsg.modules.value_critic.LinearValueCritic`
+            (population shape of the policy, ``gamma == beta``); default LSTD(0) on the
+            observation (1-D feature policies). Must be ``None`` with ``baseline=None``.
+        beta: trace discount β ∈ [0, 1] (β < 1 with a value baseline: the critic's γ).
+        baseline: ``None`` (original GPOMDP) or ``"value"`` (TD-error baseline, see module doc).
+        forgetting: ρ ∈ (0, 1] of the running mean Δ.
+        update: default of ``forward``'s ``update``.
+
+    Output keys: ``loss_actor`` (scalar); per learner ``gradient_estimate`` Δ ``[*pop, d]``,
+    ``gradient_norm`` ``[*pop]``, ``diverged`` ``[*pop]`` (Δ not finite: that learner's actor
+    step is zero, the others are unaffected), ``exact_gradient`` ``[*pop, d]`` and
+    ``angle_to_exact`` ``[*pop]`` (degrees), only after :meth:`set_exact_reference`.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by ``forward``.
+
+        Attributes:
+            observation: φ(s_t), ``[*pop, *rest, T, n]``.
+            action: a_t, ``[*pop, *rest, T]``.
+            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
+            next_observation: φ(s_{t+1}) (read only with a value baseline).
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        next_observation: NestedKey = ("next", "observation")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: FinitePolicy,
+        value_critic: LinearValueCritic | None = None,
+        *,
+        beta: float = 0.9,
+        baseline: str | None = "value",
+        forgetting: float = 1.0,
+        update: bool = True,
+    ) -> None:
+        super().__init__()
+        if baseline not in BASELINES:
+            raise ValueError(f"baseline: must be one of {list(BASELINES)}, got {baseline!r}")
+        self.beta = check_in_range("beta", beta, 0.0, 1.0)
+        self.forgetting = check_in_range("forgetting", forgetting, 0.0, 1.0, low_inclusive=False)
+        if not isinstance(actor_network, FinitePolicy):
+            raise ValueError(
+                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+            )
+        pop = actor_network.population_shape
+        if baseline is None:
+            if value_critic is not None:
+                raise ValueError("value_critic: must be None with baseline=None")
+        else:
+            if self.beta >= 1.0:
+                raise ValueError(
+                    f"beta: must be < 1 with a value baseline (the critic's gamma), got {beta!r}"
+                )
+            if value_critic is None:
+                if len(actor_network.feature_shape) != 1:
+                    raise ValueError(
+                        "value_critic: required for policies whose observation is not a feature "
+                        f"vector (feature shape {actor_network.feature_shape})"
+                    )
+                value_critic = LSTDLambdaValueCritic(
+                    actor_network.feature_shape[0],
+                    gamma=self.beta,
+                    lam=0.0,
+                    solve="step",
+                    population_shape=pop,
+                    dtype=actor_network.theta.dtype,
+                )
+            elif not isinstance(value_critic, LinearValueCritic):
+                raise ValueError(
+                    f"value_critic: expected a LinearValueCritic, got {type(value_critic).__name__}"
+                )
+            if value_critic.population_shape != pop:
+                raise ValueError(
+                    f"value_critic: population shape {tuple(value_critic.population_shape)} "
+                    f"differs from the policy's {tuple(pop)}"
+                )
+            if value_critic.gamma != self.beta:
+                raise ValueError(
+                    f"value_critic: gamma {value_critic.gamma} must equal beta {self.beta} (the "
+                    "TD-error baseline is unbiased only with the trace's discount)"
+                )
+        self.actor_network = actor_network
+        self.value_critic = value_critic
+        self.baseline = baseline
+        self.update_default = bool(update)
+        self._reference: ExactReference | None = None
+        d, dtype = actor_network.n_features, actor_network.theta.dtype
+        #: Δ ``[*pop, d]``.
+        self.register_buffer("estimate", torch.zeros((*pop, d), dtype=dtype))
+        #: traces z ``[*pop, *rest, d]`` (chain dims fixed by the first slice).
+        self.register_buffer("z", torch.zeros((*pop, d), dtype=dtype))
+        #: effective sample count n = Σρᵏ.
+        self.register_buffer("n", torch.zeros((), dtype=dtype))
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+
+    # ----- TorchRL plumbing -------------------------------------------------------------------
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: the keys are read directly from ``tensor_keys``."""
+
+    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
+        key = prefix + "z"
+        if key in state_dict and self.z.shape != state_dict[key].shape:
+            self.z = torch.zeros_like(state_dict[key], dtype=self.estimate.dtype)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def set_exact_reference(
+        self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor
+    ) -> GPOMDPLoss:
+        """Attach a finite MDP (``P, R [..., S, A, S]``, ``features [..., S, n]``; ``...``
+        broadcasting against the population): ``forward`` then reports ``exact_gradient`` ∇R
+        (eq 2.8, :func:`torchrl_nsg.exact.analyze` at the current θ) ``[*pop, d]`` and
+        ``angle_to_exact``, the angle (degrees) between the estimate and it ``[*pop]``. Returns
+        ``self``."""
+        self._reference = ExactReference(self.actor_network, P, R, features)
+        return self
+
+    def clear_exact_reference(self) -> None:
+        """Detach the exact reference (no more ``exact_gradient``/``angle_to_exact``)."""
+        self._reference = None
+
+    # ----- recursions -------------------------------------------------------------------------
+    def _ensure_trace(self, batch: torch.Size) -> None:
+        pop = self.actor_network.population_shape
+        if batch[: len(pop)] != pop:
+            raise ValueError(
+                f"{self.tensor_keys.observation}: batch shape {tuple(batch)} must start with the "
+                f"population shape {tuple(pop)}"
+            )
+        want = (*batch, self.estimate.shape[-1])
+        if self.z.shape == want:
+            return
+        if int(self.steps) != 0:
+            raise ValueError(
+                f"{self.tensor_keys.observation}: the chain shape changed from "
+                f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
+            )
+        self.z = torch.zeros(want, dtype=self.estimate.dtype, device=self.estimate.device)
+
+    @torch.no_grad()
+    def _consume(self, tensordict: TensorDictBase) -> None:
+        keys = self.tensor_keys
+        if tensordict.batch_dims < 1:
+            raise ValueError(
+                "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
+                f"got batch size {tuple(tensordict.batch_size)}"
+            )
+        policy, dtype = self.actor_network, self.estimate.dtype
+        obs = tensordict.get(keys.observation)
+        rew = tensordict.get(keys.reward).to(dtype)
+        psi = policy.score(obs, tensordict.get(keys.action)).to(dtype)  # [*pop, *rest, T, d]
+        batch = psi.shape[:-2]
+        self._ensure_trace(batch)
+        tdim = len(batch)
+        if rew.shape == (*batch, psi.shape[-2], 1):
+            rew = rew.squeeze(-1)
+        if rew.shape != psi.shape[:-1]:
+            raise ValueError(
+                f"{keys.reward}: expected shape {tuple(psi.shape[:-1])} (or with a trailing 1), "
+                f"got {tuple(rew.shape)}"
+            )
+        nxt = tensordict.get(keys.next_observation) if self.baseline is not None else None
+        npop = len(policy.population_shape)
+        for t in range(psi.shape[-2]):
+            self.z.mul_(self.beta).add_(psi[..., t, :])
+            if self.baseline is None:
+                delta = rew[..., t]
+            else:
+                delta = self.value_critic.step(
+                    obs.select(tdim, t), nxt.select(tdim, t), rew[..., t]
+                )
+            inc = mean_over_chains(self.z * delta.unsqueeze(-1), npop, 1)
+            self.n.mul_(self.forgetting).add_(1.0)
+            self.estimate.add_((inc - self.estimate) / self.n)
+            self.steps += 1
+        if self.value_critic is not None:
+            self.value_critic.finish()
+
+    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
+        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
+        docstring)."""
+        update = self.update_default if update is None else bool(update)
+        if update:
+            self._consume(tensordict)
+        est = self.estimate.detach().clone()
+        diverged = ~torch.isfinite(est).all(-1)
+        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(est), est)
+        out = {
+            "loss_actor": -(self.actor_network.theta * step).sum(),
+            "gradient_estimate": est,
+            "gradient_norm": est.norm(dim=-1),
+            "diverged": diverged,
+        }
+        if self._reference is not None:
+            out.update(self._reference.report(est))
+        return TensorDict(out, batch_size=[])

@@ -1,0 +1,223 @@
+"""Konda & Tsitsiklis's actor-critic (2003) with a compatible critic, a thesis comparator.
+
+The thesis (ch. 4.4.2, fig 4.3–4.5: "Actor-Critic:V(s)") compares LSLSD-PG with Konda's
+actor-critic using a state-value baseline estimated by LSTD(0). Konda & Tsitsiklis's critic is
+linear in features that span the score ψ = ∇θ ln π(a|s) (compatible features, Sutton et al.
+2000), and their actor moves along ψ_t Q̂(s_t, a_t). Here
+
+    Q̂(s, a) = V̂(s) + wᵀψ(s, a),
+
+V̂ the LSTD(0) value baseline, w the compatible part fitted by least squares to the TD error of
+V̂ (the critic's TD(λ) fixed point on the ψ-features, solved from its statistics), and the
+gradient estimate is the average of the actor's per-step directions with the baseline removed,
+
+    ĝ = (1/n) Σ_t ψ_t (Q̂(s_t, a_t) − V̂(s_t)) = F̂ ŵ,   F̂ = Σ_t ρᵏ ψ_tψ_tᵀ / Σ ρᵏ
+
+(ψ V̂(s) averages to zero: Σ_a πψ = 0).
+
+**Form taken: discounted.** The value baseline the thesis names (LSTD(0), Bradtke & Barto;
+Boyan) is a discounted estimator (γ < 1), so δ_t = r_{t+1} + γV̂(s_{t+1}) − V̂(s_t) and the
+compatible fit is the one of Table 3.1 / Algorithm 2 with ι = 0: z := γλ z + ψ_t,
+A := ρA + zψ_tᵀ, b := ρb + zδ_t, ŵ = (A + ϱI)⁻¹b. That regression is exactly
+:class:`~torchrl_nsg.objectives.NTDLoss` with ``estimator="least_squares"``, reused here (not
+re-implemented); Konda's actor differs from NTD only in following F̂ŵ (the ordinary gradient)
+rather than ŵ (the natural one).
+
+**Limit.** For a fixed policy with the exact V_γ (or any V̂ with λ = 1, Theorem 2), ŵ → F̄_a⁻¹∇^γR
+and F̂ → F̄_a (eq 5.7), so ĝ → ∇^γR = ``exact.discounted(..., gamma)["biased_gradient"]``
+(eq 2.10), which tends to ∇R as γ → 1 (Lemma 1). At λ = 0, F̂ŵ = b/n up to the ridge: the
+estimate is the running mean of ψ_t δ_t, the familiar TD-error actor-critic gradient.
+
+**Shapes.** θ, ŵ and ĝ are ``[*population, d]``; a slice is ``[*population, *rest, T]``
+(``*rest`` chains per learner, increments averaged over them, as in
+:mod:`torchrl_nsg.modules.value_critic`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.value_critic import (
+    LinearValueCritic,
+    LSTDLambdaValueCritic,
+    mean_over_chains,
+)
+from torchrl_nsg.objectives._exact_reference import ExactReference
+from torchrl_nsg.objectives.ntd import NTDLoss
+
+__all__ = ["KondaActorCriticLoss"]
+
+
+class KondaActorCriticLoss(LossModule):
+    """Konda's actor-critic gradient estimate ĝ = F̂ŵ (see the module docstring) as a loss.
+
+    ``forward(td)`` consumes the slice (updating V̂, the compatible fit and F̂, unless
+    ``update=False``) and returns ``loss_actor = −Σ θ·ĝ`` (ĝ detached): SGD with lr=α gives
+    θ := θ + αĝ.
+
+    Args:
+        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` with ``theta [*pop, d]``.
+        value_critic: the baseline V̂, a
+            :class:`~torchrl_nsg.modules.value_critic.LinearValueCritic` with the policy's
+            population shape and the same γ; default LSTD(0) on the observation (1-D feature
+            policies), ``solve="step"`` so every step's TD error uses the per-step V̂ whatever
+            the slice length (O(e³) per step; e is small on the thesis's tasks).
+        gamma: discount rate γ ∈ [0, 1).
+        lam: eligibility decay λ ∈ [0, 1] of the compatible critic's trace (Konda & Tsitsiklis
+            use TD(λ) critics, λ → 1 for small bias; the thesis's comparison uses 0).
+        forgetting: ρ ∈ [0, 1] of the statistics A, b, F̂, n (the thesis's β; 1 in fig 4.3).
+        ridge: ϱ ≥ 0 of the compatible solve ŵ = (A + ϱI)⁻¹b (see ``NTDLoss``).
+        update: default of ``forward``'s ``update``.
+
+    Output keys: ``loss_actor``; per learner ``gradient_estimate`` ĝ ``[*pop, d]``,
+    ``gradient_norm`` ``[*pop]``, ``compatible_weights`` ŵ ``[*pop, d]``, ``td_error`` (mean δ
+    of the slice) ``[*pop]``, ``diverged`` ``[*pop]`` (ĝ not finite or the last compatible solve
+    failed, e.g. on non-finite data: zero actor step for that learner only), ``exact_gradient``
+    ``[*pop, d]`` and ``angle_to_exact`` ``[*pop]`` (degrees), after :meth:`set_exact_reference`.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by ``forward``.
+
+        Attributes:
+            observation: φ(s_t), ``[*pop, *rest, T, n]``.
+            action: a_t, ``[*pop, *rest, T]``.
+            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
+            next_observation: φ(s_{t+1}).
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        next_observation: NestedKey = ("next", "observation")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: FinitePolicy,
+        value_critic: LinearValueCritic | None = None,
+        *,
+        gamma: float = 0.9,
+        lam: float = 0.0,
+        forgetting: float = 1.0,
+        ridge: float = 1e-8,
+        update: bool = True,
+    ) -> None:
+        super().__init__()
+        gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
+        lam = check_in_range("lam", lam, 0.0, 1.0)
+        forgetting = check_in_range("forgetting", forgetting, 0.0, 1.0)
+        ridge = check_positive("ridge", ridge, allow_zero=True)
+        if not isinstance(actor_network, FinitePolicy):
+            raise ValueError(
+                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+            )
+        pop = actor_network.population_shape
+        if value_critic is None:
+            if len(actor_network.feature_shape) != 1:
+                raise ValueError(
+                    "value_critic: required for policies whose observation is not a feature "
+                    f"vector (feature shape {actor_network.feature_shape})"
+                )
+            value_critic = LSTDLambdaValueCritic(
+                actor_network.feature_shape[0],
+                gamma=gamma,
+                lam=0.0,
+                solve="step",
+                population_shape=pop,
+                dtype=actor_network.theta.dtype,
+            )
+        # the compatible fit: NTD's least-squares regression (checks the critic's shape and γ)
+        self.compatible = NTDLoss(
+            actor_network,
+            value_critic,
+            gamma=gamma,
+            lam_w=lam,
+            beta=forgetting,
+            iota=0.0,
+            estimator="least_squares",
+            ridge=ridge,
+        )
+        self.actor_network = actor_network
+        self.gamma, self.lam, self.forgetting, self.ridge = gamma, lam, forgetting, ridge
+        self.update_default = bool(update)
+        self._reference: ExactReference | None = None
+        d, dtype = actor_network.n_features, actor_network.theta.dtype
+        #: F̂ numerator Σρᵏ ψψᵀ ``[*pop, d, d]`` and n = Σρᵏ.
+        self.register_buffer("F", torch.zeros((*pop, d, d), dtype=dtype))
+        self.register_buffer("n", torch.zeros((), dtype=dtype))
+
+    @property
+    def value_critic(self) -> LinearValueCritic:
+        return self.compatible.value_critic
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """Forward renamed keys to the compatible fit."""
+        if "compatible" in self._modules:
+            self.compatible.set_keys(**kwargs)
+
+    def set_exact_reference(
+        self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor
+    ) -> KondaActorCriticLoss:
+        """Attach a finite MDP (``P, R [..., S, A, S]``, ``features [..., S, n]``; ``...``
+        broadcasting against the population): ``forward`` then reports ``exact_gradient`` ∇R
+        (eq 2.8, :func:`torchrl_nsg.exact.analyze` at the current θ) ``[*pop, d]`` and
+        ``angle_to_exact``, the angle (degrees) between the estimate and it ``[*pop]``. Returns
+        ``self``."""
+        self._reference = ExactReference(self.actor_network, P, R, features)
+        return self
+
+    def clear_exact_reference(self) -> None:
+        """Detach the exact reference (no more ``exact_gradient``/``angle_to_exact``)."""
+        self._reference = None
+
+    @torch.no_grad()
+    def _accumulate_fisher(self, tensordict: TensorDictBase) -> None:
+        keys = self.tensor_keys
+        policy = self.actor_network
+        psi = policy.score(tensordict.get(keys.observation), tensordict.get(keys.action))
+        psi = psi.to(self.F.dtype)  # [*pop, *rest, T, d]
+        npop = len(policy.population_shape)
+        for t in range(psi.shape[-2]):
+            p = psi[..., t, :]
+            outer = mean_over_chains(p.unsqueeze(-1) * p.unsqueeze(-2), npop, 2)
+            self.F.mul_(self.forgetting).add_(outer)
+            self.n.mul_(self.forgetting).add_(1.0)
+
+    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
+        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
+        docstring)."""
+        update = self.update_default if update is None else bool(update)
+        fit = self.compatible(tensordict, update=update)  # validates the slice first
+        if update:
+            self._accumulate_fisher(tensordict)
+        w = fit["npg_estimate"]
+        if float(self.n) > 0:
+            est = torch.einsum("...ij,...j->...i", self.F / self.n, w)
+        else:
+            est = torch.zeros_like(w)
+        est = est.detach()
+        # a learner whose compatible solve failed (non-finite statistics) keeps a stale ŵ
+        diverged = ~torch.isfinite(est).all(-1) | self.compatible.solve_failed
+        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(est), est)
+        out = {
+            "loss_actor": -(self.actor_network.theta * step).sum(),
+            "gradient_estimate": est,
+            "gradient_norm": est.norm(dim=-1),
+            "compatible_weights": w,
+            "td_error": fit["td_error"],
+            "diverged": diverged,
+        }
+        if self._reference is not None:
+            out.update(self._reference.report(est))
+        return TensorDict(out, batch_size=[])
