@@ -1,7 +1,9 @@
 """Layer 4: TorchRL loss modules, one algorithm per file."""
 
 from torchrl_nsg.objectives.exact_metric import METRICS, STEP_RULES, ExactMetricLoss
+from torchrl_nsg.objectives.extended_ntd import ExtendedNTDLoss
 from torchrl_nsg.objectives.gpomdp import GPOMDPLoss
+from torchrl_nsg.objectives.kimura_ac import KimuraACLoss
 from torchrl_nsg.objectives.konda_ac import KondaActorCriticLoss
 from torchrl_nsg.objectives.lslsd_pg import LSLSDPGLoss, estimate_epsilon
 from torchrl_nsg.objectives.ntd import NTDLoss
@@ -10,7 +12,9 @@ __all__ = [
     "METRICS",
     "STEP_RULES",
     "ExactMetricLoss",
+    "ExtendedNTDLoss",
     "GPOMDPLoss",
+    "KimuraACLoss",
     "KondaActorCriticLoss",
     "LSLSDPGLoss",
     "NTDLoss",

@@ -253,15 +253,16 @@ class NTDLoss(LossModule):
         T = psi.shape[-2]
         gl = self.gamma * self.lam_w
         deltas = []
+        tdim = len(batch)  # the time dim of every entry
         for t in range(T):
             psi_t = psi[..., t, :]
-            tdim = len(batch)  # the time dim of every entry
-            delta_v = critic.step(obs.select(tdim, t), nxt.select(tdim, t), rew.select(tdim, t))
+            obs_t, nxt_t = obs.select(tdim, t), nxt.select(tdim, t)
+            delta_v = critic.step(obs_t, nxt_t, rew.select(tdim, t))
             deltas.append(delta_v)
             if self.estimator == "gradient":
-                self._gradient_step(psi_t, delta_v, gl)
+                self._gradient_step(psi_t, delta_v, gl, obs_t, nxt_t)
             else:
-                self._least_squares_step(psi_t, delta_v, gl)
+                self._least_squares_step(psi_t, delta_v, gl, obs_t, nxt_t)
             self.steps += 1
         critic.finish()
         if self.estimator == "least_squares" and T > 0:
@@ -281,8 +282,17 @@ class NTDLoss(LossModule):
         self.step_size.copy_(alpha)
         return self.step_size
 
-    def _gradient_step(self, psi_t: torch.Tensor, delta_v: torch.Tensor, gl: float) -> None:
-        """Table 3.1, critic update of w (steps 1, 3, 4, 6 of the module docstring)."""
+    def _gradient_step(
+        self,
+        psi_t: torch.Tensor,
+        delta_v: torch.Tensor,
+        gl: float,
+        obs_t: torch.Tensor | None = None,
+        next_obs_t: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Table 3.1, critic update of w (steps 1, 3, 4, 6 of the module docstring); returns
+        δ_w ``[*pop, *rest]``. ``obs_t``/``next_obs_t`` (the step's features, unused here) are
+        the hook of subclasses such as extended NTD."""
         npop = len(self.actor_network.population_shape)
         w_view = self.w.reshape(*self.w.shape[:-1], *([1] * (psi_t.ndim - 1 - npop)), -1)
         if self.iota != 0.0:
@@ -296,8 +306,16 @@ class NTDLoss(LossModule):
         if self.iota != 0.0:
             self.pending.copy_((alpha * self.iota).unsqueeze(-1) * self.w)
         self.w.add_(alpha.unsqueeze(-1) * self._mean(delta_w.unsqueeze(-1) * self.z_w, 1))
+        return delta_w
 
-    def _least_squares_step(self, psi_t: torch.Tensor, delta_v: torch.Tensor, gl: float) -> None:
+    def _least_squares_step(
+        self,
+        psi_t: torch.Tensor,
+        delta_v: torch.Tensor,
+        gl: float,
+        obs_t: torch.Tensor | None = None,
+        next_obs_t: torch.Tensor | None = None,
+    ) -> None:
         """Algorithm 2 (appendix 2.6) with forgetting β on A, b."""
         if self.iota != 0.0:
             # complete the previous step's row: A_{t-1} gets −ι z_{t-1} ψ_tᵀ before forgetting

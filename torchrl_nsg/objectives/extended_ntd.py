@@ -1,0 +1,198 @@
+"""Extended NTD: NTD with a baseline-adjusting auxiliary function B̂ (ch. 3.3, Fig. 3.9).
+
+NTD (Table 3.1, :class:`~torchrl_nsg.objectives.NTDLoss`) regresses the TD error δ_v on the score
+ψ = ∇θ ln π(a|s), i.e. it uses V̂ as the baseline of the NPG estimate. The variance-optimal baseline
+is b*(s, ŵ) of eq 3.15; the extended algorithm learns the difference (eq 3.17)
+
+    B(s, ŵ) = E{‖ψ‖² (Q̂(s, a) − V̂(s) − ŵᵀψ) | s} / E{‖ψ‖² | s},     (‖ψ‖² = ψᵀψ, the thesis's ψ²)
+
+with a linear auxiliary function B̂(s) = bᵀφ(s) and subtracts it from the regressand (eq 3.18):
+the NPG estimate ŵ is fitted to δ_v − B̂(s_t) instead of δ_v.
+
+**Reading of Fig. 3.9 taken here.** Per time step t, with ψ_t = ∇θ ln π(a_t|s_t):
+
+1. w := βw,
+2. δ_v = r_{t+1} + γV̂(s_{t+1}) − V̂(s_t),
+3. δ_b = (δ_v − wᵀψ_t) − B̂(s_t) + γλ_b B̂(s_{t+1}),
+4. δ_w = δ_v − B̂(s_t) − wᵀψ_t                       (eq 3.18: B̂ subtracted from the regressand),
+5. z_w := γλ_w z_w + ψ_t,   z_b := γλ_b z_b + ‖ψ_t‖² φ(s_t)   (∇_b B̂(s_t) = φ(s_t)),
+6. critic update of v (TD(λ_v)),  b := b + α_b δ_b z_b,
+7. w := w + α_w δ_w z_w,
+
+where B̂(s_t), B̂(s_{t+1}) use b before step 6 and w is the forgotten one of step 1. The figure
+prints a single ``δω := δv − fω(st, at)`` for both algorithms and ``δb := δω − B̂(st) + γλbB̂(st+1)``;
+if its δ_ω already contained −B̂(s_t) (as eq 3.18 requires for the ŵ update), δ_b would subtract
+B̂(s_t) twice and b would converge to half of B. So δ_b uses the unadjusted residual
+δ_v − wᵀψ_t (then at λ_b = 0 step 6 is the ‖ψ‖²-weighted least-mean-squares fit of δ_v − wᵀψ_t on
+φ(s), whose fixed point with tabular features is eq 3.17 exactly, because E{δ_v | s, a} =
+Q̂(s, a) − V̂(s)), and the ŵ update uses δ_v − B̂(s_t) − wᵀψ_t. Fig. 3.9 has no ι term: this loss
+requires ``iota = 0``; it implements the gradient estimator of Fig. 3.9 only (``estimator`` is
+``"gradient"``). With ``alpha_b = 0`` and ``b0 = 0``, B̂ ≡ 0 and the loss is NTD bit for bit.
+
+**Criterion** (ch. 3.4, Algorithm 3): ĉ(π) = the running mean of |B̂(s_t)| over the steps consumed
+since :meth:`ExtendedNTDLoss.reset_criterion` (all chains of a learner averaged per step), with
+B̂ evaluated after step t's update, as Algorithm 3 adds |B̂(s_t, ŵ)| after the extended-NTD step.
+It estimates c(π) = Σ_s dπ(s)|B(s, ŵ*)| once b has converged.
+
+**Shapes.** θ, ŵ ``[*pop, d]``; b ``[*pop, e]`` with e the length of the observation φ(s) (the
+auxiliary function uses the policy's own state features); z_b ``[*pop, *rest, e]``; a slice is
+``[*pop, *rest, T]`` as for :class:`~torchrl_nsg.objectives.NTDLoss`.
+
+**Construction on NTDLoss.** The per-step recursion of ŵ (forgetting, trace, step-size
+normalization, containment) is :class:`NTDLoss`'s; this subclass only changes the regressand
+handed to ``NTDLoss._gradient_step`` (which receives the step's features and returns δ_w) and
+runs the b recursion beside it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.value_critic import LinearValueCritic
+from torchrl_nsg.objectives.ntd import NTDLoss
+
+__all__ = ["ExtendedNTDLoss"]
+
+
+class ExtendedNTDLoss(NTDLoss):
+    """Extended NTD (Fig. 3.9) as a TorchRL loss: NTD with B̂(s) = bᵀφ(s) subtracted from δ_v.
+
+    Args:
+        actor_network, value_critic, gamma, lam_w, beta, alpha_w, lam_v, alpha_v,
+            normalize_step, norm_forgetting, update: as for :class:`NTDLoss` (the policy must
+            have 1-D features: B̂ uses them).
+        alpha_b: learning rate α_b ≥ 0 of b (0: B̂ stays at ``b0``; with ``b0 = 0`` this is NTD).
+        lam_b: eligibility decay λ_b ∈ [0, 1] of z_b.
+        b0: initial b, broadcastable to ``[*population, e]`` (default zeros).
+        iota: must be 0 (Fig. 3.9 has no ι term).
+        estimator: must be ``"gradient"``.
+
+    Output keys: those of :class:`NTDLoss`, plus ``baseline_criterion`` ĉ(π) ``[*pop]`` (NaN
+    before any step) and ``baseline_parameter`` b ``[*pop, e]``.
+    """
+
+    def __init__(
+        self,
+        actor_network: FinitePolicy,
+        value_critic: LinearValueCritic | None = None,
+        *,
+        alpha_b: float = 0.01,
+        lam_b: float = 0.0,
+        b0: torch.Tensor | None = None,
+        iota: float = 0.0,
+        estimator: str = "gradient",
+        **kwargs,
+    ) -> None:
+        if estimator != "gradient":
+            raise ValueError(
+                f"estimator: extended NTD (Fig. 3.9) is the gradient estimator, got {estimator!r}"
+            )
+        try:
+            iota_f = float(iota)
+        except (TypeError, ValueError):
+            raise ValueError(f"iota: must be 0 for extended NTD (Fig. 3.9), got {iota!r}") from None
+        if iota_f != 0.0:
+            raise ValueError(f"iota: must be 0 for extended NTD (Fig. 3.9), got {iota!r}")
+        alpha_b = check_positive("alpha_b", alpha_b, allow_zero=True)
+        lam_b = check_in_range("lam_b", lam_b, 0.0, 1.0)
+        if isinstance(actor_network, FinitePolicy) and len(actor_network.feature_shape) != 1:
+            raise ValueError(
+                "actor_network: extended NTD needs 1-D state features for B̂(s) = bᵀφ(s), got "
+                f"feature shape {actor_network.feature_shape}"
+            )
+        super().__init__(actor_network, value_critic, iota=0.0, estimator="gradient", **kwargs)
+        self.alpha_b = alpha_b
+        self.lam_b = lam_b
+        pop = actor_network.population_shape
+        e = actor_network.feature_shape[0]
+        dtype = self.w.dtype
+        shape = (*pop, e)
+        if b0 is None:
+            b = torch.zeros(shape, dtype=dtype)
+        else:
+            try:
+                b = torch.as_tensor(b0, dtype=dtype).expand(shape).clone()
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(f"b0: expected a tensor broadcastable to {tuple(shape)}") from None
+            if not torch.isfinite(b).all():
+                raise ValueError("b0: contains NaN or infinite entries")
+        self.register_buffer("b", b)
+        #: baseline-adjuster traces ``[*pop, *rest, e]`` (chain dims fixed by the first slice).
+        self.register_buffer("z_b", torch.zeros(shape, dtype=dtype))
+        self.register_buffer("criterion_sum", torch.zeros(pop, dtype=dtype))
+        self.register_buffer("criterion_count", torch.zeros((), dtype=dtype))
+
+    # ----- state handling --------------------------------------------------------------------
+    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
+        key = prefix + "z_b"
+        if key in state_dict and self.z_b.shape != state_dict[key].shape:
+            self.z_b = torch.zeros_like(state_dict[key], dtype=self.w.dtype)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def reset_criterion(self) -> None:
+        """Restart the running mean ĉ(π) (Algorithm 3 restarts it every k steps)."""
+        self.criterion_sum.zero_()
+        self.criterion_count.zero_()
+
+    def baseline(self, features: torch.Tensor) -> torch.Tensor:
+        """B̂(s) = bᵀφ(s) ``[*pop, *rest]`` for ``features[*pop, *rest, e]``."""
+        npop = len(self.actor_network.population_shape)
+        b = self.b.reshape(*self.b.shape[:-1], *([1] * (features.ndim - 1 - npop)), -1)
+        return (features.to(self.b.dtype) * b).sum(-1)
+
+    def criterion(self) -> torch.Tensor:
+        """ĉ(π) ``[*pop]``: mean |B̂(s_t)| over the steps since :meth:`reset_criterion`."""
+        if float(self.criterion_count) == 0.0:
+            return torch.full_like(self.criterion_sum, math.nan)
+        return self.criterion_sum / self.criterion_count
+
+    # ----- recursion ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def _consume(self, tensordict: TensorDictBase) -> torch.Tensor:
+        if tensordict.batch_dims >= 1:
+            keys = self.tensor_keys
+            want = (*tensordict.batch_size[:-1], self.b.shape[-1])
+            if self.z_b.shape != want:
+                if int(self.steps) != 0:
+                    raise ValueError(
+                        f"{keys.observation}: the chain shape changed from "
+                        f"{tuple(self.z_b.shape[:-1])} to {tuple(want[:-1])} after "
+                        f"{int(self.steps)} steps"
+                    )
+                self.z_b = torch.zeros(want, dtype=self.w.dtype, device=self.w.device)
+        return super()._consume(tensordict)
+
+    def _gradient_step(
+        self,
+        psi_t: torch.Tensor,
+        delta_v: torch.Tensor,
+        gl: float,
+        obs_t: torch.Tensor | None = None,
+        next_obs_t: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Steps 3–7 of the module docstring; ŵ's own recursion is NTDLoss's, run on the
+        regressand δ_v − B̂(s_t). B̂ is evaluated with b before its update, so
+        δ_b = δ_w + γλ_b B̂(s_{t+1})."""
+        phi, phi_next = obs_t.to(self.w.dtype), next_obs_t.to(self.w.dtype)
+        b_now, b_next = self.baseline(phi), self.baseline(phi_next)
+        delta_w = super()._gradient_step(psi_t, delta_v - b_now, gl)
+        delta_b = delta_w + (self.gamma * self.lam_b) * b_next
+        sq = (psi_t * psi_t).sum(-1, keepdim=True)
+        self.z_b.mul_(self.gamma * self.lam_b).add_(sq * phi)
+        if self.alpha_b != 0.0:
+            self.b.add_(self.alpha_b * self._mean(delta_b.unsqueeze(-1) * self.z_b, 1))
+        self.criterion_sum.add_(self._mean(self.baseline(phi).abs(), 0))
+        self.criterion_count.add_(1.0)
+        return delta_w
+
+    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
+        """As :meth:`NTDLoss.forward`, plus ``baseline_criterion`` and ``baseline_parameter``."""
+        out = super().forward(tensordict, update)
+        out.set("baseline_criterion", self.criterion())
+        out.set("baseline_parameter", self.b.detach().clone())
+        return out

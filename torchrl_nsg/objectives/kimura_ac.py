@@ -1,0 +1,285 @@
+"""Kimura & Kobayashi's (1998) actor-critic: the ordinary policy gradient with a policy trace.
+
+The comparator of the thesis's figs 3.3, 3.7 and 3.11 ("Kimura's method", "AC"): a TD(λ_v) value
+critic V̂ supplies the TD error, and the policy keeps its own eligibility trace of the scores.
+Per time step t, with ψ_t = ∇θ ln π(a_t|s_t):
+
+1. δ_v = r_{t+1} + γV̂(s_{t+1}) − V̂(s_t)   (the critic's v before its update),
+2. z := γλ z + ψ_t,
+3. critic update (TD(λ_v): z_v := γλ_v z_v + φ(s_t), v := v + α_v δ_v z_v),
+4. θ := θ + α_θ δ_v z.
+
+**Exact limit of the direction** (held policy, stationary chain). With z_t = Σ_{k≥0} (γλ)^k ψ_{t−k}
+and stationarity, E{δ_t z_t} = Σ_{k≥0} (γλ)^k E{ψ_t δ_{t+k}}. Write δ̄(s) = E{δ_t | s_t = s} =
+Σ_a π(a|s) Q̂(s, a) − V̂(s), Q̂(s, a) = r̄(s, a) + γ Σ_{s'} p(s'|s, a) V̂(s'). The k = 0 term is
+Σ_{s,a} dπ(s) π(a|s) ψ(s, a) (Q̂(s, a) − V̂(s)); for k ≥ 1,
+E{δ_{t+k} | s_{t+1}} = (P_π^{k−1} δ̄)(s_{t+1}), and Σ_{k≥1} (γλ)^k P_π^{k−1} = γλ (I − γλP_π)⁻¹.
+Hence
+
+    g(V̂, λ) = Σ_{s,a} dπ(s) π(a|s) ψ(s, a) [Q̂(s, a) − V̂(s) + γλ Σ_{s'} p(s'|s, a) u(s')],
+    u = (I − γλ P_π)⁻¹ δ̄.
+
+Two special cases give the discounted ("biased") gradient ∇^γR = Σ dπ ψ Q_γ of eq 2.10
+(``exact.discounted(...)["biased_gradient"]``): (i) the exact V̂ = V_γ, for any λ (then δ̄ ≡ 0 and
+Q̂ = Q_γ; the V_γ(s) term drops out since Σ_a π ψ = 0); (ii) λ = 1, for any V̂ (the sum telescopes,
+Σ_k γ^k δ_{t+k} = Σ_k γ^k r_{t+k+1} − V̂(s_t), and V̂(s_t) is a baseline). :func:`exact_direction`
+computes g(V̂, λ) for finite MDPs.
+
+**Streaming and batching.** A slice ``[*pop, *rest, T]`` is consumed step by step (``*rest``
+chains of one learner, each with its own trace; the per-step direction δ_v z is averaged over
+them). ``forward`` returns ``loss_actor = −Σ θ·ḡ`` with ḡ the mean of the per-step directions of
+the slice (detached), so ``SGD(lr=α_θ)`` on T = 1 slices is step 4 exactly; with larger T it
+applies the slice's average direction once. ``pg_estimate`` is the running mean of the per-step
+directions since :meth:`KimuraACLoss.reset_estimate`, the quantity that tends to g(V̂, λ).
+
+**Shapes.** θ ``[*pop, d]``, z ``[*pop, *rest, d]``, outputs per learner ``[*pop, ...]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.value_critic import (
+    LinearValueCritic,
+    TDLambdaValueCritic,
+    mean_over_chains,
+)
+
+__all__ = ["KimuraACLoss", "exact_direction"]
+
+
+def exact_direction(
+    P: torch.Tensor,
+    R: torch.Tensor,
+    pi: torch.Tensor,
+    score: torch.Tensor,
+    gamma: float,
+    value: torch.Tensor,
+    lam: float,
+) -> torch.Tensor:
+    """Stationary limit g(V̂, λ) ``[..., d]`` of Kimura's direction E{δ_v z} (module docstring).
+
+    ``P, R [..., S, A, S]``, ``pi [..., S, A]``, ``score [..., S, A, d]``, ``value`` V̂
+    ``[..., S]`` (held fixed), ``gamma`` ∈ [0, 1), ``lam`` ∈ [0, 1].
+    """
+    from torchrl_nsg.exact import expected_reward, policy_chain, stationary_distribution
+
+    gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
+    lam = check_in_range("lam", lam, 0.0, 1.0)
+    P_pi = policy_chain(P, pi)
+    d = stationary_distribution(P_pi)
+    q = expected_reward(P, R) + gamma * torch.einsum("...sat,...t->...sa", P, value)
+    delta_bar = (pi * q).sum(-1) - value
+    eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
+    u = torch.linalg.solve(eye - gamma * lam * P_pi, delta_bar.unsqueeze(-1)).squeeze(-1)
+    target = q - value.unsqueeze(-1) + gamma * lam * torch.einsum("...sat,...t->...sa", P, u)
+    return torch.einsum("...s,...sa,...san,...sa->...n", d, pi, score, target)
+
+
+class KimuraACLoss(LossModule):
+    """Kimura & Kobayashi's actor-critic (module docstring) as a TorchRL loss.
+
+    Args:
+        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` ``theta [*population, d]``.
+        value_critic: a :class:`~torchrl_nsg.modules.value_critic.LinearValueCritic` with the
+            policy's population shape and the same γ; default a
+            :class:`~torchrl_nsg.modules.TDLambdaValueCritic` on the observation (1-D feature
+            policies only) with ``lam_v``, ``alpha_v``.
+        gamma: discount rate γ ∈ [0, 1).
+        lam: decay λ ∈ [0, 1] of the policy trace z.
+        lam_v, alpha_v: of the default critic (λ_v ∈ [0, 1], α_v > 0).
+        update: default of ``forward``'s ``update``.
+
+    Output keys: ``loss_actor`` (scalar); per learner ``direction`` ḡ (the slice's mean δ_v z)
+    ``[*pop, d]``, ``pg_estimate`` (running mean since :meth:`reset_estimate`) ``[*pop, d]``,
+    ``td_error`` mean δ_v of the slice ``[*pop]`` (NaN when nothing was consumed), ``diverged``
+    ``[*pop]`` (the direction or the trace is not finite: that learner's actor step is zero).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by ``forward``.
+
+        Attributes:
+            observation: φ(s_t), ``[*pop, *rest, T, n]``.
+            action: a_t, ``[*pop, *rest, T]``.
+            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
+            next_observation: φ(s_{t+1}).
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        next_observation: NestedKey = ("next", "observation")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: FinitePolicy,
+        value_critic: LinearValueCritic | None = None,
+        *,
+        gamma: float = 0.9,
+        lam: float = 0.9,
+        lam_v: float = 0.0,
+        alpha_v: float = 0.05,
+        update: bool = True,
+    ) -> None:
+        super().__init__()
+        self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
+        self.lam = check_in_range("lam", lam, 0.0, 1.0)
+        lam_v = check_in_range("lam_v", lam_v, 0.0, 1.0)
+        alpha_v = check_positive("alpha_v", alpha_v)
+        if not isinstance(actor_network, FinitePolicy):
+            raise ValueError(
+                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+            )
+        pop = actor_network.population_shape
+        if value_critic is None:
+            if len(actor_network.feature_shape) != 1:
+                raise ValueError(
+                    "value_critic: required for policies whose observation is not a feature "
+                    f"vector (feature shape {actor_network.feature_shape})"
+                )
+            value_critic = TDLambdaValueCritic(
+                actor_network.feature_shape[0],
+                alpha_v=alpha_v,
+                gamma=self.gamma,
+                lam=lam_v,
+                population_shape=pop,
+                dtype=actor_network.theta.dtype,
+            )
+        elif not isinstance(value_critic, LinearValueCritic):
+            raise ValueError(
+                f"value_critic: expected a LinearValueCritic, got {type(value_critic).__name__}"
+            )
+        if value_critic.population_shape != pop:
+            raise ValueError(
+                f"value_critic: population shape {tuple(value_critic.population_shape)} differs "
+                f"from the policy's {tuple(pop)}"
+            )
+        if value_critic.gamma != self.gamma:
+            raise ValueError(
+                f"value_critic: gamma {value_critic.gamma} differs from the loss's {self.gamma}"
+            )
+        self.actor_network = actor_network
+        self.value_critic = value_critic
+        self.update_default = bool(update)
+        d = actor_network.n_features
+        dtype = actor_network.theta.dtype
+        #: policy traces ``[*pop, *rest, d]`` (chain dims fixed by the first slice).
+        self.register_buffer("z", torch.zeros((*pop, d), dtype=dtype))
+        #: the last slice's mean direction (depends on the slicing: not in ``state_dict``).
+        self.register_buffer("direction", torch.zeros((*pop, d), dtype=dtype), persistent=False)
+        self.register_buffer("direction_sum", torch.zeros((*pop, d), dtype=dtype))
+        self.register_buffer("direction_count", torch.zeros((), dtype=dtype))
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: the keys are read directly from ``tensor_keys``."""
+
+    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
+        key = prefix + "z"
+        if key in state_dict and self.z.shape != state_dict[key].shape:
+            self.z = torch.zeros_like(state_dict[key], dtype=self.direction.dtype)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def reset_estimate(self) -> None:
+        """Restart the running mean ``pg_estimate``."""
+        self.direction_sum.zero_()
+        self.direction_count.zero_()
+
+    def _ensure_trace(self, batch: torch.Size) -> None:
+        want = (*batch, self.z.shape[-1])
+        if self.z.shape == want:
+            return
+        if int(self.steps) != 0:
+            raise ValueError(
+                f"{self.tensor_keys.observation}: the chain shape changed from "
+                f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
+            )
+        self.z = torch.zeros(want, dtype=self.z.dtype, device=self.z.device)
+
+    @torch.no_grad()
+    def _consume(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Steps 1–3 of the module docstring over the slice; returns δ_v ``[*pop, *rest, T]``."""
+        keys = self.tensor_keys
+        if tensordict.batch_dims < 1:
+            raise ValueError(
+                "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
+                f"got batch size {tuple(tensordict.batch_size)}"
+            )
+        policy, critic = self.actor_network, self.value_critic
+        dtype = self.z.dtype
+        npop = len(policy.population_shape)
+        obs = tensordict.get(keys.observation)
+        nxt = tensordict.get(keys.next_observation)
+        rew = tensordict.get(keys.reward)
+        psi = policy.score(obs, tensordict.get(keys.action)).to(dtype)  # [*pop, *rest, T, d]
+        batch = psi.shape[:-2]
+        self._ensure_trace(batch)
+        T = psi.shape[-2]
+        tdim = len(batch)
+        gl = self.gamma * self.lam
+        deltas = []
+        slice_sum = torch.zeros_like(self.direction)
+        for t in range(T):
+            delta_v = critic.step(obs.select(tdim, t), nxt.select(tdim, t), rew.select(tdim, t))
+            deltas.append(delta_v)
+            self.z.mul_(gl).add_(psi[..., t, :])
+            g_t = mean_over_chains(delta_v.unsqueeze(-1) * self.z, npop, 1)
+            slice_sum.add_(g_t)
+            self.direction_sum.add_(g_t)
+            self.direction_count.add_(1.0)
+            self.steps += 1
+        critic.finish()
+        if T > 0:
+            self.direction.copy_(slice_sum / T)
+        if not deltas:
+            return torch.zeros(tensordict.batch_size, dtype=dtype, device=self.z.device)
+        return torch.stack(deltas, -1)
+
+    def estimate(self) -> torch.Tensor:
+        """Running mean of δ_v z since :meth:`reset_estimate`, ``[*pop, d]`` (NaN before any
+        step)."""
+        if float(self.direction_count) == 0.0:
+            return torch.full_like(self.direction_sum, math.nan)
+        return self.direction_sum / self.direction_count
+
+    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
+        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
+        docstring)."""
+        update = self.update_default if update is None else bool(update)
+        pop = self.actor_network.population_shape
+        npop = len(pop)
+        if update:
+            delta = self._consume(tensordict)
+            td_err = (
+                delta.flatten(npop).mean(-1) if delta.numel() else delta.new_full(pop, math.nan)
+            )
+        else:
+            td_err = torch.full(pop, math.nan, dtype=self.z.dtype, device=self.z.device)
+        g = self.direction.detach().clone()
+        trace_ok = torch.isfinite(mean_over_chains(self.z, npop, 1)).all(-1)
+        diverged = ~(torch.isfinite(g).all(-1) & trace_ok)
+        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(g), g)
+        theta = self.actor_network.theta
+        return TensorDict(
+            {
+                "loss_actor": -(theta * step).sum(),
+                "direction": g,
+                "pg_estimate": self.estimate(),
+                "diverged": diverged,
+                "td_error": td_err,
+            },
+            batch_size=[],
+        )
