@@ -1,0 +1,375 @@
+"""NAC: the natural actor-critic of Peters, Vijayakumar & Schaal (2003), the thesis's comparator.
+
+The thesis compares NTD with NAC on Kakade's two-state MDP with redundant n-dimensional state
+features (ch. 3.2.5, figs 3.4/3.5, Table 3.3) and on the pendulum (fig 3.7, Table 3.4, where "the
+computation of the matrix inversion and the policy update are executed only at the end of each
+episode"). NAC is LSTD-Q(λ) on the joint features
+
+    x(s, a) = [ψ(s, a); φ(s)] ∈ R^{d+e},     Q̂(s, a) = ψ(s, a)ᵀw + φ(s)ᵀv,
+
+with ψ = ∇θ ln π(a|s) the score (d = policy parameters) and φ(s) the state features of the
+value part (here the observation, e = its length), and the natural-gradient estimate ŵ is the
+advantage block of the LSTD-Q solution.
+
+**Reading taken** (Peters et al. 2003, Table 1, in the thesis's time convention: r_{t+1} is
+earned on s_t → s_{t+1}; Table 3.1). Per time step t and chain, with
+x_t = [ψ(s_t, a_t); φ(s_t)] and x̃_{t+1} = [0; φ(s_{t+1})]:
+
+1. z := γλ z + x_t                               (trace, ``[*pop, *rest, d+e]``),
+2. A := βA + z (x_t − γ x̃_{t+1})ᵀ             (``[*pop, d+e, d+e]``),
+3. b := βb + z r_{t+1}                           (``[*pop, d+e]``),
+4. on an update step: [ŵ; v̂] = A⁺b, and the actor moves θ := θ + α_θ ŵ.
+
+Peters et al. write z := λz + x̂ (their λ includes γ) and forget the statistics by β only when
+the policy is updated; following DESIGN.md ("β on the statistics", as for every least-squares
+critic here) β is applied to A and b at every step and never to the trace (at β = 1 the
+placements coincide; Table 3.3's β = .999 is then a per-step forgetting). Increments of one
+learner are averaged over its chains. Update *candidates* are every ``update_every``-th step
+and/or episode ends; with ``angle=ε`` (Peters' criterion ∠(ŵ_t, ŵ_{t−τ}) ≤ ε, Table 3.3:
+ε = π/180) a candidate becomes an update only if the angle between its ŵ and the ŵ of the
+learner's previous candidate (τ = the steps between them) is at most ε.
+
+**Exact limit for a fixed policy.** At β = 1 the statistics converge to
+Ā = Σ_{s,a,s'} d(s)π(a|s)p(s'|s,a) x(s,a)(x(s,a) − γx̃(s'))ᵀ (λ = 0; likewise for λ > 0) and
+b̄ = Σ dπ x r̄. If the joint features represent Q_γ (e.g. a sigmoid policy whose features span the
+states, as in the thesis's two-state and one-hot settings), then Q_γ is the TD(λ) fixed point for
+every λ: v̂ᵀφ = V_γ and ψᵀŵ = Q_γ − V_γ, i.e. F̄_a ŵ = Σ dπψ(Q_γ − V_γ) = ∇^γR (eq 2.10),
+Kakade's NPG of the discounted (biased) gradient. With redundant features (n > |S|) Ā is singular
+and the pseudo-inverse gives the minimum-norm solution, whose w-block is F̄_a⁺∇^γR (the row space
+of Ā is span{ψ} × span{φ}).
+
+**Pseudo-inverse cutoff.** Singular values of A below ``rcond`` · σ_max are dropped (default
+1e-10, relative; computed by an SVD of A). With redundant features A is exactly singular in
+exact arithmetic, but the accumulated statistics carry rounding noise in the directions where Ā
+is zero, and it grows with the number of accumulated steps (on the two-state task at n = 100:
+~5e-16·σ_max after 400 steps, ~5e-15·σ_max after 3000, one chain or a few). A machine-epsilon
+cutoff — numpy's ``pinv`` default 1e-15 — keeps those directions (numerical rank ~100 instead
+of 4) and inverts them: ŵ gains a random component of norm ~10 (‖ŵ‖ ≈ 1.6), mostly
+orthogonal to the span of the features, so the policy itself is barely moved by it, but the
+direction of ŵ now jumps from solve to solve and Peters' angle criterion almost never passes:
+NAC stops learning (measured in ``tests/test_nac.py``). MATLAB's / torch's max(m, n)·eps·σ_max
+(≈ 4e-14 relative for d + e = 200) held in our runs of a few thousand steps; extrapolating the
+roughly linear growth at β = 1 (not measured), the noise would reach it within the thesis's
+50 000-step runs. 1e-10 stays orders of magnitude above the noise and far below the genuine
+singular values of the thesis's tasks.
+
+**Updates and the optimizer.** ``forward(td)`` consumes a ``[*pop, *rest, T]`` slice in time order
+(the actor is fixed during a slice, as under a collector). A learner's *update steps* are every
+``update_every``-th consumed step (counted from construction, the same for all learners) and,
+when the slice carries the ``done`` key, each step at which one of its chains ends an episode
+(the chain's trace is then reset; a ``terminated`` step also drops the bootstrap term γx̃),
+subject to the angle criterion when ``angle`` is set. At each candidate ŵ is solved;
+``loss_actor = −Σ θ·(Σ_updates ŵ)`` sums the ŵ of the slice's update steps (T = 1 slices with
+an optimizer step after each forward are exactly the per-step algorithm). Between updates
+``loss_actor`` is 0·θ: its gradient is exactly zero, so plain SGD (no momentum, no weight decay)
+leaves θ unchanged; optimizers with state (momentum, Adam) or weight decay would still move θ
+on a zero gradient — step them only when ``updated.any()``.
+
+**Shapes.** θ and ŵ are ``[*population, d]``, v̂ ``[*population, e]``; a slice is
+``[*population, *rest, T]`` (``*rest``: chains of one learner, each with its own trace, see
+:mod:`torchrl_nsg.modules.value_critic`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_nsg._validation import check_in_range
+from torchrl_nsg.modules.finite_policies import FinitePolicy
+
+__all__ = ["DEFAULT_NAC_RCOND", "NACLoss"]
+
+#: Relative singular-value cutoff of the LSTD-Q pseudo-inverse (see the module docstring).
+DEFAULT_NAC_RCOND = 1e-10
+
+
+def _pinv_solve(
+    A: torch.Tensor, b: torch.Tensor, rcond: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Minimum-norm ``A⁺b`` for ``A[..., D, D]``, ``b[..., D]`` dropping singular values below
+    ``rcond·σ_max``; returns ``(x [..., D], numerical rank [...])``."""
+    U, s, Vh = torch.linalg.svd(A, full_matrices=False)
+    keep = s > rcond * s[..., :1]
+    inv = torch.where(keep, 1.0 / torch.where(keep, s, torch.ones_like(s)), torch.zeros_like(s))
+    coef = torch.einsum("...mk,...m->...k", U, b) * inv
+    return torch.einsum("...kn,...k->...n", Vh, coef), keep.sum(-1)
+
+
+class NACLoss(LossModule):
+    """Natural actor-critic (Peters et al. 2003; LSTD-Q(λ) with forgetting) as a TorchRL loss.
+
+    Args:
+        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` with 1-D features
+            (``theta [*population, d]``); ψ = ``actor_network.score(obs, action)`` and the value
+            features are the observation φ(s) ``[..., e]``.
+        gamma: discount rate γ ∈ [0, 1).
+        lam: eligibility decay λ ∈ [0, 1] of the LSTD-Q trace (Table 3.3: 0).
+        beta: forgetting rate β ∈ [0, 1] of A, b (per step; Table 3.3: .999).
+        update_every: update (solve and move the actor) after every k-th consumed step (k ≥ 1),
+            or ``None`` for episode ends only.
+        update_at_done: also update at each step whose ``done`` entry is set (when the slice
+            holds the key); requires a ``done`` key in the data when ``update_every`` is None.
+        rcond: relative singular-value cutoff of the pseudo-inverse, in (0, 1) (default 1e-10).
+        angle: Peters' angle criterion ε ∈ (0, π] in radians (``None``: every candidate is an
+            update).
+        update: default of ``forward``'s ``update``.
+
+    Output keys: ``loss_actor`` (scalar; gradient −Σ_updates ŵ); per learner ``npg_estimate`` the
+    ŵ of the last solve ``[*pop, d]`` (zeros before any), ``value_weights`` v̂ ``[*pop, e]``,
+    ``direction`` Σ_updates ŵ of this slice ``[*pop, d]``, ``updated`` ``[*pop]`` (bool),
+    ``n_updates`` ``[*pop]`` (update steps in this slice), ``npg_norm`` ‖ŵ‖ ``[*pop]``,
+    ``rank`` the numerical rank of A at the last solve ``[*pop]`` (``npg_estimate``,
+    ``value_weights`` and ``rank`` are those of the last candidate, passed or not),
+    ``diverged`` ``[*pop]`` (A, b or ŵ not finite: that learner's actor step is zero and the
+    others are unaffected).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by ``forward``.
+
+        Attributes:
+            observation: φ(s_t), ``[*pop, *rest, T, e]``.
+            action: a_t, ``[*pop, *rest, T]``.
+            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
+            next_observation: φ(s_{t+1}).
+            done: episode end after step t (optional), ``[*pop, *rest, T, 1]``.
+            terminated: terminal s_{t+1}, no bootstrap (optional).
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        next_observation: NestedKey = ("next", "observation")
+        done: NestedKey = ("next", "done")
+        terminated: NestedKey = ("next", "terminated")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: FinitePolicy,
+        *,
+        gamma: float = 0.9,
+        lam: float = 0.0,
+        beta: float = 1.0,
+        update_every: int | None = 1,
+        update_at_done: bool = True,
+        rcond: float = DEFAULT_NAC_RCOND,
+        angle: float | None = None,
+        update: bool = True,
+    ) -> None:
+        super().__init__()
+        self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
+        self.lam = check_in_range("lam", lam, 0.0, 1.0)
+        self.beta = check_in_range("beta", beta, 0.0, 1.0)
+        if update_every is not None:
+            if (
+                isinstance(update_every, bool)
+                or not isinstance(update_every, int)
+                or update_every < 1
+            ):
+                raise ValueError(
+                    f"update_every: must be a positive integer or None, got {update_every!r}"
+                )
+        elif not update_at_done:
+            raise ValueError("update_every: None requires update_at_done=True (no update ever)")
+        self.update_every = update_every
+        self.update_at_done = bool(update_at_done)
+        self.rcond = check_in_range(
+            "rcond", rcond, 0.0, 1.0, low_inclusive=False, high_inclusive=False
+        )
+        self.angle = (
+            None
+            if angle is None
+            else check_in_range("angle", angle, 0.0, math.pi, low_inclusive=False)
+        )
+        if not isinstance(actor_network, FinitePolicy):
+            raise ValueError(
+                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+            )
+        if len(actor_network.feature_shape) != 1:
+            raise ValueError(
+                "actor_network: NAC's value features are the observation; expected a policy "
+                f"with 1-D features, got feature shape {actor_network.feature_shape}"
+            )
+        self.actor_network = actor_network
+        self.update_default = bool(update)
+        pop = actor_network.population_shape
+        d = actor_network.n_features
+        e = actor_network.feature_shape[0]
+        self.n_score, self.n_value = d, e
+        dtype = actor_network.theta.dtype
+        D = d + e
+        self.register_buffer("A", torch.zeros((*pop, D, D), dtype=dtype))
+        self.register_buffer("b", torch.zeros((*pop, D), dtype=dtype))
+        #: traces ``[*pop, *rest, d+e]`` (chain dims fixed by the first slice).
+        self.register_buffer("z", torch.zeros((*pop, D), dtype=dtype))
+        #: last solution [ŵ; v̂].
+        self.register_buffer("x", torch.zeros((*pop, D), dtype=dtype))
+        self.register_buffer("rank", torch.zeros(pop, dtype=torch.long))
+        #: ŵ of the previous update candidate (angle criterion).
+        self.register_buffer("w_ref", torch.zeros((*pop, d), dtype=dtype))
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: the keys are read directly from ``tensor_keys``."""
+
+    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
+        key = prefix + "z"
+        if key in state_dict and self.z.shape != state_dict[key].shape:
+            self.z = torch.zeros_like(state_dict[key], dtype=self.A.dtype)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _ensure_trace(self, batch: torch.Size) -> None:
+        want = (*batch, self.A.shape[-1])
+        if self.z.shape == want:
+            return
+        if int(self.steps) != 0:
+            raise ValueError(
+                f"{self.tensor_keys.observation}: the chain shape changed from "
+                f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
+            )
+        self.z = torch.zeros(want, dtype=self.A.dtype, device=self.A.device)
+
+    def _chains(self, x: torch.Tensor) -> torch.Tensor:
+        """``x[*pop, *rest, D]`` -> ``[*pop, C, D]`` (C = number of chains per learner)."""
+        npop = len(self.actor_network.population_shape)
+        return x.reshape(*x.shape[:npop], -1, x.shape[-1])
+
+    def _flag(self, td: TensorDictBase, key: NestedKey, batch: torch.Size) -> torch.Tensor | None:
+        if key not in td.keys(include_nested=True):
+            return None
+        flag = td.get(key)
+        if flag.shape == (*batch, 1):
+            flag = flag.squeeze(-1)
+        if flag.shape != batch:
+            raise ValueError(
+                f"{key}: expected shape {tuple(batch)} or {(*batch, 1)}, got {tuple(flag.shape)}"
+            )
+        return flag.bool()
+
+    @torch.no_grad()
+    def _consume(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Run LSTD-Q(λ) over the slice; returns (Σ_updates x ``[*pop, D]``, update count)."""
+        keys = self.tensor_keys
+        pop = self.actor_network.population_shape
+        npop = len(pop)
+        if td.batch_dims < 1 + npop or td.batch_size[:npop] != pop:
+            raise ValueError(
+                "tensordict: expected batch dims [*population, *rest, T] with a time dim last "
+                f"and population {tuple(pop)}, got batch size {tuple(td.batch_size)}"
+            )
+        dtype = self.A.dtype
+        obs = td.get(keys.observation).to(dtype)
+        nxt = td.get(keys.next_observation).to(dtype)
+        rew = td.get(keys.reward).to(dtype)
+        if rew.shape == (*td.batch_size, 1):
+            rew = rew.squeeze(-1)
+        if rew.shape != td.batch_size:
+            raise ValueError(
+                f"{keys.reward}: expected shape {tuple(td.batch_size)} or "
+                f"{(*td.batch_size, 1)}, got {tuple(rew.shape)}"
+            )
+        psi = self.actor_network.score(obs, td.get(keys.action)).to(dtype)  # [*pop,*rest,T,d]
+        done = self._flag(td, keys.done, td.batch_size) if self.update_at_done else None
+        if self.update_every is None and done is None:
+            raise ValueError(
+                f"{keys.done}: required in the data when update_every is None (updates happen "
+                "at episode ends only)"
+            )
+        term = self._flag(td, keys.terminated, td.batch_size)
+        batch = psi.shape[:-2]
+        self._ensure_trace(batch)
+        T = psi.shape[-2]
+        gl = self.gamma * self.lam
+        total = torch.zeros_like(self.x)
+        count = torch.zeros(pop, dtype=torch.long, device=self.x.device)
+        for t in range(T):
+            x_t = torch.cat([psi[..., t, :], obs[..., t, :]], -1)
+            boot = self.gamma * nxt[..., t, :]
+            if term is not None:
+                boot = torch.where(term[..., t, None], 0.0, boot)
+            diff = x_t.clone()
+            diff[..., self.n_score :] -= boot
+            self.z.mul_(gl).add_(x_t)
+            zc, dc = self._chains(self.z), self._chains(diff)
+            C = zc.shape[-2]
+            self.A.mul_(self.beta).add_(zc.transpose(-1, -2) @ dc / C)
+            rc = rew[..., t].reshape(*pop, -1, 1)
+            self.b.mul_(self.beta).add_((zc * rc).mean(-2))
+            self.steps += 1
+            upd = torch.zeros(pop, dtype=torch.bool, device=self.x.device)
+            if self.update_every is not None and int(self.steps) % self.update_every == 0:
+                upd = ~upd
+            if done is not None:
+                d_t = done[..., t]
+                upd = upd | d_t.reshape(*pop, -1).any(-1)
+                self.z.mul_((~d_t).unsqueeze(-1).to(dtype))
+            if bool(upd.any()):
+                x, rank = self._solve()
+                cand = upd
+                if self.angle is not None:
+                    upd = cand & self._angle_test(x[..., : self.n_score])
+                    self.w_ref.copy_(
+                        torch.where(cand.unsqueeze(-1), x[..., : self.n_score], self.w_ref)
+                    )
+                total += torch.where(upd.unsqueeze(-1), x, 0.0)
+                count += upd.long()
+                self.x.copy_(torch.where(cand.unsqueeze(-1), x, self.x))
+                self.rank.copy_(torch.where(cand, rank, self.rank))
+        return total, count
+
+    def _angle_test(self, w: torch.Tensor) -> torch.Tensor:
+        """∠(ŵ, ŵ_ref) ≤ ε per learner (False while ŵ_ref or ŵ is zero or not finite)."""
+        num = (w * self.w_ref).sum(-1)
+        den = w.norm(dim=-1) * self.w_ref.norm(dim=-1)
+        ok = torch.isfinite(num) & (den > 0)
+        cos = torch.where(ok, num / torch.where(ok, den, 1.0), -1.0)
+        return cos >= math.cos(self.angle)
+
+    def _solve(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """[ŵ; v̂] = A⁺b per learner (non-finite statistics give NaN for that learner only)."""
+        ok = torch.isfinite(self.A).flatten(-2).all(-1) & torch.isfinite(self.b).all(-1)
+        A = torch.where(ok[..., None, None], self.A, 0.0)
+        b = torch.where(ok[..., None], self.b, 0.0)
+        x, rank = _pinv_solve(A, b, self.rcond)
+        return torch.where(ok.unsqueeze(-1), x, torch.nan), rank
+
+    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
+        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
+        docstring)."""
+        update = self.update_default if update is None else bool(update)
+        pop = self.actor_network.population_shape
+        if update:
+            total, count = self._consume(tensordict)
+        else:
+            total = torch.zeros_like(self.x)
+            count = torch.zeros(pop, dtype=torch.long, device=self.x.device)
+        d = self.n_score
+        w = self.x[..., :d].clone()
+        direction = total[..., :d]
+        diverged = ~torch.isfinite(w).all(-1) | ~torch.isfinite(direction).all(-1)
+        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(direction), direction)
+        theta = self.actor_network.theta
+        return TensorDict(
+            {
+                "loss_actor": -(theta * step).sum(),
+                "npg_estimate": w,
+                "value_weights": self.x[..., d:].clone(),
+                "direction": direction,
+                "updated": count > 0,
+                "n_updates": count,
+                "npg_norm": w.norm(dim=-1),
+                "rank": self.rank.clone(),
+                "diverged": diverged,
+            },
+            batch_size=[],
+        )
