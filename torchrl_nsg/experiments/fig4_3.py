@@ -1,0 +1,202 @@
+"""Figure 4.3: angle between policy-gradient estimates and the exact ∇R on the fig 4.2 MDP.
+
+Setup (thesis ch. 4.4.2): ``n_runs`` runs of the 3-state MDP of fig 4.2
+(:func:`torchrl_nsg.envs.gamma_trap_three_state`: θ_i ~ N(0, .5²), q_i ~ U[.95, 1],
+c ~ U[.95, 1), 3 × 3 Gaussian features shared by the policy and every critic), the policy held
+fixed, forgetting β = 1 for every estimator's statistics. Estimators (each a population of
+``n_runs`` learners, one chain per run, all fed the same transitions):
+
+* ``lslsd_none``, ``lslsd_b``, ``lslsd_b_star`` — LSLSD(0)-PG (:class:`LSLSDPGLoss`) without a
+  baseline, with b(s, s') and with b*(s, s');
+* ``gpomdp_v`` — GPOMDP:V(s) (:class:`GPOMDPLoss`, LSTD(0) value baseline, trace discount
+  ``gamma``);
+* ``actor_critic_v`` — Konda's actor-critic:V(s) (:class:`KondaActorCriticLoss`, LSTD(0) value
+  baseline, discount ``gamma``, compatible critic trace λ = 0).
+
+Each loss's ``set_exact_reference(P, R, features)`` gives its ``angle_to_exact`` (degrees) to the
+exact ∇R (eq 2.8) after every slice; mean and standard deviation over the runs are plotted
+against the number of steps.
+
+Readings taken:
+
+* **γ of the discounted comparators.** The thesis does not print the γ (GPOMDP's β) it used;
+  default ``gamma = 0.95`` (configurable). GPOMDP and Konda's actor-critic estimate the *biased*
+  gradient ∇^γR (eq 2.10), not ∇R, so their angle to ∇R has a floor: the exact angle between
+  ∇^γR and ∇R (``exact.discounted``) is reported per run as ``bias_floor`` (mean/std).
+* **Angles undefined** (a zero estimate, e.g. before the first step of a critic) are NaN and
+  left out of the mean/std (their count is in the CSV).
+* **Start state**: every chain starts from its stationary distribution (not printed).
+
+Shapes: runs are the leading population dim ``N`` of MDP tensors ``[N, 3, 2, 3]``, the policy's
+θ ``[N, 3]`` and every estimator's statistics.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from torchrl_nsg._validation import check_in_range
+from torchrl_nsg.envs.generators import gamma_trap_three_state
+from torchrl_nsg.exact import analyze, discounted
+from torchrl_nsg.experiments.fig4_1 import checkpoints, simulate_chains, transitions
+from torchrl_nsg.modules import SigmoidPolicy
+from torchrl_nsg.objectives import GPOMDPLoss, KondaActorCriticLoss, LSLSDPGLoss
+from torchrl_nsg.objectives._exact_reference import angle_degrees
+
+__all__ = ["ESTIMATORS", "Fig43Config", "angle_curves", "run"]
+
+#: estimator names in the thesis's legend order
+ESTIMATORS = ("lslsd_none", "lslsd_b", "lslsd_b_star", "gpomdp_v", "actor_critic_v")
+_LABELS = {
+    "lslsd_none": "LSLSD-PG: none",
+    "lslsd_b": "LSLSD-PG: b(s,s')",
+    "lslsd_b_star": "LSLSD-PG: b*(s,s')",
+    "gpomdp_v": "GPOMDP: V(s)",
+    "actor_critic_v": "Actor-Critic: V(s)",
+}
+
+
+def _check_int(name: str, value: object, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name}: must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+@dataclass
+class Fig43Config:
+    """Population size, steps, checkpoints, estimators and the comparators' discount γ."""
+
+    n_runs: int = 2500
+    steps: int = 3000
+    n_checkpoints: int = 25
+    estimators: list[str] = field(default_factory=lambda: list(ESTIMATORS))
+    #: discount of GPOMDP (its trace β) and of Konda's actor-critic; not printed in the thesis
+    gamma: float = 0.95
+    q_low: float = 0.95
+    q_high: float = 1.0
+    theta_std: float = 0.5
+    seed: int = 0
+    plot: bool = True
+
+    def __post_init__(self) -> None:
+        _check_int("n_runs", self.n_runs, 1)
+        _check_int("steps", self.steps, 1)
+        _check_int("n_checkpoints", self.n_checkpoints, 1)
+        _check_int("seed", self.seed, 0)
+        bad = [e for e in self.estimators if e not in ESTIMATORS]
+        if bad or not self.estimators:
+            raise ValueError(f"estimators: must be among {list(ESTIMATORS)}, got {self.estimators}")
+        check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
+        check_in_range("q_low", self.q_low, 0.0, 1.0)
+        check_in_range("q_high", self.q_high, self.q_low, 1.0)
+        check_in_range("theta_std", self.theta_std, 0.0, 10.0)
+
+
+def _make_loss(name: str, policy: SigmoidPolicy, gamma: float):
+    if name.startswith("lslsd_"):
+        return LSLSDPGLoss(policy, baseline=name[len("lslsd_") :], lam=0.0, beta=1.0)
+    if name == "gpomdp_v":
+        return GPOMDPLoss(policy, beta=gamma, baseline="value", forgetting=1.0)
+    return KondaActorCriticLoss(policy, gamma=gamma, lam=0.0, forgetting=1.0)
+
+
+def angle_curves(cfg: Fig43Config) -> dict:
+    """Angles ``[K, N]`` (degrees) per estimator at :func:`~fig4_1.checkpoints`, plus the exact
+    angle between ∇^γR and ∇R ``[N]`` (``bias_floor``) and the step list."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    N = cfg.n_runs
+    mdp = gamma_trap_three_state(
+        batch_shape=(N,), q_range=(cfg.q_low, cfg.q_high), theta_std=cfg.theta_std, generator=gen
+    )
+    policy = SigmoidPolicy(mdp.n_features, population_shape=(N,), theta0=mdp.theta0)
+    with torch.no_grad():
+        pi, score = policy.table(mdp.features)
+    grad = analyze(mdp.P, mdp.R, pi, score, natural=())["policy_gradient"]
+    biased = discounted(mdp.P, mdp.R, pi, score, cfg.gamma)["biased_gradient"]
+    states, actions = simulate_chains(mdp.P, pi, cfg.steps, gen)
+    td = transitions(mdp.features, score, states, actions, R=mdp.R)
+    marks = checkpoints(cfg.steps, cfg.n_checkpoints)
+    out: dict = {"steps": marks, "bias_floor": angle_degrees(biased, grad), "angles": {}}
+    for name in cfg.estimators:
+        loss = _make_loss(name, policy, cfg.gamma).set_exact_reference(mdp.P, mdp.R, mdp.features)
+        angles, t0 = [], 0
+        for t in marks:
+            res = loss(td[:, t0:t])
+            angles.append(res["angle_to_exact"].detach())
+            t0 = t
+        out["angles"][name] = torch.stack(angles)
+    return out
+
+
+def _stats(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """NaN-aware mean, std (over the last dim) and count of defined values."""
+    ok = ~a.isnan()
+    n = ok.sum(-1)
+    mean = a.nansum(-1) / n
+    var = ((a - mean.unsqueeze(-1)).nan_to_num(0.0) ** 2).sum(-1) / (n - 1).clamp_min(1)
+    return mean, var.sqrt(), n
+
+
+def run(cfg: Fig43Config, out_dir: str | Path) -> dict:
+    """Write ``fig4_3.png`` (mean and std panels), ``fig4_3.csv`` (per estimator and step: mean,
+    std and count of the angles) and ``summary.json`` (final mean/std per estimator, the smallest,
+    the biased-gradient floor); return the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    res = angle_curves(cfg)
+    marks = res["steps"]
+    rows, final = [], {}
+    for name, a in res["angles"].items():
+        mean, std, n = _stats(a)
+        final[name] = {"mean_deg": mean[-1].item(), "std_deg": std[-1].item(), "n": int(n[-1])}
+        for i, t in enumerate(marks):
+            rows.append([name, t, f"{mean[i]:.6f}", f"{std[i]:.6f}", int(n[i])])
+    fm, fs, _ = _stats(res["bias_floor"])
+    summary = {
+        "final": final,
+        "smallest_mean": min(final, key=lambda k: final[k]["mean_deg"]),
+        "smallest_std": min(final, key=lambda k: final[k]["std_deg"]),
+        "bias_floor_deg": {"gamma": cfg.gamma, "mean": fm.item(), "std": fs.item()},
+        "n_runs": cfg.n_runs,
+        "steps": cfg.steps,
+    }
+    with open(out_dir / "fig4_3.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["estimator", "step", "angle_mean_deg", "angle_std_deg", "n_defined"])
+        writer.writerows(rows)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if cfg.plot:
+        _plot(cfg, res, out_dir / "fig4_3.png")
+    return summary
+
+
+def _plot(cfg: Fig43Config, res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
+    for name, a in res["angles"].items():
+        mean, std, _ = _stats(a)
+        axes[0].semilogx(res["steps"], mean.numpy(), label=_LABELS[name])
+        axes[1].semilogx(res["steps"], std.numpy(), label=_LABELS[name])
+    fm, _, _ = _stats(res["bias_floor"])
+    axes[0].axhline(
+        fm.item(), color="gray", ls=":", label=r"exact $\angle(\nabla^\gamma R, \nabla R)$"
+    )
+    for ax, what in zip(axes, ("(A) mean", "(B) standard deviation"), strict=True):
+        ax.set_xlabel("time step")
+        ax.set_ylabel("angle to exact PG [deg]")
+        ax.set_title(f"{what} over {cfg.n_runs} runs")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"fig 4.2 MDP, policy fixed, β = 1; γ = {cfg.gamma} for GPOMDP:V and AC:V")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
