@@ -45,7 +45,9 @@ def test_lslsd_with_baselines_beats_the_discounted_comparators(tmp_path):
 
 
 def test_discount_close_to_one_shrinks_the_bias_floor():
-    lo = angle_curves(Fig43Config(n_runs=50, steps=2, n_checkpoints=1, estimators=["gpomdp_v"]))
+    lo = angle_curves(
+        Fig43Config(n_runs=50, steps=2, n_checkpoints=1, estimators=["gpomdp_v"], gamma=0.95)
+    )
     hi = angle_curves(
         Fig43Config(n_runs=50, steps=2, n_checkpoints=1, estimators=["gpomdp_v"], gamma=0.999)
     )

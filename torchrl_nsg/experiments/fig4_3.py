@@ -20,7 +20,8 @@ against the number of steps.
 Readings taken:
 
 * **γ of the discounted comparators.** The thesis does not print the γ (GPOMDP's β) it used;
-  default ``gamma = 0.95`` (configurable). GPOMDP and Konda's actor-critic estimate the *biased*
+  default ``gamma = 0.99`` (configurable; the same default as the fig 4.4 experiment; it meets
+  the trap condition γ² + γ > 2c/(2 − c) for about 85% of the c draws). GPOMDP and Konda's actor-critic estimate the *biased*
   gradient ∇^γR (eq 2.10), not ∇R, so their angle to ∇R has a floor: the exact angle between
   ∇^γR and ∇R (``exact.discounted``) is reported per run as ``bias_floor`` (mean/std).
 * **Angles undefined** (a zero estimate, e.g. before the first step of a critic) are NaN and
@@ -76,7 +77,7 @@ class Fig43Config:
     n_checkpoints: int = 25
     estimators: list[str] = field(default_factory=lambda: list(ESTIMATORS))
     #: discount of GPOMDP (its trace β) and of Konda's actor-critic; not printed in the thesis
-    gamma: float = 0.95
+    gamma: float = 0.99
     q_low: float = 0.95
     q_high: float = 1.0
     theta_std: float = 0.5
