@@ -1,0 +1,372 @@
+"""Figures 3.4/3.5: NTD against NAC on Kakade's two-state MDP with redundant state features.
+
+Thesis ch. 3.2.5 ("Comparison with NAC algorithm"): the two-state MDP of fig 3.2
+(:func:`~torchrl_nsg.envs.kakade_two_state`; action 0 = self, 1 = cross; self at s₁ pays 1, self
+at s₂ pays 2) observed through n-dimensional features φ(s₁), φ(s₂) ∈ Rⁿ, n ∈ {2, 5, 15, 50, 100},
+whose elements are drawn from U[0, 1] and then normalized to unit length, once per run. The policy
+is π(self|s) = σ(θᵀφ(s)), θ ∈ Rⁿ. Meta-parameters (Table 3.3): NTD γ = .9, β = 1, α_θ = .0003,
+α_w = .5, α_v = .2, λ = λ_v = 0 (:class:`~torchrl_nsg.objectives.NTDLoss`, TD(0) value critic on
+φ); NAC γ = .9, β = .999, α_θ = .001, λ = 0, ε = π/180
+(:class:`~torchrl_nsg.objectives.NACLoss`: LSTD-Q on [ψ; φ], minimum-norm pseudo-inverse with the
+relative singular-value cutoff 1e-10, an update candidate every step, Peters' angle criterion).
+Both learners update per step (T = 1), as in the thesis.
+
+Figure 3.4 is the success rate per n; figure 3.5 (a) the computational time and (b) the time
+steps to success, over the successful runs only.
+
+**Readings taken** (DESIGN.md, "Fig 3.4/3.5 success criterion"):
+
+- The printed θ̃ᵢ = ln π(self|sᵢ) / ln π(cross|sᵢ) is a ratio of two negative numbers, always
+  positive, so "θ̃₁ < 0" could never hold. We use the log-odds
+  θ̃ᵢ = θᵀφ(sᵢ) = ln(π(self|sᵢ)/π(cross|sᵢ)), which gives the printed condition its meaning: a run
+  succeeds at the first step t ≤ ``max_steps`` after whose actor update θᵀφ(s₁) < 0 (leave s₁,
+  index 0, the state with the reward-1 self-loop) and θᵀφ(s₂) > 5 (stay in s₂, index 1, the
+  reward-2 self-loop, the optimum R = 2). s₁ is the state that θ0 makes frequent
+  (d(θ0) ≈ (.82, .18)); the index order is :func:`kakade_two_state`'s.
+- The thesis gives no θ0 for n-dimensional features; θ0 is the minimum-norm θ with
+  θᵀφ(sᵢ) = (1.4, −2.2), θ0 = Φᵀ(ΦΦᵀ)⁻¹(1.4, −2.2)ᵀ with Φ = [φ(s₁); φ(s₂)] ``[2, n]``, so every
+  run starts from the policy of fig 3.2 (the plateau).
+- "Computational time" per run: the runs of one (algorithm, n) are one population (a leading
+  batch dim ``[N]``, one chain per learner, each with its own features), so a single run's time is
+  not measured on its own. We measure the wall time ``wall_s`` of the whole population loop (it
+  stops when every run has succeeded or at ``max_steps``) and report the amortized per-run cost
+  ``wall_per_run_step_s = wall_s / (steps run · N)``; the time to success of a run is its step
+  count times that cost (``median_time_to_success_s``). NTD and NAC of one n are timed in the same
+  process, one after the other, on the same features and with the same seed.
+- ``wall_limit_s`` (not in the thesis) caps a population's wall time; such a row is marked
+  ``truncated`` and its success rate and medians cover only the ``steps_run`` steps it ran
+  (a lower bound on the success rate; medians over the runs that succeeded that early).
+
+**Shapes.** Features ``[N, 2, n]``, θ ``[N, n]``, logits ``[N, 2]``; per (algorithm, n) the
+first success step ``[N]`` (0: no success within ``max_steps``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.envs import FiniteMDPEnv
+from torchrl_nsg.envs.generators import kakade_two_state
+from torchrl_nsg.modules import SigmoidPolicy
+from torchrl_nsg.objectives import NACLoss, NTDLoss
+
+__all__ = [
+    "ALGORITHMS",
+    "Fig34Config",
+    "initial_theta",
+    "random_features",
+    "run",
+    "simulate",
+    "success_mask",
+]
+
+ALGORITHMS = ("NTD", "NAC")
+#: θᵀφ(sᵢ) at θ0 (fig 3.2's θ0 = [1.4, −2.2] with one-hot features).
+LOGITS0 = (1.4, -2.2)
+
+
+@dataclass
+class Fig34Config:
+    """Feature dimensions, population size, run length and Table 3.3's meta-parameters."""
+
+    dims: list[int] = field(default_factory=lambda: [2, 5, 15, 50, 100])
+    n_runs: int = 100
+    max_steps: int = 50_000
+    algorithms: list[str] = field(default_factory=lambda: list(ALGORITHMS))
+    gamma: float = 0.9
+    #: NTD (Table 3.3): β = 1, α_θ = .0003, α_w = .5, α_v = .2, λ = λ_v = 0.
+    ntd_beta: float = 1.0
+    ntd_alpha_theta: float = 0.0003
+    ntd_alpha_w: float = 0.5
+    ntd_alpha_v: float = 0.2
+    #: NAC (Table 3.3): β = .999, α_θ = .001, λ = 0, ε = π/180 (``None``: no angle criterion).
+    nac_beta: float = 0.999
+    nac_alpha_theta: float = 0.001
+    nac_angle: float | None = math.pi / 180
+    nac_rcond: float = 1e-10
+    #: success thresholds: θᵀφ(s₁) < ``s1_below`` and θᵀφ(s₂) > ``s2_above``.
+    s1_below: float = 0.0
+    s2_above: float = 5.0
+    #: stop a population early after this many seconds (``None``: never); its runs that have not
+    #: succeeded by then count as failures within ``steps_run`` steps (see the summary).
+    wall_limit_s: float | None = None
+    seed: int = 0
+    progress: bool = False
+    plot: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.dims or any(
+            isinstance(n, bool) or not isinstance(n, int) or n < 2 for n in self.dims
+        ):
+            raise ValueError(f"dims: must be a non-empty list of integers >= 2, got {self.dims!r}")
+        for name in ("n_runs", "max_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+        bad = [a for a in self.algorithms if a not in ALGORITHMS]
+        if bad or not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
+            raise ValueError(
+                f"algorithms: must be distinct names among {list(ALGORITHMS)}, "
+                f"got {self.algorithms!r}"
+            )
+        check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
+        check_in_range("ntd_beta", self.ntd_beta, 0.0, 1.0)
+        check_in_range("nac_beta", self.nac_beta, 0.0, 1.0)
+        for name in ("ntd_alpha_theta", "ntd_alpha_w", "ntd_alpha_v", "nac_alpha_theta"):
+            check_positive(name, getattr(self, name))
+        if self.nac_angle is not None:
+            check_in_range("nac_angle", self.nac_angle, 0.0, math.pi, low_inclusive=False)
+        check_in_range(
+            "nac_rcond", self.nac_rcond, 0.0, 1.0, low_inclusive=False, high_inclusive=False
+        )
+        check_in_range("s1_below", self.s1_below, -50.0, 50.0)
+        check_in_range("s2_above", self.s2_above, -50.0, 50.0)
+        if self.wall_limit_s is not None:
+            check_positive("wall_limit_s", self.wall_limit_s)
+
+
+def random_features(n_runs: int, n: int, generator: torch.Generator) -> torch.Tensor:
+    """φ(s₁), φ(s₂) per run ``[n_runs, 2, n]``: elements U[0, 1], then each vector normalized to
+    unit length (thesis ch. 3.2.5)."""
+    phi = torch.rand(n_runs, 2, n, generator=generator, dtype=torch.float64)
+    return phi / phi.norm(dim=-1, keepdim=True)
+
+
+def initial_theta(features: torch.Tensor) -> torch.Tensor:
+    """Minimum-norm θ0 ``[N, n]`` with θ0ᵀφ(sᵢ) = (1.4, −2.2) for ``features[N, 2, n]``."""
+    u = torch.tensor(LOGITS0, dtype=features.dtype).expand(features.shape[0], 2)
+    gram = features @ features.transpose(-1, -2)  # [N, 2, 2]
+    return (features.transpose(-1, -2) @ torch.linalg.solve(gram, u).unsqueeze(-1)).squeeze(-1)
+
+
+def success_mask(logits: torch.Tensor, cfg: Fig34Config) -> torch.Tensor:
+    """``logits[N, 2]`` = θᵀφ(s₁), θᵀφ(s₂) → ``[N]`` bool: θᵀφ(s₁) < 0 and θᵀφ(s₂) > 5."""
+    return (logits[:, 0] < cfg.s1_below) & (logits[:, 1] > cfg.s2_above)
+
+
+def _loss(algo: str, policy: SigmoidPolicy, cfg: Fig34Config) -> tuple[torch.nn.Module, float]:
+    if algo == "NTD":
+        loss = NTDLoss(
+            policy,
+            gamma=cfg.gamma,
+            lam_w=0.0,
+            beta=cfg.ntd_beta,
+            alpha_w=cfg.ntd_alpha_w,
+            lam_v=0.0,
+            alpha_v=cfg.ntd_alpha_v,
+        )
+        return loss, cfg.ntd_alpha_theta
+    loss = NACLoss(
+        policy,
+        gamma=cfg.gamma,
+        lam=0.0,
+        beta=cfg.nac_beta,
+        update_every=1,
+        rcond=cfg.nac_rcond,
+        angle=cfg.nac_angle,
+    )
+    return loss, cfg.nac_alpha_theta
+
+
+def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> dict:
+    """Run the population ``features[N, 2, n]`` of ``algo`` for up to ``cfg.max_steps`` per-step
+    updates (stopping when every run has succeeded).
+
+    Returns ``first_success [N]`` (long; the 1-based step after whose update the criterion first
+    held, 0 = never), ``final_logits [N, 2]``, ``steps_run``, ``wall_s`` and ``diverged [N]``.
+    """
+    from torchrl.envs.utils import step_mdp
+
+    torch.manual_seed(seed)
+    N, _, n = features.shape
+    mdp = kakade_two_state()
+    policy = SigmoidPolicy(n, population_shape=(N,), theta0=initial_theta(features))
+    loss, lr = _loss(algo, policy, cfg)
+    opt = torch.optim.SGD(policy.parameters(), lr=lr)
+    env = FiniteMDPEnv(mdp.P, mdp.R, features, batch_size=[N], seed=seed, validate=False)
+    first = torch.zeros(N, dtype=torch.long)
+    diverged = torch.zeros(N, dtype=torch.bool)
+    bar = None
+    if cfg.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.max_steps, desc=f"{algo} n={n}", leave=False)
+    steps = 0
+    start = time.perf_counter()
+    td = env.reset()
+    for t in range(1, cfg.max_steps + 1):
+        with torch.no_grad():
+            # π(self|s) = σ(θᵀφ(s)); action 0 (self) when u ≤ π(self|s), as SigmoidPolicy.forward
+            p_self = torch.sigmoid((td["observation"] * policy.theta).sum(-1))
+            u = torch.rand(p_self.shape, dtype=p_self.dtype)
+        td.set("action", (u > p_self).long())
+        td = env.step(td)
+        out = loss(td.unsqueeze(-1))
+        opt.zero_grad(set_to_none=True)
+        out["loss_actor"].backward()
+        opt.step()
+        diverged |= out["diverged"]
+        with torch.no_grad():
+            logits = policy.logits(features)  # [N, 2]
+        hit = success_mask(logits, cfg) & (first == 0)
+        first[hit] = t
+        steps = t
+        if bar is not None:
+            bar.update(1)
+        if bool((first > 0).all()):
+            break
+        if cfg.wall_limit_s is not None and time.perf_counter() - start > cfg.wall_limit_s:
+            break
+        td = step_mdp(td)
+    wall = time.perf_counter() - start
+    if bar is not None:
+        bar.close()
+    with torch.no_grad():
+        final = policy.logits(features)
+    return {
+        "first_success": first,
+        "final_logits": final,
+        "steps_run": steps,
+        "wall_s": wall,
+        "diverged": diverged,
+    }
+
+
+def _median(x: torch.Tensor) -> float | None:
+    return None if x.numel() == 0 else float(x.double().quantile(0.5))
+
+
+def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
+    """Write ``fig3_4.png`` (success rate, steps to success, time to success vs n),
+    ``fig3_4.csv`` (one row per algorithm and n) and ``summary.json``; return the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rows: list[dict] = []
+    per_n: dict[str, dict] = {}
+    for k, n in enumerate(cfg.dims):
+        features = random_features(cfg.n_runs, n, gen)
+        entry: dict = {}
+        for algo in cfg.algorithms:
+            res = simulate(algo, features, cfg, seed=cfg.seed * 1000 + k)
+            first = res["first_success"]
+            ok = first > 0
+            per_step = res["wall_s"] / (res["steps_run"] * cfg.n_runs)
+            med = _median(first[ok])
+            row = {
+                "algorithm": algo,
+                "n": n,
+                "n_runs": cfg.n_runs,
+                "success_rate": ok.double().mean().item(),
+                "median_steps": med,
+                "mean_steps": first[ok].double().mean().item() if ok.any() else None,
+                "median_time_to_success_s": None if med is None else med * per_step,
+                "wall_s": res["wall_s"],
+                "steps_run": res["steps_run"],
+                "truncated": res["steps_run"] < cfg.max_steps and not bool(ok.all()),
+                "wall_per_run_step_s": per_step,
+                "n_diverged": int(res["diverged"].sum()),
+            }
+            rows.append(row)
+            entry[algo] = row
+        if "NTD" in entry and "NAC" in entry:
+            a, b = entry["NAC"], entry["NTD"]
+            entry["ratio_NAC_over_NTD"] = {
+                "wall_per_step": a["wall_per_run_step_s"] / b["wall_per_run_step_s"],
+                "median_steps": (
+                    a["median_steps"] / b["median_steps"]
+                    if a["median_steps"] and b["median_steps"]
+                    else None
+                ),
+                "median_time_to_success": (
+                    a["median_time_to_success_s"] / b["median_time_to_success_s"]
+                    if a["median_time_to_success_s"] and b["median_time_to_success_s"]
+                    else None
+                ),
+            }
+        per_n[str(n)] = entry
+    cols = list(rows[0])
+    with open(out_dir / "fig3_4.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=cols)
+        writer.writeheader()
+        writer.writerows(rows)
+    total = sum(r["wall_s"] for r in rows)
+    worst = sum(r["wall_per_run_step_s"] * cfg.n_runs * cfg.max_steps for r in rows)
+    summary = {
+        "config": {
+            "dims": list(cfg.dims),
+            "n_runs": cfg.n_runs,
+            "max_steps": cfg.max_steps,
+            "algorithms": list(cfg.algorithms),
+            "seed": cfg.seed,
+        },
+        "success_criterion": (
+            f"theta^T phi(s1) < {cfg.s1_below} and theta^T phi(s2) > {cfg.s2_above} "
+            f"within {cfg.max_steps} steps (s1 = state index 0, reward-1 self-loop)"
+        ),
+        "per_n": per_n,
+        "total_wall_s": total,
+        #: every population run for the full max_steps at the measured per-step cost
+        "wall_s_if_all_ran_max_steps": worst,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if cfg.plot:
+        _plot(cfg, rows, out_dir / "fig3_4.png")
+    return summary
+
+
+def _plot(cfg: Fig34Config, rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    panels = [
+        ("success_rate", "success rate (fig 3.4)", False),
+        ("median_steps", "median time steps to success (fig 3.5b)", True),
+        ("median_time_to_success_s", "median time to success [s] (fig 3.5a)", True),
+    ]
+    for ax, (key, title, logy) in zip(axes, panels, strict=True):
+        for algo, marker in zip(cfg.algorithms, ("o", "s"), strict=False):
+            pts = [(r["n"], r[key]) for r in rows if r["algorithm"] == algo and r[key] is not None]
+            if pts:
+                xs, ys = zip(*pts, strict=True)
+                ax.plot(xs, ys, marker=marker, label=algo)
+                cut = [
+                    (r["n"], r[key])
+                    for r in rows
+                    if r["algorithm"] == algo and r[key] is not None and r["truncated"]
+                ]
+                if cut:  # stopped by wall_limit_s: a lower bound on the success rate
+                    cx, cy = zip(*cut, strict=True)
+                    ax.plot(cx, cy, ls="", marker=marker, ms=11, mfc="none", color="k")
+        ax.set_xscale("log")
+        if logy:
+            ax.set_yscale("log")
+        ax.set_xticks(list(cfg.dims))
+        ax.set_xticklabels([str(n) for n in cfg.dims])
+        ax.set_xlabel("feature dimension n")
+        ax.set_title(title)
+        ax.legend()
+    axes[0].set_ylim(-0.05, 1.05)
+    cut = (
+        " (circled: population stopped by wall_limit_s before max_steps)"
+        if any(r["truncated"] for r in rows)
+        else ""
+    )
+    fig.suptitle(
+        f"Two-state MDP, {cfg.n_runs} runs per (algorithm, n), success within "
+        f"{cfg.max_steps} steps{cut}"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
