@@ -21,9 +21,10 @@ Readings taken:
 
 * **γ of the discounted comparators.** The thesis does not print the γ (GPOMDP's β) it used;
   default ``gamma = 0.99`` (configurable; the same default as the fig 4.4 experiment; it meets
-  the trap condition γ² + γ > 2c/(2 − c) for about 85% of the c draws). GPOMDP and Konda's actor-critic estimate the *biased*
-  gradient ∇^γR (eq 2.10), not ∇R, so their angle to ∇R has a floor: the exact angle between
-  ∇^γR and ∇R (``exact.discounted``) is reported per run as ``bias_floor`` (mean/std).
+  the trap condition γ² + γ > 2c/(2 − c) for about 85% of the c draws). GPOMDP and Konda's
+  actor-critic estimate the *biased* gradient ∇^γR (eq 2.10), not ∇R, so their angle to ∇R
+  has a floor: the exact angle between ∇^γR and ∇R (``exact.discounted``) is reported per run
+  as ``bias_floor`` (mean/std).
 * **Angles undefined** (a zero estimate, e.g. before the first step of a critic) are NaN and
   left out of the mean/std (their count is in the CSV).
 * **Start state**: every chain starts from its stationary distribution (not printed).
