@@ -27,7 +27,7 @@ on; call :meth:`reset_traces` between independent trajectories).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -36,7 +36,12 @@ from torch import nn
 
 from torchrl_nsg._validation import check_in_range, check_positive
 
-__all__ = ["LSTDLambdaValueCritic", "LinearValueCritic", "TDLambdaValueCritic"]
+__all__ = [
+    "LSTDLambdaValueCritic",
+    "LinearValueCritic",
+    "TDLambdaValueCritic",
+    "resolve_value_critic",
+]
 
 
 def _population(shape: Sequence[int]) -> torch.Size:
@@ -388,3 +393,39 @@ class LSTDLambdaValueCritic(LinearValueCritic):
         ok = (info == 0) & torch.isfinite(v).all(-1)
         self.solve_failed.copy_(~ok)
         self.v.copy_(torch.where(ok.unsqueeze(-1), v, self.v))
+
+
+def resolve_value_critic(
+    actor_network,
+    value_critic: LinearValueCritic | None,
+    gamma: float,
+    default: Callable[[int, torch.Size, torch.dtype], LinearValueCritic],
+    *,
+    gamma_owner: str = "the loss's gamma",
+) -> LinearValueCritic:
+    """The value critic of a loss: ``value_critic`` checked against ``actor_network`` (a
+    :class:`LinearValueCritic` with the policy's population shape and discount ``gamma``), or,
+    when ``None``, ``default(n_features, population_shape, dtype)`` for a policy whose
+    observation is a feature vector. Every refusal is a ValueError naming ``value_critic``."""
+    pop = actor_network.population_shape
+    if value_critic is None:
+        if len(actor_network.feature_shape) != 1:
+            raise ValueError(
+                "value_critic: required for policies whose observation is not a feature "
+                f"vector (feature shape {actor_network.feature_shape})"
+            )
+        return default(actor_network.feature_shape[0], pop, actor_network.theta.dtype)
+    if not isinstance(value_critic, LinearValueCritic):
+        raise ValueError(
+            f"value_critic: expected a LinearValueCritic, got {type(value_critic).__name__}"
+        )
+    if value_critic.population_shape != pop:
+        raise ValueError(
+            f"value_critic: population shape {tuple(value_critic.population_shape)} differs "
+            f"from the policy's {tuple(pop)}"
+        )
+    if value_critic.gamma != gamma:
+        raise ValueError(
+            f"value_critic: gamma {value_critic.gamma} differs from {gamma_owner} {gamma}"
+        )
+    return value_critic

@@ -48,6 +48,7 @@ from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     LSTDLambdaValueCritic,
     mean_over_chains,
+    resolve_value_critic,
 )
 from torchrl_nsg.objectives._exact_reference import ExactReference
 
@@ -126,34 +127,16 @@ class GPOMDPLoss(LossModule):
                 raise ValueError(
                     f"beta: must be < 1 with a value baseline (the critic's gamma), got {beta!r}"
                 )
-            if value_critic is None:
-                if len(actor_network.feature_shape) != 1:
-                    raise ValueError(
-                        "value_critic: required for policies whose observation is not a feature "
-                        f"vector (feature shape {actor_network.feature_shape})"
-                    )
-                value_critic = LSTDLambdaValueCritic(
-                    actor_network.feature_shape[0],
-                    gamma=self.beta,
-                    lam=0.0,
-                    solve="step",
-                    population_shape=pop,
-                    dtype=actor_network.theta.dtype,
-                )
-            elif not isinstance(value_critic, LinearValueCritic):
-                raise ValueError(
-                    f"value_critic: expected a LinearValueCritic, got {type(value_critic).__name__}"
-                )
-            if value_critic.population_shape != pop:
-                raise ValueError(
-                    f"value_critic: population shape {tuple(value_critic.population_shape)} "
-                    f"differs from the policy's {tuple(pop)}"
-                )
-            if value_critic.gamma != self.beta:
-                raise ValueError(
-                    f"value_critic: gamma {value_critic.gamma} must equal beta {self.beta} (the "
-                    "TD-error baseline is unbiased only with the trace's discount)"
-                )
+            value_critic = resolve_value_critic(
+                actor_network,
+                value_critic,
+                self.beta,
+                lambda n, pop, dtype: LSTDLambdaValueCritic(
+                    n, gamma=self.beta, lam=0.0, solve="step", population_shape=pop, dtype=dtype
+                ),
+                gamma_owner="beta (the TD-error baseline is unbiased only with the trace's "
+                "discount)",
+            )
         self.actor_network = actor_network
         self.value_critic = value_critic
         self.baseline = baseline

@@ -48,6 +48,7 @@ from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     LSTDLambdaValueCritic,
     mean_over_chains,
+    resolve_value_critic,
 )
 from torchrl_nsg.objectives._exact_reference import ExactReference
 from torchrl_nsg.objectives.ntd import NTDLoss
@@ -123,20 +124,14 @@ class KondaActorCriticLoss(LossModule):
                 f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
             )
         pop = actor_network.population_shape
-        if value_critic is None:
-            if len(actor_network.feature_shape) != 1:
-                raise ValueError(
-                    "value_critic: required for policies whose observation is not a feature "
-                    f"vector (feature shape {actor_network.feature_shape})"
-                )
-            value_critic = LSTDLambdaValueCritic(
-                actor_network.feature_shape[0],
-                gamma=gamma,
-                lam=0.0,
-                solve="step",
-                population_shape=pop,
-                dtype=actor_network.theta.dtype,
-            )
+        value_critic = resolve_value_critic(
+            actor_network,
+            value_critic,
+            gamma,
+            lambda n, pop, dtype: LSTDLambdaValueCritic(
+                n, gamma=gamma, lam=0.0, solve="step", population_shape=pop, dtype=dtype
+            ),
+        )
         # the compatible fit: NTD's least-squares regression (checks the critic's shape and γ)
         self.compatible = NTDLoss(
             actor_network,

@@ -58,6 +58,7 @@ from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     TDLambdaValueCritic,
     mean_over_chains,
+    resolve_value_critic,
 )
 
 __all__ = ["ESTIMATORS", "NTDLoss"]
@@ -162,33 +163,14 @@ class NTDLoss(LossModule):
                 f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
             )
         pop = actor_network.population_shape
-        if value_critic is None:
-            if len(actor_network.feature_shape) != 1:
-                raise ValueError(
-                    "value_critic: required for policies whose observation is not a feature "
-                    f"vector (feature shape {actor_network.feature_shape})"
-                )
-            value_critic = TDLambdaValueCritic(
-                actor_network.feature_shape[0],
-                alpha_v=alpha_v,
-                gamma=self.gamma,
-                lam=lam_v,
-                population_shape=pop,
-                dtype=actor_network.theta.dtype,
-            )
-        elif not isinstance(value_critic, LinearValueCritic):
-            raise ValueError(
-                f"value_critic: expected a LinearValueCritic, got {type(value_critic).__name__}"
-            )
-        if value_critic.population_shape != pop:
-            raise ValueError(
-                f"value_critic: population shape {tuple(value_critic.population_shape)} differs "
-                f"from the policy's {tuple(pop)}"
-            )
-        if value_critic.gamma != self.gamma:
-            raise ValueError(
-                f"value_critic: gamma {value_critic.gamma} differs from the loss's {self.gamma}"
-            )
+        value_critic = resolve_value_critic(
+            actor_network,
+            value_critic,
+            self.gamma,
+            lambda n, pop, dtype: TDLambdaValueCritic(
+                n, alpha_v=alpha_v, gamma=self.gamma, lam=lam_v, population_shape=pop, dtype=dtype
+            ),
+        )
         self.actor_network = actor_network
         self.value_critic = value_critic
         self.estimator = estimator
