@@ -9,20 +9,15 @@
 
 from __future__ import annotations
 
-import itertools
-
 import pytest
 import torch
+from stream_helpers import drive_by_collector, small_slice
 from tensordict import TensorDict
-from test_value_critic import DTYPE, GAMMA, L, S, assert_same_state, population_rollout
+from test_value_critic import DTYPE, GAMMA, L, S, assert_same_state
 
 from torchrl_nsg.modules import SigmoidPolicy, TDLambdaValueCritic
 from torchrl_nsg.objectives import NTDLoss
 from torchrl_nsg.objectives.extended_ntd import ExtendedNTDLoss
-
-
-def small_slice(steps: int = 30):
-    return population_rollout(5, 3, steps)
 
 
 def td_critic(pop, n=S, gamma=GAMMA):
@@ -223,7 +218,6 @@ def test_extended_ntd_lowers_variance_on_three_state_mdp():
 def test_driven_by_collector():
     """``Collector`` on the three-state MDP (one learner, 16 chains, policy held fixed): batches
     fed one by one == their concatenation; ĉ(π) is finite and positive."""
-    from torchrl.collectors import Collector
 
     from torchrl_nsg.envs import FiniteMDPEnv
     from torchrl_nsg.envs.generators import three_state
@@ -232,33 +226,20 @@ def test_driven_by_collector():
     policy = SigmoidPolicy(2, theta0=torch.tensor([0.0, 0.3], dtype=DTYPE))
     env = FiniteMDPEnv.from_mdp(mdp, batch_size=[16], seed=3)
     chains, steps, batches = 16, 50, 4
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=chains * steps,
-        total_frames=chains * steps * batches,
-        auto_register_policy_transforms=False,
-    )
 
     def make():
         return ExtendedNTDLoss(
             policy, gamma=THREE_GAMMA, alpha_w=0.005, alpha_v=0.002, alpha_b=3e-5, lam_b=0.3
         )
 
-    loss = make()
-    collected = []
-    try:
-        for td in collector:
-            assert td.batch_size == (chains, steps)
-            collected.append(td.clone())
-            out = loss(td)
-    finally:
-        collector.shutdown()
-    assert len(collected) == batches
-    for a, b in itertools.pairwise(collected):
-        assert torch.equal(a["next", "state"][:, -1], b["state"][:, 0])
-    whole = make()
-    whole(torch.cat(collected, -1))
+    loss, out, whole, _ = drive_by_collector(
+        env,
+        policy,
+        make,
+        chains=chains,
+        steps=steps,
+        batches=batches,
+    )
     assert_same_state(loss, whole, atol=1e-10)
     assert torch.isfinite(out["npg_estimate"]).all()
     assert out["baseline_criterion"].item() > 0

@@ -16,6 +16,7 @@ import itertools
 
 import pytest
 import torch
+from stream_helpers import drive_by_collector, small_slice
 from tensordict import TensorDict
 from test_value_critic import DTYPE, L, S, assert_same_state, dirichlet_mdps, population_rollout
 
@@ -156,10 +157,6 @@ def test_online_recursion_by_hand():
     torch.testing.assert_close(loss.estimate, est, atol=1e-12, rtol=0)
 
 
-def small_slice(steps: int = 30):
-    return population_rollout(5, 3, steps)
-
-
 VARIANTS = {
     "plain": dict(baseline=None, beta=0.7, forgetting=0.95),
     "lstd_step": dict(beta=0.7, forgetting=0.9),
@@ -290,7 +287,6 @@ def test_driven_by_collector():
     of 250 steps): feeding the batches one by one equals feeding their concatenation, and Δ
     converges to ∇^βR (128k transitions, a quarter of the population test's: its β = 0.5
     tolerance scaled by √4 = 2; observed 0.0008)."""
-    from torchrl.collectors import Collector
 
     P, R = dirichlet_mdps(1, S, 7)
     P, R = P[0], R[0]
@@ -300,27 +296,14 @@ def test_driven_by_collector():
     target = discounted(P, R, pi, score, beta)["biased_gradient"]
     env = FiniteMDPEnv(P, R, FEATS, batch_size=[64], seed=123)
     chains, steps, batches = 64, 250, 8
-    collector = Collector(
+    loss, out, whole, _ = drive_by_collector(
         env,
         policy,
-        frames_per_batch=chains * steps,
-        total_frames=chains * steps * batches,
-        auto_register_policy_transforms=False,
+        lambda: GPOMDPLoss(policy, beta=beta),
+        chains=chains,
+        steps=steps,
+        batches=batches,
     )
-    loss = GPOMDPLoss(policy, beta=beta)
-    collected = []
-    try:
-        for td in collector:
-            assert td.batch_size == (chains, steps)
-            collected.append(td.clone())
-            out = loss(td)
-    finally:
-        collector.shutdown()
-    assert len(collected) == batches
-    for a, b in itertools.pairwise(collected):
-        assert torch.equal(a["next", "state"][:, -1], b["state"][:, 0])
-    whole = GPOMDPLoss(policy, beta=beta)
-    whole(torch.cat(collected, -1))
     assert_same_state(loss, whole)
     err = (out["gradient_estimate"] - target).abs().max().item()
     assert err < 2 * TOL[beta], err

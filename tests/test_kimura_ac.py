@@ -9,10 +9,9 @@ with the exact V_γ (any λ) or with λ = 1 (any V̂) it is the discounted gradi
 
 from __future__ import annotations
 
-import itertools
-
 import pytest
 import torch
+from stream_helpers import drive_by_collector, small_slice
 from tensordict import TensorDict
 from test_value_critic import DTYPE, GAMMA, L, S, assert_same_state, population_rollout
 
@@ -85,10 +84,6 @@ def test_direction_converges_to_exact_limit(data, case):
     assert err < TOLS[case], err
     if case != "wrong_v":
         torch.testing.assert_close(target, exact["biased_gradient"], atol=1e-10, rtol=0)
-
-
-def small_slice(steps: int = 30):
-    return population_rollout(5, 3, steps)
 
 
 def make_loss(policy, lstd: bool = False) -> KimuraACLoss:
@@ -202,7 +197,6 @@ def test_driven_by_collector():
     (32k transitions, 1/8 of the population tests': their tolerance scaled by √8 ≈ 3; observed
     0.0012-0.0029 over 4 env seeds)."""
     from test_value_critic import dirichlet_mdps
-    from torchrl.collectors import Collector
 
     from torchrl_nsg.envs import FiniteMDPEnv
     from torchrl_nsg.exact import discounted
@@ -216,31 +210,18 @@ def test_driven_by_collector():
     exact = discounted(P, R, pi, score, GAMMA)
     env = FiniteMDPEnv(P, R, feats, batch_size=[32], seed=123)
     chains, steps, batches = 32, 250, 4
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=chains * steps,
-        total_frames=chains * steps * batches,
-        auto_register_policy_transforms=False,
-    )
 
     def critic():
         return TDLambdaValueCritic(S, alpha_v=1.0, gamma=GAMMA, v0=exact["value"], frozen=True)
 
-    loss = KimuraACLoss(policy, critic(), gamma=GAMMA, lam=0.5)
-    collected = []
-    try:
-        for td in collector:
-            assert td.batch_size == (chains, steps)
-            collected.append(td.clone())
-            out = loss(td)
-    finally:
-        collector.shutdown()
-    assert len(collected) == batches
-    for a, b in itertools.pairwise(collected):
-        assert torch.equal(a["next", "state"][:, -1], b["state"][:, 0])
-    whole = KimuraACLoss(policy, critic(), gamma=GAMMA, lam=0.5)
-    whole(torch.cat(collected, -1))
+    loss, out, whole, _ = drive_by_collector(
+        env,
+        policy,
+        lambda: KimuraACLoss(policy, critic(), gamma=GAMMA, lam=0.5),
+        chains=chains,
+        steps=steps,
+        batches=batches,
+    )
     assert_same_state(loss, whole, atol=1e-10)
     err = (out["pg_estimate"] - exact["biased_gradient"]).abs().max().item()
     assert err < 3 * TOLS["exact_v"], err

@@ -14,10 +14,9 @@ Data: the population of ``test_value_critic.population_rollout`` (3 learners, ea
 
 from __future__ import annotations
 
-import itertools
-
 import pytest
 import torch
+from stream_helpers import drive_by_collector, small_slice
 from tensordict import TensorDict
 from test_ntd import OFFSET, exact_targets, frozen_critic
 from test_value_critic import (
@@ -116,10 +115,6 @@ def test_lambda0_estimate_is_mean_score_times_td_error():
     ref = (psi * delta.unsqueeze(-1)).mean((1, 2))
     torch.testing.assert_close(out["gradient_estimate"], ref, atol=1e-8, rtol=0)
     torch.testing.assert_close(out["td_error"], delta.mean((1, 2)), atol=1e-12, rtol=0)
-
-
-def small_slice(steps: int = 30):
-    return population_rollout(5, 3, steps)
 
 
 VARIANTS = {
@@ -245,7 +240,6 @@ def test_driven_by_collector():
     of 250 steps, LSTD(0) baseline): batches one by one == their concatenation, and ĝ → ∇^γR
     (128k transitions, half the learned-baseline test's: its tolerance scaled by √2; observed
     0.0002)."""
-    from torchrl.collectors import Collector
 
     P, R = dirichlet_mdps(1, S, 7)
     P, R = P[0], R[0]
@@ -255,27 +249,14 @@ def test_driven_by_collector():
     target = discounted(P, R, pi, score, GAMMA)["biased_gradient"]
     env = FiniteMDPEnv(P, R, FEATS, batch_size=[64], seed=123)
     chains, steps, batches = 64, 250, 8
-    collector = Collector(
+    loss, out, whole, _ = drive_by_collector(
         env,
         policy,
-        frames_per_batch=chains * steps,
-        total_frames=chains * steps * batches,
-        auto_register_policy_transforms=False,
+        lambda: KondaActorCriticLoss(policy, gamma=GAMMA),
+        chains=chains,
+        steps=steps,
+        batches=batches,
     )
-    loss = KondaActorCriticLoss(policy, gamma=GAMMA)
-    collected = []
-    try:
-        for td in collector:
-            assert td.batch_size == (chains, steps)
-            collected.append(td.clone())
-            out = loss(td)
-    finally:
-        collector.shutdown()
-    assert len(collected) == batches
-    for a, b in itertools.pairwise(collected):
-        assert torch.equal(a["next", "state"][:, -1], b["state"][:, 0])
-    whole = KondaActorCriticLoss(policy, gamma=GAMMA)
-    whole(torch.cat(collected, -1))
     assert_same_state(loss, whole)
     err = (out["gradient_estimate"] - target).abs().max().item()
     assert err < 2**0.5 * TOL_LSTD, err

@@ -11,11 +11,11 @@ halve from T/4 to T). Observed numbers are printed with ``-s``.
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import pytest
 import torch
+from stream_helpers import drive_by_collector
 from tensordict import TensorDict
 from test_lsd_critic import simulate
 
@@ -331,7 +331,6 @@ def test_driven_by_collector():
     and the b* estimate points to ∇R (observed 0.04° after 32 × 1000 transitions; one chain of
     2000 gives ~1.3° in the population test, and averaging 32 chains of 1000 divides the noise
     by ~4: ~0.3° expected, tolerance 1°)."""
-    from torchrl.collectors import Collector
 
     from torchrl_nsg.envs import FiniteMDPEnv
 
@@ -339,28 +338,15 @@ def test_driven_by_collector():
     policy = SigmoidPolicy(3, theta0=mdp.theta0)
     chains, steps, batches = 32, 250, 4
     env = FiniteMDPEnv.from_mdp(mdp, batch_size=[chains], seed=11)
-    collector = Collector(
+    kw = dict(baseline="b_star", chain_shape=(chains,), P=mdp.P, R=mdp.R, features=mdp.features)
+    _, out, _, ref = drive_by_collector(
         env,
         policy,
-        frames_per_batch=chains * steps,
-        total_frames=chains * steps * batches,
-        auto_register_policy_transforms=False,
+        lambda: LSLSDPGLoss(policy, **kw),
+        chains=chains,
+        steps=steps,
+        batches=batches,
     )
-    kw = dict(baseline="b_star", chain_shape=(chains,), P=mdp.P, R=mdp.R, features=mdp.features)
-    loss = LSLSDPGLoss(policy, **kw)
-    collected = []
-    try:
-        for td in collector:
-            assert td.batch_size == (chains, steps)
-            collected.append(td.clone())
-            out = loss(td)
-    finally:
-        collector.shutdown()
-    assert len(collected) == batches
-    for a, b in itertools.pairwise(collected):
-        assert torch.equal(a["next", "state"][:, -1], b["state"][:, 0])
-    whole = LSLSDPGLoss(policy, **kw)
-    ref = whole(torch.cat(collected, -1))
     torch.testing.assert_close(out["pg_estimate"], ref["pg_estimate"], atol=1e-10, rtol=0)
     print(f"\ncollector angle {out['angle_to_exact'].item():.2f} deg")
     assert out["angle_to_exact"].item() < 1.0

@@ -15,6 +15,7 @@ import math
 
 import pytest
 import torch
+from stream_helpers import small_slice
 from tensordict import TensorDict
 from test_value_critic import DTYPE, GAMMA, L, S, assert_same_state, population_rollout
 
@@ -250,10 +251,6 @@ def test_machine_epsilon_cutoff_stops_learning():
 
 
 # ----- streaming, populations, optimizer interaction ------------------------------------------
-def small_slice(steps: int = 30):
-    return population_rollout(5, 3, steps)
-
-
 def with_done(td, every: int = 7):
     """Add ``("next", "done")`` set at a few (learner, chain, t) places."""
     td = td.clone()

@@ -15,10 +15,9 @@ Population: 3 learners, each its own random 4-state MDP and policy (see
 
 from __future__ import annotations
 
-import itertools
-
 import pytest
 import torch
+from stream_helpers import drive_by_collector, small_slice
 from tensordict import TensorDict
 from test_value_critic import DTYPE, GAMMA, L, N, S, T, assert_same_state, population_rollout
 
@@ -120,10 +119,6 @@ def test_learned_critic_gives_kakade_npg(data):
     # per learner; observed over 5 seeds: ŵ error ≤ 0.038, V error ≤ 0.034.
     assert (w - w_star).abs().max().item() < 0.08
     assert (critic.v - exact["value"]).abs().max().item() < 0.07
-
-
-def small_slice(steps: int = 30):
-    return population_rollout(5, 3, steps)
 
 
 VARIANTS = {
@@ -265,7 +260,6 @@ def test_driven_by_collector():
     consecutive batches continue the chains, so feeding them one by one equals feeding their
     concatenation, and the least-squares estimate converges to w*."""
     from test_value_critic import dirichlet_mdps
-    from torchrl.collectors import Collector
 
     from torchrl_nsg.envs import FiniteMDPEnv
     from torchrl_nsg.exact import discounted
@@ -283,32 +277,18 @@ def test_driven_by_collector():
     )
     env = FiniteMDPEnv(P, R, feats, batch_size=[64], seed=123)
     chains, steps, batches = 64, 250, 8
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=chains * steps,
-        total_frames=chains * steps * batches,
-        auto_register_policy_transforms=False,
-    )
 
     def critic():
         return TDLambdaValueCritic(S, alpha_v=1.0, gamma=GAMMA, v0=exact["value"], frozen=True)
 
-    loss = NTDLoss(policy, critic(), gamma=GAMMA, estimator="least_squares")
-    collected = []
-    try:
-        for td in collector:
-            assert td.batch_size == (chains, steps)
-            collected.append(td.clone())
-            out = loss(td)
-    finally:
-        collector.shutdown()
-    assert len(collected) == batches
-    # consecutive batches continue each chain
-    for a, b in itertools.pairwise(collected):
-        assert torch.equal(a["next", "state"][:, -1], b["state"][:, 0])
-    whole = NTDLoss(policy, critic(), gamma=GAMMA, estimator="least_squares")
-    whole(torch.cat(collected, -1))
+    loss, out, whole, _ = drive_by_collector(
+        env,
+        policy,
+        lambda: NTDLoss(policy, critic(), gamma=GAMMA, estimator="least_squares"),
+        chains=chains,
+        steps=steps,
+        batches=batches,
+    )
     assert_same_state(loss, whole)
     # 128k transitions, a quarter of the population tests' 512k: the least-squares tolerance
     # scaled by √4 = 2 (observed 0.017)
