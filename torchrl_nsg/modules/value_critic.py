@@ -40,6 +40,7 @@ __all__ = [
     "LSTDLambdaValueCritic",
     "LinearValueCritic",
     "TDLambdaValueCritic",
+    "adopt_saved_shapes",
     "resolve_value_critic",
 ]
 
@@ -136,11 +137,7 @@ class LinearValueCritic(nn.Module):
 
     # ----- state handling ------------------------------------------------------------------
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        # traces carry the chain shape of the run that saved them: adopt it before loading
-        for name in self._resizable:
-            key = prefix + name
-            if key in state_dict and getattr(self, name).shape != state_dict[key].shape:
-                setattr(self, name, torch.zeros_like(state_dict[key], dtype=self.v.dtype))
+        adopt_saved_shapes(self, state_dict, prefix, self._resizable)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _ensure_trace(self, batch: torch.Size) -> None:
@@ -429,3 +426,13 @@ def resolve_value_critic(
             f"value_critic: gamma {value_critic.gamma} differs from {gamma_owner} {gamma}"
         )
     return value_critic
+
+
+def adopt_saved_shapes(module: nn.Module, state_dict, prefix: str, names) -> None:
+    """Traces carry the chain shape of the run that saved them: give ``module``'s buffers
+    ``names`` the saved shapes (zeros of their own dtype) before ``load_state_dict`` copies the
+    values in. Call it from ``_load_from_state_dict``."""
+    for name in names:
+        key, current = prefix + name, getattr(module, name)
+        if key in state_dict and current.shape != state_dict[key].shape:
+            setattr(module, name, torch.zeros_like(state_dict[key], dtype=current.dtype))

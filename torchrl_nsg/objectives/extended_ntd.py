@@ -53,7 +53,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.finite_policies import FinitePolicy
-from torchrl_nsg.modules.value_critic import LinearValueCritic
+from torchrl_nsg.modules.value_critic import LinearValueCritic, adopt_saved_shapes
 from torchrl_nsg.objectives.ntd import NTDLoss
 
 __all__ = ["ExtendedNTDLoss"]
@@ -129,9 +129,7 @@ class ExtendedNTDLoss(NTDLoss):
 
     # ----- state handling --------------------------------------------------------------------
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        key = prefix + "z_b"
-        if key in state_dict and self.z_b.shape != state_dict[key].shape:
-            self.z_b = torch.zeros_like(state_dict[key], dtype=self.w.dtype)
+        adopt_saved_shapes(self, state_dict, prefix, ("z_b",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def reset_criterion(self) -> None:

@@ -47,6 +47,7 @@ from torchrl_nsg.modules.finite_policies import FinitePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     LSTDLambdaValueCritic,
+    adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
 )
@@ -156,9 +157,7 @@ class GPOMDPLoss(LossModule):
         """No value estimator: the keys are read directly from ``tensor_keys``."""
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        key = prefix + "z"
-        if key in state_dict and self.z.shape != state_dict[key].shape:
-            self.z = torch.zeros_like(state_dict[key], dtype=self.estimate.dtype)
+        adopt_saved_shapes(self, state_dict, prefix, ("z",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def set_exact_reference(

@@ -82,6 +82,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range
 from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.value_critic import adopt_saved_shapes
 
 __all__ = ["DEFAULT_NAC_RCOND", "NACLoss"]
 
@@ -223,9 +224,7 @@ class NACLoss(LossModule):
         """No value estimator: the keys are read directly from ``tensor_keys``."""
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        key = prefix + "z"
-        if key in state_dict and self.z.shape != state_dict[key].shape:
-            self.z = torch.zeros_like(state_dict[key], dtype=self.A.dtype)
+        adopt_saved_shapes(self, state_dict, prefix, ("z",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _ensure_trace(self, batch: torch.Size) -> None:

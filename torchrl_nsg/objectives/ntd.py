@@ -57,6 +57,7 @@ from torchrl_nsg.modules.finite_policies import FinitePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     TDLambdaValueCritic,
+    adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
 )
@@ -196,9 +197,7 @@ class NTDLoss(LossModule):
         """No value estimator: the keys are read directly from ``tensor_keys``."""
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        key = prefix + "z_w"
-        if key in state_dict and self.z_w.shape != state_dict[key].shape:
-            self.z_w = torch.zeros_like(state_dict[key], dtype=self.w.dtype)
+        adopt_saved_shapes(self, state_dict, prefix, ("z_w",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _ensure_trace(self, batch: torch.Size) -> None:
