@@ -2,3 +2,7 @@
 defaults:
   - base_fig3_10
   - _self_
+
+hydra:
+  job:
+    name: fig3_10  # the log file is named after the figure, not the shared entry module

@@ -4,3 +4,7 @@
 defaults:
   - base_fig4_1
   - _self_
+
+hydra:
+  job:
+    name: fig4_1  # the log file is named after the figure, not the shared entry module

@@ -4,3 +4,7 @@
 defaults:
   - base_fig4_3
   - _self_
+
+hydra:
+  job:
+    name: fig4_3  # the log file is named after the figure, not the shared entry module

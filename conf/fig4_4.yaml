@@ -3,3 +3,7 @@
 defaults:
   - base_fig4_4
   - _self_
+
+hydra:
+  job:
+    name: fig4_4  # the log file is named after the figure, not the shared entry module

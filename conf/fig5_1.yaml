@@ -2,3 +2,7 @@
 defaults:
   - base_fig5_1
   - _self_
+
+hydra:
+  job:
+    name: fig5_1  # the log file is named after the figure, not the shared entry module

@@ -6,32 +6,18 @@ python trainers/fig3_3.py steps=30000 'lams=[]' 'ac_alpha_theta=[]'    # reduced
 
 from __future__ import annotations
 
-import json
-import sys
+from pathlib import Path
 
-import hydra
-from hydra.core.config_store import ConfigStore
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
-
-from torchrl_nsg.config import to_dataclass
+from torchrl_nsg.experiments.entry import figure_main
 from torchrl_nsg.experiments.fig3_3 import Fig33Config, run
 
-ConfigStore.instance().store(name="base_fig3_3", node=Fig33Config)
-
-
-@hydra.main(version_base=None, config_path="../conf", config_name="fig3_3")
-def main(cfg: DictConfig) -> None:
-    try:
-        config = to_dataclass(cfg, Fig33Config)
-    except ValueError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        sys.exit(2)
-    out_dir = HydraConfig.get().runtime.output_dir
-    summary = run(config, out_dir)
-    print(json.dumps(summary, indent=2))
-    print(f"\nfig3_3.png, fig3_3.csv, summary.json in {out_dir}")
-
+main = figure_main(
+    "fig3_3",
+    Fig33Config,
+    run,
+    "fig3_3.png, fig3_3.csv, summary.json",
+    Path(__file__).parents[1] / "conf",
+)
 
 if __name__ == "__main__":
     main()
