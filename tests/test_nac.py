@@ -470,8 +470,10 @@ def test_bad_arguments(kwargs, field):
 def test_bad_inputs():
     with pytest.raises(ValueError, match=r"^actor_network"):
         NACLoss(torch.nn.Linear(2, 2))
-    with pytest.raises(ValueError, match=r"^actor_network"):
-        NACLoss(SoftmaxPolicy(2, 3))
+    with pytest.raises(ValueError, match=r"^feature_map"):
+        NACLoss(SoftmaxPolicy(2, 3))  # per-action features: the value part needs a feature map
+    with pytest.raises(ValueError, match=r"^feature_map"):
+        NACLoss(SoftmaxPolicy(2, 3), feature_map="rbf")
     policy, _, td = small_slice(steps=4)
     loss = NACLoss(policy, update_every=None)
     with pytest.raises(ValueError, match=r"done"):

@@ -2,6 +2,7 @@
 
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy, SoftmaxPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     LSTDLambdaValueCritic,
@@ -13,6 +14,7 @@ __all__ = [
     "LSDCritic",
     "LSTDLambdaValueCritic",
     "LinearValueCritic",
+    "ScorePolicy",
     "SigmoidPolicy",
     "SoftmaxPolicy",
     "TDLambdaValueCritic",

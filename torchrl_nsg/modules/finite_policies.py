@@ -17,15 +17,18 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import InteractionType, TensorDictModuleBase
+from tensordict.nn import InteractionType
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
+
+from torchrl_nsg.modules.score_policy import ScorePolicy
 
 __all__ = ["FinitePolicy", "SigmoidPolicy", "SoftmaxPolicy"]
 
 
-class FinitePolicy(TensorDictModuleBase):
-    """Base class: a linear-in-θ policy over ``n_actions`` actions with analytic scores.
+class FinitePolicy(ScorePolicy):
+    """Base class: a linear-in-θ policy over ``n_actions`` actions with analytic scores
+    (a :class:`~torchrl_nsg.modules.ScorePolicy` with d = ``n_features`` parameters).
 
     Subclasses implement :meth:`log_probs` ``[*batch, A]`` and :meth:`scores` ``[*batch, A, n]``
     for features of shape ``[*batch, *feature_shape]``.

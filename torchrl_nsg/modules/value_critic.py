@@ -22,7 +22,12 @@ the same state (bit for bit in practice).
 **Streaming state.** Parameters and statistics (v, z, A, b, step counts) are buffers: they are in
 ``state_dict`` and are restored by ``load_state_dict`` even when the trace's chain shape differs
 from a freshly constructed critic's. The task is continuing (no ``done`` handling: the traces run
-on; call :meth:`reset_traces` between independent trajectories).
+on; call :meth:`reset_traces` between independent trajectories, or hand the losses a ``done``
+entry: they reset the traces of the chains whose episode ended, see :func:`step_flag`).
+
+**Feature maps.** ``feature_map`` (e.g. :class:`~torchrl_nsg.modules.NormalizedRBF` on the
+pendulum's state) turns what the critic is given (``[*pop, *rest, *obs_shape]``) into φ(s)
+``[*pop, *rest, e]``; without one the input is φ(s) itself.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ __all__ = [
     "TDLambdaValueCritic",
     "adopt_saved_shapes",
     "resolve_value_critic",
+    "step_flag",
 ]
 
 
@@ -78,6 +84,9 @@ class LinearValueCritic(nn.Module):
         frozen: if ``True``, :meth:`update` only computes TD errors and changes no state (e.g.
             to run an NPG estimator against a known V̂).
         dtype: dtype of the parameters and statistics (default float64, like the exact layer).
+        feature_map: optional module/callable mapping the critic's input
+            ``[*pop, *rest, *obs_shape]`` to φ(s) ``[*pop, *rest, e]`` (``None``: the input is
+            φ(s)). A module is a submodule (its buffers are in ``state_dict``).
         observation_key, next_observation_key, reward_key: tensordict keys read by
             :meth:`update`.
 
@@ -95,11 +104,17 @@ class LinearValueCritic(nn.Module):
         v0: torch.Tensor | None = None,
         frozen: bool = False,
         dtype: torch.dtype = torch.float64,
+        feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
         observation_key: NestedKey = "observation",
         next_observation_key: NestedKey = ("next", "observation"),
         reward_key: NestedKey = ("next", "reward"),
     ) -> None:
         super().__init__()
+        if feature_map is not None and not callable(feature_map):
+            raise ValueError(
+                f"feature_map: expected a callable or None, got {type(feature_map).__name__}"
+            )
+        self.feature_map = feature_map
         if isinstance(n_features, bool) or int(n_features) != n_features or int(n_features) < 1:
             raise ValueError(f"n_features: must be a positive integer, got {n_features!r}")
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -160,9 +175,14 @@ class LinearValueCritic(nn.Module):
             )
         self.z = torch.zeros(want, dtype=self.v.dtype, device=self.v.device)
 
-    def reset_traces(self) -> None:
+    def reset_traces(self, mask: torch.Tensor | None = None) -> None:
         """Forget the eligibility traces (e.g. before a new, independent trajectory); the next
-        update may then use another chain shape."""
+        update may then use another chain shape. With ``mask`` (bool ``[*pop, *rest]``, the
+        chain shape of the traces) only the selected chains' traces are zeroed (episode ends)
+        and the chain shape stays fixed."""
+        if mask is not None:
+            self.z.mul_((~mask.bool()).unsqueeze(-1).to(self.z.dtype))
+            return
         self.z = torch.zeros(
             (*self.population_shape, self.n_features), dtype=self.v.dtype, device=self.v.device
         )
@@ -187,9 +207,20 @@ class LinearValueCritic(nn.Module):
         return self.v.reshape(*self.population_shape, *([1] * (nb - npop)), self.n_features)
 
     # ----- evaluation ------------------------------------------------------------------------
+    def featurize(self, observation: torch.Tensor) -> torch.Tensor:
+        """φ(s) ``[*batch, e]`` in the critic's dtype: ``feature_map(observation)``, or the
+        input itself without a feature map."""
+        if self.feature_map is not None:
+            observation = self.feature_map(observation)
+        return observation.to(self.v.dtype)
+
     def value(self, features: torch.Tensor) -> torch.Tensor:
-        """V̂(s) = vᵀφ(s) ``[*batch]`` for ``features[*population, *rest, e]``."""
-        return (features.to(self.v.dtype) * self._v_for(features)).sum(-1)
+        """V̂(s) = vᵀφ(s) ``[*batch]`` for the critic's input ``[*population, *rest, ...]``
+        (mapped by ``feature_map`` when there is one)."""
+        return self._value(self.featurize(features))
+
+    def _value(self, phi: torch.Tensor) -> torch.Tensor:
+        return (phi * self._v_for(phi)).sum(-1)
 
     def td_error(
         self, features: torch.Tensor, next_features: torch.Tensor, reward: torch.Tensor
@@ -198,8 +229,9 @@ class LinearValueCritic(nn.Module):
 
         ``reward`` is ``[*batch]`` or ``[*batch, 1]``.
         """
-        reward = self._reward(reward, features.shape[:-1])
-        return reward + self.gamma * self.value(next_features) - self.value(features)
+        phi, phi_next = self.featurize(features), self.featurize(next_features)
+        reward = self._reward(reward, phi.shape[:-1])
+        return reward + self.gamma * self._value(phi_next) - self._value(phi)
 
     @staticmethod
     def _reward(reward: torch.Tensor, batch: torch.Size) -> torch.Tensor:
@@ -214,16 +246,23 @@ class LinearValueCritic(nn.Module):
     # ----- learning ----------------------------------------------------------------------------
     @torch.no_grad()
     def step(
-        self, features: torch.Tensor, next_features: torch.Tensor, reward: torch.Tensor
+        self,
+        features: torch.Tensor,
+        next_features: torch.Tensor,
+        reward: torch.Tensor,
+        terminal: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Consume one time step of every chain (``features[*pop, *rest, e]``); returns the TD
-        errors δ_t ``[*pop, *rest]`` computed with v *before* this step's update. Unlike
-        :meth:`update` it does not call :meth:`_finish` (see :meth:`finish`)."""
-        dtype = self.v.dtype
-        features = features.to(dtype)
-        next_features = next_features.to(dtype)
-        reward = self._reward(reward.to(dtype), features.shape[:-1])
-        delta = reward + self.gamma * self.value(next_features) - self.value(features)
+        """Consume one time step of every chain (``features[*pop, *rest, ...]``, mapped by
+        ``feature_map`` when there is one); returns the TD errors δ_t ``[*pop, *rest]``
+        computed with v *before* this step's update. ``terminal`` (bool ``[*pop, *rest]``,
+        optional) marks chains whose s_{t+1} is terminal (no bootstrap). Unlike :meth:`update`
+        it does not call :meth:`_finish` (see :meth:`finish`)."""
+        features = self.featurize(features)
+        next_features = self.featurize(next_features)
+        if terminal is not None:  # V̂(terminal s_{t+1}) = 0: φ(s_{t+1}) counts as zero
+            next_features = next_features * (~terminal.bool()).unsqueeze(-1).to(features.dtype)
+        reward = self._reward(reward.to(self.v.dtype), features.shape[:-1])
+        delta = reward + self.gamma * self._value(next_features) - self._value(features)
         if self.frozen:
             return delta
         self._ensure_trace(features.shape[:-1])
@@ -250,8 +289,13 @@ class LinearValueCritic(nn.Module):
         nxt = tensordict.get(self.next_observation_key)
         rew = tensordict.get(self.reward_key)
         T = tensordict.batch_size[-1]
+        tdim = tensordict.batch_dims - 1
         deltas = [
-            self.step(obs[..., t, :], nxt[..., t, :], self._time_slice(rew, obs.shape[:-1], t))
+            self.step(
+                obs.select(tdim, t),
+                nxt.select(tdim, t),
+                self._time_slice(rew, tensordict.batch_size, t),
+            )
             for t in range(T)
         ]
         self.finish()
@@ -426,6 +470,22 @@ def resolve_value_critic(
             f"value_critic: gamma {value_critic.gamma} differs from {gamma_owner} {gamma}"
         )
     return value_critic
+
+
+def step_flag(tensordict: TensorDictBase, key: NestedKey, batch: torch.Size) -> torch.Tensor | None:
+    """The boolean entry ``key`` (e.g. ``("next", "done")``) of a slice as ``[*batch]``, or
+    ``None`` when the slice does not carry it (a continuing task). Accepts ``[*batch]`` and
+    ``[*batch, 1]``; any other shape is refused naming the key."""
+    if key not in tensordict.keys(include_nested=True):
+        return None
+    flag = tensordict.get(key)
+    if flag.shape == (*batch, 1):
+        flag = flag.squeeze(-1)
+    if flag.shape != batch:
+        raise ValueError(
+            f"{key}: expected shape {tuple(batch)} or {(*batch, 1)}, got {tuple(flag.shape)}"
+        )
+    return flag.bool()
 
 
 def adopt_saved_shapes(module: nn.Module, state_dict, prefix: str, names) -> None:

@@ -1,4 +1,4 @@
-"""Extended NTD: NTD with a baseline-adjusting auxiliary function B̂ (ch. 3.3, Fig. 3.9).
+r"""Extended NTD: NTD with a baseline-adjusting auxiliary function B̂ (ch. 3.3, Fig. 3.9).
 
 NTD (Table 3.1, :class:`~torchrl_nsg.objectives.NTDLoss`) regresses the TD error δ_v on the score
 ψ = ∇θ ln π(a|s), i.e. it uses V̂ as the baseline of the NPG estimate. The variance-optimal baseline
@@ -34,9 +34,30 @@ since :meth:`ExtendedNTDLoss.reset_criterion` (all chains of a learner averaged 
 B̂ evaluated after step t's update, as Algorithm 3 adds |B̂(s_t, ŵ)| after the extended-NTD step.
 It estimates c(π) = Σ_s dπ(s)|B(s, ŵ*)| once b has converged.
 
-**Shapes.** θ, ŵ ``[*pop, d]``; b ``[*pop, e]`` with e the length of the observation φ(s) (the
-auxiliary function uses the policy's own state features); z_b ``[*pop, *rest, e]``; a slice is
-``[*pop, *rest, T]`` as for :class:`~torchrl_nsg.objectives.NTDLoss`.
+**Extended NTD\* (§3.3.3, pendulum).** B decomposes as B(s, ŵ) = b₁(s) − b₂(s, ŵ) with
+b₁(s) = E{‖ψ‖²(Q̂ − V̂) | s}/E{‖ψ‖² | s} and b₂(s, ŵ) = E{‖ψ‖² ŵᵀψ | s}/E{‖ψ‖² | s}. For a
+Gaussian policy N(µθ(s), σθ(s)²), with b_µ = ∇θµ, b_σ = ∇θσ and ε = (u − µ)/σ ~ N(0, 1),
+ψ = (ε b_µ + (ε² − 1) b_σ)/σ; the Gaussian moments E ε² = 1, E ε⁴ = 3, E ε⁶ = 15 give
+E‖ψ‖² = (b_µᵀb_µ + 2b_σᵀb_σ)/σ² and E{‖ψ‖²ψ} = (4 b_µᵀb_σ b_µ + (2b_µᵀb_µ + 8b_σᵀb_σ) b_σ)/σ³, so
+
+    b₂(s, ŵ) = (2 b_µᵀb_µ b_σᵀ + 4 b_µᵀb_σ b_µᵀ + 8 b_σᵀb_σ b_σᵀ) ŵ / (σ b_µᵀb_µ + 2σ b_σᵀb_σ),
+
+which is the thesis's printed formula (re-derived here). ``b2="analytic"`` (NTD\*) learns only
+b̂₁(s) = bᵀφ(s) (its regressand is δ_v: δ_b = δ_v − b̂₁(s_t) + γλ_b b̂₁(s_{t+1})) and uses
+B̂ = b̂₁ − b₂(s, ŵ) with the analytic b₂ (ŵ before the step's forgetting: the two differ by a
+factor β, 1 − 1e-5 in Table 3.4); the policy must provide ``mean_std_gradients(observation)
+-> (µ, σ, ∇θµ, ∇θσ)`` (:class:`~torchrl_nsg.modules.GaussianMLPPolicy`). Fig. 3.11's caption
+says "computing b1 analytically" while the text derives b₂ analytically (b₁ contains the
+unknown Q̂ and cannot be computed): the text's reading is taken.
+
+**Features of B̂.** ``feature_map`` maps the observation to φ(s) (default: the value critic's
+feature map, i.e. the same features as V̂; without one, the observation itself).
+
+**Episodes.** As for NTD, a ``done`` entry resets the chain's traces, z_b included.
+
+**Shapes.** θ, ŵ ``[*pop, d]``; b ``[*pop, e]`` with e the length of φ(s); z_b
+``[*pop, *rest, e]``; a slice is ``[*pop, *rest, T]`` as for
+:class:`~torchrl_nsg.objectives.NTDLoss`.
 
 **Construction on NTDLoss.** The per-step recursion of ŵ (forgetting, trace, step-size
 normalization, containment) is :class:`NTDLoss`'s; this subclass only changes the regressand
@@ -47,12 +68,13 @@ runs the b recursion beside it.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_nsg._validation import check_in_range, check_positive
-from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import LinearValueCritic, adopt_saved_shapes
 from torchrl_nsg.objectives.ntd import NTDLoss
 
@@ -64,8 +86,11 @@ class ExtendedNTDLoss(NTDLoss):
 
     Args:
         actor_network, value_critic, gamma, lam_w, beta, alpha_w, lam_v, alpha_v,
-            normalize_step, norm_forgetting, update: as for :class:`NTDLoss` (the policy must
-            have 1-D features: B̂ uses them).
+            normalize_step, norm_forgetting, update: as for :class:`NTDLoss`.
+        feature_map: φ(s) of B̂ from the observation (default: the value critic's
+            ``feature_map``; with neither, the observation, which must then be 1-D).
+        b2: ``"learned"`` (Fig. 3.9: B̂ learns all of B) or ``"analytic"`` (extended NTD*:
+            b̂ learns b₁, b₂ is computed from the Gaussian policy, see the module docstring).
         alpha_b: learning rate α_b ≥ 0 of b (0: B̂ stays at ``b0``; with ``b0 = 0`` this is NTD).
         lam_b: eligibility decay λ_b ∈ [0, 1] of z_b.
         b0: initial b, broadcastable to ``[*population, e]`` (default zeros).
@@ -78,12 +103,14 @@ class ExtendedNTDLoss(NTDLoss):
 
     def __init__(
         self,
-        actor_network: FinitePolicy,
+        actor_network: ScorePolicy,
         value_critic: LinearValueCritic | None = None,
         *,
         alpha_b: float = 0.01,
         lam_b: float = 0.0,
         b0: torch.Tensor | None = None,
+        feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        b2: str = "learned",
         iota: float = 0.0,
         estimator: str = "gradient",
         **kwargs,
@@ -100,17 +127,38 @@ class ExtendedNTDLoss(NTDLoss):
             raise ValueError(f"iota: must be 0 for extended NTD (Fig. 3.9), got {iota!r}")
         alpha_b = check_positive("alpha_b", alpha_b, allow_zero=True)
         lam_b = check_in_range("lam_b", lam_b, 0.0, 1.0)
-        if isinstance(actor_network, FinitePolicy) and len(actor_network.feature_shape) != 1:
+        if b2 not in ("learned", "analytic"):
+            raise ValueError(f"b2: must be 'learned' or 'analytic', got {b2!r}")
+        if b2 == "analytic" and not callable(getattr(actor_network, "mean_std_gradients", None)):
             raise ValueError(
-                "actor_network: extended NTD needs 1-D state features for B̂(s) = bᵀφ(s), got "
-                f"feature shape {actor_network.feature_shape}"
+                "b2: 'analytic' needs a Gaussian policy with mean_std_gradients(observation), "
+                f"got {type(actor_network).__name__}"
+            )
+        if feature_map is not None and not callable(feature_map):
+            raise ValueError(
+                f"feature_map: expected a callable or None, got {type(feature_map).__name__}"
+            )
+        if feature_map is None and value_critic is not None:
+            feature_map = value_critic.feature_map
+        if feature_map is None and len(getattr(actor_network, "feature_shape", ())) != 1:
+            raise ValueError(
+                "feature_map: extended NTD needs state features for B̂(s) = bᵀφ(s); the "
+                f"policy's feature shape is {getattr(actor_network, 'feature_shape', None)}"
             )
         super().__init__(actor_network, value_critic, iota=0.0, estimator="gradient", **kwargs)
         self.alpha_b = alpha_b
         self.lam_b = lam_b
+        self.b2_mode = b2
+        self.feature_map = feature_map
         pop = actor_network.population_shape
-        e = actor_network.feature_shape[0]
         dtype = self.w.dtype
+        if feature_map is None:
+            e = actor_network.feature_shape[0]
+        else:
+            with torch.no_grad():
+                e = int(
+                    feature_map(torch.zeros(actor_network.feature_shape, dtype=dtype)).shape[-1]
+                )
         shape = (*pop, e)
         if b0 is None:
             b = torch.zeros(shape, dtype=dtype)
@@ -137,11 +185,35 @@ class ExtendedNTDLoss(NTDLoss):
         self.criterion_sum.zero_()
         self.criterion_count.zero_()
 
+    def featurize(self, observation: torch.Tensor) -> torch.Tensor:
+        """φ(s) ``[*pop, *rest, e]`` of B̂ from the observation."""
+        if self.feature_map is not None:
+            observation = self.feature_map(observation)
+        return observation.to(self.b.dtype)
+
     def baseline(self, features: torch.Tensor) -> torch.Tensor:
-        """B̂(s) = bᵀφ(s) ``[*pop, *rest]`` for ``features[*pop, *rest, e]``."""
+        """b̂(s) = bᵀφ(s) ``[*pop, *rest]`` for ``features[*pop, *rest, e]`` (φ(s), already
+        mapped; B̂ itself for ``b2="learned"``, b̂₁ for ``"analytic"``)."""
         npop = len(self.actor_network.population_shape)
         b = self.b.reshape(*self.b.shape[:-1], *([1] * (features.ndim - 1 - npop)), -1)
         return (features.to(self.b.dtype) * b).sum(-1)
+
+    def analytic_b2(self, observation: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """b₂(s, ŵ) ``[*pop, *rest]`` of a Gaussian policy (module docstring) for
+        ``observation [*pop, *rest, *feature_shape]`` and ``w [*pop, d]``."""
+        _, sigma, g_mu, g_sigma = self.actor_network.mean_std_gradients(observation)
+        dtype = self.w.dtype
+        g_mu, g_sigma, sigma = g_mu.to(dtype), g_sigma.to(dtype), sigma.to(dtype)
+        if sigma.shape == (*g_mu.shape[:-1], 1):
+            sigma = sigma.squeeze(-1)
+        npop = len(self.actor_network.population_shape)
+        w = w.reshape(*w.shape[:-1], *([1] * (g_mu.ndim - 1 - npop)), -1)
+        a = (g_mu * g_mu).sum(-1)
+        c = (g_mu * g_sigma).sum(-1)
+        e = (g_sigma * g_sigma).sum(-1)
+        num = 4.0 * c * (g_mu * w).sum(-1) + (2.0 * a + 8.0 * e) * (g_sigma * w).sum(-1)
+        den = sigma * (a + 2.0 * e)
+        return torch.where(den > 0, num / torch.where(den > 0, den, 1.0), 0.0)
 
     def criterion(self) -> torch.Tensor:
         """ĉ(π) ``[*pop]``: mean |B̂(s_t)| over the steps since :meth:`reset_criterion`."""
@@ -176,17 +248,29 @@ class ExtendedNTDLoss(NTDLoss):
         """Steps 3–7 of the module docstring; ŵ's own recursion is NTDLoss's, run on the
         regressand δ_v − B̂(s_t). B̂ is evaluated with b before its update, so
         δ_b = δ_w + γλ_b B̂(s_{t+1})."""
-        phi, phi_next = obs_t.to(self.w.dtype), next_obs_t.to(self.w.dtype)
+        phi, phi_next = self.featurize(obs_t), self.featurize(next_obs_t)
         b_now, b_next = self.baseline(phi), self.baseline(phi_next)
-        delta_w = super()._gradient_step(psi_t, delta_v - b_now, gl)
-        delta_b = delta_w + (self.gamma * self.lam_b) * b_next
+        if self.b2_mode == "analytic":
+            b2 = self.analytic_b2(obs_t, self.w)
+            delta_w = super()._gradient_step(psi_t, delta_v - (b_now - b2), gl)
+            delta_b = delta_v - b_now + (self.gamma * self.lam_b) * b_next
+        else:
+            b2 = None
+            delta_w = super()._gradient_step(psi_t, delta_v - b_now, gl)
+            delta_b = delta_w + (self.gamma * self.lam_b) * b_next
         sq = (psi_t * psi_t).sum(-1, keepdim=True)
         self.z_b.mul_(self.gamma * self.lam_b).add_(sq * phi)
         if self.alpha_b != 0.0:
             self.b.add_(self.alpha_b * self._mean(delta_b.unsqueeze(-1) * self.z_b, 1))
-        self.criterion_sum.add_(self._mean(self.baseline(phi).abs(), 0))
+        B = self.baseline(phi) if b2 is None else self.baseline(phi) - b2
+        self.criterion_sum.add_(self._mean(B.abs(), 0))
         self.criterion_count.add_(1.0)
         return delta_w
+
+    def _reset_chains(self, mask: torch.Tensor) -> None:
+        super()._reset_chains(mask)
+        if bool(mask.any()):
+            self.z_b.mul_((~mask).unsqueeze(-1).to(self.z_b.dtype))
 
     def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
         """As :meth:`NTDLoss.forward`, plus ``baseline_criterion`` and ``baseline_parameter``."""

@@ -43,7 +43,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range
-from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     LSTDLambdaValueCritic,
@@ -66,7 +66,7 @@ class GPOMDPLoss(LossModule):
     performs θ := θ + αΔ.
 
     Args:
-        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` with ``theta [*pop, d]``.
+        actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy` with ``theta [*pop, d]``.
         value_critic: the baseline's :class:`~torchrl_nsg.modules.value_critic.LinearValueCritic`
             (population shape of the policy, ``gamma == beta``); default LSTD(0) on the
             observation (1-D feature policies). Must be ``None`` with ``baseline=None``.
@@ -102,7 +102,7 @@ class GPOMDPLoss(LossModule):
 
     def __init__(
         self,
-        actor_network: FinitePolicy,
+        actor_network: ScorePolicy,
         value_critic: LinearValueCritic | None = None,
         *,
         beta: float = 0.9,
@@ -115,9 +115,9 @@ class GPOMDPLoss(LossModule):
             raise ValueError(f"baseline: must be one of {list(BASELINES)}, got {baseline!r}")
         self.beta = check_in_range("beta", beta, 0.0, 1.0)
         self.forgetting = check_in_range("forgetting", forgetting, 0.0, 1.0, low_inclusive=False)
-        if not isinstance(actor_network, FinitePolicy):
+        if not isinstance(actor_network, ScorePolicy):
             raise ValueError(
-                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
             )
         pop = actor_network.population_shape
         if baseline is None:
@@ -143,7 +143,7 @@ class GPOMDPLoss(LossModule):
         self.baseline = baseline
         self.update_default = bool(update)
         self._reference: ExactReference | None = None
-        d, dtype = actor_network.n_features, actor_network.theta.dtype
+        d, dtype = actor_network.n_params, actor_network.theta.dtype
         #: Δ ``[*pop, d]``.
         self.register_buffer("estimate", torch.zeros((*pop, d), dtype=dtype))
         #: traces z ``[*pop, *rest, d]`` (chain dims fixed by the first slice).

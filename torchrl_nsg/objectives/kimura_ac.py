@@ -46,13 +46,14 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive
-from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     TDLambdaValueCritic,
     adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
+    step_flag,
 )
 
 __all__ = ["KimuraACLoss", "exact_direction"]
@@ -90,7 +91,7 @@ class KimuraACLoss(LossModule):
     """Kimura & Kobayashi's actor-critic (module docstring) as a TorchRL loss.
 
     Args:
-        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` ``theta [*population, d]``.
+        actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy` ``theta [*population, d]``.
         value_critic: a :class:`~torchrl_nsg.modules.value_critic.LinearValueCritic` with the
             policy's population shape and the same γ; default a
             :class:`~torchrl_nsg.modules.TDLambdaValueCritic` on the observation (1-D feature
@@ -115,19 +116,24 @@ class KimuraACLoss(LossModule):
             action: a_t, ``[*pop, *rest, T]``.
             reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
             next_observation: φ(s_{t+1}).
+            done: episode end after step t (optional; the chain's traces z and z_v are reset
+                after the step).
+            terminated: terminal s_{t+1}: no bootstrap (optional).
         """
 
         observation: NestedKey = "observation"
         action: NestedKey = "action"
         reward: NestedKey = ("next", "reward")
         next_observation: NestedKey = ("next", "observation")
+        done: NestedKey = ("next", "done")
+        terminated: NestedKey = ("next", "terminated")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
     def __init__(
         self,
-        actor_network: FinitePolicy,
+        actor_network: ScorePolicy,
         value_critic: LinearValueCritic | None = None,
         *,
         gamma: float = 0.9,
@@ -141,9 +147,9 @@ class KimuraACLoss(LossModule):
         self.lam = check_in_range("lam", lam, 0.0, 1.0)
         lam_v = check_in_range("lam_v", lam_v, 0.0, 1.0)
         alpha_v = check_positive("alpha_v", alpha_v)
-        if not isinstance(actor_network, FinitePolicy):
+        if not isinstance(actor_network, ScorePolicy):
             raise ValueError(
-                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
             )
         pop = actor_network.population_shape
         value_critic = resolve_value_critic(
@@ -157,7 +163,7 @@ class KimuraACLoss(LossModule):
         self.actor_network = actor_network
         self.value_critic = value_critic
         self.update_default = bool(update)
-        d = actor_network.n_features
+        d = actor_network.n_params
         dtype = actor_network.theta.dtype
         #: policy traces ``[*pop, *rest, d]`` (chain dims fixed by the first slice).
         self.register_buffer("z", torch.zeros((*pop, d), dtype=dtype))
@@ -213,14 +219,24 @@ class KimuraACLoss(LossModule):
         gl = self.gamma * self.lam
         deltas = []
         slice_sum = torch.zeros_like(self.direction)
+        done = step_flag(tensordict, keys.done, tensordict.batch_size)
+        term = step_flag(tensordict, keys.terminated, tensordict.batch_size)
         for t in range(T):
-            delta_v = critic.step(obs.select(tdim, t), nxt.select(tdim, t), rew.select(tdim, t))
+            term_t = None if term is None else term.select(tdim, t)
+            delta_v = critic.step(
+                obs.select(tdim, t), nxt.select(tdim, t), rew.select(tdim, t), term_t
+            )
             deltas.append(delta_v)
             self.z.mul_(gl).add_(psi[..., t, :])
             g_t = mean_over_chains(delta_v.unsqueeze(-1) * self.z, npop, 1)
             slice_sum.add_(g_t)
             self.direction_sum.add_(g_t)
             self.direction_count.add_(1.0)
+            if done is not None:
+                done_t = done.select(tdim, t)
+                if bool(done_t.any()):
+                    self.z.mul_((~done_t).unsqueeze(-1).to(dtype))
+                    critic.reset_traces(done_t)
             self.steps += 1
         critic.finish()
         if T > 0:

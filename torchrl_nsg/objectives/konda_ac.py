@@ -43,7 +43,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive
-from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     LSTDLambdaValueCritic,
@@ -64,7 +64,7 @@ class KondaActorCriticLoss(LossModule):
     θ := θ + αĝ.
 
     Args:
-        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` with ``theta [*pop, d]``.
+        actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy` with ``theta [*pop, d]``.
         value_critic: the baseline V̂, a
             :class:`~torchrl_nsg.modules.value_critic.LinearValueCritic` with the policy's
             population shape and the same γ; default LSTD(0) on the observation (1-D feature
@@ -105,7 +105,7 @@ class KondaActorCriticLoss(LossModule):
 
     def __init__(
         self,
-        actor_network: FinitePolicy,
+        actor_network: ScorePolicy,
         value_critic: LinearValueCritic | None = None,
         *,
         gamma: float = 0.9,
@@ -119,9 +119,9 @@ class KondaActorCriticLoss(LossModule):
         lam = check_in_range("lam", lam, 0.0, 1.0)
         forgetting = check_in_range("forgetting", forgetting, 0.0, 1.0)
         ridge = check_positive("ridge", ridge, allow_zero=True)
-        if not isinstance(actor_network, FinitePolicy):
+        if not isinstance(actor_network, ScorePolicy):
             raise ValueError(
-                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
             )
         pop = actor_network.population_shape
         value_critic = resolve_value_critic(
@@ -147,7 +147,7 @@ class KondaActorCriticLoss(LossModule):
         self.gamma, self.lam, self.forgetting, self.ridge = gamma, lam, forgetting, ridge
         self.update_default = bool(update)
         self._reference: ExactReference | None = None
-        d, dtype = actor_network.n_features, actor_network.theta.dtype
+        d, dtype = actor_network.n_params, actor_network.theta.dtype
         #: F̂ numerator Σρᵏ ψψᵀ ``[*pop, d, d]`` and n = Σρᵏ.
         self.register_buffer("F", torch.zeros((*pop, d, d), dtype=dtype))
         self.register_buffer("n", torch.zeros((), dtype=dtype))

@@ -8,7 +8,8 @@ episode"). NAC is LSTD-Q(λ) on the joint features
     x(s, a) = [ψ(s, a); φ(s)] ∈ R^{d+e},     Q̂(s, a) = ψ(s, a)ᵀw + φ(s)ᵀv,
 
 with ψ = ∇θ ln π(a|s) the score (d = policy parameters) and φ(s) the state features of the
-value part (here the observation, e = its length), and the natural-gradient estimate ŵ is the
+value part (the observation, or ``feature_map(observation)`` — e.g. the pendulum's normalized
+RBF network — e = their length), and the natural-gradient estimate ŵ is the
 advantage block of the LSTD-Q solution.
 
 **Reading taken** (Peters et al. 2003, Table 1, in the thesis's time convention: r_{t+1} is
@@ -73,6 +74,7 @@ on a zero gradient — step them only when ``updated.any()``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -81,8 +83,8 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range
-from torchrl_nsg.modules.finite_policies import FinitePolicy
-from torchrl_nsg.modules.value_critic import adopt_saved_shapes
+from torchrl_nsg.modules.score_policy import ScorePolicy
+from torchrl_nsg.modules.value_critic import adopt_saved_shapes, step_flag
 
 __all__ = ["DEFAULT_NAC_RCOND", "NACLoss"]
 
@@ -106,9 +108,10 @@ class NACLoss(LossModule):
     """Natural actor-critic (Peters et al. 2003; LSTD-Q(λ) with forgetting) as a TorchRL loss.
 
     Args:
-        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` with 1-D features
-            (``theta [*population, d]``); ψ = ``actor_network.score(obs, action)`` and the value
-            features are the observation φ(s) ``[..., e]``.
+        actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy` (``theta [*population, d]``);
+            ψ = ``actor_network.score(obs, action)``.
+        feature_map: maps the observation ``[..., *feature_shape]`` to the value features φ(s)
+            ``[..., e]`` (``None``: the observation itself, which must then be 1-D).
         gamma: discount rate γ ∈ [0, 1).
         lam: eligibility decay λ ∈ [0, 1] of the LSTD-Q trace (Table 3.3: 0).
         beta: forgetting rate β ∈ [0, 1] of A, b (per step; Table 3.3: .999).
@@ -156,8 +159,9 @@ class NACLoss(LossModule):
 
     def __init__(
         self,
-        actor_network: FinitePolicy,
+        actor_network: ScorePolicy,
         *,
+        feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
         gamma: float = 0.9,
         lam: float = 0.0,
         beta: float = 1.0,
@@ -192,22 +196,33 @@ class NACLoss(LossModule):
             if angle is None
             else check_in_range("angle", angle, 0.0, math.pi, low_inclusive=False)
         )
-        if not isinstance(actor_network, FinitePolicy):
+        if not isinstance(actor_network, ScorePolicy):
             raise ValueError(
-                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
             )
-        if len(actor_network.feature_shape) != 1:
+        if feature_map is None and len(actor_network.feature_shape) != 1:
             raise ValueError(
-                "actor_network: NAC's value features are the observation; expected a policy "
-                f"with 1-D features, got feature shape {actor_network.feature_shape}"
+                "feature_map: required when the observation is not a feature vector (NAC's "
+                f"value features); the policy's feature shape is {actor_network.feature_shape}"
+            )
+        if feature_map is not None and not callable(feature_map):
+            raise ValueError(
+                f"feature_map: expected a callable or None, got {type(feature_map).__name__}"
             )
         self.actor_network = actor_network
+        self.feature_map = feature_map
         self.update_default = bool(update)
         pop = actor_network.population_shape
-        d = actor_network.n_features
-        e = actor_network.feature_shape[0]
-        self.n_score, self.n_value = d, e
+        d = actor_network.n_params
         dtype = actor_network.theta.dtype
+        if feature_map is None:
+            e = actor_network.feature_shape[0]
+        else:
+            with torch.no_grad():
+                e = int(
+                    feature_map(torch.zeros(actor_network.feature_shape, dtype=dtype)).shape[-1]
+                )
+        self.n_score, self.n_value = d, e
         D = d + e
         self.register_buffer("A", torch.zeros((*pop, D, D), dtype=dtype))
         self.register_buffer("b", torch.zeros((*pop, D), dtype=dtype))
@@ -238,22 +253,16 @@ class NACLoss(LossModule):
             )
         self.z = torch.zeros(want, dtype=self.A.dtype, device=self.A.device)
 
+    def _value_features(self, observation: torch.Tensor) -> torch.Tensor:
+        """φ(s) ``[..., e]`` of the value part, in the statistics' dtype."""
+        if self.feature_map is not None:
+            observation = self.feature_map(observation)
+        return observation.to(self.A.dtype)
+
     def _chains(self, x: torch.Tensor) -> torch.Tensor:
         """``x[*pop, *rest, D]`` -> ``[*pop, C, D]`` (C = number of chains per learner)."""
         npop = len(self.actor_network.population_shape)
         return x.reshape(*x.shape[:npop], -1, x.shape[-1])
-
-    def _flag(self, td: TensorDictBase, key: NestedKey, batch: torch.Size) -> torch.Tensor | None:
-        if key not in td.keys(include_nested=True):
-            return None
-        flag = td.get(key)
-        if flag.shape == (*batch, 1):
-            flag = flag.squeeze(-1)
-        if flag.shape != batch:
-            raise ValueError(
-                f"{key}: expected shape {tuple(batch)} or {(*batch, 1)}, got {tuple(flag.shape)}"
-            )
-        return flag.bool()
 
     @torch.no_grad()
     def _consume(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -267,8 +276,11 @@ class NACLoss(LossModule):
                 f"and population {tuple(pop)}, got batch size {tuple(td.batch_size)}"
             )
         dtype = self.A.dtype
-        obs = td.get(keys.observation).to(dtype)
-        nxt = td.get(keys.next_observation).to(dtype)
+        obs_raw = td.get(keys.observation)
+        obs, nxt = (
+            self._value_features(obs_raw),
+            self._value_features(td.get(keys.next_observation)),
+        )
         rew = td.get(keys.reward).to(dtype)
         if rew.shape == (*td.batch_size, 1):
             rew = rew.squeeze(-1)
@@ -277,14 +289,14 @@ class NACLoss(LossModule):
                 f"{keys.reward}: expected shape {tuple(td.batch_size)} or "
                 f"{(*td.batch_size, 1)}, got {tuple(rew.shape)}"
             )
-        psi = self.actor_network.score(obs, td.get(keys.action)).to(dtype)  # [*pop,*rest,T,d]
-        done = self._flag(td, keys.done, td.batch_size) if self.update_at_done else None
+        psi = self.actor_network.score(obs_raw, td.get(keys.action)).to(dtype)  # [*p,*r,T,d]
+        done = step_flag(td, keys.done, td.batch_size) if self.update_at_done else None
         if self.update_every is None and done is None:
             raise ValueError(
                 f"{keys.done}: required in the data when update_every is None (updates happen "
                 "at episode ends only)"
             )
-        term = self._flag(td, keys.terminated, td.batch_size)
+        term = step_flag(td, keys.terminated, td.batch_size)
         batch = psi.shape[:-2]
         self._ensure_trace(batch)
         T = psi.shape[-2]

@@ -37,6 +37,19 @@ length T, including T = 1, give the same state; the ŵ after a slice lacks only 
 rate ``norm_forgetting``: m = Σρᵏ‖ψ_{t−k}‖ / Σρᵏ; ρ = 1 is the plain mean), including the
 current step.
 
+**Episodes.** When the slice carries ``("next", "done")`` (the pendulum's 20 s episodes), the
+traces of a chain whose episode ended after step t (z_w, the critic's z_v and, in subclasses,
+their own traces) are zeroed after that step, so no credit crosses into the next episode. The
+TD error of that step still bootstraps from V̂(s_{t+1}) (the episode end of a time limit is a
+truncation; with ``("next", "terminated")`` set the bootstrap term is dropped). A pending
+ι-term of that step is dropped with the trace (its ψ_{t+1} belongs to the next episode).
+Without the key the task is continuing and nothing is reset.
+
+**Policies.** Any :class:`~torchrl_nsg.modules.ScorePolicy`: the linear finite-MDP policies or
+the pendulum's Gaussian MLP (ψ over all its weights, d = ``n_params``); a policy whose
+observation is not a feature vector needs an explicit ``value_critic`` (e.g. with a
+``feature_map``).
+
 **Shapes.** θ and ŵ are ``[*population, d]``; a slice is ``[*population, *rest, T]`` (see
 :mod:`torchrl_nsg.modules.value_critic`: ``*rest`` are chains of one learner, each with its own
 traces; per-step increments are averaged over them).
@@ -53,13 +66,14 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive
-from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     TDLambdaValueCritic,
     adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
+    step_flag,
 )
 
 __all__ = ["ESTIMATORS", "NTDLoss"]
@@ -76,7 +90,7 @@ class NTDLoss(LossModule):
     θ := θ + α_θ ŵ.
 
     Args:
-        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy`, ``theta [*population, d]``;
+        actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy`, ``theta [*population, d]``;
             ψ is ``actor_network.score(td["observation"], td["action"])``.
         value_critic: a :class:`~torchrl_nsg.modules.value_critic.LinearValueCritic` with the
             policy's population shape and the same γ; default a
@@ -112,19 +126,23 @@ class NTDLoss(LossModule):
             action: a_t, ``[*pop, *rest, T]``.
             reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
             next_observation: φ(s_{t+1}).
+            done: episode end after step t (optional), ``[*pop, *rest, T, 1]``.
+            terminated: terminal s_{t+1}: no bootstrap (optional).
         """
 
         observation: NestedKey = "observation"
         action: NestedKey = "action"
         reward: NestedKey = ("next", "reward")
         next_observation: NestedKey = ("next", "observation")
+        done: NestedKey = ("next", "done")
+        terminated: NestedKey = ("next", "terminated")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
     def __init__(
         self,
-        actor_network: FinitePolicy,
+        actor_network: ScorePolicy,
         value_critic: LinearValueCritic | None = None,
         *,
         gamma: float = 0.9,
@@ -159,9 +177,9 @@ class NTDLoss(LossModule):
         self.norm_forgetting = check_in_range(
             "norm_forgetting", norm_forgetting, 0.0, 1.0, low_inclusive=False
         )
-        if not isinstance(actor_network, FinitePolicy):
+        if not isinstance(actor_network, ScorePolicy):
             raise ValueError(
-                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
             )
         pop = actor_network.population_shape
         value_critic = resolve_value_critic(
@@ -177,7 +195,7 @@ class NTDLoss(LossModule):
         self.estimator = estimator
         self.normalize_step = bool(normalize_step)
         self.update_default = bool(update)
-        d = actor_network.n_features
+        d = actor_network.n_params
         dtype = actor_network.theta.dtype
         self.register_buffer("w", torch.zeros((*pop, d), dtype=dtype))
         #: score traces ``[*pop, *rest, d]`` (chain dims fixed by the first slice).
@@ -233,17 +251,22 @@ class NTDLoss(LossModule):
         self._ensure_trace(batch)
         T = psi.shape[-2]
         gl = self.gamma * self.lam_w
+        done = step_flag(tensordict, keys.done, tensordict.batch_size)
+        term = step_flag(tensordict, keys.terminated, tensordict.batch_size)
         deltas = []
         tdim = len(batch)  # the time dim of every entry
         for t in range(T):
             psi_t = psi[..., t, :]
             obs_t, nxt_t = obs.select(tdim, t), nxt.select(tdim, t)
-            delta_v = critic.step(obs_t, nxt_t, rew.select(tdim, t))
+            term_t = None if term is None else term.select(tdim, t)
+            delta_v = critic.step(obs_t, nxt_t, rew.select(tdim, t), term_t)
             deltas.append(delta_v)
             if self.estimator == "gradient":
                 self._gradient_step(psi_t, delta_v, gl, obs_t, nxt_t)
             else:
                 self._least_squares_step(psi_t, delta_v, gl, obs_t, nxt_t)
+            if done is not None:
+                self._reset_chains(done.select(tdim, t))
             self.steps += 1
         critic.finish()
         if self.estimator == "least_squares" and T > 0:
@@ -251,6 +274,12 @@ class NTDLoss(LossModule):
         if not deltas:
             return torch.zeros(tensordict.batch_size, dtype=dtype, device=self.w.device)
         return torch.stack(deltas, -1)
+
+    def _reset_chains(self, mask: torch.Tensor) -> None:
+        """Zero the traces of the chains ``mask [*pop, *rest]`` whose episode ended."""
+        if bool(mask.any()):
+            self.z_w.mul_((~mask).unsqueeze(-1).to(self.z_w.dtype))
+            self.value_critic.reset_traces(mask)
 
     def _step_size(self, psi_t: torch.Tensor) -> torch.Tensor:
         if not self.normalize_step:
