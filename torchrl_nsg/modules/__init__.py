@@ -1,7 +1,9 @@
 """Layer 3: policies, feature maps and critics."""
 
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy, SoftmaxPolicy
+from torchrl_nsg.modules.gaussian_mlp import GaussianMLPPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
+from torchrl_nsg.modules.rbf import NormalizedRBF, state_from_observation
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
@@ -11,11 +13,14 @@ from torchrl_nsg.modules.value_critic import (
 
 __all__ = [
     "FinitePolicy",
+    "GaussianMLPPolicy",
     "LSDCritic",
     "LSTDLambdaValueCritic",
     "LinearValueCritic",
+    "NormalizedRBF",
     "ScorePolicy",
     "SigmoidPolicy",
     "SoftmaxPolicy",
     "TDLambdaValueCritic",
+    "state_from_observation",
 ]

@@ -1,0 +1,387 @@
+"""The pendulum's Gaussian policy: a three-layer sigmoid network (thesis fig 3.6b, §3.2.5, §3.4).
+
+πθ(u|s) = N(u; µθ(s), σθ(s)²) over the torque ``u`` (action shape ``[*batch, 1]``), where µ and σ
+are the two outputs of a network with one hidden layer of sigmoid units fed by the observation
+``[ẋ, sin x, cos x]`` and a bias (fig 3.6b).
+
+**Reading of the network (fig 3.6b).** The figure shows the inputs ẋ, sin x, cos x, a bias, one
+hidden layer and two outputs µ, σ; the text says that with ten hidden units "the number of policy
+parameter elements is 64". No layout of this figure gives 64 naturally: with ``n_in`` inputs and
+``H`` hidden units, hidden units with a bias and linear outputs *with* a bias give
+``(n_in + 1) H + 2 (H + 1)`` = 62 for H = 10 (60 without output biases, 72 with a fourth input x).
+We take the 62-parameter layout (every unit of both layers has a bias, the most common MLP
+convention); the thesis's two extra parameters are not recoverable from the text.
+
+* hidden: ``h_j = m_j · sig(W1[j] · [o, 1])``, ``W1 [H, n_in + 1]`` (last column: bias),
+  ``m_j ∈ {0, 1}`` the growth mask (below);
+* mean: ``µ = W2[0, :H] · h + W2[0, H]`` (linear: the environment clips the torque at u_max);
+* std: ``z = W2[1, :H] · h + W2[1, H]``, ``σ = σ_min + (σ_max − σ_min) sig(z)``.
+
+**The positive map for σ.** A scaled sigmoid (the network is "based on sigmoidal functions",
+fig 3.6 caption) with a floor σ_min and a ceiling σ_max. The score has ∂ ln π/∂µ = (u − µ)/σ² and
+∂ ln π/∂σ = ((u − µ)²/σ² − 1)/σ, so σ → 0 makes ψ blow up: the floor bounds |ψ| for finite θ
+(no NaN, no overflow). The ceiling keeps the exploration noise on the scale of the admissible
+torque (σ_max = u_max = 5 by default) and dσ/dz = (σ_max − σ_min) sig(z)(1 − sig(z)) is bounded,
+unlike exp. With θ ~ U[−.5, .5] (thesis) σ starts near (σ_min + σ_max)/2.
+
+**Flat parameter.** All weights live in one ``theta [*population, d]``,
+``d = (n_in + 1) H_max + 2 (H_max + 1)``: first ``W1 [H_max, n_in + 1]`` row-major (the incoming
+weights of unit j, bias last, are contiguous), then ``W2 [2, H_max + 1]`` row-major (row 0: µ,
+row 1: z; column H_max: the output bias). :meth:`layers` returns the two views.
+
+**Growth (§3.4, Algorithm 3's addHiddenUnit).** ``H_max = max_hidden`` slots are allocated; a
+long buffer ``n_active [*population]`` says how many of them (the first ones) each learner uses.
+Inactive units' activations are multiplied by 0, so their incoming and outgoing weights have
+ψ = 0 exactly and the outputs ignore them. :meth:`add_hidden_unit` switches on the next slot:
+its incoming weights are drawn U[−.5, .5], its outgoing weights set to 0, so µ, σ and ln π are
+unchanged bit for bit. Since θ keeps its size and its ``nn.Parameter`` identity, an optimizer's
+state and every loss's or critic's parameter-indexed state (NTD's ŵ, traces, LSD statistics)
+carry over unchanged; only the new unit's coordinates of ψ start being non-zero.
+
+**Populations.** As for the finite policies: an input batch ``[*population, *rest]`` is matched
+to the learners by its leading dims; with ``population_shape=()`` any batch shape works and the
+policy is an ordinary TorchRL actor.
+
+**Random numbers.** Initial weights and the weights of added units are drawn from the policy's
+own generator, whose state is the buffer ``rng_state`` (so it is in ``state_dict`` and a restored
+checkpoint draws the same units); actions are sampled from the global torch RNG.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType
+from tensordict.nn.probabilistic import interaction_type
+from torch import nn
+
+from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.modules.score_policy import ScorePolicy
+
+__all__ = ["GaussianMLPPolicy"]
+
+_LOG_SQRT_2PI = 0.9189385332046727  # ln √(2π)
+
+_DETERMINISTIC = (
+    InteractionType.MODE,
+    InteractionType.DETERMINISTIC,
+    InteractionType.MEDIAN,
+    InteractionType.MEAN,
+)
+
+
+class GaussianMLPPolicy(ScorePolicy):
+    """Gaussian policy N(µθ(s), σθ(s)²) from a one-hidden-layer sigmoid network (fig 3.6b).
+
+    Args:
+        n_inputs: length of the observation (3: ``[ẋ, sin x, cos x]``).
+        n_hidden: hidden units active at the start (thesis: 10).
+        max_hidden: allocated hidden slots (default ``n_hidden``), see :meth:`add_hidden_unit`.
+        population_shape: leading dims of independent learners (``()``: one ordinary actor).
+        generator: a seeded ``torch.Generator`` (CPU): the initial weights are drawn from it,
+            then one seed for the policy's own stream (buffer ``rng_state``) from which
+            :meth:`add_hidden_unit` draws; default one seeded from the global torch RNG.
+        theta0: optional initial θ ``[..., d]`` broadcast to ``[*population, d]`` instead of
+            the thesis's U[−.5, .5] draw (inactive slots are zeroed).
+        sigma_min, sigma_max: range of σ (``0 < sigma_min < sigma_max``).
+        dtype: dtype of θ (float64 by default).
+
+    Shapes: ``observation [*population, *rest, n_inputs]``, ``action [*population, *rest, 1]``,
+    µ, σ, ln π ``[*population, *rest]``, ψ and ∇θµ, ∇θσ ``[*population, *rest, d]``.
+    """
+
+    def __init__(
+        self,
+        n_inputs: int = 3,
+        n_hidden: int = 10,
+        *,
+        max_hidden: int | None = None,
+        population_shape: Sequence[int] = (),
+        generator: torch.Generator | None = None,
+        theta0: torch.Tensor | None = None,
+        sigma_min: float = 0.1,
+        sigma_max: float = 5.0,
+        dtype: torch.dtype = torch.float64,
+        observation_key: str = "observation",
+        action_key: str = "action",
+        log_prob_key: str = "action_log_prob",
+        loc_key: str = "loc",
+        scale_key: str = "scale",
+    ) -> None:
+        super().__init__()
+        self.n_inputs = _check_int("n_inputs", n_inputs, 1)
+        self.n_hidden = _check_int("n_hidden", n_hidden, 0)
+        max_hidden = self.n_hidden if max_hidden is None else max_hidden
+        self.max_hidden = _check_int("max_hidden", max_hidden, max(self.n_hidden, 1))
+        self.sigma_min = check_positive("sigma_min", sigma_min)
+        self.sigma_max = check_in_range(
+            "sigma_max",
+            sigma_max,
+            self.sigma_min,
+            float("inf"),
+            low_inclusive=False,
+            high_inclusive=False,
+        )
+        if not dtype.is_floating_point:
+            raise ValueError(f"dtype: expected a floating point dtype, got {dtype}")
+        self.population_shape = torch.Size(population_shape)
+        if any(int(p) < 1 for p in self.population_shape):
+            raise ValueError(
+                f"population_shape: sizes must be positive, got {tuple(population_shape)}"
+            )
+        self.feature_shape = (self.n_inputs,)
+        H, k = self.max_hidden, self.n_inputs + 1
+        self._n_w1 = H * k
+        d = self._n_w1 + 2 * (H + 1)
+        pop = tuple(self.population_shape)
+
+        if generator is None:
+            seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
+            generator = torch.Generator().manual_seed(seed)
+        if not isinstance(generator, torch.Generator) or generator.device.type != "cpu":
+            raise ValueError("generator: expected a CPU torch.Generator")
+        gen = generator  # advanced by the initial draws, then by one seed for the growth stream
+
+        active = torch.arange(H) < self.n_hidden  # [H]
+        if theta0 is None:
+            # draw only the active units' weights (W1 then W2), so that the same seed gives the
+            # same network whatever max_hidden is
+            n = self.n_hidden
+            w1 = torch.rand((*pop, n, k), generator=gen, dtype=torch.float64) - 0.5
+            w2 = torch.rand((*pop, 2, n + 1), generator=gen, dtype=torch.float64) - 0.5
+            W1 = torch.zeros((*pop, H, k), dtype=torch.float64)
+            W2 = torch.zeros((*pop, 2, H + 1), dtype=torch.float64)
+            W1[..., :n, :] = w1
+            W2[..., :n] = w2[..., :n]
+            W2[..., H] = w2[..., n]
+            theta = torch.cat([W1.flatten(-2), W2.flatten(-2)], -1).to(dtype)
+        else:
+            try:
+                theta0 = torch.as_tensor(theta0, dtype=dtype)
+                theta = theta0.expand(*pop, d).clone()
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(
+                    f"theta0: expected a tensor [..., d={d}] broadcasting to {(*pop, d)}, got "
+                    f"{tuple(theta0.shape) if torch.is_tensor(theta0) else theta0!r}"
+                ) from None
+            if not torch.isfinite(theta).all():
+                raise ValueError("theta0: contains NaN or infinite entries")
+            W1, W2 = self._split(theta)
+            W1[..., ~active, :] = 0
+            W2[..., :H][..., ~active] = 0
+        self.theta = nn.Parameter(theta)
+        self.register_buffer("n_active", torch.full(pop, self.n_hidden, dtype=torch.long))
+        # the policy's own stream for add_hidden_unit, seeded from the given generator
+        seed = int(torch.randint(0, 2**62, (), dtype=torch.int64, generator=gen))
+        self.register_buffer("rng_state", torch.Generator().manual_seed(seed).get_state())
+
+        self.observation_key = observation_key
+        self.action_key = action_key
+        self.log_prob_key = log_prob_key
+        self.loc_key = loc_key
+        self.scale_key = scale_key
+        self.in_keys = [observation_key]
+        self.out_keys = [action_key, log_prob_key, loc_key, scale_key]
+
+    # ----- layout ------------------------------------------------------------------------------
+    def _split(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        H, k = self.max_hidden, self.n_inputs + 1
+        W1 = theta[..., : self._n_w1].unflatten(-1, (H, k))
+        W2 = theta[..., self._n_w1 :].unflatten(-1, (2, H + 1))
+        return W1, W2
+
+    def layers(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Views ``(W1 [*pop, H_max, n_in + 1], W2 [*pop, 2, H_max + 1])`` into ``theta``."""
+        return self._split(self.theta)
+
+    @property
+    def hidden_mask(self) -> torch.Tensor:
+        """``[*population, H_max]`` bool: which hidden slots each learner uses."""
+        return torch.arange(self.max_hidden, device=self.n_active.device) < self.n_active[..., None]
+
+    # ----- network pass ------------------------------------------------------------------------
+    def _check_observation(self, observation: torch.Tensor) -> torch.Size:
+        """The batch shape ``[*pop, *rest]`` of ``observation [*pop, *rest, n_in]``."""
+        if not torch.is_tensor(observation) or observation.ndim < 1:
+            raise ValueError(f"{self.observation_key}: expected a tensor [..., {self.n_inputs}]")
+        if observation.shape[-1] != self.n_inputs:
+            raise ValueError(
+                f"{self.observation_key}: expected trailing shape ({self.n_inputs},), got "
+                f"{tuple(observation.shape)}"
+            )
+        batch = observation.shape[:-1]
+        npop = len(self.population_shape)
+        if npop and batch[:npop] != self.population_shape:
+            raise ValueError(
+                f"{self.observation_key}: batch shape {tuple(batch)} must start with the "
+                f"population shape {tuple(self.population_shape)}"
+            )
+        return batch
+
+    def _net(self, observation: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One pass on the samples flattened to ``[*pop, R, ·]`` (``R`` = the product of the
+        ``rest`` dims; ``[R, ·]`` without a population), by batched matmuls:
+        ``x = [o, 1] [*pop, R, k]``, ``h = m sig(a)``, ``dh = m sig(a)(1 − sig(a)) [*pop, R, H]``,
+        ``mu``, ``s = sig(z)``, ``sigma [*pop, R]``, the view ``W2`` and
+        ``batch = [*pop, *rest]``."""
+        batch = self._check_observation(observation)
+        pop, H = self.population_shape, self.max_hidden
+        W1, W2 = self.layers()  # [*pop, H, k], [*pop, 2, H + 1]
+        obs = observation.to(self.theta.dtype).reshape(*pop, -1, self.n_inputs)
+        x = torch.cat([obs, torch.ones_like(obs[..., :1])], -1)  # [*pop, R, k]
+        sig = torch.sigmoid(x @ W1.mT)  # [*pop, R, H]
+        h = self.hidden_mask.to(sig.dtype).unsqueeze(-2) * sig
+        dh = h * (1 - sig)
+        out = h @ W2[..., :H].mT + W2[..., H].unsqueeze(-2)  # [*pop, R, 2]: (µ, z)
+        s = torch.sigmoid(out[..., 1])
+        sigma = self.sigma_min + (self.sigma_max - self.sigma_min) * s
+        return {
+            "batch": batch, "x": x, "h": h, "dh": dh, "W2": W2, "mu": out[..., 0], "s": s,
+            "sigma": sigma,
+        }  # fmt: skip
+
+    def _grad(self, net: dict, c: torch.Tensor) -> torch.Tensor:
+        """∇θ (c_µ µ + c_z z) ``[*pop, R, d]`` for per-sample coefficients
+        ``c = (c_µ, c_z) [*pop, R, 2]`` (held fixed): the back-propagation of the two outputs
+        through the network."""
+        H = self.max_hidden
+        x, h = net["x"], net["h"]
+        back = (c @ net["W2"][..., :H]) * net["dh"]  # [*pop, R, H]
+        g1 = back.unsqueeze(-1) * x.unsqueeze(-2)  # [*pop, R, H, k]
+        h1 = torch.cat([h, torch.ones_like(h[..., :1])], -1)  # [*pop, R, H + 1]
+        g2 = c.unsqueeze(-1) * h1.unsqueeze(-2)  # [*pop, R, 2, H + 1]
+        return torch.cat([g1.flatten(-2), g2.flatten(-2)], -1)
+
+    def _unflatten(self, net: dict, t: torch.Tensor, event: int = 0) -> torch.Tensor:
+        """``[*pop, R, *event]`` -> ``[*batch, *event]``."""
+        return t.reshape((*net["batch"], *t.shape[t.ndim - event :]))
+
+    # ----- distribution ------------------------------------------------------------------------
+    def mean_std(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(µθ(s), σθ(s))``, each ``[*batch]``."""
+        net = self._net(observation)
+        return self._unflatten(net, net["mu"]), self._unflatten(net, net["sigma"])
+
+    def mean_std_gradients(
+        self, observation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(µ, σ [*batch], b_µ = ∇θµ, b_σ = ∇θσ [*batch, d])``, analytic (the b_µ, b_σ of the
+        extended NTD*'s analytic b2, §3.3.3, fig 3.11)."""
+        net = self._net(observation)
+        s = net["s"]
+        dsig_dz = (self.sigma_max - self.sigma_min) * s * (1 - s)
+        zero = torch.zeros_like(s)
+        b_mu = self._grad(net, torch.stack([torch.ones_like(s), zero], -1))
+        b_sigma = self._grad(net, torch.stack([zero, dsig_dz], -1))
+        return (
+            self._unflatten(net, net["mu"]),
+            self._unflatten(net, net["sigma"]),
+            self._unflatten(net, b_mu, 1),
+            self._unflatten(net, b_sigma, 1),
+        )
+
+    def _check_action(self, action: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+        """``action [*batch, 1]`` (the observation's batch shape) -> ``u [*batch]``."""
+        if not torch.is_tensor(action) or action.shape != (*mu.shape, 1):
+            shape = tuple(action.shape) if torch.is_tensor(action) else type(action).__name__
+            raise ValueError(
+                f"{self.action_key}: expected a tensor [*batch, 1] = {(*mu.shape, 1)}, got {shape}"
+            )
+        return action.squeeze(-1).to(mu.dtype)
+
+    def log_prob(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """ln π(u|s) = −ln √(2π) − ln σ − (u − µ)²/(2σ²) ``[*batch]``; ``action [*batch, 1]``."""
+        mu, sigma = self.mean_std(observation)
+        u = self._check_action(action, mu)
+        return -_LOG_SQRT_2PI - sigma.log() - 0.5 * ((u - mu) / sigma) ** 2
+
+    def score(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """ψ = ∇θ ln π(u|s) ``[*batch, d]``, analytic and batched:
+        ψ = (u − µ)/σ² ∇θµ + ((u − µ)²/σ² − 1)/σ ∇θσ, back-propagated through the network in
+        one pass."""
+        net = self._net(observation)
+        mu, sigma, s = net["mu"], net["sigma"], net["s"]
+        u = self._check_action(action, self._unflatten(net, mu)).reshape(mu.shape)
+        e = (u - mu) / sigma
+        c_z = (e * e - 1) / sigma * ((self.sigma_max - self.sigma_min) * s * (1 - s))
+        psi = self._grad(net, torch.stack([e / sigma, c_z], -1))
+        return self._unflatten(net, psi, 1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write ``action [*batch, 1]`` ~ N(µ, σ²) (global torch RNG), ``action_log_prob
+        [*batch]``, ``loc`` = µ and ``scale`` = σ ``[*batch, 1]``. Under
+        ``tensordict.nn.set_interaction_type`` (or torchrl's ``set_exploration_type``) with
+        ``MODE``, ``DETERMINISTIC``, ``MEDIAN`` or ``MEAN`` the action is the mean µ."""
+        obs = tensordict.get(self.observation_key)
+        mu, sigma = self.mean_std(obs)
+        if interaction_type() in _DETERMINISTIC:
+            u = mu
+        else:
+            u = mu + sigma * torch.randn(mu.shape, dtype=mu.dtype, device=mu.device)
+        e = (u - mu) / sigma
+        lp = -_LOG_SQRT_2PI - sigma.log() - 0.5 * e * e
+        tensordict.set(self.action_key, u.unsqueeze(-1))
+        tensordict.set(self.log_prob_key, lp)
+        tensordict.set(self.loc_key, mu.unsqueeze(-1))
+        tensordict.set(self.scale_key, sigma.unsqueeze(-1))
+        return tensordict
+
+    # ----- growth --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def add_hidden_unit(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Activate the next free hidden slot of the selected learners (Algorithm 3's
+        addHiddenUnit).
+
+        ``mask``: bool ``[*population]`` (``None``: every learner). For each selected learner the
+        slot ``j = n_active`` gets incoming weights ``W1[j] ~ U[−.5, .5]`` (from the policy's
+        generator; one draw ``[*population, n_in + 1]`` per call whatever the mask) and outgoing
+        weights ``W2[:, j] = 0``, so µ, σ and ln π are unchanged exactly. ``theta`` is modified in
+        place (same ``nn.Parameter``, same size). Raises ``ValueError`` if a selected learner
+        already uses all ``max_hidden`` slots. Returns the new ``n_active [*population]``.
+        """
+        pop = self.population_shape
+        if mask is None:
+            sel = torch.ones(pop, dtype=torch.bool, device=self.n_active.device)
+        else:
+            sel = torch.as_tensor(mask, device=self.n_active.device)
+            if sel.dtype != torch.bool or sel.shape != pop:
+                raise ValueError(
+                    f"mask: expected a bool tensor of the population shape {tuple(pop)}, got "
+                    f"{sel.dtype} {tuple(sel.shape)}"
+                )
+        full = sel & (self.n_active >= self.max_hidden)
+        if bool(full.any()):
+            bad = full.nonzero()[:5].tolist()
+            raise ValueError(
+                f"max_hidden: selected learners already use all {self.max_hidden} hidden "
+                f"units (first indices: {bad})"
+            )
+        gen = torch.Generator()
+        gen.set_state(self.rng_state.cpu())
+        k = self.n_inputs + 1
+        new = torch.rand((*pop, k), generator=gen, dtype=torch.float64) - 0.5
+        self.rng_state.copy_(gen.get_state())
+        new = new.to(device=self.theta.device, dtype=self.theta.dtype)
+        slot = (
+            torch.nn.functional.one_hot(
+                self.n_active.clamp(max=self.max_hidden - 1), self.max_hidden
+            ).bool()
+            & sel[..., None]
+        )  # [*pop, H]
+        W1, W2 = self.layers()
+        W1.copy_(torch.where(slot[..., None], new[..., None, :], W1))
+        W2[..., :, : self.max_hidden].masked_fill_(slot[..., None, :], 0.0)
+        self.n_active.add_(sel.long())
+        return self.n_active.clone()
+
+
+def _check_int(name: str, value, low: int) -> int:
+    try:
+        ok = not isinstance(value, bool) and int(value) == value and int(value) >= low
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+    return int(value)
