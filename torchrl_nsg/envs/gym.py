@@ -21,7 +21,7 @@ from gymnasium import spaces
 from torchrl_nsg.envs.finite_mdp import check_mdp_tensors
 from torchrl_nsg.envs.generators import _GENERATORS, FiniteMDP, make_mdp
 
-__all__ = ["ENV_IDS", "FiniteMDPGymEnv", "register_envs"]
+__all__ = ["ENV_IDS", "PENDULUM_ID", "FiniteMDPGymEnv", "register_envs"]
 
 #: registered id -> kwargs of :class:`FiniteMDPGymEnv` (the generic id needs the caller's kwargs).
 ENV_IDS: dict[str, dict[str, Any]] = {
@@ -36,6 +36,10 @@ ENV_IDS: dict[str, dict[str, Any]] = {
 }
 
 _ENTRY_POINT = "torchrl_nsg.envs.gym:FiniteMDPGymEnv"
+
+#: the pendulum swing-up of thesis §3.2.5 (an episodic task: the env itself truncates at 20 s).
+PENDULUM_ID = "torchrl_nsg/PendulumSwingUp-v0"
+_PENDULUM_ENTRY_POINT = "torchrl_nsg.envs.pendulum:PendulumSwingUpGymEnv"
 
 
 class FiniteMDPGymEnv(gymnasium.Env):
@@ -166,10 +170,12 @@ class FiniteMDPGymEnv(gymnasium.Env):
 
 
 def register_envs() -> list[str]:
-    """Register the thesis tasks with gymnasium (ids in :data:`ENV_IDS`); idempotent.
+    """Register the thesis tasks with gymnasium (ids in :data:`ENV_IDS` and
+    :data:`PENDULUM_ID`); idempotent.
 
     Ids already in ``gymnasium.registry`` are left alone. Returns the ids registered by this call.
-    All ids have ``max_episode_steps=None`` (continuing tasks, no ``TimeLimit`` wrapper).
+    All ids have ``max_episode_steps=None``: no ``TimeLimit`` wrapper (the finite MDPs are
+    continuing tasks; the pendulum sets ``truncated`` itself at the end of its 20 s episode).
     """
     new = []
     for env_id, kwargs in ENV_IDS.items():
@@ -179,4 +185,9 @@ def register_envs() -> list[str]:
             id=env_id, entry_point=_ENTRY_POINT, max_episode_steps=None, kwargs=dict(kwargs)
         )
         new.append(env_id)
+    if PENDULUM_ID not in gymnasium.registry:
+        gymnasium.register(
+            id=PENDULUM_ID, entry_point=_PENDULUM_ENTRY_POINT, max_episode_steps=None, kwargs={}
+        )
+        new.append(PENDULUM_ID)
     return new

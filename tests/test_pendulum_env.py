@@ -1,0 +1,413 @@
+"""Pendulum swing-up (thesis §3.2.5): dynamics, reward, rotations, episodes, specs, gymnasium.
+
+Tolerances. Everything is float64. Closed-form cases (no gravity: constant torque or free rotation)
+are polynomials of degree <= 2 in t that RK4 integrates exactly, so they are checked to rounding
+(1e-12 after up to 250 steps). The energy bound: RK4 loses a fraction ~(ωh)⁶/72 of the energy of a
+small swing per substep (ω = √(g/l) = 3.13 s⁻¹, h = 4 ms: 5.3e-14, i.e. 2.7e-10 over the 5000
+substeps of one episode); near the separatrix and in fast rotation it is larger, measured 6.1e-10
+and 3.9e-9 (deterministic runs; the module docstring lists the drift for 1, 2, 5, 10 substeps):
+1e-8 leaves a factor 2.5 and catches any lower-order integrator or a step error (3e-7 and more).
+Against an independent textbook RK4 with h = 1e-4 s, the default h = 4 ms has a global error
+C h⁴ (measured 9.9e-10 after 1 s); halving h must divide it by ~16 (asserted in [10, 25]).
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Unbounded
+from torchrl.envs import GymEnv
+from torchrl.envs.utils import check_env_specs
+
+import torchrl_nsg.envs  # noqa: F401  (registers the gymnasium ids)
+from torchrl_nsg.envs.gym import PENDULUM_ID, register_envs
+from torchrl_nsg.envs.pendulum import (
+    PendulumSwingUpEnv,
+    PendulumSwingUpGymEnv,
+    wrap_angle,
+)
+
+DTYPE = torch.float64
+G = 9.8
+
+
+def run(env: PendulumSwingUpEnv, torques: torch.Tensor) -> TensorDict:
+    """Step ``env`` (already reset/placed) with ``torques[T, *batch, 1]``; stacked next-tds."""
+    out = []
+    td = TensorDict({}, batch_size=env.batch_size)
+    for u in torques:
+        td["action"] = u
+        nxt = env.step(td)["next"]
+        out.append(nxt.clone())
+        td = nxt.exclude("reward", "done", "terminated", "truncated")
+    return torch.stack(out, 0)
+
+
+def constant(env: PendulumSwingUpEnv, u: float, steps: int) -> torch.Tensor:
+    return torch.full((steps, *env.batch_size, 1), u, dtype=DTYPE)
+
+
+# ----- specs -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("batch", [(), (4,), (2, 3)], ids=str)
+def test_check_env_specs(batch):
+    env = PendulumSwingUpEnv(batch_size=batch, seed=0, init_angle_noise=0.1)
+    assert env.batch_size == torch.Size(batch)
+    assert env.episode_steps == 1000
+    check_env_specs(env)
+    check_env_specs(env, seed=3)
+    td = env.reset()
+    assert td["observation"].shape == (*batch, 3)
+    assert td["state"].shape == (*batch, 2)
+    assert td["rotations"].dtype == torch.int64 and td["step_count"].dtype == torch.int64
+
+
+def test_float32_and_episode_length():
+    env = PendulumSwingUpEnv(batch_size=(2,), dtype=torch.float32, episode_seconds=1.0, seed=0)
+    assert env.episode_steps == 50
+    check_env_specs(env)
+    assert env.reset()["observation"].dtype == torch.float32
+
+
+# ----- dynamics ----------------------------------------------------------------------------------
+
+
+def test_energy_drift_frictionless():
+    """μ = 0, u = 0: E = ½ m l² ẋ² + m g l cos x is conserved to < 1e-8 relative over 20 s."""
+    x0 = torch.tensor([math.pi - 1e-3, math.pi / 2, 0.05, 1e-6, math.pi, math.pi, math.pi])
+    sep = 2 * math.sqrt(G)  # separatrix speed at the bottom (reaches the top with zero speed)
+    v0 = torch.tensor([0.0, 0.0, 0.0, 0.0, sep - 1e-3, sep + 1e-3, 20.0])
+    n = x0.numel()
+    env = PendulumSwingUpEnv(batch_size=(n,), friction=0.0, seed=0)
+    env.reset()
+    env.set_state(x0.to(DTYPE).unsqueeze(-1), v0.to(DTYPE).unsqueeze(-1))
+    E0 = 0.5 * env.velocity**2 + G * torch.cos(env.angle)
+    traj = run(env, constant(env, 0.0, env.episode_steps))
+    x, v = traj["state"][..., :1], traj["state"][..., 1:]
+    E = 0.5 * v**2 + G * torch.cos(x)
+    drift = ((E - E0) / E0.abs().clamp_min(G)).abs().amax(0).squeeze(-1)
+    assert drift.max() < 1e-8, drift
+    # the near-separatrix cases stay on their side: one oscillates, the other rotates
+    assert traj["rotations"][-1, 4].item() == 0
+    assert traj["rotations"][-1, 5].item() >= 1
+
+
+def reference_rk4(x: float, v: float, torques, p: dict, h: float) -> list[tuple[float, float]]:
+    """Textbook RK4 on y = (x, v) (not the env's Nyström form), ``h`` per substep, ZOH torque."""
+    m, l, mu, umax, dt = p["mass"], p["length"], p["friction"], p["max_torque"], p["dt"]
+    n_sub = round(dt / h)
+
+    def f(x: float, v: float, u: float) -> tuple[float, float]:
+        return v, (-mu * v + m * G * l * math.sin(x) + u) / (m * l * l)
+
+    out = []
+    for u in torques:
+        u = max(-umax, min(umax, u))
+        for _ in range(n_sub):
+            a1, b1 = f(x, v, u)
+            a2, b2 = f(x + h / 2 * a1, v + h / 2 * b1, u)
+            a3, b3 = f(x + h / 2 * a2, v + h / 2 * b2, u)
+            a4, b4 = f(x + h * a3, v + h * b3, u)
+            x, v = x + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4), v + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+        out.append((x, v))
+    return out
+
+
+def test_against_tiny_step_reference():
+    """1 s of mixed torques (several clipped) from a perturbed start, with friction."""
+    params = {"mass": 1.3, "length": 0.8, "friction": 0.05, "max_torque": 5.0, "dt": 0.02}
+    gen = torch.Generator().manual_seed(1)
+    torques = (torch.rand(50, generator=gen, dtype=DTYPE) * 16 - 8).tolist()  # ~40% clipped
+    ref = torch.tensor(reference_rk4(math.pi - 0.3, 1.0, torques, params, h=1e-4), dtype=DTYPE)
+    errs = []
+    for substeps in (5, 10):
+        env = PendulumSwingUpEnv(substeps=substeps, seed=0, **params)
+        env.reset()
+        env.set_state(math.pi - 0.3, 1.0)
+        traj = run(env, torch.tensor(torques, dtype=DTYPE).reshape(50, 1))
+        obs = traj["observation"]  # [50, 3] = [ẋ, sin x, cos x] after every step
+        expect = torch.stack((ref[:, 1], torch.sin(ref[:, 0]), torch.cos(ref[:, 0])), -1)
+        torch.testing.assert_close(obs, expect, rtol=0, atol=1e-7)
+        x, v = env.angle.item(), env.velocity.item()  # unwrapped final state
+        errs.append(max(abs(x - ref[-1, 0].item()), abs(v - ref[-1, 1].item())))
+    assert errs[0] < 1e-8, errs  # measured 9.9e-10 (5 substeps) and 6.2e-11 (10)
+    assert 10 < errs[0] / errs[1] < 25, errs  # fourth order
+
+
+def test_torque_clipping_exact():
+    """No gravity, no friction: from rest ẋ(Δt) = ũ Δt/(m l²), x = π + ½ ũ Δt²/(m l²)."""
+    u = torch.tensor([[100.0], [-7.0], [3.0], [-5.0], [0.0]], dtype=DTYPE)
+    env = PendulumSwingUpEnv(batch_size=(5,), gravity=0.0, friction=0.0, mass=2.0, length=0.5)
+    env.reset()
+    nxt = env.step(TensorDict({"action": u}, batch_size=(5,)))["next"]
+    u_clip = torch.tensor([5.0, -5.0, 3.0, -5.0, 0.0], dtype=DTYPE).unsqueeze(-1)
+    inertia, dt = 2.0 * 0.25, 0.02
+    torch.testing.assert_close(nxt["observation"][:, :1], u_clip * dt / inertia, rtol=0, atol=1e-14)
+    torch.testing.assert_close(
+        env.angle, math.pi + 0.5 * u_clip * dt**2 / inertia, rtol=0, atol=1e-14
+    )
+
+
+def test_reward_at_known_states():
+    # upright at rest is an exact equilibrium (sin 0 = 0): reward exactly 1 every step
+    env = PendulumSwingUpEnv(seed=0)
+    env.reset()
+    env.set_state(0.0, 0.0)
+    traj = run(env, constant(env, 0.0, 5))
+    assert (traj["reward"] == 1.0).all()
+    # hanging down at rest: −1 (sin π = 1.2e-16 moves it by ~1e-20)
+    env.reset()
+    torch.testing.assert_close(
+        run(env, constant(env, 0.0, 5))["reward"], torch.full((5, 1), -1.0, dtype=DTYPE)
+    )
+    # free rotation (no gravity/friction): x = x0 + v t exactly; both velocity scales
+    for vs in (50 * math.pi, 5 * math.pi):
+        env = PendulumSwingUpEnv(gravity=0.0, friction=0.0, velocity_scale=vs)
+        env.reset()
+        env.set_state(0.3, 10.0)
+        traj = run(env, constant(env, 0.0, 20))
+        t = 0.02 * torch.arange(1, 21, dtype=DTYPE).unsqueeze(-1)
+        expect = torch.cos(0.3 + 10.0 * t) - (10.0 / vs) ** 2
+        torch.testing.assert_close(traj["reward"], expect, rtol=0, atol=1e-12)
+        obs = traj["observation"]
+        torch.testing.assert_close(obs[:, 1:2], torch.sin(0.3 + 10.0 * t), rtol=0, atol=1e-12)
+        torch.testing.assert_close(obs[:, 0:1], torch.full_like(t, 10.0), rtol=0, atol=1e-12)
+        # the state's angle is wrapped to (−π, π]
+        torch.testing.assert_close(
+            traj["state"][:, :1], wrap_angle(0.3 + 10.0 * t), rtol=0, atol=1e-12
+        )
+        assert (traj["state"][:, 0].abs() <= math.pi).all()
+    ends = wrap_angle(torch.tensor([math.pi, -math.pi, 0.5, -0.5, 7.0], dtype=DTYPE))
+    assert ends.tolist() == [math.pi, math.pi, 0.5, -0.5, 7.0 - 2 * math.pi]
+
+
+# ----- rotations ---------------------------------------------------------------------------------
+
+
+def test_rotations_continuous_spin_both_directions():
+    """Free rotation at ±1.01 turns/s: after n steps ⌊1.01·0.02·n⌋ turns (never an exact hit)."""
+    w = 2 * math.pi * 1.01
+    env = PendulumSwingUpEnv(batch_size=(2,), gravity=0.0, friction=0.0)
+    env.reset()
+    env.set_state(math.pi, torch.tensor([[w], [-w]], dtype=DTYPE))
+    traj = run(env, constant(env, 0.0, 1000))
+    n = torch.arange(1, 1001)
+    expect = torch.floor(1.01 * 0.02 * n.to(DTYPE)).to(torch.int64)
+    assert (traj["rotations"][:, 0, 0] == expect).all()
+    assert (traj["rotations"][:, 1, 0] == expect).all()
+    assert traj["rotations"][-1].tolist() == [[20], [20]]
+
+
+def test_rotations_reversal():
+    """No gravity, torque −5 against ẋ₀ = 3π: x − π = 3πt − 2.5t² goes +1.41 turns, back through
+    0 at t = 3.77 s and on to −2.45 turns at t = 5 s: lines +1, 0, −1, −2 are reached, 4 turns."""
+    env = PendulumSwingUpEnv(gravity=0.0, friction=0.0)
+    env.reset()
+    env.set_state(math.pi, 3 * math.pi)
+    traj = run(env, constant(env, -5.0, 250))
+    rot = traj["rotations"][:, 0]
+    assert rot[74].item() == 1  # t = 1.5 s: +1.35 turns
+    assert rot[174].item() == 1  # t = 3.5 s: back to +0.38 turns, not yet at the start line
+    assert rot[199].item() == 2  # t = 4.0 s: −0.37 turns (went back over the top)
+    assert rot[-1].item() == 4  # t = 5.0 s: −2.45 turns
+    assert (rot.diff() >= 0).all()
+
+
+def test_rotations_swing_over_the_top_or_not():
+    """Frictionless, from the bottom just below/above the separatrix speed 2√g: the first swings
+    up to within 1e-3 of the top and back for the whole episode (0 rotations); the second goes
+    over and falls down the far side (1 rotation when it first reaches the next bottom, then one
+    per turn: rotations = ⌊|x − π|/2π⌋ for a motion in one direction)."""
+    sep = 2 * math.sqrt(G)
+    env = PendulumSwingUpEnv(batch_size=(2,), friction=0.0)
+    env.reset()
+    env.set_state(math.pi, torch.tensor([[sep * 0.9999], [sep * 1.0001]], dtype=DTYPE))
+    rots, turns = [], []
+    for u in constant(env, 0.0, 1000):
+        td = env.step(TensorDict({"action": u}, batch_size=(2,)))["next"]
+        rots.append(td["rotations"][:, 0])
+        turns.append(torch.floor((env.angle[:, 0] - math.pi).abs() / (2 * math.pi)))
+    rots, turns = torch.stack(rots), torch.stack(turns).to(torch.int64)
+    assert (rots[:, 0] == 0).all()
+    assert (rots[:, 1] == turns[:, 1]).all()
+    assert rots[-1, 1].item() >= 2
+
+
+# ----- episodes, resets, seeding -----------------------------------------------------------------
+
+
+def test_truncation_at_episode_end_and_reset():
+    env = PendulumSwingUpEnv(batch_size=(2,), seed=0)
+    gen = torch.Generator().manual_seed(0)
+    policy_u = torch.randn(1001, 2, 1, generator=gen, dtype=DTYPE) * 3
+    it = iter(policy_u)
+
+    def policy(td):
+        td["action"] = next(it)
+        return td
+
+    ro = env.rollout(1001, policy, break_when_any_done=False)  # [2, 1001]: time is the last dim
+    assert ro.batch_size == (2, 1001)
+    done = ro["next", "done"][..., 0].T
+    assert (ro["next", "truncated"][..., 0].T == done).all()
+    assert not ro["next", "terminated"].any()
+    assert done[999].all() and not done[:999].any() and not done[1000].any()
+    assert (ro["next", "step_count"][:, 999] == 1000).all()
+    # step 1000 started from a fresh reset: hanging down at rest, counters 0
+    assert (ro["step_count"][:, 1000] == 0).all() and (ro["rotations"][:, 1000] == 0).all()
+    torch.testing.assert_close(
+        ro["state"][:, 1000], torch.tensor([[math.pi, 0.0]] * 2, dtype=DTYPE), rtol=0, atol=0
+    )
+    # stepping past the end without a reset is refused
+    env.reset()
+    env.set_state(0.0, 0.0)
+    td = TensorDict({"action": torch.zeros(2, 1, dtype=DTYPE)}, batch_size=(2,))
+    for _ in range(1000):
+        env.step(td)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(td)
+
+
+def test_partial_reset_keeps_the_others():
+    env = PendulumSwingUpEnv(batch_size=(3,), seed=0, init_velocity_noise=0.5)
+    env.reset()
+    u = torch.tensor([[5.0], [-5.0], [2.0]], dtype=DTYPE)
+    traj = run(env, u.expand(30, 3, 1))
+    before = traj[-1]
+    mask = torch.tensor([[True], [False], [True]])
+    # as in a rollout, the reset tensordict carries the current entries (TorchRL fills the kept
+    # pendulums' entries from it and pads missing keys with 0)
+    td = before.exclude("reward", "done", "terminated", "truncated")
+    td["_reset"] = mask
+    td = env.reset(td)
+    assert env.velocity[1].item() == before["state"][1, 1].item()
+    assert td["step_count"].squeeze(-1).tolist() == [0, 30, 0]
+    assert td["state"][1].tolist() == before["state"][1].tolist()
+    assert td["observation"][1].tolist() == before["observation"][1].tolist()
+    assert td["state"][[0, 2], 0].tolist() == [math.pi, math.pi]  # no angle noise
+    assert (td["state"][[0, 2], 1].abs() <= 0.5).all()
+    assert not td["done"].any()
+    # the kept pendulum continues exactly as it would have without the reset
+    env2 = PendulumSwingUpEnv(batch_size=(3,), seed=0, init_velocity_noise=0.5)
+    env2.reset()
+    ref = run(env2, u.expand(40, 3, 1))
+    cont = run(env, u.expand(10, 3, 1))
+    assert cont["state"][-1, 1].tolist() == ref["state"][-1, 1].tolist()
+
+
+def test_seeding_reproducible():
+    def starts(seed, resets=3):
+        env = PendulumSwingUpEnv(
+            batch_size=(4,), seed=seed, init_angle_noise=0.1, init_velocity_noise=0.2
+        )
+        return torch.stack([env.reset()["state"] for _ in range(resets)])
+
+    a, b, c = starts(7), starts(7), starts(8)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert not torch.equal(a[0], a[1])  # every reset draws anew
+    assert (wrap_angle(a[..., 0] - math.pi).abs() <= 0.1).all() and (a[..., 1].abs() <= 0.2).all()
+    env = PendulumSwingUpEnv(batch_size=(4,), init_angle_noise=0.1, init_velocity_noise=0.2)
+    env.set_seed(7)
+    assert torch.equal(env.reset()["state"], a[0])
+    # without noise the start is exactly hanging down at rest whatever the seed
+    zero = PendulumSwingUpEnv(batch_size=(2,), seed=5).reset()["state"]
+    assert zero.tolist() == [[math.pi, 0.0]] * 2
+
+
+# ----- bad input ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"mass": -1.0}, "mass"),
+        ({"length": 0.0}, "length"),
+        ({"gravity": -9.8}, "gravity"),
+        ({"friction": -0.1}, "friction"),
+        ({"max_torque": 0.0}, "max_torque"),
+        ({"max_torque": float("nan")}, "max_torque"),
+        ({"dt": 0.0}, "dt"),
+        ({"dt": -0.02}, "dt"),
+        ({"episode_seconds": 0.0}, "episode_seconds"),
+        ({"episode_seconds": 1.005}, "episode_seconds"),
+        ({"substeps": 0}, "substeps"),
+        ({"substeps": 2.5}, "substeps"),
+        ({"velocity_scale": 0.0}, "velocity_scale"),
+        ({"init_angle_noise": -0.1}, "init_angle_noise"),
+        ({"init_velocity_noise": float("inf")}, "init_velocity_noise"),
+        ({"dtype": torch.int64}, "dtype"),
+        ({"batch_size": (2, 0)}, "batch_size"),
+    ],
+)
+def test_bad_arguments(kwargs, field):
+    with pytest.raises(ValueError, match=rf"^{field}:"):
+        PendulumSwingUpEnv(**kwargs)
+    if field not in ("dtype", "batch_size"):
+        with pytest.raises(ValueError, match=rf"^{field}:"):
+            PendulumSwingUpGymEnv(**kwargs)
+
+
+def test_bad_actions():
+    env = PendulumSwingUpEnv(batch_size=(3,), seed=0)
+    env.reset()
+    for shape in [(3,), (3, 2), (1, 1)]:
+        with pytest.raises(ValueError, match=r"^action:"):
+            env._step(TensorDict({"action": torch.zeros(shape, dtype=DTYPE)}, batch_size=()))
+    with pytest.raises(ValueError, match=r"^action:"):
+        u = torch.tensor([[0.0], [float("nan")], [1.0]], dtype=DTYPE)
+        env.step(TensorDict({"action": u}, batch_size=(3,)))
+    with pytest.raises(RuntimeError, match="reset"):
+        PendulumSwingUpEnv(seed=0).step(TensorDict({"action": torch.zeros(1)}, batch_size=()))
+    # a float32 torque is accepted (converted to the env's dtype)
+    env.step(TensorDict({"action": torch.ones(3, 1)}, batch_size=(3,)))
+
+
+# ----- gymnasium ---------------------------------------------------------------------------------
+
+
+def test_gym_env_matches_batched_env():
+    """Same torques through torchrl's GymEnv wrapper and through PendulumSwingUpEnv: 1e-12."""
+    gen = torch.Generator().manual_seed(3)
+    torques = torch.randn(60, 1, generator=gen, dtype=DTYPE) * 6
+    genv = GymEnv(PENDULUM_ID)
+    # GymEnv reads gymnasium's Python-float reward as float32 by default; ask for float64
+    genv.reward_spec = Unbounded(shape=(1,), dtype=DTYPE)
+    td = genv.reset()
+    torch.testing.assert_close(
+        td["observation"], torch.tensor([0.0, math.sin(math.pi), -1.0], dtype=DTYPE)
+    )
+    env = PendulumSwingUpEnv(seed=0)
+    env.reset()
+    ours = run(env, torques)
+    for t in range(len(torques)):
+        td["action"] = torques[t]
+        nxt = genv.step(td)["next"]
+        torch.testing.assert_close(nxt["observation"], ours["observation"][t], rtol=0, atol=1e-12)
+        torch.testing.assert_close(nxt["reward"], ours["reward"][t], rtol=0, atol=1e-12)
+        assert not nxt["done"].item() and not nxt["truncated"].item()
+        td = nxt
+
+
+def test_gymnasium_episode_truncates():
+    env = gymnasium.make(PENDULUM_ID, episode_seconds=2.0, init_angle_noise=0.05)
+    assert env.spec.max_episode_steps is None and "TimeLimit" not in str(env)
+    base = env.unwrapped
+    assert isinstance(base, PendulumSwingUpGymEnv) and base.episode_steps == 100
+    obs, info = env.reset(seed=0)
+    obs2, _ = env.reset(seed=0)
+    assert np.array_equal(obs, obs2) and math.pi - abs(info["state"][0]) <= 0.05
+    for t in range(100):
+        obs, r, terminated, truncated, info = env.step(np.array([5.0]))
+        assert not terminated and truncated == (t == 99)
+        assert env.observation_space.contains(obs)
+        assert abs(r - (obs[2] - (obs[0] / (50 * math.pi)) ** 2)) < 1e-15
+    assert info["step_count"] == 100
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.array([0.0]))
+    assert PENDULUM_ID in gymnasium.registry and PENDULUM_ID not in register_envs()
