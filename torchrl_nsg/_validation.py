@@ -17,6 +17,8 @@ __all__ = [
     "check_positive",
     "check_probabilities",
     "check_transition_tensor",
+    "per_learner",
+    "per_learner_view",
 ]
 
 # Tolerance on row sums of stochastic tensors (float32 inputs are accepted, hence not 1e-12).
@@ -51,6 +53,58 @@ def check_positive(name: str, value: float, *, allow_zero: bool = False) -> floa
     return check_in_range(
         name, value, 0.0, math.inf, low_inclusive=allow_zero, high_inclusive=False
     )
+
+
+def per_learner(
+    name: str,
+    value,
+    low: float,
+    high: float,
+    population_shape: torch.Size,
+    *,
+    low_inclusive: bool = True,
+    high_inclusive: bool = True,
+    dtype: torch.dtype = torch.float64,
+) -> float | torch.Tensor:
+    """A hyper-parameter shared by all learners (a number: returned as float) or one value per
+    learner (a sequence or tensor broadcastable to ``population_shape``: returned as a tensor
+    ``[*population]``), each value checked against the range as :func:`check_in_range` does
+    (the message names ``name[i]``). Per-learner values make a hyper-parameter sweep one
+    population (e.g. NTD's β in fig 3.3, λ_w in fig 3.8)."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return check_in_range(
+            name, value, low, high, low_inclusive=low_inclusive, high_inclusive=high_inclusive
+        )
+    try:
+        t = torch.as_tensor(value, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(
+            f"{name}: expected a number or one number per learner, got {value!r}"
+        ) from None
+    if t.ndim == 0:
+        return check_in_range(
+            name, float(t), low, high, low_inclusive=low_inclusive, high_inclusive=high_inclusive
+        )
+    try:
+        t = t.expand(population_shape).clone()
+    except RuntimeError:
+        raise ValueError(
+            f"{name}: shape {tuple(t.shape)} does not broadcast to the population shape "
+            f"{tuple(population_shape)}"
+        ) from None
+    for i, v in enumerate(t.flatten().tolist()):
+        check_in_range(
+            f"{name}[{i}]", v, low, high, low_inclusive=low_inclusive, high_inclusive=high_inclusive
+        )
+    return t
+
+
+def per_learner_view(value: float | torch.Tensor, npop: int, ndim: int) -> float | torch.Tensor:
+    """``value`` ready to broadcast against a tensor of ``ndim`` dims whose first ``npop`` are
+    the population (a float is returned unchanged)."""
+    if not torch.is_tensor(value):
+        return value
+    return value.reshape(*value.shape[:npop], *([1] * (ndim - npop)))
 
 
 def _check_finite(name: str, t: torch.Tensor) -> None:

@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
-__all__ = ["train_online"]
+__all__ = ["atomic_save", "train_online"]
 
 
 def _loss_sum(out: TensorDictBase) -> torch.Tensor:
@@ -28,7 +28,7 @@ def _loss_sum(out: TensorDictBase) -> torch.Tensor:
     return torch.stack([loss.sum() for loss in losses]).sum()
 
 
-def _atomic_save(obj: dict, path: Path) -> None:
+def atomic_save(obj: dict, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
@@ -91,7 +91,7 @@ def train_online(
     def save(step: int) -> None:
         if path is None:
             return
-        _atomic_save(
+        atomic_save(
             {
                 "step": step,
                 "loss": loss_module.state_dict(),

@@ -16,9 +16,11 @@ def figure_main(
     run: Callable[[object, str], dict],
     outputs: str,
     conf_dir: str | Path,
+    schema_name: str | None = None,
 ) -> Callable[[], None]:
     """A Hydra main for ``<conf_dir>/<name>.yaml`` over the dataclass ``schema`` (stored in the
-    ConfigStore as ``base_<name>``): the config is validated before any work (``config error:``
+    ConfigStore as ``base_<schema_name>``, default ``base_<name>``; figures that share one
+    schema share its name): the config is validated before any work (``config error:``
     and exit code 2 on a bad key or value), then ``run(config, out_dir)`` writes ``outputs`` into
     Hydra's run directory and its summary is printed."""
     import hydra
@@ -28,7 +30,7 @@ def figure_main(
 
     from torchrl_nsg.config import to_dataclass
 
-    ConfigStore.instance().store(name=f"base_{name}", node=schema)
+    ConfigStore.instance().store(name=f"base_{schema_name or name}", node=schema)
 
     @hydra.main(version_base=None, config_path=str(Path(conf_dir).resolve()), config_name=name)
     def main(cfg: DictConfig) -> None:

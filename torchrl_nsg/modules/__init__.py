@@ -2,6 +2,7 @@
 
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy, SoftmaxPolicy
 from torchrl_nsg.modules.gaussian_mlp import GaussianMLPPolicy
+from torchrl_nsg.modules.hidden_unit_adjustment import HiddenUnitAdjuster
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.modules.rbf import NormalizedRBF, state_from_observation
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -14,6 +15,7 @@ from torchrl_nsg.modules.value_critic import (
 __all__ = [
     "FinitePolicy",
     "GaussianMLPPolicy",
+    "HiddenUnitAdjuster",
     "LSDCritic",
     "LSTDLambdaValueCritic",
     "LinearValueCritic",

@@ -476,9 +476,9 @@ def step_flag(tensordict: TensorDictBase, key: NestedKey, batch: torch.Size) -> 
     """The boolean entry ``key`` (e.g. ``("next", "done")``) of a slice as ``[*batch]``, or
     ``None`` when the slice does not carry it (a continuing task). Accepts ``[*batch]`` and
     ``[*batch, 1]``; any other shape is refused naming the key."""
-    if key not in tensordict.keys(include_nested=True):
+    flag = tensordict.get(key, None)
+    if flag is None:
         return None
-    flag = tensordict.get(key)
     if flag.shape == (*batch, 1):
         flag = flag.squeeze(-1)
     if flag.shape != batch:

@@ -45,7 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_positive, per_learner, per_learner_view
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
@@ -97,7 +97,8 @@ class KimuraACLoss(LossModule):
             :class:`~torchrl_nsg.modules.TDLambdaValueCritic` on the observation (1-D feature
             policies only) with ``lam_v``, ``alpha_v``.
         gamma: discount rate γ ∈ [0, 1).
-        lam: decay λ ∈ [0, 1] of the policy trace z.
+        lam: decay λ ∈ [0, 1] of the policy trace z; one number, or one value per learner (a
+            sequence or tensor ``[*population]``: a λ sweep as one population, fig 3.3).
         lam_v, alpha_v: of the default critic (λ_v ∈ [0, 1], α_v > 0).
         update: default of ``forward``'s ``update``.
 
@@ -144,13 +145,13 @@ class KimuraACLoss(LossModule):
     ) -> None:
         super().__init__()
         self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
-        self.lam = check_in_range("lam", lam, 0.0, 1.0)
-        lam_v = check_in_range("lam_v", lam_v, 0.0, 1.0)
-        alpha_v = check_positive("alpha_v", alpha_v)
         if not isinstance(actor_network, ScorePolicy):
             raise ValueError(
                 f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
             )
+        self.lam = per_learner("lam", lam, 0.0, 1.0, actor_network.population_shape)
+        lam_v = check_in_range("lam_v", lam_v, 0.0, 1.0)
+        alpha_v = check_positive("alpha_v", alpha_v)
         pop = actor_network.population_shape
         value_critic = resolve_value_critic(
             actor_network,
@@ -216,7 +217,7 @@ class KimuraACLoss(LossModule):
         self._ensure_trace(batch)
         T = psi.shape[-2]
         tdim = len(batch)
-        gl = self.gamma * self.lam
+        gl = per_learner_view(self.gamma * self.lam, npop, len(batch) + 1)
         deltas = []
         slice_sum = torch.zeros_like(self.direction)
         done = step_flag(tensordict, keys.done, tensordict.batch_size)

@@ -65,7 +65,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_positive, per_learner, per_learner_view
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
@@ -108,6 +108,10 @@ class NTDLoss(LossModule):
             makes the early, singular statistics solvable and its relative weight decays like
             ϱ/n with n steps at β = 1; a learner whose solve fails keeps its previous ŵ).
         normalize_step, norm_forgetting: see the module docstring (ρ ∈ (0, 1]).
+
+    ``lam_w``, ``beta`` and ``alpha_w`` may each be one number for all learners or one value per
+    learner (a sequence or tensor broadcastable to ``[*population]``, each checked): a
+    hyper-parameter sweep then runs as one population (fig 3.3's β, fig 3.8's λ_w and α̃_w).
         update: default of ``forward``'s ``update``.
 
     Output keys: ``loss_actor`` (scalar); per learner ``npg_estimate`` ŵ ``[*pop, d]``,
@@ -162,26 +166,28 @@ class NTDLoss(LossModule):
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator: must be one of {list(ESTIMATORS)}, got {estimator!r}")
         self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
-        self.lam_w = check_in_range("lam_w", lam_w, 0.0, 1.0)
-        self.beta = check_in_range("beta", beta, 0.0, 1.0)
+        if not isinstance(actor_network, ScorePolicy):
+            raise ValueError(
+                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
+            )
+        pop = actor_network.population_shape
+        self.lam_w = per_learner("lam_w", lam_w, 0.0, 1.0, pop)
+        self.beta = per_learner("beta", beta, 0.0, 1.0, pop)
         try:
             self.iota = float(iota)
         except (TypeError, ValueError):
             raise ValueError(f"iota: expected a finite number, got {iota!r}") from None
         if not math.isfinite(self.iota):
             raise ValueError(f"iota: expected a finite number, got {iota!r}")
-        self.alpha_w = check_positive("alpha_w", alpha_w)
+        self.alpha_w = per_learner(
+            "alpha_w", alpha_w, 0.0, math.inf, pop, low_inclusive=False, high_inclusive=False
+        )
         lam_v = check_in_range("lam_v", lam_v, 0.0, 1.0)
         alpha_v = check_positive("alpha_v", alpha_v)
         self.ridge = check_positive("ridge", ridge, allow_zero=True)
         self.norm_forgetting = check_in_range(
             "norm_forgetting", norm_forgetting, 0.0, 1.0, low_inclusive=False
         )
-        if not isinstance(actor_network, ScorePolicy):
-            raise ValueError(
-                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
-            )
-        pop = actor_network.population_shape
         value_critic = resolve_value_critic(
             actor_network,
             value_critic,
@@ -204,7 +210,9 @@ class NTDLoss(LossModule):
         self.register_buffer("pending", torch.zeros((*pop, d), dtype=dtype))
         self.register_buffer("psi_norm_sum", torch.zeros(pop, dtype=dtype))
         self.register_buffer("psi_norm_count", torch.zeros(pop, dtype=dtype))
-        self.register_buffer("step_size", torch.full(pop, self.alpha_w, dtype=dtype))
+        self.register_buffer(
+            "step_size", torch.as_tensor(self.alpha_w, dtype=dtype).expand(pop).clone()
+        )
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
         if estimator == "least_squares":
             self.register_buffer("A", torch.zeros((*pop, d, d), dtype=dtype))
@@ -250,7 +258,7 @@ class NTDLoss(LossModule):
         batch = psi.shape[:-2]
         self._ensure_trace(batch)
         T = psi.shape[-2]
-        gl = self.gamma * self.lam_w
+        gl = per_learner_view(self.gamma * self.lam_w, len(policy.population_shape), len(batch) + 1)
         done = step_flag(tensordict, keys.done, tensordict.batch_size)
         term = step_flag(tensordict, keys.terminated, tensordict.batch_size)
         deltas = []
@@ -283,7 +291,7 @@ class NTDLoss(LossModule):
 
     def _step_size(self, psi_t: torch.Tensor) -> torch.Tensor:
         if not self.normalize_step:
-            return self.step_size.fill_(self.alpha_w)
+            return self.step_size.copy_(torch.as_tensor(self.alpha_w, dtype=self.w.dtype))
         rho = self.norm_forgetting
         self.psi_norm_sum.mul_(rho).add_(self._mean(psi_t.norm(dim=-1), 0))
         self.psi_norm_count.mul_(rho).add_(1.0)
@@ -296,7 +304,7 @@ class NTDLoss(LossModule):
         self,
         psi_t: torch.Tensor,
         delta_v: torch.Tensor,
-        gl: float,
+        gl: float | torch.Tensor,
         obs_t: torch.Tensor | None = None,
         next_obs_t: torch.Tensor | None = None,
     ) -> torch.Tensor:
@@ -309,7 +317,7 @@ class NTDLoss(LossModule):
             # the ι-term of the previous step: α ι (βw_{t-1})ᵀψ_t z_{t-1} (z_w is still z_{t-1})
             p_view = self.pending.reshape(w_view.shape)
             self.w.add_(self._mean(self.z_w * (psi_t * p_view).sum(-1, keepdim=True), 1))
-        self.w.mul_(self.beta)
+        self.w.mul_(per_learner_view(self.beta, npop, npop + 1))
         delta_w = delta_v - (psi_t * w_view).sum(-1)
         self.z_w.mul_(gl).add_(psi_t)
         alpha = self._step_size(psi_t)
@@ -322,7 +330,7 @@ class NTDLoss(LossModule):
         self,
         psi_t: torch.Tensor,
         delta_v: torch.Tensor,
-        gl: float,
+        gl: float | torch.Tensor,
         obs_t: torch.Tensor | None = None,
         next_obs_t: torch.Tensor | None = None,
     ) -> None:
@@ -330,9 +338,13 @@ class NTDLoss(LossModule):
         if self.iota != 0.0:
             # complete the previous step's row: A_{t-1} gets −ι z_{t-1} ψ_tᵀ before forgetting
             self.A.sub_(self.iota * self._mean(self.z_w.unsqueeze(-1) * psi_t.unsqueeze(-2), 2))
+        npop = len(self.actor_network.population_shape)
+        beta = per_learner_view(self.beta, npop, npop + 2)
         self.z_w.mul_(gl).add_(psi_t)
-        self.A.mul_(self.beta).add_(self._mean(self.z_w.unsqueeze(-1) * psi_t.unsqueeze(-2), 2))
-        self.b.mul_(self.beta).add_(self._mean(self.z_w * delta_v.unsqueeze(-1), 1))
+        self.A.mul_(beta).add_(self._mean(self.z_w.unsqueeze(-1) * psi_t.unsqueeze(-2), 2))
+        self.b.mul_(per_learner_view(self.beta, npop, npop + 1)).add_(
+            self._mean(self.z_w * delta_v.unsqueeze(-1), 1)
+        )
 
     def _solve(self) -> None:
         d = self.w.shape[-1]

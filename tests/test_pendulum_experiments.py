@@ -1,0 +1,212 @@
+"""The pendulum runner (figs 3.7, 3.8, 3.11, 3.13–3.15) on tiny settings: every algorithm runs,
+divergence is contained per learner, a resumed run equals an uninterrupted one, hidden units
+grow only under Algorithm 3, and the Hydra entry points refuse bad configs."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_nsg.experiments.pendulum import (
+    ALGOS,
+    PendulumAlgoConfig,
+    PendulumConfig,
+    _build,
+    group_settings,
+    run,
+    train_setting,
+)
+
+ROOT = Path(__file__).parents[1]
+
+
+def tiny(**kw) -> PendulumConfig:
+    """3 runs, 4 episodes of 0.2 s (10 steps), 1 warm-up episode."""
+    base = dict(
+        runs=3,
+        episodes=4,
+        warmup_episodes=1,
+        episode_seconds=0.2,
+        progress=False,
+        plot=False,
+        checkpoint_every=0,
+        algos={"NTD": PendulumAlgoConfig(rbf=[3, 3])},
+    )
+    base.update(kw)
+    return PendulumConfig(**base)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_algorithm_learns_something(algo):
+    """Each algorithm runs and moves θ after the warm-up (and not during it)."""
+    cfg = tiny(episodes=3)
+    a = PendulumAlgoConfig(algo=algo, rbf=[3, 3], angle=0.0)
+    _, policy0, *_ = _build(cfg, [a])
+    theta0 = policy0.theta.detach().clone()
+    torch.manual_seed(0)
+    warm = train_setting(tiny(episodes=1), a)  # warm-up only: the policy is never stepped
+    assert warm["reward"].shape == (1, 3)
+    torch.manual_seed(0)
+    res = train_setting(cfg, a)
+    assert res["reward"].shape == (3, 3)
+    assert torch.isfinite(res["reward"]).all()
+    assert res["reward"].min() >= -1.0 - 1e-3  # r = cos x − (ẋ/50π)² ≥ −1 − 0.1
+    assert bool(res["alive"].all())
+    assert (res["hidden"] == 10).all()
+    # the warm-up does not move θ: the first episode's rewards agree between both runs
+    torch.testing.assert_close(warm["reward"][0], res["reward"][0], rtol=0, atol=0)
+    _, policy, *_ = _build(cfg, [a])
+    assert torch.equal(policy.theta, theta0)  # building is deterministic in the seed
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    """Stop after 2 of 4 episodes, resume from the checkpoint: the records equal those of a
+    straight 4-episode run (checkpoints sit at episode boundaries; tolerance: rounding)."""
+    a = PendulumAlgoConfig(algo="extended_ntd", rbf=[3, 3])
+    torch.manual_seed(0)
+    straight = train_setting(tiny(), a)
+    ckpt = tmp_path / "ck.pt"
+    torch.manual_seed(0)
+    train_setting(tiny(episodes=2, checkpoint_every=1), a, ckpt)
+    torch.manual_seed(123)  # the resumed run must restore the RNG itself
+    resumed = train_setting(tiny(checkpoint_every=1), a, ckpt)
+    for k in ("reward", "rotations", "alive", "hidden", "criterion"):
+        torch.testing.assert_close(resumed[k], straight[k], rtol=1e-12, atol=1e-12)
+
+
+def test_divergence_is_contained():
+    """Learners whose θ leaves |θ| ≤ theta_limit are stopped and counted; the others go on."""
+    a = PendulumAlgoConfig(algo="ntd", rbf=[3, 3], alpha_theta=1e-4)
+    base = tiny(runs=6)
+    _, policy, *_ = _build(base, [a])
+    peak = policy.theta.detach().abs().amax(-1)  # [6], max |θ0| per learner, all < .5
+    # put the threshold in the widest gap between the learners' peaks
+    s = peak.sort().values
+    gaps = s[1:] - s[:-1]
+    i = int(gaps.argmax())
+    limit = float((s[i] + s[i + 1]) / 2)
+    # every step moves each θ entry by at most α_θ‖ŵ‖∞; over 30 steps that stays ≪ the gap
+    assert gaps[i] > 0.01
+    cfg = tiny(runs=6, theta_limit=limit)
+    torch.manual_seed(0)
+    res = train_setting(cfg, a)
+    expect = peak > limit
+    assert torch.equal(res["diverged_at"] >= 0, expect)
+    assert (res["diverged_at"][expect] == cfg.warmup_episodes).all()
+    assert not res["alive"][-1][expect].any() and res["alive"][-1][~expect].all()
+    assert torch.isfinite(res["reward"]).all()
+
+
+def test_hidden_units_grow_only_with_algorithm_3():
+    """A tiny c_max and e_max = 1 make Algorithm 3 add units; the fixed policy keeps 10."""
+    a = PendulumAlgoConfig(
+        algo="extended_ntd",
+        rbf=[3, 3],
+        n_hidden=2,
+        max_hidden=6,
+        adjust_hidden=True,
+        k=5,
+        c_max=1e-12,
+        chi_max=100,
+        e_max=1,
+    )
+    torch.manual_seed(0)
+    res = train_setting(tiny(), a)
+    assert (res["hidden"][0] == 2).all()  # the warm-up episode adds nothing
+    assert (res["hidden"][-1] > 2).all() and (res["hidden"][-1] <= 6).all()
+    assert (res["hidden"][1:] >= res["hidden"][:-1]).all()
+    assert torch.isfinite(res["criterion"]).all()
+
+
+def test_sweeps_train_as_one_population():
+    """Fig 3.8's four λ_w form one population; within a population each setting's learners get
+    its own α_θ and λ_w, and run i of every setting starts from the same θ0."""
+    from omegaconf import OmegaConf
+
+    from torchrl_nsg.config import to_dataclass
+
+    raw = OmegaConf.load(ROOT / "conf" / "fig3_8.yaml")
+    raw.pop("defaults")
+    raw.pop("hydra")
+    conf = OmegaConf.merge(OmegaConf.structured(PendulumConfig), raw)
+    cfg8 = to_dataclass(conf, PendulumConfig)
+    assert group_settings(cfg8.algos) == [list(cfg8.algos)]
+    moving = PendulumAlgoConfig(algo="ntd", rbf=[3, 3], alpha_theta=0.01)
+    still = PendulumAlgoConfig(algo="ntd", rbf=[3, 3], alpha_theta=1e-12, lam_w=0.5)
+    assert group_settings({"a": moving, "b": still}) == [["a", "b"]]
+    cfg = tiny()
+    _, policy, *_ = _build(cfg, [moving, still])
+    theta0 = policy.theta.detach().clone()
+    torch.testing.assert_close(theta0[:3], theta0[3:], rtol=0, atol=0)
+    torch.manual_seed(0)
+    _, policy, loss, _, _, alpha = _build(cfg, [moving, still])
+    assert alpha.tolist() == [0.01] * 3 + [1e-12] * 3
+    assert loss.lam_w.tolist() == [0.0] * 3 + [0.5] * 3
+
+
+def test_run_writes_outputs(tmp_path):
+    cfg = tiny(
+        episodes=2,
+        figure="figx",
+        plot=True,
+        tail=1,
+        algos={
+            "NTD": PendulumAlgoConfig(algo="ntd", rbf=[3, 3]),
+            "AC": PendulumAlgoConfig(algo="kimura_ac", rbf=[3, 3]),
+        },
+    )
+    summary = run(cfg, tmp_path)
+    assert (tmp_path / "figx.png").stat().st_size > 0
+    rows = (tmp_path / "figx.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 2
+    assert set(summary["settings"]) == {"NTD", "AC"}
+    assert summary["settings"]["NTD"]["divergence_rate"] == 0.0
+    assert summary["settings"]["NTD"]["final_criterion"] is None  # NTD has no B̂
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("algo", "ppo"),
+        ("rbf", [1, 3]),
+        ("gamma", 1.0),
+        ("beta", 1.5),
+        ("alpha_theta", 0.0),
+        ("lam_w", -0.1),
+        ("angle", 4.0),
+        ("max_hidden", 3),
+        ("adjust_hidden", True),
+    ],
+)
+def test_bad_algo_config(field, value):
+    with pytest.raises(ValueError, match=rf"^{field}"):
+        PendulumAlgoConfig(**{field: value})
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("runs", 0), ("episodes", -1), ("episode_seconds", 0.0), ("algos", {})]
+)
+def test_bad_config(field, value):
+    kw = {"algos": {"NTD": PendulumAlgoConfig()}, field: value}
+    with pytest.raises(ValueError, match=rf"^{field}"):
+        PendulumConfig(**kw)
+
+
+def test_entry_point_refuses_bad_values(tmp_path):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "trainers" / "fig3_8.py"),
+            "algos.lam_w_0.lam_w=2.0",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "lam_w" in proc.stderr

@@ -1,0 +1,24 @@
+"""Pendulum swing-up: Figure 3.11 (see conf/fig3_11.yaml and torchrl_nsg/experiments/pendulum.py).
+
+python trainers/fig3_11.py                 # the configured scale (30 runs per setting)
+python trainers/fig3_11.py episodes=150 runs=10    # reduced
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from torchrl_nsg.experiments.entry import figure_main
+from torchrl_nsg.experiments.pendulum import PendulumConfig, run
+
+main = figure_main(
+    "fig3_11",
+    PendulumConfig,
+    run,
+    "fig3_11.png, fig3_11.csv, summary.json",
+    Path(__file__).parents[1] / "conf",
+    schema_name="pendulum",
+)
+
+if __name__ == "__main__":
+    main()
