@@ -45,6 +45,17 @@ def test_ntd_beta0_is_kimura_lambda0():
     assert (ntd["theta"][-1] - ntd["theta"][0]).abs().max() > 1e-3  # it did learn
 
 
+def test_settings_share_one_population():
+    """Two β settings in one population: each learner gets its setting's α_θ (a tiny α_θ
+    keeps θ0 to 1e-9 while the other setting's learners move)."""
+    cfg = Fig33Config(n_runs=3, progress=False, plot=False)
+    res = _setting(cfg, "ntd", [0.0, 0.0], [0.3, 1e-12], record_grid(150, 10))
+    theta = res["theta"]
+    assert theta.shape[1] == 6
+    moved = (theta[-1] - theta[0]).abs().amax(-1)
+    assert (moved[:3] > 1e-3).all() and (moved[3:] < 1e-9).all()
+
+
 def test_run_outputs(tmp_path):
     cfg = Fig33Config(
         steps=200,

@@ -21,8 +21,11 @@ plot covers the NTD successes with a margin and shows whether the others leave t
 20× that time).
 
 **Protocol.** Per-step updates (slices of T = 1) through :func:`torchrl_nsg.training.train_online`
-with SGD(lr = α_θ). The ten runs of one setting are one population: policy
-``theta [n_runs, 2]``, an env batch ``[n_runs]`` (one chain per run), critics per run. Every
+with SGD (θ := θ + α_θ·direction). All NTD settings are one population, and all AC settings
+another: policy ``theta [settings · n_runs, 2]``, an env batch of the same size (one chain per
+run), critics per run, β (or λ) and α_θ given per learner (the losses accept per-learner
+hyper-parameters; α_θ scales each learner's gradient with SGD at lr = 1). So the thesis scale
+(10⁶ steps for 6 + 5 settings) costs two populations' time, not eleven. Every
 setting uses the same seeds (env generator ``seed + 1``, actions ``torch.manual_seed(seed)``).
 R(θ_t) is computed exactly (:func:`torchrl_nsg.exact.average_reward`) with θ on a geometric step
 grid of ``n_records`` points. "Steps to R > 1.9" is the first grid step at which the ten-run mean
@@ -136,18 +139,25 @@ def train_population(
     policy: FinitePolicy,
     env: FiniteMDPEnv,
     mdp: FiniteMDP,
-    alpha_theta: float,
+    alpha_theta: float | torch.Tensor,
     grid: list[int],
     progress: bool = False,
     desc: str | None = None,
     buffers: tuple[str, ...] = (),
 ) -> dict[str, torch.Tensor]:
-    """Per-step SGD(lr=α_θ) training of ``loss`` on ``env`` slices, exact R(θ) and θ on ``grid``.
+    """Per-step SGD training of ``loss`` on ``env`` slices (θ := θ + α_θ·direction; ``alpha_theta``
+    a number or one value per learner ``[*pop]``), exact R(θ) and θ on ``grid``.
 
     Returns ``step [K]``, ``average_reward [K, *pop]``, ``theta [K, *pop, d]`` and, for each
     name in ``buffers``, that attribute of ``loss`` (e.g. ``"w"``, NTD's ŵ) at each grid point
     ``[K, *pop, ...]``."""
-    opt = torch.optim.SGD(policy.parameters(), lr=alpha_theta)
+    hook = None
+    if torch.is_tensor(alpha_theta):  # per learner: scale the gradient, SGD at lr = 1
+        scale = alpha_theta.to(policy.theta.dtype).reshape(*alpha_theta.shape, 1)
+        hook = policy.theta.register_hook(lambda g: g * scale)
+        opt = torch.optim.SGD(policy.parameters(), lr=1.0)
+    else:
+        opt = torch.optim.SGD(policy.parameters(), lr=alpha_theta)
     data = env_slices(env, policy)
     rec: dict[str, list[torch.Tensor]] = {"average_reward": [], "theta": []}
     rec.update({k: [] for k in buffers})
@@ -169,6 +179,8 @@ def train_population(
                 rec[k].append(getattr(loss, k).detach().clone())
     if bar is not None:
         bar.close()
+    if hook is not None:
+        hook.remove()
     out = {k: torch.stack(v) for k, v in rec.items()}
     out["step"] = torch.tensor(grid)
     return out
@@ -181,28 +193,45 @@ def _first_crossing(steps: torch.Tensor, r: torch.Tensor, threshold: float) -> i
 
 
 def _setting(
-    cfg: Fig33Config, algo: str, value: float, alpha_theta: float, grid: list[int]
+    cfg: Fig33Config,
+    algo: str,
+    value: float | list[float],
+    alpha_theta: float | list[float],
+    grid: list[int],
 ) -> dict[str, torch.Tensor]:
-    """One population of ``n_runs`` learners of ``algo`` ("ntd": β = value; "ac": λ = value)."""
+    """A population of ``n_runs`` learners per value of ``algo``'s parameter ("ntd": β;
+    "ac": λ), with the matching α_θ: learner ``g · n_runs + i`` is run i of setting g. Records
+    are ``[K, settings · n_runs, ...]``."""
+    values = value if isinstance(value, list) else [value]
+    alphas = alpha_theta if isinstance(alpha_theta, list) else [alpha_theta]
+    N = cfg.n_runs * len(values)
     mdp = kakade_two_state()
-    policy = SigmoidPolicy(2, population_shape=(cfg.n_runs,), theta0=mdp.theta0)
-    env = FiniteMDPEnv.from_mdp(mdp, batch_size=[cfg.n_runs], seed=cfg.seed + 1)
+    policy = SigmoidPolicy(2, population_shape=(N,), theta0=mdp.theta0)
+    env = FiniteMDPEnv.from_mdp(mdp, batch_size=[N], seed=cfg.seed + 1)
     torch.manual_seed(cfg.seed)
+
+    def per_learner(v: list[float]) -> float | torch.Tensor:
+        if len(v) == 1:
+            return float(v[0])
+        return torch.tensor(v, dtype=torch.float64).repeat_interleave(cfg.n_runs)
+
     if algo == "ntd":
         loss = NTDLoss(
             policy,
             gamma=cfg.gamma,
             lam_w=0.0,
-            beta=value,
+            beta=per_learner(values),
             alpha_w=cfg.alpha_w,
             alpha_v=cfg.alpha_v,
             lam_v=0.0,
         )
-        desc = f"NTD beta={value}"
+        desc = f"NTD beta={values}"
     else:
-        loss = KimuraACLoss(policy, gamma=cfg.gamma, lam=value, alpha_v=cfg.alpha_v, lam_v=0.0)
-        desc = f"AC lambda={value}"
-    return train_population(loss, policy, env, mdp, alpha_theta, grid, cfg.progress, desc)
+        loss = KimuraACLoss(
+            policy, gamma=cfg.gamma, lam=per_learner(values), alpha_v=cfg.alpha_v, lam_v=0.0
+        )
+        desc = f"AC lambda={values}"
+    return train_population(loss, policy, env, mdp, per_learner(alphas), grid, cfg.progress, desc)
 
 
 def run(cfg: Fig33Config, out_dir: str | Path) -> dict:
@@ -234,10 +263,20 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         "wall_time_s": {},
     }
     rows = []
-    for algo, value, alpha in settings:
+    populations: dict[tuple[str, float], tuple[dict[str, torch.Tensor], float]] = {}
+    for algo in ("ntd", "ac"):
+        group = [(v, a) for al, v, a in settings if al == algo]
+        if not group:
+            continue
         t0 = time.perf_counter()
-        res = _setting(cfg, algo, value, alpha, grid)
+        res = _setting(cfg, algo, [v for v, _ in group], [a for _, a in group], grid)
         wall = time.perf_counter() - t0
+        n = cfg.n_runs
+        for g, (v, _) in enumerate(group):
+            part = {k: x if k == "step" else x[:, g * n : (g + 1) * n] for k, x in res.items()}
+            populations[algo, v] = (part, wall)
+    for algo, value, alpha in settings:
+        res, wall = populations[algo, value]
         results[algo, value] = res
         group = "ntd_beta" if algo == "ntd" else "ac_lambda"
         key = f"{value:g}"
@@ -251,7 +290,7 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         summary["final_mean_reward"][group][key] = mean_r[-1].item()
         if cross is None:
             summary["on_plateau"][group].append(value)
-        summary["wall_time_s"][f"{algo}_{key}"] = round(wall, 2)
+        summary["wall_time_s"][f"{algo}_population"] = round(wall, 2)
         theta = res["theta"].mean(1)
         for k in range(steps.numel()):
             rows.append(
