@@ -73,7 +73,13 @@ from torchrl_nsg.modules import (
     NormalizedRBF,
     TDLambdaValueCritic,
 )
-from torchrl_nsg.objectives import ExtendedNTDLoss, KimuraACLoss, NACLoss, NTDLoss
+from torchrl_nsg.objectives import (
+    DEFAULT_NAC_MAX_PENDING,
+    ExtendedNTDLoss,
+    KimuraACLoss,
+    NACLoss,
+    NTDLoss,
+)
 from torchrl_nsg.training import atomic_save
 
 __all__ = [
@@ -270,6 +276,8 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
             update_every=None,
             update_at_done=True,
             angle=a.angle or None,
+            # updates only at episode ends: fold the rank-one statistics in blocks
+            max_pending=DEFAULT_NAC_MAX_PENDING,
         )
     else:
         critic = TDLambdaValueCritic(

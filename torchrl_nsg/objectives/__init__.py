@@ -6,10 +6,11 @@ from torchrl_nsg.objectives.gpomdp import GPOMDPLoss
 from torchrl_nsg.objectives.kimura_ac import KimuraACLoss
 from torchrl_nsg.objectives.konda_ac import KondaActorCriticLoss
 from torchrl_nsg.objectives.lslsd_pg import LSLSDPGLoss, estimate_epsilon
-from torchrl_nsg.objectives.nac import DEFAULT_NAC_RCOND, NACLoss
+from torchrl_nsg.objectives.nac import DEFAULT_NAC_MAX_PENDING, DEFAULT_NAC_RCOND, NACLoss
 from torchrl_nsg.objectives.ntd import NTDLoss
 
 __all__ = [
+    "DEFAULT_NAC_MAX_PENDING",
     "DEFAULT_NAC_RCOND",
     "METRICS",
     "STEP_RULES",

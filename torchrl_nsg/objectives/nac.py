@@ -66,6 +66,47 @@ an optimizer step after each forward are exactly the per-step algorithm). Betwee
 leaves θ unchanged; optimizers with state (momentum, Adam) or weight decay would still move θ
 on a zero gradient — step them only when ``updated.any()``.
 
+**Deferred rank-one updates.** Step 2 is a full pass over ``A`` (``[*pop, D, D]``) per step
+(three in the direct form ``A.mul_(β).add_(z dᵀ)`` with its temporary), although ``A`` is only
+read at a solve. With d_t = x_t − γx̃_{t+1} the recursion unrolls, over the k steps
+j = 0 … k−1 consumed since ``A`` was last current, to
+
+    A := β^k A + Σ_j β^{k−1−j} (1/C) Σ_c z_{j,c} d_{j,c}ᵀ = β^k A + Z_wᵀ Δ,
+    b := β^k b + Z_wᵀ r,
+
+where the k·C rows of Z_w are the traces z_{j,c} scaled by β^{k−1−j}/C (the chain mean folded
+into the weights), those of Δ the d_{j,c} and r the rewards r_{j+1,c}. The loss keeps the
+traces, d and r of the pending steps (``[P, K, C, D]``, ``P`` learners flattened, ``K`` =
+``max_pending`` or ``update_every`` if smaller) and *folds* them with one batched
+``baddbmm_`` — a single pass over ``A`` for the block plus a GEMM of the same flop count as the
+k rank-one updates — (i) before every solve (an update candidate), (ii) when K steps are
+pending, (iii) before ``state_dict()`` is taken (``_save_to_state_dict``) and before one is
+loaded, and (iv) on reading the attributes ``loss.A`` or ``loss.b``, so the statistics a user or
+a checkpoint sees are always those of the per-step recursion, and ``flush()`` does it
+explicitly. (Raw access through ``_buffers`` / ``named_buffers()`` bypasses (iv) and can be up
+to K−1 steps stale.) Variants considered: folding b per step (cheap, O(D), but three more
+small kernels per step for no gain), weighting both factors by β^{(k−1−j)/2} (one more
+multiply and worse rounding at small β), and keeping the block as a low-rank correction to be
+applied inside the solve (the SVD needs the dense A anyway). The weights go on the z side; the
+only difference to the per-step recursion is the order of the floating-point sums and β^k
+computed as one power instead of k products (measured relative differences ~1e-15, asserted
+≤ 1e-12 in ``tests/test_nac_deferred.py``). The trace recursion itself (step 1) and the
+done/terminated handling stay per step (O(C·D)); a non-finite entry of one learner's z, d or r
+reaches only that learner's block of the batched product, and β = 0 keeps IEEE's 0·∞ = NaN of
+the recursion (``baddbmm`` would drop ``A`` at β = 0, so that case scales A explicitly). Memory
+of the pending block: (2D + 1)·K·C numbers per learner (K = 256, C = 1, D = 287: 1.2 MB per
+learner, 1.8x ``A``). With ``update_every = 1`` every step is a candidate and the block holds
+one step: the fold is then the per-step update in one pass instead of three.
+
+Folding in blocks also rounds ``A`` once per block instead of once per step, which shrinks
+the rounding noise in the directions where Ā is exactly zero ("Pseudo-inverse cutoff" above):
+on the two-state task at n = 100 after 3000 steps (4 chains) the 5th singular value is
+~8e-16·σ_max with blocks of 8 to 256 steps against ~4e-15·σ_max folding every step, and
+numpy's 1e-15 cutoff then keeps the exact rank 4. Because ``tests/test_nac.py`` reproduces
+the machine-epsilon fault of the per-step algorithm (MATLAB's, Peters' and the thesis's), the
+default is ``max_pending = 1``; pass ``max_pending=DEFAULT_NAC_MAX_PENDING`` (256) for speed
+when solves are far apart.
+
 **Shapes.** θ and ŵ are ``[*population, d]``, v̂ ``[*population, e]``; a slice is
 ``[*population, *rest, T]`` (``*rest``: chains of one learner, each with its own trace, see
 :mod:`torchrl_nsg.modules.value_critic`).
@@ -86,10 +127,13 @@ from torchrl_nsg._validation import check_in_range
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import adopt_saved_shapes, step_flag
 
-__all__ = ["DEFAULT_NAC_RCOND", "NACLoss"]
+__all__ = ["DEFAULT_NAC_MAX_PENDING", "DEFAULT_NAC_RCOND", "NACLoss"]
 
 #: Relative singular-value cutoff of the LSTD-Q pseudo-inverse (see the module docstring).
 DEFAULT_NAC_RCOND = 1e-10
+#: Steps whose rank-one increments may wait before they are folded into A, b when deferring
+#: (``max_pending``; the default of ``NACLoss`` is 1, see "Deferred rank-one updates").
+DEFAULT_NAC_MAX_PENDING = 256
 
 
 def _pinv_solve(
@@ -123,6 +167,14 @@ class NACLoss(LossModule):
         angle: Peters' angle criterion ε ∈ (0, π] in radians (``None``: every candidate is an
             update).
         update: default of ``forward``'s ``update``.
+        max_pending: at most this many consumed steps (≥ 1) are held before their increments
+            are folded into A, b (module docstring, "Deferred rank-one updates"). Default 1:
+            fold at every step (the per-step recursion's rounding, in one pass over A);
+            ``DEFAULT_NAC_MAX_PENDING`` (256) when solves are far apart (the pendulum's
+            episode-end solves). The statistics do not depend on it beyond rounding.
+
+    Attributes ``A`` ``[*pop, D, D]`` and ``b`` ``[*pop, D]`` (D = d + e) fold the pending
+    steps when read, as do ``state_dict()`` and :meth:`flush`.
 
     Output keys: ``loss_actor`` (scalar; gradient −Σ_updates ŵ); per learner ``npg_estimate`` the
     ŵ of the last solve ``[*pop, d]`` (zeros before any), ``value_weights`` v̂ ``[*pop, e]``,
@@ -170,6 +222,7 @@ class NACLoss(LossModule):
         rcond: float = DEFAULT_NAC_RCOND,
         angle: float | None = None,
         update: bool = True,
+        max_pending: int = 1,
     ) -> None:
         super().__init__()
         self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
@@ -187,6 +240,11 @@ class NACLoss(LossModule):
         elif not update_at_done:
             raise ValueError("update_every: None requires update_at_done=True (no update ever)")
         self.update_every = update_every
+        if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
+            raise ValueError(f"max_pending: must be a positive integer, got {max_pending!r}")
+        self.max_pending = max_pending
+        #: steps consumed but not yet folded into A, b (a plain int: no tensor sync per step).
+        self._n_pending = 0
         self.update_at_done = bool(update_at_done)
         self.rcond = check_in_range(
             "rcond", rcond, 0.0, 1.0, low_inclusive=False, high_inclusive=False
@@ -234,16 +292,78 @@ class NACLoss(LossModule):
         #: ŵ of the previous update candidate (angle criterion).
         self.register_buffer("w_ref", torch.zeros((*pop, d), dtype=dtype))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+        #: pending traces z_j, differences d_j ``[P, K, C, D]`` and rewards ``[P, K, C]``
+        #: (allocated at the first slice; not part of the state dict, which is taken flushed).
+        for name in ("_pend_z", "_pend_d", "_pend_r"):
+            self.register_buffer(name, torch.zeros(0, dtype=dtype), persistent=False)
+
+    def __getattr__(self, name: str):
+        # Reading ``A`` or ``b`` folds the pending steps first (they are then current).
+        if (name == "A" or name == "b") and self.__dict__.get("_n_pending", 0):
+            self.flush()
+        return super().__getattr__(name)
+
+    def _save_to_state_dict(self, destination, prefix: str, keep_vars: bool) -> None:
+        self.flush()
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+
+    @torch.no_grad()
+    def flush(self) -> None:
+        """Fold the pending steps' increments into A, b (module docstring, "Deferred rank-one
+        updates"): A := β^k A + Z_wᵀΔ, b := β^k b + Z_wᵀr with one batched product."""
+        k = self._n_pending
+        if k == 0:
+            return
+        self._n_pending = 0
+        bufs = self._buffers
+        for name in ("A", "b"):  # folded in place through a flat view
+            if not bufs[name].is_contiguous():
+                bufs[name] = bufs[name].contiguous()
+        A, b = bufs["A"], bufs["b"]
+        P, _, C, D = bufs["_pend_z"].shape
+        powers = torch.arange(k - 1, -1, -1, dtype=A.dtype, device=A.device)
+        weights = (torch.full_like(powers, self.beta) ** powers / C).repeat_interleave(C)
+        z = bufs["_pend_z"][:, :k].reshape(P, k * C, D) * weights[:, None]
+        diff = bufs["_pend_d"][:, :k].reshape(P, k * C, D)
+        r = bufs["_pend_r"][:, :k].reshape(P, 1, k * C)
+        decay = self.beta**k
+        A_flat, b_flat = A.view(P, D, D), b.view(P, 1, D)
+        if decay == 0.0:  # baddbmm ignores its input at beta = 0; the recursion keeps 0·NaN
+            A_flat.mul_(0.0)
+            b_flat.mul_(0.0)
+            decay = 1.0
+        zt = z.transpose(-1, -2)
+        A_flat.baddbmm_(zt, diff, beta=decay)
+        b_flat.baddbmm_(r, z, beta=decay)
+
+    def _ensure_pending(self, chains: int) -> None:
+        """Allocate the pending block ``[P, K, C, D]`` for ``chains`` chains per learner."""
+        A = self._buffers["A"]
+        P, D = math.prod(self.actor_network.population_shape), A.shape[-1]
+        K = self.max_pending
+        if self.update_every is not None:
+            K = min(K, self.update_every)  # a candidate every update_every steps folds
+        want = (P, K, chains, D)
+        pend = self._buffers["_pend_z"]
+        if pend.shape == want and pend.dtype == A.dtype and pend.device == A.device:
+            return
+        self.flush()
+        opts = dict(dtype=A.dtype, device=A.device)
+        self._pend_z = torch.zeros(want, **opts)
+        self._pend_d = torch.zeros(want, **opts)
+        self._pend_r = torch.zeros(want[:3], **opts)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         """No value estimator: the keys are read directly from ``tensor_keys``."""
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
+        self.flush()  # the loaded A, b replace the folded ones (and keep them if absent)
         adopt_saved_shapes(self, state_dict, prefix, ("z",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _ensure_trace(self, batch: torch.Size) -> None:
-        want = (*batch, self.A.shape[-1])
+        A = self._buffers["A"]  # (not self.A: that would fold the pending steps)
+        want = (*batch, A.shape[-1])
         if self.z.shape == want:
             return
         if int(self.steps) != 0:
@@ -251,18 +371,13 @@ class NACLoss(LossModule):
                 f"{self.tensor_keys.observation}: the chain shape changed from "
                 f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
             )
-        self.z = torch.zeros(want, dtype=self.A.dtype, device=self.A.device)
+        self.z = torch.zeros(want, dtype=A.dtype, device=A.device)
 
     def _value_features(self, observation: torch.Tensor) -> torch.Tensor:
         """φ(s) ``[..., e]`` of the value part, in the statistics' dtype."""
         if self.feature_map is not None:
             observation = self.feature_map(observation)
-        return observation.to(self.A.dtype)
-
-    def _chains(self, x: torch.Tensor) -> torch.Tensor:
-        """``x[*pop, *rest, D]`` -> ``[*pop, C, D]`` (C = number of chains per learner)."""
-        npop = len(self.actor_network.population_shape)
-        return x.reshape(*x.shape[:npop], -1, x.shape[-1])
+        return observation.to(self._buffers["A"].dtype)
 
     @torch.no_grad()
     def _consume(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -275,7 +390,7 @@ class NACLoss(LossModule):
                 "tensordict: expected batch dims [*population, *rest, T] with a time dim last "
                 f"and population {tuple(pop)}, got batch size {tuple(td.batch_size)}"
             )
-        dtype = self.A.dtype
+        dtype = self._buffers["A"].dtype
         obs_raw = td.get(keys.observation)
         obs, nxt = (
             self._value_features(obs_raw),
@@ -303,28 +418,39 @@ class NACLoss(LossModule):
         gl = self.gamma * self.lam
         total = torch.zeros_like(self.x)
         count = torch.zeros(pop, dtype=torch.long, device=self.x.device)
+        z = self.z
+        P = math.prod(pop)
+        C = math.prod(batch[npop:])
+        self._ensure_pending(C)
+        pend_z, pend_d, pend_r = (self._buffers[n] for n in ("_pend_z", "_pend_d", "_pend_r"))
+        K = pend_z.shape[1]
+        steps = int(self.steps)
         for t in range(T):
             x_t = torch.cat([psi[..., t, :], obs[..., t, :]], -1)
             boot = self.gamma * nxt[..., t, :]
             if term is not None:
                 boot = torch.where(term[..., t, None], 0.0, boot)
-            diff = x_t.clone()
-            diff[..., self.n_score :] -= boot
-            self.z.mul_(gl).add_(x_t)
-            zc, dc = self._chains(self.z), self._chains(diff)
-            C = zc.shape[-2]
-            self.A.mul_(self.beta).add_(zc.transpose(-1, -2) @ dc / C)
-            rc = rew[..., t].reshape(*pop, -1, 1)
-            self.b.mul_(self.beta).add_((zc * rc).mean(-2))
-            self.steps += 1
+            j = self._n_pending
+            z.mul_(gl).add_(x_t)
+            pend_z[:, j].copy_(z.reshape(P, C, -1))
+            dj = pend_d[:, j]
+            dj.copy_(x_t.reshape(P, C, -1))
+            dj[..., self.n_score :] -= boot.reshape(P, C, -1)
+            pend_r[:, j].copy_(rew[..., t].reshape(P, C))
+            self._n_pending = j + 1
+            steps += 1
+            self.steps.fill_(steps)
             upd = torch.zeros(pop, dtype=torch.bool, device=self.x.device)
-            if self.update_every is not None and int(self.steps) % self.update_every == 0:
+            if self.update_every is not None and steps % self.update_every == 0:
                 upd = ~upd
             if done is not None:
                 d_t = done[..., t]
                 upd = upd | d_t.reshape(*pop, -1).any(-1)
-                self.z.mul_((~d_t).unsqueeze(-1).to(dtype))
-            if bool(upd.any()):
+                z.mul_((~d_t).unsqueeze(-1).to(dtype))
+            candidate = bool(upd.any())
+            if candidate or self._n_pending == K:
+                self.flush()
+            if candidate:
                 x, rank = self._solve()
                 cand = upd
                 if self.angle is not None:
