@@ -7,12 +7,20 @@ from torchrl_nsg.objectives.kimura_ac import KimuraACLoss
 from torchrl_nsg.objectives.konda_ac import KondaActorCriticLoss
 from torchrl_nsg.objectives.lslsd_pg import LSLSDPGLoss, estimate_epsilon
 from torchrl_nsg.objectives.nac import DEFAULT_NAC_MAX_PENDING, DEFAULT_NAC_RCOND, NACLoss
+from torchrl_nsg.objectives.nsg import (
+    NSG_BASELINES,
+    NSG_ESTIMATORS,
+    NSGLoss,
+    exact_interpolated_npg,
+)
 from torchrl_nsg.objectives.ntd import NTDLoss
 
 __all__ = [
     "DEFAULT_NAC_MAX_PENDING",
     "DEFAULT_NAC_RCOND",
     "METRICS",
+    "NSG_BASELINES",
+    "NSG_ESTIMATORS",
     "STEP_RULES",
     "ExactMetricLoss",
     "ExtendedNTDLoss",
@@ -21,6 +29,8 @@ __all__ = [
     "KondaActorCriticLoss",
     "LSLSDPGLoss",
     "NACLoss",
+    "NSGLoss",
     "NTDLoss",
     "estimate_epsilon",
+    "exact_interpolated_npg",
 ]

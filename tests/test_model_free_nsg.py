@@ -1,0 +1,124 @@
+"""Model-free NSG vs model-free Kakade NPG on random MDPs (tiny configurations)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_nsg.experiments.model_free_nsg import (
+    ModelFreeNSGConfig,
+    _Learner,
+    make_loss,
+    make_mdps,
+    run,
+)
+from torchrl_nsg.modules import SigmoidPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = dict(
+    n_states=[3],
+    n_mdps=16,
+    steps=1000,
+    pre_steps=100,
+    n_records=4,
+    algorithms=["nsg", "kakade_ntd"],
+    plot=False,
+)
+
+
+def test_tiny_run_learns_and_writes_outputs(tmp_path):
+    """16 three-state MDPs, 1000 steps: both learners raise the mean exact R(θ) (observed
+    0.39 → 0.89 (NSG) and 0.39 → 0.83 (NTD); asked: +0.2, while the standard error of a mean
+    over 16 learners is ~0.26/√16 ≈ 0.07), and the files hold one row per (size, algorithm,
+    record)."""
+    summary = run(ModelFreeNSGConfig(**TINY), tmp_path)
+    print(json.dumps(summary["final_mean_R"]), summary["initial_mean_R"])
+    r0 = summary["initial_mean_R"]["3"]
+    for name in ("nsg", "kakade_ntd"):
+        assert summary["final_mean_R"]["3"][name] > r0 + 0.2, summary
+        assert 0.0 <= summary["success_rate"]["3"][name] <= 1.0
+        assert summary["n_diverged"]["3"][name] == 0
+        assert summary["wall_time_s"]["3"][name] > 0
+    with open(tmp_path / "model_free_nsg.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 * (100 // 25 + 1)  # 100 updates recorded every 25, plus the final
+    assert {r["algorithm"] for r in rows} == {"nsg", "kakade_ntd"}
+    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == 1000
+
+
+def test_common_random_numbers_and_losses():
+    cfg = ModelFreeNSGConfig(**TINY)
+    a, b = make_mdps(3, cfg), make_mdps(3, cfg)
+    assert torch.equal(a.P, b.P) and torch.equal(a.theta0, b.theta0)
+    assert a.P.shape == (16, 3, 2, 3)
+    policy = SigmoidPolicy(3, population_shape=(16,), theta0=a.theta0)
+    assert make_loss("nsg", policy, cfg).iota == 1.0
+    assert make_loss("kakade_lsd", policy, cfg).iota == 0.0
+    assert make_loss("kakade_ntd", policy, cfg).estimator == "least_squares"
+
+
+def test_step_cap_and_logit_clip():
+    """After ``after_step``: ‖Δθ‖ ≤ max_step per learner and |Φθ| ≤ max_logit."""
+    cfg = ModelFreeNSGConfig(**TINY, max_step=0.5, max_logit=2.0)
+    mdp = make_mdps(3, cfg)
+    policy = SigmoidPolicy(3, population_shape=(16,), theta0=mdp.theta0)
+    learner = _Learner(torch.nn.Identity(), policy, mdp, 1, cfg)
+    before = policy.theta.detach().clone()
+    learner.theta_before = before
+    with torch.no_grad():
+        policy.theta.add_(torch.randn(16, 3, generator=torch.Generator().manual_seed(0)) * 5)
+    learner.after_step()
+    theta = policy.theta.detach()
+    logits = (mdp.features @ theta.unsqueeze(-1)).squeeze(-1)
+    assert (logits.abs() <= 2.0 + 1e-9).all()
+    unclipped = learner.clipped == 0
+    assert ((theta - before).norm(dim=-1)[unclipped] <= 0.5 + 1e-12).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [
+        ({"n_states": [1]}, "n_states"),
+        ({"n_states": []}, "n_states"),
+        ({"n_mdps": 0}, "n_mdps"),
+        ({"steps": 0}, "steps"),
+        ({"pre_steps": -1}, "pre_steps"),
+        ({"algorithms": ["nac"]}, "algorithms"),
+        ({"alphas": {"nsg": -1.0, "kakade_ntd": 0.1, "kakade_lsd": 0.1}}, "alphas.nsg"),
+        ({"alphas": {"nsg": 0.1}}, "alphas"),
+        ({"beta": 0.0}, "beta"),
+        ({"gamma": 1.0}, "gamma"),
+        ({"max_step": 0.0}, "max_step"),
+        ({"max_logit": 0.0}, "max_logit"),
+        ({"success_threshold": 1.5}, "success_threshold"),
+    ],
+)
+def test_bad_config(kwargs, field):
+    with pytest.raises(ValueError, match=f"^{field}"):
+        ModelFreeNSGConfig(**kwargs)
+
+
+def test_entry_point_writes_figure(tmp_path):
+    cmd = [
+        sys.executable,
+        str(ROOT / "trainers" / "model_free_nsg.py"),
+        f"hydra.run.dir={tmp_path}",
+        "n_states=[3]",
+        "n_mdps=4",
+        "steps=100",
+        "pre_steps=20",
+        "n_records=2",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "model_free_nsg.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "summary.json").read_text())["n_mdps"] == 4
+    bad = subprocess.run([*cmd, "beta=2.0"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "beta" in bad.stderr

@@ -1,0 +1,594 @@
+"""Model-free NSG: the natural gradient on F_sa by regressing rewards (ch. 5.3, Theorem 3).
+
+Theorem 3 (eq 5.12–5.14): the least-squares weight of the immediate reward r_{t+1} on the basis
+φθ(s, a) = ∇θ ln(dπ(s)πθ(a|s)) = ψ(s, a) + ∇θ ln dπ(s) (eq 5.13), ψ = ∇θ ln π(a|s), is the NSG
+F_sa⁻¹∇R with F_sa = E[φφᵀ] = F_s + F̄_a (eq 5.4; the cross terms E[ψ∇ln dᵀ] vanish because
+Σ_a π(a|s)ψ(s, a) = 0). The thesis evaluates it only with the exact model (ch. 5.5); here ∇ln d
+is replaced by the estimate Ωᵀx(s) of an :class:`~torchrl_nsg.modules.lsd_critic.LSDCritic`
+(LSLSD(λ), ch. 4.2), x(s) the critic's basis, which makes the estimate model-free.
+
+**Interpolated metric** (ch. 4.5 proposes G(θ) = E[ψψᵀ + ι ∇ln d ∇ln dᵀ], ι ∈ [0, 1]). With
+L = ∇ln d and the *sampled* bases
+
+    φ_t = ψ_t + L̂(s_t),    φ_ι,t = ψ_t + √ι L̂(s_t),    L̂(s) = Ωᵀx(s),
+
+the moment equations used are
+
+    E[φ_ι φ_ιᵀ] w = E[φ (r − R)],
+
+whose left matrix is G_ι = F̄_a + ι F_s for *any* L̂ that depends on the state only (the cross
+terms ψL̂ᵀ have zero mean given s), and whose right side is ∇R (eq 2.8 with a baseline: E[φ] = 0
+under dπ, since Σ_a πψ = 0 and Σ_s d ∇ln d = 0). ι = 1 is Theorem 3's regression (NSG, F_sa⁻¹∇R),
+ι = 0 is Kakade's metric F̄_a with the *average-reward* gradient ∇R on the right (F̄_a⁻¹∇R,
+``exact.analyze(...)["kakade_npg"]``), in between the ch. 4.5 metric. Using φ_ι φ_ιᵀ (rank one)
+rather than ψψᵀ + ι L̂L̂ᵀ keeps ι = 1 the ordinary least-squares fit of Theorem 3, whose error
+does not contain the zero-mean cross terms at first order.
+
+**Centering** (reading taken): the reward is centered by the running average R̂ rather than
+fitting a constant regressor. Since E[φ] = 0 exactly, subtracting R changes neither the limit
+with the exact LSD nor the metric, but (i) it removes the bias R·E[L̂] that an LSD estimate with a
+non-zero d-mean would add (LSLSD enforces Σ d L̂ = 0 only in the limit), and (ii) it removes the
+variance of the large mean reward multiplied by φ. A constant regressor [φ; 1] would also center
+φ by its sample mean — zero in the limit — at the price of a (d + 1)-dimensional system that no
+longer separates the two halves of G_ι.
+
+**Baseline** ``baseline="b"`` (least squares only; Proposition 8 carried over): any
+ρ(s, s') = c + g(s) − g(s') leaves E[φ(r − ρ)] = ∇R unchanged (E[φ] = 0, and the g-terms cancel
+under the stationary chain exactly as in eq 4.20), so the reward may be replaced by r − ρ. As
+LSLSD-PG's ``"b"`` (eq 4.24), ρ = υᵀp(s, s') with the pair feature p = [x(s) − x(s'); 1] ∈ R^{e+1}
+(x the critic's basis), υ = (X + ϱI)⁻¹y the forgotten least-squares fit of r (X = Σppᵀ,
+y = Σp r, pooled over a learner's chains; ``ridge`` ϱ as there). The statistics Σψpᵀ [d, e+1]
+and Σxpᵀ [e, e+1] give b = Σφ(r − υᵀp) with the current υ and Ω. The constant entry of p plays
+the role of R̂; ``baseline="mean"`` (default) is the centering above.
+
+**Estimators.**
+
+* ``"least_squares"`` (plug-in, as :mod:`~torchrl_nsg.objectives.lslsd_pg`). Every chain keeps
+  the forgotten (weights β^{T−1−t}) sums ``n = Σ1``, ``s_r = Σ r``, ``s_ψ = Σψ``, ``s_x = Σx``,
+  ``s_ψr = Σψ r``, ``s_xr = Σ x r``, ``S_ψψ = Σψψᵀ``, ``S_xψ = Σ xψᵀ``, ``S_xx = Σ xxᵀ``
+  (O(d² + e² + ed) per step). At each forward, with the critic's *current* Ω and R̂ = s_r/n,
+
+      A = S_ψψ + √ι (ΩᵀS_xψ + S_xψᵀΩ) + ι ΩᵀS_xxΩ = Σ φ_ι φ_ιᵀ,
+      b = s_ψr − R̂ s_ψ + Ωᵀ(s_xr − R̂ s_x)       = Σ φ (r − R̂),
+
+  averaged over the chains of a learner and divided by n; ŵ = Ā⁺b̄ is solved with a symmetric
+  Jacobi scaling (D = diag(Ā)^{-1/2}, solve DĀD, so that an ill-conditioning that is only a
+  column scaling — rare states of a saturated policy — costs no accuracy) and an eigenvalue cutoff
+  ``rcond`` relative to the largest eigenvalue of the scaled matrix (default 1e-12: eigh resolves
+  eigenvalues to ~d·1e-16·λ_max, so three orders of margin above rounding noise; early,
+  rank-deficient statistics give the minimum-norm solution, no data gives ŵ = 0). This is the
+  forgotten-average regression with every sample's φ evaluated at the final Ω (no transient from
+  the early, poorly conditioned LSD estimates); O(d³ + e²d) per forward.
+
+* ``"gradient"`` (inversion-free, NTD-style, Table 3.1). Per step t, after the critic's update
+  with transition t (so L̂_t uses Ω_t):
+
+      w := βw,
+      c_t = r_{t+1} − R̂_t,            δ_t = c_t − wᵀφ_ι,t,
+      w := w + α_w [δ_t φ_ι,t + (1 − √ι) L̂(s_t) c_t],
+      R̂ := running mean of r (forgetting ρ = ``mean_forgetting``; R̂_t excludes r_{t+1}).
+
+  ``normalize_step=True`` (normalized LMS) uses α_w = α̃_w / m_t, m_t the running mean of
+  ‖φ_ι‖² over the steps so far including t (same forgetting ρ): the recursion is then invariant
+  to the scale of the features and stable for α̃_w < 2 (the LMS condition α‖φ_ι‖² < 2 holds on
+  average), where a fixed α_w must be chosen per task (three_state's φ(S3) = [1, 10] makes
+  ‖ψ‖² ~ 25 and α_w = 0.1 diverge).
+
+  The bracket is φ_t c_t − φ_ι,t φ_ι,tᵀ w, whose mean is ∇R − G_ι w: the mean ODE has the unique
+  stable point G_ι⁻¹∇R (β = 1). At ι = 1 it is the LMS rule w := w + α_w δφ of Theorem 3's
+  regression. **No trace λ_w:** the regression target is the immediate reward and the temporal
+  credit is carried by L̂ (that is what Theorem 3 buys); a trace z = λz + φ would make the
+  fixed point Σ_k λᵏ E[φ_{t−k} c_t] ≠ ∇R, so the option is not offered.
+
+**Shapes and chains.** θ is ``[*pop, d]``; a slice is ``[*pop, *rest, T]`` in time order. Every
+chain (``*rest``, set by ``chain_shape``) has its own LSD-critic learner (population
+``(*pop, *rest)``) and its own statistics; a learner's estimate pools its chains (the increments
+or the statistics averaged over them). Slices of any length T give the same state as T slices of
+one step. ``train_critic=False`` freezes the critic (e.g. one carrying the exact LSD, to isolate
+the regression from the LSD error).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.exact import analyze, differential_action_values, weighted_least_squares
+from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.lsd_critic import LSDCritic
+from torchrl_nsg.modules.value_critic import mean_over_chains
+from torchrl_nsg.objectives._exact_reference import ExactReference, angle_degrees
+from torchrl_nsg.objectives.lslsd_pg import _get, _pair_features
+
+__all__ = ["NSG_BASELINES", "NSG_ESTIMATORS", "NSGLoss", "exact_interpolated_npg"]
+
+NSG_ESTIMATORS = ("least_squares", "gradient")
+NSG_BASELINES = ("mean", "b")
+
+
+def exact_interpolated_npg(
+    P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, score: torch.Tensor, iota: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact ``(G_ι⁺∇R [..., n], residual ‖G_ι w − ∇R‖/‖∇R‖ [...])`` with
+    G_ι = F̄_a + ι F_s (ch. 4.5), ``P, R [..., S, A, S]``, ``pi [..., S, A]``,
+    ``score [..., S, A, n]``.
+
+    Solved as the weighted least-squares problem with the stacked rows ψ(s, a) (weight dπ, target
+    the differential advantage A(s, a)) and ∇ln d(s) (weight ι d(s), target 0): its normal
+    equations are (F̄_a + ιF_s) w = Σ dπ ψ A = ∇R. ι = 1 and ι = 0 agree with
+    ``analyze(...)["nsg"]`` and ``["kakade_npg"]`` (same normal equations, other rows).
+    """
+    iota = check_in_range("iota", iota, 0.0, 1.0)
+    an = analyze(P, R, pi, score, natural=())
+
+    batch = an.batch_size
+    S, A, n = score.shape[-3], score.shape[-2], score.shape[-1]
+    d, L, grad = an["stationary"], an["lsd"], an["policy_gradient"]
+    _, _, Q = differential_action_values(
+        P.expand(*batch, S, A, S), R.expand(*batch, S, A, S), pi.expand(*batch, S, A), d
+    )
+    pi = pi.expand(*batch, S, A)
+    adv = Q - (pi * Q).sum(-1, keepdim=True)
+    weights = torch.cat([(d.unsqueeze(-1) * pi).reshape(*batch, S * A), iota * d], -1)
+    basis = torch.cat([score.expand(*batch, S, A, n).reshape(*batch, S * A, n), L], -2)
+    target = torch.cat([adv.reshape(*batch, S * A), torch.zeros_like(d)], -1)
+    w, _ = weighted_least_squares(weights, basis, target)
+    G = an["fisher_action"] + iota * an["fisher_state"]
+    res = (G @ w.unsqueeze(-1)).squeeze(-1) - grad
+    return w, res.norm(dim=-1) / grad.norm(dim=-1).clamp_min(torch.finfo(grad.dtype).tiny)
+
+
+class _NSGReference(ExactReference):
+    """An :class:`ExactReference` that also gives the exact G_ι⁺∇R at the current θ."""
+
+    def natural_gradient(self, iota: float) -> torch.Tensor:
+        with torch.no_grad():
+            pi, score = self.policy.table(self.features)
+            w, _ = exact_interpolated_npg(self.P, self.R, pi, score, iota)
+        return w.expand(*self.policy.population_shape, w.shape[-1])
+
+
+def _scaled_pinv_solve(A: torch.Tensor, b: torch.Tensor, rcond: float) -> torch.Tensor:
+    """``A⁺b`` for symmetric PSD ``A [N, d, d]``, ``b [N, d]`` with Jacobi scaling and the relative
+    eigenvalue cutoff ``rcond`` (see the module docstring); zero where A = 0."""
+    diag = torch.diagonal(A, dim1=-2, dim2=-1)
+    scale = torch.where(diag > 0, diag.clamp_min(torch.finfo(A.dtype).tiny).rsqrt(), 1.0)
+    As = scale.unsqueeze(-1) * A * scale.unsqueeze(-2)
+    As = 0.5 * (As + As.transpose(-1, -2))
+    evals, evecs = torch.linalg.eigh(As)
+    top = evals[..., -1:].clamp_min(torch.finfo(A.dtype).tiny)
+    keep = evals > rcond * top
+    inv = torch.where(keep, 1.0 / torch.where(keep, evals, torch.ones_like(evals)), 0.0)
+    bs = scale * b
+    y = torch.einsum("...ij,...j->...i", evecs, inv * torch.einsum("...ji,...j->...i", evecs, bs))
+    return scale * y
+
+
+class NSGLoss(LossModule):
+    """Model-free NSG estimate ŵ ≈ G_ι⁻¹∇R (Theorem 3 with an LSLSD critic) as a TorchRL loss.
+
+    ``forward(td)`` computes ψ_t (written into ``td`` under the critic's ``score_key``), updates
+    the LSD critic (unless ``train_critic=False``) and the regression statistics with the slice
+    (unless ``update=False``), and returns ``loss_actor = −Σ θ·ŵ`` (ŵ detached), so that
+    ``torch.optim.SGD(policy.parameters(), lr=α)`` performs θ := θ + αŵ.
+
+    Args:
+        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy`, ``theta [*pop, d]``.
+        lsd_critic: an :class:`~torchrl_nsg.modules.lsd_critic.LSDCritic` with ``n_params = d``
+            and population ``(*pop, *chain_shape)``, reading its basis x(s) from the
+            ``lsd_observation`` keys; default one on the observation with ``lam``, ``sign`` and
+            β = 1 (1-D feature policies only).
+        estimator: ``"least_squares"`` or ``"gradient"`` (module docstring).
+        iota: ι ∈ [0, 1] of the metric G_ι = F̄_a + ιF_s (1: NSG, 0: Kakade's F̄_a).
+        beta: forgetting β ∈ [0, 1] (of the statistics for ``"least_squares"``, of w for
+            ``"gradient"``).
+        alpha_w: step size α_w > 0 of ``"gradient"`` (α̃_w when ``normalize_step``).
+        normalize_step: divide α_w by the running mean of ‖φ_ι‖² (module docstring).
+        mean_forgetting: ρ ∈ (0, 1] of the running mean R̂ of ``"gradient"`` (1: plain mean;
+            ``"least_squares"`` centers with the β-forgotten mean of its own statistics).
+        rcond: relative eigenvalue cutoff ∈ (0, 1) of the least-squares solve.
+        baseline: ``"mean"`` (r − R̂) or ``"b"`` (r − υᵀp(s, s'), least squares only).
+        ridge: ϱ ≥ 0 of the baseline fit υ = (X + ϱI)⁻¹y.
+        lam, sign: of the default critic (λ ∈ [0, 1); ``"plus"`` or ``"printed"``).
+        lsd_beta: forgetting of the default critic's statistics (``None``: ``beta``).
+        chain_shape: the ``*rest`` dims of the slices for the default critic.
+        train_critic: update the critic with the slices (``False``: keep its Ω).
+        P, R, features: optional exact reference (see :meth:`set_exact_reference`).
+        update: default of ``forward``'s ``update``.
+
+    Output keys: ``loss_actor`` (scalar); per learner ``nsg_estimate`` ŵ ``[*pop, d]``,
+    ``nsg_norm`` ``[*pop]``, ``reward_estimate`` R̂ ``[*pop]``, ``baseline_param`` υ
+    ``[*pop, e + 1]`` (``baseline="b"`` only), ``diverged`` ``[*pop]`` (ŵ not
+    finite: that learner's actor step is zero, the others are unaffected); with an exact
+    reference also ``exact_natural_gradient`` G_ι⁺∇R ``[*pop, d]``, ``angle_to_exact`` (degrees)
+    and ``relative_error`` ‖ŵ − w*‖/‖w*‖ ``[*pop]``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by ``forward``.
+
+        Attributes:
+            observation: φ(s_t) of the policy, ``[*pop, *rest, T, n]``.
+            action: a_t, ``[*pop, *rest, T]``.
+            reward: r_{t+1}, ``[*pop, *rest, T, 1]`` or ``[*pop, *rest, T]``.
+            next_observation: φ(s_{t+1}).
+            lsd_observation: the LSD critic's basis x(s_t) ``[*pop, *rest, T, e]`` (default:
+                the policy's observation).
+            next_lsd_observation: x(s_{t+1}).
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        next_observation: NestedKey = ("next", "observation")
+        lsd_observation: NestedKey = "observation"
+        next_lsd_observation: NestedKey = ("next", "observation")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: FinitePolicy,
+        lsd_critic: LSDCritic | None = None,
+        *,
+        estimator: str = "least_squares",
+        iota: float = 1.0,
+        beta: float = 1.0,
+        alpha_w: float = 0.05,
+        mean_forgetting: float = 1.0,
+        normalize_step: bool = False,
+        rcond: float = 1e-12,
+        baseline: str = "mean",
+        ridge: float = 1e-8,
+        lam: float = 0.0,
+        sign: str = "plus",
+        lsd_beta: float | None = None,
+        chain_shape: Sequence[int] = (),
+        train_critic: bool = True,
+        P: torch.Tensor | None = None,
+        R: torch.Tensor | None = None,
+        features: torch.Tensor | None = None,
+        update: bool = True,
+    ) -> None:
+        super().__init__()
+        if not isinstance(actor_network, FinitePolicy):
+            raise ValueError(
+                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
+            )
+        if estimator not in NSG_ESTIMATORS:
+            raise ValueError(f"estimator: must be one of {list(NSG_ESTIMATORS)}, got {estimator!r}")
+        self.estimator = estimator
+        self.iota = check_in_range("iota", iota, 0.0, 1.0)
+        self.beta = check_in_range("beta", beta, 0.0, 1.0)
+        self.alpha_w = check_positive("alpha_w", alpha_w)
+        self.mean_forgetting = check_in_range(
+            "mean_forgetting", mean_forgetting, 0.0, 1.0, low_inclusive=False
+        )
+        self.rcond = check_in_range(
+            "rcond", rcond, 0.0, 1.0, low_inclusive=False, high_inclusive=False
+        )
+        if baseline not in NSG_BASELINES:
+            raise ValueError(f"baseline: must be one of {list(NSG_BASELINES)}, got {baseline!r}")
+        if baseline == "b" and estimator != "least_squares":
+            raise ValueError("baseline: 'b' is available with estimator='least_squares' only")
+        self.baseline = baseline
+        self.ridge = check_positive("ridge", ridge, allow_zero=True)
+        if not isinstance(normalize_step, bool):
+            raise ValueError(f"normalize_step: expected a bool, got {normalize_step!r}")
+        self.normalize_step = normalize_step
+        if not isinstance(train_critic, bool):
+            raise ValueError(f"train_critic: expected a bool, got {train_critic!r}")
+        self.train_critic = train_critic
+        pop = actor_network.population_shape
+        d = actor_network.n_features
+        if lsd_critic is None:
+            if len(actor_network.feature_shape) != 1:
+                raise ValueError(
+                    "lsd_critic: required for policies whose observation is not a feature "
+                    f"vector (feature shape {actor_network.feature_shape})"
+                )
+            try:
+                chains = torch.Size([int(c) for c in chain_shape])
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"chain_shape: expected a sequence of positive ints, got {chain_shape!r}"
+                ) from None
+            if any(c < 1 for c in chains):
+                raise ValueError(f"chain_shape: sizes must be positive, got {tuple(chains)}")
+            lsd_critic = LSDCritic(
+                actor_network.feature_shape[0],
+                d,
+                lam=lam,
+                beta=self.beta if lsd_beta is None else lsd_beta,
+                sign=sign,
+                population_shape=(*pop, *chains),
+                dtype=actor_network.theta.dtype,
+            )
+        elif not isinstance(lsd_critic, LSDCritic):
+            raise ValueError(f"lsd_critic: expected an LSDCritic, got {type(lsd_critic).__name__}")
+        else:
+            if lsd_critic.population_shape[: len(pop)] != pop:
+                raise ValueError(
+                    f"lsd_critic: population shape {tuple(lsd_critic.population_shape)} must "
+                    f"start with the policy's {tuple(pop)}"
+                )
+            if lsd_critic.n_params != d:
+                raise ValueError(
+                    f"lsd_critic: n_params {lsd_critic.n_params} differs from the policy's {d}"
+                )
+        self.actor_network = actor_network
+        self.lsd_critic = lsd_critic
+        self.update_default = bool(update)
+        cpop = lsd_critic.population_shape
+        self.chain_shape = cpop[len(pop) :]
+        e = lsd_critic.n_features
+        kw = {"dtype": lsd_critic.omega.dtype, "device": lsd_critic.omega.device}
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long, device=kw["device"]))
+        self.register_buffer("w", torch.zeros((*pop, d), **kw))
+        if estimator == "least_squares":
+            for name, shape in (
+                ("n", ()),
+                ("s_r", ()),
+                ("s_psi", (d,)),
+                ("s_x", (e,)),
+                ("s_psir", (d,)),
+                ("s_xr", (e,)),
+                ("S_pp", (d, d)),
+                ("S_xp", (e, d)),
+                ("S_xx", (e, e)),
+            ):
+                self.register_buffer(name, torch.zeros((*cpop, *shape), **kw))
+            if baseline == "b":
+                self.register_buffer("C_pp", torch.zeros((*cpop, d, e + 1), **kw))
+                self.register_buffer("H_xp", torch.zeros((*cpop, e, e + 1), **kw))
+                self.register_buffer("X", torch.zeros((*pop, e + 1, e + 1), **kw))
+                self.register_buffer("y", torch.zeros((*pop, e + 1), **kw))
+                self.register_buffer("upsilon", torch.zeros((*pop, e + 1), **kw))
+        else:
+            self.register_buffer("r_sum", torch.zeros(pop, **kw))
+            self.register_buffer("r_count", torch.zeros(pop, **kw))
+            self.register_buffer("phi_sq_sum", torch.zeros(pop, **kw))
+            self.register_buffer("step_size", torch.full(pop, self.alpha_w, **kw))
+        self._reference: _NSGReference | None = None
+        if P is not None or R is not None or features is not None:
+            if P is None or R is None or features is None:
+                raise ValueError("P: P, R and features must be given together (or none)")
+            self.set_exact_reference(P, R, features)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: the keys are read directly from ``tensor_keys``."""
+
+    # ------------------------------------------------------------------------------------------
+    def set_exact_reference(
+        self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor
+    ) -> NSGLoss:
+        """Attach a finite MDP (``P, R [*M, S, A, S]``, ``features [*M, S, n]``) so that
+        ``forward`` reports the exact G_ι⁺∇R (:func:`exact_interpolated_npg` at the current θ),
+        the angle and the relative error to it. Returns ``self``."""
+        self._reference = _NSGReference(self.actor_network, P, R, features)
+        return self
+
+    def clear_exact_reference(self) -> None:
+        """Detach the exact reference."""
+        self._reference = None
+
+    def exact_natural_gradient(self) -> torch.Tensor | None:
+        """G_ι⁺∇R ``[*pop, d]`` of the attached reference at the current θ (``None`` if none)."""
+        return None if self._reference is None else self._reference.natural_gradient(self.iota)
+
+    # ------------------------------------------------------------------------------------------
+    def _npop(self) -> int:
+        return len(self.actor_network.population_shape)
+
+    def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
+        return mean_over_chains(x, self._npop(), ntrail)
+
+    def _per_chain(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
+        """Reshape a per-learner ``x [*pop, *trail]`` to broadcast against ``[*pop, *rest, …]``."""
+        npop = self._npop()
+        return x.reshape((*x.shape[:npop], *([1] * len(self.chain_shape)), *x.shape[npop:]))
+
+    @torch.no_grad()
+    def _consume(self, tensordict: TensorDictBase) -> None:
+        keys = self.tensor_keys
+        critic = self.lsd_critic
+        cpop = critic.population_shape
+        bs = tensordict.batch_size
+        if len(bs) != len(cpop) + 1 or bs[:-1] != cpop:
+            want = [*map(str, cpop), "T"]
+            raise ValueError(
+                f"tensordict: batch size must be [*population, *chains, T] = [{', '.join(want)}],"
+                f" got {list(bs)}"
+            )
+        dtype = self.w.dtype
+        obs, rew, action, x, xn = (
+            _get(tensordict, getattr(keys, name), name)
+            for name in (
+                "observation",
+                "reward",
+                "action",
+                "lsd_observation",
+                "next_lsd_observation",
+            )
+        )
+        rew = rew.to(dtype)
+        if rew.shape == (*bs, 1):
+            rew = rew.squeeze(-1)
+        if rew.shape != bs:
+            raise ValueError(
+                f"reward: expected shape {tuple(bs)} or {(*bs, 1)}, got {tuple(rew.shape)}"
+            )
+        psi = self.actor_network.score(obs, action).to(dtype)
+        tensordict.set(critic.score_key, psi)
+        T = bs[-1]
+        if T == 0:
+            return
+        x, xn = x.to(dtype), xn.to(dtype)
+        ctd = TensorDict(
+            {critic.observation_key: x, critic.next_observation_key: xn, critic.score_key: psi},
+            batch_size=bs,
+        )
+        if self.estimator == "least_squares":
+            if self.train_critic:
+                critic.update(ctd)
+            self._accumulate(psi, x, xn, rew)
+        else:
+            for t in range(T):
+                om = critic.update(ctd[..., t : t + 1]) if self.train_critic else critic.omega
+                self._gradient_step(psi[..., t, :], x[..., t, :], rew[..., t], om)
+        self.steps += T
+
+    def _accumulate(
+        self, psi: torch.Tensor, x: torch.Tensor, xn: torch.Tensor, rew: torch.Tensor
+    ) -> None:
+        """The forgetting recursions S := βS + inc_t of the least-squares statistics over the
+        slice, as S := β^T S + Σ_t β^{T-1-t} inc_t (one contraction per statistic)."""
+        T = rew.shape[-1]
+        beta = self.beta
+        wt = torch.tensor(
+            [beta ** (T - 1 - t) for t in range(T)], dtype=rew.dtype, device=rew.device
+        )
+        decay = beta**T
+        rw = rew * wt  # [*cpop, T]
+        updates = [
+            (self.n, wt.sum().expand(self.n.shape)),
+            (self.s_r, rw.sum(-1)),
+            (self.s_psi, torch.einsum("...td,t->...d", psi, wt)),
+            (self.s_x, torch.einsum("...te,t->...e", x, wt)),
+            (self.s_psir, torch.einsum("...td,...t->...d", psi, rw)),
+            (self.s_xr, torch.einsum("...te,...t->...e", x, rw)),
+            (self.S_pp, torch.einsum("...tm,...tn,t->...mn", psi, psi, wt)),
+            (self.S_xp, torch.einsum("...te,...td,t->...ed", x, psi, wt)),
+            (self.S_xx, torch.einsum("...tm,...tn,t->...mn", x, x, wt)),
+        ]
+        if self.baseline == "b":
+            p = _pair_features(x, xn)  # [*cpop, T, e+1]
+            updates += [
+                (self.C_pp, torch.einsum("...td,...tk,t->...dk", psi, p, wt)),
+                (self.H_xp, torch.einsum("...te,...tk,t->...ek", x, p, wt)),
+                (self.X, self._mean(torch.einsum("...tj,...tk,t->...jk", p, p, wt), 2)),
+                (self.y, self._mean(torch.einsum("...tk,...t->...k", p, rw), 1)),
+            ]
+        for stat, inc in updates:
+            stat.mul_(decay).add_(inc)
+        if self.baseline == "b":
+            k = self.X.shape[-1]
+            eye = torch.eye(k, dtype=self.X.dtype, device=self.X.device)
+            u, _ = torch.linalg.solve_ex(self.X + self.ridge * eye, self.y.unsqueeze(-1))
+            self.upsilon.copy_(u.squeeze(-1))
+
+    def _gradient_step(
+        self, psi: torch.Tensor, x: torch.Tensor, rew: torch.Tensor, omega: torch.Tensor
+    ) -> None:
+        """One step of the inversion-free recursion (module docstring); ``psi [*cpop, d]``,
+        ``x [*cpop, e]``, ``rew [*cpop]``, ``omega [*cpop, e, d]``."""
+        k = math.sqrt(self.iota)
+        lsd = (x.unsqueeze(-2) @ omega).squeeze(-2)  # L̂(s_t) [*cpop, d]
+        phi_i = psi + k * lsd
+        r_hat = torch.where(
+            self.r_count > 0,
+            self.r_sum / self.r_count.clamp_min(1e-300),
+            torch.zeros_like(self.r_sum),
+        )
+        c = rew - self._per_chain(r_hat, 0)  # [*cpop]
+        self.w.mul_(self.beta)
+        delta = c - (phi_i * self._per_chain(self.w, 1)).sum(-1)
+        inc = delta.unsqueeze(-1) * phi_i + (1.0 - k) * lsd * c.unsqueeze(-1)
+        rho = self.mean_forgetting
+        self.r_count.mul_(rho).add_(1.0)
+        if self.normalize_step:
+            self.phi_sq_sum.mul_(rho).add_(self._mean(phi_i.pow(2).sum(-1), 0))
+            m = self.phi_sq_sum / self.r_count
+            tiny = torch.finfo(m.dtype).tiny
+            self.step_size.copy_(torch.where(m > 0, self.alpha_w / m.clamp_min(tiny), 0.0))
+        self.w.add_(self.step_size.unsqueeze(-1) * self._mean(inc, 1))
+        self.r_sum.mul_(rho).add_(self._mean(rew, 0))
+
+    def reward_estimate(self) -> torch.Tensor:
+        """R̂ ``[*pop]`` (zero before any data)."""
+        if self.estimator == "least_squares":
+            num, den = self._mean(self.s_r, 0), self._mean(self.n, 0)
+        else:
+            num, den = self.r_sum, self.r_count
+        return torch.where(den > 0, num / den.clamp_min(1e-300), torch.zeros_like(num))
+
+    def _solve(self) -> torch.Tensor:
+        """ŵ ``[*pop, d]`` of the least-squares estimator from the statistics and current Ω."""
+        om = self.lsd_critic.omega  # [*cpop, e, d]
+        omt = om.transpose(-1, -2)
+        k = math.sqrt(self.iota)
+        if self.baseline == "b":
+            u = self._per_chain(self.upsilon, 1).unsqueeze(-1)  # [*pop, *1, e+1, 1]
+            b_psi = self.s_psir - (self.C_pp @ u).squeeze(-1)
+            b_x = self.s_xr - (self.H_xp @ u).squeeze(-1)
+        else:
+            rh = self._per_chain(self.reward_estimate(), 0).unsqueeze(-1)  # [*pop, *1, 1]
+            b_psi = self.s_psir - rh * self.s_psi
+            b_x = self.s_xr - rh * self.s_x
+        b = b_psi + (omt @ b_x.unsqueeze(-1)).squeeze(-1)
+        C = omt @ self.S_xp  # [*cpop, d, d]
+        A = self.S_pp + k * (C + C.transpose(-1, -2)) + self.iota * (omt @ self.S_xx @ om)
+        n = self._mean(self.n, 0)
+        A, b = self._mean(A, 2), self._mean(b, 1)
+        nn = n.clamp_min(1e-300)
+        A, b = A / nn[..., None, None], b / nn[..., None]
+        pop = self.actor_network.population_shape
+        d = b.shape[-1]
+        Af, bf = A.reshape(-1, d, d), b.reshape(-1, d)
+        ok = torch.isfinite(Af).all(-1).all(-1) & torch.isfinite(bf).all(-1)
+        eye = torch.eye(d, dtype=Af.dtype, device=Af.device)
+        Af = torch.where(ok[:, None, None], Af, eye)
+        bf = torch.where(ok[:, None], bf, torch.zeros_like(bf))
+        w = _scaled_pinv_solve(Af, bf, self.rcond)
+        w = torch.where(ok[:, None], w, torch.full_like(w, math.nan))
+        return w.reshape(*pop, d)
+
+    def estimate(self) -> torch.Tensor:
+        """ŵ ``[*pop, d]`` (least squares: solved from the statistics now; gradient: w)."""
+        if self.estimator == "least_squares":
+            self.w.copy_(self._solve())
+        return self.w.detach().clone()
+
+    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
+        """Consume the slice (``[*pop, *rest, T]``, time order) and return the loss and the
+        diagnostics of the class docstring."""
+        update = self.update_default if update is None else bool(update)
+        if update:
+            self._consume(tensordict)
+        w = self.estimate()
+        bad = ~torch.isfinite(w).all(-1)
+        w_safe = torch.where(bad.unsqueeze(-1), torch.zeros_like(w), w)
+        theta = self.actor_network.theta
+        out = TensorDict(
+            {
+                "loss_actor": -(theta * w_safe.to(theta.dtype).detach()).sum(),
+                "nsg_estimate": w,
+                "nsg_norm": w.norm(dim=-1),
+                "reward_estimate": self.reward_estimate(),
+                "diverged": bad,
+            },
+            batch_size=[],
+        )
+        if self.baseline == "b":
+            out["baseline_param"] = self.upsilon.clone()
+        if self._reference is not None:
+            ref = self._reference.natural_gradient(self.iota).to(w.dtype)
+            out["exact_natural_gradient"] = ref
+            out["angle_to_exact"] = angle_degrees(w, ref)
+            out["relative_error"] = (w - ref).norm(dim=-1) / ref.norm(dim=-1)
+        return out
+
+    def extra_repr(self) -> str:
+        return (
+            f"estimator={self.estimator!r}, iota={self.iota}, beta={self.beta}, "
+            f"alpha_w={self.alpha_w}, rcond={self.rcond}"
+        )
