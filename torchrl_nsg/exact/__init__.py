@@ -11,6 +11,7 @@ from torchrl_nsg.exact.analysis import (
     log_stationary_derivative,
     policy_chain,
     pseudo_newton_direction,
+    sigmoid_logit_hessian,
     solve_metric,
     weighted_least_squares,
 )
@@ -41,6 +42,7 @@ __all__ = [
     "pseudo_newton_direction",
     "reachability",
     "reward_range",
+    "sigmoid_logit_hessian",
     "solve_metric",
     "stationary_distribution",
     "weighted_least_squares",

@@ -33,6 +33,7 @@ __all__ = [
     "log_stationary_derivative",
     "policy_chain",
     "pseudo_newton_direction",
+    "sigmoid_logit_hessian",
     "solve_metric",
     "weighted_least_squares",
 ]
@@ -62,7 +63,9 @@ def _expand_inputs(P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, score: to
 
 def policy_chain(P: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
     """State chain of a policy: ``P_pi[..., s, s'] = Σ_a π(a|s) p(s'|s, a)``."""
-    return torch.einsum("...sa,...sat->...st", pi, P)
+    # a broadcast product summed over the (short) action axis: einsum would route this through
+    # a batched matmul with inner dimension |A|, several times slower on population batches
+    return (pi.unsqueeze(-1) * P).sum(-2)
 
 
 def expected_reward(P: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
@@ -92,7 +95,13 @@ def log_stationary_derivative(
         d = stationary_distribution(P_pi)
     dc = d.clamp_min(torch.finfo(d.dtype).tiny)
     Q_back = (dc.unsqueeze(-1) * P_pi).transpose(-1, -2) / dc.unsqueeze(-1)  # [..., s', s]
-    g = torch.einsum("...s,...sa,...sat,...san->...tn", dc, pi, P, score) / dc.unsqueeze(-1)
+    # g(s') d(s') = Σ_{s,a} p(s'|s,a) [d(s) π(a|s) ψ(s,a)]: one batched matmul over (s, a)
+    weighted = (dc.unsqueeze(-1) * pi).unsqueeze(-1) * score  # [..., S, A, n]
+    batch = torch.broadcast_shapes(P.shape[:-3], weighted.shape[:-3])
+    S, A = P.shape[-3], P.shape[-2]
+    Pf = P.expand(*batch, S, A, S).reshape(*batch, S * A, S)
+    Wf = weighted.expand(*batch, *weighted.shape[-3:]).reshape(*batch, S * A, -1)
+    g = (Pf.transpose(-1, -2) @ Wf) / dc.unsqueeze(-1)
     return fundamental_solve(Q_back, d, g)
 
 
@@ -237,6 +246,8 @@ def analyze(
     rcond: float = DEFAULT_RCOND,
     natural: tuple[str, ...] = ("kakade_npg", "nsg"),
     check: bool = True,
+    stationary: torch.Tensor | None = None,
+    lsd: bool = True,
 ) -> TensorDict:
     """All average-reward quantities of a parameterized policy on a finite MDP.
 
@@ -256,6 +267,11 @@ def analyze(
       equations, see the comment in the code),
     * ``kakade_residual``, ``nsg_residual`` ``[...]`` — ``‖F w - ∇R‖ / ‖∇R‖``.
 
+    ``stationary`` ``[..., S]``: d(s) of this very policy when the caller has it already (e.g.
+    from a line search at the same θ); it is then used as is (no GTH pass, no check).
+    ``lsd=False`` skips ∇ln d (an |S|-column solve per learner) and with it the keys ``lsd``,
+    ``fisher_state`` and ``fisher_state_action`` (for callers that need only R, ∇R and Kakade's
+    direction; ``"nsg"`` then may not be requested).
     ``check=False`` skips the single-recurrent-class check of :func:`stationary_distribution`
     (for callers that have checked already). ``natural`` selects which natural gradients (and
     residuals) are solved for — each is one least-squares solve per learner, the dominant cost on
@@ -274,35 +290,34 @@ def analyze(
     unknown = set(natural) - {"kakade_npg", "nsg"}
     if unknown:
         raise ValueError(f"natural: unknown entries {sorted(unknown)}; use 'kakade_npg', 'nsg'")
+    if not lsd and "nsg" in natural:
+        raise ValueError("natural: 'nsg' needs lsd=True (its basis is ψ + ∇ln d)")
     batch, P, R, pi, score = _expand_inputs(P, R, pi, score)
 
-    d = stationary_distribution(policy_chain(P, pi), check=check)
-    L = log_stationary_derivative(P, pi, score, d)
+    if stationary is None:
+        d = stationary_distribution(policy_chain(P, pi), check=check)
+    else:
+        d = stationary.expand(*batch, P.shape[-1])
     rho, _, Q = differential_action_values(P, R, pi, d)
     dpi = d.unsqueeze(-1) * pi  # [..., S, A]
-    phi = score + L.unsqueeze(-2)  # ψ + ∇ ln d, eq 5.13
     adv = Q - (pi * Q).sum(-1, keepdim=True)  # differential advantage, Σ_a π A = 0
 
     # ∇R = Σ dπ ψ A: equal to eq 2.8, Σ dπ (ψ + ∇ln d) r̄, since Σ_a π ψ = 0 and
     # Σ d ∇ln d = 0, but without ∇ln d, whose rows for rare states carry absolute errors that
     # eq 2.8 turns into a relative error of ~1e-4 near saturated policies.
     grad = torch.einsum("...sa,...san,...sa->...n", dpi, score, adv)
-    F_s = torch.einsum("...s,...sm,...sn->...mn", d, L, L)
     F_a = torch.einsum("...sa,...sam,...san->...mn", dpi, score, score)
-    F_sa = F_s + F_a
-
     out = TensorDict(
-        {
-            "stationary": d,
-            "average_reward": rho,
-            "policy_gradient": grad,
-            "lsd": L,
-            "fisher_state": F_s,
-            "fisher_action": F_a,
-            "fisher_state_action": F_sa,
-        },
+        {"stationary": d, "average_reward": rho, "policy_gradient": grad, "fisher_action": F_a},
         batch_size=batch,
     )
+    if lsd:
+        L = log_stationary_derivative(P, pi, score, d)
+        phi = score + L.unsqueeze(-2)  # ψ + ∇ ln d, eq 5.13
+        F_s = torch.einsum("...s,...sm,...sn->...mn", d, L, L)
+        out["lsd"] = L
+        out["fisher_state"] = F_s
+        out["fisher_state_action"] = F_s + F_a
     w_flat = _flatten_sa(dpi, 0)
     gnorm = grad.norm(dim=-1).clamp_min(torch.finfo(grad.dtype).tiny)
 
@@ -319,7 +334,7 @@ def analyze(
         # equations (Σ dπ φ (r̄ - A) = 0), and errors in ∇ln d then meet Σ_a π A = 0.
         w, _ = weighted_least_squares(w_flat, _flatten_sa(phi, 1), adv_flat, rcond)
         out["nsg"] = w
-        out["nsg_residual"] = residual(F_sa, w)
+        out["nsg_residual"] = residual(out["fisher_state_action"], w)
     return out
 
 
@@ -388,6 +403,53 @@ def hessian(
             (row,) = torch.autograd.grad(g[..., k].sum(), theta, retain_graph=True)
             rows.append(row)
     return torch.stack(rows, dim=-2).detach()
+
+
+def sigmoid_logit_hessian(
+    P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, d: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Analytic Hessian ``∂²R/∂u∂u`` -> ``[..., S, S]`` of a two-action policy in its logit
+    coordinates ``u_s = ln π(a₀|s)/π(a₁|s)`` (the sigmoid policy: u = Φθ, so that the Hessian in
+    θ is ``Φᵀ H_u Φ``), from two solves with the fundamental matrix instead of n backward passes.
+
+    With ``c_s = π(a₀|s)π(a₁|s)`` (= ∂π(a₀|s)/∂u_s), ``Δ_s = Q(s, a₀) - Q(s, a₁)`` (differential
+    action values), ``D(s, s') = p(s'|s, a₀) - p(s'|s, a₁)`` and ``L = ∂ln d/∂u`` (ch. 4's LSD in
+    u coordinates, ψ_u(s, a) = (1{a=a₀} - π(a₀|s)) e_s), the gradient is
+    ``∂R/∂u_s = d(s) c_s Δ_s`` (eq 2.8 in these coordinates) and
+
+    ``∂²R/∂u_s∂u_t = d(s) L(s, t) c_s Δ_s + δ_st d(s) c_s (π(a₁|s) - π(a₀|s)) Δ_s
+    + d(s) c_s Σ_s' D(s, s') X(s', t)``,
+
+    where ``X[:, t] = ∂h/∂u_t`` (up to a constant, which D annihilates: its rows sum to 0) solves
+    ``(I - P_π) X[:, t] = e_t c_t Δ_t - 1 ∂R/∂u_t`` — the derivative of the Poisson equation
+    ``(I - P_π) h = r_π - ρ1``. The result is symmetrized (it is symmetric up to rounding).
+
+    Args:
+        P, R: ``[..., S, 2, S]``; pi: ``[..., S, 2]``; d: the stationary distribution if known.
+    """
+    if pi.shape[-1] != 2:
+        raise ValueError(f"pi: expected two actions [..., S, 2], got {tuple(pi.shape)}")
+    S = P.shape[-1]
+    eye = torch.eye(S, dtype=pi.dtype, device=pi.device)
+    coef = torch.stack([pi[..., 1], -pi[..., 0]], -1)  # 1{a=a0} - π(a0|s), no cancellation
+    score_u = coef.unsqueeze(-1) * eye.unsqueeze(-2)  # [..., S, 2, S]
+    batch, P, R, pi, score_u = _expand_inputs(P, R, pi, score_u)
+    P_pi = policy_chain(P, pi)
+    if d is None:
+        d = stationary_distribution(P_pi, check=False)
+    d = d.expand(*batch, S)
+    L = log_stationary_derivative(P, pi, score_u, d)  # [..., S, S]
+    _, _, Q = differential_action_values(P, R, pi, d)
+    c = pi[..., 0] * pi[..., 1]
+    delta = Q[..., 0] - Q[..., 1]
+    grad_u = d * c * delta  # [..., S]
+    rhs = torch.diag_embed(c * delta) - grad_u.unsqueeze(-2)  # column t: e_t c_t Δ_t - 1 g_t
+    X = fundamental_solve(P_pi, d, rhs)
+    D = P[..., 0, :] - P[..., 1, :]  # [..., S, S]
+    dc = (d * c).unsqueeze(-1)
+    H = dc * (L * delta.unsqueeze(-1) + D @ X)
+    H = H + torch.diag_embed(d * c * (pi[..., 1] - pi[..., 0]) * delta)
+    return 0.5 * (H + H.transpose(-1, -2))
 
 
 def pseudo_newton_direction(

@@ -60,10 +60,24 @@ def is_ergodic(P: torch.Tensor) -> torch.Tensor:
     return B.all(-1).all(-1)
 
 
+def _batch_last(M: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
+    """``M[..., S, K]`` -> a contiguous copy ``[S, K, B]`` (B = prod of the batch dims) and the
+    batch shape. With the batch innermost, every slice the eliminations touch is a block of
+    contiguous rows, so each elimination step is a few vectorized in-place kernels."""
+    batch = M.shape[:-2]
+    flat = M.detach().reshape(-1, *M.shape[-2:])
+    if flat.shape[0] == 1:
+        # a single chain is padded to two, so that every learner goes through the same
+        # (vectorized) kernels and a batched result equals the unbatched one bit for bit
+        flat = flat.expand(2, *flat.shape[1:])
+    # always a copy: the eliminations are in place
+    return flat.permute(1, 2, 0).clone(memory_format=torch.contiguous_format), batch
+
+
 def _gth(P: torch.Tensor) -> torch.Tensor:
     """Grassmann–Taksar–Heyman state reduction; no subtractions, so small d(s) keep full relative
     precision. ``P[..., S, S]`` (one recurrent class, transient states allowed) -> ``d[..., S]``.
-    Not differentiable (in-place).
+    Not differentiable.
 
     State ``n`` is eliminated (censored) from the chain on ``{0..n}``; its exit mass
     ``s_n = Σ_{j<n} A[n, j]`` is computed as a sum, never as ``1 - A[n, n]``. Back substitution
@@ -71,56 +85,63 @@ def _gth(P: torch.Tensor) -> torch.Tensor:
     whenever ``x_n`` would exceed 1, so nothing overflows. ``s_n = 0`` (exactly, structural zeros
     stay zero without subtractions) means ``n`` cannot reach ``{0..n-1}``: those states are then
     transient, and the rescaling sets them to exactly 0.
+
+    The work is done on a batch-innermost copy ``A[S, S, B]`` (see :func:`_batch_last`) with
+    in-place updates, in the same arithmetic as the textbook loop.
     """
-    A = P.detach().clone()
-    S = A.shape[-1]
+    A, batch = _batch_last(P)
+    S, B = A.shape[0], A.shape[-1]
     tiny = torch.finfo(A.dtype).tiny
-    exit_mass = torch.ones(A.shape[:-1], dtype=A.dtype, device=A.device)  # s_n, [..., S]
+    exit_mass = torch.ones(S, B, dtype=A.dtype, device=A.device)  # s_n
     for n in range(S - 1, 0, -1):
-        s = A[..., n, :n].sum(-1)  # [...]
-        exit_mass[..., n] = s
-        row = A[..., n, :n] / s.clamp_min(tiny).unsqueeze(-1)  # exit distribution (0 if s = 0)
-        A[..., :n, :n] = A[..., :n, :n] + A[..., :n, n : n + 1] * row.unsqueeze(-2)
-    x = torch.zeros(A.shape[:-1], dtype=A.dtype, device=A.device)
-    x[..., 0] = 1.0
+        s = A[n, :n].sum(0)  # [B]
+        exit_mass[n] = s
+        row = A[n, :n] / s.clamp_min(tiny)  # exit distribution (0 if s = 0), [n, B]
+        A[:n, :n].addcmul_(A[:n, n : n + 1], row.unsqueeze(0))
+    x = torch.zeros(S, B, dtype=A.dtype, device=A.device)
+    x[0] = 1.0
+    one = torch.ones(B, dtype=A.dtype, device=A.device)
     for j in range(1, S):
-        num = (x[..., :j] * A[..., :j, j]).sum(-1)
-        s = exit_mass[..., j]
+        num = (x[:j] * A[:j, j]).sum(0)
+        s = exit_mass[j]
         big = num > s  # x_j = num / s > 1 (or s = 0): rescale so that x_j = 1
-        scale = torch.where(big, s / num.clamp_min(tiny), torch.ones_like(s))
-        x[..., :j] = x[..., :j] * scale.unsqueeze(-1)
-        x[..., j] = torch.where(big, torch.ones_like(s), num / s.clamp_min(tiny))
-    return x / x.sum(-1, keepdim=True)
+        scale = torch.where(big, s / num.clamp_min(tiny), one)
+        x[:j] *= scale
+        x[j] = torch.where(big, one, num / s.clamp_min(tiny))
+    x = x / x.sum(0, keepdim=True)
+    return x[:, : math.prod(batch)].T.reshape(*batch, S)
 
 
 def _reduction_solve(P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Solve ``(I - P) x = b`` with ``x[..., 0, :] = 0`` by GTH state reduction, for a stochastic
     irreducible ``P[..., S, S]`` and a consistent ``b[..., S, k]`` (``dᵀb = 0``). Not
-    differentiable (in-place).
+    differentiable.
 
     Each equation is used in the form ``Σ_{j≠i} P_ij (x_i - x_j) = b_i``, which needs only the
     off-diagonal entries (``1 - P_ii`` is never formed). Eliminating the last state gives the same
     form on the remaining states, with GTH's weights ``P_ij + P_in P_nj / s_n`` and
     ``b_i + P_in b_n / s_n`` (``s_n = Σ_{j<n} P_nj``), so a nearly decomposable chain (e.g.
     self-loops of probability 1 - 1e-22, where ``I - P + 1dᵀ`` is singular in float64) is solved
-    as accurately as a well-mixing one.
+    as accurately as a well-mixing one. Batch-innermost and in place, as :func:`_gth`.
     """
-    A = P.detach().clone()
-    b = b.detach().clone()
-    S = A.shape[-1]
+    batch = torch.broadcast_shapes(P.shape[:-2], b.shape[:-2])
+    S, k = P.shape[-1], b.shape[-1]
+    A, _ = _batch_last(P.expand(*batch, S, S))
+    bb, _ = _batch_last(b.expand(*batch, S, k))  # [S, k, B]
+    B = A.shape[-1]
     tiny = torch.finfo(A.dtype).tiny
-    exit_mass = torch.ones(A.shape[:-1], dtype=A.dtype, device=A.device)  # s_n, [..., S]
+    exit_mass = torch.ones(S, B, dtype=A.dtype, device=A.device)  # s_n
     for n in range(S - 1, 0, -1):
-        s = A[..., n, :n].sum(-1).clamp_min(tiny)  # [...]
-        exit_mass[..., n] = s
-        col = A[..., :n, n : n + 1]  # P_in, [..., n, 1]
-        A[..., :n, :n] = A[..., :n, :n] + col * (A[..., n : n + 1, :n] / s[..., None, None])
-        b[..., :n, :] = b[..., :n, :] + col * (b[..., n : n + 1, :] / s[..., None, None])
-    x = torch.zeros_like(b)
+        s = A[n, :n].sum(0).clamp_min(tiny)  # [B]
+        exit_mass[n] = s
+        col = A[:n, n : n + 1]  # P_in, [n, 1, B]
+        A[:n, :n].addcmul_(col, (A[n, :n] / s).unsqueeze(0))
+        bb[:n].addcmul_(col, (bb[n] / s).unsqueeze(0))
+    x = torch.zeros_like(bb)
     for n in range(1, S):
-        acc = (A[..., n, :n].unsqueeze(-1) * x[..., :n, :]).sum(-2)  # Σ_{j<n} P_nj x_j
-        x[..., n, :] = (b[..., n, :] + acc) / exit_mass[..., n, None]
-    return x
+        acc = (A[n, :n].unsqueeze(1) * x[:n]).sum(0)  # Σ_{j<n} P_nj x_j, [k, B]
+        x[n] = (bb[n] + acc) / exit_mass[n]
+    return x[..., : math.prod(batch)].permute(2, 0, 1).reshape(*batch, S, k)
 
 
 def fundamental_solve(P: torch.Tensor, d: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:

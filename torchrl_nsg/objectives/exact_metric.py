@@ -25,6 +25,8 @@ from torchrl_nsg.exact import (
     pseudo_newton_direction,
     stationary_distribution,
 )
+from torchrl_nsg.exact.analysis import sigmoid_logit_hessian
+from torchrl_nsg.exact.markov import reachability
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
 
 __all__ = ["METRICS", "STEP_RULES", "ExactMetricLoss"]
@@ -58,7 +60,7 @@ class ExactMetricLoss(LossModule):
         features: ``[*M, S, *feature_shape]`` feature table of the policy.
         metric: ``"identity"``, ``"kakade"``, ``"nsg"`` or ``"newton"`` (the pseudo-Newton metric
             -H̃ of ch. 5.5.1 (iv), see :func:`torchrl_nsg.exact.pseudo_newton_direction`; the
-            Hessian costs n backward passes per step).
+            Hessian is analytic for a :class:`SigmoidPolicy`, else n backward passes per step).
         step_rule: ``"fixed"`` or ``"metric_length"``.
         logit_bound: after each optimizer step :meth:`after_step` projects θ so that every
             |θᵀφ(s)| ≤ ``logit_bound`` (keeps every chain numerically ergodic and the metrics
@@ -136,6 +138,15 @@ class ExactMetricLoss(LossModule):
         self.register_buffer("R", R.to(dtype))
         self.register_buffer("features", features.to(dtype))
         self.register_buffer("diverged", torch.zeros(policy.population_shape, dtype=torch.bool))
+        # θ-independent per-step constants: r̄(s, a), and whether the chain on the union of the
+        # supports of p(·|s, a) has a single recurrent class — which is that of P_π for every
+        # policy with π > 0 everywhere (the support of P_π is then that union)
+        self.register_buffer("reward_mean", expected_reward(self.P, self.R), persistent=False)
+        union = (self.P > 0).any(-2).to(dtype)
+        self.register_buffer("union_ok", reachability(union).all(-2).any(-1), persistent=False)
+        # (θ, d) at the end of the last line search: the next forward starts from that θ
+        self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._stationary_before: torch.Tensor | None = None
         feats = self.features
         sigmoid = isinstance(policy, SigmoidPolicy)
         self.features_pinv = torch.linalg.pinv(feats) if sigmoid else None
@@ -166,6 +177,19 @@ class ExactMetricLoss(LossModule):
                 f"(cond < 1e10); got features {tuple(feats.shape)}"
             )
 
+    def _probs(self, features: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """π ``[..., S, A]`` for a feature table and ``theta[..., n]`` (no scores)."""
+        return self.actor_network.log_probs(features, theta.unsqueeze(-2)).exp()
+
+    def _single_class(self, pi: torch.Tensor) -> torch.Tensor:
+        """True where the chain of ``pi`` has one recurrent class; the reachability closure is
+        only computed for learners with some π(a|s) = 0 (exactly), the others use ``union_ok``."""
+        positive = (pi > 0).flatten(-2).all(-1)
+        ok = self.union_ok.expand(positive.shape)
+        if bool(positive.all()):
+            return ok
+        return torch.where(positive, ok, has_unique_recurrent_class(policy_chain(self.P, pi)))
+
     def _analyze(self) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
         """Returns ``(analysis, ∇R[..., n], direction G⁺∇R[..., n])`` in θ coordinates."""
         policy = self.actor_network
@@ -174,20 +198,33 @@ class ExactMetricLoss(LossModule):
         with torch.no_grad():
             # learners that diverged are analysed at θ = 0 and get a zero step
             theta = policy.theta.detach()
-            pi, _ = policy.table(self.features, torch.nan_to_num(theta))
-            healthy = torch.isfinite(theta).all(-1) & has_unique_recurrent_class(
-                policy_chain(self.P, pi)
-            )
+            pi = self._probs(self.features, torch.nan_to_num(theta))
+            healthy = torch.isfinite(theta).all(-1) & self._single_class(pi)
             self.diverged |= ~healthy
-            theta = torch.where(self.diverged.unsqueeze(-1), torch.zeros_like(theta), theta)
-            pi, score = policy.table(self.features, theta)
+            if bool(self.diverged.any()):
+                theta = torch.where(self.diverged.unsqueeze(-1), torch.zeros_like(theta), theta)
+                pi = self._probs(self.features, theta)
+            # d from the last line search when it ended at this very θ (same arithmetic)
+            d = None
+            cache, self._cache = self._cache, None
+            if cache is not None and cache[0].shape == theta.shape and torch.equal(cache[0], theta):
+                d = cache[1]
             if self.features_lu is None:
+                score = policy.table(self.features, theta)[1]
                 out = analyze(
-                    self.P, self.R, pi, score, rcond=self.rcond, natural=natural, check=False
+                    self.P,
+                    self.R,
+                    pi,
+                    score,
+                    rcond=self.rcond,
+                    natural=natural,
+                    check=False,
+                    stationary=d,
+                    lsd=self.metric == "nsg",
                 )
                 grad = out["policy_gradient"]
                 if self.metric == "newton":
-                    return out, grad, self._newton(theta, grad)
+                    return out, grad, self._newton(theta, grad, pi, out["stationary"])
                 return out, grad, out[key]
             # Logit coordinates u = Φθ (Φ square, invertible): ψ_u(s, a) = (1{a=0} - π(a0|s)) e_s.
             # The natural gradient is invariant under the reparameterization: w_θ = Φ⁻¹ w_u, and
@@ -199,13 +236,21 @@ class ExactMetricLoss(LossModule):
             eye = torch.eye(S, dtype=pi.dtype, device=pi.device)
             score_u = coef.unsqueeze(-1) * eye.unsqueeze(-2)  # [..., S, 2, S]
             out = analyze(
-                self.P, self.R, pi, score_u, rcond=self.rcond, natural=natural, check=False
+                self.P,
+                self.R,
+                pi,
+                score_u,
+                rcond=self.rcond,
+                natural=natural,
+                check=False,
+                stationary=d,
+                lsd=self.metric == "nsg",
             )
             grad = torch.einsum("...sk,...s->...k", self.features, out["policy_gradient"])
             if self.metric == "identity":
                 return out, grad, grad
             if self.metric == "newton":
-                return out, grad, self._newton(theta, grad)
+                return out, grad, self._newton(theta, grad, pi, out["stationary"])
             w_u = out[key]
             batch = torch.broadcast_shapes(w_u.shape[:-1], self.features_lu.shape[:-2])
             LU = self.features_lu.expand(*batch, S, S)
@@ -213,11 +258,22 @@ class ExactMetricLoss(LossModule):
             w = torch.linalg.lu_solve(LU, piv, w_u.expand(*batch, S).unsqueeze(-1)).squeeze(-1)
             return out, grad, w
 
-    def _newton(self, theta: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    def _newton(
+        self, theta: torch.Tensor, grad: torch.Tensor, pi: torch.Tensor, d: torch.Tensor
+    ) -> torch.Tensor:
         """Pseudo-Newton direction (-H̃)⁻¹∇R with the Hessian of R at ``theta`` (θ coordinates;
-        the spectral modification is not reparameterization invariant)."""
+        the spectral modification is not reparameterization invariant).
+
+        For a :class:`SigmoidPolicy` the Hessian is ``Φᵀ H_u Φ`` with the analytic logit
+        Hessian of :func:`torchrl_nsg.exact.analysis.sigmoid_logit_hessian` (two solves per
+        learner); other policies use double back-propagation (n backward passes)."""
         policy = self.actor_network
-        H = hessian(self.P, self.R, lambda th: policy.table(self.features, th)[0], theta)
+        if isinstance(policy, SigmoidPolicy):
+            H_u = sigmoid_logit_hessian(self.P, self.R, pi, d)
+            feats = self.features
+            H = feats.transpose(-1, -2) @ H_u @ feats
+        else:
+            H = hessian(self.P, self.R, lambda th: policy.table(self.features, th)[0], theta)
         w, _ = pseudo_newton_direction(H, grad.expand(H.shape[:-1]), self.newton_floor)
         return w
 
@@ -233,6 +289,7 @@ class ExactMetricLoss(LossModule):
         theta = self.actor_network.theta
         self._theta_before = theta.detach().clone()
         self._reward_before = out["average_reward"].detach().expand(self.diverged.shape)
+        self._stationary_before = out["stationary"].detach()
         loss = -(theta * w.detach()).sum()
         return TensorDict(
             {
@@ -278,25 +335,63 @@ class ExactMetricLoss(LossModule):
             self._backtrack(theta, t0, self._reward_before)
         self._reward_before = None
 
+    def _flat_tables(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(P[N, S, A, S], r̄[N, S, A], features[N, S, ...])`` over the flattened population
+        (views when every learner has its own MDP, copies when it is shared)."""
+        pop = tuple(self.diverged.shape)
+        nf = len(self.actor_network.feature_shape) + 1
+        P, rbar, feats = self.P, self.reward_mean, self.features
+        return (
+            P.expand(*pop, *P.shape[-3:]).reshape(-1, *P.shape[-3:]),
+            rbar.expand(*pop, *rbar.shape[-2:]).reshape(-1, *rbar.shape[-2:]),
+            feats.expand(*pop, *feats.shape[-nf:]).reshape(-1, *feats.shape[-nf:]),
+        )
+
     def _reward(self, theta: torch.Tensor) -> torch.Tensor:
-        pi, _ = self.actor_network.table(self.features, theta)
+        """Exact R at ``theta[*pop, n]`` -> ``[*pop]``."""
+        pi = self._probs(self.features, theta)
         d = stationary_distribution(policy_chain(self.P, pi), check=False)
-        return torch.einsum("...s,...sa,...sa->...", d, pi, expected_reward(self.P, self.R))
+        return torch.einsum("...s,...sa,...sa->...", d, pi, self.reward_mean)
 
     def _backtrack(self, theta: torch.Tensor, t0: torch.Tensor, R0: torch.Tensor) -> None:
         """Halve each learner's step until the exact R does not decrease (at most
-        ``max_backtracks`` times; then the step is rejected and counted in ``rejected_steps``)."""
-        step = theta - t0
-        t = torch.ones(R0.shape, dtype=theta.dtype, device=theta.device)
-        accepted = torch.zeros(R0.shape, dtype=torch.bool, device=theta.device)
-        tol = 1e-12 * (R0.abs() + 1.0)
+        ``max_backtracks`` times; then the step is rejected and counted in ``rejected_steps``).
+
+        Each halving re-evaluates only the learners not yet accepted. The stationary
+        distributions at the final θ are kept for the next ``forward`` (which starts there)."""
+        pop, n = R0.shape, theta.shape[-1]
+        S = self.P.shape[-1]
+        step = (theta - t0).reshape(-1, n)
+        t0f, R0f = t0.reshape(-1, n), R0.reshape(-1)
+        P, rbar, feats = self._flat_tables()
+        t = torch.ones(R0f.shape, dtype=theta.dtype, device=theta.device)
+        accepted = torch.zeros(R0f.shape, dtype=torch.bool, device=theta.device)
+        tol = 1e-12 * (R0f.abs() + 1.0)
+        d_before = self._stationary_before
+        d_final = (
+            d_before.expand(*pop, S).reshape(-1, S).clone()
+            if d_before is not None
+            else torch.zeros(R0f.shape[0], S, dtype=theta.dtype, device=theta.device)
+        )
         for _ in range(self.max_backtracks + 1):
-            cand = t0 + t.unsqueeze(-1) * step
-            ok = ~accepted & (self._reward(cand) >= R0 - tol)
-            accepted |= ok
+            idx = (~accepted).nonzero().squeeze(-1)
+            if idx.numel() == accepted.numel():  # everyone: no gathers
+                cand = t0f + t.unsqueeze(-1) * step
+                P_k, rbar_k, feats_k = P, rbar, feats
+            else:
+                cand = t0f[idx] + t[idx].unsqueeze(-1) * step[idx]
+                P_k, rbar_k, feats_k = P[idx], rbar[idx], feats[idx]
+            pi = self._probs(feats_k, cand)
+            d = stationary_distribution(policy_chain(P_k, pi), check=False)
+            R_c = torch.einsum("...s,...sa,...sa->...", d, pi, rbar_k)
+            ok = R_c >= R0f[idx] - tol[idx]
+            accepted[idx[ok]] = True
+            d_final[idx[ok]] = d[ok]
             if bool(accepted.all()):
                 break
             t = torch.where(accepted, t, 0.5 * t)
         t = torch.where(accepted, t, torch.zeros_like(t))
-        self.rejected_steps += (~accepted).long()
-        theta.copy_(t0 + t.unsqueeze(-1) * step)
+        self.rejected_steps += (~accepted).long().reshape(pop)
+        theta.copy_(t0 + t.reshape(pop).unsqueeze(-1) * (theta - t0))
+        if d_before is not None:
+            self._cache = (theta.detach().clone(), d_final.reshape(*pop, S))
