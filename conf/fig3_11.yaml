@@ -8,7 +8,7 @@ defaults:
 
 figure: fig3_11
 algos:
-  extended NTD:
+  extended_NTD:
     algo: extended_ntd
     rbf: [5, 5]
     beta: 0.99997
@@ -17,7 +17,7 @@ algos:
     alpha_v: 0.05
     lam_v: 0.95
     alpha_b: 0.0001
-  extended NTD*:
+  extended_NTD_star:
     algo: extended_ntd_star
     rbf: [5, 5]
     beta: 0.99997

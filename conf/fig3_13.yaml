@@ -8,7 +8,7 @@ defaults:
 
 figure: fig3_13
 algos:
-  fixed 10 units:
+  fixed_10_units:
     algo: extended_ntd
     rbf: [5, 5]
     beta: 0.99997
@@ -18,7 +18,7 @@ algos:
     lam_v: 0.95
     alpha_b: 0.0001
     n_hidden: 10
-  adjusted (Algorithm 3):
+  adjusted_alg3:
     algo: extended_ntd
     rbf: [5, 5]
     beta: 0.99997
