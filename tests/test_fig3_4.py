@@ -140,3 +140,80 @@ def test_entry_point_writes_figure(tmp_path):
     assert bad.returncode == 2 and "config error" in bad.stderr and "n_runs" in bad.stderr
     bad = subprocess.run([*cmd, "+colour=red"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "colour" in bad.stderr
+
+
+def test_nac_basis_spans_the_joint_features():
+    from torchrl_nsg.experiments.fig3_4 import nac_basis
+    from torchrl_nsg.modules import SigmoidPolicy
+
+    phi = random_features(4, 15, torch.Generator().manual_seed(5))
+    Q = nac_basis(phi)
+    assert Q.shape == (4, 30, 4)
+    torch.testing.assert_close(
+        Q.transpose(-1, -2) @ Q, torch.eye(4, dtype=Q.dtype).expand(4, 4, 4), rtol=0, atol=1e-12
+    )
+    policy = SigmoidPolicy(15, population_shape=(4,), theta0=initial_theta(phi))
+    for s in (0, 1):
+        for a in (0, 1):
+            obs = phi[:, s]
+            x = torch.cat([policy.score(obs, torch.full((4,), a)).detach(), obs], -1)
+            res = x - (Q @ (Q.transpose(-1, -2) @ x.unsqueeze(-1))).squeeze(-1)
+            assert float(res.abs().max()) <= 1e-12
+
+
+@pytest.mark.parametrize("n", [5, 15])
+def test_nac_subspace_run_equals_full_solve_run(n):
+    """Same seed, same features: the subspace solve (default) and the full 2n×2n SVD solve give
+    the same runs up to rounding, with one known exception. Their estimates agree to ~1e-13
+    relative (tests/test_nac_subspace.py), but while a run has only seen s₁'s self-loop the exact
+    ŵ is 0 and both solvers return rounding noise (‖ŵ‖ ~ 1e-11) whose direction decides Peters'
+    angle test; a noise ŵ confined to span{φ} (subspace) or spread over Rⁿ (full) can then pass
+    the test at different steps, and one genuine update is taken by one solver only. Observed
+    over these 6 runs × 300 steps: first-success steps identical in 6/6 runs at both n; final
+    logits equal to ≤ 5.5e-7 in 6/6 runs at n = 5 and 5/6 at n = 15 (run 0: 0.037, one such
+    update at step 6). Asserted: ≥ 5/6 equal first-success steps and ≥ 5/6 runs within 1e-5."""
+    base = dict(
+        n_runs=6,
+        max_steps=300,
+        s1_below=50.0,
+        s2_above=-1.5,
+        nac_alpha_theta=0.01,
+        algorithms=["NAC"],
+        plot=False,
+    )
+    phi = random_features(6, n, torch.Generator().manual_seed(n))
+    sub = simulate("NAC", phi, Fig34Config(**base), seed=4)
+    full = simulate("NAC", phi, Fig34Config(**base, nac_basis=False), seed=4)
+    assert int((sub["first_success"] == full["first_success"]).sum()) >= 5
+    assert int((sub["first_success"] > 0).sum()) >= 2  # some successes, so steps are compared
+    gap = (sub["final_logits"] - full["final_logits"]).abs().max(-1).values
+    assert int((gap <= 1e-5).sum()) >= 5, gap
+
+
+def test_run_reports_the_full_solve_cost(tmp_path):
+    cfg = Fig34Config(dims=[5], n_runs=3, max_steps=40, nac_full_timing_steps=10, plot=False)
+    entry = run(cfg, tmp_path)["per_n"]["5"]
+    nac, ntd = entry["NAC"], entry["NTD"]
+    assert nac["nac_solver"] == "subspace" and nac["full_timing_steps"] == 10
+    assert ntd["nac_solver"] is None and ntd["full_timing_steps"] is None
+    assert ntd["thesis_wall_per_run_step_s"] == ntd["wall_per_run_step_s"]
+    ratio = entry["ratio_NAC_over_NTD"]
+    assert math.isclose(
+        ratio["wall_per_step"], nac["thesis_wall_per_run_step_s"] / ntd["wall_per_run_step_s"]
+    )
+    assert math.isclose(
+        ratio["wall_per_step_as_run"], nac["wall_per_run_step_s"] / ntd["wall_per_run_step_s"]
+    )
+    cfg = Fig34Config(dims=[5], n_runs=3, max_steps=20, nac_basis=False, plot=False)
+    nac = run(cfg, tmp_path / "full")["per_n"]["5"]["NAC"]
+    assert nac["nac_solver"] == "full" and nac["full_timing_steps"] is None
+    assert nac["thesis_wall_per_run_step_s"] == nac["wall_per_run_step_s"]
+
+
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [({"nac_full_timing_steps": 0}, "nac_full_timing_steps"), ({"nac_basis": "yes"}, "nac_basis")],
+)
+def test_bad_nac_solver_config(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        Fig34Config(**kwargs)

@@ -11,6 +11,27 @@ is π(self|s) = σ(θᵀφ(s)), θ ∈ Rⁿ. Meta-parameters (Table 3.3): NTD γ
 relative singular-value cutoff 1e-10, an update candidate every step, Peters' angle criterion).
 Both learners update per step (T = 1), as in the thesis.
 
+**NAC's solve** (``nac_basis``). The thesis's NAC solves the (d+e)×(d+e) = 2n×2n LSTD-Q system
+at every step: an SVD of a 200×200 matrix per step and run at n = 100 (~0.25 s per step for 30
+runs, ~11 h for the figure on one core). Every joint feature x(s, a) = [ψ(s, a); φ(s)] of this
+task lies in the 4-dim span of Q = blockdiag(orth{φ(s₁), φ(s₂)}, orth{φ(s₁), φ(s₂)}) (ψ(s, a)
+= (1{a = self} − π(self|s)) φ(s) for the sigmoid policy), so with ``nac_basis = true`` (the
+default) each run's NAC keeps its statistics in those coordinates (``NACLoss(basis=Q)``, 4×4,
+:func:`nac_basis`) and solves A⁺b = Q Ã⁺ b̃. That is the same minimum-norm estimate as the full
+solve with the 1e-10 cutoff, without the rounding noise the cutoff removes; the two agree to
+~1e-13 relative while that noise is below the cutoff (``tests/test_nac_subspace.py``). With
+β = .999 (an effective memory of ~1000 steps) the noise does not grow with the run length
+(measured at n = 100, fixed θ0: 5th singular value 6.6e-15·σ_max after 5000 steps, 7.8e-15
+after 20 000; at β = 1 it grows linearly, 1.1e-14 to 4.9e-14), so the full solve keeps the
+exact rank over the 50 000 steps and the learning curves are those of the thesis's algorithm
+(run by run until the angle test meets a ŵ that is exactly 0 and computed as rounding noise,
+see ``NACLoss``; in distribution after). ``nac_basis = false`` runs the full SVD solve.
+Either way fig 3.5's *computational time* must be the thesis algorithm's, so the full solve's
+per-step cost is always measured: a population of the full NAC on the same features runs
+``nac_full_timing_steps`` steps (default 300) from θ0, and its amortized per-step cost is the
+``thesis_wall_per_run_step_s`` of the NAC row, used for ``median_time_to_success_s`` and the
+NAC/NTD wall-time ratio (the subspace solve's own cost is reported beside it).
+
 Figure 3.4 is the success rate per n; figure 3.5 (a) the computational time and (b) the time
 steps to success, over the successful runs only.
 
@@ -33,6 +54,10 @@ steps to success, over the successful runs only.
   ``wall_per_run_step_s = wall_s / (steps run · N)``; the time to success of a run is its step
   count times that cost (``median_time_to_success_s``). NTD and NAC of one n are timed in the same
   process, one after the other, on the same features and with the same seed.
+- NAC's cost per step hardly depends on θ (the SVD's cost is that of its size), so timing the
+  full solve over its first steps stands for the whole run; the subspace run's own cost is
+  ``wall_per_run_step_s``, the full solve's ``thesis_wall_per_run_step_s`` (for NTD the two
+  are the same number).
 - ``wall_limit_s`` (not in the thesis) caps a population's wall time; such a row is marked
   ``truncated`` and its success rate and medians cover only the ``steps_run`` steps it ran
   (a lower bound on the success rate; medians over the runs that succeeded that early).
@@ -44,6 +69,7 @@ first success step ``[N]`` (0: no success within ``max_steps``).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import time
@@ -62,6 +88,7 @@ __all__ = [
     "ALGORITHMS",
     "Fig34Config",
     "initial_theta",
+    "nac_basis",
     "random_features",
     "run",
     "simulate",
@@ -92,6 +119,11 @@ class Fig34Config:
     nac_alpha_theta: float = 0.001
     nac_angle: float | None = math.pi / 180
     nac_rcond: float = 1e-10
+    #: NAC's solve in the 4-dim span of the joint features (module docstring, "NAC's solve");
+    #: ``False``: the full 2n×2n SVD solve every step.
+    nac_basis: bool = True
+    #: steps of the full-solve NAC population timed per n (fig 3.5's computational time).
+    nac_full_timing_steps: int = 300
     #: success thresholds: θᵀφ(s₁) < ``s1_below`` and θᵀφ(s₂) > ``s2_above``.
     s1_below: float = 0.0
     s2_above: float = 5.0
@@ -107,7 +139,7 @@ class Fig34Config:
             isinstance(n, bool) or not isinstance(n, int) or n < 2 for n in self.dims
         ):
             raise ValueError(f"dims: must be a non-empty list of integers >= 2, got {self.dims!r}")
-        for name in ("n_runs", "max_steps"):
+        for name in ("n_runs", "max_steps", "nac_full_timing_steps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
@@ -127,6 +159,8 @@ class Fig34Config:
         check_in_range(
             "nac_rcond", self.nac_rcond, 0.0, 1.0, low_inclusive=False, high_inclusive=False
         )
+        if not isinstance(self.nac_basis, bool):
+            raise ValueError(f"nac_basis: must be true or false, got {self.nac_basis!r}")
         check_in_range("s1_below", self.s1_below, -50.0, 50.0)
         check_in_range("s2_above", self.s2_above, -50.0, 50.0)
         if self.wall_limit_s is not None:
@@ -147,12 +181,27 @@ def initial_theta(features: torch.Tensor) -> torch.Tensor:
     return (features.transpose(-1, -2) @ torch.linalg.solve(gram, u).unsqueeze(-1)).squeeze(-1)
 
 
+def nac_basis(features: torch.Tensor) -> torch.Tensor:
+    """Orthonormal Q ``[N, 2n, 4]`` = blockdiag(U, U) spanning every joint feature
+    [ψ(s, a); φ(s)] of the sigmoid policy on ``features[N, 2, n]`` (U ``[N, n, 2]``: an
+    orthonormal basis of span{φ(s₁), φ(s₂)}, by QR; the features are linearly independent with
+    probability 1)."""
+    u, _ = torch.linalg.qr(features.transpose(-1, -2))
+    N, n, _ = u.shape
+    Q = features.new_zeros(N, 2 * n, 4)
+    Q[:, :n, :2] = u
+    Q[:, n:, 2:] = u
+    return Q
+
+
 def success_mask(logits: torch.Tensor, cfg: Fig34Config) -> torch.Tensor:
     """``logits[N, 2]`` = θᵀφ(s₁), θᵀφ(s₂) → ``[N]`` bool: θᵀφ(s₁) < 0 and θᵀφ(s₂) > 5."""
     return (logits[:, 0] < cfg.s1_below) & (logits[:, 1] > cfg.s2_above)
 
 
-def _loss(algo: str, policy: SigmoidPolicy, cfg: Fig34Config) -> tuple[torch.nn.Module, float]:
+def _loss(
+    algo: str, policy: SigmoidPolicy, cfg: Fig34Config, features: torch.Tensor
+) -> tuple[torch.nn.Module, float]:
     if algo == "NTD":
         loss = NTDLoss(
             policy,
@@ -172,13 +221,15 @@ def _loss(algo: str, policy: SigmoidPolicy, cfg: Fig34Config) -> tuple[torch.nn.
         update_every=1,
         rcond=cfg.nac_rcond,
         angle=cfg.nac_angle,
+        basis=nac_basis(features) if cfg.nac_basis else None,
     )
     return loss, cfg.nac_alpha_theta
 
 
 def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> dict:
     """Run the population ``features[N, 2, n]`` of ``algo`` for up to ``cfg.max_steps`` per-step
-    updates (stopping when every run has succeeded).
+    updates (stopping when every run has succeeded); NAC solves in the span of
+    :func:`nac_basis` when ``cfg.nac_basis``, else the full system.
 
     Returns ``first_success [N]`` (long; the 1-based step after whose update the criterion first
     held, 0 = never), ``final_logits [N, 2]``, ``steps_run``, ``wall_s`` and ``diverged [N]``.
@@ -189,7 +240,7 @@ def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> 
     N, _, n = features.shape
     mdp = kakade_two_state()
     policy = SigmoidPolicy(n, population_shape=(N,), theta0=initial_theta(features))
-    loss, lr = _loss(algo, policy, cfg)
+    loss, lr = _loss(algo, policy, cfg, features)
     opt = torch.optim.SGD(policy.parameters(), lr=lr)
     env = FiniteMDPEnv(mdp.P, mdp.R, features, batch_size=[N], seed=seed, validate=False)
     first = torch.zeros(N, dtype=torch.long)
@@ -240,6 +291,16 @@ def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> 
     }
 
 
+def _full_timing_config(cfg: Fig34Config) -> Fig34Config:
+    """``cfg`` with NAC's full solve, run for ``nac_full_timing_steps`` steps at most."""
+    return dataclasses.replace(
+        cfg,
+        nac_basis=False,
+        max_steps=min(cfg.nac_full_timing_steps, cfg.max_steps),
+        progress=False,
+    )
+
+
 def _median(x: torch.Tensor) -> float | None:
     return None if x.numel() == 0 else float(x.double().quantile(0.5))
 
@@ -247,6 +308,7 @@ def _median(x: torch.Tensor) -> float | None:
 def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
     """Write ``fig3_4.png`` (success rate, steps to success, time to success vs n),
     ``fig3_4.csv`` (one row per algorithm and n) and ``summary.json``; return the summary."""
+    t_start = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -260,6 +322,11 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
             first = res["first_success"]
             ok = first > 0
             per_step = res["wall_s"] / (res["steps_run"] * cfg.n_runs)
+            thesis_step, timing_steps = per_step, None
+            if algo == "NAC" and cfg.nac_basis:  # time the thesis's full solve (docstring)
+                timing = simulate(algo, features, _full_timing_config(cfg), cfg.seed * 1000 + k)
+                timing_steps = timing["steps_run"]
+                thesis_step = timing["wall_s"] / (timing_steps * cfg.n_runs)
             med = _median(first[ok])
             row = {
                 "algorithm": algo,
@@ -268,11 +335,14 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
                 "success_rate": ok.double().mean().item(),
                 "median_steps": med,
                 "mean_steps": first[ok].double().mean().item() if ok.any() else None,
-                "median_time_to_success_s": None if med is None else med * per_step,
+                "median_time_to_success_s": None if med is None else med * thesis_step,
                 "wall_s": res["wall_s"],
                 "steps_run": res["steps_run"],
                 "truncated": res["steps_run"] < cfg.max_steps and not bool(ok.all()),
                 "wall_per_run_step_s": per_step,
+                "thesis_wall_per_run_step_s": thesis_step,
+                "nac_solver": None if algo != "NAC" else ("subspace" if cfg.nac_basis else "full"),
+                "full_timing_steps": timing_steps,
                 "n_diverged": int(res["diverged"].sum()),
             }
             rows.append(row)
@@ -280,7 +350,9 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
         if "NTD" in entry and "NAC" in entry:
             a, b = entry["NAC"], entry["NTD"]
             entry["ratio_NAC_over_NTD"] = {
-                "wall_per_step": a["wall_per_run_step_s"] / b["wall_per_run_step_s"],
+                # the thesis algorithm's (full-solve) cost; the run's own cost beside it
+                "wall_per_step": a["thesis_wall_per_run_step_s"] / b["wall_per_run_step_s"],
+                "wall_per_step_as_run": a["wall_per_run_step_s"] / b["wall_per_run_step_s"],
                 "median_steps": (
                     a["median_steps"] / b["median_steps"]
                     if a["median_steps"] and b["median_steps"]
@@ -307,6 +379,8 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
             "max_steps": cfg.max_steps,
             "algorithms": list(cfg.algorithms),
             "seed": cfg.seed,
+            "nac_basis": cfg.nac_basis,
+            "nac_full_timing_steps": cfg.nac_full_timing_steps,
         },
         "success_criterion": (
             f"theta^T phi(s1) < {cfg.s1_below} and theta^T phi(s2) > {cfg.s2_above} "
@@ -314,6 +388,8 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
         ),
         "per_n": per_n,
         "total_wall_s": total,
+        #: wall time of the whole run() call, full-solve timings included
+        "run_wall_s": time.perf_counter() - t_start,
         #: every population run for the full max_steps at the measured per-step cost
         "wall_s_if_all_ran_max_steps": worst,
     }

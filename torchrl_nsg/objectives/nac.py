@@ -107,6 +107,36 @@ the machine-epsilon fault of the per-step algorithm (MATLAB's, Peters' and the t
 default is ``max_pending = 1``; pass ``max_pending=DEFAULT_NAC_MAX_PENDING`` (256) for speed
 when solves are far apart.
 
+**Subspace solve (``basis``, opt-in).** When the span of every joint feature the learner can
+produce is known — on a finite MDP it is span{x(s, a), [0; φ(s)] : s, a}, and for the sigmoid
+policy ψ(s, a) = (1{a = a₀} − π(a₀|s)) φ(s) ∈ span{φ(s)}, so with S states the span has
+dimension k ≤ 2|S| whatever n is — pass an orthonormal ``basis`` Q ``[*pop, D, k]`` (or
+``[D, k]``, shared) whose columns span it. Every trace z (a sum of x's) and every difference
+d = x − γx̃' lies in span(Q), so in exact arithmetic A = Σ β^· z dᵀ = Q Ã Qᵀ and b = Q b̃ with
+Ã = QᵀAQ ``[*pop, k, k]``, b̃ = Qᵀb ``[*pop, k]``, and (Q orthonormal)
+
+    A⁺b = Q Ã⁺ b̃.
+
+The loss then keeps only Ã, b̃ (the buffers ``A``, ``b`` have shapes ``[*pop, k, k]``,
+``[*pop, k]``): per step z̃ = Qᵀz, d̃ = Qᵀd (O(Dk)) and the rank-one fold is O(k²); a solve
+is an SVD of Ã (O(k³)) with the same relative cutoff ``rcond`` on Ã's singular values (which
+are A's nonzero ones), mapped back as [ŵ; v̂] = Q x̃. The trace z itself stays in R^D
+(O(D) per step). The result is the minimum-norm solution of the full problem with the
+rounding noise outside span(Q) removed: the "exact" answer that the cutoff of the full solve
+tries to approximate (equal to the full NAC's within rounding whenever the full solve's noise is
+below the cutoff; ``tests/test_nac_subspace.py``). It needs the features' span to be known (finite
+MDPs); if some x or [0; φ(s')] left span(Q), the projection would silently change the
+estimator, so the first consumed slice is checked (residual ‖x − QQᵀx‖ ≤ tol·max(1, ‖x‖), tol =
+1e-8 in float64 and 1000 ulps of the coarser of Q's and the statistics' dtypes otherwise;
+``ValueError`` naming ``basis`` otherwise). Q is validated at construction (shape, finite,
+QᵀQ = I within the same tolerance). Every other option (λ, β, ``update_every``, episode ends,
+``terminated``, ``angle``, ``max_pending``) acts on z and d before the projection and commutes
+with it, so all combine with ``basis``; ``rank`` reports the numerical rank of Ã. One
+difference is not rounding-small: where the exact ŵ is 0 (the two-state task before a run has
+seen an action contrast) both solves return rounding noise (‖ŵ‖ ~ 1e-11), in span(Q) here and
+in R^D there, and Peters' angle test may pass on it in one and not the other, so closed-loop
+runs with ``angle`` agree step by step only until such a tie (``tests/test_fig3_4.py``).
+
 **Shapes.** θ and ŵ are ``[*population, d]``, v̂ ``[*population, e]``; a slice is
 ``[*population, *rest, T]`` (``*rest``: chains of one learner, each with its own trace, see
 :mod:`torchrl_nsg.modules.value_critic`).
@@ -134,6 +164,15 @@ DEFAULT_NAC_RCOND = 1e-10
 #: Steps whose rank-one increments may wait before they are folded into A, b when deferring
 #: (``max_pending``; the default of ``NACLoss`` is 1, see "Deferred rank-one updates").
 DEFAULT_NAC_MAX_PENDING = 256
+
+
+#: Tolerance of the orthonormality check QᵀQ = I of ``basis`` and of the span check (float64;
+#: 1000 ulps for lower precisions, see :func:`_basis_tol`).
+_BASIS_TOL = 1e-8
+
+
+def _basis_tol(dtype: torch.dtype) -> float:
+    return max(_BASIS_TOL, 1000.0 * torch.finfo(dtype).eps)
 
 
 def _pinv_solve(
@@ -172,9 +211,14 @@ class NACLoss(LossModule):
             fold at every step (the per-step recursion's rounding, in one pass over A);
             ``DEFAULT_NAC_MAX_PENDING`` (256) when solves are far apart (the pendulum's
             episode-end solves). The statistics do not depend on it beyond rounding.
+        basis: optional orthonormal Q ``[*population, D, k]`` or ``[D, k]`` (D = d + e,
+            1 ≤ k ≤ D) spanning every x(s, a) = [ψ; φ(s)] and [0; φ(s')]: keep the statistics
+            in its coordinates (module docstring, "Subspace solve"). ``None`` (default): the
+            full D×D statistics.
 
-    Attributes ``A`` ``[*pop, D, D]`` and ``b`` ``[*pop, D]`` (D = d + e) fold the pending
-    steps when read, as do ``state_dict()`` and :meth:`flush`.
+    Attributes ``A`` ``[*pop, D, D]`` and ``b`` ``[*pop, D]`` (D = d + e; with ``basis``
+    Ã = QᵀAQ ``[*pop, k, k]`` and b̃ = Qᵀb ``[*pop, k]``) fold the pending steps when read, as do
+    ``state_dict()`` and :meth:`flush`.
 
     Output keys: ``loss_actor`` (scalar; gradient −Σ_updates ŵ); per learner ``npg_estimate`` the
     ŵ of the last solve ``[*pop, d]`` (zeros before any), ``value_weights`` v̂ ``[*pop, e]``,
@@ -223,6 +267,7 @@ class NACLoss(LossModule):
         angle: float | None = None,
         update: bool = True,
         max_pending: int = 1,
+        basis: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
@@ -282,8 +327,16 @@ class NACLoss(LossModule):
                 )
         self.n_score, self.n_value = d, e
         D = d + e
-        self.register_buffer("A", torch.zeros((*pop, D, D), dtype=dtype))
-        self.register_buffer("b", torch.zeros((*pop, D), dtype=dtype))
+        if basis is None:
+            S = D
+            self.basis = None
+        else:
+            Q = self._check_basis(basis, pop, D)
+            S = Q.shape[-1]
+            self.register_buffer("basis", Q.to(dtype).expand(*pop, D, S).contiguous())
+            self._span_tol = max(_basis_tol(Q.dtype), _basis_tol(dtype))
+        self.register_buffer("A", torch.zeros((*pop, S, S), dtype=dtype))
+        self.register_buffer("b", torch.zeros((*pop, S), dtype=dtype))
         #: traces ``[*pop, *rest, d+e]`` (chain dims fixed by the first slice).
         self.register_buffer("z", torch.zeros((*pop, D), dtype=dtype))
         #: last solution [ŵ; v̂].
@@ -296,6 +349,46 @@ class NACLoss(LossModule):
         #: (allocated at the first slice; not part of the state dict, which is taken flushed).
         for name in ("_pend_z", "_pend_d", "_pend_r"):
             self.register_buffer(name, torch.zeros(0, dtype=dtype), persistent=False)
+
+    @staticmethod
+    def _check_basis(basis: torch.Tensor, pop: torch.Size, D: int) -> torch.Tensor:
+        """Validate ``basis`` (shape ``[*pop, D, k]`` or ``[D, k]``, finite, QᵀQ = I)."""
+        if not isinstance(basis, torch.Tensor) or not basis.is_floating_point():
+            raise ValueError(
+                f"basis: expected a floating-point tensor or None, got {type(basis).__name__}"
+            )
+        shape = tuple(basis.shape)
+        ok_lead = basis.dim() == 2 or tuple(basis.shape[:-2]) == tuple(pop)
+        if basis.dim() < 2 or not ok_lead or shape[-2] != D or not 1 <= shape[-1] <= D:
+            raise ValueError(
+                f"basis: expected shape {(*pop, D, 'k')} or {(D, 'k')} with 1 <= k <= {D} "
+                f"(D = d + e), got {shape}"
+            )
+        Q = basis.detach().double()
+        if not bool(torch.isfinite(Q).all()):
+            raise ValueError("basis: has non-finite entries")
+        eye = torch.eye(shape[-1], dtype=Q.dtype, device=Q.device)
+        err = float((Q.transpose(-1, -2) @ Q - eye).abs().max())
+        tol = _basis_tol(basis.dtype)
+        if err > tol:
+            raise ValueError(
+                f"basis: columns must be orthonormal, max |Q^T Q - I| = {err:.3g} > {tol:.3g}"
+            )
+        return basis.detach()
+
+    def _check_span(self, x: torch.Tensor, what: str) -> None:
+        """Raise if some rows ``x [P, M, D]`` leave span(Q) (relative residual > tol)."""
+        Q = self._buffers["basis"].reshape(x.shape[0], x.shape[-1], -1)
+        res = x - (x @ Q) @ Q.transpose(-1, -2)
+        scale = x.norm(dim=-1).clamp_min(1.0)
+        worst = float((res.norm(dim=-1) / scale).max()) if x.numel() else 0.0
+        tol = self._span_tol
+        if not worst <= tol:
+            raise ValueError(
+                f"basis: does not span the joint features {what} (relative residual "
+                f"{worst:.3g} > {tol:.3g}); it must span every x(s, a) = [psi; phi(s)] "
+                "and [0; phi(s')]"
+            )
 
     def __getattr__(self, name: str):
         # Reading ``A`` or ``b`` folds the pending steps first (they are then current).
@@ -363,7 +456,7 @@ class NACLoss(LossModule):
 
     def _ensure_trace(self, batch: torch.Size) -> None:
         A = self._buffers["A"]  # (not self.A: that would fold the pending steps)
-        want = (*batch, A.shape[-1])
+        want = (*batch, self.n_score + self.n_value)
         if self.z.shape == want:
             return
         if int(self.steps) != 0:
@@ -425,6 +518,13 @@ class NACLoss(LossModule):
         pend_z, pend_d, pend_r = (self._buffers[n] for n in ("_pend_z", "_pend_d", "_pend_r"))
         K = pend_z.shape[1]
         steps = int(self.steps)
+        D = self.n_score + self.n_value
+        Q = None if self.basis is None else self._buffers["basis"].reshape(P, D, -1)
+        if Q is not None and steps == 0:
+            xs = torch.cat([psi, obs], -1).reshape(P, -1, D)
+            self._check_span(xs, "x(s, a) = [psi; phi(s)]")
+            nx = torch.cat([torch.zeros_like(psi), nxt], -1).reshape(P, -1, D)
+            self._check_span(nx, "[0; phi(s')]")
         for t in range(T):
             x_t = torch.cat([psi[..., t, :], obs[..., t, :]], -1)
             boot = self.gamma * nxt[..., t, :]
@@ -432,10 +532,16 @@ class NACLoss(LossModule):
                 boot = torch.where(term[..., t, None], 0.0, boot)
             j = self._n_pending
             z.mul_(gl).add_(x_t)
-            pend_z[:, j].copy_(z.reshape(P, C, -1))
-            dj = pend_d[:, j]
-            dj.copy_(x_t.reshape(P, C, -1))
-            dj[..., self.n_score :] -= boot.reshape(P, C, -1)
+            if Q is None:
+                pend_z[:, j].copy_(z.reshape(P, C, -1))
+                dj = pend_d[:, j]
+                dj.copy_(x_t.reshape(P, C, -1))
+                dj[..., self.n_score :] -= boot.reshape(P, C, -1)
+            else:  # z̃ = Qᵀz, d̃ = Qᵀx − γ Q_vᵀ φ(s') ``[P, C, k]``
+                pend_z[:, j].copy_(torch.bmm(z.reshape(P, C, D), Q))
+                dj = torch.bmm(x_t.reshape(P, C, D), Q)
+                dj -= torch.bmm(boot.reshape(P, C, -1), Q[:, self.n_score :])
+                pend_d[:, j].copy_(dj)
             pend_r[:, j].copy_(rew[..., t].reshape(P, C))
             self._n_pending = j + 1
             steps += 1
@@ -473,11 +579,14 @@ class NACLoss(LossModule):
         return cos >= math.cos(self.angle)
 
     def _solve(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """[ŵ; v̂] = A⁺b per learner (non-finite statistics give NaN for that learner only)."""
+        """[ŵ; v̂] = A⁺b (with ``basis``: Q Ã⁺ b̃) per learner (non-finite statistics give NaN
+        for that learner only)."""
         ok = torch.isfinite(self.A).flatten(-2).all(-1) & torch.isfinite(self.b).all(-1)
         A = torch.where(ok[..., None, None], self.A, 0.0)
         b = torch.where(ok[..., None], self.b, 0.0)
         x, rank = _pinv_solve(A, b, self.rcond)
+        if self.basis is not None:  # [ŵ; v̂] = Q x̃
+            x = (self._buffers["basis"] @ x.unsqueeze(-1)).squeeze(-1)
         return torch.where(ok.unsqueeze(-1), x, torch.nan), rank
 
     def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
