@@ -147,3 +147,33 @@ def test_nac_feature_map_equals_mapped_observation():
     torch.testing.assert_close(a.A[..., d:, d:], 4.0 * b.A[..., d:, d:], rtol=1e-13, atol=1e-13)
     torch.testing.assert_close(a.b[..., d:], 2.0 * b.b[..., d:], rtol=1e-13, atol=1e-13)
     assert oa["value_weights"].shape == (*policy.population_shape, d)
+
+
+def test_analytic_b2_matches_gaussian_moments():
+    """Extended NTD*'s b₂(s, ŵ) = E{‖ψ‖² ŵᵀψ | s} / E{‖ψ‖² | s} for the Gaussian MLP policy:
+    the closed form against 400 000 sampled actions per state (4 states). The Monte Carlo ratio
+    has a relative standard error ≈ 0.5 % here; tolerance 3 %."""
+    from torchrl_nsg.modules import GaussianMLPPolicy, NormalizedRBF
+
+    gen = torch.Generator().manual_seed(0)
+    policy = GaussianMLPPolicy(3, 10, generator=gen, sigma_min=0.3)
+    rbf = NormalizedRBF((3, 3))
+    critic = TDLambdaValueCritic(
+        rbf.n_features, alpha_v=0.05, gamma=0.98, feature_map=rbf.from_observation
+    )
+    loss = ExtendedNTDLoss(policy, critic, gamma=0.98, b2="analytic")
+    x = torch.tensor([0.3, 2.0, -1.0, 3.1], dtype=torch.float64)
+    v = torch.tensor([0.5, -2.0, 4.0, 0.0], dtype=torch.float64)
+    obs = torch.stack([v, x.sin(), x.cos()], -1)  # [4, 3]
+    w = torch.randn(policy.n_params, dtype=torch.float64, generator=gen)
+    exact = loss.analytic_b2(obs, w)  # [4]
+    M = 400_000
+    with torch.no_grad():
+        mu, sigma = policy.mean_std(obs)  # [4], [4]
+        u = mu + sigma * torch.randn(M, 4, dtype=torch.float64, generator=gen)
+        psi = policy.score(obs.expand(M, 4, 3), u.unsqueeze(-1))  # [M, 4, d]
+        exact = exact.detach()
+    sq = (psi * psi).sum(-1)
+    mc = (sq * (psi @ w)).mean(0) / sq.mean(0)
+    torch.testing.assert_close(exact, mc, rtol=0.03, atol=0.03 * exact.abs().max().item())
+    assert exact.abs().min() > 1e-3  # the comparison is not between zeros
