@@ -14,6 +14,7 @@ __all__ = [
     "check_distribution_tensor",
     "check_features",
     "check_in_range",
+    "check_int",
     "check_positive",
     "check_probabilities",
     "check_transition_tensor",
@@ -53,6 +54,23 @@ def check_positive(name: str, value: float, *, allow_zero: bool = False) -> floa
     return check_in_range(
         name, value, 0.0, math.inf, low_inclusive=allow_zero, high_inclusive=False
     )
+
+
+def check_int(name: str, value: object, low: int, *, strict: bool = True) -> int:
+    """Refuse anything but an integer ``>= low`` (bools are refused); return it as int.
+
+    ``strict`` (config fields) accepts only ``int`` objects; otherwise (constructor arguments)
+    any integral number, e.g. ``3.0`` or a numpy integer, is accepted."""
+    if strict:
+        ok = isinstance(value, int) and not isinstance(value, bool) and value >= low
+    else:
+        try:
+            ok = not isinstance(value, bool) and int(value) == value and int(value) >= low
+        except (TypeError, ValueError, OverflowError):
+            ok = False
+    if not ok:
+        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+    return int(value)
 
 
 def per_learner(

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 
 __all__ = [
     "AlgoConfig",
@@ -37,11 +37,6 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
         raise ValueError(f"{name}: must be one of {list(choices)}, got {value!r}")
 
 
-def _check_int(name: str, value: int, low: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
-
-
 @dataclass
 class EnvConfig:
     """A finite MDP task and its population.
@@ -62,10 +57,10 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         _check_choice("env.name", self.name, ENV_NAMES)
-        _check_int("env.n_states", self.n_states, 2)
-        _check_int("env.population", self.population, 1)
-        _check_int("env.steps", self.steps, 1)
-        _check_int("env.seed", self.seed, 0)
+        check_int("env.n_states", self.n_states, 2)
+        check_int("env.population", self.population, 1)
+        check_int("env.steps", self.steps, 1)
+        check_int("env.seed", self.seed, 0)
         check_in_range("env.theta0_std", self.theta0_std, 0.0, float("inf"), high_inclusive=False)
         check_in_range("env.success_threshold", self.success_threshold, 0.0, 1.0)
 
@@ -96,7 +91,7 @@ class LoggerConfig:
 
     def __post_init__(self) -> None:
         _check_choice("logger.backend", self.backend, LOGGER_NAMES)
-        _check_int("logger.log_every", self.log_every, 1)
+        check_int("logger.log_every", self.log_every, 1)
 
 
 @dataclass
@@ -119,9 +114,9 @@ class TrainConfig:
             raise ValueError("envs: at least one env is needed")
         if not self.algos:
             raise ValueError("algos: at least one algo is needed")
-        _check_int("record_every", self.record_every, 1)
-        _check_int("threads", self.threads, 0)
-        _check_int("checkpoint_every", self.checkpoint_every, 0)
+        check_int("record_every", self.record_every, 1)
+        check_int("threads", self.threads, 0)
+        check_int("checkpoint_every", self.checkpoint_every, 0)
 
 
 def register_configs() -> None:

@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from torchrl_nsg._validation import check_in_range
+from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.envs.generators import torus
 from torchrl_nsg.exact import analyze, policy_chain, stationary_distribution
 from torchrl_nsg.modules import SigmoidPolicy
@@ -59,12 +59,6 @@ __all__ = [
 ]
 
 DTYPE = torch.float64
-
-
-def _check_int(name: str, value: object, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name}: must be an integer >= {minimum}, got {value!r}")
-    return value
 
 
 @dataclass
@@ -90,13 +84,13 @@ class Fig41Config:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        _check_int("states_a", self.states_a, 3)
-        _check_int("steps_a", self.steps_a, 1)
-        _check_int("states", self.states, 3)
-        _check_int("n_runs", self.n_runs, 1)
-        _check_int("steps", self.steps, 1)
-        _check_int("n_checkpoints", self.n_checkpoints, 1)
-        _check_int("seed", self.seed, 0)
+        check_int("states_a", self.states_a, 3)
+        check_int("steps_a", self.steps_a, 1)
+        check_int("states", self.states, 3)
+        check_int("n_runs", self.n_runs, 1)
+        check_int("steps", self.steps, 1)
+        check_int("n_checkpoints", self.n_checkpoints, 1)
+        check_int("seed", self.seed, 0)
         if not self.lams:
             raise ValueError("lams: must list at least one λ")
         for i, lam in enumerate(self.lams):
@@ -104,7 +98,7 @@ class Fig41Config:
         if not self.feature_sets:
             raise ValueError("feature_sets: must name at least one feature dimension")
         for name, e in self.feature_sets.items():
-            _check_int(f"feature_sets.{name}", e, 1)
+            check_int(f"feature_sets.{name}", e, 1)
             if e > self.states:
                 raise ValueError(
                     f"feature_sets.{name}: at most states = {self.states} features (Ω* needs "

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range
+from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.envs.generators import gamma_trap_three_state
 from torchrl_nsg.exact import analyze, discounted
 from torchrl_nsg.experiments.fig4_1 import checkpoints, simulate_chains, transitions
@@ -63,12 +63,6 @@ _LABELS = {
 }
 
 
-def _check_int(name: str, value: object, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name}: must be an integer >= {minimum}, got {value!r}")
-    return value
-
-
 @dataclass
 class Fig43Config:
     """Population size, steps, checkpoints, estimators and the comparators' discount γ."""
@@ -86,10 +80,10 @@ class Fig43Config:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        _check_int("n_runs", self.n_runs, 1)
-        _check_int("steps", self.steps, 1)
-        _check_int("n_checkpoints", self.n_checkpoints, 1)
-        _check_int("seed", self.seed, 0)
+        check_int("n_runs", self.n_runs, 1)
+        check_int("steps", self.steps, 1)
+        check_int("n_checkpoints", self.n_checkpoints, 1)
+        check_int("seed", self.seed, 0)
         bad = [e for e in self.estimators if e not in ESTIMATORS]
         if bad or not self.estimators:
             raise ValueError(f"estimators: must be among {list(ESTIMATORS)}, got {self.estimators}")

@@ -57,7 +57,7 @@ from tensordict.nn import InteractionType
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.modules.score_policy import ScorePolicy
 
 __all__ = ["GaussianMLPPolicy"]
@@ -111,10 +111,10 @@ class GaussianMLPPolicy(ScorePolicy):
         scale_key: str = "scale",
     ) -> None:
         super().__init__()
-        self.n_inputs = _check_int("n_inputs", n_inputs, 1)
-        self.n_hidden = _check_int("n_hidden", n_hidden, 0)
+        self.n_inputs = check_int("n_inputs", n_inputs, 1, strict=False)
+        self.n_hidden = check_int("n_hidden", n_hidden, 0, strict=False)
         max_hidden = self.n_hidden if max_hidden is None else max_hidden
-        self.max_hidden = _check_int("max_hidden", max_hidden, max(self.n_hidden, 1))
+        self.max_hidden = check_int("max_hidden", max_hidden, max(self.n_hidden, 1), strict=False)
         self.sigma_min = check_positive("sigma_min", sigma_min)
         self.sigma_max = check_in_range(
             "sigma_max",
@@ -375,13 +375,3 @@ class GaussianMLPPolicy(ScorePolicy):
         W2[..., :, : self.max_hidden].masked_fill_(slot[..., None, :], 0.0)
         self.n_active.add_(sel.long())
         return self.n_active.clone()
-
-
-def _check_int(name: str, value, low: int) -> int:
-    try:
-        ok = not isinstance(value, bool) and int(value) == value and int(value) >= low
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
-    return int(value)

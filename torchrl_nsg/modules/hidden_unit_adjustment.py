@@ -95,19 +95,9 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from torchrl_nsg._validation import check_positive
+from torchrl_nsg._validation import check_int, check_positive
 
 __all__ = ["HiddenUnitAdjuster"]
-
-
-def _check_int(name: str, value, low: int) -> int:
-    try:
-        ok = not isinstance(value, bool) and int(value) == value and int(value) >= low
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
-    return int(value)
 
 
 class HiddenUnitAdjuster(nn.Module):
@@ -141,10 +131,10 @@ class HiddenUnitAdjuster(nn.Module):
         dtype: torch.dtype = torch.float64,
     ) -> None:
         super().__init__()
-        self.k = _check_int("k", k, 1)
+        self.k = check_int("k", k, 1, strict=False)
         self.c_max = check_positive("c_max", c_max)
-        self.chi_max = _check_int("chi_max", chi_max, 1)
-        self.e_max = _check_int("e_max", e_max, 1)
+        self.chi_max = check_int("chi_max", chi_max, 1, strict=False)
+        self.e_max = check_int("e_max", e_max, 1, strict=False)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype: expected a floating point dtype, got {dtype}")
         try:

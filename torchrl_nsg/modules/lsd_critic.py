@@ -78,9 +78,9 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from torchrl_nsg._validation import check_in_range
+from torchrl_nsg._validation import check_in_range, check_int
 
-__all__ = ["LSDCritic"]
+__all__ = ["LSDCritic", "resolve_lsd_critic"]
 
 NestedKey = str | tuple[str, ...]
 
@@ -94,16 +94,6 @@ def _check_key(name: str, key: object) -> NestedKey:
     if not ok:
         raise ValueError(f"{name}: expected a non-empty str or tuple of str, got {key!r}")
     return key
-
-
-def _check_int(name: str, value: object, minimum: int) -> int:
-    try:
-        ok = int(value) == value and int(value) >= minimum
-    except (TypeError, ValueError):
-        ok = False
-    if isinstance(value, bool) or not ok:
-        raise ValueError(f"{name}: must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 class LSDCritic(nn.Module):
@@ -168,8 +158,8 @@ class LSDCritic(nn.Module):
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
-        e = _check_int("n_features", n_features, 1)
-        d = _check_int("n_params", n_params, 1)
+        e = check_int("n_features", n_features, 1, strict=False)
+        d = check_int("n_params", n_params, 1, strict=False)
         self.n_features, self.n_params = e, d
         self.lam = check_in_range("lam", lam, 0.0, 1.0, high_inclusive=False)
         self.beta = check_in_range("beta", beta, 0.0, 1.0)
@@ -188,8 +178,10 @@ class LSDCritic(nn.Module):
         if not isinstance(recursive, bool):
             raise ValueError(f"recursive: expected a bool, got {recursive!r}")
         self.use_recursive = recursive
-        self.min_steps = 2 * e if min_steps is None else _check_int("min_steps", min_steps, 1)
-        self.check_every = _check_int("check_every", check_every, 1)
+        self.min_steps = (
+            2 * e if min_steps is None else check_int("min_steps", min_steps, 1, strict=False)
+        )
+        self.check_every = check_int("check_every", check_every, 1, strict=False)
         self.switch_rcond = check_in_range(
             "switch_rcond", switch_rcond, 0.0, 1.0, low_inclusive=False
         )
@@ -443,3 +435,56 @@ class LSDCritic(nn.Module):
             f"n_features={self.n_features}, n_params={self.n_params}, lam={self.lam}, "
             f"beta={self.beta}, sign={self.sign!r}, population_shape={tuple(self.population_shape)}"
         )
+
+
+def resolve_lsd_critic(
+    actor_network,
+    lsd_critic: LSDCritic | None,
+    chain_shape: Sequence[int],
+    *,
+    lam: float,
+    beta: float,
+    sign: str,
+) -> LSDCritic:
+    """The LSD critic of a loss: ``lsd_critic`` checked against ``actor_network`` (population
+    shape starting with the policy's, ``n_params`` = the policy's d), or, when ``None``, a new
+    :class:`LSDCritic` on the policy's 1-D observation with population ``(*pop, *chain_shape)``
+    (one critic per chain) and the given ``lam``, ``beta``, ``sign``. Every refusal is a
+    ValueError naming the field."""
+    pop = actor_network.population_shape
+    d = actor_network.n_features
+    if lsd_critic is None:
+        if len(actor_network.feature_shape) != 1:
+            raise ValueError(
+                "lsd_critic: required for policies whose observation is not a feature "
+                f"vector (feature shape {actor_network.feature_shape})"
+            )
+        try:
+            chains = torch.Size([int(c) for c in chain_shape])
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"chain_shape: expected a sequence of positive ints, got {chain_shape!r}"
+            ) from None
+        if any(c < 1 for c in chains):
+            raise ValueError(f"chain_shape: sizes must be positive, got {tuple(chains)}")
+        return LSDCritic(
+            actor_network.feature_shape[0],
+            d,
+            lam=lam,
+            beta=beta,
+            sign=sign,
+            population_shape=(*pop, *chains),
+            dtype=actor_network.theta.dtype,
+        )
+    if not isinstance(lsd_critic, LSDCritic):
+        raise ValueError(f"lsd_critic: expected an LSDCritic, got {type(lsd_critic).__name__}")
+    if lsd_critic.population_shape[: len(pop)] != pop:
+        raise ValueError(
+            f"lsd_critic: population shape {tuple(lsd_critic.population_shape)} must "
+            f"start with the policy's {tuple(pop)}"
+        )
+    if lsd_critic.n_params != d:
+        raise ValueError(
+            f"lsd_critic: n_params {lsd_critic.n_params} differs from the policy's {d}"
+        )
+    return lsd_critic

@@ -60,7 +60,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.finite_policies import FinitePolicy
-from torchrl_nsg.modules.lsd_critic import LSDCritic
+from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
 from torchrl_nsg.modules.value_critic import LinearValueCritic, mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference
 
@@ -160,44 +160,16 @@ class LSLSDPGLoss(LossModule):
         self.ridge = check_positive("ridge", ridge, allow_zero=True)
         pop = actor_network.population_shape
         d = actor_network.n_features
-        dtype = actor_network.theta.dtype
-        if lsd_critic is None:
-            if len(actor_network.feature_shape) != 1:
-                raise ValueError(
-                    "lsd_critic: required for policies whose observation is not a feature "
-                    f"vector (feature shape {actor_network.feature_shape})"
-                )
-            try:
-                chains = torch.Size([int(c) for c in chain_shape])
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"chain_shape: expected a sequence of positive ints, got {chain_shape!r}"
-                ) from None
-            if any(c < 1 for c in chains):
-                raise ValueError(f"chain_shape: sizes must be positive, got {tuple(chains)}")
-            lsd_critic = LSDCritic(
-                actor_network.feature_shape[0],
-                d,
-                lam=lam,
-                beta=1.0 if beta is None else beta,
-                sign=sign,
-                population_shape=(*pop, *chains),
-                dtype=dtype,
-            )
-        elif not isinstance(lsd_critic, LSDCritic):
-            raise ValueError(f"lsd_critic: expected an LSDCritic, got {type(lsd_critic).__name__}")
-        else:
-            if lsd_critic.population_shape[: len(pop)] != pop:
-                raise ValueError(
-                    f"lsd_critic: population shape {tuple(lsd_critic.population_shape)} must "
-                    f"start with the policy's {tuple(pop)}"
-                )
-            if lsd_critic.n_params != d:
-                raise ValueError(
-                    f"lsd_critic: n_params {lsd_critic.n_params} differs from the policy's {d}"
-                )
-            if beta is not None and beta != lsd_critic.beta:
-                raise ValueError(f"beta: {beta} differs from the critic's {lsd_critic.beta}")
+        lsd_critic = resolve_lsd_critic(
+            actor_network,
+            lsd_critic,
+            chain_shape,
+            lam=lam,
+            beta=1.0 if beta is None else beta,
+            sign=sign,
+        )
+        if beta is not None and beta != lsd_critic.beta:  # a given critic with another β
+            raise ValueError(f"beta: {beta} differs from the critic's {lsd_critic.beta}")
         self.actor_network = actor_network
         self.lsd_critic = lsd_critic
         self.baseline = baseline

@@ -102,7 +102,7 @@ from torchrl.objectives import LossModule
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.exact import analyze, differential_action_values, weighted_least_squares
 from torchrl_nsg.modules.finite_policies import FinitePolicy
-from torchrl_nsg.modules.lsd_critic import LSDCritic
+from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
 from torchrl_nsg.modules.value_critic import mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference, angle_degrees
 from torchrl_nsg.objectives.lslsd_pg import _get, _pair_features
@@ -290,41 +290,14 @@ class NSGLoss(LossModule):
         self.train_critic = train_critic
         pop = actor_network.population_shape
         d = actor_network.n_features
-        if lsd_critic is None:
-            if len(actor_network.feature_shape) != 1:
-                raise ValueError(
-                    "lsd_critic: required for policies whose observation is not a feature "
-                    f"vector (feature shape {actor_network.feature_shape})"
-                )
-            try:
-                chains = torch.Size([int(c) for c in chain_shape])
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"chain_shape: expected a sequence of positive ints, got {chain_shape!r}"
-                ) from None
-            if any(c < 1 for c in chains):
-                raise ValueError(f"chain_shape: sizes must be positive, got {tuple(chains)}")
-            lsd_critic = LSDCritic(
-                actor_network.feature_shape[0],
-                d,
-                lam=lam,
-                beta=self.beta if lsd_beta is None else lsd_beta,
-                sign=sign,
-                population_shape=(*pop, *chains),
-                dtype=actor_network.theta.dtype,
-            )
-        elif not isinstance(lsd_critic, LSDCritic):
-            raise ValueError(f"lsd_critic: expected an LSDCritic, got {type(lsd_critic).__name__}")
-        else:
-            if lsd_critic.population_shape[: len(pop)] != pop:
-                raise ValueError(
-                    f"lsd_critic: population shape {tuple(lsd_critic.population_shape)} must "
-                    f"start with the policy's {tuple(pop)}"
-                )
-            if lsd_critic.n_params != d:
-                raise ValueError(
-                    f"lsd_critic: n_params {lsd_critic.n_params} differs from the policy's {d}"
-                )
+        lsd_critic = resolve_lsd_critic(
+            actor_network,
+            lsd_critic,
+            chain_shape,
+            lam=lam,
+            beta=self.beta if lsd_beta is None else lsd_beta,
+            sign=sign,
+        )
         self.actor_network = actor_network
         self.lsd_critic = lsd_critic
         self.update_default = bool(update)
