@@ -200,23 +200,24 @@ def runs(request):
     return name, out
 
 
-@pytest.mark.parametrize("run", RUNS, ids=lambda r: f"{r[0]}-iota{r[1]}-exact{r[2]}")
-def test_converges_to_exact(runs, run):
+def test_converges_to_exact(runs):
+    """Every estimator run on this MDP (the gradient estimator only where GRAD_TOL says it has
+    left its transient, see above) converges to the exact G_ι⁻¹∇R."""
     name, out = runs
-    est, iota, exact_lsd = run
-    if run not in out:
-        pytest.skip("the gradient estimator's transient is too long on this metric (see above)")
-    ang, rel, pop_rel = out[run]
-    if est.startswith("least_squares"):
-        assert rel[-1] < 0.75 * rel[0], rel
-        assert ang[-1] < 0.75 * ang[0], ang
-        assert rel[-1] < LS_TOL[name, iota, exact_lsd], rel
-    else:
-        per, mean = GRAD_TOL[name]
-        assert rel[-1] < per, rel
-        assert pop_rel < mean, pop_rel
-        if name == "three_state":  # still in the transient: the error keeps decreasing
-            assert rel[-1] < 0.5 * rel[0], rel
+    expected = [r for r in RUNS if r[0] != "gradient" or name in GRAD_TOL]
+    assert sorted(out) == sorted(expected)
+    for run, (ang, rel, pop_rel) in out.items():
+        est, iota, exact_lsd = run
+        if est.startswith("least_squares"):
+            assert rel[-1] < 0.75 * rel[0], (run, rel)
+            assert ang[-1] < 0.75 * ang[0], (run, ang)
+            assert rel[-1] < LS_TOL[name, iota, exact_lsd], (run, rel)
+        else:
+            per, mean = GRAD_TOL[name]
+            assert rel[-1] < per, (run, rel)
+            assert pop_rel < mean, (run, pop_rel)
+            if name == "three_state":  # still in the transient: the error keeps decreasing
+                assert rel[-1] < 0.5 * rel[0], (run, rel)
 
 
 # ----- algebra ---------------------------------------------------------------------------------
