@@ -1,0 +1,212 @@
+"""Writing outputs so that nothing is lost: atomic files, run locks, config-bound checkpoints.
+
+Every file the package writes (CSV, JSON, PNG, checkpoints) goes through a temporary file in the
+same directory and an atomic :func:`os.replace`, so a reader (or a run killed with ``kill -9``)
+sees either the old file or the new one, never a truncated one. A run directory is held by a
+:class:`RunLock` (an advisory ``flock``, released by the kernel when the process dies), so a
+second concurrent run in the same directory is refused instead of interleaving its rows.
+Checkpoints carry :func:`config_hash` of the config that produced them; resuming under another
+config is refused (see :func:`check_checkpoint`).
+
+This module imports nothing from the rest of the package (it is a base every layer may use).
+"""
+
+from __future__ import annotations
+
+import csv
+import errno
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "RunLock",
+    "atomic_save",
+    "atomic_savefig",
+    "atomic_write_bytes",
+    "atomic_write_csv",
+    "atomic_write_json",
+    "atomic_write_text",
+    "check_checkpoint",
+    "check_writable",
+    "config_hash",
+]
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and an atomic rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Atomic :func:`atomic_write_bytes` of UTF-8 text."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _json_default(x: Any) -> Any:
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    if hasattr(x, "item"):
+        return x.item()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> None:
+    """Atomic JSON file (tensors and numpy values as lists/numbers; NaN written as ``NaN``)."""
+    atomic_write_text(path, json.dumps(obj, indent=indent, default=_json_default) + "\n")
+
+
+def atomic_write_csv(
+    path: str | os.PathLike, header: Sequence[str], rows: Iterable[Sequence[Any]]
+) -> None:
+    """Atomic CSV file with a header row."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def atomic_save(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` through a temporary file and an atomic rename."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def atomic_savefig(fig: Any, path: str | os.PathLike, **kwargs: Any) -> None:
+    """``fig.savefig`` (matplotlib) through a temporary file and an atomic rename."""
+    path = Path(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format=kwargs.pop("format", path.suffix.lstrip(".") or "png"), **kwargs)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _canonical(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _canonical(v) for k, v in sorted(x.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(x, (list, tuple)):
+        return [_canonical(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return repr(x)
+    if hasattr(x, "tolist"):
+        return _canonical(x.tolist())
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    if hasattr(x, "__dataclass_fields__"):
+        return _canonical({k: getattr(x, k) for k in x.__dataclass_fields__})
+    return repr(x)
+
+
+def config_hash(config: Any) -> str:
+    """SHA-256 (hex, 16 characters) of a config: a mapping, a dataclass or an OmegaConf object
+    (converted with ``OmegaConf.to_container`` when it is one); keys are sorted, so equal
+    configs hash equally whatever their key order."""
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(config, (DictConfig, ListConfig)):
+            config = OmegaConf.to_container(config, resolve=True)
+    except ImportError:  # pragma: no cover - hydra-core is a dependency
+        pass
+    text = json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def check_checkpoint(saved: Mapping[str, Any], config_hash_: str | None, steps: int) -> None:
+    """Refuse to resume from a checkpoint written by another config or a longer run.
+
+    ``saved`` is the loaded checkpoint (with ``"config_hash"`` and ``"step"``). A checkpoint
+    without a hash (written by an older version) is accepted only when ``config_hash_`` is
+    ``None``."""
+    have = saved.get("config_hash")
+    if config_hash_ is not None and have != config_hash_:
+        raise ValueError(
+            f"checkpoint_path: the checkpoint was written by another config (hash {have}, this "
+            f"run's is {config_hash_}); use another run directory or resume=false to start afresh"
+        )
+    done = int(saved.get("step", 0))
+    if done > steps:
+        raise ValueError(
+            f"steps: the checkpoint is already at step {done} > steps={steps}; a run cannot be "
+            "resumed to a shorter length (use resume=false to start afresh)"
+        )
+
+
+def check_writable(directory: str | os.PathLike) -> Path:
+    """Create ``directory`` if needed and check that a file can be written in it (before any
+    work); a ``ValueError`` naming ``out_dir`` otherwise."""
+    d = Path(directory)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".write-test.", dir=d)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise ValueError(f"out_dir: {str(d)!r} is not writable ({e.strerror})") from None
+    return d
+
+
+class RunLock:
+    """Exclusive advisory lock on ``directory/.lock`` for the lifetime of a run.
+
+    A second process (or a second lock in this one) on the same directory raises a
+    ``ValueError`` naming ``out_dir``; the kernel releases the lock when the holder exits, even
+    after ``kill -9``, so a crashed run never leaves a stale lock behind.
+    """
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.path = Path(directory) / ".lock"
+        self._fd: int | None = None
+
+    def acquire(self) -> RunLock:
+        import fcntl
+
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            os.close(fd)
+            if e.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise ValueError(
+                    f"out_dir: {str(self.path.parent)!r} is in use by another run "
+                    "(a second concurrent run in one directory is refused)"
+                ) from None
+            raise
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            import fcntl
+
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
