@@ -266,6 +266,8 @@ class FiniteMDPEnv(EnvBase):
         self._f_base = chain * S if f_batched else zero
         self._d_row = chain if d_batched else zero
         self._state: torch.Tensor | None = None  # [*batch] current states
+        self._flat = len(batch_size) == 1  # [n] chains: no reshapes needed per step
+        self._dev = device
 
         # ---- specs ---------------------------------------------------------------------------
         self.observation_spec = Composite(
@@ -319,17 +321,17 @@ class FiniteMDPEnv(EnvBase):
         the row of each chain; returns indices ``[*batch]`` in ``[0, S)``: the number of entries
         of the row that are <= u.
         """
-        cdf = torch.index_select(table, 0, rows.reshape(-1))  # [n, S-1]
-        u = torch.rand((cdf.shape[0], 1), generator=self._rng, dtype=cdf.dtype, device=self.device)
-        return torch.searchsorted(cdf, u, right=True).reshape(self.batch_size)
+        flat = self._flat
+        cdf = torch.index_select(table, 0, rows if flat else rows.reshape(-1))  # [n, S-1]
+        u = torch.rand((cdf.shape[0], 1), generator=self._rng, dtype=cdf.dtype, device=self._dev)
+        idx = torch.searchsorted(cdf, u, right=True)
+        return idx.squeeze(-1) if flat else idx.reshape(self.batch_size)
 
     def _output(self, state: torch.Tensor, **extra: torch.Tensor) -> TensorDict:
         """Observation entries (and ``extra``) of ``state[*batch]`` as a TensorDict."""
         shape = (*self.batch_size, 1)
         source = {
-            "observation": torch.index_select(
-                self._feat, 0, (self._f_base + state).reshape(-1)
-            ).reshape(*self.batch_size, *self.feature_shape),
+            "observation": self._observe(state),
             "state": state,
             "done": torch.zeros(shape, dtype=torch.bool, device=self.device),
             "terminated": torch.zeros(shape, dtype=torch.bool, device=self.device),
@@ -367,15 +369,76 @@ class FiniteMDPEnv(EnvBase):
                 raise ValueError(
                     f"action: entries must lie in [0, {self.n_actions}), got min {lo}, max {hi}"
                 )
-        sa = s * self.n_actions + a
-        s_next = self._draw(self._cdf, self._p_base + sa)
-        r_idx = (self._r_base + sa) * self.n_states + s_next
-        reward = torch.index_select(self._rew, 0, r_idx.reshape(-1)).reshape(self.batch_size)
+        s_next, reward = self._transition(s, a)
         mask = tensordict.get("_step", None)
         if mask is not None:
             s_next = torch.where(mask.reshape(self.batch_size), s_next, s)
         self._set_state(s_next)
         return self._output(s_next, reward=reward.to(self._dtype).unsqueeze(-1))
+
+    def _transition(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """s' ~ p(·|s, a) and r(s, a, s') ``[*batch]`` for states and actions ``[*batch]``."""
+        sa = torch.add(a, s, alpha=self.n_actions)  # s·A + a
+        s_next = self._draw(self._cdf, self._p_base + sa)
+        r_idx = torch.add(s_next, self._r_base + sa, alpha=self.n_states)  # (base + sa)·S + s'
+        if self._flat:
+            return s_next, torch.index_select(self._rew, 0, r_idx)
+        reward = torch.index_select(self._rew, 0, r_idx.reshape(-1)).reshape(self.batch_size)
+        return s_next, reward
+
+    def _observe(self, state: torch.Tensor) -> torch.Tensor:
+        if self._flat and len(self.feature_shape) == 1:
+            return torch.index_select(self._feat, 0, self._f_base + state)
+        return torch.index_select(self._feat, 0, (self._f_base + state).reshape(-1)).reshape(
+            *self.batch_size, *self.feature_shape
+        )
+
+    # ----- tensor face (the per-step path of torchrl_nsg.training.run_online) -------------------
+    def reset_tensors(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Draw s₀ for every chain (or those of the bool ``mask [*batch]``) as :meth:`reset`
+        does, with the same draws; returns the observation ``[*batch, *feature_shape]``."""
+        s0 = self._draw(self._cdf0, self._d_row)
+        if mask is not None and self._state is not None:
+            s0 = torch.where(mask.reshape(self.batch_size), s0, self._state)
+        self._set_state(s0)
+        return self._observe(s0)
+
+    def step_tensors(
+        self, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """One transition of every chain without a TensorDict: ``action [*batch]`` (integer
+        indices, checked only when the env was built with ``validate=True``) ->
+        ``(next_observation [*batch, *feature_shape], reward [*batch], done, terminated)``;
+        ``done`` and ``terminated`` are ``None`` (a continuing task). Same draws from the env's
+        generator as :meth:`step`, so both faces give the same chains."""
+        if self._state is None:
+            raise RuntimeError("FiniteMDPEnv: call reset_tensors() before step_tensors()")
+        a = action if action.dtype == torch.long else action.long()
+        if self.validate:
+            lo, hi = (int(x) for x in torch.aminmax(a))
+            if lo < 0 or hi >= self.n_actions:
+                raise ValueError(
+                    f"action: entries must lie in [0, {self.n_actions}), got min {lo}, max {hi}"
+                )
+        s_next, reward = self._transition(self._state, a)
+        self._set_state(s_next)
+        return self._observe(s_next), reward.to(self._dtype), None, None
+
+    def get_run_state(self) -> dict[str, torch.Tensor | None]:
+        """The chains' current states and the env generator's state (for checkpoints)."""
+        state = None if self._state is None else self._state.clone()
+        return {"state": state, "rng": self._rng.get_state()}
+
+    def set_run_state(self, run_state: dict[str, torch.Tensor | None]) -> None:
+        """Restore what :meth:`get_run_state` returned (the chain shape must match)."""
+        state = run_state["state"]
+        if state is not None and tuple(state.shape) != tuple(self.batch_size):
+            raise ValueError(
+                f"run_state: saved chain shape {tuple(state.shape)} differs from the env's "
+                f"batch size {tuple(self.batch_size)}"
+            )
+        self._set_state(None if state is None else state.to(self.device))
+        self._rng.set_state(run_state["rng"])
 
     # ----- helpers -------------------------------------------------------------------------------
     @property

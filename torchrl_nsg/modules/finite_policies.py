@@ -108,6 +108,13 @@ class FinitePolicy(ScorePolicy):
                 f"got {tuple(features.shape)}"
             )
         npop = len(self.population_shape)
+        if nb == npop and not table:
+            if features.shape[:nb] != self.population_shape:
+                raise ValueError(
+                    f"{self.observation_key}: batch shape {tuple(features.shape[:nb])} must be "
+                    f"the population shape {tuple(self.population_shape)}"
+                )
+            return theta
         if table:
             # features [..., S, *feature_shape]; θ [*pop, n] -> [*pop, 1, n]
             if nb < 1:
@@ -160,6 +167,30 @@ class FinitePolicy(ScorePolicy):
         theta = self._theta_for(features, table=True, theta=theta)
         return self.log_probs(features, theta).exp(), self.scores(features, theta)
 
+    def sample(
+        self, observation: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Draw a ~ π(·|s) ``[*batch]`` (long) for ``observation [*pop, *rest, *feature_shape]``
+        by inverting the CDF with one uniform per chain from ``generator`` (``None``: torch's
+        global RNG, the draw :meth:`forward` makes). No TensorDict, no checks beyond the
+        feature shape: the per-step path of :func:`torchrl_nsg.training.run_online`."""
+        lp = self.log_probs(observation, self._theta_for(observation))
+        return self._draw(lp, generator)
+
+    def sample_with_score(
+        self, observation: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(a, ψ)``: a ~ π(·|s) as :meth:`sample` draws it and ψ = ∇θ ln π(a|s) ``[*batch, n]``
+        (equal to :meth:`score` of the drawn action)."""
+        a = self.sample(observation, generator)
+        return a, self.score(observation, a)
+
+    @staticmethod
+    def _draw(lp: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        u = torch.rand(lp.shape[:-1], dtype=lp.dtype, device=lp.device, generator=generator)
+        cdf = lp.exp().cumsum(-1)
+        return (u.unsqueeze(-1) > cdf[..., :-1]).sum(-1)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Sample ``action`` ~ π(·|observation) (long, ``[*batch]``) and write it with its
         ``action_log_prob``. Under ``tensordict.nn.set_interaction_type`` with ``MODE``,
@@ -177,9 +208,7 @@ class FinitePolicy(ScorePolicy):
         ):
             action = lp.argmax(-1)
         else:
-            u = torch.rand(lp.shape[:-1], dtype=lp.dtype, device=lp.device).unsqueeze(-1)
-            cdf = lp.exp().cumsum(-1)
-            action = (u > cdf[..., :-1]).sum(-1)
+            action = self._draw(lp, None)
         tensordict.set(self.action_key, action)
         tensordict.set(self.log_prob_key, torch.gather(lp, -1, action.unsqueeze(-1)).squeeze(-1))
         return tensordict
@@ -207,6 +236,18 @@ class SigmoidPolicy(FinitePolicy):
     def log_probs(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
         u = self.logits(features, theta)
         return torch.stack([nn.functional.logsigmoid(u), nn.functional.logsigmoid(-u)], -1)
+
+    def sample_with_score(
+        self, observation: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One logit evaluation for both: a = 1 iff U > π(a₀|s) (the draw of
+        :meth:`FinitePolicy.sample`, bit for bit) and ψ = (1[a=0] − π(a₀|s)) φ(s), written as
+        σ(−u)φ or −σ(u)φ like :meth:`scores`."""
+        u = self.logits(observation)
+        p0 = nn.functional.logsigmoid(u).exp()
+        a = torch.rand(u.shape, dtype=u.dtype, device=u.device, generator=generator) > p0
+        coef = torch.where(a, -torch.sigmoid(u), torch.sigmoid(-u))
+        return a.long(), coef.unsqueeze(-1) * observation
 
     def scores(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
         u = self.logits(features, theta)
