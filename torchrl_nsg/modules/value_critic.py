@@ -257,18 +257,27 @@ class LinearValueCritic(nn.Module):
         computed with v *before* this step's update. ``terminal`` (bool ``[*pop, *rest]``,
         optional) marks chains whose s_{t+1} is terminal (no bootstrap). Unlike :meth:`update`
         it does not call :meth:`_finish` (see :meth:`finish`)."""
-        features = self.featurize(features)
-        next_features = self.featurize(next_features)
+        buffers = self._buffers
+        v = buffers["v"]
+        if self.feature_map is not None:
+            features = self.feature_map(features)
+            next_features = self.feature_map(next_features)
+        if features.dtype != v.dtype:
+            features, next_features = features.to(v.dtype), next_features.to(v.dtype)
         if terminal is not None:  # V̂(terminal s_{t+1}) = 0: φ(s_{t+1}) counts as zero
             next_features = next_features * (~terminal.bool()).unsqueeze(-1).to(features.dtype)
-        reward = self._reward(reward.to(self.v.dtype), features.shape[:-1])
-        delta = reward + self.gamma * self._value(next_features) - self._value(features)
+        batch = features.shape[:-1]
+        if reward.shape != batch or reward.dtype != v.dtype:
+            reward = self._reward(reward.to(v.dtype), batch)
+        v_view = v if features.shape == v.shape else self._v_for(features)
+        delta = reward + self.gamma * (next_features * v_view).sum(-1) - (features * v_view).sum(-1)
         if self.frozen:
             return delta
-        self._ensure_trace(features.shape[:-1])
+        if buffers["z"].shape != features.shape:
+            self._ensure_trace(batch)
         self._step_impl(features, next_features, reward, delta)
-        self.steps += 1
-        self.trace_steps += 1
+        buffers["steps"].add_(1)
+        buffers["trace_steps"].add_(1)
         return delta
 
     def finish(self) -> None:
@@ -352,8 +361,13 @@ class TDLambdaValueCritic(LinearValueCritic):
         reward: torch.Tensor,
         delta: torch.Tensor,
     ) -> None:
-        self.z.mul_(self.gamma * self.lam).add_(features)
-        self.v.add_(self.alpha_v * self._mean(delta.unsqueeze(-1) * self.z, 1))
+        b = self._buffers
+        z = b["z"]
+        z.mul_(self.gamma * self.lam).add_(features)
+        inc = delta.unsqueeze(-1) * z
+        if z.ndim != b["v"].ndim:
+            inc = self._mean(inc, 1)
+        b["v"].add_(inc, alpha=self.alpha_v)
 
 
 class LSTDLambdaValueCritic(LinearValueCritic):

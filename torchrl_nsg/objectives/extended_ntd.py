@@ -222,20 +222,18 @@ class ExtendedNTDLoss(NTDLoss):
         return self.criterion_sum / self.criterion_count
 
     # ----- recursion ---------------------------------------------------------------------------
-    @torch.no_grad()
-    def _consume(self, tensordict: TensorDictBase) -> torch.Tensor:
-        if tensordict.batch_dims >= 1:
-            keys = self.tensor_keys
-            want = (*tensordict.batch_size[:-1], self.b.shape[-1])
-            if self.z_b.shape != want:
-                if int(self.steps) != 0:
-                    raise ValueError(
-                        f"{keys.observation}: the chain shape changed from "
-                        f"{tuple(self.z_b.shape[:-1])} to {tuple(want[:-1])} after "
-                        f"{int(self.steps)} steps"
-                    )
-                self.z_b = torch.zeros(want, dtype=self.w.dtype, device=self.w.device)
-        return super()._consume(tensordict)
+    def prepare(self, chains: torch.Size) -> None:
+        """NTDLoss's, plus the baseline trace z_b ``[*pop, *rest, e]``."""
+        want = (*chains, self.b.shape[-1])
+        if self.z_b.shape != want:
+            if int(self.steps) != 0:
+                raise ValueError(
+                    f"{self.tensor_keys.observation}: the chain shape changed from "
+                    f"{tuple(self.z_b.shape[:-1])} to {tuple(want[:-1])} after "
+                    f"{int(self.steps)} steps"
+                )
+            self.z_b = torch.zeros(want, dtype=self.w.dtype, device=self.w.device)
+        super().prepare(chains)
 
     def _gradient_step(
         self,

@@ -58,12 +58,8 @@ traces; per-step increments are averaged over them).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive, per_learner, per_learner_view
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -73,15 +69,15 @@ from torchrl_nsg.modules.value_critic import (
     adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
-    step_flag,
 )
+from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
 __all__ = ["ESTIMATORS", "NTDLoss"]
 
 ESTIMATORS = ("gradient", "least_squares")
 
 
-class NTDLoss(LossModule):
+class NTDLoss(StreamingLoss):
     """NTD estimate ŵ of Kakade's NPG (Table 3.1 / Algorithm 2) as a TorchRL loss.
 
     ``forward(td)`` consumes the slice (updating the critic and ŵ in time order, unless
@@ -120,29 +116,6 @@ class NTDLoss(LossModule):
     ``[*pop]`` (bool: ŵ is not finite; that learner's actor step is zero, the others are
     unaffected — every recursion is per learner).
     """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Tensordict keys read by ``forward``.
-
-        Attributes:
-            observation: φ(s_t), ``[*pop, *rest, T, n]``.
-            action: a_t, ``[*pop, *rest, T]``.
-            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
-            next_observation: φ(s_{t+1}).
-            done: episode end after step t (optional), ``[*pop, *rest, T, 1]``.
-            terminated: terminal s_{t+1}: no bootstrap (optional).
-        """
-
-        observation: NestedKey = "observation"
-        action: NestedKey = "action"
-        reward: NestedKey = ("next", "reward")
-        next_observation: NestedKey = ("next", "observation")
-        done: NestedKey = ("next", "done")
-        terminated: NestedKey = ("next", "terminated")
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
 
     def __init__(
         self,
@@ -219,9 +192,6 @@ class NTDLoss(LossModule):
             self.register_buffer("b", torch.zeros((*pop, d), dtype=dtype))
             self.register_buffer("solve_failed", torch.zeros(pop, dtype=torch.bool))
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: the keys are read directly from ``tensor_keys``."""
-
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
         adopt_saved_shapes(self, state_dict, prefix, ("z_w",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
@@ -240,48 +210,55 @@ class NTDLoss(LossModule):
     def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
         return mean_over_chains(x, len(self.actor_network.population_shape), ntrail)
 
-    @torch.no_grad()
-    def _consume(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Run the per-step recursions over the slice; returns δ_v ``[*pop, *rest, T]``."""
-        keys = self.tensor_keys
-        if tensordict.batch_dims < 1:
-            raise ValueError(
-                "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
-                f"got batch size {tuple(tensordict.batch_size)}"
-            )
-        policy, critic = self.actor_network, self.value_critic
-        dtype = self.w.dtype
-        obs = tensordict.get(keys.observation)
-        nxt = tensordict.get(keys.next_observation)
-        rew = tensordict.get(keys.reward)
-        psi = policy.score(obs, tensordict.get(keys.action)).to(dtype)  # [*pop, *rest, T, d]
-        batch = psi.shape[:-2]
-        self._ensure_trace(batch)
-        T = psi.shape[-2]
-        gl = per_learner_view(self.gamma * self.lam_w, len(policy.population_shape), len(batch) + 1)
-        done = step_flag(tensordict, keys.done, tensordict.batch_size)
-        term = step_flag(tensordict, keys.terminated, tensordict.batch_size)
-        deltas = []
-        tdim = len(batch)  # the time dim of every entry
-        for t in range(T):
-            psi_t = psi[..., t, :]
-            obs_t, nxt_t = obs.select(tdim, t), nxt.select(tdim, t)
-            term_t = None if term is None else term.select(tdim, t)
-            delta_v = critic.step(obs_t, nxt_t, rew.select(tdim, t), term_t)
-            deltas.append(delta_v)
-            if self.estimator == "gradient":
-                self._gradient_step(psi_t, delta_v, gl, obs_t, nxt_t)
-            else:
-                self._least_squares_step(psi_t, delta_v, gl, obs_t, nxt_t)
-            if done is not None:
-                self._reset_chains(done.select(tdim, t))
-            self.steps += 1
-        critic.finish()
-        if self.estimator == "least_squares" and T > 0:
+    # ----- the recursion (one transition; both faces call it) ---------------------------------
+    def prepare(self, chains: torch.Size) -> None:
+        """Shape the score trace for chains ``[*pop, *rest]`` and precompute the per-learner
+        views of γλ_w and β for that shape (once, not per step)."""
+        self._ensure_trace(chains)
+        # plain attribute: LossModule's __getattr__ costs more than a small tensor op per step
+        self.__dict__["_critic"] = self.value_critic
+        npop = len(self.actor_network.population_shape)
+        nrest = len(chains) - npop
+        key = (nrest, self.z_w.dtype)
+        if getattr(self, "_views_for", None) == key:
+            return
+        self._npop = npop
+        self._gl = per_learner_view(self.gamma * self.lam_w, npop, len(chains) + 1)
+        # β = 1 (a float) needs no multiplication at all
+        unit = not torch.is_tensor(self.beta) and self.beta == 1.0
+        self._beta_w = None if unit else per_learner_view(self.beta, npop, npop + 1)
+        self._beta_A = per_learner_view(self.beta, npop, npop + 2)
+        self._alpha_const = None
+        if not self.normalize_step:
+            self.step_size.copy_(torch.as_tensor(self.alpha_w, dtype=self.w.dtype))
+            if not torch.is_tensor(self.alpha_w):
+                self._alpha_const = float(self.alpha_w)
+        self._views_for = key
+
+    def step(self, transition: Transition) -> torch.Tensor:
+        """Table 3.1 (or Algorithm 2) for one transition of every chain; returns δ_v
+        ``[*pop, *rest]``. Call :meth:`prepare` first (``forward`` and the runner do)."""
+        obs_t, nxt_t, psi_t = transition.observation, transition.next_observation, transition.score
+        delta_v = self._critic.step(obs_t, nxt_t, transition.reward, transition.terminated)
+        if self.estimator == "gradient":
+            self._gradient_step(psi_t, delta_v, self._gl, obs_t, nxt_t)
+        else:
+            self._least_squares_step(psi_t, delta_v, self._gl, obs_t, nxt_t)
+        if transition.done is not None:
+            self._reset_chains(transition.done)
+        self._buffers["steps"].add_(1)
+        return delta_v
+
+    def end_slice(self) -> None:
+        """The critic's end of batch (LSTD's solve) and, for ``"least_squares"``, the solve
+        ŵ = (A + ϱI)⁻¹b."""
+        self._critic.finish()
+        if self.estimator == "least_squares" and int(self.steps) > 0:
             self._solve()
-        if not deltas:
-            return torch.zeros(tensordict.batch_size, dtype=dtype, device=self.w.device)
-        return torch.stack(deltas, -1)
+
+    def direction(self) -> torch.Tensor:
+        """ŵ ``[*pop, d]``."""
+        return self.w
 
     def _reset_chains(self, mask: torch.Tensor) -> None:
         """Zero the traces of the chains ``mask [*pop, *rest]`` whose episode ended."""
@@ -291,7 +268,7 @@ class NTDLoss(LossModule):
 
     def _step_size(self, psi_t: torch.Tensor) -> torch.Tensor:
         if not self.normalize_step:
-            return self.step_size.copy_(torch.as_tensor(self.alpha_w, dtype=self.w.dtype))
+            return self.step_size  # α_w, set by prepare()
         rho = self.norm_forgetting
         self.psi_norm_sum.mul_(rho).add_(self._mean(psi_t.norm(dim=-1), 0))
         self.psi_norm_count.mul_(rho).add_(1.0)
@@ -311,19 +288,30 @@ class NTDLoss(LossModule):
         """Table 3.1, critic update of w (steps 1, 3, 4, 6 of the module docstring); returns
         δ_w ``[*pop, *rest]``. ``obs_t``/``next_obs_t`` (the step's features, unused here) are
         the hook of subclasses such as extended NTD."""
-        npop = len(self.actor_network.population_shape)
-        w_view = self.w.reshape(*self.w.shape[:-1], *([1] * (psi_t.ndim - 1 - npop)), -1)
+        b = self._buffers
+        w, z = b["w"], b["z_w"]
+        nrest = psi_t.ndim - 1 - self._npop
+        w_view = w if nrest == 0 else w.reshape(*w.shape[:-1], *([1] * nrest), -1)
         if self.iota != 0.0:
             # the ι-term of the previous step: α ι (βw_{t-1})ᵀψ_t z_{t-1} (z_w is still z_{t-1})
-            p_view = self.pending.reshape(w_view.shape)
-            self.w.add_(self._mean(self.z_w * (psi_t * p_view).sum(-1, keepdim=True), 1))
-        self.w.mul_(per_learner_view(self.beta, npop, npop + 1))
+            p_view = b["pending"].reshape(w_view.shape)
+            w.add_(self._mean(z * (psi_t * p_view).sum(-1, keepdim=True), 1))
+        if self._beta_w is not None:
+            w.mul_(self._beta_w)
         delta_w = delta_v - (psi_t * w_view).sum(-1)
-        self.z_w.mul_(gl).add_(psi_t)
-        alpha = self._step_size(psi_t)
-        if self.iota != 0.0:
-            self.pending.copy_((alpha * self.iota).unsqueeze(-1) * self.w)
-        self.w.add_(alpha.unsqueeze(-1) * self._mean(delta_w.unsqueeze(-1) * self.z_w, 1))
+        z.mul_(gl).add_(psi_t)
+        inc = delta_w.unsqueeze(-1) * z
+        if nrest:
+            inc = self._mean(inc, 1)
+        if self._alpha_const is not None:  # one α_w for all learners
+            if self.iota != 0.0:
+                b["pending"].copy_(w).mul_(self._alpha_const * self.iota)
+            w.add_(inc, alpha=self._alpha_const)
+        else:
+            alpha = self._step_size(psi_t)
+            if self.iota != 0.0:
+                b["pending"].copy_((alpha * self.iota).unsqueeze(-1) * w)
+            w.add_(alpha.unsqueeze(-1) * inc)
         return delta_w
 
     def _least_squares_step(
@@ -338,11 +326,11 @@ class NTDLoss(LossModule):
         if self.iota != 0.0:
             # complete the previous step's row: A_{t-1} gets −ι z_{t-1} ψ_tᵀ before forgetting
             self.A.sub_(self.iota * self._mean(self.z_w.unsqueeze(-1) * psi_t.unsqueeze(-2), 2))
-        npop = len(self.actor_network.population_shape)
-        beta = per_learner_view(self.beta, npop, npop + 2)
         self.z_w.mul_(gl).add_(psi_t)
-        self.A.mul_(beta).add_(self._mean(self.z_w.unsqueeze(-1) * psi_t.unsqueeze(-2), 2))
-        self.b.mul_(per_learner_view(self.beta, npop, npop + 1)).add_(
+        self.A.mul_(self._beta_A if self._beta_w is not None else 1.0).add_(
+            self._mean(self.z_w.unsqueeze(-1) * psi_t.unsqueeze(-2), 2)
+        )
+        self.b.mul_(self._beta_w if self._beta_w is not None else 1.0).add_(
             self._mean(self.z_w * delta_v.unsqueeze(-1), 1)
         )
 
@@ -355,31 +343,17 @@ class NTDLoss(LossModule):
         self.solve_failed.copy_(~ok)
         self.w.copy_(torch.where(ok.unsqueeze(-1), w, self.w))
 
-    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
-        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
-        docstring)."""
-        update = self.update_default if update is None else bool(update)
+    def _outputs(self, step_outputs: list, updated: bool) -> dict:
         pop = self.actor_network.population_shape
-        if update:
-            delta = self._consume(tensordict)
-            npop = len(pop)
-            td_err = (
-                delta.flatten(npop).mean(-1) if delta.numel() else delta.new_full(pop, math.nan)
-            )
+        if step_outputs:
+            delta = torch.stack(step_outputs, -1)
+            td_err = delta.flatten(len(pop)).mean(-1)
         else:
             td_err = torch.full(pop, math.nan, dtype=self.w.dtype, device=self.w.device)
         w = self.w.detach().clone()
-        diverged = ~torch.isfinite(w).all(-1)
-        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(w), w)
-        theta = self.actor_network.theta
-        return TensorDict(
-            {
-                "loss_actor": -(theta * step).sum(),
-                "npg_estimate": w,
-                "npg_norm": w.norm(dim=-1),
-                "diverged": diverged,
-                "td_error": td_err,
-                "step_size": self.step_size.clone(),
-            },
-            batch_size=[],
-        )
+        return {
+            "npg_estimate": w,
+            "npg_norm": w.norm(dim=-1),
+            "td_error": td_err,
+            "step_size": self.step_size.clone(),
+        }

@@ -1,0 +1,219 @@
+"""What every streaming loss shares: the transition type and the slice-to-steps face.
+
+**One recursion, two faces** (docs/design.md, *Streaming losses*). Each streaming estimator
+writes its per-transition recursion once, as :meth:`StreamingLoss.step` on a :class:`Transition`
+of plain tensors (``state, transition -> state``, in place on the module's buffers). The two
+faces call that same method:
+
+* the TorchRL face, :meth:`StreamingLoss.forward` on a collected slice ``[*pop, *rest, T]``:
+  the keys are read and checked once per slice, the scores ψ are computed for the whole slice in
+  one call, and the slice is fed to :meth:`~StreamingLoss.step` in time order;
+* the per-step face, :func:`torchrl_nsg.training.run_online`, which builds a :class:`Transition`
+  from the env's and policy's tensor methods and calls :meth:`~StreamingLoss.step` directly (no
+  TensorDict, no autograd), then moves θ along :meth:`~StreamingLoss.direction`.
+
+So both paths agree to rounding by construction (tests/test_run_online.py checks it).
+
+**Shapes.** ``[*pop]`` are the learners (the policy's ``population_shape``), ``[*rest]`` the
+chains of one learner (each with its own traces; per-step increments are averaged over them),
+``d`` the number of policy parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_nsg.modules.score_policy import ScorePolicy
+
+__all__ = ["StreamingLoss", "Transition", "read_slice"]
+
+
+class Transition(NamedTuple):
+    """One time step of every chain, as plain tensors.
+
+    Attributes:
+        observation: s_t as the policy and critics read it, ``[*pop, *rest, *obs_shape]``.
+        action: a_t, ``[*pop, *rest, *action_shape]``.
+        reward: r_{t+1}, ``[*pop, *rest]`` (trailing singleton removed).
+        next_observation: s_{t+1}, like ``observation``.
+        score: ψ_t = ∇θ ln π(a_t|s_t), ``[*pop, *rest, d]``.
+        done: bool ``[*pop, *rest]``: the episode ended after this step (``None``: continuing).
+        terminated: bool ``[*pop, *rest]``: s_{t+1} is terminal, no bootstrap (``None``: never).
+    """
+
+    observation: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_observation: torch.Tensor
+    score: torch.Tensor
+    done: torch.Tensor | None = None
+    terminated: torch.Tensor | None = None
+
+
+def _flag(td: TensorDictBase, key: NestedKey, batch: torch.Size) -> torch.Tensor | None:
+    flag = td.get(key, None)
+    if flag is None:
+        return None
+    if flag.shape == (*batch, 1):
+        flag = flag.squeeze(-1)
+    if flag.shape != batch:
+        raise ValueError(
+            f"{key}: expected shape {tuple(batch)} or {(*batch, 1)}, got {tuple(flag.shape)}"
+        )
+    return flag.bool()
+
+
+def _entry(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
+    x = td.get(key, None)
+    if x is None:
+        raise ValueError(
+            f"{key}: key not found in the tensordict (entries: {sorted(map(str, td.keys(True)))})"
+        )
+    return x
+
+
+def read_slice(
+    td: TensorDictBase, keys, policy: ScorePolicy, dtype: torch.dtype
+) -> list[Transition]:
+    """The transitions of a collected slice ``[*pop, *rest, T]`` in time order.
+
+    ``keys`` is a loss's ``tensor_keys`` (``observation``, ``action``, ``reward``,
+    ``next_observation``, ``done``, ``terminated``). ψ is computed for the whole slice in one
+    :meth:`~torchrl_nsg.modules.ScorePolicy.score` call; rewards become ``[*pop, *rest]`` in
+    ``dtype``. A missing key or a reward of the wrong shape is refused naming the key."""
+    if td.batch_dims < 1:
+        raise ValueError(
+            "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
+            f"got batch size {tuple(td.batch_size)}"
+        )
+    batch = td.batch_size
+    obs = _entry(td, keys.observation)
+    act = _entry(td, keys.action)
+    nxt = _entry(td, keys.next_observation)
+    rew = _entry(td, keys.reward)
+    if rew.shape == (*batch, 1):
+        rew = rew.squeeze(-1)
+    if rew.shape != batch:
+        raise ValueError(
+            f"{keys.reward}: expected shape {tuple(batch)} or {(*batch, 1)}, got {tuple(rew.shape)}"
+        )
+    rew = rew.to(dtype)
+    psi = policy.score(obs, act).to(dtype)
+    done = _flag(td, keys.done, batch)
+    term = _flag(td, keys.terminated, batch)
+    tdim = td.batch_dims - 1
+    out = []
+    for t in range(batch[-1]):
+        out.append(
+            Transition(
+                obs.select(tdim, t),
+                act.select(tdim, t),
+                rew[..., t],
+                nxt.select(tdim, t),
+                psi[..., t, :],
+                None if done is None else done[..., t],
+                None if term is None else term[..., t],
+            )
+        )
+    return out
+
+
+class StreamingLoss(LossModule):
+    """Base of the streaming score-based losses (NTD and its relatives).
+
+    A subclass implements
+
+    * :meth:`prepare` ``(chains)`` — shape the traces for the chain shape ``[*pop, *rest]``
+      (called once before the first step, and again only after a reset);
+    * :meth:`step` ``(transition)`` — the estimator's per-transition recursion (its equations
+      written once), in place on the buffers; it may return a per-step diagnostic
+      ``[*pop, *rest]`` (e.g. the TD error);
+    * :meth:`end_slice` — work done once per slice rather than per step (e.g. a solve);
+    * :meth:`direction` — the current estimate ``[*pop, d]`` the actor moves along;
+    * :meth:`_outputs` — the loss's TensorDict entries.
+
+    and inherits the accepted keys, :meth:`forward` over a slice and the ``loss_actor``
+    convention: ``−Σ θ·direction`` with the direction detached and zeroed for learners whose
+    estimate is not finite (flagged ``diverged``), so ``SGD(lr=α)`` is θ := θ + α·direction.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by ``forward``.
+
+        Attributes:
+            observation: s_t (φ(s_t) for the finite policies), ``[*pop, *rest, T, ...]``.
+            action: a_t, ``[*pop, *rest, T, ...]``.
+            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
+            next_observation: s_{t+1}.
+            done: episode end after step t (optional), ``[*pop, *rest, T, 1]``.
+            terminated: terminal s_{t+1}: no bootstrap (optional).
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        next_observation: NestedKey = ("next", "observation")
+        done: NestedKey = ("next", "done")
+        terminated: NestedKey = ("next", "terminated")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    actor_network: ScorePolicy
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No TorchRL value estimator: the keys are read directly from ``tensor_keys``."""
+
+    # ----- to implement ------------------------------------------------------------------------
+    def prepare(self, chains: torch.Size) -> None:
+        """Shape the per-chain state for chains ``[*pop, *rest]``."""
+
+    def step(self, transition: Transition) -> torch.Tensor | None:
+        """Consume one transition of every chain (the recursion, in place)."""
+        raise NotImplementedError
+
+    def end_slice(self) -> None:
+        """Called after the last step of a slice (and by the runner before reading)."""
+
+    def direction(self) -> torch.Tensor:
+        """The current estimate ``[*pop, d]`` (not detached from the buffers: clone to keep)."""
+        raise NotImplementedError
+
+    def _outputs(self, step_outputs: list[torch.Tensor | None], updated: bool) -> dict:
+        return {}
+
+    # ----- the TorchRL face ----------------------------------------------------------------------
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self.actor_network.theta.dtype
+
+    def consume(self, tensordict: TensorDictBase) -> list[torch.Tensor | None]:
+        """Feed the slice's transitions to :meth:`step` in time order (then :meth:`end_slice`);
+        returns the per-step outputs."""
+        trs = read_slice(tensordict, self.tensor_keys, self.actor_network, self._dtype)
+        if not trs:
+            return []
+        self.prepare(trs[0].score.shape[:-1])
+        with torch.no_grad():
+            outs = [self.step(tr) for tr in trs]
+            self.end_slice()
+        return outs
+
+    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
+        """Consume ``tensordict`` (unless ``update=False``) and return ``loss_actor`` with the
+        subclass's diagnostics."""
+        update = self.update_default if update is None else bool(update)
+        outs = self.consume(tensordict) if update else []
+        w = self.direction().detach().clone()
+        diverged = ~torch.isfinite(w).all(-1)
+        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(w), w)
+        theta = self.actor_network.theta
+        entries = {"loss_actor": -(theta * step).sum(), "diverged": diverged}
+        entries.update(self._outputs(outs, update))
+        return TensorDict(entries, batch_size=[])
