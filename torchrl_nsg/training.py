@@ -1,24 +1,40 @@
-"""A replay-free online training loop shared by every experiment (DESIGN.md, layer 5).
+"""The replay-free online training loop every experiment runs on (docs/design.md, layer 5).
 
-Each iteration takes one tensordict from ``data`` (a TorchRL collector yielding ``[*batch, T]``
-slices, or nothing for the exact learners), calls the loss, back-propagates the sum of its
-``loss_*`` entries, steps the optimizer and calls ``loss.after_step()`` when the loss has one.
-Chosen per-learner outputs are recorded every ``record_every`` iterations; the state (loss module
-with its critics and statistics, optimizer, records, RNG) is checkpointed atomically every
-``checkpoint_every`` iterations and a run resumes from its checkpoint with identical results.
+Two faces of one loop:
+
+* :func:`run_online` — the per-step path. Each step: ``policy.sample_with_score`` (a ~ π(·|s)
+  and ψ in one pass), ``env.step_tensors`` (no TensorDict), ``loss.step`` (the estimator's
+  recursion, :mod:`torchrl_nsg.objectives.common`), ``loss.end_slice``, and θ := θ + α·direction
+  written in place (no autograd, no optimizer), with α one number or one per learner. A learner
+  whose direction is not finite takes no step and is flagged ``diverged`` (the others go on).
+* :func:`train_online` — the TorchRL path: one tensordict per iteration from ``data`` (a
+  ``torchrl.collectors.Collector`` yielding ``[*batch, T]`` slices, or nothing for the exact
+  learners), the loss's ``loss_*`` entries back-propagated, the optimizer stepped.
+
+With the actor held fixed within a slice, T = 1 slices and the same seeds, both give the same
+numbers (tests/test_run_online.py). Both record chosen outputs every ``record_every`` steps and
+checkpoint atomically every ``checkpoint_every`` steps; a checkpoint carries the hash of the
+config that produced it (``config``) and is refused by a run of another config or a shorter one
+(``resume=False`` starts afresh instead). :func:`run_online` also saves the env's chain states and
+generators (``env.get_run_state()``), the policy's generator and the current observation, so a
+killed and resumed run equals the uninterrupted one bit for bit.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
-__all__ = ["atomic_save", "train_online"]
+from torchrl_nsg._io import atomic_save, check_checkpoint, config_hash
+from torchrl_nsg.objectives.common import StreamingLoss, Transition
+
+__all__ = ["atomic_save", "run_online", "train_online"]
 
 
 def _loss_sum(out: TensorDictBase) -> torch.Tensor:
@@ -26,12 +42,6 @@ def _loss_sum(out: TensorDictBase) -> torch.Tensor:
     if not losses:
         raise ValueError("loss module output has no 'loss_*' entry")
     return torch.stack([loss.sum() for loss in losses]).sum()
-
-
-def atomic_save(obj: dict, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def train_online(
@@ -50,6 +60,8 @@ def train_online(
     log_prefix: str = "",
     progress: bool | tqdm = False,
     desc: str | None = None,
+    config: Any = None,
+    resume: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Run ``steps`` updates; returns ``{"step": [K], key: [K, *per_learner]}`` for ``record``.
 
@@ -68,6 +80,14 @@ def train_online(
         logger: a ``torchrl.record.loggers.Logger``; the population mean of each recorded key is
             logged every ``log_every`` updates (0: never) as ``log_prefix + key``.
         progress: show a tqdm bar (or pass one to advance).
+        config: the config of the run (any mapping/dataclass/OmegaConf object); its
+            :func:`~torchrl_nsg._io.config_hash` is stored in the checkpoint and a checkpoint of
+            another config is refused.
+        resume: resume from an existing checkpoint (``False``: start afresh, overwriting it).
+
+    A ``data`` stream (a collector) cannot be rewound: resuming a run fed by ``data`` is refused
+    unless ``data`` has ``set_run_state``/``get_run_state`` (then its state is checkpointed
+    too); use :func:`run_online` for resumable per-step runs.
     """
     if int(steps) < 0:
         raise ValueError(f"steps: must be >= 0, got {steps!r}")
@@ -79,8 +99,18 @@ def train_online(
     rec_steps: list[int] = []
     start = 0
     path = Path(checkpoint_path) if checkpoint_path is not None else None
-    if path is not None and path.exists():
+    chash = None if config is None else config_hash(config)
+    restorable = data is not None and hasattr(data, "set_run_state")
+    if path is not None and path.exists() and resume:
         state = torch.load(path, weights_only=False)
+        check_checkpoint(state, chash, int(steps))
+        if data is not None and not restorable:
+            raise ValueError(
+                "data: a run fed by a data stream that cannot be restored (no set_run_state) "
+                "cannot resume from a checkpoint; use run_online, or resume=False"
+            )
+        if restorable:
+            data.set_run_state(state["data"])
         loss_module.load_state_dict(state["loss"])
         optimizer.load_state_dict(state["optimizer"])
         records = state["records"]
@@ -99,6 +129,8 @@ def train_online(
                 "records": records,
                 "record_steps": rec_steps,
                 "rng": torch.get_rng_state(),
+                "config_hash": chash,
+                **({"data": data.get_run_state()} if restorable else {}),
             },
             path,
         )
@@ -138,4 +170,183 @@ def train_online(
         bar.close()
     result = {k: torch.stack(v) if v else torch.empty(0) for k, v in records.items()}
     result["step"] = torch.tensor(rec_steps)
+    return result
+
+
+def _per_learner_rate(lr: float | torch.Tensor, theta: torch.Tensor, npop: int) -> torch.Tensor:
+    """α ``[*pop, 1...]`` broadcasting against θ ``[*pop, d]``; refused unless finite, ≥ 0."""
+    pop = theta.shape[:npop]
+    try:
+        a = torch.as_tensor(lr, dtype=theta.dtype, device=theta.device)
+        a = a.expand(pop) if a.ndim == 0 else a.reshape(pop)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(
+            f"lr: expected a number or one value per learner {tuple(pop)}, got {lr!r}"
+        ) from None
+    if not bool(torch.isfinite(a).all()) or bool((a < 0).any()):
+        raise ValueError(f"lr: must be finite and >= 0, got {lr!r}")
+    return a.reshape(*pop, *([1] * (theta.ndim - npop))).clone()
+
+
+def run_online(
+    env,
+    loss: StreamingLoss,
+    *,
+    steps: int,
+    lr: float | torch.Tensor,
+    generator: torch.Generator | None = None,
+    record: Mapping[str, Callable[[], torch.Tensor]] | None = None,
+    record_every: int = 1,
+    final_record: bool = True,
+    checkpoint_path: str | os.PathLike | None = None,
+    checkpoint_every: int = 0,
+    config: Any = None,
+    resume: bool = True,
+    logger=None,
+    log_every: int = 0,
+    log_prefix: str = "",
+    progress: bool | tqdm = False,
+    desc: str | None = None,
+) -> dict[str, torch.Tensor]:
+    """Per-step online learning: ``steps`` transitions, θ := θ + α·direction after each.
+
+    Args:
+        env: an env with the tensor face ``reset_tensors(mask=None) -> observation``,
+            ``step_tensors(action) -> (next_observation, reward, done, terminated)`` and, for
+            checkpoints, ``get_run_state()``/``set_run_state(state)`` (e.g.
+            :class:`~torchrl_nsg.envs.FiniteMDPEnv`, :class:`~torchrl_nsg.envs.PendulumSwingUpEnv`);
+            its batch is ``[*pop, *rest]``.
+        loss: a :class:`~torchrl_nsg.objectives.common.StreamingLoss` whose ``actor_network``
+            is a :class:`~torchrl_nsg.modules.ScorePolicy` with ``sample_with_score``.
+        steps: number of transitions (and updates).
+        lr: α ≥ 0, one number or one per learner ``[*pop]`` (θ := θ + α·direction).
+        generator: the policy's sampling generator (``None``: torch's global RNG, the draws of
+            the TorchRL face; its state is checkpointed either way).
+        record: ``{name: fn}``; ``fn()`` (a tensor, e.g. the exact R(θ) of every learner) is
+            stored at steps ``0, k, 2k, …`` (``k = record_every``) before that step's update,
+            and after the last update when ``final_record``.
+        checkpoint_path, checkpoint_every, config, resume: as :func:`train_online`.
+        logger, log_every, log_prefix: the population mean of every recorded value is logged.
+        progress, desc: a tqdm bar.
+
+    Returns:
+        ``{"step": [K], name: [K, ...], "diverged": [*pop]}`` — ``diverged`` marks the learners
+        whose direction was ever not finite (they stopped at their last finite θ).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import NTDLoss
+        >>> from torchrl_nsg.training import run_online
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(4,), seed=0)
+        >>> policy = SigmoidPolicy(2, population_shape=(4,), theta0=mdp.theta0)
+        >>> loss = NTDLoss(policy, gamma=0.9, beta=0.99, alpha_w=0.05)
+        >>> out = run_online(env, loss, steps=200, lr=0.05, record={"theta": lambda: policy.theta})
+        >>> out["theta"].shape, out["step"][-1].item()
+        (torch.Size([201, 4, 2]), 200)
+    """
+    from torchrl_nsg._validation import check_int
+
+    steps = check_int("steps", steps, 0, strict=False)
+    record_every = check_int("record_every", record_every, 1, strict=False)
+    checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
+    if not isinstance(loss, StreamingLoss):
+        raise ValueError(f"loss: expected a StreamingLoss, got {type(loss).__name__}")
+    for name in ("reset_tensors", "step_tensors"):
+        if not callable(getattr(env, name, None)):
+            raise ValueError(f"env: {type(env).__name__} has no tensor face ({name})")
+    policy = loss.actor_network
+    theta = policy.theta
+    npop = len(policy.population_shape)
+    alpha = _per_learner_rate(lr, theta, npop)
+    record = dict(record or {})
+    records: dict[str, list[torch.Tensor]] = {k: [] for k in record}
+    rec_steps: list[int] = []
+    diverged = torch.zeros(policy.population_shape, dtype=torch.bool, device=theta.device)
+    path = Path(checkpoint_path) if checkpoint_path is not None else None
+    chash = None if config is None else config_hash(config)
+    start = 0
+    obs = None
+    if path is not None and path.exists() and resume:
+        state = torch.load(path, weights_only=False)
+        check_checkpoint(state, chash, steps)
+        if not callable(getattr(env, "set_run_state", None)):
+            raise ValueError(f"env: {type(env).__name__} cannot restore its state (set_run_state)")
+        loss.load_state_dict(state["loss"])
+        env.set_run_state(state["env"])
+        obs = state["observation"]
+        records, rec_steps = state["records"], state["record_steps"]
+        diverged = state["diverged"]
+        start = int(state["step"])
+        if generator is None:
+            torch.set_rng_state(state["rng"])
+        else:
+            generator.set_state(state["rng"])
+    if obs is None:
+        obs = env.reset_tensors()
+
+    def save(step: int) -> None:
+        if path is None:
+            return
+        if not callable(getattr(env, "get_run_state", None)):
+            raise ValueError(f"env: {type(env).__name__} cannot save its state (get_run_state)")
+        atomic_save(
+            {
+                "step": step,
+                "loss": loss.state_dict(),
+                "env": env.get_run_state(),
+                "observation": obs,
+                "records": records,
+                "record_steps": rec_steps,
+                "diverged": diverged,
+                "rng": torch.get_rng_state() if generator is None else generator.get_state(),
+                "config_hash": chash,
+            },
+            path,
+        )
+
+    def keep(step: int) -> None:
+        rec_steps.append(step)
+        for k, fn in record.items():
+            v = fn().detach().clone()
+            records[k].append(v)
+            if logger is not None and log_every and step % log_every == 0:
+                logger.log_scalar(log_prefix + k, v.double().mean().item(), step=step)
+
+    bar = progress if isinstance(progress, tqdm) else None
+    if bar is None and progress:
+        bar = tqdm(total=steps, initial=start, desc=desc, leave=False, mininterval=0.5)
+    sample, env_step, loss_step = policy.sample_with_score, env.step_tensors, loss.step
+    end_slice, direction = loss.end_slice, loss.direction
+    with torch.no_grad():
+        if start < steps:
+            a, psi = sample(obs, generator)
+            loss.prepare(psi.shape[:-1])
+        for t in range(start, steps):
+            if t > start:
+                a, psi = sample(obs, generator)
+            if t % record_every == 0:
+                keep(t)
+            nobs, r, done, term = env_step(a)
+            loss_step(Transition(obs, a, r, nobs, psi, done, term))
+            end_slice()
+            w = direction()
+            ok = torch.isfinite(w).all(-1, keepdim=True)
+            theta.addcmul_(alpha, torch.where(ok, w, 0.0))
+            diverged |= ~ok.squeeze(-1)
+            obs = nobs if done is None or not bool(done.any()) else env.reset_tensors(done)
+            if bar is not None:
+                bar.update(1)
+            if checkpoint_every and (t + 1) % checkpoint_every == 0:
+                save(t + 1)
+        save(steps)
+        if final_record and (not rec_steps or rec_steps[-1] != steps):
+            keep(steps)
+    if bar is not None and not isinstance(progress, tqdm):
+        bar.close()
+    result = {k: torch.stack(v) if v else torch.empty(0) for k, v in records.items()}
+    result["step"] = torch.tensor(rec_steps)
+    result["diverged"] = diverged
     return result
