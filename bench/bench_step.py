@@ -1,0 +1,184 @@
+"""Per-step cost of a full learning step: the package's runner vs the same math in bare torch.
+
+One learning step of N independent learners, each on its own ``random_mdp(20)`` (ch. 5.5.1) with a
+sigmoid policy: sample a ~ π(·|s) and its score ψ, env transition s' ~ p(·|s, a) and reward, the
+estimator's update, θ := θ + α·direction (no step for a learner whose direction is not finite).
+
+Loops timed side by side in one run (sizes and loops interleaved in every repeat, median):
+
+* ``package`` — :func:`torchrl_nsg.training.run_online` with the package's env, policy and loss;
+* ``bare`` — the same math written below as a few bare torch ops per step (eager): the reference
+  for the package's per-step overhead;
+* ``numpy`` (NTD, N = 1 only) — the same NTD step as a plain numpy loop, one learner.
+
+Estimators: ``ntd`` (NTD's gradient estimator, Table 3.1, TD(0) critic). Printed: ms per step,
+learner-steps per second, and the ratios package / bare and NTD(N) / numpy(1) in
+learner-steps/s.
+
+Usage: ``python bench/bench_step.py --steps 2000 --sizes 1 10 100 1000 --threads 1``
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
+from torchrl_nsg.modules import SigmoidPolicy
+from torchrl_nsg.objectives import NTDLoss
+from torchrl_nsg.training import run_online
+
+S = 20
+GAMMA, LAM_W, BETA, ALPHA_W, ALPHA_V, ALPHA = 0.9, 0.5, 0.99, 0.05, 0.05, 0.05
+
+
+def make_mdp(n: int):
+    return random_mdp(S, batch_shape=(n,), generator=torch.Generator().manual_seed(0))
+
+
+# ----- package ------------------------------------------------------------------------------------
+def package_ntd(n: int) -> Callable[[int], None]:
+    mdp = make_mdp(n)
+    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
+    loss = NTDLoss(policy, gamma=GAMMA, lam_w=LAM_W, beta=BETA, alpha_w=ALPHA_W, alpha_v=ALPHA_V)
+    gen = torch.Generator().manual_seed(1)
+    return lambda steps: run_online(env, loss, steps=steps, lr=ALPHA, generator=gen)
+
+
+# ----- bare torch -------------------------------------------------------------------------------
+def bare_ntd(n: int) -> Callable[[int], None]:
+    mdp = make_mdp(n)
+    feat = mdp.features.reshape(n * S, S)  # φ rows of every learner's states
+    cdf = mdp.P.cumsum(-1)
+    cdf = (cdf / cdf[..., -1:]).reshape(n * S * 2, S)[:, :-1].contiguous()
+    rew = mdp.R.reshape(-1)
+    base = torch.arange(n) * S
+    theta = mdp.theta0.clone()
+    v = torch.zeros(n, S, dtype=torch.float64)
+    w = torch.zeros(n, S, dtype=torch.float64)
+    z = torch.zeros(n, S, dtype=torch.float64)
+    gen_env = torch.Generator().manual_seed(0)
+    gen_pol = torch.Generator().manual_seed(1)
+    s = torch.zeros(n, dtype=torch.long)
+
+    def loop(steps: int) -> None:
+        nonlocal s
+        for _ in range(steps):
+            phi = feat[base + s]
+            u = (phi * theta).sum(-1)
+            a = torch.rand(n, dtype=torch.float64, generator=gen_pol) > torch.sigmoid(u)
+            psi = torch.where(a, -torch.sigmoid(u), torch.sigmoid(-u)).unsqueeze(-1) * phi
+            sa = (base + s) * 2 + a
+            un = torch.rand(n, 1, dtype=torch.float64, generator=gen_env)
+            s2 = torch.searchsorted(cdf[sa], un, right=True).squeeze(-1)
+            r = rew[sa * S + s2]
+            phin = feat[base + s2]
+            dv = r + GAMMA * (v * phin).sum(-1) - (v * phi).sum(-1)
+            v.add_(ALPHA_V * dv.unsqueeze(-1) * phi)
+            w.mul_(BETA)
+            dw = dv - (psi * w).sum(-1)
+            z.mul_(GAMMA * LAM_W).add_(psi)
+            w.add_(ALPHA_W * dw.unsqueeze(-1) * z)
+            ok = torch.isfinite(w).all(-1, keepdim=True)
+            theta.add_(ALPHA * torch.where(ok, w, 0.0))
+            s = s2
+
+    return loop
+
+
+# ----- numpy, one learner -----------------------------------------------------------------------
+def numpy_ntd(n: int) -> Callable[[int], None]:
+    mdp = make_mdp(1)
+    feat = mdp.features[0].numpy()
+    cdf = mdp.P[0].cumsum(-1).numpy()
+    R = mdp.R[0].numpy()
+    theta = mdp.theta0[0].numpy().copy()
+    v, w, z = np.zeros(S), np.zeros(S), np.zeros(S)
+    rng = np.random.default_rng(0)
+    state = {"s": 0}
+
+    def loop(steps: int) -> None:
+        s = state["s"]
+        for _ in range(steps):
+            phi = feat[s]
+            p0 = 1.0 / (1.0 + np.exp(-phi @ theta))
+            a = int(rng.random() > p0)
+            psi = ((1.0 - p0) if a == 0 else -p0) * phi
+            s2 = min(int(np.searchsorted(cdf[s, a], rng.random(), side="right")), S - 1)
+            r = R[s, a, s2]
+            phin = feat[s2]
+            dv = r + GAMMA * (v @ phin) - v @ phi
+            v[:] += ALPHA_V * dv * phi
+            w[:] *= BETA
+            dw = dv - psi @ w
+            z[:] = GAMMA * LAM_W * z + psi
+            w[:] += ALPHA_W * dw * z
+            if np.isfinite(w).all():
+                theta[:] += ALPHA * w
+            s = s2
+        state["s"] = s
+
+    return loop
+
+
+LOOPS: dict[str, Callable[[int], Callable[[int], None]]] = {
+    "ntd/package": package_ntd,
+    "ntd/bare": bare_ntd,
+    "ntd/numpy": numpy_ntd,
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100, 1000])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--loops", nargs="+", default=list(LOOPS), choices=list(LOOPS))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    cases = [(k, n) for n in args.sizes for k in args.loops if not (k.endswith("numpy") and n != 1)]
+    runs = {c: LOOPS[c[0]](c[1]) for c in cases}
+    times: dict[tuple[str, int], list[float]] = {c: [] for c in cases}
+    with torch.no_grad():
+        for c in cases:
+            runs[c](20)  # warm-up
+        for _ in range(args.repeats):
+            for c in cases:
+                t0 = time.perf_counter()
+                runs[c](args.steps)
+                times[c].append((time.perf_counter() - t0) / args.steps)
+    med = {c: statistics.median(t) for c, t in times.items()}
+    print(
+        f"random_mdp S={S}, steps={args.steps}, threads={torch.get_num_threads()}, "
+        f"median of {args.repeats} interleaved repeats"
+    )
+    header = f"{'loop':<16}{'N':>6}{'ms/step':>10}{'learner-steps/s':>18}{'vs bare':>9}"
+    print(header)
+    print("-" * len(header))
+    for k, n in cases:
+        t = med[(k, n)]
+        algo = k.split("/")[0]
+        bare = med.get((f"{algo}/bare", n))
+        ratio = f"{t / bare:>8.2f}x" if bare else f"{'':>9}"
+        print(f"{k:<16}{n:>6}{t * 1e3:>10.3f}{n / t:>18.0f}{ratio}")
+    npy = med.get(("ntd/numpy", 1))
+    if npy:
+        print()
+        for n in args.sizes:
+            if ("ntd/package", n) in med:
+                print(
+                    f"ntd/package N={n}: {n / med[('ntd/package', n)] / (1 / npy):.1f}x the "
+                    "learner-steps/s of the numpy single-learner loop"
+                )
+
+
+if __name__ == "__main__":
+    main()
