@@ -196,8 +196,9 @@ def run_online(
     lr: float | torch.Tensor,
     generator: torch.Generator | None = None,
     record: Mapping[str, Callable[[], torch.Tensor]] | None = None,
-    record_every: int = 1,
+    record_every: int | Sequence[int] = 1,
     final_record: bool = True,
+    max_abs_theta: float | None = None,
     checkpoint_path: str | os.PathLike | None = None,
     checkpoint_every: int = 0,
     config: Any = None,
@@ -223,8 +224,12 @@ def run_online(
         generator: the policy's sampling generator (``None``: torch's global RNG, the draws of
             the TorchRL face; its state is checkpointed either way).
         record: ``{name: fn}``; ``fn()`` (a tensor, e.g. the exact R(θ) of every learner) is
-            stored at steps ``0, k, 2k, …`` (``k = record_every``) before that step's update,
-            and after the last update when ``final_record``.
+            stored at steps ``0, k, 2k, …`` (``k = record_every``; or at the steps of a sequence
+            ``record_every``, e.g. a geometric grid) before that step's update, and after the
+            last update when ``final_record``.
+        max_abs_theta: optional bound B: at every recorded step, a learner with some
+            ``|θ_i| > B`` is flagged ``diverged`` and takes no further step (e.g. a learning
+            rate that sends θ to 1e6 without ever producing a NaN).
         checkpoint_path, checkpoint_every, config, resume: as :func:`train_online`.
         logger, log_every, log_prefix: the population mean of every recorded value is logged.
         progress, desc: a tqdm bar.
@@ -250,7 +255,14 @@ def run_online(
     from torchrl_nsg._validation import check_int
 
     steps = check_int("steps", steps, 0, strict=False)
-    record_every = check_int("record_every", record_every, 1, strict=False)
+    if isinstance(record_every, Sequence):
+        record_at = {check_int(f"record_every[{i}]", k, 0) for i, k in enumerate(record_every)}
+        record_every = 0
+    else:
+        record_every = check_int("record_every", record_every, 1, strict=False)
+        record_at = None
+    if max_abs_theta is not None and not float(max_abs_theta) > 0:
+        raise ValueError(f"max_abs_theta: must be a positive number or None, got {max_abs_theta!r}")
     checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
     if not isinstance(loss, StreamingLoss):
         raise ValueError(f"loss: expected a StreamingLoss, got {type(loss).__name__}")
@@ -279,6 +291,7 @@ def run_online(
         obs = state["observation"]
         records, rec_steps = state["records"], state["record_steps"]
         diverged = state["diverged"]
+        alpha.mul_((~diverged).to(alpha.dtype).reshape(alpha.shape))
         start = int(state["step"])
         if generator is None:
             torch.set_rng_state(state["rng"])
@@ -308,6 +321,11 @@ def run_online(
         )
 
     def keep(step: int) -> None:
+        if max_abs_theta is not None:
+            blown = (theta.abs() > max_abs_theta).flatten(npop).any(-1)
+            if bool(blown.any()):
+                diverged.logical_or_(blown)
+                alpha.mul_((~diverged).to(alpha.dtype).reshape(alpha.shape))
         rec_steps.append(step)
         for k, fn in record.items():
             v = fn().detach().clone()
@@ -327,7 +345,7 @@ def run_online(
         for t in range(start, steps):
             if t > start:
                 a, psi = sample(obs, generator)
-            if t % record_every == 0:
+            if (t in record_at) if record_at is not None else (t % record_every == 0):
                 keep(t)
             nobs, r, done, term = env_step(a)
             loss_step(Transition(obs, a, r, nobs, psi, done, term))

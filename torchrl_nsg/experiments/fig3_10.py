@@ -28,8 +28,6 @@ starts; ``variance_ratio`` = extended / NTD. R(θ) is exact
 
 from __future__ import annotations
 
-import csv
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +38,13 @@ from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import three_state
 from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments.fig3_3 import train_population
+from torchrl_nsg.experiments._common import (
+    save_figure,
+    threads,
+    train_population,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExtendedNTDLoss, NTDLoss
 
@@ -123,12 +127,8 @@ def _train(cfg: Fig310Config, algo: str, grid: list[int]) -> dict[str, torch.Ten
 def run(cfg: Fig310Config, out_dir: str | Path) -> dict:
     """Write ``fig3_10.png``, ``fig3_10.csv`` (per algorithm, start and grid step: mean θ, mean
     and across-run variance of ŵ, mean R) and ``summary.json``; return the summary."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny tensors: intra-op threads only add synchronization
-    try:
+    with threads(1):  # tiny tensors: intra-op threads only add synchronization
         return _run(cfg, Path(out_dir))
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(cfg: Fig310Config, out_dir: Path) -> dict:
@@ -153,6 +153,7 @@ def _run(cfg: Fig310Config, out_dir: Path) -> dict:
         t0 = time.perf_counter()
         res = _train(cfg, algo, grid)
         summary["wall_time_s"][algo] = round(time.perf_counter() - t0, 2)
+        summary.setdefault("diverged", {})[algo] = int(res["diverged"].sum())
         results[algo] = res
         var = res["w"].var(2).sum(-1)  # [K, n_starts]
         per_start = var[half].mean(0)
@@ -174,14 +175,9 @@ def _run(cfg: Fig310Config, out_dir: Path) -> dict:
     summary["variance_ratio_extended_over_ntd"] = (
         summary["npg_variance"]["extended_ntd"] / summary["npg_variance"]["ntd"]
     )
-    with open(out_dir / "fig3_10.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(
-            ["algo", "start", "step", "theta1_mean", "theta2_mean", "w1_mean", "w2_mean",
-             "w_var_total", "R_mean"]
-        )  # fmt: skip
-        writer.writerows(rows)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    header = ["algo", "start", "step", "theta1_mean", "theta2_mean", "w1_mean", "w2_mean"]
+    write_csv(out_dir / "fig3_10.csv", [*header, "w_var_total", "R_mean"], rows)
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, results, summary, out_dir / "fig3_10.png")
     return summary
@@ -220,5 +216,4 @@ def _plot(cfg: Fig310Config, results: dict, summary: dict, path: Path) -> None:
         ax.set_xlabel(r"$\theta_1$")
         ax.set_ylabel(r"$\theta_2$")
     fig.colorbar(im, ax=axes.tolist(), label=r"$R(\theta)$", shrink=0.85)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

@@ -1,0 +1,138 @@
+"""What the figure experiments share: one home for slices, grids, threads, records and outputs.
+
+No figure module imports another figure's module; what two of them need lives here (see
+docs/design.md, *Layers*). Outputs go through :mod:`torchrl_nsg._io`: every CSV, JSON and PNG is
+written to a temporary file and renamed atomically, so a killed run never leaves a truncated
+file behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import step_mdp
+
+from torchrl_nsg._io import atomic_savefig, atomic_write_csv, atomic_write_json
+from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
+from torchrl_nsg.exact import average_reward
+from torchrl_nsg.modules import FinitePolicy
+from torchrl_nsg.objectives.common import StreamingLoss
+from torchrl_nsg.training import run_online
+
+__all__ = [
+    "env_slices",
+    "first_crossing",
+    "record_grid",
+    "save_figure",
+    "threads",
+    "train_population",
+    "write_csv",
+    "write_json",
+]
+
+
+@contextlib.contextmanager
+def threads(n: int) -> Iterator[None]:
+    """Run with ``n`` torch intra-op threads, restoring the previous number after (small
+    population tensors: extra threads only add synchronization)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def env_slices(env: FiniteMDPEnv, policy: FinitePolicy, T: int = 1) -> Iterator[TensorDictBase]:
+    """Endless slices ``[*batch, T]`` of the env's chains under the current policy (held fixed
+    within a slice, sampled with the global torch RNG); consecutive slices continue the chains.
+    T = 1 is the thesis's per-step update through the TorchRL face (the same numbers as
+    :func:`~torchrl_nsg.training.run_online`, which the figures use)."""
+    td = env.reset()
+    while True:
+        steps = []
+        with torch.no_grad():
+            for _ in range(T):
+                td = env.step(policy(td))
+                steps.append(td)
+                td = step_mdp(td, keep_other=False)
+        yield torch.stack(steps, -1)
+
+
+def record_grid(steps: int, n_records: int) -> list[int]:
+    """Increasing step grid ``0 = t_0 < ... < t_K = steps``, geometric from step 1 (at most
+    ``n_records + 1`` points)."""
+    pts = {0, steps}
+    for k in range(n_records):
+        pts.add(round(steps ** (k / max(n_records - 1, 1))))
+    return sorted(p for p in pts if 0 <= p <= steps)
+
+
+def first_crossing(steps: torch.Tensor, r: torch.Tensor, threshold: float) -> int | None:
+    """First recorded step with ``r > threshold`` (``r [K]``), ``None`` if never."""
+    hit = (r > threshold).nonzero()
+    return int(steps[hit[0, 0]]) if hit.numel() else None
+
+
+def train_population(
+    loss: StreamingLoss,
+    policy: FinitePolicy,
+    env: FiniteMDPEnv,
+    mdp: FiniteMDP,
+    alpha_theta: float | torch.Tensor,
+    grid: Sequence[int],
+    progress: bool = False,
+    desc: str | None = None,
+    buffers: tuple[str, ...] = (),
+    max_abs_theta: float | None = 1e3,
+) -> dict[str, torch.Tensor]:
+    """Per-step training (θ := θ + α_θ·direction after every transition, ``alpha_theta`` one
+    number or one per learner ``[*pop]``) through :func:`~torchrl_nsg.training.run_online`,
+    with the exact R(θ) of every learner's MDP and θ recorded on ``grid``.
+
+    Returns ``step [K]``, ``average_reward [K, *pop]``, ``theta [K, *pop, d]``, for each name
+    in ``buffers`` that attribute of ``loss`` (e.g. ``"w"``, NTD's ŵ) ``[K, *pop, ...]``, and
+    ``diverged [*pop]`` (a non-finite direction, or some |θ_i| > ``max_abs_theta`` at a grid
+    point: that learner stopped there)."""
+
+    def reward() -> torch.Tensor:
+        pi, _ = policy.table(mdp.features)
+        return average_reward(mdp.P, mdp.R, pi)
+
+    record = {"average_reward": reward, "theta": lambda: policy.theta}
+    record.update({k: (lambda k=k: getattr(loss, k)) for k in buffers})
+    return run_online(
+        env,
+        loss,
+        steps=int(grid[-1]),
+        lr=alpha_theta,
+        record=record,
+        record_every=list(grid),
+        max_abs_theta=max_abs_theta,
+        progress=progress,
+        desc=desc,
+    )
+
+
+def write_csv(path: str | os.PathLike, header: Sequence[str], rows: Sequence[Sequence]) -> None:
+    """Atomic CSV (a killed run leaves the old file or none, never a truncated one)."""
+    atomic_write_csv(path, header, rows)
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Atomic JSON (indent 2)."""
+    atomic_write_json(path, obj)
+
+
+def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 110) -> None:
+    """Atomic PNG of a matplotlib figure, then close it."""
+    import matplotlib.pyplot as plt
+
+    atomic_savefig(fig, Path(path), dpi=dpi)
+    plt.close(fig)
