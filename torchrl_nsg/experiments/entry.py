@@ -7,7 +7,40 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["figure_main"]
+__all__ = ["claim_run_dir", "figure_main"]
+
+
+def claim_run_dir(out_dir: str | Path, name: str, config: object):
+    """Make ``out_dir`` this run's, before any work: it must be writable, no other run may hold
+    it (a :class:`~torchrl_nsg._io.RunLock`, returned: release it when done), and it may hold
+    only outputs of the same entry point and config — ``run.json`` records the config's hash,
+    and a directory written by another config (another seed, learning rate, …) is refused
+    instead of silently returning its old results. Each refusal is a ValueError naming
+    ``out_dir``."""
+    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable, config_hash
+
+    d = check_writable(out_dir)
+    lock = RunLock(d).acquire()
+    try:
+        marker = d / "run.json"
+        h = config_hash(config)
+        if marker.exists():
+            try:
+                old = json.loads(marker.read_text())
+            except (OSError, ValueError):
+                old = {}
+            if old.get("entry_point") != name or old.get("config_hash") != h:
+                raise ValueError(
+                    f"out_dir: {str(d)!r} holds the outputs of another run "
+                    f"({old.get('entry_point')}, config hash {old.get('config_hash')}; this one "
+                    f"is {name}, {h}); choose another hydra.run.dir or remove it"
+                )
+        else:
+            atomic_write_json(marker, {"entry_point": name, "config_hash": h})
+    except BaseException:
+        lock.release()
+        raise
+    return lock
 
 
 def figure_main(
@@ -40,7 +73,15 @@ def figure_main(
             print(f"config error: {err}", file=sys.stderr)
             sys.exit(2)
         out_dir = HydraConfig.get().runtime.output_dir
-        summary = run(config, out_dir)
+        try:
+            lock = claim_run_dir(out_dir, name, config)
+        except ValueError as err:
+            print(f"config error: {err}", file=sys.stderr)
+            sys.exit(2)
+        try:
+            summary = run(config, out_dir)
+        finally:
+            lock.release()
         print(json.dumps(summary, indent=2))
         print(f"\n{outputs} in {out_dir}")
 
