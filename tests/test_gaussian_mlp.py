@@ -213,6 +213,55 @@ def test_forward_samples_gaussian_and_writes_keys():
         assert torch.equal(out["action"].squeeze(-1), pol.mean_std(obs[:, :5])[0])
 
 
+@pytest.mark.parametrize(
+    ("pop", "rest"), [((), ()), ((), (5,)), ((4,), ()), ((2, 3), (7,))], ids=str
+)
+def test_sample_and_sample_with_score_equal_forward_and_score(pop, rest):
+    """The one-pass fast path against forward's sampling + score (and against the slow
+    ScorePolicy default): the draws are the same numbers from the same RNG state and ψ the
+    same expressions, so they agree to rounding (1e-12 with |ψ| up to ~1e2 here; measured:
+    identical bits)."""
+    pol = GaussianMLPPolicy(population_shape=pop, max_hidden=12, generator=_gen(31))
+    if pop:  # some learners with a grown unit: the mask path too
+        pol.add_hidden_unit(torch.arange(pol.n_active.numel()).reshape(pop) % 2 == 0)
+    obs = _obs(*pop, *rest, seed=12)
+    batch = (*pop, *rest)
+    torch.manual_seed(5)
+    td = pol(TensorDict({"observation": obs}, batch_size=batch))
+    psi_ref = pol.score(obs, td["action"])
+    after_forward = torch.get_rng_state()
+    torch.manual_seed(5)
+    action = pol.sample(obs)
+    torch.testing.assert_close(action, td["action"], rtol=0, atol=1e-12)
+    assert action.shape == (*batch, 1) and torch.equal(torch.get_rng_state(), after_forward)
+    torch.manual_seed(5)
+    action2, psi = pol.sample_with_score(obs)
+    torch.testing.assert_close(action2, td["action"], rtol=0, atol=1e-12)
+    torch.testing.assert_close(psi, psi_ref, rtol=0, atol=1e-12)
+    assert psi.shape == (*batch, pol.n_params)
+    # the slow default of ScorePolicy gives the same numbers (global RNG and a generator)
+    slow = super(GaussianMLPPolicy, pol)
+    torch.manual_seed(5)
+    a_slow, psi_slow = slow.sample_with_score(obs)
+    assert torch.equal(a_slow, action2) and torch.equal(psi_slow, psi)
+    g1, g2 = _gen(8), _gen(8)
+    a_gen, psi_gen = pol.sample_with_score(obs, generator=g1)
+    state = torch.get_rng_state()
+    a_slow, psi_slow = slow.sample_with_score(obs, generator=g2)
+    assert torch.equal(a_gen, a_slow) and torch.equal(psi_gen, psi_slow)
+    # the generator advanced alike; the global RNG was not used
+    assert torch.equal(g1.get_state(), g2.get_state()) and torch.equal(torch.get_rng_state(), state)
+    mu, sigma = pol.mean_std(obs)
+    eps = torch.randn(batch, generator=_gen(8), dtype=DTYPE)
+    torch.testing.assert_close(a_gen[..., 0], mu + sigma * eps, rtol=0, atol=1e-12)
+    torch.testing.assert_close(psi_gen, pol.score(obs, a_gen), rtol=0, atol=1e-12)
+    # under a deterministic interaction type the fast path still samples
+    with set_interaction_type(InteractionType.MODE):
+        assert not torch.equal(pol.sample(obs, generator=_gen(9))[..., 0], mu)
+    with pytest.raises(ValueError, match="observation"):
+        pol.sample_with_score(obs[..., :2])
+
+
 def test_population_learners_are_independent_actors():
     pop = GaussianMLPPolicy(population_shape=(2, 3), generator=_gen(19), max_hidden=12)
     pop.add_hidden_unit(torch.tensor([[True, False, True], [False, False, True]]))

@@ -14,6 +14,7 @@ C h⁴ (measured 9.9e-10 after 1 s); halving h must divide it by ~16 (asserted i
 from __future__ import annotations
 
 import math
+import os
 
 import gymnasium
 import numpy as np
@@ -22,7 +23,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Unbounded
 from torchrl.envs import GymEnv
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 import torchrl_nsg.envs  # noqa: F401  (registers the gymnasium ids)
 from torchrl_nsg.envs.gym import PENDULUM_ID, register_envs
@@ -411,3 +412,170 @@ def test_gymnasium_episode_truncates():
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.array([0.0]))
     assert PENDULUM_ID in gymnasium.registry and PENDULUM_ID not in register_envs()
+
+
+# ----- fused step kernel and the tensor fast path ------------------------------------------------
+
+
+def previous_step(env: PendulumSwingUpEnv, x, v, k, rot, steps, u):
+    """The env's step arithmetic as it was before the fused kernel (kept verbatim as the
+    reference): out-of-place RK4 in Nyström form, rotation count, observation, reward."""
+    p = env.params
+    h, a_s, a_v = p.h, p.a_sin, p.a_vel
+    hh, h22, h24, h26, h6 = h / 2, h * h / 2, h * h / 4, h * h / 6, h / 6
+    avhh, avh = a_v * hh, a_v * h
+    w = torch.clamp(u, -p.max_torque, p.max_torque) * p.a_u
+    add, sin = torch.add, torch.sin
+    for _ in range(p.substeps):
+        c = add(w, v, alpha=-a_v)
+        k1 = add(c, sin(x), alpha=a_s)
+        x2 = add(x, v, alpha=hh)
+        k2 = add(c, sin(x2), alpha=a_s).add_(k1, alpha=-avhh)
+        k3 = add(c, sin(add(x2, k1, alpha=h24)), alpha=a_s).add_(k2, alpha=-avhh)
+        xh = add(x, v, alpha=h)
+        k4 = add(c, sin(add(xh, k2, alpha=h22)), alpha=a_s).add_(k3, alpha=-avh)
+        s23 = k2 + k3
+        v = add(v, add(k1, s23, alpha=2.0).add_(k4), alpha=h6)
+        x = add(xh, s23.add_(k1), alpha=h26)
+    b = (x - math.pi) * (1.0 / (2 * math.pi))
+    k_new = torch.clamp(k, torch.floor(b), torch.ceil(b))
+    rot = rot + (k_new - k).abs().to(torch.int64)
+    c = torch.cos(x)
+    obs = torch.cat((v, torch.sin(x), c), -1)
+    reward = c - (v * (1.0 / p.velocity_scale)).square()
+    return x, v, k_new, rot, steps + 1, obs, reward
+
+
+COMPILE_TESTS = os.environ.get("TORCHRL_NSG_TEST_COMPILE") == "1"
+
+
+@pytest.mark.parametrize(
+    "compile",
+    [
+        False,
+        pytest.param(
+            True,
+            marks=[
+                pytest.mark.skipif(
+                    not COMPILE_TESTS,
+                    reason="compiles with inductor (~20 s): TORCHRL_NSG_TEST_COMPILE=1",
+                ),
+                # importing inductor triggers torch.jit's own deprecation warning
+                pytest.mark.filterwarnings("ignore::DeprecationWarning:torch.*"),
+            ],
+        ),
+    ],
+    ids=["eager", "compiled"],
+)
+def test_fused_kernel_matches_previous_implementation(compile):
+    """1000 steps of 7 pendulums (random starts, ~45% of the torques clipped, two of them
+    spinning) through step_tensors against :func:`previous_step`. Tolerance 1e-12: the eager
+    kernel evaluates the same ops in the same order (measured: identical bits); the compiled C++
+    kernel rounds a few ops differently (gcc's contractions), which the spinning pendulums
+    amplify to 2.8e-13 here (measured); a wrong constant or a lost substep is ≥ 1e-9."""
+    n = 7
+    env = PendulumSwingUpEnv(
+        batch_size=(n,), seed=2, init_angle_noise=1.0, init_velocity_noise=2.0, compile=compile
+    )
+    env.reset_tensors()
+    v0 = env.velocity.clone()
+    v0[:2] = torch.tensor([[9.0], [-9.0]], dtype=DTYPE)  # spinning
+    env.set_state(env.angle, v0)
+    state = (env.angle, env.velocity, env._k, env._rot, env._steps)
+    gen = torch.Generator().manual_seed(4)
+    torques = torch.randn(1000, n, 1, generator=gen, dtype=DTYPE) * 8
+    assert 0.4 < float((torques.abs() > 5).to(DTYPE).mean()) < 0.6
+    err = 0.0
+    for t in range(1000):
+        obs, reward, done, terminated = env.step_tensors(torques[t])
+        *state, obs_ref, reward_ref = previous_step(env, *state, torques[t])
+        err = max(
+            err,
+            float((env.angle - state[0]).abs().max()),
+            float((env.velocity - state[1]).abs().max()),
+            float((obs - obs_ref).abs().max()),
+            float((reward - reward_ref[:, 0]).abs().max()),
+        )
+        assert torch.equal(env._rot, state[3]) and torch.equal(env._steps, state[4])
+        assert terminated is None and bool(done.any()) == (t == 999)
+    print(f"max deviation from the previous implementation: {err:.1e}")
+    assert err < 1e-12, err
+    assert int(state[3][:2].min()) >= 10  # the spinning ones did turn (19 and 20)
+
+
+def run_tensors_and_torchrl(n: int, steps: int, seed: int = 5):
+    """The same torques and reset masks through (a) ``step_tensors``/``reset_tensors`` and
+    (b) ``env.step`` + ``step_mdp`` + ``env.reset(td with _reset)``; yields both per step."""
+    kw = dict(batch_size=(n,), seed=seed, init_angle_noise=0.2, init_velocity_noise=0.5)
+    a, b = PendulumSwingUpEnv(**kw), PendulumSwingUpEnv(**kw)
+    gen = torch.Generator().manual_seed(seed)
+    obs_a = a.reset_tensors()
+    td = b.reset()
+    assert torch.equal(obs_a, td["observation"])
+    for t in range(steps):
+        u = torch.randn(n, 1, generator=gen, dtype=DTYPE) * 6
+        # every 97 steps a random subset of pendulums 2.. restarts early (partial resets);
+        # pendulums 0 and 1 only at their truncations
+        early = (torch.rand(n, generator=gen) < 0.5) & (torch.arange(n) >= 2) & (t % 97 == 96)
+        obs_a, r_a, done_a, _ = a.step_tensors(u if t % 2 else u[:, 0])  # both action shapes
+        td["action"] = u
+        td = b.step(td)
+        nxt = td["next"]
+        yield t, (obs_a, r_a, done_a), (nxt["observation"], nxt["reward"][:, 0], nxt["done"][:, 0])
+        td = step_mdp(td)
+        mask = done_a | early
+        if bool(mask.any()):
+            obs_a = a.reset_tensors(mask)
+            td["_reset"] = mask.unsqueeze(-1)
+            td = b.reset(td)
+            assert torch.equal(obs_a, td["observation"])
+        for name in ("_x", "_v", "_k", "_rot", "_steps"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), (t, name)
+
+
+def test_step_tensors_equals_step_and_step_mdp_bit_for_bit():
+    """2500 steps of 4 pendulums: pendulums 0, 1 truncate at steps 1000 and 2000, pendulums 2, 3
+    also restart early at random (noisy starts: the reset draws must match too); every output
+    and state tensor is identical."""
+    done_at = []
+    for t, (obs, r, done), (obs_b, r_b, done_b) in run_tensors_and_torchrl(4, 2500):
+        assert torch.equal(obs, obs_b) and torch.equal(r, r_b) and torch.equal(done, done_b), t
+        assert r.shape == (4,) and done.shape == (4,) and done.dtype == torch.bool
+        done_at += [(t, i) for i in done.nonzero()[:, 0].tolist()]
+    assert [(t, i) for t, i in done_at if i < 2] == [(999, 0), (999, 1), (1999, 0), (1999, 1)]
+
+
+def test_step_tensors_shapes_and_checks():
+    env = PendulumSwingUpEnv(batch_size=(2, 3), seed=0)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step_tensors(torch.zeros(2, 3))
+    obs = env.reset_tensors()
+    assert obs.shape == (2, 3, 3)
+    obs, r, done, term = env.step_tensors(torch.ones(2, 3, dtype=torch.float32))
+    assert obs.shape == (2, 3, 3) and r.shape == (2, 3) and done.shape == (2, 3) and term is None
+    for shape in [(3,), (2, 3, 2), (6, 1)]:
+        with pytest.raises(ValueError, match=r"^action:"):
+            env.step_tensors(torch.zeros(shape, dtype=DTYPE))
+    with pytest.raises(ValueError, match=r"^action:"):
+        env.step_tensors(torch.full((2, 3), float("nan"), dtype=DTYPE))
+    for mask in [torch.ones(3, dtype=torch.bool), torch.ones(2, 3), [[True] * 3] * 2]:
+        with pytest.raises(ValueError, match=r"^mask:"):
+            env.reset_tensors(mask)
+    # a partial reset keeps the others' state and counters
+    x = env.angle.clone()
+    mask = torch.tensor([[True, False, False], [False, False, True]])
+    env.reset_tensors(mask)
+    assert env.angle[mask].tolist() == [[math.pi]] * 2 and torch.equal(env.angle[~mask], x[~mask])
+    assert env._steps[..., 0].tolist() == [[0, 1, 1], [1, 1, 0]]
+    # past the episode end: refused with validate, as step()
+    short = PendulumSwingUpEnv(episode_seconds=0.04, seed=0)
+    short.reset_tensors()
+    assert short.step_tensors(torch.zeros(1))[2].tolist() is False
+    assert short.step_tensors(torch.zeros(1))[2].tolist() is True
+    with pytest.raises(RuntimeError, match="reset"):
+        short.step_tensors(torch.zeros(1))
+    # compile=True (TorchRL's EnvBase keyword) swaps in the compiled kernel, eager() undoes it
+    # (no step: that would compile)
+    env = PendulumSwingUpEnv(compile=True)
+    assert env.kernel_compiled and not env.eager().kernel_compiled
+    assert not PendulumSwingUpEnv().kernel_compiled

@@ -41,7 +41,7 @@ at half the cost of 10 (tests/test_pendulum_env.py).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -60,6 +60,8 @@ __all__ = [
     "PendulumSwingUpEnv",
     "PendulumSwingUpGymEnv",
     "check_pendulum_params",
+    "compiled_pendulum_step",
+    "pendulum_step_fn",
     "rk4_pendulum",
     "wrap_angle",
 ]
@@ -195,6 +197,9 @@ class PendulumSwingUpEnv(EnvBase):
             global RNG, so that ``torch.manual_seed`` makes construction reproducible).
         device: device of every tensor.
         validate: refuse NaN torques and steps past the episode end (one host sync per step).
+        compile: TorchRL's ``EnvBase`` keyword (``True`` or a dict of ``torch.compile``
+            keyword arguments), handled by its metaclass, which calls :meth:`compile` after
+            construction: here that runs the step kernel as one compiled graph. Default: eager.
 
     Keys (``*batch`` = ``batch_size``):
         ``observation`` ``[*batch, 3]`` = [ẋ, sin x, cos x] (the policy input of fig 3.6b);
@@ -223,8 +228,14 @@ class PendulumSwingUpEnv(EnvBase):
 
     The environment is stateful: :meth:`step` moves each pendulum from its internal state, whatever
     ``state`` the input holds. ``_reset`` (``[*batch, 1]`` bool) in the reset tensordict resets
-    only the flagged pendulums. One step costs about 22·``substeps`` + 30 elementwise tensor ops
-    whatever the batch size (bench/bench_pendulum.py).
+    only the flagged pendulums. One step costs about 22·``substeps`` + 20 elementwise tensor ops
+    whatever the batch size, in place on a preallocated workspace (bench/bench_pendulum.py).
+
+    **Fast tensor path** (for an online runner, docs/design.md, "One training loop"):
+    :meth:`reset_tensors` and :meth:`step_tensors` move the same state with the same kernel, RNG
+    draws, rotation and step counting as :meth:`reset`/:meth:`step` but take and return plain
+    tensors (no TensorDict, no spec bookkeeping); :meth:`_step` and :meth:`_reset` call the same
+    code, so the two paths agree bit for bit (tests/test_pendulum_env.py).
     """
 
     batch_locked = True
@@ -287,6 +298,9 @@ class PendulumSwingUpEnv(EnvBase):
         self._steps: torch.Tensor | None = None  # [*batch, 1] int64 step count
 
         shape1 = (*batch_size, 1)
+        self._shape1 = torch.Size(shape1)
+        self._kernel = pendulum_step_fn(p, _workspace(self._shape1, dtype, device))
+        self.kernel_compiled = False
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*batch_size, 3), dtype=dtype, device=device),
             state=Unbounded(shape=(*batch_size, 2), dtype=dtype, device=device),
@@ -326,27 +340,30 @@ class PendulumSwingUpEnv(EnvBase):
         for k, v in state.items():
             self.__dict__[k] = v
 
-    def _output(self, with_reward: bool, **extra: torch.Tensor) -> TensorDict:
-        """Observation entries of the current state (the reward at it if ``with_reward``, and
-        ``extra``) as a TensorDict."""
-        x, v = self._x, self._v
-        c = torch.cos(x)
+    def _observe(self) -> torch.Tensor:
+        """``observation [*batch, 3]`` = [ẋ, sin x, cos x] of the current state (the step
+        kernel computes the same expression)."""
+        x = self._x
+        return torch.cat((self._v, torch.sin(x), torch.cos(x)), -1)
+
+    def _output(self, observation: torch.Tensor, **extra: torch.Tensor) -> TensorDict:
+        """``observation``, the state, rotations and step count of the current state, and
+        ``extra`` (reward, done flags) as a TensorDict."""
         source = {
-            "observation": torch.cat((v, torch.sin(x), c), -1),
-            "state": torch.cat((wrap_angle(x), v), -1),
+            "observation": observation,
+            "state": torch.cat((wrap_angle(self._x), self._v), -1),
             "rotations": self._rot,
             "step_count": self._steps,
             **extra,
         }
-        if with_reward:
-            source["reward"] = c - (v * (1.0 / self.params.velocity_scale)).square()
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        """Hang every pendulum (or those flagged by ``_reset``) down: x₀ = π (+ noise), ẋ₀ = 0
-        (+ noise), rotations and step count 0."""
+    def _reset_state(self, mask: torch.Tensor | None) -> None:
+        """Hang every pendulum (or those where ``mask [*batch, 1]`` is true) down: x₀ = π
+        (+ noise), ẋ₀ = 0 (+ noise), rotations and step count 0. The noise is drawn for the whole
+        batch whatever the mask (one draw per perturbed coordinate and reset)."""
         p = self.params
-        shape1 = (*self.batch_size, 1)
+        shape1 = self._shape1
         kw = {"dtype": self._dtype, "device": self.device}
         x0 = torch.full(shape1, math.pi, **kw)
         v0 = torch.zeros(shape1, **kw)
@@ -358,7 +375,6 @@ class PendulumSwingUpEnv(EnvBase):
             v0 = v0 + (2.0 * u - 1.0) * p.init_velocity_noise
         k0 = torch.round((x0 - math.pi) * (1.0 / _TWO_PI))
         zero = torch.zeros(shape1, dtype=torch.int64, device=self.device)
-        mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is not None and self._x is not None:
             m = mask.reshape(shape1)
             x0 = torch.where(m, x0, self._x)
@@ -369,16 +385,31 @@ class PendulumSwingUpEnv(EnvBase):
         else:
             rot0, steps0 = zero, zero.clone()
         self._set(_x=x0, _v=v0, _k=k0, _rot=rot0, _steps=steps0)
-        done = steps0 >= self.episode_steps
+
+    def _advance(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One control period from the internal state with the torque ``u [*batch, 1]`` (the
+        env's dtype; clipped here): RK4 with the clipped torque held, rotation and step count.
+        Returns ``(observation [*batch, 3], reward [*batch, 1], done [*batch, 1])`` at the new
+        state."""
+        x, v, k, rot, steps, obs, reward, done = self._kernel(
+            self._x, self._v, self._k, self._rot, self._steps, u
+        )
+        self._set(_x=x, _v=v, _k=k, _rot=rot, _steps=steps)
+        return obs, reward, done
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        """Hang every pendulum (or those flagged by ``_reset``) down: x₀ = π (+ noise), ẋ₀ = 0
+        (+ noise), rotations and step count 0."""
+        self._reset_state(None if tensordict is None else tensordict.get("_reset", None))
+        done = self._steps >= self.episode_steps
         return self._output(
-            False, done=done, terminated=torch.zeros_like(done), truncated=done.clone()
+            self._observe(), done=done, terminated=torch.zeros_like(done), truncated=done.clone()
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One control period: RK4 with the clipped torque held, reward at the new state."""
         if self._x is None:
             raise RuntimeError("PendulumSwingUpEnv: call reset() before step()")
-        p = self.params
         shape1 = (*self.batch_size, 1)
         u = tensordict.get("action")
         if u.shape != shape1:
@@ -398,16 +429,99 @@ class PendulumSwingUpEnv(EnvBase):
                     "PendulumSwingUpEnv: a pendulum's episode is over (step_count == "
                     f"{self.episode_steps}); reset it (e.g. step_and_maybe_reset) before stepping"
                 )
-        x, v = rk4_pendulum(self._x, self._v, torch.clamp(u, -p.max_torque, p.max_torque), p)
-        b = (x - math.pi) * (1.0 / _TWO_PI)
-        k = torch.clamp(self._k, torch.floor(b), torch.ceil(b))
-        rot = self._rot + (k - self._k).abs().to(torch.int64)
-        steps = self._steps + 1
-        self._set(_x=x, _v=v, _k=k, _rot=rot, _steps=steps)
-        done = steps >= self.episode_steps
+        obs, reward, done = self._advance(u)
         return self._output(
-            True, done=done, terminated=torch.zeros_like(done), truncated=done.clone()
+            obs, reward=reward, done=done, terminated=torch.zeros_like(done), truncated=done.clone()
         )
+
+    # ----- compiled kernel -----------------------------------------------------------------------
+    def compile(self, *, warmup: int | None = None, **kwargs: Any) -> PendulumSwingUpEnv:
+        """Run the step kernel (RK4, rotation count, observation, reward, done) as one
+        ``torch.compile``d graph (:func:`compiled_pendulum_step`: inductor on CPU, static shapes,
+        built on the first step and cached per parameters, batch shape, dtype, device and
+        ``kwargs``); returns ``self``. ``PendulumSwingUpEnv(compile=True)`` (or
+        ``compile={...}``) calls it after construction.
+
+        This overrides TorchRL's ``EnvBase.compile``, which would compile
+        ``step_and_maybe_reset`` with its TensorDict bookkeeping; here only the env's own
+        arithmetic is compiled (no graph breaks), and :meth:`step`, :meth:`step_and_maybe_reset`
+        and :meth:`step_tensors` all use it. ``warmup`` is accepted for that signature and
+        unused (the kernel's inputs have one layout); ``kwargs`` go to ``torch.compile``. The
+        compiled kernel agrees with the eager one to rounding (see
+        :func:`compiled_pendulum_step`)."""
+        del warmup
+        self._set(
+            _kernel=compiled_pendulum_step(
+                self.params, self._shape1, self._dtype, self.device, **kwargs
+            ),
+            kernel_compiled=True,
+        )
+        return self
+
+    def eager(self) -> PendulumSwingUpEnv:
+        """Back to the eager kernel (undoes :meth:`compile`); returns ``self``."""
+        super().eager()
+        self._set(
+            _kernel=pendulum_step_fn(
+                self.params, _workspace(self._shape1, self._dtype, self.device)
+            ),
+            kernel_compiled=False,
+        )
+        return self
+
+    # ----- fast tensor path ----------------------------------------------------------------------
+    def reset_tensors(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Reset every pendulum (``mask=None``) or those where ``mask [*batch]`` (bool) is true,
+        exactly as :meth:`reset` with ``_reset`` = ``mask[..., None]`` (same state, same draws
+        from the env's generator; ``[*batch, 1]`` masks are accepted too; with ``validate`` the
+        mask's dtype and shape are checked). Returns the observation of the whole batch
+        ``[*batch, 3]``."""
+        if mask is not None and self.validate:
+            shapes = (self.batch_size, self._shape1)
+            if not torch.is_tensor(mask) or mask.dtype != torch.bool or mask.shape not in shapes:
+                shape = tuple(mask.shape) if torch.is_tensor(mask) else type(mask).__name__
+                raise ValueError(
+                    f"mask: expected a bool tensor of shape {tuple(self.batch_size)}, got {shape}"
+                )
+        self._reset_state(mask)
+        return self._observe()
+
+    def step_tensors(
+        self, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, None]:
+        """One control period on plain tensors, the same arithmetic as :meth:`step`.
+
+        ``action``: torque ``[*batch, 1]`` or ``[*batch]``. Returns ``(next_observation
+        [*batch, 3], reward [*batch], done [*batch] bool, None)``: ``done`` is the 20 s
+        truncation (``step_count == episode_steps``); the last entry stands for ``terminated``,
+        which this task never is. There is no auto-reset: call :meth:`reset_tensors` with
+        ``done`` as the mask. With ``validate`` the NaN-torque and episode-over checks of
+        :meth:`step` run (one host sync); without it nothing is checked but the shape.
+        """
+        if self._x is None:
+            raise RuntimeError("PendulumSwingUpEnv: call reset() before step_tensors()")
+        u = action
+        if u.shape != self._shape1:
+            if u.shape != self.batch_size:
+                raise ValueError(
+                    f"action: expected shape {tuple(self._shape1)} or {tuple(self.batch_size)}, "
+                    f"got {tuple(u.shape)}"
+                )
+            u = u.unsqueeze(-1)
+        if u.dtype != self._dtype:
+            u = u.to(self._dtype)
+        if self.validate:
+            bad = torch.stack((u.isnan().any(), (self._steps >= self.episode_steps).any()))
+            nan_u, over = bad.tolist()
+            if nan_u:
+                raise ValueError("action: contains NaN torques")
+            if over:
+                raise RuntimeError(
+                    "PendulumSwingUpEnv: a pendulum's episode is over (step_count == "
+                    f"{self.episode_steps}); reset it (reset_tensors(done)) before stepping"
+                )
+        obs, reward, done = self._advance(u)
+        return obs, reward.squeeze(-1), done.squeeze(-1), None
 
     # ----- helpers -------------------------------------------------------------------------------
     @property
@@ -433,34 +547,139 @@ class PendulumSwingUpEnv(EnvBase):
         self._set(_x=x, _v=v, _k=torch.round((x - math.pi) * (1.0 / _TWO_PI)))
 
 
+_N_BUFFERS = 10  # intermediates of one RK4 substep (see _rk4_fn)
+
+
+def _workspace(
+    shape: torch.Size, dtype: torch.dtype, device: torch.device
+) -> tuple[torch.Tensor, ...]:
+    """Preallocated intermediates of the eager RK4 kernel, each ``shape``."""
+    return tuple(torch.empty(shape, dtype=dtype, device=device) for _ in range(_N_BUFFERS))
+
+
+def _rk4_fn(p: PendulumParams, buffers: tuple[torch.Tensor, ...] | None = None) -> Callable:
+    """``rk4(x, v, w) -> (x', v')``: ``p.substeps`` RK4 steps (Nyström form, module docstring)
+    on tensors with ``w = ũ/(m l²)`` held; the constants are folded here, once.
+
+    With ``buffers`` (:func:`_workspace` of the state's shape) every intermediate is written in
+    place into them (``out=``), so a call allocates only the two returned tensors; without, each
+    op allocates its result (the form ``torch.compile`` traces). Both evaluate the same ops in
+    the same order, bit for bit what this module computed before the workspace existed: since
+    f is affine in the velocity, f(x', v + δ) = c + (g/l) sin x' − μ/(m l²) δ with
+    c = ũ/(m l²) − μ/(m l²) v once per substep, 22 tensor ops per substep.
+    """
+    n_sub, h, a_s, a_v = p.substeps, p.h, p.a_sin, p.a_vel
+    hh, h22, h24, h26, h6 = h / 2, h * h / 2, h * h / 4, h * h / 6, h / 6
+    avhh, avh = a_v * hh, a_v * h
+    c, s, k1, k2, k3, k4, x2, xh, s23, q = buffers if buffers is not None else (None,) * 10
+    add, sin = torch.add, torch.sin
+
+    def rk4(x: torch.Tensor, v: torch.Tensor, w: torch.Tensor):
+        for i in range(n_sub):
+            cc = add(w, v, alpha=-a_v, out=c)
+            kk1 = add(cc, sin(x, out=s), alpha=a_s, out=k1)
+            xx2 = add(x, v, alpha=hh, out=x2)
+            kk2 = add(cc, sin(xx2, out=s), alpha=a_s, out=k2).add_(kk1, alpha=-avhh)
+            t = add(xx2, kk1, alpha=h24, out=s).sin_()
+            kk3 = add(cc, t, alpha=a_s, out=k3).add_(kk2, alpha=-avhh)
+            xxh = add(x, v, alpha=h, out=xh)
+            t = add(xxh, kk2, alpha=h22, out=s).sin_()
+            kk4 = add(cc, t, alpha=a_s, out=k4).add_(kk3, alpha=-avh)
+            ss23 = add(kk2, kk3, out=s23)
+            qq = add(kk1, ss23, alpha=2.0, out=q).add_(kk4)
+            ss23.add_(kk1)
+            if i == 0:  # fresh results: the inputs are the caller's (the env's state)
+                v = add(v, qq, alpha=h6)
+                x = add(xxh, ss23, alpha=h26)
+            else:
+                v.add_(qq, alpha=h6)
+                x = add(xxh, ss23, alpha=h26, out=x)
+        return x, v
+
+    return rk4
+
+
+def pendulum_step_fn(p: PendulumParams, buffers: tuple[torch.Tensor, ...] | None = None):
+    """The pendulum's step kernel ``step(x, v, k, rot, steps, u) -> (x, v, k, rot, steps,
+    observation, reward, done)``: one control period of :class:`PendulumSwingUpEnv`.
+
+    Inputs (each ``[*batch, 1]``): unwrapped angle ``x``, velocity ``v``, bottom line last
+    reached ``k`` (float), ``rot`` and ``steps`` (int64), torque ``u`` (not yet clipped). The
+    torque is clipped to ±u_max and held through :func:`_rk4_fn`'s substeps; then
+    k := clamp(k, ⌊b⌋, ⌈b⌉), b = (x − π)/2π, ``rot`` += |Δk|, ``steps`` += 1, the observation
+    ``[*batch, 3]`` = [ẋ, sin x, cos x], the reward cos x − (ẋ/v_s)² and ``done`` = ``steps >=
+    episode_steps`` at the new state. The inputs are not modified (every returned state tensor is
+    new), so tensors handed out earlier (TensorDict entries) stay valid. ``buffers``: the eager
+    workspace (:func:`_workspace`), ``None`` for the functional form that
+    :func:`compiled_pendulum_step` compiles.
+    """
+    rk4 = _rk4_fn(p, buffers)
+    umax, a_u, n_ep = p.max_torque, p.a_u, p.episode_steps
+    inv_two_pi, inv_vs = 1.0 / _TWO_PI, 1.0 / p.velocity_scale
+
+    def step(x, v, k, rot, steps, u):
+        x, v = rk4(x, v, torch.clamp(u, -umax, umax) * a_u)
+        b = (x - math.pi) * inv_two_pi
+        k_new = torch.clamp(k, torch.floor(b), torch.ceil(b))
+        rot = rot + (k_new - k).abs().to(torch.int64)
+        steps = steps + 1
+        cos = torch.cos(x)
+        obs = torch.cat((v, torch.sin(x), cos), -1)
+        reward = cos - (v * inv_vs).square()
+        return x, v, k_new, rot, steps, obs, reward, steps >= n_ep
+
+    return step
+
+
+_COMPILED: dict[tuple, Callable] = {}
+#: eager ``torch.add(a, b, alpha=c)`` rounds once, as fma(b, c, a) (ATen's kernel, scalar and
+#: vectorised); inductor's C++ is built with ``-ffp-contract=off`` by default and rounds
+#: a + b·c twice. Letting gcc contract makes the compiled step round as the eager one: one step
+#: is then bit for bit identical (measured), without it 1 ulp differs per step in a few entries.
+_INDUCTOR_OPTIONS = {"cpp.enable_floating_point_contract_flag": "fast"}
+
+
+def compiled_pendulum_step(
+    p: PendulumParams,
+    shape: torch.Size,
+    dtype: torch.dtype,
+    device: torch.device,
+    **compile_kwargs: Any,
+) -> Callable:
+    """:func:`pendulum_step_fn` under ``torch.compile`` (inductor, ``fullgraph``, static shapes),
+    one compiled function per ``(p, shape, dtype, device, compile_kwargs)``, cached for the
+    process (``compile_kwargs`` override the defaults ``dynamic=False, fullgraph=True`` and
+    ``options`` = :data:`_INDUCTOR_OPTIONS`, fused multiply-adds as eager's). The graph is built
+    on the first call (tens of seconds on CPU; bench/bench_pendulum.py reports it). The C++
+    kernel agrees with the eager one to rounding (a step is bit for bit the same in the cases
+    measured; over 1000 steps of spinning pendulums 2.8e-13, tests/test_pendulum_env.py), not
+    bit for bit in general: gcc may contract other products too. Dynamo's recompile limit (8 per
+    code object) bounds the distinct keys one process can compile."""
+    kwargs = {"dynamic": False, "fullgraph": True, "options": dict(_INDUCTOR_OPTIONS)}
+    kwargs.update(compile_kwargs)
+    key = (p, torch.Size(shape), dtype, torch.device(device), repr(sorted(kwargs.items())))
+    fn = _COMPILED.get(key)
+    if fn is None:
+        fn = torch.compile(pendulum_step_fn(p), **kwargs)
+        _COMPILED[key] = fn
+    return fn
+
+
 def rk4_pendulum(x, v, u_clipped, p: PendulumParams, *, sin=torch.sin):
     """``p.substeps`` classical RK4 steps of h = ``p.h`` with the torque held (zero-order hold).
 
     ``x``, ``v``, ``u_clipped``: angle, velocity and clipped torque ũ (torch tensors of one
     shape, or Python floats with ``sin=math.sin``). Returns (x, v) after one control period; the
-    stages are the Runge–Kutta–Nyström form of RK4 given in the module docstring. Since f is
-    affine in the velocity, f(x', v + δ) = c + (g/l) sin x' − μ/(m l²) δ with
-    c = ũ/(m l²) − μ/(m l²) v computed once per substep (about 22 tensor ops per substep; the
-    float path does the same arithmetic in the same order).
+    stages are the Runge–Kutta–Nyström form of RK4 given in the module docstring. Tensors go
+    through :func:`_rk4_fn` (the env's kernel, here without a workspace; ``sin`` is then
+    ``torch.sin`` whatever is passed); the float path does the same arithmetic in the same order.
     """
     h, a_s, a_v = p.h, p.a_sin, p.a_vel
     hh, h22, h24, h26, h6 = h / 2, h * h / 2, h * h / 4, h * h / 6, h / 6
     avhh, avh = a_v * hh, a_v * h
     w = u_clipped * p.a_u  # ũ/(m l²), held for the whole period
     if torch.is_tensor(x):
-        add = torch.add
-        for _ in range(p.substeps):
-            c = add(w, v, alpha=-a_v)
-            k1 = add(c, sin(x), alpha=a_s)
-            x2 = add(x, v, alpha=hh)
-            k2 = add(c, sin(x2), alpha=a_s).add_(k1, alpha=-avhh)
-            k3 = add(c, sin(add(x2, k1, alpha=h24)), alpha=a_s).add_(k2, alpha=-avhh)
-            xh = add(x, v, alpha=h)
-            k4 = add(c, sin(add(xh, k2, alpha=h22)), alpha=a_s).add_(k3, alpha=-avh)
-            s23 = k2 + k3
-            v = add(v, add(k1, s23, alpha=2.0).add_(k4), alpha=h6)
-            x = add(xh, s23.add_(k1), alpha=h26)
-        return x, v
+        return _rk4_fn(p)(x, v, w)
     for _ in range(p.substeps):
         c = w + -a_v * v
         k1 = c + a_s * sin(x)

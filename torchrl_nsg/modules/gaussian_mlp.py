@@ -302,12 +302,42 @@ class GaussianMLPPolicy(ScorePolicy):
         ψ = (u − µ)/σ² ∇θµ + ((u − µ)²/σ² − 1)/σ ∇θσ, back-propagated through the network in
         one pass."""
         net = self._net(observation)
+        u = self._check_action(action, self._unflatten(net, net["mu"])).reshape(net["mu"].shape)
+        return self._unflatten(net, self._score(net, u), 1)
+
+    def _score(self, net: dict, u: torch.Tensor) -> torch.Tensor:
+        """ψ ``[*pop, R, d]`` of the torques ``u [*pop, R]`` at the pass ``net``."""
         mu, sigma, s = net["mu"], net["sigma"], net["s"]
-        u = self._check_action(action, self._unflatten(net, mu)).reshape(mu.shape)
         e = (u - mu) / sigma
         c_z = (e * e - 1) / sigma * ((self.sigma_max - self.sigma_min) * s * (1 - s))
-        psi = self._grad(net, torch.stack([e / sigma, c_z], -1))
-        return self._unflatten(net, psi, 1)
+        return self._grad(net, torch.stack([e / sigma, c_z], -1))
+
+    def _draw(self, net: dict, generator: torch.Generator | None) -> torch.Tensor:
+        """u = µ + σ ε ``[*pop, R]``, ε ~ N(0, 1) drawn ``[*batch]`` as :meth:`forward` does
+        (same numbers in the same order from the same RNG state)."""
+        mu = net["mu"]
+        eps = torch.randn(net["batch"], dtype=mu.dtype, device=mu.device, generator=generator)
+        return mu + net["sigma"] * eps.reshape(mu.shape)
+
+    def sample(
+        self, observation: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """``action [*batch, 1]`` ~ N(µθ(s), σθ(s)²) for ``observation [*batch, n_inputs]``:
+        one network pass, no TensorDict. With ``generator=None`` it draws from the global torch
+        RNG exactly what :meth:`forward` draws (same action bit for bit); it always samples
+        (the interaction type is not consulted: the mean is :meth:`mean_std`)."""
+        net = self._net(observation)
+        return self._unflatten(net, self._draw(net, generator)).unsqueeze(-1)
+
+    def sample_with_score(
+        self, observation: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(action [*batch, 1], ψ [*batch, d])``: :meth:`sample` and :meth:`score` of that
+        action from one network pass (the same numbers as the two calls)."""
+        net = self._net(observation)
+        u = self._draw(net, generator)
+        psi = self._score(net, u)
+        return self._unflatten(net, u).unsqueeze(-1), self._unflatten(net, psi, 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``action [*batch, 1]`` ~ N(µ, σ²) (global torch RNG), ``action_log_prob

@@ -12,7 +12,12 @@ direction. A :class:`ScorePolicy` is a TorchRL actor (``TensorDictModuleBase``: 
 * ``n_params``: d;
 * ``feature_shape``: the trailing shape of the observation the policy reads;
 * :meth:`score` ``(observation [*pop, *rest, *feature_shape], action) -> ψ [*pop, *rest, d]``
-  and :meth:`log_prob` ``-> [*pop, *rest]``.
+  and :meth:`log_prob` ``-> [*pop, *rest]``;
+* :meth:`sample` ``(observation, generator=None) -> action`` and :meth:`sample_with_score`
+  ``-> (action, ψ)``: the per-step entry points of an online runner (docs/design.md, "One
+  training loop"), on plain tensors. The defaults here are the slow path (a TensorDict, the
+  actor's ``forward``, then :meth:`score`: two passes); a policy overrides them with one pass
+  that shares the forward computation between the sample and its score.
 
 The linear policies of finite MDPs (:class:`~torchrl_nsg.modules.SigmoidPolicy`,
 :class:`~torchrl_nsg.modules.SoftmaxPolicy`) and the Gaussian MLP policy of the pendulum are
@@ -21,8 +26,12 @@ score policies.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
 from torch import nn
 
 __all__ = ["ScorePolicy"]
@@ -47,3 +56,61 @@ class ScorePolicy(TensorDictModuleBase):
     def log_prob(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """ln π(a|s) ``[*batch]``."""
         raise NotImplementedError
+
+    def sample(
+        self, observation: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """An action ~ π(·|observation) for ``observation [*batch, *feature_shape]``, as the
+        actor writes it (its ``out_keys[0]``, e.g. ``[*batch, 1]`` torques or ``[*batch]``
+        action indices).
+
+        Default (the slow path): wraps ``observation`` in a TensorDict under ``in_keys[0]``
+        and calls the actor under ``set_interaction_type(RANDOM)`` (always a sample). The
+        actor draws from the global torch RNG; with ``generator`` the draws come from
+        ``generator``'s stream instead (its state is put in the global RNG of its device for
+        the call and read back, the global state restored), the same numbers a fast path
+        drawing with ``generator=generator`` gets when it draws as ``forward`` does.
+        """
+        batch = observation.shape[: observation.ndim - len(self.feature_shape)]
+        td = TensorDict({self.in_keys[0]: observation}, batch_size=batch)
+        with set_interaction_type(InteractionType.RANDOM), _global_rng_from(generator):
+            td = self(td)
+        return td.get(self.out_keys[0])
+
+    def sample_with_score(
+        self, observation: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(action, ψ = ∇θ ln π(action|observation) [*batch, d])``: :meth:`sample` then
+        :meth:`score`. Default (the slow path): two passes over the policy; override with one
+        that shares the forward computation."""
+        action = self.sample(observation, generator)
+        return action, self.score(observation, action)
+
+
+@contextmanager
+def _global_rng_from(generator: torch.Generator | None) -> Iterator[None]:
+    """Within the block the global RNG of ``generator``'s device continues ``generator``'s
+    stream; on exit ``generator`` is advanced by what was drawn and the global RNG restored.
+    ``None``: the global RNG as it is."""
+    if generator is None:
+        yield
+        return
+    device = generator.device
+    if device.type == "cpu":
+        get_state, set_state = torch.get_rng_state, torch.set_rng_state
+    else:
+        module = getattr(torch, device.type)
+
+        def get_state() -> torch.Tensor:
+            return module.get_rng_state(device)
+
+        def set_state(state: torch.Tensor) -> None:
+            module.set_rng_state(state, device)
+
+    saved = get_state()
+    set_state(generator.get_state())
+    try:
+        yield
+    finally:
+        generator.set_state(get_state())
+        set_state(saved)
