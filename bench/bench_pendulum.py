@@ -243,16 +243,17 @@ def learner_part(args) -> None:
         f"N={R}, steps={args.steps}, median of {args.repeats} interleaved repeats"
     )
     if compile_s is not None:
-        print(f"compile time of the env kernel (N={R}): {compile_s:.1f} s")
+        note = " (cached by part 1: same parameters and shape)" if compile_s < 1.0 else ""
+        print(f"compile time of the env kernel (N={R}): {compile_s:.1f} s{note}")
     print(f"{'loop':<28}{'µs/step':>10}{'vs env+policy today':>22}{'projected learner':>20}")
     print("-" * 80)
     for k, t in per.items():
-        ratio = part / t if k.startswith("env+policy") else float("nan")
+        ratio = f"{part / t:.1f}x" if k.startswith("env+policy") else "-"
         proj = ""
         if k.startswith("env+policy fast"):
             p = today - part + t
             proj = f"{p * 1e6:>8.0f} ({today / p:.2f}x)"
-        print(f"{k:<28}{t * 1e6:>10.0f}{ratio:>21.1f}x{proj:>20}")
+        print(f"{k:<28}{t * 1e6:>10.0f}{ratio:>22}{proj:>20}")
     print(
         f"today: {1 / (1000 * today):.3f} episodes/s for the population of {R} "
         f"(1000 steps per episode); env+policy is {part / today:.0%} of the step"
