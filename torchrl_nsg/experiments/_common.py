@@ -9,29 +9,33 @@ file behind.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import step_mdp
 
 from torchrl_nsg._io import atomic_savefig, atomic_write_csv, atomic_write_json
 from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
-from torchrl_nsg.exact import average_reward
+from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribution
 from torchrl_nsg.modules import FinitePolicy
 from torchrl_nsg.objectives.common import StreamingLoss
 from torchrl_nsg.training import run_online
 
 __all__ = [
+    "checkpoints",
     "env_slices",
     "first_crossing",
     "record_grid",
     "save_figure",
+    "simulate_chains",
     "threads",
     "train_population",
+    "transitions",
     "write_csv",
     "write_json",
 ]
@@ -118,6 +122,61 @@ def train_population(
         progress=progress,
         desc=desc,
     )
+
+
+def simulate_chains(
+    P: torch.Tensor, pi: torch.Tensor, steps: int, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One chain per run: ``P [N, S, A, S]``, ``pi [N, S, A]`` -> states ``[N, steps+1]``,
+    actions ``[N, steps]`` (int64); s₀ ~ the stationary distribution of each run."""
+    N = P.shape[0]
+    ar = torch.arange(N)
+    d = stationary_distribution(policy_chain(P, pi))
+    u = torch.rand(N, 2 * steps + 1, generator=gen, dtype=P.dtype)
+    states = torch.empty(N, steps + 1, dtype=torch.long)
+    actions = torch.empty(N, steps, dtype=torch.long)
+    s = (u[:, :1] > d.cumsum(-1)[:, :-1]).sum(-1)
+    cpi, cP = pi.cumsum(-1), P.cumsum(-1)
+    states[:, 0] = s
+    for t in range(steps):
+        a = (u[:, 1 + 2 * t, None] > cpi[ar, s, :-1]).sum(-1)
+        s = (u[:, 2 + 2 * t, None] > cP[ar, s, a, :-1]).sum(-1)
+        actions[:, t] = a
+        states[:, t + 1] = s
+    return states, actions
+
+
+def transitions(
+    features: torch.Tensor,
+    score: torch.Tensor,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    R: torch.Tensor | None = None,
+) -> TensorDict:
+    """TensorDict ``[N, T]`` of transitions: ``observation``, ``("next", "observation")``
+    (``features [N, S, e]``), ``action``, ``score`` (from ``score [N, S, A, d]``) and, when
+    ``R [N, S, A, S]`` is given, ``("next", "reward") [N, T, 1]``."""
+    N, T = actions.shape
+    ar = torch.arange(N)[:, None]
+    s, s1 = states[:, :-1], states[:, 1:]
+    data = {
+        "observation": features[ar, s],
+        ("next", "observation"): features[ar, s1],
+        "action": actions,
+        "score": score[ar, s, actions],
+    }
+    if R is not None:
+        data["next", "reward"] = R[ar, s, actions, s1].unsqueeze(-1)
+    return TensorDict(data, batch_size=[N, T])
+
+
+def checkpoints(steps: int, n: int) -> list[int]:
+    """Up to ``n`` distinct, roughly log-spaced step counts in ``[1, steps]``, ending at
+    ``steps``."""
+    if n == 1:
+        return [steps]
+    pts = {max(1, round(math.exp(math.log(steps) * k / (n - 1)))) for k in range(n)}
+    return sorted(pts | {steps})
 
 
 def write_csv(path: str | os.PathLike, header: Sequence[str], rows: Sequence[Sequence]) -> None:

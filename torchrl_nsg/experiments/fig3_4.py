@@ -68,9 +68,7 @@ first success step ``[N]`` (0: no success within ``max_steps``).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -81,6 +79,7 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
+from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import NACLoss, NTDLoss
 
@@ -366,10 +365,7 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
             }
         per_n[str(n)] = entry
     cols = list(rows[0])
-    with open(out_dir / "fig3_4.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=cols)
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out_dir / "fig3_4.csv", cols, [[r[c] for c in cols] for r in rows])
     total = sum(r["wall_s"] for r in rows)
     worst = sum(r["wall_per_run_step_s"] * cfg.n_runs * cfg.max_steps for r in rows)
     summary = {
@@ -393,7 +389,7 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
         #: every population run for the full max_steps at the measured per-step cost
         "wall_s_if_all_ran_max_steps": worst,
     }
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, rows, out_dir / "fig3_4.png")
     return summary
@@ -444,5 +440,4 @@ def _plot(cfg: Fig34Config, rows: list[dict], path: Path) -> None:
         f"{cfg.max_steps} steps{cut}"
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

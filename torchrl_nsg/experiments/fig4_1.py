@@ -33,18 +33,22 @@ Shapes: populations of runs are the leading batch dim ``N`` of every tensor (MDP
 
 from __future__ import annotations
 
-import csv
-import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
 
 from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.envs.generators import torus
-from torchrl_nsg.exact import analyze, policy_chain, stationary_distribution
+from torchrl_nsg.exact import analyze
+from torchrl_nsg.experiments._common import (
+    checkpoints,
+    save_figure,
+    simulate_chains,
+    transitions,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 
@@ -107,62 +111,6 @@ class Fig41Config:
         check_in_range("q_low", self.q_low, 0.0, 1.0)
         check_in_range("q_high", self.q_high, self.q_low, 1.0)
         check_in_range("theta_std", self.theta_std, 0.0, 10.0)
-
-
-# ----- shared helpers (also used by fig 4.3) ---------------------------------------------------
-def simulate_chains(
-    P: torch.Tensor, pi: torch.Tensor, steps: int, gen: torch.Generator
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """One chain per run: ``P [N, S, A, S]``, ``pi [N, S, A]`` -> states ``[N, steps+1]``,
-    actions ``[N, steps]`` (int64); s₀ ~ the stationary distribution of each run."""
-    N = P.shape[0]
-    ar = torch.arange(N)
-    d = stationary_distribution(policy_chain(P, pi))
-    u = torch.rand(N, 2 * steps + 1, generator=gen, dtype=DTYPE)
-    states = torch.empty(N, steps + 1, dtype=torch.long)
-    actions = torch.empty(N, steps, dtype=torch.long)
-    s = (u[:, :1] > d.cumsum(-1)[:, :-1]).sum(-1)
-    cpi, cP = pi.cumsum(-1), P.cumsum(-1)
-    states[:, 0] = s
-    for t in range(steps):
-        a = (u[:, 1 + 2 * t, None] > cpi[ar, s, :-1]).sum(-1)
-        s = (u[:, 2 + 2 * t, None] > cP[ar, s, a, :-1]).sum(-1)
-        actions[:, t] = a
-        states[:, t + 1] = s
-    return states, actions
-
-
-def transitions(
-    features: torch.Tensor,
-    score: torch.Tensor,
-    states: torch.Tensor,
-    actions: torch.Tensor,
-    R: torch.Tensor | None = None,
-) -> TensorDict:
-    """TensorDict ``[N, T]`` of transitions: ``observation``, ``("next", "observation")``
-    (``features [N, S, e]``), ``action``, ``score`` (from ``score [N, S, A, d]``) and, when
-    ``R [N, S, A, S]`` is given, ``("next", "reward") [N, T, 1]``."""
-    N, T = actions.shape
-    ar = torch.arange(N)[:, None]
-    s, s1 = states[:, :-1], states[:, 1:]
-    data = {
-        "observation": features[ar, s],
-        ("next", "observation"): features[ar, s1],
-        "action": actions,
-        "score": score[ar, s, actions],
-    }
-    if R is not None:
-        data["next", "reward"] = R[ar, s, actions, s1].unsqueeze(-1)
-    return TensorDict(data, batch_size=[N, T])
-
-
-def checkpoints(steps: int, n: int) -> list[int]:
-    """Up to ``n`` distinct, roughly log-spaced step counts in ``[1, steps]``, ending at
-    ``steps``."""
-    if n == 1:
-        return [steps]
-    pts = {max(1, round(math.exp(math.log(steps) * k / (n - 1)))) for k in range(n)}
-    return sorted(pts | {steps})
 
 
 def prop7_omega(d: torch.Tensor, lsd: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
@@ -281,13 +229,9 @@ def run(cfg: Fig41Config, out_dir: str | Path) -> dict:
                 rows.append(
                     [name, cfg.feature_sets[name], lam, t, f"{mean[i]:.6e}", f"{med[i]:.6e}"]
                 )
-    with open(out_dir / "fig4_1.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(
-            ["feature_set", "n_features", "lam", "step", "rel_error_mean", "rel_error_median"]
-        )
-        writer.writerows(rows)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    header = ["feature_set", "n_features", "lam", "step", "rel_error_mean", "rel_error_median"]
+    write_csv(out_dir / "fig4_1.csv", header, rows)
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, course, curves, marks, out_dir / "fig4_1.png")
     return summary
@@ -326,5 +270,4 @@ def _plot(cfg: Fig41Config, course: dict, curves: dict, marks: list[int], path: 
         ax.legend()
         ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

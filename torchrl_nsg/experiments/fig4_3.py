@@ -35,8 +35,6 @@ Shapes: runs are the leading population dim ``N`` of MDP tensors ``[N, 3, 2, 3]`
 
 from __future__ import annotations
 
-import csv
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,7 +43,14 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.envs.generators import gamma_trap_three_state
 from torchrl_nsg.exact import analyze, discounted
-from torchrl_nsg.experiments.fig4_1 import checkpoints, simulate_chains, transitions
+from torchrl_nsg.experiments._common import (
+    checkpoints,
+    save_figure,
+    simulate_chains,
+    transitions,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import GPOMDPLoss, KondaActorCriticLoss, LSLSDPGLoss
 from torchrl_nsg.objectives._exact_reference import angle_degrees
@@ -161,11 +166,9 @@ def run(cfg: Fig43Config, out_dir: str | Path) -> dict:
         "n_runs": cfg.n_runs,
         "steps": cfg.steps,
     }
-    with open(out_dir / "fig4_3.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["estimator", "step", "angle_mean_deg", "angle_std_deg", "n_defined"])
-        writer.writerows(rows)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    header = ["estimator", "step", "angle_mean_deg", "angle_std_deg", "n_defined"]
+    write_csv(out_dir / "fig4_3.csv", header, rows)
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, res, out_dir / "fig4_3.png")
     return summary
@@ -194,5 +197,4 @@ def _plot(cfg: Fig43Config, res: dict, path: Path) -> None:
     axes[0].legend(fontsize=8)
     fig.suptitle(f"fig 4.2 MDP, policy fixed, β = 1; γ = {cfg.gamma} for GPOMDP:V and AC:V")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

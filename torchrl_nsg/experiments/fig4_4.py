@@ -38,28 +38,24 @@ update, a larger T holds the policy fixed within a slice.
 
 from __future__ import annotations
 
-import contextlib
-import csv
-import json
 import math
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs.utils import step_mdp
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.exact import average_reward
+from torchrl_nsg.experiments._common import env_slices, save_figure, threads, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import GPOMDPLoss, KondaActorCriticLoss, LSLSDPGLoss
 from torchrl_nsg.training import train_online
 
-__all__ = ["ALGORITHMS", "Fig44Config", "env_slices", "make_loss", "run", "run_population"]
+__all__ = ["ALGORITHMS", "Fig44Config", "make_loss", "run", "run_population"]
 
 #: algorithm key -> legend of the thesis
 ALGORITHMS = {
@@ -141,31 +137,6 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: Fig44Config) -> torch.nn.Mo
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
 
 
-def env_slices(env: FiniteMDPEnv, policy: SigmoidPolicy, T: int) -> Iterator[TensorDictBase]:
-    """Endless slices ``[*batch, T]`` of the env's chains under the current policy (held fixed
-    within a slice, sampled with the global torch RNG); consecutive slices continue the chains."""
-    td = env.reset()
-    while True:
-        steps = []
-        with torch.no_grad():
-            for _ in range(T):
-                td = env.step(policy(td))
-                steps.append(td)
-                td = step_mdp(td, keep_other=False)
-        yield torch.stack(steps, -1)
-
-
-@contextlib.contextmanager
-def _threads(n: int) -> Iterator[None]:
-    """Run with ``n`` torch intra-op threads, restoring the previous number after."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 class _ExactRewardRecorder(torch.nn.Module):
     """Wraps a loss: every ``every``-th call adds ``average_reward`` ``[N]``, the exact R(θ) of
     each learner's own MDP at the θ the call sees (before that call's optimizer step)."""
@@ -196,7 +167,7 @@ def run_population(
     with ``SGD(lr=α)``. Returns ``step`` ``[K]`` (env steps since pre-learning: updates × T),
     ``average_reward`` ``[K, N]`` (exact R(θ_t); the last row is after the final update) and
     ``diverged`` ``[N]``."""
-    with _threads(cfg.threads):
+    with threads(cfg.threads):
         return _population(name, alpha, cfg, mdp, seed)
 
 
@@ -237,7 +208,7 @@ def run(cfg: Fig44Config, out_dir: str | Path) -> dict:
     ``fig4_5.png`` (R vs steps per α, one panel per algorithm, fig 4.5), ``fig4_4.csv`` (per
     algorithm, α and recorded step: mean and std of R over the learners) and ``summary.json``
     (final mean R per algorithm and α, best α per algorithm); return the summary."""
-    with _threads(cfg.threads):
+    with threads(cfg.threads):
         return _run(cfg, Path(out_dir))
 
 
@@ -260,10 +231,8 @@ def _run(cfg: Fig44Config, out_dir: Path) -> dict:
                     [name, f"{alpha:g}", s, f"{ri.mean():.6f}", f"{ri.std():.6f}", int((~ok).sum())]
                 )
     wall = time.perf_counter() - t0
-    with open(out_dir / "fig4_4.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["algorithm", "alpha", "step", "mean_R", "std_R", "n_diverged"])
-        writer.writerows(rows)
+    header = ["algorithm", "alpha", "step", "mean_R", "std_R", "n_diverged"]
+    write_csv(out_dir / "fig4_4.csv", header, rows)
     summary: dict = {
         "n_runs": cfg.n_runs,
         "steps": cfg.steps,
@@ -292,7 +261,7 @@ def _run(cfg: Fig44Config, out_dir: Path) -> dict:
         best = max(finite, key=finite.get) if finite else None
         summary["best_alpha"][name] = best
         summary["best_final_mean_R"][name] = finite.get(best) if best is not None else None
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, curves, out_dir)
     return summary
@@ -318,8 +287,7 @@ def _plot(cfg: Fig44Config, curves: dict, out_dir: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out_dir / "fig4_4.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out_dir / "fig4_4.png")
 
     n = len(curves)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.8), squeeze=False, sharey=True)
@@ -342,5 +310,4 @@ def _plot(cfg: Fig44Config, curves: dict, out_dir: Path) -> None:
     axes[0, 0].set_ylabel(r"mean average reward $R(\theta_t)$")
     axes[0, -1].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out_dir / "fig4_5.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out_dir / "fig4_5.png")

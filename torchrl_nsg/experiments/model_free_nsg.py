@@ -50,8 +50,6 @@ steps on while the Kakade learners keep improving.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -64,7 +62,7 @@ from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments.fig4_4 import _threads, env_slices
+from torchrl_nsg.experiments._common import env_slices, save_figure, threads, write_csv, write_json
 from torchrl_nsg.modules import LSTDLambdaValueCritic, SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.objectives import NTDLoss
@@ -243,7 +241,7 @@ def run_population(
     Returns ``step`` ``[K]`` (env steps since pre-learning), ``average_reward`` ``[K, N]`` (exact
     R(θ_t); the last row is after the final update), ``diverged`` ``[N]``, ``clipped`` ``[N]``
     (number of updates whose logits were clipped) and ``wall_s`` (a 0-d tensor)."""
-    with _threads(cfg.threads):
+    with threads(cfg.threads):
         t0 = time.perf_counter()
         torch.manual_seed(seed)
         policy = SigmoidPolicy(n_states, population_shape=(cfg.n_mdps,), theta0=mdp.theta0)
@@ -287,7 +285,7 @@ def run(cfg: ModelFreeNSGConfig, out_dir: str | Path) -> dict:
     and the success rates), ``model_free_nsg.csv`` (per size, algorithm and recorded step: mean
     and std of R and the fraction above the threshold) and ``summary.json`` (success rates,
     final mean R, divergences, wall times); return the summary."""
-    with _threads(cfg.threads):
+    with threads(cfg.threads):
         return _run(cfg, Path(out_dir))
 
 
@@ -344,13 +342,9 @@ def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
             )
             summary["wall_time_s"].setdefault(key, {})[name] = round(res["wall_s"].item(), 2)
     summary["total_wall_time_s"] = round(time.perf_counter() - t0, 1)
-    with open(out_dir / "model_free_nsg.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(
-            ["n_states", "algorithm", "step", "mean_R", "std_R", "success_rate", "n_diverged"]
-        )
-        writer.writerows(rows)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    header = ["n_states", "algorithm", "step", "mean_R", "std_R", "success_rate", "n_diverged"]
+    write_csv(out_dir / "model_free_nsg.csv", header, rows)
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, curves, summary, out_dir / "model_free_nsg.png")
     return summary
@@ -384,5 +378,4 @@ def _plot(cfg: ModelFreeNSGConfig, curves: dict, summary: dict, path: Path) -> N
     ax.set_ylim(-0.02, 1.02)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

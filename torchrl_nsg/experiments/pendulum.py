@@ -55,8 +55,6 @@ divergence rate, hidden units, wall time).
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -65,8 +63,10 @@ from pathlib import Path
 import torch
 from torchrl.envs.utils import step_mdp
 
+from torchrl_nsg._io import atomic_save
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import PendulumSwingUpEnv
+from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
 from torchrl_nsg.modules import (
     GaussianMLPPolicy,
     HiddenUnitAdjuster,
@@ -80,7 +80,6 @@ from torchrl_nsg.objectives import (
     NACLoss,
     NTDLoss,
 )
-from torchrl_nsg.training import atomic_save
 
 __all__ = [
     "ALGOS",
@@ -518,23 +517,11 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
                     f"{crit[e]:.6g}",
                 ]
             )
-    with open(out_dir / f"{cfg.figure}.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(
-            [
-                "setting",
-                "algo",
-                "episode",
-                "reward_mean",
-                "reward_std",
-                "rotations_mean",
-                "live_runs",
-                "hidden_mean",
-                "criterion_mean",
-            ]
-        )
-        w.writerows(rows)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    header = ["setting", "algo", "episode", "reward_mean", "reward_std", "rotations_mean"]
+    write_csv(
+        out_dir / f"{cfg.figure}.csv", [*header, "live_runs", "hidden_mean", "criterion_mean"], rows
+    )
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, results, out_dir / f"{cfg.figure}.png")
     return summary
@@ -603,5 +590,4 @@ def _plot(cfg: PendulumConfig, results: dict, path: Path) -> None:
         axes[i].set_ylabel(r"$\hat c(\pi)$")
         axes[i].set_title(r"criterion $\hat c(\pi)$ = mean $|\hat B(s_t)|$")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
