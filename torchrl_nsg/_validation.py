@@ -2,27 +2,49 @@
 
 Every check raises :class:`ValueError` whose message starts with the name of the offending field,
 so that a bad config or constructor argument is refused before any work is done.
+
+This is the base every layer imports: it imports nothing from the package except the pure-torch
+support routines of :mod:`torchrl_nsg._markov_base` (tested in tests/test_bad_inputs.py).
 """
 
 from __future__ import annotations
 
+import contextvars
+import functools
+import inspect
 import math
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
+import numpy as np
 import torch
 
+from torchrl_nsg._markov_base import is_ergodic
+
 __all__ = [
+    "STOCHASTIC_ATOL",
+    "check_action_index",
+    "check_action_tensor",
+    "check_batch_broadcast",
     "check_distribution_tensor",
     "check_features",
+    "check_finite_tensor",
     "check_in_range",
     "check_int",
+    "check_nonnegative_matrix",
+    "check_policy_tensor",
     "check_positive",
     "check_probabilities",
+    "check_stochastic_matrix",
     "check_transition_tensor",
+    "checked",
     "per_learner",
     "per_learner_view",
 ]
 
-# Tolerance on row sums of stochastic tensors (float32 inputs are accepted, hence not 1e-12).
+#: Tolerance on row sums of stochastic tensors (P, π, d: ``|Σ_j p_ij - 1| ≤ 1e-6``). float32
+#: inputs are accepted, whose row sums carry errors of ~|S|·6e-8, hence not 1e-12; float64 tables
+#: made by the package's generators and policies sum to 1 within ~1e-15.
 STOCHASTIC_ATOL = 1e-6
 
 
@@ -125,23 +147,69 @@ def per_learner_view(value: float | torch.Tensor, npop: int, ndim: int) -> float
     return value.reshape(*value.shape[:npop], *([1] * (ndim - npop)))
 
 
+def _all_finite(t: torch.Tensor) -> bool:
+    """Whether every entry of a floating tensor is finite: its min and max are (both propagate
+    NaN), two reductions without the bool temporary of ``isfinite(t).all()`` (~10x faster on the
+    ``[900, 40, 2, 40]`` tables of bench/bench_validation.py); one host sync."""
+    if t.numel() == 0:
+        return True
+    return bool(torch.isfinite(torch.stack([t.amin(), t.amax()])).all())
+
+
 def _check_finite(name: str, t: torch.Tensor) -> None:
     if not torch.is_tensor(t):
         raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
     if not torch.is_floating_point(t):
         raise ValueError(f"{name}: expected a floating point tensor, got dtype {t.dtype}")
-    if not torch.isfinite(t).all():
+    if not _all_finite(t):
         raise ValueError(f"{name}: contains NaN or infinite entries")
 
 
+def _shape_str(t: object) -> str:
+    return str(tuple(t.shape)) if torch.is_tensor(t) else type(t).__name__
+
+
+def check_finite_tensor(
+    name: str, t: torch.Tensor, trailing: Sequence[int | None] = (), *, what: str = ""
+) -> torch.Tensor:
+    """Refuse anything but a finite floating-point tensor with at least ``len(trailing)`` dims
+    whose trailing dims equal ``trailing`` (``None``: any size). ``what`` names the expected shape
+    in the message, e.g. ``"[..., S, A, n]"``. Returns ``t``."""
+    if not torch.is_tensor(t) or t.ndim < len(trailing):
+        want = f"a tensor {what}" if what else f"a tensor with >= {len(trailing)} dims"
+        raise ValueError(f"{name}: expected {want}, got {_shape_str(t)}")
+    if trailing:
+        tail = t.shape[t.ndim - len(trailing) :]
+        if any(e is not None and e != g for e, g in zip(trailing, tail, strict=True)):
+            want = ", ".join("?" if e is None else str(e) for e in trailing)
+            raise ValueError(
+                f"{name}: expected {what or 'shape'} with trailing dims ({want}), got "
+                f"{tuple(t.shape)}"
+            )
+    _check_finite(name, t)
+    return t
+
+
 def check_probabilities(name: str, p: torch.Tensor, *, atol: float = STOCHASTIC_ATOL) -> None:
-    """Refuse a tensor whose last dim is not a probability vector (>= 0, sums to 1, finite)."""
-    _check_finite(name, p)
-    if (p < 0).any():
-        raise ValueError(f"{name}: has negative entries (min {p.min().item():.3g})")
-    err = (p.sum(-1) - 1).abs().max().item() if p.numel() else 0.0
+    """Refuse a tensor whose last dim is not a probability vector (finite, >= 0, rows summing to 1
+    within ``atol``). Two reductions and a single host sync."""
+    if not torch.is_tensor(p):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(p).__name__}")
+    if not torch.is_floating_point(p):
+        raise ValueError(f"{name}: expected a floating point tensor, got dtype {p.dtype}")
+    if p.numel() == 0:
+        return
+    # a NaN or ±inf entry makes its row sum non-finite (and min propagates NaN): no third pass
+    low, err = torch.stack([p.amin(), (p.sum(-1) - 1).abs().amax()]).tolist()
+    if not (math.isfinite(low) and math.isfinite(err)):
+        raise ValueError(f"{name}: contains NaN or infinite entries")
+    if low < 0:
+        raise ValueError(f"{name}: has negative entries (min {low:.3g})")
     if err > atol:
-        raise ValueError(f"{name}: rows must sum to 1 over the last dim (max deviation {err:.3g})")
+        raise ValueError(
+            f"{name}: rows must sum to 1 over the last dim within {atol:g} "
+            f"(max deviation {err:.3g})"
+        )
 
 
 def check_distribution_tensor(name: str, d: torch.Tensor, n_states: int) -> None:
@@ -154,25 +222,30 @@ def check_distribution_tensor(name: str, d: torch.Tensor, n_states: int) -> None
     check_probabilities(name, d)
 
 
-def check_transition_tensor(name: str, P: torch.Tensor, *, ergodic: bool = True) -> None:
-    """Check ``P[..., S, A, S]``: finite, non-negative, rows summing to one, optionally ergodic.
+def check_transition_tensor(
+    name: str, P: torch.Tensor, *, ergodic: bool = True, min_states: int = 2
+) -> None:
+    """Check ``P[..., S, A, S]``: finite, non-negative, rows summing to one (within
+    :data:`STOCHASTIC_ATOL`), at least ``min_states`` states, optionally ergodic.
 
     Ergodicity of the MDP is Assumption 1 of the thesis: the chain is irreducible and aperiodic for
     every policy.  For any policy with full support the support of ``P_pi`` is that of
     ``sum_a P[:, a, :]``, so it suffices to check the chain of the uniform policy (see
-    :func:`torchrl_nsg.exact.is_ergodic`).
+    :func:`torchrl_nsg._markov_base.is_ergodic`).
     """
     if not torch.is_tensor(P) or P.ndim < 3:
-        shape = tuple(P.shape) if torch.is_tensor(P) else type(P).__name__
-        raise ValueError(f"{name}: expected a tensor [..., S, A, S], got {shape}")
+        raise ValueError(f"{name}: expected a tensor [..., S, A, S], got {_shape_str(P)}")
     if P.shape[-1] != P.shape[-3]:
-        raise ValueError(f"{name}: first and last dims of [..., S, A, S] differ: {tuple(P.shape)}")
-    if P.shape[-1] < 2:
-        raise ValueError(f"{name}: needs at least 2 states, got {P.shape[-1]}")
+        raise ValueError(
+            f"{name}: expected [..., S, A, S] (first and last of the trailing dims equal), "
+            f"got {tuple(P.shape)}"
+        )
+    if P.shape[-1] < min_states:
+        raise ValueError(f"{name}: needs at least {min_states} states, got {P.shape[-1]}")
+    if P.shape[-2] < 1:
+        raise ValueError(f"{name}: needs at least one action, got shape {tuple(P.shape)}")
     check_probabilities(name, P)
     if ergodic:
-        from torchrl_nsg.exact.markov import is_ergodic
-
         ok = is_ergodic(P.mean(-2))
         if not bool(ok.all()):
             bad = (~ok).nonzero()[:5].tolist()
@@ -180,6 +253,175 @@ def check_transition_tensor(name: str, P: torch.Tensor, *, ergodic: bool = True)
                 f"{name}: the MDP is not ergodic (irreducible and aperiodic under a full-support "
                 f"policy); first failing batch indices: {bad}"
             )
+
+
+def check_stochastic_matrix(name: str, P: torch.Tensor) -> None:
+    """Check a chain ``P[..., S, S]``: square, finite, non-negative, rows summing to one (within
+    :data:`STOCHASTIC_ATOL`)."""
+    if not torch.is_tensor(P) or P.ndim < 2 or P.shape[-1] != P.shape[-2] or P.shape[-1] < 1:
+        raise ValueError(f"{name}: expected a square tensor [..., S, S], got {_shape_str(P)}")
+    check_probabilities(name, P)
+
+
+def check_nonnegative_matrix(name: str, P: torch.Tensor) -> None:
+    """Check ``P[..., S, S]`` (a support: any non-negative matrix): square, finite, ``>= 0``."""
+    if not torch.is_tensor(P) or P.ndim < 2 or P.shape[-1] != P.shape[-2]:
+        raise ValueError(f"{name}: expected a square tensor [..., S, S], got {_shape_str(P)}")
+    _check_finite(name, P)
+    if P.numel() and bool((P < 0).any()):
+        raise ValueError(f"{name}: has negative entries (min {P.min().item():.3g})")
+
+
+def check_policy_tensor(name: str, pi: torch.Tensor, n_states: int, n_actions: int) -> None:
+    """Check a policy table ``pi[..., S, A]``: the trailing dims, and rows on the probability
+    simplex (finite, >= 0, summing to one within :data:`STOCHASTIC_ATOL`)."""
+    if not torch.is_tensor(pi) or pi.ndim < 2 or pi.shape[-2:] != (n_states, n_actions):
+        raise ValueError(
+            f"{name}: expected [..., S={n_states}, A={n_actions}], got {_shape_str(pi)}"
+        )
+    check_probabilities(name, pi)
+
+
+def check_batch_broadcast(**batches: torch.Size) -> torch.Size:
+    """The broadcast of the batch shapes given by field name (in order); ValueError naming the
+    first field whose batch shape does not broadcast with those before it."""
+    shape = torch.Size()
+    seen: list[str] = []
+    for name, b in batches.items():
+        try:
+            shape = torch.broadcast_shapes(shape, b)
+        except RuntimeError:
+            raise ValueError(
+                f"{name}: batch dims {tuple(b)} do not broadcast with {tuple(shape)} "
+                f"(the batch dims of {', '.join(seen)})"
+            ) from None
+        seen.append(name)
+    return shape
+
+
+def check_action_tensor(name: str, a: torch.Tensor, n_actions: int) -> torch.Tensor:
+    """Action indices ``a`` (any shape) as int64 after checking that every entry is an integer in
+    ``[0, n_actions)``: integer dtypes, or floating dtypes holding integral values (``1.0`` is
+    accepted, ``1.7`` and NaN are refused rather than truncated). One host sync."""
+    if not torch.is_tensor(a):
+        raise ValueError(f"{name}: expected a tensor of action indices, got {type(a).__name__}")
+    if a.dtype == torch.bool or a.is_complex():
+        raise ValueError(f"{name}: expected integer action indices, got dtype {a.dtype}")
+    if a.numel() == 0:
+        return a.long()
+    if a.is_floating_point():
+        lo, hi, frac = torch.stack(
+            [a.amin(), a.amax(), (a - a.round()).abs().nan_to_num(1.0, 1.0, 1.0).amax()]
+        ).tolist()
+        if frac != 0 or not (math.isfinite(lo) and math.isfinite(hi)):
+            bad = a[(a != a.round()) | ~torch.isfinite(a)].flatten()[0].item()
+            raise ValueError(
+                f"{name}: expected integer action indices, got the non-integer value {bad!r} "
+                f"(dtype {a.dtype}; floats are not truncated)"
+            )
+    else:
+        lo, hi = (int(x) for x in torch.aminmax(a))
+    if lo < 0 or hi >= n_actions:
+        raise ValueError(
+            f"{name}: entries must lie in [0, {n_actions}), got min {lo:g}, max {hi:g}"
+        )
+    return a if a.dtype == torch.long else a.long()
+
+
+def check_action_index(name: str, action: object, n_actions: int) -> int:
+    """One action index as int: a Python or numpy integer, or a 0-dim numpy array / tensor of an
+    integer dtype; an integral float (``1.0``) is accepted, a fractional one (``0.9``), NaN,
+    bools, strings and arrays with dims (``[1]``, ``[0, 1]``) are refused."""
+    if torch.is_tensor(action) or isinstance(action, np.ndarray):
+        if action.ndim != 0:
+            raise ValueError(
+                f"{name}: expected one integer action in [0, {n_actions}), got an array of shape "
+                f"{tuple(action.shape)}"
+            )
+        action = action.item()
+    if isinstance(action, bool | np.bool_ | complex | np.complexfloating) or not isinstance(
+        action, int | float | np.number
+    ):
+        raise ValueError(
+            f"{name}: expected one integer action in [0, {n_actions}), got {action!r} "
+            f"({type(action).__name__})"
+        )
+    if isinstance(action, float | np.floating) and not float(action).is_integer():
+        raise ValueError(
+            f"{name}: expected an integer action in [0, {n_actions}), got the non-integer "
+            f"{action!r} (floats are not truncated)"
+        )
+    a = int(action)
+    if not 0 <= a < n_actions:
+        raise ValueError(f"{name}: must lie in [0, {n_actions}), got {action!r}")
+    return a
+
+
+F = TypeVar("F", bound=Callable)
+
+#: True while the body of a :func:`checked` function runs: calls it makes to other checked
+#: functions (e.g. ``analyze`` -> ``stationary_distribution``) then skip their checks.
+_INSIDE_CHECKED = contextvars.ContextVar("torchrl_nsg_inside_checked", default=False)
+
+
+def checked(checker: Callable[..., None]) -> Callable[[F], F]:
+    """Decorator of a public entry point: before the body runs, ``checker`` is called with the
+    call's arguments by name (defaults applied; it accepts ``**_`` for those it ignores) and raises
+    a ValueError naming the bad one.
+
+    The check runs once per public call: calls made from inside a checked function's body to
+    other checked functions are not checked again (their inputs are derived from checked ones).
+    The decorated function takes one more keyword, ``validate`` (default ``True``);
+    ``validate=False`` skips the check (and those of the nested calls), for hot loops whose
+    inputs were checked once (e.g. the chapter-5 learners of ``objectives/exact_metric.py``).
+    The overhead of the skipped path is a context-variable read and write.
+    """
+
+    def wrap(fn: F) -> F:
+        sig = inspect.signature(fn)
+        if "validate" in sig.parameters:
+            raise TypeError(f"{fn.__qualname__}: 'validate' is added by @checked")
+
+        @functools.wraps(fn)
+        def entry(*args, validate: bool = True, **kwargs):
+            if _INSIDE_CHECKED.get():
+                return fn(*args, **kwargs)
+            if validate:
+                bound = sig.bind(*args, **kwargs)
+                bound.apply_defaults()
+                with torch.no_grad():
+                    checker(**bound.arguments)
+            token = _INSIDE_CHECKED.set(True)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                _INSIDE_CHECKED.reset(token)
+
+        params = list(sig.parameters.values())
+        extra = inspect.Parameter(
+            "validate", inspect.Parameter.KEYWORD_ONLY, default=True, annotation="bool"
+        )
+        cut = next(
+            (i for i, p in enumerate(params) if p.kind is inspect.Parameter.VAR_KEYWORD),
+            len(params),
+        )
+        entry.__signature__ = sig.replace(parameters=[*params[:cut], extra, *params[cut:]])
+        doc = (checker.__doc__ or "").strip()
+        if fn.__doc__ and doc:
+            lines = fn.__doc__.rstrip().splitlines()
+            indent = next(
+                (ln[: len(ln) - len(ln.lstrip())] for ln in reversed(lines[1:]) if ln.strip()),
+                "",
+            )
+            body = "\n".join(indent + ln.strip() if ln.strip() else "" for ln in doc.splitlines())
+            entry.__doc__ = (
+                fn.__doc__.rstrip()
+                + f"\n\n{indent}``validate`` (keyword, default True): check the inputs first "
+                f"(ValueError naming the field):\n{body}\n"
+            )
+        return entry  # type: ignore[return-value]
+
+    return wrap
 
 
 def check_features(name: str, features: torch.Tensor, n_states: int, n_features: int | None = None):

@@ -20,6 +20,8 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDict
 
+from torchrl_nsg._validation import checked
+from torchrl_nsg.exact import _checks
 from torchrl_nsg.exact.markov import fundamental_solve, stationary_distribution
 
 __all__ = [
@@ -61,6 +63,7 @@ def _expand_inputs(P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, score: to
     )
 
 
+@checked(_checks.check_policy_chain_args)
 def policy_chain(P: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
     """State chain of a policy: ``P_pi[..., s, s'] = Σ_a π(a|s) p(s'|s, a)``."""
     # a broadcast product summed over the (short) action axis: einsum would route this through
@@ -68,17 +71,20 @@ def policy_chain(P: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
     return (pi.unsqueeze(-1) * P).sum(-2)
 
 
+@checked(_checks.check_expected_reward_args)
 def expected_reward(P: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """``r̄(s, a) = Σ_s' p(s'|s, a) r(s, a, s')`` -> ``[..., S, A]`` (does not depend on θ)."""
     return (P * R).sum(-1)
 
 
+@checked(_checks.check_average_reward_args)
 def average_reward(P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
     """Average reward ``R(θ) = Σ d(s) π(a|s) r̄(s, a)`` (eq 2.6) -> ``[...]``; differentiable."""
     d = stationary_distribution(policy_chain(P, pi))
     return torch.einsum("...s,...sa,...sa->...", d, pi, expected_reward(P, R))
 
 
+@checked(_checks.check_lsd_args)
 def log_stationary_derivative(
     P: torch.Tensor, pi: torch.Tensor, score: torch.Tensor, d: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -105,6 +111,7 @@ def log_stationary_derivative(
     return fundamental_solve(Q_back, d, g)
 
 
+@checked(_checks.check_differential_values_args)
 def differential_action_values(
     P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, d: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -121,6 +128,7 @@ def differential_action_values(
     return rho, h, Q
 
 
+@checked(_checks.check_weighted_least_squares_args)
 def weighted_least_squares(
     weights: torch.Tensor,
     basis: torch.Tensor,
@@ -143,8 +151,8 @@ def weighted_least_squares(
         target: ``[..., m]``.
         rcond: relative rank cutoff: directions with singular values below about ``rcond·σ_max``
             (of the column-scaled X for the full-rank test, of X for the pseudo-inverse) are
-            treated as zero. See :data:`DEFAULT_RCOND`. On CPU LAPACK's ``gelsy`` (column-pivoted
-            QR) is used, on other devices an SVD.
+            treated as zero. See :data:`DEFAULT_RCOND`. On CPU a Householder QR with a rank
+            test is used (see :func:`_qr_lstsq`; deterministic), on other devices an SVD.
 
     Returns:
         ``(w[..., n], rank[...])``. ``w`` solves the normal equations ``(XᵀX) w = Xᵀy`` — the
@@ -200,13 +208,21 @@ def _seminormal_refinement(
 def _min_norm_lstsq(
     X: torch.Tensor, y: torch.Tensor, rcond: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Minimum-norm ``argmin ‖X w - y‖`` with relative rank cutoff ``rcond`` -> ``(w, rank)``."""
-    if X.device.type == "cpu":
-        # LAPACK gelsy: rank-revealing (column-pivoted) QR, minimum-norm solution, ~8x faster
-        # than an SVD on population batches; effective rank from the R factor's condition
-        # estimate with the same relative cutoff.
-        sol = torch.linalg.lstsq(X, y.unsqueeze(-1), rcond=rcond, driver="gelsy")
-        return sol.solution.squeeze(-1), sol.rank
+    """Minimum-norm ``argmin ‖X w - y‖`` with relative rank cutoff ``rcond`` -> ``(w, rank)``.
+
+    Same inputs give the same bits: on CPU a Householder QR (:func:`_qr_lstsq`; LAPACK's
+    ``gelsy``, the column-pivoted QR used before, differs by ~1e-12 between identical calls under
+    MKL), elsewhere, when ``X`` is wide or when a derivative is needed an SVD
+    (:func:`_svd_lstsq`)."""
+    m, n = X.shape[-2], X.shape[-1]
+    needs_grad = torch.is_grad_enabled() and (X.requires_grad or y.requires_grad)
+    if X.device.type == "cpu" and m >= n >= 1 and not needs_grad:
+        return _qr_lstsq(X, y, rcond)
+    return _svd_lstsq(X, y, rcond)
+
+
+def _svd_lstsq(X: torch.Tensor, y: torch.Tensor, rcond: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pseudo-inverse solve by SVD: singular values ``<= rcond·σ_max`` are dropped."""
     U, s, Vh = torch.linalg.svd(X, full_matrices=False)
     keep = s > rcond * s[..., :1]
     inv = torch.where(keep, 1.0 / torch.where(keep, s, torch.ones_like(s)), torch.zeros_like(s))
@@ -215,6 +231,66 @@ def _min_norm_lstsq(
     return w, keep.sum(-1)
 
 
+#: Power iterations of the rank test of :func:`_qr_lstsq` (each: two triangular solves).
+_RANK_TEST_ITERATIONS = 3
+
+
+def _full_rank(R: torch.Tensor, rcond: float) -> torch.Tensor:
+    """Whether the upper-triangular ``R[..., n, n]`` (of X = QR) has ``σ_min > rcond·σ_max``.
+
+    σ_min is estimated by inverse power iteration on RᵀR, σ_max by the largest column norm of R
+    (``σ_max ∈ [that, √n·that]``), from a fixed pseudo-random start vector (deterministic; a
+    structured one such as all-ones is orthogonal to the null vector of two equal columns). The
+    estimate of σ_min is an upper bound that converges fast where it matters: a redundant
+    direction has σ ≈ 1e-16·σ_max (rounding), four orders below the cutoff 1e-12
+    (:data:`DEFAULT_RCOND`), so each iteration amplifies its component by ≥ 1e8 and three
+    iterations find it from any start vector not orthogonal to it within 1e-12. Genuine
+    directions near the cutoff are classified to within a factor of about √n, as by the
+    condition estimate of LAPACK's ``gelsy``. An exactly singular R gives NaN: not full rank.
+    """
+    n = R.shape[-1]
+    gen = torch.Generator().manual_seed(0)
+    v = torch.randn(n, 1, generator=gen, dtype=R.dtype).to(R.device)
+    v = (v / v.norm()).expand(*R.shape[:-1], 1)
+    Rt = R.transpose(-1, -2)
+    growth = torch.ones(R.shape[:-2], dtype=R.dtype, device=R.device)
+    for _ in range(_RANK_TEST_ITERATIONS):
+        t = torch.linalg.solve_triangular(Rt, v, upper=False)
+        x = torch.linalg.solve_triangular(R, t, upper=True)  # (RᵀR)⁻¹ v
+        growth = x.norm(dim=(-2, -1))  # ≤ 1/σ_min², → 1/σ_min²
+        v = x / growth[..., None, None]
+    sigma_min = growth.rsqrt()
+    sigma_max = R.norm(dim=-2).amax(-1)
+    return sigma_min > rcond * sigma_max
+
+
+def _qr_lstsq(X: torch.Tensor, y: torch.Tensor, rcond: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least squares for ``X[..., m, n]`` with m ≥ n by Householder QR (``geqrf``, no pivoting):
+    ``w = R⁻¹ (Qᵀy)[:n]`` where X has full column rank by :func:`_full_rank`; the other problems
+    (rank-deficient) get the SVD's minimum-norm solution. Bitwise reproducible, and faster than
+    ``gelsy`` on population batches (bench/bench_validation.py); backward stable like it, so the
+    natural-gradient residuals ‖Fw - ∇R‖/‖∇R‖ stay at rounding level (tests/test_exact.py)."""
+    m, n = X.shape[-2], X.shape[-1]
+    batch = torch.broadcast_shapes(X.shape[:-2], y.shape[:-1])
+    X, y = X.expand(*batch, m, n), y.expand(*batch, m)
+    a, tau = torch.geqrf(X)
+    R = a[..., :n, :].triu()
+    full = _full_rank(R, rcond)
+    eye = torch.eye(n, dtype=R.dtype, device=R.device)
+    R = torch.where(full[..., None, None], R, eye)  # no division by a singular R
+    qty = torch.ormqr(a, tau, y.unsqueeze(-1), left=True, transpose=True)[..., :n, :]
+    w = torch.linalg.solve_triangular(R, qty, upper=True).squeeze(-1)
+    rank = torch.full(batch, n, dtype=torch.long, device=X.device)
+    if bool(full.all()):
+        return w, rank
+    idx = (~full).reshape(-1).nonzero().squeeze(-1)
+    w_d, rank_d = _svd_lstsq(X.reshape(-1, m, n)[idx], y.reshape(-1, m)[idx], rcond)
+    w = w.reshape(-1, n).index_copy(0, idx, w_d).reshape(*batch, n)
+    rank = rank.reshape(-1).index_copy(0, idx, rank_d).reshape(batch)
+    return w, rank
+
+
+@checked(_checks.check_solve_metric_args)
 def solve_metric(G: torch.Tensor, g: torch.Tensor, rcond: float = 1e-12) -> torch.Tensor:
     """Pseudo-inverse solve ``G⁺ g`` for a symmetric positive semi-definite ``G[..., n, n]`` given
     explicitly (e.g. the pseudo-Newton metric -H̃).
@@ -237,6 +313,7 @@ def _flatten_sa(t: torch.Tensor, tail: int) -> torch.Tensor:
     return t.reshape(*shape[: cut - 2], shape[cut - 2] * shape[cut - 1], *shape[cut:])
 
 
+@checked(_checks.check_analyze_args)
 def analyze(
     P: torch.Tensor,
     R: torch.Tensor,
@@ -338,6 +415,7 @@ def analyze(
     return out
 
 
+@checked(_checks.check_discounted_args)
 def discounted(
     P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, score: torch.Tensor, gamma: float
 ) -> TensorDict:
@@ -380,6 +458,7 @@ def discounted(
     )
 
 
+@checked(_checks.check_hessian_args)
 def hessian(
     P: torch.Tensor,
     R: torch.Tensor,
@@ -405,6 +484,7 @@ def hessian(
     return torch.stack(rows, dim=-2).detach()
 
 
+@checked(_checks.check_sigmoid_hessian_args)
 def sigmoid_logit_hessian(
     P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, d: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -452,6 +532,7 @@ def sigmoid_logit_hessian(
     return 0.5 * (H + H.transpose(-1, -2))
 
 
+@checked(_checks.check_pseudo_newton_args)
 def pseudo_newton_direction(
     H: torch.Tensor, grad: torch.Tensor, rel_floor: float = 1e-8
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -10,6 +10,10 @@ import math
 
 import torch
 
+from torchrl_nsg import _markov_base
+from torchrl_nsg._validation import checked
+from torchrl_nsg.exact import _checks
+
 __all__ = [
     "fundamental_solve",
     "has_unique_recurrent_class",
@@ -20,44 +24,13 @@ __all__ = [
 ]
 
 
-def _bool_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a.double() @ b.double()) > 0
-
-
-def reachability(P: torch.Tensor) -> torch.Tensor:
-    """Reflexive-transitive closure of the support of ``P[..., S, S]``: ``out[..., i, j]`` is True
-    iff ``j`` can be reached from ``i`` in zero or more steps. Cost O(S³ log S)."""
-    S = P.shape[-1]
-    eye = torch.eye(S, dtype=torch.bool, device=P.device)
-    reach = (P > 0) | eye
-    for _ in range(max(1, math.ceil(math.log2(max(S, 2))))):
-        reach = _bool_matmul(reach, reach)
-    return reach
-
-
-def has_unique_recurrent_class(P: torch.Tensor) -> torch.Tensor:
-    """True where ``P[..., S, S]`` has exactly one recurrent class (transient states allowed).
-
-    A finite chain has a single closed class iff some state is reachable from every state.
-    """
-    return reachability(P).all(-2).any(-1)
-
-
-def is_ergodic(P: torch.Tensor) -> torch.Tensor:
-    """True where ``P[..., S, S]`` is irreducible and aperiodic (primitive).
-
-    A non-negative matrix is primitive iff its power ``(S-1)² + 1`` (Wielandt's bound) is positive;
-    the support is squared until the exponent passes that bound (powers of a primitive matrix stay
-    positive past it).
-    """
-    S = P.shape[-1]
-    B = P > 0
-    bound = (S - 1) ** 2 + 1
-    k = 1
-    while k < bound:
-        B = _bool_matmul(B, B)
-        k *= 2
-    return B.all(-1).all(-1)
+#: The support routines live in the package's base (pure torch, so that
+#: :mod:`torchrl_nsg._validation` can check ergodicity); here they get input checks.
+reachability = checked(_checks.check_support_args)(_markov_base.reachability)
+has_unique_recurrent_class = checked(_checks.check_support_args)(
+    _markov_base.has_unique_recurrent_class
+)
+is_ergodic = checked(_checks.check_support_args)(_markov_base.is_ergodic)
 
 
 def _batch_last(M: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
@@ -144,6 +117,7 @@ def _reduction_solve(P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return x[..., : math.prod(batch)].permute(2, 0, 1).reshape(*batch, S, k)
 
 
+@checked(_checks.check_fundamental_solve_args)
 def fundamental_solve(P: torch.Tensor, d: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
     """Solve ``(I - P + 1 dᵀ) x = rhs`` for ``P[..., S, S]``, ``d[..., S]``, ``rhs[..., S, k]``.
 
@@ -169,6 +143,7 @@ def fundamental_solve(P: torch.Tensor, d: torch.Tensor, rhs: torch.Tensor) -> to
     return x
 
 
+@checked(_checks.check_stationary_args)
 def stationary_distribution(P_pi: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     """Stationary distribution ``d[..., S]`` of the chain ``P_pi[..., S, S]`` (eq 2.2: dᵀP = dᵀ).
 
@@ -204,6 +179,7 @@ def stationary_distribution(P_pi: torch.Tensor, *, check: bool = True) -> torch.
     return d
 
 
+@checked(_checks.check_limiting_matrix_args)
 def limiting_matrix(P: torch.Tensor, squarings: int = 64) -> torch.Tensor:
     """Cesàro limit ``P* = lim_N (1/N) Σ_k P^k`` of ``P[..., S, S]`` (multichain and periodic chains
     allowed), as ``lim_k ((I + P)/2)^k`` by repeated squaring: the lazy chain has the same recurrent

@@ -13,6 +13,8 @@ import itertools
 
 import torch
 
+from torchrl_nsg._validation import checked
+from torchrl_nsg.exact import _checks
 from torchrl_nsg.exact.analysis import expected_reward
 from torchrl_nsg.exact.markov import limiting_matrix
 
@@ -31,6 +33,7 @@ def _policy_tensors(P: torch.Tensor, rbar: torch.Tensor, actions: torch.Tensor):
     return P_mu, r_mu
 
 
+@checked(_checks.check_deterministic_gains_args)
 def deterministic_gains(P: torch.Tensor, R: torch.Tensor, actions: torch.Tensor):
     """Gain ``g[..., S]`` and bias ``h[..., S]`` of deterministic policies ``actions[..., S]``.
 
@@ -50,6 +53,7 @@ def deterministic_gains(P: torch.Tensor, R: torch.Tensor, actions: torch.Tensor)
     return g, h
 
 
+@checked(_checks.check_optimal_gain_args)
 def optimal_gain(P: torch.Tensor, R: torch.Tensor, max_iter: int = 200, tol: float = 1e-11):
     """Optimal gain vector ``g*[..., S]`` and an optimal deterministic policy ``[..., S]`` by
     multichain policy iteration, batched over MDPs (each stops when its policy is stable)."""
@@ -88,6 +92,7 @@ def _enumerate_extremes(P: torch.Tensor, R: torch.Tensor):
     return g.amin(dim=(-1, -2)), g.amax(dim=(-1, -2))
 
 
+@checked(_checks.check_reward_range_args)
 def reward_range(
     P: torch.Tensor, R: torch.Tensor, method: str = "auto"
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -188,7 +188,8 @@ class ExactMetricLoss(LossModule):
         ok = self.union_ok.expand(positive.shape)
         if bool(positive.all()):
             return ok
-        return torch.where(positive, ok, has_unique_recurrent_class(policy_chain(self.P, pi)))
+        chains = policy_chain(self.P, pi, validate=False)
+        return torch.where(positive, ok, has_unique_recurrent_class(chains, validate=False))
 
     def _analyze(self) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
         """Returns ``(analysis, ∇R[..., n], direction G⁺∇R[..., n])`` in θ coordinates."""
@@ -219,6 +220,7 @@ class ExactMetricLoss(LossModule):
                     rcond=self.rcond,
                     natural=natural,
                     check=False,
+                    validate=False,
                     stationary=d,
                     lsd=self.metric == "nsg",
                 )
@@ -243,6 +245,7 @@ class ExactMetricLoss(LossModule):
                 rcond=self.rcond,
                 natural=natural,
                 check=False,
+                validate=False,
                 stationary=d,
                 lsd=self.metric == "nsg",
             )
@@ -269,12 +272,20 @@ class ExactMetricLoss(LossModule):
         learner); other policies use double back-propagation (n backward passes)."""
         policy = self.actor_network
         if isinstance(policy, SigmoidPolicy):
-            H_u = sigmoid_logit_hessian(self.P, self.R, pi, d)
+            H_u = sigmoid_logit_hessian(self.P, self.R, pi, d, validate=False)
             feats = self.features
             H = feats.transpose(-1, -2) @ H_u @ feats
         else:
-            H = hessian(self.P, self.R, lambda th: policy.table(self.features, th)[0], theta)
-        w, _ = pseudo_newton_direction(H, grad.expand(H.shape[:-1]), self.newton_floor)
+            H = hessian(
+                self.P,
+                self.R,
+                lambda th: policy.table(self.features, th)[0],
+                theta,
+                validate=False,
+            )
+        w, _ = pseudo_newton_direction(
+            H, grad.expand(H.shape[:-1]), self.newton_floor, validate=False
+        )
         return w
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
@@ -350,7 +361,9 @@ class ExactMetricLoss(LossModule):
     def _reward(self, theta: torch.Tensor) -> torch.Tensor:
         """Exact R at ``theta[*pop, n]`` -> ``[*pop]``."""
         pi = self._probs(self.features, theta)
-        d = stationary_distribution(policy_chain(self.P, pi), check=False)
+        d = stationary_distribution(
+            policy_chain(self.P, pi, validate=False), check=False, validate=False
+        )
         return torch.einsum("...s,...sa,...sa->...", d, pi, self.reward_mean)
 
     def _backtrack(self, theta: torch.Tensor, t0: torch.Tensor, R0: torch.Tensor) -> None:
@@ -382,7 +395,9 @@ class ExactMetricLoss(LossModule):
                 cand = t0f[idx] + t[idx].unsqueeze(-1) * step[idx]
                 P_k, rbar_k, feats_k = P[idx], rbar[idx], feats[idx]
             pi = self._probs(feats_k, cand)
-            d = stationary_distribution(policy_chain(P_k, pi), check=False)
+            d = stationary_distribution(
+                policy_chain(P_k, pi, validate=False), check=False, validate=False
+            )
             R_c = torch.einsum("...s,...sa,...sa->...", d, pi, rbar_k)
             ok = R_c >= R0f[idx] - tol[idx]
             accepted[idx[ok]] = True
