@@ -21,6 +21,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_nsg._validation import (
+    check_action_tensor,
     check_distribution_tensor,
     check_features,
     check_transition_tensor,
@@ -191,7 +192,8 @@ class FiniteMDPEnv(EnvBase):
         device: device of every tensor.
         validate: check the inputs (finite, non-negative stochastic ``P`` of an ergodic MDP —
             thesis Assumption 1 —, finite ``R`` and features, a proper initial distribution) and
-            actions (in ``[0, A)``) at each step. Shapes are always checked.
+            actions (integers in ``[0, A)``; a fractional float is refused, not truncated) at each
+            step. Shapes (of the tables and of ``action``) are always checked.
 
     Keys:
         ``observation`` ``[*batch, *feature_shape]`` (φ(s), Unbounded spec), ``state``
@@ -356,17 +358,7 @@ class FiniteMDPEnv(EnvBase):
         if self._state is None:
             raise RuntimeError("FiniteMDPEnv: call reset() before step()")
         s = self._state
-        a = tensordict.get("action")
-        if a.dtype != torch.long:
-            a = a.long()
-        if a.shape != self.batch_size:
-            a = a.reshape(self.batch_size)
-        if self.validate:
-            lo, hi = (int(x) for x in torch.aminmax(a))  # one pass over the batch
-            if lo < 0 or hi >= self.n_actions:
-                raise ValueError(
-                    f"action: entries must lie in [0, {self.n_actions}), got min {lo}, max {hi}"
-                )
+        a = self._action_index(tensordict.get("action"))
         sa = s * self.n_actions + a
         s_next = self._draw(self._cdf, self._p_base + sa)
         r_idx = (self._r_base + sa) * self.n_states + s_next
@@ -376,6 +368,22 @@ class FiniteMDPEnv(EnvBase):
             s_next = torch.where(mask.reshape(self.batch_size), s_next, s)
         self._set_state(s_next)
         return self._output(s_next, reward=reward.to(self._dtype).unsqueeze(-1))
+
+    def _action_index(self, a: torch.Tensor) -> torch.Tensor:
+        """The action indices ``[*batch]`` (int64) of an ``action`` entry of shape ``[*batch]`` or
+        ``[*batch, 1]``; any other shape is refused (always: no data is read). With ``validate``
+        every entry must be an integer in ``[0, A)`` (a float 1.7 is refused, not truncated; one
+        host sync per step); without it the entries are cast to int64 unchecked."""
+        if a.shape != self.batch_size:
+            if a.shape != (*self.batch_size, 1):
+                raise ValueError(
+                    f"action: expected shape {tuple(self.batch_size)} (one action index per "
+                    f"chain) or {(*self.batch_size, 1)}, got {tuple(a.shape)}"
+                )
+            a = a.reshape(self.batch_size)
+        if self.validate:
+            return check_action_tensor("action", a, self.n_actions)
+        return a if a.dtype == torch.long else a.long()
 
     # ----- helpers -------------------------------------------------------------------------------
     @property

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from torchrl_nsg._validation import check_action_index
 from torchrl_nsg.envs.finite_mdp import check_mdp_tensors
 from torchrl_nsg.envs.generators import _GENERATORS, FiniteMDP, make_mdp
 
@@ -156,12 +157,14 @@ class FiniteMDPGymEnv(gymnasium.Env):
         return self._obs(), {"state": np.int64(self._state)}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """s' ~ p(·|s, a), reward r(s, a, s'); never terminates."""
+        """s' ~ p(·|s, a), reward r(s, a, s'); never terminates.
+
+        ``action``: one integer in ``[0, A)`` (Python or numpy integer, 0-dim array or tensor;
+        an integral float such as ``1.0`` is accepted, ``0.9`` and arrays with dims are refused
+        with a ValueError naming ``action``)."""
         if self._state is None:
             raise RuntimeError("FiniteMDPGymEnv: call reset() before step()")
-        a = int(action)
-        if not 0 <= a < self.n_actions:
-            raise ValueError(f"action: must lie in [0, {self.n_actions}), got {action!r}")
+        a = check_action_index("action", action, self.n_actions)
         s = self._state
         s_next = self._draw(self._cdf[s, a])
         reward = float(self._R[s, a, s_next])

@@ -194,7 +194,10 @@ class PendulumSwingUpEnv(EnvBase):
         seed: seed of the environment's own ``torch.Generator`` (``None``: one drawn from torch's
             global RNG, so that ``torch.manual_seed`` makes construction reproducible).
         device: device of every tensor.
-        validate: refuse NaN torques and steps past the episode end (one host sync per step).
+        validate: refuse non-finite torques (NaN, ±inf) and steps past the episode end (one
+            host sync per step). Clipping to ±``max_torque`` applies to finite torques; with
+            ``validate=False`` nothing is checked (±inf is then clipped to ±``max_torque`` and a
+            NaN torque propagates into the state).
 
     Keys (``*batch`` = ``batch_size``):
         ``observation`` ``[*batch, 3]`` = [ẋ, sin x, cos x] (the policy input of fig 3.6b);
@@ -389,10 +392,13 @@ class PendulumSwingUpEnv(EnvBase):
         if u.dtype != self._dtype:
             u = u.to(self._dtype)
         if self.validate:
-            bad = torch.stack((u.isnan().any(), (self._steps >= self.episode_steps).any()))
-            nan_u, over = bad.tolist()
-            if nan_u:
-                raise ValueError("action: contains NaN torques")
+            bad = torch.stack((~torch.isfinite(u).all(), (self._steps >= self.episode_steps).any()))
+            bad_u, over = bad.tolist()
+            if bad_u:
+                raise ValueError(
+                    "action: contains non-finite torques (NaN or ±inf); only finite torques are "
+                    "clipped to ±max_torque"
+                )
             if over:
                 raise RuntimeError(
                     "PendulumSwingUpEnv: a pendulum's episode is over (step_count == "
@@ -480,12 +486,13 @@ class PendulumSwingUpGymEnv(gymnasium.Env):
 
     Same keyword arguments as :class:`PendulumSwingUpEnv` (no batch, dtype, device, seed):
     observation ``Box(3,)`` float64 [ẋ, sin x, cos x]; action ``Box(1,)`` unbounded torque u
-    (clipped to ±``max_torque`` by the dynamics); reward cos x − (ẋ/velocity_scale)²;
-    ``terminated`` always ``False``, ``truncated`` ``True`` at the episode end (step
-    ``episode_steps``), so it is registered without a ``TimeLimit``. ``info`` holds ``state``
-    ([x wrapped to (−π, π], ẋ]), ``rotations`` and ``step_count`` as the batched env defines them.
-    ``reset(seed=...)`` seeds ``self.np_random``, which draws the start perturbation (if any).
-    The dynamics are :func:`rk4_pendulum` on Python floats: the same arithmetic as the batched env.
+    (clipped to ±``max_torque`` by the dynamics; NaN and ±inf are refused); reward
+    cos x − (ẋ/velocity_scale)²; ``terminated`` always ``False``, ``truncated`` ``True`` at the
+    episode end (step ``episode_steps``), so it is registered without a ``TimeLimit``. ``info``
+    holds ``state`` ([x wrapped to (−π, π], ẋ]), ``rotations`` and ``step_count`` as the batched
+    env defines them. ``reset(seed=...)`` seeds ``self.np_random``, which draws the start
+    perturbation (if any). The dynamics are :func:`rk4_pendulum` on Python floats: the same
+    arithmetic as the batched env.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
@@ -532,12 +539,17 @@ class PendulumSwingUpGymEnv(gymnasium.Env):
         """One control period with the torque ``action`` (shape ``(1,)`` or a scalar)."""
         if self._x is None:
             raise RuntimeError("PendulumSwingUpGymEnv: call reset() before step()")
-        a = np.asarray(action, dtype=np.float64)
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"action: expected one torque (a number), got {action!r}") from None
         if a.size != 1:
             raise ValueError(f"action: expected one torque, got shape {a.shape}")
         u = float(a.reshape(()))
-        if math.isnan(u):
-            raise ValueError("action: NaN torque")
+        if not math.isfinite(u):
+            raise ValueError(
+                f"action: torque must be finite, got {u!r} (only finite torques are clipped)"
+            )
         if self._steps >= self.episode_steps:
             raise RuntimeError("PendulumSwingUpGymEnv: the episode is over; call reset()")
         p = self.params

@@ -21,6 +21,7 @@ from tensordict.nn import InteractionType
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 
+from torchrl_nsg._validation import check_action_tensor
 from torchrl_nsg.modules.score_policy import ScorePolicy
 
 __all__ = ["FinitePolicy", "SigmoidPolicy", "SoftmaxPolicy"]
@@ -140,16 +141,45 @@ class FinitePolicy(ScorePolicy):
         """
         return self.log_probs(features, self._theta_for(features)).exp()
 
+    def _action_index(self, action: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+        """``action`` ``[*batch]`` as int64 indices: the shape is checked (free); a floating
+        tensor must hold integers (one host sync; 1.7 is refused, not truncated); the range
+        ``[0, A)`` is checked by the gather itself (see :meth:`_gather`)."""
+        if not torch.is_tensor(action):
+            raise ValueError(f"action: expected a tensor of indices, got {type(action).__name__}")
+        if action.shape != batch:
+            raise ValueError(
+                f"action: expected shape {tuple(batch)} (the batch dims of the features), got "
+                f"{tuple(action.shape)}"
+            )
+        if action.is_floating_point() or action.dtype == torch.bool or action.is_complex():
+            return check_action_tensor("action", action, self.n_actions)
+        return action.long()
+
+    def _gather(self, t: torch.Tensor, dim: int, idx: torch.Tensor) -> torch.Tensor:
+        """``torch.gather`` whose index-out-of-range error (CPU) is a ValueError naming
+        ``action``; no extra work on the normal path."""
+        try:
+            return torch.gather(t, dim, idx)
+        except RuntimeError as err:
+            if "out of bounds" not in str(err):
+                raise
+            raise ValueError(f"action: entries must lie in [0, {self.n_actions}) ({err})") from None
+
     def log_prob(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """ln π(a|s) ``[*batch]`` (actor-style input)."""
+        """ln π(a|s) ``[*batch]`` (actor-style input; ``action`` ``[*batch]`` integer indices in
+        ``[0, A)``, else a ValueError naming ``action``)."""
         lp = self.log_probs(features, self._theta_for(features))
-        return torch.gather(lp, -1, action.long().unsqueeze(-1)).squeeze(-1)
+        a = self._action_index(action, lp.shape[:-1])
+        return self._gather(lp, -1, a.unsqueeze(-1)).squeeze(-1)
 
     def score(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """ψ = ∇θ ln π(a|s) ``[*batch, n]`` for the taken actions (actor-style input)."""
+        """ψ = ∇θ ln π(a|s) ``[*batch, n]`` for the taken actions (actor-style input; ``action``
+        ``[*batch]`` integer indices in ``[0, A)``, else a ValueError naming ``action``)."""
         sc = self.scores(features, self._theta_for(features))
-        idx = action.long()[..., None, None].expand(*action.shape, 1, self.n_features)
-        return torch.gather(sc, -2, idx).squeeze(-2)
+        a = self._action_index(action, sc.shape[:-2])
+        idx = a[..., None, None].expand(*a.shape, 1, self.n_features)
+        return self._gather(sc, -2, idx).squeeze(-2)
 
     def table(
         self, features: torch.Tensor, theta: torch.Tensor | None = None
