@@ -211,3 +211,59 @@ def test_refuses_a_loss_or_env_without_the_tensor_face() -> None:
         run_online(env, torch.nn.Linear(2, 2), steps=1, lr=LR)
     with pytest.raises(ValueError, match=r"^env: "):
         run_online(object(), loss, steps=1, lr=LR)
+
+
+def _pendulum(seed: int = 0):
+    from torchrl_nsg.envs import PendulumSwingUpEnv
+    from torchrl_nsg.modules import GaussianMLPPolicy, NormalizedRBF, TDLambdaValueCritic
+
+    env = PendulumSwingUpEnv(batch_size=[2], seed=seed + 1, episode_seconds=0.6)  # 30 steps
+    policy = GaussianMLPPolicy(
+        3, 4, population_shape=(2,), generator=torch.Generator().manual_seed(seed)
+    )
+    rbf = NormalizedRBF((5, 4))
+    critic = TDLambdaValueCritic(
+        rbf.n_features,
+        alpha_v=0.1,
+        gamma=0.95,
+        lam=0.5,
+        population_shape=(2,),
+        feature_map=rbf.from_observation,
+    )
+    loss = NTDLoss(policy, critic, gamma=0.95, lam_w=0.5, alpha_w=0.01, normalize_step=True)
+    return env, policy, loss
+
+
+def test_pendulum_runner_equals_collector_and_resumes(tmp_path) -> None:
+    """The pendulum (episodes of 30 steps: traces reset at each truncation, the env reset by
+    the runner) through run_online equals Collector + NTDLoss + SGD, and a run stopped at step
+    45 (mid-episode) and resumed equals the uninterrupted one bit for bit."""
+    steps = 90
+    env, policy, loss = _pendulum()
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=2,
+        total_frames=2 * steps,
+        auto_register_policy_transforms=False,
+    )
+    torch.manual_seed(7)
+    opt = torch.optim.SGD(policy.parameters(), lr=LR)
+    try:
+        train_online(loss, opt, steps=steps, data=collector, record=())
+    finally:
+        collector.shutdown()
+    env2, policy2, loss2 = _pendulum()
+    torch.manual_seed(7)
+    run_online(env2, loss2, steps=steps, lr=LR)
+    assert (policy2.theta - _pendulum()[1].theta).abs().max() > 1e-6
+    torch.testing.assert_close(policy2.theta, policy.theta, rtol=0, atol=1e-10)
+
+    ckpt = tmp_path / "p.pt"
+    env3, _, loss3 = _pendulum()
+    torch.manual_seed(7)
+    run_online(env3, loss3, steps=45, lr=LR, checkpoint_path=ckpt, checkpoint_every=15)
+    torch.manual_seed(0)
+    env4, policy4, loss4 = _pendulum()
+    run_online(env4, loss4, steps=steps, lr=LR, checkpoint_path=ckpt)
+    torch.testing.assert_close(policy4.theta, policy2.theta, rtol=0, atol=0)

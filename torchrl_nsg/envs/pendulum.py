@@ -510,6 +510,26 @@ class PendulumSwingUpEnv(EnvBase):
         obs, reward, done = self._advance(u)
         return obs, reward.squeeze(-1), done.squeeze(-1), None
 
+    _RUN_STATE = ("_x", "_v", "_k", "_rot", "_steps")
+
+    def get_run_state(self) -> dict[str, torch.Tensor | None]:
+        """The pendulums' state (angles, velocities, turn counters, rotations, step counts) and
+        the env generator's state, for checkpoints of :func:`torchrl_nsg.training.run_online`."""
+        state = {k: getattr(self, k, None) for k in self._RUN_STATE}
+        state = {k: None if v is None else v.clone() for k, v in state.items()}
+        return {**state, "rng": self._rng.get_state()}
+
+    def set_run_state(self, run_state: dict[str, torch.Tensor | None]) -> None:
+        """Restore what :meth:`get_run_state` returned (the batch shape must match)."""
+        x = run_state["_x"]
+        if x is not None and tuple(x.shape) != tuple(self._shape1):
+            raise ValueError(
+                f"run_state: saved batch shape {tuple(x.shape)} differs from the env's "
+                f"{tuple(self._shape1)}"
+            )
+        self._set(**{k: run_state[k] for k in self._RUN_STATE})
+        self._rng.set_state(run_state["rng"])
+
     def _check_torque(self, u: torch.Tensor, how_to_reset: str) -> None:
         """``validate``'s checks of a step (one host sync): finite torques, episodes not over."""
         bad = torch.stack((~torch.isfinite(u).all(), (self._steps >= self.episode_steps).any()))
