@@ -208,6 +208,7 @@ def run_online(
     log_prefix: str = "",
     progress: bool | tqdm = False,
     desc: str | None = None,
+    on_step: Callable[[int, Transition], None] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Per-step online learning: ``steps`` transitions, θ := θ + α·direction after each.
 
@@ -233,6 +234,14 @@ def run_online(
         checkpoint_path, checkpoint_every, config, resume: as :func:`train_online`.
         logger, log_every, log_prefix: the population mean of every recorded value is logged.
         progress, desc: a tqdm bar.
+        on_step: optional ``fn(t, transition)`` called after step t's update (per-step
+            bookkeeping of an experiment, e.g. Algorithm 3's hidden-unit criterion).
+
+    Episodes: where ``step_tensors`` reports ``done``, those chains are reset
+    (``reset_tensors(done)``) before the next step; a reset due after the last step of a call
+    is done at the start of the next call (or of the resumed run). A loss may expose
+    ``step_mask() -> [*pop] bool | None``: the learners it marks False take no step this time
+    (NAC between its solves).
 
     Returns:
         ``{"step": [K], name: [K, ...], "diverged": [*pop]}`` — ``diverged`` marks the learners
@@ -273,6 +282,8 @@ def run_online(
     theta = policy.theta
     npop = len(policy.population_shape)
     alpha = _per_learner_rate(lr, theta, npop)
+    alpha0 = alpha.reshape(policy.population_shape).clone()
+    pending_reset = None
     record = dict(record or {})
     records: dict[str, list[torch.Tensor]] = {k: [] for k in record}
     rec_steps: list[int] = []
@@ -289,9 +300,11 @@ def run_online(
         loss.load_state_dict(state["loss"])
         env.set_run_state(state["env"])
         obs = state["observation"]
+        pending_reset = state.get("pending_reset")
         records, rec_steps = state["records"], state["record_steps"]
         diverged = state["diverged"]
         alpha.mul_((~diverged).to(alpha.dtype).reshape(alpha.shape))
+        alpha.mul_(state["alpha_live"].to(alpha.dtype))
         start = int(state["step"])
         if generator is None:
             torch.set_rng_state(state["rng"])
@@ -311,9 +324,11 @@ def run_online(
                 "loss": loss.state_dict(),
                 "env": env.get_run_state(),
                 "observation": obs,
+                "pending_reset": pending_reset,
                 "records": records,
                 "record_steps": rec_steps,
                 "diverged": diverged,
+                "alpha_live": (alpha != 0).reshape(alpha.shape),
                 "rng": torch.get_rng_state() if generator is None else generator.get_state(),
                 "config_hash": chash,
             },
@@ -338,8 +353,12 @@ def run_online(
         bar = tqdm(total=steps, initial=start, desc=desc, leave=False, mininterval=0.5)
     sample, env_step, loss_step = policy.sample_with_score, env.step_tensors, loss.step
     end_slice, direction = loss.end_slice, loss.direction
+    step_mask = getattr(loss, "step_mask", None)
     with torch.no_grad():
         if start < steps:
+            if pending_reset is not None:
+                obs = env.reset_tensors(pending_reset)
+                pending_reset = None
             a, psi = sample(obs, generator)
             loss.prepare(psi.shape[:-1])
         for t in range(start, steps):
@@ -348,13 +367,23 @@ def run_online(
             if (t in record_at) if record_at is not None else (t % record_every == 0):
                 keep(t)
             nobs, r, done, term = env_step(a)
-            loss_step(Transition(obs, a, r, nobs, psi, done, term))
+            tr = Transition(obs, a, r, nobs, psi, done, term)
+            loss_step(tr)
             end_slice()
             w = direction()
             ok = torch.isfinite(w).all(-1, keepdim=True)
+            alpha.mul_(ok)  # a learner whose direction was not finite stops for good
+            if step_mask is not None and (m := step_mask()) is not None:
+                ok = ok & m.unsqueeze(-1)  # e.g. NAC between its solves: no step
             theta.addcmul_(alpha, torch.where(ok, w, 0.0))
-            diverged |= ~ok.squeeze(-1)
-            obs = nobs if done is None or not bool(done.any()) else env.reset_tensors(done)
+            if on_step is not None:
+                on_step(t, tr)
+            if done is not None and bool(done.any()):
+                if t + 1 < steps:
+                    nobs = env.reset_tensors(done)
+                else:  # the next call (or a resumed run) starts with this reset
+                    pending_reset = done
+            obs = nobs
             if bar is not None:
                 bar.update(1)
             if checkpoint_every and (t + 1) % checkpoint_every == 0:
@@ -362,6 +391,8 @@ def run_online(
         save(steps)
         if final_record and (not rec_steps or rec_steps[-1] != steps):
             keep(steps)
+    diverged |= (alpha == 0).reshape(diverged.shape) & (alpha0 != 0)
+    diverged |= ~torch.isfinite(direction()).all(-1)
     if bar is not None and not isinstance(progress, tqdm):
         bar.close()
     result = {k: torch.stack(v) if v else torch.empty(0) for k, v in records.items()}
