@@ -208,7 +208,7 @@ def run_online(
     log_prefix: str = "",
     progress: bool | tqdm = False,
     desc: str | None = None,
-    on_step: Callable[[int, Transition], None] | None = None,
+    on_step: Callable[[int, Transition], torch.Tensor | None] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Per-step online learning: ``steps`` transitions, θ := θ + α·direction after each.
 
@@ -235,7 +235,8 @@ def run_online(
         logger, log_every, log_prefix: the population mean of every recorded value is logged.
         progress, desc: a tqdm bar.
         on_step: optional ``fn(t, transition)`` called after step t's update (per-step
-            bookkeeping of an experiment, e.g. Algorithm 3's hidden-unit criterion).
+            bookkeeping of an experiment, e.g. Algorithm 3's hidden-unit criterion); it may
+            return a bool ``[*pop]`` mask of learners to stop for good (e.g. θ past a limit).
 
     Episodes: where ``step_tensors`` reports ``done``, those chains are reset
     (``reset_tensors(done)``) before the next step; a reset due after the last step of a call
@@ -376,8 +377,8 @@ def run_online(
             if step_mask is not None and (m := step_mask()) is not None:
                 ok = ok & m.unsqueeze(-1)  # e.g. NAC between its solves: no step
             theta.addcmul_(alpha, torch.where(ok, w, 0.0))
-            if on_step is not None:
-                on_step(t, tr)
+            if on_step is not None and (stop := on_step(t, tr)) is not None:
+                alpha.mul_(~stop.reshape(alpha.shape))
             if done is not None and bool(done.any()):
                 if t + 1 < steps:
                     nobs = env.reset_tensors(done)

@@ -556,6 +556,12 @@ class PendulumSwingUpEnv(EnvBase):
         """Angular velocities ẋ ``[*batch, 1]`` (``None`` before the first reset)."""
         return self._v
 
+    @property
+    def rotations(self) -> torch.Tensor | None:
+        """Full turns of the current episode ``[*batch, 1]`` (int64, the ``rotations`` entry;
+        ``None`` before the first reset)."""
+        return self._rot
+
     def set_state(self, angle: torch.Tensor | float, velocity: torch.Tensor | float) -> None:
         """Put every pendulum at ``angle`` (unwrapped, broadcast to ``[*batch, 1]``) with
         ``velocity``, e.g. to test from constructed states. Keeps step counts and rotations; the

@@ -9,6 +9,7 @@ file behind.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 from collections.abc import Iterator, Sequence
@@ -19,7 +20,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import step_mdp
 
-from torchrl_nsg._io import atomic_savefig, atomic_write_csv, atomic_write_json
+from torchrl_nsg._io import atomic_savefig, atomic_write_csv, atomic_write_json, config_hash
 from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
 from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribution
 from torchrl_nsg.modules import FinitePolicy
@@ -27,10 +28,12 @@ from torchrl_nsg.objectives.common import StreamingLoss
 from torchrl_nsg.training import run_online
 
 __all__ = [
+    "NOT_HASHED",
     "checkpoints",
     "env_slices",
     "first_crossing",
     "record_grid",
+    "run_hash",
     "save_figure",
     "simulate_chains",
     "threads",
@@ -177,6 +180,22 @@ def checkpoints(steps: int, n: int) -> list[int]:
         return [steps]
     pts = {max(1, round(math.exp(math.log(steps) * k / (n - 1)))) for k in range(n)}
     return sorted(pts | {steps})
+
+
+#: config fields that change neither a run's numbers nor its outputs' meaning (display,
+#: checkpoint cadence) or that only extend it (``steps``, ``episodes``: the figures' own
+#: checkpoints refuse a shorter rerun).
+NOT_HASHED = ("progress", "plot", "resume", "checkpoint_every", "steps", "episodes")
+
+
+def run_hash(config: object) -> str:
+    """The config hash that binds a run directory and its checkpoints: :data:`NOT_HASHED`
+    fields left out (a dataclass or mapping)."""
+    if dataclasses.is_dataclass(config):
+        config = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    if isinstance(config, dict):
+        config = {k: v for k, v in config.items() if k not in NOT_HASHED}
+    return config_hash(config)
 
 
 def write_csv(path: str | os.PathLike, header: Sequence[str], rows: Sequence[Sequence]) -> None:

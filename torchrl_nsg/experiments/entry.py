@@ -17,13 +17,14 @@ def claim_run_dir(out_dir: str | Path, name: str, config: object):
     and a directory written by another config (another seed, learning rate, …) is refused
     instead of silently returning its old results. Each refusal is a ValueError naming
     ``out_dir``."""
-    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable, config_hash
+    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable
+    from torchrl_nsg.experiments._common import run_hash
 
     d = check_writable(out_dir)
     lock = RunLock(d).acquire()
     try:
         marker = d / "run.json"
-        h = config_hash(config)
+        h = run_hash(config)
         if marker.exists():
             try:
                 old = json.loads(marker.read_text())
