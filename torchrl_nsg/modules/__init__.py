@@ -1,5 +1,6 @@
 """Layer 3: policies, feature maps and critics."""
 
+from torchrl_nsg.modules.actor_adapter import ActorScorePolicy
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy, SoftmaxPolicy
 from torchrl_nsg.modules.gaussian_mlp import GaussianMLPPolicy
 from torchrl_nsg.modules.hidden_unit_adjustment import HiddenUnitAdjuster
@@ -13,6 +14,7 @@ from torchrl_nsg.modules.value_critic import (
 )
 
 __all__ = [
+    "ActorScorePolicy",
     "FinitePolicy",
     "GaussianMLPPolicy",
     "HiddenUnitAdjuster",

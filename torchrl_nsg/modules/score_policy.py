@@ -16,7 +16,10 @@ direction. A :class:`ScorePolicy` is a TorchRL actor (``TensorDictModuleBase``: 
 
 The linear policies of finite MDPs (:class:`~torchrl_nsg.modules.SigmoidPolicy`,
 :class:`~torchrl_nsg.modules.SoftmaxPolicy`) and the Gaussian MLP policy of the pendulum are
-score policies.
+score policies. :class:`~torchrl_nsg.modules.ActorScorePolicy` makes any TorchRL probabilistic
+actor one: its ``theta`` is a read-only concatenation of the actor's own parameters, so a loss
+puts its direction on them with :meth:`ScorePolicy.loss_actor` and the per-step runner with
+:meth:`ScorePolicy.apply_direction_` (both defined here for the flat-θ policies).
 """
 
 from __future__ import annotations
@@ -47,3 +50,20 @@ class ScorePolicy(TensorDictModuleBase):
     def log_prob(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """ln π(a|s) ``[*batch]``."""
         raise NotImplementedError
+
+    def loss_actor(self, direction: torch.Tensor) -> torch.Tensor:
+        """−Σ θ·direction with ``direction [*population, d]`` detached: its gradient is
+        −direction, so ``torch.optim.SGD(policy.parameters(), lr=α)`` performs
+        θ := θ + α·direction (docs/design.md, *Loss convention*)."""
+        return -(self.theta * direction.detach()).sum()
+
+    def apply_direction_(self, direction: torch.Tensor, lr: float | torch.Tensor) -> None:
+        """θ += lr·direction in place, without autograd (the per-step runner's update).
+        ``direction [*population, d]`` (zero a diverged learner's entries first); ``lr`` a number
+        or one per learner ``[*population]``."""
+        theta = self.theta
+        with torch.no_grad():
+            if isinstance(lr, torch.Tensor) and lr.ndim > 0:
+                theta.addcmul_(lr.reshape(*lr.shape, *([1] * (theta.ndim - lr.ndim))), direction)
+            else:
+                theta.add_(direction, alpha=float(lr))
