@@ -115,9 +115,11 @@ def _random_actions(dist, B, n_act, seed):
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("pop", [(), (4,)])
-def test_bernoulli_actor_equals_sigmoid_policy(pop):
-    n, R = 3, 50
+# (population, chains per learner): the vmap(grad) path, and one sample (per learner), the
+# plain-autograd path of the per-step runner
+@pytest.mark.parametrize("pop,rest", [((), (50,)), ((4,), (50,)), ((), ()), ((4,), ())])
+def test_bernoulli_actor_equals_sigmoid_policy(pop, rest):
+    n = 3
     theta = _randn(*pop, n, seed=1)
     ref = SigmoidPolicy(n, population_shape=pop, theta0=theta)
     if pop:
@@ -129,8 +131,8 @@ def test_bernoulli_actor_equals_sigmoid_policy(pop):
         adapter = ActorScorePolicy(_sigmoid_actor(theta))
     assert adapter.n_params == n and adapter.feature_shape == (n,)
     torch.testing.assert_close(adapter.theta, theta, rtol=0, atol=0)
-    obs = 2.0 * _randn(*pop, R, n, seed=2)
-    act = torch.randint(0, 2, (*pop, R), generator=_gen(3))
+    obs = 2.0 * _randn(*pop, *rest, n, seed=2)
+    act = torch.randint(0, 2, (*pop, *rest), generator=_gen(3))
     torch.testing.assert_close(adapter.score(obs, act), ref.score(obs, act), rtol=0, atol=EQUIV_TOL)
     torch.testing.assert_close(
         adapter.log_prob(obs, act), ref.log_prob(obs, act), rtol=0, atol=EQUIV_TOL
@@ -138,7 +140,7 @@ def test_bernoulli_actor_equals_sigmoid_policy(pop):
     # the same uniforms through the same CDF comparison: the same actions and scores
     a1, psi1 = adapter.sample_with_score(obs, _gen(4))
     a2, psi2 = ref.sample_with_score(obs, _gen(4))
-    assert torch.equal(a1, a2) and 0 < a1.sum() < a1.numel()
+    assert torch.equal(a1, a2) and (a1.numel() < 50 or 0 < a1.sum() < a1.numel())
     torch.testing.assert_close(psi1, psi2, rtol=0, atol=EQUIV_TOL)
     assert torch.equal(adapter.sample(obs, _gen(4)), a1)
 
@@ -173,6 +175,13 @@ def test_mlp_actor_scores_and_direction_map():
     psi = policy.score(obs, act)
     assert psi.shape == (32, d) and torch.isfinite(psi).all() and not psi.requires_grad
     torch.testing.assert_close(psi, _autograd_scores(actor, obs, act), rtol=0, atol=AUTOGRAD_TOL)
+    # one sample (the plain-autograd path), with and without a batch dim
+    torch.testing.assert_close(policy.score(obs[:1], act[:1]), psi[:1], rtol=0, atol=AUTOGRAD_TOL)
+    torch.testing.assert_close(policy.score(obs[3], act[3]), psi[3], rtol=0, atol=AUTOGRAD_TOL)
+    # under the per-step runner's torch.no_grad: the same scores
+    with torch.no_grad():
+        torch.testing.assert_close(policy.score(obs, act), psi, rtol=0, atol=0)
+        torch.testing.assert_close(policy.score(obs[:1], act[:1]), psi[:1], rtol=0, atol=1e-12)
     # any batch shape
     torch.testing.assert_close(
         policy.score(obs.reshape(4, 8, 4), act.reshape(4, 8)), psi.reshape(4, 8, d)
@@ -274,7 +283,7 @@ def _single_learner(policy: ActorScorePolicy, actor, i: int) -> ActorScorePolicy
     with torch.no_grad():
         for name, w in parts.items():
             one.get_parameter(name).copy_(w[i])
-    return ActorScorePolicy(one)
+    return ActorScorePolicy(one, feature_shape=policy.feature_shape)
 
 
 def test_population_of_three_equals_single_learners():
@@ -295,6 +304,14 @@ def test_population_of_three_equals_single_learners():
         one = _single_learner(policy, actor, i)
         torch.testing.assert_close(psi[i], one.score(obs[i], act[i]), rtol=0, atol=AUTOGRAD_TOL)
         torch.testing.assert_close(lp[i], one.log_prob(obs[i], act[i]), rtol=0, atol=AUTOGRAD_TOL)
+    # one observation per learner (the per-step runner's case: one autograd pass)
+    torch.testing.assert_close(
+        policy.score(obs[:, 0], act[:, 0]), psi[:, 0], rtol=0, atol=AUTOGRAD_TOL
+    )
+    with torch.no_grad():
+        a1, psi1 = policy.sample_with_score(obs[:, 0], _gen(8))
+    assert a1.shape == (3,)
+    torch.testing.assert_close(psi1, policy.score(obs[:, 0], a1), rtol=0, atol=AUTOGRAD_TOL)
     a, psi_a = policy.sample_with_score(obs, _gen(5))
     assert a.shape == (3, 5)
     torch.testing.assert_close(psi_a, policy.score(obs, a), rtol=0, atol=AUTOGRAD_TOL)
@@ -398,3 +415,45 @@ def test_feature_shape_from_an_observation_spec():
     # float32 parameters, float64 observations: cast to the parameters' dtype
     psi = policy.score(torch.zeros(5, 4, dtype=DTYPE), torch.zeros(5, dtype=torch.long))
     assert psi.dtype == torch.float32 and psi.shape == (5, policy.n_params)
+
+
+class _LocAndSharedStd(nn.Module):
+    """loc = W s, scale = exp(log_std) for every action dim: a 0-dim learned parameter."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.lin = nn.Linear(3, 2).to(DTYPE)
+        self.log_std = nn.Parameter(torch.tensor(-0.3, dtype=DTYPE))
+
+    def forward(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc = self.lin(s)
+        return loc, self.log_std.exp().expand_as(loc)
+
+
+@pytest.mark.parametrize("pop", [(), (2,)])
+def test_scalar_parameter_and_unbatched_observation(pop):
+    torch.manual_seed(4)
+    mod = TensorDictModule(_LocAndSharedStd(), ["observation"], ["loc", "scale"])
+    actor = ProbabilisticActor(mod, in_keys=["loc", "scale"], distribution_class=IndependentNormal)
+    kind = "reset" if pop else "copy"
+    policy = ActorScorePolicy(actor, pop, feature_shape=(3,), init=kind)
+    assert policy.parameter_names[0] == "module.0.module.log_std" and policy.n_params == 9
+    obs = _randn(*pop, 6, 3, seed=1)
+    act = _randn(*pop, 6, 2, seed=2)
+    psi = policy.score(obs, act)
+    for i in range(pop[0] if pop else 1):
+        one = _single_learner(policy, actor, i) if pop else policy
+        o, a = (obs[i], act[i]) if pop else (obs, act)
+        ref = _autograd_scores(one.actor, o, a)
+        torch.testing.assert_close(psi[i] if pop else psi, ref, rtol=0, atol=AUTOGRAD_TOL)
+    if not pop:  # batch () in, ψ [d] out
+        a0, psi0 = policy.sample_with_score(obs[0], _gen(3))
+        assert a0.shape == (2,) and psi0.shape == (9,)
+        torch.testing.assert_close(psi0, policy.score(obs[0], a0), rtol=0, atol=AUTOGRAD_TOL)
+    direction = _randn(*pop, 9, seed=5)
+    before = policy.theta.clone()
+    policy.apply_direction_(direction, 0.1)
+    torch.testing.assert_close(policy.theta - before, 0.1 * direction, rtol=0, atol=1e-15)
+    policy.loss_actor(direction).backward()
+    grads = torch.cat([p.grad.reshape(*pop, -1) for p in policy.parameters()], -1)
+    torch.testing.assert_close(grads, -direction, rtol=0, atol=0)

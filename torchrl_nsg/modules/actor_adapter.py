@@ -24,6 +24,9 @@ exactly them.
 **How ψ is computed.** ln π(a|s) of one sample is a function of the parameters,
 ``functional_call(actor → get_dist(td).log_prob(a))`` with a ``TensorDict`` of one observation;
 ``vmap(grad(·))`` over the samples gives all per-sample gradients in one call (no Python loop).
+With one sample per learner (the per-step runner's case) a plain autograd pass through the same
+function is cheaper and gives the same ψ (the learners of a population are independent, so the
+gradient of their summed ln π is each learner's own).
 For an elementwise distribution (``Normal``), ln π(a|s) is the sum over the action's components
 (independent components; ``IndependentNormal`` does this itself).
 
@@ -315,15 +318,36 @@ class ActorScorePolicy(ScorePolicy):
             setattr(mod, leaf, nn.Parameter(v))
         return template
 
-    # The vmapped functions are built per call (cheap wrappers): cached closures would survive a
-    # deepcopy of the module still bound to the original.
-    def _v_score(self, params, obs, action):
-        f = vmap(grad(self._lp_one), in_dims=(None, 0, 0))
-        return (vmap(f, in_dims=(0, 0, 0)) if self._npop else f)(params, obs, action)
+    def _per_sample(self, fn, obs, other, has_aux: bool = False):
+        """``(grads, aux)``: ∇ of ``fn(params, obs_i, other_i)`` (scalar; with an aux output when
+        ``has_aux``) for every sample of ``obs, other [B, ...]`` (one learner) or
+        ``[P, R, ...]``; grads ``[B, *param_shape]`` / ``[P, R, *param_shape]`` in θ's order.
 
-    def _v_draw(self, params, obs, noise):
-        f = vmap(grad(self._lp_draw_one, has_aux=True), in_dims=(None, 0, 0))
-        return (vmap(f, in_dims=(0, 0, 0)) if self._npop else f)(params, obs, noise)
+        One sample per learner (B = 1, or R = 1: the per-step runner's case) is one plain
+        autograd pass (the learners are independent, so the gradient of their sum is each
+        learner's own), cheaper than the function transform; otherwise ``vmap(grad(fn))``,
+        nested over the learners for a population. The transforms are built per call (cheap
+        wrappers): cached closures would survive a deepcopy of the module bound to the original.
+        """
+        npop = self._npop
+        d = 1 if npop else 0
+        if obs.shape[d] == 1:
+            o, x = obs.select(d, 0), other.select(d, 0)
+            with torch.enable_grad():
+                if npop:
+                    ps = tuple(p.requires_grad_() for p in self._detached())
+                    out = vmap(fn, in_dims=(0, 0, 0))(ps, o, x)
+                else:  # the actor's own parameters, no functional_call
+                    ps = tuple(self._params)
+                    out = fn(None, o, x)
+                lp, aux = out if has_aux else (out, None)
+                grads = torch.autograd.grad(lp.sum(), ps, allow_unused=True, materialize_grads=True)
+            return tuple(g.unsqueeze(d) for g in grads), None if aux is None else aux.unsqueeze(d)
+        f = vmap(grad(fn, has_aux=has_aux), in_dims=(None, 0, 0))
+        if npop:
+            f = vmap(f, in_dims=(0, 0, 0))
+        out = f(self._detached(), obs, other)
+        return out if has_aux else (out, None)
 
     def _probe(self) -> None:
         """One sample at a zero observation: checks the distribution, fixes the action's and the
@@ -349,9 +373,12 @@ class ActorScorePolicy(ScorePolicy):
         self.action_shape = tuple(a.shape)
 
     # ----- the functions torch.func transforms ----------------------------------------------------
-    def _dist(self, params: tuple[torch.Tensor, ...], obs: torch.Tensor) -> D.Distribution:
+    def _dist(self, params: tuple[torch.Tensor, ...] | None, obs: torch.Tensor) -> D.Distribution:
+        """π(·|obs) with ``params`` in θ's order swapped in (``None``: the module's own)."""
         nb = obs.ndim - len(self.feature_shape)
         td = TensorDict({self.observation_key: obs}, batch_size=obs.shape[:nb])
+        if params is None:
+            return self._head(td)
         return functional_call(self._head, dict(zip(self._head_keys, params, strict=True)), (td,))
 
     def _lp_one(self, params, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -422,7 +449,7 @@ class ActorScorePolicy(ScorePolicy):
     def _flat_score(self, grads: Sequence[torch.Tensor], batch: torch.Size) -> torch.Tensor:
         lead = grads[0].shape[: 1 + (self._npop > 0)]
         psi = torch.cat([g.reshape(*lead, -1) for g in grads], -1)
-        return psi.reshape(*batch, self._d)
+        return psi.reshape((*batch, self._d))
 
     # ----- ScorePolicy ----------------------------------------------------------------------------
     @property
@@ -440,7 +467,7 @@ class ActorScorePolicy(ScorePolicy):
         """θ ``[*pop, d]``: a read-only snapshot (in-place updates raise; step the parameters
         with an optimizer, :meth:`loss_actor` or :meth:`apply_direction_`)."""
         with torch.inference_mode():
-            return torch.cat([p.reshape(*self.population_shape, -1) for p in self._params], -1)
+            return torch.cat([p.reshape((*self.population_shape, -1)) for p in self._params], -1)
 
     def unflatten(self, direction: torch.Tensor) -> dict[str, torch.Tensor]:
         """``{name: direction block [*pop, *param_shape]}`` of a direction ``[*pop, d]``
@@ -452,7 +479,8 @@ class ActorScorePolicy(ScorePolicy):
         parts = torch.split(direction, self._numels, -1)
         pop = self.population_shape
         return {
-            n: w.reshape(*pop, *s) for n, w, s in zip(self._names, parts, self._shapes, strict=True)
+            n: w.reshape((*pop, *s))
+            for n, w, s in zip(self._names, parts, self._shapes, strict=True)
         }
 
     def loss_actor(self, direction: torch.Tensor) -> torch.Tensor:
@@ -471,9 +499,9 @@ class ActorScorePolicy(ScorePolicy):
         with torch.no_grad():
             parts = torch.split(direction, self._numels, -1)
             for p, w, s in zip(self._params, parts, self._shapes, strict=True):
-                w = w.reshape(*pop, *s)
+                w = w.reshape((*pop, *s))
                 if per_learner:
-                    p.addcmul_(lr.reshape(*pop, *([1] * len(s))), w)
+                    p.addcmul_(lr.reshape((*pop, *([1] * len(s)))), w)
                 else:
                     p.add_(w, alpha=float(lr))
 
@@ -483,8 +511,8 @@ class ActorScorePolicy(ScorePolicy):
         obs, batch = self._observation(observation)
         act = self._action(action, batch)
         lead = self._lead(batch)
-        grads = self._v_score(
-            self._detached(),
+        grads, _ = self._per_sample(
+            self._lp_one,
             obs.reshape(*lead, *self.feature_shape),
             act.reshape(*lead, *self.action_shape),
         )
@@ -497,7 +525,7 @@ class ActorScorePolicy(ScorePolicy):
         if not self._npop:
             td = TensorDict({self.observation_key: obs}, batch_size=batch)
             lp = self.actor.get_dist(td).log_prob(act)
-            return lp.reshape(*batch, -1).sum(-1)
+            return lp.reshape((*batch, -1)).sum(-1)
         lead = self._lead(batch)
         params = tuple(
             p.reshape(self._P, *s) for p, s in zip(self._params, self._shapes, strict=True)
@@ -526,7 +554,7 @@ class ActorScorePolicy(ScorePolicy):
                 obs.reshape(*lead, *self.feature_shape),
                 noise.reshape(*lead, *self._noise_shape),
             )
-        return a.reshape(*batch, *self.action_shape)
+        return a.reshape((*batch, *self.action_shape))
 
     def sample_with_score(
         self, observation: torch.Tensor, generator: torch.Generator | None = None
@@ -536,12 +564,13 @@ class ActorScorePolicy(ScorePolicy):
         obs, batch = self._observation(observation)
         noise = self._noise(batch, generator)
         lead = self._lead(batch)
-        grads, a = self._v_draw(
-            self._detached(),
+        grads, a = self._per_sample(
+            self._lp_draw_one,
             obs.reshape(*lead, *self.feature_shape),
             noise.reshape(*lead, *self._noise_shape),
+            has_aux=True,
         )
-        return a.reshape(*batch, *self.action_shape), self._flat_score(grads, batch)
+        return a.reshape((*batch, *self.action_shape)), self._flat_score(grads, batch)
 
     # ----- the TorchRL face -----------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

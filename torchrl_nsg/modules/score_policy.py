@@ -64,6 +64,6 @@ class ScorePolicy(TensorDictModuleBase):
         theta = self.theta
         with torch.no_grad():
             if isinstance(lr, torch.Tensor) and lr.ndim > 0:
-                theta.addcmul_(lr.reshape(*lr.shape, *([1] * (theta.ndim - lr.ndim))), direction)
+                theta.addcmul_(lr.reshape((*lr.shape, *([1] * (theta.ndim - lr.ndim)))), direction)
             else:
                 theta.add_(direction, alpha=float(lr))
