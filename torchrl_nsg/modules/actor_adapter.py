@@ -37,7 +37,8 @@ given actor is left untouched and is only the template); the learners are evalua
 starts every learner from the given actor's parameters, ``init="reset"`` from
 ``reset_parameters_recursive()`` of one deep copy per learner (torch's global RNG: seed it),
 stacked by ``TensorDict.from_modules``; ``init_noise > 0`` then adds N(0, init_noise²) to every
-entry, drawn from ``generator``. With ``population_shape=()`` nothing is copied and any batch
+entry, drawn from ``generator``. Parameters that do not require grad (and buffers) are not part
+of θ and stay shared by all learners. With ``population_shape=()`` nothing is copied and any batch
 shape works.
 
 **Sampling.** :meth:`~ActorScorePolicy.sample` and :meth:`~ActorScorePolicy.sample_with_score`
