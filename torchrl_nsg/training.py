@@ -32,6 +32,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from torchrl_nsg._io import atomic_save, check_checkpoint, config_hash
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
 __all__ = ["atomic_save", "run_online", "train_online"]
@@ -338,7 +339,7 @@ def run_online(
 
     def keep(step: int) -> None:
         if max_abs_theta is not None:
-            blown = (theta.abs() > max_abs_theta).flatten(npop).any(-1)
+            blown = (policy.theta.abs() > max_abs_theta).flatten(npop).any(-1)
             if bool(blown.any()):
                 diverged.logical_or_(blown)
                 alpha.mul_((~diverged).to(alpha.dtype).reshape(alpha.shape))
@@ -355,6 +356,9 @@ def run_online(
     sample, env_step, loss_step = policy.sample_with_score, env.step_tensors, loss.step
     end_slice, direction = loss.end_slice, loss.direction
     step_mask = getattr(loss, "step_mask", None)
+    # flat-θ policies: θ is the parameter itself, updated here in place
+    flat = type(policy).apply_direction_ is ScorePolicy.apply_direction_
+    apply = policy.apply_direction_
     with torch.no_grad():
         if start < steps:
             if pending_reset is not None:
@@ -376,7 +380,10 @@ def run_online(
             alpha.mul_(ok)  # a learner whose direction was not finite stops for good
             if step_mask is not None and (m := step_mask()) is not None:
                 ok = ok & m.unsqueeze(-1)  # e.g. NAC between its solves: no step
-            theta.addcmul_(alpha, torch.where(ok, w, 0.0))
+            if flat:
+                theta.addcmul_(alpha, torch.where(ok, w, 0.0))
+            else:  # e.g. an ActorScorePolicy: the direction goes to the actor's own parameters
+                apply(torch.where(ok, w, 0.0), alpha.reshape(policy.population_shape))
             if on_step is not None and (stop := on_step(t, tr)) is not None:
                 alpha.mul_(~stop.reshape(alpha.shape))
             if done is not None and bool(done.any()):

@@ -139,8 +139,10 @@ class StreamingLoss(LossModule):
     * :meth:`_outputs` — the loss's TensorDict entries.
 
     and inherits the accepted keys, :meth:`forward` over a slice and the ``loss_actor``
-    convention: ``−Σ θ·direction`` with the direction detached and zeroed for learners whose
-    estimate is not finite (flagged ``diverged``), so ``SGD(lr=α)`` is θ := θ + α·direction.
+    convention: the policy's ``loss_actor(direction)`` (``−Σ θ·direction`` for a flat θ; over
+    the actor's own parameters for an :class:`~torchrl_nsg.modules.ActorScorePolicy`) with the
+    direction detached and zeroed for learners whose estimate is not finite (flagged
+    ``diverged``), so ``SGD(lr=α)`` over the policy's parameters is θ := θ + α·direction.
     """
 
     @dataclass
@@ -213,7 +215,6 @@ class StreamingLoss(LossModule):
         w = self.direction().detach().clone()
         diverged = ~torch.isfinite(w).all(-1)
         step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(w), w)
-        theta = self.actor_network.theta
-        entries = {"loss_actor": -(theta * step).sum(), "diverged": diverged}
+        entries = {"loss_actor": self.actor_network.loss_actor(step), "diverged": diverged}
         entries.update(self._outputs(outs, update))
         return TensorDict(entries, batch_size=[])
