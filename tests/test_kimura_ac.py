@@ -139,7 +139,7 @@ def test_population_of_one_equals_single_learner():
         one = SigmoidPolicy(S, population_shape=(1,), theta0=policy.theta[i : i + 1].detach())
         a, b = make_loss(single), make_loss(one)
         oa, ob = a(td[i]), b(td[i : i + 1])
-        torch.testing.assert_close(oa["direction"], full.direction[i], atol=1e-12, rtol=0)
+        torch.testing.assert_close(oa["direction"], full.direction()[i], atol=1e-12, rtol=0)
         torch.testing.assert_close(ob["direction"][0], oa["direction"], atol=1e-12, rtol=0)
         torch.testing.assert_close(a.value_critic.v, full.value_critic.v[i], atol=1e-12, rtol=0)
 
@@ -184,7 +184,7 @@ def test_fault_is_contained_to_one_learner():
     loss = make_loss(policy)
     out = loss(bad)
     assert out["diverged"].tolist() == [False, True, False]
-    torch.testing.assert_close(loss.direction[[0, 2]], ref.direction[[0, 2]], atol=0, rtol=0)
+    torch.testing.assert_close(loss.direction()[[0, 2]], ref.direction()[[0, 2]], atol=0, rtol=0)
     policy.theta.grad = None
     out["loss_actor"].backward()
     assert torch.isfinite(policy.theta.grad).all()

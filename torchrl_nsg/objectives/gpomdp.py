@@ -14,7 +14,7 @@ reward r_{t+1} earned on s_t → s_{t+1}:
 biased gradient of eq 2.10 with γ = β (``exact.discounted(..., gamma=β)["biased_gradient"]``);
 ∇^βR → ∇R as β → 1 (Lemma 1; the variance grows like 1/(1 − β)).
 
-**Reading of the baseline taken here** (DESIGN.md): the trace z_t = Σ_k βᵏψ_{t−k} holds earlier
+**Reading of the baseline taken here** (docs/design.md): the trace z_t = Σ_k βᵏψ_{t−k} holds earlier
 actions that influenced s_t, so z_t(r_{t+1} − V(s_t)) is biased. The TD form with the same
 discount as the trace is unbiased for *any* V: in stationarity
 E[z_t(βV(s_{t+1}) − V(s_t))] = E[(z_{t+1} − ψ_{t+1})V(s_{t+1})] − E[z_tV(s_t)] = −E[ψ_tV(s_t)] = 0.
@@ -28,6 +28,10 @@ previous slice within a slice).
 **Names.** ``beta`` is Baxter & Bartlett's trace discount β (the brief's and GPOMDP's β); the
 thesis's forgetting rate of sufficient statistics (also β there) is ``forgetting`` ρ here.
 
+**Streaming** (docs/design.md, *Streaming state*): the recursion is written once, as
+:meth:`GPOMDPLoss.step` on one transition of every chain; ``forward`` on a collected slice and
+the per-step runner :func:`torchrl_nsg.training.run_online` both call it.
+
 **Shapes.** θ and Δ are ``[*population, d]``; a slice is ``[*population, *rest, T]``: ``*rest``
 are chains of one learner, each with its own trace z ``[*population, *rest, d]``; the per-step
 increments z δ are averaged over the chains (one chain: exactly the per-step algorithm).
@@ -35,12 +39,7 @@ increments z δ are averaged over the chains (one chain: exactly the per-step al
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -52,13 +51,14 @@ from torchrl_nsg.modules.value_critic import (
     resolve_value_critic,
 )
 from torchrl_nsg.objectives._exact_reference import ExactReference
+from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
 __all__ = ["BASELINES", "GPOMDPLoss"]
 
 BASELINES = (None, "value")
 
 
-class GPOMDPLoss(LossModule):
+class GPOMDPLoss(StreamingLoss):
     """GPOMDP's online estimate Δ of ∇^βR (eq 2.10) as a TorchRL loss.
 
     ``forward(td)`` consumes the slice in time order (unless ``update=False``) and returns
@@ -75,30 +75,15 @@ class GPOMDPLoss(LossModule):
         forgetting: ρ ∈ (0, 1] of the running mean Δ.
         update: default of ``forward``'s ``update``.
 
+    Keys read (``tensor_keys``, :class:`~torchrl_nsg.objectives.common.StreamingLoss`):
+    ``observation``, ``action``, ``reward``, ``next_observation`` (``done`` and ``terminated``
+    are accepted and not used: a continuing task).
+
     Output keys: ``loss_actor`` (scalar); per learner ``gradient_estimate`` Δ ``[*pop, d]``,
     ``gradient_norm`` ``[*pop]``, ``diverged`` ``[*pop]`` (Δ not finite: that learner's actor
     step is zero, the others are unaffected), ``exact_gradient`` ``[*pop, d]`` and
     ``angle_to_exact`` ``[*pop]`` (degrees), only after :meth:`set_exact_reference`.
     """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Tensordict keys read by ``forward``.
-
-        Attributes:
-            observation: φ(s_t), ``[*pop, *rest, T, n]``.
-            action: a_t, ``[*pop, *rest, T]``.
-            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
-            next_observation: φ(s_{t+1}) (read only with a value baseline).
-        """
-
-        observation: NestedKey = "observation"
-        action: NestedKey = "action"
-        reward: NestedKey = ("next", "reward")
-        next_observation: NestedKey = ("next", "observation")
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
 
     def __init__(
         self,
@@ -152,10 +137,6 @@ class GPOMDPLoss(LossModule):
         self.register_buffer("n", torch.zeros((), dtype=dtype))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
 
-    # ----- TorchRL plumbing -------------------------------------------------------------------
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: the keys are read directly from ``tensor_keys``."""
-
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
         adopt_saved_shapes(self, state_dict, prefix, ("z",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
@@ -175,7 +156,7 @@ class GPOMDPLoss(LossModule):
         """Detach the exact reference (no more ``exact_gradient``/``angle_to_exact``)."""
         self._reference = None
 
-    # ----- recursions -------------------------------------------------------------------------
+    # ----- the recursion (one transition; both faces call it) ---------------------------------
     def _ensure_trace(self, batch: torch.Size) -> None:
         pop = self.actor_network.population_shape
         if batch[: len(pop)] != pop:
@@ -193,60 +174,56 @@ class GPOMDPLoss(LossModule):
             )
         self.z = torch.zeros(want, dtype=self.estimate.dtype, device=self.estimate.device)
 
-    @torch.no_grad()
-    def _consume(self, tensordict: TensorDictBase) -> None:
-        keys = self.tensor_keys
-        if tensordict.batch_dims < 1:
-            raise ValueError(
-                "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
-                f"got batch size {tuple(tensordict.batch_size)}"
-            )
-        policy, dtype = self.actor_network, self.estimate.dtype
-        obs = tensordict.get(keys.observation)
-        rew = tensordict.get(keys.reward).to(dtype)
-        psi = policy.score(obs, tensordict.get(keys.action)).to(dtype)  # [*pop, *rest, T, d]
-        batch = psi.shape[:-2]
-        self._ensure_trace(batch)
-        tdim = len(batch)
-        if rew.shape == (*batch, psi.shape[-2], 1):
-            rew = rew.squeeze(-1)
-        if rew.shape != psi.shape[:-1]:
-            raise ValueError(
-                f"{keys.reward}: expected shape {tuple(psi.shape[:-1])} (or with a trailing 1), "
-                f"got {tuple(rew.shape)}"
-            )
-        nxt = tensordict.get(keys.next_observation) if self.baseline is not None else None
-        npop = len(policy.population_shape)
-        for t in range(psi.shape[-2]):
-            self.z.mul_(self.beta).add_(psi[..., t, :])
-            if self.baseline is None:
-                delta = rew[..., t]
-            else:
-                delta = self.value_critic.step(
-                    obs.select(tdim, t), nxt.select(tdim, t), rew[..., t]
-                )
-            inc = mean_over_chains(self.z * delta.unsqueeze(-1), npop, 1)
-            self.n.mul_(self.forgetting).add_(1.0)
-            self.estimate.add_((inc - self.estimate) / self.n)
-            self.steps += 1
-        if self.value_critic is not None:
-            self.value_critic.finish()
+    def prepare(self, chains: torch.Size) -> None:
+        """Shape the trace for chains ``[*pop, *rest]`` (checked against the population) and
+        cache the critic and the no-op flags β = 1, ρ = 1 (once, not per step)."""
+        self._ensure_trace(chains)
+        # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
+        d = self.__dict__
+        d["_critic"] = self.value_critic
+        d["_npop"] = len(self.actor_network.population_shape)
+        d["_nrest"] = len(chains) - d["_npop"]
+        d["_beta_mul"] = None if self.beta == 1.0 else self.beta
+        d["_rho_mul"] = None if self.forgetting == 1.0 else self.forgetting
 
-    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
-        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
-        docstring)."""
-        update = self.update_default if update is None else bool(update)
-        if update:
-            self._consume(tensordict)
+    def step(self, transition: Transition) -> None:
+        """Steps 1–3 of the module docstring (Baxter & Bartlett's GPOMDP, the comparator of
+        ch. 4.4.2) for one transition of every chain. Call :meth:`prepare` first (``forward``
+        and the runner do). The task is read as continuing: ``done`` and ``terminated`` are not
+        used (the trace runs on, as in Baxter & Bartlett's infinite-horizon estimator)."""
+        b = self._buffers
+        z = b["z"]
+        if self._beta_mul is not None:
+            z.mul_(self._beta_mul)
+        z.add_(transition.score)
+        if self._critic is None:
+            delta = transition.reward
+        else:
+            delta = self._critic.step(
+                transition.observation, transition.next_observation, transition.reward
+            )
+        inc = z * delta.unsqueeze(-1)
+        if self._nrest:
+            inc = mean_over_chains(inc, self._npop, 1)
+        n, est = b["n"], b["estimate"]
+        if self._rho_mul is not None:
+            n.mul_(self._rho_mul)
+        n.add_(1.0)
+        est.add_(inc.sub_(est).div_(n))
+        b["steps"].add_(1)
+
+    def end_slice(self) -> None:
+        """The critic's end of batch (LSTD's solve with ``solve="update"``)."""
+        if self._critic is not None:
+            self._critic.finish()
+
+    def direction(self) -> torch.Tensor:
+        """Δ ``[*pop, d]``."""
+        return self._buffers["estimate"]
+
+    def _outputs(self, step_outputs: list, updated: bool) -> dict:
         est = self.estimate.detach().clone()
-        diverged = ~torch.isfinite(est).all(-1)
-        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(est), est)
-        out = {
-            "loss_actor": -(self.actor_network.theta * step).sum(),
-            "gradient_estimate": est,
-            "gradient_norm": est.norm(dim=-1),
-            "diverged": diverged,
-        }
+        out = {"gradient_estimate": est, "gradient_norm": est.norm(dim=-1)}
         if self._reference is not None:
             out.update(self._reference.report(est))
-        return TensorDict(out, batch_size=[])
+        return out

@@ -25,12 +25,18 @@ Q̂ = Q_γ; the V_γ(s) term drops out since Σ_a π ψ = 0); (ii) λ = 1, for a
 Σ_k γ^k δ_{t+k} = Σ_k γ^k r_{t+k+1} − V̂(s_t), and V̂(s_t) is a baseline). :func:`exact_direction`
 computes g(V̂, λ) for finite MDPs.
 
-**Streaming and batching.** A slice ``[*pop, *rest, T]`` is consumed step by step (``*rest``
-chains of one learner, each with its own trace; the per-step direction δ_v z is averaged over
-them). ``forward`` returns ``loss_actor = −Σ θ·ḡ`` with ḡ the mean of the per-step directions of
-the slice (detached), so ``SGD(lr=α_θ)`` on T = 1 slices is step 4 exactly; with larger T it
-applies the slice's average direction once. ``pg_estimate`` is the running mean of the per-step
-directions since :meth:`KimuraACLoss.reset_estimate`, the quantity that tends to g(V̂, λ).
+**Streaming and batching** (docs/design.md, *Streaming state*). The recursion above is written
+once, as :meth:`KimuraACLoss.step` on one transition of every chain; the TorchRL face
+(``forward`` on a slice ``[*pop, *rest, T]``) and the per-step runner
+(:func:`torchrl_nsg.training.run_online`) both call it. ``*rest`` are chains of one learner,
+each with its own trace; the per-step direction g_t = δ_v z is averaged over them. ``forward``
+returns ``loss_actor = −Σ θ·ḡ`` with ḡ the mean of the per-step directions of the slice
+(detached), so ``SGD(lr=α_θ)`` on T = 1 slices is step 4 exactly (and the runner, which ends a
+slice after every step, moves θ along g_t); with larger T it applies the slice's average
+direction once. ``pg_estimate`` is the running mean of the per-step directions since
+:meth:`KimuraACLoss.reset_estimate`, the quantity that tends to g(V̂, λ). A chain whose trace
+becomes non-finite makes every later direction of its learner non-finite, so that learner is
+flagged ``diverged`` (zero actor step) and the others are unaffected.
 
 **Shapes.** θ ``[*pop, d]``, z ``[*pop, *rest, d]``, outputs per learner ``[*pop, ...]``.
 """
@@ -38,12 +44,8 @@ directions since :meth:`KimuraACLoss.reset_estimate`, the quantity that tends to
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive, per_learner, per_learner_view
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -53,8 +55,8 @@ from torchrl_nsg.modules.value_critic import (
     adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
-    step_flag,
 )
+from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
 __all__ = ["KimuraACLoss", "exact_direction"]
 
@@ -87,7 +89,7 @@ def exact_direction(
     return torch.einsum("...s,...sa,...san,...sa->...n", d, pi, score, target)
 
 
-class KimuraACLoss(LossModule):
+class KimuraACLoss(StreamingLoss):
     """Kimura & Kobayashi's actor-critic (module docstring) as a TorchRL loss.
 
     Args:
@@ -102,35 +104,16 @@ class KimuraACLoss(LossModule):
         lam_v, alpha_v: of the default critic (λ_v ∈ [0, 1], α_v > 0).
         update: default of ``forward``'s ``update``.
 
+    Keys read (``tensor_keys``, :class:`~torchrl_nsg.objectives.common.StreamingLoss`):
+    ``observation``, ``action``, ``reward``, ``next_observation``, ``done`` (optional: the
+    chain's traces z and z_v are reset after the step), ``terminated`` (optional: no bootstrap).
+
     Output keys: ``loss_actor`` (scalar); per learner ``direction`` ḡ (the slice's mean δ_v z)
     ``[*pop, d]``, ``pg_estimate`` (running mean since :meth:`reset_estimate`) ``[*pop, d]``,
     ``td_error`` mean δ_v of the slice ``[*pop]`` (NaN when nothing was consumed), ``diverged``
-    ``[*pop]`` (the direction or the trace is not finite: that learner's actor step is zero).
+    ``[*pop]`` (the direction is not finite: that learner's actor step is zero). The last
+    slice's ḡ is also :meth:`direction` ``()``.
     """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Tensordict keys read by ``forward``.
-
-        Attributes:
-            observation: φ(s_t), ``[*pop, *rest, T, n]``.
-            action: a_t, ``[*pop, *rest, T]``.
-            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
-            next_observation: φ(s_{t+1}).
-            done: episode end after step t (optional; the chain's traces z and z_v are reset
-                after the step).
-            terminated: terminal s_{t+1}: no bootstrap (optional).
-        """
-
-        observation: NestedKey = "observation"
-        action: NestedKey = "action"
-        reward: NestedKey = ("next", "reward")
-        next_observation: NestedKey = ("next", "observation")
-        done: NestedKey = ("next", "done")
-        terminated: NestedKey = ("next", "terminated")
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
 
     def __init__(
         self,
@@ -169,13 +152,14 @@ class KimuraACLoss(LossModule):
         #: policy traces ``[*pop, *rest, d]`` (chain dims fixed by the first slice).
         self.register_buffer("z", torch.zeros((*pop, d), dtype=dtype))
         #: the last slice's mean direction (depends on the slicing: not in ``state_dict``).
-        self.register_buffer("direction", torch.zeros((*pop, d), dtype=dtype), persistent=False)
+        self.register_buffer(
+            "slice_direction", torch.zeros((*pop, d), dtype=dtype), persistent=False
+        )
         self.register_buffer("direction_sum", torch.zeros((*pop, d), dtype=dtype))
         self.register_buffer("direction_count", torch.zeros((), dtype=dtype))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: the keys are read directly from ``tensor_keys``."""
+        #: steps consumed in the current slice (plain attribute: no Module.__setattr__ per step)
+        self.__dict__["_slice_steps"] = 0
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
         adopt_saved_shapes(self, state_dict, prefix, ("z",))
@@ -197,54 +181,65 @@ class KimuraACLoss(LossModule):
             )
         self.z = torch.zeros(want, dtype=self.z.dtype, device=self.z.device)
 
-    @torch.no_grad()
-    def _consume(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Steps 1–3 of the module docstring over the slice; returns δ_v ``[*pop, *rest, T]``."""
-        keys = self.tensor_keys
-        if tensordict.batch_dims < 1:
-            raise ValueError(
-                "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
-                f"got batch size {tuple(tensordict.batch_size)}"
-            )
-        policy, critic = self.actor_network, self.value_critic
-        dtype = self.z.dtype
-        npop = len(policy.population_shape)
-        obs = tensordict.get(keys.observation)
-        nxt = tensordict.get(keys.next_observation)
-        rew = tensordict.get(keys.reward)
-        psi = policy.score(obs, tensordict.get(keys.action)).to(dtype)  # [*pop, *rest, T, d]
-        batch = psi.shape[:-2]
-        self._ensure_trace(batch)
-        T = psi.shape[-2]
-        tdim = len(batch)
-        gl = per_learner_view(self.gamma * self.lam, npop, len(batch) + 1)
-        deltas = []
-        slice_sum = torch.zeros_like(self.direction)
-        done = step_flag(tensordict, keys.done, tensordict.batch_size)
-        term = step_flag(tensordict, keys.terminated, tensordict.batch_size)
-        for t in range(T):
-            term_t = None if term is None else term.select(tdim, t)
-            delta_v = critic.step(
-                obs.select(tdim, t), nxt.select(tdim, t), rew.select(tdim, t), term_t
-            )
-            deltas.append(delta_v)
-            self.z.mul_(gl).add_(psi[..., t, :])
-            g_t = mean_over_chains(delta_v.unsqueeze(-1) * self.z, npop, 1)
-            slice_sum.add_(g_t)
-            self.direction_sum.add_(g_t)
-            self.direction_count.add_(1.0)
-            if done is not None:
-                done_t = done.select(tdim, t)
-                if bool(done_t.any()):
-                    self.z.mul_((~done_t).unsqueeze(-1).to(dtype))
-                    critic.reset_traces(done_t)
-            self.steps += 1
-        critic.finish()
-        if T > 0:
-            self.direction.copy_(slice_sum / T)
-        if not deltas:
-            return torch.zeros(tensordict.batch_size, dtype=dtype, device=self.z.device)
-        return torch.stack(deltas, -1)
+    # ----- the recursion (one transition; both faces call it) ---------------------------------
+    def prepare(self, chains: torch.Size) -> None:
+        """Shape the policy trace for chains ``[*pop, *rest]`` and precompute the per-learner
+        view of γλ for that shape (once, not per step)."""
+        self._ensure_trace(chains)
+        # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
+        self.__dict__["_critic"] = self.value_critic
+        self.__dict__["_slice_steps"] = 0
+        npop = len(self.actor_network.population_shape)
+        key = (len(chains) - npop, self.z.dtype)
+        if self.__dict__.get("_views_for") == key:
+            return
+        self.__dict__["_npop"] = npop
+        self.__dict__["_nrest"] = key[0]
+        self.__dict__["_gl"] = per_learner_view(self.gamma * self.lam, npop, len(chains) + 1)
+        self.__dict__["_views_for"] = key
+
+    def step(self, transition: Transition) -> torch.Tensor:
+        """Steps 1–3 of the module docstring (Kimura & Kobayashi 1998; the β = 0 case of
+        Table 3.1, ch. 3.2.4) for one transition of every chain, and the direction
+        g_t = δ_v z (mean over the chains) added to the slice's and the running sums; returns
+        δ_v ``[*pop, *rest]``. Call :meth:`prepare` first (``forward`` and the runner do)."""
+        b = self._buffers
+        delta_v = self._critic.step(
+            transition.observation,
+            transition.next_observation,
+            transition.reward,
+            transition.terminated,
+        )
+        z = b["z"]
+        z.mul_(self._gl).add_(transition.score)
+        g = delta_v.unsqueeze(-1) * z
+        if self._nrest:
+            g = mean_over_chains(g, self._npop, 1)
+        if self._slice_steps == 0:
+            b["slice_direction"].copy_(g)
+        else:
+            b["slice_direction"].add_(g)
+        self.__dict__["_slice_steps"] += 1
+        b["direction_sum"].add_(g)
+        b["direction_count"].add_(1.0)
+        done = transition.done
+        if done is not None and bool(done.any()):
+            z.mul_((~done).unsqueeze(-1).to(z.dtype))
+            self._critic.reset_traces(done)
+        b["steps"].add_(1)
+        return delta_v
+
+    def end_slice(self) -> None:
+        """The critic's end of batch and ḡ = the mean of the slice's per-step directions."""
+        self._critic.finish()
+        n = self._slice_steps
+        if n > 1:
+            self._buffers["slice_direction"].div_(n)
+        self.__dict__["_slice_steps"] = 0
+
+    def direction(self) -> torch.Tensor:
+        """ḡ ``[*pop, d]``, the last slice's mean direction (g_t itself for T = 1)."""
+        return self._buffers["slice_direction"]
 
     def estimate(self) -> torch.Tensor:
         """Running mean of δ_v z since :meth:`reset_estimate`, ``[*pop, d]`` (NaN before any
@@ -253,31 +248,14 @@ class KimuraACLoss(LossModule):
             return torch.full_like(self.direction_sum, math.nan)
         return self.direction_sum / self.direction_count
 
-    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
-        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
-        docstring)."""
-        update = self.update_default if update is None else bool(update)
+    def _outputs(self, step_outputs: list, updated: bool) -> dict:
         pop = self.actor_network.population_shape
-        npop = len(pop)
-        if update:
-            delta = self._consume(tensordict)
-            td_err = (
-                delta.flatten(npop).mean(-1) if delta.numel() else delta.new_full(pop, math.nan)
-            )
+        if step_outputs:
+            td_err = torch.stack(step_outputs, -1).flatten(len(pop)).mean(-1)
         else:
             td_err = torch.full(pop, math.nan, dtype=self.z.dtype, device=self.z.device)
-        g = self.direction.detach().clone()
-        trace_ok = torch.isfinite(mean_over_chains(self.z, npop, 1)).all(-1)
-        diverged = ~(torch.isfinite(g).all(-1) & trace_ok)
-        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(g), g)
-        theta = self.actor_network.theta
-        return TensorDict(
-            {
-                "loss_actor": -(theta * step).sum(),
-                "direction": g,
-                "pg_estimate": self.estimate(),
-                "diverged": diverged,
-                "td_error": td_err,
-            },
-            batch_size=[],
-        )
+        return {
+            "direction": self.slice_direction.detach().clone(),
+            "pg_estimate": self.estimate(),
+            "td_error": td_err,
+        }

@@ -28,6 +28,11 @@ and F̂ → F̄_a (eq 5.7), so ĝ → ∇^γR = ``exact.discounted(..., gamma)["
 (eq 2.10), which tends to ∇R as γ → 1 (Lemma 1). At λ = 0, F̂ŵ = b/n up to the ridge: the
 estimate is the running mean of ψ_t δ_t, the familiar TD-error actor-critic gradient.
 
+**Streaming** (docs/design.md, *Streaming state*): the recursion is written once, as
+:meth:`KondaActorCriticLoss.step` (NTD's step for the compatible fit plus the F̂ update);
+``forward`` on a collected slice and the per-step runner :func:`torchrl_nsg.training.run_online`
+both call it.
+
 **Shapes.** θ, ŵ and ĝ are ``[*population, d]``; a slice is ``[*population, *rest, T]``
 (``*rest`` chains per learner, increments averaged over them, as in
 :mod:`torchrl_nsg.modules.value_critic`).
@@ -35,12 +40,9 @@ estimate is the running mean of ψ_t δ_t, the familiar TD-error actor-critic gr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -51,12 +53,13 @@ from torchrl_nsg.modules.value_critic import (
     resolve_value_critic,
 )
 from torchrl_nsg.objectives._exact_reference import ExactReference
+from torchrl_nsg.objectives.common import StreamingLoss, Transition
 from torchrl_nsg.objectives.ntd import NTDLoss
 
 __all__ = ["KondaActorCriticLoss"]
 
 
-class KondaActorCriticLoss(LossModule):
+class KondaActorCriticLoss(StreamingLoss):
     """Konda's actor-critic gradient estimate ĝ = F̂ŵ (see the module docstring) as a loss.
 
     ``forward(td)`` consumes the slice (updating V̂, the compatible fit and F̂, unless
@@ -77,31 +80,17 @@ class KondaActorCriticLoss(LossModule):
         ridge: ϱ ≥ 0 of the compatible solve ŵ = (A + ϱI)⁻¹b (see ``NTDLoss``).
         update: default of ``forward``'s ``update``.
 
+    Keys read (``tensor_keys``, :class:`~torchrl_nsg.objectives.common.StreamingLoss`):
+    ``observation``, ``action``, ``reward``, ``next_observation``, ``done`` (optional: traces
+    reset after the step), ``terminated`` (optional: no bootstrap); ``set_keys`` renames them
+    for the compatible fit too.
+
     Output keys: ``loss_actor``; per learner ``gradient_estimate`` ĝ ``[*pop, d]``,
     ``gradient_norm`` ``[*pop]``, ``compatible_weights`` ŵ ``[*pop, d]``, ``td_error`` (mean δ
     of the slice) ``[*pop]``, ``diverged`` ``[*pop]`` (ĝ not finite or the last compatible solve
     failed, e.g. on non-finite data: zero actor step for that learner only), ``exact_gradient``
     ``[*pop, d]`` and ``angle_to_exact`` ``[*pop]`` (degrees), after :meth:`set_exact_reference`.
     """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Tensordict keys read by ``forward``.
-
-        Attributes:
-            observation: φ(s_t), ``[*pop, *rest, T, n]``.
-            action: a_t, ``[*pop, *rest, T]``.
-            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
-            next_observation: φ(s_{t+1}).
-        """
-
-        observation: NestedKey = "observation"
-        action: NestedKey = "action"
-        reward: NestedKey = ("next", "reward")
-        next_observation: NestedKey = ("next", "observation")
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
 
     def __init__(
         self,
@@ -176,43 +165,67 @@ class KondaActorCriticLoss(LossModule):
         """Detach the exact reference (no more ``exact_gradient``/``angle_to_exact``)."""
         self._reference = None
 
-    @torch.no_grad()
-    def _accumulate_fisher(self, tensordict: TensorDictBase) -> None:
-        keys = self.tensor_keys
-        policy = self.actor_network
-        psi = policy.score(tensordict.get(keys.observation), tensordict.get(keys.action))
-        psi = psi.to(self.F.dtype)  # [*pop, *rest, T, d]
-        npop = len(policy.population_shape)
-        for t in range(psi.shape[-2]):
-            p = psi[..., t, :]
-            outer = mean_over_chains(p.unsqueeze(-1) * p.unsqueeze(-2), npop, 2)
-            self.F.mul_(self.forgetting).add_(outer)
-            self.n.mul_(self.forgetting).add_(1.0)
+    # ----- the recursion (one transition; both faces call it) ---------------------------------
+    def prepare(self, chains: torch.Size) -> None:
+        """Shape the compatible fit's traces for chains ``[*pop, *rest]`` (NTD's prepare) and
+        cache what the per-step path reads (once, not per step)."""
+        ntd = self.compatible
+        ntd.prepare(chains)
+        # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
+        d = self.__dict__
+        d["_ntd"] = ntd
+        d["_npop"] = len(self.actor_network.population_shape)
+        d["_nrest"] = len(chains) - d["_npop"]
+        d["_rho_mul"] = None if self.forgetting == 1.0 else self.forgetting
 
-    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
-        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
-        docstring)."""
-        update = self.update_default if update is None else bool(update)
-        fit = self.compatible(tensordict, update=update)  # validates the slice first
-        if update:
-            self._accumulate_fisher(tensordict)
-        w = fit["npg_estimate"]
-        if float(self.n) > 0:
-            est = torch.einsum("...ij,...j->...i", self.F / self.n, w)
-        else:
-            est = torch.zeros_like(w)
-        est = est.detach()
-        # a learner whose compatible solve failed (non-finite statistics) keeps a stale ŵ
-        diverged = ~torch.isfinite(est).all(-1) | self.compatible.solve_failed
-        step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(est), est)
+    def step(self, transition: Transition) -> torch.Tensor:
+        """One transition of every chain: the compatible fit's recursion — NTD's
+        :meth:`~torchrl_nsg.objectives.NTDLoss.step` with ``estimator="least_squares"``, ι = 0
+        (Algorithm 2, appendix 2.6, with forgetting ρ; it also steps the value critic and
+        resets the traces of chains whose episode ended) — then F̂ := ρF̂ + ψ_tψ_tᵀ (mean over
+        the chains) and n := ρn + 1. Returns δ ``[*pop, *rest]``."""
+        delta = self._ntd.step(transition)
+        b = self._buffers
+        psi = transition.score
+        outer = psi.unsqueeze(-1) * psi.unsqueeze(-2)
+        if self._nrest:
+            outer = mean_over_chains(outer, self._npop, 2)
+        F, n = b["F"], b["n"]
+        if self._rho_mul is not None:
+            F.mul_(self._rho_mul)
+            n.mul_(self._rho_mul)
+        F.add_(outer)
+        n.add_(1.0)
+        return delta
+
+    def end_slice(self) -> None:
+        """The compatible fit's end of slice: the critic's finish and ŵ = (A + ϱI)⁻¹b."""
+        self._ntd.end_slice()
+
+    def _estimate(self) -> torch.Tensor:
+        """ĝ = (F̂/n) ŵ ``[*pop, d]`` (zeros before any step)."""
+        b = self._buffers
+        w, n = self.compatible._buffers["w"], b["n"]
+        if float(n) > 0:
+            return torch.matmul(b["F"] / n, w.unsqueeze(-1)).squeeze(-1)
+        return torch.zeros_like(w)
+
+    def direction(self) -> torch.Tensor:
+        """ĝ ``[*pop, d]``, NaN for the learners whose last compatible solve failed (their ŵ is
+        stale, e.g. after non-finite data): they take no actor step and are flagged
+        ``diverged``."""
+        est = self._estimate()
+        return est.masked_fill_(self.compatible._buffers["solve_failed"].unsqueeze(-1), math.nan)
+
+    def _outputs(self, step_outputs: list, updated: bool) -> dict:
+        est = self._estimate().detach()
+        w = self.compatible.w.detach().clone()
         out = {
-            "loss_actor": -(self.actor_network.theta * step).sum(),
             "gradient_estimate": est,
             "gradient_norm": est.norm(dim=-1),
             "compatible_weights": w,
-            "td_error": fit["td_error"],
-            "diverged": diverged,
+            "td_error": self.compatible._outputs(step_outputs, updated)["td_error"],
         }
         if self._reference is not None:
             out.update(self._reference.report(est))
-        return TensorDict(out, batch_size=[])
+        return out
