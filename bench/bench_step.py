@@ -134,6 +134,113 @@ LOOPS: dict[str, Callable[[int], Callable[[int], None]]] = {
 }
 
 
+# ----- GPOMDP (no baseline) and Kimura's AC: package vs bare torch ------------------------------
+# GPOMDP (ch. 4.4.2's comparator, gpomdp.py): z := βz + ψ, n := n + 1, Δ := Δ + (z r − Δ)/n,
+# θ := θ + αΔ. Kimura's AC (kimura_ac.py): TD(0) critic δ_v, z := γλz + ψ, g = δ_v z (and its
+# running sum), θ := θ + αg. Same env, policy and draws as the NTD loops.
+BETA_G, LAM_K = 0.9, 0.5
+
+
+def package_gpomdp(n: int) -> Callable[[int], None]:
+    from torchrl_nsg.objectives import GPOMDPLoss
+
+    mdp = make_mdp(n)
+    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
+    loss = GPOMDPLoss(policy, beta=BETA_G, baseline=None)
+    gen = torch.Generator().manual_seed(1)
+    return lambda steps: run_online(env, loss, steps=steps, lr=ALPHA, generator=gen)
+
+
+def package_kimura(n: int) -> Callable[[int], None]:
+    from torchrl_nsg.objectives import KimuraACLoss
+
+    mdp = make_mdp(n)
+    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
+    loss = KimuraACLoss(policy, gamma=GAMMA, lam=LAM_K, alpha_v=ALPHA_V)
+    gen = torch.Generator().manual_seed(1)
+    return lambda steps: run_online(env, loss, steps=steps, lr=ALPHA, generator=gen)
+
+
+def _bare_sampler(n: int):
+    """θ and ``transition(s) -> (s', φ(s), φ(s'), ψ, r)``: the bare NTD loop's env and policy."""
+    mdp = make_mdp(n)
+    feat = mdp.features.reshape(n * S, S)
+    cdf = mdp.P.cumsum(-1)
+    cdf = (cdf / cdf[..., -1:]).reshape(n * S * 2, S)[:, :-1].contiguous()
+    rew = mdp.R.reshape(-1)
+    base = torch.arange(n) * S
+    theta = mdp.theta0.clone()
+    gen_env = torch.Generator().manual_seed(0)
+    gen_pol = torch.Generator().manual_seed(1)
+
+    def transition(s: torch.Tensor):
+        phi = feat[base + s]
+        u = (phi * theta).sum(-1)
+        a = torch.rand(n, dtype=torch.float64, generator=gen_pol) > torch.sigmoid(u)
+        psi = torch.where(a, -torch.sigmoid(u), torch.sigmoid(-u)).unsqueeze(-1) * phi
+        sa = (base + s) * 2 + a
+        un = torch.rand(n, 1, dtype=torch.float64, generator=gen_env)
+        s2 = torch.searchsorted(cdf[sa], un, right=True).squeeze(-1)
+        return s2, phi, feat[base + s2], psi, rew[sa * S + s2]
+
+    return theta, transition
+
+
+def bare_gpomdp(n: int) -> Callable[[int], None]:
+    theta, transition = _bare_sampler(n)
+    z = torch.zeros(n, S, dtype=torch.float64)
+    est = torch.zeros(n, S, dtype=torch.float64)
+    state = {"s": torch.zeros(n, dtype=torch.long), "k": 0.0}
+
+    def loop(steps: int) -> None:
+        s, k = state["s"], state["k"]
+        for _ in range(steps):
+            s, _phi, _phin, psi, r = transition(s)
+            z.mul_(BETA_G).add_(psi)
+            k += 1.0
+            est.add_((z * r.unsqueeze(-1) - est) / k)
+            ok = torch.isfinite(est).all(-1, keepdim=True)
+            theta.add_(ALPHA * torch.where(ok, est, 0.0))
+        state["s"], state["k"] = s, k
+
+    return loop
+
+
+def bare_kimura(n: int) -> Callable[[int], None]:
+    theta, transition = _bare_sampler(n)
+    v = torch.zeros(n, S, dtype=torch.float64)
+    z = torch.zeros(n, S, dtype=torch.float64)
+    g_sum = torch.zeros(n, S, dtype=torch.float64)
+    state = {"s": torch.zeros(n, dtype=torch.long)}
+
+    def loop(steps: int) -> None:
+        s = state["s"]
+        for _ in range(steps):
+            s, phi, phin, psi, r = transition(s)
+            dv = r + GAMMA * (v * phin).sum(-1) - (v * phi).sum(-1)
+            v.add_(ALPHA_V * dv.unsqueeze(-1) * phi)
+            z.mul_(GAMMA * LAM_K).add_(psi)
+            g = dv.unsqueeze(-1) * z
+            g_sum.add_(g)
+            ok = torch.isfinite(g).all(-1, keepdim=True)
+            theta.add_(ALPHA * torch.where(ok, g, 0.0))
+        state["s"] = s
+
+    return loop
+
+
+LOOPS.update(
+    {
+        "gpomdp/package": package_gpomdp,
+        "gpomdp/bare": bare_gpomdp,
+        "kimura/package": package_kimura,
+        "kimura/bare": bare_kimura,
+    }
+)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=1000)

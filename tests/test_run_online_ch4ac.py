@@ -25,15 +25,14 @@ from torchrl_nsg.training import run_online
 
 STEPS = 1000
 
-#: loss factories ``policy -> loss`` (each loss with its main options).
+#: loss factories ``policy -> loss``: each loss with its main options (Kimura's λ one number
+#: and one per learner, GPOMDP without and with the LSTD(0) value baseline, Konda with
+#: forgetting and a λ > 0 trace); one Collector run costs ~10 s, so the list is kept short.
 LOSSES: dict[str, Callable[[SigmoidPolicy], torch.nn.Module]] = {
     "kimura": lambda p: KimuraACLoss(p, gamma=0.9, lam=0.5, lam_v=0.3, alpha_v=0.05),
     "kimura_per_learner_lam": lambda p: KimuraACLoss(p, gamma=0.9, lam=[0.0, 0.5, 0.9]),
     "gpomdp_plain": lambda p: GPOMDPLoss(p, beta=0.9, baseline=None, forgetting=0.99),
-    "gpomdp_plain_beta1": lambda p: GPOMDPLoss(p, beta=1.0, baseline=None),
     "gpomdp_value": lambda p: GPOMDPLoss(p, beta=0.9, baseline="value"),
-    "gpomdp_value_forgetting": lambda p: GPOMDPLoss(p, beta=0.8, forgetting=0.95),
-    "konda": lambda p: KondaActorCriticLoss(p, gamma=0.9, lam=0.0),
     "konda_forgetting": lambda p: KondaActorCriticLoss(p, gamma=0.9, lam=0.5, forgetting=0.99),
 }
 

@@ -212,12 +212,16 @@ class KimuraACLoss(StreamingLoss):
         )
         z = b["z"]
         z.mul_(self._gl).add_(transition.score)
-        g = delta_v.unsqueeze(-1) * z
         if self._nrest:
-            g = mean_over_chains(g, self._npop, 1)
-        if self._slice_steps == 0:
-            b["slice_direction"].copy_(g)
+            g = mean_over_chains(delta_v.unsqueeze(-1) * z, self._npop, 1)
+            if self._slice_steps == 0:
+                b["slice_direction"].copy_(g)
+            else:
+                b["slice_direction"].add_(g)
+        elif self._slice_steps == 0:  # one chain, first step of the slice (the runner's T = 1)
+            g = torch.mul(delta_v.unsqueeze(-1), z, out=b["slice_direction"])
         else:
+            g = delta_v.unsqueeze(-1) * z
             b["slice_direction"].add_(g)
         self.__dict__["_slice_steps"] += 1
         b["direction_sum"].add_(g)
