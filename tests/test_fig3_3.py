@@ -13,7 +13,8 @@ import torch
 
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments.fig3_3 import Fig33Config, _setting, record_grid, run
+from torchrl_nsg.experiments._common import record_grid
+from torchrl_nsg.experiments.fig3_3 import Fig33Config, _setting, run
 from torchrl_nsg.modules import SigmoidPolicy
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,41 +20,46 @@ NTD (all 0) and as the policy trace's λ for AC.
 plot covers the NTD successes with a margin and shows whether the others leave the plateau in
 20× that time).
 
-**Protocol.** Per-step updates (slices of T = 1) through :func:`torchrl_nsg.training.train_online`
-with SGD (θ := θ + α_θ·direction). All NTD settings are one population, and all AC settings
+**Protocol.** Per-step updates through :func:`torchrl_nsg.training.run_online`
+(θ := θ + α_θ·direction after every transition; the same numbers as T = 1 Collector slices with
+SGD). All NTD settings are one population, and all AC settings
 another: policy ``theta [settings · n_runs, 2]``, an env batch of the same size (one chain per
 run), critics per run, β (or λ) and α_θ given per learner (the losses accept per-learner
-hyper-parameters; α_θ scales each learner's gradient with SGD at lr = 1). So the thesis scale
+hyper-parameters, and so does the runner's α_θ). So the thesis scale
 (10⁶ steps for 6 + 5 settings) costs two populations' time, not eleven. Every
 setting uses the same seeds (env generator ``seed + 1``, actions ``torch.manual_seed(seed)``).
 R(θ_t) is computed exactly (:func:`torchrl_nsg.exact.average_reward`) with θ on a geometric step
-grid of ``n_records`` points. "Steps to R > 1.9" is the first grid step at which the ten-run mean
-R exceeds 1.9 (resolution: the grid), ``None`` when it never does (the setting stays on the
-plateau); per-run crossing steps are reported too.
+grid of ``n_records`` points. A learner whose direction is not finite, or with some
+|θ_i| > 10³ at a grid point, is stopped there and counted in ``diverged`` (the others go on).
+"Steps to R > 1.9" is the first grid step at which the ten-run mean R exceeds 1.9 (resolution:
+the grid), ``None`` when it never does (the setting stays on the plateau); per-run crossing steps
+are reported too.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
-from torchrl.envs.utils import step_mdp
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv
-from torchrl_nsg.envs.generators import FiniteMDP, kakade_two_state
-from torchrl_nsg.exact import average_reward
-from torchrl_nsg.modules import FinitePolicy, SigmoidPolicy
+from torchrl_nsg.envs.generators import kakade_two_state
+from torchrl_nsg.experiments._common import (
+    first_crossing,
+    record_grid,
+    save_figure,
+    threads,
+    train_population,
+    write_csv,
+    write_json,
+)
+from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import KimuraACLoss, NTDLoss
-from torchrl_nsg.training import train_online
 
-__all__ = ["Fig33Config", "env_slices", "record_grid", "run", "train_population"]
+__all__ = ["Fig33Config", "run"]
 
 #: Table 3.2: α_θ of NTD per β and of Kimura's AC per λ.
 NTD_ALPHA_THETA = {
@@ -89,11 +94,8 @@ class Fig33Config:
 
     def __post_init__(self) -> None:
         for name in ("steps", "n_runs", "n_records"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed: must be a non-negative integer, got {self.seed!r}")
+            check_int(name, getattr(self, name), 1)
+        check_int("seed", self.seed, 0)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_positive("alpha_w", self.alpha_w)
         check_positive("alpha_v", self.alpha_v)
@@ -110,86 +112,6 @@ class Fig33Config:
                 check_in_range(f"{vname}[{i}]", v, 0.0, 1.0)
             for i, a in enumerate(rates):
                 check_positive(f"{rname}[{i}]", a)
-
-
-def record_grid(steps: int, n_records: int) -> list[int]:
-    """Increasing step grid ``0 = t_0 < ... < t_K = steps``, geometric from step 1 (at most
-    ``n_records + 1`` points)."""
-    pts = {0, steps}
-    for k in range(n_records):
-        pts.add(round(steps ** (k / max(n_records - 1, 1))))
-    return sorted(p for p in pts if 0 <= p <= steps)
-
-
-def env_slices(env: FiniteMDPEnv, policy: FinitePolicy) -> Iterator[TensorDictBase]:
-    """Endless ``[*env.batch_size, 1]`` slices: act with ``policy``, step ``env``, move on.
-
-    Each yielded slice holds φ(s_t), a_t, r_{t+1}, φ(s_{t+1}) of the current θ (per-step updates:
-    the policy acts with the parameters of the last optimizer step)."""
-    td = env.reset()
-    while True:
-        with torch.no_grad():
-            td = env.step(policy(td))
-        yield td.unsqueeze(-1)
-        td = step_mdp(td, keep_other=False)
-
-
-def train_population(
-    loss: torch.nn.Module,
-    policy: FinitePolicy,
-    env: FiniteMDPEnv,
-    mdp: FiniteMDP,
-    alpha_theta: float | torch.Tensor,
-    grid: list[int],
-    progress: bool = False,
-    desc: str | None = None,
-    buffers: tuple[str, ...] = (),
-) -> dict[str, torch.Tensor]:
-    """Per-step SGD training of ``loss`` on ``env`` slices (θ := θ + α_θ·direction; ``alpha_theta``
-    a number or one value per learner ``[*pop]``), exact R(θ) and θ on ``grid``.
-
-    Returns ``step [K]``, ``average_reward [K, *pop]``, ``theta [K, *pop, d]`` and, for each
-    name in ``buffers``, that attribute of ``loss`` (e.g. ``"w"``, NTD's ŵ) at each grid point
-    ``[K, *pop, ...]``."""
-    hook = None
-    if torch.is_tensor(alpha_theta):  # per learner: scale the gradient, SGD at lr = 1
-        scale = alpha_theta.to(policy.theta.dtype).reshape(*alpha_theta.shape, 1)
-        hook = policy.theta.register_hook(lambda g: g * scale)
-        opt = torch.optim.SGD(policy.parameters(), lr=1.0)
-    else:
-        opt = torch.optim.SGD(policy.parameters(), lr=alpha_theta)
-    data = env_slices(env, policy)
-    rec: dict[str, list[torch.Tensor]] = {"average_reward": [], "theta": []}
-    rec.update({k: [] for k in buffers})
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=grid[-1], desc=desc, leave=False, mininterval=0.5)
-    done = 0
-    for t in grid:
-        if t > done:
-            train_online(loss, opt, steps=t - done, data=data, record=(), progress=bar or False)
-            done = t
-        with torch.no_grad():
-            pi, _ = policy.table(mdp.features)
-            rec["average_reward"].append(average_reward(mdp.P, mdp.R, pi))
-            rec["theta"].append(policy.theta.detach().clone())
-            for k in buffers:
-                rec[k].append(getattr(loss, k).detach().clone())
-    if bar is not None:
-        bar.close()
-    if hook is not None:
-        hook.remove()
-    out = {k: torch.stack(v) for k, v in rec.items()}
-    out["step"] = torch.tensor(grid)
-    return out
-
-
-def _first_crossing(steps: torch.Tensor, r: torch.Tensor, threshold: float) -> int | None:
-    """First grid step with ``r > threshold`` (``r [K]``), ``None`` if never."""
-    hit = (r > threshold).nonzero()
-    return int(steps[hit[0, 0]]) if hit.numel() else None
 
 
 def _setting(
@@ -237,12 +159,8 @@ def _setting(
 def run(cfg: Fig33Config, out_dir: str | Path) -> dict:
     """Write ``fig3_3.png``, ``fig3_3.csv`` (per setting and grid step: mean/min/max R over the
     runs, mean θ) and ``summary.json``; return the summary."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # [10, 2] tensors: intra-op threads only add synchronization
-    try:
+    with threads(1):  # [10, 2] tensors: intra-op threads only add synchronization
         return _run(cfg, Path(out_dir))
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(cfg: Fig33Config, out_dir: Path) -> dict:
@@ -260,6 +178,7 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         "per_run_steps_to_threshold": {"ntd_beta": {}, "ac_lambda": {}},
         "final_mean_reward": {"ntd_beta": {}, "ac_lambda": {}},
         "on_plateau": {"ntd_beta": [], "ac_lambda": []},
+        "diverged": {"ntd_beta": {}, "ac_lambda": {}},
         "wall_time_s": {},
     }
     rows = []
@@ -273,7 +192,8 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         wall = time.perf_counter() - t0
         n = cfg.n_runs
         for g, (v, _) in enumerate(group):
-            part = {k: x if k == "step" else x[:, g * n : (g + 1) * n] for k, x in res.items()}
+            part = {k: x if k == "step" else x[..., g * n : (g + 1) * n] for k, x in res.items()}
+            part["theta"] = res["theta"][:, g * n : (g + 1) * n]
             populations[algo, v] = (part, wall)
     for algo, value, alpha in settings:
         res, wall = populations[algo, value]
@@ -282,12 +202,13 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         key = f"{value:g}"
         steps, r = res["step"], res["average_reward"]
         mean_r = r.mean(-1)
-        cross = _first_crossing(steps, mean_r, cfg.threshold)
-        per_run = [_first_crossing(steps, r[:, i], cfg.threshold) for i in range(r.shape[1])]
+        cross = first_crossing(steps, mean_r, cfg.threshold)
+        per_run = [first_crossing(steps, r[:, i], cfg.threshold) for i in range(r.shape[1])]
         summary["steps_to_threshold"][group][key] = cross
         summary["per_run_steps_to_threshold"][group][key] = per_run
         summary["runs_reaching_threshold"][group][key] = sum(p is not None for p in per_run)
         summary["final_mean_reward"][group][key] = mean_r[-1].item()
+        summary["diverged"][group][key] = int(res["diverged"].sum())
         if cross is None:
             summary["on_plateau"][group].append(value)
         summary["wall_time_s"][f"{algo}_population"] = round(wall, 2)
@@ -306,23 +227,9 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
                     f"{theta[k, 1]:.6f}",
                 ]
             )
-    with open(out_dir / "fig3_3.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(
-            [
-                "algo",
-                "param",
-                "alpha_theta",
-                "step",
-                "R_mean",
-                "R_min",
-                "R_max",
-                "theta1_mean",
-                "theta2_mean",
-            ]
-        )
-        writer.writerows(rows)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    header = ["algo", "param", "alpha_theta", "step", "R_mean", "R_min", "R_max"]
+    write_csv(out_dir / "fig3_3.csv", [*header, "theta1_mean", "theta2_mean"], rows)
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, results, out_dir / "fig3_3.png")
     return summary
@@ -366,5 +273,4 @@ def _plot(cfg: Fig33Config, results: dict, path: Path) -> None:
         ax_p.set_title(f"(b) phase plane, {titles[algo]}")
         ax_p.legend(title=titles[algo], fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
