@@ -580,3 +580,103 @@ def test_validation_imports_nothing_above_it():
     ).stdout
     loaded = eval(out.strip().splitlines()[-1])
     assert set(loaded) == {"torchrl_nsg", "torchrl_nsg._validation", "torchrl_nsg._markov_base"}
+
+
+# ----- losses, critics and the runner -------------------------------------------------------------
+
+
+def _pol(n: int = 2) -> SigmoidPolicy:
+    return SigmoidPolicy(N_FEAT, population_shape=(n,))
+
+
+def _slice(**drop_or_replace) -> TensorDict:
+    """A valid ``[2, 3]`` slice of a random 4-state MDP; keyword ``key=None`` drops a key, any
+    other value replaces it."""
+    m = random_mdp(S, batch_shape=(2,), generator=torch.Generator().manual_seed(1))
+    env = FiniteMDPEnv.from_mdp(m, seed=0)
+    pol = SigmoidPolicy(N_FEAT, population_shape=(2,), theta0=m.theta0)
+    from torchrl.envs.utils import step_mdp
+
+    td, steps = env.reset(), []
+    with torch.no_grad():
+        for _ in range(3):
+            td = env.step(pol(td))
+            steps.append(td)
+            td = step_mdp(td, keep_other=False)
+    td = torch.stack(steps, -1)
+    for key, value in drop_or_replace.items():
+        key = tuple(key.split("__")) if "__" in key else key
+        if value is None:
+            td.del_(key)
+        else:
+            td.set(key, value)
+    return td
+
+
+def _losses():
+    from torchrl_nsg.objectives import (
+        ExtendedNTDLoss,
+        GPOMDPLoss,
+        KimuraACLoss,
+        KondaActorCriticLoss,
+        NTDLoss,
+    )
+
+    return NTDLoss, ExtendedNTDLoss, KimuraACLoss, GPOMDPLoss, KondaActorCriticLoss
+
+
+def _run_online(**kw):
+    from torchrl_nsg.objectives import NTDLoss
+    from torchrl_nsg.training import run_online
+
+    m = random_mdp(S, batch_shape=(2,), generator=torch.Generator().manual_seed(1))
+    env = FiniteMDPEnv.from_mdp(m, seed=0)
+    loss = NTDLoss(SigmoidPolicy(N_FEAT, population_shape=(2,)))
+    return run_online(env, loss, **{"steps": 2, "lr": 0.1, **kw})
+
+
+def _ntd(**kw):
+    return _losses()[0](_pol(), **kw)
+
+
+LOSS_BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
+    ("ntd-gamma-1", lambda: _ntd(gamma=1.0), "gamma"),
+    ("ntd-gamma-nan", lambda: _ntd(gamma=NAN), "gamma"),
+    ("ntd-lam_w-neg", lambda: _ntd(lam_w=-0.1), "lam_w"),
+    ("ntd-beta-2", lambda: _ntd(beta=2.0), "beta"),
+    ("ntd-beta-per-learner", lambda: _ntd(beta=[0.5, 1.5]), "beta[1]"),
+    ("ntd-alpha_w-0", lambda: _ntd(alpha_w=0.0), "alpha_w"),
+    ("ntd-iota-inf", lambda: _ntd(iota=INF), "iota"),
+    ("ntd-estimator", lambda: _ntd(estimator="newton"), "estimator"),
+    ("ntd-ridge-neg", lambda: _ntd(ridge=-1.0), "ridge"),
+    ("ntd-actor", lambda: _losses()[0](torch.nn.Linear(2, 2)), "actor_network"),
+    ("ntd-missing-reward", lambda: _ntd()(_slice(next__reward=None)), "('next', 'reward')"),
+    ("ntd-missing-action", lambda: _ntd()(_slice(action=None)), "action"),
+    (
+        "ntd-reward-shape",
+        lambda: _ntd()(_slice(next__reward=torch.zeros(2, 3, 2, dtype=DTYPE))),
+        "('next', 'reward')",
+    ),
+    ("ntd-action-range", lambda: _ntd()(_slice(action=torch.full((2, 3), 5))), "action"),
+    ("ntd-no-time-dim", lambda: _ntd()(TensorDict({}, batch_size=[])), "tensordict"),
+    ("extended-alpha_b", lambda: _losses()[1](_pol(), alpha_b=-1.0), "alpha_b"),
+    ("kimura-lam", lambda: _losses()[2](_pol(), lam=1.5), "lam"),
+    ("kimura-gamma", lambda: _losses()[2](_pol(), gamma=-0.1), "gamma"),
+    ("gpomdp-beta", lambda: _losses()[3](_pol(), beta=1.0), "beta"),
+    ("gpomdp-baseline", lambda: _losses()[3](_pol(), baseline="mean"), "baseline"),
+    ("konda-lam", lambda: _losses()[4](_pol(), lam=-1.0), "lam"),
+    ("konda-gamma", lambda: _losses()[4](_pol(), gamma=1.0), "gamma"),
+    ("run-steps", lambda: _run_online(steps=-1), "steps"),
+    ("run-lr-nan", lambda: _run_online(lr=NAN), "lr"),
+    ("run-lr-shape", lambda: _run_online(lr=[0.1, 0.2, 0.3]), "lr"),
+    ("run-record-every", lambda: _run_online(record_every=0), "record_every"),
+    ("run-max-abs-theta", lambda: _run_online(max_abs_theta=-1.0), "max_abs_theta"),
+]
+
+
+@pytest.mark.parametrize(
+    ("case", "call", "field"), LOSS_BAD_INPUTS, ids=[r[0] for r in LOSS_BAD_INPUTS]
+)
+def test_loss_bad_input_refused_by_name(case: str, call: Callable[[], object], field: str) -> None:
+    with pytest.raises(ValueError, match="^" + __import__("re").escape(field)):
+        call()
