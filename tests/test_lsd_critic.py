@@ -460,3 +460,168 @@ def test_bad_tensordicts_raise():
     with pytest.raises(ValueError, match="allowed"):
         crit.set_keys(action_key="a")
     assert (crit.steps == 0).all()  # nothing was consumed by the refused calls
+
+
+# ----- step-function face, lazy estimate, visited span, back-off ---------------------------------
+def resolve_reference(td: TensorDict, lam: float = 0.0, beta: float = 1.0, sign: float = 1.0):
+    """The statistics of the module docstring accumulated plainly and Ω re-solved as the
+    minimum-norm ``pinv(G) B`` after every transition: ``[T, N, e, d]`` (td ``[N, T]``)."""
+    x, xn, psi = td["observation"], td["next", "observation"], td["score"]
+    N, T, e = x.shape
+    z, c, n = x[:, 0].clone(), x[:, 0].clone(), torch.ones(N, dtype=DTYPE)
+    g = torch.zeros(N, psi.shape[-1], dtype=DTYPE)
+    A = torch.zeros(N, e, e, dtype=DTYPE)
+    B = torch.zeros(N, e, psi.shape[-1], dtype=DTYPE)
+    out = []
+    for t in range(T):
+        if t > 0:
+            z = lam * z + (1 - lam) * x[:, t]
+        g = lam * g + psi[:, t]
+        A = beta * A + xn[:, t, :, None] * (xn[:, t] - z)[:, None, :]
+        B = beta * B + xn[:, t, :, None] * g[:, None, :]
+        c, n = beta * c + xn[:, t], beta * n + 1
+        G = A + sign * c[:, :, None] * c[:, None, :] / n[:, None, None]
+        out.append(torch.linalg.pinv(G, rtol=1e-10) @ B)
+    return torch.stack(out)
+
+
+def random_mdp_chains(N: int, T: int, seed: int):
+    """``random_mdp(20)`` chains under sigmoid policies at θ0 (critic basis = the 20-dim state
+    features): near-deterministic chains that visit few states, so G stays singular."""
+    from torchrl_nsg.envs.generators import random_mdp
+
+    gen = torch.Generator().manual_seed(seed)
+    mdp = random_mdp(20, batch_shape=(N,), generator=gen)
+    pol = SigmoidPolicy(20, population_shape=(N,), theta0=mdp.theta0)
+    pi, sc = (t.detach() for t in pol.table(mdp.features))
+    states, actions = simulate(mdp.P, pi, T, gen)
+    return mdp.features, states, transitions(mdp.features, sc, states, actions)
+
+
+def test_step_face_runs_the_same_recursion_as_update():
+    """``step`` per transition (Ω read at the end, or after every step) and one ``update`` of
+    the whole stream leave every buffer bit for bit the same (the switch happens inside), but
+    ``solved_at``, which records when Ω was read."""
+    td = _small_stream()
+    kw = {"lam": 0.5, "beta": 0.98, "population_shape": (4,)}
+    a, b, c = LSDCritic(5, 5, **kw), LSDCritic(5, 5, **kw), LSDCritic(5, 5, **kw)
+    a.update(td)
+    x, xn, psi = td["observation"], td["next", "observation"], td["score"]
+    for t in range(td.shape[1]):
+        b.step(x[:, t], xn[:, t], psi[:, t])
+        c.step(x[:, t], xn[:, t], psi[:, t])
+        c.estimate()
+    b.estimate()
+    assert a.recursive.all()
+    for other in (b, c):
+        for name, buf in a.state_dict().items():
+            if other is b or name != "solved_at":
+                assert torch.equal(buf, other.state_dict()[name]), name
+
+
+def test_estimate_handed_out_is_not_modified_by_later_steps():
+    td = _small_stream(N=2, T=60)
+    crit = LSDCritic(5, 5, population_shape=(2,))
+    om = crit.update(td[:, :50])
+    keep = om.clone()
+    crit.step(td["observation"][:, 50], td["next", "observation"][:, 50], td["score"][:, 50])
+    assert not torch.equal(crit.estimate(), keep)
+    assert torch.equal(om, keep)
+
+
+@pytest.mark.parametrize("kw", [{"lam": 0.0}, {"lam": 0.5, "beta": 0.98}, {"sign": "printed"}])
+def test_matches_re_solving_at_every_read_with_full_rank_statistics(kw):
+    """Existing test streams (torus, |S| = e = 5): Ω read after every transition equals the
+    plain re-solve to 1e-10 relative (rounding only: observed 3.5e-13, 1.6e-13, 3.0e-13 for
+    the three settings; on these streams the critic before the visited span and the back-off
+    gave the same Ω to ≤ 1e-13, ``bench/bench_lsd_update.py`` part 2 compares the two)."""
+    td = _small_stream()
+    crit = LSDCritic(5, 5, population_shape=(4,), **kw)
+    sign = -1.0 if kw.get("sign") == "printed" else 1.0
+    ref = resolve_reference(td, kw.get("lam", 0.0), kw.get("beta", 1.0), sign)
+    x, xn, psi = td["observation"], td["next", "observation"], td["score"]
+    worst = 0.0
+    for t in range(td.shape[1]):
+        crit.step(x[:, t], xn[:, t], psi[:, t])
+        om = crit.estimate()
+        scale = ref[t].abs().amax((-1, -2))
+        worst = max(worst, ((om - ref[t]).abs().amax((-1, -2)) / scale).max().item())
+    print(f"full rank {kw}: max rel |ΔΩ| {worst:.2e}")
+    assert crit.recursive.all()
+    assert worst < 1e-10
+
+
+@pytest.mark.parametrize("kw", [{"lam": 0.0}, {"lam": 0.5, "beta": 0.99}])
+def test_rank_deficient_chains_track_the_minimum_norm_solution(kw):
+    """random_mdp(20) chains visit few states, so G = A + ccᵀ/n is singular and the previous
+    critic never left accumulate-and-solve (a pinv per read). Here most learners track
+    (G + μP)⁻¹ on their visited span, and Ω read after every transition equals the re-solved
+    minimum-norm ``pinv(G)B`` to rounding: relative error ≤ 1e-11·κ, κ the condition number of
+    G on the visited span (σ₁/σ_r, r = number of linearly independent visited features). Any
+    inverse-based Ω carries O(ε·κ) rounding; the observed maxima are 6.0e-15·κ (λ = 0) and
+    4.2e-15·κ (λ = .5, β = .99), the bound 1e-13·κ leaves a factor 16 (an error in the span or
+    the updates gives O(1))."""
+    N, T = 30, 250
+    feats, states, td = random_mdp_chains(N, T, seed=3)
+    ref = resolve_reference(td, kw["lam"], kw.get("beta", 1.0))
+    crit = LSDCritic(20, 20, population_shape=(N,), **kw)
+    x, xn, psi = td["observation"], td["next", "observation"], td["score"]
+    ratio, tracked, deficient = 0.0, 0, 0
+    for t in range(T):
+        crit.step(x[:, t], xn[:, t], psi[:, t])
+        om = crit.estimate()
+        if t % 5:
+            continue
+        G = crit.system_matrix()
+        for i in range(N):
+            r = torch.linalg.matrix_rank(feats[i][states[i, : t + 2].unique()]).item()
+            sv = torch.linalg.svdvals(G[i])
+            kappa = (sv[0] / sv[r - 1]).item()
+            err = ((om[i] - ref[t, i]).abs().max() / ref[t, i].abs().max()).item()
+            ratio = max(ratio, err / kappa)
+            deficient += r < 20
+        tracked += int((crit.recursive | crit.subspace).sum())
+    n_reads = N * len(range(0, T, 5))
+    print(f"random_mdp(20) {kw}: max err/κ {ratio:.2e}, tracked {tracked / n_reads:.2f}")
+    assert deficient == n_reads  # the regime: every learner's span stays deficient
+    assert ratio < 1e-13
+    assert tracked / n_reads > 0.7  # observed 0.84 (tracking starts at min_steps = 40)
+    assert (crit.subspace | crit.recursive).float().mean() > 0.9
+
+
+def test_refresh_every_reuses_recent_solves():
+    """With ``refresh_every = 4`` an accumulate-phase learner read after every transition is
+    solved at steps 4, 8, 12, ... only; in between the estimate of the last solve is returned."""
+    td = _small_stream(N=2, T=30)
+    crit = LSDCritic(5, 5, population_shape=(2,), recursive=False, refresh_every=4)
+    ref = resolve_reference(td)
+    x, xn, psi = td["observation"], td["next", "observation"], td["score"]
+    for t in range(30):
+        crit.step(x[:, t], xn[:, t], psi[:, t])
+        om = crit.estimate()
+        k = t + 1
+        assert crit.solved_at.tolist() == [4 * (k // 4)] * 2
+        want = ref[4 * (k // 4) - 1] if k >= 4 else torch.zeros_like(om)
+        assert torch.allclose(om, want, rtol=1e-9, atol=1e-12)
+
+
+def test_switch_check_backs_off_geometrically():
+    """A switch check that keeps failing (``switch_rcond`` near 1: no real G passes) runs at
+    min_steps, then after gaps check_every·1, 2, 4, ...; the learner solves from statistics."""
+    td = _small_stream(N=1, T=200)
+    crit = LSDCritic(5, 5, population_shape=(1,), min_steps=6, check_every=2, switch_rcond=0.999)
+    x, xn, psi = td["observation"], td["next", "observation"], td["score"]
+    checks = []
+    for t in range(200):
+        crit.step(x[:, t], xn[:, t], psi[:, t])
+        if crit.failed_at.item() == t + 1:
+            checks.append(t + 1)
+    assert checks == [6, 8, 12, 20, 36, 68, 132]
+    assert not crit.recursive.any() and not crit.subspace.any()
+    ref = resolve_reference(td)
+    assert torch.allclose(crit.estimate(), ref[-1], rtol=1e-9, atol=1e-12)
+
+
+def test_bad_refresh_every_raises():
+    with pytest.raises(ValueError, match="refresh_every"):
+        LSDCritic(3, 2, refresh_every=0)

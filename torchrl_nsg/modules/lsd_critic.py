@@ -42,15 +42,42 @@ Readings taken:
    βλ and starts ``z = φ(s_0)/β``. We put β on the statistics A, B, c, n only (identical to every
    printed variant at λ = 0); the traces are the λ-returns of Algorithm 1.
 
-Per-step cost. A learner starts in the *accumulate-and-solve* phase: the statistics are
-accumulated and, at the end of every :meth:`LSDCritic.update`, Ω is solved from them. Early
-statistics are singular (A has rank ≤ t after t steps); there Ω is the minimum-norm least-squares
-solution ``pinv(G) B`` of ``G = A + s ccᵀ/n``, with singular values below ``pinv_rtol`` times the
-largest discarded (relative cutoff, default 1e-10). **Switching rule:** from ``min_steps``
-transitions on (default ``2e``), every ``check_every`` steps, ``G⁻¹`` is formed and its reciprocal
-1-norm condition number ``1/(‖G‖₁‖G⁻¹‖₁)`` compared with ``switch_rcond`` (default 1e-8); once it
-passes, the learner keeps ``M = G⁻¹`` and switches to *rank-two* Sherman–Morrison–Woodbury
-updates: writing ``m = c/n`` and ``w = βn/(βn+1)``, the identity
+Phases and per-step cost. Early statistics are singular (A has rank ≤ t after t steps), so a
+learner starts in the *accumulate-and-solve* phase: the statistics are accumulated and Ω is solved
+from them when it is read (:meth:`LSDCritic.estimate`, the end of every :meth:`LSDCritic.update`,
+:meth:`LSDCritic.lsd`). The solve is ``G⁻¹B`` with ``G = A + s ccᵀ/n`` where G passes the
+condition test below, and otherwise the minimum-norm least-squares solution ``pinv(G) B``, with
+singular values below ``pinv_rtol`` times the largest discarded (relative cutoff, default 1e-10).
+``refresh_every = k`` lets a read reuse a solve made fewer than k transitions earlier (default
+1: every read after new data solves afresh, as an O(e³) step).
+
+*Visited span.* Every column and row of G and of B lies in the span V of the features seen so far
+(``φ(s_0)`` and the ``φ(s_{t+1})``; the traces z and c/n are combinations of them by the chain
+contract: the φ(s_t) of a transition is the φ(s_{t+1}) of the previous one). The critic keeps
+``P``, the orthogonal projector onto V's complement, by Gram–Schmidt: a next feature x whose
+residual ``r = P(Px)`` (projected twice, "twice is enough") has ``‖r‖ > 1e-8‖x‖`` adds
+``q = r/‖r‖`` (``P := P - qqᵀ``; ``P := 0`` exactly once V is all of R^e). With ``G = QHQᵀ``
+(Q an orthonormal basis of V, H invertible) and any ``μ > 0``, ``G + μP`` is block diagonal, so
+``(G + μP)⁻¹ = QH⁻¹Qᵀ + P/μ`` and, since ``PB = 0``, ``(G + μP)⁻¹B = QH⁻¹QᵀB = pinv(G) B``: the
+minimum-norm solution of a rank-deficient G is the solution of a nonsingular system. This is what
+makes few visited states (tabular-like chains that stay in a few states) as cheap as the
+well-conditioned case: the learner tracks ``M = (G + μP)⁻¹`` by the same low-rank updates.
+
+**Switching rule.** From ``min_steps`` transitions on (default ``2e``) the learner forms
+``G_μ = G + μP`` (``μ = ‖G‖₁``, so that the complement block has G's scale; ``G_μ = G`` once V is
+all of R^e) and its inverse, and compares the reciprocal 1-norm condition number
+``1/(‖G_μ‖₁‖G_μ⁻¹‖₁)`` with ``switch_rcond`` (default 1e-8). If it passes, the learner keeps
+``M = G_μ⁻¹``, ``Ω = MB`` and switches to *low-rank* updates: the *rank-two* phase
+(``recursive``) when V is all of R^e, the *subspace* phase (``subspace``) otherwise. If it fails,
+the check is **backed off geometrically**: checks at ``min_steps``, then
+``min_steps + check_every``, ``+ 2·check_every``, ``+ 4·check_every``, … (gap doubling after
+every failure, capped at 2⁴⁰), so a learner whose statistics stay singular pays O(log t) checks
+in t steps instead of t; a successful switch, or a fall-back from the low-rank phases, resets the
+gap to ``check_every`` (and a fall-back is re-checked at once). A failed check at the step of a
+read hands its verdict to the solve (no second inverse: straight to ``pinv``), and so does a
+rank-deficient V (``G`` is then singular: straight to ``pinv``).
+
+*Rank-two update.* Writing ``m = c/n`` and ``w = βn/(βn+1)``, the identity
 ``c'c'ᵀ/n' = β ccᵀ/n + x xᵀ - w (x - m)(x - m)ᵀ`` (x = φ(s_{t+1})) gives
 
     plus:     G' = β G + x (2x - z)ᵀ - w (x - m)(x - m)ᵀ
@@ -60,13 +87,31 @@ i.e. ``G' = βG + UVᵀ`` with ``U = [x, x - m]`` and ``V = [2x - z, -w(x - m)]`
 ``V = [-z, w(x - m)]`` (printed), all ``[e, 2]``. Woodbury gives ``M' = M̃ - M̃U K⁻¹ VᵀM̃`` with
 ``M̃ = M/β`` and ``K = I₂ + VᵀM̃U``, and, since ``M̃ βB = MB = Ω``, the estimate follows as
 ``Ω' = Ω - M̃U K⁻¹ (VᵀΩ) + (M'x) g_tᵀ``: O(e² + ed) per step, no O(e³) solve and no O(e²d)
-product. If the 2×2 capacitance matrix K becomes ill conditioned (reciprocal condition below
-``switch_rcond``), or M or Ω is not finite at the end of an update, the learner falls back to
+product. *Subspace phase:* the same update of ``M = (G + μP)⁻¹``, with the complement block
+kept from decaying with β: ``(βG + μP)⁻¹ = M/β - (1-β)/(βμ) P`` (exact by the block structure) is
+the ``M̃`` used. When a step adds a direction to V, the learner is switch-checked at once on the
+grown span (a fresh inverse; V grows at most e times) rather than updated through the rank-one
+change of P: a newly visited state has one sample's weight against n, so G is then far worse
+conditioned than a few visits later, and low-rank updates started there keep that rounding.
+For the same reason a subspace learner is inverted afresh whenever ``‖M‖_F`` has halved since
+its last inverse (its smallest singular value has doubled; O(log κ) inverses per direction).
+A learner whose V fills up (``P = 0``) is checked on the full G and goes on in the rank-two phase,
+the rank-two phase of the full-rank case (no refresh: as before).
+
+*Fall-back.* If the 2×2 capacitance matrix K becomes ill conditioned (reciprocal condition below
+``switch_rcond``), or M or Ω is not finite when read, the learner falls back to
 accumulate-and-solve and is re-checked by the switching rule (per learner: a fault in one learner
 does not touch the others). β = 0 keeps no memory, so such a learner never switches. The checks
 happen at fixed step counts, so feeding T steps at once or T single steps gives the same states
-(bit for bit in the absence of faults). ``recursive=False`` never switches (re-solve at every
-update, the reference the bench ``bench/bench_lsd_update.py`` compares with).
+(bit for bit in the absence of faults; when Ω is read changes only the accumulate-phase Ω when
+``refresh_every > 1``, and ``solved_at``). ``recursive=False`` never
+switches (re-solve at every read, the reference the bench ``bench/bench_lsd_update.py`` compares
+with).
+
+Two faces, one recursion: :meth:`LSDCritic.step` consumes one transition of every learner from
+plain tensors (no TensorDict, no validation, buffers updated in place), :meth:`LSDCritic.update`
+validates a ``[*pop, T]`` TensorDict once and runs the same private step body T times, then
+reads Ω. The design page ``docs/design.md`` describes the step-function/LossModule split.
 """
 
 from __future__ import annotations
@@ -96,11 +141,36 @@ def _check_key(name: str, key: object) -> NestedKey:
     return key
 
 
+#: relative residual above which a next feature adds a direction to the visited span
+_SPAN_RTOL = 1e-8
+#: cap of the geometric back-off gap of the switch check
+_MAX_GAP = 2**40
+#: ``solved_at`` of an estimate that must be solved at the next read whatever ``refresh_every``
+_NEVER = -(2**62)
+
+
+_FLOAT = ("c", "z", "g", "A", "B", "n", "M", "omega", "P", "mu", "m_norm")
+_INT = ("steps", "rank", "next_check", "check_gap", "failed_at", "solved_at", "recursive")
+_BUFFERS = (*_FLOAT, *_INT, "subspace")
+
+
+class _Flat:
+    """Flat ``[N, ...]`` views of a critic's buffers (rebuilt when a buffer object changes);
+    ``rec``/``sub``/``gap`` name the ``recursive``/``subspace``/``check_gap`` buffers."""
+
+    __slots__ = ("src", *_FLOAT, "steps", "rank", "next_check", "gap", "failed_at")
+    __slots__ += ("solved_at", "rec", "sub")
+
+
+_ALIAS = {"recursive": "rec", "subspace": "sub", "check_gap": "gap"}
+
+
 class LSDCritic(nn.Module):
     """Linear LSD estimate ``∇̂θ ln d(s) = Ωᵀφ(s)`` fitted by LSLSD(λ) (ch. 4, Alg. 1–3).
 
-    See the module docstring for the statistics, the readings of the printed algorithms, and the
-    switching rule between accumulate-and-solve and rank-two inverse updates.
+    See the module docstring for the statistics, the readings of the printed algorithms, the
+    switching rule between accumulate-and-solve and the low-rank inverse updates, and the visited
+    span that makes rank-deficient statistics as cheap as full-rank ones.
 
     Args:
         n_features: e, dimension of the critic's basis φ(s).
@@ -110,20 +180,26 @@ class LSDCritic(nn.Module):
         sign: ``"plus"`` — ``(A + ccᵀ/n)Ω = B`` (well posed, default); ``"printed"`` —
             ``(A - ccᵀ/n)Ω = B`` as printed in the thesis.
         population_shape: leading shape of independent learners (``()``: one learner).
-        recursive: use rank-two inverse updates once the statistics are well conditioned;
-            ``False`` re-solves from the statistics at every :meth:`update` (O(e³)).
+        recursive: use low-rank inverse updates once the statistics are well conditioned;
+            ``False`` re-solves from the statistics at every read (O(e³)).
         min_steps: first transition count at which the switch is checked (default ``2e``).
-        check_every: check the switch every this many transitions.
+        check_every: first gap of the geometrically backed-off switch check.
         switch_rcond: reciprocal condition number required to switch (and to stay recursive).
         pinv_rtol: relative singular-value cutoff of the accumulate-phase solve.
+        refresh_every: an accumulate-phase estimate younger than this many transitions is not
+            solved again when read (1: every read after new data solves).
         observation_key, next_observation_key, score_key: tensordict keys of φ(s_t),
             φ(s_{t+1}) and ψ_t.
         dtype, device: of the statistics (float64 recommended).
 
     Buffers (all in ``state_dict``): ``c [*pop, e]``, ``z [*pop, e]``, ``g [*pop, d]``,
     ``A [*pop, e, e]``, ``B [*pop, e, d]``, ``n [*pop]``, the inverse ``M [*pop, e, e]``, the
-    estimate ``omega [*pop, e, d]``, ``steps [*pop]`` (transitions seen) and ``recursive [*pop]``
-    (whether the learner is in the rank-two phase).
+    estimate ``omega [*pop, e, d]`` (current after :meth:`estimate`), the complement projector
+    of the visited span ``P [*pop, e, e]``, its complement scale ``mu [*pop]``, ``rank [*pop]``
+    (dimension of the visited span), ``steps [*pop]`` (transitions seen), ``recursive [*pop]``
+    (rank-two phase), ``subspace [*pop]`` (low-rank updates on a rank-deficient span), and the
+    schedule ``next_check``, ``check_gap``, ``failed_at`` (step of the last failed check) and
+    ``solved_at`` (step of the last accumulate-phase solve), all ``[*pop]`` int64.
     """
 
     c: torch.Tensor
@@ -134,8 +210,16 @@ class LSDCritic(nn.Module):
     n: torch.Tensor
     M: torch.Tensor
     omega: torch.Tensor
+    P: torch.Tensor
+    mu: torch.Tensor
     steps: torch.Tensor
+    rank: torch.Tensor
+    next_check: torch.Tensor
+    check_gap: torch.Tensor
+    failed_at: torch.Tensor
+    solved_at: torch.Tensor
     recursive: torch.Tensor
+    subspace: torch.Tensor
 
     def __init__(
         self,
@@ -151,6 +235,7 @@ class LSDCritic(nn.Module):
         check_every: int = 1,
         switch_rcond: float = 1e-8,
         pinv_rtol: float = 1e-10,
+        refresh_every: int = 1,
         observation_key: NestedKey = "observation",
         next_observation_key: NestedKey = ("next", "observation"),
         score_key: NestedKey = "score",
@@ -186,12 +271,16 @@ class LSDCritic(nn.Module):
             "switch_rcond", switch_rcond, 0.0, 1.0, low_inclusive=False
         )
         self.pinv_rtol = check_in_range("pinv_rtol", pinv_rtol, 0.0, 1.0, low_inclusive=False)
+        self.refresh_every = check_int("refresh_every", refresh_every, 1, strict=False)
         self.observation_key = _check_key("observation_key", observation_key)
         self.next_observation_key = _check_key("next_observation_key", next_observation_key)
         self.score_key = _check_key("score_key", score_key)
         if not dtype.is_floating_point:
             raise ValueError(f"dtype: must be a floating point dtype, got {dtype}")
+        self._n_learners = max(1, math.prod(pop))
+        self._can_recurse = recursive and self.beta > 0.0
         kw = {"dtype": dtype, "device": device}
+        ikw = {"dtype": torch.int64, "device": device}
         self.register_buffer("c", torch.zeros(*pop, e, **kw))
         self.register_buffer("z", torch.zeros(*pop, e, **kw))
         self.register_buffer("g", torch.zeros(*pop, d, **kw))
@@ -200,8 +289,20 @@ class LSDCritic(nn.Module):
         self.register_buffer("n", torch.zeros((*pop,), **kw))
         self.register_buffer("M", torch.zeros(*pop, e, e, **kw))
         self.register_buffer("omega", torch.zeros(*pop, e, d, **kw))
-        self.register_buffer("steps", torch.zeros((*pop,), dtype=torch.int64, device=device))
+        self.register_buffer("P", torch.eye(e, **kw).expand(*pop, e, e).clone())
+        self.register_buffer("mu", torch.ones((*pop,), **kw))
+        self.register_buffer("m_norm", torch.zeros((*pop,), **kw))
+        self.register_buffer("steps", torch.zeros((*pop,), **ikw))
+        self.register_buffer("rank", torch.zeros((*pop,), **ikw))
+        self.register_buffer("next_check", torch.full((*pop,), self.min_steps, **ikw))
+        self.register_buffer("check_gap", torch.full((*pop,), self.check_every, **ikw))
+        self.register_buffer("failed_at", torch.full((*pop,), -1, **ikw))
+        self.register_buffer("solved_at", torch.zeros((*pop,), **ikw))
         self.register_buffer("recursive", torch.zeros((*pop,), dtype=torch.bool, device=device))
+        self.register_buffer("subspace", torch.zeros((*pop,), dtype=torch.bool, device=device))
+        self._flat: _Flat | None = None
+        self._sync_flags()
+        self.register_load_state_dict_post_hook(lambda module, keys: module._sync_flags())
 
     # ------------------------------------------------------------------------------------------
     def set_keys(self, **kwargs: NestedKey) -> LSDCritic:
@@ -217,8 +318,51 @@ class LSDCritic(nn.Module):
         """Forget all statistics and traces (every learner starts afresh)."""
         for buf in (self.c, self.z, self.g, self.A, self.B, self.n, self.M, self.omega):
             buf.zero_()
+        self.P.copy_(torch.eye(self.n_features, dtype=self.P.dtype, device=self.P.device))
+        self.mu.fill_(1.0)
+        self.m_norm.zero_()
         self.steps.zero_()
+        self.rank.zero_()
+        self.next_check.fill_(self.min_steps)
+        self.gap.fill_(self.check_every)
+        self.failed_at.fill_(-1)
+        self.solved_at.zero_()
         self.recursive.zero_()
+        self.subspace.zero_()
+        self._sync_flags()
+
+    def _sync_flags(self) -> None:
+        """Python-side summaries of the buffers that let a step skip work (no tensor syncs):
+        whether some learner may be fresh, has a deficient span, is tracked or in the subspace
+        phase, and whether all are tracked. Each is exact or conservative."""
+        tracked = self.recursive | self.subspace
+        self._maybe_fresh = bool((self.n == 0).any())
+        self._all_full = bool((self.rank == self.n_features).all())
+        self._any_tracked = bool(tracked.any())
+        self._all_tracked = bool(tracked.all())
+        self._any_sub = bool(self.subspace.any())
+        self._dirty = True
+
+    def _views(self) -> _Flat:
+        f = self._flat
+        bufs = self._buffers
+        if f is not None and all(a is bufs[k] for a, k in zip(f.src, _BUFFERS, strict=True)):
+            return f
+        f = _Flat()
+        f.src = tuple(bufs[k] for k in _BUFFERS)
+        N, e, d = self._n_learners, self.n_features, self.n_params
+        shapes = {"c": (N, e), "z": (N, e), "g": (N, d), "A": (N, e, e), "B": (N, e, d)}
+        shapes.update(M=(N, e, e), omega=(N, e, d), P=(N, e, e))
+        for k in _BUFFERS:
+            setattr(f, _ALIAS.get(k, k), bufs[k].view(shapes.get(k, (N,))))
+        self._flat = f
+        return f
+
+    def _set_omega(self, f: _Flat, om: torch.Tensor) -> None:
+        """Rebind Ω (estimates handed out earlier keep their values)."""
+        self.omega = om.view(self.omega.shape)
+        f.omega = om
+        f.src = (*f.src[:7], self.omega, *f.src[8:])
 
     @property
     def _s(self) -> float:
@@ -256,12 +400,252 @@ class LSDCritic(nn.Module):
         ok = ok & (norm > 0) & (norm * self.switch_rcond <= 1.0)
         return Ginv, ok
 
-    def _solve(self, G: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
-        """Accumulate-phase estimate ``G⁻¹B`` (well conditioned) or ``pinv(G)B`` ``[N, e, d]``."""
+    def _system(self, f: _Flat, idx: torch.Tensor) -> torch.Tensor:
+        """``G = A + s ccᵀ/n`` of the learners ``idx`` ``[k, e, e]``."""
+        c = f.c[idx]
+        n = f.n[idx].clamp_min(1.0)
+        return f.A[idx] + self._s * c.unsqueeze(-1) * c.unsqueeze(-2) / n[:, None, None]
+
+    # ------------------------------------------------------------------------------------------
+    def _advance(self, f: _Flat, x: torch.Tensor, xn: torch.Tensor, p: torch.Tensor) -> None:
+        """One transition ``(φ(s_t), φ(s_{t+1}), ψ_t)`` ``[N, e], [N, e], [N, d]`` of every
+        learner: the recursion of the module docstring, written once (``step`` and ``update``
+        both call it). Statistics are updated in place; Ω and M are rebound."""
+        lam, beta, e = self.lam, self.beta, self.n_features
+        c, z, g, A, B, n = f.c, f.z, f.g, f.A, f.B, f.n
+        z.mul_(lam).add_(x, alpha=1.0 - lam)
+        if self._maybe_fresh:  # a learner is fresh only before its first transition
+            fresh = n == 0
+            if bool(fresh.any()):
+                z.copy_(torch.where(fresh[:, None], x, z))
+                c.copy_(torch.where(fresh[:, None], x, c))
+                n.masked_fill_(fresh, 1.0)
+                if not self._all_full:
+                    self._grow_span(f, x, fresh)
+            self._maybe_fresh = False
+        tracked = self._any_tracked
+        if tracked:
+            m = c / n.unsqueeze(-1)
+            w = (beta * n / (beta * n + 1.0)).unsqueeze(-1)
+        c.mul_(beta).add_(xn)
+        n.mul_(beta).add_(1.0)
+        g.mul_(lam).add_(p)
+        xcol = xn.unsqueeze(-1)  # [N, e, 1]
+        A.baddbmm_(xcol, (xn - z).unsqueeze(-2), beta=beta)
+        B.baddbmm_(xcol, g.unsqueeze(-2), beta=beta)
+        f.steps.add_(1)
+        self._dirty = True
+        if not self._can_recurse:
+            return
+        q = None if self._all_full else self._new_direction(f, xn)
+        if tracked:
+            self._low_rank(f, xn, z, m, w, g, xcol, q)
+        if q is not None:
+            new = q.ne(0).any(-1)
+            f.P.sub_(q.unsqueeze(-1) * q.unsqueeze(-2))
+            f.rank.add_(new)
+            f.P.masked_fill_((new & (f.rank == e))[:, None, None], 0.0)
+            self._all_full = bool((f.rank == e).all())
+            if self._any_sub:  # the span grew: switch check now, on the new span
+                self._fall_back(f, f.sub & new)
+        if self._any_sub:  # ‖M‖_F halved since its inverse: invert afresh (module docstring)
+            shrunk = f.sub & (4.0 * f.M.pow(2).sum((-1, -2)) <= f.m_norm)
+            if bool(shrunk.any()):
+                self._fall_back(f, shrunk)
+        if not self._all_tracked:
+            self._check(f)
+
+    def _new_direction(self, f: _Flat, xn: torch.Tensor) -> torch.Tensor | None:
+        """The unit direction ``q [N, e]`` that ``xn`` adds to the visited span (zero rows where
+        none), or None when no learner's span grows."""
+        P = f.P
+        r = (P @ (P @ xn.unsqueeze(-1))).squeeze(-1)
+        nr = torch.linalg.vector_norm(r, dim=-1)
+        new = (f.rank < self.n_features) & (nr > _SPAN_RTOL * torch.linalg.vector_norm(xn, dim=-1))
+        if not bool(new.any()):
+            return None
+        return torch.where(new[:, None], r / torch.where(new, nr, 1.0)[:, None], 0.0)
+
+    def _grow_span(self, f: _Flat, x: torch.Tensor, mask: torch.Tensor) -> None:
+        """Add ``x [N, e]`` to the visited span of the learners in ``mask`` (their first state;
+        the learners are not tracked yet, so only P and the rank change)."""
+        q = self._new_direction(f, x)
+        if q is None:
+            return
+        q = torch.where(mask[:, None], q, 0.0)
+        new = q.ne(0).any(-1)
+        f.P.sub_(q.unsqueeze(-1) * q.unsqueeze(-2))
+        f.rank.add_(new)
+        f.P.masked_fill_((new & (f.rank == self.n_features))[:, None, None], 0.0)
+        self._all_full = bool((f.rank == self.n_features).all())
+
+    def _low_rank(
+        self,
+        f: _Flat,
+        xn: torch.Tensor,
+        z: torch.Tensor,
+        m: torch.Tensor,
+        w: torch.Tensor,
+        g: torch.Tensor,
+        xcol: torch.Tensor,
+        q: torch.Tensor | None,
+    ) -> None:
+        """Woodbury rank-two update of ``M = (G + μP)⁻¹`` and Ω for the tracked learners, then
+        Sherman–Morrison on ``-μqqᵀ`` where the span grew (module docstring)."""
+        beta, s = self.beta, self._s
+        M, Om, P = f.M, f.omega, f.P
+        tr = f.rec | f.sub
+        xm = xn - m
+        U = torch.stack([xn, xm], -1)  # [N, e, 2]
+        if s > 0:
+            V = torch.stack([2.0 * xn - z, -w * xm], -1)
+        else:
+            V = torch.stack([-z, w * xm], -1)
+        Vt = V.transpose(-1, -2)  # [N, 2, e]
+        MU = (M @ U) / beta  # M̃U [N, e, 2]
+        VM = (Vt @ M) / beta  # VᵀM̃ [N, 2, e]
+        decay = self._any_sub and beta < 1.0
+        if decay:  # (βG + μP)⁻¹ = M/β - (1-β)/(βμ) P; P = 0 (exact zeros) in rank two
+            cP = ((1.0 - beta) / (beta * f.mu))[:, None, None] * P
+            MU = MU - cP @ U
+            VM = VM - Vt @ cP
+        K = Vt @ MU  # [N, 2, 2], then K = I₂ + VᵀM̃U
+        K.diagonal(dim1=-2, dim2=-1).add_(1.0)
+        det = K[:, 0, 0] * K[:, 1, 1] - K[:, 0, 1] * K[:, 1, 0]
+        k1 = K.abs().sum(-2).amax(-1)  # ‖K‖₁ ; ‖K⁻¹‖₁ = ‖adj K‖₁/|det| = ‖K‖_∞/|det|
+        kinf = K.abs().sum(-1).amax(-1)
+        good = tr & torch.isfinite(det) & (det.abs() >= self.switch_rcond * k1 * kinf)
+        adj = torch.stack(
+            [
+                torch.stack([K[:, 1, 1], -K[:, 0, 1]], -1),
+                torch.stack([-K[:, 1, 0], K[:, 0, 0]], -1),
+            ],
+            -2,
+        )
+        safe = torch.where(good, det, torch.ones_like(det))
+        Kinv = adj / safe[:, None, None]
+        Mnew = torch.baddbmm(M, MU, Kinv @ VM, beta=1.0 / beta, alpha=-1.0)
+        if decay:
+            Mnew = Mnew - cP
+        # Ω' = M'(βB + x gᵀ) = Ω - M̃U K⁻¹ VᵀΩ + (M'x) gᵀ, since M̃βB = MB = Ω
+        Omnew = torch.baddbmm(Om, MU, Kinv @ (Vt @ Om), alpha=-1.0)
+        Omnew = torch.baddbmm(Omnew, Mnew @ xcol, g.unsqueeze(-2))
+        if bool(good.all()):
+            M.copy_(Mnew)
+            self._set_omega(f, Omnew)
+            return
+        sel = good[:, None, None]
+        M.copy_(torch.where(sel, Mnew, M))
+        self._set_omega(f, torch.where(sel, Omnew, Om))
+        self._fall_back(f, tr & ~good)
+
+    def _fall_back(self, f: _Flat, lost: torch.Tensor) -> None:
+        """Send the learners ``lost [N]`` back to accumulate-and-solve, re-checked at once."""
+        if not bool(lost.any()):
+            return
+        f.rec.masked_fill_(lost, False)
+        f.sub.masked_fill_(lost, False)
+        f.next_check.copy_(torch.where(lost, f.steps, f.next_check))
+        f.gap.masked_fill_(lost, self.check_every)
+        f.solved_at.masked_fill_(lost, _NEVER)
+        tracked = f.rec | f.sub
+        self._any_tracked = bool(tracked.any())
+        self._all_tracked = False
+        self._any_sub = bool(f.sub.any())
+
+    def _check(self, f: _Flat) -> None:
+        """The switch check of the untracked learners that are due (module docstring)."""
+        steps = f.steps
+        due = ~(f.rec | f.sub) & (steps >= f.next_check)
+        if not bool(due.any()):
+            return
+        e = self.n_features
+        idx = due.nonzero().squeeze(-1)
+        G = self._system(f, idx)
+        full = f.rank[idx] == e
+        if not bool(full.all()):
+            mu = torch.linalg.matrix_norm(G, ord=1)
+            mu = torch.where(full | (mu <= 0) | ~torch.isfinite(mu), 1.0, mu)
+            G = G + mu[:, None, None] * f.P[idx]
+        else:
+            mu = torch.ones_like(f.mu[idx])
         Ginv, ok = self._inverse_check(G)
-        omega = Ginv @ B
-        bad = ~ok
-        if bad.any():
+        okm = ok[:, None, None]
+        f.M.index_copy_(0, idx, torch.where(okm, Ginv, f.M[idx]))
+        om = f.omega.index_copy(0, idx, torch.where(okm, Ginv @ f.B[idx], f.omega[idx]))
+        self._set_omega(f, om)
+        f.mu.index_copy_(0, idx, torch.where(ok, mu, f.mu[idx]))
+        f.m_norm.index_copy_(0, idx, torch.where(ok, Ginv.pow(2).sum((-1, -2)), f.m_norm[idx]))
+        f.rec.index_copy_(0, idx, ok & full)
+        f.sub.index_copy_(0, idx, ok & ~full)
+        st = steps[idx]
+        gap = f.gap[idx]
+        f.next_check.index_copy_(0, idx, torch.where(ok, f.next_check[idx], st + gap))
+        gap = torch.where(ok, self.check_every, (2 * gap).clamp_max(_MAX_GAP))
+        f.gap.index_copy_(0, idx, gap)
+        f.failed_at.index_copy_(0, idx, torch.where(ok, f.failed_at[idx], st))
+        if bool(ok.any()):
+            tracked = f.rec | f.sub
+            self._any_tracked = True
+            self._all_tracked = bool(tracked.all())
+            self._any_sub = bool(f.sub.any())
+
+    # ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def step(self, x: torch.Tensor, x_next: torch.Tensor, psi: torch.Tensor) -> None:
+        """One transition of every learner from plain tensors, in place on the buffers.
+
+        ``x = φ(s_t) [*pop, e]``, ``x_next = φ(s_{t+1}) [*pop, e]``, ``psi = ψ_t [*pop, d]``, in
+        the critic's dtype and device (the caller's contract: nothing is validated or
+        converted). Ω is not solved here: read it with :meth:`estimate` (the rank-two and
+        subspace phases keep it current at O(e² + ed) per step; the accumulate phase solves it
+        at the read).
+        """
+        N, e = self._n_learners, self.n_features
+        f = self._views()
+        self._advance(f, x.reshape(N, e), x_next.reshape(N, e), psi.reshape(N, self.n_params))
+
+    @torch.no_grad()
+    def estimate(self) -> torch.Tensor:
+        """Ω ``[*pop, e, d]`` of the statistics so far.
+
+        Tracked learners (rank-two or subspace phase) whose M or Ω is not finite fall back to
+        accumulate-and-solve; accumulate-phase learners whose last solve is ``refresh_every`` or
+        more transitions old are solved now (``G⁻¹B`` or ``pinv(G)B``, module docstring). The
+        returned tensor is the ``omega`` buffer, which later steps rebind, not modify.
+        """
+        if not self._dirty:
+            return self.omega
+        f = self._views()
+        if self._any_tracked:
+            tr = f.rec | f.sub
+            fin = torch.isfinite(f.M).all(-1).all(-1) & torch.isfinite(f.omega).all(-1).all(-1)
+            self._fall_back(f, tr & ~fin)
+        if not self._all_tracked:
+            stale = ~(f.rec | f.sub) & (f.steps - f.solved_at >= self.refresh_every)
+            if bool(stale.any()):
+                idx = stale.nonzero().squeeze(-1)
+                self._set_omega(f, f.omega.index_copy(0, idx, self._solve(f, idx)))
+                f.solved_at.index_copy_(0, idx, f.steps[idx])
+        self._dirty = False
+        return self.omega
+
+    def _solve(self, f: _Flat, idx: torch.Tensor) -> torch.Tensor:
+        """Accumulate-phase estimate ``G⁻¹B`` (well conditioned) or ``pinv(G)B`` ``[k, e, d]``
+        of the learners ``idx``; a failed switch check at this step, or a rank-deficient visited
+        span, goes straight to ``pinv`` (G is known to fail the condition test)."""
+        G, B = self._system(f, idx), f.B[idx]
+        known_bad = f.failed_at[idx] == f.steps[idx]
+        if self._can_recurse:
+            known_bad = known_bad | (f.rank[idx] < self.n_features)
+        omega = torch.empty_like(B)
+        bad = known_bad
+        if not bool(known_bad.all()):
+            try_inv = (~known_bad).nonzero().squeeze(-1)
+            Ginv, ok = self._inverse_check(G[try_inv])
+            omega[try_inv] = Ginv @ B[try_inv]
+            bad = known_bad.index_copy(0, try_inv, ~ok)
+        if bool(bad.any()):
             omega[bad] = torch.linalg.pinv(G[bad], rtol=self.pinv_rtol) @ B[bad]
         return omega
 
@@ -272,6 +656,7 @@ class LSDCritic(nn.Module):
         Reads ``observation_key`` (φ(s_t), ``[*pop, T, e]``), ``next_observation_key``
         (φ(s_{t+1}), ``[*pop, T, e]``) and ``score_key`` (ψ_t, ``[*pop, T, d]``). Each
         learner's chain must continue where its previous update stopped (the traces carry over).
+        Validates once, runs the step body of :meth:`step` T times and returns :meth:`estimate`.
         """
         if not isinstance(tensordict, TensorDictBase):
             raise ValueError(
@@ -289,114 +674,12 @@ class LSDCritic(nn.Module):
         phi = self._get(tensordict, self.observation_key, "observation_key", e)
         phin = self._get(tensordict, self.next_observation_key, "next_observation_key", e)
         psi = self._get(tensordict, self.score_key, "score_key", d)
-        T = bs[-1]
-        N = max(1, math.prod(pop))
+        T, N = bs[-1], self._n_learners
         phi, phin, psi = phi.reshape(N, T, e), phin.reshape(N, T, e), psi.reshape(N, T, d)
-
-        c, z, g = self.c.reshape(N, e), self.z.reshape(N, e), self.g.reshape(N, d)
-        A, B, n = self.A.reshape(N, e, e), self.B.reshape(N, e, d), self.n.reshape(N)
-        M, steps = self.M.reshape(N, e, e), self.steps.reshape(N)
-        Om = self.omega.reshape(N, e, d)
-        rec = self.recursive.reshape(N)
-        lam, beta, s = self.lam, self.beta, self._s
-        can_recurse = self.use_recursive and beta > 0.0
-        eye2 = torch.eye(2, dtype=A.dtype, device=A.device)
-
-        any_fresh = bool((n == 0).any())  # a learner is fresh only before its first step
+        f = self._views()
         for t in range(T):
-            x, xn, p = phi[:, t], phin[:, t], psi[:, t]
-            if t == 0 and any_fresh:
-                fresh = (n == 0).unsqueeze(-1)
-                z = torch.where(fresh, x, lam * z + (1.0 - lam) * x)
-                c = torch.where(fresh, x, c)
-                n = torch.where(fresh.squeeze(-1), torch.ones_like(n), n)
-            else:
-                z = lam * z + (1.0 - lam) * x
-            m = c / n.unsqueeze(-1)
-            w = (beta * n / (beta * n + 1.0)).unsqueeze(-1)
-            c = beta * c + xn
-            n = beta * n + 1.0
-            g = lam * g + p
-            xcol = xn.unsqueeze(-1)  # [N, e, 1]
-            A = torch.baddbmm(A, xcol, (xn - z).unsqueeze(-2), beta=beta)
-            B = torch.baddbmm(B, xcol, g.unsqueeze(-2), beta=beta)
-            steps = steps + 1
-            if not can_recurse:
-                continue
-            if rec.any():
-                # rank-two Woodbury update of M = G⁻¹ (module docstring)
-                xm = xn - m
-                U = torch.stack([xn, xm], -1)  # [N, e, 2]
-                if s > 0:
-                    V = torch.stack([2.0 * xn - z, -w * xm], -1)
-                else:
-                    V = torch.stack([-z, w * xm], -1)
-                Vt = V.transpose(-1, -2)  # [N, 2, e]
-                MU = (M @ U) / beta  # M̃U [N, e, 2]
-                VM = (Vt @ M) / beta  # VᵀM̃ [N, 2, e]
-                K = eye2 + Vt @ MU  # [N, 2, 2]
-                det = K[:, 0, 0] * K[:, 1, 1] - K[:, 0, 1] * K[:, 1, 0]
-                k1 = K.abs().sum(-2).amax(-1)  # ‖K‖₁ ; ‖K⁻¹‖₁ = ‖adj K‖₁/|det| = ‖K‖_∞/|det|
-                kinf = K.abs().sum(-1).amax(-1)
-                good = rec & torch.isfinite(det) & (det.abs() >= self.switch_rcond * k1 * kinf)
-                adj = torch.stack(
-                    [
-                        torch.stack([K[:, 1, 1], -K[:, 0, 1]], -1),
-                        torch.stack([-K[:, 1, 0], K[:, 0, 0]], -1),
-                    ],
-                    -2,
-                )
-                safe = torch.where(good, det, torch.ones_like(det))
-                Kinv = adj / safe[:, None, None]
-                Mnew = torch.baddbmm(M, MU, Kinv @ VM, beta=1.0 / beta, alpha=-1.0)
-                # Ω' = M'(βB + x gᵀ) = Ω - M̃U K⁻¹ VᵀΩ + (M'x) gᵀ, since M̃βB = MB = Ω
-                Omnew = torch.baddbmm(Om, MU, Kinv @ (Vt @ Om), alpha=-1.0)
-                Omnew = torch.baddbmm(Omnew, Mnew @ xcol, g.unsqueeze(-2))
-                if bool(good.all()):
-                    M, Om = Mnew, Omnew
-                else:
-                    M = torch.where(good[:, None, None], Mnew, M)
-                    Om = torch.where(good[:, None, None], Omnew, Om)
-                rec = good
-            if bool(rec.all()):
-                continue
-            due = (
-                ~rec
-                & (steps >= self.min_steps)
-                & ((steps - self.min_steps) % self.check_every == 0)
-            )
-            if due.any():
-                G = A + s * c.unsqueeze(-1) * c.unsqueeze(-2) / n[:, None, None]
-                idx = due.nonzero().squeeze(-1)
-                Ginv, ok = self._inverse_check(G[idx])
-                okm = ok[:, None, None]
-                M = M.index_copy(0, idx, torch.where(okm, Ginv, M[idx]))
-                Om = Om.index_copy(0, idx, torch.where(okm, Ginv @ B[idx], Om[idx]))
-                rec = rec.index_copy(0, idx, ok)
-
-        if T > 0:
-            # a non-finite inverse or estimate (overflow in one learner) sends it back to solving
-            rec = rec & torch.isfinite(M).all(-1).all(-1) & torch.isfinite(Om).all(-1).all(-1)
-            acc = ~rec
-            if acc.any():
-                G = A + s * c.unsqueeze(-1) * c.unsqueeze(-2) / n.clamp_min(1.0)[:, None, None]
-                Om = Om.clone()
-                Om[acc] = self._solve(G[acc], B[acc])
-            # the new values replace the buffers (no copy; results handed out earlier keep theirs)
-            for name, val in (
-                ("omega", Om),
-                ("c", c),
-                ("z", z),
-                ("g", g),
-                ("A", A),
-                ("B", B),
-                ("n", n),
-                ("M", M),
-                ("steps", steps),
-                ("recursive", rec),
-            ):
-                setattr(self, name, val.reshape(getattr(self, name).shape))
-        return self.omega
+            self._advance(f, phi[:, t], phin[:, t], psi[:, t])
+        return self.estimate()
 
     # ------------------------------------------------------------------------------------------
     def lsd(self, features: torch.Tensor) -> torch.Tensor:
@@ -413,9 +696,10 @@ class LSDCritic(nn.Module):
                 f"features: last dim must be n_features={e}, got {tuple(features.shape)}"
             )
         pop = self.population_shape
-        features = features.to(self.omega.dtype)
+        omega = self.estimate()
+        features = features.to(omega.dtype)
         if not pop:
-            return features @ self.omega
+            return features @ omega
         npop = len(pop)
         if features.shape[:npop] != pop:
             raise ValueError(
@@ -423,7 +707,7 @@ class LSDCritic(nn.Module):
                 f"shape {tuple(pop)}"
             )
         rest = features.ndim - 1 - npop
-        omega = self.omega.reshape(*pop, *([1] * rest), e, self.n_params)
+        omega = omega.reshape(*pop, *([1] * rest), e, self.n_params)
         return (features.unsqueeze(-2) @ omega).squeeze(-2)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
