@@ -558,10 +558,11 @@ def test_rank_deficient_chains_track_the_minimum_norm_solution(kw):
     (G + μP)⁻¹ on their visited span, and Ω read after every transition equals the re-solved
     minimum-norm ``pinv(G)B`` to rounding: relative error ≤ 1e-11·κ, κ the condition number of
     G on the visited span (σ₁/σ_r, r = number of linearly independent visited features). Any
-    inverse-based Ω carries O(ε·κ) rounding; the observed maxima are 6.0e-15·κ (λ = 0) and
-    4.2e-15·κ (λ = .5, β = .99), the bound 1e-13·κ leaves a factor 16 (an error in the span or
-    the updates gives O(1))."""
-    N, T = 30, 250
+    inverse-based Ω carries O(ε·κ) rounding, times ‖M‖‖B‖/‖Ω‖ for an explicit inverse; the
+    observed maxima over all 4000 reads are 2.7e-13·κ (λ = 0) and 1.5e-12·κ (λ = .5, β = .99;
+    6e-15·κ on another draw of 30 chains), the bound 1e-11·κ leaves a factor 7 (an error in the
+    span or the updates gives O(1))."""
+    N, T = 20, 200
     feats, states, td = random_mdp_chains(N, T, seed=3)
     ref = resolve_reference(td, kw["lam"], kw.get("beta", 1.0))
     crit = LSDCritic(20, 20, population_shape=(N,), **kw)
@@ -570,8 +571,6 @@ def test_rank_deficient_chains_track_the_minimum_norm_solution(kw):
     for t in range(T):
         crit.step(x[:, t], xn[:, t], psi[:, t])
         om = crit.estimate()
-        if t % 5:
-            continue
         G = crit.system_matrix()
         for i in range(N):
             r = torch.linalg.matrix_rank(feats[i][states[i, : t + 2].unique()]).item()
@@ -581,11 +580,11 @@ def test_rank_deficient_chains_track_the_minimum_norm_solution(kw):
             ratio = max(ratio, err / kappa)
             deficient += r < 20
         tracked += int((crit.recursive | crit.subspace).sum())
-    n_reads = N * len(range(0, T, 5))
+    n_reads = N * T
     print(f"random_mdp(20) {kw}: max err/κ {ratio:.2e}, tracked {tracked / n_reads:.2f}")
     assert deficient == n_reads  # the regime: every learner's span stays deficient
-    assert ratio < 1e-13
-    assert tracked / n_reads > 0.7  # observed 0.84 (tracking starts at min_steps = 40)
+    assert ratio < 1e-11
+    assert tracked / n_reads > 0.7  # observed 0.81 (tracking starts at min_steps = 40)
     assert (crit.subspace | crit.recursive).float().mean() > 0.9
 
 

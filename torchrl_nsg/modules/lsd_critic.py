@@ -93,8 +93,9 @@ the ``M̃`` used. When a step adds a direction to V, the learner is switch-check
 grown span (a fresh inverse; V grows at most e times) rather than updated through the rank-one
 change of P: a newly visited state has one sample's weight against n, so G is then far worse
 conditioned than a few visits later, and low-rank updates started there keep that rounding.
-For the same reason a subspace learner is inverted afresh whenever ``‖M‖_F`` has halved since
-its last inverse (its smallest singular value has doubled; O(log κ) inverses per direction).
+For the same reason a subspace learner is inverted afresh when ``‖M‖_F`` has halved since its
+last inverse (its smallest singular value has doubled; O(log κ) inverses per direction; looked
+at after every transition: a new direction's weight doubles within a few steps).
 A learner whose V fills up (``P = 0``) is checked on the full G and goes on in the rank-two phase,
 the rank-two phase of the full-rank case (no refresh: as before).
 
@@ -413,7 +414,10 @@ class LSDCritic(nn.Module):
         both call it). Statistics are updated in place; Ω and M are rebound."""
         lam, beta, e = self.lam, self.beta, self.n_features
         c, z, g, A, B, n = f.c, f.z, f.g, f.A, f.B, f.n
-        z.mul_(lam).add_(x, alpha=1.0 - lam)
+        if lam == 0.0:  # the λ = 0 and β = 1 special cases below are the same numbers
+            z.copy_(x)
+        else:
+            z.mul_(lam).add_(x, alpha=1.0 - lam)
         if self._maybe_fresh:  # a learner is fresh only before its first transition
             fresh = n == 0
             if bool(fresh.any()):
@@ -427,9 +431,14 @@ class LSDCritic(nn.Module):
         if tracked:
             m = c / n.unsqueeze(-1)
             w = (beta * n / (beta * n + 1.0)).unsqueeze(-1)
-        c.mul_(beta).add_(xn)
+        if beta != 1.0:
+            c.mul_(beta)
+        c.add_(xn)
         n.mul_(beta).add_(1.0)
-        g.mul_(lam).add_(p)
+        if lam == 0.0:
+            g.copy_(p)
+        else:
+            g.mul_(lam).add_(p)
         xcol = xn.unsqueeze(-1)  # [N, e, 1]
         A.baddbmm_(xcol, (xn - z).unsqueeze(-2), beta=beta)
         B.baddbmm_(xcol, g.unsqueeze(-2), beta=beta)
@@ -459,11 +468,13 @@ class LSDCritic(nn.Module):
         """The unit direction ``q [N, e]`` that ``xn`` adds to the visited span (zero rows where
         none), or None when no learner's span grows."""
         P = f.P
-        r = (P @ (P @ xn.unsqueeze(-1))).squeeze(-1)
-        nr = torch.linalg.vector_norm(r, dim=-1)
+        r = P @ xn.unsqueeze(-1)
+        nr = torch.linalg.vector_norm(r, dim=(-1, -2))
         new = (f.rank < self.n_features) & (nr > _SPAN_RTOL * torch.linalg.vector_norm(xn, dim=-1))
         if not bool(new.any()):
             return None
+        r = (P @ r).squeeze(-1)  # projected twice only when the span grows
+        nr = torch.linalg.vector_norm(r, dim=-1)
         return torch.where(new[:, None], r / torch.where(new, nr, 1.0)[:, None], 0.0)
 
     def _grow_span(self, f: _Flat, x: torch.Tensor, mask: torch.Tensor) -> None:
@@ -502,8 +513,10 @@ class LSDCritic(nn.Module):
         else:
             V = torch.stack([-z, w * xm], -1)
         Vt = V.transpose(-1, -2)  # [N, 2, e]
-        MU = (M @ U) / beta  # M̃U [N, e, 2]
-        VM = (Vt @ M) / beta  # VᵀM̃ [N, 2, e]
+        MU = M @ U  # M̃U [N, e, 2]
+        VM = Vt @ M  # VᵀM̃ [N, 2, e]
+        if beta != 1.0:
+            MU, VM = MU / beta, VM / beta
         decay = self._any_sub and beta < 1.0
         if decay:  # (βG + μP)⁻¹ = M/β - (1-β)/(βμ) P; P = 0 (exact zeros) in rank two
             cP = ((1.0 - beta) / (beta * f.mu))[:, None, None] * P
@@ -511,19 +524,14 @@ class LSDCritic(nn.Module):
             VM = VM - Vt @ cP
         K = Vt @ MU  # [N, 2, 2], then K = I₂ + VᵀM̃U
         K.diagonal(dim1=-2, dim2=-1).add_(1.0)
-        det = K[:, 0, 0] * K[:, 1, 1] - K[:, 0, 1] * K[:, 1, 0]
-        k1 = K.abs().sum(-2).amax(-1)  # ‖K‖₁ ; ‖K⁻¹‖₁ = ‖adj K‖₁/|det| = ‖K‖_∞/|det|
-        kinf = K.abs().sum(-1).amax(-1)
-        good = tr & torch.isfinite(det) & (det.abs() >= self.switch_rcond * k1 * kinf)
-        adj = torch.stack(
-            [
-                torch.stack([K[:, 1, 1], -K[:, 0, 1]], -1),
-                torch.stack([-K[:, 1, 0], K[:, 0, 0]], -1),
-            ],
-            -2,
-        )
-        safe = torch.where(good, det, torch.ones_like(det))
-        Kinv = adj / safe[:, None, None]
+        k00, k01, k10, k11 = K.view(-1, 4).unbind(-1)
+        a00, a01, a10, a11 = K.abs().view(-1, 4).unbind(-1)
+        det = k00 * k11 - k01 * k10
+        # ‖K‖₁ ‖K‖_∞ (‖K⁻¹‖₁ = ‖adj K‖₁/|det| = ‖K‖_∞/|det|)
+        knorms = torch.maximum(a00 + a10, a01 + a11) * torch.maximum(a00 + a01, a10 + a11)
+        good = tr & torch.isfinite(det) & (det.abs() >= self.switch_rcond * knorms)
+        safe = torch.where(good, det, 1.0)
+        Kinv = torch.stack([k11, -k01, -k10, k00], -1).view(-1, 2, 2) / safe[:, None, None]
         Mnew = torch.baddbmm(M, MU, Kinv @ VM, beta=1.0 / beta, alpha=-1.0)
         if decay:
             Mnew = Mnew - cP
@@ -618,9 +626,10 @@ class LSDCritic(nn.Module):
             return self.omega
         f = self._views()
         if self._any_tracked:
-            tr = f.rec | f.sub
-            fin = torch.isfinite(f.M).all(-1).all(-1) & torch.isfinite(f.omega).all(-1).all(-1)
-            self._fall_back(f, tr & ~fin)
+            # a sum is finite only if every term is (an overflowing sum only re-solves)
+            fin = torch.isfinite(f.M.sum((-1, -2)) + f.omega.sum((-1, -2)))
+            if not bool(fin.all()):
+                self._fall_back(f, (f.rec | f.sub) & ~fin)
         if not self._all_tracked:
             stale = ~(f.rec | f.sub) & (f.steps - f.solved_at >= self.refresh_every)
             if bool(stale.any()):
