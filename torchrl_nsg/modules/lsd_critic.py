@@ -196,7 +196,8 @@ class LSDCritic(nn.Module):
     Buffers (all in ``state_dict``): ``c [*pop, e]``, ``z [*pop, e]``, ``g [*pop, d]``,
     ``A [*pop, e, e]``, ``B [*pop, e, d]``, ``n [*pop]``, the inverse ``M [*pop, e, e]``, the
     estimate ``omega [*pop, e, d]`` (current after :meth:`estimate`), the complement projector
-    of the visited span ``P [*pop, e, e]``, its complement scale ``mu [*pop]``, ``rank [*pop]``
+    of the visited span ``P [*pop, e, e]``, its complement scale ``mu [*pop]``, ``m_norm [*pop]``
+    (``‖M‖_F²`` at the last inverse), ``rank [*pop]``
     (dimension of the visited span), ``steps [*pop]`` (transitions seen), ``recursive [*pop]``
     (rank-two phase), ``subspace [*pop]`` (low-rank updates on a rank-deficient span), and the
     schedule ``next_check``, ``check_gap``, ``failed_at`` (step of the last failed check) and
