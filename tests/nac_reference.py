@@ -1,6 +1,8 @@
 """The per-step LSTD-Q(λ) recursion of NAC as ``NACLoss`` ran it before its statistics were
-folded in deferred blocks: the reference of ``tests/test_nac_deferred.py`` and the "old" column
-of ``bench/bench_nac.py`` (one copy for both)."""
+folded in deferred blocks (and before its recursion became ``NACLoss.step``): the reference of
+``tests/test_nac_deferred.py`` and the "old" column of ``bench/bench_nac.py`` (one copy for
+both). It replaces ``NACLoss.consume`` by the old whole-slice loop and leaves the slice's
+Σ_updates ŵ and update count where ``NACLoss.direction`` and the outputs read them."""
 
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ class PerStepNAC(NACLoss):
         return x.reshape(*x.shape[:npop], -1, x.shape[-1])
 
     @torch.no_grad()
-    def _consume(self, td):
+    def consume(self, td):
         keys = self.tensor_keys
         pop = self.actor_network.population_shape
         dtype = self.A.dtype
@@ -71,4 +73,6 @@ class PerStepNAC(NACLoss):
                 count += upd.long()
                 self.x.copy_(torch.where(cand.unsqueeze(-1), x, self.x))
                 self.rank.copy_(torch.where(cand, rank, self.rank))
-        return total, count
+        self._buffers["_dir"].copy_(total[..., : self.n_score])
+        self._buffers["_n_upd"].copy_(count)
+        return []

@@ -22,7 +22,7 @@ x_t = [ψ(s_t, a_t); φ(s_t)] and x̃_{t+1} = [0; φ(s_{t+1})]:
 4. on an update step: [ŵ; v̂] = A⁺b, and the actor moves θ := θ + α_θ ŵ.
 
 Peters et al. write z := λz + x̂ (their λ includes γ) and forget the statistics by β only when
-the policy is updated; following DESIGN.md ("β on the statistics", as for every least-squares
+the policy is updated; following docs/design.md ("β on the statistics", as for every least-squares
 critic here) β is applied to A and b at every step and never to the trace (at β = 1 the
 placements coincide; Table 3.3's β = .999 is then a per-step forgetting). Increments of one
 learner are averaged over its chains. Update *candidates* are every ``update_every``-th step
@@ -65,6 +65,18 @@ an optimizer step after each forward are exactly the per-step algorithm). Betwee
 ``loss_actor`` is 0·θ: its gradient is exactly zero, so plain SGD (no momentum, no weight decay)
 leaves θ unchanged; optimizers with state (momentum, Adam) or weight decay would still move θ
 on a zero gradient — step them only when ``updated.any()``.
+
+**One recursion, two faces** (docs/design.md, *Streaming losses*). The loss is a
+:class:`~torchrl_nsg.objectives.common.StreamingLoss`: :meth:`NACLoss.step` is steps 1–3 for
+one transition plus the update schedule (a candidate folds the pending steps, solves and applies
+the angle test at once, so a slice of T steps is T calls of it); :meth:`NACLoss.end_slice`
+closes the slice whose update steps :meth:`NACLoss.direction` sums (the next step starts a new
+sum at 0). ``forward`` feeds a collected slice to it, and
+:func:`torchrl_nsg.training.run_online` calls ``step``, ``end_slice`` and θ := θ + α_θ·direction
+per transition, which is the T = 1 loop above without TensorDicts or autograd (same numbers,
+``tests/test_run_online_nac.py``). The runner flags a learner ``diverged`` when its direction is
+not finite; with ``angle`` set a non-finite solve never passes the test, so such a learner stops
+moving without being flagged there (``forward``'s ``diverged`` also checks the last solve).
 
 **Deferred rank-one updates.** Step 2 is a full pass over ``A`` (``[*pop, D, D]``) per step
 (three in the direct form ``A.mul_(β).add_(z dᵀ)`` with its temporary), although ``A`` is only
@@ -146,16 +158,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range
 from torchrl_nsg.modules.score_policy import ScorePolicy
-from torchrl_nsg.modules.value_critic import adopt_saved_shapes, step_flag
+from torchrl_nsg.modules.value_critic import adopt_saved_shapes
+from torchrl_nsg.objectives.common import StreamingLoss, Transition, read_slice
 
 __all__ = ["DEFAULT_NAC_MAX_PENDING", "DEFAULT_NAC_RCOND", "NACLoss"]
 
@@ -187,8 +197,14 @@ def _pinv_solve(
     return torch.einsum("...kn,...k->...n", Vh, coef), keep.sum(-1)
 
 
-class NACLoss(LossModule):
+class NACLoss(StreamingLoss):
     """Natural actor-critic (Peters et al. 2003; LSTD-Q(λ) with forgetting) as a TorchRL loss.
+
+    A :class:`~torchrl_nsg.objectives.common.StreamingLoss`: the per-transition recursion
+    (steps 1–3 and the update schedule) is :meth:`step`, run by ``forward`` over a collected
+    slice and by :func:`torchrl_nsg.training.run_online` per transition; :meth:`end_slice` closes
+    the slice whose update steps :meth:`direction` sums (module docstring, "Updates and the
+    optimizer").
 
     Args:
         actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy` (``theta [*population, d]``);
@@ -229,29 +245,6 @@ class NACLoss(LossModule):
     ``diverged`` ``[*pop]`` (A, b or ŵ not finite: that learner's actor step is zero and the
     others are unaffected).
     """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Tensordict keys read by ``forward``.
-
-        Attributes:
-            observation: φ(s_t), ``[*pop, *rest, T, e]``.
-            action: a_t, ``[*pop, *rest, T]``.
-            reward: r_{t+1}, ``[*pop, *rest, T, 1]``.
-            next_observation: φ(s_{t+1}).
-            done: episode end after step t (optional), ``[*pop, *rest, T, 1]``.
-            terminated: terminal s_{t+1}, no bootstrap (optional).
-        """
-
-        observation: NestedKey = "observation"
-        action: NestedKey = "action"
-        reward: NestedKey = ("next", "reward")
-        next_observation: NestedKey = ("next", "observation")
-        done: NestedKey = ("next", "done")
-        terminated: NestedKey = ("next", "terminated")
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
 
     def __init__(
         self,
@@ -349,6 +342,14 @@ class NACLoss(LossModule):
         #: (allocated at the first slice; not part of the state dict, which is taken flushed).
         for name in ("_pend_z", "_pend_d", "_pend_r"):
             self.register_buffer(name, torch.zeros(0, dtype=dtype), persistent=False)
+        #: Σ_updates ŵ ``[*pop, d]`` and the update count ``[*pop]`` of the current slice
+        #: (:meth:`direction`; cleared lazily by the first step after :meth:`end_slice`).
+        self.register_buffer("_dir", torch.zeros((*pop, d), dtype=dtype), persistent=False)
+        self.register_buffer("_n_upd", torch.zeros(pop, dtype=torch.long), persistent=False)
+        #: the slice is closed (the next step starts a new one) / its sums are not all zero.
+        self._fresh, self._dirty = True, False
+        #: ``int(steps)`` kept as a plain int by :meth:`step` (re-read by :meth:`prepare`).
+        self._steps_int = 0
 
     @staticmethod
     def _check_basis(basis: torch.Tensor, pop: torch.Size, D: int) -> torch.Tensor:
@@ -390,6 +391,16 @@ class NACLoss(LossModule):
                 "and [0; phi(s')]"
             )
 
+    def _check_span_of(self, transitions: list[Transition]) -> None:
+        """The span check of ``basis`` on every x(s, a) and [0; φ(s')] of ``transitions``."""
+        P, D = math.prod(self.actor_network.population_shape), self.n_score + self.n_value
+        psi = torch.stack([tr.score for tr in transitions], -2)
+        obs = torch.stack([self._value_features(tr.observation) for tr in transitions], -2)
+        nxt = torch.stack([self._value_features(tr.next_observation) for tr in transitions], -2)
+        self._check_span(torch.cat([psi, obs], -1).reshape(P, -1, D), "x(s, a) = [psi; phi(s)]")
+        zeros = torch.zeros_like(psi)
+        self._check_span(torch.cat([zeros, nxt], -1).reshape(P, -1, D), "[0; phi(s')]")
+
     def __getattr__(self, name: str):
         # Reading ``A`` or ``b`` folds the pending steps first (they are then current).
         if (name == "A" or name == "b") and self.__dict__.get("_n_pending", 0):
@@ -414,11 +425,15 @@ class NACLoss(LossModule):
                 bufs[name] = bufs[name].contiguous()
         A, b = bufs["A"], bufs["b"]
         P, _, C, D = bufs["_pend_z"].shape
-        powers = torch.arange(k - 1, -1, -1, dtype=A.dtype, device=A.device)
-        weights = (torch.full_like(powers, self.beta) ** powers / C).repeat_interleave(C)
-        z = bufs["_pend_z"][:, :k].reshape(P, k * C, D) * weights[:, None]
-        diff = bufs["_pend_d"][:, :k].reshape(P, k * C, D)
-        r = bufs["_pend_r"][:, :k].reshape(P, 1, k * C)
+        if k == 1 and C == 1:  # one rank-one row (update_every = 1): no weights to apply
+            z, diff, r = bufs["_pend_z"][:, :1, 0], bufs["_pend_d"][:, :1, 0], bufs["_pend_r"]
+            r = r[:, :1, 0].unsqueeze(-1)
+        else:
+            powers = torch.arange(k - 1, -1, -1, dtype=A.dtype, device=A.device)
+            weights = (torch.full_like(powers, self.beta) ** powers / C).repeat_interleave(C)
+            z = bufs["_pend_z"][:, :k].reshape(P, k * C, D) * weights[:, None]
+            diff = bufs["_pend_d"][:, :k].reshape(P, k * C, D)
+            r = bufs["_pend_r"][:, :k].reshape(P, 1, k * C)
         decay = self.beta**k
         A_flat, b_flat = A.view(P, D, D), b.view(P, 1, D)
         if decay == 0.0:  # baddbmm ignores its input at beta = 0; the recursion keeps 0·NaN
@@ -446,13 +461,11 @@ class NACLoss(LossModule):
         self._pend_d = torch.zeros(want, **opts)
         self._pend_r = torch.zeros(want[:3], **opts)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: the keys are read directly from ``tensor_keys``."""
-
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
         self.flush()  # the loaded A, b replace the folded ones (and keep them if absent)
         adopt_saved_shapes(self, state_dict, prefix, ("z",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self.__dict__["_fresh"] = True  # a loaded state starts a new slice
 
     def _ensure_trace(self, batch: torch.Size) -> None:
         A = self._buffers["A"]  # (not self.A: that would fold the pending steps)
@@ -472,108 +485,183 @@ class NACLoss(LossModule):
             observation = self.feature_map(observation)
         return observation.to(self._buffers["A"].dtype)
 
-    @torch.no_grad()
-    def _consume(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """Run LSTD-Q(λ) over the slice; returns (Σ_updates x ``[*pop, D]``, update count)."""
+    # ----- the TorchRL face: checks of a collected slice ---------------------------------------
+    def consume(self, tensordict: TensorDictBase) -> list[torch.Tensor | None]:
+        """Check the slice (population dims; a ``done`` key when updates happen at episode ends
+        only; with ``basis``, the span of the first slice's joint features), then feed its
+        transitions to :meth:`step` in time order and call :meth:`end_slice`."""
         keys = self.tensor_keys
         pop = self.actor_network.population_shape
         npop = len(pop)
-        if td.batch_dims < 1 + npop or td.batch_size[:npop] != pop:
+        if tensordict.batch_dims < 1 + npop or tensordict.batch_size[:npop] != pop:
             raise ValueError(
                 "tensordict: expected batch dims [*population, *rest, T] with a time dim last "
-                f"and population {tuple(pop)}, got batch size {tuple(td.batch_size)}"
+                f"and population {tuple(pop)}, got batch size {tuple(tensordict.batch_size)}"
             )
-        dtype = self._buffers["A"].dtype
-        obs_raw = td.get(keys.observation)
-        obs, nxt = (
-            self._value_features(obs_raw),
-            self._value_features(td.get(keys.next_observation)),
-        )
-        rew = td.get(keys.reward).to(dtype)
-        if rew.shape == (*td.batch_size, 1):
-            rew = rew.squeeze(-1)
-        if rew.shape != td.batch_size:
-            raise ValueError(
-                f"{keys.reward}: expected shape {tuple(td.batch_size)} or "
-                f"{(*td.batch_size, 1)}, got {tuple(rew.shape)}"
-            )
-        psi = self.actor_network.score(obs_raw, td.get(keys.action)).to(dtype)  # [*p,*r,T,d]
-        done = step_flag(td, keys.done, td.batch_size) if self.update_at_done else None
-        if self.update_every is None and done is None:
+        if self.update_every is None and tensordict.get(keys.done, None) is None:
             raise ValueError(
                 f"{keys.done}: required in the data when update_every is None (updates happen "
                 "at episode ends only)"
             )
-        term = step_flag(td, keys.terminated, td.batch_size)
-        batch = psi.shape[:-2]
-        self._ensure_trace(batch)
-        T = psi.shape[-2]
-        gl = self.gamma * self.lam
-        total = torch.zeros_like(self.x)
-        count = torch.zeros(pop, dtype=torch.long, device=self.x.device)
-        z = self.z
-        P = math.prod(pop)
-        C = math.prod(batch[npop:])
+        with torch.no_grad():
+            trs = read_slice(tensordict, keys, self.actor_network, self._dtype)
+            if not trs:
+                return []
+            self.prepare(trs[0].score.shape[:-1])
+            if self.basis is not None and int(self.steps) == 0:
+                self._check_span_of(trs)
+                self.__dict__["_span_checked"] = True
+            outs = [self.step(tr) for tr in trs]
+            self.end_slice()
+        return outs
+
+    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
+        """Consume ``tensordict`` (unless ``update=False``: no step, no update, a zero
+        direction) and return the loss (see the class docstring)."""
+        update = self.update_default if update is None else bool(update)
+        if not update:
+            self.end_slice()
+            self._clear_slice()
+        return super().forward(tensordict, update)
+
+    # ----- the recursion (one transition; both faces call it) ---------------------------------
+    def prepare(self, chains: torch.Size) -> None:
+        """Shape the trace for chains ``[*pop, *rest]``, allocate the pending block and cache
+        what :meth:`step` reads (once per slice, not per step)."""
+        pop = self.actor_network.population_shape
+        npop = len(pop)
+        if tuple(chains[:npop]) != tuple(pop):
+            raise ValueError(
+                f"{self.tensor_keys.observation}: expected chains [*population, *rest] with "
+                f"population {tuple(pop)}, got {tuple(chains)}"
+            )
+        self._ensure_trace(chains)
+        P, C = math.prod(pop), math.prod(chains[npop:])
         self._ensure_pending(C)
-        pend_z, pend_d, pend_r = (self._buffers[n] for n in ("_pend_z", "_pend_d", "_pend_r"))
-        K = pend_z.shape[1]
-        steps = int(self.steps)
+        dd = self.__dict__  # plain attributes: LossModule's __getattr__ is slow per step
+        bufs = self._buffers
+        dd["_P"], dd["_C"] = P, C
+        dd["_K"] = bufs["_pend_z"].shape[1]
+        dd["_gl"] = self.gamma * self.lam
+        dd["_pop"] = pop
+        dd["_steps_int"] = int(bufs["steps"])
+        dd["_fmap"] = self.feature_map
+        dd["_stat_dtype"] = bufs["A"].dtype
         D = self.n_score + self.n_value
-        Q = None if self.basis is None else self._buffers["basis"].reshape(P, D, -1)
-        if Q is not None and steps == 0:
-            xs = torch.cat([psi, obs], -1).reshape(P, -1, D)
-            self._check_span(xs, "x(s, a) = [psi; phi(s)]")
-            nx = torch.cat([torch.zeros_like(psi), nxt], -1).reshape(P, -1, D)
-            self._check_span(nx, "[0; phi(s')]")
-        for t in range(T):
-            x_t = torch.cat([psi[..., t, :], obs[..., t, :]], -1)
-            boot = self.gamma * nxt[..., t, :]
-            if term is not None:
-                boot = torch.where(term[..., t, None], 0.0, boot)
-            j = self._n_pending
+        dd["_Q"] = None if self.basis is None else bufs["basis"].reshape(P, D, -1)
+        dd["_all"] = torch.ones(pop, dtype=torch.bool, device=bufs["A"].device)
+
+    def step(self, transition: Transition) -> None:
+        """Steps 1–3 of the module docstring for one transition of every chain (the statistics'
+        increments queued for the next fold), the episode ends (trace reset) and, on an update
+        candidate, the fold, the solve and the angle test (:meth:`_candidate`). Call
+        :meth:`prepare` first (``forward`` and the runner do)."""
+        dd = self.__dict__
+        bufs = self._buffers
+        if dd["_fresh"]:  # the first step of a slice: its sums start at 0
+            dd["_fresh"] = False
+            if dd["_dirty"]:
+                self._clear_slice()
+        Q = dd["_Q"]
+        if Q is not None and dd["_steps_int"] == 0 and not dd.get("_span_checked", False):
+            self._check_span_of([transition])  # the runner's first transition
+            dd["_span_checked"] = True
+        dtype, fmap, ns = dd["_stat_dtype"], dd["_fmap"], self.n_score
+        obs, nxt = transition.observation, transition.next_observation
+        if fmap is not None:
+            obs, nxt = fmap(obs), fmap(nxt)
+        if obs.dtype != dtype:
+            obs, nxt = obs.to(dtype), nxt.to(dtype)
+        x_t = torch.cat([transition.score, obs], -1)  # [ψ; φ(s_t)]
+        boot = nxt * self.gamma  # γφ(s_{t+1})
+        term = transition.terminated
+        if term is not None:
+            boot = torch.where(term.unsqueeze(-1), 0.0, boot)
+        z = bufs["z"]
+        gl = dd["_gl"]
+        if gl == 0.0:
+            z.copy_(x_t)
+        else:
             z.mul_(gl).add_(x_t)
-            if Q is None:
-                pend_z[:, j].copy_(z.reshape(P, C, -1))
-                dj = pend_d[:, j]
-                dj.copy_(x_t.reshape(P, C, -1))
-                dj[..., self.n_score :] -= boot.reshape(P, C, -1)
-            else:  # z̃ = Qᵀz, d̃ = Qᵀx − γ Q_vᵀ φ(s') ``[P, C, k]``
-                pend_z[:, j].copy_(torch.bmm(z.reshape(P, C, D), Q))
-                dj = torch.bmm(x_t.reshape(P, C, D), Q)
-                dj -= torch.bmm(boot.reshape(P, C, -1), Q[:, self.n_score :])
-                pend_d[:, j].copy_(dj)
-            pend_r[:, j].copy_(rew[..., t].reshape(P, C))
-            self._n_pending = j + 1
-            steps += 1
-            self.steps.fill_(steps)
-            upd = torch.zeros(pop, dtype=torch.bool, device=self.x.device)
-            if self.update_every is not None and steps % self.update_every == 0:
-                upd = ~upd
-            if done is not None:
-                d_t = done[..., t]
-                upd = upd | d_t.reshape(*pop, -1).any(-1)
-                z.mul_((~d_t).unsqueeze(-1).to(dtype))
-            candidate = bool(upd.any())
-            if candidate or self._n_pending == K:
-                self.flush()
-            if candidate:
-                x, rank = self._solve()
-                cand = upd
-                if self.angle is not None:
-                    upd = cand & self._angle_test(x[..., : self.n_score])
-                    self.w_ref.copy_(
-                        torch.where(cand.unsqueeze(-1), x[..., : self.n_score], self.w_ref)
-                    )
-                total += torch.where(upd.unsqueeze(-1), x, 0.0)
-                count += upd.long()
-                self.x.copy_(torch.where(cand.unsqueeze(-1), x, self.x))
-                self.rank.copy_(torch.where(cand, rank, self.rank))
-        return total, count
+        P, C = dd["_P"], dd["_C"]
+        j = dd["_n_pending"]
+        if Q is None:
+            bufs["_pend_z"][:, j].copy_(z.reshape(P, C, -1))
+            dj = bufs["_pend_d"][:, j]
+            dj.copy_(x_t.reshape(P, C, -1))
+            dj[..., ns:].sub_(boot.reshape(P, C, -1))
+        else:  # z̃ = Qᵀz, d̃ = Qᵀx − γ Q_vᵀ φ(s') ``[P, C, k]``
+            bufs["_pend_z"][:, j].copy_(torch.bmm(z.reshape(P, C, -1), Q))
+            dj = torch.bmm(x_t.reshape(P, C, -1), Q)
+            dj -= torch.bmm(boot.reshape(P, C, -1), Q[:, ns:])
+            bufs["_pend_d"][:, j].copy_(dj)
+        bufs["_pend_r"][:, j].copy_(transition.reward.reshape(P, C))
+        dd["_n_pending"] = j + 1
+        steps = dd["_steps_int"] + 1
+        dd["_steps_int"] = steps
+        bufs["steps"].add_(1)
+        every = self.update_every
+        scheduled = every is not None and steps % every == 0
+        upd = dd["_all"]
+        candidate = scheduled
+        done = transition.done if self.update_at_done else None
+        if done is not None:
+            ended = done.reshape(*dd["_pop"], -1).any(-1)
+            if not scheduled:
+                upd = ended
+                candidate = bool(ended.any())
+            z.mul_((~done).unsqueeze(-1).to(dtype))
+        if candidate or j + 1 == dd["_K"]:
+            self.flush()
+        if candidate:
+            self._candidate(upd)
+
+    def _candidate(self, cand: torch.Tensor) -> None:
+        """An update candidate of the learners ``cand [*pop]`` (A, b folded): solve
+        [ŵ; v̂] = A⁺b, apply the angle criterion and add the passing ŵ to the slice's sum."""
+        dd = self.__dict__
+        bufs = self._buffers
+        ns = self.n_score
+        x, rank = self._solve()
+        w = x[..., :ns]
+        every = cand is dd["_all"]  # (every learner: no selection needed)
+        upd = cand
+        if self.angle is not None:
+            upd = cand & self._angle_test(w)
+            ref = bufs["w_ref"]
+            ref.copy_(w if every else torch.where(cand.unsqueeze(-1), w, ref))
+            every = False
+        if every:
+            bufs["_dir"].add_(w)
+            bufs["_n_upd"].add_(1)
+            bufs["x"].copy_(x)
+            bufs["rank"].copy_(rank)
+        else:
+            bufs["_dir"].add_(torch.where(upd.unsqueeze(-1), w, 0.0))
+            bufs["_n_upd"].add_(upd.long())
+            bufs["x"].copy_(torch.where(cand.unsqueeze(-1), x, bufs["x"]))
+            bufs["rank"].copy_(torch.where(cand, rank, bufs["rank"]))
+        dd["_dirty"] = True
+
+    def end_slice(self) -> None:
+        """Close the slice: :meth:`direction` keeps its Σ_updates ŵ until the next step, which
+        starts a new one (the runner calls this after every step: T = 1 slices)."""
+        self.__dict__["_fresh"] = True
+
+    def direction(self) -> torch.Tensor:
+        """Σ_updates ŵ of the current slice ``[*pop, d]`` (zeros without an update)."""
+        return self._buffers["_dir"]
+
+    def _clear_slice(self) -> None:
+        self._buffers["_dir"].zero_()
+        self._buffers["_n_upd"].zero_()
+        self.__dict__["_dirty"] = False
 
     def _angle_test(self, w: torch.Tensor) -> torch.Tensor:
         """∠(ŵ, ŵ_ref) ≤ ε per learner (False while ŵ_ref or ŵ is zero or not finite)."""
-        num = (w * self.w_ref).sum(-1)
-        den = w.norm(dim=-1) * self.w_ref.norm(dim=-1)
+        ref = self._buffers["w_ref"]
+        num = (w * ref).sum(-1)
+        den = w.norm(dim=-1) * ref.norm(dim=-1)
         ok = torch.isfinite(num) & (den > 0)
         cos = torch.where(ok, num / torch.where(ok, den, 1.0), -1.0)
         return cos >= math.cos(self.angle)
@@ -581,41 +669,34 @@ class NACLoss(LossModule):
     def _solve(self) -> tuple[torch.Tensor, torch.Tensor]:
         """[ŵ; v̂] = A⁺b (with ``basis``: Q Ã⁺ b̃) per learner (non-finite statistics give NaN
         for that learner only)."""
-        ok = torch.isfinite(self.A).flatten(-2).all(-1) & torch.isfinite(self.b).all(-1)
-        A = torch.where(ok[..., None, None], self.A, 0.0)
-        b = torch.where(ok[..., None], self.b, 0.0)
+        bufs = self._buffers
+        A, b = bufs["A"], bufs["b"]  # (folded by the caller)
+        ok = torch.isfinite(A).flatten(-2).all(-1) & torch.isfinite(b).all(-1)
+        A = torch.where(ok[..., None, None], A, 0.0)
+        b = torch.where(ok[..., None], b, 0.0)
         x, rank = _pinv_solve(A, b, self.rcond)
         if self.basis is not None:  # [ŵ; v̂] = Q x̃
-            x = (self._buffers["basis"] @ x.unsqueeze(-1)).squeeze(-1)
+            x = (bufs["basis"] @ x.unsqueeze(-1)).squeeze(-1)
         return torch.where(ok.unsqueeze(-1), x, torch.nan), rank
 
-    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
-        """Consume ``tensordict`` (unless ``update=False``) and return the loss (see the class
-        docstring)."""
-        update = self.update_default if update is None else bool(update)
-        pop = self.actor_network.population_shape
-        if update:
-            total, count = self._consume(tensordict)
-        else:
-            total = torch.zeros_like(self.x)
-            count = torch.zeros(pop, dtype=torch.long, device=self.x.device)
+    def _outputs(self, step_outputs: list, updated: bool) -> dict:
+        bufs = self._buffers
         d = self.n_score
-        w = self.x[..., :d].clone()
-        direction = total[..., :d]
+        x = bufs["x"]
+        w = x[..., :d].clone()
+        direction = bufs["_dir"].clone()
+        # a learner whose last solve is not finite is diverged even between its updates
         diverged = ~torch.isfinite(w).all(-1) | ~torch.isfinite(direction).all(-1)
         step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(direction), direction)
         theta = self.actor_network.theta
-        return TensorDict(
-            {
-                "loss_actor": -(theta * step).sum(),
-                "npg_estimate": w,
-                "value_weights": self.x[..., d:].clone(),
-                "direction": direction,
-                "updated": count > 0,
-                "n_updates": count,
-                "npg_norm": w.norm(dim=-1),
-                "rank": self.rank.clone(),
-                "diverged": diverged,
-            },
-            batch_size=[],
-        )
+        return {
+            "loss_actor": -(theta * step).sum(),
+            "npg_estimate": w,
+            "value_weights": x[..., d:].clone(),
+            "direction": direction,
+            "updated": bufs["_n_upd"] > 0,
+            "n_updates": bufs["_n_upd"].clone(),
+            "npg_norm": w.norm(dim=-1),
+            "rank": bufs["rank"].clone(),
+            "diverged": diverged,
+        }
