@@ -71,7 +71,6 @@ import math
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -223,7 +222,8 @@ class ExtendedNTDLoss(NTDLoss):
 
     # ----- recursion ---------------------------------------------------------------------------
     def prepare(self, chains: torch.Size) -> None:
-        """NTDLoss's, plus the baseline trace z_b ``[*pop, *rest, e]``."""
+        """NTDLoss's, plus the baseline trace z_b ``[*pop, *rest, e]`` and the constants of
+        :meth:`_gradient_step` (once per slice, not per step)."""
         want = (*chains, self.b.shape[-1])
         if self.z_b.shape != want:
             if int(self.steps) != 0:
@@ -234,6 +234,14 @@ class ExtendedNTDLoss(NTDLoss):
                 )
             self.z_b = torch.zeros(want, dtype=self.w.dtype, device=self.w.device)
         super().prepare(chains)
+        dd = self.__dict__  # plain attributes: LossModule's __getattr__ is slow per step
+        dd["_nrest_b"] = len(chains) - len(self.actor_network.population_shape)
+        dd["_gl_b"] = self.gamma * self.lam_b
+
+    def _b_view(self, b: torch.Tensor) -> torch.Tensor:
+        """b ``[*pop, e]`` broadcast against ``[*pop, *rest, e]``."""
+        nrest = self.__dict__["_nrest_b"]
+        return b if nrest == 0 else b.reshape(*b.shape[:-1], *([1] * nrest), -1)
 
     def _gradient_step(
         self,
@@ -246,23 +254,42 @@ class ExtendedNTDLoss(NTDLoss):
         """Steps 3–7 of the module docstring; ŵ's own recursion is NTDLoss's, run on the
         regressand δ_v − B̂(s_t). B̂ is evaluated with b before its update, so
         δ_b = δ_w + γλ_b B̂(s_{t+1})."""
-        phi, phi_next = self.featurize(obs_t), self.featurize(next_obs_t)
-        b_now, b_next = self.baseline(phi), self.baseline(phi_next)
+        bufs, dd = self._buffers, self.__dict__
+        b, z_b = bufs["b"], bufs["z_b"]
+        fmap = self.feature_map
+        phi, phi_next = obs_t, next_obs_t
+        if fmap is not None:
+            phi, phi_next = fmap(phi), fmap(phi_next)
+        if phi.dtype != b.dtype:
+            phi, phi_next = phi.to(b.dtype), phi_next.to(b.dtype)
+        bv = self._b_view(b)
+        b_now, b_next = (phi * bv).sum(-1), (phi_next * bv).sum(-1)
+        glb = dd["_gl_b"]
         if self.b2_mode == "analytic":
-            b2 = self.analytic_b2(obs_t, self.w)
+            b2 = self.analytic_b2(obs_t, bufs["w"])
             delta_w = super()._gradient_step(psi_t, delta_v - (b_now - b2), gl)
-            delta_b = delta_v - b_now + (self.gamma * self.lam_b) * b_next
+            delta_b = delta_v - b_now
         else:
             b2 = None
             delta_w = super()._gradient_step(psi_t, delta_v - b_now, gl)
-            delta_b = delta_w + (self.gamma * self.lam_b) * b_next
-        sq = (psi_t * psi_t).sum(-1, keepdim=True)
-        self.z_b.mul_(self.gamma * self.lam_b).add_(sq * phi)
+            delta_b = delta_w
+        if glb != 0.0:
+            delta_b = delta_b + glb * b_next
+            z_b.mul_(glb).addcmul_((psi_t * psi_t).sum(-1, keepdim=True), phi)
+        else:
+            torch.mul((psi_t * psi_t).sum(-1, keepdim=True), phi, out=z_b)
         if self.alpha_b != 0.0:
-            self.b.add_(self.alpha_b * self._mean(delta_b.unsqueeze(-1) * self.z_b, 1))
-        B = self.baseline(phi) if b2 is None else self.baseline(phi) - b2
-        self.criterion_sum.add_(self._mean(B.abs(), 0))
-        self.criterion_count.add_(1.0)
+            if dd["_nrest_b"] == 0:
+                b.addcmul_(delta_b.unsqueeze(-1), z_b, value=self.alpha_b)
+            else:
+                b.add_(self.alpha_b * self._mean(delta_b.unsqueeze(-1) * z_b, 1))
+            bv = self._b_view(b)
+        B = (phi * bv).sum(-1)
+        if b2 is not None:
+            B = B - b2
+        B = B.abs()
+        bufs["criterion_sum"].add_(B if dd["_nrest_b"] == 0 else self._mean(B, 0))
+        bufs["criterion_count"].add_(1.0)
         return delta_w
 
     def _reset_chains(self, mask: torch.Tensor) -> None:
@@ -270,9 +297,9 @@ class ExtendedNTDLoss(NTDLoss):
         if bool(mask.any()):
             self.z_b.mul_((~mask).unsqueeze(-1).to(self.z_b.dtype))
 
-    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
-        """As :meth:`NTDLoss.forward`, plus ``baseline_criterion`` and ``baseline_parameter``."""
-        out = super().forward(tensordict, update)
-        out.set("baseline_criterion", self.criterion())
-        out.set("baseline_parameter", self.b.detach().clone())
+    def _outputs(self, step_outputs: list, updated: bool) -> dict:
+        """NTDLoss's outputs, plus ``baseline_criterion`` and ``baseline_parameter``."""
+        out = super()._outputs(step_outputs, updated)
+        out["baseline_criterion"] = self.criterion()
+        out["baseline_parameter"] = self.b.detach().clone()
         return out
