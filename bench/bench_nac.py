@@ -13,13 +13,22 @@ Two settings, each fed as T = 1 slices (the thesis's per-step loop) from pre-gen
   ε = π/180: a solve (SVD of A) at every step, so the deferral has nothing to defer and must not
   cost anything.
 
-``old`` is a copy of the per-step recursion NAC used before the deferral (A := βA + zdᵀ/C,
-b := βb + mean zr at every step); ``new(K)`` is ``NACLoss(max_pending=K)``. Each variant runs
-the same data; the final statistics are checked to agree (relative 1e-12) before timing is
-reported. Times are wall-clock per step (median of ``--repeats`` runs), the solve step
-separately for ``pendulum``.
+* ``online`` (issue 10, fig 3.4's acceptance line): the thesis's per-run unit — one learner on
+  the two-state MDP with n = 100 redundant normalized features, fig 3.4's meta-parameters
+  (Table 3.3) — NAC with the full SVD solve at every step (the thesis algorithm's cost) against
+  NTD, both through :func:`torchrl_nsg.training.run_online`, and both through the TensorDict
+  loop of :func:`torchrl_nsg.experiments.fig3_4.simulate` (env.step + ``loss(td)`` + SGD, with
+  its per-step success check), side by side in one run. Prints the per-step times and the ratios
+  NAC/NTD (target >= 50x through the runner) and old/runner.
 
-Usage: ``python bench/bench_nac.py --steps 1000 --threads 2``
+``old`` (in ``pendulum`` and ``fig34``) is a copy of the per-step recursion NAC used before the
+deferral (A := βA + zdᵀ/C, b := βb + mean zr at every step); ``new(K)`` is
+``NACLoss(max_pending=K)``. Each variant runs the same data; the final statistics are checked to
+agree (relative 1e-12) before timing is reported. Times are wall-clock per step (median of
+``--repeats`` runs), the solve step separately for ``pendulum``.
+
+Usage: ``python bench/bench_nac.py --steps 1000 --threads 2``;
+``python bench/bench_nac.py --only online --threads 1 --repeats 5``
 """
 
 from __future__ import annotations
@@ -142,7 +151,10 @@ def main() -> None:
     parser.add_argument("--learners", type=int, default=30)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: leave)")
-    parser.add_argument("--only", choices=("pendulum", "fig34"), default=None)
+    parser.add_argument("--only", choices=("pendulum", "fig34", "online"), default=None)
+    parser.add_argument("--online-n", type=int, default=100, help="online: feature dimension")
+    parser.add_argument("--online-ntd-steps", type=int, default=3000)
+    parser.add_argument("--online-nac-steps", type=int, default=300)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -208,6 +220,86 @@ def main() -> None:
         for name in variants:
             st = statistics.median(step_t[name])
             print(f"{name:>20} {st * 1e3:9.2f} {base / st:13.2f}x")
+
+    if args.only in (None, "online"):
+        online(args)
+
+
+def _fig34_one_learner(algo: str, n: int, seed: int):
+    """(env, loss, lr, policy, features) of fig 3.4 for one learner (population ``(1,)``, the
+    thesis's per-run unit) with NAC's full solve."""
+    from torchrl_nsg.envs import FiniteMDPEnv
+    from torchrl_nsg.envs.generators import kakade_two_state
+    from torchrl_nsg.experiments import fig3_4
+
+    cfg = fig3_4.Fig34Config(dims=[n], n_runs=1, nac_basis=False)
+    features = fig3_4.random_features(1, n, torch.Generator().manual_seed(seed))
+    policy = SigmoidPolicy(n, population_shape=(1,), theta0=fig3_4.initial_theta(features))
+    loss, lr = fig3_4._loss(algo, policy, cfg, features)
+    mdp = kakade_two_state()
+    env = FiniteMDPEnv(mdp.P, mdp.R, features, batch_size=[1], seed=seed, validate=False)
+    return env, loss, lr, cfg, features
+
+
+def _online_step_time(algo: str, n: int, steps: int, seed: int) -> tuple[float, float]:
+    """(wall, CPU) seconds per step of ``run_online`` (sample, env step, loss.step, end_slice,
+    θ update)."""
+    from torchrl_nsg.training import run_online
+
+    env, loss, lr, _, _ = _fig34_one_learner(algo, n, seed)
+    torch.manual_seed(seed)
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = run_online(env, loss, steps=steps, lr=lr, final_record=False)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    assert not out["diverged"].any(), algo
+    return wall / steps, cpu / steps
+
+
+def _tensordict_step_time(algo: str, n: int, steps: int, seed: int) -> tuple[float, float]:
+    """(wall, CPU) seconds per step of fig 3.4's own TensorDict loop (``fig3_4.simulate``:
+    policy draw, ``env.step``, ``loss(td)``, backward + SGD, success check), one learner."""
+    import dataclasses
+
+    from torchrl_nsg.experiments import fig3_4
+
+    _, _, _, cfg, features = _fig34_one_learner(algo, n, seed)
+    cfg = dataclasses.replace(cfg, max_steps=steps, plot=False)
+    c0 = time.process_time()
+    res = fig3_4.simulate(algo, features, cfg, seed)
+    cpu = time.process_time() - c0
+    return res["wall_s"] / res["steps_run"], cpu / res["steps_run"]
+
+
+def online(args) -> None:
+    """Fig 3.4's setting, one learner: NAC (full solve) / NTD per step, runner and old loop."""
+    n, reps = args.online_n, max(args.repeats, 1)
+    steps = {"NTD": args.online_ntd_steps, "NAC": args.online_nac_steps}
+    times: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for r in range(reps):  # interleaved, so that machine noise hits every variant alike
+        for algo in ("NTD", "NAC"):
+            seed = 11 + r
+            times.setdefault((algo, "runner"), []).append(
+                _online_step_time(algo, n, steps[algo], seed)
+            )
+            times.setdefault((algo, "tensordict"), []).append(
+                _tensordict_step_time(algo, n, steps[algo], seed)
+            )
+    print(
+        f"\nfig 3.4 setting, one learner, n = {n} (NAC: D = {2 * n}, full SVD solve + angle test "
+        f"every step; NTD: TD(0) critic, gradient estimator); NTD {steps['NTD']} steps, "
+        f"NAC {steps['NAC']} steps, median of {reps}"
+    )
+    # process CPU time beside the wall time: on a shared machine the wall clock also counts the
+    # time other processes hold the cores (both agree on an idle machine with one thread)
+    for i, clock in enumerate(("wall", "CPU")):
+        med = {k: statistics.median(t[i] for t in v) for k, v in times.items()}
+        print(f"{clock + ' clock':>34} {'NTD ms/step':>12} {'NAC ms/step':>12} {'NAC/NTD':>9}")
+        for path, label in (("runner", "run_online"), ("tensordict", "TensorDict loop (fig3_4)")):
+            a, b = med[("NTD", path)], med[("NAC", path)]
+            print(f"{label:>34} {a * 1e3:12.4f} {b * 1e3:12.3f} {b / a:8.1f}x")
+        for algo in ("NTD", "NAC"):
+            ratio = med[(algo, "tensordict")] / med[(algo, "runner")]
+            print(f"{algo + ': TensorDict loop / run_online':>34} {ratio:12.2f}x")
 
 
 if __name__ == "__main__":
