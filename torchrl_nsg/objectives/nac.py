@@ -21,14 +21,15 @@ x_t = [ψ(s_t, a_t); φ(s_t)] and x̃_{t+1} = [0; φ(s_{t+1})]:
 3. b := βb + z r_{t+1}                           (``[*pop, d+e]``),
 4. on an update step: [ŵ; v̂] = A⁺b, and the actor moves θ := θ + α_θ ŵ.
 
-Peters et al. write z := λz + x̂ (their λ includes γ) and forget the statistics by β only when
-the policy is updated; following docs/design.md ("β on the statistics", as for every least-squares
-critic here) β is applied to A and b at every step and never to the trace (at β = 1 the
-placements coincide; Table 3.3's β = .999 is then a per-step forgetting). Increments of one
-learner are averaged over its chains. Update *candidates* are every ``update_every``-th step
-and/or episode ends; with ``angle=ε`` (Peters' criterion ∠(ŵ_t, ŵ_{t−τ}) ≤ ε, Table 3.3:
-ε = π/180) a candidate becomes an update only if the angle between its ŵ and the ŵ of the
-learner's previous candidate (τ = the steps between them) is at most ε.
+Peters et al. write z := λz + x̂ (their λ includes γ) and forget the statistics by β only when the
+policy is updated; following docs/design.md (*Streaming state*, "Forgetting β acts on statistics,
+not traces", and *NAC forgetting*: as for every least-squares critic here) β is applied to A and b
+at every step and never to the trace (at β = 1 the placements coincide; Table 3.3's β = .999 is
+then a per-step forgetting). Increments of one learner are averaged over its chains. Update
+*candidates* are every ``update_every``-th step and/or episode ends; with ``angle=ε`` (Peters'
+criterion ∠(ŵ_t, ŵ_{t−τ}) ≤ ε, Table 3.3: ε = π/180) a candidate becomes an update only if the
+angle between its ŵ and the ŵ of the learner's previous candidate (τ = the steps between them) is
+at most ε.
 
 **Exact limit for a fixed policy.** At β = 1 the statistics converge to
 Ā = Σ_{s,a,s'} d(s)π(a|s)p(s'|s,a) x(s,a)(x(s,a) − γx̃(s'))ᵀ (λ = 0; likewise for λ > 0) and
@@ -66,7 +67,7 @@ an optimizer step after each forward are exactly the per-step algorithm). Betwee
 leaves θ unchanged; optimizers with state (momentum, Adam) or weight decay would still move θ
 on a zero gradient — step them only when ``updated.any()``.
 
-**One recursion, two faces** (docs/design.md, *Streaming losses*). The loss is a
+**One recursion, two faces** (docs/design.md, *Streaming state*). The loss is a
 :class:`~torchrl_nsg.objectives.common.StreamingLoss`: :meth:`NACLoss.step` is steps 1–3 for
 one transition plus the update schedule (a candidate folds the pending steps, solves and applies
 the angle test at once, so a slice of T steps is T calls of it); :meth:`NACLoss.end_slice`
