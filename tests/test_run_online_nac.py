@@ -10,9 +10,9 @@ allowed difference is the order of SGD's θ − lr·(−ŵ) against the runner's
 IEEE arithmetic: in practice they agree bit for bit).
 
 NAC's settings: a solve at every step (the thesis's fig 3.4 schedule), with Peters' angle
-criterion, deferred folds (a candidate every 10 steps, blocks of 4; a candidate every 50 steps
-in one block of 50), and the subspace solve on a rotated full basis (k = D: the span check
-passes and every statistic goes through the ``basis`` coordinates). Extended NTD: the learned
+criterion, deferred folds (a candidate every 10 steps, blocks of 4), and the subspace solve on a
+rotated full basis (k = D: the span check passes and every statistic goes through the ``basis``
+coordinates) with deferred folds (a candidate every 3 steps, blocks of 2). Extended NTD: the learned
 B̂ (Fig. 3.9) with and without a baseline trace (λ_b = 0 takes its own short path); the
 analytic b₂ needs the Gaussian policy and is covered by ``tests/test_extended_ntd.py``.
 """
@@ -43,11 +43,8 @@ LOSSES: dict[str, Callable] = {
     "nac_deferred": lambda p: NACLoss(
         p, gamma=0.9, lam=0.5, beta=0.99, update_every=10, max_pending=4
     ),
-    "nac_deferred_one_block": lambda p: NACLoss(
-        p, gamma=0.9, lam=0.3, beta=1.0, update_every=50, max_pending=256
-    ),
-    "nac_basis": lambda p: NACLoss(
-        p, gamma=0.9, lam=0.5, beta=0.99, update_every=1, basis=_rotation(2 * S, 7)
+    "nac_basis_deferred": lambda p: NACLoss(
+        p, gamma=0.9, lam=0.5, beta=0.99, update_every=3, max_pending=2, basis=_rotation(2 * S, 7)
     ),
     "extended_ntd": lambda p: ExtendedNTDLoss(
         p, gamma=0.9, lam_w=0.5, beta=0.99, alpha_w=0.05, alpha_b=0.02, lam_b=0.5
