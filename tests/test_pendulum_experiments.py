@@ -143,7 +143,7 @@ def test_sweeps_train_as_one_population():
     theta0 = policy.theta.detach().clone()
     torch.testing.assert_close(theta0[:3], theta0[3:], rtol=0, atol=0)
     torch.manual_seed(0)
-    _, policy, loss, _, _, alpha = _build(cfg, [moving, still])
+    _, policy, loss, _, alpha = _build(cfg, [moving, still])
     assert alpha.tolist() == [0.01] * 3 + [1e-12] * 3
     assert loss.lam_w.tolist() == [0.0] * 3 + [0.5] * 3
 

@@ -61,12 +61,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from torchrl.envs.utils import step_mdp
 
-from torchrl_nsg._io import atomic_save
+from torchrl_nsg._io import atomic_save, check_checkpoint
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import PendulumSwingUpEnv
-from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import run_hash, save_figure, threads, write_csv, write_json
 from torchrl_nsg.modules import (
     GaussianMLPPolicy,
     HiddenUnitAdjuster,
@@ -80,6 +79,7 @@ from torchrl_nsg.objectives import (
     NACLoss,
     NTDLoss,
 )
+from torchrl_nsg.training import run_online
 
 __all__ = [
     "ALGOS",
@@ -225,7 +225,7 @@ def group_settings(algos: dict[str, PendulumAlgoConfig]) -> list[list[str]]:
 
 
 def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
-    """Env, policy, loss, optimizer and adjuster of a population of ``len(settings) × runs``
+    """Env, policy, loss and adjuster of a population of ``len(settings) × runs``
     learners (seeded by ``cfg.seed``; learner ``g·runs + i`` is run i of setting g, and run i
     starts from the same θ0 in every setting). Returns also the per-learner α_θ ``[G·runs]``."""
     a = settings[0]
@@ -305,15 +305,13 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
                 loss = ExtendedNTDLoss(
                     policy, critic, alpha_b=a.alpha_b, lam_b=a.lam_b, b2=b2, **kwargs
                 )
-    # lr = 1: the per-learner α_θ scales the gradient (plain SGD: θ := θ + α_θ · direction)
-    opt = torch.optim.SGD(policy.parameters(), lr=1.0)
     alpha_theta = torch.as_tensor(sweep("alpha_theta"), dtype=policy.theta.dtype).expand(N)
     adjuster = None
     if a.adjust_hidden:
         adjuster = HiddenUnitAdjuster(
             k=a.k, c_max=a.c_max, chi_max=a.chi_max, e_max=a.e_max, population_shape=(N,)
         )
-    return env, policy, loss, opt, adjuster, alpha_theta
+    return env, policy, loss, adjuster, alpha_theta
 
 
 _RECORDS = ("reward", "rotations", "alive", "hidden", "criterion")
@@ -331,25 +329,26 @@ def train_setting(
     ``hidden`` (active units at its end), ``criterion`` (mean |B̂(s_t)| over it; NaN without B̂)
     and ``diverged_at`` ``[G·runs]`` (episode of divergence, −1 if never)."""
     settings = a if isinstance(a, list) else [a]
-    env, policy, loss, opt, adjuster, alpha_theta = _build(cfg, settings)
+    env, policy, loss, adjuster, alpha_theta = _build(cfg, settings)
     R = cfg.runs * len(settings)
     dtype = policy.theta.dtype
     rec: dict[str, list[torch.Tensor]] = {k: [] for k in _RECORDS}
     alive = torch.ones(R, dtype=torch.bool)
     diverged_at = torch.full((R,), -1, dtype=torch.long)
     good = policy.theta.detach().clone()
+    chash = run_hash(cfg)
     start = 0
     if checkpoint is not None and cfg.resume and checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
-        policy.load_state_dict(state["policy"])
-        loss.load_state_dict(state["loss"])
-        opt.load_state_dict(state["optimizer"])
+        check_checkpoint(state, chash, cfg.episodes)
+        loss.load_state_dict(state["loss"])  # the policy is the loss's actor_network
         if adjuster is not None:
             adjuster.load_state_dict(state["adjuster"])
+        env.set_run_state(state["env"])
         alive, diverged_at, good = state["alive"], state["diverged_at"], state["good"]
         rec = {k: list(v) for k, v in state["records"].items()}
         torch.set_rng_state(state["rng"])
-        start = state["episode"]
+        start = state["step"]
 
     def save(episode: int) -> None:
         if checkpoint is None:
@@ -357,11 +356,11 @@ def train_setting(
         checkpoint.parent.mkdir(parents=True, exist_ok=True)
         atomic_save(
             {
-                "episode": episode,
-                "policy": policy.state_dict(),
+                "step": episode,  # episodes (the run length check_checkpoint compares)
+                "config_hash": chash,
                 "loss": loss.state_dict(),
-                "optimizer": opt.state_dict(),
                 "adjuster": None if adjuster is None else adjuster.state_dict(),
+                "env": env.get_run_state(),
                 "alive": alive,
                 "diverged_at": diverged_at,
                 "good": good,
@@ -378,45 +377,50 @@ def train_setting(
         bar = tqdm(total=cfg.episodes, initial=start, desc=desc, leave=False, mininterval=1.0)
     has_b = isinstance(loss, ExtendedNTDLoss)
     T = env.episode_steps
+    theta = policy.theta
     for episode in range(start, cfg.episodes):
         learn = episode >= cfg.warmup_episodes
-        td = env.reset()
-        reward_sum = torch.zeros(R, dtype=dtype)
-        crit_sum = torch.zeros(R, dtype=dtype)
-        for _ in range(T):
-            with torch.no_grad():
-                td = env.step(policy(td))
-            out = loss(td.unsqueeze(-1))
-            reward_sum += td["next", "reward"].squeeze(-1).to(dtype)
+        sums = {"reward": torch.zeros(R, dtype=dtype), "criterion": torch.zeros(R, dtype=dtype)}
+
+        def on_step(t: int, tr, learn=learn, episode=episode, sums=sums) -> torch.Tensor | None:
+            """Per step: the episode's sums, and (after the warm-up) divergence and
+            Algorithm 3 (module docstring)."""
+            nonlocal good
+            sums["reward"] += tr.reward
+            c_t = None
             if has_b:
                 c_t = loss.criterion()
                 loss.reset_criterion()
-                crit_sum += c_t
-            if learn:
-                bad = _policy_step(loss, out, opt, policy, alpha_theta * alive)
-                bad |= ~torch.isfinite(policy.theta.detach()).all(-1)
-                bad |= policy.theta.detach().abs().amax(-1) > cfg.theta_limit
-                new = bad & alive
-                with torch.no_grad():
-                    if bool(new.any()):
-                        policy.theta[new] = good[new]
-                        alive &= ~new
-                        diverged_at[new] = episode
-                    good = torch.where(alive.unsqueeze(-1), policy.theta.detach(), good)
-                if adjuster is not None:
-                    add = adjuster.step(torch.where(alive, c_t, 0.0)) & alive
-                    if bool(add.any()):
-                        adjuster.apply(policy, add)
-            td = step_mdp(td, keep_other=True)
-        rec["reward"].append(reward_sum / T)
-        rec["rotations"].append(td["rotations"].squeeze(-1).to(torch.long).clone())
+                sums["criterion"] += c_t
+            if not learn:
+                return None
+            bad = ~torch.isfinite(loss.direction()).all(-1)
+            bad |= ~torch.isfinite(theta).all(-1)
+            bad |= theta.abs().amax(-1) > cfg.theta_limit
+            new = bad & alive
+            if bool(new.any()):
+                theta[new] = good[new]
+                alive.logical_and_(~new)
+                diverged_at[new] = episode
+            good = torch.where(alive.unsqueeze(-1), theta, good)
+            if adjuster is not None:
+                add = adjuster.step(torch.where(alive, c_t, 0.0)) & alive
+                if bool(add.any()):
+                    adjuster.apply(policy, add)
+            return new
+
+        lr = alpha_theta * alive if learn else torch.zeros_like(alpha_theta)
+        run_online(env, loss, steps=T, lr=lr, on_step=on_step)
+        rec["reward"].append(sums["reward"] / T)
+        rec["rotations"].append(env.rotations.squeeze(-1).to(torch.long).clone())
         rec["alive"].append(alive.clone())
         rec["hidden"].append(policy.n_active.clone())
-        rec["criterion"].append(crit_sum / T if has_b else torch.full((R,), math.nan))
+        crit = sums["criterion"] / T if has_b else torch.full((R,), math.nan)
+        rec["criterion"].append(crit)
         if bar is not None:
             bar.update(1)
             live = alive.sum().item()
-            r = (reward_sum / T)[alive].mean().item() if live else math.nan
+            r = (sums["reward"] / T)[alive].mean().item() if live else math.nan
             bar.set_postfix(R=f"{r:.3f}", live=live)
         if cfg.checkpoint_every and (episode + 1) % cfg.checkpoint_every == 0:
             save(episode + 1)
@@ -428,29 +432,11 @@ def train_setting(
     return out
 
 
-def _policy_step(loss, out, opt, policy, scale: torch.Tensor) -> torch.Tensor:
-    """SGD(lr = 1) step on ``loss_actor`` with the gradient scaled per learner by ``scale``
-    (α_θ, 0 for the stopped learners); returns the loss's ``diverged``."""
-    diverged = out["diverged"].clone()
-    if "updated" in out.keys() and not bool(out["updated"].any()):
-        return diverged  # NAC between updates: no step at all
-    opt.zero_grad(set_to_none=False)
-    out["loss_actor"].backward()
-    with torch.no_grad():
-        policy.theta.grad.mul_(scale.unsqueeze(-1))
-    opt.step()
-    return diverged
-
-
 def run(cfg: PendulumConfig, out_dir: str | Path) -> dict:
     """Train every setting of ``cfg.algos``; write ``<figure>.png``, ``<figure>.csv`` and
     ``summary.json`` into ``out_dir`` and return the summary."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # [30, 62] tensors: intra-op threads only add synchronization
-    try:
+    with threads(1):  # [30, 62] tensors: intra-op threads only add synchronization
         return _run(cfg, Path(out_dir))
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
