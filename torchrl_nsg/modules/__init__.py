@@ -1,6 +1,6 @@
 """Layer 3: policies, feature maps and critics."""
 
-from torchrl_nsg.modules.actor_adapter import ActorScorePolicy
+from torchrl_nsg.modules.actor_adapter import ActorScorePolicy, as_score_policy
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy, SoftmaxPolicy
 from torchrl_nsg.modules.gaussian_mlp import GaussianMLPPolicy
 from torchrl_nsg.modules.hidden_unit_adjustment import HiddenUnitAdjuster
@@ -26,5 +26,6 @@ __all__ = [
     "SigmoidPolicy",
     "SoftmaxPolicy",
     "TDLambdaValueCritic",
+    "as_score_policy",
     "state_from_observation",
 ]

@@ -95,7 +95,7 @@ from torchrl.modules.distributions import MaskedOneHotCategorical, OneHotCategor
 
 from torchrl_nsg.modules.score_policy import ScorePolicy
 
-__all__ = ["ActorScorePolicy"]
+__all__ = ["ActorScorePolicy", "as_score_policy"]
 
 _ONE_HOT = (OneHotCategorical, MaskedOneHotCategorical)
 
@@ -597,3 +597,20 @@ class ActorScorePolicy(ScorePolicy):
         out = vmap(one, in_dims=(0, 0), randomness="different")(params, flat)
         tensordict.update(out.reshape(batch))
         return tensordict
+
+
+def as_score_policy(actor_network: object, name: str = "actor_network") -> ScorePolicy:
+    """The policy a score-based loss works with: a :class:`ScorePolicy` as it is (the flat-θ
+    fast path), a TorchRL ``ProbabilisticTensorDictSequential`` (e.g. a ``ProbabilisticActor``)
+    wrapped in an :class:`ActorScorePolicy` (population of one; ψ by ``torch.func``), anything
+    else refused with a ValueError naming ``name``."""
+    from tensordict.nn import ProbabilisticTensorDictSequential
+
+    if isinstance(actor_network, ScorePolicy):
+        return actor_network
+    if isinstance(actor_network, ProbabilisticTensorDictSequential):
+        return ActorScorePolicy(actor_network)
+    raise ValueError(
+        f"{name}: expected a ScorePolicy or a TorchRL probabilistic actor "
+        f"(ProbabilisticTensorDictSequential), got {type(actor_network).__name__}"
+    )

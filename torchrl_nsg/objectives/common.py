@@ -198,11 +198,11 @@ class StreamingLoss(LossModule):
     def consume(self, tensordict: TensorDictBase) -> list[torch.Tensor | None]:
         """Feed the slice's transitions to :meth:`step` in time order (then :meth:`end_slice`);
         returns the per-step outputs."""
-        trs = read_slice(tensordict, self.tensor_keys, self.actor_network, self._dtype)
-        if not trs:
-            return []
-        self.prepare(trs[0].score.shape[:-1])
-        with torch.no_grad():
+        with torch.no_grad():  # ψ needs no graph: the estimators are not differentiated
+            trs = read_slice(tensordict, self.tensor_keys, self.actor_network, self._dtype)
+            if not trs:
+                return []
+            self.prepare(trs[0].score.shape[:-1])
             outs = [self.step(tr) for tr in trs]
             self.end_slice()
         return outs

@@ -73,6 +73,7 @@ from collections.abc import Callable
 import torch
 
 from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import LinearValueCritic, adopt_saved_shapes
 from torchrl_nsg.objectives.ntd import NTDLoss
@@ -114,6 +115,7 @@ class ExtendedNTDLoss(NTDLoss):
         estimator: str = "gradient",
         **kwargs,
     ) -> None:
+        actor_network = as_score_policy(actor_network)
         if estimator != "gradient":
             raise ValueError(
                 f"estimator: extended NTD (Fig. 3.9) is the gradient estimator, got {estimator!r}"

@@ -42,6 +42,7 @@ from __future__ import annotations
 import torch
 
 from torchrl_nsg._validation import check_in_range
+from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
@@ -100,10 +101,7 @@ class GPOMDPLoss(StreamingLoss):
             raise ValueError(f"baseline: must be one of {list(BASELINES)}, got {baseline!r}")
         self.beta = check_in_range("beta", beta, 0.0, 1.0)
         self.forgetting = check_in_range("forgetting", forgetting, 0.0, 1.0, low_inclusive=False)
-        if not isinstance(actor_network, ScorePolicy):
-            raise ValueError(
-                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
-            )
+        actor_network = as_score_policy(actor_network)
         pop = actor_network.population_shape
         if baseline is None:
             if value_critic is not None:

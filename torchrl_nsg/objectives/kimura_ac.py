@@ -48,6 +48,7 @@ import math
 import torch
 
 from torchrl_nsg._validation import check_in_range, check_positive, per_learner, per_learner_view
+from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
@@ -128,10 +129,7 @@ class KimuraACLoss(StreamingLoss):
     ) -> None:
         super().__init__()
         self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
-        if not isinstance(actor_network, ScorePolicy):
-            raise ValueError(
-                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
-            )
+        actor_network = as_score_policy(actor_network)
         self.lam = per_learner("lam", lam, 0.0, 1.0, actor_network.population_shape)
         lam_v = check_in_range("lam_v", lam_v, 0.0, 1.0)
         alpha_v = check_positive("alpha_v", alpha_v)

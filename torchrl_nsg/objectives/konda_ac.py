@@ -45,6 +45,7 @@ import math
 import torch
 
 from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
@@ -108,10 +109,7 @@ class KondaActorCriticLoss(StreamingLoss):
         lam = check_in_range("lam", lam, 0.0, 1.0)
         forgetting = check_in_range("forgetting", forgetting, 0.0, 1.0)
         ridge = check_positive("ridge", ridge, allow_zero=True)
-        if not isinstance(actor_network, ScorePolicy):
-            raise ValueError(
-                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
-            )
+        actor_network = as_score_policy(actor_network)
         pop = actor_network.population_shape
         value_critic = resolve_value_critic(
             actor_network,

@@ -164,6 +164,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_nsg._validation import check_in_range
+from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import adopt_saved_shapes
 from torchrl_nsg.objectives.common import StreamingLoss, Transition, read_slice
@@ -293,10 +294,7 @@ class NACLoss(StreamingLoss):
             if angle is None
             else check_in_range("angle", angle, 0.0, math.pi, low_inclusive=False)
         )
-        if not isinstance(actor_network, ScorePolicy):
-            raise ValueError(
-                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
-            )
+        actor_network = as_score_policy(actor_network)
         if feature_map is None and len(actor_network.feature_shape) != 1:
             raise ValueError(
                 "feature_map: required when the observation is not a feature vector (NAC's "

@@ -62,6 +62,7 @@ import math
 import torch
 
 from torchrl_nsg._validation import check_in_range, check_positive, per_learner, per_learner_view
+from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
@@ -139,10 +140,7 @@ class NTDLoss(StreamingLoss):
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator: must be one of {list(ESTIMATORS)}, got {estimator!r}")
         self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
-        if not isinstance(actor_network, ScorePolicy):
-            raise ValueError(
-                f"actor_network: expected a ScorePolicy, got {type(actor_network).__name__}"
-            )
+        actor_network = as_score_policy(actor_network)
         pop = actor_network.population_shape
         self.lam_w = per_learner("lam_w", lam_w, 0.0, 1.0, pop)
         self.beta = per_learner("beta", beta, 0.0, 1.0, pop)
