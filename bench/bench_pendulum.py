@@ -17,7 +17,9 @@ Part 1, env steps (torques from a fixed random table, no policy; about a third c
 Part 2, fig 3.7's NTD learner (``conf/fig3_7.yaml``, population of ``--learners`` = 30, after
 the warm-up, i.e. with policy updates), cost per step:
 
-* ``learner today`` — the loop body of ``torchrl_nsg.experiments.pendulum.train_setting``
+* ``learner run_online`` — the pendulum runner's step now (``run_online`` + the divergence
+  hook of ``train_setting``);
+* ``learner today`` — the step before the runner, kept in this file as the reference
   (``env.step(policy(td))``, ``NTDLoss``, SGD with per-learner α_θ, divergence checks,
   ``step_mdp``): the figure's cost today, episodes/s = 1 / (1000 · step);
 * ``env+policy today`` — ``policy(td)`` + ``env.step`` + ``step_mdp`` + ``policy.score`` (the
@@ -167,10 +169,12 @@ def build_fig37_ntd(runs: int):
 
 
 def loop_learner_today(state, steps: int) -> None:
-    """train_setting's inner loop body with learn = True (no adjuster, no extended NTD)."""
-    from torchrl_nsg.experiments.pendulum import _policy_step
-
-    cfg, (env, policy, loss, opt, _adjuster, alpha_theta) = state
+    """The pendulum runner's step before the per-step runner: the TorchRL face per step
+    (``env.step(policy(td))``, ``NTDLoss`` on a T = 1 slice, SGD on ``loss_actor`` with the
+    gradient scaled per learner by α_θ, the divergence checks), as it stood in
+    ``train_setting``; kept here as the reference of the speed-up."""
+    cfg, (env, policy, loss, _adjuster, alpha_theta) = state
+    opt = torch.optim.SGD(policy.parameters(), lr=1.0)
     R = alpha_theta.shape[0]
     alive = torch.ones(R, dtype=torch.bool)
     good = policy.theta.detach().clone()
@@ -181,7 +185,12 @@ def loop_learner_today(state, steps: int) -> None:
             td = env.step(policy(td))
         out = loss(td.unsqueeze(-1))
         reward_sum += td["next", "reward"].squeeze(-1)
-        bad = _policy_step(loss, out, opt, policy, alpha_theta * alive)
+        bad = out["diverged"].clone()
+        opt.zero_grad(set_to_none=False)
+        out["loss_actor"].backward()
+        with torch.no_grad():
+            policy.theta.grad.mul_((alpha_theta * alive).unsqueeze(-1))
+        opt.step()
         bad |= ~torch.isfinite(policy.theta.detach()).all(-1)
         bad |= policy.theta.detach().abs().amax(-1) > cfg.theta_limit
         new = bad & alive
@@ -191,6 +200,34 @@ def loop_learner_today(state, steps: int) -> None:
                 alive &= ~new
             good = torch.where(alive.unsqueeze(-1), policy.theta.detach(), good)
         td = step_mdp(td, keep_other=True)
+
+
+def loop_learner_runner(state, steps: int) -> None:
+    """The pendulum runner's step now: :func:`torchrl_nsg.training.run_online` with the same
+    per-step divergence checks in its ``on_step`` hook (as ``train_setting`` does)."""
+    from torchrl_nsg.training import run_online
+
+    cfg, (env, policy, loss, _adjuster, alpha_theta) = state
+    R = alpha_theta.shape[0]
+    alive = torch.ones(R, dtype=torch.bool)
+    good = policy.theta.detach().clone()
+    reward_sum = torch.zeros(R, dtype=DTYPE)
+    theta = policy.theta
+
+    def on_step(t, tr):
+        nonlocal good
+        reward_sum.add_(tr.reward)
+        bad = ~torch.isfinite(loss.direction()).all(-1)
+        bad |= ~torch.isfinite(theta).all(-1)
+        bad |= theta.abs().amax(-1) > cfg.theta_limit
+        new = bad & alive
+        if bool(new.any()):
+            theta[new] = good[new]
+            alive.logical_and_(~new)
+        good = torch.where(alive.unsqueeze(-1), theta, good)
+        return new
+
+    run_online(env, loss, steps=steps, lr=alpha_theta, on_step=on_step)
 
 
 def loop_env_policy_today(state, steps: int) -> None:
@@ -218,6 +255,7 @@ def learner_part(args) -> None:
     R = args.learners
     setups = {
         ("learner today", R): (loop_learner_today, (build_fig37_ntd(R),)),
+        ("learner run_online", R): (loop_learner_runner, (build_fig37_ntd(R),)),
         ("env+policy today", R): (loop_env_policy_today, (build_fig37_ntd(R),)),
         ("env+policy fast", R): (loop_env_policy_fast, (build_fig37_ntd(R),)),
     }
@@ -235,6 +273,10 @@ def learner_part(args) -> None:
         env.step_tensors(torch.zeros(R, 1, dtype=DTYPE))
         compile_s = time.perf_counter() - t0
         setups[("env+policy fast compiled", R)] = (loop_env_policy_fast, (comp_state,))
+        run_state = build_fig37_ntd(R)
+        run_state[1][0]._set(validate=False)
+        run_state[1][0].compile()  # the same cached kernel as above (same parameters, shape)
+        setups[("learner run_online compiled", R)] = (loop_learner_runner, (run_state,))
     times = run_interleaved(setups, args)
     per = {k: times[(k, R)] / args.steps for k, _ in setups}
     today, part = per["learner today"], per["env+policy today"]
@@ -254,10 +296,21 @@ def learner_part(args) -> None:
             p = today - part + t
             proj = f"{p * 1e6:>8.0f} ({today / p:.2f}x)"
         print(f"{k:<28}{t * 1e6:>10.0f}{ratio:>22}{proj:>20}")
+    runner = per["learner run_online"]
     print(
         f"today: {1 / (1000 * today):.3f} episodes/s for the population of {R} "
         f"(1000 steps per episode); env+policy is {part / today:.0%} of the step"
     )
+    print(
+        f"run_online: {1 / (1000 * runner):.3f} episodes/s: {today / runner:.2f}x the "
+        "episodes per second of the TorchRL-face loop (same env, policy, loss and checks)"
+    )
+    if "learner run_online compiled" in per:
+        comp = per["learner run_online compiled"]
+        print(
+            f"run_online, compiled env kernel: {1 / (1000 * comp):.3f} episodes/s: "
+            f"{today / comp:.2f}x the TorchRL-face loop"
+        )
 
 
 def run_interleaved(setups, args) -> dict:

@@ -267,13 +267,18 @@ class NTDLoss(StreamingLoss):
     def _step_size(self, psi_t: torch.Tensor) -> torch.Tensor:
         if not self.normalize_step:
             return self.step_size  # α_w, set by prepare()
-        rho = self.norm_forgetting
-        self.psi_norm_sum.mul_(rho).add_(self._mean(psi_t.norm(dim=-1), 0))
-        self.psi_norm_count.mul_(rho).add_(1.0)
-        m = self.psi_norm_sum / self.psi_norm_count
+        rho, b = self.norm_forgetting, self._buffers
+        total, count, step_size = b["psi_norm_sum"], b["psi_norm_count"], b["step_size"]
+        norm = torch.linalg.vector_norm(psi_t, dim=-1)
+        if rho != 1.0:
+            total.mul_(rho)
+            count.mul_(rho)
+        total.add_(self._mean(norm, 0))
+        count.add_(1.0)
+        m = total / count
         alpha = torch.where(m > 0, self.alpha_w / m.clamp_min(torch.finfo(m.dtype).tiny), 0.0)
-        self.step_size.copy_(alpha)
-        return self.step_size
+        step_size.copy_(alpha)
+        return step_size
 
     def _gradient_step(
         self,
