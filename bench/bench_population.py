@@ -3,7 +3,7 @@
 Each of the N learners has its own 20-state random MDP (thesis ch. 5.5.1, ``random_mdp``) and its
 own θ; one learner-step is: sample a ~ π(·|s) (policy forward), env step, and the score
 ψ = ∇θ ln π(a|s) (``policy.score``). The population is a leading batch dim, so the cost of a step
-should grow much more slowly than N (DESIGN.md, *Populations*).
+should grow much more slowly than N (docs/design.md#population-convention).
 
 Loops measured (all TorchRL-conventional, same work per step):
 

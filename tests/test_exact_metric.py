@@ -41,7 +41,7 @@ def test_sgd_step_is_exact_direction(metric, key, coordinates):
 
 def test_logit_coordinates_solve_accurately_near_saturation():
     """Near-saturated policies (|logits| up to 30): F·w = ∇R holds to 1e-8 relative in θ-space
-    when solved in logit coordinates (DESIGN.md: natural-gradient solves near saturation)."""
+    when solved in logit coordinates (docs/design.md#natural-gradient-solves-near-saturation)."""
     m = random_mdp(10, batch_shape=(20,), generator=torch.Generator().manual_seed(5))
     g = torch.Generator().manual_seed(6)
     logits = 30 * (2 * torch.rand(20, 10, generator=g, dtype=torch.float64) - 1)

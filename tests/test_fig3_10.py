@@ -39,7 +39,7 @@ def test_alpha_b_zero_is_ntd(tmp_path):
     ntd = [r for r in rows if r["algo"] == "ntd"]
     for a, b in zip(ext, ntd, strict=True):
         assert a["theta1_mean"] == b["theta1_mean"] and a["w2_mean"] == b["w2_mean"]
-    # step 0: θ at the starts, R(0) = 32/35 (DESIGN.md)
+    # step 0: θ at the starts, R(0) = 32/35 (docs/design.md#three-state-mdp)
     assert float(rows[0]["theta1_mean"]) == 0.0
     assert abs(float(rows[0]["R_mean"]) - 32 / 35) < 1e-6
     assert summary["npg_variance"]["ntd"] > 0

@@ -60,7 +60,7 @@ def test_kakade_two_state_closed_form():
     # a few float64 operations on O(1) numbers on either side: 1e-14 is tens of ulps
     assert abs(d[0].item() - d1) < 1e-14 and abs(d[1].item() - (1 - d1)) < 1e-14
     assert abs(out["average_reward"].item() - R0) < 1e-14
-    # DESIGN.md: θ0 makes the reward-2 state rare, d ≈ (0.82, 0.18)
+    # docs/design.md#kakade-two-state-mdp: θ0 makes the reward-2 state rare, d ≈ (0.82, 0.18)
     assert abs(d[0].item() - 0.82) < 5e-3
     assert abs(R0 - 0.693611) < 1e-6
     # range (0, 2), the optimum has θ1 small and θ2 large

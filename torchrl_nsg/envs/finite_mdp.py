@@ -3,7 +3,7 @@
 :class:`FiniteMDPEnv` runs ``prod(batch_size)`` independent Markov chains of a finite MDP (thesis
 ch. 2.1: states S, actions A, transition probabilities p(s'|s, a), rewards r(s, a, s')) in one
 tensor step. Every chain may share one MDP or have its own, so that a population of learners
-(DESIGN.md, *Populations*) each acting in its own random MDP is one environment.
+(docs/design.md#population-convention) each acting in its own random MDP is one environment.
 
 The task is continuing (average-reward setting, eq 2.6): ``done`` and ``terminated`` are always
 ``False``; they exist only because TorchRL requires the entries.

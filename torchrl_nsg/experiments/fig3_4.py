@@ -35,7 +35,7 @@ NAC/NTD wall-time ratio (the subspace solve's own cost is reported beside it).
 Figure 3.4 is the success rate per n; figure 3.5 (a) the computational time and (b) the time
 steps to success, over the successful runs only.
 
-**Readings taken** (DESIGN.md, "Fig 3.4/3.5 success criterion"):
+**Readings taken** (docs/design.md#success-criterion-with-redundant-features):
 
 - The printed θ̃ᵢ = ln π(self|sᵢ) / ln π(cross|sᵢ) is a ratio of two negative numbers, always
   positive, so "θ̃₁ < 0" could never hold. We use the log-odds

@@ -23,7 +23,7 @@ Readings taken:
   (``lams``; 1 is refused with a message naming the field).
 * **Start state.** Every chain starts from its stationary distribution (the thesis does not say);
   the estimator sees one transition per step and per run, β = 1, the critic's + sign
-  (DESIGN.md, slip 2).
+  (docs/design.md#lslsd-slip-2).
 * **Relative error of a run** before the critic has any well-posed estimate is still defined
   (Ω starts at 0: error 1); the population mean is reported, and the median in the CSV.
 
