@@ -111,8 +111,9 @@ def test_fisher_matrices_match_definitions(any_case):
 
 
 def test_natural_gradients_solve_their_equations(any_case):
-    """Kakade's NPG solves F̄_a w = ∇R and NSG solves F_sa w = ∇R to 1e-8 (the bar of docs/design.md#natural-gradient-solves-near-saturation), and
-    both agree with a direct LU solve where the metric is well conditioned."""
+    """Kakade's NPG solves F̄_a w = ∇R and NSG solves F_sa w = ∇R to 1e-8 (the bar of
+    docs/design.md#natural-gradient-solves-near-saturation), and both agree with a direct LU
+    solve where the metric is well conditioned."""
     out = _analyze(any_case)
     assert out["kakade_residual"] < 1e-8
     assert out["nsg_residual"] < 1e-8
@@ -583,8 +584,9 @@ SATURATED = [(6, 0), (8, 0), (8, 5), (8, 2), (8, 4)]
 @pytest.mark.parametrize("n_states,seed", SATURATED)
 def test_saturated_policy_against_high_precision(n_states, seed):
     """Near-deterministic policies (logits ±20…±40): ∇R in θ and logit coordinates, and Kakade's
-    NPG and NSG solved in logit coordinates u = Φθ (the way docs/design.md#natural-gradient-solves-near-saturation prescribes for square
-    features), to 1e-12 against mpmath at 50 digits."""
+    NPG and NSG solved in logit coordinates u = Φθ (the way
+    docs/design.md#natural-gradient-solves-near-saturation prescribes for square features), to
+    1e-12 against mpmath at 50 digits."""
     pytest.importorskip("mpmath")
     from exact_helpers import logit_score, mp_logit_reference
 

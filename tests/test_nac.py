@@ -214,7 +214,8 @@ ANGLE = math.pi / 180  # Table 3.3's ε
 
 
 def test_machine_epsilon_cutoff_stops_learning():
-    """The fault of docs/design.md#nac-pseudo-inverse-cutoff, reproduced at n = 100 with Peters' angle criterion (Table 3.3:
+    """The fault of docs/design.md#nac-pseudo-inverse-cutoff, reproduced at n = 100 with Peters'
+    angle criterion (Table 3.3:
     ε = π/180, β = .999, λ = 0; one chain per learner, a candidate every 20 steps, α_θ = 0.02;
     2000 steps). With the 1e-10 cutoff the rank stays 4, most candidates pass and R rises; with
     numpy's 1e-15 the accumulated rounding noise is inverted (rank ~100), ŵ's direction jumps and

@@ -102,8 +102,8 @@ def _uniform(gen, shape, low, high):
 def kakade_two_state() -> FiniteMDP:
     """Kakade's (2002) two-state MDP (thesis fig 3.2, fig 5.1).
 
-    Action 0 = *self* (stay), action 1 = *cross* (switch), deterministic. Rewards (docs/design.md#kakade-two-state-mdp's
-    reading, the one that produces the plateau): self at s₁ (index 0) pays 1, self at s₂ (index 1)
+    Action 0 = *self* (stay), action 1 = *cross* (switch), deterministic. Rewards (the reading
+    of docs/design.md#kakade-two-state-mdp, the one that produces the plateau): self at s₁ (index 0) pays 1, self at s₂ (index 1)
     pays 2, cross pays 0. One-hot features, θ0 = [1.4, −2.2], so π(self|s) = σ(θ_s) and
     d(θ0) ≈ (0.82, 0.18): the reward-2 self-loop sits on the rare state. The optimum R = 2 has θ₁
     small and θ₂ large.
@@ -268,7 +268,8 @@ def gamma_trap_three_state(
 ) -> FiniteMDP:
     """The 3-state MDP of fig 4.2, where a discounted method needs γ² + γ > 2c/(2 − c).
 
-    Reconstruction (see docs/design.md#gamma-trap-mdp): the 3-state torus of :func:`torus` (q_s ~ U(q_range)), with
+    Reconstruction (see docs/design.md#gamma-trap-mdp): the 3-state torus of :func:`torus`
+    (q_s ~ U(q_range)), with
     rewards on directed edges 0→1: −c, 1→2: +2, 2→0: −c, each reverse edge the negative
     (1→0: +c, 2→1: −2, 0→2: +c), self-loops 0, all divided by Z(c) so that max_θ R(θ) = 1. Moving
     R (action 0) everywhere earns (2 − 2c)/3 per step before normalization and is optimal, but its

@@ -389,8 +389,8 @@ class LSTDLambdaValueCritic(LinearValueCritic):
     * n := βn + 1 (the effective sample count Σβᵏ, a diagnostic),
 
     each increment averaged over the chains of one learner. The trace itself is not forgotten
-    (β only on the statistics, as docs/design.md#forgetting prescribes for all least-squares critics; at λ = 0 the
-    placements coincide). β = 1 is plain LSTD(λ); β < 1 lets the statistics follow a changing
+    (β only on the statistics, as docs/design.md#forgetting prescribes for all least-squares
+    critics; at λ = 0 the placements coincide). β = 1 is plain LSTD(λ); β < 1 lets the statistics follow a changing
     policy.
 
     **Solve.** v = (A + ϱI)⁻¹ b with a fixed absolute ridge ϱ = ``ridge`` (default 1e-8). It makes
