@@ -99,6 +99,21 @@ class ExtendedNTDLoss(NTDLoss):
 
     Output keys: those of :class:`NTDLoss`, plus ``baseline_criterion`` ĉ(π) ``[*pop]`` (NaN
     before any step) and ``baseline_parameter`` b ``[*pop, e]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import ExtendedNTDLoss
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> loss = ExtendedNTDLoss(policy, gamma=0.9, alpha_w=0.1, alpha_b=0.1)
+        >>> out = loss(td)
+        >>> out["baseline_parameter"].shape, round(out["loss_actor"].item(), 4)
+        (torch.Size([3, 2]), -0.1101)
     """
 
     def __init__(

@@ -84,6 +84,28 @@ class GPOMDPLoss(StreamingLoss):
     ``gradient_norm`` ``[*pop]``, ``diverged`` ``[*pop]`` (Δ not finite: that learner's actor
     step is zero, the others are unaffected), ``exact_gradient`` ``[*pop, d]`` and
     ``angle_to_exact`` ``[*pop]`` (degrees), only after :meth:`set_exact_reference`.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import GPOMDPLoss
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> loss = GPOMDPLoss(policy, beta=0.9)  # value baseline: an LSTD(0) critic
+        >>> out = loss(td)
+        >>> out["gradient_estimate"].shape, round(out["loss_actor"].item(), 4)
+        (torch.Size([3, 2]), -0.2769)
+        >>> from torchrl_nsg.training import run_online  # per step: θ := θ + αΔ after each one
+        >>> g = torch.Generator().manual_seed(1)
+        >>> rec = run_online(
+        ...     env, loss, steps=100, lr=0.1, generator=g, record={"theta": lambda: policy.theta}
+        ... )
+        >>> rec["theta"].shape, rec["diverged"].tolist()  # θ before every step and after the last
+        (torch.Size([101, 3, 2]), [False, False, False])
     """
 
     def __init__(

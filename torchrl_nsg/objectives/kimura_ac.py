@@ -114,6 +114,21 @@ class KimuraACLoss(StreamingLoss):
     ``td_error`` mean δ_v of the slice ``[*pop]`` (NaN when nothing was consumed), ``diverged``
     ``[*pop]`` (the direction is not finite: that learner's actor step is zero). The last
     slice's ḡ is also :meth:`direction` ``()``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import KimuraACLoss
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> loss = KimuraACLoss(policy, gamma=0.9, lam=0.9)
+        >>> out = loss(td)
+        >>> out["direction"].shape, round(out["loss_actor"].item(), 4)
+        (torch.Size([3, 2]), -0.7757)
     """
 
     def __init__(

@@ -91,6 +91,23 @@ class KondaActorCriticLoss(StreamingLoss):
     of the slice) ``[*pop]``, ``diverged`` ``[*pop]`` (ĝ not finite or the last compatible solve
     failed, e.g. on non-finite data: zero actor step for that learner only), ``exact_gradient``
     ``[*pop, d]`` and ``angle_to_exact`` ``[*pop]`` (degrees), after :meth:`set_exact_reference`.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import KondaActorCriticLoss
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> loss = KondaActorCriticLoss(policy, gamma=0.9)
+        >>> out = loss(td)
+        >>> out["gradient_estimate"].shape, out["compatible_weights"].shape
+        (torch.Size([3, 2]), torch.Size([3, 2]))
+        >>> round(out["loss_actor"].item(), 4)
+        -0.2769
     """
 
     def __init__(

@@ -246,6 +246,21 @@ class NACLoss(StreamingLoss):
     ``value_weights`` and ``rank`` are those of the last candidate, passed or not),
     ``diverged`` ``[*pop]`` (A, b or ŵ not finite: that learner's actor step is zero and the
     others are unaffected).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import NACLoss
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> loss = NACLoss(policy, gamma=0.9, beta=0.999)  # a solve after every step
+        >>> out = loss(td)
+        >>> out["npg_estimate"].shape, out["n_updates"].tolist(), out["updated"].all().item()
+        (torch.Size([3, 2]), [2, 2, 2], True)
     """
 
     def __init__(

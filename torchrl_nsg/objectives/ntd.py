@@ -116,6 +116,25 @@ class NTDLoss(StreamingLoss):
     nothing was consumed), ``step_size`` the α_w of the last step ``[*pop]``, ``diverged``
     ``[*pop]`` (bool: ŵ is not finite; that learner's actor step is zero, the others are
     unaffected — every recursion is per learner).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import NTDLoss
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> loss = NTDLoss(policy, gamma=0.9, alpha_w=0.1)
+        >>> out = loss(td)
+        >>> out["npg_estimate"].shape, round(out["loss_actor"].item(), 4)
+        (torch.Size([3, 2]), -0.1103)
+        >>> out["loss_actor"].backward()
+        >>> torch.optim.SGD(policy.parameters(), lr=0.1).step()  # θ := θ + α_θ ŵ
+        >>> [round(x, 4) for x in policy.theta[1].tolist()]  # θ0 = [1.4, -2.2]
+        [1.4039, -2.2]
     """
 
     def __init__(
