@@ -206,6 +206,18 @@ class FiniteMDPEnv(EnvBase):
     drawn for all chains at once by inverting a precomputed cumulative table of P with one uniform
     draw per chain. ``_reset`` in the reset tensordict (shape ``[*batch, 1]``) resets only the
     selected chains; a ``_step`` mask steps only the selected chains.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> env = FiniteMDPEnv.from_mdp(kakade_two_state(), batch_size=(3,), seed=0)  # 3 chains
+        >>> td = env.rollout(5)  # random actions
+        >>> td.shape, td["observation"].shape, td["next", "reward"].shape
+        (torch.Size([3, 5]), torch.Size([3, 5, 2]), torch.Size([3, 5, 1]))
+        >>> obs = env.reset_tensors()  # the plain-tensor face used by training.run_online
+        >>> obs, reward, done, terminated = env.step_tensors(torch.tensor([0, 1, 0]))
+        >>> env.state.tolist(), reward.shape
+        ([1, 0, 1], torch.Size([3]))
     """
 
     batch_locked = True

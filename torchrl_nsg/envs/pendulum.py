@@ -239,6 +239,17 @@ class PendulumSwingUpEnv(EnvBase):
     draws, rotation and step counting as :meth:`reset`/:meth:`step` but take and return plain
     tensors (no TensorDict, no spec bookkeeping); :meth:`_step` and :meth:`_reset` call the same
     code, so the two paths agree bit for bit (tests/test_pendulum_env.py).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import PendulumSwingUpEnv
+        >>> env = PendulumSwingUpEnv(batch_size=(2,), seed=0)  # hanging down at rest
+        >>> push = torch.full((2, 1), 5.0, dtype=torch.float64)  # the full torque u_max
+        >>> td = env.rollout(3, lambda td: td.set("action", push))
+        >>> td.shape, td["observation"].shape, td["next", "step_count"][:, -1].tolist()
+        (torch.Size([2, 3]), torch.Size([2, 3, 3]), [[3], [3]])
+        >>> [round(v, 4) for v in td["next", "state"][0, -1].tolist()]  # [x ∈ (−π, π], ẋ] at 0.06 s
+        [-3.1326, 0.2981]
     """
 
     batch_locked = True

@@ -249,6 +249,18 @@ class SigmoidPolicy(FinitePolicy):
 
     Features ``φ(s)`` have shape ``[n]``. Scores: ψ(s, a₀) = (1 − π(a₀|s)) φ(s) and
     ψ(s, a₁) = −π(a₀|s) φ(s). This is the thesis's policy for every finite MDP (ch. 3, 4, 5).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> policy = SigmoidPolicy(2, theta0=torch.tensor([1.4, -2.2], dtype=torch.float64))
+        >>> phi = torch.eye(2, dtype=torch.float64)  # one-hot features of 2 states
+        >>> pi, psi = policy.table(phi)  # π [S, A], ψ [S, A, d] for the exact layer
+        >>> pi.shape, psi.shape, [round(p, 4) for p in pi[:, 0].tolist()]  # π(a₀|s) = σ(θ_s)
+        (torch.Size([2, 2]), torch.Size([2, 2, 2]), [0.8022, 0.0998])
+        >>> a, psi = policy.sample_with_score(phi, torch.Generator().manual_seed(0))
+        >>> a.tolist(), psi.shape
+        ([1, 1], torch.Size([2, 2]))
     """
 
     n_actions = 2
@@ -293,6 +305,16 @@ class SoftmaxPolicy(FinitePolicy):
     """Softmax (Gibbs) policy on per-action features: π(a|s) ∝ exp(θᵀφ(s, a)).
 
     Features ``φ(s, ·)`` have shape ``[A, n]``; ψ(s, a) = φ(s, a) − Σ_b π(b|s) φ(s, b).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.modules import SoftmaxPolicy
+        >>> policy = SoftmaxPolicy(3, 2, population_shape=(4,))  # 4 learners, 3 actions, θ ∈ ℝ²
+        >>> g = torch.Generator().manual_seed(0)
+        >>> phi = torch.randn(4, 5, 3, 2, dtype=torch.float64, generator=g)  # 5 states per learner
+        >>> a, psi = policy.sample_with_score(phi, g)
+        >>> a.shape, psi.shape, round(policy.probs(phi)[0, 0, 0].item(), 4)  # θ0 = 0: uniform
+        (torch.Size([4, 5]), torch.Size([4, 5, 2]), 0.3333)
     """
 
     def __init__(self, n_actions: int, n_features: int, **kwargs) -> None:

@@ -90,6 +90,22 @@ class GaussianMLPPolicy(ScorePolicy):
 
     Shapes: ``observation [*population, *rest, n_inputs]``, ``action [*population, *rest, 1]``,
     µ, σ, ln π ``[*population, *rest]``, ψ and ∇θµ, ∇θσ ``[*population, *rest, d]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import PendulumSwingUpEnv
+        >>> from torchrl_nsg.modules import GaussianMLPPolicy
+        >>> g = torch.Generator().manual_seed(0)
+        >>> policy = GaussianMLPPolicy(3, 10, population_shape=(4,), generator=g)  # 4 learners
+        >>> env = PendulumSwingUpEnv(batch_size=(4,), seed=0)  # one pendulum each
+        >>> obs = env.reset_tensors()  # [ẋ, sin x, cos x] [4, 3]
+        >>> with torch.no_grad():
+        ...     u, psi = policy.sample_with_score(obs, g)
+        >>> u.shape, psi.shape, policy.n_params  # d = 10·(3 + 1) + 2·(10 + 1)
+        (torch.Size([4, 1]), torch.Size([4, 62]), 62)
+        >>> obs, reward, done, terminated = env.step_tensors(u)
+        >>> obs.shape, reward.shape
+        (torch.Size([4, 3]), torch.Size([4]))
     """
 
     def __init__(

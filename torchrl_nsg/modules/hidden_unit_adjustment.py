@@ -118,6 +118,17 @@ class HiddenUnitAdjuster(nn.Module):
     (c₋₁), ``c`` (running sum of the current block), and the counters ``units_added``,
     ``capacity_hits``, ``nonfinite_blocks`` (long). See the module docstring for the rule and the
     readings of the printed algorithm.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.modules import GaussianMLPPolicy, HiddenUnitAdjuster
+        >>> g = torch.Generator().manual_seed(0)
+        >>> policy = GaussianMLPPolicy(3, 2, max_hidden=4, population_shape=(2,), generator=g)
+        >>> adj = HiddenUnitAdjuster(k=1, c_max=1.0, chi_max=1, e_max=10, population_shape=(2,))
+        >>> for c in (2.0, 3.0):  # learner 0: ĉ rises χ_max + 1 times; learner 1: ĉ falls
+        ...     add = adj.step(torch.tensor([c, 1.0 / c], dtype=torch.float64))
+        >>> add.tolist(), adj.apply(policy, add).tolist(), policy.n_active.tolist()
+        ([True, False], [True, False], [3, 2])
     """
 
     def __init__(

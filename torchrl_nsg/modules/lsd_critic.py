@@ -202,6 +202,21 @@ class LSDCritic(nn.Module):
     (rank-two phase), ``subspace [*pop]`` (low-rank updates on a rank-deficient span), and the
     schedule ``next_check``, ``check_gap``, ``failed_at`` (step of the last failed check) and
     ``solved_at`` (step of the last accumulate-phase solve), all ``[*pop]`` int64.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import LSDCritic, SigmoidPolicy
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(20, policy)  # a slice [3, 20]; observation = one-hot φ(s)
+        >>> td["score"] = policy.score(td["observation"], td["action"]).detach()  # ψ_t [3, 20, 2]
+        >>> critic = LSDCritic(2, 2, lam=0.5, population_shape=(3,))  # e = 2 features, d = 2 params
+        >>> omega = critic.update(td)  # Ω [*pop, e, d]
+        >>> omega.shape, critic(td["observation"]).shape  # ∇θ ln d(s) ≈ Ωᵀφ(s) at every step
+        (torch.Size([3, 2, 2]), torch.Size([3, 20, 2]))
     """
 
     c: torch.Tensor

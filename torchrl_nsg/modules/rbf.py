@@ -65,6 +65,15 @@ class NormalizedRBF(nn.Module):
     ``forward(state [*batch, 2]) -> [*batch, n_features]``; :meth:`from_observation` takes the
     observation ``[*batch, 3]`` instead. Buffers: ``centers [n_features, 2]`` (x, ẋ),
     ``widths [2]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.modules import NormalizedRBF
+        >>> rbf = NormalizedRBF((5, 5))  # 25 features
+        >>> state = torch.tensor([[3.1416, 0.0], [0.0, 2.0]], dtype=torch.float64)  # [x, ẋ]
+        >>> phi = rbf(state)
+        >>> phi.shape, [round(s, 4) for s in phi.sum(-1).tolist()], phi.argmax(-1).tolist()
+        (torch.Size([2, 25]), [1.0, 1.0], [2, 12])
     """
 
     def __init__(

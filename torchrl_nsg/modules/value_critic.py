@@ -356,6 +356,20 @@ class TDLambdaValueCritic(LinearValueCritic):
         Others: see :class:`LinearValueCritic`.
 
     Cost O(e) per step and chain.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import TDLambdaValueCritic, SigmoidPolicy
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(20, policy)  # a slice [3, 20]; observation = one-hot φ(s)
+        >>> critic = TDLambdaValueCritic(2, alpha_v=0.5, gamma=0.9, lam=0.5, population_shape=(3,))
+        >>> delta = critic.update(td)  # TD errors δ_v, one per step
+        >>> delta.shape, critic.v.shape, round(critic.v[0, 0].item(), 4)
+        (torch.Size([3, 20]), torch.Size([3, 2]), 2.3841)
     """
 
     def __init__(self, n_features: int, *, alpha_v: float, gamma: float, **kwargs) -> None:
@@ -404,6 +418,20 @@ class LSTDLambdaValueCritic(LinearValueCritic):
     update, O(e²) per step); ``solve="step"`` solves after every step, so that a caller that
     reads V̂ step by step (e.g. :class:`~torchrl_nsg.objectives.NTDLoss`) sees the per-step
     algorithm whatever the slice length (O(e³) per step: only when asked for).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import LSTDLambdaValueCritic, SigmoidPolicy
+        >>> mdp = kakade_two_state()
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> _ = torch.manual_seed(0)
+        >>> td = env.rollout(20, policy)  # a slice [3, 20]; observation = one-hot φ(s)
+        >>> critic = LSTDLambdaValueCritic(2, gamma=0.9, population_shape=(3,))
+        >>> delta = critic.update(td)  # accumulates A, b, then solves v = (A + ϱI)⁻¹b
+        >>> critic.v.shape, [round(v, 4) for v in critic.v[0].tolist()]
+        (torch.Size([3, 2]), [7.1066, 6.3959])
     """
 
     def __init__(
