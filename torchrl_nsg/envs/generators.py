@@ -103,10 +103,10 @@ def kakade_two_state() -> FiniteMDP:
     """Kakade's (2002) two-state MDP (thesis fig 3.2, fig 5.1).
 
     Action 0 = *self* (stay), action 1 = *cross* (switch), deterministic. Rewards (the reading
-    of docs/design.md#kakade-two-state-mdp, the one that produces the plateau): self at s₁ (index 0) pays 1, self at s₂ (index 1)
-    pays 2, cross pays 0. One-hot features, θ0 = [1.4, −2.2], so π(self|s) = σ(θ_s) and
-    d(θ0) ≈ (0.82, 0.18): the reward-2 self-loop sits on the rare state. The optimum R = 2 has θ₁
-    small and θ₂ large.
+    of docs/design.md#kakade-two-state-mdp, the one that produces the plateau): self at s₁
+    (index 0) pays 1, self at s₂ (index 1) pays 2, cross pays 0. One-hot features,
+    θ0 = [1.4, −2.2], so π(self|s) = σ(θ_s) and d(θ0) ≈ (0.82, 0.18): the reward-2 self-loop
+    sits on the rare state. The optimum R = 2 has θ₁ small and θ₂ large.
     """
     P = torch.zeros(2, 2, 2, dtype=DTYPE)
     P[0, 0, 0] = P[1, 0, 1] = 1.0  # self

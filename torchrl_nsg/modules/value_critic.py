@@ -404,8 +404,8 @@ class LSTDLambdaValueCritic(LinearValueCritic):
 
     each increment averaged over the chains of one learner. The trace itself is not forgotten
     (β only on the statistics, as docs/design.md#forgetting prescribes for all least-squares
-    critics; at λ = 0 the placements coincide). β = 1 is plain LSTD(λ); β < 1 lets the statistics follow a changing
-    policy.
+    critics; at λ = 0 the placements coincide). β = 1 is plain LSTD(λ); β < 1 lets the
+    statistics follow a changing policy.
 
     **Solve.** v = (A + ϱI)⁻¹ b with a fixed absolute ridge ϱ = ``ridge`` (default 1e-8). It makes
     the early statistics solvable (before every state has been visited A is singular: unvisited
