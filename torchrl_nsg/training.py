@@ -208,6 +208,8 @@ def run_online(
     log_prefix: str = "",
     progress: bool | tqdm = False,
     desc: str | None = None,
+    compile: bool = False,
+    chunk: int = 16,
 ) -> dict[str, torch.Tensor]:
     """Per-step online learning: ``steps`` transitions, θ := θ + α·direction after each.
 
@@ -233,6 +235,16 @@ def run_online(
         checkpoint_path, checkpoint_every, config, resume: as :func:`train_online`.
         logger, log_every, log_prefix: the population mean of every recorded value is logged.
         progress, desc: a tqdm bar.
+        compile, chunk: with ``compile=True``, ``chunk`` = K consecutive steps run as one
+            ``torch.compile``d graph (inductor; :mod:`torchrl_nsg._compiled`), with the
+            chunk's uniforms drawn up front (one ``torch.rand`` for the policy's from
+            ``generator``, one from the env's generator); a chunk ends at every record and
+            checkpoint step. Same process, other random bits than the eager default: a
+            compiled run does not reproduce an eager run's numbers (given the same uniforms it
+            does, to rounding). Needs an env with ``step_uniforms`` (a continuing
+            :class:`~torchrl_nsg.envs.FiniteMDPEnv`); the first call of a setting compiles
+            (tens of seconds); a loss that does not trace into one graph runs eagerly with a
+            warning.
 
     Returns:
         ``{"step": [K], name: [K, ...], "diverged": [*pop]}`` — ``diverged`` marks the learners
@@ -264,6 +276,11 @@ def run_online(
     if max_abs_theta is not None and not float(max_abs_theta) > 0:
         raise ValueError(f"max_abs_theta: must be a positive number or None, got {max_abs_theta!r}")
     checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
+    chunk = check_int("chunk", chunk, 1, strict=False)
+    if compile:
+        from torchrl_nsg._compiled import check_compilable
+
+        check_compilable(env)
     if not isinstance(loss, StreamingLoss):
         raise ValueError(f"loss: expected a StreamingLoss, got {type(loss).__name__}")
     for name in ("reset_tensors", "step_tensors"):
@@ -339,6 +356,32 @@ def run_online(
     sample, env_step, loss_step = policy.sample_with_score, env.step_tensors, loss.step
     end_slice, direction = loss.end_slice, loss.direction
     with torch.no_grad():
+        if compile and start < steps:  # K steps per torch.compile'd call (torchrl_nsg._compiled)
+            from torchrl_nsg._compiled import compiled_chunks  # torch._dynamo only when asked
+
+            def recorded(t: int) -> bool:
+                return (t in record_at) if record_at is not None else (t % record_every == 0)
+
+            def saved(t: int) -> bool:
+                return bool(checkpoint_every) and t % checkpoint_every == 0
+
+            # without record fns and θ bound, keep() only notes the step: no chunk ends there
+            light = not record and max_abs_theta is None
+            chunks = compiled_chunks(
+                env, loss, alpha, diverged, obs, start, steps, generator, chunk,
+                lambda t: saved(t) or (recorded(t) and not light), bar,
+            )  # fmt: skip
+            noted = start
+            for t, now in chunks:
+                obs = now  # the observation a checkpoint saves
+                if light:
+                    rec_steps.extend(s for s in range(noted, t) if recorded(s))
+                    noted = t
+                if t > start and saved(t):
+                    save(t)
+                if not light and t < steps and recorded(t):
+                    keep(t)
+            start = steps  # every step is done: the eager loop below runs none
         if start < steps:
             a, psi = sample(obs, generator)
             loss.prepare(psi.shape[:-1])

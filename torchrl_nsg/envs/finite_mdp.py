@@ -314,16 +314,23 @@ class FiniteMDPEnv(EnvBase):
             rng.manual_seed((int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) % (1 << 63))
         self._rng = rng
 
-    def _draw(self, table: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        """Inverse-CDF draw, one uniform per chain from the env's generator.
+    def _draw(
+        self, table: torch.Tensor, rows: torch.Tensor, u: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Inverse-CDF draw, one uniform per chain from the env's generator (or from ``u``).
 
         ``table[K, S-1]`` holds cumulative probabilities (without the final 1), ``rows[*batch]``
         the row of each chain; returns indices ``[*batch]`` in ``[0, S)``: the number of entries
-        of the row that are <= u.
+        of the row that are <= u. ``u [*batch]`` in [0, 1), when given, replaces the draw.
         """
         flat = self._flat
         cdf = torch.index_select(table, 0, rows if flat else rows.reshape(-1))  # [n, S-1]
-        u = torch.rand((cdf.shape[0], 1), generator=self._rng, dtype=cdf.dtype, device=self._dev)
+        if u is None:
+            u = torch.rand(
+                (cdf.shape[0], 1), generator=self._rng, dtype=cdf.dtype, device=self._dev
+            )
+        else:
+            u = u.reshape(cdf.shape[0], 1).to(cdf.dtype)
         idx = torch.searchsorted(cdf, u, right=True)
         return idx.squeeze(-1) if flat else idx.reshape(self.batch_size)
 
@@ -376,10 +383,13 @@ class FiniteMDPEnv(EnvBase):
         self._set_state(s_next)
         return self._output(s_next, reward=reward.to(self._dtype).unsqueeze(-1))
 
-    def _transition(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """s' ~ p(·|s, a) and r(s, a, s') ``[*batch]`` for states and actions ``[*batch]``."""
+    def _transition(
+        self, s: torch.Tensor, a: torch.Tensor, u: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """s' ~ p(·|s, a) and r(s, a, s') ``[*batch]`` for states and actions ``[*batch]``
+        (``u [*batch]``: the uniforms of the draw, default from the env's generator)."""
         sa = torch.add(a, s, alpha=self.n_actions)  # s·A + a
-        s_next = self._draw(self._cdf, self._p_base + sa)
+        s_next = self._draw(self._cdf, self._p_base + sa, u)
         r_idx = torch.add(s_next, self._r_base + sa, alpha=self.n_states)  # (base + sa)·S + s'
         if self._flat:
             return s_next, torch.index_select(self._rew, 0, r_idx)
@@ -404,13 +414,16 @@ class FiniteMDPEnv(EnvBase):
         return self._observe(s0)
 
     def step_tensors(
-        self, action: torch.Tensor
+        self, action: torch.Tensor, uniform: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """One transition of every chain without a TensorDict: ``action [*batch]`` (integer
         indices, checked only when the env was built with ``validate=True``) ->
         ``(next_observation [*batch, *feature_shape], reward [*batch], done, terminated)``;
         ``done`` and ``terminated`` are ``None`` (a continuing task). Same draws from the env's
-        generator as :meth:`step`, so both faces give the same chains."""
+        generator as :meth:`step`, so both faces give the same chains. ``uniform [*batch]`` in
+        [0, 1), when given, is used instead of the draw from the env's generator (which is then
+        left untouched): the compiled chunks of :func:`~torchrl_nsg.training.run_online` draw a
+        chunk's uniforms up front (:meth:`step_uniforms`)."""
         if self._state is None:
             raise RuntimeError("FiniteMDPEnv: call reset_tensors() before step_tensors()")
         a = action if action.dtype == torch.long else action.long()
@@ -420,9 +433,16 @@ class FiniteMDPEnv(EnvBase):
                 raise ValueError(
                     f"action: entries must lie in [0, {self.n_actions}), got min {lo}, max {hi}"
                 )
-        s_next, reward = self._transition(self._state, a)
+        s_next, reward = self._transition(self._state, a, uniform)
         self._set_state(s_next)
         return self._observe(s_next), reward.to(self._dtype), None, None
+
+    def step_uniforms(self, k: int) -> torch.Tensor:
+        """``k`` steps' uniforms ``[k, *batch]`` for :meth:`step_tensors` ``(uniform=...)``,
+        in one draw from the env's generator (not the bits ``k`` plain steps would draw)."""
+        return torch.rand(
+            (k, *self.batch_size), generator=self._rng, dtype=self._cdf.dtype, device=self._dev
+        )
 
     def get_run_state(self) -> dict[str, torch.Tensor | None]:
         """The chains' current states and the env generator's state (for checkpoints)."""

@@ -168,26 +168,36 @@ class FinitePolicy(ScorePolicy):
         return self.log_probs(features, theta).exp(), self.scores(features, theta)
 
     def sample(
-        self, observation: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        observation: torch.Tensor,
+        generator: torch.Generator | None = None,
+        uniform: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Draw a ~ π(·|s) ``[*batch]`` (long) for ``observation [*pop, *rest, *feature_shape]``
         by inverting the CDF with one uniform per chain from ``generator`` (``None``: torch's
-        global RNG, the draw :meth:`forward` makes). No TensorDict, no checks beyond the
-        feature shape: the per-step path of :func:`torchrl_nsg.training.run_online`."""
+        global RNG, the draw :meth:`forward` makes), or the given ``uniform [*batch]`` in
+        [0, 1) (no draw at all). No TensorDict, no checks beyond the feature shape: the
+        per-step path of :func:`torchrl_nsg.training.run_online`."""
         lp = self.log_probs(observation, self._theta_for(observation))
-        return self._draw(lp, generator)
+        return self._draw(lp, generator, uniform)
 
     def sample_with_score(
-        self, observation: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        observation: torch.Tensor,
+        generator: torch.Generator | None = None,
+        uniform: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(a, ψ)``: a ~ π(·|s) as :meth:`sample` draws it and ψ = ∇θ ln π(a|s) ``[*batch, n]``
-        (equal to :meth:`score` of the drawn action)."""
-        a = self.sample(observation, generator)
+        """``(a, ψ)``: a ~ π(·|s) as :meth:`sample` draws it (``uniform``: as there) and
+        ψ = ∇θ ln π(a|s) ``[*batch, n]`` (equal to :meth:`score` of the drawn action)."""
+        a = self.sample(observation, generator, uniform)
         return a, self.score(observation, a)
 
     @staticmethod
-    def _draw(lp: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-        u = torch.rand(lp.shape[:-1], dtype=lp.dtype, device=lp.device, generator=generator)
+    def _draw(
+        lp: torch.Tensor, generator: torch.Generator | None, u: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        if u is None:
+            u = torch.rand(lp.shape[:-1], dtype=lp.dtype, device=lp.device, generator=generator)
         cdf = lp.exp().cumsum(-1)
         return (u.unsqueeze(-1) > cdf[..., :-1]).sum(-1)
 
@@ -238,14 +248,19 @@ class SigmoidPolicy(FinitePolicy):
         return torch.stack([nn.functional.logsigmoid(u), nn.functional.logsigmoid(-u)], -1)
 
     def sample_with_score(
-        self, observation: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        observation: torch.Tensor,
+        generator: torch.Generator | None = None,
+        uniform: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """One logit evaluation for both: a = 1 iff U > π(a₀|s) (the draw of
-        :meth:`FinitePolicy.sample`, bit for bit) and ψ = (1[a=0] − π(a₀|s)) φ(s), written as
-        σ(−u)φ or −σ(u)φ like :meth:`scores`."""
+        :meth:`FinitePolicy.sample`, bit for bit; U is ``uniform [*batch]`` when given) and
+        ψ = (1[a=0] − π(a₀|s)) φ(s), written as σ(−u)φ or −σ(u)φ like :meth:`scores`."""
         u = self.logits(observation)
         p0 = nn.functional.logsigmoid(u).exp()
-        a = torch.rand(u.shape, dtype=u.dtype, device=u.device, generator=generator) > p0
+        if uniform is None:
+            uniform = torch.rand(u.shape, dtype=u.dtype, device=u.device, generator=generator)
+        a = uniform > p0
         coef = torch.where(a, -torch.sigmoid(u), torch.sigmoid(-u))
         return a.long(), coef.unsqueeze(-1) * observation
 

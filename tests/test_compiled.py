@@ -1,0 +1,233 @@
+"""run_online(compile=True): the uniform-fed draws and the compiled chunks (torchrl_nsg._compiled).
+
+* Fast (default suite): ``FiniteMDPEnv.step_tensors(action, uniform)`` and the policies'
+  ``sample_with_score(observation, uniform=...)`` give bit for bit what the generator paths give
+  when fed the generator's own uniforms; the chunk driver (which uniforms are drawn when, where
+  chunks end, records, checkpoint/resume) with ``torch.compile`` replaced by the identity, so
+  that these run eagerly in milliseconds.
+* ``TORCHRL_NSG_TEST_COMPILE=1`` only (compiling takes tens of seconds): the compiled chunks of
+  NTD equal an eager loop fed the same pre-drawn uniforms to 1e-10.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+import torchrl_nsg._compiled as compiled
+from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
+from torchrl_nsg.modules import SigmoidPolicy, SoftmaxPolicy
+from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.objectives import NTDLoss
+from torchrl_nsg.objectives.common import Transition
+from torchrl_nsg.training import run_online
+
+N, S, LR = 3, 5, 0.05
+
+
+def _setup(seed: int = 0):
+    mdp = random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(seed))
+    env = FiniteMDPEnv.from_mdp(mdp, seed=seed + 1)
+    policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
+    loss = NTDLoss(policy, gamma=0.9, lam_w=0.5, beta=0.99, alpha_w=0.05)
+    return env, policy, loss
+
+
+def _reference(env, policy, loss, steps: int, lengths: list[int], gen: torch.Generator):
+    """The eager loop of run_online fed the compiled path's draws: per stretch of n steps one
+    ``torch.rand((n, N))`` from ``gen`` for the policy, then ``env.step_uniforms(n)``."""
+    assert sum(lengths) == steps
+    theta = policy.theta
+    alpha = torch.full((N, 1), LR, dtype=theta.dtype)  # run_online's α [*pop, 1]
+    obs = env.reset_tensors()
+    loss.prepare(torch.Size([N]))
+    with torch.no_grad():
+        for n in lengths:
+            u_pol = torch.rand((n, N), dtype=theta.dtype, generator=gen)
+            u_env = env.step_uniforms(n)
+            for k in range(n):
+                a, psi = policy.sample_with_score(obs, uniform=u_pol[k])
+                nobs, r, done, term = env.step_tensors(a, uniform=u_env[k])
+                loss.step(Transition(obs, a, r, nobs, psi, done, term))
+                loss.end_slice()
+                w = loss.direction()
+                ok = torch.isfinite(w).all(-1, keepdim=True)
+                theta.addcmul_(alpha, torch.where(ok, w, 0.0))
+                obs = nobs
+
+
+def _assert_same(env, policy, loss, env2, policy2, loss2, atol: float) -> None:
+    torch.testing.assert_close(policy.theta, policy2.theta, rtol=0, atol=atol)
+    for key, ref in loss2.state_dict().items():
+        torch.testing.assert_close(loss.state_dict()[key], ref, rtol=0, atol=atol, msg=key)
+    assert torch.equal(env.state, env2.state)
+    assert torch.equal(env.get_run_state()["rng"], env2.get_run_state()["rng"])
+
+
+# ----- the uniform-fed draws (bit for bit) ----------------------------------------------------
+@pytest.mark.parametrize("batch", [(N,), (2, 3)])
+def test_env_uniform_equals_generator_draw(batch: tuple[int, ...]) -> None:
+    mdp = random_mdp(S, generator=torch.Generator().manual_seed(0))
+    env, env2 = (FiniteMDPEnv.from_mdp(mdp, batch_size=batch, seed=3) for _ in range(2))
+    env.reset_tensors()
+    env2.reset_tensors()
+    rng_after_reset = env2.get_run_state()["rng"]
+    actions = torch.Generator().manual_seed(4)
+    for _ in range(50):
+        a = torch.randint(0, 2, batch, generator=actions)
+        # the uniforms the generator path is about to draw: [n, 1] from a copy of its generator
+        g = torch.Generator()
+        g.set_state(env.get_run_state()["rng"])
+        u = torch.rand((env2.state.numel(), 1), generator=g, dtype=torch.float64)
+        out = env.step_tensors(a)
+        out2 = env2.step_tensors(a, uniform=u.reshape(batch))
+        for x, y in zip(out[:2], out2[:2], strict=True):
+            assert torch.equal(x, y)
+        assert torch.equal(env.state, env2.state)
+    # the uniform path leaves the env's generator alone
+    assert torch.equal(env2.get_run_state()["rng"], rng_after_reset)
+    assert not torch.equal(env.get_run_state()["rng"], rng_after_reset)
+    assert env2.step_uniforms(7).shape == (7, *batch)
+
+
+def _policies():
+    mdp = random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(1))
+    sig = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
+    obs_sig = mdp.features[:, :1].expand(N, 4, S)  # [pop, rest, n]
+    soft = SoftmaxPolicy(3, S, population_shape=(N,), theta0=torch.randn(N, S).double())
+    obs_soft = torch.randn(N, 4, 3, S, dtype=torch.float64)
+    return {
+        "sigmoid_fast": (sig.sample_with_score, obs_sig),
+        "sigmoid_generic": (lambda *a, **k: FinitePolicy.sample_with_score(sig, *a, **k), obs_sig),
+        "softmax": (soft.sample_with_score, obs_soft),
+    }
+
+
+@pytest.mark.parametrize("name", ["sigmoid_fast", "sigmoid_generic", "softmax"])
+def test_policy_uniform_equals_generator_draw(name: str) -> None:
+    sample, obs = _policies()[name]
+    batch = (N, 4)
+    for seed in range(20):
+        a, psi = sample(obs, torch.Generator().manual_seed(seed))
+        u = torch.rand(batch, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+        a2, psi2 = sample(obs, uniform=u)
+        assert torch.equal(a, a2) and torch.equal(psi, psi2)
+    assert 0 < a.float().mean() < 2  # both kinds of actions drawn
+
+
+# ----- the chunk driver, with torch.compile replaced by the identity ----------------------------
+@pytest.fixture
+def eager_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
+    monkeypatch.setattr(compiled, "_CACHE", {})
+    monkeypatch.setattr(compiled, "_COMPILE_SECONDS", {})
+
+
+@pytest.mark.usefixtures("eager_chunks")
+def test_chunks_draw_per_stretch_and_end_at_records() -> None:
+    """K = 4, records every 10 steps: stretches 4, 4, 2 (the last two single steps of one draw);
+    the same ops as the reference, so bit for bit."""
+    env, policy, loss = _setup()
+    out = run_online(
+        env,
+        loss,
+        steps=40,
+        lr=LR,
+        generator=torch.Generator().manual_seed(7),
+        record={"theta": lambda: policy.theta},
+        record_every=10,
+        compile=True,
+        chunk=4,
+    )
+    env2, policy2, loss2 = _setup()
+    _reference(env2, policy2, loss2, 40, [4, 4, 2] * 4, torch.Generator().manual_seed(7))
+    assert out["step"].tolist() == [0, 10, 20, 30, 40]
+    assert (policy.theta - _setup()[1].theta).abs().max() > 1e-3  # θ moved
+    _assert_same(env, policy, loss, env2, policy2, loss2, atol=0)
+    torch.testing.assert_close(out["theta"][-1], policy2.theta, rtol=0, atol=0)
+
+
+@pytest.mark.usefixtures("eager_chunks")
+def test_chunks_run_through_steps_that_only_note_themselves() -> None:
+    """No record fns and no θ bound: record_every=1 only notes the steps, so the chunks run
+    K = 8 long (stretches 8, 8, 8, 8, 5) and ``step`` lists every step as the eager run's does."""
+    env, policy, loss = _setup()
+    out = run_online(env, loss, steps=37, lr=LR, generator=torch.Generator().manual_seed(3),
+                     compile=True, chunk=8)  # fmt: skip
+    env2, policy2, loss2 = _setup()
+    _reference(env2, policy2, loss2, 37, [8, 8, 8, 8, 5], torch.Generator().manual_seed(3))
+    _assert_same(env, policy, loss, env2, policy2, loss2, atol=0)
+    env3, _, loss3 = _setup()
+    eager = run_online(env3, loss3, steps=37, lr=LR)
+    assert out["step"].tolist() == eager["step"].tolist() == list(range(38))
+
+
+@pytest.mark.usefixtures("eager_chunks")
+def test_chunks_checkpoint_resume_equals_uninterrupted(tmp_path) -> None:
+    """Killed after 24 steps (checkpoint every 12) and resumed == the uninterrupted run, bit for
+    bit: chunks end at checkpoint steps and the generators are saved between chunks."""
+    kw = dict(steps=60, lr=LR, record_every=30, checkpoint_every=12, compile=True, chunk=5)
+    env, policy, loss = _setup()
+    run_online(env, loss, generator=torch.Generator().manual_seed(2), **kw)
+
+    path = tmp_path / "run.pt"
+    env2, _, loss2 = _setup()
+    run_online(env2, loss2, generator=torch.Generator().manual_seed(2), **{**kw, "steps": 24},
+               checkpoint_path=path, config={"a": 1})  # fmt: skip
+    env3, policy3, loss3 = _setup(seed=0)
+    env3.reset_tensors()  # a different env state: the checkpoint must restore it
+    gen = torch.Generator().manual_seed(99)
+    run_online(env3, loss3, generator=gen, checkpoint_path=path, config={"a": 1}, **kw)
+    _assert_same(env, policy, loss, env3, policy3, loss3, atol=0)
+
+
+def test_chunk_and_env_are_checked() -> None:
+    env, _, loss = _setup()
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match=r"^chunk:"):
+            run_online(env, loss, steps=4, lr=LR, compile=True, chunk=bad)
+
+    class NoUniforms:
+        def reset_tensors(self, mask=None):
+            raise AssertionError("reset before the check")
+
+        step_tensors = reset_tensors
+
+    with pytest.raises(ValueError, match=r"^env:"):
+        run_online(NoUniforms(), loss, steps=4, lr=LR, compile=True)
+
+
+# ----- compiled (opt-in: TORCHRL_NSG_TEST_COMPILE=1) ---------------------------------------------
+@pytest.mark.skipif(
+    os.environ.get("TORCHRL_NSG_TEST_COMPILE") != "1",
+    reason="compiles with inductor (tens of seconds); set TORCHRL_NSG_TEST_COMPILE=1",
+)
+# importing inductor triggers torch.jit's own deprecation warning
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:torch.*")
+def test_compiled_ntd_equals_eager_fed_same_uniforms() -> None:
+    """NTD on random_mdp(5), N = 3, K = 4, 40 steps, records every 10 (so both graphs, the
+    4-step one and the 1-step one, run): equal to the eager loop fed the same uniforms. 1e-10:
+    the graph may round products and sums differently from eager (≈1e-16 per operation, over 40
+    steps of O(1) quantities); an action flip would show as O(α) = 1e-2."""
+    env, policy, loss = _setup()
+    with torch.no_grad():
+        out = run_online(
+            env,
+            loss,
+            steps=40,
+            lr=LR,
+            generator=torch.Generator().manual_seed(7),
+            record={"w": loss.direction},
+            record_every=10,
+            compile=True,
+            chunk=4,
+        )
+    assert compiled.compiled_losses().get("NTDLoss") is True
+    env2, policy2, loss2 = _setup()
+    _reference(env2, policy2, loss2, 40, [4, 4, 2] * 4, torch.Generator().manual_seed(7))
+    assert out["step"].tolist() == [0, 10, 20, 30, 40]
+    assert (policy.theta - _setup()[1].theta).abs().max() > 1e-3  # θ moved
+    _assert_same(env, policy, loss, env2, policy2, loss2, atol=1e-10)
+    torch.testing.assert_close(out["w"][-1], loss2.w, rtol=0, atol=1e-10)

@@ -1,0 +1,232 @@
+"""Compiled chunks of the per-step runner (``run_online(..., compile=True)``; docs/design.md,
+layer 5, and issue 10 item 3).
+
+One chunk is K consecutive steps of :func:`torchrl_nsg.training.run_online`'s eager loop —
+``policy.sample_with_score`` → ``env.step_tensors`` → ``loss.step`` → ``loss.end_slice`` →
+``loss.direction`` → θ := θ + α·direction for the learners whose direction is finite (the others
+take no step and are flagged ``diverged``) — traced by dynamo as one graph and compiled by
+inductor (C++ on CPU). The body below calls the very methods the eager loop calls, so each
+recursion is still written once (in its loss); nothing of the algorithm is restated here.
+
+**Random numbers.** A graph cannot hold a ``torch.Generator`` draw per step without a graph
+break, so a chunk's uniforms are drawn up front, one ``torch.rand`` per chunk for the policy
+(``[K, *chains]`` from the runner's ``generator``, or torch's global RNG) and one for the env
+(:meth:`~torchrl_nsg.envs.FiniteMDPEnv.step_uniforms`, from the env's generator), and fed to
+``sample_with_score(..., uniform=u[k])`` and ``step_tensors(a, uniform=u[k])``, which use them
+in the inverse-CDF draws they would otherwise make themselves. The compiled path therefore does
+not reproduce the eager path's bits: it is the same process with other (equally distributed,
+independent) uniforms. Given the same uniforms it gives the eager loop's numbers to rounding
+(tests/test_compiled.py). A checkpointed and resumed compiled run equals the uninterrupted one:
+a chunk ends at every record and checkpoint step, so the chunks after a resume are those of the
+uninterrupted run, and the generators' states are saved between chunks.
+
+**Graphs and their cache.** The K-step graph is unrolled (static shapes, ``fullgraph=True``);
+a stretch shorter than K (up to the next record or checkpoint step, or the end) runs as single
+steps of a second, one-step graph, so at most two graphs are built per setting. Compiled
+functions are cached for the process per key: the types of env, policy and loss, the chain and
+observation shapes, dtype, device, K, and the plain (non-tensor) settings of env, policy, loss
+and its submodules (e.g. NTD's estimator, γ, ι; per-learner tensors are graph inputs, not part of
+the key). Each key gets its own copy of the traced function's code object, so dynamo's
+recompile limit (8 per code object) applies per key, and new env/policy/loss objects of one key
+reuse its graphs (no recompilation). A key whose loss does not trace into one graph (a graph
+break, e.g. a ``bool(tensor)`` in its ``step``) runs eagerly with a warning, once per key.
+Building a graph takes tens of seconds on CPU (the first call of a key);
+bench/bench_step.py ``--compile`` reports it apart from the per-step times.
+
+**Requirements.** An env with ``step_uniforms(k)`` and ``step_tensors(action, uniform=...)``
+whose task is continuing (``done is None``, e.g. :class:`~torchrl_nsg.envs.FiniteMDPEnv`) and a
+policy whose ``sample_with_score`` takes ``uniform`` (the finite policies). Inside a chunk the
+env's per-step action check (``validate=True``, a host sync) is skipped: the actions are the
+policy's own inverse-CDF draws, in range by construction.
+"""
+
+from __future__ import annotations
+
+import time
+import types
+import warnings
+from collections.abc import Callable, Iterator
+
+import torch
+
+from torchrl_nsg.objectives.common import StreamingLoss, Transition
+
+__all__ = ["check_compilable", "compile_times", "compiled_chunks", "compiled_losses"]
+
+#: compiled (or ``None``: eager after a failed trace) functions per key, for the process.
+_CACHE: dict[tuple, Callable | None] = {}
+#: seconds spent in the first call of each key's K-step and one-step graphs (trace + compile).
+_COMPILE_SECONDS: dict[tuple, float] = {}
+#: the loss types of the keys that compiled (True) or fell back to eager (False).
+_LOSS_COMPILED: dict[str, bool] = {}
+#: eager ``torch.add(a, b, alpha=c)`` rounds once (fma); let gcc contract the same way
+#: (the inductor option the pendulum kernel uses, torchrl_nsg/envs/pendulum.py).
+_INDUCTOR_OPTIONS = {"cpp.enable_floating_point_contract_flag": "fast"}
+_PLAIN = (bool, int, float, str, type(None), torch.dtype, torch.device, torch.Size)
+
+
+def _steps(env, policy, loss, theta, alpha, diverged, obs, u_pol, u_env):
+    """``u_pol.shape[0]`` steps of run_online's eager loop with the given uniforms
+    ``u_pol``, ``u_env [K, *chains]``; θ, α ``[*pop, 1...]``, ``diverged [*pop]`` and the
+    modules' buffers in place; returns the last next-observation."""
+    for k in range(u_pol.shape[0]):
+        a, psi = policy.sample_with_score(obs, None, u_pol[k])
+        nobs, r, done, term = env.step_tensors(a, u_env[k])
+        if done is not None:
+            raise ValueError("env: compiled chunks need a continuing task (done is None)")
+        loss.step(Transition(obs, a, r, nobs, psi, done, term))
+        loss.end_slice()
+        w = loss.direction()
+        ok = torch.isfinite(w).all(-1, keepdim=True)
+        theta.addcmul_(alpha, torch.where(ok, w, 0.0))
+        diverged |= ~ok.squeeze(-1)
+        obs = nobs
+    return obs
+
+
+def _settings(*objects: torch.nn.Module) -> tuple:
+    """The plain (non-tensor) attributes of ``objects`` and their submodules: what a traced
+    graph bakes in as constants."""
+    out = []
+    for top in objects:
+        for name, m in top.named_modules():
+            items = []
+            for k, v in vars(m).items():
+                if k.startswith("_is_") or k in ("is_closed", "training"):
+                    continue
+                if isinstance(v, _PLAIN) or (
+                    isinstance(v, tuple) and all(isinstance(x, _PLAIN) for x in v)
+                ):
+                    items.append((k, v))
+            out.append((type(m).__qualname__, name, tuple(sorted(items, key=lambda kv: kv[0]))))
+    return tuple(out)
+
+
+def _compiled(key: tuple) -> Callable | None:
+    if key not in _CACHE:
+        fn = types.FunctionType(_steps.__code__.replace(), _steps.__globals__, "_steps")
+        _CACHE[key] = torch.compile(
+            fn, fullgraph=True, dynamic=False, options=dict(_INDUCTOR_OPTIONS)
+        )
+    return _CACHE[key]
+
+
+def _call(key: tuple, args: tuple, loss_name: str) -> torch.Tensor:
+    """Run the chunk of ``key`` compiled (timing its first call), or eagerly after a failed
+    trace."""
+    fn = _compiled(key)
+    if fn is None:
+        return _steps(*args)
+    first = key not in _COMPILE_SECONDS
+    t0 = time.perf_counter()
+    try:
+        out = fn(*args)
+    except Exception as err:  # any trace/compile failure: eager, with a warning
+        if not first:
+            raise
+        _CACHE[key] = None
+        _LOSS_COMPILED[loss_name] = False
+        warnings.warn(
+            f"loss: {loss_name} does not compile into one graph ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else ''}); running its chunks eagerly",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+        return _steps(*args)
+    if first:
+        _COMPILE_SECONDS[key] = time.perf_counter() - t0
+        _LOSS_COMPILED.setdefault(loss_name, True)
+    return out
+
+
+def compiled_chunks(
+    env,
+    loss: StreamingLoss,
+    alpha: torch.Tensor,
+    diverged: torch.Tensor,
+    obs: torch.Tensor,
+    start: int,
+    steps: int,
+    generator: torch.Generator | None,
+    chunk: int,
+    stop: Callable[[int], bool],
+    bar=None,
+) -> Iterator[tuple[int, torch.Tensor]]:
+    """Run steps ``start … steps − 1`` in compiled chunks; yields ``(t, observation)`` at
+    ``t = start``, at every ``t`` with ``stop(t)`` (a record or checkpoint step: the chunk ends
+    there) and at ``t = steps``, with the steps before ``t`` done.
+
+    ``alpha [*pop, 1...]`` and ``diverged [*pop]`` are the runner's, updated in place (a record
+    step may zero a learner's α between chunks); ``obs`` is the current observation
+    ``[*chains, *obs_shape]``.
+    """
+    check_compilable(env)
+    return _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, stop, bar)
+
+
+def check_compilable(env) -> None:
+    """Refuse (ValueError naming ``env``) an env without the uniform-fed tensor face."""
+    if not callable(getattr(env, "step_uniforms", None)):
+        raise ValueError(
+            f"env: {type(env).__name__} has no step_uniforms(k) (and step_tensors(action, "
+            "uniform)) for compile=True"
+        )
+
+
+def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, stop, bar):
+    policy = loss.actor_network
+    theta = policy.theta
+    chains = torch.Size(env.batch_size)
+    loss.prepare(chains)
+    settings = _settings(env, loss)
+    base = (
+        type(env).__qualname__,
+        type(policy).__qualname__,
+        type(loss).__qualname__,
+        chains,
+        tuple(obs.shape),
+        theta.dtype,
+        theta.device,
+        settings,
+    )
+    name = type(loss).__name__
+    validate = getattr(env, "validate", False)
+    yield start, obs
+    t = start
+    while t < steps:
+        n = 1
+        while n < chunk and t + n < steps and not stop(t + n):
+            n += 1
+        u_pol = torch.rand(
+            (n, *chains), dtype=theta.dtype, device=theta.device, generator=generator
+        )
+        u_env = env.step_uniforms(n)
+        if validate:
+            env.validate = False  # the policy's draws are in range (module docstring)
+        try:
+            if n == chunk:
+                args = (env, policy, loss, theta, alpha, diverged, obs, u_pol, u_env)
+                obs = _call((*base, n), args, name)
+            else:
+                for k in range(n):
+                    args = (env, policy, loss, theta, alpha, diverged, obs)
+                    obs = _call((*base, 1), (*args, u_pol[k : k + 1], u_env[k : k + 1]), name)
+        finally:
+            if validate:
+                env.validate = True
+        t += n
+        if bar is not None:
+            bar.update(n)
+        if t == steps or stop(t):
+            yield t, obs
+
+
+def compile_times() -> dict[tuple, float]:
+    """Seconds of the first call (trace + compile + one run) of every compiled key so far."""
+    return dict(_COMPILE_SECONDS)
+
+
+def compiled_losses() -> dict[str, bool]:
+    """Per loss type used with ``compile=True`` so far: compiled into one graph (True) or run
+    eagerly after a graph break (False)."""
+    return dict(_LOSS_COMPILED)
