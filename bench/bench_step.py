@@ -9,13 +9,16 @@ Loops timed side by side in one run (sizes and loops interleaved in every repeat
 * ``package`` — :func:`torchrl_nsg.training.run_online` with the package's env, policy and loss;
 * ``bare`` — the same math written below as a few bare torch ops per step (eager): the reference
   for the package's per-step overhead;
-* ``numpy`` (NTD, N = 1 only) — the same NTD step as a plain numpy loop, one learner.
+* ``numpy`` (NTD, N = 1 only) — the same NTD step as a plain numpy loop, one learner;
+* ``compiled`` (``--compile``) — ``run_online(..., compile=True)``: chunks of 16 steps per
+  ``torch.compile``d call (inductor), the chunk's uniforms drawn up front; its compile time (the
+  first call of each graph) is printed apart.
 
 Estimators: ``ntd`` (NTD's gradient estimator, Table 3.1, TD(0) critic). Printed: ms per step,
 learner-steps per second, and the ratios package / bare and NTD(N) / numpy(1) in
 learner-steps/s.
 
-Usage: ``python bench/bench_step.py --steps 2000 --sizes 1 10 100 1000 --threads 1``
+Usage: ``python bench/bench_step.py --steps 2000 --sizes 1 10 100 1000 --threads 1 [--compile]``
 """
 
 from __future__ import annotations
@@ -127,11 +130,40 @@ def numpy_ntd(n: int) -> Callable[[int], None]:
     return loop
 
 
+# ----- package, compiled chunks (--compile) ------------------------------------------------
+CHUNK = 16
+#: N -> seconds of the first call of each graph (K-step, 1-step): trace + inductor compile.
+COMPILE_SECONDS: dict[int, list[float]] = {}
+
+
+def compiled_ntd(n: int) -> Callable[[int], None]:
+    """``run_online(..., compile=True, chunk=CHUNK)``; the first calls (one K-step chunk, then
+    one single step) build the two graphs and are timed apart."""
+    mdp = make_mdp(n)
+    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
+    loss = NTDLoss(policy, gamma=GAMMA, lam_w=LAM_W, beta=BETA, alpha_w=ALPHA_W, alpha_v=ALPHA_V)
+    gen = torch.Generator().manual_seed(1)
+
+    def loop(steps: int) -> None:
+        run_online(env, loss, steps=steps, lr=ALPHA, generator=gen, compile=True, chunk=CHUNK)
+
+    for k in (CHUNK, 1):
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            loop(k)
+        COMPILE_SECONDS.setdefault(n, []).append(time.perf_counter() - t0)
+    return loop
+
+
 LOOPS: dict[str, Callable[[int], Callable[[int], None]]] = {
     "ntd/package": package_ntd,
     "ntd/bare": bare_ntd,
     "ntd/numpy": numpy_ntd,
+    "ntd/compiled": compiled_ntd,
 }
+#: loops run only when asked for (``--compile``)
+OPT_IN = {"ntd/compiled": "compile"}
 
 
 def main() -> None:
@@ -140,8 +172,13 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100, 1000])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--loops", nargs="+", default=list(LOOPS), choices=list(LOOPS))
+    parser.add_argument("--loops", nargs="+", default=None, choices=list(LOOPS))
+    parser.add_argument(
+        "--compile", action="store_true", help="add ntd/compiled (run_online compile=True)"
+    )
     args = parser.parse_args()
+    if args.loops is None:
+        args.loops = [k for k in LOOPS if k not in OPT_IN or getattr(args, OPT_IN[k])]
     torch.set_num_threads(args.threads)
 
     cases = [(k, n) for n in args.sizes for k in args.loops if not (k.endswith("numpy") and n != 1)]
@@ -169,6 +206,11 @@ def main() -> None:
         bare = med.get((f"{algo}/bare", n))
         ratio = f"{t / bare:>8.2f}x" if bare else f"{'':>9}"
         print(f"{k:<16}{n:>6}{t * 1e3:>10.3f}{n / t:>18.0f}{ratio}")
+    for n, (k_graph, one_graph) in COMPILE_SECONDS.items():
+        print(
+            f"ntd/compiled N={n}: first call (trace + compile) {k_graph:.1f} s for the "
+            f"{CHUNK}-step graph, {one_graph:.1f} s for the 1-step graph (not in the times above)"
+        )
     npy = med.get(("ntd/numpy", 1))
     if npy:
         print()

@@ -33,6 +33,14 @@ break, e.g. a ``bool(tensor)`` in its ``step``) runs eagerly with a warning, onc
 Building a graph takes tens of seconds on CPU (the first call of a key);
 bench/bench_step.py ``--compile`` reports it apart from the per-step times.
 
+**Losses that compile** (one graph, no break; ``torch._dynamo.explain`` over two steps): every
+:class:`~torchrl_nsg.objectives.NTDLoss` setting — ``"gradient"`` (with ι, per-learner
+hyper-parameters, ``normalize_step``) and ``"least_squares"`` —, with the TD(λ) or the LSTD(λ)
+critic (either ``solve``), and :class:`~torchrl_nsg.objectives.ExtendedNTDLoss`. (The
+per-slice solves of NTD's least squares and of LSTD skip themselves before any step with an
+``int(steps)`` host read; in a compiled chunk they run after a step, so the read is skipped
+under ``torch.compiler.is_compiling()``.)
+
 **Requirements.** An env with ``step_uniforms(k)`` and ``step_tensors(action, uniform=...)``
 whose task is continuing (``done is None``, e.g. :class:`~torchrl_nsg.envs.FiniteMDPEnv`) and a
 policy whose ``sample_with_score`` takes ``uniform`` (the finite policies). Inside a chunk the
@@ -53,8 +61,8 @@ from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
 __all__ = ["check_compilable", "compile_times", "compiled_chunks", "compiled_losses"]
 
-#: compiled (or ``None``: eager after a failed trace) functions per key, for the process.
-_CACHE: dict[tuple, Callable | None] = {}
+#: the compiled function of every key, for the process.
+_CACHE: dict[tuple, _Graph] = {}
 #: seconds spent in the first call of each key's K-step and one-step graphs (trace + compile).
 _COMPILE_SECONDS: dict[tuple, float] = {}
 #: the loss types of the keys that compiled (True) or fell back to eager (False).
@@ -102,41 +110,43 @@ def _settings(*objects: torch.nn.Module) -> tuple:
     return tuple(out)
 
 
-def _compiled(key: tuple) -> Callable | None:
-    if key not in _CACHE:
+class _Graph:
+    """The compiled function of one key (its own copy of :func:`_steps`' code object, so that
+    dynamo's cache and recompile limit are per key), run eagerly after a failed trace."""
+
+    def __init__(self, key: tuple, loss_name: str) -> None:
         fn = types.FunctionType(_steps.__code__.replace(), _steps.__globals__, "_steps")
-        _CACHE[key] = torch.compile(
-            fn, fullgraph=True, dynamic=False, options=dict(_INDUCTOR_OPTIONS)
-        )
-    return _CACHE[key]
+        self.fn = torch.compile(fn, fullgraph=True, dynamic=False, options=dict(_INDUCTOR_OPTIONS))
+        self.key, self.loss_name, self.first = key, loss_name, True
+
+    def __call__(self, *args) -> torch.Tensor:
+        if not self.first:
+            return self.fn(*args)
+        t0 = time.perf_counter()
+        try:
+            out = self.fn(*args)
+        except Exception as err:  # any trace/compile failure: eager from now on, with a warning
+            self.fn, self.first = _steps, False
+            _LOSS_COMPILED[self.loss_name] = False
+            warnings.warn(
+                f"loss: {self.loss_name} does not compile into one graph "
+                f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); "
+                "running its chunks eagerly",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            return _steps(*args)
+        _COMPILE_SECONDS[self.key] = time.perf_counter() - t0
+        _LOSS_COMPILED.setdefault(self.loss_name, True)
+        self.first = False
+        return out
 
 
-def _call(key: tuple, args: tuple, loss_name: str) -> torch.Tensor:
-    """Run the chunk of ``key`` compiled (timing its first call), or eagerly after a failed
-    trace."""
-    fn = _compiled(key)
-    if fn is None:
-        return _steps(*args)
-    first = key not in _COMPILE_SECONDS
-    t0 = time.perf_counter()
-    try:
-        out = fn(*args)
-    except Exception as err:  # any trace/compile failure: eager, with a warning
-        if not first:
-            raise
-        _CACHE[key] = None
-        _LOSS_COMPILED[loss_name] = False
-        warnings.warn(
-            f"loss: {loss_name} does not compile into one graph ({type(err).__name__}: "
-            f"{str(err).splitlines()[0] if str(err) else ''}); running its chunks eagerly",
-            RuntimeWarning,
-            stacklevel=4,
-        )
-        return _steps(*args)
-    if first:
-        _COMPILE_SECONDS[key] = time.perf_counter() - t0
-        _LOSS_COMPILED.setdefault(loss_name, True)
-    return out
+def _graph(key: tuple, loss_name: str) -> _Graph:
+    graph = _CACHE.get(key)
+    if graph is None:
+        graph = _CACHE[key] = _Graph(key, loss_name)
+    return graph
 
 
 def compiled_chunks(
@@ -190,6 +200,7 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
         settings,
     )
     name = type(loss).__name__
+    graphs = {}  # chunk length -> its graph, resolved once per run (the key's hash is not free)
     validate = getattr(env, "validate", False)
     yield start, obs
     t = start
@@ -201,16 +212,19 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
             (n, *chains), dtype=theta.dtype, device=theta.device, generator=generator
         )
         u_env = env.step_uniforms(n)
+        length = chunk if n == chunk else 1
+        graph = graphs.get(length)
+        if graph is None:
+            graph = graphs[length] = _graph((*base, length), name)
         if validate:
             env.validate = False  # the policy's draws are in range (module docstring)
         try:
             if n == chunk:
-                args = (env, policy, loss, theta, alpha, diverged, obs, u_pol, u_env)
-                obs = _call((*base, n), args, name)
+                obs = graph(env, policy, loss, theta, alpha, diverged, obs, u_pol, u_env)
             else:
                 for k in range(n):
                     args = (env, policy, loss, theta, alpha, diverged, obs)
-                    obs = _call((*base, 1), (*args, u_pol[k : k + 1], u_env[k : k + 1]), name)
+                    obs = graph(*args, u_pol[k : k + 1], u_env[k : k + 1])
         finally:
             if validate:
                 env.validate = True

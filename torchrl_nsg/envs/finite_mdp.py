@@ -331,7 +331,10 @@ class FiniteMDPEnv(EnvBase):
             )
         else:
             u = u.reshape(cdf.shape[0], 1).to(cdf.dtype)
-        idx = torch.searchsorted(cdf, u, right=True)
+        if torch.compiler.is_compiling():  # the same count, fused (searchsorted is an extern call)
+            idx = (cdf <= u).sum(-1, keepdim=True)
+        else:
+            idx = torch.searchsorted(cdf, u, right=True)
         return idx.squeeze(-1) if flat else idx.reshape(self.batch_size)
 
     def _output(self, state: torch.Tensor, **extra: torch.Tensor) -> TensorDict:

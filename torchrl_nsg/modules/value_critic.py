@@ -437,7 +437,8 @@ class LSTDLambdaValueCritic(LinearValueCritic):
             self._solve()
 
     def _finish(self) -> None:
-        if self.solve_every == "update" and int(self.steps) > 0:
+        # compiled (run_online's chunks) only after a step: no int() host sync in the graph
+        if self.solve_every == "update" and (torch.compiler.is_compiling() or int(self.steps)):
             self._solve()
 
     @torch.no_grad()

@@ -253,7 +253,8 @@ class NTDLoss(StreamingLoss):
         """The critic's end of batch (LSTD's solve) and, for ``"least_squares"``, the solve
         ŵ = (A + ϱI)⁻¹b."""
         self._critic.finish()
-        if self.estimator == "least_squares" and int(self.steps) > 0:
+        # compiled (run_online's chunks) only after a step: no int() host sync in the graph
+        if self.estimator == "least_squares" and (torch.compiler.is_compiling() or int(self.steps)):
             self._solve()
 
     def direction(self) -> torch.Tensor:
