@@ -30,8 +30,10 @@ the key). Each key gets its own copy of the traced function's code object, so dy
 recompile limit (8 per code object) applies per key, and new env/policy/loss objects of one key
 reuse its graphs (no recompilation). A key whose loss does not trace into one graph (a graph
 break, e.g. a ``bool(tensor)`` in its ``step``) runs eagerly with a warning, once per key.
-Building a graph takes tens of seconds on CPU (the first call of a key);
-bench/bench_step.py ``--compile`` reports it apart from the per-step times.
+Building a graph is the first call of a key: on CPU, seconds for the one-step graph and
+minutes for the 16-step one when inductor's on-disk cache is cold (≈4 min measured on a busy
+2-core machine; ≈10 s in a later process with the cache warm). bench/bench_step.py
+``--compile`` reports it apart from the per-step times.
 
 **Losses that compile** (one graph, no break; ``torch._dynamo.explain`` over two steps): every
 :class:`~torchrl_nsg.objectives.NTDLoss` setting — ``"gradient"`` (with ι, per-learner

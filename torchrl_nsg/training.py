@@ -243,8 +243,8 @@ def run_online(
             compiled run does not reproduce an eager run's numbers (given the same uniforms it
             does, to rounding). Needs an env with ``step_uniforms`` (a continuing
             :class:`~torchrl_nsg.envs.FiniteMDPEnv`); the first call of a setting compiles
-            (tens of seconds); a loss that does not trace into one graph runs eagerly with a
-            warning.
+            (minutes for K = 16 with inductor's on-disk cache cold, seconds with it warm); a
+            loss that does not trace into one graph runs eagerly with a warning.
 
     Returns:
         ``{"step": [K], name: [K, ...], "diverged": [*pop]}`` — ``diverged`` marks the learners
