@@ -210,6 +210,8 @@ def run_online(
     progress: bool | tqdm = False,
     desc: str | None = None,
     on_step: Callable[[int, Transition], torch.Tensor | None] | None = None,
+    compile: bool = False,
+    chunk: int = 16,
 ) -> dict[str, torch.Tensor]:
     """Per-step online learning: ``steps`` transitions, θ := θ + α·direction after each.
 
@@ -238,6 +240,17 @@ def run_online(
         on_step: optional ``fn(t, transition)`` called after step t's update (per-step
             bookkeeping of an experiment, e.g. Algorithm 3's hidden-unit criterion); it may
             return a bool ``[*pop]`` mask of learners to stop for good (e.g. θ past a limit).
+
+        compile, chunk: with ``compile=True``, ``chunk`` = K consecutive steps run as one
+            ``torch.compile``d graph (inductor; :mod:`torchrl_nsg._compiled`), with the
+            chunk's uniforms drawn up front (one ``torch.rand`` for the policy's from
+            ``generator``, one from the env's generator); a chunk ends at every record and
+            checkpoint step. Same process, other random bits than the eager default: a
+            compiled run does not reproduce an eager run's numbers (given the same uniforms it
+            does, to rounding). Needs an env with ``step_uniforms`` (a continuing
+            :class:`~torchrl_nsg.envs.FiniteMDPEnv`); the first call of a setting compiles
+            (minutes for K = 16 with inductor's on-disk cache cold, seconds with it warm); a
+            loss that does not trace into one graph runs eagerly with a warning.
 
     Episodes: where ``step_tensors`` reports ``done``, those chains are reset
     (``reset_tensors(done)``) before the next step; a reset due after the last step of a call
@@ -275,12 +288,21 @@ def run_online(
     if max_abs_theta is not None and not float(max_abs_theta) > 0:
         raise ValueError(f"max_abs_theta: must be a positive number or None, got {max_abs_theta!r}")
     checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
+    chunk = check_int("chunk", chunk, 1, strict=False)
+    if compile:
+        from torchrl_nsg._compiled import check_compilable
+
+        check_compilable(env)
+        if on_step is not None:
+            raise ValueError("on_step: a per-step hook cannot run inside compiled chunks")
     if not isinstance(loss, StreamingLoss):
         raise ValueError(f"loss: expected a StreamingLoss, got {type(loss).__name__}")
     for name in ("reset_tensors", "step_tensors"):
         if not callable(getattr(env, name, None)):
             raise ValueError(f"env: {type(env).__name__} has no tensor face ({name})")
     policy = loss.actor_network
+    if compile and type(policy).apply_direction_ is not ScorePolicy.apply_direction_:
+        raise ValueError("loss: compiled chunks need a policy with a flat θ (a ScorePolicy)")
     theta = policy.theta
     npop = len(policy.population_shape)
     alpha = _per_learner_rate(lr, theta, npop)
@@ -360,6 +382,32 @@ def run_online(
     flat = type(policy).apply_direction_ is ScorePolicy.apply_direction_
     apply = policy.apply_direction_
     with torch.no_grad():
+        if compile and start < steps:  # K steps per torch.compile'd call (torchrl_nsg._compiled)
+            from torchrl_nsg._compiled import compiled_chunks  # torch._dynamo only when asked
+
+            def recorded(t: int) -> bool:
+                return (t in record_at) if record_at is not None else (t % record_every == 0)
+
+            def saved(t: int) -> bool:
+                return bool(checkpoint_every) and t % checkpoint_every == 0
+
+            # without record fns and θ bound, keep() only notes the step: no chunk ends there
+            light = not record and max_abs_theta is None
+            chunks = compiled_chunks(
+                env, loss, alpha, diverged, obs, start, steps, generator, chunk,
+                lambda t: saved(t) or (recorded(t) and not light), bar,
+            )  # fmt: skip
+            noted = start
+            for t, now in chunks:
+                obs = now  # the observation a checkpoint saves
+                if light:
+                    rec_steps.extend(s for s in range(noted, t) if recorded(s))
+                    noted = t
+                if t > start and saved(t):
+                    save(t)
+                if not light and t < steps and recorded(t):
+                    keep(t)
+            start = steps  # every step is done: the eager loop below runs none
         if start < steps:
             if pending_reset is not None:
                 obs = env.reset_tensors(pending_reset)
