@@ -13,6 +13,7 @@ import contextvars
 import functools
 import inspect
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from typing import TypeVar
 
@@ -23,6 +24,7 @@ from torchrl_nsg._markov_base import is_ergodic
 
 __all__ = [
     "STOCHASTIC_ATOL",
+    "UNSET",
     "check_action_index",
     "check_action_tensor",
     "check_batch_broadcast",
@@ -40,6 +42,7 @@ __all__ = [
     "checked",
     "per_learner",
     "per_learner_view",
+    "renamed",
 ]
 
 #: Tolerance on row sums of stochastic tensors (P, π, d: ``|Σ_j p_ij - 1| ≤ 1e-6``). float32
@@ -435,3 +438,29 @@ def check_features(name: str, features: torch.Tensor, n_states: int, n_features:
         raise ValueError(
             f"{name}: expected {n_features} features in the last dim, got {features.shape[-1]}"
         )
+
+
+#: default of a deprecated keyword: "not given" (distinct from every real value, None included).
+UNSET = object()
+
+
+def renamed(owner: str, old: str, new: str, old_value: object, new_value: object, default: object):
+    """Resolve a keyword argument renamed from ``old`` to ``new`` (the old name kept as a
+    deprecated alias for one release): returns the value to use. Giving the old name warns
+    (``DeprecationWarning`` naming both); giving both is refused, naming ``new``."""
+    if old_value is UNSET:
+        return new_value
+    try:
+        same = new_value is default or bool(new_value == default)
+    except (RuntimeError, TypeError, ValueError):  # e.g. a per-learner tensor
+        same = False
+    if not same:
+        raise ValueError(
+            f"{new}: given together with its deprecated alias {old!r}; give only {new!r}"
+        )
+    warnings.warn(
+        f"{owner}: {old!r} is deprecated, use {new!r} (the old name goes in the next release)",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    return old_value
