@@ -1,14 +1,15 @@
-"""Speed of the exact layer on chapter-5 populations: baseline against current, side by side.
+"""Speed of the exact layer on chapter-5 populations: earlier revisions against current, side by side.
 
-One learner-step of :class:`torchrl_nsg.objectives.ExactMetricLoss` (forward, backward, SGD step,
-``after_step`` with the monotone line search) on N random MDPs of |S| states (thesis ch. 5.5.1),
-and the two kernels that dominated it, GTH (``stationary_distribution``) and the state-reduction
-solve (``fundamental_solve``), for the baseline implementation and the current one, interleaved
-in every repeat (median over repeats). The baseline is the committed source of
-``torchrl_nsg/exact/{markov,analysis}.py`` and ``torchrl_nsg/objectives/exact_metric.py`` at
-``--baseline-rev`` (read with ``git show`` and loaded as private modules), so the numbers are
-comparable on one machine in one run. Both paths run from the same θ and are checked to give the
-same direction and stationary distribution.
+One learner-step of :class:`torchrl_nsg.objectives.ExactMetricLoss` on N random MDPs of |S| states
+(thesis ch. 5.5.1) under both protocols of the chapter-5 study — ``safeguarded`` (metric length,
+monotone line search) and ``thesis`` (fixed α, no line search) — and the two kernels that
+dominated it, GTH (``stationary_distribution``) and the state-reduction solve
+(``fundamental_solve``), for each revision in ``--revs`` and the working tree, interleaved in
+every repeat (median over repeats). A revision's exact layer is the committed source of
+``torchrl_nsg/exact/{markov,analysis}.py`` and ``torchrl_nsg/objectives/exact_metric.py`` (read
+with ``git show`` and loaded as private modules), so the numbers are comparable on one machine in
+one run. Every path runs from the same θ; the largest |Δθ| against the working tree after one
+step is printed.
 
 Usage: ``python bench/bench_exact.py --sizes 10 40 --population 900 --threads 1``
 """
@@ -31,9 +32,13 @@ from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the commit whose exact layer is the baseline (before the batch-innermost eliminations, the
-#: per-step caches and the active-set line search)
-BASELINE_REV = "984c17b7e54218127543c2802c39d814aee765ff"
+#: the revisions compared with the working tree: the exact layer before the batch-innermost
+#: eliminations, the per-step caches and the active-set line search; and before the shared
+#: triangular factors and the logit-coordinate closed forms
+REVS = {
+    "984c17b": "984c17b7e54218127543c2802c39d814aee765ff",
+    "cfe30c9": "cfe30c9f9c61afa3af5ec2d8f529f7651fa860aa",
+}
 
 
 def _load(name: str, source: str) -> types.ModuleType:
@@ -43,30 +48,30 @@ def _load(name: str, source: str) -> types.ModuleType:
     return module
 
 
-def load_baseline(rev: str) -> tuple[types.ModuleType, type]:
+def load_revision(rev: str) -> tuple[types.ModuleType, type]:
     """``(markov, ExactMetricLoss)`` of revision ``rev``, wired to each other."""
+    tag = f"_rev_{rev[:10]}"
 
     def show(path: str) -> str:
-        return subprocess.run(
+        src = subprocess.run(
             ["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True, capture_output=True, text=True
         ).stdout
+        return (
+            src.replace("torchrl_nsg.exact.markov", f"{tag}_markov")
+            .replace("torchrl_nsg.exact.analysis", f"{tag}_analysis")
+            .replace("from torchrl_nsg.exact import (", f"from {tag}_exact import (")
+        )
 
-    markov = _load("_baseline_markov", show("torchrl_nsg/exact/markov.py"))
-    src = show("torchrl_nsg/exact/analysis.py").replace(
-        "from torchrl_nsg.exact.markov import", "from _baseline_markov import"
-    )
-    analysis = _load("_baseline_analysis", src)
-    exact = types.ModuleType("_baseline_exact")
+    markov = _load(f"{tag}_markov", show("torchrl_nsg/exact/markov.py"))
+    analysis = _load(f"{tag}_analysis", show("torchrl_nsg/exact/analysis.py"))
+    exact = types.ModuleType(f"{tag}_exact")
     exact.__dict__.update({k: v for k, v in vars(markov).items() if not k.startswith("__")})
     exact.__dict__.update({k: v for k, v in vars(analysis).items() if not k.startswith("__")})
     from torchrl_nsg.exact import optimal
 
     exact.reward_range = optimal.reward_range
-    sys.modules["_baseline_exact"] = exact
-    src = show("torchrl_nsg/objectives/exact_metric.py").replace(
-        "from torchrl_nsg.exact import (", "from _baseline_exact import ("
-    )
-    loss_mod = _load("_baseline_exact_metric", src)
+    sys.modules[f"{tag}_exact"] = exact
+    loss_mod = _load(f"{tag}_exact_metric", show("torchrl_nsg/objectives/exact_metric.py"))
     return markov, loss_mod.ExactMetricLoss
 
 
@@ -76,10 +81,14 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def _learner(loss_cls, mdp, metric: str, lr: float):
+def _learner(loss_cls, mdp, metric: str, protocol: str):
     N, S = mdp.P.shape[0], mdp.P.shape[-1]
     pol = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
-    loss = loss_cls(pol, mdp.P, mdp.R, mdp.features, metric=metric, step_rule="metric_length")
+    if protocol == "safeguarded":
+        kw, lr = {"step_rule": "metric_length", "monotone": True}, 0.3
+    else:
+        kw, lr = {"step_rule": "fixed", "monotone": False}, 0.1
+    loss = loss_cls(pol, mdp.P, mdp.R, mdp.features, metric=metric, **kw)
     opt = torch.optim.SGD(pol.parameters(), lr=lr)
 
     def step():
@@ -89,7 +98,7 @@ def _learner(loss_cls, mdp, metric: str, lr: float):
         opt.step()
         loss.after_step()
 
-    return pol, loss, step
+    return pol, step
 
 
 def main() -> None:
@@ -97,14 +106,25 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 40])
     ap.add_argument("--population", type=int, default=900)
     ap.add_argument("--metrics", nargs="+", default=["identity", "kakade", "nsg", "newton"])
+    ap.add_argument("--protocols", nargs="+", default=["thesis", "safeguarded"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--baseline-rev", default=BASELINE_REV)
+    ap.add_argument("--revs", nargs="+", default=list(REVS.values()), help="git revisions")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    old_markov, OldLoss = load_baseline(args.baseline_rev)
-    print(f"baseline {args.baseline_rev[:10]}, N={args.population}, threads={args.threads}")
-    print(f"{'|S|':>4} {'what':>22} {'baseline s':>11} {'current s':>10} {'speed-up':>9}")
+    revs = [(r[:7], *load_revision(r)) for r in args.revs]
+    names = [r[0] for r in revs]
+    print(f"N={args.population}, threads={args.threads}, seconds per call (median of repeats)")
+    head = f"{'|S|':>4} {'what':>26} " + " ".join(f"{n:>9}" for n in [*names, "current"])
+    head += " " + " ".join(f"{n + '/cur':>12}" for n in names)
+    print(head)
+
+    def show(S: int, name: str, times: list[tuple[float, ...]], extra: str = "") -> None:
+        med = [statistics.median(t[i] for t in times) for i in range(len(times[0]))]
+        cols = " ".join(f"{t:>9.4f}" for t in med)
+        ratios = " ".join(f"{t / med[-1]:>11.2f}x" for t in med[:-1])
+        print(f"{S:>4} {name:>26} {cols} {ratios}{extra}", flush=True)
+
     for S in args.sizes:
         mdp = random_mdp(
             S, batch_shape=(args.population,), generator=torch.Generator().manual_seed(S)
@@ -116,39 +136,32 @@ def main() -> None:
         d = new_markov.stationary_distribution(P_pi)
         rhs = torch.randn(args.population, S, S, dtype=torch.float64)
         rhs = rhs - (d.unsqueeze(-1) * rhs).sum(-2, keepdim=True)
-
-        def gth(markov, P_pi=P_pi):
-            return lambda: markov.stationary_distribution(P_pi, check=False)
-
-        def solve(markov, P_pi=P_pi, d=d, rhs=rhs):
-            return lambda: markov.fundamental_solve(P_pi, d, rhs)
-
+        markovs = [r[1] for r in revs] + [new_markov]
         kernels = {
-            "stationary (GTH)": (gth(old_markov), gth(new_markov)),
-            f"fundamental_solve k={S}": (solve(old_markov), solve(new_markov)),
+            "stationary (GTH)": [
+                (lambda m=m: m.stationary_distribution(P_pi, check=False)) for m in markovs
+            ],
+            f"fundamental_solve k={S}": [
+                (lambda m=m: m.fundamental_solve(P_pi, d, rhs)) for m in markovs
+            ],
         }
-        a, b = (f() for f in kernels["stationary (GTH)"])
-        assert torch.equal(a, b) or (a - b).abs().max() <= 1e-15 * a.max()
-        rows = {}
-        for name, (f_old, f_new) in kernels.items():
-            times = [(_timed(f_old), _timed(f_new)) for _ in range(args.repeats)]
-            rows[name] = times
-        for metric in args.metrics:
-            lr = 0.1
-            p_old, _, s_old = _learner(OldLoss, mdp, metric, lr)
-            p_new, _, s_new = _learner(ExactMetricLoss, mdp, metric, lr)
-            s_old()
-            s_new()  # warm-up (and the first line search, which seeds the next step's cache)
-            gap = (p_old.theta - p_new.theta).abs().max().item()
-            reps = 1 if metric == "newton" else args.repeats
-            rows[f"{metric} step"] = [(_timed(s_old), _timed(s_new)) for _ in range(reps)]
-            rows[f"{metric} step"].append(gap)  # type: ignore[arg-type]
-        for name, times in rows.items():
-            gap = times.pop() if "step" in name else None
-            t_old = statistics.median(t[0] for t in times)
-            t_new = statistics.median(t[1] for t in times)
-            extra = "" if gap is None else f"   max|Δθ| old vs new after 1 step: {gap:.1e}"
-            print(f"{S:>4} {name:>22} {t_old:>11.4f} {t_new:>10.4f} {t_old / t_new:>8.1f}x{extra}")
+        for name, fns in kernels.items():
+            outs = [f() for f in fns]
+            gap = max((o - outs[-1]).abs().max().item() for o in outs[:-1])
+            times = [tuple(_timed(f) for f in fns) for _ in range(args.repeats)]
+            show(S, name, times, f"   max|Δ| vs current: {gap:.1e}")
+        for protocol in args.protocols:
+            for metric in args.metrics:
+                learners = [_learner(r[2], mdp, metric, protocol) for r in revs]
+                learners.append(_learner(ExactMetricLoss, mdp, metric, protocol))
+                for _, step in learners:
+                    step()  # warm-up (and the first line search, which seeds the next cache)
+                gap = max(
+                    (p.theta - learners[-1][0].theta).abs().max().item() for p, _ in learners[:-1]
+                )
+                reps = 1 if metric == "newton" else args.repeats
+                times = [tuple(_timed(step) for _, step in learners) for _ in range(reps)]
+                show(S, f"{protocol} {metric} step", times, f"   max|Δθ| after 1 step: {gap:.1e}")
 
 
 if __name__ == "__main__":

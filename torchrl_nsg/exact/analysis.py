@@ -482,3 +482,132 @@ def pseudo_newton_direction(
     w = torch.einsum("...ij,...j->...i", evecs, torch.einsum("...ji,...j->...i", evecs, grad) / mag)
     G = torch.einsum("...ij,...j,...kj->...ik", evecs, mag, evecs)
     return w, G
+
+
+def _sigmoid_logit_terms(
+    P: torch.Tensor,
+    rbar: torch.Tensor,
+    pi: torch.Tensor,
+    *,
+    stationary: torch.Tensor | None = None,
+    natural: tuple[str, ...] = (),
+    hessian: bool = False,
+    free: torch.Tensor | None = None,
+    rcond: float = DEFAULT_RCOND,
+) -> dict[str, torch.Tensor]:
+    """Internal (no checks, not differentiable): the exact quantities of a two-action policy in
+    its logit coordinates ``u_s = ln π(a₀|s)/π(a₁|s)``, for the exact-metric learners.
+
+    Same quantities as :func:`analyze` with the logit-coordinate scores
+    ``ψ_u(s, a) = (1{a=a₀} - π(a₀|s)) e_s`` and as :func:`sigmoid_logit_hessian`, from the closed
+    forms this score allows, with one GTH elimination of ``P_π`` serving d, h and the Hessian's
+    solve (:func:`torchrl_nsg.exact.markov._factorize`). With ``c_s = π(a₀|s)π(a₁|s)`` and
+    ``Δ_s = Q(s, a₀) - Q(s, a₁)``:
+
+    * ``grad`` ``[..., S]`` — ∂R/∂u_s = d(s) c_s Δ_s (eq 2.8),
+    * ``kakade_npg`` ``[..., S]`` — F̄_a = diag(d c) in these coordinates, so the compatible fit
+      is w_s = Δ_s where d(s)c_s > 0 and 0 elsewhere (the minimum-norm solution),
+    * ``nsg`` ``[..., S]`` — rotating each state's two rows of Theorem 3's weighted regression by
+      the orthogonal ``[[√π₀, √π₁], [-√π₁, √π₀]]`` turns it, exactly, into
+      ``min_w Σ_s d(s) (L_s·w)² + Σ_s d(s) c_s (w_s - Δ_s)²`` (``L = ∂ln d/∂u``; the first target
+      is Σ_a π A = 0): the least-squares problem ``[√d L; diag(√(dc))] w ≈ [0; √(dc) Δ]``, solved
+      with its columns scaled to unit norm by the R factor of one QR and the corrected
+      semi-normal equations (one refinement step) — no cancellation between the two actions'
+      rows, and the same normal equations ``F_sa w = ∇R`` as :func:`analyze`'s. Learners whose
+      scaled design is rank deficient by ``rcond`` (on the R factor's diagonal) are solved by
+      :func:`weighted_least_squares` instead (minimum norm),
+    * ``lsd`` ``[..., S, S]`` (when ``"nsg"`` or ``hessian``) — the backward-chain fixed point of
+      :func:`log_stationary_derivative` with ``g(s', t) = d(t) c_t D(t, s') / d(s')``,
+      ``D(s, s') = p(s'|s, a₀) - p(s'|s, a₁)``,
+    * ``hessian`` ``[..., S, S]`` (when ``hessian``) — ∂²R/∂u∂u, the formula of
+      :func:`sigmoid_logit_hessian`,
+
+    and ``stationary`` ``[..., S]``, ``average_reward`` ``[...]``, ``delta`` ``[..., S]``.
+
+    Args:
+        P: ``[..., S, 2, S]``; rbar: ``[..., S, 2]`` (:func:`expected_reward`);
+            pi: ``[..., S, 2]``, everywhere > 0 with one recurrent class.
+        stationary: d of this policy when known (no GTH back substitution).
+        natural: any of ``"kakade_npg"``, ``"nsg"``.
+        free: ``[..., S]`` bool, the coordinates whose logit is not clipped; a clipped logit has
+            zero derivative (c_s := 0), so its gradient, metric rows/columns and direction
+            entries are 0. ``None``: all free.
+    """
+    from torchrl_nsg.exact.markov import _factorize, _fundamental_factored
+
+    S = P.shape[-1]
+    P_pi = policy_chain(P, pi)
+    d, fac = _factorize(P_pi, stationary=stationary is None)
+    if stationary is not None:
+        d = stationary
+    batch = torch.broadcast_shapes(P_pi.shape[:-2], d.shape[:-1])
+    d = d.expand(*batch, S)
+    r_pi = (pi * rbar).sum(-1)
+    rho = (d * r_pi).sum(-1)
+    h = _fundamental_factored(fac, d, (r_pi - rho.unsqueeze(-1)).unsqueeze(-1))  # [..., S, 1]
+    Ph = (P.reshape(*P.shape[:-3], 2 * S, S) @ h).reshape(*batch, S, 2)
+    delta = rbar[..., 0] - rbar[..., 1] + Ph[..., 0] - Ph[..., 1]  # Q(s, a0) - Q(s, a1)
+    c = pi[..., 0] * pi[..., 1]
+    if free is not None:
+        c = torch.where(free, c, torch.zeros_like(c))
+    dc = d * c
+    grad = dc * delta
+    out = {"stationary": d, "average_reward": rho, "delta": delta, "grad": grad}
+    if "kakade_npg" in natural:
+        out["kakade_npg"] = torch.where(dc > 0, delta, torch.zeros_like(delta))
+    D = P[..., 0, :] - P[..., 1, :]  # [..., S, S]
+    if "nsg" in natural or hessian:
+        dcl = d.clamp_min(torch.finfo(d.dtype).tiny)
+        Q_back = (dcl.unsqueeze(-1) * P_pi).transpose(-1, -2) / dcl.unsqueeze(-1)
+        g = (dc.unsqueeze(-1) * D).transpose(-1, -2) / dcl.unsqueeze(-1)  # [..., s', t]
+        _, fac_back = _factorize(Q_back)
+        L = _fundamental_factored(fac_back, d, g)
+        out["lsd"] = L
+    if "nsg" in natural:
+        out["nsg"] = _nsg_logit(d, dc, L, delta, rcond)
+    if hessian:
+        rhs = torch.diag_embed(c * delta) - grad.unsqueeze(-2)
+        X = _fundamental_factored(fac, d, rhs)
+        H = dc.unsqueeze(-1) * (L * delta.unsqueeze(-1) + D @ X)
+        H = H + torch.diag_embed(dc * (pi[..., 1] - pi[..., 0]) * delta)
+        out["hessian"] = 0.5 * (H + H.transpose(-1, -2))
+    return out
+
+
+def _nsg_logit(
+    d: torch.Tensor, dc: torch.Tensor, L: torch.Tensor, delta: torch.Tensor, rcond: float
+) -> torch.Tensor:
+    """``argmin_w Σ_s d(s)(L_s·w)² + Σ_s d(s)c_s(w_s - Δ_s)²`` (minimum norm) -> ``[..., S]``;
+    see :func:`_sigmoid_logit_terms`. A coordinate with d(s)c_s = 0 and a zero LSD column (a
+    clipped logit) gets the row ``e_s`` with target 0 in place of its empty column, i.e. w_s = 0,
+    without changing the other coordinates."""
+    S = d.shape[-1]
+    sq = dc.sqrt()
+    empty = (dc == 0) & (L == 0).all(-2)
+    sq = torch.where(empty, torch.ones_like(sq), sq)
+    target = torch.where(empty, torch.zeros_like(sq), sq * delta)
+    X = torch.cat([d.sqrt().unsqueeze(-1) * L, torch.diag_embed(sq)], -2)  # [..., 2S, S]
+    y = torch.cat([torch.zeros_like(target), target], -1)  # [..., 2S]
+    col = X.norm(dim=-2)
+    col = torch.where(col > 0, col, torch.ones_like(col))
+    Xs = X / col.unsqueeze(-2)
+    R = torch.linalg.qr(Xs, mode="r").R
+    diag = R.diagonal(dim1=-2, dim2=-1).abs()
+    full = (diag > rcond * diag.amax(-1, keepdim=True)).all(-1)
+    eye = torch.eye(S, dtype=R.dtype, device=R.device)
+    R = torch.where(full[..., None, None], R, eye)
+    XsT = Xs.transpose(-1, -2)
+
+    def seminormal(b: torch.Tensor) -> torch.Tensor:  # R⁻¹R⁻ᵀ b
+        t = torch.linalg.solve_triangular(R.transpose(-1, -2), b.unsqueeze(-1), upper=False)
+        return torch.linalg.solve_triangular(R, t, upper=True).squeeze(-1)
+
+    z = seminormal((XsT @ y.unsqueeze(-1)).squeeze(-1))
+    r = y - (Xs @ z.unsqueeze(-1)).squeeze(-1)
+    z = z + seminormal((XsT @ r.unsqueeze(-1)).squeeze(-1))
+    w = z / col
+    if not bool(full.all()):
+        bad = (~full).nonzero(as_tuple=True)
+        ones = torch.ones(X[bad].shape[:-1], dtype=X.dtype, device=X.device)
+        w[bad] = weighted_least_squares(ones, X[bad], y[bad], rcond)[0]
+    return w

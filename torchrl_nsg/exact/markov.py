@@ -74,30 +74,36 @@ def _batch_last(M: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
     return flat.permute(1, 2, 0).clone(memory_format=torch.contiguous_format), batch
 
 
-def _gth(P: torch.Tensor) -> torch.Tensor:
-    """Grassmann–Taksar–Heyman state reduction; no subtractions, so small d(s) keep full relative
-    precision. ``P[..., S, S]`` (one recurrent class, transient states allowed) -> ``d[..., S]``.
-    Not differentiable.
+def _eliminate(A: torch.Tensor) -> torch.Tensor:
+    """GTH state reduction of ``A[S, S, B]`` (batch innermost, see :func:`_batch_last`), in place:
+    states ``S-1, ..., 1`` are eliminated (censored) in turn. Returns the exit masses
+    ``s_n = Σ_{j<n} A[n, j]`` ``[S, B]`` (``s_0 = 1``), computed as sums, never as ``1 - A[n, n]``.
 
-    State ``n`` is eliminated (censored) from the chain on ``{0..n}``; its exit mass
-    ``s_n = Σ_{j<n} A[n, j]`` is computed as a sum, never as ``1 - A[n, n]``. Back substitution
-    ``x_n = Σ_{i<n} x_i A[i, n] / s_n`` is kept at ``max x ≤ 1`` by rescaling the earlier entries
-    whenever ``x_n`` would exceed 1, so nothing overflows. ``s_n = 0`` (exactly, structural zeros
-    stay zero without subtractions) means ``n`` cannot reach ``{0..n-1}``: those states are then
-    transient, and the rescaling sets them to exactly 0.
-
-    The work is done on a batch-innermost copy ``A[S, S, B]`` (see :func:`_batch_last`) with
-    in-place updates, in the same arithmetic as the textbook loop.
-    """
-    A, batch = _batch_last(P)
+    Afterwards row ``n`` of the strict lower triangle and column ``n`` of the strict upper triangle
+    hold their values at the time state ``n`` was eliminated (later steps only touch the block of
+    the states before ``n``): the factors of :func:`_factors`. No subtractions, so small entries
+    keep full relative precision and structural zeros stay zero."""
     S, B = A.shape[0], A.shape[-1]
     tiny = torch.finfo(A.dtype).tiny
-    exit_mass = torch.ones(S, B, dtype=A.dtype, device=A.device)  # s_n
+    exit_mass = torch.ones(S, B, dtype=A.dtype, device=A.device)
     for n in range(S - 1, 0, -1):
         s = A[n, :n].sum(0)  # [B]
         exit_mass[n] = s
         row = A[n, :n] / s.clamp_min(tiny)  # exit distribution (0 if s = 0), [n, B]
         A[:n, :n].addcmul_(A[:n, n : n + 1], row.unsqueeze(0))
+    return exit_mass
+
+
+def _gth_back(A: torch.Tensor, exit_mass: torch.Tensor, n_out: int) -> torch.Tensor:
+    """GTH back substitution on an eliminated ``A[S, S, B]`` -> ``d[n_out, S]`` (the first
+    ``n_out`` batch entries).
+
+    ``x_n = Σ_{i<n} x_i A[i, n] / s_n`` is kept at ``max x ≤ 1`` by rescaling the earlier entries
+    whenever ``x_n`` would exceed 1, so nothing overflows. ``s_n = 0`` (exactly) means ``n`` cannot
+    reach ``{0..n-1}``: those states are then transient, and the rescaling sets them to exactly 0.
+    """
+    S, B = A.shape[0], A.shape[-1]
+    tiny = torch.finfo(A.dtype).tiny
     x = torch.zeros(S, B, dtype=A.dtype, device=A.device)
     x[0] = 1.0
     one = torch.ones(B, dtype=A.dtype, device=A.device)
@@ -109,7 +115,76 @@ def _gth(P: torch.Tensor) -> torch.Tensor:
         x[:j] *= scale
         x[j] = torch.where(big, one, num / s.clamp_min(tiny))
     x = x / x.sum(0, keepdim=True)
-    return x[:, : math.prod(batch)].T.reshape(*batch, S)
+    return x[:, :n_out].T
+
+
+def _factors(
+    A: torch.Tensor, exit_mass: torch.Tensor, batch: torch.Size
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Triangular factors of ``(I - P)`` from an eliminated ``A[S, S, B]``: ``(lower, upper)``,
+    each ``[*batch, S, S]`` (batch outermost, for LAPACK's batched triangular solves).
+
+    Eliminating state ``n`` adds ``A[i, n] b_n / s_n`` to ``b_i`` (``i < n``), so the reduced
+    right-hand side solves ``upper · b̃ = b`` with ``upper`` unit upper triangular,
+    ``upper[i, n] = -A[i, n] / s_n``; the back substitution ``s_n x_n - Σ_{j<n} A[n, j] x_j = b̃_n``
+    (``x_0 = 0``) is ``lower · x = b̃`` with ``lower[n, n] = s_n`` (``lower[0, 0] = 1``) and
+    ``lower[n, j] = -A[n, j]``. Same products and sums as the eliminations themselves."""
+    S = A.shape[0]
+    n_out = math.prod(batch)
+    tiny = torch.finfo(A.dtype).tiny
+    Ab = A[..., :n_out].permute(2, 0, 1).contiguous()  # [B, S, S]
+    s = exit_mass[:, :n_out].T.clamp_min(tiny)  # [B, S]
+    lower = torch.tril(Ab, -1).neg_()
+    lower.diagonal(dim1=-2, dim2=-1).copy_(s)
+    upper = Ab.triu_(1).div_(s.unsqueeze(-2)).neg_()
+    upper.diagonal(dim1=-2, dim2=-1).fill_(1.0)
+    lower[:, 0, 0] = 1.0
+    return lower.reshape(*batch, S, S), upper.reshape(*batch, S, S)
+
+
+def _factor_solve(factors: tuple[torch.Tensor, torch.Tensor], b: torch.Tensor) -> torch.Tensor:
+    """Solve ``(I - P) x = b`` with ``x[..., 0, :] = 0`` from :func:`_factors` of ``P``, for a
+    consistent ``b[..., S, k]`` (``dᵀb = 0``); batch dims broadcast. Two triangular solves."""
+    lower, upper = factors
+    bt = torch.linalg.solve_triangular(upper, b, upper=True, unitriangular=True)
+    bt = bt.clone() if bt is b else bt
+    bt[..., 0, :] = 0.0  # x_0 = 0: state 0's reduced equation is not used
+    return torch.linalg.solve_triangular(lower, bt, upper=False)
+
+
+def _factorize(
+    P: torch.Tensor, *, stationary: bool = False
+) -> tuple[torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
+    """One GTH elimination of ``P[..., S, S]`` serving both the stationary distribution (when
+    ``stationary``; ``None`` otherwise) and any number of solves with ``I - P``
+    (:func:`_fundamental_factored`): ``(d[..., S] | None, factors)``. Internal: no checks (the
+    chain must have one recurrent class for ``d``, be irreducible for the solves)."""
+    A, batch = _batch_last(P)
+    exit_mass = _eliminate(A)
+    d = _gth_back(A, exit_mass, math.prod(batch)).reshape(*batch, -1) if stationary else None
+    return d, _factors(A, exit_mass, batch)
+
+
+def _fundamental_factored(
+    factors: tuple[torch.Tensor, torch.Tensor], d: torch.Tensor, rhs: torch.Tensor
+) -> torch.Tensor:
+    """:func:`fundamental_solve` from the factors of :func:`_factorize` (same arithmetic; not
+    differentiable): ``x = y - 1dᵀy + 1dᵀrhs`` with ``(I - P) y = rhs - 1dᵀrhs``."""
+    dd = d.unsqueeze(-1)
+    c = (dd * rhs).sum(-2, keepdim=True)
+    y = _factor_solve(factors, rhs - c)
+    return y - (dd * y).sum(-2, keepdim=True) + c
+
+
+def _gth(P: torch.Tensor) -> torch.Tensor:
+    """Grassmann–Taksar–Heyman state reduction; no subtractions, so small d(s) keep full relative
+    precision. ``P[..., S, S]`` (one recurrent class, transient states allowed) -> ``d[..., S]``.
+    Not differentiable. Elimination :func:`_eliminate`, back substitution :func:`_gth_back`, on
+    a batch-innermost copy (see :func:`_batch_last`), in the same arithmetic as the textbook loop.
+    """
+    A, batch = _batch_last(P)
+    exit_mass = _eliminate(A)
+    return _gth_back(A, exit_mass, math.prod(batch)).reshape(*batch, P.shape[-1])
 
 
 def _reduction_solve(P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -122,26 +197,12 @@ def _reduction_solve(P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     form on the remaining states, with GTH's weights ``P_ij + P_in P_nj / s_n`` and
     ``b_i + P_in b_n / s_n`` (``s_n = Σ_{j<n} P_nj``), so a nearly decomposable chain (e.g.
     self-loops of probability 1 - 1e-22, where ``I - P + 1dᵀ`` is singular in float64) is solved
-    as accurately as a well-mixing one. Batch-innermost and in place, as :func:`_gth`.
+    as accurately as a well-mixing one. The matrix is eliminated once per chain
+    (:func:`_eliminate`, batch innermost) and the right-hand sides go through the two triangular
+    factors of that elimination (:func:`_factors`), broadcast over the batch dims of ``b``.
     """
-    batch = torch.broadcast_shapes(P.shape[:-2], b.shape[:-2])
-    S, k = P.shape[-1], b.shape[-1]
-    A, _ = _batch_last(P.expand(*batch, S, S))
-    bb, _ = _batch_last(b.expand(*batch, S, k))  # [S, k, B]
-    B = A.shape[-1]
-    tiny = torch.finfo(A.dtype).tiny
-    exit_mass = torch.ones(S, B, dtype=A.dtype, device=A.device)  # s_n
-    for n in range(S - 1, 0, -1):
-        s = A[n, :n].sum(0).clamp_min(tiny)  # [B]
-        exit_mass[n] = s
-        col = A[:n, n : n + 1]  # P_in, [n, 1, B]
-        A[:n, :n].addcmul_(col, (A[n, :n] / s).unsqueeze(0))
-        bb[:n].addcmul_(col, (bb[n] / s).unsqueeze(0))
-    x = torch.zeros_like(bb)
-    for n in range(1, S):
-        acc = (A[n, :n].unsqueeze(1) * x[:n]).sum(0)  # Σ_{j<n} P_nj x_j, [k, B]
-        x[n] = (bb[n] + acc) / exit_mass[n]
-    return x[..., : math.prod(batch)].permute(2, 0, 1).reshape(*batch, S, k)
+    _, factors = _factorize(P.detach())
+    return _factor_solve(factors, b.detach())
 
 
 def fundamental_solve(P: torch.Tensor, d: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:

@@ -25,11 +25,11 @@ from torchrl_nsg.exact import (
     pseudo_newton_direction,
     stationary_distribution,
 )
-from torchrl_nsg.exact.analysis import sigmoid_logit_hessian
+from torchrl_nsg.exact.analysis import _sigmoid_logit_terms, sigmoid_logit_hessian
 from torchrl_nsg.exact.markov import reachability
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
 
-__all__ = ["METRICS", "STEP_RULES", "ExactMetricLoss"]
+__all__ = ["METRICS", "SATURATIONS", "STEP_RULES", "ExactMetricLoss"]
 
 #: metric name -> key of :func:`analyze`'s output holding G⁺∇R.
 METRICS = {
@@ -41,6 +41,8 @@ METRICS = {
 #: metrics solved by :func:`analyze`'s weighted least squares.
 _NATURAL = ("kakade", "nsg")
 STEP_RULES = ("fixed", "metric_length")
+#: how a logit that reaches ``logit_bound`` is handled (see :class:`ExactMetricLoss`).
+SATURATIONS = ("project", "clip")
 
 
 class ExactMetricLoss(LossModule):
@@ -62,9 +64,18 @@ class ExactMetricLoss(LossModule):
             -H̃ of ch. 5.5.1 (iv), see :func:`torchrl_nsg.exact.pseudo_newton_direction`; the
             Hessian is analytic for a :class:`SigmoidPolicy`, else n backward passes per step).
         step_rule: ``"fixed"`` or ``"metric_length"``.
-        logit_bound: after each optimizer step :meth:`after_step` projects θ so that every
-            |θᵀφ(s)| ≤ ``logit_bound`` (keeps every chain numerically ergodic and the metrics
-            solvable; DESIGN.md). ``None`` disables it.
+        logit_bound: bound on the logits |θᵀφ(s)| of a :class:`SigmoidPolicy` (keeps every
+            chain numerically ergodic and the metrics solvable; docs/design.md). ``None``
+            disables it.
+        saturation: how the bound acts (:class:`SigmoidPolicy` only). ``"project"``: after each
+            optimizer step :meth:`after_step` projects θ so that every |θᵀφ(s)| ≤ ``logit_bound``
+            (a state at the bound keeps its gradient and can come back). ``"clip"``: θ moves
+            freely and the policy is π(a₀|s) = σ(clip(θᵀφ(s))) with the derivative of the clip,
+            1 on ``[-logit_bound, logit_bound]`` (as ``torch.clamp``'s) and 0 beyond: a logit
+            that steps past the bound has no gradient and no metric row or column from then on
+            (for the natural metrics, solved in logit coordinates, its entry of the minimum-norm
+            direction is 0, so it stays where it is; PG's θ-space step Φᵀ∇_uR still moves it). The thesis states neither; under a fixed α the two
+            differ near saturation.
         newton_floor: relative eigenvalue floor of the pseudo-Newton metric.
         rcond: least-squares cutoff of the natural-gradient solves (see
             :data:`torchrl_nsg.exact.DEFAULT_RCOND`).
@@ -101,6 +112,7 @@ class ExactMetricLoss(LossModule):
         metric: str = "nsg",
         step_rule: str = "fixed",
         logit_bound: float | None = 50.0,
+        saturation: str = "project",
         rcond: float = DEFAULT_RCOND,
         coordinates: str = "auto",
         monotone: bool = True,
@@ -114,6 +126,13 @@ class ExactMetricLoss(LossModule):
             raise ValueError(f"step_rule: must be one of {list(STEP_RULES)}, got {step_rule!r}")
         if logit_bound is not None:
             logit_bound = check_positive("logit_bound", logit_bound)
+        if saturation not in SATURATIONS:
+            raise ValueError(f"saturation: must be one of {list(SATURATIONS)}, got {saturation!r}")
+        if saturation == "clip" and (logit_bound is None or not isinstance(policy, SigmoidPolicy)):
+            raise ValueError(
+                "saturation: 'clip' needs a SigmoidPolicy and a logit_bound, got "
+                f"{type(policy).__name__} with logit_bound={logit_bound!r}"
+            )
         check_positive("rcond", rcond)
         check_transition_tensor("P", P)
         if R.shape != P.shape or not torch.isfinite(R).all():
@@ -132,6 +151,7 @@ class ExactMetricLoss(LossModule):
         self.metric = metric
         self.step_rule = step_rule
         self.logit_bound = logit_bound
+        self.saturation = saturation
         self.rcond = rcond
         dtype = policy.theta.dtype
         self.register_buffer("P", P.to(dtype))
@@ -171,6 +191,11 @@ class ExactMetricLoss(LossModule):
             cond = torch.linalg.cond(feats)
             if bool((cond < 1e10).all()):
                 self.features_lu, self.features_piv = torch.linalg.lu_factor(feats)
+        if saturation == "clip" and metric == "newton" and self.features_lu is None:
+            raise ValueError(
+                "saturation: 'clip' with the pseudo-Newton metric needs square, well-conditioned "
+                f"features (logit coordinates); got features {tuple(feats.shape)}"
+            )
         if coordinates == "logit" and self.features_lu is None:
             raise ValueError(
                 "coordinates: 'logit' needs a SigmoidPolicy with square, well-conditioned features "
@@ -178,8 +203,20 @@ class ExactMetricLoss(LossModule):
             )
 
     def _probs(self, features: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        """π ``[..., S, A]`` for a feature table and ``theta[..., n]`` (no scores)."""
+        """π ``[..., S, A]`` for a feature table and ``theta[..., n]`` (no scores; with
+        ``saturation="clip"`` at the clipped logits)."""
+        if self.saturation == "clip":
+            u = (features * theta.unsqueeze(-2)).sum(-1).clamp(-self.logit_bound, self.logit_bound)
+            return torch.stack([torch.sigmoid(u), torch.sigmoid(-u)], -1)
         return self.actor_network.log_probs(features, theta.unsqueeze(-2)).exp()
+
+    def _free(self, theta: torch.Tensor) -> torch.Tensor | None:
+        """``[..., S]`` True where the logit's clip has derivative 1 (``saturation="clip"``),
+        ``None`` otherwise."""
+        if self.saturation != "clip":
+            return None
+        u = (self.features * theta.unsqueeze(-2)).sum(-1)
+        return u.abs() <= self.logit_bound
 
     def _single_class(self, pi: torch.Tensor) -> torch.Tensor:
         """True where the chain of ``pi`` has one recurrent class; the reachability closure is
@@ -190,8 +227,9 @@ class ExactMetricLoss(LossModule):
             return ok
         return torch.where(positive, ok, has_unique_recurrent_class(policy_chain(self.P, pi)))
 
-    def _analyze(self) -> tuple[TensorDict, torch.Tensor, torch.Tensor]:
-        """Returns ``(analysis, ∇R[..., n], direction G⁺∇R[..., n])`` in θ coordinates."""
+    def _analyze(self) -> tuple[TensorDict | dict, torch.Tensor, torch.Tensor]:
+        """Returns ``(analysis, ∇R[..., n], direction G⁺∇R[..., n])`` in θ coordinates; the
+        analysis holds at least ``stationary`` and ``average_reward``."""
         policy = self.actor_network
         key = METRICS[self.metric]
         natural = (key,) if self.metric in _NATURAL else ()
@@ -209,8 +247,11 @@ class ExactMetricLoss(LossModule):
             cache, self._cache = self._cache, None
             if cache is not None and cache[0].shape == theta.shape and torch.equal(cache[0], theta):
                 d = cache[1]
+            free = self._free(theta)
             if self.features_lu is None:
                 score = policy.table(self.features, theta)[1]
+                if free is not None:
+                    score = score * free[..., None, None].to(score.dtype)
                 out = analyze(
                     self.P,
                     self.R,
@@ -226,31 +267,31 @@ class ExactMetricLoss(LossModule):
                 if self.metric == "newton":
                     return out, grad, self._newton(theta, grad, pi, out["stationary"])
                 return out, grad, out[key]
-            # Logit coordinates u = Φθ (Φ square, invertible): ψ_u(s, a) = (1{a=0} - π(a0|s)) e_s.
-            # The natural gradient is invariant under the reparameterization: w_θ = Φ⁻¹ w_u, and
-            # ∇_θR = Φᵀ ∇_uR. In u coordinates F̄_a is diagonal and the ill-conditioning of
-            # saturated states is a column scaling, which the least-squares solve is immune to.
+            # Logit coordinates u = Φθ (Φ square, invertible). The natural gradient is invariant
+            # under the reparameterization: w_θ = Φ⁻¹ w_u, and ∇_θR = Φᵀ ∇_uR. In u coordinates
+            # F̄_a is diagonal and the ill-conditioning of saturated states is a column scaling;
+            # the closed forms of the sigmoid policy's score in these coordinates
+            # (torchrl_nsg.exact.analysis._sigmoid_logit_terms) give every quantity with one
+            # elimination of the chain.
             S = self.features.shape[-2]
-            # 1 - π(a0|s) is π(a1|s): no cancellation when the policy saturates
-            coef = torch.stack([pi[..., 1], -pi[..., 0]], -1)  # [..., S, 2]
-            eye = torch.eye(S, dtype=pi.dtype, device=pi.device)
-            score_u = coef.unsqueeze(-1) * eye.unsqueeze(-2)  # [..., S, 2, S]
-            out = analyze(
+            out = _sigmoid_logit_terms(
                 self.P,
-                self.R,
+                self.reward_mean,
                 pi,
-                score_u,
-                rcond=self.rcond,
-                natural=natural,
-                check=False,
                 stationary=d,
-                lsd=self.metric == "nsg",
+                natural=natural,
+                hessian=self.metric == "newton",
+                free=free,
+                rcond=self.rcond,
             )
-            grad = torch.einsum("...sk,...s->...k", self.features, out["policy_gradient"])
+            grad = torch.einsum("...sk,...s->...k", self.features, out["grad"])
             if self.metric == "identity":
                 return out, grad, grad
             if self.metric == "newton":
-                return out, grad, self._newton(theta, grad, pi, out["stationary"])
+                feats = self.features
+                H = feats.transpose(-1, -2) @ out["hessian"] @ feats
+                w, _ = pseudo_newton_direction(H, grad.expand(H.shape[:-1]), self.newton_floor)
+                return out, grad, w
             w_u = out[key]
             batch = torch.broadcast_shapes(w_u.shape[:-1], self.features_lu.shape[:-2])
             LU = self.features_lu.expand(*batch, S, S)
@@ -319,7 +360,11 @@ class ExactMetricLoss(LossModule):
         t0, self._theta_before = self._theta_before, None
         if t0 is None:
             return
-        if self.logit_bound is not None and self.features_pinv is not None:
+        if (
+            self.logit_bound is not None
+            and self.features_pinv is not None
+            and self.saturation == "project"
+        ):
             u0 = torch.einsum("...sk,...k->...s", self.features, t0)
             du = torch.einsum("...sk,...k->...s", self.features, theta - t0)
             target = (u0 + du).clamp(-self.logit_bound, self.logit_bound)
