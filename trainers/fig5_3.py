@@ -1,7 +1,9 @@
 """Figures 5.3–5.5: the random-MDP study of ch. 5.5 (success rate and plateau extent per |S|).
 
-python trainers/fig5_3.py                                  # thesis scale: 8 sizes × 900 MDPs
-python trainers/fig5_3.py n_mdps=100 sizes=[10,30] run_sweep=false
+python trainers/fig5_3.py                     # thesis scale: 8 sizes × 900 MDPs, both protocols
+python trainers/fig5_3.py n_mdps=100 compare=[] protocol=safeguarded
+python trainers/fig5_3.py run_sweep=false thesis_lrs.nsg=3 thesis_lrs.kakade=3 \
+    thesis_lrs.identity=100 thesis_lrs.newton=1
 """
 
 from __future__ import annotations

@@ -7,29 +7,40 @@ learned by θ := θ + α G(θ)⁺∇R(θ) with the exact direction for each metr
 (Kakade), I (PG), -H̃ (pseudo-Newton)} (:class:`torchrl_nsg.objectives.ExactMetricLoss`). All
 MDPs of one size form one population (a leading batch dim), and every metric sees the same MDPs.
 
-Readings taken (the thesis gives neither its step sizes nor its horizon T):
+Two protocols (``protocol``; ``compare`` adds others to the figures, side by side):
 
-* **Step rule** — one rule for all four metrics: a fixed metric length, ``‖Δθ‖_G = ε``
-  (``step_rule="metric_length"``: Δθ = ε G⁺∇R / ‖G⁺∇R‖_G), with one ε shared by the metrics, so
-  that the comparison is between directions and geometries rather than step-size tunings; the
-  monotone line search of :class:`ExactMetricLoss` halves a step that would lower R (it never
-  changes an ascending step) and logits are kept in |θᵀψ| ≤ 50 (DESIGN.md). ε and T are chosen
-  by the sensitivity sweep (``sweep_*``): a grid of ε × T on ``sweep_mdps`` MDPs of each
-  ``sweep_sizes`` drawn with a different seed from the study's MDPs; the summary reports the
-  whole grid. Measured (|S| ∈ {10, 30}, 100 MDPs, ε ∈ {0.03, 0.1, 0.3, 1}, T ∈ {30, 100, 300}):
-  the success rate averaged over sizes and metrics is largest at ε = 0.3, T = 300 (0.94; ε = 1:
-  0.94, ε = 0.1: 0.93, ε = 0.03: 0.90 at T = 300). NSG and Kakade reach 100 % by T = 100 for
-  ε ≥ 0.1; PG and Newton still gain up to T = 300 (PG: 0.72 → 0.79 at |S| = 30, ε = 0.3),
-  hence the defaults ε = 0.3, T = 300.
-* **Success** — R(θ_T) > 0.95 (ch. 5.5.2; R is normalized to [0, 1]).
+* ``thesis`` (default) — eq 5.2 as printed: a fixed learning rate α per metric, no line search,
+  only the logit bound |θᵀψ| ≤ ``logit_bound``, T = ``thesis_steps`` = 2000. The thesis gives no α;
+  α per metric is the argmax of the mean success rate (over ``sweep_sizes``, ``sweep_mdps`` MDPs
+  each, drawn with seeds disjoint from the study's) on the grid ``sweep_alphas`` at the same T
+  (ties: larger mean final R, then smaller α); ``thesis_lrs`` overrides it per metric. The sweep
+  runs with ``saturation`` and its α serve both saturation handlings. The table is ``sweep.csv``.
+* ``safeguarded`` — a reading that makes every metric's step comparable: one metric length
+  ‖Δθ‖_G = ``safeguarded_lr`` = 0.3 for all metrics (Δθ = ε G⁺∇R / ‖G⁺∇R‖_G), T =
+  ``safeguarded_steps`` = 300, and the monotone line search of :class:`ExactMetricLoss`
+  (halves a step that would lower R). ε and T were chosen by the ε × T sweep
+  (``run_length_sweep``; |S| ∈ {10, 30}, 100 MDPs, ε ∈ {0.03, 0.1, 0.3, 1}, T ∈ {30, 100, 300}:
+  the success rate averaged over sizes and metrics is largest at ε = 0.3, T = 300).
+
+Saturated logits (``saturation``, see :class:`ExactMetricLoss`): ``project`` (default) projects a
+step at the logit bound, a state at the bound keeps its gradient; ``clip`` lets θ move and clips
+the logit with zero derivative beyond the bound, so a logit that steps past it stays there. The
+thesis states neither; under a fixed α they differ (the default variants report both).
+
+* **Success** — R(θ_T) > 0.95 (ch. 5.5.2; R is normalized to [0, 1]); standard errors are
+  binomial, √(p(1-p)/N). The NSG − Kakade difference is paired (the same MDPs): per size the mean
+  of 1{NSG succeeds} − 1{Kakade succeeds} and its standard error; its trend over |S| is the
+  least-squares slope with the standard error propagated from the sizes' standard errors.
 * **Plateau extent** — PE = Σ_{t=1}^{T-1} |R(θ_{t+1}) − 2R(θ_t) + R(θ_{t−1})| of the recorded
   curve (every step), :func:`torchrl_nsg.experiments.exact_metrics.plateau_extent`.
 * **Fig 5.3** — "six episodes on (p_k, r_k, ψ_k,1) and (p_k, r_k, ψ_k,2)" at |S| = 30: one MDP
-  (p, r), ``example_features`` feature sets ψ, ``example_theta0`` initial θ0 per feature set.
+  (p, r), ``example_features`` feature sets ψ, ``example_theta0`` initial θ0 per feature set,
+  under ``protocol``.
 
-Writes ``fig5_3.png`` (example learning curves), ``fig5_4.png`` (success rate per |S|),
-``fig5_5.png`` (mean PE per |S|), ``fig5_4_5.csv`` (the tables), ``fig5_3.csv`` (the example
-curves), ``sweep.csv`` and ``summary.json``.
+Writes ``fig5_3.png`` (example learning curves), ``fig5_4.png`` (success rate and the paired
+NSG − Kakade difference per |S|, one column per variant), ``fig5_5.png`` (mean PE per |S|),
+``fig5_4_5.csv`` (the tables), ``fig5_3.csv`` (the example curves), ``sweep.csv`` and
+``summary.json``.
 """
 
 from __future__ import annotations
@@ -48,13 +59,13 @@ from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.experiments.exact_metrics import plateau_extent
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
-from torchrl_nsg.objectives.exact_metric import METRICS, STEP_RULES
-from torchrl_nsg.training import train_online
+from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
 
-__all__ = ["Fig53Config", "PopulationSGD", "learn", "run"]
+__all__ = ["PROTOCOLS", "Fig53Config", "PopulationSGD", "choose_alphas", "learn", "run"]
 
 #: plot labels, thesis order
 LABELS = {"nsg": "NSG (F_sa)", "kakade": "Kakade (F_a)", "identity": "PG (I)", "newton": "Newton"}
+PROTOCOLS = ("thesis", "safeguarded")
 
 
 def _positive_ints(name: str, values: list[int], low: int = 1) -> None:
@@ -62,17 +73,31 @@ def _positive_ints(name: str, values: list[int], low: int = 1) -> None:
         raise ValueError(f"{name}: must be a non-empty list of integers >= {low}, got {values!r}")
 
 
+def parse_variant(name: str, default_saturation: str) -> tuple[str, str]:
+    """``"thesis"``, ``"thesis/clip"``, ... -> ``(protocol, saturation)``."""
+    protocol, _, saturation = name.partition("/")
+    return protocol, saturation or default_saturation
+
+
 @dataclass
 class Fig53Config:
-    """Sizes, population, metrics, the shared step rule and the sweep grid (defaults: thesis
-    scale; ``lr`` = ε and ``steps`` = T as chosen by the sweep, see the module docstring)."""
+    """Sizes, population, metrics, the protocols and the sweeps (defaults: thesis scale; see
+    the module docstring)."""
 
     sizes: list[int] = field(default_factory=lambda: [3, 6, 10, 15, 20, 25, 30, 40])
     n_mdps: int = 900
     metrics: list[str] = field(default_factory=lambda: ["nsg", "kakade", "identity", "newton"])
-    step_rule: str = "metric_length"
-    lr: float = 0.3
-    steps: int = 300
+    protocol: str = "thesis"
+    saturation: str = "project"
+    #: further variants ``protocol`` or ``protocol/saturation`` run and shown side by side
+    compare: list[str] = field(default_factory=lambda: ["safeguarded", "thesis/clip"])
+    thesis_steps: int = 2000
+    #: fixed α per metric for the thesis protocol; ``None``: the sweep's choice
+    thesis_lrs: dict[str, float | None] = field(
+        default_factory=lambda: dict.fromkeys(("nsg", "kakade", "identity", "newton"))
+    )
+    safeguarded_steps: int = 300
+    safeguarded_lr: float = 0.3
     success_threshold: float = 0.95
     logit_bound: float = 50.0
     seed: int = 0
@@ -82,10 +107,15 @@ class Fig53Config:
     example_size: int = 30
     example_features: int = 2
     example_theta0: int = 3
-    # sensitivity sweep of ε × T
+    # α sweep of the thesis protocol (MDP seeds disjoint from the study's)
     run_sweep: bool = True
     sweep_sizes: list[int] = field(default_factory=lambda: [10, 30])
     sweep_mdps: int = 100
+    sweep_alphas: list[float] = field(
+        default_factory=lambda: [0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0]
+    )
+    # ε × T sweep of the safeguarded protocol's shared metric length
+    run_length_sweep: bool = False
     sweep_lrs: list[float] = field(default_factory=lambda: [0.03, 0.1, 0.3, 1.0])
     sweep_steps: list[int] = field(default_factory=lambda: [30, 100, 300])
     plot: bool = True
@@ -94,7 +124,14 @@ class Fig53Config:
         _positive_ints("sizes", self.sizes, 2)
         _positive_ints("sweep_sizes", self.sweep_sizes, 2)
         _positive_ints("sweep_steps", self.sweep_steps)
-        for name in ("n_mdps", "steps", "sweep_mdps", "example_features", "example_theta0"):
+        for name in (
+            "n_mdps",
+            "thesis_steps",
+            "safeguarded_steps",
+            "sweep_mdps",
+            "example_features",
+            "example_theta0",
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
@@ -102,11 +139,25 @@ class Fig53Config:
             raise ValueError(f"example_size: must be an integer >= 2, got {self.example_size!r}")
         if not self.metrics or set(self.metrics) - set(METRICS):
             raise ValueError(f"metrics: must be among {sorted(METRICS)}, got {self.metrics!r}")
-        if self.step_rule not in STEP_RULES:
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol: must be one of {list(PROTOCOLS)}, got {self.protocol!r}")
+        if self.saturation not in SATURATIONS:
             raise ValueError(
-                f"step_rule: must be one of {list(STEP_RULES)}, got {self.step_rule!r}"
+                f"saturation: must be one of {list(SATURATIONS)}, got {self.saturation!r}"
             )
-        check_positive("lr", self.lr)
+        for i, v in enumerate(self.compare):
+            prot, sat = parse_variant(str(v), self.saturation)
+            if prot not in PROTOCOLS or sat not in SATURATIONS:
+                raise ValueError(
+                    f"compare[{i}]: must be 'protocol' or 'protocol/saturation' with protocol in "
+                    f"{list(PROTOCOLS)} and saturation in {list(SATURATIONS)}, got {v!r}"
+                )
+        for k, v in self.thesis_lrs.items():
+            if k not in METRICS:
+                raise ValueError(f"thesis_lrs: unknown metric {k!r} (allowed: {sorted(METRICS)})")
+            if v is not None:
+                check_positive(f"thesis_lrs.{k}", v)
+        check_positive("safeguarded_lr", self.safeguarded_lr)
         check_positive("logit_bound", self.logit_bound)
         check_in_range(
             "success_threshold",
@@ -116,14 +167,25 @@ class Fig53Config:
             low_inclusive=False,
             high_inclusive=False,
         )
-        if not self.sweep_lrs:
-            raise ValueError("sweep_lrs: must be a non-empty list")
-        for i, v in enumerate(self.sweep_lrs):
-            check_positive(f"sweep_lrs[{i}]", v)
+        for name in ("sweep_alphas", "sweep_lrs"):
+            values = getattr(self, name)
+            if not values:
+                raise ValueError(f"{name}: must be a non-empty list")
+            for i, v in enumerate(values):
+                check_positive(f"{name}[{i}]", v)
         if not isinstance(self.threads, int) or self.threads < 0:
             raise ValueError(
                 f"threads: must be an integer >= 0 (0: torch's default), got {self.threads!r}"
             )
+
+    def variants(self) -> list[str]:
+        """The primary variant first, then ``compare`` (duplicates dropped)."""
+        out = [f"{self.protocol}/{self.saturation}"]
+        for v in self.compare:
+            prot, sat = parse_variant(str(v), self.saturation)
+            if f"{prot}/{sat}" not in out:
+                out.append(f"{prot}/{sat}")
+        return out
 
 
 class PopulationSGD(torch.optim.Optimizer):
@@ -152,26 +214,83 @@ def learn(
     *,
     step_rule: str = "metric_length",
     logit_bound: float = 50.0,
+    monotone: bool = True,
+    saturation: str = "project",
+    compact: bool = True,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """One population of exact-metric learners: ``P, R [N, S, 2, S]``, ``features [N, S, S]``,
     ``theta0 [N, S]``, ``lr`` scalar or ``[N]``. Returns the curves R(θ_t) ``[steps + 1, N]``
-    and counters (``wall_time_s``, ``rejected_steps``, ``diverged``)."""
+    and counters (``wall_time_s``, ``rejected_steps``, ``diverged``, ``frozen``).
+
+    The loop is the one of :func:`torchrl_nsg.training.train_online` (forward, SGD step,
+    ``after_step``) with one addition, ``compact``: a learner whose step left θ exactly unchanged
+    (every logit at the bound and pushed outward, a rejected line-search step, a diverged learner)
+    is at a fixed point of its deterministic update, so its R stays R(θ_t) at every later step;
+    it is recorded as such and dropped from the population when a quarter of the population has
+    stopped (the loss is rebuilt on the others, line-search cache included). The curves are those
+    of the plain loop: each learner's arithmetic does not depend on the other learners in the
+    batch (tests/test_fig5_3.py checks that the two agree)."""
     N, S = theta0.shape
-    policy = SigmoidPolicy(S, population_shape=(N,), theta0=theta0)
-    loss = ExactMetricLoss(
-        policy, P, R, features, metric=metric, step_rule=step_rule, logit_bound=logit_bound
+    lr_all = torch.as_tensor(lr, dtype=torch.float64).expand(N).clone()
+    curve = torch.empty(steps + 1, N, dtype=torch.float64)
+    alive = torch.arange(N)
+    totals = {"rejected_steps": 0, "diverged": 0, "frozen": 0}
+    kw = dict(
+        metric=metric,
+        step_rule=step_rule,
+        logit_bound=logit_bound,
+        monotone=monotone,
+        saturation=saturation,
     )
-    lr_t = torch.as_tensor(lr, dtype=torch.float64).expand(N).clone()
-    opt = PopulationSGD(policy.parameters(), lr_t)
+
+    def build(idx: torch.Tensor, theta: torch.Tensor):
+        policy = SigmoidPolicy(S, population_shape=(len(idx),), theta0=theta)
+        loss = ExactMetricLoss(policy, P[idx], R[idx], features[idx], **kw)
+        return policy, loss, PopulationSGD(policy.parameters(), lr_all[idx])
+
     t0 = time.perf_counter()
-    hist = train_online(loss, opt, steps=steps, record=("average_reward", "diverged"))
-    wall = time.perf_counter() - t0
-    info = {
-        "wall_time_s": wall,
-        "rejected_steps": int(loss.rejected_steps.sum()),
-        "diverged": int(hist["diverged"][-1].sum()),
-    }
-    return hist["average_reward"], info
+    policy, loss, opt = build(alive, theta0)
+    stopped = torch.zeros(N, dtype=torch.bool)  # at a fixed point, still in the population
+    for t in range(steps):
+        out = loss()
+        R_t = out["average_reward"].detach()
+        curve[t, alive] = R_t
+        opt.zero_grad(set_to_none=True)
+        out["loss_actor"].backward()
+        before = policy.theta.detach().clone()
+        opt.step()
+        loss.after_step()
+        if not compact:
+            continue
+        fixed = (policy.theta.detach() == before).all(-1) | loss.diverged
+        new = fixed & ~stopped[alive]
+        if bool(new.any()):
+            idx = alive[new]
+            curve[t + 1 :, idx] = R_t[new].unsqueeze(0)
+            stopped[idx] = True
+        if int(stopped[alive].sum()) * 4 >= len(alive) and t + 1 < steps:
+            keep = ~stopped[alive]
+            totals["rejected_steps"] += int(loss.rejected_steps[~keep].sum())
+            totals["diverged"] += int(loss.diverged[~keep].sum())
+            totals["frozen"] += int((~keep).sum())
+            if not bool(keep.any()):
+                alive = alive[:0]
+                break
+            cache = loss._cache
+            alive = alive[keep]
+            policy, loss, opt = build(alive, policy.theta.detach()[keep].clone())
+            if cache is not None:
+                loss._cache = (cache[0][keep].clone(), cache[1][keep].clone())
+    if len(alive):
+        with torch.no_grad():
+            out = loss()
+        live = ~stopped[alive]
+        curve[steps, alive[live]] = out["average_reward"].detach()[live]
+        totals["rejected_steps"] += int(loss.rejected_steps.sum())
+        totals["diverged"] += int(out["diverged"].sum())
+        totals["frozen"] += int(stopped[alive].sum())
+    info = {"wall_time_s": time.perf_counter() - t0, **totals}
+    return curve, info
 
 
 def _mdps(S: int, N: int, seed: int):
@@ -193,38 +312,107 @@ def _stats(curve: torch.Tensor, threshold: float) -> dict[str, float]:
     }
 
 
+def _protocol_kwargs(cfg: Fig53Config, protocol: str, saturation: str) -> dict:
+    """``learn`` keywords and the horizon of a protocol."""
+    if protocol == "thesis":
+        return {"step_rule": "fixed", "monotone": False, "saturation": saturation}
+    return {"step_rule": "metric_length", "monotone": True, "saturation": saturation}
+
+
+def _steps(cfg: Fig53Config, protocol: str) -> int:
+    return cfg.thesis_steps if protocol == "thesis" else cfg.safeguarded_steps
+
+
+def _replicate(t: torch.Tensor, K: int) -> torch.Tensor:
+    """``t[M, ...]`` -> ``[K·M, ...]`` (K copies of the M MDPs, copy-major)."""
+    return t.unsqueeze(0).expand(K, *t.shape).reshape(K * t.shape[0], *t.shape[1:])
+
+
+def sweep_alphas(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
+    """Thesis protocol's α grid: for each sweep size and metric one population of
+    ``len(sweep_alphas) × sweep_mdps`` learners (every α on the same MDPs, seeds disjoint from
+    the study's), T = ``thesis_steps``. Returns the rows and the wall time per ``"|S|/metric"``."""
+    rows, walls = [], {}
+    alphas = torch.tensor(cfg.sweep_alphas, dtype=torch.float64)
+    K, M, T = len(cfg.sweep_alphas), cfg.sweep_mdps, cfg.thesis_steps
+    kw = _protocol_kwargs(cfg, "thesis", cfg.saturation)
+    for S in cfg.sweep_sizes:
+        mdp = _mdps(S, M, 10_000 + 1000 * cfg.seed + S)  # not the study's MDPs
+        for metric in cfg.metrics:
+            curve, info = learn(
+                *(_replicate(t, K) for t in (mdp.P, mdp.R, mdp.features, mdp.theta0)),
+                metric,
+                alphas.repeat_interleave(M),
+                T,
+                logit_bound=cfg.logit_bound,
+                **kw,
+            )
+            curve = curve.reshape(T + 1, K, M)
+            for k, a in enumerate(cfg.sweep_alphas):
+                s = _stats(curve[:, k], cfg.success_threshold)
+                rows.append(
+                    {"protocol": "thesis", "n_states": S, "metric": metric, "lr": a, "steps": T} | s
+                )
+            walls[f"{S}/{metric}"] = info["wall_time_s"]
+    return rows, walls
+
+
+def choose_alphas(rows: list[dict]) -> dict[str, dict[str, float]]:
+    """Per metric, the α with the largest success rate averaged over the sweep sizes (ties:
+    larger mean final R, then smaller α) -> ``{metric: {"lr", "mean_success",
+    "mean_final_reward"}}``."""
+    acc: dict[str, dict[float, list[tuple[float, float]]]] = {}
+    for r in rows:
+        acc.setdefault(r["metric"], {}).setdefault(r["lr"], []).append(
+            (r["success_rate"], r["final_reward_mean"])
+        )
+    out = {}
+    for metric, by_lr in acc.items():
+        scored = []
+        for lr, vals in by_lr.items():
+            succ = sum(v[0] for v in vals) / len(vals)
+            fin = sum(v[1] for v in vals) / len(vals)
+            scored.append((round(succ, 12), round(fin, 12), -lr, succ, fin))
+        best = max(scored)
+        out[metric] = {"lr": -best[2], "mean_success": best[3], "mean_final_reward": best[4]}
+    return out
+
+
 def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
-    """ε × T grid: for each sweep size and metric one population of ``len(sweep_lrs) ×
-    sweep_mdps`` learners (every ε on the same MDPs), run for max(sweep_steps) steps; success and
-    PE are read at each T of ``sweep_steps`` from the same curves (a shorter run is a prefix of
-    a longer one). Returns the rows and the wall time per ``"|S|/metric"``."""
+    """Safeguarded protocol's ε × T grid: for each sweep size and metric one population of
+    ``len(sweep_lrs) × sweep_mdps`` learners (every ε on the same MDPs), run for max(sweep_steps)
+    steps; success and PE are read at each T of ``sweep_steps`` from the same curves (a shorter
+    run is a prefix of a longer one). Returns the rows and the wall time per ``"|S|/metric"``."""
     rows = []
     walls: dict[str, float] = {}
     lrs = torch.tensor(cfg.sweep_lrs, dtype=torch.float64)
     K, M, T = len(cfg.sweep_lrs), cfg.sweep_mdps, max(cfg.sweep_steps)
+    kw = _protocol_kwargs(cfg, "safeguarded", cfg.saturation)
     for S in cfg.sweep_sizes:
         mdp = _mdps(S, M, 10_000 + 1000 * cfg.seed + S)  # not the study's MDPs
-
-        def rep(t: torch.Tensor) -> torch.Tensor:
-            return t.unsqueeze(0).expand(K, *t.shape).reshape(K * M, *t.shape[1:])
-
         for metric in cfg.metrics:
             curve, info = learn(
-                rep(mdp.P),
-                rep(mdp.R),
-                rep(mdp.features),
-                rep(mdp.theta0),
+                *(_replicate(t, K) for t in (mdp.P, mdp.R, mdp.features, mdp.theta0)),
                 metric,
                 lrs.repeat_interleave(M),
                 T,
-                step_rule=cfg.step_rule,
                 logit_bound=cfg.logit_bound,
+                **kw,
             )
             curve = curve.reshape(T + 1, K, M)
             for k, lr in enumerate(cfg.sweep_lrs):
                 for horizon in sorted(cfg.sweep_steps):
                     s = _stats(curve[: horizon + 1, k], cfg.success_threshold)
-                    rows.append({"n_states": S, "metric": metric, "lr": lr, "steps": horizon, **s})
+                    rows.append(
+                        {
+                            "protocol": "safeguarded",
+                            "n_states": S,
+                            "metric": metric,
+                            "lr": lr,
+                            "steps": horizon,
+                        }
+                        | s
+                    )
             walls[f"{S}/{metric}"] = info["wall_time_s"]
     return rows, walls
 
@@ -254,13 +442,51 @@ def _sweep_choice(rows: list[dict], metrics: list[str]) -> dict:
     }
 
 
-def study(cfg: Fig53Config) -> tuple[dict, dict]:
-    """Success rate and PE per (|S|, metric): ``(table, timing)``."""
+def _lrs(cfg: Fig53Config, protocol: str, chosen: dict[str, float]) -> dict[str, float]:
+    """Step size per metric of a protocol (thesis: ``thesis_lrs``, else the sweep's choice)."""
+    if protocol == "safeguarded":
+        return {m: cfg.safeguarded_lr for m in cfg.metrics}
+    out = {}
+    for m in cfg.metrics:
+        if cfg.thesis_lrs.get(m) is not None:
+            out[m] = float(cfg.thesis_lrs[m])
+        elif m in chosen:
+            out[m] = float(chosen[m])
+        else:
+            raise ValueError(
+                f"thesis_lrs: no α for metric {m!r}; give thesis_lrs.{m} or set run_sweep=true"
+            )
+    return out
+
+
+def _slope(xs: list[float], ys: list[float], ses: list[float] | None = None) -> tuple[float, float]:
+    """Least-squares slope of ys on xs and its standard error from the ys' standard errors
+    (independent sizes): Var = Σ (x - x̄)² se² / (Σ (x - x̄)²)²."""
+    n = len(xs)
+    mx, my = sum(xs) / n, sum(ys) / n
+    sxx = sum((x - mx) ** 2 for x in xs)
+    if not sxx:
+        return 0.0, 0.0
+    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx
+    if ses is None:
+        return slope, 0.0
+    var = sum((x - mx) ** 2 * e**2 for x, e in zip(xs, ses, strict=True)) / sxx**2
+    return slope, math.sqrt(var)
+
+
+def study(
+    cfg: Fig53Config, protocol: str, saturation: str, lrs: dict[str, float]
+) -> tuple[dict, dict]:
+    """Success rate and PE per (|S|, metric) under one protocol, and the paired NSG − Kakade
+    success difference per |S|: ``(table, timing)``."""
     table: dict = {}
     timing: dict = {}
+    kw = _protocol_kwargs(cfg, protocol, saturation)
+    T = _steps(cfg, protocol)
     for S in cfg.sizes:
         mdp = _mdps(S, cfg.n_mdps, 1000 * cfg.seed + S)
         table[S], timing[S] = {}, {}
+        ok = {}
         for metric in cfg.metrics:
             curve, info = learn(
                 mdp.P,
@@ -268,23 +494,25 @@ def study(cfg: Fig53Config) -> tuple[dict, dict]:
                 mdp.features,
                 mdp.theta0,
                 metric,
-                cfg.lr,
-                cfg.steps,
-                step_rule=cfg.step_rule,
+                lrs[metric],
+                T,
                 logit_bound=cfg.logit_bound,
+                **kw,
             )
-            table[S][metric] = {**_stats(curve, cfg.success_threshold), **info}
+            table[S][metric] = {**_stats(curve, cfg.success_threshold), **info, "lr": lrs[metric]}
             timing[S][metric] = info["wall_time_s"]
-        if "nsg" in cfg.metrics and "kakade" in cfg.metrics:
-            table[S]["nsg_minus_kakade_success"] = (
-                table[S]["nsg"]["success_rate"] - table[S]["kakade"]["success_rate"]
-            )
+            ok[metric] = (curve[-1] > cfg.success_threshold).double()
+        if "nsg" in ok and "kakade" in ok:
+            diff = ok["nsg"] - ok["kakade"]
+            N = diff.numel()
+            table[S]["nsg_minus_kakade_success"] = diff.mean().item()
+            table[S]["nsg_minus_kakade_se"] = diff.std().item() / math.sqrt(N) if N > 1 else 0.0
     return table, timing
 
 
-def examples(cfg: Fig53Config) -> dict[str, torch.Tensor]:
+def examples(cfg: Fig53Config, lrs: dict[str, float]) -> dict[str, torch.Tensor]:
     """Fig 5.3: one MDP (p, r) of ``example_size`` states, ``example_features`` feature sets and
-    ``example_theta0`` θ0 each -> curves ``[steps + 1, F·K]`` per metric."""
+    ``example_theta0`` θ0 each -> curves ``[steps + 1, F·K]`` per metric (primary protocol)."""
     S, F, K = cfg.example_size, cfg.example_features, cfg.example_theta0
     g = torch.Generator().manual_seed(20_000 + cfg.seed)
     mdp = random_mdp(S, generator=g)
@@ -294,6 +522,7 @@ def examples(cfg: Fig53Config) -> dict[str, torch.Tensor]:
     P = mdp.P.expand(N, *mdp.P.shape)
     R = mdp.R.expand(N, *mdp.R.shape)
     phi = feats.unsqueeze(1).expand(F, K, S, S).reshape(N, S, S)
+    kw = _protocol_kwargs(cfg, cfg.protocol, cfg.saturation)
     out = {}
     for metric in cfg.metrics:
         curve, _ = learn(
@@ -302,82 +531,125 @@ def examples(cfg: Fig53Config) -> dict[str, torch.Tensor]:
             phi,
             theta0.reshape(N, S),
             metric,
-            cfg.lr,
-            cfg.steps,
-            step_rule=cfg.step_rule,
+            lrs[metric],
+            _steps(cfg, cfg.protocol),
             logit_bound=cfg.logit_bound,
+            **kw,
         )
         out[metric] = curve
     return out
 
 
-def _slope(xs: list[float], ys: list[float]) -> float:
-    """Least-squares slope of ys on xs."""
-    n = len(xs)
-    mx, my = sum(xs) / n, sum(ys) / n
-    sxx = sum((x - mx) ** 2 for x in xs)
-    return sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx if sxx else 0.0
+_SWEEP_KEYS = [
+    "protocol",
+    "n_states",
+    "metric",
+    "lr",
+    "steps",
+    "success_rate",
+    "success_se",
+    "pe_mean",
+    "pe_se",
+    "final_reward_mean",
+]
 
 
 def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
-    """Run the sweep, the study and the fig 5.3 examples; write the outputs; return the summary."""
+    """Run the sweeps, the study under every variant and the fig 5.3 examples; write the
+    outputs; return the summary."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    variants = cfg.variants()
     summary: dict = {
-        "step_rule": cfg.step_rule,
-        "lr": cfg.lr,
-        "steps": cfg.steps,
+        "protocol": cfg.protocol,
+        "saturation": cfg.saturation,
+        "variants": {},
+        "steps": _steps(cfg, cfg.protocol),
         "n_mdps": cfg.n_mdps,
         "threads": torch.get_num_threads(),
     }
     t_all = time.perf_counter()
-    if cfg.run_sweep:
+    sweep_rows: list[dict] = []
+    chosen: dict[str, float] = {}
+    needs_alpha = any(v.startswith("thesis/") for v in variants) and any(
+        cfg.thesis_lrs.get(m) is None for m in cfg.metrics
+    )
+    if cfg.run_sweep and needs_alpha:
         t0 = time.perf_counter()
-        rows, walls = sweep(cfg)
+        rows, walls = sweep_alphas(cfg)
+        sweep_rows += rows
+        choice = choose_alphas(rows)
+        chosen = {m: v["lr"] for m, v in choice.items()}
         summary["sweep"] = {
             "sizes": cfg.sweep_sizes,
             "n_mdps": cfg.sweep_mdps,
-            "table": rows,
+            "alphas": cfg.sweep_alphas,
+            "steps": cfg.thesis_steps,
+            "saturation": cfg.saturation,
+            "choice": choice,
+            "wall_time_by_size_metric_s": walls,
+            "wall_time_s": time.perf_counter() - t0,
+        }
+    if cfg.run_length_sweep:
+        t0 = time.perf_counter()
+        rows, walls = sweep(cfg)
+        sweep_rows += rows
+        summary["length_sweep"] = {
+            "sizes": cfg.sweep_sizes,
+            "n_mdps": cfg.sweep_mdps,
             **_sweep_choice(rows, cfg.metrics),
             "wall_time_by_size_metric_s": walls,
             "wall_time_s": time.perf_counter() - t0,
         }
+    if sweep_rows:
         with open(out_dir / "sweep.csv", "w", newline="") as fh:
-            keys = [
-                "n_states",
-                "metric",
-                "lr",
-                "steps",
-                "success_rate",
-                "success_se",
-                "pe_mean",
-                "pe_se",
-                "final_reward_mean",
-            ]
             w = csv.writer(fh)
-            w.writerow(keys)
-            for r in rows:
-                w.writerow([r[k] if not isinstance(r[k], float) else f"{r[k]:.6g}" for k in keys])
+            w.writerow(_SWEEP_KEYS)
+            for r in sweep_rows:
+                w.writerow(
+                    [r[k] if not isinstance(r[k], float) else f"{r[k]:.6g}" for k in _SWEEP_KEYS]
+                )
     if cfg.run_study:
-        t0 = time.perf_counter()
-        table, timing = study(cfg)
-        wall = time.perf_counter() - t0
-        summary["study"] = {str(S): v for S, v in table.items()}
-        summary["study_wall_time_s"] = wall
-        summary["study_wall_time_by_size_s"] = {str(S): sum(t.values()) for S, t in timing.items()}
-        if "nsg" in cfg.metrics and "kakade" in cfg.metrics and len(cfg.sizes) > 1:
-            diffs = [table[S]["nsg_minus_kakade_success"] for S in cfg.sizes]
-            summary["nsg_minus_kakade_success_slope_per_state"] = _slope(
-                [float(S) for S in cfg.sizes], diffs
-            )
+        tables = {}
+        for v in variants:
+            protocol, saturation = v.split("/")
+            lrs = _lrs(cfg, protocol, chosen)
+            t0 = time.perf_counter()
+            table, timing = study(cfg, protocol, saturation, lrs)
+            tables[v] = table
+            entry: dict = {
+                "protocol": protocol,
+                "saturation": saturation,
+                "steps": _steps(cfg, protocol),
+                "lr": lrs,
+                "study": {str(S): t for S, t in table.items()},
+                "wall_time_s": time.perf_counter() - t0,
+                "wall_time_by_size_s": {str(S): sum(t.values()) for S, t in timing.items()},
+            }
+            if "nsg" in cfg.metrics and "kakade" in cfg.metrics and len(cfg.sizes) > 1:
+                slope, se = _slope(
+                    [float(S) for S in cfg.sizes],
+                    [table[S]["nsg_minus_kakade_success"] for S in cfg.sizes],
+                    [table[S]["nsg_minus_kakade_se"] for S in cfg.sizes],
+                )
+                entry["nsg_minus_kakade_success_slope_per_state"] = slope
+                entry["nsg_minus_kakade_success_slope_se"] = se
+            summary["variants"][v] = entry
+        primary = summary["variants"][variants[0]]
+        summary["study"] = primary["study"]
+        summary["lr"] = primary["lr"]
+        summary["study_wall_time_s"] = sum(e["wall_time_s"] for e in summary["variants"].values())
         with open(out_dir / "fig5_4_5.csv", "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(
                 [
+                    "variant",
                     "n_states",
                     "metric",
+                    "lr",
+                    "steps",
                     "success_rate",
                     "success_se",
                     "pe_mean",
@@ -388,24 +660,28 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
                     "wall_time_s",
                 ]
             )
-            for S in cfg.sizes:
-                for m in cfg.metrics:
-                    r = table[S][m]
-                    w.writerow(
-                        [
-                            S,
-                            m,
-                            f"{r['success_rate']:.6g}",
-                            f"{r['success_se']:.4g}",
-                            f"{r['pe_mean']:.6g}",
-                            f"{r['pe_se']:.4g}",
-                            f"{r['final_reward_mean']:.6g}",
-                            r["rejected_steps"],
-                            r["diverged"],
-                            f"{r['wall_time_s']:.3f}",
-                        ]
-                    )
-        ex = examples(cfg)
+            for v, table in tables.items():
+                for S in cfg.sizes:
+                    for m in cfg.metrics:
+                        r = table[S][m]
+                        w.writerow(
+                            [
+                                v,
+                                S,
+                                m,
+                                f"{r['lr']:g}",
+                                summary["variants"][v]["steps"],
+                                f"{r['success_rate']:.6g}",
+                                f"{r['success_se']:.4g}",
+                                f"{r['pe_mean']:.6g}",
+                                f"{r['pe_se']:.4g}",
+                                f"{r['final_reward_mean']:.6g}",
+                                r["rejected_steps"],
+                                r["diverged"],
+                                f"{r['wall_time_s']:.3f}",
+                            ]
+                        )
+        ex = examples(cfg, primary["lr"])
         with open(out_dir / "fig5_3.csv", "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(["metric", "episode", "step", "average_reward"])
@@ -415,13 +691,22 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
                         w.writerow([m, e, t, f"{curve[t, e]:.8g}"])
         summary["examples_final_reward"] = {m: c[-1].tolist() for m, c in ex.items()}
         if cfg.plot:
-            _plot(cfg, table, ex, out_dir)
+            _plot(cfg, summary, tables, ex, out_dir)
     summary["total_wall_time_s"] = time.perf_counter() - t_all
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
-def _plot(cfg: Fig53Config, table: dict, ex: dict, out_dir: Path) -> None:
+def _variant_title(summary: dict, v: str) -> str:
+    e = summary["variants"][v]
+    if e["protocol"] == "thesis":
+        lr = ", ".join(f"{k}={a:g}" for k, a in e["lr"].items())
+        return f"thesis ({e['saturation']}): fixed α ({lr}), T = {e['steps']}"
+    lr = next(iter(e["lr"].values()))
+    return f"safeguarded ({e['saturation']}): ‖Δθ‖_G = {lr:g}, line search, T = {e['steps']}"
+
+
+def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -438,29 +723,67 @@ def _plot(cfg: Fig53Config, table: dict, ex: dict, out_dir: Path) -> None:
     axes[0][0].set_ylabel(r"$R(\theta_t)$")
     fig.suptitle(
         f"fig 5.3: |S| = {cfg.example_size}, {cfg.example_features} feature sets × "
-        f"{cfg.example_theta0} θ0"
+        f"{cfg.example_theta0} θ0, {cfg.protocol} protocol"
     )
     fig.tight_layout()
     fig.savefig(out_dir / "fig5_3.png", dpi=110)
     plt.close(fig)
-    for name, key, se, ylabel in [
-        (
-            "fig5_4.png",
-            "success_rate",
-            "success_se",
-            f"success rate (R(θ_T) > {cfg.success_threshold})",
-        ),
-        ("fig5_5.png", "pe_mean", "pe_se", "mean plateau extent PE"),
-    ]:
-        fig, ax = plt.subplots(figsize=(5.5, 4))
+    V = len(tables)
+    paired = "nsg" in cfg.metrics and "kakade" in cfg.metrics
+    rows = 2 if paired else 1
+    fig, axes = plt.subplots(rows, V, figsize=(5.2 * V, 3.8 * rows), squeeze=False)
+    for j, (v, table) in enumerate(tables.items()):
+        ax = axes[0][j]
         for m in cfg.metrics:
-            ys = [table[S][m][key] for S in cfg.sizes]
-            es = [table[S][m][se] for S in cfg.sizes]
+            ys = [table[S][m]["success_rate"] for S in cfg.sizes]
+            es = [table[S][m]["success_se"] for S in cfg.sizes]
             ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(m, m))
         ax.set_xlabel("|S|")
-        ax.set_ylabel(ylabel)
-        ax.set_title(f"{cfg.n_mdps} MDPs per size, ‖Δθ‖_G = {cfg.lr:g}, T = {cfg.steps}")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(out_dir / name, dpi=110)
-        plt.close(fig)
+        ax.set_ylabel(f"success rate (R(θ_T) > {cfg.success_threshold})")
+        ax.set_title(_variant_title(summary, v), fontsize=8)
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=8)
+        if paired:
+            ax = axes[1][j]
+            ys = [table[S]["nsg_minus_kakade_success"] for S in cfg.sizes]
+            es = [table[S]["nsg_minus_kakade_se"] for S in cfg.sizes]
+            ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, color="k")
+            e = summary["variants"][v]
+            if "nsg_minus_kakade_success_slope_per_state" in e:
+                b, se = (
+                    e["nsg_minus_kakade_success_slope_per_state"],
+                    e["nsg_minus_kakade_success_slope_se"],
+                )
+                mx = sum(cfg.sizes) / len(cfg.sizes)
+                my = sum(ys) / len(ys)
+                xs = [min(cfg.sizes), max(cfg.sizes)]
+                ax.plot(
+                    xs,
+                    [my + b * (x - mx) for x in xs],
+                    "--",
+                    color="tab:red",
+                    label=f"trend {b * 10:+.3f} ± {se * 10:.3f} per 10 states",
+                )
+                ax.legend(fontsize=8)
+            ax.axhline(0.0, color="0.6", lw=0.8)
+            ax.set_xlabel("|S|")
+            ax.set_ylabel("paired success NSG − Kakade")
+    fig.suptitle(f"fig 5.4: {cfg.n_mdps} MDPs per size (± standard errors)")
+    fig.tight_layout()
+    fig.savefig(out_dir / "fig5_4.png", dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, V, figsize=(5.2 * V, 3.8), squeeze=False)
+    for j, (v, table) in enumerate(tables.items()):
+        ax = axes[0][j]
+        for m in cfg.metrics:
+            ys = [table[S][m]["pe_mean"] for S in cfg.sizes]
+            es = [table[S][m]["pe_se"] for S in cfg.sizes]
+            ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(m, m))
+        ax.set_xlabel("|S|")
+        ax.set_ylabel("mean plateau extent PE")
+        ax.set_title(_variant_title(summary, v), fontsize=8)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"fig 5.5: {cfg.n_mdps} MDPs per size (± standard errors)")
+    fig.tight_layout()
+    fig.savefig(out_dir / "fig5_5.png", dpi=110)
+    plt.close(fig)
