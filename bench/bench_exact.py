@@ -1,4 +1,4 @@
-"""Speed of the exact layer on chapter-5 populations: earlier revisions against current, side by side.
+"""Speed of the exact layer on chapter-5 populations: earlier revisions and current, side by side.
 
 One learner-step of :class:`torchrl_nsg.objectives.ExactMetricLoss` on N random MDPs of |S| states
 (thesis ch. 5.5.1) under both protocols of the chapter-5 study — ``safeguarded`` (metric length,
@@ -139,10 +139,12 @@ def main() -> None:
         markovs = [r[1] for r in revs] + [new_markov]
         kernels = {
             "stationary (GTH)": [
-                (lambda m=m: m.stationary_distribution(P_pi, check=False)) for m in markovs
+                (lambda m=m, P_pi=P_pi: m.stationary_distribution(P_pi, check=False))
+                for m in markovs
             ],
             f"fundamental_solve k={S}": [
-                (lambda m=m: m.fundamental_solve(P_pi, d, rhs)) for m in markovs
+                (lambda m=m, P_pi=P_pi, d=d, rhs=rhs: m.fundamental_solve(P_pi, d, rhs))
+                for m in markovs
             ],
         }
         for name, fns in kernels.items():

@@ -74,8 +74,8 @@ class ExactMetricLoss(LossModule):
             1 on ``[-logit_bound, logit_bound]`` (as ``torch.clamp``'s) and 0 beyond: a logit
             that steps past the bound has no gradient and no metric row or column from then on
             (for the natural metrics, solved in logit coordinates, its entry of the minimum-norm
-            direction is 0, so it stays where it is; PG's θ-space step Φᵀ∇_uR still moves it). The thesis states neither; under a fixed α the two
-            differ near saturation.
+            direction is 0, so it stays where it is; PG's θ-space step Φᵀ∇_uR still moves it).
+            The thesis states neither; under a fixed α the two differ near saturation.
         newton_floor: relative eigenvalue floor of the pseudo-Newton metric.
         rcond: least-squares cutoff of the natural-gradient solves (see
             :data:`torchrl_nsg.exact.DEFAULT_RCOND`).
