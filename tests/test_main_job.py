@@ -102,3 +102,55 @@ def test_plateau_extent_is_the_discrete_curvature_sum():
     # learner 0: 0,0,1,1 -> |1-0+0| + |1-2+0| = 2; learner 1: 0,1,1,1 -> |1-2+0| + |1-2+1| = 1
     assert plateau_extent(curve).tolist() == [2.0, 1.0]
     assert plateau_extent(curve[:2]).tolist() == [0.0, 0.0]
+
+
+def test_choose_lrs_is_the_argmax():
+    """Largest success averaged over envs, then fewest median steps to success, then smaller α."""
+    from torchrl_nsg.experiments.exact_metrics import choose_lrs
+
+    def row(algo, lr, succ, med, env="a"):
+        return {"env": env, "algo": algo, "lr": lr, "success_rate": succ} | {
+            "steps_to_success_median": med
+        }
+
+    rows = [
+        row("nsg", 0.1, 0.9, 50.0),
+        row("nsg", 1.0, 0.9, 20.0),  # same success, faster
+        row("nsg", 3.0, 0.8, 5.0),
+        row("pg", 1.0, 0.5, 100.0),
+        row("pg", 1.0, 0.7, 100.0, env="b"),  # mean .6
+        row("pg", 10.0, 0.6, 90.0),
+        row("pg", 10.0, 0.6, 90.0, env="b"),  # mean .6, faster
+        row("kakade", 0.3, 1.0, 10.0),
+        row("kakade", 3.0, 1.0, 10.0),  # full tie: smaller α
+    ]
+    assert choose_lrs(rows) == {"nsg": 1.0, "pg": 10.0, "kakade": 0.3}
+
+
+def test_lr_sweep_rows_are_held_out_runs():
+    """A sweep row is the run of that α alone on the env drawn with seed + sweep_seed_offset."""
+    import dataclasses
+
+    from torchrl_nsg.experiments.exact_metrics import lr_sweep, run_pair
+
+    cfg = to_config(
+        _compose(
+            [
+                "envs.random10.n_states=4",
+                "envs.random10.population=6",
+                "envs.random10.steps=15",
+                "sweep_lrs=[0.3,3.0]",
+                "progress=false",
+            ]
+        )
+    )
+    rows = lr_sweep(cfg)
+    assert {r["env"] for r in rows} == {"random10"}  # the fixed two-state MDP is not swept
+    assert len(rows) == 3 * 2
+    env = dataclasses.replace(cfg.envs["random10"], seed=cfg.envs["random10"].seed + 1000)
+    algo = dataclasses.replace(cfg.algos["nsg"], lr=3.0)
+    _, norm, _, s = run_pair(env, algo, cfg)
+    mine = next(r for r in rows if r["algo"] == "nsg" and r["lr"] == 3.0)
+    assert mine["success_rate"] == s["success_rate"]
+    # one population vs a separate run: same arithmetic per learner, rounding-level differences
+    assert mine["final_normalized_mean"] == pytest.approx(norm[-1].mean().item(), rel=1e-10)

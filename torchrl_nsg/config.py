@@ -108,6 +108,12 @@ class TrainConfig:
     #: per-learner tensors of finite MDPs; raise it for populations of large MDPs.
     threads: int = 1
     checkpoint_every: int = 0
+    #: step-size sweep (``trainers/train.py sweep_lrs=[...]``): instead of the comparison, every
+    #: algo runs with every α of the grid on the randomly generated envs drawn with
+    #: ``seed + sweep_seed_offset`` (held out from the comparison's MDPs); the table and the
+    #: choice per algo (largest success rate, then fewest median steps to success) are printed.
+    sweep_lrs: list[float] = field(default_factory=list)
+    sweep_seed_offset: int = 1000
 
     def __post_init__(self) -> None:
         if not self.envs:
@@ -117,6 +123,9 @@ class TrainConfig:
         check_int("record_every", self.record_every, 1)
         check_int("threads", self.threads, 0)
         check_int("checkpoint_every", self.checkpoint_every, 0)
+        check_int("sweep_seed_offset", self.sweep_seed_offset, 1)
+        for i, v in enumerate(self.sweep_lrs):
+            check_positive(f"sweep_lrs[{i}]", v)
 
 
 def register_configs() -> None:

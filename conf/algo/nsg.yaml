@@ -1,6 +1,7 @@
 # Natural stationary policy gradient, G = F_sa (eq 5.4).
+# alpha = 10: the step-size sweep's choice (torchrl_nsg/experiments/exact_metrics.py).
 defaults:
   - base_algo
 metric: nsg
-lr: 0.1
+lr: 10.0
 step_rule: fixed

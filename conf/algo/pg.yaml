@@ -1,6 +1,7 @@
 # Ordinary policy gradient, G = I. A fixed step alpha shows Kakade's plateau.
+# alpha = 10: the step-size sweep's choice (torchrl_nsg/experiments/exact_metrics.py).
 defaults:
   - base_algo
 metric: identity
-lr: 1.0
+lr: 10.0
 step_rule: fixed

@@ -1,7 +1,19 @@
 """The exact-metric comparison (thesis ch. 5.5, and fig 3.3's plateau on Kakade's MDP).
 
 Every algo (metric I, F̄_a or F_sa with a step rule) runs on every env as one population per
-(env, algo) pair, through :func:`torchrl_nsg.training.train_online`. Writes into ``out_dir``:
+(env, algo) pair, through :func:`torchrl_nsg.training.train_online`.
+
+Step sizes: each metric is compared at its best. A fixed α shared by the metrics would favour the
+metric with the largest G⁻¹ (F_sa ≥ F̄_a gives NSG the shorter step), so each algo's default α
+(``conf/algo/*.yaml``) is the one :func:`lr_sweep` chooses (:func:`choose_lrs`: largest success
+rate, then fewest median steps to success, then the smaller α) on the default random10 env drawn
+with a held-out seed (seed 1000, 100 MDPs of 10 states, 1000 steps), over
+α ∈ {0.1, 0.3, 1, 3, 10, 30}: ``python trainers/train.py 'sweep_lrs=[0.1,0.3,1,3,10,30]'``.
+Measured: PG α = 10 (success .76, median 3 steps; α = 30: .73), Kakade α = 3 (success 1.00,
+median 2 steps; α ≥ 3 all median 2), NSG α = 10 (success 1.00, median 2 steps; α = 3: 5 steps).
+The exact-R line search of :class:`ExactMetricLoss` (on by default) keeps the large steps safe.
+
+Writes into ``out_dir``:
 ``metrics.csv`` (population statistics per recorded step), ``summary.json`` (headline numbers),
 ``learning_curves.png`` and TorchRL CSVLogger scalars under ``logs/``.
 """
@@ -9,6 +21,7 @@ Every algo (metric I, F̄_a or F_sa with a step rule) runs on every env as one p
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -22,7 +35,19 @@ from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 from torchrl_nsg.training import train_online
 
-__all__ = ["build_population", "format_table", "plateau_extent", "run"]
+__all__ = [
+    "PopulationSGD",
+    "build_population",
+    "choose_lrs",
+    "format_sweep",
+    "format_table",
+    "lr_sweep",
+    "plateau_extent",
+    "run",
+]
+
+#: envs drawn from a generator (a held-out seed gives new MDPs): the step-size sweep runs on these
+GENERATED = ("torus", "random_mdp", "gamma_trap_three_state")
 
 
 def build_population(env: EnvConfig) -> tuple[FiniteMDP, torch.Tensor, tuple[float, float]]:
@@ -109,6 +134,8 @@ def run_pair(env: EnvConfig, algo: AlgoConfig, cfg: TrainConfig, logger=None, ta
         "diverged": int(hist["diverged"][-1].sum().item()),
         "population": env.population,
         "steps": env.steps,
+        "lr": algo.lr,
+        "step_rule": algo.step_rule,
         "wall_time_s": wall,
         "reward_range": [lo, hi],
     }
@@ -116,7 +143,9 @@ def run_pair(env: EnvConfig, algo: AlgoConfig, cfg: TrainConfig, logger=None, ta
 
 
 def format_table(summary: dict) -> str:
-    rows = [("env", "algo", "final R", "norm R", "success", "steps to success", "PE", "diverged")]
+    rows = [
+        ("env", "algo", "α", "final R", "norm R", "success", "steps to success", "PE", "diverged")
+    ]
     for env_name, algos in summary.items():
         for algo_name, s in algos.items():
             med = s["steps_to_success_median"]
@@ -124,6 +153,7 @@ def format_table(summary: dict) -> str:
                 (
                     env_name,
                     algo_name,
+                    f"{s['lr']:g}",
                     f"{s['final_reward_mean']:.4f}",
                     f"{s['final_normalized_mean']:.3f}",
                     f"{s['success_rate']:.2f}",
@@ -137,6 +167,10 @@ def format_table(summary: dict) -> str:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
+    lines.append(
+        "α: each algo's own step size (conf/algo/*.yaml, chosen by a sweep on held-out MDPs: "
+        "torchrl_nsg/experiments/exact_metrics.py), so the metrics are compared at their best"
+    )
     return "\n".join(lines)
 
 
@@ -219,3 +253,103 @@ def run(cfg: TrainConfig, out_dir: str | Path) -> dict:
     if cfg.plot:
         _plot(curves, out_dir / "learning_curves.png")
     return summary
+
+
+class PopulationSGD(torch.optim.Optimizer):
+    """Plain SGD, θ := θ − lr·∇, with one learning rate per learner: ``lr[*pop]`` broadcast over
+    the trailing parameter dim (so a grid of step sizes is one population)."""
+
+    def __init__(self, params, lr: torch.Tensor) -> None:
+        super().__init__(params, {"lr": lr})
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is not None:
+                    p.sub_(group["lr"].to(p.dtype).unsqueeze(-1) * p.grad)
+
+
+def lr_sweep(cfg: TrainConfig) -> list[dict]:
+    """Every algo × every α of ``cfg.sweep_lrs`` on each generated env (:data:`GENERATED`) drawn
+    with ``seed + sweep_seed_offset``: one population of ``len(sweep_lrs) × population``
+    learners per (env, algo), every α on the same held-out MDPs, the algo's own step rule and
+    ``env.steps`` steps. Rows: env, algo, lr, success rate, median steps to success, final
+    normalized R (mean)."""
+    rows = []
+    lrs = torch.tensor(cfg.sweep_lrs, dtype=torch.float64)
+    K = len(cfg.sweep_lrs)
+    for env_name, env in cfg.envs.items():
+        if env.name not in GENERATED:
+            continue
+        held = dataclasses.replace(env, seed=env.seed + cfg.sweep_seed_offset)
+        mdp, theta0, (lo, hi) = build_population(held)
+        N = env.population
+
+        def rep(t: torch.Tensor) -> torch.Tensor:
+            return t.unsqueeze(0).expand(K, *t.shape).reshape(K * t.shape[0], *t.shape[1:])
+
+        for algo_name, algo in cfg.algos.items():
+            policy = SigmoidPolicy(mdp.n_features, population_shape=(K * N,), theta0=rep(theta0))
+            loss = ExactMetricLoss(
+                policy,
+                rep(mdp.P),
+                rep(mdp.R),
+                rep(mdp.features),
+                metric=algo.metric,
+                step_rule=algo.step_rule,
+                logit_bound=algo.logit_bound,
+            )
+            opt = PopulationSGD(policy.parameters(), lrs.repeat_interleave(N))
+            hist = train_online(loss, opt, steps=env.steps, record=("average_reward",))
+            norm = ((hist["average_reward"] - lo) / (hi - lo)).reshape(-1, K, N)
+            for k, lr in enumerate(cfg.sweep_lrs):
+                to = _steps_to(norm[:, k], hist["step"], env.success_threshold)
+                rows.append(
+                    {
+                        "env": env_name,
+                        "algo": algo.label or algo_name,
+                        "lr": lr,
+                        "success_rate": (norm[-1, k] > env.success_threshold)
+                        .double()
+                        .mean()
+                        .item(),
+                        "steps_to_success_median": torch.nanmedian(to).item()
+                        if bool(torch.isfinite(to).any())
+                        else float("inf"),
+                        "final_normalized_mean": norm[-1, k].mean().item(),
+                    }
+                )
+    return rows
+
+
+def choose_lrs(rows: list[dict]) -> dict[str, float]:
+    """Per algo, the α with the largest success rate averaged over the swept envs, then the
+    fewest median steps to success (averaged), then the smaller α."""
+    acc: dict[str, dict[float, list[dict]]] = {}
+    for r in rows:
+        acc.setdefault(r["algo"], {}).setdefault(r["lr"], []).append(r)
+    out = {}
+    for algo, by_lr in acc.items():
+
+        def key(item, _n=len):
+            lr, rs = item
+            succ = sum(r["success_rate"] for r in rs) / _n(rs)
+            med = sum(r["steps_to_success_median"] for r in rs) / _n(rs)
+            return (round(succ, 12), -med, -lr)
+
+        out[algo] = max(by_lr.items(), key=key)[0]
+    return out
+
+
+def format_sweep(rows: list[dict], choice: dict[str, float]) -> str:
+    lines = ["env       algo        lr        success  median steps to success  final norm R"]
+    for r in rows:
+        mark = " *" if choice.get(r["algo"]) == r["lr"] else ""
+        med = r["steps_to_success_median"]
+        lines.append(
+            f"{r['env']:<9} {r['algo']:<11} {r['lr']:<9g} {r['success_rate']:<8.2f} "
+            f"{'never' if med == float('inf') else f'{med:.0f}':<24} "
+            f"{r['final_normalized_mean']:.3f}{mark}"
+        )
+    return "\n".join(lines)

@@ -56,7 +56,7 @@ import torch
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments.exact_metrics import plateau_extent
+from torchrl_nsg.experiments.exact_metrics import PopulationSGD, plateau_extent
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
@@ -186,21 +186,6 @@ class Fig53Config:
             if f"{prot}/{sat}" not in out:
                 out.append(f"{prot}/{sat}")
         return out
-
-
-class PopulationSGD(torch.optim.Optimizer):
-    """Plain SGD, θ := θ − lr·∇, with one learning rate per learner: ``lr[*pop]`` broadcast over
-    the trailing parameter dim (so a grid of step sizes is one population)."""
-
-    def __init__(self, params, lr: torch.Tensor) -> None:
-        super().__init__(params, {"lr": lr})
-
-    @torch.no_grad()
-    def step(self, closure=None):
-        for group in self.param_groups:
-            for p in group["params"]:
-                if p.grad is not None:
-                    p.sub_(group["lr"].to(p.dtype).unsqueeze(-1) * p.grad)
 
 
 def learn(

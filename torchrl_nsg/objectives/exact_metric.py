@@ -368,6 +368,11 @@ class ExactMetricLoss(LossModule):
             u0 = torch.einsum("...sk,...k->...s", self.features, t0)
             du = torch.einsum("...sk,...k->...s", self.features, theta - t0)
             target = (u0 + du).clamp(-self.logit_bound, self.logit_bound)
+            # a logit already at the bound (to rounding) that is pushed outward stays as it is:
+            # no re-snapping by rounding-level corrections, so a learner with every logit there
+            # has an exactly zero step (a fixed point)
+            at_bound = (u0.abs() >= self.logit_bound * (1 - 1e-12)) & (u0 * du > 0)
+            target = torch.where(at_bound, u0, target)
             outside = ((u0 + du).abs() > self.logit_bound).any(-1)
             if bool(outside.any()):
                 projected = t0 + torch.einsum("...ks,...s->...k", self.features_pinv, target - u0)
