@@ -371,7 +371,8 @@ class ExactMetricLoss(LossModule):
             # a logit already at the bound (to rounding) that is pushed outward stays as it is:
             # no re-snapping by rounding-level corrections, so a learner with every logit there
             # has an exactly zero step (a fixed point)
-            at_bound = (u0.abs() >= self.logit_bound * (1 - 1e-12)) & (u0 * du > 0)
+            near = (u0.abs() - self.logit_bound).abs() <= 1e-12 * self.logit_bound
+            at_bound = near & (u0 * du > 0)
             target = torch.where(at_bound, u0, target)
             outside = ((u0 + du).abs() > self.logit_bound).any(-1)
             if bool(outside.any()):
