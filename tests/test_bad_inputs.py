@@ -671,6 +671,8 @@ LOSS_BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
     ("run-lr-shape", lambda: _run_online(lr=[0.1, 0.2, 0.3]), "lr"),
     ("run-record-every", lambda: _run_online(record_every=0), "record_every"),
     ("run-max-abs-theta", lambda: _run_online(max_abs_theta=-1.0), "max_abs_theta"),
+    ("run-num-threads", lambda: _run_online(num_threads=0), "num_threads"),
+    ("run-chunk", lambda: _run_online(chunk=0), "chunk"),
 ]
 
 

@@ -174,6 +174,12 @@ def train_online(
     return result
 
 
+def _check_threads(name: str, value: object) -> int:
+    from torchrl_nsg._validation import check_int
+
+    return check_int(name, value, 1, strict=False)
+
+
 def _per_learner_rate(lr: float | torch.Tensor, theta: torch.Tensor, npop: int) -> torch.Tensor:
     """α ``[*pop, 1...]`` broadcasting against θ ``[*pop, d]``; refused unless finite, ≥ 0."""
     pop = theta.shape[:npop]
@@ -212,6 +218,7 @@ def run_online(
     on_step: Callable[[int, Transition], torch.Tensor | None] | None = None,
     compile: bool = False,
     chunk: int = 16,
+    num_threads: int | None = 1,
 ) -> dict[str, torch.Tensor]:
     """Per-step online learning: ``steps`` transitions, θ := θ + α·direction after each.
 
@@ -241,6 +248,10 @@ def run_online(
             bookkeeping of an experiment, e.g. Algorithm 3's hidden-unit criterion); it may
             return a bool ``[*pop]`` mask of learners to stop for good (e.g. θ past a limit).
 
+        num_threads: torch's intra-op threads during the run, restored after (default 1: a
+            step is a few dozen small ops, where more threads only add synchronization — on
+            2 cores, N = 100 learners of random_mdp(10) run 5x faster per step on one thread
+            than on two); ``None`` leaves the setting alone.
         compile, chunk: with ``compile=True``, ``chunk`` = K consecutive steps run as one
             ``torch.compile``d graph (inductor; :mod:`torchrl_nsg._compiled`), with the
             chunk's uniforms drawn up front (one ``torch.rand`` for the policy's from
@@ -276,6 +287,21 @@ def run_online(
         >>> out["theta"].shape, out["step"][-1].item()
         (torch.Size([201, 4, 2]), 200)
     """
+    if num_threads is not None:
+        n = _check_threads("num_threads", num_threads)
+        before = torch.get_num_threads()
+        torch.set_num_threads(n)
+        try:
+            return run_online(
+                env, loss, steps=steps, lr=lr, generator=generator, record=record,
+                record_every=record_every, final_record=final_record,
+                max_abs_theta=max_abs_theta, checkpoint_path=checkpoint_path,
+                checkpoint_every=checkpoint_every, config=config, resume=resume, logger=logger,
+                log_every=log_every, log_prefix=log_prefix, progress=progress, desc=desc,
+                on_step=on_step, compile=compile, chunk=chunk, num_threads=None,
+            )  # fmt: skip
+        finally:
+            torch.set_num_threads(before)
     from torchrl_nsg._validation import check_int
 
     steps = check_int("steps", steps, 0, strict=False)
