@@ -45,6 +45,22 @@ The weights w_t of b* do depend on Ω_t (quadratically), so they use Ω_t as Alg
 statistics X, y are pooled over the chains of one learner (their increments averaged), and the
 per-learner estimate is the mean of its chains' estimates. Steps are consumed in time order, so a
 slice of T steps gives the same state as T slices of one step.
+
+**Streaming** (docs/design.md, *Streaming losses*): the recursion is written once, as
+:meth:`LSLSDPGLoss.step` on one transition of every chain (the critic's plain-tensor
+:meth:`~torchrl_nsg.modules.lsd_critic.LSDCritic.step`, then the statistics); ``forward`` on a
+collected slice and the per-step runner :func:`torchrl_nsg.training.run_online` both call it.
+The statistics are kept fused, K = Σ β^{T-1-t} [ψ_t; φ(s_t)] [x_t; r_{t+1}]ᵀ ``[*pop, *rest,
+d + e, e + 2]`` (a, f its last column, C, H the rest; only the last column for ``"none"``) and
+XY = Σ β^{T-1-t} w_t x_t [x_t; r_{t+1}]ᵀ ``[*pop, e + 1, e + 2]`` (X, y), so a step is one outer
+product per statistic. Ω is read (:meth:`~torchrl_nsg.modules.lsd_critic.LSDCritic.estimate`)
+only where it is needed: per step for b*'s weights, per slice (:meth:`LSLSDPGLoss.end_slice`,
+after every step on the runner) for the estimate.
+
+**Faults.** A transition with a non-finite observation, next observation, score or reward
+marks its learner ``faulted`` for good: the critic is fed zeros for that chain (so its batched
+solves stay finite for the others), and the learner's estimate is NaN from then on (flagged
+``diverged``: zero actor step; the runner stops it). The other learners are unaffected.
 """
 
 from __future__ import annotations
@@ -54,24 +70,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.finite_policies import FinitePolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
 from torchrl_nsg.modules.value_critic import LinearValueCritic, mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference
+from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
 __all__ = ["BASELINES", "LSLSDPGLoss", "estimate_epsilon"]
 
 BASELINES = ("none", "b", "b_star")
-
-
-def _pair_features(phi: torch.Tensor, phin: torch.Tensor) -> torch.Tensor:
-    """x(s, s') = [φ(s) − φ(s'); 1] ``[..., e + 1]``."""
-    return torch.cat([phi - phin, torch.ones_like(phi[..., :1])], -1)
 
 
 def _get(td: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
@@ -81,13 +92,69 @@ def _get(td: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
     return x
 
 
-class LSLSDPGLoss(LossModule):
+def read_lsd_slice(
+    td: TensorDictBase,
+    keys,
+    names: Sequence[str],
+    policy: FinitePolicy,
+    critic: LSDCritic,
+    dtype: torch.dtype,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """The entries ``names`` of a slice ``[*pop, *rest, T]`` (checked against the critic's
+    population ``(*pop, *rest)``, each refused by name when missing), the reward as ``[*pop,
+    *rest, T]`` in ``dtype``, and ψ ``[*pop, *rest, T, d]`` from one ``policy.score`` call
+    (also written into ``td`` under the critic's ``score_key``). The LSD losses' slice reader
+    (``forward``'s face; the runner gives plain tensors)."""
+    cpop = critic.population_shape
+    bs = td.batch_size
+    if len(bs) != len(cpop) + 1 or bs[:-1] != cpop:
+        want = [*map(str, cpop), "T"]
+        raise ValueError(
+            f"tensordict: batch size must be [*population, *chains, T] = [{', '.join(want)}],"
+            f" got {list(bs)}"
+        )
+    got = {name: _get(td, getattr(keys, name), name) for name in names}
+    rew = got["reward"].to(dtype)
+    if rew.shape == (*bs, 1):
+        rew = rew.squeeze(-1)
+    if rew.shape != bs:
+        raise ValueError(
+            f"reward: expected shape {tuple(bs)} or {(*bs, 1)}, got {tuple(rew.shape)}"
+        )
+    got["reward"] = rew
+    psi = policy.score(got["observation"], got["action"]).to(dtype)
+    td.set(critic.score_key, psi)
+    return got, psi
+
+
+def flag_faults(
+    faulted: torch.Tensor, npop: int, nrest: int, *tensors: torch.Tensor
+) -> torch.Tensor | None:
+    """The chains ``[*pop, *rest]`` with a non-finite entry in one of ``tensors`` (each
+    ``[*pop, *rest]`` or ``[*pop, *rest, k]``), their learners marked in ``faulted [*pop]`` (in
+    place); ``None`` when every entry is finite. The LSD losses' fault containment."""
+    bad = None
+    for t in tensors:
+        ok = torch.isfinite(t)
+        if ok.ndim > npop + nrest:
+            ok = ok.all(-1)
+        bad = ~ok if bad is None else bad | ~ok
+    if not bool(bad.any()):
+        return None
+    per_learner = bad.flatten(npop).any(-1) if nrest else bad
+    faulted.logical_or_(per_learner.reshape(faulted.shape))
+    return bad
+
+
+class LSLSDPGLoss(StreamingLoss):
     """LSLSD(λ)-PG (ch. 4.3, eq 4.15/4.20, Algorithms 2/3) as a TorchRL loss.
 
     ``forward(td)`` computes ψ_t from the policy (written into ``td`` under the critic's
     ``score_key``), updates the LSD critic, the baseline and the gradient statistics with the
-    slice (unless ``update=False``) and returns ``loss_actor = −Σ θ·∇̂R`` (∇̂R detached), so
-    ``torch.optim.SGD(policy.parameters(), lr=α)`` performs θ := θ + α∇̂R.
+    slice in time order (unless ``update=False``) and returns ``loss_actor = −Σ θ·∇̂R`` (∇̂R
+    detached), so ``torch.optim.SGD(policy.parameters(), lr=α)`` performs θ := θ + α∇̂R. The
+    per-step runner :func:`~torchrl_nsg.training.run_online` calls :meth:`step` (the same
+    recursion) directly.
 
     Args:
         actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` with 1-D features,
@@ -108,9 +175,23 @@ class LSLSDPGLoss(LossModule):
 
     Output keys: ``loss_actor`` (scalar); per learner ``pg_estimate`` ``[*pop, d]``, ``pg_norm``
     ``[*pop]``, ``baseline_param`` υ ``[*pop, e + 1]`` (zeros for ``"none"``), ``diverged``
-    ``[*pop]`` (bool: the estimate is not finite; that learner's actor step is zero, the others
-    are unaffected); with an exact reference also ``exact_gradient`` ``[*pop, d]`` and
-    ``angle_to_exact`` ``[*pop]`` in degrees.
+    ``[*pop]`` (bool: the estimate is not finite, e.g. after a non-finite observation of that
+    learner; its actor step is zero, the others are unaffected); with an exact reference also
+    ``exact_gradient`` ``[*pop, d]`` and ``angle_to_exact`` ``[*pop]`` in degrees.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, torus
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import LSLSDPGLoss
+        >>> from torchrl_nsg.training import run_online
+        >>> mdp = torus(3, generator=torch.Generator().manual_seed(0))
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(4,), seed=0)
+        >>> policy = SigmoidPolicy(3, population_shape=(4,), theta0=mdp.theta0)
+        >>> loss = LSLSDPGLoss(policy, baseline="b_star", beta=0.99)
+        >>> out = run_online(env, loss, steps=100, lr=0.1)
+        >>> loss.direction().shape, bool(out["diverged"].any())
+        (torch.Size([4, 3]), False)
     """
 
     @dataclass
@@ -179,23 +260,62 @@ class LSLSDPGLoss(LossModule):
         self.chain_shape = cpop[len(pop) :]
         e = lsd_critic.n_features
         kw = {"dtype": lsd_critic.omega.dtype, "device": lsd_critic.omega.device}
+        cols = e + 2 if baseline != "none" else 1
         self.register_buffer("n", torch.zeros(cpop, **kw))
-        self.register_buffer("a", torch.zeros(*cpop, d, **kw))
-        self.register_buffer("f", torch.zeros(*cpop, e, **kw))
-        self.register_buffer("C", torch.zeros(*cpop, d, e + 1, **kw))
-        self.register_buffer("H", torch.zeros(*cpop, e, e + 1, **kw))
-        self.register_buffer("X", torch.zeros(*pop, e + 1, e + 1, **kw))
-        self.register_buffer("y", torch.zeros(*pop, e + 1, **kw))
+        #: fused statistics Σ [ψ; φ][x; r]ᵀ (module docstring): a, f, C, H are views of it.
+        self.register_buffer("K", torch.zeros(*cpop, d + e, cols, **kw))
+        #: Σ w x [x; r]ᵀ pooled over a learner's chains: X, y are views of it.
+        self.register_buffer("XY", torch.zeros(*pop, e + 1, e + 2, **kw))
         self.register_buffer("upsilon", torch.zeros(*pop, e + 1, **kw))
+        #: the current estimate ∇̂R (after :meth:`end_slice`).
+        self.register_buffer("gradient", torch.zeros(*pop, d, **kw))
+        self.register_buffer("faulted", torch.zeros(pop, dtype=torch.bool, device=kw["device"]))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long, device=kw["device"]))
         self._reference: ExactReference | None = None
         if P is not None or R is not None or features is not None:
             if P is None or R is None or features is None:
                 raise ValueError("P: P, R and features must be given together (or none)")
             self.set_exact_reference(P, R, features)
+        # the fault summary is re-read from the buffer after a load
+        self.register_load_state_dict_post_hook(lambda m, k: m.__dict__.pop("_any_fault", None))
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: the keys are read directly from ``tensor_keys``."""
+    # ----- views of the fused statistics --------------------------------------------------------
+    @property
+    def a(self) -> torch.Tensor:
+        """Σ ψ_t r_{t+1} ``[*pop, *rest, d]``."""
+        return self.K[..., : self.actor_network.n_features, -1]
+
+    @property
+    def f(self) -> torch.Tensor:
+        """Σ φ(s_t) r_{t+1} ``[*pop, *rest, e]``."""
+        return self.K[..., self.actor_network.n_features :, -1]
+
+    @property
+    def C(self) -> torch.Tensor:
+        """Σ ψ_t x_tᵀ ``[*pop, *rest, d, e + 1]`` (zeros for ``"none"``)."""
+        if self.baseline == "none":
+            return self.K.new_zeros(
+                (*self.K.shape[:-2], self.actor_network.n_features, self.XY.shape[-2])
+            )
+        return self.K[..., : self.actor_network.n_features, :-1]
+
+    @property
+    def H(self) -> torch.Tensor:
+        """Σ φ(s_t) x_tᵀ ``[*pop, *rest, e, e + 1]`` (zeros for ``"none"``)."""
+        e = self.lsd_critic.n_features
+        if self.baseline == "none":
+            return self.K.new_zeros((*self.K.shape[:-2], e, e + 1))
+        return self.K[..., self.actor_network.n_features :, :-1]
+
+    @property
+    def X(self) -> torch.Tensor:
+        """Σ w_t x_t x_tᵀ ``[*pop, e + 1, e + 1]``."""
+        return self.XY[..., :-1]
+
+    @property
+    def y(self) -> torch.Tensor:
+        """Σ w_t x_t r_{t+1} ``[*pop, e + 1]``."""
+        return self.XY[..., -1]
 
     # ------------------------------------------------------------------------------------------
     def set_exact_reference(
@@ -216,131 +336,178 @@ class LSLSDPGLoss(LossModule):
         """∇R ``[*pop, d]`` of the attached reference with the current θ (``None`` if none)."""
         return None if self._reference is None else self._reference.gradient()
 
-    # ------------------------------------------------------------------------------------------
-    def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
-        return mean_over_chains(x, len(self.actor_network.population_shape), ntrail)
-
-    def _omega_view(self) -> torch.Tensor:
-        return self.lsd_critic.omega  # [*pop, *rest, e, d]
-
-    @torch.no_grad()
-    def _consume(self, tensordict: TensorDictBase) -> None:
-        keys = self.tensor_keys
-        critic = self.lsd_critic
-        cpop = critic.population_shape
-        bs = tensordict.batch_size
-        if len(bs) != len(cpop) + 1 or bs[:-1] != cpop:
-            want = [*map(str, cpop), "T"]
+    # ----- the recursion (one transition; both faces call it) ---------------------------------
+    def prepare(self, chains: torch.Size) -> None:
+        """Check the chains ``[*pop, *rest]`` against the critic's population and cache what
+        the per-step path reads (once, not per step)."""
+        cpop = self.lsd_critic.population_shape
+        if tuple(chains) != tuple(cpop):
             raise ValueError(
-                f"tensordict: batch size must be [*population, *chains, T] = [{', '.join(want)}],"
-                f" got {list(bs)}"
+                f"{self.tensor_keys.observation}: chain shape {tuple(chains)} differs from the "
+                f"critic's population (*population, *chains) = {tuple(cpop)}"
             )
-        dtype = self.a.dtype
-        obs, nxt, rew, action = (
-            _get(tensordict, getattr(keys, name), name)
-            for name in ("observation", "next_observation", "reward", "action")
-        )
-        rew = rew.to(dtype)
-        if rew.shape == (*bs, 1):
-            rew = rew.squeeze(-1)
-        if rew.shape != bs:
-            raise ValueError(
-                f"reward: expected shape {tuple(bs)} or {(*bs, 1)}, got {tuple(rew.shape)}"
-            )
-        psi = self.actor_network.score(obs, action).to(dtype)
-        tensordict.set(critic.score_key, psi)
-        ctd = TensorDict(
-            {
-                critic.observation_key: obs,
-                critic.next_observation_key: nxt,
-                critic.score_key: psi,
-            },
-            batch_size=bs,
-        )
-        T = bs[-1]
-        if T == 0:
-            return
-        phi, phin = obs.to(dtype), nxt.to(dtype)
-        x = _pair_features(phi, phin)  # [*cpop, T, e+1]
+        d = self.__dict__
+        # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
+        d["_critic"] = self.lsd_critic
+        d["_npop"] = len(self.actor_network.population_shape)
+        d["_nrest"] = len(cpop) - d["_npop"]
+        d["_beta_mul"] = None if self.beta == 1.0 else self.beta
+        d["_dt"] = self.K.dtype
+        d["_ones"] = torch.ones((*cpop, 1), dtype=self.K.dtype, device=self.K.device)
+        k = self.XY.shape[-2]
+        d["_ridge_eye"] = self.ridge * torch.eye(k, dtype=self.K.dtype, device=self.K.device)
+        d["_any_fault"] = bool(self.faulted.any())
+
+    def step(self, transition: Transition) -> None:
+        """Eq 4.20's statistics (Algorithm 3's order) for one transition of every chain: the
+        critic's step with (φ(s_t), φ(s_{t+1}), ψ_t), then, for b*, w_t = ‖ψ_t + Ω_tᵀφ(s_t)‖²
+        with Ω_t after that step, and S := βS + inc_t for K (and XY). Call :meth:`prepare`
+        first (``forward`` and the runner do)."""
+        dt = self._dt
+        phi, phin = transition.observation.to(dt), transition.next_observation.to(dt)
+        psi, r = transition.score.to(dt), transition.reward.to(dt)
+        b = self._buffers
         use_b = self.baseline != "none"
-        if self.baseline == "b_star":
-            wb = []
-            for t in range(T):
-                om = critic.update(ctd[..., t : t + 1])  # Ω_t after transition t
-                g = psi[..., t, :] + (phi[..., t, :].unsqueeze(-2) @ om).squeeze(-2)
-                wb.append(g.pow(2).sum(-1))
-            wb = torch.stack(wb, -1)  # [*cpop, T]
+        u = torch.cat([psi, phi], -1)  # [*cpop, d + e]
+        if use_b:
+            v = torch.cat([phi - phin, self._ones, r.unsqueeze(-1)], -1)  # [x; r]
+            inc = u.unsqueeze(-1) * v.unsqueeze(-2)
+            chk = inc.sum()
         else:
-            critic.update(ctd)
-            wb = torch.ones_like(rew)
-        # per-step increments (elementwise products only, so that slices of any length give
-        # the same numbers), then the forgetting recursion S := βS + inc_t in time order
-        r1 = rew.unsqueeze(-1)
-        incs = [(self.a, psi * r1, False), (self.f, phi * r1, False)]  # (stat, inc, pooled)
+            inc = (u * r.unsqueeze(-1)).unsqueeze(-1)
+            chk = inc.sum() + phin.sum()
+        # a sum is finite only if every term is (an overflowing sum only takes the slow path)
+        if not bool(torch.isfinite(chk)):
+            cphi, cphin, cpsi = self._contain(phi, phin, psi, r)
+        else:
+            cphi, cphin, cpsi = phi, phin, psi
+        critic = self._critic
+        critic.step(cphi, cphin, cpsi)
+        n, K = b["n"], b["K"]
+        if self._beta_mul is not None:
+            n.mul_(self._beta_mul)
+            K.mul_(self._beta_mul)
+        n.add_(1.0)
+        K.add_(inc)
         if use_b:
-            incs += [
-                (self.C, psi.unsqueeze(-1) * x.unsqueeze(-2), False),
-                (self.H, phi.unsqueeze(-1) * x.unsqueeze(-2), False),
-                (self.X, (wb.unsqueeze(-1) * x).unsqueeze(-1) * x.unsqueeze(-2), True),
-                (self.y, (wb * rew).unsqueeze(-1) * x, True),
-            ]
-        beta, tdim, npop = self.beta, len(cpop), len(self.actor_network.population_shape)
-        for t in range(T):
-            self.n.mul_(beta).add_(1.0)
-            for stat, inc, pooled in incs:
-                step = inc.select(tdim, t)
-                if pooled:  # X, y: the increments of one learner's chains are averaged
-                    step = self._mean(step, stat.ndim - npop)
-                stat.mul_(beta).add_(step)
-        if use_b:
+            x = v[..., :-1]
+            if self.baseline == "b_star":
+                om = critic.estimate()  # Ω_t after transition t
+                g = psi + (phi.unsqueeze(-2) @ om).squeeze(-2)
+                x = g.pow(2).sum(-1, keepdim=True) * x
+            incx = x.unsqueeze(-1) * v.unsqueeze(-2)
+            if self._nrest:  # X, y: the increments of one learner's chains are averaged
+                incx = mean_over_chains(incx, self._npop, 2)
+            XY = b["XY"]
+            if self._beta_mul is not None:
+                XY.mul_(self._beta_mul)
+            XY.add_(incx)
+        b["steps"].add_(1)
+
+    def _contain(
+        self, phi: torch.Tensor, phin: torch.Tensor, psi: torch.Tensor, r: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Flag the learners with a non-finite entry in this transition and return the
+        critic's inputs with those chains zeroed (module docstring, *Faults*)."""
+        bad = flag_faults(self.faulted, self._npop, self._nrest, phi, phin, psi, r)
+        if bad is None:  # the sum overflowed: every entry is finite
+            return phi, phin, psi
+        self.__dict__["_any_fault"] = True
+        m = bad.unsqueeze(-1)
+        return (
+            torch.where(m, 0.0, phi),
+            torch.where(m, 0.0, phin),
+            torch.where(m, 0.0, psi),
+        )
+
+    def end_slice(self) -> None:
+        """The baseline solve υ = (X + ϱI)⁻¹y (``"b"``, ``"b_star"``) and the estimate ∇̂R with
+        the critic's current Ω (read here, once per slice)."""
+        if self.baseline != "none":
             self._solve()
-        self.steps += T
+        self.gradient.copy_(self.estimate())
+
+    def direction(self) -> torch.Tensor:
+        """∇̂R ``[*pop, d]`` (as of the last :meth:`end_slice`)."""
+        return self._buffers["gradient"]
 
     def _solve(self) -> None:
-        k = self.X.shape[-1]
-        eye = torch.eye(k, dtype=self.X.dtype, device=self.X.device)
-        u, info = torch.linalg.solve_ex(self.X + self.ridge * eye, self.y.unsqueeze(-1))
+        XY = self.XY
+        X, y = XY[..., :-1], XY[..., -1:]
+        eye = self.__dict__.get("_ridge_eye")
+        if eye is None:
+            k = X.shape[-1]
+            eye = self.ridge * torch.eye(k, dtype=X.dtype, device=X.device)
+        u, info = torch.linalg.solve_ex(X + eye, y)
         u = u.squeeze(-1)
         ok = (info == 0) & torch.isfinite(u).all(-1)
-        self.upsilon.copy_(torch.where(ok.unsqueeze(-1), u, torch.full_like(u, math.nan)))
+        self.upsilon.copy_(torch.where(ok.unsqueeze(-1), u, math.nan))
 
     def estimate(self) -> torch.Tensor:
-        """∇̂R ``[*pop, d]`` from the current statistics, Ω and υ (zeros before any data)."""
+        """∇̂R ``[*pop, d]`` from the current statistics, Ω and υ (zeros before any data; NaN
+        for a faulted learner)."""
+        cache = self.__dict__
+        b = self._buffers
+        critic = cache.get("_critic") or self.lsd_critic
         npop = len(self.actor_network.population_shape)
-        nrest = len(self.chain_shape)
-        om = self._omega_view()
+        nrest = len(critic.population_shape) - npop
+        d = b["gradient"].shape[-1]
+        om = critic.estimate()  # [*pop, *rest, e, d]
+        K = b["K"]
         if self.baseline == "none":
-            num = self.a + (self.f.unsqueeze(-2) @ om).squeeze(-2)
+            t = K[..., -1]
         else:
-            u = self.upsilon.reshape(*self.upsilon.shape[:npop], *([1] * nrest), -1, 1)
-            fh = self.f - (self.H @ u).squeeze(-1)
-            num = self.a - (self.C @ u).squeeze(-1) + (fh.unsqueeze(-2) @ om).squeeze(-2)
-        n = self.n.unsqueeze(-1)
+            ups = b["upsilon"]
+            u = ups.reshape(*ups.shape[:npop], *([1] * nrest), -1, 1)
+            t = K[..., -1] - (K[..., :-1] @ u).squeeze(-1)  # [a − Cυ; f − Hυ]
+        num = t[..., :d] + (t[..., d:].unsqueeze(-2) @ om).squeeze(-2)
+        n = b["n"].unsqueeze(-1)
         per_chain = torch.where(n > 0, num / n.clamp_min(torch.finfo(n.dtype).tiny), 0.0)
-        return self._mean(per_chain, 1)
+        g = mean_over_chains(per_chain, npop, 1)
+        any_fault = cache.get("_any_fault")
+        if any_fault is None:
+            any_fault = cache["_any_fault"] = bool(b["faulted"].any())
+        if any_fault:
+            g = torch.where(b["faulted"].unsqueeze(-1), math.nan, g)
+        return g
 
-    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
-        """Consume the slice (``[*pop, *rest, T]``, time order) and return the loss and the
-        diagnostics of the class docstring."""
-        if update is None:
-            update = self.update_default
-        if update:
-            self._consume(tensordict)
-        g = self.estimate()
-        bad = ~torch.isfinite(g).all(-1)
-        g_safe = torch.where(bad.unsqueeze(-1), torch.zeros_like(g), g)
-        theta = self.actor_network.theta
-        loss = -(theta * g_safe.to(theta.dtype).detach()).sum()
-        out = TensorDict(
-            {
-                "loss_actor": loss,
-                "pg_estimate": g,
-                "pg_norm": g.norm(dim=-1),
-                "baseline_param": self.upsilon.clone(),
-                "diverged": bad,
-            },
-            batch_size=[],
+    # ----- the TorchRL face ----------------------------------------------------------------------
+    def consume(self, tensordict: TensorDictBase) -> list[None]:
+        """Feed the slice ``[*pop, *rest, T]`` to :meth:`step` in time order (then
+        :meth:`end_slice`); ψ is written into ``tensordict`` under the critic's ``score_key``."""
+        names = ("observation", "next_observation", "reward", "action")
+        dtype = self.K.dtype
+        got, psi = read_lsd_slice(
+            tensordict, self.tensor_keys, names, self.actor_network, self.lsd_critic, dtype
         )
+        T = tensordict.batch_size[-1]
+        if T == 0:
+            return []
+        self.prepare(psi.shape[:-2])
+        obs, nxt, act, rew = (
+            got["observation"].to(dtype),
+            got["next_observation"].to(dtype),
+            got["action"],
+            got["reward"],
+        )
+        tdim = tensordict.batch_dims - 1
+        with torch.no_grad():
+            for t in range(T):
+                self.step(
+                    Transition(
+                        obs.select(tdim, t),
+                        act.select(tdim, t),
+                        rew[..., t],
+                        nxt.select(tdim, t),
+                        psi[..., t, :],
+                    )
+                )
+            self.end_slice()
+        return [None] * T
+
+    def _outputs(self, step_outputs: list, updated: bool) -> dict:
+        g = self.direction().detach().clone()
+        out = {"pg_estimate": g, "pg_norm": g.norm(dim=-1), "baseline_param": self.upsilon.clone()}
         if self._reference is not None:
             out.update(self._reference.report(g))
         return out

@@ -86,6 +86,23 @@ chain (``*rest``, set by ``chain_shape``) has its own LSD-critic learner (popula
 or the statistics averaged over them). Slices of any length T give the same state as T slices of
 one step. ``train_critic=False`` freezes the critic (e.g. one carrying the exact LSD, to isolate
 the regression from the LSD error).
+
+**Streaming** (docs/design.md, *Streaming losses*): the recursion is written once, as the
+private step body that :meth:`NSGLoss.step` (the per-step runner's
+:class:`~torchrl_nsg.objectives.common.Transition`, whose observation is the critic's basis x)
+and ``forward`` (x read from the ``lsd_observation`` keys) both call: the critic's plain-tensor
+:meth:`~torchrl_nsg.modules.lsd_critic.LSDCritic.step`, then the statistics. The least-squares
+sums are kept as one moment matrix per chain, M = Σ β^{T−1−t} u_t u_tᵀ with
+u = [ψ; x; 1; r] (``baseline="b"``: u = [ψ; x; p; r], p's last entry the 1), so a step is one
+outer product; ``n``, ``s_r``, ``s_psi``, … and ``C_pp``, ``H_xp``, X, y are its blocks (X, y
+averaged over a learner's chains). Ω is read only where needed: per step for the gradient
+estimator, per slice (:meth:`NSGLoss.end_slice`, after every step on the runner) for the
+least-squares solve.
+
+**Faults.** A transition with a non-finite observation, basis, score or reward marks its
+learner ``faulted`` for good: the critic is fed zeros for that chain (its batched solves stay
+finite for the others), and ŵ of that learner is NaN from then on (flagged ``diverged``: zero
+actor step; the runner stops it). The other learners are unaffected.
 """
 
 from __future__ import annotations
@@ -95,9 +112,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.exact import analyze, differential_action_values, weighted_least_squares
@@ -105,7 +121,8 @@ from torchrl_nsg.modules.finite_policies import FinitePolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
 from torchrl_nsg.modules.value_critic import mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference, angle_degrees
-from torchrl_nsg.objectives.lslsd_pg import _get, _pair_features
+from torchrl_nsg.objectives.common import StreamingLoss, Transition
+from torchrl_nsg.objectives.lslsd_pg import flag_faults, read_lsd_slice
 
 __all__ = ["NSG_BASELINES", "NSG_ESTIMATORS", "NSGLoss", "exact_interpolated_npg"]
 
@@ -171,13 +188,15 @@ def _scaled_pinv_solve(A: torch.Tensor, b: torch.Tensor, rcond: float) -> torch.
     return scale * y
 
 
-class NSGLoss(LossModule):
+class NSGLoss(StreamingLoss):
     """Model-free NSG estimate ŵ ≈ G_ι⁻¹∇R (Theorem 3 with an LSLSD critic) as a TorchRL loss.
 
     ``forward(td)`` computes ψ_t (written into ``td`` under the critic's ``score_key``), updates
     the LSD critic (unless ``train_critic=False``) and the regression statistics with the slice
     (unless ``update=False``), and returns ``loss_actor = −Σ θ·ŵ`` (ŵ detached), so that
-    ``torch.optim.SGD(policy.parameters(), lr=α)`` performs θ := θ + αŵ.
+    ``torch.optim.SGD(policy.parameters(), lr=α)`` performs θ := θ + αŵ. The per-step runner
+    :func:`~torchrl_nsg.training.run_online` calls :meth:`step` (the same recursion) with the
+    observation as the critic's basis (the default keys).
 
     Args:
         actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy`, ``theta [*pop, d]``.
@@ -206,9 +225,24 @@ class NSGLoss(LossModule):
     Output keys: ``loss_actor`` (scalar); per learner ``nsg_estimate`` ŵ ``[*pop, d]``,
     ``nsg_norm`` ``[*pop]``, ``reward_estimate`` R̂ ``[*pop]``, ``baseline_param`` υ
     ``[*pop, e + 1]`` (``baseline="b"`` only), ``diverged`` ``[*pop]`` (ŵ not
-    finite: that learner's actor step is zero, the others are unaffected); with an exact
+    finite, e.g. after a non-finite observation of that learner: its actor step is zero, the
+    others are unaffected); with an exact
     reference also ``exact_natural_gradient`` G_ι⁺∇R ``[*pop, d]``, ``angle_to_exact`` (degrees)
     and ``relative_error`` ‖ŵ − w*‖/‖w*‖ ``[*pop]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, torus
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import NSGLoss
+        >>> from torchrl_nsg.training import run_online
+        >>> mdp = torus(3, generator=torch.Generator().manual_seed(0))
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(4,), seed=0)
+        >>> policy = SigmoidPolicy(3, population_shape=(4,), theta0=mdp.theta0)
+        >>> loss = NSGLoss(policy, iota=1.0, beta=0.999)
+        >>> out = run_online(env, loss, steps=100, lr=0.1)
+        >>> loss.direction().shape, bool(out["diverged"].any())
+        (torch.Size([4, 3]), False)
     """
 
     @dataclass
@@ -307,24 +341,15 @@ class NSGLoss(LossModule):
         kw = {"dtype": lsd_critic.omega.dtype, "device": lsd_critic.omega.device}
         self.register_buffer("steps", torch.zeros((), dtype=torch.long, device=kw["device"]))
         self.register_buffer("w", torch.zeros((*pop, d), **kw))
+        self.register_buffer("faulted", torch.zeros(pop, dtype=torch.bool, device=kw["device"]))
         if estimator == "least_squares":
-            for name, shape in (
-                ("n", ()),
-                ("s_r", ()),
-                ("s_psi", (d,)),
-                ("s_x", (e,)),
-                ("s_psir", (d,)),
-                ("s_xr", (e,)),
-                ("S_pp", (d, d)),
-                ("S_xp", (e, d)),
-                ("S_xx", (e, e)),
-            ):
-                self.register_buffer(name, torch.zeros((*cpop, *shape), **kw))
+            # u = [ψ; x; 1; r] or [ψ; x; p; r] (p = [x − x'; 1]): index of the 1 and of r
+            self._one = d + e if baseline == "mean" else d + 2 * e
+            self._r = self._one + 1
+            D = self._r + 1
+            #: moment matrix Σ u uᵀ per chain (module docstring, *Streaming*)
+            self.register_buffer("M", torch.zeros((*cpop, D, D), **kw))
             if baseline == "b":
-                self.register_buffer("C_pp", torch.zeros((*cpop, d, e + 1), **kw))
-                self.register_buffer("H_xp", torch.zeros((*cpop, e, e + 1), **kw))
-                self.register_buffer("X", torch.zeros((*pop, e + 1, e + 1), **kw))
-                self.register_buffer("y", torch.zeros((*pop, e + 1), **kw))
                 self.register_buffer("upsilon", torch.zeros((*pop, e + 1), **kw))
         else:
             self.register_buffer("r_sum", torch.zeros(pop, **kw))
@@ -336,9 +361,8 @@ class NSGLoss(LossModule):
             if P is None or R is None or features is None:
                 raise ValueError("P: P, R and features must be given together (or none)")
             self.set_exact_reference(P, R, features)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: the keys are read directly from ``tensor_keys``."""
+        # the fault summary is re-read from the buffer after a load
+        self.register_load_state_dict_post_hook(lambda m, k: m.__dict__.pop("_any_fault", None))
 
     # ------------------------------------------------------------------------------------------
     def set_exact_reference(
@@ -358,6 +382,82 @@ class NSGLoss(LossModule):
         """G_ι⁺∇R ``[*pop, d]`` of the attached reference at the current θ (``None`` if none)."""
         return None if self._reference is None else self._reference.natural_gradient(self.iota)
 
+    # ----- blocks of the moment matrix (least squares) -------------------------------------------
+    def _block(self, rows: slice | int, cols: slice | int) -> torch.Tensor:
+        if self.estimator != "least_squares":
+            raise AttributeError("the least-squares statistics exist for estimator='least_squares'")
+        return self.M[..., rows, cols]
+
+    @property
+    def _sl(self) -> tuple[slice, slice, slice]:
+        d, e = self.actor_network.n_features, self.lsd_critic.n_features
+        return slice(0, d), slice(d, d + e), slice(d + e, d + 2 * e + 1)
+
+    @property
+    def n(self) -> torch.Tensor:
+        """Σ 1 ``[*pop, *rest]``."""
+        return self._block(self._one, self._one)
+
+    @property
+    def s_r(self) -> torch.Tensor:
+        """Σ r ``[*pop, *rest]``."""
+        return self._block(self._one, self._r)
+
+    @property
+    def s_psi(self) -> torch.Tensor:
+        """Σ ψ ``[*pop, *rest, d]``."""
+        return self._block(self._sl[0], self._one)
+
+    @property
+    def s_x(self) -> torch.Tensor:
+        """Σ x ``[*pop, *rest, e]``."""
+        return self._block(self._sl[1], self._one)
+
+    @property
+    def s_psir(self) -> torch.Tensor:
+        """Σ ψ r ``[*pop, *rest, d]``."""
+        return self._block(self._sl[0], self._r)
+
+    @property
+    def s_xr(self) -> torch.Tensor:
+        """Σ x r ``[*pop, *rest, e]``."""
+        return self._block(self._sl[1], self._r)
+
+    @property
+    def S_pp(self) -> torch.Tensor:
+        """Σ ψψᵀ ``[*pop, *rest, d, d]``."""
+        return self._block(self._sl[0], self._sl[0])
+
+    @property
+    def S_xp(self) -> torch.Tensor:
+        """Σ xψᵀ ``[*pop, *rest, e, d]``."""
+        return self._block(self._sl[1], self._sl[0])
+
+    @property
+    def S_xx(self) -> torch.Tensor:
+        """Σ xxᵀ ``[*pop, *rest, e, e]``."""
+        return self._block(self._sl[1], self._sl[1])
+
+    @property
+    def C_pp(self) -> torch.Tensor:
+        """Σ ψpᵀ ``[*pop, *rest, d, e + 1]`` (``baseline="b"``)."""
+        return self._block(self._sl[0], self._sl[2])
+
+    @property
+    def H_xp(self) -> torch.Tensor:
+        """Σ xpᵀ ``[*pop, *rest, e, e + 1]`` (``baseline="b"``)."""
+        return self._block(self._sl[1], self._sl[2])
+
+    @property
+    def X(self) -> torch.Tensor:
+        """Σ ppᵀ averaged over a learner's chains ``[*pop, e + 1, e + 1]`` (``baseline="b"``)."""
+        return self._mean(self._block(self._sl[2], self._sl[2]), 2)
+
+    @property
+    def y(self) -> torch.Tensor:
+        """Σ p r averaged over a learner's chains ``[*pop, e + 1]`` (``baseline="b"``)."""
+        return self._mean(self._block(self._sl[2], self._r), 1)
+
     # ------------------------------------------------------------------------------------------
     def _npop(self) -> int:
         return len(self.actor_network.population_shape)
@@ -370,121 +470,128 @@ class NSGLoss(LossModule):
         npop = self._npop()
         return x.reshape((*x.shape[:npop], *([1] * len(self.chain_shape)), *x.shape[npop:]))
 
-    @torch.no_grad()
-    def _consume(self, tensordict: TensorDictBase) -> None:
+    # ----- the recursion (one transition; both faces call it) ---------------------------------
+    def prepare(self, chains: torch.Size) -> None:
+        """Check the chains ``[*pop, *rest]`` against the critic's population and cache what
+        the per-step path reads (once, not per step)."""
+        cpop = self.lsd_critic.population_shape
+        if tuple(chains) != tuple(cpop):
+            raise ValueError(
+                f"{self.tensor_keys.observation}: chain shape {tuple(chains)} differs from the "
+                f"critic's population (*population, *chains) = {tuple(cpop)}"
+            )
+        c = self.__dict__
+        # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
+        c["_critic"] = self.lsd_critic
+        c["_npop_"] = self._npop()
+        c["_nrest"] = len(cpop) - c["_npop_"]
+        c["_beta_mul"] = None if self.beta == 1.0 else self.beta
+        c["_dt"] = self.w.dtype
+        c["_ones"] = torch.ones((*cpop, 1), dtype=self.w.dtype, device=self.w.device)
         keys = self.tensor_keys
-        critic = self.lsd_critic
-        cpop = critic.population_shape
-        bs = tensordict.batch_size
-        if len(bs) != len(cpop) + 1 or bs[:-1] != cpop:
-            want = [*map(str, cpop), "T"]
-            raise ValueError(
-                f"tensordict: batch size must be [*population, *chains, T] = [{', '.join(want)}],"
-                f" got {list(bs)}"
-            )
-        dtype = self.w.dtype
-        obs, rew, action, x, xn = (
-            _get(tensordict, getattr(keys, name), name)
-            for name in (
-                "observation",
-                "reward",
-                "action",
-                "lsd_observation",
-                "next_lsd_observation",
-            )
+        c["_lsd_is_obs"] = (keys.lsd_observation, keys.next_lsd_observation) == (
+            keys.observation,
+            keys.next_observation,
         )
-        rew = rew.to(dtype)
-        if rew.shape == (*bs, 1):
-            rew = rew.squeeze(-1)
-        if rew.shape != bs:
-            raise ValueError(
-                f"reward: expected shape {tuple(bs)} or {(*bs, 1)}, got {tuple(rew.shape)}"
-            )
-        psi = self.actor_network.score(obs, action).to(dtype)
-        tensordict.set(critic.score_key, psi)
-        T = bs[-1]
-        if T == 0:
-            return
-        x, xn = x.to(dtype), xn.to(dtype)
-        ctd = TensorDict(
-            {critic.observation_key: x, critic.next_observation_key: xn, critic.score_key: psi},
-            batch_size=bs,
-        )
-        if self.estimator == "least_squares":
-            if self.train_critic:
-                critic.update(ctd)
-            self._accumulate(psi, x, xn, rew)
-        else:
-            for t in range(T):
-                om = critic.update(ctd[..., t : t + 1]) if self.train_critic else critic.omega
-                self._gradient_step(psi[..., t, :], x[..., t, :], rew[..., t], om)
-        self.steps += T
+        c["_any_fault"] = bool(self.faulted.any())
 
-    def _accumulate(
-        self, psi: torch.Tensor, x: torch.Tensor, xn: torch.Tensor, rew: torch.Tensor
-    ) -> None:
-        """The forgetting recursions S := βS + inc_t of the least-squares statistics over the
-        slice, as S := β^T S + Σ_t β^{T-1-t} inc_t (one contraction per statistic)."""
-        T = rew.shape[-1]
-        beta = self.beta
-        wt = torch.tensor(
-            [beta ** (T - 1 - t) for t in range(T)], dtype=rew.dtype, device=rew.device
+    def step(self, transition: Transition) -> None:
+        """One transition of every chain (the per-step face): the observation is the critic's
+        basis x (the default ``lsd_observation`` keys; other keys are refused here). Call
+        :meth:`prepare` first (``forward`` and the runner do)."""
+        if not self._lsd_is_obs:
+            raise ValueError(
+                "lsd_observation: the per-step face feeds the observation as the critic's basis; "
+                "keys set apart from the observation need forward() on a slice"
+            )
+        self._advance(
+            transition.score, transition.observation, transition.next_observation, transition.reward
         )
-        decay = beta**T
-        rw = rew * wt  # [*cpop, T]
-        updates = [
-            (self.n, wt.sum().expand(self.n.shape)),
-            (self.s_r, rw.sum(-1)),
-            (self.s_psi, torch.einsum("...td,t->...d", psi, wt)),
-            (self.s_x, torch.einsum("...te,t->...e", x, wt)),
-            (self.s_psir, torch.einsum("...td,...t->...d", psi, rw)),
-            (self.s_xr, torch.einsum("...te,...t->...e", x, rw)),
-            (self.S_pp, torch.einsum("...tm,...tn,t->...mn", psi, psi, wt)),
-            (self.S_xp, torch.einsum("...te,...td,t->...ed", x, psi, wt)),
-            (self.S_xx, torch.einsum("...tm,...tn,t->...mn", x, x, wt)),
-        ]
-        if self.baseline == "b":
-            p = _pair_features(x, xn)  # [*cpop, T, e+1]
-            updates += [
-                (self.C_pp, torch.einsum("...td,...tk,t->...dk", psi, p, wt)),
-                (self.H_xp, torch.einsum("...te,...tk,t->...ek", x, p, wt)),
-                (self.X, self._mean(torch.einsum("...tj,...tk,t->...jk", p, p, wt), 2)),
-                (self.y, self._mean(torch.einsum("...tk,...t->...k", p, rw), 1)),
-            ]
-        for stat, inc in updates:
-            stat.mul_(decay).add_(inc)
-        if self.baseline == "b":
-            k = self.X.shape[-1]
-            eye = torch.eye(k, dtype=self.X.dtype, device=self.X.device)
-            u, _ = torch.linalg.solve_ex(self.X + self.ridge * eye, self.y.unsqueeze(-1))
-            self.upsilon.copy_(u.squeeze(-1))
+
+    def _advance(
+        self, psi: torch.Tensor, x: torch.Tensor, xn: torch.Tensor, r: torch.Tensor
+    ) -> None:
+        """The step body: ``psi [*cpop, d]``, ``x``, ``xn [*cpop, e]``, ``r [*cpop]``."""
+        dt = self._dt
+        psi, x, xn, r = psi.to(dt), x.to(dt), xn.to(dt), r.to(dt)
+        b = self._buffers
+        r1 = r.unsqueeze(-1)
+        if self.estimator == "least_squares":
+            if self.baseline == "b":
+                u = torch.cat([psi, x, x - xn, self._ones, r1], -1)
+            else:
+                u = torch.cat([psi, x, self._ones, r1], -1)
+            chk = u if self.baseline == "b" else torch.cat([u, xn], -1)
+        else:
+            chk = torch.cat([psi, x, xn, r1], -1)
+        # a sum is finite only if every term is (an overflowing sum only takes the slow path)
+        cx, cxn, cpsi = x, xn, psi
+        if not bool(torch.isfinite(chk.sum())):
+            bad = flag_faults(b["faulted"], self._npop_, self._nrest, psi, x, xn, r)
+            if bad is not None:
+                self.__dict__["_any_fault"] = True
+                m = bad.unsqueeze(-1)
+                cx, cxn, cpsi = (torch.where(m, 0.0, t) for t in (x, xn, psi))
+        critic = self._critic
+        if self.train_critic:
+            critic.step(cx, cxn, cpsi)
+        if self.estimator == "least_squares":
+            M = b["M"]
+            if self._beta_mul is not None:
+                M.mul_(self._beta_mul)
+            M.add_(u.unsqueeze(-1) * u.unsqueeze(-2))
+        else:
+            om = critic.estimate() if self.train_critic else critic.omega  # Ω_t
+            self._gradient_step(psi, x, r, om)
+        b["steps"].add_(1)
 
     def _gradient_step(
         self, psi: torch.Tensor, x: torch.Tensor, rew: torch.Tensor, omega: torch.Tensor
     ) -> None:
         """One step of the inversion-free recursion (module docstring); ``psi [*cpop, d]``,
         ``x [*cpop, e]``, ``rew [*cpop]``, ``omega [*cpop, e, d]``."""
+        b = self._buffers
+        w, r_sum, r_count = b["w"], b["r_sum"], b["r_count"]
         k = math.sqrt(self.iota)
+        nrest = self._nrest
         lsd = (x.unsqueeze(-2) @ omega).squeeze(-2)  # L̂(s_t) [*cpop, d]
         phi_i = psi + k * lsd
-        r_hat = torch.where(
-            self.r_count > 0,
-            self.r_sum / self.r_count.clamp_min(1e-300),
-            torch.zeros_like(self.r_sum),
-        )
-        c = rew - self._per_chain(r_hat, 0)  # [*cpop]
-        self.w.mul_(self.beta)
-        delta = c - (phi_i * self._per_chain(self.w, 1)).sum(-1)
+        r_hat = torch.where(r_count > 0, r_sum / r_count.clamp_min(1e-300), 0.0)
+        c = rew - (self._per_chain(r_hat, 0) if nrest else r_hat)  # [*cpop]
+        if self._beta_mul is not None:
+            w.mul_(self._beta_mul)
+        delta = c - (phi_i * (self._per_chain(w, 1) if nrest else w)).sum(-1)
         inc = delta.unsqueeze(-1) * phi_i + (1.0 - k) * lsd * c.unsqueeze(-1)
         rho = self.mean_forgetting
-        self.r_count.mul_(rho).add_(1.0)
+        r_count.mul_(rho).add_(1.0)
+        step_size = b["step_size"]
         if self.normalize_step:
-            self.phi_sq_sum.mul_(rho).add_(self._mean(phi_i.pow(2).sum(-1), 0))
-            m = self.phi_sq_sum / self.r_count
+            phi_sq = b["phi_sq_sum"]
+            phi_sq.mul_(rho).add_(self._mean(phi_i.pow(2).sum(-1), 0))
+            m = phi_sq / r_count
             tiny = torch.finfo(m.dtype).tiny
-            self.step_size.copy_(torch.where(m > 0, self.alpha_w / m.clamp_min(tiny), 0.0))
-        self.w.add_(self.step_size.unsqueeze(-1) * self._mean(inc, 1))
-        self.r_sum.mul_(rho).add_(self._mean(rew, 0))
+            step_size.copy_(torch.where(m > 0, self.alpha_w / m.clamp_min(tiny), 0.0))
+        w.add_(step_size.unsqueeze(-1) * (self._mean(inc, 1) if nrest else inc))
+        r_sum.mul_(rho).add_(self._mean(rew, 0) if nrest else rew)
+
+    def end_slice(self) -> None:
+        """``"least_squares"``: the baseline fit υ (``baseline="b"``) and the solve ŵ with the
+        critic's current Ω (read here, once per slice). Faulted learners get ŵ = NaN."""
+        b = self._buffers
+        if self.estimator == "least_squares":
+            if self.baseline == "b":
+                X, y = self.X, self.y
+                k = X.shape[-1]
+                eye = torch.eye(k, dtype=X.dtype, device=X.device)
+                u, _ = torch.linalg.solve_ex(X + self.ridge * eye, y.unsqueeze(-1))
+                b["upsilon"].copy_(u.squeeze(-1))
+            b["w"].copy_(self._solve())
+        if self._any_fault:
+            b["w"].masked_fill_(b["faulted"].unsqueeze(-1), math.nan)
+
+    def direction(self) -> torch.Tensor:
+        """ŵ ``[*pop, d]`` (as of the last :meth:`end_slice`)."""
+        return self._buffers["w"]
 
     def reward_estimate(self) -> torch.Tensor:
         """R̂ ``[*pop]`` (zero before any data)."""
@@ -494,9 +601,13 @@ class NSGLoss(LossModule):
             num, den = self.r_sum, self.r_count
         return torch.where(den > 0, num / den.clamp_min(1e-300), torch.zeros_like(num))
 
+    def _omega(self) -> torch.Tensor:
+        critic = self.lsd_critic
+        return critic.estimate() if self.train_critic else critic.omega
+
     def _solve(self) -> torch.Tensor:
         """ŵ ``[*pop, d]`` of the least-squares estimator from the statistics and current Ω."""
-        om = self.lsd_critic.omega  # [*cpop, e, d]
+        om = self._omega()  # [*cpop, e, d]
         omt = om.transpose(-1, -2)
         k = math.sqrt(self.iota)
         if self.baseline == "b":
@@ -526,31 +637,42 @@ class NSGLoss(LossModule):
         return w.reshape(*pop, d)
 
     def estimate(self) -> torch.Tensor:
-        """ŵ ``[*pop, d]`` (least squares: solved from the statistics now; gradient: w)."""
-        if self.estimator == "least_squares":
-            self.w.copy_(self._solve())
-        return self.w.detach().clone()
+        """ŵ ``[*pop, d]`` (least squares: solved from the statistics now; gradient: w), NaN for
+        a faulted learner."""
+        w = self._solve() if self.estimator == "least_squares" else self.w.detach().clone()
+        if bool(self.faulted.any()):
+            w = torch.where(self.faulted.unsqueeze(-1), math.nan, w)
+        return w
 
-    def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
-        """Consume the slice (``[*pop, *rest, T]``, time order) and return the loss and the
-        diagnostics of the class docstring."""
-        update = self.update_default if update is None else bool(update)
-        if update:
-            self._consume(tensordict)
-        w = self.estimate()
-        bad = ~torch.isfinite(w).all(-1)
-        w_safe = torch.where(bad.unsqueeze(-1), torch.zeros_like(w), w)
-        theta = self.actor_network.theta
-        out = TensorDict(
-            {
-                "loss_actor": -(theta * w_safe.to(theta.dtype).detach()).sum(),
-                "nsg_estimate": w,
-                "nsg_norm": w.norm(dim=-1),
-                "reward_estimate": self.reward_estimate(),
-                "diverged": bad,
-            },
-            batch_size=[],
+    # ----- the TorchRL face ----------------------------------------------------------------------
+    def consume(self, tensordict: TensorDictBase) -> list[None]:
+        """Feed the slice ``[*pop, *rest, T]`` to the step body in time order (then
+        :meth:`end_slice`); the critic's basis is read from the ``lsd_observation`` keys, ψ is
+        written into ``tensordict`` under the critic's ``score_key``."""
+        names = ("observation", "reward", "action", "lsd_observation", "next_lsd_observation")
+        dtype = self.w.dtype
+        got, psi = read_lsd_slice(
+            tensordict, self.tensor_keys, names, self.actor_network, self.lsd_critic, dtype
         )
+        T = tensordict.batch_size[-1]
+        if T == 0:
+            return []
+        self.prepare(psi.shape[:-2])
+        x, xn, rew = got["lsd_observation"], got["next_lsd_observation"], got["reward"]
+        x, xn = x.to(dtype), xn.to(dtype)
+        with torch.no_grad():
+            for t in range(T):
+                self._advance(psi[..., t, :], x[..., t, :], xn[..., t, :], rew[..., t])
+            self.end_slice()
+        return [None] * T
+
+    def _outputs(self, step_outputs: list, updated: bool) -> dict:
+        w = self.direction().detach().clone()
+        out = {
+            "nsg_estimate": w,
+            "nsg_norm": w.norm(dim=-1),
+            "reward_estimate": self.reward_estimate(),
+        }
         if self.baseline == "b":
             out["baseline_param"] = self.upsilon.clone()
         if self._reference is not None:
