@@ -12,7 +12,7 @@ import contextlib
 import dataclasses
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -98,10 +98,17 @@ def train_population(
     desc: str | None = None,
     buffers: tuple[str, ...] = (),
     max_abs_theta: float | None = 1e3,
+    pre_steps: int = 0,
+    on_step: Callable | None = None,
 ) -> dict[str, torch.Tensor]:
     """Per-step training (θ := θ + α_θ·direction after every transition, ``alpha_theta`` one
     number or one per learner ``[*pop]``) through :func:`~torchrl_nsg.training.run_online`,
     with the exact R(θ) of every learner's MDP and θ recorded on ``grid``.
+
+    ``pre_steps`` > 0 first runs that many transitions with α = 0 (a pre-learning period: the
+    estimators' statistics fill up, θ stays; ch. 4.4.2), the chains continuing into the run
+    proper, whose steps (and ``grid``) count from its end. ``on_step`` is run_online's (called
+    after each update of the run proper).
 
     Returns ``step [K]``, ``average_reward [K, *pop]``, ``theta [K, *pop, d]``, for each name
     in ``buffers`` that attribute of ``loss`` (e.g. ``"w"``, NTD's ŵ) ``[K, *pop, ...]``, and
@@ -114,7 +121,12 @@ def train_population(
 
     record = {"average_reward": reward, "theta": lambda: policy.theta}
     record.update({k: (lambda k=k: getattr(loss, k)) for k in buffers})
-    return run_online(
+    pre_diverged = None
+    if pre_steps:
+        env = _Continuing(env)
+        pre = run_online(env, loss, steps=int(pre_steps), lr=0.0, record={}, final_record=False)
+        pre_diverged = pre["diverged"]
+    out = run_online(
         env,
         loss,
         steps=int(grid[-1]),
@@ -124,7 +136,31 @@ def train_population(
         max_abs_theta=max_abs_theta,
         progress=progress,
         desc=desc,
+        on_step=on_step,
     )
+    if pre_diverged is not None:
+        out["diverged"] = out["diverged"] | pre_diverged
+    return out
+
+
+class _Continuing:
+    """An env's tensor face whose chains continue across :func:`run_online` calls: a reset of
+    every chain (``mask=None``) after the first returns the current observation instead of
+    drawing s₀ anew."""
+
+    def __init__(self, env) -> None:
+        self.env, self.obs = env, None
+
+    def reset_tensors(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if mask is None and self.obs is not None:
+            return self.obs
+        self.obs = self.env.reset_tensors(mask)
+        return self.obs
+
+    def step_tensors(self, action: torch.Tensor):
+        out = self.env.step_tensors(action)
+        self.obs = out[0]
+        return out
 
 
 def simulate_chains(

@@ -11,10 +11,15 @@ thesis's chosen rates (α = .16 for b, .08 for b*, .08 for Actor-Critic:V, .007 
 **Populations.** Each (algorithm, α) is one population of ``n_runs`` learners (leading batch dim
 ``[N]``): learner i has its own MDP draw i, its own θ0 and its own chain (one
 :class:`~torchrl_nsg.envs.FiniteMDPEnv` with batch ``[N]`` and one MDP per chain). The MDP draws
-and θ0 are the same for every (algorithm, α) (common random numbers); the chains differ. Each
-population is driven by :func:`torchrl_nsg.training.train_online` with a data iterator of env
-slices ``[N, T]`` and ``torch.optim.SGD(lr=α)``; ``T = 1`` (default) is the thesis's per-step
-update, a larger T holds the policy fixed within a slice.
+and θ0 are the same for every (algorithm, α) (common random numbers); the chains differ. With
+``slice_len = 1`` (default, the thesis's per-step update) each population runs on the per-step
+runner :func:`torchrl_nsg.training.run_online` (through
+:func:`~torchrl_nsg.experiments._common.train_population`: θ := θ + α·direction after every
+transition, no TensorDict, no autograd). ``slice_len = T > 1`` keeps the TorchRL path it was
+written for: :func:`torchrl_nsg.training.train_online` on env slices ``[N, T]`` with
+``torch.optim.SGD(lr=α)``, the policy held fixed within a slice. Both paths draw the actions
+from torch's global RNG (seeded per population) and the chains from the env's own generator, so
+at T = 1 they give the same numbers to rounding.
 
 **Readings taken** (the thesis does not print them; all are config fields):
 
@@ -50,7 +55,14 @@ from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments._common import env_slices, save_figure, threads, write_csv, write_json
+from torchrl_nsg.experiments._common import (
+    env_slices,
+    save_figure,
+    threads,
+    train_population,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import GPOMDPLoss, KondaActorCriticLoss, LSLSDPGLoss
 from torchrl_nsg.training import train_online
@@ -164,9 +176,10 @@ def run_population(
 ) -> dict[str, torch.Tensor]:
     """One population of ``N`` learners of algorithm ``name`` at rate α: pre-learning
     (``cfg.pre_steps`` env steps with α = 0, same estimator updates), then ``cfg.steps`` updates
-    with ``SGD(lr=α)``. Returns ``step`` ``[K]`` (env steps since pre-learning: updates × T),
-    ``average_reward`` ``[K, N]`` (exact R(θ_t); the last row is after the final update) and
-    ``diverged`` ``[N]``."""
+    at rate α (per step on :func:`~torchrl_nsg.training.run_online` for ``slice_len = 1``,
+    ``SGD(lr=α)`` on slices otherwise). Returns ``step`` ``[K]`` (env steps since pre-learning:
+    updates × T), ``average_reward`` ``[K, N]`` (exact R(θ_t); the last row is after the final
+    update) and ``diverged`` ``[N]``."""
     with threads(cfg.threads):
         return _population(name, alpha, cfg, mdp, seed)
 
@@ -179,13 +192,30 @@ def _population(
     env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
     loss = make_loss(name, policy, cfg)
     T = cfg.slice_len
+    every = max(1, cfg.steps // cfg.n_records)
+    if T == 1:  # the per-step runner
+        grid = [*range(0, cfg.steps, every), cfg.steps]
+        res = train_population(
+            loss,
+            policy,
+            env,
+            mdp,
+            alpha,
+            grid,
+            progress=cfg.progress,
+            desc=f"{name} a={alpha:g}",
+            max_abs_theta=None,
+            pre_steps=cfg.pre_steps,
+        )
+        reward = res["average_reward"]
+        diverged = res["diverged"] | ~torch.isfinite(reward).all(0)
+        return {"step": res["step"], "average_reward": reward, "diverged": diverged}
     data = env_slices(env, policy, T)
     pre = math.ceil(cfg.pre_steps / T)
     if pre:
         train_online(
             loss, torch.optim.SGD(policy.parameters(), lr=0.0), steps=pre, data=data, record=()
         )
-    every = max(1, cfg.steps // cfg.n_records)
     rec = _ExactRewardRecorder(loss, policy, mdp, every)
     out = train_online(
         rec,

@@ -20,8 +20,8 @@ features, θ0 ~ N(0, 1) and chain (one :class:`~torchrl_nsg.envs.FiniteMDPEnv` w
 
 **Learning-rate rule** (stated, not the thesis's: it prints none for ch. 5.5). After
 ``pre_steps`` environment steps with α = 0 (the estimators' statistics fill up), every slice of
-``slice_len`` steps gives one update θ := θ + α ŵ (``torch.optim.SGD(lr=α)``) with a constant α per
-algorithm (``alphas``), followed by two safeguards: the step is shortened to
+``slice_len`` steps gives one update θ := θ + α ŵ with a constant α per algorithm (``alphas``),
+followed by two safeguards: the step is shortened to
 ‖Δθ‖₂ ≤ ``max_step`` (a trust region against the huge estimates of poorly conditioned
 regressions), and the logits u = Φθ are clipped to |u| ≤ ``max_logit`` (θ = Φ⁻¹u; the random
 features are square and invertible). Natural-gradient estimates near saturated policies are large
@@ -34,18 +34,27 @@ never corrected (with the bound 50 the success rates at |S| = 10 were 0.28/0.22 
 MDPs. Statistics are forgotten at rate ``beta`` per step (LSD critic, NSG regression and
 baseline, NTD's A, b and its LSTD critic) since the policy moves.
 
+**Runners.** ``slice_len = 1`` (default: an update after every transition, as every thesis
+algorithm) runs on the per-step runner :func:`torchrl_nsg.training.run_online` (through
+:func:`~torchrl_nsg.experiments._common.train_population`; the two safeguards are its
+``on_step``). ``slice_len = T > 1`` keeps the TorchRL path it was written for:
+:func:`torchrl_nsg.training.train_online` on env slices ``[n_mdps, T]`` with
+``torch.optim.SGD(lr=α)`` and the safeguards in ``after_step``, the policy held fixed within a
+slice. Both draw the actions from torch's global RNG (seeded per population) and the chains from
+the env's own generator, so at T = 1 they give the same numbers to rounding.
+
 **Measured.** The exact R(θ_t) of each learner's own MDP (:func:`torchrl_nsg.exact.average_reward`)
 on ``n_records`` + 1 update counts; success = R(θ_T) > ``success_threshold`` (0.95 as in fig 5.4);
 wall time per population.
 
-**Observed** (default config, seed 0, 50 MDPs per size, 20000 steps): success rates
-|S| = 3: nsg 0.86, kakade_ntd 0.96, kakade_lsd 0.98; |S| = 10: 0.36, 0.64, 0.64; |S| = 20: 0.14,
-0.26, 0.14 (mean R(θ_T) 0.96/0.98/0.99, 0.82/0.92/0.91, 0.79/0.81/0.83; no divergence); ~10 min on
-a shared 2-core machine. Model-free, F_sa does *not* reproduce the advantage the exact metric has
-(exact NSG with α = 0.1 reaches R > 0.95 on all 50 of the |S| = 10 MDPs in 2000 updates, Kakade's
-exact NPG on 48): the F_s half of the estimated metric rests on the LSD estimate, whose error grows
-as the policy saturates and the chain mixes slowly, and NSG's mean R stalls at ~0.82 from 5000
-steps on while the Kakade learners keep improving.
+**Observed** (seed 0, 50 MDPs per size, 20000 steps, ``slice_len = 10``, the earlier default):
+success rates |S| = 3: nsg 0.86, kakade_ntd 0.96, kakade_lsd 0.98; |S| = 10: 0.36, 0.64, 0.64; |S| =
+20: 0.14, 0.26, 0.14 (mean R(θ_T) 0.96/0.98/0.99, 0.82/0.92/0.91, 0.79/0.81/0.83; no divergence);
+~10 min on a shared 2-core machine. Model-free, F_sa does *not* reproduce the advantage the exact
+metric has (exact NSG with α = 0.1 reaches R > 0.95 on all 50 of the |S| = 10 MDPs in 2000 updates,
+Kakade's exact NPG on 48): the F_s half of the estimated metric rests on the LSD estimate, whose
+error grows as the policy saturates and the chain mixes slowly, and NSG's mean R stalls at ~0.82
+from 5000 steps on while the Kakade learners keep improving.
 """
 
 from __future__ import annotations
@@ -62,7 +71,14 @@ from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments._common import env_slices, save_figure, threads, write_csv, write_json
+from torchrl_nsg.experiments._common import (
+    env_slices,
+    save_figure,
+    threads,
+    train_population,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import LSTDLambdaValueCritic, SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.objectives import NTDLoss
@@ -87,7 +103,8 @@ class ModelFreeNSGConfig:
     n_mdps: int = 50
     steps: int = 20000
     pre_steps: int = 500
-    slice_len: int = 10
+    #: steps per update: 1 = per step on run_online; T > 1 = TorchRL slices (module docstring)
+    slice_len: int = 1
     algorithms: list[str] = field(default_factory=lambda: ["nsg", "kakade_ntd", "kakade_lsd"])
     alphas: dict[str, float] = field(
         default_factory=lambda: {"nsg": 0.1, "kakade_ntd": 0.1, "kakade_lsd": 0.1}
@@ -217,7 +234,16 @@ class _Learner(torch.nn.Module):
         return out
 
     @torch.no_grad()
+    def on_step(self, t: int, transition: object) -> None:
+        """The per-step runner's hook (after step t's update): the safeguards of
+        :meth:`after_step`, then θ as the next step's ``theta_before``."""
+        self.after_step()
+        self.theta_before = self.policy.theta.detach().clone()
+
+    @torch.no_grad()
     def after_step(self) -> None:
+        """Shorten the last update to ‖Δθ‖ ≤ ``max_step`` and clip the logits to
+        |Φθ| ≤ ``max_logit`` (module docstring)."""
         theta = self.policy.theta
         step = theta - self.theta_before
         norm = step.norm(dim=-1, keepdim=True)
@@ -248,14 +274,37 @@ def run_population(
         env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
         loss = make_loss(name, policy, cfg)
         T = cfg.slice_len
+        updates = max(1, cfg.steps // T)
+        every = max(1, updates // cfg.n_records)
+        if T == 1:  # the per-step runner
+            learner = _Learner(loss, policy, mdp, every, cfg)
+            res = train_population(
+                loss,
+                policy,
+                env,
+                mdp,
+                cfg.alphas[name],
+                [*range(0, updates, every), updates],
+                progress=cfg.progress,
+                desc=f"{name} |S|={n_states}",
+                max_abs_theta=None,
+                pre_steps=cfg.pre_steps,
+                on_step=learner.on_step,
+            )
+            reward = res["average_reward"]
+            return {
+                "step": res["step"],
+                "average_reward": reward,
+                "diverged": res["diverged"] | ~torch.isfinite(reward).all(0),
+                "clipped": learner.clipped,
+                "wall_s": torch.tensor(time.perf_counter() - t0),
+            }
         data = env_slices(env, policy, T)
         pre = math.ceil(cfg.pre_steps / T)
         if pre:
             train_online(
                 loss, torch.optim.SGD(policy.parameters(), lr=0.0), steps=pre, data=data, record=()
             )
-        updates = max(1, cfg.steps // T)
-        every = max(1, updates // cfg.n_records)
         learner = _Learner(loss, policy, mdp, every, cfg)
         out = train_online(
             learner,
