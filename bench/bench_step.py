@@ -241,6 +241,161 @@ LOOPS.update(
 )
 
 
+# ----- LSLSD-PG:b* and model-free NSG (least squares, ι = 1): package vs bare torch --------------
+# Both on the LSD critic (lsd_critic.py, λ = 0, forgetting β): the bare loops do its rank-two
+# (Woodbury) update of M = (A + ccᵀ/n)⁻¹ and Ω every step (the package's critic picks its phase
+# itself: accumulate-and-solve, subspace or rank-two), then LSLSD-PG:b*'s statistics (eq 4.20 with
+# the weights w = ‖ψ + Ωᵀφ‖², lslsd_pg.py), the baseline solve υ = (X + ϱI)⁻¹y and the estimate,
+# or NSG's moment matrix Σuuᵀ (u = [ψ; x; 1; r], nsg.py) and its Jacobi-scaled eigh solve.
+RIDGE, RCOND = 1e-8, 1e-12
+
+
+def package_lslsd_bstar(n: int) -> Callable[[int], None]:
+    from torchrl_nsg.objectives import LSLSDPGLoss
+
+    mdp = make_mdp(n)
+    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
+    loss = LSLSDPGLoss(policy, baseline="b_star", beta=BETA)
+    gen = torch.Generator().manual_seed(1)
+    return lambda steps: run_online(env, loss, steps=steps, lr=ALPHA, generator=gen)
+
+
+def package_nsg(n: int) -> Callable[[int], None]:
+    from torchrl_nsg.objectives import NSGLoss
+
+    mdp = make_mdp(n)
+    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
+    loss = NSGLoss(policy, estimator="least_squares", iota=1.0, beta=BETA)
+    gen = torch.Generator().manual_seed(1)
+    return lambda steps: run_online(env, loss, steps=steps, lr=ALPHA, generator=gen)
+
+
+def _bare_lsd(n: int):
+    """The LSD critic's state (G = I to start, so M = G⁻¹ exactly) and its rank-two step
+    ``(x, x', ψ) -> Ω [n, e, d]`` (λ = 0, sign "plus", β = BETA)."""
+    e = d = S
+    eye = torch.eye(e, dtype=torch.float64)
+    st = {
+        "A": eye.expand(n, e, e).clone(),
+        "B": torch.zeros(n, e, d, dtype=torch.float64),
+        "c": torch.zeros(n, e, dtype=torch.float64),
+        "n": torch.ones(n, dtype=torch.float64),
+        "M": eye.expand(n, e, e).clone(),
+        "om": torch.zeros(n, e, d, dtype=torch.float64),
+    }
+    i2 = torch.eye(2, dtype=torch.float64)
+
+    def step(x: torch.Tensor, xn: torch.Tensor, psi: torch.Tensor) -> torch.Tensor:
+        c, cnt, M, om = st["c"], st["n"], st["M"], st["om"]
+        m = c / cnt.unsqueeze(-1)
+        w = (BETA * cnt / (BETA * cnt + 1.0)).unsqueeze(-1)
+        c.mul_(BETA).add_(xn)
+        cnt.mul_(BETA).add_(1.0)
+        xcol = xn.unsqueeze(-1)
+        st["A"].baddbmm_(xcol, (xn - x).unsqueeze(-2), beta=BETA)
+        st["B"].baddbmm_(xcol, psi.unsqueeze(-2), beta=BETA)
+        xm = xn - m
+        U = torch.stack([xn, xm], -1)
+        Vt = torch.stack([2.0 * xn - x, -w * xm], -2)
+        MU = (M @ U) / BETA
+        VM = (Vt @ M) / BETA
+        Kinv = torch.linalg.inv(i2 + Vt @ MU)
+        Mn = torch.baddbmm(M, MU, Kinv @ VM, beta=1.0 / BETA, alpha=-1.0)
+        om = torch.baddbmm(om, MU, Kinv @ (Vt @ om), alpha=-1.0)
+        om = torch.baddbmm(om, Mn @ xcol, psi.unsqueeze(-2))
+        st["M"], st["om"] = Mn, om
+        return om
+
+    return step
+
+
+def bare_lslsd_bstar(n: int) -> Callable[[int], None]:
+    theta, transition = _bare_sampler(n)
+    lsd = _bare_lsd(n)
+    e = d = S
+    K = torch.zeros(n, d + e, e + 2, dtype=torch.float64)
+    XY = torch.zeros(n, e + 1, e + 2, dtype=torch.float64)
+    cnt = torch.zeros(n, dtype=torch.float64)
+    ones = torch.ones(n, 1, dtype=torch.float64)
+    ridge = RIDGE * torch.eye(e + 1, dtype=torch.float64)
+    state = {"s": torch.zeros(n, dtype=torch.long)}
+
+    def loop(steps: int) -> None:
+        s = state["s"]
+        for _ in range(steps):
+            s, phi, phin, psi, r = transition(s)
+            om = lsd(phi, phin, psi)
+            v = torch.cat([phi - phin, ones, r.unsqueeze(-1)], -1)  # [x; r]
+            K.mul_(BETA).add_(torch.cat([psi, phi], -1).unsqueeze(-1) * v.unsqueeze(-2))
+            cnt.mul_(BETA).add_(1.0)
+            g = psi + (phi.unsqueeze(-2) @ om).squeeze(-2)
+            wx = g.pow(2).sum(-1, keepdim=True) * v[:, :-1]
+            XY.mul_(BETA).add_(wx.unsqueeze(-1) * v.unsqueeze(-2))
+            u = torch.linalg.solve(XY[..., :-1] + ridge, XY[..., -1:])  # υ [n, e+1, 1]
+            t = K[..., -1] - (K[..., :-1] @ u).squeeze(-1)
+            est = (t[:, :d] + (t[:, d:].unsqueeze(-2) @ om).squeeze(-2)) / cnt.unsqueeze(-1)
+            ok = torch.isfinite(est).all(-1, keepdim=True)
+            theta.add_(ALPHA * torch.where(ok, est, 0.0))
+        state["s"] = s
+
+    return loop
+
+
+def bare_nsg(n: int) -> Callable[[int], None]:
+    theta, transition = _bare_sampler(n)
+    lsd = _bare_lsd(n)
+    e = d = S
+    D = d + e + 2
+    Mom = torch.zeros(n, D, D, dtype=torch.float64)
+    ones = torch.ones(n, 1, dtype=torch.float64)
+    state = {"s": torch.zeros(n, dtype=torch.long)}
+
+    def loop(steps: int) -> None:
+        s = state["s"]
+        for _ in range(steps):
+            s, phi, phin, psi, r = transition(s)
+            om = lsd(phi, phin, psi)
+            u = torch.cat([psi, phi, ones, r.unsqueeze(-1)], -1)
+            Mom.mul_(BETA).add_(u.unsqueeze(-1) * u.unsqueeze(-2))
+            cnt, s_r = Mom[:, d + e, d + e], Mom[:, d + e, -1]
+            rh = (s_r / cnt).unsqueeze(-1)
+            omt = om.transpose(-1, -2)
+            b_psi = Mom[:, :d, -1] - rh * Mom[:, :d, d + e]
+            b_x = Mom[:, d : d + e, -1] - rh * Mom[:, d : d + e, d + e]
+            b = b_psi + (omt @ b_x.unsqueeze(-1)).squeeze(-1)
+            C = omt @ Mom[:, d : d + e, :d]
+            A = Mom[:, :d, :d] + C + C.transpose(-1, -2) + omt @ Mom[:, d : d + e, d : d + e] @ om
+            A, b = A / cnt[:, None, None], b / cnt[:, None]
+            diag = torch.diagonal(A, dim1=-2, dim2=-1)
+            sc = torch.where(diag > 0, diag.clamp_min(1e-300).rsqrt(), 1.0)
+            As = sc.unsqueeze(-1) * A * sc.unsqueeze(-2)
+            evals, evecs = torch.linalg.eigh(0.5 * (As + As.transpose(-1, -2)))
+            keep = evals > RCOND * evals[:, -1:].clamp_min(1e-300)
+            inv = torch.where(keep, 1.0 / torch.where(keep, evals, 1.0), 0.0)
+            y = (
+                evecs
+                @ (inv * (evecs.transpose(-1, -2) @ (sc * b).unsqueeze(-1)).squeeze(-1))[..., None]
+            )
+            w = sc * y.squeeze(-1)
+            ok = torch.isfinite(w).all(-1, keepdim=True)
+            theta.add_(ALPHA * torch.where(ok, w, 0.0))
+        state["s"] = s
+
+    return loop
+
+
+LOOPS.update(
+    {
+        "lslsd_bstar/package": package_lslsd_bstar,
+        "lslsd_bstar/bare": bare_lslsd_bstar,
+        "nsg/package": package_nsg,
+        "nsg/bare": bare_nsg,
+    }
+)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=1000)

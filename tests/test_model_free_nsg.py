@@ -17,6 +17,7 @@ from torchrl_nsg.experiments.model_free_nsg import (
     make_loss,
     make_mdps,
     run,
+    run_population,
 )
 from torchrl_nsg.modules import SigmoidPolicy
 
@@ -25,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(
     n_states=[3],
     n_mdps=16,
-    steps=1000,
+    steps=300,
     pre_steps=100,
     n_records=4,
     algorithms=["nsg", "kakade_ntd"],
@@ -34,10 +35,10 @@ TINY = dict(
 
 
 def test_tiny_run_learns_and_writes_outputs(tmp_path):
-    """16 three-state MDPs, 1000 steps: both learners raise the mean exact R(θ) (observed
-    0.39 → 0.89 (NSG) and 0.39 → 0.83 (NTD); asked: +0.2, while the standard error of a mean
-    over 16 learners is ~0.26/√16 ≈ 0.07), and the files hold one row per (size, algorithm,
-    record)."""
+    """16 three-state MDPs, 300 per-step updates on run_online after 100 pre-learning steps:
+    both learners raise the mean exact R(θ) (observed 0.39 → 0.94 (NSG) and 0.39 → 0.91 (NTD);
+    asked: +0.2, while the standard error of a mean over 16 learners is ~0.26/√16 ≈ 0.07), and
+    the files hold one row per (size, algorithm, record)."""
     summary = run(ModelFreeNSGConfig(**TINY), tmp_path)
     print(json.dumps(summary["final_mean_R"]), summary["initial_mean_R"])
     r0 = summary["initial_mean_R"]["3"]
@@ -48,9 +49,10 @@ def test_tiny_run_learns_and_writes_outputs(tmp_path):
         assert summary["wall_time_s"]["3"][name] > 0
     with open(tmp_path / "model_free_nsg.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 2 * (100 // 25 + 1)  # 100 updates recorded every 25, plus the final
+    assert len(rows) == 2 * (300 // 75 + 1)  # 300 updates recorded every 75, plus the final
+    assert sorted({int(r["step"]) for r in rows}) == [0, 75, 150, 225, 300]
     assert {r["algorithm"] for r in rows} == {"nsg", "kakade_ntd"}
-    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == 1000
+    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == 300
 
 
 def test_common_random_numbers_and_losses():
@@ -62,6 +64,27 @@ def test_common_random_numbers_and_losses():
     assert make_loss("nsg", policy, cfg).iota == 1.0
     assert make_loss("kakade_lsd", policy, cfg).iota == 0.0
     assert make_loss("kakade_ntd", policy, cfg).estimator == "least_squares"
+
+
+def test_slices_keep_the_torchrl_path():
+    """``slice_len = 5`` runs Collector-style slices through train_online (one update per
+    slice, the policy held fixed within it): 40 env steps are 8 updates, recorded every 2
+    (steps counted in env steps), pre-learning ceil(12/5) = 3 slices."""
+    cfg = ModelFreeNSGConfig(**{**TINY, "steps": 40, "pre_steps": 12, "slice_len": 5})
+    res = run_population("nsg", 3, cfg, make_mdps(3, cfg), seed=3)
+    assert res["step"].tolist() == [0, 10, 20, 30, 40]
+    assert torch.isfinite(res["average_reward"]).all() and not res["diverged"].any()
+
+
+def test_runner_path_caps_every_step():
+    """On the per-step runner the safeguards act after every update (``on_step``): with a tight
+    logit box (0.5) most learners are clipped on (nearly) all of their 30 updates (observed up
+    to 30, median 29), more often than the 30 / 5 = 6 updates of ``slice_len = 5`` allow."""
+    cfg = ModelFreeNSGConfig(**{**TINY, "steps": 30, "pre_steps": 10, "max_logit": 0.5})
+    res = run_population("nsg", 3, cfg, make_mdps(3, cfg), seed=3)
+    assert res["step"].tolist()[-1] == 30
+    assert res["clipped"].max() == 30 and (res["clipped"] > 6).sum() >= 8
+    assert torch.isfinite(res["average_reward"]).all()
 
 
 def test_step_cap_and_logit_clip():
