@@ -70,6 +70,13 @@ class _SensorFault:
     def reset_tensors(self, mask=None):
         return self.env.reset_tensors(mask)
 
+    def get_run_state(self) -> dict:
+        return {"env": self.env.get_run_state(), "t": self.t}
+
+    def set_run_state(self, state: dict) -> None:
+        self.env.set_run_state(state["env"])
+        self.t = state["t"]
+
     def step_tensors(self, action):
         nobs, r, done, term = self.env.step_tensors(action)
         self.t += 1
@@ -159,3 +166,34 @@ def test_runner_refuses_a_chain_shape_other_than_the_critics() -> None:
     env = FiniteMDPEnv.from_mdp(mdp, seed=1)  # one chain per learner, the critic expects two
     with pytest.raises(ValueError, match=r"^observation: chain shape"):
         run_online(env, loss, steps=2, lr=LR)
+
+
+@pytest.mark.parametrize("name", CONTAIN)
+def test_kill_and_resume_equals_uninterrupted(tmp_path, name: str) -> None:
+    """A run with a faulted learner stopped after 25 of 60 steps and resumed from its
+    checkpoint by new objects equals the uninterrupted run bit for bit (θ, every buffer, the
+    diverged flags); loading a state into a loss that has already run works too."""
+    make = LOSSES[name]
+
+    def run(steps: int, **kwargs):
+        _, env, policy, loss = _setup(make)
+        out = run_online(_SensorFault(env, 1, 10), loss, steps=steps, lr=LR, **kwargs)
+        return policy, loss, out
+
+    torch.manual_seed(11)
+    policy, loss, straight = run(60)
+    ckpt = tmp_path / "run.pt"
+    torch.manual_seed(11)
+    run(25, checkpoint_path=ckpt, checkpoint_every=5)
+    torch.manual_seed(999)
+    p2, l2, resumed = run(60, checkpoint_path=ckpt)
+    assert straight["diverged"].tolist() == resumed["diverged"].tolist() == [False, True, False]
+    torch.testing.assert_close(p2.theta, policy.theta, rtol=0, atol=0)
+    for key, ref in loss.state_dict().items():
+        torch.testing.assert_close(
+            l2.state_dict()[key], ref, rtol=0, atol=0, msg=key, equal_nan=True
+        )
+    # a loss that has run (its fault summary cached) takes another state: the summary follows
+    _, _, _, fresh = _setup(make)
+    loss.load_state_dict(fresh.state_dict())
+    assert torch.equal(loss.estimate(), fresh.estimate())

@@ -127,6 +127,11 @@ def read_lsd_slice(
     return got, psi
 
 
+def _forget_fault_summary(module: torch.nn.Module, incompatible_keys: object) -> None:
+    """After a load, the Python-side fault summary is re-read from the ``faulted`` buffer."""
+    module.__dict__.pop("_any_fault", None)
+
+
 def flag_faults(
     faulted: torch.Tensor, npop: int, nrest: int, *tensors: torch.Tensor
 ) -> torch.Tensor | None:
@@ -276,8 +281,7 @@ class LSLSDPGLoss(StreamingLoss):
             if P is None or R is None or features is None:
                 raise ValueError("P: P, R and features must be given together (or none)")
             self.set_exact_reference(P, R, features)
-        # the fault summary is re-read from the buffer after a load
-        self.register_load_state_dict_post_hook(lambda m, k: m.__dict__.pop("_any_fault", None))
+        self.register_load_state_dict_post_hook(_forget_fault_summary)
 
     # ----- views of the fused statistics --------------------------------------------------------
     @property

@@ -122,7 +122,7 @@ from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
 from torchrl_nsg.modules.value_critic import mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference, angle_degrees
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
-from torchrl_nsg.objectives.lslsd_pg import flag_faults, read_lsd_slice
+from torchrl_nsg.objectives.lslsd_pg import _forget_fault_summary, flag_faults, read_lsd_slice
 
 __all__ = ["NSG_BASELINES", "NSG_ESTIMATORS", "NSGLoss", "exact_interpolated_npg"]
 
@@ -361,8 +361,7 @@ class NSGLoss(StreamingLoss):
             if P is None or R is None or features is None:
                 raise ValueError("P: P, R and features must be given together (or none)")
             self.set_exact_reference(P, R, features)
-        # the fault summary is re-read from the buffer after a load
-        self.register_load_state_dict_post_hook(lambda m, k: m.__dict__.pop("_any_fault", None))
+        self.register_load_state_dict_post_hook(_forget_fault_summary)
 
     # ------------------------------------------------------------------------------------------
     def set_exact_reference(
@@ -586,7 +585,10 @@ class NSGLoss(StreamingLoss):
                 u, _ = torch.linalg.solve_ex(X + self.ridge * eye, y.unsqueeze(-1))
                 b["upsilon"].copy_(u.squeeze(-1))
             b["w"].copy_(self._solve())
-        if self._any_fault:
+        any_fault = self.__dict__.get("_any_fault")
+        if any_fault is None:
+            any_fault = self.__dict__["_any_fault"] = bool(b["faulted"].any())
+        if any_fault:
             b["w"].masked_fill_(b["faulted"].unsqueeze(-1), math.nan)
 
     def direction(self) -> torch.Tensor:
