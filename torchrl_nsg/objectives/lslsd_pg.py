@@ -381,7 +381,7 @@ class LSLSDPGLoss(StreamingLoss):
             inc = (u * r.unsqueeze(-1)).unsqueeze(-1)
             chk = inc.sum() + phin.sum()
         # a sum is finite only if every term is (an overflowing sum only takes the slow path)
-        if not bool(torch.isfinite(chk)):
+        if not math.isfinite(chk.item()):
             cphi, cphin, cpsi = self._contain(phi, phin, psi, r)
         else:
             cphi, cphin, cpsi = phi, phin, psi
@@ -429,27 +429,32 @@ class LSLSDPGLoss(StreamingLoss):
         the critic's current Ω (read here, once per slice)."""
         if self.baseline != "none":
             self._solve()
-        self.gradient.copy_(self.estimate())
+        self._estimate(self._buffers["gradient"])
 
     def direction(self) -> torch.Tensor:
         """∇̂R ``[*pop, d]`` (as of the last :meth:`end_slice`)."""
         return self._buffers["gradient"]
 
     def _solve(self) -> None:
-        XY = self.XY
+        b = self._buffers
+        XY = b["XY"]
         X, y = XY[..., :-1], XY[..., -1:]
         eye = self.__dict__.get("_ridge_eye")
         if eye is None:
             k = X.shape[-1]
             eye = self.ridge * torch.eye(k, dtype=X.dtype, device=X.device)
         u, info = torch.linalg.solve_ex(X + eye, y)
-        u = u.squeeze(-1)
-        ok = (info == 0) & torch.isfinite(u).all(-1)
-        self.upsilon.copy_(torch.where(ok.unsqueeze(-1), u, math.nan))
+        # a failed factorization gives NaN (a non-finite solution stays non-finite)
+        b["upsilon"].copy_(u.squeeze(-1).masked_fill_(info.ne(0).unsqueeze(-1), math.nan))
 
     def estimate(self) -> torch.Tensor:
         """∇̂R ``[*pop, d]`` from the current statistics, Ω and υ (zeros before any data; NaN
         for a faulted learner)."""
+        return self._estimate(None)
+
+    def _estimate(self, out: torch.Tensor | None) -> torch.Tensor:
+        """:meth:`estimate`, written into ``out`` when given (``end_slice``: after a step, so
+        every count n ≥ 1)."""
         cache = self.__dict__
         b = self._buffers
         critic = cache.get("_critic") or self.lsd_critic
@@ -462,17 +467,22 @@ class LSLSDPGLoss(StreamingLoss):
             t = K[..., -1]
         else:
             ups = b["upsilon"]
-            u = ups.reshape(*ups.shape[:npop], *([1] * nrest), -1, 1)
+            u = ups.reshape(*ups.shape[:npop], *([1] * nrest), -1, 1) if nrest else ups[..., None]
             t = K[..., -1] - (K[..., :-1] @ u).squeeze(-1)  # [a − Cυ; f − Hυ]
         num = t[..., :d] + (t[..., d:].unsqueeze(-2) @ om).squeeze(-2)
         n = b["n"].unsqueeze(-1)
-        per_chain = torch.where(n > 0, num / n.clamp_min(torch.finfo(n.dtype).tiny), 0.0)
-        g = mean_over_chains(per_chain, npop, 1)
+        if out is not None and not nrest:  # n ≥ 1
+            g = torch.div(num, n, out=out)
+        else:
+            per_chain = torch.where(n > 0, num / n.clamp_min(torch.finfo(n.dtype).tiny), 0.0)
+            g = mean_over_chains(per_chain, npop, 1)
         any_fault = cache.get("_any_fault")
         if any_fault is None:
             any_fault = cache["_any_fault"] = bool(b["faulted"].any())
         if any_fault:
             g = torch.where(b["faulted"].unsqueeze(-1), math.nan, g)
+        if out is not None and g is not out:
+            out.copy_(g)
         return g
 
     # ----- the TorchRL face ----------------------------------------------------------------------

@@ -459,7 +459,8 @@ class NSGLoss(StreamingLoss):
 
     # ------------------------------------------------------------------------------------------
     def _npop(self) -> int:
-        return len(self.actor_network.population_shape)
+        npop = self.__dict__.get("_npop_")
+        return len(self.actor_network.population_shape) if npop is None else npop
 
     def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
         return mean_over_chains(x, self._npop(), ntrail)
@@ -579,7 +580,8 @@ class NSGLoss(StreamingLoss):
         b = self._buffers
         if self.estimator == "least_squares":
             if self.baseline == "b":
-                X, y = self.X, self.y
+                M, spp = b["M"], slice(self._one - self.lsd_critic.n_features, self._one + 1)
+                X, y = self._mean(M[..., spp, spp], 2), self._mean(M[..., spp, self._r], 1)
                 k = X.shape[-1]
                 eye = torch.eye(k, dtype=X.dtype, device=X.device)
                 u, _ = torch.linalg.solve_ex(X + self.ridge * eye, y.unsqueeze(-1))
@@ -598,9 +600,15 @@ class NSGLoss(StreamingLoss):
     def reward_estimate(self) -> torch.Tensor:
         """R̂ ``[*pop]`` (zero before any data)."""
         if self.estimator == "least_squares":
-            num, den = self._mean(self.s_r, 0), self._mean(self.n, 0)
-        else:
-            num, den = self.r_sum, self.r_count
+            return self._reward_estimate(self._buffers["M"])
+        num, den = self.r_sum, self.r_count
+        return torch.where(den > 0, num / den.clamp_min(1e-300), torch.zeros_like(num))
+
+    def _reward_estimate(self, M: torch.Tensor) -> torch.Tensor:
+        num, den = (
+            self._mean(M[..., self._one, self._r], 0),
+            self._mean(M[..., self._one, self._one], 0),
+        )
         return torch.where(den > 0, num / den.clamp_min(1e-300), torch.zeros_like(num))
 
     def _omega(self) -> torch.Tensor:
@@ -609,26 +617,34 @@ class NSGLoss(StreamingLoss):
 
     def _solve(self) -> torch.Tensor:
         """ŵ ``[*pop, d]`` of the least-squares estimator from the statistics and current Ω."""
+        M = self._buffers["M"]
+        d, e = self.w.shape[-1], self.lsd_critic.n_features
+        one, ir = self._one, self._r
+        sp, sx = slice(0, d), slice(d, d + e)
+        nrest = len(self.chain_shape)
         om = self._omega()  # [*cpop, e, d]
         omt = om.transpose(-1, -2)
         k = math.sqrt(self.iota)
+        s_psir, s_xr = M[..., sp, ir], M[..., sx, ir]
         if self.baseline == "b":
-            u = self._per_chain(self.upsilon, 1).unsqueeze(-1)  # [*pop, *1, e+1, 1]
-            b_psi = self.s_psir - (self.C_pp @ u).squeeze(-1)
-            b_x = self.s_xr - (self.H_xp @ u).squeeze(-1)
+            spp = slice(d + e, d + 2 * e + 1)
+            ups = self._buffers["upsilon"]
+            u = (self._per_chain(ups, 1) if nrest else ups).unsqueeze(-1)  # [*pop, *1, e+1, 1]
+            b_psi = s_psir - (M[..., sp, spp] @ u).squeeze(-1)
+            b_x = s_xr - (M[..., sx, spp] @ u).squeeze(-1)
         else:
-            rh = self._per_chain(self.reward_estimate(), 0).unsqueeze(-1)  # [*pop, *1, 1]
-            b_psi = self.s_psir - rh * self.s_psi
-            b_x = self.s_xr - rh * self.s_x
+            rh = self._reward_estimate(M)
+            rh = (self._per_chain(rh, 0) if nrest else rh).unsqueeze(-1)  # [*pop, *1, 1]
+            b_psi = s_psir - rh * M[..., sp, one]
+            b_x = s_xr - rh * M[..., sx, one]
         b = b_psi + (omt @ b_x.unsqueeze(-1)).squeeze(-1)
-        C = omt @ self.S_xp  # [*cpop, d, d]
-        A = self.S_pp + k * (C + C.transpose(-1, -2)) + self.iota * (omt @ self.S_xx @ om)
-        n = self._mean(self.n, 0)
+        C = omt @ M[..., sx, sp]  # [*cpop, d, d]
+        A = M[..., sp, sp] + k * (C + C.transpose(-1, -2)) + self.iota * (omt @ M[..., sx, sx] @ om)
+        n = self._mean(M[..., one, one], 0)
         A, b = self._mean(A, 2), self._mean(b, 1)
         nn = n.clamp_min(1e-300)
         A, b = A / nn[..., None, None], b / nn[..., None]
         pop = self.actor_network.population_shape
-        d = b.shape[-1]
         Af, bf = A.reshape(-1, d, d), b.reshape(-1, d)
         ok = torch.isfinite(Af).all(-1).all(-1) & torch.isfinite(bf).all(-1)
         eye = torch.eye(d, dtype=Af.dtype, device=Af.device)
