@@ -526,7 +526,7 @@ class NSGLoss(StreamingLoss):
             chk = torch.cat([psi, x, xn, r1], -1)
         # a sum is finite only if every term is (an overflowing sum only takes the slow path)
         cx, cxn, cpsi = x, xn, psi
-        if not bool(torch.isfinite(chk.sum())):
+        if not math.isfinite(chk.sum().item()):
             bad = flag_faults(b["faulted"], self._npop_, self._nrest, psi, x, xn, r)
             if bad is not None:
                 self.__dict__["_any_fault"] = True
