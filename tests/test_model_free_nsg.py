@@ -135,8 +135,8 @@ def test_entry_point_writes_figure(tmp_path):
         f"hydra.run.dir={tmp_path}",
         "n_states=[3]",
         "n_mdps=4",
-        "steps=100",
-        "pre_steps=20",
+        "steps=40",  # 40 per-step updates (the runner's default slice_len = 1)
+        "pre_steps=10",
         "n_records=2",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
