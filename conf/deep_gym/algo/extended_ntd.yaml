@@ -1,0 +1,19 @@
+# Extended NTD (thesis ch. 3.3, Fig. 3.9): NTD with the baseline adjuster B(s) = b^T phi(s) on
+# the critic's random features; otherwise the settings of ntd.yaml.
+algo: extended_ntd
+lr: 0.003
+lr_sweep: [0.001, 0.003, 0.01]
+frames_per_batch: 16
+gamma: 0.99
+lam_w: 0.0
+beta: 1.0
+alpha_w: 0.05
+normalize_step: true
+norm_forgetting: 0.9999
+alpha_b: 0.001
+lam_b: 0.0
+alpha_v: 0.1
+lam_v: 0.0
+critic_features: 256
+critic_bandwidth: 1.0
+optimizer: sgd

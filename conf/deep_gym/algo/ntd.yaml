@@ -1,0 +1,18 @@
+# NTD (thesis ch. 3.2, Table 3.1, gradient estimator) on the MLP actor through
+# ActorScorePolicy: 16-step slices consumed step by step, then theta := theta + lr * w_hat (SGD).
+# Value critic: TD(lambda_v) on 256 fixed random Fourier features of the scaled observation.
+algo: ntd
+lr: 0.003
+lr_sweep: [0.001, 0.003, 0.01]
+frames_per_batch: 16
+gamma: 0.99
+lam_w: 0.0
+beta: 1.0
+alpha_w: 0.05
+normalize_step: true
+norm_forgetting: 0.9999
+alpha_v: 0.1
+lam_v: 0.0
+critic_features: 256
+critic_bandwidth: 1.0
+optimizer: sgd

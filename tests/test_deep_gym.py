@@ -1,0 +1,276 @@
+"""The deep-policy benchmark (torchrl_nsg/experiments/deep_gym.py, trainers/deep_gym.py): every
+algorithm trains on gymnasium's CartPole through a Collector, NTD moves the actor's own
+parameters by exactly lr·ŵ, the measures on known episode records, the configs compose and bad
+values are refused naming the field."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_nsg.experiments.deep_gym import (
+    ALGORITHMS,
+    DeepAlgoConfig,
+    DeepGymConfig,
+    DeepGymLoggerConfig,
+    GymTaskConfig,
+    RandomFourierFeatures,
+    RunResult,
+    SweepConfig,
+    build,
+    check_builds,
+    curve,
+    final_return,
+    frames_to_threshold,
+    run,
+    train_one,
+)
+
+CONF = Path(__file__).parents[1] / "conf"
+CARTPOLE = {"env_id": "CartPole-v1", "threshold": 475.0, "obs_scale": [2.4, 3.0, 0.21, 3.5]}
+
+#: small batches so that a few hundred frames give several updates of every algorithm
+SMALL = {
+    "a2c": {"frames_per_batch": 32, "lr": 1e-3},
+    "ppo": {"frames_per_batch": 64, "epochs": 2, "minibatches": 2, "lr": 1e-3},
+    "ntd": {"frames_per_batch": 16, "lr": 3e-3, "critic_features": 32},
+    "extended_ntd": {"frames_per_batch": 16, "lr": 3e-3, "critic_features": 32},
+}
+
+
+def _params(actor) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in actor.parameters()]
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_each_algorithm_trains_a_few_hundred_cartpole_frames(algo):
+    """256 frames of CartPole-v1 (a random-ish policy ends an episode every ~20 steps, so
+    several episodes finish): finite returns of at least 8 (an episode lasts ≥ 8 steps) and at
+    most 256, finite parameters that moved, the frames counted exactly."""
+    task = GymTaskConfig(frames=256, seeds=[0], **CARTPOLE)
+    acfg = DeepAlgoConfig(algo=algo, **SMALL[algo])
+    env, actor, _ = build(task, acfg, 0, acfg.lr)  # the run's initial actor (same seed)
+    before = torch.cat([p.detach().flatten() for p in actor.parameters()])
+    env.close()
+    res = train_one(task, acfg, 0, acfg.lr)
+    assert res.frames == 256
+    assert not res.diverged
+    assert res.episode_returns.numel() >= 3
+    assert torch.isfinite(res.episode_returns).all()
+    assert (res.episode_returns >= 8).all() and (res.episode_returns <= 256).all()
+    # the episode ends are increasing frame counts within the run
+    assert (res.episode_frames.diff() > 0).all() and int(res.episode_frames[-1]) <= 256
+    assert torch.isfinite(res.final_actor).all()
+    assert float((res.final_actor - before).abs().max()) > 1e-6
+
+
+def test_same_initial_actor_for_every_algorithm():
+    task = GymTaskConfig(frames=16, seeds=[0], **CARTPOLE)
+    first = None
+    for algo in sorted(ALGORITHMS):
+        acfg = DeepAlgoConfig(algo=algo, **SMALL[algo])
+        env, actor, _ = build(task, acfg, 3, acfg.lr)
+        p = torch.cat([q.detach().flatten() for q in actor.parameters()])
+        env.close()
+        if first is None:
+            first = p
+        assert torch.equal(p, first), algo
+
+
+@pytest.mark.parametrize("algo", ["ntd", "extended_ntd"])
+def test_ntd_through_the_adapter_moves_the_actor_by_lr_times_w(algo):
+    """One collected slice, one update: every parameter of the actor (the Collector's own
+    policy) moves by exactly lr·ŵ (SGD on loss_actor = −⟨θ, ŵ⟩), ŵ is non-zero, and the
+    critic learned (v ≠ 0)."""
+    from torchrl.collectors import Collector
+
+    task = GymTaskConfig(frames=64, seeds=[0], **CARTPOLE)
+    acfg = DeepAlgoConfig(algo=algo, **SMALL[algo])
+    lr = 0.05
+    env, actor, learner = build(task, acfg, 0, lr)
+    torch.manual_seed(0)
+    collector = Collector(
+        env, actor, frames_per_batch=16, total_frames=16, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == (16,)
+    before = _params(actor)
+    learner.update(batch)
+    w = learner.loss.w.detach().clone()
+    assert w.shape == (learner.policy.n_params,) and float(w.norm()) > 0
+    parts = learner.policy.unflatten(w)
+    for (name, p), b in zip(actor.named_parameters(), before, strict=True):
+        expect = b + lr * parts[name]
+        # float32 parameters: one rounding of b + lr·w
+        torch.testing.assert_close(p.detach(), expect, rtol=1e-6, atol=1e-7)
+    assert float(learner.loss.value_critic.v.norm()) > 0
+
+
+def test_measures_on_a_known_episode_record():
+    """Returns 10, 20, …, 60 ending at frames 10, 30, 60, 100, 150, 210; window 2."""
+    res = RunResult(
+        torch.tensor([10, 30, 60, 100, 150, 210]),
+        torch.tensor([10.0, 20.0, 30.0, 40.0, 50.0, 60.0], dtype=torch.float64),
+        frames=220,
+        wall_s=1.0,
+    )
+    c = curve(res, torch.tensor([5, 10, 59, 60, 220]), window=2)
+    assert math.isnan(c[0])
+    torch.testing.assert_close(c[1:], torch.tensor([10.0, 15.0, 25.0, 55.0], dtype=torch.float64))
+    assert frames_to_threshold(res, 35.0, window=2) == 100  # (30 + 40) / 2 first ≥ 35
+    assert frames_to_threshold(res, 15.0, window=2) == 30
+    assert frames_to_threshold(res, 60.0, window=2) is None  # best mean is 55
+    assert final_return(res, window=2) == 55.0
+
+
+def test_random_fourier_features():
+    """φ = [1, √(2/D) cos(W s/scale + c)]: the constant, the scaling, E‖φ_rff‖² = 1."""
+    gen = torch.Generator().manual_seed(0)
+    phi = RandomFourierFeatures(4, 2000, bandwidth=0.5, scale=[2.0, 1.0, 1.0, 1.0], generator=gen)
+    s = torch.randn(3, 4)
+    f = phi(s)
+    assert f.shape == (3, 2001) and phi.n_out == 2001
+    assert torch.equal(f[:, 0], torch.ones(3))
+    x = s / torch.tensor([2.0, 1.0, 1.0, 1.0])
+    expect = math.sqrt(2 / 2000) * torch.cos(x @ phi.W.T + phi.c)
+    torch.testing.assert_close(f[:, 1:], expect)
+    # cos² averages 1/2 over the random phases: ‖φ_rff‖² = 1 ± ~3/√2000
+    assert abs(float((f[:, 1:] ** 2).sum(-1).mean()) - 1.0) < 0.1
+    raw = RandomFourierFeatures(4, 0)(s)
+    torch.testing.assert_close(raw, torch.cat([torch.ones(3, 1), s], -1))
+
+
+def _compose(name: str) -> DeepGymConfig:
+    from hydra import compose, initialize_config_dir
+    from hydra.core.config_store import ConfigStore
+
+    from torchrl_nsg.config import to_dataclass
+
+    ConfigStore.instance().store(name="base_deep_gym", node=DeepGymConfig)
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        return to_dataclass(compose(config_name=name), DeepGymConfig)
+
+
+def test_the_configs_compose():
+    """Default: reduced (CartPole only, every algorithm, 2 seeds); full: the stated budgets."""
+    cfg = _compose("deep_gym")
+    assert list(cfg.envs) == ["cartpole"]
+    assert cfg.envs["cartpole"].seeds == [0, 1]
+    assert {a.algo for a in cfg.algos.values()} == set(ALGORITHMS)
+    full = _compose("deep_gym/full")
+    budgets = {k: (v.env_id, v.frames, len(v.seeds)) for k, v in full.envs.items()}
+    assert budgets == {
+        "cartpole": ("CartPole-v1", 100_000, 5),
+        "acrobot": ("Acrobot-v1", 150_000, 3),
+        "pendulum": ("Pendulum-v1", 200_000, 3),
+    }
+    assert full.sweep.enabled and all(len(a.lr_sweep) >= 2 for a in full.algos.values())
+    # every algorithm has the same frame budget on a given env: frames are the env's
+    assert {a.algo for a in full.algos.values()} == set(ALGORITHMS)
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (lambda: GymTaskConfig(frames=0), "frames"),
+        (lambda: GymTaskConfig(seeds=[]), "seeds"),
+        (lambda: GymTaskConfig(seeds=[1, 1]), "seeds"),
+        (lambda: GymTaskConfig(seeds=[-1]), "seeds[0]"),
+        (lambda: GymTaskConfig(threshold=math.nan), "threshold"),
+        (lambda: GymTaskConfig(obs_scale=[1.0, 0.0]), "obs_scale[1]"),
+        (lambda: GymTaskConfig(reward_scale=0.0), "reward_scale"),
+        (lambda: DeepAlgoConfig(algo="sac"), "algo"),
+        (lambda: DeepAlgoConfig(lr=0.0), "lr"),
+        (lambda: DeepAlgoConfig(lr_sweep=[1e-3, -1.0]), "lr_sweep[1]"),
+        (lambda: DeepAlgoConfig(frames_per_batch=0), "frames_per_batch"),
+        (lambda: DeepAlgoConfig(gamma=1.0), "gamma"),
+        (lambda: DeepAlgoConfig(frames_per_batch=100, minibatches=3), "minibatches"),
+        (lambda: DeepAlgoConfig(clip_epsilon=0.0), "clip_epsilon"),
+        (lambda: DeepAlgoConfig(loss_critic_type="huber"), "loss_critic_type"),
+        (lambda: DeepAlgoConfig(lam_w=1.5), "lam_w"),
+        (lambda: DeepAlgoConfig(alpha_w=0.0), "alpha_w"),
+        (lambda: DeepAlgoConfig(critic_features=-1), "critic_features"),
+        (lambda: DeepAlgoConfig(optimizer="rmsprop"), "optimizer"),
+        (lambda: SweepConfig(seeds=[]), "sweep.seeds"),
+        (lambda: SweepConfig(frames_fraction=0.0), "sweep.frames_fraction"),
+        (lambda: DeepGymLoggerConfig(backend="stdout"), "logger.backend"),
+        (lambda: DeepGymConfig(), "envs"),
+        (lambda: DeepGymConfig(envs={"c": GymTaskConfig()}), "algos"),
+        (
+            lambda: DeepGymConfig(
+                envs={"c": GymTaskConfig(seeds=[0, 100])},
+                algos={"ppo": DeepAlgoConfig()},
+                sweep=SweepConfig(seeds=[100]),
+            ),
+            "sweep.seeds",
+        ),
+    ],
+)
+def test_bad_values_are_refused_naming_the_field(make, field):
+    with pytest.raises(ValueError, match="^" + re.escape(field) + ": "):
+        make()
+
+
+@pytest.mark.parametrize("backend", ["tensorboard", "wandb", "mlflow"])
+def test_optional_logger_backends_need_their_package(backend):
+    if importlib.util.find_spec(backend) is not None:
+        assert DeepGymLoggerConfig(backend=backend).backend == backend
+    else:
+        with pytest.raises(ValueError, match=rf"^logger.backend: '{backend}' needs the"):
+            DeepGymLoggerConfig(backend=backend)
+
+
+def test_bad_estimator_option_is_refused_before_any_run():
+    cfg = DeepGymConfig(
+        envs={"cartpole": GymTaskConfig(frames=16, seeds=[0], **CARTPOLE)},
+        algos={"ntd": DeepAlgoConfig(algo="ntd", **SMALL["ntd"], options={"iota": "x"})},
+    )
+    with pytest.raises(ValueError, match=r"^algos\.ntd\.iota: "):
+        check_builds(cfg)
+    cfg.algos["ntd"].options = {"no_such_argument": 1}
+    with pytest.raises(ValueError, match=r"^algos\.ntd\.options: "):
+        check_builds(cfg)
+
+
+def test_run_writes_the_table_curves_and_logs(tmp_path):
+    """A tiny benchmark end to end (2 algorithms × 1 seed × 128 frames, a 2-value sweep for
+    NTD on another seed): the outputs exist and the table is consistent with the runs CSV."""
+    import csv
+    import json
+
+    cfg = DeepGymConfig(
+        envs={"cartpole": GymTaskConfig(frames=128, seeds=[0], **CARTPOLE)},
+        algos={
+            "a2c": DeepAlgoConfig(algo="a2c", **SMALL["a2c"]),
+            "ntd": DeepAlgoConfig(algo="ntd", **{**SMALL["ntd"], "lr_sweep": [1e-3, 3e-3]}),
+        },
+        sweep=SweepConfig(enabled=True, seeds=[100], frames_fraction=0.5),
+        n_points=4,
+    )
+    summary = run(cfg, tmp_path)
+    for f in ("deep_gym.png", "deep_gym.csv", "deep_gym_runs.csv", "summary.json"):
+        assert (tmp_path / f).stat().st_size > 0
+    assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    sweep = summary["sweep"]["cartpole"]["ntd"]
+    assert sweep["frames"] == 64 and set(sweep["score"]) == {"0.001", "0.003"}
+    assert sweep["chosen_lr"] == max((1e-3, 3e-3), key=lambda v: sweep["score"][f"{v:g}"])
+    assert "a2c" not in summary["sweep"]["cartpole"]  # no lr_sweep: runs with its lr
+    table = summary["table"]["cartpole"]
+    assert table["ntd"]["lr"] == sweep["chosen_lr"] and table["a2c"]["lr"] == 1e-3
+    with open(tmp_path / "deep_gym_runs.csv") as fh:
+        runs = list(csv.DictReader(fh))
+    assert [(r["algorithm"], int(r["frames"])) for r in runs] == [("a2c", 128), ("ntd", 128)]
+    for r in runs:
+        assert float(r["final_return"]) == pytest.approx(
+            table[r["algorithm"]]["final_return_per_seed"][0], abs=0.01
+        )
+    with open(tmp_path / "deep_gym.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == 2 * 4  # algorithms × grid points
+    logs = list((tmp_path / "logs").rglob("*.csv"))
+    assert any("train_return" in p.name for p in logs)

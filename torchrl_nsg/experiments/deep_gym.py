@@ -1,0 +1,976 @@
+"""Deep-policy benchmark: the thesis's estimators on MLP actors against TorchRL's A2C and PPO.
+
+Gymnasium's ``CartPole-v1``, ``Acrobot-v1`` and ``Pendulum-v1`` through ``torchrl.envs.GymEnv``
+and a ``torchrl.collectors.Collector``, one actor and one value network for every algorithm, the
+same frame budget per env for every algorithm (docs/design.md, *Round two*: "two kinds of
+actor").
+
+**Networks (shared).** Actor: an MLP with two hidden layers of 64 tanh units
+(``torchrl.modules.MLP``) in a ``ProbabilisticActor``; a ``Categorical`` over the discrete
+actions (CartPole, Acrobot; ``categorical_action_encoding=True``) or a ``TanhNormal`` on
+Pendulum's torque range [−2, 2] (the MLP outputs loc and a softplus scale,
+``NormalParamExtractor``). Value network: the same MLP body with one output
+(``ValueOperator``). For a given seed every algorithm starts from the same initial weights
+(``torch.manual_seed(seed)`` before the networks are built) and the same env seed.
+
+**Algorithms** (:data:`ALGORITHMS`; one entry of ``conf/deep_gym/algo/`` each):
+
+* ``a2c`` — ``torchrl.objectives.A2CLoss`` on the advantages of ``GAE`` (γ, λ_GAE), one Adam step
+  on the whole batch per collected batch (TorchRL's sota-implementations layout);
+* ``ppo`` — ``torchrl.objectives.ClipPPOLoss`` with ``GAE`` recomputed every epoch, ``epochs``
+  passes of ``minibatches`` minibatches per batch, advantage normalisation, Adam, gradient-norm
+  clipping (CleanRL's classic-control settings: 512-frame batches, 4 × 4, clip 0.2, entropy
+  0.01, value coefficient 0.5);
+* ``ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (thesis ch. 3.2, Table 3.1) on the actor
+  through :class:`~torchrl_nsg.modules.ActorScorePolicy` (ψ by ``torch.func``, d = 4610 on
+  CartPole): the collected slice of ``frames_per_batch`` transitions is consumed step by step
+  (ŵ's recursion once per transition, the thesis's per-step estimator), then the actor moves
+  once along ŵ, ``loss_actor.backward()`` + ``torch.optim.SGD(lr)`` = θ := θ + lr·ŵ;
+* ``extended_ntd`` — :class:`~torchrl_nsg.objectives.ExtendedNTDLoss` (ch. 3.3, Fig. 3.9): NTD
+  with the baseline adjuster B̂(s) = bᵀφ(s) on the critic's features.
+
+The estimators' own value critic is linear, V̂(s) = vᵀφ(s) with TD(λ_v)
+(:class:`~torchrl_nsg.modules.TDLambdaValueCritic`), on fixed random Fourier features
+φ(s) = [1, √(2/D) cos(W s̃ + c)] of the scaled observation s̃ = s / ``obs_scale``,
+W ~ N(0, 1/σ²) (σ = ``critic_bandwidth``), c ~ U[0, 2π), drawn from the run's seed
+(:class:`RandomFourierFeatures`; ``critic_features=0`` uses the raw observation plus a constant).
+They do not use the value MLP: the thesis's critics are linear in their parameters. The value
+network is A2C's and PPO's.
+
+**Episodes and resets.** The tasks are episodic; NTD is the thesis's discounted method (γ as for
+GAE). The Collector resets an env whose episode ended and marks the step with
+``("next", "done")``; ``("next", "terminated")`` is set when the episode ended in a terminal
+state (pole fallen, goal reached) and ``("next", "truncated")`` at the time limit (CartPole 500,
+Acrobot 500, Pendulum 200 steps). The NTD losses zero their traces (z_w, the critic's z_v,
+extended NTD's z_b) after a ``done`` step, so no credit crosses an episode boundary, and drop the
+bootstrap term γV̂(s_{t+1}) when ``terminated`` (a truncation keeps it: the state after a time
+limit is not terminal); ŵ itself (and the critic's v, b) carries over — it is a property of the
+policy, not of the episode. TorchRL's GAE uses the same two flags (``done`` cuts the λ-return,
+``terminated`` drops the bootstrap).
+
+**Learning-rate sweep** (``sweep.enabled``). Each algorithm's ``lr_sweep`` values are tried on
+``sweep.seeds`` (seeds not used for the table) on every env, ``sweep.frames_fraction`` of the
+env's budget each; the lr with the highest area under the learning curve (the mean of the
+smoothed return over the curve's grid, averaged over the sweep seeds) is used for the table's
+seeds. The lr is the Adam step size of A2C/PPO and α_θ of the NTD family (SGD along ŵ). Without
+the sweep each algorithm runs with its ``lr``.
+
+**Measured.** The return of every finished *training* episode (the stochastic policy being
+learned; no separate evaluation episodes) and the frame at which it finished. Curves: on a grid
+of ``n_points`` frame counts, the mean return of the last ``window`` episodes finished by then,
+mean ± standard error over the table's seeds. Table: frames to reach the env's ``threshold``
+(CartPole 475, Acrobot −100, Pendulum −200): the first episode end at which the mean of the last
+``window`` episode returns is ≥ the threshold, per seed (``null``: not reached within the
+budget), and the final return (mean of the last ``window`` episodes at the end of the budget),
+mean ± s.e. over seeds; wall time of every run (single-threaded torch, ``threads``).
+
+**Outputs** (``run``): ``deep_gym.png`` (curves, one panel per env), ``deep_gym.csv`` (per env,
+algorithm and grid frame: mean, s.e., number of seeds), ``deep_gym_runs.csv`` (per run: env,
+algorithm, lr, seed, frames to threshold, final return, wall and CPU time), ``summary.json``
+(the table, the sweep's scores and chosen lrs, wall times); scalars through
+``torchrl.record.loggers.get_logger`` (``logger.backend``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg.experiments._common import save_figure, threads, write_csv, write_json
+
+__all__ = [
+    "ALGORITHMS",
+    "LOGGER_BACKENDS",
+    "Algorithm",
+    "DeepAlgoConfig",
+    "DeepGymConfig",
+    "DeepGymLoggerConfig",
+    "GymTaskConfig",
+    "RandomFourierFeatures",
+    "RunResult",
+    "SweepConfig",
+    "build",
+    "check_builds",
+    "curve",
+    "final_return",
+    "format_table",
+    "frames_to_threshold",
+    "make_env",
+    "make_networks",
+    "run",
+    "sweep_lr",
+    "train_one",
+]
+
+#: logger backend -> the package it needs (``None``: none beyond torchrl).
+LOGGER_BACKENDS: dict[str, str | None] = {
+    "csv": None,
+    "tensorboard": "tensorboard",
+    "wandb": "wandb",
+    "mlflow": "mlflow",
+    "none": None,
+}
+
+
+# ----- config ------------------------------------------------------------------------------------
+def _check_choice(name: str, value: str, choices) -> None:
+    if value not in choices:
+        raise ValueError(f"{name}: must be one of {list(choices)}, got {value!r}")
+
+
+def _check_finite(name: str, value: float) -> float:
+    return check_in_range(
+        name, value, -math.inf, math.inf, low_inclusive=False, high_inclusive=False
+    )
+
+
+def _check_float_list(name: str, values: list, *, positive: bool) -> None:
+    for i, v in enumerate(values):
+        if positive:
+            check_positive(f"{name}[{i}]", v)
+        else:
+            _check_finite(f"{name}[{i}]", v)
+
+
+@dataclass
+class GymTaskConfig:
+    """One gymnasium task: its id, frame budget, seeds, and the return threshold of the table."""
+
+    #: gymnasium id (``CartPole-v1``, ``Acrobot-v1``, ``Pendulum-v1``, or another classic task).
+    env_id: str = "CartPole-v1"
+    #: env frames per run, the same for every algorithm.
+    frames: int = 100_000
+    #: seeds of the table's runs (the sweep uses ``sweep.seeds``).
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
+    #: return the table's "frames to threshold" refers to.
+    threshold: float = 475.0
+    #: per-component scale of the observation for the estimators' random-feature critic
+    #: (empty: 1 for every component).
+    obs_scale: list[float] = field(default_factory=list)
+    #: the learners see reward × reward_scale (returns are reported unscaled).
+    reward_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.env_id, str) or not self.env_id:
+            raise ValueError(f"env_id: expected a gymnasium id, got {self.env_id!r}")
+        check_int("frames", self.frames, 1)
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds: must be a non-empty list without repeats, got {self.seeds!r}")
+        for i, s in enumerate(self.seeds):
+            check_int(f"seeds[{i}]", s, 0)
+        _check_finite("threshold", self.threshold)
+        _check_float_list("obs_scale", self.obs_scale, positive=True)
+        check_positive("reward_scale", self.reward_scale)
+
+
+@dataclass
+class DeepAlgoConfig:
+    """One algorithm: its entry in :data:`ALGORITHMS`, step size(s), batch and loss settings.
+
+    Fields under "TorchRL losses" are read by ``a2c``/``ppo``, those under "streaming
+    estimators" by the NTD family; ``options`` passes further keyword arguments to the
+    estimator's loss (for estimators added later; checked by building every learner before any
+    run starts)."""
+
+    #: key of :data:`ALGORITHMS`.
+    algo: str = "ppo"
+    #: legend (default: the algorithm's).
+    label: str = ""
+    #: step size: Adam's (a2c, ppo) or α_θ of θ := θ + α_θ·direction (SGD; NTD family).
+    lr: float = 2.5e-4
+    #: learning rates tried by the sweep (empty: only ``lr``).
+    lr_sweep: list[float] = field(default_factory=list)
+    #: frames per collected batch (T of the slice).
+    frames_per_batch: int = 512
+    #: discount γ of GAE and of the NTD family.
+    gamma: float = 0.99
+    # -- TorchRL losses
+    #: GAE's λ.
+    gae_lambda: float = 0.95
+    #: passes over each batch (PPO; 1 for A2C).
+    epochs: int = 1
+    #: minibatches per pass.
+    minibatches: int = 1
+    #: PPO's clip ε.
+    clip_epsilon: float = 0.2
+    #: entropy bonus coefficient.
+    entropy_coeff: float = 0.01
+    #: value-loss coefficient.
+    critic_coeff: float = 0.5
+    #: value loss: ``l2``, ``l1`` or ``smooth_l1``.
+    loss_critic_type: str = "l2"
+    #: normalise the advantages of each minibatch.
+    normalize_advantage: bool = False
+    #: gradient-norm clip (0: none).
+    max_grad_norm: float = 0.5
+    #: Adam's ε.
+    adam_eps: float = 1e-5
+    # -- streaming estimators (NTD family)
+    #: λ_w of the score trace.
+    lam_w: float = 0.0
+    #: forgetting β of ŵ.
+    beta: float = 1.0
+    #: α_w (α̃_w with ``normalize_step``).
+    alpha_w: float = 0.05
+    #: α_w = α̃_w / E‖ψ‖ (ch. 3.2.5).
+    normalize_step: bool = True
+    #: forgetting ρ of E‖ψ‖.
+    norm_forgetting: float = 0.9999
+    #: α_b of extended NTD's B̂.
+    alpha_b: float = 0.01
+    #: λ_b of extended NTD's B̂.
+    lam_b: float = 0.0
+    #: TD(λ_v) critic: α_v and λ_v.
+    alpha_v: float = 0.1
+    lam_v: float = 0.0
+    #: number D of random Fourier features of the critic (0: the raw observation).
+    critic_features: int = 256
+    #: bandwidth σ of the random features (in units of the scaled observation).
+    critic_bandwidth: float = 1.0
+    #: optimizer applying the direction: ``sgd`` (θ += lr·direction) or ``adam``.
+    optimizer: str = "sgd"
+    #: further keyword arguments of the estimator's loss.
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_choice("algo", self.algo, ALGORITHMS)
+        check_positive("lr", self.lr)
+        _check_float_list("lr_sweep", self.lr_sweep, positive=True)
+        if len(set(self.lr_sweep)) != len(self.lr_sweep):
+            raise ValueError(f"lr_sweep: has repeats, got {self.lr_sweep!r}")
+        check_int("frames_per_batch", self.frames_per_batch, 1)
+        check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
+        check_in_range("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        check_int("epochs", self.epochs, 1)
+        check_int("minibatches", self.minibatches, 1)
+        if self.frames_per_batch % self.minibatches:
+            raise ValueError(
+                f"minibatches: must divide frames_per_batch ({self.frames_per_batch}), "
+                f"got {self.minibatches}"
+            )
+        check_in_range("clip_epsilon", self.clip_epsilon, 0.0, 1.0, low_inclusive=False)
+        check_positive("entropy_coeff", self.entropy_coeff, allow_zero=True)
+        check_positive("critic_coeff", self.critic_coeff)
+        _check_choice("loss_critic_type", self.loss_critic_type, ("l2", "l1", "smooth_l1"))
+        check_positive("max_grad_norm", self.max_grad_norm, allow_zero=True)
+        check_positive("adam_eps", self.adam_eps)
+        check_in_range("lam_w", self.lam_w, 0.0, 1.0)
+        check_in_range("beta", self.beta, 0.0, 1.0)
+        check_positive("alpha_w", self.alpha_w)
+        check_in_range("norm_forgetting", self.norm_forgetting, 0.0, 1.0, low_inclusive=False)
+        check_positive("alpha_b", self.alpha_b, allow_zero=True)
+        check_in_range("lam_b", self.lam_b, 0.0, 1.0)
+        check_positive("alpha_v", self.alpha_v)
+        check_in_range("lam_v", self.lam_v, 0.0, 1.0)
+        check_int("critic_features", self.critic_features, 0)
+        check_positive("critic_bandwidth", self.critic_bandwidth)
+        _check_choice("optimizer", self.optimizer, ("sgd", "adam"))
+        if not isinstance(self.options, dict):
+            raise ValueError(f"options: expected a mapping, got {type(self.options).__name__}")
+
+    @property
+    def lrs(self) -> list[float]:
+        """The sweep's candidates (``[lr]`` without a sweep list)."""
+        return list(self.lr_sweep) or [self.lr]
+
+
+@dataclass
+class SweepConfig:
+    """The learning-rate sweep run before the table (see the module docstring)."""
+
+    enabled: bool = True
+    #: seeds of the sweep runs (must not overlap any env's table seeds).
+    seeds: list[int] = field(default_factory=lambda: [100])
+    #: fraction of each env's frame budget a sweep run gets.
+    frames_fraction: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(
+                f"sweep.seeds: must be a non-empty list without repeats, got {self.seeds!r}"
+            )
+        for i, s in enumerate(self.seeds):
+            check_int(f"sweep.seeds[{i}]", s, 0)
+        check_in_range("sweep.frames_fraction", self.frames_fraction, 0.0, 1.0, low_inclusive=False)
+
+
+@dataclass
+class DeepGymLoggerConfig:
+    """Scalars through ``torchrl.record.loggers.get_logger`` under ``<run dir>/logs``;
+    ``tensorboard``, ``wandb`` and ``mlflow`` need their package (``none``: no logger)."""
+
+    backend: str = "csv"
+    #: log the training scalars every this many collected batches.
+    log_every: int = 1
+    #: wandb without a network (``WandbLogger(offline=True)``).
+    offline: bool = True
+
+    def __post_init__(self) -> None:
+        _check_choice("logger.backend", self.backend, LOGGER_BACKENDS)
+        pkg = LOGGER_BACKENDS[self.backend]
+        if pkg is not None and importlib.util.find_spec(pkg) is None:
+            raise ValueError(
+                f"logger.backend: {self.backend!r} needs the {pkg!r} package, which is not "
+                f"installed (pip install {pkg}), or choose 'csv' or 'none'"
+            )
+        check_int("logger.log_every", self.log_every, 1)
+
+
+@dataclass
+class DeepGymConfig:
+    """Top level of ``trainers/deep_gym.py``: every algorithm runs on every env."""
+
+    envs: dict[str, GymTaskConfig] = field(default_factory=dict)
+    algos: dict[str, DeepAlgoConfig] = field(default_factory=dict)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+    logger: DeepGymLoggerConfig = field(default_factory=DeepGymLoggerConfig)
+    #: episodes averaged into one point of a curve, the threshold test and the final return.
+    window: int = 10
+    #: grid points of the learning curves.
+    n_points: int = 50
+    #: torch intra-op threads (small networks: one is fastest).
+    threads: int = 1
+    progress: bool = False
+    plot: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.envs:
+            raise ValueError("envs: at least one env is needed")
+        if not self.algos:
+            raise ValueError("algos: at least one algorithm is needed")
+        check_int("window", self.window, 1)
+        check_int("n_points", self.n_points, 2)
+        check_int("threads", self.threads, 1)
+        if self.sweep.enabled:
+            for name, env in self.envs.items():
+                both = set(env.seeds) & set(self.sweep.seeds)
+                if both:
+                    raise ValueError(
+                        f"sweep.seeds: {sorted(both)} are also table seeds of envs.{name}; "
+                        "the sweep must use other seeds"
+                    )
+
+
+# ----- components --------------------------------------------------------------------------------
+class RandomFourierFeatures(nn.Module):
+    """φ(s) = [1, √(2/D) cos(W (s / scale) + c)] ``[*batch, D + 1]`` for ``s [*batch, k]``,
+    W ``[D, k]`` ~ N(0, 1/σ²), c ``[D]`` ~ U[0, 2π) drawn from ``generator`` (fixed buffers;
+    Rahimi & Recht's approximation of a Gaussian kernel of width σ). ``n_features = 0``: the
+    raw (scaled) observation with a constant, ``[*batch, k + 1]``."""
+
+    def __init__(
+        self,
+        n_in: int,
+        n_features: int,
+        *,
+        bandwidth: float = 1.0,
+        scale: list[float] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        check_int("n_in", n_in, 1, strict=False)
+        check_int("n_features", n_features, 0, strict=False)
+        check_positive("bandwidth", bandwidth)
+        s = torch.ones(n_in) if not scale else torch.as_tensor(scale, dtype=torch.float32)
+        if s.shape != (n_in,):
+            raise ValueError(f"scale: expected {n_in} entries, got {tuple(s.shape)}")
+        self.register_buffer("scale", s)
+        self.register_buffer("W", torch.randn(n_features, n_in, generator=generator) / bandwidth)
+        self.register_buffer("c", torch.rand(n_features, generator=generator) * (2 * math.pi))
+        self.n_out = (n_features if n_features else n_in) + 1
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.to(self.W.dtype) / self.scale
+        if self.W.shape[0]:
+            x = math.sqrt(2.0 / self.W.shape[0]) * torch.cos(x @ self.W.T + self.c)
+        return torch.cat([torch.ones_like(x[..., :1]), x], -1)
+
+
+def make_env(task: GymTaskConfig, seed: int):
+    """``GymEnv(task.env_id)`` (categorical actions as indices) with ``RewardSum`` (the raw
+    episode return, ``episode_reward``) and, when ``reward_scale != 1``, ``RewardScaling``
+    after it; seeded with ``seed``."""
+    from torchrl.envs import GymEnv, RewardScaling, RewardSum, TransformedEnv
+
+    env = TransformedEnv(
+        GymEnv(task.env_id, categorical_action_encoding=True), RewardSum(reset_keys=["_reset"])
+    )
+    if task.reward_scale != 1.0:
+        env.append_transform(RewardScaling(loc=0.0, scale=task.reward_scale))
+    env.set_seed(seed)
+    return env
+
+
+def make_networks(env) -> tuple[nn.Module, nn.Module]:
+    """``(actor, value)``: the shared 2×64 tanh MLP actor (``ProbabilisticActor``,
+    ``Categorical`` or ``TanhNormal`` from the env's action spec, ``return_log_prob``) and the
+    value network (``ValueOperator``, same body, one output). Seed torch's RNG first."""
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torchrl.data import Categorical as CategoricalSpec
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+
+    n_obs = env.observation_spec["observation"].shape[-1]
+    spec = env.action_spec
+    body = {"num_cells": [64, 64], "activation_class": nn.Tanh}
+    if isinstance(spec, CategoricalSpec):
+        n_act = int(spec.space.n)
+        net = MLP(in_features=n_obs, out_features=n_act, **body)
+        module = TensorDictModule(net, in_keys=["observation"], out_keys=["logits"])
+        actor = ProbabilisticActor(
+            module,
+            in_keys=["logits"],
+            spec=spec,
+            distribution_class=torch.distributions.Categorical,
+            return_log_prob=True,
+        )
+    else:
+        n_act = spec.shape[-1]
+        net = nn.Sequential(
+            MLP(in_features=n_obs, out_features=2 * n_act, **body), NormalParamExtractor()
+        )
+        module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+        actor = ProbabilisticActor(
+            module,
+            in_keys=["loc", "scale"],
+            spec=spec,
+            distribution_class=TanhNormal,
+            distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+            return_log_prob=True,
+        )
+    value = ValueOperator(MLP(in_features=n_obs, out_features=1, **body), in_keys=["observation"])
+    return actor, value
+
+
+# ----- learners ----------------------------------------------------------------------------------
+class _TorchRLLearner:
+    """A2C / PPO: GAE on the batch (recomputed every epoch), ``epochs × minibatches`` Adam
+    steps on loss_objective + loss_entropy + loss_critic with gradient-norm clipping."""
+
+    def __init__(self, loss, actor, value, acfg: DeepAlgoConfig, lr: float) -> None:
+        from torchrl.objectives.value import GAE
+
+        self.loss, self.acfg = loss, acfg
+        self.gae = GAE(gamma=acfg.gamma, lmbda=acfg.gae_lambda, value_network=value)
+        self.params = list(actor.parameters()) + list(value.parameters())
+        self.opt = torch.optim.Adam(self.params, lr=lr, eps=acfg.adam_eps)
+
+    def update(self, batch) -> dict[str, float]:
+        a = self.acfg
+        n = batch.numel()
+        size = n // a.minibatches
+        stats: dict[str, float] = {}
+        for _ in range(a.epochs):
+            with torch.no_grad():
+                self.gae(batch)
+            flat = batch.reshape(-1)
+            perm = torch.randperm(n)
+            for k in range(a.minibatches):
+                mb = flat[perm[k * size : (k + 1) * size]]
+                out = self.loss(mb)
+                total = out["loss_objective"] + out["loss_critic"]
+                if "loss_entropy" in out.keys():
+                    total = total + out["loss_entropy"]
+                self.opt.zero_grad()
+                total.backward()
+                if a.max_grad_norm > 0:
+                    nn.utils.clip_grad_norm_(self.params, a.max_grad_norm)
+                self.opt.step()
+        for key in ("loss_objective", "loss_critic", "loss_entropy"):
+            if key in out.keys():
+                stats[key] = float(out[key].detach())
+        return stats
+
+
+class _StreamingLearner:
+    """A streaming estimator (NTD family): consume the slice, then one optimizer step along
+    the direction (``loss_actor`` puts −direction in the actor's ``.grad``)."""
+
+    def __init__(self, loss, policy, acfg: DeepAlgoConfig, lr: float) -> None:
+        self.loss, self.policy = loss, policy
+        params = list(policy.parameters())
+        if acfg.optimizer == "sgd":
+            self.opt = torch.optim.SGD(params, lr=lr)
+        else:
+            self.opt = torch.optim.Adam(params, lr=lr, eps=acfg.adam_eps)
+        self.n_diverged = 0
+
+    def update(self, batch) -> dict[str, float]:
+        out = self.loss(batch)
+        self.opt.zero_grad()
+        out["loss_actor"].backward()
+        self.opt.step()
+        self.n_diverged += int(out["diverged"].any())
+        stats = {}
+        for key in ("npg_norm", "td_error", "step_size", "baseline_criterion"):
+            if key in out.keys():
+                stats[key] = float(out[key].double().mean())
+        return stats
+
+
+def _feature_map(env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int):
+    n_obs = env.observation_spec["observation"].shape[-1]
+    gen = torch.Generator().manual_seed(10_007 * seed + 1)
+    return RandomFourierFeatures(
+        n_obs,
+        acfg.critic_features,
+        bandwidth=acfg.critic_bandwidth,
+        scale=task.obs_scale or None,
+        generator=gen,
+    )
+
+
+def _ntd_family(cls):
+    def make(actor, value, env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float):
+        from torchrl_nsg.modules import ActorScorePolicy, TDLambdaValueCritic
+
+        policy = ActorScorePolicy(actor, observation_spec=env.observation_spec)
+        phi = _feature_map(env, task, acfg, seed)
+        critic = TDLambdaValueCritic(
+            phi.n_out,
+            alpha_v=acfg.alpha_v,
+            gamma=acfg.gamma,
+            lam=acfg.lam_v,
+            feature_map=phi,
+            dtype=torch.float32,
+        )
+        kwargs = {
+            "gamma": acfg.gamma,
+            "lam_w": acfg.lam_w,
+            "beta": acfg.beta,
+            "alpha_w": acfg.alpha_w,
+            "normalize_step": acfg.normalize_step,
+            "norm_forgetting": acfg.norm_forgetting,
+        }
+        if cls.__name__ == "ExtendedNTDLoss":
+            kwargs.update(alpha_b=acfg.alpha_b, lam_b=acfg.lam_b)
+        kwargs.update(acfg.options)
+        loss = cls(policy, critic, **kwargs)
+        return _StreamingLearner(loss, policy, acfg, lr)
+
+    return make
+
+
+def _make_a2c(actor, value, env, task, acfg: DeepAlgoConfig, seed: int, lr: float):
+    from torchrl.objectives import A2CLoss
+
+    loss = A2CLoss(
+        actor,
+        value,
+        entropy_bonus=acfg.entropy_coeff > 0,
+        entropy_coeff=acfg.entropy_coeff,
+        critic_coeff=acfg.critic_coeff,
+        loss_critic_type=acfg.loss_critic_type,
+        **acfg.options,
+    )
+    return _TorchRLLearner(loss, actor, value, acfg, lr)
+
+
+def _make_ppo(actor, value, env, task, acfg: DeepAlgoConfig, seed: int, lr: float):
+    from torchrl.objectives import ClipPPOLoss
+
+    loss = ClipPPOLoss(
+        actor,
+        value,
+        clip_epsilon=acfg.clip_epsilon,
+        entropy_bonus=acfg.entropy_coeff > 0,
+        entropy_coeff=acfg.entropy_coeff,
+        critic_coeff=acfg.critic_coeff,
+        loss_critic_type=acfg.loss_critic_type,
+        normalize_advantage=acfg.normalize_advantage,
+        **acfg.options,
+    )
+    return _TorchRLLearner(loss, actor, value, acfg, lr)
+
+
+def _lazy(module: str, name: str):
+    """A loss class imported on first use (the config module stays light to import)."""
+
+    def make(*args):
+        import importlib
+
+        return _ntd_family(getattr(importlib.import_module(module), name))(*args)
+
+    return make
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """An entry of the algorithm table: a legend and ``make(actor, value, env, task, acfg,
+    seed, lr) -> learner`` (an object with ``update(batch) -> dict`` of scalars)."""
+
+    label: str
+    make: Callable[..., Any]
+
+
+#: The algorithm table. A further streaming estimator of the package (LSLSD-PG, model-free NSG,
+#: …) is one row here — a factory building its loss on ``ActorScorePolicy(actor)`` and wrapping
+#: it in ``_StreamingLearner`` — and one ``conf/deep_gym/algo/<name>.yaml``.
+ALGORITHMS: dict[str, Algorithm] = {
+    "a2c": Algorithm("A2C (TorchRL A2CLoss, GAE)", _make_a2c),
+    "ppo": Algorithm("PPO (TorchRL ClipPPOLoss, GAE)", _make_ppo),
+    "ntd": Algorithm("NTD (NTDLoss, ActorScorePolicy)", _lazy("torchrl_nsg.objectives", "NTDLoss")),
+    "extended_ntd": Algorithm(
+        "extended NTD (ExtendedNTDLoss)", _lazy("torchrl_nsg.objectives", "ExtendedNTDLoss")
+    ),
+}
+
+
+# ----- one run -----------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    """Episode ends ``episode_frames [E]`` (env frames at the end of each finished training
+    episode), their returns ``episode_returns [E]``, the frames run, the wall time and the CPU
+    time of this process (on a shared machine the wall time depends on the load, the CPU time
+    much less)."""
+
+    episode_frames: torch.Tensor
+    episode_returns: torch.Tensor
+    frames: int
+    wall_s: float
+    cpu_s: float = math.nan
+    diverged: bool = False
+    #: the actor's parameters at the end, flattened in ``named_parameters`` order.
+    final_actor: torch.Tensor | None = None
+
+
+def build(task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float):
+    """``(env, actor, learner)`` of one run, seeded with ``seed`` (the same env seed and initial
+    networks for every algorithm)."""
+    env = make_env(task, seed)
+    torch.manual_seed(seed)
+    actor, value = make_networks(env)
+    learner = ALGORITHMS[acfg.algo].make(actor, value, env, task, acfg, seed, lr)
+    return env, actor, learner
+
+
+def train_one(
+    task: GymTaskConfig,
+    acfg: DeepAlgoConfig,
+    seed: int,
+    lr: float,
+    *,
+    frames: int | None = None,
+    logger=None,
+    tag: str = "",
+    log_every: int = 1,
+    progress: bool = False,
+) -> RunResult:
+    """Train one learner for ``frames`` (default ``task.frames``, rounded up to whole batches)
+    env frames with a ``Collector``; returns the finished training episodes."""
+    from torchrl.collectors import Collector
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    env, actor, learner = build(task, acfg, seed, lr)
+    T = acfg.frames_per_batch
+    total = math.ceil((frames or task.frames) / T) * T
+    torch.manual_seed(seed)
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=T,
+        total_frames=total,
+        auto_register_policy_transforms=False,  # the MLP actor needs no recurrent transform
+    )
+    ends, rets = [], []
+    done_frames = 0
+    diverged = False
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=tag, leave=False)
+    try:
+        for i, batch in enumerate(collector):
+            n = batch.numel()
+            done = batch["next", "done"].reshape(-1)
+            if done.any():
+                idx = done.nonzero().squeeze(-1)
+                ends.extend((done_frames + idx + 1).tolist())
+                rets.extend(batch["next", "episode_reward"].reshape(-1)[idx].tolist())
+            done_frames += n
+            stats = learner.update(batch)
+            if not all(torch.isfinite(p).all() for p in actor.parameters()):
+                diverged = True
+                break
+            collector.update_policy_weights_()
+            if logger is not None and i % log_every == 0:
+                if rets:
+                    stats["train_return"] = sum(rets[-10:]) / len(rets[-10:])
+                for k, v in stats.items():
+                    logger.log_scalar(f"{tag}/{k}", v, step=done_frames)
+            if bar is not None:
+                bar.update(n)
+    finally:
+        collector.shutdown()
+        if bar is not None:
+            bar.close()
+    diverged = diverged or getattr(learner, "n_diverged", 0) > 0
+    return RunResult(
+        torch.tensor(ends, dtype=torch.long),
+        torch.tensor(rets, dtype=torch.float64),
+        done_frames,
+        time.perf_counter() - t0,
+        time.process_time() - c0,
+        diverged,
+        torch.cat([p.detach().flatten() for p in actor.parameters()]),
+    )
+
+
+# ----- measures ----------------------------------------------------------------------------------
+def curve(res: RunResult, grid: torch.Tensor, window: int) -> torch.Tensor:
+    """Mean return of the last ``window`` episodes finished by each frame of ``grid [K]``
+    (NaN before the first episode) ``[K]``."""
+    out = torch.full(grid.shape, math.nan, dtype=torch.float64)
+    n = torch.searchsorted(res.episode_frames, grid, right=True)  # episodes finished by then
+    csum = torch.cat([torch.zeros(1, dtype=torch.float64), res.episode_returns.cumsum(0)])
+    for k, m in enumerate(n.tolist()):
+        if m:
+            lo = max(0, m - window)
+            out[k] = (csum[m] - csum[lo]) / (m - lo)
+    return out
+
+
+def frames_to_threshold(res: RunResult, threshold: float, window: int) -> int | None:
+    """First episode end at which the mean of the last ``window`` returns is ≥ ``threshold``
+    (``None``: never)."""
+    r = res.episode_returns
+    csum = torch.cat([torch.zeros(1, dtype=torch.float64), r.cumsum(0)])
+    for m in range(1, r.numel() + 1):
+        lo = max(0, m - window)
+        if (csum[m] - csum[lo]) / (m - lo) >= threshold:
+            return int(res.episode_frames[m - 1])
+    return None
+
+
+def final_return(res: RunResult, window: int) -> float:
+    """Mean return of the last ``window`` finished episodes (NaN if none)."""
+    r = res.episode_returns
+    return float(r[-window:].mean()) if r.numel() else math.nan
+
+
+def _mean_se(x: list[float]) -> tuple[float, float]:
+    t = torch.tensor([v for v in x if not math.isnan(v)], dtype=torch.float64)
+    if t.numel() == 0:
+        return math.nan, math.nan
+    se = float(t.std() / math.sqrt(t.numel())) if t.numel() > 1 else math.nan
+    return float(t.mean()), se
+
+
+# ----- the benchmark -----------------------------------------------------------------------------
+def _logger(cfg: DeepGymConfig, out_dir: Path):
+    if cfg.logger.backend == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    kwargs = {}
+    if cfg.logger.backend == "wandb":
+        kwargs["wandb_kwargs"] = {"offline": cfg.logger.offline, "project": "torchrl_nsg"}
+    return get_logger(cfg.logger.backend, str(out_dir / "logs"), "deep_gym", **kwargs)
+
+
+def check_builds(cfg: DeepGymConfig) -> None:
+    """Build every (env, algorithm) learner once before any run, so that a bad estimator
+    option is refused (a ValueError naming ``algos.<name>.<field>``) before any work."""
+    for task in cfg.envs.values():
+        for name, acfg in cfg.algos.items():
+            try:
+                env, _, _ = build(task, acfg, 0, acfg.lr)
+            except ValueError as err:
+                raise ValueError(f"algos.{name}.{err}") from None
+            except TypeError as err:  # an option the loss does not take
+                raise ValueError(f"algos.{name}.options: {err}") from None
+            env.close()
+
+
+def run(cfg: DeepGymConfig, out_dir: str | Path) -> dict:
+    """The sweep (if enabled), then every (env, algorithm) on the env's table seeds; writes the
+    outputs listed in the module docstring and returns the summary."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with threads(cfg.threads):
+        check_builds(cfg)
+        return _run(cfg, out)
+
+
+def _grid(frames: int, n_points: int) -> torch.Tensor:
+    """``n_points`` evenly spaced frame counts up to ``frames`` ``[K]``."""
+    return torch.linspace(frames / n_points, frames, n_points).round().long()
+
+
+def _train(cfg: DeepGymConfig, task, acfg, seed: int, lr: float, logger, tag: str, **kw):
+    return train_one(
+        task,
+        acfg,
+        seed,
+        lr,
+        logger=logger,
+        tag=tag,
+        log_every=cfg.logger.log_every,
+        progress=cfg.progress,
+        **kw,
+    )
+
+
+def sweep_lr(
+    cfg: DeepGymConfig, env_name: str, task: GymTaskConfig, name: str, acfg, logger
+) -> tuple[float, dict]:
+    """The sweep of one algorithm on one env: every lr of ``acfg.lrs`` on ``cfg.sweep.seeds``
+    for ``sweep.frames_fraction`` of the budget; score = area under the learning curve (the
+    mean of the curve's points with an episode, averaged over the seeds). Returns the best lr
+    and the sweep's record."""
+    frames = max(1, round(task.frames * cfg.sweep.frames_fraction))
+    grid = _grid(frames, cfg.n_points)
+    scores, walls = {}, {}
+    for lr in acfg.lrs:
+        vals = []
+        for seed in cfg.sweep.seeds:
+            tag = f"sweep/{env_name}/{name}/lr{lr:g}/seed{seed}"
+            res = _train(cfg, task, acfg, seed, lr, logger, tag, frames=frames)
+            c = curve(res, grid, cfg.window)
+            vals.append(float(c.nanmean()) if (~c.isnan()).any() else -math.inf)
+            walls.setdefault(f"{lr:g}", []).append(round(res.wall_s, 1))
+        scores[f"{lr:g}"] = sum(vals) / len(vals)
+    best = max(acfg.lrs, key=lambda v: scores[f"{v:g}"])
+    record = {
+        "frames": frames,
+        "seeds": list(cfg.sweep.seeds),
+        "score": scores,
+        "wall_s": walls,
+        "chosen_lr": best,
+    }
+    return best, record
+
+
+def _table_entry(task: GymTaskConfig, acfg, lr: float, results: list, window: int) -> dict:
+    ftts = [frames_to_threshold(r, task.threshold, window) for r in results]
+    reached = [f for f in ftts if f is not None]
+    fins = [final_return(r, window) for r in results]
+    fm, fse = _mean_se(fins)
+    return {
+        "label": acfg.label or ALGORITHMS[acfg.algo].label,
+        "lr": lr,
+        "frames": results[0].frames,
+        "seeds": list(task.seeds),
+        "threshold": task.threshold,
+        "frames_to_threshold": ftts,
+        "reached": f"{len(reached)}/{len(ftts)}",
+        "mean_frames_to_threshold_reached": sum(reached) / len(reached) if reached else None,
+        "final_return_mean": fm,
+        "final_return_se": fse,
+        "final_return_per_seed": fins,
+        "diverged": sum(r.diverged for r in results),
+        "wall_s_per_run": [round(r.wall_s, 1) for r in results],
+        "cpu_s_per_run": [round(r.cpu_s, 1) for r in results],
+        "frames_per_s": round(sum(r.frames for r in results) / sum(r.wall_s for r in results)),
+    }
+
+
+def _run(cfg: DeepGymConfig, out: Path) -> dict:
+    t0 = time.perf_counter()
+    logger = _logger(cfg, out)
+    summary: dict = {"window": cfg.window, "threads": cfg.threads, "sweep": {}, "table": {}}
+    curves: dict[str, dict[str, torch.Tensor]] = {}
+    grids: dict[str, torch.Tensor] = {}
+    rows, run_rows = [], []
+    for env_name, task in cfg.envs.items():
+        grids[env_name] = grid = _grid(task.frames, cfg.n_points)
+        curves[env_name] = {}
+        summary["sweep"][env_name] = {}
+        summary["table"][env_name] = {}
+        for name, acfg in cfg.algos.items():
+            lr = acfg.lr
+            if cfg.sweep.enabled and len(acfg.lrs) > 1:
+                lr, record = sweep_lr(cfg, env_name, task, name, acfg, logger)
+                summary["sweep"][env_name][name] = record
+            results = []
+            for seed in task.seeds:
+                res = _train(cfg, task, acfg, seed, lr, logger, f"{env_name}/{name}/seed{seed}")
+                results.append(res)
+                ftt = frames_to_threshold(res, task.threshold, cfg.window)
+                run_rows.append(
+                    [
+                        env_name,
+                        name,
+                        f"{lr:g}",
+                        seed,
+                        res.frames,
+                        "" if ftt is None else ftt,
+                        f"{final_return(res, cfg.window):.2f}",
+                        f"{res.wall_s:.1f}",
+                        f"{res.cpu_s:.1f}",
+                        int(res.diverged),
+                    ]
+                )
+            c = torch.stack([curve(r, grid, cfg.window) for r in results])  # [seeds, K]
+            curves[env_name][name] = c
+            for k, f in enumerate(grid.tolist()):
+                m, se = _mean_se(c[:, k].tolist())
+                rows.append(
+                    [env_name, name, f, f"{m:.3f}", f"{se:.3f}", int((~c[:, k].isnan()).sum())]
+                )
+            summary["table"][env_name][name] = _table_entry(task, acfg, lr, results, cfg.window)
+    summary["total_wall_time_s"] = round(time.perf_counter() - t0, 1)
+    header = ["env", "algorithm", "frames", "mean_return", "se_return", "n_seeds"]
+    write_csv(out / "deep_gym.csv", header, rows)
+    header = ["env", "algorithm", "lr", "seed", "frames", "frames_to_threshold", "final_return"]
+    write_csv(out / "deep_gym_runs.csv", [*header, "wall_s", "cpu_s", "diverged"], run_rows)
+    write_json(out / "summary.json", summary)
+    if cfg.plot:
+        _plot(cfg, grids, curves, out / "deep_gym.png")
+    return summary
+
+
+def format_table(summary: dict) -> str:
+    """The table as aligned text (one line per env and algorithm)."""
+    head = f"{'env':9s} {'algorithm':13s} {'lr':>7s} {'reached':>7s} {'frames to threshold':>22s}"
+    lines = [f"{head} {'final return':>15s} {'wall s/run':>10s} {'cpu s/run':>9s}"]
+    for env_name, algos in summary["table"].items():
+        for name, t in algos.items():
+            ftt = ",".join("-" if f is None else str(f) for f in t["frames_to_threshold"])
+            fin = f"{t['final_return_mean']:.1f} ± {t['final_return_se']:.1f}"
+            wall = sum(t["wall_s_per_run"]) / len(t["wall_s_per_run"])
+            cpu = sum(t["cpu_s_per_run"]) / len(t["cpu_s_per_run"])
+            lines.append(
+                f"{env_name:9s} {name:13s} {t['lr']:7.2g} {t['reached']:>7s} {ftt:>22s} "
+                f"{fin:>15s} {wall:10.1f} {cpu:9.1f}"
+            )
+    return "\n".join(lines)
+
+
+def _plot(cfg: DeepGymConfig, grids: dict, curves: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(curves)
+    fig, axes = plt.subplots(1, n, figsize=(5.0 * n, 3.8), squeeze=False)
+    for ax, (env_name, per_algo) in zip(axes[0], curves.items(), strict=True):
+        task = cfg.envs[env_name]
+        x = grids[env_name].numpy()
+        for name, c in per_algo.items():
+            m = c.nanmean(0)
+            cnt = (~c.isnan()).sum(0).clamp_min(1)
+            dev = (c - m).nan_to_num(0.0)
+            se = ((dev**2).sum(0) / (cnt - 1).clamp_min(1)).sqrt() / cnt.sqrt()
+            label = cfg.algos[name].label or ALGORITHMS[cfg.algos[name].algo].label
+            (line,) = ax.plot(x, m.numpy(), label=label)
+            ax.fill_between(
+                x, (m - se).numpy(), (m + se).numpy(), alpha=0.2, color=line.get_color()
+            )
+        ax.axhline(task.threshold, color="gray", lw=0.8, ls="--")
+        ax.set_title(f"{task.env_id} ({len(task.seeds)} seeds)")
+        ax.set_xlabel("env frames")
+        ax.set_ylabel(f"return (last {cfg.window} episodes)")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path)

@@ -1,0 +1,33 @@
+"""Deep-policy benchmark: NTD and extended NTD on MLP actors against TorchRL's A2C and PPO on
+gymnasium tasks (see conf/deep_gym.yaml and torchrl_nsg/experiments/deep_gym.py).
+
+python trainers/deep_gym.py                          # reduced: CartPole, all algorithms, 2 seeds
+python trainers/deep_gym.py --config-name deep_gym/full   # CartPole 100k x 5, Acrobot 150k x 3,
+                                                     # Pendulum 200k x 3, with the lr sweep
+python trainers/deep_gym.py envs.cartpole.frames=20480 sweep.enabled=true logger.backend=none
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from torchrl_nsg.experiments.deep_gym import DeepGymConfig, format_table, run
+from torchrl_nsg.experiments.entry import figure_main
+
+
+def _run(cfg: DeepGymConfig, out_dir: str) -> dict:
+    summary = run(cfg, out_dir)
+    print(format_table(summary))
+    return summary
+
+
+main = figure_main(
+    "deep_gym",
+    DeepGymConfig,
+    _run,
+    "deep_gym.png, deep_gym.csv, deep_gym_runs.csv, summary.json, logs/",
+    Path(__file__).parents[1] / "conf",
+)
+
+if __name__ == "__main__":
+    main()
