@@ -1,6 +1,7 @@
-# Deep-policy benchmark, reduced default (about 10 min on a shared 2-core machine): CartPole
-# only, every algorithm, 2 seeds, 8192 frames per run, no lr sweep (each algorithm runs with
-# its configured lr). The full benchmark is conf/deep_gym/full.yaml.
+# Deep-policy benchmark, reduced default: CartPole only, every algorithm, 2 seeds, 8192 frames
+# per run, no lr sweep (each algorithm runs with its configured lr; sweep.enabled=true adds one
+# on seed 100). Measured on a shared 2-core machine: 8.5 min wall, 216 s CPU (23-33 s per run).
+# The full benchmark is conf/deep_gym/full.yaml.
 defaults:
   - base_deep_gym
   - deep_gym/env@envs.cartpole: cartpole

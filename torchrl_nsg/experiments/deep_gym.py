@@ -2,8 +2,9 @@
 
 Gymnasium's ``CartPole-v1``, ``Acrobot-v1`` and ``Pendulum-v1`` through ``torchrl.envs.GymEnv``
 and a ``torchrl.collectors.Collector``, one actor and one value network for every algorithm, the
-same frame budget per env for every algorithm (docs/design.md, *Round two*: "two kinds of
-actor").
+same frame budget per env for every algorithm. The estimators reach the actor through the
+adapter and its ``loss_actor`` (docs/design.md, *Loss convention*); this module is config →
+components → Collector loop → table and figure (docs/design.md, *Layers*).
 
 **Networks (shared).** Actor: an MLP with two hidden layers of 64 tanh units
 (``torchrl.modules.MLP``) in a ``ProbabilisticActor``; a ``Categorical`` over the discrete
@@ -62,7 +63,19 @@ mean ± standard error over the table's seeds. Table: frames to reach the env's 
 (CartPole 475, Acrobot −100, Pendulum −200): the first episode end at which the mean of the last
 ``window`` episode returns is ≥ the threshold, per seed (``null``: not reached within the
 budget), and the final return (mean of the last ``window`` episodes at the end of the budget),
-mean ± s.e. over seeds; wall time of every run (single-threaded torch, ``threads``).
+mean ± s.e. over seeds; wall and CPU time of every run (single-threaded torch, ``threads``).
+``diverged`` counts runs whose estimate became non-finite: the loss zeroes that step
+(``diverged`` output of the streaming losses) and, since ŵ stays non-finite, the actor stops
+moving for the rest of the run (a run whose parameters become non-finite is stopped).
+
+**Observed** (default reduced run, ``python trainers/deep_gym.py``: CartPole, 8192 frames,
+seeds 0 and 1, no sweep; shared 2-core machine, load 2–8): final return (last 10 episodes,
+mean ± s.e.) A2C 106.0 ± 12.6, PPO 84.0 ± 7.0, NTD 160.2 ± 28.2, extended NTD 119.0 ± 9.4;
+no run reached 475 and none diverged; CPU time per run 23–33 s (wall 29–101 s with the load),
+8 min 31 s in all. 8192 frames is a small fraction of what PPO usually needs on CartPole
+(16 batches of 512): the reduced run shows early learning speed only, and NTD's α_θ was
+picked by a sweep (``conf/deep_gym/algo/ntd.yaml``) while A2C and PPO ran with their published
+settings. The full benchmark (``conf/deep_gym/full.yaml``) was not run here.
 
 **Outputs** (``run``): ``deep_gym.png`` (curves, one panel per env), ``deep_gym.csv`` (per env,
 algorithm and grid frame: mean, s.e., number of seeds), ``deep_gym_runs.csv`` (per run: env,
@@ -107,6 +120,7 @@ __all__ = [
     "make_env",
     "make_networks",
     "run",
+    "streaming_estimator",
     "sweep_lr",
     "train_one",
 ]
@@ -528,10 +542,20 @@ def _feature_map(env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int):
     )
 
 
-def _ntd_family(cls):
+def streaming_estimator(loss_path: str, fields: tuple[str, ...] = ()):
+    """The factory of a streaming estimator's learner: ``loss_path`` = ``"module:Class"`` of a
+    :class:`~torchrl_nsg.objectives.common.StreamingLoss` taking ``(policy, value_critic,
+    **kwargs)`` (imported on first use), built on ``ActorScorePolicy(actor)`` with the TD(λ_v)
+    random-feature critic, the NTD-family settings (γ, λ_w, β, α_w, step normalisation), the
+    config fields ``fields`` (e.g. extended NTD's ``alpha_b``, ``lam_b``) and ``options``."""
+    module, _, name = loss_path.partition(":")
+
     def make(actor, value, env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float):
+        import importlib
+
         from torchrl_nsg.modules import ActorScorePolicy, TDLambdaValueCritic
 
+        cls = getattr(importlib.import_module(module), name)
         policy = ActorScorePolicy(actor, observation_spec=env.observation_spec)
         phi = _feature_map(env, task, acfg, seed)
         critic = TDLambdaValueCritic(
@@ -550,8 +574,7 @@ def _ntd_family(cls):
             "normalize_step": acfg.normalize_step,
             "norm_forgetting": acfg.norm_forgetting,
         }
-        if cls.__name__ == "ExtendedNTDLoss":
-            kwargs.update(alpha_b=acfg.alpha_b, lam_b=acfg.lam_b)
+        kwargs.update({f: getattr(acfg, f) for f in fields})
         kwargs.update(acfg.options)
         loss = cls(policy, critic, **kwargs)
         return _StreamingLearner(loss, policy, acfg, lr)
@@ -591,17 +614,6 @@ def _make_ppo(actor, value, env, task, acfg: DeepAlgoConfig, seed: int, lr: floa
     return _TorchRLLearner(loss, actor, value, acfg, lr)
 
 
-def _lazy(module: str, name: str):
-    """A loss class imported on first use (the config module stays light to import)."""
-
-    def make(*args):
-        import importlib
-
-        return _ntd_family(getattr(importlib.import_module(module), name))(*args)
-
-    return make
-
-
 @dataclass(frozen=True)
 class Algorithm:
     """An entry of the algorithm table: a legend and ``make(actor, value, env, task, acfg,
@@ -612,14 +624,19 @@ class Algorithm:
 
 
 #: The algorithm table. A further streaming estimator of the package (LSLSD-PG, model-free NSG,
-#: …) is one row here — a factory building its loss on ``ActorScorePolicy(actor)`` and wrapping
-#: it in ``_StreamingLearner`` — and one ``conf/deep_gym/algo/<name>.yaml``.
+#: …) is one row here — ``streaming_estimator("module:Class", fields)`` when its loss takes a
+#: value critic like NTD's, else a factory of its own building the loss on
+#: ``ActorScorePolicy(actor)`` with its critic and wrapping it in ``_StreamingLearner`` — and one
+#: ``conf/deep_gym/algo/<name>.yaml`` (its settings in ``options``).
 ALGORITHMS: dict[str, Algorithm] = {
     "a2c": Algorithm("A2C (TorchRL A2CLoss, GAE)", _make_a2c),
     "ppo": Algorithm("PPO (TorchRL ClipPPOLoss, GAE)", _make_ppo),
-    "ntd": Algorithm("NTD (NTDLoss, ActorScorePolicy)", _lazy("torchrl_nsg.objectives", "NTDLoss")),
+    "ntd": Algorithm(
+        "NTD (NTDLoss, ActorScorePolicy)", streaming_estimator("torchrl_nsg.objectives:NTDLoss")
+    ),
     "extended_ntd": Algorithm(
-        "extended NTD (ExtendedNTDLoss)", _lazy("torchrl_nsg.objectives", "ExtendedNTDLoss")
+        "extended NTD (ExtendedNTDLoss)",
+        streaming_estimator("torchrl_nsg.objectives:ExtendedNTDLoss", ("alpha_b", "lam_b")),
     ),
 }
 
