@@ -28,6 +28,7 @@ from torchrl_nsg.experiments.deep_gym import (
     final_return,
     frames_to_threshold,
     run,
+    sweep_score,
     train_one,
 )
 
@@ -274,3 +275,16 @@ def test_run_writes_the_table_curves_and_logs(tmp_path):
         assert len(list(csv.DictReader(fh))) == 2 * 4  # algorithms × grid points
     logs = list((tmp_path / "logs").rglob("*.csv"))
     assert any("train_return" in p.name for p in logs)
+
+
+def test_sweep_score_is_the_mean_of_the_late_curve():
+    """Second half of the points, NaN (no episode yet) left out: an lr that peaks early and
+    collapses scores below one that keeps improving."""
+    nan = math.nan
+    assert sweep_score(torch.tensor([nan, 10.0, 30.0, 50.0], dtype=torch.float64)) == 40.0
+    assert sweep_score(torch.tensor([nan, nan, nan, 7.0], dtype=torch.float64)) == 7.0
+    assert sweep_score(torch.tensor([nan, nan], dtype=torch.float64)) == -math.inf
+    collapse = torch.tensor([20.0, 150.0, 10.0, 9.0], dtype=torch.float64)
+    steady = torch.tensor([20.0, 40.0, 60.0, 80.0], dtype=torch.float64)
+    assert collapse.mean() > steady.mean() - 25  # similar areas under the whole curve
+    assert sweep_score(collapse) < sweep_score(steady)

@@ -51,10 +51,13 @@ policy, not of the episode. TorchRL's GAE uses the same two flags (``done`` cuts
 
 **Learning-rate sweep** (``sweep.enabled``). Each algorithm's ``lr_sweep`` values are tried on
 ``sweep.seeds`` (seeds not used for the table) on every env, ``sweep.frames_fraction`` of the
-env's budget each; the lr with the highest area under the learning curve (the mean of the
-smoothed return over the curve's grid, averaged over the sweep seeds) is used for the table's
-seeds. The lr is the Adam step size of A2C/PPO and α_θ of the NTD family (SGD along ŵ). Without
-the sweep each algorithm runs with its ``lr``.
+env's budget each; the lr with the highest score is used for the table's seeds. Score: the
+mean of the learning curve over the second half of the sweep's budget (:func:`sweep_score`),
+averaged over the sweep seeds — the area under the late curve, which rewards learning within
+the budget and penalises a step size that learns fast and then collapses (the area under the
+whole curve picked NTD's lr 0.01 on CartPole, whose policy then collapsed to one action, return
+≈ 10, on the table seeds). The lr is the Adam step size of A2C/PPO and α_θ of the NTD family
+(SGD along ŵ). Without the sweep each algorithm runs with its ``lr``.
 
 **Measured.** The return of every finished *training* episode (the stochastic policy being
 learned; no separate evaluation episodes) and the frame at which it finished. Curves: on a grid
@@ -122,6 +125,7 @@ __all__ = [
     "run",
     "streaming_estimator",
     "sweep_lr",
+    "sweep_score",
     "train_one",
 ]
 
@@ -837,13 +841,20 @@ def _train(cfg: DeepGymConfig, task, acfg, seed: int, lr: float, logger, tag: st
     )
 
 
+def sweep_score(c: torch.Tensor) -> float:
+    """Mean of the curve ``c [K]`` over its second half (points ``K//2 …``; the points before
+    the first finished episode, NaN, left out; −inf when there is none)."""
+    late = c[c.shape[0] // 2 :]
+    late = late[~late.isnan()]
+    return float(late.mean()) if late.numel() else -math.inf
+
+
 def sweep_lr(
     cfg: DeepGymConfig, env_name: str, task: GymTaskConfig, name: str, acfg, logger
 ) -> tuple[float, dict]:
     """The sweep of one algorithm on one env: every lr of ``acfg.lrs`` on ``cfg.sweep.seeds``
-    for ``sweep.frames_fraction`` of the budget; score = area under the learning curve (the
-    mean of the curve's points with an episode, averaged over the seeds). Returns the best lr
-    and the sweep's record."""
+    for ``sweep.frames_fraction`` of the budget, scored by :func:`sweep_score` averaged over
+    the seeds. Returns the best lr and the sweep's record."""
     frames = max(1, round(task.frames * cfg.sweep.frames_fraction))
     grid = _grid(frames, cfg.n_points)
     scores, walls = {}, {}
@@ -852,8 +863,7 @@ def sweep_lr(
         for seed in cfg.sweep.seeds:
             tag = f"sweep/{env_name}/{name}/lr{lr:g}/seed{seed}"
             res = _train(cfg, task, acfg, seed, lr, logger, tag, frames=frames)
-            c = curve(res, grid, cfg.window)
-            vals.append(float(c.nanmean()) if (~c.isnan()).any() else -math.inf)
+            vals.append(sweep_score(curve(res, grid, cfg.window)))
             walls.setdefault(f"{lr:g}", []).append(round(res.wall_s, 1))
         scores[f"{lr:g}"] = sum(vals) / len(vals)
     best = max(acfg.lrs, key=lambda v: scores[f"{v:g}"])
