@@ -2,7 +2,8 @@
 # The full deep-policy benchmark (hours on a 2-core machine; run it where there are cores):
 #   python trainers/deep_gym.py --config-name deep_gym/full
 # CartPole 100k frames x 5 seeds, Acrobot 150k x 3, Pendulum 200k x 3, every algorithm, each
-# with its lr_sweep tried first on seed 100 (not a table seed) over half the env's budget.
+# with its lr_sweep tried first on seeds 100 and 101 (not table seeds) over half the env's
+# budget.
 defaults:
   - /base_deep_gym
   - env@envs.cartpole: cartpole
@@ -16,7 +17,7 @@ defaults:
 
 sweep:
   enabled: true
-  seeds: [100]
+  seeds: [100, 101]
   frames_fraction: 0.5
 logger:
   backend: csv

@@ -54,10 +54,11 @@ policy, not of the episode. TorchRL's GAE uses the same two flags (``done`` cuts
 env's budget each; the lr with the highest score is used for the table's seeds. Score: the
 mean of the learning curve over the second half of the sweep's budget (:func:`sweep_score`),
 averaged over the sweep seeds — the area under the late curve, which rewards learning within
-the budget and penalises a step size that learns fast and then collapses (the area under the
-whole curve picked NTD's lr 0.01 on CartPole, whose policy then collapsed to one action, return
-≈ 10, on the table seeds). The lr is the Adam step size of A2C/PPO and α_θ of the NTD family
-(SGD along ŵ). Without the sweep each algorithm runs with its ``lr``.
+the budget and penalises a step size that learns fast and then collapses. One sweep seed is
+noisy: in the reduced run NTD's lr 0.01 scored best on seed 100 and its policy collapsed to one
+action (return ≈ 10) on both table seeds; the full benchmark sweeps on two seeds. The lr is
+the Adam step size of A2C/PPO and α_θ of the NTD family (SGD along ŵ). Without the sweep each
+algorithm runs with its ``lr``.
 
 **Measured.** The return of every finished *training* episode (the stochastic policy being
 learned; no separate evaluation episodes) and the frame at which it finished. Curves: on a grid
@@ -78,7 +79,11 @@ no run reached 475 and none diverged; CPU time per run 23–33 s (wall 29–101 
 8 min 31 s in all. 8192 frames is a small fraction of what PPO usually needs on CartPole
 (16 batches of 512): the reduced run shows early learning speed only, and NTD's α_θ was
 picked by a sweep (``conf/deep_gym/algo/ntd.yaml``) while A2C and PPO ran with their published
-settings. The full benchmark (``conf/deep_gym/full.yaml``) was not run here.
+settings. With the sweep (``sweep.enabled=true``: lr_sweep of each ``conf/deep_gym/algo``
+file on seed 100, 8192 frames; 20 runs, 8 min wall, 380 s CPU) the chosen lrs are A2C 3e-3,
+PPO 3e-3 (both the top of their grids), NTD 1e-2, extended NTD 3e-3, and the final returns
+A2C 123.3 ± 32.6, PPO 194.9 ± 45.4, NTD 14.1 ± 4.5 (collapsed), extended NTD 119.0 ± 9.4.
+The full benchmark (``conf/deep_gym/full.yaml``) was not run here.
 
 **Outputs** (``run``): ``deep_gym.png`` (curves, one panel per env), ``deep_gym.csv`` (per env,
 algorithm and grid frame: mean, s.e., number of seeds), ``deep_gym_runs.csv`` (per run: env,
