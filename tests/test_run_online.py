@@ -74,16 +74,28 @@ def _by_runner(make_loss, steps: int, **kwargs):
     return policy, loss, out
 
 
-@pytest.mark.parametrize("name", list(LOSSES))
-def test_runner_equals_collector_loss_sgd(name: str) -> None:
-    p_ref, l_ref = _by_collector(LOSSES[name], STEPS)
-    p_new, l_new, out = _by_runner(LOSSES[name], STEPS)
+def assert_faces_agree(make_loss, steps: int = STEPS):
+    """Run ``make_loss`` through both faces for ``steps`` steps and assert they agree: no
+    divergence, θ moved, θ, every state_dict entry (same keys) and the runner-read direction
+    equal to 1e-10. Returns the runner's ``(policy, loss)``."""
+    p_ref, l_ref = _by_collector(make_loss, steps)
+    p_new, l_new, out = _by_runner(make_loss, steps)
     assert not out["diverged"].any()
     # the policy moved (the comparison is not between two unchanged θ0)
-    assert (p_new.theta - _setup(LOSSES[name])[2].theta).abs().max() > 1e-3
+    assert (p_new.theta - _setup(make_loss)[2].theta).abs().max() > 1e-3
     torch.testing.assert_close(p_new.theta, p_ref.theta, rtol=0, atol=1e-10)
-    for key, ref in l_ref.state_dict().items():
-        torch.testing.assert_close(l_new.state_dict()[key], ref, rtol=0, atol=1e-10, msg=key)
+    s_ref, s_new = l_ref.state_dict(), l_new.state_dict()
+    assert s_new.keys() == s_ref.keys()
+    for key, ref in s_ref.items():
+        torch.testing.assert_close(s_new[key], ref, rtol=0, atol=1e-10, msg=key)
+    # the per-step direction read by the runner is the forward face's
+    torch.testing.assert_close(l_new.direction(), l_ref.direction(), rtol=0, atol=1e-10)
+    return p_new, l_new
+
+
+@pytest.mark.parametrize("name", list(LOSSES))
+def test_runner_equals_collector_loss_sgd(name: str) -> None:
+    assert_faces_agree(LOSSES[name])
 
 
 def test_records_per_learner_rate_and_steps() -> None:

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from test_run_online import LR, N, _by_collector, _by_runner, _setup
+from test_run_online import LR, N, _setup, assert_faces_agree
 
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import GPOMDPLoss, KimuraACLoss, KondaActorCriticLoss
@@ -39,19 +39,7 @@ LOSSES: dict[str, Callable[[SigmoidPolicy], torch.nn.Module]] = {
 
 @pytest.mark.parametrize("name", list(LOSSES))
 def test_runner_equals_collector_loss_sgd(name: str) -> None:
-    p_ref, l_ref = _by_collector(LOSSES[name], STEPS)
-    p_new, l_new, out = _by_runner(LOSSES[name], STEPS)
-    assert not out["diverged"].any()
-    # the policy moved (the comparison is not between two unchanged θ0)
-    assert (p_new.theta - _setup(LOSSES[name])[2].theta).abs().max() > 1e-3
-    torch.testing.assert_close(p_new.theta, p_ref.theta, rtol=0, atol=1e-10)
-    state = l_new.state_dict()
-    assert state.keys() == l_ref.state_dict().keys()
-    for key, ref in l_ref.state_dict().items():
-        torch.testing.assert_close(state[key], ref, rtol=0, atol=1e-10, msg=key)
-    # the per-step direction read by the runner is the forward face's
-    ref_dir, new_dir = l_ref.direction(), l_new.direction()
-    torch.testing.assert_close(new_dir, ref_dir, rtol=0, atol=1e-10)
+    assert_faces_agree(LOSSES[name], STEPS)
 
 
 class _FaultyEnv:

@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from test_run_online import LR, N, S, _by_collector, _by_runner, _setup
+from test_run_online import LR, N, S, _setup, assert_faces_agree
 
 from torchrl_nsg.experiments._common import env_slices
 from torchrl_nsg.objectives import LSLSDPGLoss, NSGLoss
@@ -45,15 +45,7 @@ STEPS = 1000
 
 @pytest.mark.parametrize("name", list(LOSSES))
 def test_runner_equals_collector_loss_sgd(name: str) -> None:
-    p_ref, l_ref = _by_collector(LOSSES[name], STEPS)
-    p_new, l_new, out = _by_runner(LOSSES[name], STEPS)
-    assert not out["diverged"].any()
-    # the policy moved (the comparison is not between two unchanged θ0)
-    assert (p_new.theta - _setup(LOSSES[name])[2].theta).abs().max() > 1e-3
-    torch.testing.assert_close(p_new.theta, p_ref.theta, rtol=0, atol=1e-10)
-    for key, ref in l_ref.state_dict().items():
-        torch.testing.assert_close(l_new.state_dict()[key], ref, rtol=0, atol=1e-10, msg=key)
-    torch.testing.assert_close(l_new.direction(), l_ref.direction(), rtol=0, atol=1e-10)
+    assert_faces_agree(LOSSES[name], STEPS)
 
 
 # ----- containment -----------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from test_run_online import LR, STEPS, N, S, _by_collector, _by_runner, _setup
+from test_run_online import LR, STEPS, N, S, _setup, assert_faces_agree
 
 from torchrl_nsg.objectives import ExtendedNTDLoss, NACLoss
 from torchrl_nsg.training import run_online
@@ -57,16 +57,7 @@ LOSSES: dict[str, Callable] = {
 
 @pytest.mark.parametrize("name", list(LOSSES))
 def test_runner_equals_collector_loss_sgd(name: str) -> None:
-    p_ref, l_ref = _by_collector(LOSSES[name], STEPS)
-    p_new, l_new, out = _by_runner(LOSSES[name], STEPS)
-    assert not out["diverged"].any()
-    # the policy moved (the comparison is not between two unchanged θ0)
-    assert (p_new.theta - _setup(LOSSES[name])[2].theta).abs().max() > 1e-3
-    torch.testing.assert_close(p_new.theta, p_ref.theta, rtol=0, atol=1e-10)
-    s_ref, s_new = l_ref.state_dict(), l_new.state_dict()
-    assert s_new.keys() == s_ref.keys()
-    for key, ref in s_ref.items():
-        torch.testing.assert_close(s_new[key], ref, rtol=0, atol=1e-10, msg=key)
+    _, l_new = assert_faces_agree(LOSSES[name], STEPS)
     if name.startswith("nac"):
         assert int(l_new.steps) == STEPS
         assert (l_new.rank > 0).all()  # solves happened
