@@ -30,6 +30,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_nsg.modules.score_policy import ScorePolicy
+from torchrl_nsg.modules.value_critic import step_flag
 
 __all__ = ["StreamingLoss", "Transition", "read_slice"]
 
@@ -54,19 +55,6 @@ class Transition(NamedTuple):
     score: torch.Tensor
     done: torch.Tensor | None = None
     terminated: torch.Tensor | None = None
-
-
-def _flag(td: TensorDictBase, key: NestedKey, batch: torch.Size) -> torch.Tensor | None:
-    flag = td.get(key, None)
-    if flag is None:
-        return None
-    if flag.shape == (*batch, 1):
-        flag = flag.squeeze(-1)
-    if flag.shape != batch:
-        raise ValueError(
-            f"{key}: expected shape {tuple(batch)} or {(*batch, 1)}, got {tuple(flag.shape)}"
-        )
-    return flag.bool()
 
 
 def _entry(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
@@ -105,8 +93,8 @@ def read_slice(
         )
     rew = rew.to(dtype)
     psi = policy.score(obs, act).to(dtype)
-    done = _flag(td, keys.done, batch)
-    term = _flag(td, keys.terminated, batch)
+    done = step_flag(td, keys.done, batch)
+    term = step_flag(td, keys.terminated, batch)
     tdim = td.batch_dims - 1
     out = []
     for t in range(batch[-1]):
