@@ -318,28 +318,37 @@ def sweep_alphas(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
     ``len(sweep_alphas) × sweep_mdps`` learners (every α on the same MDPs, seeds disjoint from
     the study's), T = ``thesis_steps``. Returns the rows and the wall time per ``"|S|/metric"``."""
     rows, walls = [], {}
-    alphas = torch.tensor(cfg.sweep_alphas, dtype=torch.float64)
-    K, M, T = len(cfg.sweep_alphas), cfg.sweep_mdps, cfg.thesis_steps
-    kw = _protocol_kwargs(cfg, "thesis", cfg.saturation)
+    T = cfg.thesis_steps
+    for S, metric, curve in _sweep_curves(cfg, cfg.sweep_alphas, T, "thesis", walls):
+        for k, a in enumerate(cfg.sweep_alphas):
+            s = _stats(curve[:, k], cfg.success_threshold)
+            rows.append(
+                {"protocol": "thesis", "n_states": S, "metric": metric, "lr": a, "steps": T} | s
+            )
+    return rows, walls
+
+
+def _sweep_curves(cfg: Fig53Config, values: list[float], T: int, protocol: str, walls: dict):
+    """For each sweep size and metric, one population of ``len(values) × sweep_mdps`` learners
+    (every step size on the same MDPs, seeds disjoint from the study's) run for T steps under
+    ``protocol``; yields ``(|S|, metric, curve [T+1, len(values), sweep_mdps])`` and records
+    each population's wall time in ``walls["|S|/metric"]``."""
+    lrs = torch.tensor(values, dtype=torch.float64)
+    K, M = len(values), cfg.sweep_mdps
+    kw = _protocol_kwargs(cfg, protocol, cfg.saturation)
     for S in cfg.sweep_sizes:
         mdp = _mdps(S, M, 10_000 + 1000 * cfg.seed + S)  # not the study's MDPs
         for metric in cfg.metrics:
             curve, info = learn(
                 *(_replicate(t, K) for t in (mdp.P, mdp.R, mdp.features, mdp.theta0)),
                 metric,
-                alphas.repeat_interleave(M),
+                lrs.repeat_interleave(M),
                 T,
                 logit_bound=cfg.logit_bound,
                 **kw,
             )
-            curve = curve.reshape(T + 1, K, M)
-            for k, a in enumerate(cfg.sweep_alphas):
-                s = _stats(curve[:, k], cfg.success_threshold)
-                rows.append(
-                    {"protocol": "thesis", "n_states": S, "metric": metric, "lr": a, "steps": T} | s
-                )
             walls[f"{S}/{metric}"] = info["wall_time_s"]
-    return rows, walls
+            yield S, metric, curve.reshape(T + 1, K, M)
 
 
 def choose_alphas(rows: list[dict]) -> dict[str, dict[str, float]]:
@@ -370,35 +379,21 @@ def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
     run is a prefix of a longer one). Returns the rows and the wall time per ``"|S|/metric"``."""
     rows = []
     walls: dict[str, float] = {}
-    lrs = torch.tensor(cfg.sweep_lrs, dtype=torch.float64)
-    K, M, T = len(cfg.sweep_lrs), cfg.sweep_mdps, max(cfg.sweep_steps)
-    kw = _protocol_kwargs(cfg, "safeguarded", cfg.saturation)
-    for S in cfg.sweep_sizes:
-        mdp = _mdps(S, M, 10_000 + 1000 * cfg.seed + S)  # not the study's MDPs
-        for metric in cfg.metrics:
-            curve, info = learn(
-                *(_replicate(t, K) for t in (mdp.P, mdp.R, mdp.features, mdp.theta0)),
-                metric,
-                lrs.repeat_interleave(M),
-                T,
-                logit_bound=cfg.logit_bound,
-                **kw,
-            )
-            curve = curve.reshape(T + 1, K, M)
-            for k, lr in enumerate(cfg.sweep_lrs):
-                for horizon in sorted(cfg.sweep_steps):
-                    s = _stats(curve[: horizon + 1, k], cfg.success_threshold)
-                    rows.append(
-                        {
-                            "protocol": "safeguarded",
-                            "n_states": S,
-                            "metric": metric,
-                            "lr": lr,
-                            "steps": horizon,
-                        }
-                        | s
-                    )
-            walls[f"{S}/{metric}"] = info["wall_time_s"]
+    T = max(cfg.sweep_steps)
+    for S, metric, curve in _sweep_curves(cfg, cfg.sweep_lrs, T, "safeguarded", walls):
+        for k, lr in enumerate(cfg.sweep_lrs):
+            for horizon in sorted(cfg.sweep_steps):
+                s = _stats(curve[: horizon + 1, k], cfg.success_threshold)
+                rows.append(
+                    {
+                        "protocol": "safeguarded",
+                        "n_states": S,
+                        "metric": metric,
+                        "lr": lr,
+                        "steps": horizon,
+                    }
+                    | s
+                )
     return rows, walls
 
 
