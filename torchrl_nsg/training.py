@@ -32,6 +32,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from torchrl_nsg._io import atomic_save, check_checkpoint, config_hash
+from torchrl_nsg._validation import check_int
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
@@ -174,12 +175,6 @@ def train_online(
     return result
 
 
-def _check_threads(name: str, value: object) -> int:
-    from torchrl_nsg._validation import check_int
-
-    return check_int(name, value, 1, strict=False)
-
-
 def _per_learner_rate(lr: float | torch.Tensor, theta: torch.Tensor, npop: int) -> torch.Tensor:
     """α ``[*pop, 1...]`` broadcasting against θ ``[*pop, d]``; refused unless finite, ≥ 0."""
     pop = theta.shape[:npop]
@@ -288,7 +283,7 @@ def run_online(
         (torch.Size([201, 4, 2]), 200)
     """
     if num_threads is not None:
-        n = _check_threads("num_threads", num_threads)
+        n = check_int("num_threads", num_threads, 1, strict=False)
         before = torch.get_num_threads()
         torch.set_num_threads(n)
         try:
@@ -302,8 +297,6 @@ def run_online(
             )  # fmt: skip
         finally:
             torch.set_num_threads(before)
-    from torchrl_nsg._validation import check_int
-
     steps = check_int("steps", steps, 0, strict=False)
     if isinstance(record_every, Sequence):
         record_at = {check_int(f"record_every[{i}]", k, 0) for i, k in enumerate(record_every)}
