@@ -158,7 +158,7 @@ def env_part(args) -> None:
 
 
 def build_fig37_ntd(runs: int):
-    from torchrl_nsg.experiments.pendulum import PendulumAlgoConfig, PendulumConfig, _build
+    from torchrl_nsg.experiments.swing_up import PendulumAlgoConfig, PendulumConfig, _build
 
     algo = PendulumAlgoConfig(
         algo="ntd", rbf=[15, 15], gamma=0.98, beta=0.99997, alpha_theta=0.001,

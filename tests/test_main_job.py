@@ -96,7 +96,7 @@ def test_main_job_refuses_bad_value_before_work(tmp_path):
 def test_plateau_extent_is_the_discrete_curvature_sum():
     import torch
 
-    from torchrl_nsg.experiments.exact_metrics import plateau_extent
+    from torchrl_nsg.experiments._common import plateau_extent
 
     curve = torch.tensor([[0.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
     # learner 0: 0,0,1,1 -> |1-0+0| + |1-2+0| = 2; learner 1: 0,1,1,1 -> |1-2+0| + |1-2+1| = 1
@@ -106,7 +106,7 @@ def test_plateau_extent_is_the_discrete_curvature_sum():
 
 def test_choose_lrs_is_the_argmax():
     """Largest success averaged over envs, then fewest median steps to success, then smaller α."""
-    from torchrl_nsg.experiments.exact_metrics import choose_lrs
+    from torchrl_nsg.experiments.metric_comparison import choose_lrs
 
     def row(algo, lr, succ, med, env="a"):
         return {"env": env, "algo": algo, "lr": lr, "success_rate": succ} | {
@@ -131,7 +131,7 @@ def test_lr_sweep_rows_are_held_out_runs():
     """A sweep row is the run of that α alone on the env drawn with seed + sweep_seed_offset."""
     import dataclasses
 
-    from torchrl_nsg.experiments.exact_metrics import lr_sweep, run_pair
+    from torchrl_nsg.experiments.metric_comparison import lr_sweep, run_pair
 
     cfg = to_config(
         _compose(

@@ -111,3 +111,22 @@ def test_entry_point_rerun_with_another_config_exits_2(tmp_path) -> None:
     assert second.returncode == 2
     assert "config error: out_dir:" in second.stderr
     assert (tmp_path / "summary.json").read_text() == summary  # untouched
+
+
+@pytest.mark.parametrize(
+    "old, new, name",
+    [
+        ("exact_metrics", "metric_comparison", "run"),
+        ("exact_metrics", "_common", "plateau_extent"),
+        ("pendulum", "swing_up", "PendulumConfig"),
+    ],
+)
+def test_renamed_experiment_modules_keep_a_deprecated_alias(old, new, name):
+    import importlib
+    import sys
+
+    sys.modules.pop(f"torchrl_nsg.experiments.{old}", None)
+    with pytest.warns(DeprecationWarning, match=f"experiments.{old} is renamed"):
+        mod = importlib.import_module(f"torchrl_nsg.experiments.{old}")
+    target = importlib.import_module(f"torchrl_nsg.experiments.{new}")
+    assert getattr(mod, name) is getattr(target, name)

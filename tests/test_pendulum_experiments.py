@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_nsg.experiments.pendulum import (
+from torchrl_nsg.experiments.swing_up import (
     ALGOS,
     PendulumAlgoConfig,
     PendulumConfig,

@@ -36,7 +36,22 @@ from torchrl_nsg._validation import check_int
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
-__all__ = ["atomic_save", "run_online", "train_online"]
+__all__ = ["PopulationSGD", "atomic_save", "run_online", "train_online"]
+
+
+class PopulationSGD(torch.optim.Optimizer):
+    """Plain SGD, θ := θ − lr·∇, with one learning rate per learner: ``lr[*pop]`` broadcast over
+    the trailing parameter dim (so a grid of step sizes is one population)."""
+
+    def __init__(self, params, lr: torch.Tensor) -> None:
+        super().__init__(params, {"lr": lr})
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is not None:
+                    p.sub_(group["lr"].to(p.dtype).unsqueeze(-1) * p.grad)
 
 
 def _loss_sum(out: TensorDictBase) -> torch.Tensor:

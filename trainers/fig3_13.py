@@ -1,4 +1,4 @@
-"""Pendulum swing-up: Figure 3.13 (see conf/fig3_13.yaml and torchrl_nsg/experiments/pendulum.py).
+"""Pendulum swing-up: Figure 3.13 (see conf/fig3_13.yaml and torchrl_nsg/experiments/swing_up.py).
 
 python trainers/fig3_13.py                 # the configured scale (30 runs per setting)
 python trainers/fig3_13.py episodes=150 runs=10    # reduced
@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from torchrl_nsg.experiments.entry import figure_main
-from torchrl_nsg.experiments.pendulum import PendulumConfig, run
+from torchrl_nsg.experiments.swing_up import PendulumConfig, run
 
 main = figure_main(
     "fig3_13",

@@ -28,7 +28,7 @@ def main(cfg: DictConfig) -> None:
     except ValueError as err:
         print(f"config error: {err}", file=sys.stderr)
         sys.exit(2)
-    from torchrl_nsg.experiments.exact_metrics import (
+    from torchrl_nsg.experiments.metric_comparison import (
         choose_lrs,
         format_sweep,
         format_table,

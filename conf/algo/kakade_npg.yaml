@@ -1,5 +1,5 @@
 # Kakade's natural policy gradient, G = F_a (eq 5.7).
-# alpha = 3: the step-size sweep's choice (torchrl_nsg/experiments/exact_metrics.py).
+# alpha = 3: the step-size sweep's choice (torchrl_nsg/experiments/metric_comparison.py).
 defaults:
   - base_algo
 metric: kakade

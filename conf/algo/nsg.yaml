@@ -1,5 +1,5 @@
 # Natural stationary policy gradient, G = F_sa (eq 5.4).
-# alpha = 10: the step-size sweep's choice (torchrl_nsg/experiments/exact_metrics.py).
+# alpha = 10: the step-size sweep's choice (torchrl_nsg/experiments/metric_comparison.py).
 defaults:
   - base_algo
 metric: nsg

@@ -1,5 +1,5 @@
 # Ordinary policy gradient, G = I. A fixed step alpha shows Kakade's plateau.
-# alpha = 10: the step-size sweep's choice (torchrl_nsg/experiments/exact_metrics.py).
+# alpha = 10: the step-size sweep's choice (torchrl_nsg/experiments/metric_comparison.py).
 defaults:
   - base_algo
 metric: identity

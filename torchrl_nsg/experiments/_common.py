@@ -32,6 +32,7 @@ __all__ = [
     "checkpoints",
     "env_slices",
     "first_crossing",
+    "plateau_extent",
     "record_grid",
     "run_hash",
     "save_figure",
@@ -85,6 +86,15 @@ def first_crossing(steps: torch.Tensor, r: torch.Tensor, threshold: float) -> in
     """First recorded step with ``r > threshold`` (``r [K]``), ``None`` if never."""
     hit = (r > threshold).nonzero()
     return int(steps[hit[0, 0]]) if hit.numel() else None
+
+
+def plateau_extent(curve: torch.Tensor) -> torch.Tensor:
+    """Plateau extent PE = Σ_t |R(θ_{t+1}) − 2R(θ_t) + R(θ_{t−1})| (thesis ch. 5.5.2) of
+    ``curve[K, ...]`` (recorded values; with ``record_every > 1`` it is the PE of the subsampled
+    curve) -> ``[...]``."""
+    if curve.shape[0] < 3:
+        return torch.zeros(curve.shape[1:], dtype=curve.dtype)
+    return (curve[2:] - 2 * curve[1:-1] + curve[:-2]).abs().sum(0)
 
 
 def train_population(

@@ -32,7 +32,7 @@ thesis states neither; under a fixed α they differ (the default variants report
   of 1{NSG succeeds} − 1{Kakade succeeds} and its standard error; its trend over |S| is the
   least-squares slope with the standard error propagated from the sizes' standard errors.
 * **Plateau extent** — PE = Σ_{t=1}^{T-1} |R(θ_{t+1}) − 2R(θ_t) + R(θ_{t−1})| of the recorded
-  curve (every step), :func:`torchrl_nsg.experiments.exact_metrics.plateau_extent`.
+  curve (every step), :func:`torchrl_nsg.experiments._common.plateau_extent`.
 * **Fig 5.3** — "six episodes on (p_k, r_k, ψ_k,1) and (p_k, r_k, ψ_k,2)" at |S| = 30: one MDP
   (p, r), ``example_features`` feature sets ψ, ``example_theta0`` initial θ0 per feature set,
   under ``protocol``.
@@ -56,10 +56,11 @@ import torch
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments.exact_metrics import PopulationSGD, plateau_extent
+from torchrl_nsg.experiments._common import plateau_extent
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
+from torchrl_nsg.training import PopulationSGD
 
 __all__ = ["PROTOCOLS", "Fig53Config", "PopulationSGD", "choose_alphas", "learn", "run"]
 

@@ -1,7 +1,7 @@
 """Model-free NSG against model-free Kakade NPG on the random MDPs of ch. 5.5.1.
 
 The thesis compares the natural gradients on F_sa (NSG) and on Kakade's F̄_a only with the exact
-model (figs 5.3–5.5; :mod:`torchrl_nsg.experiments.exact_metrics`). Here both are estimated from
+model (figs 5.3–5.5; :mod:`torchrl_nsg.experiments.metric_comparison`). Here both are estimated from
 samples:
 
 * ``nsg`` — :class:`~torchrl_nsg.objectives.nsg.NSGLoss` (Theorem 3's reward regression on

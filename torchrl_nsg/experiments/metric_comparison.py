@@ -1,0 +1,330 @@
+"""The exact-metric comparison (thesis ch. 5.5, and fig 3.3's plateau on Kakade's MDP).
+
+Every algo (metric I, F̄_a or F_sa with a step rule) runs on every env as one population per
+(env, algo) pair, through :func:`torchrl_nsg.training.train_online`.
+
+Step sizes: each metric is compared at its best. A fixed α shared by the metrics would favour the
+metric with the largest G⁻¹ (F_sa ≥ F̄_a gives NSG the shorter step), so each algo's default α
+(``conf/algo/*.yaml``) is the one :func:`lr_sweep` chooses (:func:`choose_lrs`: largest success
+rate, then fewest median steps to success, then the smaller α) on the default random10 env drawn
+with a held-out seed (seed 1000, 100 MDPs of 10 states, 1000 steps), over
+α ∈ {0.1, 0.3, 1, 3, 10, 30}: ``python trainers/train.py 'sweep_lrs=[0.1,0.3,1,3,10,30]'``.
+Measured: PG α = 10 (success .76, median 3 steps; α = 30: .73), Kakade α = 3 (success 1.00,
+median 2 steps; α ≥ 3 all median 2), NSG α = 10 (success 1.00, median 2 steps; α = 3: 5 steps).
+The exact-R line search of :class:`ExactMetricLoss` (on by default) keeps the large steps safe.
+
+Writes into ``out_dir``:
+``metrics.csv`` (population statistics per recorded step), ``summary.json`` (headline numbers),
+``learning_curves.png`` and TorchRL CSVLogger scalars under ``logs/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_nsg.config import AlgoConfig, EnvConfig, TrainConfig
+from torchrl_nsg.envs.generators import FiniteMDP, make_mdp
+from torchrl_nsg.exact import reward_range
+from torchrl_nsg.experiments._common import plateau_extent
+from torchrl_nsg.modules import SigmoidPolicy
+from torchrl_nsg.objectives import ExactMetricLoss
+from torchrl_nsg.training import PopulationSGD, train_online
+
+__all__ = [
+    "build_population",
+    "choose_lrs",
+    "format_sweep",
+    "format_table",
+    "lr_sweep",
+    "run",
+]
+
+#: envs drawn from a generator (a held-out seed gives new MDPs): the step-size sweep runs on these
+GENERATED = ("torus", "random_mdp", "gamma_trap_three_state")
+
+
+def build_population(env: EnvConfig) -> tuple[FiniteMDP, torch.Tensor, tuple[float, float]]:
+    """The env's MDP(s) for ``env.population`` learners, their θ0 ``[N, n]`` and reward range."""
+    gen = torch.Generator().manual_seed(env.seed)
+    N = env.population
+    kwargs: dict = {}
+    if env.name in ("torus", "random_mdp"):
+        kwargs.update(n_states=env.n_states, batch_shape=(N,), generator=gen)
+    elif env.name == "gamma_trap_three_state":
+        kwargs.update(batch_shape=(N,), generator=gen)
+    mdp = make_mdp(env.name, **kwargs)
+    n = mdp.n_features
+    theta0 = mdp.theta0 if mdp.theta0 is not None else torch.zeros(n, dtype=torch.float64)
+    theta0 = theta0.expand(N, n).clone()
+    if env.theta0_std > 0:
+        theta0 += env.theta0_std * torch.randn(N, n, generator=gen, dtype=theta0.dtype)
+    if "reward_min" in mdp.info:
+        lo, hi = float(mdp.info["reward_min"]), float(mdp.info["reward_max"])
+    else:
+        lo_t, hi_t = reward_range(mdp.P, mdp.R)
+        lo, hi = float(lo_t.min()), float(hi_t.max())
+    return mdp, theta0, (lo, hi)
+
+
+def _steps_to(normalized: torch.Tensor, steps: torch.Tensor, threshold: float) -> torch.Tensor:
+    """First recorded step with normalized R > threshold per learner (NaN if never)."""
+    hit = normalized > threshold  # [K, N]
+    first = torch.where(hit.any(0), hit.float().argmax(0), -1)
+    out = steps[first.clamp_min(0)].double()
+    return torch.where(first >= 0, out, torch.nan)
+
+
+def run_pair(env: EnvConfig, algo: AlgoConfig, cfg: TrainConfig, logger=None, tag: str = ""):
+    mdp, theta0, (lo, hi) = build_population(env)
+    policy = SigmoidPolicy(mdp.n_features, population_shape=(env.population,), theta0=theta0)
+    loss = ExactMetricLoss(
+        policy,
+        mdp.P,
+        mdp.R,
+        mdp.features,
+        metric=algo.metric,
+        step_rule=algo.step_rule,
+        logit_bound=algo.logit_bound,
+    )
+    opt = torch.optim.SGD(policy.parameters(), lr=algo.lr)
+    t0 = time.perf_counter()
+    hist = train_online(
+        loss,
+        opt,
+        steps=env.steps,
+        record=("average_reward", "diverged"),
+        record_every=cfg.record_every,
+        logger=logger,
+        log_every=cfg.logger.log_every,
+        log_prefix=f"{tag}/",
+        progress=cfg.progress,
+        desc=tag,
+    )
+    wall = time.perf_counter() - t0
+    R = hist["average_reward"]  # [K, N]
+    normalized = (R - lo) / (hi - lo)
+    to_success = _steps_to(normalized, hist["step"], env.success_threshold)
+    final = normalized[-1]
+    summary = {
+        "final_reward_mean": R[-1].mean().item(),
+        "final_reward_median": R[-1].median().item(),
+        "final_normalized_mean": final.mean().item(),
+        "success_rate": (final > env.success_threshold).double().mean().item(),
+        "steps_to_success_median": torch.nanmedian(to_success).item()
+        if bool(torch.isfinite(to_success).any())
+        else None,
+        "reached_success": int(torch.isfinite(to_success).sum().item()),
+        "plateau_extent_mean": plateau_extent(normalized).mean().item(),
+        "diverged": int(hist["diverged"][-1].sum().item()),
+        "population": env.population,
+        "steps": env.steps,
+        "lr": algo.lr,
+        "step_rule": algo.step_rule,
+        "wall_time_s": wall,
+        "reward_range": [lo, hi],
+    }
+    return hist["step"], normalized, R, summary
+
+
+def format_table(summary: dict) -> str:
+    rows = [
+        ("env", "algo", "α", "final R", "norm R", "success", "steps to success", "PE", "diverged")
+    ]
+    for env_name, algos in summary.items():
+        for algo_name, s in algos.items():
+            med = s["steps_to_success_median"]
+            rows.append(
+                (
+                    env_name,
+                    algo_name,
+                    f"{s['lr']:g}",
+                    f"{s['final_reward_mean']:.4f}",
+                    f"{s['final_normalized_mean']:.3f}",
+                    f"{s['success_rate']:.2f}",
+                    "never"
+                    if med is None
+                    else f"{med:.0f} ({s['reached_success']}/{s['population']})",
+                    f"{s['plateau_extent_mean']:.3f}",
+                    str(s["diverged"]),
+                )
+            )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    lines.append(
+        "α: each algo's own step size (conf/algo/*.yaml, chosen by a sweep on held-out MDPs: "
+        "torchrl_nsg/experiments/metric_comparison.py), so the metrics are compared at their best"
+    )
+    return "\n".join(lines)
+
+
+def _plot(curves: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(curves), figsize=(5.5 * len(curves), 4), squeeze=False)
+    for ax, (env_name, algos) in zip(axes[0], curves.items(), strict=True):
+        for algo_name, (steps, norm) in algos.items():
+            mean = norm.mean(-1)
+            (line,) = ax.plot(steps, mean, label=algo_name)
+            if norm.shape[-1] > 1:
+                lo, hi = norm.quantile(0.1, dim=-1), norm.quantile(0.9, dim=-1)
+                ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
+        ax.set_title(env_name)
+        ax.set_xlabel("step")
+        ax.set_ylabel("normalized average reward")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xscale("symlog", linthresh=10)
+        ax.set_xlim(left=0)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(cfg: TrainConfig, out_dir: str | Path) -> dict:
+    """Run every (env, algo) pair; write the outputs into ``out_dir``; return the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    logger = None
+    if cfg.logger.backend == "csv":
+        from torchrl.record.loggers import CSVLogger
+
+        logger = CSVLogger(exp_name="exact_metrics", log_dir=str(out_dir / "logs"))
+    summary: dict = {}
+    curves: dict = {}
+    with open(out_dir / "metrics.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(
+            [
+                "env",
+                "algo",
+                "step",
+                "reward_mean",
+                "normalized_mean",
+                "normalized_q10",
+                "normalized_q90",
+                "success_rate",
+            ]
+        )
+        for env_name, env in cfg.envs.items():
+            summary[env_name], curves[env_name] = {}, {}
+            for algo_name, algo in cfg.algos.items():
+                label = algo.label or algo_name
+                steps, norm, R, s = run_pair(env, algo, cfg, logger, f"{env_name}/{label}")
+                summary[env_name][label] = s
+                curves[env_name][label] = (steps, norm)
+                q10, q90 = norm.quantile(0.1, dim=-1), norm.quantile(0.9, dim=-1)
+                succ = (norm > env.success_threshold).double().mean(-1)
+                for k in range(len(steps)):
+                    writer.writerow(
+                        [
+                            env_name,
+                            label,
+                            int(steps[k]),
+                            f"{R[k].mean():.8g}",
+                            f"{norm[k].mean():.8g}",
+                            f"{q10[k]:.8g}",
+                            f"{q90[k]:.8g}",
+                            f"{succ[k]:.4g}",
+                        ]
+                    )
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if cfg.plot:
+        _plot(curves, out_dir / "learning_curves.png")
+    return summary
+
+
+def lr_sweep(cfg: TrainConfig) -> list[dict]:
+    """Every algo × every α of ``cfg.sweep_lrs`` on each generated env (:data:`GENERATED`) drawn
+    with ``seed + sweep_seed_offset``: one population of ``len(sweep_lrs) × population``
+    learners per (env, algo), every α on the same held-out MDPs, the algo's own step rule and
+    ``env.steps`` steps. Rows: env, algo, lr, success rate, median steps to success, final
+    normalized R (mean)."""
+    rows = []
+    lrs = torch.tensor(cfg.sweep_lrs, dtype=torch.float64)
+    K = len(cfg.sweep_lrs)
+    for env_name, env in cfg.envs.items():
+        if env.name not in GENERATED:
+            continue
+        held = dataclasses.replace(env, seed=env.seed + cfg.sweep_seed_offset)
+        mdp, theta0, (lo, hi) = build_population(held)
+        N = env.population
+
+        def rep(t: torch.Tensor) -> torch.Tensor:
+            return t.unsqueeze(0).expand(K, *t.shape).reshape(K * t.shape[0], *t.shape[1:])
+
+        for algo_name, algo in cfg.algos.items():
+            policy = SigmoidPolicy(mdp.n_features, population_shape=(K * N,), theta0=rep(theta0))
+            loss = ExactMetricLoss(
+                policy,
+                rep(mdp.P),
+                rep(mdp.R),
+                rep(mdp.features),
+                metric=algo.metric,
+                step_rule=algo.step_rule,
+                logit_bound=algo.logit_bound,
+            )
+            opt = PopulationSGD(policy.parameters(), lrs.repeat_interleave(N))
+            hist = train_online(loss, opt, steps=env.steps, record=("average_reward",))
+            norm = ((hist["average_reward"] - lo) / (hi - lo)).reshape(-1, K, N)
+            for k, lr in enumerate(cfg.sweep_lrs):
+                to = _steps_to(norm[:, k], hist["step"], env.success_threshold)
+                rows.append(
+                    {
+                        "env": env_name,
+                        "algo": algo.label or algo_name,
+                        "lr": lr,
+                        "success_rate": (norm[-1, k] > env.success_threshold)
+                        .double()
+                        .mean()
+                        .item(),
+                        "steps_to_success_median": torch.nanmedian(to).item()
+                        if bool(torch.isfinite(to).any())
+                        else float("inf"),
+                        "final_normalized_mean": norm[-1, k].mean().item(),
+                    }
+                )
+    return rows
+
+
+def choose_lrs(rows: list[dict]) -> dict[str, float]:
+    """Per algo, the α with the largest success rate averaged over the swept envs, then the
+    fewest median steps to success (averaged), then the smaller α."""
+    acc: dict[str, dict[float, list[dict]]] = {}
+    for r in rows:
+        acc.setdefault(r["algo"], {}).setdefault(r["lr"], []).append(r)
+    out = {}
+    for algo, by_lr in acc.items():
+
+        def key(item, _n=len):
+            lr, rs = item
+            succ = sum(r["success_rate"] for r in rs) / _n(rs)
+            med = sum(r["steps_to_success_median"] for r in rs) / _n(rs)
+            return (round(succ, 12), -med, -lr)
+
+        out[algo] = max(by_lr.items(), key=key)[0]
+    return out
+
+
+def format_sweep(rows: list[dict], choice: dict[str, float]) -> str:
+    lines = ["env       algo        lr        success  median steps to success  final norm R"]
+    for r in rows:
+        mark = " *" if choice.get(r["algo"]) == r["lr"] else ""
+        med = r["steps_to_success_median"]
+        lines.append(
+            f"{r['env']:<9} {r['algo']:<11} {r['lr']:<9g} {r['success_rate']:<8.2f} "
+            f"{'never' if med == float('inf') else f'{med:.0f}':<24} "
+            f"{r['final_normalized_mean']:.3f}{mark}"
+        )
+    return "\n".join(lines)

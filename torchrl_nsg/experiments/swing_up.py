@@ -1,0 +1,579 @@
+"""Pendulum swing-up experiments (thesis §3.2.5, §3.3.3, §3.4.3): figs 3.7, 3.8, 3.11, 3.13–3.15.
+
+One runner serves every pendulum figure: each entry of ``algos`` (NTD, extended NTD, extended
+NTD*, NAC or Kimura's AC, with its RBF grid and meta-parameters) trains a population of ``runs``
+independent learners — policy ``theta [runs, d]``, a batch of ``runs`` pendulums
+(:class:`~torchrl_nsg.envs.PendulumSwingUpEnv`), critics per learner — for ``episodes`` episodes
+of 20 s (1000 control steps), with per-step updates (slices of T = 1, as Table 3.1).
+
+**Protocol, as the thesis states it.**
+
+* Policy: :class:`~torchrl_nsg.modules.GaussianMLPPolicy` (fig 3.6b, 10 hidden units, θ_i ~
+  U[−.5, .5] per run). Value critic: TD(λ_v) on a normalized RBF network
+  (:class:`~torchrl_nsg.modules.NormalizedRBF`, grid ``rbf``), v = 0 initially.
+* The first ``warmup_episodes`` (100) episodes update the critics only, not the policy.
+* NTD's α_w = α̃_w / E{‖ψ‖}: the thesis re-computes the mean of ‖ψ‖ every ten episodes over the
+  last ten; here it is :class:`~torchrl_nsg.objectives.NTDLoss`'s running mean with forgetting
+  ρ = 1 − 1/(10 · 1000) per step (an exponential window of ten episodes), updated every step.
+* NAC solves and updates the policy only at the end of each episode (``update_every=None``,
+  Peters' angle criterion ε = ``angle``).
+* Table 3.4's meta-parameters are the defaults of each figure's config (``conf/fig3_*.yaml``);
+  the table's single "λ" column is NTD's λ_w, Kimura's policy-trace λ and NAC's LSTD-Q λ.
+* Episode ends are truncations (the 20 s limit): the losses reset their traces there
+  (``("next", "done")``) and bootstrap from V̂ of the last state.
+
+**Divergence** (fig 3.8 reports divergence rates). After every policy step a learner whose θ is
+not finite or exceeds ``theta_limit`` in absolute value, or whose loss reports ``diverged``, is
+stopped: θ is restored to its last good value and never updated again (its pendulum keeps
+swinging, so the population's tensors keep their shape), it is counted in ``diverged``, and its
+episodes from then on are left out of the averages ("Figure 3.8 does not use the results of the
+episodes where the parameters diverged"). The other learners are unaffected: every recursion is
+per learner.
+
+**Sweeps as populations.** Settings that differ only in per-learner hyper-parameters (NTD's β,
+α_θ, α̃_w, λ_w; Kimura's α_θ, λ — :data:`SWEEPABLE`) train as one population of
+``settings × runs`` learners (fig 3.8's four λ_w cost about as much as one); run i starts from
+the same θ0 in every setting. ``wall_time_s`` in the summary is that of the whole population.
+
+**Hidden units** (§3.4, figs 3.13–3.15): with ``adjust_hidden`` the policy has ``max_hidden``
+slots and :class:`~torchrl_nsg.modules.HiddenUnitAdjuster` (Algorithm 3) runs on extended NTD's
+|B̂(s_t)| after the warm-up, calling ``add_hidden_unit`` per learner.
+
+**Checkpoints.** Every ``checkpoint_every`` episodes (and at the end) the whole state of the
+setting (policy, loss with its critics, optimizer, adjuster, divergence bookkeeping, records,
+the global RNG that samples the actions) is saved atomically to
+``<out_dir>/checkpoints/<name>.pt``; with ``resume`` a run restarts from there and gives the
+same results as an uninterrupted one (checkpoints sit at episode boundaries, where the
+pendulums are reset deterministically).
+
+**Outputs** (``run``): ``<figure>.png`` (average reward per episode, rotations per episode and,
+when relevant, hidden units and ĉ(π)), ``<figure>.csv`` (per setting and episode: mean/std of the
+episode's average reward over the live runs, mean rotations, live runs, mean hidden units, mean
+ĉ) and ``summary.json`` (final average reward over the last ``tail`` episodes, rotations,
+divergence rate, hidden units, wall time).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from torchrl_nsg._io import atomic_save, check_checkpoint
+from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.envs import PendulumSwingUpEnv
+from torchrl_nsg.experiments._common import run_hash, save_figure, threads, write_csv, write_json
+from torchrl_nsg.modules import (
+    GaussianMLPPolicy,
+    HiddenUnitAdjuster,
+    NormalizedRBF,
+    TDLambdaValueCritic,
+)
+from torchrl_nsg.objectives import (
+    DEFAULT_NAC_MAX_PENDING,
+    ExtendedNTDLoss,
+    KimuraACLoss,
+    NACLoss,
+    NTDLoss,
+)
+from torchrl_nsg.training import run_online
+
+__all__ = [
+    "ALGOS",
+    "SWEEPABLE",
+    "PendulumAlgoConfig",
+    "PendulumConfig",
+    "group_settings",
+    "run",
+    "train_setting",
+]
+
+ALGOS = ("ntd", "extended_ntd", "extended_ntd_star", "nac", "kimura_ac")
+_LABELS = {
+    "ntd": "NTD",
+    "extended_ntd": "extended NTD",
+    "extended_ntd_star": "extended NTD*",
+    "nac": "NAC",
+    "kimura_ac": "AC",
+}
+
+
+@dataclass
+class PendulumAlgoConfig:
+    """One setting: algorithm, critic features and meta-parameters (Table 3.4's names).
+
+    ``lam_w`` is NTD's λ_w, Kimura's policy-trace λ and NAC's LSTD-Q λ; ``alpha_w`` is NTD's
+    α̃_w (normalized by E‖ψ‖); ``angle`` is NAC's ε in radians (0: update at every episode end);
+    ``alpha_b``, ``lam_b`` are extended NTD's; ``k``, ``c_max``, ``chi_max``, ``e_max`` are
+    Algorithm 3's (with ``adjust_hidden``)."""
+
+    algo: str = "ntd"
+    rbf: list[int] = field(default_factory=lambda: [15, 15])
+    gamma: float = 0.98
+    beta: float = 0.99997
+    alpha_theta: float = 0.001
+    alpha_w: float = 0.005
+    alpha_v: float = 0.05
+    lam_w: float = 0.0
+    lam_v: float = 0.95
+    alpha_b: float = 1e-4
+    lam_b: float = 0.0
+    angle: float = 0.0
+    n_hidden: int = 10
+    max_hidden: int = 0
+    adjust_hidden: bool = False
+    k: int = 1000
+    c_max: float = 0.05
+    chi_max: int = 5
+    e_max: int = 20
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo: must be one of {list(ALGOS)}, got {self.algo!r}")
+        if len(self.rbf) != 2 or any(int(g) != g or g < 2 for g in self.rbf):
+            raise ValueError(f"rbf: expected [n_x, n_v], each >= 2, got {self.rbf!r}")
+        check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
+        check_in_range("beta", self.beta, 0.0, 1.0)
+        for name in ("alpha_theta", "alpha_w", "alpha_v", "c_max"):
+            check_positive(name, getattr(self, name))
+        check_positive("alpha_b", self.alpha_b, allow_zero=True)
+        for name in ("lam_w", "lam_v", "lam_b"):
+            check_in_range(name, getattr(self, name), 0.0, 1.0)
+        check_in_range("angle", self.angle, 0.0, math.pi)
+        for name, low in (("n_hidden", 1), ("max_hidden", 0), ("k", 1), ("chi_max", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise ValueError(f"{name}: must be an integer >= {low}, got {v!r}")
+        if not isinstance(self.e_max, int) or self.e_max < 1:
+            raise ValueError(f"e_max: must be an integer >= 1, got {self.e_max!r}")
+        if self.max_hidden and self.max_hidden < self.n_hidden:
+            raise ValueError(
+                f"max_hidden: must be 0 or >= n_hidden ({self.n_hidden}), got {self.max_hidden}"
+            )
+        if self.adjust_hidden and self.algo not in ("extended_ntd", "extended_ntd_star"):
+            raise ValueError(
+                "adjust_hidden: Algorithm 3 runs on extended NTD's criterion; algo is "
+                f"{self.algo!r}"
+            )
+
+
+@dataclass
+class PendulumConfig:
+    """A pendulum figure: its settings and the shared protocol (module docstring)."""
+
+    figure: str = "pendulum"
+    #: the figure's settings (no default: a default entry would be merged into every
+    #: figure's ``algos`` by Hydra).
+    algos: dict[str, PendulumAlgoConfig] = field(default_factory=dict)
+    runs: int = 30
+    episodes: int = 1000
+    warmup_episodes: int = 100
+    episode_seconds: float = 20.0
+    velocity_scale: float = 50.0 * math.pi
+    sigma_min: float = 0.1
+    norm_window_episodes: int = 10
+    theta_limit: float = 1e3
+    tail: int = 50
+    seed: int = 0
+    checkpoint_every: int = 50
+    resume: bool = True
+    progress: bool = True
+    plot: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.figure or not self.figure.replace("_", "").isalnum():
+            raise ValueError(f"figure: expected a plain name, got {self.figure!r}")
+        if not self.algos:
+            raise ValueError("algos: at least one setting is required")
+        for name in ("runs", "episodes", "norm_window_episodes", "tail"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+        for name in ("warmup_episodes", "seed", "checkpoint_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"{name}: must be a non-negative integer, got {v!r}")
+        for name in ("episode_seconds", "velocity_scale", "sigma_min", "theta_limit"):
+            check_positive(name, getattr(self, name))
+
+
+#: fields that may differ between the settings of one population (per-learner values).
+SWEEPABLE = {
+    "ntd": ("beta", "alpha_theta", "alpha_w", "lam_w"),
+    "extended_ntd": ("beta", "alpha_theta", "alpha_w", "lam_w"),
+    "extended_ntd_star": ("beta", "alpha_theta", "alpha_w", "lam_w"),
+    "kimura_ac": ("alpha_theta", "lam_w"),
+    "nac": (),
+}
+
+
+def group_settings(algos: dict[str, PendulumAlgoConfig]) -> list[list[str]]:
+    """Settings that differ only in per-learner hyper-parameters (:data:`SWEEPABLE`) train as
+    one population (e.g. fig 3.8's four λ_w: 4 × 30 learners at about the cost of 30)."""
+    groups: dict[tuple, list[str]] = {}
+    for name, a in algos.items():
+        fixed = tuple(
+            (f, str(getattr(a, f)))
+            for f in sorted(a.__dataclass_fields__)
+            if f not in SWEEPABLE[a.algo]
+        )
+        groups.setdefault(fixed, []).append(name)
+    return list(groups.values())
+
+
+def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
+    """Env, policy, loss and adjuster of a population of ``len(settings) × runs``
+    learners (seeded by ``cfg.seed``; learner ``g·runs + i`` is run i of setting g, and run i
+    starts from the same θ0 in every setting). Returns also the per-learner α_θ ``[G·runs]``."""
+    a = settings[0]
+    R, G = cfg.runs, len(settings)
+    N = G * R
+
+    def sweep(field_name: str) -> float | torch.Tensor:
+        values = [getattr(s, field_name) for s in settings]
+        if all(v == values[0] for v in values):
+            return float(values[0])
+        return torch.tensor(values, dtype=torch.float64).repeat_interleave(R)
+
+    env = PendulumSwingUpEnv(
+        batch_size=[N],
+        velocity_scale=cfg.velocity_scale,
+        episode_seconds=cfg.episode_seconds,
+        seed=cfg.seed + 1,
+    )
+    max_hidden = a.max_hidden or a.n_hidden
+    first = GaussianMLPPolicy(
+        3,
+        a.n_hidden,
+        max_hidden=max_hidden,
+        population_shape=(R,),
+        generator=torch.Generator().manual_seed(cfg.seed),
+        sigma_min=cfg.sigma_min,
+    )
+    policy = GaussianMLPPolicy(
+        3,
+        a.n_hidden,
+        max_hidden=max_hidden,
+        population_shape=(N,),
+        generator=torch.Generator().manual_seed(cfg.seed),
+        theta0=first.theta.detach().repeat(G, 1),
+        sigma_min=cfg.sigma_min,
+    )
+    rbf = NormalizedRBF(tuple(a.rbf))
+    fmap = rbf.from_observation
+    steps_per_episode = env.episode_steps
+    if a.algo == "nac":
+        loss = NACLoss(
+            policy,
+            feature_map=fmap,
+            gamma=a.gamma,
+            lam=a.lam_w,
+            beta=a.beta,
+            update_every=None,
+            update_at_done=True,
+            angle=a.angle or None,
+            # updates only at episode ends: fold the rank-one statistics in blocks
+            max_pending=DEFAULT_NAC_MAX_PENDING,
+        )
+    else:
+        critic = TDLambdaValueCritic(
+            rbf.n_features,
+            alpha_v=a.alpha_v,
+            gamma=a.gamma,
+            lam=a.lam_v,
+            population_shape=(N,),
+            feature_map=fmap,
+        )
+        if a.algo == "kimura_ac":
+            loss = KimuraACLoss(policy, critic, gamma=a.gamma, lam=sweep("lam_w"))
+        else:
+            kwargs = dict(
+                gamma=a.gamma,
+                lam_w=sweep("lam_w"),
+                beta=sweep("beta"),
+                alpha_w=sweep("alpha_w"),
+                normalize_step=True,
+                norm_forgetting=1.0 - 1.0 / (cfg.norm_window_episodes * steps_per_episode),
+            )
+            if a.algo == "ntd":
+                loss = NTDLoss(policy, critic, **kwargs)
+            else:
+                b2 = "analytic" if a.algo == "extended_ntd_star" else "learned"
+                loss = ExtendedNTDLoss(
+                    policy, critic, alpha_b=a.alpha_b, lam_b=a.lam_b, b2=b2, **kwargs
+                )
+    alpha_theta = torch.as_tensor(sweep("alpha_theta"), dtype=policy.theta.dtype).expand(N)
+    adjuster = None
+    if a.adjust_hidden:
+        adjuster = HiddenUnitAdjuster(
+            k=a.k, c_max=a.c_max, chi_max=a.chi_max, e_max=a.e_max, population_shape=(N,)
+        )
+    return env, policy, loss, adjuster, alpha_theta
+
+
+_RECORDS = ("reward", "rotations", "alive", "hidden", "criterion")
+
+
+def train_setting(
+    cfg: PendulumConfig,
+    a: PendulumAlgoConfig | list[PendulumAlgoConfig],
+    checkpoint: Path | None = None,
+    desc: str | None = None,
+) -> dict[str, torch.Tensor]:
+    """Train one setting (or a group of settings as one population, see
+    :func:`group_settings`); returns per-episode records ``[episodes, G·runs]``: ``reward``
+    (the episode's average reward), ``rotations``, ``alive`` (not diverged during or before it),
+    ``hidden`` (active units at its end), ``criterion`` (mean |B̂(s_t)| over it; NaN without B̂)
+    and ``diverged_at`` ``[G·runs]`` (episode of divergence, −1 if never)."""
+    settings = a if isinstance(a, list) else [a]
+    env, policy, loss, adjuster, alpha_theta = _build(cfg, settings)
+    R = cfg.runs * len(settings)
+    dtype = policy.theta.dtype
+    rec: dict[str, list[torch.Tensor]] = {k: [] for k in _RECORDS}
+    alive = torch.ones(R, dtype=torch.bool)
+    diverged_at = torch.full((R,), -1, dtype=torch.long)
+    good = policy.theta.detach().clone()
+    chash = run_hash(cfg)
+    start = 0
+    if checkpoint is not None and cfg.resume and checkpoint.exists():
+        state = torch.load(checkpoint, weights_only=False)
+        check_checkpoint(state, chash, cfg.episodes)
+        loss.load_state_dict(state["loss"])  # the policy is the loss's actor_network
+        if adjuster is not None:
+            adjuster.load_state_dict(state["adjuster"])
+        env.set_run_state(state["env"])
+        alive, diverged_at, good = state["alive"], state["diverged_at"], state["good"]
+        rec = {k: list(v) for k, v in state["records"].items()}
+        torch.set_rng_state(state["rng"])
+        start = state["step"]
+
+    def save(episode: int) -> None:
+        if checkpoint is None:
+            return
+        checkpoint.parent.mkdir(parents=True, exist_ok=True)
+        atomic_save(
+            {
+                "step": episode,  # episodes (the run length check_checkpoint compares)
+                "config_hash": chash,
+                "loss": loss.state_dict(),
+                "adjuster": None if adjuster is None else adjuster.state_dict(),
+                "env": env.get_run_state(),
+                "alive": alive,
+                "diverged_at": diverged_at,
+                "good": good,
+                "records": {k: torch.stack(v) if v else torch.empty(0) for k, v in rec.items()},
+                "rng": torch.get_rng_state(),
+            },
+            checkpoint,
+        )
+
+    bar = None
+    if cfg.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.episodes, initial=start, desc=desc, leave=False, mininterval=1.0)
+    has_b = isinstance(loss, ExtendedNTDLoss)
+    T = env.episode_steps
+    theta = policy.theta
+    for episode in range(start, cfg.episodes):
+        learn = episode >= cfg.warmup_episodes
+        sums = {"reward": torch.zeros(R, dtype=dtype), "criterion": torch.zeros(R, dtype=dtype)}
+
+        def on_step(t: int, tr, learn=learn, episode=episode, sums=sums) -> torch.Tensor | None:
+            """Per step: the episode's sums, and (after the warm-up) divergence and
+            Algorithm 3 (module docstring)."""
+            nonlocal good
+            sums["reward"] += tr.reward
+            c_t = None
+            if has_b:
+                c_t = loss.criterion()
+                loss.reset_criterion()
+                sums["criterion"] += c_t
+            if not learn:
+                return None
+            bad = ~torch.isfinite(loss.direction()).all(-1)
+            bad |= ~torch.isfinite(theta).all(-1)
+            bad |= theta.abs().amax(-1) > cfg.theta_limit
+            new = bad & alive
+            if bool(new.any()):
+                theta[new] = good[new]
+                alive.logical_and_(~new)
+                diverged_at[new] = episode
+            good = torch.where(alive.unsqueeze(-1), theta, good)
+            if adjuster is not None:
+                add = adjuster.step(torch.where(alive, c_t, 0.0)) & alive
+                if bool(add.any()):
+                    adjuster.apply(policy, add)
+            return new
+
+        lr = alpha_theta * alive if learn else torch.zeros_like(alpha_theta)
+        run_online(env, loss, steps=T, lr=lr, on_step=on_step)
+        rec["reward"].append(sums["reward"] / T)
+        rec["rotations"].append(env.rotations.squeeze(-1).to(torch.long).clone())
+        rec["alive"].append(alive.clone())
+        rec["hidden"].append(policy.n_active.clone())
+        crit = sums["criterion"] / T if has_b else torch.full((R,), math.nan)
+        rec["criterion"].append(crit)
+        if bar is not None:
+            bar.update(1)
+            live = alive.sum().item()
+            r = (sums["reward"] / T)[alive].mean().item() if live else math.nan
+            bar.set_postfix(R=f"{r:.3f}", live=live)
+        if cfg.checkpoint_every and (episode + 1) % cfg.checkpoint_every == 0:
+            save(episode + 1)
+    save(cfg.episodes)
+    if bar is not None:
+        bar.close()
+    out = {k: torch.stack(v) for k, v in rec.items()}
+    out["diverged_at"] = diverged_at
+    return out
+
+
+def run(cfg: PendulumConfig, out_dir: str | Path) -> dict:
+    """Train every setting of ``cfg.algos``; write ``<figure>.png``, ``<figure>.csv`` and
+    ``summary.json`` into ``out_dir`` and return the summary."""
+    with threads(1):  # [30, 62] tensors: intra-op threads only add synchronization
+        return _run(cfg, Path(out_dir))
+
+
+def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, torch.Tensor]] = {}
+    summary: dict = {
+        "figure": cfg.figure,
+        "runs": cfg.runs,
+        "episodes": cfg.episodes,
+        "warmup_episodes": cfg.warmup_episodes,
+        "tail_episodes": min(cfg.tail, cfg.episodes),
+        "settings": {},
+    }
+    rows = []
+    trained: dict[str, tuple[dict[str, torch.Tensor], float]] = {}
+    for names in group_settings(cfg.algos):
+        torch.manual_seed(cfg.seed)
+        t0 = time.perf_counter()
+        tag = "+".join(names)
+        res = train_setting(
+            cfg,
+            [cfg.algos[n] for n in names],
+            out_dir / "checkpoints" / f"{_file_name(tag)}.pt",
+            desc=tag,
+        )
+        wall = time.perf_counter() - t0
+        R = cfg.runs
+        for g, name in enumerate(names):
+            part = {k: v[..., g * R : (g + 1) * R] for k, v in res.items()}
+            trained[name] = (part, wall)
+    for name, a in cfg.algos.items():
+        res, wall = trained[name]
+        results[name] = res
+        reward, alive = res["reward"], res["alive"]
+        mean = _live_mean(reward, alive)
+        tail = slice(max(cfg.episodes - cfg.tail, 0), cfg.episodes)
+        summary["settings"][name] = {
+            "algo": a.algo,
+            "rbf": list(a.rbf),
+            "final_average_reward": _nanmean(mean[tail]),
+            "final_rotations": _nanmean(_live_mean(res["rotations"].double(), alive)[tail]),
+            "diverged": int((res["diverged_at"] >= 0).sum()),
+            "divergence_rate": float((res["diverged_at"] >= 0).double().mean()),
+            "final_hidden_units": float(res["hidden"][-1].double().mean()),
+            "final_criterion": _nanmean(_live_mean(res["criterion"], alive)[tail]),
+            "wall_time_s": round(wall, 1),
+            "population": "+".join(next(g for g in group_settings(cfg.algos) if name in g)),
+        }
+        rot = _live_mean(res["rotations"].double(), alive)
+        hid = res["hidden"].double().mean(-1)
+        crit = _live_mean(res["criterion"], alive)
+        std = _live_std(reward, alive)
+        for e in range(reward.shape[0]):
+            rows.append(
+                [
+                    name,
+                    a.algo,
+                    e + 1,
+                    f"{mean[e]:.6f}",
+                    f"{std[e]:.6f}",
+                    f"{rot[e]:.4f}",
+                    int(alive[e].sum()),
+                    f"{hid[e]:.3f}",
+                    f"{crit[e]:.6g}",
+                ]
+            )
+    header = ["setting", "algo", "episode", "reward_mean", "reward_std", "rotations_mean"]
+    write_csv(
+        out_dir / f"{cfg.figure}.csv", [*header, "live_runs", "hidden_mean", "criterion_mean"], rows
+    )
+    write_json(out_dir / "summary.json", summary)
+    if cfg.plot:
+        _plot(cfg, results, out_dir / f"{cfg.figure}.png")
+    return summary
+
+
+def _file_name(tag: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_+." else "_" for c in tag)
+
+
+def _live_mean(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+    """Mean over the live runs per episode ``[E]`` (NaN entries skipped; NaN when none)."""
+    x = x.double()
+    use = alive & torch.isfinite(x)
+    n = use.sum(-1)
+    s = torch.where(use, x, 0.0).sum(-1)
+    return torch.where(n > 0, s / n.clamp_min(1), math.nan)
+
+
+def _live_std(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+    m = _live_mean(x, alive).unsqueeze(-1)
+    return _live_mean((x.double() - m) ** 2, alive).sqrt()
+
+
+def _nanmean(x: torch.Tensor) -> float | None:
+    v = x[torch.isfinite(x)]
+    return float(v.mean()) if v.numel() else None
+
+
+def _plot(cfg: PendulumConfig, results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    show_hidden = any(a.adjust_hidden for a in cfg.algos.values())
+    show_crit = any(torch.isfinite(r["criterion"]).any() for r in results.values())
+    panels = 2 + int(show_hidden) + int(show_crit)
+    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.2))
+    ep = None
+    for name, res in results.items():
+        alive = res["alive"]
+        ep = torch.arange(1, res["reward"].shape[0] + 1).numpy()
+        label = f"{name} ({int((res['diverged_at'] >= 0).sum())} div.)"
+        axes[0].plot(ep, _live_mean(res["reward"], alive).numpy(), label=label, lw=1.2)
+        axes[1].plot(ep, _live_mean(res["rotations"].double(), alive).numpy(), lw=1.2)
+        i = 2
+        if show_hidden:
+            axes[i].plot(ep, res["hidden"].double().mean(-1).numpy(), lw=1.2)
+            i += 1
+        if show_crit:
+            axes[i].plot(ep, _live_mean(res["criterion"], alive).numpy(), lw=1.2)
+    for ax in axes:
+        ax.axvline(cfg.warmup_episodes, color="gray", ls=":", lw=0.8)
+        ax.set_xlabel("episode")
+    axes[0].set_ylabel("average reward per step")
+    axes[0].set_title(f"(a) average reward, mean of {cfg.runs} runs")
+    axes[0].legend(fontsize=8)
+    axes[1].set_ylabel("rotations per episode")
+    axes[1].set_title("(b) rotations")
+    i = 2
+    if show_hidden:
+        axes[i].set_ylabel("hidden units")
+        axes[i].set_title("hidden units (Algorithm 3)")
+        i += 1
+    if show_crit:
+        axes[i].set_ylabel(r"$\hat c(\pi)$")
+        axes[i].set_title(r"criterion $\hat c(\pi)$ = mean $|\hat B(s_t)|$")
+    fig.tight_layout()
+    save_figure(fig, path)
