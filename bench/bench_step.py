@@ -179,7 +179,7 @@ def package_gpomdp(n: int) -> Callable[[int], None]:
     mdp = make_mdp(n)
     env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
     policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
-    loss = GPOMDPLoss(policy, beta=BETA_G, baseline=None)
+    loss = GPOMDPLoss(policy, gamma=BETA_G, baseline=None)
     gen = torch.Generator().manual_seed(1)
     return lambda steps: run_online(env, loss, steps=steps, lr=ALPHA, generator=gen)
 

@@ -44,8 +44,8 @@ LOSSES: dict[str, Callable] = {
     "extended_ntd": lambda p: ExtendedNTDLoss(p, gamma=0.9, alpha_w=0.05, alpha_b=0.01),
     "nac": lambda p: NACLoss(p, gamma=0.9, lam=0.5, beta=0.99, update_every=20),
     "kimura_ac": lambda p: KimuraACLoss(p, gamma=0.9, lam=0.5),
-    "gpomdp": lambda p: GPOMDPLoss(p, beta=0.9, baseline="value"),
-    "konda_ac": lambda p: KondaActorCriticLoss(p, gamma=0.9, lam=0.5),
+    "gpomdp": lambda p: GPOMDPLoss(p, gamma=0.9, baseline="value"),
+    "konda_ac": lambda p: KondaActorCriticLoss(p, gamma=0.9, lam_w=0.5),
 }
 
 

@@ -662,9 +662,9 @@ LOSS_BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
     ("extended-alpha_b", lambda: _losses()[1](_pol(), alpha_b=-1.0), "alpha_b"),
     ("kimura-lam", lambda: _losses()[2](_pol(), lam=1.5), "lam"),
     ("kimura-gamma", lambda: _losses()[2](_pol(), gamma=-0.1), "gamma"),
-    ("gpomdp-beta", lambda: _losses()[3](_pol(), beta=1.0), "beta"),
+    ("gpomdp-gamma", lambda: _losses()[3](_pol(), gamma=1.0), "gamma"),
     ("gpomdp-baseline", lambda: _losses()[3](_pol(), baseline="mean"), "baseline"),
-    ("konda-lam", lambda: _losses()[4](_pol(), lam=-1.0), "lam"),
+    ("konda-lam_w", lambda: _losses()[4](_pol(), lam_w=-1.0), "lam_w"),
     ("konda-gamma", lambda: _losses()[4](_pol(), gamma=1.0), "gamma"),
     ("run-steps", lambda: _run_online(steps=-1), "steps"),
     ("run-lr-nan", lambda: _run_online(lr=NAN), "lr"),
@@ -682,3 +682,55 @@ LOSS_BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
 def test_loss_bad_input_refused_by_name(case: str, call: Callable[[], object], field: str) -> None:
     with pytest.raises(ValueError, match="^" + __import__("re").escape(field)):
         call()
+
+
+# ----- renamed arguments: the old names are deprecated aliases for one release ---------------
+def _renames():
+    from torchrl_nsg.objectives import GPOMDPLoss, KondaActorCriticLoss
+
+    m = three_state()
+    return [
+        # (loss, old kwargs, new kwargs, attribute read back, value)
+        (GPOMDPLoss, {"beta": 0.7}, {"gamma": 0.7}, "gamma", 0.7),
+        (GPOMDPLoss, {"forgetting": 0.9}, {"mean_forgetting": 0.9}, "mean_forgetting", 0.9),
+        (KondaActorCriticLoss, {"lam": 0.5}, {"lam_w": 0.5}, "lam_w", 0.5),
+        (KondaActorCriticLoss, {"forgetting": 0.9}, {"beta": 0.9}, "beta", 0.9),
+        (
+            lambda **kw: ExactMetricLoss(P=m.P, R=m.R, features=m.features, **kw),
+            {"policy": _pol()},
+            {"actor_network": _pol()},
+            "actor_network",
+            None,
+        ),
+    ]
+
+
+@pytest.mark.parametrize("case", range(5))
+def test_renamed_argument_warns_and_means_the_new_one(case):
+    make, old, new, attr, value = _renames()[case]
+    pol = _pol()
+    args = () if "policy" in old else (pol,)
+    with pytest.warns(DeprecationWarning, match=f"{next(iter(old))!r} is deprecated, use"):
+        by_old = make(*args, **old)
+    by_new = make(*args, **new)
+    if value is None:  # the actor itself
+        assert isinstance(getattr(by_old, attr), SigmoidPolicy)
+    else:
+        assert getattr(by_old, attr) == getattr(by_new, attr) == value
+    # same state: the alias changes nothing but the name
+    assert by_old.state_dict().keys() == by_new.state_dict().keys()
+
+
+@pytest.mark.parametrize("case", range(4))
+def test_renamed_argument_with_its_new_name_is_refused(case):
+    make, old, new, _, _ = _renames()[case]
+    new_name = next(iter(new))
+    both = {**old, new_name: 0.3}
+    with pytest.raises(ValueError, match=f"^{new_name}: given together with its deprecated alias"):
+        make(_pol(), **both)
+
+
+def test_exact_metric_loss_needs_its_actor():
+    m = three_state()
+    with pytest.raises(ValueError, match=r"^actor_network: required"):
+        ExactMetricLoss(P=m.P, R=m.R, features=m.features)

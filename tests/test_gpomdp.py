@@ -62,7 +62,7 @@ def test_converges_to_biased_gradient(data, beta, baseline):
     pi, score = tables(policy)
     target = discounted(P, R, pi, score, beta)["biased_gradient"]
     grad = analyze(P, R, pi, score, natural=())["policy_gradient"]
-    loss = GPOMDPLoss(policy, beta=beta, baseline=baseline)
+    loss = GPOMDPLoss(policy, gamma=beta, baseline=baseline)
     loss.set_exact_reference(P, R, FEATS)
     out = loss(td)
     err = (out["gradient_estimate"] - target).abs().max().item()
@@ -91,7 +91,7 @@ def test_biased_gradient_tends_to_exact_gradient_as_beta_to_one(data):
     assert angles[-1] < 0.1, angles
     est = []
     for beta in (0.5, 0.9):
-        loss = GPOMDPLoss(policy, beta=beta)
+        loss = GPOMDPLoss(policy, gamma=beta)
         loss.set_exact_reference(P, R, FEATS)
         est.append(loss(td[..., :1000])["angle_to_exact"].mean().item())
     assert est[1] < est[0] - 4.0, est
@@ -123,9 +123,9 @@ def test_value_baseline_same_limit_lower_variance():
     policy, P, R, td = replica_rollout(0, K, 8, 500, offset=3.0)
     pi, score = tables(policy)
     ex = discounted(P, R, pi[0], score[0], beta)
-    plain = GPOMDPLoss(policy, beta=beta, baseline=None)(td)["gradient_estimate"]
-    learned = GPOMDPLoss(policy, beta=beta)(td)["gradient_estimate"]
-    exact_v = GPOMDPLoss(policy, exact_value_critic(ex["value"].expand(K, S), beta), beta=beta)
+    plain = GPOMDPLoss(policy, gamma=beta, baseline=None)(td)["gradient_estimate"]
+    learned = GPOMDPLoss(policy, gamma=beta)(td)["gradient_estimate"]
+    exact_v = GPOMDPLoss(policy, exact_value_critic(ex["value"].expand(K, S), beta), gamma=beta)
     exact_v = exact_v(td)["gradient_estimate"]
     std = {}
     for name, est in (("plain", plain), ("learned", learned), ("exact_v", exact_v)):
@@ -142,7 +142,7 @@ def test_online_recursion_by_hand():
     policy, _, td = population_rollout(5, 3, 3)
     beta, rho = 0.6, 0.7
     v = torch.randn(L, S, dtype=DTYPE)
-    loss = GPOMDPLoss(policy, exact_value_critic(v, beta), beta=beta, forgetting=rho)
+    loss = GPOMDPLoss(policy, exact_value_critic(v, beta), gamma=beta, mean_forgetting=rho)
     loss(td)
     with torch.no_grad():
         psi = policy.score(td["observation"], td["action"])  # [L, 3, T, S]
@@ -158,9 +158,9 @@ def test_online_recursion_by_hand():
 
 
 VARIANTS = {
-    "plain": dict(baseline=None, beta=0.7, forgetting=0.95),
-    "lstd_step": dict(beta=0.7, forgetting=0.9),
-    "lstd_update": dict(beta=0.7),
+    "plain": dict(baseline=None, gamma=0.7, mean_forgetting=0.95),
+    "lstd_step": dict(gamma=0.7, mean_forgetting=0.9),
+    "lstd_update": dict(gamma=0.7),
 }
 
 
@@ -299,7 +299,7 @@ def test_driven_by_collector():
     loss, out, whole, _ = drive_by_collector(
         env,
         policy,
-        lambda: GPOMDPLoss(policy, beta=beta),
+        lambda: GPOMDPLoss(policy, gamma=beta),
         chains=chains,
         steps=steps,
         batches=batches,
@@ -312,12 +312,12 @@ def test_driven_by_collector():
 @pytest.mark.parametrize(
     ("kwargs", "field"),
     [
-        (dict(beta=1.5), "beta"),
-        (dict(beta=-0.1), "beta"),
-        (dict(beta=1.0), "beta"),  # a value baseline needs the critic's γ = β < 1
+        (dict(gamma=1.5), "gamma"),
+        (dict(gamma=-0.1), "gamma"),
+        (dict(gamma=1.0), "gamma"),  # a value baseline needs the critic's trace γ < 1
         (dict(baseline="advantage"), "baseline"),
-        (dict(forgetting=0.0), "forgetting"),
-        (dict(forgetting=1.2), "forgetting"),
+        (dict(mean_forgetting=0.0), "mean_forgetting"),
+        (dict(mean_forgetting=1.2), "mean_forgetting"),
     ],
 )
 def test_bad_arguments(kwargs, field):
@@ -328,12 +328,12 @@ def test_bad_arguments(kwargs, field):
 
 def test_bad_critics_and_references():
     policy = SigmoidPolicy(S, population_shape=(L,))
-    GPOMDPLoss(policy, beta=1.0, baseline=None)  # β = 1 is fine without a baseline
+    GPOMDPLoss(policy, gamma=1.0, baseline=None)  # β = 1 is fine without a baseline
     with pytest.raises(ValueError, match=r"^value_critic: population"):
-        GPOMDPLoss(policy, TDLambdaValueCritic(S, alpha_v=0.1, gamma=0.9), beta=0.9)
+        GPOMDPLoss(policy, TDLambdaValueCritic(S, alpha_v=0.1, gamma=0.9), gamma=0.9)
     with pytest.raises(ValueError, match=r"^value_critic: gamma"):
         GPOMDPLoss(
-            policy, TDLambdaValueCritic(S, alpha_v=0.1, gamma=0.5, population_shape=(L,)), beta=0.9
+            policy, TDLambdaValueCritic(S, alpha_v=0.1, gamma=0.5, population_shape=(L,)), gamma=0.9
         )
     with pytest.raises(ValueError, match=r"^value_critic: must be None"):
         GPOMDPLoss(policy, TDLambdaValueCritic(S, alpha_v=0.1, gamma=0.9), baseline=None)

@@ -93,8 +93,8 @@ def test_wrong_value_biased_at_lambda0_not_at_lambda1(data):
     bias = (biased - target).abs().max().item()
     assert bias > 10 * TOL_WRONG, bias
     v_hat = exact["value"] + OFFSET
-    g0 = KondaActorCriticLoss(policy, frozen_critic(v_hat), gamma=GAMMA, lam=0.0)(td)
-    g1 = KondaActorCriticLoss(policy, frozen_critic(v_hat), gamma=GAMMA, lam=1.0)(td)
+    g0 = KondaActorCriticLoss(policy, frozen_critic(v_hat), gamma=GAMMA, lam_w=0.0)(td)
+    g1 = KondaActorCriticLoss(policy, frozen_critic(v_hat), gamma=GAMMA, lam_w=1.0)(td)
     g0, g1 = g0["gradient_estimate"], g1["gradient_estimate"]
     assert (g0 - biased).abs().max().item() < TOL_WRONG
     assert (g1 - target).abs().max().item() < TOL_WRONG
@@ -118,8 +118,8 @@ def test_lambda0_estimate_is_mean_score_times_td_error():
 
 
 VARIANTS = {
-    "lam0": dict(lam=0.0, forgetting=0.95),
-    "lam07": dict(lam=0.7, forgetting=0.9),
+    "lam0": dict(lam_w=0.0, beta=0.95),
+    "lam07": dict(lam_w=0.7, beta=0.9),
 }
 
 
@@ -267,9 +267,9 @@ def test_driven_by_collector():
     [
         (dict(gamma=1.0), "gamma"),
         (dict(gamma=-0.1), "gamma"),
-        (dict(lam=1.5), "lam"),
-        (dict(forgetting=-0.1), "forgetting"),
-        (dict(forgetting=1.01), "forgetting"),
+        (dict(lam_w=1.5), "lam_w"),
+        (dict(beta=-0.1), "beta"),
+        (dict(beta=1.01), "beta"),
         (dict(ridge=-1.0), "ridge"),
         (dict(ridge=float("nan")), "ridge"),
     ],

@@ -31,9 +31,9 @@ STEPS = 1000
 LOSSES: dict[str, Callable[[SigmoidPolicy], torch.nn.Module]] = {
     "kimura": lambda p: KimuraACLoss(p, gamma=0.9, lam=0.5, lam_v=0.3, alpha_v=0.05),
     "kimura_per_learner_lam": lambda p: KimuraACLoss(p, gamma=0.9, lam=[0.0, 0.5, 0.9]),
-    "gpomdp_plain": lambda p: GPOMDPLoss(p, beta=0.9, baseline=None, forgetting=0.99),
-    "gpomdp_value": lambda p: GPOMDPLoss(p, beta=0.9, baseline="value"),
-    "konda_forgetting": lambda p: KondaActorCriticLoss(p, gamma=0.9, lam=0.5, forgetting=0.99),
+    "gpomdp_plain": lambda p: GPOMDPLoss(p, gamma=0.9, baseline=None, mean_forgetting=0.99),
+    "gpomdp_value": lambda p: GPOMDPLoss(p, gamma=0.9, baseline="value"),
+    "konda_forgetting": lambda p: KondaActorCriticLoss(p, gamma=0.9, lam_w=0.5, beta=0.99),
 }
 
 

@@ -102,8 +102,8 @@ def _make_loss(name: str, policy: SigmoidPolicy, gamma: float):
     if name.startswith("lslsd_"):
         return LSLSDPGLoss(policy, baseline=name[len("lslsd_") :], lam=0.0, beta=1.0)
     if name == "gpomdp_v":
-        return GPOMDPLoss(policy, beta=gamma, baseline="value", forgetting=1.0)
-    return KondaActorCriticLoss(policy, gamma=gamma, lam=0.0, forgetting=1.0)
+        return GPOMDPLoss(policy, gamma=gamma, baseline="value", mean_forgetting=1.0)
+    return KondaActorCriticLoss(policy, gamma=gamma, lam_w=0.0, beta=1.0)
 
 
 def angle_curves(cfg: Fig43Config) -> dict:

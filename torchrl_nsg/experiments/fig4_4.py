@@ -143,9 +143,9 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: Fig44Config) -> torch.nn.Mo
     if name.startswith("lslsd_"):
         return LSLSDPGLoss(policy, baseline=name[len("lslsd_") :], lam=0.0, beta=cfg.beta)
     if name == "gpomdp_v":
-        return GPOMDPLoss(policy, beta=cfg.gamma, baseline="value", forgetting=cfg.beta)
+        return GPOMDPLoss(policy, gamma=cfg.gamma, baseline="value", mean_forgetting=cfg.beta)
     if name == "konda_v":
-        return KondaActorCriticLoss(policy, gamma=cfg.gamma, lam=0.0, forgetting=cfg.beta)
+        return KondaActorCriticLoss(policy, gamma=cfg.gamma, lam_w=0.0, beta=cfg.beta)
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
 
 

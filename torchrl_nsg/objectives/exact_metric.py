@@ -14,7 +14,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
-from torchrl_nsg._validation import check_features, check_positive, check_transition_tensor
+from torchrl_nsg._validation import (
+    UNSET,
+    check_features,
+    check_positive,
+    check_transition_tensor,
+    renamed,
+)
 from torchrl_nsg.exact import (
     DEFAULT_RCOND,
     analyze,
@@ -56,7 +62,8 @@ class ExactMetricLoss(LossModule):
       (‖w‖_G² = wᵀGw = ∇Rᵀw for w = G⁺∇R).
 
     Args:
-        policy: a :class:`~torchrl_nsg.modules.FinitePolicy` whose ``theta`` is ``[*pop, n]``.
+        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` whose ``theta`` is
+            ``[*pop, n]`` (``policy``: its deprecated alias, removed in the next release).
         P, R: ``[*M, S, A, S]`` with ``*M`` broadcastable to the population shape (one MDP per
             learner, or one shared MDP).
         features: ``[*M, S, *feature_shape]`` feature table of the policy.
@@ -104,10 +111,10 @@ class ExactMetricLoss(LossModule):
 
     def __init__(
         self,
-        policy: FinitePolicy,
-        P: torch.Tensor,
-        R: torch.Tensor,
-        features: torch.Tensor,
+        actor_network: FinitePolicy | None = None,
+        P: torch.Tensor | None = None,
+        R: torch.Tensor | None = None,
+        features: torch.Tensor | None = None,
         *,
         metric: str = "nsg",
         step_rule: str = "fixed",
@@ -118,8 +125,15 @@ class ExactMetricLoss(LossModule):
         monotone: bool = True,
         max_backtracks: int = 10,
         newton_floor: float = 1e-8,
+        policy: FinitePolicy | object = UNSET,
     ) -> None:
         super().__init__()
+        policy = renamed(
+            type(self).__name__, "policy", "actor_network", policy, actor_network, None
+        )
+        for name, value in (("actor_network", policy), ("P", P), ("R", R), ("features", features)):
+            if value is None:
+                raise ValueError(f"{name}: required")
         if metric not in METRICS:
             raise ValueError(f"metric: must be one of {sorted(METRICS)}, got {metric!r}")
         if step_rule not in STEP_RULES:

@@ -4,29 +4,32 @@ The thesis compares LSLSD-PG with GPOMDP using a state-value baseline estimated 
 (ch. 4.4.2, fig 4.3–4.5: "GPOMDP:V(s)"). Per time step t, with ψ_t = ∇θ ln π(a_t|s_t) and the
 reward r_{t+1} earned on s_t → s_{t+1}:
 
-1. z := βz + ψ_t                                    (score trace, β ∈ [0, 1]),
+1. z := γz + ψ_t                                    (score trace, γ ∈ [0, 1]),
 2. δ_t = r_{t+1}                                     (``baseline=None``, the original), or
-   δ_t = r_{t+1} + βV̂(s_{t+1}) − V̂(s_t)              (``baseline="value"``, V̂ before its update),
+   δ_t = r_{t+1} + γV̂(s_{t+1}) − V̂(s_t)              (``baseline="value"``, V̂ before its update),
 3. n := ρn + 1,  Δ := Δ + (z δ_t − Δ)/n              (ρ = 1: n = t + 1, the running mean of
    Baxter & Bartlett; ρ < 1 forgets, Δ = Σρᵏ z δ / Σρᵏ).
 
-**Limit.** For a fixed policy, Δ → E[z_t r_{t+1}] = Σ_s d(s) Σ_a π ψ Q_β(s, a) = ∇^βR, the
-biased gradient of eq 2.10 with γ = β (``exact.discounted(..., gamma=β)["biased_gradient"]``);
-∇^βR → ∇R as β → 1 (Lemma 1; the variance grows like 1/(1 − β)).
+**Limit.** For a fixed policy, Δ → E[z_t r_{t+1}] = Σ_s d(s) Σ_a π ψ Q_γ(s, a) = ∇^γR, the
+biased gradient of eq 2.10 (``exact.discounted(..., gamma=γ)["biased_gradient"]``);
+∇^γR → ∇R as γ → 1 (Lemma 1; the variance grows like 1/(1 − γ)).
 
-**Reading of the baseline taken here** (docs/design.md): the trace z_t = Σ_k βᵏψ_{t−k} holds earlier
+**Reading of the baseline taken here** (docs/design.md): the trace z_t = Σ_k γᵏψ_{t−k} holds earlier
 actions that influenced s_t, so z_t(r_{t+1} − V(s_t)) is biased. The TD form with the same
 discount as the trace is unbiased for *any* V: in stationarity
-E[z_t(βV(s_{t+1}) − V(s_t))] = E[(z_{t+1} − ψ_{t+1})V(s_{t+1})] − E[z_tV(s_t)] = −E[ψ_tV(s_t)] = 0.
-So the value critic must discount with γ = β (checked), and a good V̂ only lowers the variance.
+E[z_t(γV(s_{t+1}) − V(s_t))] = E[(z_{t+1} − ψ_{t+1})V(s_{t+1})] − E[z_tV(s_t)] = −E[ψ_tV(s_t)] = 0.
+So the value critic must discount with the trace's γ (checked); a good V̂ only lowers the variance.
 The default critic is LSTD(0) (:class:`~torchrl_nsg.modules.LSTDLambdaValueCritic`, λ = 0,
 ``solve="step"`` so that every step sees the per-step algorithm's V̂ whatever the slice length;
 O(e³) per step, e the feature count — small on the thesis's tasks; pass
 ``LSTDLambdaValueCritic(..., solve="update")`` for O(e²) per step, which then uses the V̂ of the
 previous slice within a slice).
 
-**Names.** ``beta`` is Baxter & Bartlett's trace discount β (the brief's and GPOMDP's β); the
-thesis's forgetting rate of sufficient statistics (also β there) is ``forgetting`` ρ here.
+**Names.** ``gamma`` is Baxter & Bartlett's trace discount (their β; it plays the role of the
+discount rate γ of eq 2.10, hence the name shared with the discounted losses); the forgetting of
+the running mean is ``mean_forgetting`` ρ, as in ``NSGLoss``. The previous names ``beta`` and
+``forgetting`` are deprecated aliases for one release (``beta`` is the forgetting of statistics
+in every other loss, see docs/design.md, *Argument names*).
 
 **Streaming** (docs/design.md, *Streaming state*): the recursion is written once, as
 :meth:`GPOMDPLoss.step` on one transition of every chain; ``forward`` on a collected slice and
@@ -41,7 +44,7 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_nsg._validation import check_in_range
+from torchrl_nsg._validation import UNSET, check_in_range, renamed
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
@@ -60,7 +63,7 @@ BASELINES = (None, "value")
 
 
 class GPOMDPLoss(StreamingLoss):
-    """GPOMDP's online estimate Δ of ∇^βR (eq 2.10) as a TorchRL loss.
+    """GPOMDP's online estimate Δ of ∇^γR (eq 2.10) as a TorchRL loss.
 
     ``forward(td)`` consumes the slice in time order (unless ``update=False``) and returns
     ``loss_actor = −Σ θ·Δ`` (Δ detached), so ``torch.optim.SGD(policy.parameters(), lr=α)``
@@ -69,12 +72,15 @@ class GPOMDPLoss(StreamingLoss):
     Args:
         actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy` with ``theta [*pop, d]``.
         value_critic: the baseline's :class:`~torchrl_nsg.modules.value_critic.LinearValueCritic`
-            (population shape of the policy, ``gamma == beta``); default LSTD(0) on the
+            (population shape of the policy, the same ``gamma``); default LSTD(0) on the
             observation (1-D feature policies). Must be ``None`` with ``baseline=None``.
-        beta: trace discount β ∈ [0, 1] (β < 1 with a value baseline: the critic's γ).
+        gamma: trace discount γ ∈ [0, 1] (Baxter & Bartlett's β; γ < 1 with a value baseline:
+            the critic's γ).
         baseline: ``None`` (original GPOMDP) or ``"value"`` (TD-error baseline, see module doc).
-        forgetting: ρ ∈ (0, 1] of the running mean Δ.
+        mean_forgetting: ρ ∈ (0, 1] of the running mean Δ.
         update: default of ``forward``'s ``update``.
+        beta, forgetting: deprecated aliases of ``gamma`` and ``mean_forgetting`` (they warn;
+            removed in the next release).
 
     Keys read (``tensor_keys``, :class:`~torchrl_nsg.objectives.common.StreamingLoss`):
     ``observation``, ``action``, ``reward``, ``next_observation`` (``done`` and ``terminated``
@@ -95,7 +101,7 @@ class GPOMDPLoss(StreamingLoss):
         >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
         >>> _ = torch.manual_seed(0)
         >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
-        >>> loss = GPOMDPLoss(policy, beta=0.9)  # value baseline: an LSTD(0) critic
+        >>> loss = GPOMDPLoss(policy, gamma=0.9)  # value baseline: an LSTD(0) critic
         >>> out = loss(td)
         >>> out["gradient_estimate"].shape, round(out["loss_actor"].item(), 4)
         (torch.Size([3, 2]), -0.2769)
@@ -113,34 +119,43 @@ class GPOMDPLoss(StreamingLoss):
         actor_network: ScorePolicy,
         value_critic: LinearValueCritic | None = None,
         *,
-        beta: float = 0.9,
+        gamma: float = 0.9,
         baseline: str | None = "value",
-        forgetting: float = 1.0,
+        mean_forgetting: float = 1.0,
         update: bool = True,
+        beta: float | object = UNSET,
+        forgetting: float | object = UNSET,
     ) -> None:
         super().__init__()
+        owner = type(self).__name__
+        gamma = renamed(owner, "beta", "gamma", beta, gamma, 0.9)
+        mean_forgetting = renamed(
+            owner, "forgetting", "mean_forgetting", forgetting, mean_forgetting, 1.0
+        )
         if baseline not in BASELINES:
             raise ValueError(f"baseline: must be one of {list(BASELINES)}, got {baseline!r}")
-        self.beta = check_in_range("beta", beta, 0.0, 1.0)
-        self.forgetting = check_in_range("forgetting", forgetting, 0.0, 1.0, low_inclusive=False)
+        self.gamma = check_in_range("gamma", gamma, 0.0, 1.0)
+        self.mean_forgetting = check_in_range(
+            "mean_forgetting", mean_forgetting, 0.0, 1.0, low_inclusive=False
+        )
         actor_network = as_score_policy(actor_network)
         pop = actor_network.population_shape
         if baseline is None:
             if value_critic is not None:
                 raise ValueError("value_critic: must be None with baseline=None")
         else:
-            if self.beta >= 1.0:
+            if self.gamma >= 1.0:
                 raise ValueError(
-                    f"beta: must be < 1 with a value baseline (the critic's gamma), got {beta!r}"
+                    f"gamma: must be < 1 with a value baseline (the critic's gamma), got {gamma!r}"
                 )
             value_critic = resolve_value_critic(
                 actor_network,
                 value_critic,
-                self.beta,
+                self.gamma,
                 lambda n, pop, dtype: LSTDLambdaValueCritic(
-                    n, gamma=self.beta, lam=0.0, solve="step", population_shape=pop, dtype=dtype
+                    n, gamma=self.gamma, lam=0.0, solve="step", population_shape=pop, dtype=dtype
                 ),
-                gamma_owner="beta (the TD-error baseline is unbiased only with the trace's "
+                gamma_owner="gamma (the TD-error baseline is unbiased only with the trace's "
                 "discount)",
             )
         self.actor_network = actor_network
@@ -196,15 +211,15 @@ class GPOMDPLoss(StreamingLoss):
 
     def prepare(self, chains: torch.Size) -> None:
         """Shape the trace for chains ``[*pop, *rest]`` (checked against the population) and
-        cache the critic and the no-op flags β = 1, ρ = 1 (once, not per step)."""
+        cache the critic and the no-op flags γ = 1, ρ = 1 (once, not per step)."""
         self._ensure_trace(chains)
         # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
         d = self.__dict__
         d["_critic"] = self.value_critic
         d["_npop"] = len(self.actor_network.population_shape)
         d["_nrest"] = len(chains) - d["_npop"]
-        d["_beta_mul"] = None if self.beta == 1.0 else self.beta
-        d["_rho_mul"] = None if self.forgetting == 1.0 else self.forgetting
+        d["_beta_mul"] = None if self.gamma == 1.0 else self.gamma
+        d["_rho_mul"] = None if self.mean_forgetting == 1.0 else self.mean_forgetting
 
     def step(self, transition: Transition) -> None:
         """Steps 1–3 of the module docstring (Baxter & Bartlett's GPOMDP, the comparator of

@@ -44,7 +44,7 @@ import math
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import UNSET, check_in_range, check_positive, renamed
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
@@ -75,11 +75,15 @@ class KondaActorCriticLoss(StreamingLoss):
             policies), ``solve="step"`` so every step's TD error uses the per-step V̂ whatever
             the slice length (O(e³) per step; e is small on the thesis's tasks).
         gamma: discount rate γ ∈ [0, 1).
-        lam: eligibility decay λ ∈ [0, 1] of the compatible critic's trace (Konda & Tsitsiklis
-            use TD(λ) critics, λ → 1 for small bias; the thesis's comparison uses 0).
-        forgetting: ρ ∈ [0, 1] of the statistics A, b, F̂, n (the thesis's β; 1 in fig 4.3).
+        lam_w: eligibility decay λ ∈ [0, 1] of the compatible critic's trace (NTD's λ_w;
+            Konda & Tsitsiklis use TD(λ) critics, λ → 1 for small bias; the thesis's comparison
+            uses 0).
+        beta: forgetting ρ ∈ [0, 1] of the statistics A, b, F̂, n (the thesis's β, NTD's
+            ``beta``; 1 in fig 4.3).
         ridge: ϱ ≥ 0 of the compatible solve ŵ = (A + ϱI)⁻¹b (see ``NTDLoss``).
         update: default of ``forward``'s ``update``.
+        lam, forgetting: deprecated aliases of ``lam_w`` and ``beta`` (they warn; removed in
+            the next release).
 
     Keys read (``tensor_keys``, :class:`~torchrl_nsg.objectives.common.StreamingLoss`):
     ``observation``, ``action``, ``reward``, ``next_observation``, ``done`` (optional: traces
@@ -116,15 +120,20 @@ class KondaActorCriticLoss(StreamingLoss):
         value_critic: LinearValueCritic | None = None,
         *,
         gamma: float = 0.9,
-        lam: float = 0.0,
-        forgetting: float = 1.0,
+        lam_w: float = 0.0,
+        beta: float = 1.0,
         ridge: float = 1e-8,
         update: bool = True,
+        lam: float | object = UNSET,
+        forgetting: float | object = UNSET,
     ) -> None:
         super().__init__()
+        owner = type(self).__name__
+        lam_w = renamed(owner, "lam", "lam_w", lam, lam_w, 0.0)
+        beta = renamed(owner, "forgetting", "beta", forgetting, beta, 1.0)
         gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
-        lam = check_in_range("lam", lam, 0.0, 1.0)
-        forgetting = check_in_range("forgetting", forgetting, 0.0, 1.0)
+        lam_w = check_in_range("lam_w", lam_w, 0.0, 1.0)
+        beta = check_in_range("beta", beta, 0.0, 1.0)
         ridge = check_positive("ridge", ridge, allow_zero=True)
         actor_network = as_score_policy(actor_network)
         pop = actor_network.population_shape
@@ -141,14 +150,14 @@ class KondaActorCriticLoss(StreamingLoss):
             actor_network,
             value_critic,
             gamma=gamma,
-            lam_w=lam,
-            beta=forgetting,
+            lam_w=lam_w,
+            beta=beta,
             iota=0.0,
             estimator="least_squares",
             ridge=ridge,
         )
         self.actor_network = actor_network
-        self.gamma, self.lam, self.forgetting, self.ridge = gamma, lam, forgetting, ridge
+        self.gamma, self.lam_w, self.beta, self.ridge = gamma, lam_w, beta, ridge
         self.update_default = bool(update)
         self._reference: ExactReference | None = None
         d, dtype = actor_network.n_params, actor_network.theta.dtype
@@ -191,7 +200,7 @@ class KondaActorCriticLoss(StreamingLoss):
         d["_ntd"] = ntd
         d["_npop"] = len(self.actor_network.population_shape)
         d["_nrest"] = len(chains) - d["_npop"]
-        d["_rho_mul"] = None if self.forgetting == 1.0 else self.forgetting
+        d["_rho_mul"] = None if self.beta == 1.0 else self.beta
 
     def step(self, transition: Transition) -> torch.Tensor:
         """One transition of every chain: the compatible fit's recursion — NTD's
