@@ -154,3 +154,106 @@ def test_lr_sweep_rows_are_held_out_runs():
     assert mine["success_rate"] == s["success_rate"]
     # one population vs a separate run: same arithmetic per learner, rounding-level differences
     assert mine["final_normalized_mean"] == pytest.approx(norm[-1].mean().item(), rel=1e-10)
+
+
+# ----- faults: kill and resume, a concurrent run, a rerun with another config ----------------
+_LONG = (
+    "~envs.kakade_two_state",
+    "envs.random10.steps=150",
+    "envs.random10.population=8",
+    "checkpoint_every=10",
+    "plot=false",
+    "logger.backend=none",
+)
+
+
+def _outputs(d: Path) -> tuple[str, dict]:
+    summary = json.loads((d / "summary.json").read_text())
+    for algos in summary.values():
+        for s in algos.values():
+            s.pop("wall_time_s")  # the resumed run's wall time is its own
+    return (d / "metrics.csv").read_text(), summary
+
+
+def test_main_job_killed_then_rerun_resumes_to_the_uninterrupted_result(tmp_path):
+    """``kill -9`` in the middle of the second pair: no output is left half-written (they are
+    written once, at the end), and rerunning the same command resumes from the checkpoints to
+    the uninterrupted run's outputs byte for byte (the exact learners are deterministic)."""
+    import signal
+    import time
+
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    whole.mkdir()
+    killed.mkdir()
+    assert _run(whole, *_LONG).returncode == 0
+    cmd = [
+        sys.executable,
+        str(ROOT / "trainers" / "train.py"),
+        f"hydra.run.dir={killed}",
+        "progress=false",
+        *_LONG,
+    ]
+    proc = subprocess.Popen(cmd, cwd=killed, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    mark = killed / "checkpoints" / "random10__kakade_npg.pt"  # the 2nd pair is under way
+    try:
+        deadline = time.monotonic() + 240
+        while not mark.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+        proc.stderr.close()
+    assert not (killed / "metrics.csv").exists() and not (killed / "summary.json").exists()
+    assert not list(killed.glob("**/*.tmp*"))  # no temporary file survives a kill either
+    again = _run(killed, *_LONG)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert _outputs(killed) == _outputs(whole)
+
+
+def test_main_job_refuses_a_directory_another_job_holds(tmp_path):
+    """A second job in a run directory that a running job holds (its lock) exits 2 before any
+    work; here the holder is this test process, holding the directory's lock."""
+    from torchrl_nsg._io import RunLock
+
+    lock = RunLock(tmp_path).acquire()
+    try:
+        proc = _run(tmp_path, "envs.kakade_two_state.steps=5", "envs.random10.steps=5")
+    finally:
+        lock.release()
+    assert proc.returncode == 2 and "config error: out_dir" in proc.stderr
+    assert not (tmp_path / "run.json").exists() and not (tmp_path / "checkpoints").exists()
+
+
+def test_main_job_rerun_with_another_config_is_refused(tmp_path):
+    small = ("envs.kakade_two_state.steps=5", "envs.random10.steps=5", "plot=false")
+    assert _run(tmp_path, *small).returncode == 0
+    before = (tmp_path / "metrics.csv").read_bytes()
+    proc = _run(tmp_path, *small, "algos.nsg.lr=0.5")
+    assert proc.returncode == 2 and "config error: out_dir" in proc.stderr
+    assert (tmp_path / "metrics.csv").read_bytes() == before
+    # the same config again resumes from the finished checkpoints: the same outputs
+    assert _run(tmp_path, *small).returncode == 0
+    assert (tmp_path / "metrics.csv").read_bytes() == before
+
+
+def test_main_job_sweep_writes_its_table(tmp_path):
+    proc = _run(
+        tmp_path,
+        "envs.random10.steps=5",
+        "envs.random10.population=4",
+        "envs.random10.n_states=3",
+        "sweep_lrs=[0.1,1]",
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = (tmp_path / "sweep.csv").read_text().splitlines()
+    assert (
+        lines[0] == "env,algo,lr,success_rate,steps_to_success_median,final_normalized_mean,chosen"
+    )
+    rows = [r.split(",") for r in lines[1:]]
+    assert len(rows) == 3 * 2  # random10 only (kakade_two_state is not generated) x 3 algos x 2 α
+    for algo in ("pg", "kakade_npg", "nsg"):
+        assert sum(int(r[-1]) for r in rows if r[1] == algo) == 1  # one chosen α per algo

@@ -130,3 +130,38 @@ def test_renamed_experiment_modules_keep_a_deprecated_alias(old, new, name):
         mod = importlib.import_module(f"torchrl_nsg.experiments.{old}")
     target = importlib.import_module(f"torchrl_nsg.experiments.{new}")
     assert getattr(mod, name) is getattr(target, name)
+
+
+def test_figure_entry_point_logs_its_summary_through_the_logger(tmp_path) -> None:
+    """Every entry point takes ``logger.backend`` (torchrl's ``get_logger``); a figure logs
+    each number of its summary as a scalar: the CSV logger's file holds the summary's value."""
+    cmd = [
+        sys.executable,
+        str(ROOT / "trainers" / "fig5_1.py"),
+        f"hydra.run.dir={tmp_path}",
+        "n_centres=2",
+        "n_shade=5",
+        "plot=false",
+        "logger.backend=csv",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    logged = sorted((tmp_path / "logs" / "fig5_1" / "scalars").rglob("*.csv"))
+    assert logged, "no scalar was logged"
+
+    def leaves(node, path):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                yield from leaves(v, [*path, k])
+        elif isinstance(node, (int, float)) and not isinstance(node, bool):
+            yield path, float(node)
+
+    numbers = dict((tuple(p), v) for p, v in leaves(summary, []))
+    assert len(logged) == len(numbers)
+    for f in logged:
+        key = f.relative_to(tmp_path / "logs" / "fig5_1" / "scalars" / "summary").with_suffix("")
+        step, value = f.read_text().strip().split(",")
+        assert int(step) == 0 and float(value) == numbers[key.parts]
+    bad = subprocess.run([*cmd[:-1], "logger.backend=stdout"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "logger.backend" in bad.stderr

@@ -8,6 +8,7 @@ unknown key fails at composition. :func:`to_config` then builds the dataclasses,
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import typing
 from dataclasses import dataclass, field
 
@@ -16,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 
 __all__ = [
+    "LOGGER_BACKENDS",
     "AlgoConfig",
     "EnvConfig",
     "LoggerConfig",
@@ -29,7 +31,15 @@ __all__ = [
 ENV_NAMES = ("kakade_two_state", "three_state", "torus", "random_mdp", "gamma_trap_three_state")
 METRIC_NAMES = ("identity", "kakade", "nsg", "newton")
 STEP_RULE_NAMES = ("fixed", "metric_length")
-LOGGER_NAMES = ("csv", "none")
+#: logger backend (``torchrl.record.loggers.get_logger``) -> the package it needs beyond torchrl.
+LOGGER_BACKENDS: dict[str, str | None] = {
+    "csv": None,
+    "tensorboard": "tensorboard",
+    "wandb": "wandb",
+    "mlflow": "mlflow",
+    "none": None,
+}
+LOGGER_NAMES = tuple(LOGGER_BACKENDS)
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -84,13 +94,25 @@ class AlgoConfig:
 
 @dataclass
 class LoggerConfig:
-    """``csv`` writes TorchRL's CSVLogger scalars under ``<run dir>/logs``; ``none`` disables it."""
+    """Scalars through ``torchrl.record.loggers.get_logger`` under ``<run dir>/logs`` (every
+    entry point: the main job and deep-gym log their curves, the figures their summary).
+    ``tensorboard``, ``wandb`` and ``mlflow`` need their package (the ``loggers`` extra);
+    ``none`` disables logging. The backend is checked before any work."""
 
     backend: str = "csv"
+    #: log every this many updates (the main job) or collected batches (deep-gym).
     log_every: int = 10
+    #: wandb without a network (``WandbLogger(offline=True)``).
+    offline: bool = True
 
     def __post_init__(self) -> None:
         _check_choice("logger.backend", self.backend, LOGGER_NAMES)
+        pkg = LOGGER_BACKENDS[self.backend]
+        if pkg is not None and importlib.util.find_spec(pkg) is None:
+            raise ValueError(
+                f"logger.backend: {self.backend!r} needs the {pkg!r} package, which is not "
+                f"installed (pip install {pkg}), or choose 'csv' or 'none'"
+            )
         check_int("logger.log_every", self.log_every, 1)
 
 
@@ -107,7 +129,10 @@ class TrainConfig:
     #: torch intra-op threads (0: leave torch's default). One thread is fastest for the small
     #: per-learner tensors of finite MDPs; raise it for populations of large MDPs.
     threads: int = 1
+    #: checkpoint every this many steps of a pair (0: only when the pair ends); a rerun in the
+    #: same run directory resumes from the checkpoints (``resume=false``: start afresh).
     checkpoint_every: int = 0
+    resume: bool = True
     #: step-size sweep (``trainers/train.py sweep_lrs=[...]``): instead of the comparison, every
     #: algo runs with every α of the grid on the randomly generated envs drawn with
     #: ``seed + sweep_seed_offset`` (held out from the comparison's MDPs); the table and the

@@ -5,7 +5,10 @@
     python trainers/train.py env@envs.torus=torus  # add an env
     python trainers/train.py 'sweep_lrs=[0.03,0.1,0.3,1,3,10,30]'   # the step-size sweep
 
-Every algo in ``algos`` runs on every env in ``envs``; outputs go to Hydra's run directory.
+Every algo in ``algos`` runs on every env in ``envs``; outputs go to Hydra's run directory,
+which this run claims first (writable, not held by another running job, not holding another
+config's outputs). Each (env, algo) pair checkpoints there (``checkpoint_every``), so rerunning
+the same command after a kill resumes; the CSV, JSON and PNG are written atomically at the end.
 """
 
 from __future__ import annotations
@@ -28,25 +31,31 @@ def main(cfg: DictConfig) -> None:
     except ValueError as err:
         print(f"config error: {err}", file=sys.stderr)
         sys.exit(2)
+    from torchrl_nsg.experiments.entry import claim_run_dir
     from torchrl_nsg.experiments.metric_comparison import (
         choose_lrs,
         format_sweep,
         format_table,
-        lr_sweep,
         run,
+        write_sweep,
     )
 
     out_dir = HydraConfig.get().runtime.output_dir
-    if config.sweep_lrs:
-        import torch
-
-        if config.threads:
-            torch.set_num_threads(config.threads)
-        rows = lr_sweep(config)
-        print(format_sweep(rows, choose_lrs(rows)))
-        print("\n* the chosen step size per algo (largest success, then fewest median steps)")
-        return
-    summary = run(config, out_dir)
+    try:
+        lock = claim_run_dir(out_dir, "train", config)
+    except ValueError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        sys.exit(2)
+    try:
+        if config.sweep_lrs:
+            rows = write_sweep(config, out_dir)
+            print(format_sweep(rows, choose_lrs(rows)))
+            print("\n* the chosen step size per algo (largest success, then fewest median steps)")
+            print(f"sweep.csv in {out_dir}")
+            return
+        summary = run(config, out_dir)
+    finally:
+        lock.release()
     print(format_table(summary))
     print(f"\nmetrics.csv, summary.json, learning_curves.png in {out_dir}")
 

@@ -32,6 +32,8 @@ __all__ = [
     "checkpoints",
     "env_slices",
     "first_crossing",
+    "log_summary",
+    "make_logger",
     "plateau_extent",
     "record_grid",
     "run_hash",
@@ -228,10 +230,10 @@ def checkpoints(steps: int, n: int) -> list[int]:
     return sorted(pts | {steps})
 
 
-#: config fields that change neither a run's numbers nor its outputs' meaning (display,
+#: config fields that change neither a run's numbers nor its outputs' meaning (display, logging,
 #: checkpoint cadence) or that only extend it (``steps``, ``episodes``: the figures' own
 #: checkpoints refuse a shorter rerun).
-NOT_HASHED = ("progress", "plot", "resume", "checkpoint_every", "steps", "episodes")
+NOT_HASHED = ("progress", "plot", "resume", "checkpoint_every", "steps", "episodes", "logger")
 
 
 def run_hash(config: object) -> str:
@@ -242,6 +244,39 @@ def run_hash(config: object) -> str:
     if isinstance(config, dict):
         config = {k: v for k, v in config.items() if k not in NOT_HASHED}
     return config_hash(config)
+
+
+def make_logger(cfg: Any, out_dir: str | os.PathLike, exp_name: str):
+    """The run's ``torchrl.record.loggers`` logger for a :class:`~torchrl_nsg.config.LoggerConfig`
+    (``get_logger(backend, <out_dir>/logs, exp_name)``; wandb offline unless configured), or
+    ``None`` for ``backend="none"``."""
+    if cfg.backend == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    kwargs: dict[str, Any] = {}
+    if cfg.backend == "wandb":
+        kwargs["wandb_kwargs"] = {"offline": cfg.offline, "project": "torchrl_nsg"}
+    return get_logger(cfg.backend, str(Path(out_dir) / "logs"), exp_name, **kwargs)
+
+
+def log_summary(logger: Any, summary: Any, prefix: str = "summary") -> int:
+    """Log every finite number of a (nested) summary as a scalar at step 0, under its path
+    joined by ``/`` (``summary/random10/nsg/success_rate``); returns how many were logged."""
+    n = 0
+
+    def walk(node: Any, path: str) -> None:
+        nonlocal n
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{path}/{k}")
+        elif isinstance(node, (int, float)) and not isinstance(node, bool):
+            if math.isfinite(node):
+                logger.log_scalar(path, float(node), step=0)
+                n += 1
+
+    walk(summary, prefix)
+    return n
 
 
 def write_csv(path: str | os.PathLike, header: Sequence[str], rows: Sequence[Sequence]) -> None:

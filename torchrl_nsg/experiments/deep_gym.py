@@ -94,7 +94,6 @@ algorithm, lr, seed, frames to threshold, final return, wall and CPU time), ``su
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import time
 from collections.abc import Callable
@@ -106,11 +105,17 @@ import torch
 from torch import nn
 
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
-from torchrl_nsg.experiments._common import save_figure, threads, write_csv, write_json
+from torchrl_nsg.config import LoggerConfig
+from torchrl_nsg.experiments._common import (
+    make_logger,
+    save_figure,
+    threads,
+    write_csv,
+    write_json,
+)
 
 __all__ = [
     "ALGORITHMS",
-    "LOGGER_BACKENDS",
     "Algorithm",
     "DeepAlgoConfig",
     "DeepGymConfig",
@@ -133,15 +138,6 @@ __all__ = [
     "sweep_score",
     "train_one",
 ]
-
-#: logger backend -> the package it needs (``None``: none beyond torchrl).
-LOGGER_BACKENDS: dict[str, str | None] = {
-    "csv": None,
-    "tensorboard": "tensorboard",
-    "wandb": "wandb",
-    "mlflow": "mlflow",
-    "none": None,
-}
 
 
 # ----- config ------------------------------------------------------------------------------------
@@ -326,26 +322,10 @@ class SweepConfig:
         check_in_range("sweep.frames_fraction", self.frames_fraction, 0.0, 1.0, low_inclusive=False)
 
 
-@dataclass
-class DeepGymLoggerConfig:
-    """Scalars through ``torchrl.record.loggers.get_logger`` under ``<run dir>/logs``;
-    ``tensorboard``, ``wandb`` and ``mlflow`` need their package (``none``: no logger)."""
-
-    backend: str = "csv"
-    #: log the training scalars every this many collected batches.
-    log_every: int = 1
-    #: wandb without a network (``WandbLogger(offline=True)``).
-    offline: bool = True
-
-    def __post_init__(self) -> None:
-        _check_choice("logger.backend", self.backend, LOGGER_BACKENDS)
-        pkg = LOGGER_BACKENDS[self.backend]
-        if pkg is not None and importlib.util.find_spec(pkg) is None:
-            raise ValueError(
-                f"logger.backend: {self.backend!r} needs the {pkg!r} package, which is not "
-                f"installed (pip install {pkg}), or choose 'csv' or 'none'"
-            )
-        check_int("logger.log_every", self.log_every, 1)
+def DeepGymLoggerConfig(**kwargs) -> LoggerConfig:
+    """Deep-gym's logger config: the shared :class:`~torchrl_nsg.config.LoggerConfig`, logging
+    every collected batch by default."""
+    return LoggerConfig(**{"log_every": 1, **kwargs})
 
 
 @dataclass
@@ -355,7 +335,7 @@ class DeepGymConfig:
     envs: dict[str, GymTaskConfig] = field(default_factory=dict)
     algos: dict[str, DeepAlgoConfig] = field(default_factory=dict)
     sweep: SweepConfig = field(default_factory=SweepConfig)
-    logger: DeepGymLoggerConfig = field(default_factory=DeepGymLoggerConfig)
+    logger: LoggerConfig = field(default_factory=DeepGymLoggerConfig)
     #: episodes averaged into one point of a curve, the threshold test and the final return.
     window: int = 10
     #: grid points of the learning curves.
@@ -792,17 +772,6 @@ def _mean_se(x: list[float]) -> tuple[float, float]:
 
 
 # ----- the benchmark -----------------------------------------------------------------------------
-def _logger(cfg: DeepGymConfig, out_dir: Path):
-    if cfg.logger.backend == "none":
-        return None
-    from torchrl.record.loggers import get_logger
-
-    kwargs = {}
-    if cfg.logger.backend == "wandb":
-        kwargs["wandb_kwargs"] = {"offline": cfg.logger.offline, "project": "torchrl_nsg"}
-    return get_logger(cfg.logger.backend, str(out_dir / "logs"), "deep_gym", **kwargs)
-
-
 def check_builds(cfg: DeepGymConfig) -> None:
     """Build every (env, algorithm) learner once before any run, so that a bad estimator
     option is refused (a ValueError naming ``algos.<name>.<field>``) before any work."""
@@ -908,7 +877,7 @@ def _table_entry(task: GymTaskConfig, acfg, lr: float, results: list, window: in
 
 def _run(cfg: DeepGymConfig, out: Path) -> dict:
     t0 = time.perf_counter()
-    logger = _logger(cfg, out)
+    logger = make_logger(cfg.logger, out, "deep_gym")
     summary: dict = {"window": cfg.window, "threads": cfg.threads, "sweep": {}, "table": {}}
     curves: dict[str, dict[str, torch.Tensor]] = {}
     grids: dict[str, torch.Tensor] = {}

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["claim_run_dir", "figure_main"]
+__all__ = ["claim_run_dir", "figure_main", "with_logger"]
 
 
 def claim_run_dir(out_dir: str | Path, name: str, config: object):
@@ -44,6 +44,24 @@ def claim_run_dir(out_dir: str | Path, name: str, config: object):
     return lock
 
 
+def with_logger(schema: type) -> type:
+    """``schema`` with a ``logger`` field (:class:`~torchrl_nsg.config.LoggerConfig`, default
+    csv) when it has none, so every entry point takes ``logger.backend=...`` (a subclass: the
+    figure's ``run`` sees its own schema's fields, and ``logger`` is not part of the run hash)."""
+    import dataclasses
+
+    from torchrl_nsg.config import LoggerConfig
+
+    if any(f.name == "logger" for f in dataclasses.fields(schema)):
+        return schema
+    return dataclasses.make_dataclass(
+        schema.__name__,
+        [("logger", LoggerConfig, dataclasses.field(default_factory=LoggerConfig))],
+        bases=(schema,),
+        namespace={"__doc__": schema.__doc__, "__module__": schema.__module__},
+    )
+
+
 def figure_main(
     name: str,
     schema: type,
@@ -55,15 +73,20 @@ def figure_main(
     """A Hydra main for ``<conf_dir>/<name>.yaml`` over the dataclass ``schema`` (stored in the
     ConfigStore as ``base_<schema_name>``, default ``base_<name>``; figures that share one
     schema share its name): the config is validated before any work (``config error:``
-    and exit code 2 on a bad key or value), then ``run(config, out_dir)`` writes ``outputs`` into
-    Hydra's run directory and its summary is printed."""
+    and exit code 2 on a bad key or value), the run directory is claimed
+    (:func:`claim_run_dir`), then ``run(config, out_dir)`` writes ``outputs`` into Hydra's run
+    directory, its summary is printed and, unless ``logger.backend=none``, its numbers are
+    logged as scalars (:func:`~torchrl_nsg.experiments._common.log_summary`; a schema without
+    a ``logger`` field gets one, :func:`with_logger`)."""
     import hydra
     from hydra.core.config_store import ConfigStore
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import DictConfig
 
     from torchrl_nsg.config import to_dataclass
+    from torchrl_nsg.experiments._common import log_summary, make_logger
 
+    schema = with_logger(schema)
     ConfigStore.instance().store(name=f"base_{schema_name or name}", node=schema)
 
     @hydra.main(version_base=None, config_path=str(Path(conf_dir).resolve()), config_name=name)
@@ -81,6 +104,9 @@ def figure_main(
             sys.exit(2)
         try:
             summary = run(config, out_dir)
+            logger = make_logger(config.logger, out_dir, name)
+            if logger is not None:
+                log_summary(logger, summary)
         finally:
             lock.release()
         print(json.dumps(summary, indent=2))

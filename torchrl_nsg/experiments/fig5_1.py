@@ -12,8 +12,6 @@ grid.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +21,7 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.exact import analyze
+from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 
 __all__ = ["Fig51Config", "metric_ellipses", "run"]
@@ -123,11 +122,12 @@ def run(cfg: Fig51Config, out_dir: str | Path) -> dict:
                     f"{cos[i]:.6f}",
                 ]
             )
-    with open(out_dir / "fig5_1.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["metric", "theta1", "theta2", "eig_min", "eig_max", "abs_cos_minor_axis"])
-        writer.writerows(rows)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_csv(
+        out_dir / "fig5_1.csv",
+        ["metric", "theta1", "theta2", "eig_min", "eig_max", "abs_cos_minor_axis"],
+        rows,
+    )
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, centres, out_dir / "fig5_1.png")
     return summary
@@ -167,5 +167,4 @@ def _plot(cfg: Fig51Config, centres: torch.Tensor, path: Path) -> None:
         ax.set_xlabel(r"$\theta_1$")
         ax.set_ylabel(r"$\theta_2$")
     fig.colorbar(im, ax=axes[0].tolist(), label=r"$\ln d(1)/d(2)$", shrink=0.85)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

@@ -45,8 +45,6 @@ NSG − Kakade difference per |S|, one column per variant), ``fig5_5.png`` (mean
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -56,7 +54,7 @@ import torch
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments._common import plateau_extent
+from torchrl_nsg.experiments._common import plateau_extent, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
@@ -585,13 +583,14 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
             "wall_time_s": time.perf_counter() - t0,
         }
     if sweep_rows:
-        with open(out_dir / "sweep.csv", "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(_SWEEP_KEYS)
-            for r in sweep_rows:
-                w.writerow(
-                    [r[k] if not isinstance(r[k], float) else f"{r[k]:.6g}" for k in _SWEEP_KEYS]
-                )
+        write_csv(
+            out_dir / "sweep.csv",
+            _SWEEP_KEYS,
+            [
+                [r[k] if not isinstance(r[k], float) else f"{r[k]:.6g}" for k in _SWEEP_KEYS]
+                for r in sweep_rows
+            ],
+        )
     if cfg.run_study:
         tables = {}
         for v in variants:
@@ -622,59 +621,63 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
         summary["study"] = primary["study"]
         summary["lr"] = primary["lr"]
         summary["study_wall_time_s"] = sum(e["wall_time_s"] for e in summary["variants"].values())
-        with open(out_dir / "fig5_4_5.csv", "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(
-                [
-                    "variant",
-                    "n_states",
-                    "metric",
-                    "lr",
-                    "steps",
-                    "success_rate",
-                    "success_se",
-                    "pe_mean",
-                    "pe_se",
-                    "final_reward_mean",
-                    "rejected_steps",
-                    "diverged",
-                    "wall_time_s",
-                ]
-            )
-            for v, table in tables.items():
-                for S in cfg.sizes:
-                    for m in cfg.metrics:
-                        r = table[S][m]
-                        w.writerow(
-                            [
-                                v,
-                                S,
-                                m,
-                                f"{r['lr']:g}",
-                                summary["variants"][v]["steps"],
-                                f"{r['success_rate']:.6g}",
-                                f"{r['success_se']:.4g}",
-                                f"{r['pe_mean']:.6g}",
-                                f"{r['pe_se']:.4g}",
-                                f"{r['final_reward_mean']:.6g}",
-                                r["rejected_steps"],
-                                r["diverged"],
-                                f"{r['wall_time_s']:.3f}",
-                            ]
-                        )
+        rows = []
+        for v, table in tables.items():
+            for S in cfg.sizes:
+                for m in cfg.metrics:
+                    r = table[S][m]
+                    rows.append(
+                        [
+                            v,
+                            S,
+                            m,
+                            f"{r['lr']:g}",
+                            summary["variants"][v]["steps"],
+                            f"{r['success_rate']:.6g}",
+                            f"{r['success_se']:.4g}",
+                            f"{r['pe_mean']:.6g}",
+                            f"{r['pe_se']:.4g}",
+                            f"{r['final_reward_mean']:.6g}",
+                            r["rejected_steps"],
+                            r["diverged"],
+                            f"{r['wall_time_s']:.3f}",
+                        ]
+                    )
+        write_csv(
+            out_dir / "fig5_4_5.csv",
+            [
+                "variant",
+                "n_states",
+                "metric",
+                "lr",
+                "steps",
+                "success_rate",
+                "success_se",
+                "pe_mean",
+                "pe_se",
+                "final_reward_mean",
+                "rejected_steps",
+                "diverged",
+                "wall_time_s",
+            ],
+            rows,
+        )
         ex = examples(cfg, primary["lr"])
-        with open(out_dir / "fig5_3.csv", "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(["metric", "episode", "step", "average_reward"])
-            for m, curve in ex.items():
-                for e in range(curve.shape[1]):
-                    for t in range(curve.shape[0]):
-                        w.writerow([m, e, t, f"{curve[t, e]:.8g}"])
+        write_csv(
+            out_dir / "fig5_3.csv",
+            ["metric", "episode", "step", "average_reward"],
+            [
+                [m, e, t, f"{curve[t, e]:.8g}"]
+                for m, curve in ex.items()
+                for e in range(curve.shape[1])
+                for t in range(curve.shape[0])
+            ],
+        )
         summary["examples_final_reward"] = {m: c[-1].tolist() for m, c in ex.items()}
         if cfg.plot:
             _plot(cfg, summary, tables, ex, out_dir)
     summary["total_wall_time_s"] = time.perf_counter() - t_all
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_json(out_dir / "summary.json", summary)
     return summary
 
 
@@ -707,8 +710,7 @@ def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path
         f"{cfg.example_theta0} θ0, {cfg.protocol} protocol"
     )
     fig.tight_layout()
-    fig.savefig(out_dir / "fig5_3.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out_dir / "fig5_3.png")
     V = len(tables)
     paired = "nsg" in cfg.metrics and "kakade" in cfg.metrics
     rows = 2 if paired else 1
@@ -751,8 +753,7 @@ def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path
             ax.set_ylabel("paired success NSG − Kakade")
     fig.suptitle(f"fig 5.4: {cfg.n_mdps} MDPs per size (± standard errors)")
     fig.tight_layout()
-    fig.savefig(out_dir / "fig5_4.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out_dir / "fig5_4.png")
     fig, axes = plt.subplots(1, V, figsize=(5.2 * V, 3.8), squeeze=False)
     for j, (v, table) in enumerate(tables.items()):
         ax = axes[0][j]
@@ -766,5 +767,4 @@ def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path
         ax.legend(fontsize=8)
     fig.suptitle(f"fig 5.5: {cfg.n_mdps} MDPs per size (± standard errors)")
     fig.tight_layout()
-    fig.savefig(out_dir / "fig5_5.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out_dir / "fig5_5.png")

@@ -15,14 +15,14 @@ The exact-R line search of :class:`ExactMetricLoss` (on by default) keeps the la
 
 Writes into ``out_dir``:
 ``metrics.csv`` (population statistics per recorded step), ``summary.json`` (headline numbers),
-``learning_curves.png`` and TorchRL CSVLogger scalars under ``logs/``.
+``learning_curves.png`` (each written atomically, once, at the end), the per-pair checkpoints
+under ``checkpoints/`` (:func:`run`: a rerun resumes from them) and the logger's scalars under
+``logs/`` (``logger.backend``); the step-size sweep writes ``sweep.csv``.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -31,7 +31,13 @@ import torch
 from torchrl_nsg.config import AlgoConfig, EnvConfig, TrainConfig
 from torchrl_nsg.envs.generators import FiniteMDP, make_mdp
 from torchrl_nsg.exact import reward_range
-from torchrl_nsg.experiments._common import plateau_extent
+from torchrl_nsg.experiments._common import (
+    make_logger,
+    plateau_extent,
+    save_figure,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 from torchrl_nsg.training import PopulationSGD, train_online
@@ -43,6 +49,7 @@ __all__ = [
     "format_table",
     "lr_sweep",
     "run",
+    "write_sweep",
 ]
 
 #: envs drawn from a generator (a held-out seed gives new MDPs): the step-size sweep runs on these
@@ -80,7 +87,17 @@ def _steps_to(normalized: torch.Tensor, steps: torch.Tensor, threshold: float) -
     return torch.where(first >= 0, out, torch.nan)
 
 
-def run_pair(env: EnvConfig, algo: AlgoConfig, cfg: TrainConfig, logger=None, tag: str = ""):
+def run_pair(
+    env: EnvConfig,
+    algo: AlgoConfig,
+    cfg: TrainConfig,
+    logger=None,
+    tag: str = "",
+    checkpoint_path: str | Path | None = None,
+):
+    """One (env, algo) population through :func:`~torchrl_nsg.training.train_online`; with
+    ``checkpoint_path`` it checkpoints every ``cfg.checkpoint_every`` steps (and at the end),
+    bound to the pair's config, and resumes from there (``cfg.resume``)."""
     mdp, theta0, (lo, hi) = build_population(env)
     policy = SigmoidPolicy(mdp.n_features, population_shape=(env.population,), theta0=theta0)
     loss = ExactMetricLoss(
@@ -105,6 +122,10 @@ def run_pair(env: EnvConfig, algo: AlgoConfig, cfg: TrainConfig, logger=None, ta
         log_prefix=f"{tag}/",
         progress=cfg.progress,
         desc=tag,
+        checkpoint_path=checkpoint_path,
+        checkpoint_every=cfg.checkpoint_every,
+        config={"env": env, "algo": algo, "record_every": cfg.record_every},  # binds the file
+        resume=cfg.resume,
     )
     wall = time.perf_counter() - t0
     R = hist["average_reward"]  # [K, N]
@@ -186,60 +207,63 @@ def _plot(curves: dict, path: Path) -> None:
         ax.set_xlim(left=0)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
+
+
+METRICS_HEADER = (
+    "env",
+    "algo",
+    "step",
+    "reward_mean",
+    "normalized_mean",
+    "normalized_q10",
+    "normalized_q90",
+    "success_rate",
+)
 
 
 def run(cfg: TrainConfig, out_dir: str | Path) -> dict:
-    """Run every (env, algo) pair; write the outputs into ``out_dir``; return the summary."""
+    """Run every (env, algo) pair; write the outputs into ``out_dir``; return the summary.
+
+    Each pair checkpoints to ``<out_dir>/checkpoints/<env>__<algo>.pt`` (every
+    ``cfg.checkpoint_every`` steps, and when it ends), so a killed run, rerun in the same
+    directory, resumes where it stopped: finished pairs are read back, the interrupted one goes
+    on from its last checkpoint (the same numbers as an uninterrupted run; ``wall_time_s`` is
+    the resumed part's). The outputs are written once, at the end, each atomically."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    logger = None
-    if cfg.logger.backend == "csv":
-        from torchrl.record.loggers import CSVLogger
-
-        logger = CSVLogger(exp_name="exact_metrics", log_dir=str(out_dir / "logs"))
+    logger = make_logger(cfg.logger, out_dir, "metric_comparison")
     summary: dict = {}
     curves: dict = {}
-    with open(out_dir / "metrics.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(
-            [
-                "env",
-                "algo",
-                "step",
-                "reward_mean",
-                "normalized_mean",
-                "normalized_q10",
-                "normalized_q90",
-                "success_rate",
-            ]
-        )
-        for env_name, env in cfg.envs.items():
-            summary[env_name], curves[env_name] = {}, {}
-            for algo_name, algo in cfg.algos.items():
-                label = algo.label or algo_name
-                steps, norm, R, s = run_pair(env, algo, cfg, logger, f"{env_name}/{label}")
-                summary[env_name][label] = s
-                curves[env_name][label] = (steps, norm)
-                q10, q90 = norm.quantile(0.1, dim=-1), norm.quantile(0.9, dim=-1)
-                succ = (norm > env.success_threshold).double().mean(-1)
-                for k in range(len(steps)):
-                    writer.writerow(
-                        [
-                            env_name,
-                            label,
-                            int(steps[k]),
-                            f"{R[k].mean():.8g}",
-                            f"{norm[k].mean():.8g}",
-                            f"{q10[k]:.8g}",
-                            f"{q90[k]:.8g}",
-                            f"{succ[k]:.4g}",
-                        ]
-                    )
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    rows: list[list] = []
+    for env_name, env in cfg.envs.items():
+        summary[env_name], curves[env_name] = {}, {}
+        for algo_name, algo in cfg.algos.items():
+            label = algo.label or algo_name
+            ckpt = out_dir / "checkpoints" / f"{env_name}__{algo_name}.pt"
+            ckpt.parent.mkdir(exist_ok=True)
+            steps, norm, R, s = run_pair(env, algo, cfg, logger, f"{env_name}/{label}", ckpt)
+            summary[env_name][label] = s
+            curves[env_name][label] = (steps, norm)
+            q10, q90 = norm.quantile(0.1, dim=-1), norm.quantile(0.9, dim=-1)
+            succ = (norm > env.success_threshold).double().mean(-1)
+            for k in range(len(steps)):
+                rows.append(
+                    [
+                        env_name,
+                        label,
+                        int(steps[k]),
+                        f"{R[k].mean():.8g}",
+                        f"{norm[k].mean():.8g}",
+                        f"{q10[k]:.8g}",
+                        f"{q90[k]:.8g}",
+                        f"{succ[k]:.4g}",
+                    ]
+                )
+    write_csv(out_dir / "metrics.csv", METRICS_HEADER, rows)
+    write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(curves, out_dir / "learning_curves.png")
     return summary
@@ -295,6 +319,22 @@ def lr_sweep(cfg: TrainConfig) -> list[dict]:
                         "final_normalized_mean": norm[-1, k].mean().item(),
                     }
                 )
+    return rows
+
+
+def write_sweep(cfg: TrainConfig, out_dir: str | Path) -> list[dict]:
+    """:func:`lr_sweep` (with ``cfg.threads``), its rows written atomically to
+    ``<out_dir>/sweep.csv`` with the chosen α per algo marked (``chosen``); returns the rows."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    rows = lr_sweep(cfg)
+    choice = choose_lrs(rows)
+    keys = ("env", "algo", "lr", "success_rate", "steps_to_success_median", "final_normalized_mean")
+    write_csv(
+        Path(out_dir) / "sweep.csv",
+        (*keys, "chosen"),
+        [[r[k] for k in keys] + [int(choice.get(r["algo"]) == r["lr"])] for r in rows],
+    )
     return rows
 
 
