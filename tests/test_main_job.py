@@ -257,3 +257,34 @@ def test_main_job_sweep_writes_its_table(tmp_path):
     assert len(rows) == 3 * 2  # random10 only (kakade_two_state is not generated) x 3 algos x 2 α
     for algo in ("pg", "kakade_npg", "nsg"):
         assert sum(int(r[-1]) for r in rows if r[1] == algo) == 1  # one chosen α per algo
+
+
+def test_two_job_joblib_multirun_of_the_main_job(tmp_path):
+    """The shipped local launcher (``hydra/launcher=local``: hydra-joblib-launcher, 2 jobs in
+    parallel processes) runs a 2-point sweep of the main job, each job in its own directory
+    with its own config (two MDP seeds: different results)."""
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    cmd = [
+        sys.executable,
+        str(ROOT / "trainers" / "train.py"),
+        "-m",
+        "hydra/launcher=local",
+        f"hydra.sweep.dir={tmp_path}",
+        "envs.random10.seed=1,2",
+        "~envs.kakade_two_state",
+        "envs.random10.steps=5",
+        "envs.random10.population=4",
+        "plot=false",
+        "progress=false",
+        "logger.backend=none",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Joblib" in proc.stdout + proc.stderr  # the joblib launcher ran the jobs
+    runs = [json.loads((tmp_path / str(k) / "run.json").read_text()) for k in (0, 1)]
+    assert runs[0]["config_hash"] != runs[1]["config_hash"]
+    finals = [
+        json.loads((tmp_path / str(k) / "summary.json").read_text())["random10"]["nsg"]
+        for k in (0, 1)
+    ]
+    assert finals[0]["final_reward_mean"] != finals[1]["final_reward_mean"]

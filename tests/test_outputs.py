@@ -165,3 +165,23 @@ def test_figure_entry_point_logs_its_summary_through_the_logger(tmp_path) -> Non
         assert int(step) == 0 and float(value) == numbers[key.parts]
     bad = subprocess.run([*cmd[:-1], "logger.backend=stdout"], capture_output=True, text=True)
     assert bad.returncode == 2 and "logger.backend" in bad.stderr
+
+
+def test_tensorboard_backend_logs_the_same_scalars(tmp_path) -> None:
+    """``logger.backend=tensorboard`` (the ``loggers`` extra): the event file holds each logged
+    scalar (skipped where tensorboard is not installed)."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from torchrl_nsg.config import LoggerConfig
+    from torchrl_nsg.experiments._common import log_summary, make_logger
+
+    logger = make_logger(LoggerConfig(backend="tensorboard"), tmp_path, "demo")
+    n = log_summary(logger, {"a": {"b": 0.25, "flag": True, "nan": float("nan")}, "c": 3})
+    logger.experiment.flush()
+    assert n == 2  # booleans and non-finite numbers are not logged
+    (events,) = (tmp_path / "logs").rglob("events*")
+    acc = EventAccumulator(str(events))
+    acc.Reload()
+    assert sorted(acc.Tags()["scalars"]) == ["summary/a/b", "summary/c"]
+    assert acc.Scalars("summary/a/b")[0].value == 0.25
