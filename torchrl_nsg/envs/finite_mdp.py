@@ -24,6 +24,7 @@ from torchrl_nsg._validation import (
     check_action_tensor,
     check_distribution_tensor,
     check_features,
+    check_int,
     check_transition_tensor,
 )
 from torchrl_nsg.envs.generators import FiniteMDP
@@ -103,9 +104,7 @@ def check_mdp_tensors(
         raise ValueError(f"batch_size: expected a sequence of ints, got {batch_size!r}") from None
     if any(b < 1 for b in batch_size):
         raise ValueError(f"batch_size: sizes must be positive, got {tuple(batch_size)}")
-    if int(feature_ndim) != feature_ndim or int(feature_ndim) < 1:
-        raise ValueError(f"feature_ndim: must be a positive integer, got {feature_ndim!r}")
-    feature_ndim = int(feature_ndim)
+    feature_ndim = check_int("feature_ndim", feature_ndim, 1, strict=False)
 
     P = _as_tensor("P", P, device)
     R = _as_tensor("R", R, device)

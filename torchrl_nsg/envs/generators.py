@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 
 __all__ = [
     "FiniteMDP",
@@ -76,13 +76,7 @@ def _batch(batch_shape: Sequence[int] | int) -> tuple[int, ...]:
 
 
 def _check_states(n_states: int, minimum: int = 2) -> int:
-    try:
-        ok = int(n_states) == n_states and int(n_states) >= minimum
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"n_states: must be an integer >= {minimum}, got {n_states!r}")
-    return int(n_states)
+    return check_int("n_states", n_states, minimum, strict=False)
 
 
 def _check_q_range(q_range) -> tuple[float, float]:
@@ -190,14 +184,7 @@ def torus(
             ``q_range = (1, 1)`` with an even number of states (every move is ±1: periodic).
     """
     S = _check_states(n_states, 3)
-    n = S if n_features is None else n_features
-    try:
-        ok = int(n) == n and int(n) >= 1
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"n_features: must be a positive integer, got {n_features!r}")
-    n = int(n)
+    n = S if n_features is None else check_int("n_features", n_features, 1, strict=False)
     lo, hi = _check_q_range(q_range)
     if lo == 1.0 and S % 2 == 0:
         # q_s = 1 everywhere: every move is ±1, so the chain alternates between even and odd states

@@ -21,7 +21,7 @@ from tensordict.nn import InteractionType
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 
-from torchrl_nsg._validation import check_action_tensor
+from torchrl_nsg._validation import check_action_tensor, check_int
 from torchrl_nsg.modules.score_policy import ScorePolicy
 
 __all__ = ["FinitePolicy", "SigmoidPolicy", "SoftmaxPolicy"]
@@ -50,9 +50,7 @@ class FinitePolicy(ScorePolicy):
         log_prob_key: str = "action_log_prob",
     ) -> None:
         super().__init__()
-        if int(n_features) < 1:
-            raise ValueError(f"n_features: must be a positive integer, got {n_features!r}")
-        self.n_features = int(n_features)
+        self.n_features = check_int("n_features", n_features, 1, strict=False)
         self.population_shape = torch.Size(population_shape)
         if any(int(p) < 1 for p in self.population_shape):
             raise ValueError(

@@ -39,7 +39,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 
 __all__ = [
     "LSTDLambdaValueCritic",
@@ -115,8 +115,7 @@ class LinearValueCritic(nn.Module):
                 f"feature_map: expected a callable or None, got {type(feature_map).__name__}"
             )
         self.feature_map = feature_map
-        if isinstance(n_features, bool) or int(n_features) != n_features or int(n_features) < 1:
-            raise ValueError(f"n_features: must be a positive integer, got {n_features!r}")
+        check_int("n_features", n_features, 1, strict=False)
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype: expected a floating point torch.dtype, got {dtype!r}")
         self.n_features = int(n_features)

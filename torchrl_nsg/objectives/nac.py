@@ -163,7 +163,7 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_nsg._validation import check_in_range
+from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import adopt_saved_shapes
@@ -284,20 +284,11 @@ class NACLoss(StreamingLoss):
         self.lam = check_in_range("lam", lam, 0.0, 1.0)
         self.beta = check_in_range("beta", beta, 0.0, 1.0)
         if update_every is not None:
-            if (
-                isinstance(update_every, bool)
-                or not isinstance(update_every, int)
-                or update_every < 1
-            ):
-                raise ValueError(
-                    f"update_every: must be a positive integer or None, got {update_every!r}"
-                )
+            update_every = check_int("update_every", update_every, 1)
         elif not update_at_done:
             raise ValueError("update_every: None requires update_at_done=True (no update ever)")
         self.update_every = update_every
-        if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
-            raise ValueError(f"max_pending: must be a positive integer, got {max_pending!r}")
-        self.max_pending = max_pending
+        self.max_pending = check_int("max_pending", max_pending, 1)
         #: steps consumed but not yet folded into A, b (a plain int: no tensor sync per step).
         self._n_pending = 0
         self.update_at_done = bool(update_at_done)
