@@ -2,7 +2,7 @@
 
     python trainers/train.py                       # the default experiment (about a minute)
     python trainers/train.py envs.random10.population=900 algos.nsg.lr=0.05
-    python trainers/train.py env@envs.torus=torus  # add an env
+    python trainers/train.py +env@envs.torus=torus  # add an env
     python trainers/train.py 'sweep_lrs=[0.03,0.1,0.3,1,3,10,30]'   # the step-size sweep
 
 Every algo in ``algos`` runs on every env in ``envs``; outputs go to Hydra's run directory,
