@@ -58,3 +58,41 @@ def test_bad_arguments(kwargs, field):
     _, loss, opt = _make()
     with pytest.raises(ValueError, match=field):
         train_online(loss, opt, **kwargs)
+
+
+def test_run_online_stop_run_ends_the_run_where_a_shorter_run_ends():
+    """``on_step`` raising StopRun after step t: the run is the run of t + 1 steps (same θ, same
+    records, ``steps_run`` = t + 1), e.g. fig 3.4 stopping once every learner succeeded."""
+    from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+    from torchrl_nsg.modules import SigmoidPolicy
+    from torchrl_nsg.objectives import NTDLoss
+    from torchrl_nsg.training import StopRun, run_online
+
+    def run(steps, on_step=None):
+        mdp = kakade_two_state()
+        env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)
+        policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        loss = NTDLoss(policy, gamma=0.9, beta=0.99, alpha_w=0.05)
+        out = run_online(
+            env,
+            loss,
+            steps=steps,
+            lr=0.1,
+            generator=torch.Generator().manual_seed(1),
+            record={"theta": lambda: policy.theta},
+            record_every=4,
+            on_step=on_step,
+        )
+        return out, policy.theta.clone()
+
+    def stop_at_9(t, _tr):
+        if t == 9:
+            raise StopRun
+
+    stopped, theta_stopped = run(100, stop_at_9)
+    short, theta_short = run(10)
+    assert stopped["steps_run"] == short["steps_run"] == 10
+    assert stopped["step"].tolist() == short["step"].tolist() == [0, 4, 8, 10]
+    torch.testing.assert_close(stopped["theta"], short["theta"], rtol=0, atol=0)
+    torch.testing.assert_close(theta_stopped, theta_short, rtol=0, atol=0)
+    assert not theta_short.equal(kakade_two_state().theta0.expand(3, 2))  # θ moved

@@ -36,7 +36,7 @@ from torchrl_nsg._validation import check_int
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
-__all__ = ["PopulationSGD", "atomic_save", "run_online", "train_online"]
+__all__ = ["PopulationSGD", "StopRun", "atomic_save", "run_online", "train_online"]
 
 
 class PopulationSGD(torch.optim.Optimizer):
@@ -190,6 +190,13 @@ def train_online(
     return result
 
 
+class StopRun(Exception):
+    """Raised by a :func:`run_online` ``on_step`` hook to end the run after the current step
+    (e.g. fig 3.4: every learner has met the success criterion, or a wall-time limit); the run
+    then records and checkpoints as if ``steps`` were that step count, and its result's
+    ``"steps_run"`` says how many ran."""
+
+
 def _per_learner_rate(lr: float | torch.Tensor, theta: torch.Tensor, npop: int) -> torch.Tensor:
     """α ``[*pop, 1...]`` broadcasting against θ ``[*pop, d]``; refused unless finite, ≥ 0."""
     pop = theta.shape[:npop]
@@ -256,7 +263,8 @@ def run_online(
         progress, desc: a tqdm bar.
         on_step: optional ``fn(t, transition)`` called after step t's update (per-step
             bookkeeping of an experiment, e.g. Algorithm 3's hidden-unit criterion); it may
-            return a bool ``[*pop]`` mask of learners to stop for good (e.g. θ past a limit).
+            return a bool ``[*pop]`` mask of learners to stop for good (e.g. θ past a limit),
+            or raise :class:`StopRun` to end the whole run after step t.
 
         num_threads: torch's intra-op threads during the run, restored after (default 1: a
             step is a few dozen small ops, where more threads only add synchronization — on
@@ -280,8 +288,9 @@ def run_online(
     (NAC between its solves).
 
     Returns:
-        ``{"step": [K], name: [K, ...], "diverged": [*pop]}`` — ``diverged`` marks the learners
-        whose direction was ever not finite (they stopped at their last finite θ).
+        ``{"step": [K], name: [K, ...], "diverged": [*pop], "steps_run": int}`` — ``diverged``
+        marks the learners whose direction was ever not finite (they stopped at their last
+        finite θ); ``steps_run`` is ``steps`` unless ``on_step`` raised :class:`StopRun`.
 
     Examples:
         >>> import torch
@@ -466,8 +475,13 @@ def run_online(
                 theta.addcmul_(alpha, torch.where(ok, w, 0.0))
             else:  # e.g. an ActorScorePolicy: the direction goes to the actor's own parameters
                 apply(torch.where(ok, w, 0.0), alpha.reshape(policy.population_shape))
-            if on_step is not None and (stop := on_step(t, tr)) is not None:
-                alpha.mul_(~stop.reshape(alpha.shape))
+            if on_step is not None:
+                try:
+                    stop = on_step(t, tr)
+                except StopRun:
+                    stop, steps = None, t + 1  # ends the loop after this step's bookkeeping
+                if stop is not None:
+                    alpha.mul_(~stop.reshape(alpha.shape))
             if done is not None and bool(done.any()):
                 if t + 1 < steps:
                     nobs = env.reset_tensors(done)
@@ -478,6 +492,8 @@ def run_online(
                 bar.update(1)
             if checkpoint_every and (t + 1) % checkpoint_every == 0:
                 save(t + 1)
+            if t + 1 == steps:
+                break
         save(steps)
         if final_record and (not rec_steps or rec_steps[-1] != steps):
             keep(steps)
@@ -488,4 +504,5 @@ def run_online(
     result = {k: torch.stack(v) if v else torch.empty(0) for k, v in records.items()}
     result["step"] = torch.tensor(rec_steps)
     result["diverged"] = diverged
+    result["steps_run"] = steps
     return result

@@ -192,7 +192,10 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         wall = time.perf_counter() - t0
         n = cfg.n_runs
         for g, (v, _) in enumerate(group):
-            part = {k: x if k == "step" else x[..., g * n : (g + 1) * n] for k, x in res.items()}
+            part = {
+                k: x if k in ("step", "steps_run") else x[..., g * n : (g + 1) * n]
+                for k, x in res.items()
+            }
             part["theta"] = res["theta"][:, g * n : (g + 1) * n]
             populations[algo, v] = (part, wall)
     for algo, value, alpha in settings:

@@ -9,7 +9,9 @@ is π(self|s) = σ(θᵀφ(s)), θ ∈ Rⁿ. Meta-parameters (Table 3.3): NTD γ
 φ); NAC γ = .9, β = .999, α_θ = .001, λ = 0, ε = π/180
 (:class:`~torchrl_nsg.objectives.NACLoss`: LSTD-Q on [ψ; φ], minimum-norm pseudo-inverse with the
 relative singular-value cutoff 1e-10, an update candidate every step, Peters' angle criterion).
-Both learners update per step (T = 1), as in the thesis.
+Both learners update per step (T = 1), as in the thesis, on the per-step runner
+:func:`~torchrl_nsg.training.run_online` (the whole population stops once every run has
+succeeded: the ``on_step`` hook raises :class:`~torchrl_nsg.training.StopRun`).
 
 **NAC's solve** (``nac_basis``). The thesis's NAC solves the (d+e)×(d+e) = 2n×2n LSTD-Q system
 at every step: an SVD of a 200×200 matrix per step and run at n = 100 (~0.25 s per step for 30
@@ -82,6 +84,7 @@ from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import NACLoss, NTDLoss
+from torchrl_nsg.training import StopRun, run_online
 
 __all__ = [
     "ALGORITHMS",
@@ -227,66 +230,51 @@ def _loss(
 
 def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> dict:
     """Run the population ``features[N, 2, n]`` of ``algo`` for up to ``cfg.max_steps`` per-step
-    updates (stopping when every run has succeeded); NAC solves in the span of
-    :func:`nac_basis` when ``cfg.nac_basis``, else the full system.
+    updates on :func:`~torchrl_nsg.training.run_online` (stopping when every run has succeeded,
+    or at ``cfg.wall_limit_s``); NAC solves in the span of :func:`nac_basis` when
+    ``cfg.nac_basis``, else the full system. Actions are drawn with the global torch RNG seeded
+    with ``seed`` (the draws of the TorchRL face), the chains with the env's own generator.
 
     Returns ``first_success [N]`` (long; the 1-based step after whose update the criterion first
     held, 0 = never), ``final_logits [N, 2]``, ``steps_run``, ``wall_s`` and ``diverged [N]``.
     """
-    from torchrl.envs.utils import step_mdp
-
     torch.manual_seed(seed)
     N, _, n = features.shape
     mdp = kakade_two_state()
     policy = SigmoidPolicy(n, population_shape=(N,), theta0=initial_theta(features))
     loss, lr = _loss(algo, policy, cfg, features)
-    opt = torch.optim.SGD(policy.parameters(), lr=lr)
     env = FiniteMDPEnv(mdp.P, mdp.R, features, batch_size=[N], seed=seed, validate=False)
     first = torch.zeros(N, dtype=torch.long)
-    diverged = torch.zeros(N, dtype=torch.bool)
-    bar = None
-    if cfg.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.max_steps, desc=f"{algo} n={n}", leave=False)
-    steps = 0
     start = time.perf_counter()
-    td = env.reset()
-    for t in range(1, cfg.max_steps + 1):
-        with torch.no_grad():
-            # π(self|s) = σ(θᵀφ(s)); action 0 (self) when u ≤ π(self|s), as SigmoidPolicy.forward
-            p_self = torch.sigmoid((td["observation"] * policy.theta).sum(-1))
-            u = torch.rand(p_self.shape, dtype=p_self.dtype)
-        td.set("action", (u > p_self).long())
-        td = env.step(td)
-        out = loss(td.unsqueeze(-1))
-        opt.zero_grad(set_to_none=True)
-        out["loss_actor"].backward()
-        opt.step()
-        diverged |= out["diverged"]
-        with torch.no_grad():
-            logits = policy.logits(features)  # [N, 2]
-        hit = success_mask(logits, cfg) & (first == 0)
-        first[hit] = t
-        steps = t
-        if bar is not None:
-            bar.update(1)
-        if bool((first > 0).all()):
-            break
-        if cfg.wall_limit_s is not None and time.perf_counter() - start > cfg.wall_limit_s:
-            break
-        td = step_mdp(td)
+
+    def on_step(t: int, _transition) -> None:
+        hit = success_mask(policy.logits(features), cfg) & (first == 0)
+        first[hit] = t + 1
+        if bool((first > 0).all()) or (
+            cfg.wall_limit_s is not None and time.perf_counter() - start > cfg.wall_limit_s
+        ):
+            raise StopRun
+
+    out = run_online(
+        env,
+        loss,
+        steps=cfg.max_steps,
+        lr=lr,
+        record={},
+        final_record=False,
+        on_step=on_step,
+        progress=cfg.progress,
+        desc=f"{algo} n={n}",
+    )
     wall = time.perf_counter() - start
-    if bar is not None:
-        bar.close()
     with torch.no_grad():
         final = policy.logits(features)
     return {
         "first_success": first,
         "final_logits": final,
-        "steps_run": steps,
+        "steps_run": out["steps_run"],
         "wall_s": wall,
-        "diverged": diverged,
+        "diverged": out["diverged"],
     }
 
 
