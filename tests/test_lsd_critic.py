@@ -624,3 +624,56 @@ def test_switch_check_backs_off_geometrically():
 def test_bad_refresh_every_raises():
     with pytest.raises(ValueError, match="refresh_every"):
         LSDCritic(3, 2, refresh_every=0)
+
+
+# ----- state feature map --------------------------------------------------------------------------
+def test_feature_map_equals_mapped_features() -> None:
+    """A critic with ``feature_map=f`` on observations s gives, bit for bit, what a critic
+    without one gives on the features f(s): ``update`` (Ω and every statistic), ``lsd``,
+    ``featurize``; ``featurize_pair`` maps the next observation once and reuses it."""
+    g = torch.Generator().manual_seed(0)
+    N, T, k, e, d = 3, 40, 2, 5, 3
+    W = torch.randn(k, e, dtype=DTYPE, generator=g)
+    calls = []
+
+    def fmap(s: torch.Tensor) -> torch.Tensor:
+        calls.append(s)
+        return torch.cos(s @ W)
+
+    s = torch.randn(N, T + 1, k, dtype=DTYPE, generator=g)  # one chain per learner
+    psi = torch.randn(N, T, d, dtype=DTYPE, generator=g)
+    raw = TensorDict(
+        {"observation": s[:, :-1], ("next", "observation"): s[:, 1:], "score": psi}, [N, T]
+    )
+    mapped = TensorDict(
+        {
+            "observation": torch.cos(s[:, :-1] @ W),
+            ("next", "observation"): torch.cos(s[:, 1:] @ W),
+            "score": psi,
+        },
+        [N, T],
+    )
+    with_map = LSDCritic(e, d, lam=0.5, beta=0.99, population_shape=(N,), feature_map=fmap)
+    plain = LSDCritic(e, d, lam=0.5, beta=0.99, population_shape=(N,))
+    with_map.update(raw)
+    plain.update(mapped)
+    for key, ref in plain.state_dict().items():
+        torch.testing.assert_close(with_map.state_dict()[key], ref, rtol=0, atol=0, msg=key)
+    assert plain.omega.abs().max() > 0
+    torch.testing.assert_close(with_map.lsd(s), plain.lsd(torch.cos(s @ W)), rtol=0, atol=0)
+    torch.testing.assert_close(with_map.featurize(s), torch.cos(s @ W), rtol=0, atol=0)
+    obs = [s[:, t].clone() for t in range(5)]  # the runner's per-step tensors
+    calls.clear()
+    _, x1 = with_map.featurize_pair(obs[0], obs[1])
+    y1, y2 = with_map.featurize_pair(obs[1], obs[2])  # φ(obs[1]) from the cache
+    z2, _ = with_map.featurize_pair(obs[2].clone(), obs[3])  # another tensor: mapped again
+    _, w4 = with_map.featurize_pair(obs[3], obs[4])  # from the cache
+    obs[4].mul_(1.0)  # changed in place (its version moves): mapped again
+    with_map.featurize_pair(obs[4], obs[0])
+    assert len(calls) == 2 + 1 + 2 + 1 + 2
+    assert y1 is x1
+    torch.testing.assert_close(z2, y2, rtol=0, atol=0)
+    torch.testing.assert_close(w4, torch.cos(s[:, 4] @ W), rtol=0, atol=0)
+    short = LSDCritic(e + 1, d, population_shape=(N,), feature_map=fmap)  # φ has e, not e + 1
+    with pytest.raises(ValueError, match=r"^observation_key: entry 'observation' must have"):
+        short.update(raw)

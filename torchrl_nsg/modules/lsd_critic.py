@@ -113,12 +113,21 @@ Two faces, one recursion: :meth:`LSDCritic.step` consumes one transition of ever
 plain tensors (no TensorDict, no validation, buffers updated in place), :meth:`LSDCritic.update`
 validates a ``[*pop, T]`` TensorDict once and runs the same private step body T times, then
 reads Ω. The design page ``docs/design.md`` describes the step-function/LossModule split.
+
+**State features.** φ(s) is the critic's basis. On the finite MDPs it is the observation
+itself (the one-hot or fixed feature row the env emits). ``feature_map`` (a callable or
+``nn.Module``, ``observation [*, obs_dim] -> φ [*, e]``; e.g. a fixed random-feature or RBF map
+of a gymnasium observation) makes φ(s) = ``feature_map(s)`` instead. The map is applied by
+:meth:`LSDCritic.featurize`, :meth:`LSDCritic.update` and :meth:`LSDCritic.lsd`; the
+plain-tensor :meth:`LSDCritic.step` takes φ already mapped (a loss needs φ for its own
+statistics too, so it maps once and hands the critic the result). ``feature_map=None`` (default)
+is the identity: the numbers are those of a critic without the option, bit for bit.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -189,8 +198,11 @@ class LSDCritic(nn.Module):
         pinv_rtol: relative singular-value cutoff of the accumulate-phase solve.
         refresh_every: an accumulate-phase estimate younger than this many transitions is not
             solved again when read (1: every read after new data solves).
-        observation_key, next_observation_key, score_key: tensordict keys of φ(s_t),
-            φ(s_{t+1}) and ψ_t.
+        observation_key, next_observation_key, score_key: tensordict keys of φ(s_t) (the
+            observation s_t when there is a ``feature_map``), φ(s_{t+1}) (resp. s_{t+1}) and ψ_t.
+        feature_map: ``None`` (φ(s) is the observation) or a callable / ``nn.Module``
+            ``observation [*, obs_dim] -> φ(s) [*, e]`` (module docstring, *State features*;
+            a module is a submodule, its buffers are in ``state_dict``).
         dtype, device: of the statistics (float64 recommended).
 
     Buffers (all in ``state_dict``): ``c [*pop, e]``, ``z [*pop, e]``, ``g [*pop, d]``,
@@ -258,8 +270,14 @@ class LSDCritic(nn.Module):
         score_key: NestedKey = "score",
         dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
+        feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
         super().__init__()
+        if feature_map is not None and not callable(feature_map):
+            raise ValueError(
+                f"feature_map: expected a callable or None, got {type(feature_map).__name__}"
+            )
+        self.feature_map = feature_map
         e = check_int("n_features", n_features, 1, strict=False)
         d = check_int("n_params", n_params, 1, strict=False)
         self.n_features, self.n_params = e, d
@@ -391,13 +409,21 @@ class LSDCritic(nn.Module):
         return self.A + self._s * self.c.unsqueeze(-1) * self.c.unsqueeze(-2) / n
 
     # ------------------------------------------------------------------------------------------
-    def _get(self, td: TensorDictBase, key: NestedKey, name: str, last: int) -> torch.Tensor:
+    def _get(
+        self, td: TensorDictBase, key: NestedKey, name: str, last: int, mapped: bool = False
+    ) -> torch.Tensor:
         try:
             x = td.get(key)
         except KeyError:
             x = None
         if x is None:
             raise ValueError(f"{name}: key {key!r} not found in the tensordict")
+        if mapped and self.feature_map is not None:
+            if not torch.is_tensor(x):
+                raise ValueError(f"{name}: entry {key!r} must be a tensor")
+            x = self.feature_map(x)
+            if not torch.is_tensor(x):
+                raise ValueError(f"feature_map: must return a tensor, got {type(x).__name__}")
         if not torch.is_tensor(x) or not torch.is_floating_point(x):
             raise ValueError(f"{name}: entry {key!r} must be a floating point tensor")
         want = (*td.batch_size, last)
@@ -678,8 +704,9 @@ class LSDCritic(nn.Module):
     def update(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Consume ``[*pop, T]`` transitions in time order and return Ω ``[*pop, e, d]``.
 
-        Reads ``observation_key`` (φ(s_t), ``[*pop, T, e]``), ``next_observation_key``
-        (φ(s_{t+1}), ``[*pop, T, e]``) and ``score_key`` (ψ_t, ``[*pop, T, d]``). Each
+        Reads ``observation_key`` (φ(s_t), ``[*pop, T, e]``; with a ``feature_map`` the
+        observation ``[*pop, T, *obs_shape]``, mapped here), ``next_observation_key``
+        (φ(s_{t+1}), likewise) and ``score_key`` (ψ_t, ``[*pop, T, d]``). Each
         learner's chain must continue where its previous update stopped (the traces carry over).
         Validates once, runs the step body of :meth:`step` T times and returns :meth:`estimate`.
         """
@@ -696,8 +723,10 @@ class LSDCritic(nn.Module):
                 f"got {list(bs)}"
             )
         e, d = self.n_features, self.n_params
-        phi = self._get(tensordict, self.observation_key, "observation_key", e)
-        phin = self._get(tensordict, self.next_observation_key, "next_observation_key", e)
+        phi = self._get(tensordict, self.observation_key, "observation_key", e, mapped=True)
+        phin = self._get(
+            tensordict, self.next_observation_key, "next_observation_key", e, mapped=True
+        )
         psi = self._get(tensordict, self.score_key, "score_key", d)
         T, N = bs[-1], self._n_learners
         phi, phin, psi = phi.reshape(N, T, e), phin.reshape(N, T, e), psi.reshape(N, T, d)
@@ -707,14 +736,45 @@ class LSDCritic(nn.Module):
         return self.estimate()
 
     # ------------------------------------------------------------------------------------------
+    def featurize(self, observation: torch.Tensor) -> torch.Tensor:
+        """φ(s) ``[*batch, e]`` in the critic's dtype: ``feature_map(observation)`` for
+        ``observation [*batch, *obs_shape]``, or the input itself (cast) without a map. No
+        validation (the per-step path calls it): :meth:`update` and :meth:`lsd` check shapes."""
+        if self.feature_map is not None:
+            observation = self.feature_map(observation)
+        return observation.to(self.A.dtype)
+
+    def featurize_pair(
+        self, observation: torch.Tensor, next_observation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(φ(s_t), φ(s_{t+1}))`` of one step of every chain, in the critic's dtype (the
+        per-step path's :meth:`featurize`). With a ``feature_map``, φ(s_t) of a step is
+        φ(s_{t+1}) of the step before when ``observation`` is that step's ``next_observation``
+        tensor, unchanged (the runner's case): it is mapped once, not twice."""
+        fmap = self.feature_map
+        dt = self._buffers["A"].dtype
+        if fmap is None:
+            return observation.to(dt), next_observation.to(dt)
+        last = self.__dict__.get("_last_next")
+        if last is not None and last[0] is observation and last[1] == observation._version:
+            phi = last[2]
+        else:
+            phi = fmap(observation).to(dt)
+        phin = fmap(next_observation).to(dt)
+        self.__dict__["_last_next"] = (next_observation, next_observation._version, phin)
+        return phi, phin
+
     def lsd(self, features: torch.Tensor) -> torch.Tensor:
-        """The estimate ``Ωᵀφ(s)``: ``features [*pop, *rest, e]`` -> ``[*pop, *rest, d]``.
+        """The estimate ``Ωᵀφ(s)``: ``features [*pop, *rest, e]`` -> ``[*pop, *rest, d]``
+        (with a ``feature_map``: the observations ``[*pop, *rest, *obs_shape]``, mapped first).
 
         With no population, any leading shape is accepted; with one, the leading dims of the
         features must be the population shape.
         """
         if not torch.is_tensor(features) or features.ndim < 1:
             raise ValueError("features: expected a tensor [..., n_features]")
+        if self.feature_map is not None:
+            features = self.feature_map(features)
         e = self.n_features
         if features.shape[-1] != e:
             raise ValueError(
@@ -754,20 +814,40 @@ def resolve_lsd_critic(
     lam: float,
     beta: float,
     sign: str,
+    feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> LSDCritic:
     """The LSD critic of a loss: ``lsd_critic`` checked against ``actor_network`` (population
     shape starting with the policy's, ``n_params`` = the policy's d), or, when ``None``, a new
-    :class:`LSDCritic` on the policy's 1-D observation with population ``(*pop, *chain_shape)``
-    (one critic per chain) and the given ``lam``, ``beta``, ``sign``. Every refusal is a
-    ValueError naming the field."""
+    :class:`LSDCritic` with population ``(*pop, *chain_shape)`` (one critic per chain), the given
+    ``lam``, ``beta``, ``sign``, the policy's dtype and basis φ(s) = ``feature_map(s)`` (e from
+    one call on a zero observation) or, without a map, the policy's 1-D observation. Every
+    refusal is a ValueError naming the field (``feature_map`` is a loss's ``lsd_feature_map``)."""
     pop = actor_network.population_shape
-    d = actor_network.n_features
+    d = actor_network.n_params
+    if feature_map is not None and not callable(feature_map):
+        raise ValueError(
+            f"lsd_feature_map: expected a callable or None, got {type(feature_map).__name__}"
+        )
     if lsd_critic is None:
-        if len(actor_network.feature_shape) != 1:
-            raise ValueError(
-                "lsd_critic: required for policies whose observation is not a feature "
-                f"vector (feature shape {actor_network.feature_shape})"
-            )
+        fshape = tuple(actor_network.feature_shape)
+        dtype = actor_network.theta.dtype
+        if feature_map is None:
+            if len(fshape) != 1:
+                raise ValueError(
+                    "lsd_feature_map: required when the observation is not a feature vector "
+                    f"(feature shape {fshape}): give a map observation -> φ(s) [*, e] (or an "
+                    "lsd_critic)"
+                )
+            e = fshape[0]
+        else:
+            with torch.no_grad():
+                probe = feature_map(torch.zeros(fshape, dtype=dtype))
+            if not torch.is_tensor(probe) or probe.ndim != 1:
+                got = tuple(probe.shape) if torch.is_tensor(probe) else type(probe).__name__
+                raise ValueError(
+                    f"lsd_feature_map: must map an observation {fshape} to a vector [e], got {got}"
+                )
+            e = int(probe.shape[0])
         try:
             chains = torch.Size([int(c) for c in chain_shape])
         except (TypeError, ValueError):
@@ -777,16 +857,22 @@ def resolve_lsd_critic(
         if any(c < 1 for c in chains):
             raise ValueError(f"chain_shape: sizes must be positive, got {tuple(chains)}")
         return LSDCritic(
-            actor_network.feature_shape[0],
+            e,
             d,
             lam=lam,
             beta=beta,
             sign=sign,
             population_shape=(*pop, *chains),
-            dtype=actor_network.theta.dtype,
+            dtype=dtype,
+            feature_map=feature_map,
         )
     if not isinstance(lsd_critic, LSDCritic):
         raise ValueError(f"lsd_critic: expected an LSDCritic, got {type(lsd_critic).__name__}")
+    if feature_map is not None and lsd_critic.feature_map is not feature_map:
+        raise ValueError(
+            "lsd_feature_map: the given lsd_critic has its own feature_map; pass the map to the "
+            "LSDCritic (feature_map=...) instead"
+        )
     if lsd_critic.population_shape[: len(pop)] != pop:
         raise ValueError(
             f"lsd_critic: population shape {tuple(lsd_critic.population_shape)} must "
