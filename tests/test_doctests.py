@@ -20,6 +20,8 @@ MODULES = [
     "torchrl_nsg.objectives.gpomdp",
     "torchrl_nsg.objectives.konda_ac",
     "torchrl_nsg.objectives.nac",
+    "torchrl_nsg.objectives.lslsd_pg",
+    "torchrl_nsg.objectives.nsg",
     "torchrl_nsg.modules.value_critic",
     "torchrl_nsg.modules.lsd_critic",
     "torchrl_nsg.modules.finite_policies",

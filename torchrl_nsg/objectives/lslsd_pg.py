@@ -46,16 +46,27 @@ statistics X, y are pooled over the chains of one learner (their increments aver
 per-learner estimate is the mean of its chains' estimates. Steps are consumed in time order, so a
 slice of T steps gives the same state as T slices of one step.
 
-**Streaming** (docs/design.md, *Streaming losses*): the recursion is written once, as
-:meth:`LSLSDPGLoss.step` on one transition of every chain (the critic's plain-tensor
-:meth:`~torchrl_nsg.modules.lsd_critic.LSDCritic.step`, then the statistics); ``forward`` on a
-collected slice and the per-step runner :func:`torchrl_nsg.training.run_online` both call it.
+**Streaming** (docs/design.md, *Streaming losses*): the recursion is written once, as the
+step body on one transition of every chain (the critic's plain-tensor
+:meth:`~torchrl_nsg.modules.lsd_critic.LSDCritic.step`, then the statistics), called by
+:meth:`LSLSDPGLoss.step` (the per-step runner :func:`torchrl_nsg.training.run_online`; φ mapped
+per step by the critic's ``featurize_pair``) and by ``forward`` on a collected slice (φ of the
+whole slice mapped in one call).
 The statistics are kept fused, K = Σ β^{T-1-t} [ψ_t; φ(s_t)] [x_t; r_{t+1}]ᵀ ``[*pop, *rest,
 d + e, e + 2]`` (a, f its last column, C, H the rest; only the last column for ``"none"``) and
 XY = Σ β^{T-1-t} w_t x_t [x_t; r_{t+1}]ᵀ ``[*pop, e + 1, e + 2]`` (X, y), so a step is one outer
 product per statistic. Ω is read (:meth:`~torchrl_nsg.modules.lsd_critic.LSDCritic.estimate`)
 only where it is needed: per step for b*'s weights, per slice (:meth:`LSLSDPGLoss.end_slice`,
 after every step on the runner) for the estimate.
+
+**Any actor.** ψ_t comes from the policy's ``score``: the analytic score of a
+:class:`~torchrl_nsg.modules.FinitePolicy`, or ``torch.func`` per-sample gradients of any TorchRL
+``ProbabilisticActor`` (wrapped by :func:`~torchrl_nsg.modules.as_score_policy`), d its number of
+learned parameters. The LSD critic's basis φ(s) is the observation on the finite MDPs, or
+``lsd_feature_map(s)`` (an RBF or random-feature map of a continuous observation): the LSD
+estimate Ωᵀφ(s) is linear in φ, whatever the actor. The statistics cost O((d + e)·e) per step
+(K) and Ω is ``[e, d]``, so a deep actor with d in the thousands is fine. The exact reference
+needs π and ψ tables and is for :class:`~torchrl_nsg.modules.FinitePolicy` only.
 
 **Faults.** A transition with a non-finite observation, next observation, score or reward
 marks its learner ``faulted`` for good: the critic is fed zeros for that chain (so its batched
@@ -66,16 +77,19 @@ solves stay finite for the others), and the learner's estimate is NaN from then 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 
 from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.finite_policies import FinitePolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import LinearValueCritic, mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
@@ -96,7 +110,7 @@ def read_lsd_slice(
     td: TensorDictBase,
     keys,
     names: Sequence[str],
-    policy: FinitePolicy,
+    policy: ScorePolicy,
     critic: LSDCritic,
     dtype: torch.dtype,
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
@@ -132,6 +146,17 @@ def _forget_fault_summary(module: torch.nn.Module, incompatible_keys: object) ->
     module.__dict__.pop("_any_fault", None)
 
 
+def exact_reference_policy(policy: ScorePolicy) -> FinitePolicy:
+    """``policy`` when it can tabulate π and ψ (a :class:`FinitePolicy`), as an exact reference
+    (P, R, features) needs; otherwise a ValueError naming ``P``. The LSD losses' check."""
+    if not isinstance(policy, FinitePolicy):
+        raise ValueError(
+            "P: an exact reference (P, R, features) needs a FinitePolicy, whose π and ψ tables "
+            f"the exact layer evaluates; the actor is a {type(policy).__name__}"
+        )
+    return policy
+
+
 def flag_faults(
     faulted: torch.Tensor, npop: int, nrest: int, *tensors: torch.Tensor
 ) -> torch.Tensor | None:
@@ -162,11 +187,21 @@ class LSLSDPGLoss(StreamingLoss):
     recursion) directly.
 
     Args:
-        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy` with 1-D features,
-            ``theta [*pop, d]``.
+        actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy` (e.g. a
+            :class:`~torchrl_nsg.modules.FinitePolicy`, ``theta [*pop, d]``) or any TorchRL
+            ``ProbabilisticActor`` (wrapped in an :class:`~torchrl_nsg.modules.ActorScorePolicy`:
+            d = its number of learned parameters, ψ by ``torch.func``; the direction goes to
+            its own parameters).
         lsd_critic: an :class:`~torchrl_nsg.modules.lsd_critic.LSDCritic` with ``n_params = d``
-            and population shape ``(*pop, *chain_shape)``; default one on the observation
-            (``n_features`` = the policy's), with ``lam``, ``beta``, ``sign``.
+            and population shape ``(*pop, *chain_shape)``; default one with ``lam``, ``beta``,
+            ``sign``, the policy's dtype and the basis φ(s) = ``lsd_feature_map(s)`` (or the
+            1-D observation itself).
+        lsd_feature_map: the default critic's state features, a callable / ``nn.Module``
+            ``observation [*, obs_dim] -> φ(s) [*, e]`` (``None``: φ(s) is the observation, as
+            on the finite MDPs, whose observation is the state's feature row). Needed when the
+            observation is not a feature vector, and wanted for a gymnasium observation (e.g.
+            random Fourier or RBF features of CartPole's 4-dim state: the LSD is linear in φ).
+            With a given ``lsd_critic``, give the map to the critic instead.
         baseline: ``"none"``, ``"b"`` (eq 4.24) or ``"b_star"`` (eq 4.23).
         lam: λ ∈ [0, 1) of the default critic.
         beta: forgetting β ∈ [0, 1] of all statistics; ``None`` takes the given critic's (1.0
@@ -175,14 +210,24 @@ class LSLSDPGLoss(StreamingLoss):
         ridge: ϱ ≥ 0 of the baseline solve υ = (X + ϱI)⁻¹y.
         chain_shape: the ``*rest`` dims of the slices (chains per learner) for the default
             critic; with a given critic they are its population shape after ``*pop``.
-        P, R, features: optional exact reference (see :meth:`set_exact_reference`).
+        P, R, features: optional exact reference (see :meth:`set_exact_reference`;
+            :class:`~torchrl_nsg.modules.FinitePolicy` only, refused naming ``P`` otherwise).
         update: default of ``forward``'s ``update``.
 
-    Output keys: ``loss_actor`` (scalar); per learner ``pg_estimate`` ``[*pop, d]``, ``pg_norm``
-    ``[*pop]``, ``baseline_param`` υ ``[*pop, e + 1]`` (zeros for ``"none"``), ``diverged``
-    ``[*pop]`` (bool: the estimate is not finite, e.g. after a non-finite observation of that
-    learner; its actor step is zero, the others are unaffected); with an exact reference also
-    ``exact_gradient`` ``[*pop, d]`` and ``angle_to_exact`` ``[*pop]`` in degrees.
+    Shapes: a slice ``[*pop, *rest, T]`` with ``observation [*pop, *rest, T, *obs_shape]``,
+    ``action [*pop, *rest, T, *action_shape]``, ``("next", "reward") [*pop, *rest, T, 1]``; φ
+    ``[*pop, *rest, T, e]``, ψ ``[*pop, *rest, T, d]`` (written into the slice under the
+    critic's ``score_key``), Ω ``[*pop, *rest, e, d]``, ∇̂R ``[*pop, d]``. ``in_keys`` are the
+    four accepted keys; ``done`` is not read: the task is read as continuing (average reward;
+    an episodic env's reset is one more transition of the chain, from the terminal observation
+    to the reset one).
+
+    Output keys (``out_keys``): ``loss_actor`` (scalar); per learner ``pg_estimate``
+    ``[*pop, d]``, ``pg_norm`` ``[*pop]``, ``baseline_param`` υ ``[*pop, e + 1]`` (zeros for
+    ``"none"``), ``diverged`` ``[*pop]`` (bool: the estimate is not finite, e.g. after a
+    non-finite observation of that learner; its actor step is zero, the others are unaffected);
+    with an exact reference also ``exact_gradient`` ``[*pop, d]`` and ``angle_to_exact``
+    ``[*pop]`` in degrees.
 
     Examples:
         >>> import torch
@@ -197,6 +242,31 @@ class LSLSDPGLoss(StreamingLoss):
         >>> out = run_online(env, loss, steps=100, lr=0.1)
         >>> loss.direction().shape, bool(out["diverged"].any())
         (torch.Size([4, 3]), False)
+
+        A TorchRL actor with a hidden layer, the LSD basis a fixed random-feature map of the
+        observation, on a collected slice:
+
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torch import nn
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from torchrl.modules import ProbabilisticActor
+        >>> _ = torch.manual_seed(0)
+        >>> net = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2)).double()
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(net, ["observation"], ["logits"]),
+        ...     in_keys=["logits"], distribution_class=torch.distributions.Categorical)
+        >>> W, c = torch.randn(3, 6, dtype=torch.float64), torch.rand(6, dtype=torch.float64)
+        >>> loss = LSLSDPGLoss(actor, baseline="b", lsd_feature_map=lambda s: torch.cos(s @ W + c))
+        >>> with set_exploration_type(ExplorationType.RANDOM):
+        ...     td = FiniteMDPEnv.from_mdp(mdp, seed=0).rollout(50, actor)  # [T = 50]
+        >>> out = loss(td)
+        >>> out["pg_estimate"].shape, loss.lsd_critic.omega.shape  # d = 50 weights, e = 6
+        (torch.Size([50]), torch.Size([6, 50]))
+        >>> loss.in_keys
+        ['observation', 'action', ('next', 'reward'), ('next', 'observation')]
+        >>> out["loss_actor"].backward()  # −∇̂R in the actor's own .grad
+        >>> net[0].weight.grad.shape
+        torch.Size([8, 3])
     """
 
     @dataclass
@@ -220,7 +290,7 @@ class LSLSDPGLoss(StreamingLoss):
 
     def __init__(
         self,
-        actor_network: FinitePolicy,
+        actor_network: ScorePolicy | ProbabilisticTensorDictSequential,
         lsd_critic: LSDCritic | None = None,
         *,
         baseline: str = "none",
@@ -233,19 +303,20 @@ class LSLSDPGLoss(StreamingLoss):
         R: torch.Tensor | None = None,
         features: torch.Tensor | None = None,
         update: bool = True,
+        lsd_feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
         super().__init__()
-        if not isinstance(actor_network, FinitePolicy):
-            raise ValueError(
-                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
-            )
+        actor_network = as_score_policy(actor_network)
+        has_reference = P is not None or R is not None or features is not None
+        if has_reference:
+            exact_reference_policy(actor_network)
         if baseline not in BASELINES:
             raise ValueError(f"baseline: must be one of {list(BASELINES)}, got {baseline!r}")
         if beta is not None:
             beta = check_in_range("beta", beta, 0.0, 1.0)
         self.ridge = check_positive("ridge", ridge, allow_zero=True)
         pop = actor_network.population_shape
-        d = actor_network.n_features
+        d = actor_network.n_params
         lsd_critic = resolve_lsd_critic(
             actor_network,
             lsd_critic,
@@ -253,6 +324,7 @@ class LSLSDPGLoss(StreamingLoss):
             lam=lam,
             beta=1.0 if beta is None else beta,
             sign=sign,
+            feature_map=lsd_feature_map,
         )
         if beta is not None and beta != lsd_critic.beta:  # a given critic with another β
             raise ValueError(f"beta: {beta} differs from the critic's {lsd_critic.beta}")
@@ -277,7 +349,7 @@ class LSLSDPGLoss(StreamingLoss):
         self.register_buffer("faulted", torch.zeros(pop, dtype=torch.bool, device=kw["device"]))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long, device=kw["device"]))
         self._reference: ExactReference | None = None
-        if P is not None or R is not None or features is not None:
+        if has_reference:
             if P is None or R is None or features is None:
                 raise ValueError("P: P, R and features must be given together (or none)")
             self.set_exact_reference(P, R, features)
@@ -287,21 +359,21 @@ class LSLSDPGLoss(StreamingLoss):
     @property
     def a(self) -> torch.Tensor:
         """Σ ψ_t r_{t+1} ``[*pop, *rest, d]``."""
-        return self.K[..., : self.actor_network.n_features, -1]
+        return self.K[..., : self.actor_network.n_params, -1]
 
     @property
     def f(self) -> torch.Tensor:
         """Σ φ(s_t) r_{t+1} ``[*pop, *rest, e]``."""
-        return self.K[..., self.actor_network.n_features :, -1]
+        return self.K[..., self.actor_network.n_params :, -1]
 
     @property
     def C(self) -> torch.Tensor:
         """Σ ψ_t x_tᵀ ``[*pop, *rest, d, e + 1]`` (zeros for ``"none"``)."""
         if self.baseline == "none":
             return self.K.new_zeros(
-                (*self.K.shape[:-2], self.actor_network.n_features, self.XY.shape[-2])
+                (*self.K.shape[:-2], self.actor_network.n_params, self.XY.shape[-2])
             )
-        return self.K[..., : self.actor_network.n_features, :-1]
+        return self.K[..., : self.actor_network.n_params, :-1]
 
     @property
     def H(self) -> torch.Tensor:
@@ -309,7 +381,7 @@ class LSLSDPGLoss(StreamingLoss):
         e = self.lsd_critic.n_features
         if self.baseline == "none":
             return self.K.new_zeros((*self.K.shape[:-2], e, e + 1))
-        return self.K[..., self.actor_network.n_features :, :-1]
+        return self.K[..., self.actor_network.n_params :, :-1]
 
     @property
     def X(self) -> torch.Tensor:
@@ -328,8 +400,9 @@ class LSLSDPGLoss(StreamingLoss):
         """Attach a finite MDP (``P, R [*M, S, A, S]``, ``features [*M, S, n]``, ``*M`` empty or
         the population shape) so that ``forward`` reports the exact ∇R (eq 2.8, from
         :func:`torchrl_nsg.exact.analyze` with the current θ) and the angle to it (see
-        :class:`~torchrl_nsg.objectives._exact_reference.ExactReference`). Returns ``self``."""
-        self._reference = ExactReference(self.actor_network, P, R, features)
+        :class:`~torchrl_nsg.objectives._exact_reference.ExactReference`). Returns ``self``.
+        A :class:`~torchrl_nsg.modules.FinitePolicy` only (ValueError naming ``P`` otherwise)."""
+        self._reference = ExactReference(exact_reference_policy(self.actor_network), P, R, features)
         return self
 
     def clear_exact_reference(self) -> None:
@@ -357,6 +430,7 @@ class LSLSDPGLoss(StreamingLoss):
         d["_nrest"] = len(cpop) - d["_npop"]
         d["_beta_mul"] = None if self.beta == 1.0 else self.beta
         d["_dt"] = self.K.dtype
+        d["_featurize"] = self.lsd_critic.featurize_pair
         d["_ones"] = torch.ones((*cpop, 1), dtype=self.K.dtype, device=self.K.device)
         k = self.XY.shape[-2]
         d["_ridge_eye"] = self.ridge * torch.eye(k, dtype=self.K.dtype, device=self.K.device)
@@ -367,9 +441,17 @@ class LSLSDPGLoss(StreamingLoss):
         critic's step with (φ(s_t), φ(s_{t+1}), ψ_t), then, for b*, w_t = ‖ψ_t + Ω_tᵀφ(s_t)‖²
         with Ω_t after that step, and S := βS + inc_t for K (and XY). Call :meth:`prepare`
         first (``forward`` and the runner do)."""
+        phi, phin = self._featurize(transition.observation, transition.next_observation)
+        self._advance(phi, phin, transition.score, transition.reward)
+
+    def _advance(
+        self, phi: torch.Tensor, phin: torch.Tensor, psi: torch.Tensor, r: torch.Tensor
+    ) -> None:
+        """The step body: ``phi``, ``phin`` = φ(s_t), φ(s_{t+1}) ``[*cpop, e]`` (mapped),
+        ``psi [*cpop, d]``, ``r [*cpop]``."""
         dt = self._dt
-        phi, phin = transition.observation.to(dt), transition.next_observation.to(dt)
-        psi, r = transition.score.to(dt), transition.reward.to(dt)
+        phi, phin = phi.to(dt), phin.to(dt)
+        psi, r = psi.to(dt), r.to(dt)
         b = self._buffers
         use_b = self.baseline != "none"
         u = torch.cat([psi, phi], -1)  # [*cpop, d + e]
@@ -498,23 +580,14 @@ class LSLSDPGLoss(StreamingLoss):
         if T == 0:
             return []
         self.prepare(psi.shape[:-2])
-        obs, nxt, act, rew = (
-            got["observation"].to(dtype),
-            got["next_observation"].to(dtype),
-            got["action"],
-            got["reward"],
-        )
-        tdim = tensordict.batch_dims - 1
-        with torch.no_grad():
+        critic = self.lsd_critic
+        with torch.no_grad():  # φ of the whole slice in one call of the feature map
+            phi = critic.featurize(got["observation"]).to(dtype)
+            phin = critic.featurize(got["next_observation"]).to(dtype)
+            rew, tdim = got["reward"], tensordict.batch_dims - 1
             for t in range(T):
-                self.step(
-                    Transition(
-                        obs.select(tdim, t),
-                        act.select(tdim, t),
-                        rew[..., t],
-                        nxt.select(tdim, t),
-                        psi[..., t, :],
-                    )
+                self._advance(
+                    phi.select(tdim, t), phin.select(tdim, t), psi[..., t, :], rew[..., t]
                 )
             self.end_slice()
         return [None] * T
@@ -533,7 +606,7 @@ class LSLSDPGLoss(StreamingLoss):
 @torch.no_grad()
 def estimate_epsilon(
     tensordict: TensorDictBase,
-    actor_network: FinitePolicy,
+    actor_network: ScorePolicy,
     lsd_critic: LSDCritic,
     value_critic: LinearValueCritic,
 ) -> torch.Tensor:

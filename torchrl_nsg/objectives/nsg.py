@@ -89,8 +89,9 @@ the regression from the LSD error).
 
 **Streaming** (docs/design.md, *Streaming losses*): the recursion is written once, as the
 private step body that :meth:`NSGLoss.step` (the per-step runner's
-:class:`~torchrl_nsg.objectives.common.Transition`, whose observation is the critic's basis x)
-and ``forward`` (x read from the ``lsd_observation`` keys) both call: the critic's plain-tensor
+:class:`~torchrl_nsg.objectives.common.Transition`, whose observation is the critic's input,
+mapped per step by the critic's ``featurize_pair``) and ``forward`` (the input read from the
+``lsd_observation`` keys, the whole slice mapped in one call) both call: the critic's plain-tensor
 :meth:`~torchrl_nsg.modules.lsd_critic.LSDCritic.step`, then the statistics. The least-squares
 sums are kept as one moment matrix per chain, M = Σ β^{T−1−t} u_t u_tᵀ with
 u = [ψ; x; 1; r] (``baseline="b"``: u = [ψ; x; p; r], p's last entry the 1), so a step is one
@@ -98,6 +99,14 @@ outer product; ``n``, ``s_r``, ``s_psi``, … and ``C_pp``, ``H_xp``, X, y are i
 averaged over a learner's chains). Ω is read only where needed: per step for the gradient
 estimator, per slice (:meth:`NSGLoss.end_slice`, after every step on the runner) for the
 least-squares solve.
+
+**Any actor.** ψ comes from the policy's ``score``: the analytic score of a
+:class:`~torchrl_nsg.modules.FinitePolicy`, or ``torch.func`` per-sample gradients of any TorchRL
+``ProbabilisticActor`` (wrapped by :func:`~torchrl_nsg.modules.as_score_policy`), d its number of
+learned parameters; the critic's basis is x(s) = ``lsd_feature_map(s)`` when the observation is
+not the state's feature vector. ``"gradient"`` costs O(de) per step; ``"least_squares"`` keeps a
+(d + e + 2)² moment matrix per chain and solves d×d per slice (small d). The exact reference is
+for :class:`~torchrl_nsg.modules.FinitePolicy` only.
 
 **Faults.** A transition with a non-finite observation, basis, score or reward marks its
 learner ``faulted`` for good: the critic is fed zeros for that chain (its batched solves stay
@@ -108,21 +117,28 @@ actor step; the runner stops it). The other learners are unaffected.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.exact import analyze, differential_action_values, weighted_least_squares
-from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
+from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference, angle_degrees
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
-from torchrl_nsg.objectives.lslsd_pg import _forget_fault_summary, flag_faults, read_lsd_slice
+from torchrl_nsg.objectives.lslsd_pg import (
+    _forget_fault_summary,
+    exact_reference_policy,
+    flag_faults,
+    read_lsd_slice,
+)
 
 __all__ = ["NSG_BASELINES", "NSG_ESTIMATORS", "NSGLoss", "exact_interpolated_npg"]
 
@@ -196,14 +212,25 @@ class NSGLoss(StreamingLoss):
     (unless ``update=False``), and returns ``loss_actor = −Σ θ·ŵ`` (ŵ detached), so that
     ``torch.optim.SGD(policy.parameters(), lr=α)`` performs θ := θ + αŵ. The per-step runner
     :func:`~torchrl_nsg.training.run_online` calls :meth:`step` (the same recursion) with the
-    observation as the critic's basis (the default keys).
+    observation as the critic's input (the default keys).
 
     Args:
-        actor_network: a :class:`~torchrl_nsg.modules.FinitePolicy`, ``theta [*pop, d]``.
+        actor_network: a :class:`~torchrl_nsg.modules.ScorePolicy` (e.g. a
+            :class:`~torchrl_nsg.modules.FinitePolicy`, ``theta [*pop, d]``) or any TorchRL
+            ``ProbabilisticActor`` (wrapped in an :class:`~torchrl_nsg.modules.ActorScorePolicy`:
+            d = its number of learned parameters, ψ by ``torch.func``; the direction goes to
+            its own parameters). ``"least_squares"`` keeps a (d + e + 2)² moment matrix per
+            chain and solves a d×d system per slice: for small d; use ``"gradient"`` (O(d·e)
+            per step) for a deep actor.
         lsd_critic: an :class:`~torchrl_nsg.modules.lsd_critic.LSDCritic` with ``n_params = d``
-            and population ``(*pop, *chain_shape)``, reading its basis x(s) from the
-            ``lsd_observation`` keys; default one on the observation with ``lam``, ``sign`` and
-            β = 1 (1-D feature policies only).
+            and population ``(*pop, *chain_shape)``, reading its input from the
+            ``lsd_observation`` keys; default one with ``lam``, ``sign``, β = ``lsd_beta``, the
+            policy's dtype and the basis x(s) = ``lsd_feature_map(s)`` (or the 1-D observation).
+        lsd_feature_map: the default critic's state features, a callable / ``nn.Module``
+            ``observation [*, obs_dim] -> x(s) [*, e]`` (``None``: x(s) is the observation, as
+            on the finite MDPs). Needed when the observation is not a feature vector, and
+            wanted for a gymnasium observation (RBF or random features of CartPole's state).
+            With a given ``lsd_critic``, give the map to the critic instead.
         estimator: ``"least_squares"`` or ``"gradient"`` (module docstring).
         iota: ι ∈ [0, 1] of the metric G_ι = F̄_a + ιF_s (1: NSG, 0: Kakade's F̄_a).
         beta: forgetting β ∈ [0, 1] (of the statistics for ``"least_squares"``, of w for
@@ -219,11 +246,20 @@ class NSGLoss(StreamingLoss):
         lsd_beta: forgetting of the default critic's statistics (``None``: ``beta``).
         chain_shape: the ``*rest`` dims of the slices for the default critic.
         train_critic: update the critic with the slices (``False``: keep its Ω).
-        P, R, features: optional exact reference (see :meth:`set_exact_reference`).
+        P, R, features: optional exact reference (see :meth:`set_exact_reference`;
+            :class:`~torchrl_nsg.modules.FinitePolicy` only, refused naming ``P`` otherwise).
         update: default of ``forward``'s ``update``.
 
-    Output keys: ``loss_actor`` (scalar); per learner ``nsg_estimate`` ŵ ``[*pop, d]``,
-    ``nsg_norm`` ``[*pop]``, ``reward_estimate`` R̂ ``[*pop]``, ``baseline_param`` υ
+    Shapes: a slice ``[*pop, *rest, T]`` with ``observation [*pop, *rest, T, *obs_shape]``,
+    ``action [*pop, *rest, T, *action_shape]``, ``("next", "reward") [*pop, *rest, T, 1]``; x
+    ``[*pop, *rest, T, e]``, ψ ``[*pop, *rest, T, d]`` (written into the slice under the
+    critic's ``score_key``), Ω ``[*pop, *rest, e, d]``, ŵ ``[*pop, d]``. ``in_keys``:
+    ``observation``, ``reward``, ``action`` and the two ``lsd_observation`` keys (the
+    ``next_observation`` key is the per-step face's); ``done`` is not read: the task is read as
+    continuing (an episodic env's reset is one more transition of the chain).
+
+    Output keys (``out_keys``): ``loss_actor`` (scalar); per learner ``nsg_estimate`` ŵ
+    ``[*pop, d]``, ``nsg_norm`` ``[*pop]``, ``reward_estimate`` R̂ ``[*pop]``, ``baseline_param`` υ
     ``[*pop, e + 1]`` (``baseline="b"`` only), ``diverged`` ``[*pop]`` (ŵ not
     finite, e.g. after a non-finite observation of that learner: its actor step is zero, the
     others are unaffected); with an exact
@@ -243,6 +279,29 @@ class NSGLoss(StreamingLoss):
         >>> out = run_online(env, loss, steps=100, lr=0.1)
         >>> loss.direction().shape, bool(out["diverged"].any())
         (torch.Size([4, 3]), False)
+
+        A TorchRL actor with a hidden layer (the inversion-free estimator, as a deep actor
+        wants), the LSD basis a fixed random-feature map of the observation, on a slice:
+
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torch import nn
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from torchrl.modules import ProbabilisticActor
+        >>> _ = torch.manual_seed(0)
+        >>> net = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2)).double()
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(net, ["observation"], ["logits"]),
+        ...     in_keys=["logits"], distribution_class=torch.distributions.Categorical)
+        >>> W, c = torch.randn(3, 6, dtype=torch.float64), torch.rand(6, dtype=torch.float64)
+        >>> loss = NSGLoss(actor, estimator="gradient", normalize_step=True, alpha_w=0.1,
+        ...                lsd_feature_map=lambda s: torch.cos(s @ W + c))
+        >>> with set_exploration_type(ExplorationType.RANDOM):
+        ...     td = FiniteMDPEnv.from_mdp(mdp, seed=0).rollout(50, actor)  # [T = 50]
+        >>> out = loss(td)
+        >>> out["nsg_estimate"].shape, bool(out["nsg_estimate"].isfinite().all())
+        (torch.Size([50]), True)
+        >>> sorted(out.keys()) == sorted(loss.out_keys)
+        True
     """
 
     @dataclass
@@ -254,9 +313,10 @@ class NSGLoss(StreamingLoss):
             action: a_t, ``[*pop, *rest, T]``.
             reward: r_{t+1}, ``[*pop, *rest, T, 1]`` or ``[*pop, *rest, T]``.
             next_observation: φ(s_{t+1}).
-            lsd_observation: the LSD critic's basis x(s_t) ``[*pop, *rest, T, e]`` (default:
-                the policy's observation).
-            next_lsd_observation: x(s_{t+1}).
+            lsd_observation: the LSD critic's input at s_t (default: the policy's
+                observation): x(s_t) ``[*pop, *rest, T, e]`` itself, or the observation that
+                the critic's ``feature_map`` maps to it.
+            next_lsd_observation: the same at s_{t+1}.
         """
 
         observation: NestedKey = "observation"
@@ -268,10 +328,11 @@ class NSGLoss(StreamingLoss):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    _in_key_fields = ("observation", "reward", "action", "lsd_observation", "next_lsd_observation")
 
     def __init__(
         self,
-        actor_network: FinitePolicy,
+        actor_network: ScorePolicy | ProbabilisticTensorDictSequential,
         lsd_critic: LSDCritic | None = None,
         *,
         estimator: str = "least_squares",
@@ -292,12 +353,13 @@ class NSGLoss(StreamingLoss):
         R: torch.Tensor | None = None,
         features: torch.Tensor | None = None,
         update: bool = True,
+        lsd_feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
         super().__init__()
-        if not isinstance(actor_network, FinitePolicy):
-            raise ValueError(
-                f"actor_network: expected a FinitePolicy, got {type(actor_network).__name__}"
-            )
+        actor_network = as_score_policy(actor_network)
+        has_reference = P is not None or R is not None or features is not None
+        if has_reference:
+            exact_reference_policy(actor_network)
         if estimator not in NSG_ESTIMATORS:
             raise ValueError(f"estimator: must be one of {list(NSG_ESTIMATORS)}, got {estimator!r}")
         self.estimator = estimator
@@ -323,7 +385,7 @@ class NSGLoss(StreamingLoss):
             raise ValueError(f"train_critic: expected a bool, got {train_critic!r}")
         self.train_critic = train_critic
         pop = actor_network.population_shape
-        d = actor_network.n_features
+        d = actor_network.n_params
         lsd_critic = resolve_lsd_critic(
             actor_network,
             lsd_critic,
@@ -331,6 +393,7 @@ class NSGLoss(StreamingLoss):
             lam=lam,
             beta=self.beta if lsd_beta is None else lsd_beta,
             sign=sign,
+            feature_map=lsd_feature_map,
         )
         self.actor_network = actor_network
         self.lsd_critic = lsd_critic
@@ -357,7 +420,7 @@ class NSGLoss(StreamingLoss):
             self.register_buffer("phi_sq_sum", torch.zeros(pop, **kw))
             self.register_buffer("step_size", torch.full(pop, self.alpha_w, **kw))
         self._reference: _NSGReference | None = None
-        if P is not None or R is not None or features is not None:
+        if has_reference:
             if P is None or R is None or features is None:
                 raise ValueError("P: P, R and features must be given together (or none)")
             self.set_exact_reference(P, R, features)
@@ -369,8 +432,9 @@ class NSGLoss(StreamingLoss):
     ) -> NSGLoss:
         """Attach a finite MDP (``P, R [*M, S, A, S]``, ``features [*M, S, n]``) so that
         ``forward`` reports the exact G_ι⁺∇R (:func:`exact_interpolated_npg` at the current θ),
-        the angle and the relative error to it. Returns ``self``."""
-        self._reference = _NSGReference(self.actor_network, P, R, features)
+        the angle and the relative error to it. Returns ``self``. A
+        :class:`~torchrl_nsg.modules.FinitePolicy` only (ValueError naming ``P`` otherwise)."""
+        self._reference = _NSGReference(exact_reference_policy(self.actor_network), P, R, features)
         return self
 
     def clear_exact_reference(self) -> None:
@@ -389,7 +453,7 @@ class NSGLoss(StreamingLoss):
 
     @property
     def _sl(self) -> tuple[slice, slice, slice]:
-        d, e = self.actor_network.n_features, self.lsd_critic.n_features
+        d, e = self.actor_network.n_params, self.lsd_critic.n_features
         return slice(0, d), slice(d, d + e), slice(d + e, d + 2 * e + 1)
 
     @property
@@ -487,6 +551,7 @@ class NSGLoss(StreamingLoss):
         c["_nrest"] = len(cpop) - c["_npop_"]
         c["_beta_mul"] = None if self.beta == 1.0 else self.beta
         c["_dt"] = self.w.dtype
+        c["_featurize"] = self.lsd_critic.featurize_pair
         c["_ones"] = torch.ones((*cpop, 1), dtype=self.w.dtype, device=self.w.device)
         keys = self.tensor_keys
         c["_lsd_is_obs"] = (keys.lsd_observation, keys.next_lsd_observation) == (
@@ -504,9 +569,8 @@ class NSGLoss(StreamingLoss):
                 "lsd_observation: the per-step face feeds the observation as the critic's basis; "
                 "keys set apart from the observation need forward() on a slice"
             )
-        self._advance(
-            transition.score, transition.observation, transition.next_observation, transition.reward
-        )
+        x, xn = self._featurize(transition.observation, transition.next_observation)
+        self._advance(transition.score, x, xn, transition.reward)
 
     def _advance(
         self, psi: torch.Tensor, x: torch.Tensor, xn: torch.Tensor, r: torch.Tensor
@@ -667,7 +731,7 @@ class NSGLoss(StreamingLoss):
         """Feed the slice ``[*pop, *rest, T]`` to the step body in time order (then
         :meth:`end_slice`); the critic's basis is read from the ``lsd_observation`` keys, ψ is
         written into ``tensordict`` under the critic's ``score_key``."""
-        names = ("observation", "reward", "action", "lsd_observation", "next_lsd_observation")
+        names = self._in_key_fields
         dtype = self.w.dtype
         got, psi = read_lsd_slice(
             tensordict, self.tensor_keys, names, self.actor_network, self.lsd_critic, dtype
@@ -676,9 +740,10 @@ class NSGLoss(StreamingLoss):
         if T == 0:
             return []
         self.prepare(psi.shape[:-2])
-        x, xn, rew = got["lsd_observation"], got["next_lsd_observation"], got["reward"]
-        x, xn = x.to(dtype), xn.to(dtype)
-        with torch.no_grad():
+        critic, rew = self.lsd_critic, got["reward"]
+        with torch.no_grad():  # x of the whole slice in one call of the feature map
+            x = critic.featurize(got["lsd_observation"]).to(dtype)
+            xn = critic.featurize(got["next_lsd_observation"]).to(dtype)
             for t in range(T):
                 self._advance(psi[..., t, :], x[..., t, :], xn[..., t, :], rew[..., t])
             self.end_slice()
