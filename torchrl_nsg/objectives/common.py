@@ -14,6 +14,17 @@ faces call that same method:
 
 So both paths agree to rounding by construction (tests/test_run_online.py checks it).
 
+**The TorchRL conventions** (:class:`LossConventions`, shared by every loss of the package):
+``in_keys`` are the tensordict keys ``forward`` reads, taken from the accepted keys
+(``tensor_keys``, so ``set_keys`` changes them); ``out_keys`` are the keys of the TensorDict
+``forward`` returns (``loss_actor``, ``diverged`` and the loss's diagnostics; they follow the
+configuration, e.g. an attached exact reference adds its keys; ``select_out_keys`` works);
+``functional`` is ``False`` (no parameter is functionalized: the actor and the critics are
+used as they are, their parameters and buffers are the loss's own); ``make_value_estimator``
+raises a NotImplementedError that names the loss's own critic and how to configure it (the
+streaming estimators read no advantage or value-target key, so there is nothing for a TorchRL
+value estimator to compute).
+
 **Shapes.** ``[*pop]`` are the learners (the policy's ``population_shape``), ``[*rest]`` the
 chains of one learner (each with its own traces; per-step increments are averaged over them),
 ``d`` the number of policy parameters.
@@ -21,18 +32,21 @@ chains of one learner (each with its own traces; per-step increments are average
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key, unravel_key_list
+from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import step_flag
 
-__all__ = ["StreamingLoss", "Transition", "read_slice"]
+__all__ = ["LossConventions", "StreamingLoss", "Transition", "read_slice"]
 
 
 class Transition(NamedTuple):
@@ -112,7 +126,101 @@ def read_slice(
     return out
 
 
-class StreamingLoss(LossModule):
+class LossConventions:
+    """TorchRL's ``LossModule`` attributes made truthful, in one place (a mixin placed before
+    ``LossModule`` in the bases; module docstring, *The TorchRL conventions*).
+
+    A loss declares what it reads through its ``_AcceptedKeys`` (all fields, or the names in
+    ``_in_key_fields`` when ``forward`` reads only some), and what it returns through
+    :meth:`_output_keys` (default: the keys of ``forward``'s output as its ``_outputs`` builds
+    them, so they cannot disagree).
+    """
+
+    #: names of the ``_AcceptedKeys`` fields ``forward`` reads (``None``: all of them).
+    _in_key_fields: tuple[str, ...] | None = None
+    #: why a loss has no critic module, for :meth:`make_value_estimator`'s message.
+    _no_critic_reason: str = "its estimate is built from the loss's own statistics"
+
+    @property
+    def functional(self) -> bool:
+        """``False``: nothing is functionalized (no ``convert_to_functional``); the actor's and
+        the critics' own parameters and buffers are used and updated in place."""
+        return False
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The tensordict keys ``forward`` reads, from ``tensor_keys`` (``set_keys`` applies),
+        in declaration order, each once. Optional keys (e.g. ``("next", "done")``: read when
+        present) are included."""
+        keys = self.tensor_keys
+        names = self._in_key_fields
+        if names is None:
+            names = [f.name for f in dataclasses.fields(keys)]
+        out: list[NestedKey] = []
+        for name in names:
+            key = unravel_key(getattr(keys, name))
+            if key not in out:
+                out.append(key)
+        return out
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        """The keys of the TensorDict ``forward`` returns with the current configuration (or
+        the subset chosen by ``select_out_keys``)."""
+        chosen = self.__dict__.get("_out_keys_chosen")
+        if chosen is not None:
+            return list(chosen)
+        return self._output_keys()
+
+    @out_keys.setter
+    def out_keys(self, value) -> None:
+        self.__dict__["_out_keys_chosen"] = unravel_key_list(list(value))
+
+    def _output_keys(self) -> list[NestedKey]:
+        raise NotImplementedError
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No TorchRL value estimator: the keys are read directly from ``tensor_keys``."""
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        """Not available: the loss uses its own critic (named in the error), no TorchRL value
+        estimator. Raises NotImplementedError saying which critic and how to configure it."""
+        raise NotImplementedError(self._value_estimator_message())
+
+    def _value_estimator_message(self) -> str:
+        name = type(self).__name__
+        head = (
+            f"make_value_estimator: {name} uses no TorchRL value estimator (it reads no "
+            "advantage or value-target key)"
+        )
+        names = dict.fromkeys(("value_critic", "lsd_critic", *self._modules))
+        critics = []
+        for attr in names:
+            mod = getattr(self, attr, None) if "critic" in attr else None
+            if isinstance(mod, nn.Module) and all(mod is not m for _, m in critics):
+                critics.append((attr, mod))
+        if not critics:
+            return f"{head} and has no critic module: {self._no_critic_reason} (see help({name}))."
+        params = inspect.signature(type(self).__init__).parameters
+        parts, how = [], []
+        for attr, mod in critics:
+            extra = mod.extra_repr() or ", ".join(
+                f"{k}={getattr(mod, k)!r}"
+                for k in ("n_features", "gamma", "lam", "alpha_v")
+                if isinstance(getattr(mod, k, None), (int, float))
+            )
+            parts.append(f"{attr} = {type(mod).__name__}({extra})")
+            if attr in params:
+                how.append(f"{attr}=")
+        where = f"pass {' / '.join(how)} to {name}(...) or set" if how else "set"
+        return (
+            f"{head}; its critic is {', '.join(parts)}, trained by forward on the slices. "
+            f"Configure it when building the loss: {where} the arguments of its default "
+            f"critic (see help({name}))."
+        )
+
+
+class StreamingLoss(LossConventions, LossModule):
     """Base of the streaming score-based losses (NTD and its relatives).
 
     A subclass implements
@@ -157,8 +265,13 @@ class StreamingLoss(LossModule):
     tensor_keys: _AcceptedKeys
     actor_network: ScorePolicy
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No TorchRL value estimator: the keys are read directly from ``tensor_keys``."""
+    def _output_keys(self) -> list[NestedKey]:
+        """``loss_actor``, ``diverged`` and the keys of :meth:`_outputs` (a dry call: its keys
+        do not depend on the slice, only on the configuration)."""
+        keys = ["loss_actor", "diverged"]
+        with torch.no_grad():
+            keys += [k for k in self._outputs([], False) if k not in keys]
+        return keys
 
     # ----- to implement ------------------------------------------------------------------------
     def prepare(self, chains: torch.Size) -> None:

@@ -28,6 +28,7 @@ from torchrl_nsg.exact import (
 from torchrl_nsg.exact.analysis import _sigmoid_logit_terms, sigmoid_logit_hessian
 from torchrl_nsg.exact.markov import reachability
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
+from torchrl_nsg.objectives.common import LossConventions
 
 __all__ = ["METRICS", "SATURATIONS", "STEP_RULES", "ExactMetricLoss"]
 
@@ -45,7 +46,7 @@ STEP_RULES = ("fixed", "metric_length")
 SATURATIONS = ("project", "clip")
 
 
-class ExactMetricLoss(LossModule):
+class ExactMetricLoss(LossConventions, LossModule):
     """Loss whose gradient w.r.t. the policy parameters is minus the exact direction G⁺∇R.
 
     With ``torch.optim.SGD(policy.parameters(), lr=α)`` one optimizer step is exactly
@@ -101,6 +102,12 @@ class ExactMetricLoss(LossModule):
     @dataclass
     class _AcceptedKeys:
         """No tensordict input is read: the exact direction comes from the MDP tensors."""
+
+    _no_critic_reason = "the direction is computed exactly from the MDP (P, R, features)"
+
+    def _output_keys(self) -> list[str]:
+        keys = ("loss_actor", "average_reward", "grad_norm", "direction_norm", "diverged")
+        return [*keys, "rejected_steps"]
 
     def __init__(
         self,
