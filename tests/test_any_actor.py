@@ -118,7 +118,7 @@ def _collector_run(env, actor, name: str, frames: int) -> tuple[dict, torch.Tens
     return out, moved
 
 
-@pytest.mark.parametrize("name", ["ntd", "kimura_ac", "gpomdp", "konda_ac", "extended_ntd"])
+@pytest.mark.parametrize("name", ["ntd", "kimura_ac", "gpomdp", "konda_ac", "extended_ntd", "nac"])
 def test_deep_actor_on_finite_mdp(name: str) -> None:
     mdp = random_mdp(S, generator=torch.Generator().manual_seed(3))
     env = FiniteMDPEnv.from_mdp(mdp, seed=1)

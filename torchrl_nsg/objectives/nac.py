@@ -702,9 +702,9 @@ class NACLoss(StreamingLoss):
         # a learner whose last solve is not finite is diverged even between its updates
         diverged = ~torch.isfinite(w).all(-1) | ~torch.isfinite(direction).all(-1)
         step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(direction), direction)
-        theta = self.actor_network.theta
         return {
-            "loss_actor": -(theta * step).sum(),
+            # on the actor's own parameters (an ActorScorePolicy's θ is a read-only snapshot)
+            "loss_actor": self.actor_network.loss_actor(step),
             "npg_estimate": w,
             "value_weights": x[..., d:].clone(),
             "direction": direction,
