@@ -14,6 +14,7 @@ import pytest
 import torch
 
 MODULES = [
+    "torchrl_nsg.objectives.common",
     "torchrl_nsg.objectives.ntd",
     "torchrl_nsg.objectives.extended_ntd",
     "torchrl_nsg.objectives.kimura_ac",

@@ -239,6 +239,31 @@ class StreamingLoss(LossConventions, LossModule):
     the actor's own parameters for an :class:`~torchrl_nsg.modules.ActorScorePolicy`) with the
     direction detached and zeroed for learners whose estimate is not finite (flagged
     ``diverged``), so ``SGD(lr=α)`` over the policy's parameters is θ := θ + α·direction.
+    From :class:`LossConventions`: ``in_keys`` (the accepted keys ``forward`` reads),
+    ``out_keys`` (``loss_actor``, ``diverged`` and the keys of :meth:`_outputs`),
+    ``functional = False`` and ``make_value_estimator`` naming the loss's critic.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import NTDLoss
+        >>> mdp = kakade_two_state()
+        >>> policy = SigmoidPolicy(2, theta0=mdp.theta0)
+        >>> loss = NTDLoss(policy, gamma=0.9)
+        >>> loss.in_keys  # doctest: +NORMALIZE_WHITESPACE
+        ['observation', 'action', ('next', 'reward'), ('next', 'observation'),
+         ('next', 'done'), ('next', 'terminated')]
+        >>> _ = torch.manual_seed(0)
+        >>> td = FiniteMDPEnv.from_mdp(mdp, seed=0).rollout(5, policy)  # a slice [T = 5]
+        >>> list(loss(td).keys()) == loss.out_keys, loss.out_keys[:3]
+        (True, ['loss_actor', 'diverged', 'npg_estimate'])
+        >>> loss.functional
+        False
+        >>> loss.make_value_estimator()  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        NotImplementedError: make_value_estimator: NTDLoss uses no TorchRL value estimator ...
     """
 
     @dataclass
