@@ -199,6 +199,9 @@ def test_select_out_keys() -> None:
     loss.select_out_keys("loss_actor", "pg_estimate")
     assert loss.out_keys == ["loss_actor", "pg_estimate"]
     assert set(loss(td).keys()) == {"loss_actor", "pg_estimate"}
+    loss.reset_out_keys()
+    assert loss.out_keys == ["loss_actor", "diverged", "pg_estimate", "pg_norm", "baseline_param"]
+    assert list(loss(td).keys()) == loss.out_keys
 
 
 @pytest.mark.parametrize("name", list(LOSSES))

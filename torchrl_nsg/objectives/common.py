@@ -176,6 +176,11 @@ class LossConventions:
     def out_keys(self, value) -> None:
         self.__dict__["_out_keys_chosen"] = unravel_key_list(list(value))
 
+    def reset_out_keys(self):
+        """Undo ``select_out_keys``: every output key again."""
+        self.__dict__.pop("_out_keys_chosen", None)
+        return super().reset_out_keys()
+
     def _output_keys(self) -> list[NestedKey]:
         raise NotImplementedError
 
