@@ -447,10 +447,9 @@ class LSLSDPGLoss(StreamingLoss):
     def _advance(
         self, phi: torch.Tensor, phin: torch.Tensor, psi: torch.Tensor, r: torch.Tensor
     ) -> None:
-        """The step body: ``phi``, ``phin`` = φ(s_t), φ(s_{t+1}) ``[*cpop, e]`` (mapped),
-        ``psi [*cpop, d]``, ``r [*cpop]``."""
+        """The step body: ``phi``, ``phin`` = φ(s_t), φ(s_{t+1}) ``[*cpop, e]`` (mapped, in the
+        statistics' dtype), ``psi [*cpop, d]``, ``r [*cpop]``."""
         dt = self._dt
-        phi, phin = phi.to(dt), phin.to(dt)
         psi, r = psi.to(dt), r.to(dt)
         b = self._buffers
         use_b = self.baseline != "none"
