@@ -14,12 +14,15 @@ import pytest
 import torch
 
 MODULES = [
+    "torchrl_nsg.objectives.common",
     "torchrl_nsg.objectives.ntd",
     "torchrl_nsg.objectives.extended_ntd",
     "torchrl_nsg.objectives.kimura_ac",
     "torchrl_nsg.objectives.gpomdp",
     "torchrl_nsg.objectives.konda_ac",
     "torchrl_nsg.objectives.nac",
+    "torchrl_nsg.objectives.lslsd_pg",
+    "torchrl_nsg.objectives.nsg",
     "torchrl_nsg.modules.value_critic",
     "torchrl_nsg.modules.lsd_critic",
     "torchrl_nsg.modules.finite_policies",
