@@ -1,5 +1,5 @@
 """Pendulum step cost (PendulumSwingUpEnv, thesis §3.2.5): the TorchRL path, the tensor fast path
-eager and compiled, a bare-torch loop; and the fig 3.7 NTD learner's env + policy part.
+eager and compiled, a bare-torch loop; and the fig 3.7 NTD learner, before and after.
 
 Part 1, env steps (torques from a fixed random table, no policy; about a third clipped), per N:
 
@@ -15,22 +15,22 @@ Part 1, env steps (torques from a fixed random table, no policy; about a third c
   observation, reward) as a plain loop of torch ops written here: the floor of eager torch.
 
 Part 2, fig 3.7's NTD learner (``conf/fig3_7.yaml``, population of ``--learners`` = 30, after
-the warm-up, i.e. with policy updates), cost per step:
+the warm-up, i.e. with policy updates), cost per step, each loop in a worker process importing
+the package from the working tree ("after") and, with ``--before REF``, from the git revision
+REF ("before"), timed interleaved in one run:
 
-* ``learner run_online`` — the pendulum runner's step now (``run_online`` + the divergence
-  hook of ``train_setting``);
-* ``learner today`` — the step before the runner, kept in this file as the reference
-  (``env.step(policy(td))``, ``NTDLoss``, SGD with per-learner α_θ, divergence checks,
-  ``step_mdp``): the figure's cost today, episodes/s = 1 / (1000 · step);
-* ``env+policy today`` — ``policy(td)`` + ``env.step`` + ``step_mdp`` + ``policy.score`` (the
-  sampling, the env and the score the loss computes): the part the new pieces replace;
-* ``env+policy fast`` — ``policy.sample_with_score(obs)`` + ``env.step_tensors(action)`` (and a
-  ``reset_tensors`` at the episode end), eager and with the compiled env.
+* ``TorchRL face`` — the figure's step before the per-step runner, kept in this file as the
+  reference (``env.step(policy(td))``, ``NTDLoss`` on a T = 1 slice, SGD with per-learner α_θ,
+  divergence checks, ``step_mdp``): issue 10's "today";
+* ``driver`` — the figure driver itself, ``swing_up.train_setting`` for one episode of
+  ``--steps`` steps (``run_online`` + its per-step hook), the env eager;
+* ``driver compiled`` — the same with the env's RK4 kernel compiled (``env.compile()``).
 
-The projected learner step is ``learner today − env+policy today + env+policy fast``: it assumes
-the estimator and θ update cost what they cost today (the fast runner replaces those too).
+The acceptance ratio (issue 10: ≥ 5× the episodes per second of today) is the driver's
+episodes/s over the "before" TorchRL-face loop's.
 Loops and sizes are interleaved in every repeat; medians over repeats. Usage:
-``OMP_NUM_THREADS=1 python bench/bench_pendulum.py --steps 300 --repeats 5 --threads 1``
+``OMP_NUM_THREADS=1 python bench/bench_pendulum.py --steps 300 --repeats 5 --threads 1``;
+part 2 before/after: ``python bench/bench_pendulum.py --part learner --before main``
 """
 
 from __future__ import annotations
@@ -155,25 +155,31 @@ def env_part(args) -> None:
 
 
 # ----- part 2: fig 3.7 NTD learner ---------------------------------------------------------------
+#
+# Each loop runs in a worker process (this file with ``--worker``) that imports the package from
+# a given source tree: the working tree ("after") and, with ``--before REF``, the package of the
+# git revision REF extracted to a temporary directory ("before"). The parent sends the workers
+# "loop steps" lines in turn and reads back the seconds, so before and after are timed
+# interleaved in one run on the same machine load.
 
 
-def build_fig37_ntd(runs: int):
+def build_fig37_ntd(runs: int, **cfg_kw):
     from torchrl_nsg.experiments.swing_up import PendulumAlgoConfig, PendulumConfig, _build
 
     algo = PendulumAlgoConfig(
         algo="ntd", rbf=[15, 15], gamma=0.98, beta=0.99997, alpha_theta=0.001,
         alpha_w=0.005, alpha_v=0.05, lam_w=0.0, lam_v=0.95,
     )  # fmt: skip
-    cfg = PendulumConfig(figure="bench", algos={"NTD": algo}, runs=runs, progress=False)
-    return cfg, _build(cfg, [algo])
+    cfg = PendulumConfig(figure="bench", algos={"NTD": algo}, runs=runs, progress=False, **cfg_kw)
+    return cfg, algo, _build(cfg, [algo])
 
 
-def loop_learner_today(state, steps: int) -> None:
+def loop_torchrl_face(state, steps: int) -> None:
     """The pendulum runner's step before the per-step runner: the TorchRL face per step
     (``env.step(policy(td))``, ``NTDLoss`` on a T = 1 slice, SGD on ``loss_actor`` with the
-    gradient scaled per learner by α_θ, the divergence checks), as it stood in
-    ``train_setting``; kept here as the reference of the speed-up."""
-    cfg, (env, policy, loss, _adjuster, alpha_theta) = state
+    gradient scaled per learner by α_θ, the divergence checks, ``step_mdp``), as it stood in
+    ``train_setting``: the reference of the speed-up (issue 10's "today")."""
+    cfg, _algo, (env, policy, loss, _adjuster, alpha_theta) = state
     opt = torch.optim.SGD(policy.parameters(), lr=1.0)
     R = alpha_theta.shape[0]
     alive = torch.ones(R, dtype=torch.bool)
@@ -202,115 +208,148 @@ def loop_learner_today(state, steps: int) -> None:
         td = step_mdp(td, keep_other=True)
 
 
-def loop_learner_runner(state, steps: int) -> None:
-    """The pendulum runner's step now: :func:`torchrl_nsg.training.run_online` with the same
-    per-step divergence checks in its ``on_step`` hook (as ``train_setting`` does)."""
-    from torchrl_nsg.training import run_online
+def driver_loop(compile_env: bool) -> Callable:
+    """The figure driver itself: ``train_setting`` for one episode of ``steps`` control steps
+    after the warm-up (policy updates on), with the env's RK4 kernel eager or compiled. The
+    compiled env is switched on after ``_build`` (``env.compile()``) so that the same loop
+    runs on a package without the ``compile_env`` option."""
 
-    cfg, (env, policy, loss, _adjuster, alpha_theta) = state
-    R = alpha_theta.shape[0]
-    alive = torch.ones(R, dtype=torch.bool)
-    good = policy.theta.detach().clone()
-    reward_sum = torch.zeros(R, dtype=DTYPE)
-    theta = policy.theta
+    def loop(state, steps: int) -> None:
+        from torchrl_nsg.experiments import swing_up
 
-    def on_step(t, tr):
-        nonlocal good
-        reward_sum.add_(tr.reward)
-        bad = ~torch.isfinite(loss.direction()).all(-1)
-        bad |= ~torch.isfinite(theta).all(-1)
-        bad |= theta.abs().amax(-1) > cfg.theta_limit
-        new = bad & alive
-        if bool(new.any()):
-            theta[new] = good[new]
-            alive.logical_and_(~new)
-        good = torch.where(alive.unsqueeze(-1), theta, good)
-        return new
+        runs = state
+        cfg, algo, _ = build_fig37_ntd(
+            runs, episodes=1, warmup_episodes=0, episode_seconds=0.02 * steps, plot=False
+        )
+        if compile_env:
+            build = swing_up._build
 
-    run_online(env, loss, steps=steps, lr=alpha_theta, on_step=on_step)
+            def compiled_build(c, settings):
+                out = build(c, settings)
+                out[0].compile()
+                return out
 
+            swing_up._build = compiled_build
+            try:
+                swing_up.train_setting(cfg, algo)
+            finally:
+                swing_up._build = build
+        else:
+            swing_up.train_setting(cfg, algo)
 
-def loop_env_policy_today(state, steps: int) -> None:
-    _cfg, (env, policy, *_rest) = state
-    td = env.reset()
-    with torch.no_grad():
-        for _ in range(steps):
-            td = env.step(policy(td))
-            policy.score(td["observation"], td["action"])
-            td = step_mdp(td, keep_other=True)
+    return loop
 
 
-def loop_env_policy_fast(state, steps: int) -> None:
-    _cfg, (env, policy, *_rest) = state
-    obs = env.reset_tensors()
-    with torch.no_grad():
-        for _ in range(steps):
-            action, _psi = policy.sample_with_score(obs)
-            obs, _r, done, _ = env.step_tensors(action)
-            if done.any():
-                obs = env.reset_tensors(done)
+LEARNER_LOOPS = ("TorchRL face", "driver", "driver compiled")
+
+
+def worker(args) -> None:
+    """``--worker``: build the loops, answer "loop steps" lines with the seconds taken."""
+    import json
+    import sys
+
+    import torchrl_nsg
+
+    R = args.learners
+    loops = {
+        "TorchRL face": (loop_torchrl_face, lambda: build_fig37_ntd(R)),
+        "driver": (driver_loop(False), lambda: R),
+        "driver compiled": (driver_loop(True), lambda: R),
+    }
+    states = {}
+    compile_s = None
+    for name, (fn, make_state) in loops.items():
+        if name == "driver compiled" and args.no_compile:
+            continue
+        states[name] = make_state()
+        t0 = time.perf_counter()
+        # warm-up at the timed length (the env's parameters, hence its compiled kernel, depend
+        # on the episode length; the compiled env's first call compiles it)
+        fn(states[name], args.steps)
+        if name == "driver compiled":
+            compile_s = time.perf_counter() - t0
+    print(json.dumps({"ready": torchrl_nsg.__file__, "compile_s": compile_s}), flush=True)
+    for line in sys.stdin:
+        name, steps = line.rsplit(" ", 1)
+        t0 = time.perf_counter()
+        loops[name][0](states[name], int(steps))
+        print(json.dumps({"seconds": time.perf_counter() - t0}), flush=True)
 
 
 def learner_part(args) -> None:
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    here = Path(__file__).resolve()
+    root = here.parents[1]
+    sources = {"after": root}
+    tmp = None
+    if args.before:
+        tmp = tempfile.TemporaryDirectory(prefix="bench_pendulum_")
+        archive = subprocess.run(
+            ["git", "-C", str(root), "archive", args.before, "torchrl_nsg"],
+            check=True,
+            capture_output=True,
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", tmp.name], input=archive, check=True)
+        sources = {"before": Path(tmp.name), "after": root}
+    cmd = [sys.executable, str(here), "--worker", "--learners", str(args.learners)]
+    cmd += ["--steps", str(args.steps)]
+    cmd += ["--threads", str(args.threads)] + (["--no-compile"] if args.no_compile else [])
+    workers, info = {}, {}
+    for version, src in sources.items():
+        env = {**__import__("os").environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": "1"}
+        w = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=src
+        )
+        info[version] = json.loads(w.stdout.readline())
+        workers[version] = w
+    names = [n for n in LEARNER_LOOPS if not (args.no_compile and n == "driver compiled")]
+    times: dict = {(v, n): [] for v in workers for n in names}
+    for _ in range(args.repeats):
+        for n in names:
+            for v, w in workers.items():
+                w.stdin.write(f"{n} {args.steps}\n")
+                w.stdin.flush()
+                times[(v, n)].append(json.loads(w.stdout.readline())["seconds"])
+    for w in workers.values():
+        w.stdin.close()
+        w.wait()
+    if tmp is not None:
+        tmp.cleanup()
+    per = {k: statistics.median(v) / args.steps for k, v in times.items()}
     R = args.learners
-    setups = {
-        ("learner today", R): (loop_learner_today, (build_fig37_ntd(R),)),
-        ("learner run_online", R): (loop_learner_runner, (build_fig37_ntd(R),)),
-        ("env+policy today", R): (loop_env_policy_today, (build_fig37_ntd(R),)),
-        ("env+policy fast", R): (loop_env_policy_fast, (build_fig37_ntd(R),)),
-    }
-    fast_state = build_fig37_ntd(R)
-    fast_state[1][0]._set(validate=False)
-    setups[("env+policy fast novalid", R)] = (loop_env_policy_fast, (fast_state,))
-    compile_s = None
-    if not args.no_compile:
-        comp_state = build_fig37_ntd(R)
-        env = comp_state[1][0]
-        env._set(validate=False)
-        env.compile()
-        env.reset_tensors()
-        t0 = time.perf_counter()
-        env.step_tensors(torch.zeros(R, 1, dtype=DTYPE))
-        compile_s = time.perf_counter() - t0
-        setups[("env+policy fast compiled", R)] = (loop_env_policy_fast, (comp_state,))
-        run_state = build_fig37_ntd(R)
-        run_state[1][0]._set(validate=False)
-        run_state[1][0].compile()  # the same cached kernel as above (same parameters, shape)
-        setups[("learner run_online compiled", R)] = (loop_learner_runner, (run_state,))
-    times = run_interleaved(setups, args)
-    per = {k: times[(k, R)] / args.steps for k, _ in setups}
-    today, part = per["learner today"], per["env+policy today"]
     print(
         f"\nPart 2: fig 3.7 NTD learner (15x15 RBF critic, 62 policy parameters), population "
-        f"N={R}, steps={args.steps}, median of {args.repeats} interleaved repeats"
+        f"N={R}, {args.steps} steps per timing after the warm-up (policy updates on), "
+        f"median of {args.repeats} interleaved repeats, threads={args.threads}"
     )
-    if compile_s is not None:
-        note = " (cached by part 1: same parameters and shape)" if compile_s < 1.0 else ""
-        print(f"compile time of the env kernel (N={R}): {compile_s:.1f} s{note}")
-    print(f"{'loop':<28}{'µs/step':>10}{'vs env+policy today':>22}{'projected learner':>20}")
-    print("-" * 80)
-    for k, t in per.items():
-        ratio = f"{part / t:.1f}x" if k.startswith("env+policy") else "-"
-        proj = ""
-        if k.startswith("env+policy fast"):
-            p = today - part + t
-            proj = f"{p * 1e6:>8.0f} ({today / p:.2f}x)"
-        print(f"{k:<28}{t * 1e6:>10.0f}{ratio:>22}{proj:>20}")
-    runner = per["learner run_online"]
+    for v, i in info.items():
+        rev = f" ({args.before})" if v == "before" else " (working tree)"
+        comp = f", env kernel compile {i['compile_s']:.1f} s" if i["compile_s"] else ""
+        print(f"  {v}{rev}: {i['ready']}{comp}")
+    ref_key = ("before", "TorchRL face") if "before" in workers else ("after", "TorchRL face")
+    ref = per[ref_key]
+    head = f"{'loop':<18}" + "".join(f"{v + ' µs/step':>18}{'eps/s':>8}" for v in workers)
+    print(head + f"{'after/before':>14}{'vs ' + ref_key[0] + ' TorchRL face':>26}")
+    print("-" * len(head + " " * 40))
+    for n in names:
+        row = f"{n:<18}"
+        for v in workers:
+            t = per[(v, n)]
+            row += f"{t * 1e6:>18.0f}{1 / (1000 * t):>8.3f}"
+        if "before" in workers:
+            row += f"{per[('before', n)] / per[('after', n)]:>13.2f}x"
+        row += f"{ref / per[('after', n)]:>25.2f}x"
+        print(row)
     print(
-        f"today: {1 / (1000 * today):.3f} episodes/s for the population of {R} "
-        f"(1000 steps per episode); env+policy is {part / today:.0%} of the step"
+        "eps/s: episodes per second of the population (1000 steps per episode); the last column"
+        " is the acceptance ratio of issue 10 (the driver's episodes/s over the TorchRL-face "
+        "loop's)"
     )
-    print(
-        f"run_online: {1 / (1000 * runner):.3f} episodes/s: {today / runner:.2f}x the "
-        "episodes per second of the TorchRL-face loop (same env, policy, loss and checks)"
-    )
-    if "learner run_online compiled" in per:
-        comp = per["learner run_online compiled"]
-        print(
-            f"run_online, compiled env kernel: {1 / (1000 * comp):.3f} episodes/s: "
-            f"{today / comp:.2f}x the TorchRL-face loop"
-        )
 
 
 def run_interleaved(setups, args) -> dict:
@@ -334,8 +373,17 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats (median)")
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled loops")
     parser.add_argument("--part", choices=["env", "learner", "both"], default="both")
+    parser.add_argument(
+        "--before",
+        default=None,
+        help="part 2: also time the package of this git revision (e.g. main), side by side",
+    )
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.worker:
+        worker(args)
+        return
     if args.part in ("env", "both"):
         env_part(args)
     if args.part in ("learner", "both"):

@@ -401,3 +401,71 @@ def test_bad_inputs_raise():
         pol.add_hidden_unit(torch.tensor([1, 0]))
     with pytest.raises(ValueError, match="mask"):
         pol.add_hidden_unit(torch.tensor([True, False, True]))
+
+
+# --------------------------------------------------------------------------------------------
+# the per-step path (cached views, mask and ones column): bit for bit the plain network pass
+# --------------------------------------------------------------------------------------------
+
+
+def _plain_sample_with_score(pol: GaussianMLPPolicy, obs: torch.Tensor, eps: torch.Tensor):
+    """The network pass, sample and score written out with ``layers()``, the mask and
+    ``matmul`` (the operations, in their order, that the policy ran before its per-step path
+    cached anything): ``(u [*batch, 1], ψ [*batch, d])`` for standard normals ``eps``."""
+    pop, H = pol.population_shape, pol.max_hidden
+    W1, W2 = (w.detach() for w in pol.layers())
+    o = obs.reshape(*pop, -1, 3)
+    x = torch.cat([o, torch.ones_like(o[..., :1])], -1)
+    sig = torch.sigmoid(x @ W1.mT)
+    h = pol.hidden_mask.to(sig.dtype).unsqueeze(-2) * sig
+    dh = h * (1 - sig)
+    out = h @ W2[..., :H].mT + W2[..., H].unsqueeze(-2)
+    mu, s = out[..., 0], torch.sigmoid(out[..., 1])
+    sigma = pol.sigma_min + (pol.sigma_max - pol.sigma_min) * s
+    u = mu + sigma * eps.reshape(mu.shape)
+    e = (u - mu) / sigma
+    c_z = (e * e - 1) / sigma * ((pol.sigma_max - pol.sigma_min) * s * (1 - s))
+    c = torch.stack([e / sigma, c_z], -1)
+    back = (c @ W2[..., :H]) * dh
+    g1 = back.unsqueeze(-1) * x.unsqueeze(-2)
+    g2 = c.unsqueeze(-1) * torch.cat([h, torch.ones_like(h[..., :1])], -1).unsqueeze(-2)
+    psi = torch.cat([g1.flatten(-2), g2.flatten(-2)], -1)
+    batch = obs.shape[:-1]
+    return u.reshape(*batch, 1), psi.reshape(*batch, -1)
+
+
+@pytest.mark.parametrize(
+    "pop,rest,max_hidden", [((30,), (), 10), ((4,), (3,), 14), ((2, 3), (), 12)]
+)
+def test_per_step_path_is_bit_for_bit_the_plain_pass(pop, rest, max_hidden):
+    """``sample_with_score`` (cached θ views, skipped all-ones mask, cached ones column, bmm)
+    gives exactly (torch.equal) the plain pass, also after θ moves in place, after units are
+    added (the mask cache follows ``n_active``) and after ``load_state_dict``."""
+    pol = GaussianMLPPolicy(3, 10, max_hidden=max_hidden, population_shape=pop, generator=_gen(3))
+    other = GaussianMLPPolicy(3, 10, max_hidden=max_hidden, population_shape=pop, generator=_gen(4))
+    g = _gen(11)
+    with torch.no_grad():
+        for step in range(6):
+            obs = _obs(*pop, *rest, seed=step)
+            state = torch.get_rng_state()
+            u, psi = pol.sample_with_score(obs)
+            torch.set_rng_state(state)
+            eps = torch.randn((*pop, *rest), dtype=DTYPE)
+            u_ref, psi_ref = _plain_sample_with_score(pol, obs, eps)
+            assert torch.equal(u, u_ref) and torch.equal(psi, psi_ref)
+            assert torch.equal(pol.score(obs, u), psi_ref)
+            pol.theta.add_(0.3 * torch.randn(pol.theta.shape, generator=g, dtype=DTYPE))
+            if step == 1 and max_hidden > 10:
+                pol.add_hidden_unit(torch.rand(pop, generator=g) < 0.5)
+            if step == 3:
+                pol.load_state_dict(other.state_dict())
+                assert torch.equal(pol.theta, other.theta)
+    # with a graph to θ the views are fresh: autograd of ln π still reaches θ
+    obs, act = _obs(*pop, *rest, seed=9), _actions(*pop, *rest)
+    (grad,) = torch.autograd.grad(pol.log_prob(obs, act).sum(), pol.theta)
+    torch.testing.assert_close(
+        grad,
+        pol.score(obs, act).reshape(*pop, -1, pol.n_params).sum(-2),
+        rtol=GRAD_TOL,
+        atol=GRAD_TOL,
+    )

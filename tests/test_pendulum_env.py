@@ -579,3 +579,40 @@ def test_step_tensors_shapes_and_checks():
     env = PendulumSwingUpEnv(compile=True)
     assert env.kernel_compiled and not env.eager().kernel_compiled
     assert not PendulumSwingUpEnv().kernel_compiled
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_velocity_scale_per_pendulum(dtype):
+    """One velocity scale per pendulum (both readings, 50π and 5π, in one batch): each
+    pendulum's trajectory and reward are bit for bit those of an env of its scale alone
+    (torch.equal; the kernel holds the reciprocals as a tensor: the same products), and a
+    sequence of the wrong length or with a bad value is refused naming the field."""
+    scales = [50 * math.pi, 5 * math.pi, 5 * math.pi, 50 * math.pi]
+    both = PendulumSwingUpEnv(batch_size=(4,), velocity_scale=scales, dtype=dtype, seed=0)
+    alone = [
+        PendulumSwingUpEnv(batch_size=(4,), velocity_scale=v, dtype=dtype, seed=0)
+        for v in (50 * math.pi, 5 * math.pi)
+    ]
+    assert both.params.velocity_scale == tuple(scales)
+    torques = 4.0 * torch.randn(300, 4, 1, generator=torch.Generator().manual_seed(0), dtype=dtype)
+    for env in (both, *alone):
+        env.reset_tensors()
+    rewards = {id(e): [] for e in (both, *alone)}
+    for u in torques:
+        for env in (both, *alone):
+            _obs, r, _done, _ = env.step_tensors(u)
+            rewards[id(env)].append(r)
+    r_both = torch.stack(rewards[id(both)])
+    pick = torch.tensor([0, 1, 1, 0])
+    r_alone = torch.stack([torch.stack(rewards[id(e)]) for e in alone])  # [2, T, 4]
+    expect = r_alone[pick, :, torch.arange(4)].T  # pendulum i from the env of its scale
+    assert torch.equal(r_both, expect)
+    # the velocity penalty differs between the readings once the pendulums move
+    assert not torch.equal(r_alone[0], r_alone[1])
+    # one scale repeated is the scalar env
+    same = PendulumSwingUpEnv(batch_size=(2,), velocity_scale=[5 * math.pi] * 2, seed=0)
+    assert same.params.velocity_scale == 5 * math.pi
+    with pytest.raises(ValueError, match=r"^velocity_scale:"):
+        PendulumSwingUpEnv(batch_size=(3,), velocity_scale=scales)
+    with pytest.raises(ValueError, match=r"^velocity_scale:"):
+        PendulumSwingUpEnv(batch_size=(2,), velocity_scale=[1.0, -1.0])

@@ -4,6 +4,7 @@ grow only under Algorithm 3, and the Hydra entry points refuse bad configs."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -74,7 +75,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     train_setting(tiny(episodes=2, checkpoint_every=1), a, ckpt)
     torch.manual_seed(123)  # the resumed run must restore the RNG itself
     resumed = train_setting(tiny(checkpoint_every=1), a, ckpt)
-    for k in ("reward", "rotations", "alive", "hidden", "criterion"):
+    for k in ("reward", "rotations", "alive", "hidden", "criterion", "upright"):
         torch.testing.assert_close(resumed[k], straight[k], rtol=1e-12, atol=1e-12)
 
 
@@ -146,6 +147,53 @@ def test_sweeps_train_as_one_population():
     _, policy, loss, _, alpha = _build(cfg, [moving, still])
     assert alpha.tolist() == [0.01] * 3 + [1e-12] * 3
     assert loss.lam_w.tolist() == [0.0] * 3 + [0.5] * 3
+
+
+def _start_upright(monkeypatch):
+    """Every reset puts the pendulums upright at rest (x = 0) instead of hanging down."""
+    from torchrl_nsg.envs import PendulumSwingUpEnv
+
+    reset = PendulumSwingUpEnv._reset_state
+
+    def upright(self, mask):
+        reset(self, mask)
+        x = torch.zeros_like(self._x)
+        self._set(_x=x, _k=torch.round((x - math.pi) / (2 * math.pi)))
+
+    monkeypatch.setattr(PendulumSwingUpEnv, "_reset_state", upright)
+
+
+def test_upright_streak_and_hold(monkeypatch, tmp_path):
+    """The recorded upright streak counts the steps at the episode's end within hold_angle of
+    upright; a run holds when the streak covers hold_seconds.
+
+    Hanging down (the default start) for 10 steps of 0.02 s no pendulum comes within π/4 of
+    upright (the torque is at most 5 N·m < m g l: it cannot lift the pendulum that far in
+    0.2 s), so the streak is 0. Started upright at rest, |ẍ| ≤ g/l sin|x| + u_max/(ml²) keeps
+    |x| < ½ (9.8 · 0.1 + 5) 0.2² ≈ 0.12 < π/4 for the 0.2 s episode, so every step is upright:
+    the streak is exactly 10, a run holds with hold_seconds = 0.2 (10 steps) but not with
+    0.22 (11 steps); with hold_angle = 1e-6 rad (a torque of 5e-3 N·m moves x by 1e-6 in one
+    step) it is out of the band before the end."""
+    a = PendulumAlgoConfig(algo="ntd", rbf=[3, 3])
+    torch.manual_seed(0)
+    down = train_setting(tiny(), a)
+    assert down["upright"].shape == (4, 3) and (down["upright"] == 0).all()
+    _start_upright(monkeypatch)
+    torch.manual_seed(0)
+    up = train_setting(tiny(), a)
+    assert (up["upright"] == 10).all()
+    torch.manual_seed(0)
+    narrow = train_setting(tiny(hold_angle=1e-6), a)
+    assert (narrow["upright"] < 10).all()
+    for hold_s, runs in ((0.2, 3), (0.22, 0)):
+        cfg = tiny(hold_seconds=hold_s, tail=2, plot=False)
+        torch.manual_seed(0)
+        summary = run(cfg, tmp_path / str(hold_s))
+        s = summary["settings"]["NTD"]
+        assert s["swing_up_runs"] == runs and s["final_hold_fraction"] == runs / 3
+        rows = (tmp_path / str(hold_s) / f"{cfg.figure}.csv").read_text().splitlines()
+        assert rows[0].split(",")[-1] == "hold_fraction"
+        assert {r.split(",")[-1] for r in rows[1:]} == {f"{runs / 3:.4f}"}
 
 
 def test_run_writes_outputs(tmp_path):

@@ -138,3 +138,27 @@ def test_bad_inputs_raise():
         state_from_observation(torch.zeros(4, 2, dtype=DTYPE))
     with pytest.raises(ValueError, match="observation"):
         rbf.from_observation(torch.zeros(4, 2, dtype=DTYPE))
+
+
+@pytest.mark.parametrize("grid", [(15, 15), (3, 3), (5, 4)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_separable_evaluation_is_bit_for_bit_the_grid_formula(grid, dtype):
+    """The exponent is computed per grid axis and combined by one broadcast: exactly
+    (torch.equal) the element-wise formula on the whole grid, from the state and from the
+    observation, for a float32 input too (converted as the grid formula converts it), and after
+    the module is moved to another dtype (the axes follow ``centers``)."""
+
+    def grid_formula(rbf, state):
+        d = state.to(rbf.centers.dtype).unsqueeze(-2) - rbf.centers
+        dx = torch.remainder(d[..., 0] + math.pi, 2 * math.pi) - math.pi
+        la = -((dx / rbf.widths[0]) ** 2) - (d[..., 1] / rbf.widths[1]) ** 2
+        return torch.softmax(la, -1)
+
+    rbf = NormalizedRBF(grid)
+    obs = 10 * torch.randn(30, 7, 3, generator=torch.Generator().manual_seed(1), dtype=dtype)
+    s = state_from_observation(obs)
+    assert torch.equal(rbf(s), grid_formula(rbf, s))
+    assert torch.equal(rbf.from_observation(obs), grid_formula(rbf, s))
+    rbf32 = NormalizedRBF(grid).to(torch.float32)
+    assert rbf32.from_observation(obs).dtype == torch.float32
+    assert torch.equal(rbf32(s), grid_formula(rbf32, s))

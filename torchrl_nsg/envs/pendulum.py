@@ -40,6 +40,7 @@ at half the cost of 10 (tests/test_pendulum_env.py).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -86,7 +87,9 @@ class PendulumParams:
     dt: float
     episode_seconds: float
     substeps: int
-    velocity_scale: float
+    #: one v_s for every pendulum, or one per pendulum (a tuple, the batch flattened row-major;
+    #: only :class:`PendulumSwingUpEnv` takes one)
+    velocity_scale: float | tuple[float, ...]
     init_angle_noise: float
     init_velocity_noise: float
     episode_steps: int
@@ -188,7 +191,9 @@ class PendulumSwingUpEnv(EnvBase):
             (1000 by default).
         substeps: RK4 steps per control period (default 5, h = 4 ms; see the module docstring).
         velocity_scale: v_s of the reward cos x − (ẋ/v_s)² (default 50π as printed; see the module
-            docstring for the "5π" reading).
+            docstring for the "5π" reading): one number, or one per pendulum (a sequence or
+            tensor with ``batch_size``'s number of elements, e.g. both readings in one
+            population); each positive and finite.
         init_angle_noise, init_velocity_noise: half-widths of the uniform perturbation of the start
             x₀ = π + U(−a, a), ẋ₀ = U(−b, b) (default 0: exactly hanging down at rest), drawn from
             the environment's own generator.
@@ -287,6 +292,22 @@ class PendulumSwingUpEnv(EnvBase):
             ) from None
         if any(b < 1 for b in batch_size):
             raise ValueError(f"batch_size: sizes must be positive, got {tuple(batch_size)}")
+        scales = None
+        if torch.is_tensor(velocity_scale) or isinstance(velocity_scale, (list, tuple)):
+            try:
+                flat = torch.as_tensor(velocity_scale, dtype=torch.float64).flatten().tolist()
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(
+                    f"velocity_scale: expected a number or one per pendulum, got {velocity_scale!r}"
+                ) from None
+            n = math.prod(batch_size)
+            if len(flat) != n:
+                raise ValueError(
+                    f"velocity_scale: expected one value per pendulum ({n} for batch_size "
+                    f"{tuple(batch_size)}), got {len(flat)}"
+                )
+            scales = tuple(check_positive("velocity_scale", v) for v in flat)
+            velocity_scale = scales[0]
         p = check_pendulum_params(
             mass=mass,
             length=length,
@@ -300,6 +321,8 @@ class PendulumSwingUpEnv(EnvBase):
             init_angle_noise=init_angle_noise,
             init_velocity_noise=init_velocity_noise,
         )
+        if scales is not None and len(set(scales)) > 1:
+            p = dataclasses.replace(p, velocity_scale=scales)
         super().__init__(device=device, batch_size=batch_size)
         self.params = p
         self.episode_steps = p.episode_steps
@@ -313,7 +336,13 @@ class PendulumSwingUpEnv(EnvBase):
 
         shape1 = (*batch_size, 1)
         self._shape1 = torch.Size(shape1)
-        self._kernel = pendulum_step_fn(p, _workspace(self._shape1, dtype, device))
+        self._kernel = pendulum_step_fn(
+            p,
+            _workspace(self._shape1, dtype, device),
+            shape=self._shape1,
+            dtype=dtype,
+            device=device,
+        )
         self.kernel_compiled = False
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*batch_size, 3), dtype=dtype, device=device),
@@ -469,7 +498,11 @@ class PendulumSwingUpEnv(EnvBase):
         super().eager()
         self._set(
             _kernel=pendulum_step_fn(
-                self.params, _workspace(self._shape1, self._dtype, self.device)
+                self.params,
+                _workspace(self._shape1, self._dtype, self.device),
+                shape=self._shape1,
+                dtype=self._dtype,
+                device=self.device,
             ),
             kernel_compiled=False,
         )
@@ -638,7 +671,14 @@ def _rk4_fn(p: PendulumParams, buffers: tuple[torch.Tensor, ...] | None = None) 
     return rk4
 
 
-def pendulum_step_fn(p: PendulumParams, buffers: tuple[torch.Tensor, ...] | None = None):
+def pendulum_step_fn(
+    p: PendulumParams,
+    buffers: tuple[torch.Tensor, ...] | None = None,
+    *,
+    shape: Sequence[int] | None = None,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str = "cpu",
+):
     """The pendulum's step kernel ``step(x, v, k, rot, steps, u) -> (x, v, k, rot, steps,
     observation, reward, done)``: one control period of :class:`PendulumSwingUpEnv`.
 
@@ -650,11 +690,19 @@ def pendulum_step_fn(p: PendulumParams, buffers: tuple[torch.Tensor, ...] | None
     episode_steps`` at the new state. The inputs are not modified (every returned state tensor is
     new), so tensors handed out earlier (TensorDict entries) stay valid. ``buffers``: the eager
     workspace (:func:`_workspace`), ``None`` for the functional form that
-    :func:`compiled_pendulum_step` compiles.
+    :func:`compiled_pendulum_step` compiles. With one velocity scale per pendulum (a tuple in
+    ``p``) the kernel holds their reciprocals as a tensor of ``shape`` (``[*batch, 1]``),
+    ``dtype`` and ``device``: the same products as with one scale, so a pendulum's reward is
+    bit for bit what an env of its scale alone computes.
     """
     rk4 = _rk4_fn(p, buffers)
     umax, a_u, n_ep = p.max_torque, p.a_u, p.episode_steps
-    inv_two_pi, inv_vs = 1.0 / _TWO_PI, 1.0 / p.velocity_scale
+    inv_two_pi = 1.0 / _TWO_PI
+    if isinstance(p.velocity_scale, tuple):
+        inv = [1.0 / v for v in p.velocity_scale]
+        inv_vs = torch.tensor(inv, dtype=dtype, device=device).reshape(shape or (-1, 1))
+    else:
+        inv_vs = 1.0 / p.velocity_scale
 
     def step(x, v, k, rot, steps, u):
         x, v = rk4(x, v, torch.clamp(u, -umax, umax) * a_u)
@@ -699,7 +747,8 @@ def compiled_pendulum_step(
     key = (p, torch.Size(shape), dtype, torch.device(device), repr(sorted(kwargs.items())))
     fn = _COMPILED.get(key)
     if fn is None:
-        fn = torch.compile(pendulum_step_fn(p), **kwargs)
+        step = pendulum_step_fn(p, shape=shape, dtype=dtype, device=device)
+        fn = torch.compile(step, **kwargs)
         _COMPILED[key] = fn
     return fn
 

@@ -31,7 +31,8 @@ episodes where the parameters diverged"). The other learners are unaffected: eve
 per learner.
 
 **Sweeps as populations.** Settings that differ only in per-learner hyper-parameters (NTD's β,
-α_θ, α̃_w, λ_w; Kimura's α_θ, λ — :data:`SWEEPABLE`) train as one population of
+α_θ, α̃_w, λ_w; Kimura's α_θ, λ; every algorithm's reward velocity scale v_s, one per pendulum —
+:data:`SWEEPABLE`) train as one population of
 ``settings × runs`` learners (fig 3.8's four λ_w cost about as much as one); run i starts from
 the same θ0 in every setting. ``wall_time_s`` in the summary is that of the whole population.
 
@@ -46,11 +47,27 @@ the global RNG that samples the actions) is saved atomically to
 same results as an uninterrupted one (checkpoints sit at episode boundaries, where the
 pendulums are reset deterministically).
 
+**Swing up and hold** (our definition; the thesis shows curves, not a success count). A run
+*holds* in an episode when the pendulum ends the episode upright, |x| < ``hold_angle`` (π/4),
+and has stayed so without interruption for at least the last ``hold_seconds`` (5 s, a quarter of
+the episode): the driver records per step the length of the current upright streak, and its
+value at the episode's end (``upright``). A rotating pendulum passes the bottom every turn, so
+the rotating plateau never holds. A run *has obtained the swing-up policy* when it is live and
+holds in at least half of the last ``tail`` episodes.
+
+**Speed.** The per-step path is :func:`~torchrl_nsg.training.run_online` (no TensorDict, no
+autograd) with a hook of a dozen tensor ops; the env is built with ``validate=False`` (every
+torque comes from a finite, bounded θ, see *Divergence*), and ``compile_env`` runs its RK4
+step as one compiled kernel (:meth:`~torchrl_nsg.envs.PendulumSwingUpEnv.compile`: inductor,
+equal to the eager step to rounding, not bit for bit; tens of seconds to compile once per
+process). bench/bench_pendulum.py measures it.
+
 **Outputs** (``run``): ``<figure>.png`` (average reward per episode, rotations per episode and,
 when relevant, hidden units and ĉ(π)), ``<figure>.csv`` (per setting and episode: mean/std of the
 episode's average reward over the live runs, mean rotations, live runs, mean hidden units, mean
-ĉ) and ``summary.json`` (final average reward over the last ``tail`` episodes, rotations,
-divergence rate, hidden units, wall time).
+ĉ, the fraction of live runs that hold) and ``summary.json`` (final average reward over the last
+``tail`` episodes, rotations, hold fraction, runs that obtained the swing-up policy, divergence
+rate, hidden units, wall time).
 """
 
 from __future__ import annotations
@@ -108,7 +125,9 @@ class PendulumAlgoConfig:
     ``lam_w`` is NTD's λ_w, Kimura's policy-trace λ and NAC's LSTD-Q λ; ``alpha_w`` is NTD's
     α̃_w (normalized by E‖ψ‖); ``angle`` is NAC's ε in radians (0: update at every episode end);
     ``alpha_b``, ``lam_b`` are extended NTD's; ``k``, ``c_max``, ``chi_max``, ``e_max`` are
-    Algorithm 3's (with ``adjust_hidden``)."""
+    Algorithm 3's (with ``adjust_hidden``). ``velocity_scale`` overrides the figure's v_s of the
+    reward for this setting (``None``: :attr:`PendulumConfig.velocity_scale`), so both readings
+    (50π, 5π) of one algorithm train as one population."""
 
     algo: str = "ntd"
     rbf: list[int] = field(default_factory=lambda: [15, 15])
@@ -129,6 +148,7 @@ class PendulumAlgoConfig:
     c_max: float = 0.05
     chi_max: int = 5
     e_max: int = 20
+    velocity_scale: float | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -143,6 +163,8 @@ class PendulumAlgoConfig:
         for name in ("lam_w", "lam_v", "lam_b"):
             check_in_range(name, getattr(self, name), 0.0, 1.0)
         check_in_range("angle", self.angle, 0.0, math.pi)
+        if self.velocity_scale is not None:
+            check_positive("velocity_scale", self.velocity_scale)
         for name, low in (("n_hidden", 1), ("max_hidden", 0), ("k", 1), ("chi_max", 1)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
@@ -176,6 +198,9 @@ class PendulumConfig:
     sigma_min: float = 0.1
     norm_window_episodes: int = 10
     theta_limit: float = 1e3
+    hold_angle: float = math.pi / 4
+    hold_seconds: float = 5.0
+    compile_env: bool = False
     tail: int = 50
     seed: int = 0
     checkpoint_every: int = 50
@@ -198,15 +223,17 @@ class PendulumConfig:
                 raise ValueError(f"{name}: must be a non-negative integer, got {v!r}")
         for name in ("episode_seconds", "velocity_scale", "sigma_min", "theta_limit"):
             check_positive(name, getattr(self, name))
+        check_in_range("hold_angle", self.hold_angle, 0.0, math.pi, low_inclusive=False)
+        check_positive("hold_seconds", self.hold_seconds, allow_zero=True)
 
 
 #: fields that may differ between the settings of one population (per-learner values).
 SWEEPABLE = {
-    "ntd": ("beta", "alpha_theta", "alpha_w", "lam_w"),
-    "extended_ntd": ("beta", "alpha_theta", "alpha_w", "lam_w"),
-    "extended_ntd_star": ("beta", "alpha_theta", "alpha_w", "lam_w"),
-    "kimura_ac": ("alpha_theta", "lam_w"),
-    "nac": (),
+    "ntd": ("beta", "alpha_theta", "alpha_w", "lam_w", "velocity_scale"),
+    "extended_ntd": ("beta", "alpha_theta", "alpha_w", "lam_w", "velocity_scale"),
+    "extended_ntd_star": ("beta", "alpha_theta", "alpha_w", "lam_w", "velocity_scale"),
+    "kimura_ac": ("alpha_theta", "lam_w", "velocity_scale"),
+    "nac": ("velocity_scale",),
 }
 
 
@@ -238,12 +265,23 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
             return float(values[0])
         return torch.tensor(values, dtype=torch.float64).repeat_interleave(R)
 
+    # validate=False: every torque comes from a finite θ (a learner whose θ leaves the bound
+    # is restored before its next action, see train_setting) and the runner resets every
+    # finished episode, so the per-step torque check (a host sync) could never fire
+    scales = [
+        cfg.velocity_scale if s.velocity_scale is None else s.velocity_scale for s in settings
+    ]
     env = PendulumSwingUpEnv(
         batch_size=[N],
-        velocity_scale=cfg.velocity_scale,
+        velocity_scale=scales[0]
+        if len(set(scales)) == 1
+        else [v for v in scales for _ in range(R)],
         episode_seconds=cfg.episode_seconds,
         seed=cfg.seed + 1,
+        validate=False,
     )
+    if cfg.compile_env:
+        env.compile()
     max_hidden = a.max_hidden or a.n_hidden
     first = GaussianMLPPolicy(
         3,
@@ -314,7 +352,7 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     return env, policy, loss, adjuster, alpha_theta
 
 
-_RECORDS = ("reward", "rotations", "alive", "hidden", "criterion")
+_RECORDS = ("reward", "rotations", "alive", "hidden", "criterion", "upright")
 
 
 def train_setting(
@@ -326,8 +364,10 @@ def train_setting(
     """Train one setting (or a group of settings as one population, see
     :func:`group_settings`); returns per-episode records ``[episodes, G·runs]``: ``reward``
     (the episode's average reward), ``rotations``, ``alive`` (not diverged during or before it),
-    ``hidden`` (active units at its end), ``criterion`` (mean |B̂(s_t)| over it; NaN without B̂)
-    and ``diverged_at`` ``[G·runs]`` (episode of divergence, −1 if never)."""
+    ``hidden`` (active units at its end), ``criterion`` (mean |B̂(s_t)| over it; NaN without B̂),
+    ``upright`` (steps at the episode's end during which the pendulum has stayed within
+    ``hold_angle`` of upright, |x| < hold_angle without interruption: 0 if it is not upright at
+    the last step) and ``diverged_at`` ``[G·runs]`` (episode of divergence, −1 if never)."""
     settings = a if isinstance(a, list) else [a]
     env, policy, loss, adjuster, alpha_theta = _build(cfg, settings)
     R = cfg.runs * len(settings)
@@ -378,31 +418,42 @@ def train_setting(
     has_b = isinstance(loss, ExtendedNTDLoss)
     T = env.episode_steps
     theta = policy.theta
+    cos_hold, limit = math.cos(cfg.hold_angle), cfg.theta_limit
+    direction = loss.direction
     for episode in range(start, cfg.episodes):
         learn = episode >= cfg.warmup_episodes
-        sums = {"reward": torch.zeros(R, dtype=dtype), "criterion": torch.zeros(R, dtype=dtype)}
+        reward_sum = torch.zeros(R, dtype=dtype)
+        crit_sum = torch.zeros(R, dtype=dtype)
+        streak = torch.zeros(R, dtype=dtype)  # steps upright without interruption, so far
 
-        def on_step(t: int, tr, learn=learn, episode=episode, sums=sums) -> torch.Tensor | None:
-            """Per step: the episode's sums, and (after the warm-up) divergence and
-            Algorithm 3 (module docstring)."""
-            nonlocal good
-            sums["reward"] += tr.reward
+        def on_step(
+            t: int, tr, learn=learn, episode=episode, reward_sum=reward_sum, crit_sum=crit_sum,
+            streak=streak,
+        ) -> torch.Tensor | None:  # fmt: skip
+            """Per step: the episode's sums and upright streak, and (after the warm-up)
+            divergence and Algorithm 3 (module docstring)."""
+            reward_sum.add_(tr.reward)
+            streak.add_(1.0).mul_(tr.next_observation[..., 2] > cos_hold)  # cos x > cos(angle)
             c_t = None
             if has_b:
                 c_t = loss.criterion()
                 loss.reset_criterion()
-                sums["criterion"] += c_t
+                crit_sum.add_(c_t)
             if not learn:
                 return None
-            bad = ~torch.isfinite(loss.direction()).all(-1)
-            bad |= ~torch.isfinite(theta).all(-1)
-            bad |= theta.abs().amax(-1) > cfg.theta_limit
+            # amax propagates NaN, and NaN ≤ limit, NaN < inf are false: the two reductions
+            # flag a θ that is not finite or past the limit and a direction that is not finite
+            # (which run_online did not apply; the learner is stopped all the same)
+            bad = ~(theta.abs().amax(-1) <= limit)
+            bad |= ~(direction().abs().amax(-1) < math.inf)
             new = bad & alive
             if bool(new.any()):
                 theta[new] = good[new]
                 alive.logical_and_(~new)
                 diverged_at[new] = episode
-            good = torch.where(alive.unsqueeze(-1), theta, good)
+            # θ of a stopped learner never moves again (its α is 0 from here), so this equals
+            # keeping its last good θ
+            good.copy_(theta)
             if adjuster is not None:
                 add = adjuster.step(torch.where(alive, c_t, 0.0)) & alive
                 if bool(add.any()):
@@ -411,16 +462,17 @@ def train_setting(
 
         lr = alpha_theta * alive if learn else torch.zeros_like(alpha_theta)
         run_online(env, loss, steps=T, lr=lr, on_step=on_step)
-        rec["reward"].append(sums["reward"] / T)
+        rec["reward"].append(reward_sum / T)
         rec["rotations"].append(env.rotations.squeeze(-1).to(torch.long).clone())
         rec["alive"].append(alive.clone())
         rec["hidden"].append(policy.n_active.clone())
-        crit = sums["criterion"] / T if has_b else torch.full((R,), math.nan)
+        crit = crit_sum / T if has_b else torch.full((R,), math.nan)
         rec["criterion"].append(crit)
+        rec["upright"].append(streak.to(torch.long))
         if bar is not None:
             bar.update(1)
             live = alive.sum().item()
-            r = (sums["reward"] / T)[alive].mean().item() if live else math.nan
+            r = (reward_sum / T)[alive].mean().item() if live else math.nan
             bar.set_postfix(R=f"{r:.3f}", live=live)
         if cfg.checkpoint_every and (episode + 1) % cfg.checkpoint_every == 0:
             save(episode + 1)
@@ -473,15 +525,23 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
         reward, alive = res["reward"], res["alive"]
         mean = _live_mean(reward, alive)
         tail = slice(max(cfg.episodes - cfg.tail, 0), cfg.episodes)
+        held = _held(cfg, res["upright"])  # [E, runs]
+        hold = _live_mean(held.double(), alive)
+        live_end = alive[-1]
+        held_tail = held[tail].double().mean(0)  # per run: fraction of the tail episodes held
         summary["settings"][name] = {
             "algo": a.algo,
             "rbf": list(a.rbf),
+            "velocity_scale": cfg.velocity_scale if a.velocity_scale is None else a.velocity_scale,
             "final_average_reward": _nanmean(mean[tail]),
             "final_rotations": _nanmean(_live_mean(res["rotations"].double(), alive)[tail]),
             "diverged": int((res["diverged_at"] >= 0).sum()),
             "divergence_rate": float((res["diverged_at"] >= 0).double().mean()),
             "final_hidden_units": float(res["hidden"][-1].double().mean()),
             "final_criterion": _nanmean(_live_mean(res["criterion"], alive)[tail]),
+            "final_hold_fraction": _nanmean(hold[tail]),
+            "swing_up_runs": int(((held_tail >= 0.5) & live_end).sum()),
+            "live_runs": int(live_end.sum()),
             "wall_time_s": round(wall, 1),
             "population": "+".join(next(g for g in group_settings(cfg.algos) if name in g)),
         }
@@ -501,16 +561,29 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
                     int(alive[e].sum()),
                     f"{hid[e]:.3f}",
                     f"{crit[e]:.6g}",
+                    f"{hold[e]:.4f}",
                 ]
             )
     header = ["setting", "algo", "episode", "reward_mean", "reward_std", "rotations_mean"]
-    write_csv(
-        out_dir / f"{cfg.figure}.csv", [*header, "live_runs", "hidden_mean", "criterion_mean"], rows
-    )
+    header += ["live_runs", "hidden_mean", "criterion_mean", "hold_fraction"]
+    write_csv(out_dir / f"{cfg.figure}.csv", header, rows)
     write_json(out_dir / "summary.json", summary)
     if cfg.plot:
         _plot(cfg, results, out_dir / f"{cfg.figure}.png")
     return summary
+
+
+#: the env's control period Δt (thesis §3.2.5; the driver's envs use the default).
+_DT = 0.02
+
+
+def _held(cfg: PendulumConfig, upright: torch.Tensor) -> torch.Tensor:
+    """Swing-up-and-hold per episode and run ``[E, runs]`` (bool) from the recorded upright
+    streaks: the pendulum ended the episode upright (|x| < ``hold_angle``) and had stayed so for
+    at least the last ``hold_seconds`` without interruption (a rotating pendulum passes the
+    bottom every turn, so it never holds)."""
+    need = max(1, round(cfg.hold_seconds / _DT))
+    return upright >= need
 
 
 def _file_name(tag: str) -> str:

@@ -212,10 +212,60 @@ class GaussianMLPPolicy(ScorePolicy):
         """Views ``(W1 [*pop, H_max, n_in + 1], W2 [*pop, 2, H_max + 1])`` into ``theta``."""
         return self._split(self.theta)
 
+    def _views(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(W1ᵀ [*pop, k, H], W2[..., :H]ᵀ [*pop, H, 2], W2[..., :H], W2[..., H] [*pop, 1, 2])``:
+        views into ``theta`` (they follow its in-place updates), made again only when ``theta``
+        is another tensor or storage (``load_state_dict`` copies in place and keeps them)."""
+        theta = self.theta
+        H = self.max_hidden
+        if theta.requires_grad and torch.is_grad_enabled():  # a graph to θ: fresh views
+            W1, W2 = self._split(theta)
+            W2h = W2[..., :H]
+            return W1.mT, W2h.mT, W2h, W2[..., H].unsqueeze(-2)
+        key = (theta.data_ptr(), theta.shape, theta.dtype, theta.device)
+        cached = self.__dict__.get("_views_of")
+        if cached is None or cached[0] is not theta or cached[1] != key:
+            with torch.no_grad():
+                W1, W2 = self._split(theta)
+                W2h = W2[..., :H]
+                views = (W1.mT, W2h.mT, W2h, W2[..., H].unsqueeze(-2))
+            cached = (theta, key, views)
+            self.__dict__["_views_of"] = cached
+        return cached[2]
+
     @property
     def hidden_mask(self) -> torch.Tensor:
         """``[*population, H_max]`` bool: which hidden slots each learner uses."""
         return torch.arange(self.max_hidden, device=self.n_active.device) < self.n_active[..., None]
+
+    def _mask(self, dtype: torch.dtype) -> torch.Tensor | None:
+        """:attr:`hidden_mask` as ``dtype`` ``[*pop, 1, H]``, or ``None`` when every learner uses
+        every slot (multiplying by it would change nothing: 1·x = x exactly); made again only
+        when ``n_active`` changes."""
+        n = self.n_active
+        key = (n._version, dtype, n.device)
+        cached = self.__dict__.get("_mask_of")
+        if cached is None or cached[0] is not n or cached[1] != key:
+            full = bool((n >= self.max_hidden).all())
+            m = None if full else self.hidden_mask.to(dtype).unsqueeze(-2)
+            cached = (n, key, m)
+            self.__dict__["_mask_of"] = cached
+        return cached[2]
+
+    def _ones(self, like: torch.Tensor) -> torch.Tensor:
+        """A ones column ``[*like.shape[:-1], 1]`` (cached per shape, dtype and device; never
+        written to: it only enters ``torch.cat``)."""
+        shape = (*like.shape[:-1], 1)
+        cached = self.__dict__.get("_ones_of")
+        if (
+            cached is None
+            or cached.shape != shape
+            or cached.dtype != like.dtype
+            or cached.device != like.device
+        ):
+            cached = torch.ones(shape, dtype=like.dtype, device=like.device)
+            self.__dict__["_ones_of"] = cached
+        return cached
 
     # ----- network pass ------------------------------------------------------------------------
     def _check_observation(self, observation: torch.Tensor) -> torch.Size:
@@ -242,31 +292,38 @@ class GaussianMLPPolicy(ScorePolicy):
         ``x = [o, 1] [*pop, R, k]``, ``h = m sig(a)``, ``dh = m sig(a)(1 − sig(a)) [*pop, R, H]``,
         ``mu``, ``s = sig(z)``, ``sigma [*pop, R]``, the view ``W2`` and
         ``batch = [*pop, *rest]``."""
-        batch = self._check_observation(observation)
-        pop, H = self.population_shape, self.max_hidden
-        W1, W2 = self.layers()  # [*pop, H, k], [*pop, 2, H + 1]
-        obs = observation.to(self.theta.dtype).reshape(*pop, -1, self.n_inputs)
-        x = torch.cat([obs, torch.ones_like(obs[..., :1])], -1)  # [*pop, R, k]
-        sig = torch.sigmoid(x @ W1.mT)  # [*pop, R, H]
-        h = self.hidden_mask.to(sig.dtype).unsqueeze(-2) * sig
+        if observation.shape != self.__dict__.get("_checked_shape"):  # checked once per shape
+            self._check_observation(observation)
+            self.__dict__["_checked_shape"] = observation.shape
+        batch = observation.shape[:-1]
+        pop = self.population_shape
+        W1t, W2ht, W2h, b2 = self._views()  # [*pop, k, H], [*pop, H, 2], [*pop, 2, H], [*pop, 1, 2]
+        dtype = self.theta.dtype
+        obs = observation if observation.dtype == dtype else observation.to(dtype)
+        obs = obs.reshape(*pop, -1, self.n_inputs)
+        x = torch.cat([obs, self._ones(obs)], -1)  # [*pop, R, k]
+        # 3-d operands: bmm is what matmul runs (same kernel, same bits), without its reshapes
+        mm = torch.bmm if x.ndim == 3 else torch.matmul
+        sig = torch.sigmoid(mm(x, W1t))  # [*pop, R, H]
+        m = self._mask(sig.dtype)
+        h = sig if m is None else m * sig
         dh = h * (1 - sig)
-        out = h @ W2[..., :H].mT + W2[..., H].unsqueeze(-2)  # [*pop, R, 2]: (µ, z)
+        out = mm(h, W2ht) + b2  # [*pop, R, 2]: (µ, z)
         s = torch.sigmoid(out[..., 1])
         sigma = self.sigma_min + (self.sigma_max - self.sigma_min) * s
         return {
-            "batch": batch, "x": x, "h": h, "dh": dh, "W2": W2, "mu": out[..., 0], "s": s,
-            "sigma": sigma,
+            "batch": batch, "x": x, "h": h, "dh": dh, "W2h": W2h, "mu": out[..., 0], "s": s,
+            "sigma": sigma, "mm": mm,
         }  # fmt: skip
 
     def _grad(self, net: dict, c: torch.Tensor) -> torch.Tensor:
         """∇θ (c_µ µ + c_z z) ``[*pop, R, d]`` for per-sample coefficients
         ``c = (c_µ, c_z) [*pop, R, 2]`` (held fixed): the back-propagation of the two outputs
         through the network."""
-        H = self.max_hidden
         x, h = net["x"], net["h"]
-        back = (c @ net["W2"][..., :H]) * net["dh"]  # [*pop, R, H]
+        back = net["mm"](c, net["W2h"]) * net["dh"]  # [*pop, R, H]
         g1 = back.unsqueeze(-1) * x.unsqueeze(-2)  # [*pop, R, H, k]
-        h1 = torch.cat([h, torch.ones_like(h[..., :1])], -1)  # [*pop, R, H + 1]
+        h1 = torch.cat([h, self._ones(h)], -1)  # [*pop, R, H + 1]
         g2 = c.unsqueeze(-1) * h1.unsqueeze(-2)  # [*pop, R, 2, H + 1]
         return torch.cat([g1.flatten(-2), g2.flatten(-2)], -1)
 

@@ -103,24 +103,53 @@ class NormalizedRBF(nn.Module):
         centers = torch.stack(torch.meshgrid(cx, cv, indexing="ij"), -1).reshape(-1, 2)
         self.register_buffer("centers", centers.to(dtype))
         self.register_buffer("widths", torch.tensor([dx, dv], dtype=dtype))
+        self.__dict__["_axes_of"] = None
 
     def log_activations(self, state: torch.Tensor) -> torch.Tensor:
         """ln a_k(s) = −((x − c_x)_wrapped / w_x)² − ((ẋ − c_v)/w_v)² ``[*batch, n_features]``."""
         if not torch.is_tensor(state) or state.ndim < 1 or state.shape[-1] != 2:
             shape = tuple(state.shape) if torch.is_tensor(state) else state
             raise ValueError(f"state: expected a tensor [*batch, 2] = [x, ẋ], got {shape}")
-        s = state.to(self.centers.dtype).unsqueeze(-2)  # [*batch, 1, 2]
-        diff = s - self.centers  # [*batch, K, 2]
-        dx = torch.remainder(diff[..., 0] + math.pi, 2 * math.pi) - math.pi
-        return -((dx / self.widths[0]) ** 2) - (diff[..., 1] / self.widths[1]) ** 2
+        s = state.to(self.centers.dtype)
+        return self._log_activations(s[..., 0], s[..., 1])
+
+    def _log_activations(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """:meth:`log_activations` of the angles and velocities ``x, v [*batch]`` (centers'
+        dtype). The exponent is a sum of an angle term and a velocity term, so each term is
+        computed on its grid axis (``[*batch, n_x]``, ``[*batch, n_v]``) and the two are
+        combined on the grid by one broadcast subtraction: the same operations on the same
+        numbers as on the ``[*batch, n_x · n_v]`` grid, bit for bit, with n_x + n_v instead of
+        n_x · n_v evaluations of each."""
+        cx, cv = self._axes()
+        w = self.widths
+        dx = torch.remainder((x.unsqueeze(-1) - cx).add_(math.pi), 2 * math.pi).sub_(math.pi)
+        lx = dx.div_(w[0]).square_().neg_()  # [*batch, n_x]
+        lv = (v.unsqueeze(-1) - cv).div_(w[1]).square_()  # [*batch, n_v]
+        return (lx.unsqueeze(-1) - lv.unsqueeze(-2)).flatten(-2)
+
+    def _axes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The grid's axes ``(c_x [n_x], c_v [n_v])``: views into ``centers``, made again only
+        when ``centers`` is replaced or modified (``.to()``, ``load_state_dict``)."""
+        c = self.centers
+        cached = self.__dict__["_axes_of"]
+        if cached is None or cached[0] is not c or cached[1] != c._version:
+            grid = c.reshape(*self.grid, 2)
+            cached = (c, c._version, grid[:, 0, 0], grid[0, :, 1])
+            self.__dict__["_axes_of"] = cached
+        return cached[2], cached[3]
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         """b(s) ``[*batch, n_features]``, positive, summing to 1 over the last dim."""
         return torch.softmax(self.log_activations(state), -1)
 
     def from_observation(self, observation: torch.Tensor) -> torch.Tensor:
-        """b(s) for the observation ``[ẋ, sin x, cos x] [*batch, 3]``."""
-        return self(state_from_observation(observation))
+        """b(s) for the observation ``[ẋ, sin x, cos x] [*batch, 3]`` (x = atan2(sin x, cos x),
+        as :func:`state_from_observation`)."""
+        if not torch.is_tensor(observation) or observation.ndim < 1 or observation.shape[-1] != 3:
+            state_from_observation(observation)  # raises, naming the field
+        dtype = self.centers.dtype
+        x = torch.atan2(observation[..., 1], observation[..., 2]).to(dtype)
+        return torch.softmax(self._log_activations(x, observation[..., 0].to(dtype)), -1)
 
     def extra_repr(self) -> str:
         return f"grid={self.grid}, v_max={self.v_max}"
