@@ -27,7 +27,9 @@ REF ("before"), timed interleaved in one run:
 * ``driver compiled`` — the same with the env's RK4 kernel compiled (``env.compile()``).
 
 The acceptance ratio (issue 10: ≥ 5× the episodes per second of today) is the driver's
-episodes/s over the "before" TorchRL-face loop's.
+episodes/s over the "before" TorchRL-face loop's. Part 2 times the workers' CPU time by default
+(``--clock cpu``; every loop runs on one thread): on a shared machine the wall time also counts
+the waits for a core, which vary between repeats by more than the differences measured.
 Loops and sizes are interleaved in every repeat; medians over repeats. Usage:
 ``OMP_NUM_THREADS=1 python bench/bench_pendulum.py --steps 300 --repeats 5 --threads 1``;
 part 2 before/after: ``python bench/bench_pendulum.py --part learner --before main``
@@ -271,9 +273,10 @@ def worker(args) -> None:
     print(json.dumps({"ready": torchrl_nsg.__file__, "compile_s": compile_s}), flush=True)
     for line in sys.stdin:
         name, steps = line.rsplit(" ", 1)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         loops[name][0](states[name], int(steps))
-        print(json.dumps({"seconds": time.perf_counter() - t0}), flush=True)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        print(json.dumps({"seconds": wall, "cpu": cpu}), flush=True)
 
 
 def learner_part(args) -> None:
@@ -308,13 +311,16 @@ def learner_part(args) -> None:
         info[version] = json.loads(w.stdout.readline())
         workers[version] = w
     names = [n for n in LEARNER_LOOPS if not (args.no_compile and n == "driver compiled")]
+    # CPU time of the worker process (time.process_time; the loops run on one thread): on a
+    # shared machine the wall time also counts the time spent waiting for a core
+    clock = "cpu" if args.clock == "cpu" else "seconds"
     times: dict = {(v, n): [] for v in workers for n in names}
     for _ in range(args.repeats):
         for n in names:
             for v, w in workers.items():
                 w.stdin.write(f"{n} {args.steps}\n")
                 w.stdin.flush()
-                times[(v, n)].append(json.loads(w.stdout.readline())["seconds"])
+                times[(v, n)].append(json.loads(w.stdout.readline())[clock])
     for w in workers.values():
         w.stdin.close()
         w.wait()
@@ -325,7 +331,8 @@ def learner_part(args) -> None:
     print(
         f"\nPart 2: fig 3.7 NTD learner (15x15 RBF critic, 62 policy parameters), population "
         f"N={R}, {args.steps} steps per timing after the warm-up (policy updates on), "
-        f"median of {args.repeats} interleaved repeats, threads={args.threads}"
+        f"median of {args.repeats} interleaved repeats, threads={args.threads}, "
+        f"{'CPU' if clock == 'cpu' else 'wall'} time"
     )
     for v, i in info.items():
         rev = f" ({args.before})" if v == "before" else " (working tree)"
@@ -377,6 +384,12 @@ def main() -> None:
         "--before",
         default=None,
         help="part 2: also time the package of this git revision (e.g. main), side by side",
+    )
+    parser.add_argument(
+        "--clock",
+        choices=["cpu", "wall"],
+        default="cpu",
+        help="part 2: time the workers' CPU (default; robust to a shared machine) or wall time",
     )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
