@@ -70,9 +70,16 @@ from tensordict import TensorDictBase
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.exact import average_reward
+from torchrl_nsg.exact import (
+    average_reward,
+    log_stationary_derivative,
+    policy_chain,
+    stationary_distribution,
+)
 from torchrl_nsg.experiments._common import (
     env_slices,
+    first_crossing,
+    run_hash,
     save_figure,
     threads,
     train_population,
@@ -85,34 +92,103 @@ from torchrl_nsg.objectives import NTDLoss
 from torchrl_nsg.objectives.nsg import NSG_BASELINES, NSGLoss
 from torchrl_nsg.training import train_online
 
-__all__ = ["ALGORITHMS", "ModelFreeNSGConfig", "make_loss", "run", "run_population"]
+__all__ = [
+    "ALGORITHMS",
+    "ExactLSD",
+    "ModelFreeNSGConfig",
+    "SplitHalfIota",
+    "choose_alphas",
+    "lsd_relative_error",
+    "make_loss",
+    "make_mdps",
+    "run",
+    "run_population",
+    "sweep_population",
+]
 
 #: algorithm key -> legend
 ALGORITHMS = {
-    "nsg": "model-free NSG (F_sa)",
-    "kakade_ntd": "model-free Kakade NPG (NTD)",
+    "nsg": "NSG (thesis: iota=1, learned LSD)",
+    "nsg_exact_lsd": "NSG, exact LSD, sampled regression",
+    "nsg_active_set": "NSG, active-set box step",
+    "nsg_exact_lsd_active_set": "NSG, exact LSD, active-set box step",
+    "nsg_td": "NSG, TD baseline, LSD-free target",
+    "nsg_adaptive": "NSG, TD baseline, split-half iota",
+    "kakade_ntd": "Kakade NPG (NTD)",
+    "kakade_ntd_active_set": "Kakade NPG (NTD), active-set box step",
     "kakade_lsd": "Kakade metric, LSD gradient (NSGLoss, iota=0)",
+    "kakade_td": "Kakade metric, TD baseline (NSGLoss, iota=0)",
 }
+
+#: how a learner keeps its logits in the box |u| <= max_logit (module docstring, *Box*)
+BOXES = ("clip", "active_set")
+
+
+@dataclass(frozen=True)
+class _Spec:
+    """How an :class:`NSGLoss` learner is built: its ι, LSD source (exact or learned), whether
+    the baseline is the TD fit with an LSD-free target, and whether ι follows
+    :class:`SplitHalfIota`."""
+
+    iota: float
+    exact_lsd: bool = False
+    td: bool = False
+    adaptive: bool = False
+
+
+_SPECS = {
+    "nsg": _Spec(1.0),
+    "nsg_exact_lsd": _Spec(1.0, exact_lsd=True),
+    "nsg_td": _Spec(1.0, td=True),
+    "nsg_adaptive": _Spec(1.0, td=True, adaptive=True),
+    "kakade_lsd": _Spec(0.0),
+    "kakade_td": _Spec(0.0, td=True),
+}
+
+
+def _base(name: str) -> tuple[str, str]:
+    """``(loss key, box)`` of an algorithm key (the ``_active_set`` suffix names the box)."""
+    if name.endswith("_active_set"):
+        return name[: -len("_active_set")], "active_set"
+    return name, "clip"
+
+
+#: offset of the held-out sweep MDPs' generator seeds (evaluation: ``1000 seed + |S|``)
+SWEEP_SEED_OFFSET = 10**6
 
 
 @dataclass
 class ModelFreeNSGConfig:
-    """Sizes, population, horizon, algorithms with their α, and the estimator constants."""
+    """Sizes, population, horizon, algorithms with their α, the α sweep, the estimator
+    constants and the ι criterion (module docstring)."""
 
     n_states: list[int] = field(default_factory=lambda: [3, 10, 20])
-    n_mdps: int = 50
-    steps: int = 20000
+    n_mdps: int = 100
+    steps: int = 4000
     pre_steps: int = 500
     #: steps per update: 1 = per step on run_online; T > 1 = TorchRL slices (module docstring)
     slice_len: int = 1
-    algorithms: list[str] = field(default_factory=lambda: ["nsg", "kakade_ntd", "kakade_lsd"])
-    alphas: dict[str, float] = field(
-        default_factory=lambda: {"nsg": 0.1, "kakade_ntd": 0.1, "kakade_lsd": 0.1}
+    algorithms: list[str] = field(
+        default_factory=lambda: [
+            "nsg",
+            "nsg_exact_lsd",
+            "nsg_active_set",
+            "nsg_exact_lsd_active_set",
+            "kakade_ntd",
+            "kakade_ntd_active_set",
+        ]
     )
+    alphas: dict[str, float] = field(default_factory=lambda: {a: 0.1 for a in ALGORITHMS})
+    #: choose α per (|S|, algorithm) by a sweep on held-out MDPs (module docstring)
+    alpha_sweep: bool = False
+    sweep_alphas: list[float] = field(default_factory=lambda: [0.03, 0.1, 0.3, 1.0])
+    sweep_mdps: int = 10
     beta: float = 0.999
     gamma: float = 0.95
-    #: reward baseline of the NSGLoss learners: "b" (υᵀ[x(s) − x(s'); 1]) or "mean" (R̂)
+    #: reward baseline of the thesis NSGLoss learners: "b" (υᵀ[x(s) − x(s'); 1]) or "mean" (R̂)
     nsg_baseline: str = "b"
+    #: block length of the split-half ι criterion (SplitHalfIota)
+    iota_block: int = 100
     max_step: float = 1.0
     max_logit: float = 5.0
     success_threshold: float = 0.95
@@ -120,25 +196,33 @@ class ModelFreeNSGConfig:
     seed: int = 0
     #: torch intra-op threads during the run (the tensors are tiny; see fig4_4).
     threads: int = 1
+    #: reuse the populations a killed run of the same config finished (``checkpoints/``)
+    resume: bool = True
     progress: bool = False
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("n_mdps", "steps", "slice_len", "n_records", "threads"):
+        for name in ("n_mdps", "steps", "slice_len", "n_records", "threads", "sweep_mdps"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+        if not isinstance(self.iota_block, int) or isinstance(self.iota_block, bool):
+            raise ValueError(f"iota_block: must be a positive integer, got {self.iota_block!r}")
+        if self.iota_block < 1:
+            raise ValueError(f"iota_block: must be a positive integer, got {self.iota_block!r}")
         for name in ("pre_steps", "seed"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"{name}: must be an integer >= 0, got {v!r}")
+        if self.seed >= 1000:
+            raise ValueError(f"seed: must be < 1000 (held-out MDP seeds), got {self.seed}")
         if not self.n_states or len(set(self.n_states)) != len(self.n_states):
             raise ValueError(
                 f"n_states: must be a non-empty list without repeats, got {self.n_states!r}"
             )
         for i, s in enumerate(self.n_states):
-            if not isinstance(s, int) or isinstance(s, bool) or s < 2:
-                raise ValueError(f"n_states[{i}]: must be an integer >= 2, got {s!r}")
+            if not isinstance(s, int) or isinstance(s, bool) or s < 2 or s >= 1000:
+                raise ValueError(f"n_states[{i}]: must be an integer in [2, 999], got {s!r}")
         if not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
             raise ValueError(
                 f"algorithms: must be a non-empty list without repeats, got {self.algorithms!r}"
@@ -146,12 +230,21 @@ class ModelFreeNSGConfig:
         for a in self.algorithms:
             if a not in ALGORITHMS:
                 raise ValueError(f"algorithms: must be among {list(ALGORITHMS)}, got {a!r}")
-            if a not in self.alphas:
-                raise ValueError(f"alphas: no learning rate for algorithm {a!r}")
         for a, v in self.alphas.items():
             if a not in ALGORITHMS:
                 raise ValueError(f"alphas: unknown algorithm {a!r}")
             check_positive(f"alphas.{a}", v)
+        for a in self.algorithms:
+            if a not in self.alphas and not self.alpha_sweep:
+                raise ValueError(f"alphas: no learning rate for algorithm {a!r}")
+        if not self.sweep_alphas or len(set(self.sweep_alphas)) != len(self.sweep_alphas):
+            raise ValueError(
+                f"sweep_alphas: must be a non-empty list without repeats, got {self.sweep_alphas!r}"
+            )
+        for i, v in enumerate(self.sweep_alphas):
+            check_positive(f"sweep_alphas[{i}]", v)
+        if self.alpha_sweep and self.slice_len != 1:
+            raise ValueError("alpha_sweep: the sweep runs on the per-step runner (slice_len = 1)")
         if self.nsg_baseline not in NSG_BASELINES:
             raise ValueError(
                 f"nsg_baseline: must be one of {list(NSG_BASELINES)}, got {self.nsg_baseline!r}"
@@ -163,16 +256,37 @@ class ModelFreeNSGConfig:
         check_in_range("success_threshold", self.success_threshold, 0.0, 1.0)
 
 
-def make_mdps(n_states: int, cfg: ModelFreeNSGConfig) -> FiniteMDP:
-    """The ``n_mdps`` random MDPs of size ``n_states`` (batch ``[N]``), from ``cfg.seed``."""
-    gen = torch.Generator().manual_seed(cfg.seed * 1000 + n_states)
-    return random_mdp(n_states, batch_shape=(cfg.n_mdps,), generator=gen)
+def make_mdps(n_states: int, cfg: ModelFreeNSGConfig, held_out: bool = False) -> FiniteMDP:
+    """The ``n_mdps`` random MDPs of size ``n_states`` (batch ``[N]``) from the generator seed
+    ``1000 seed + n_states``; ``held_out=True``: the ``sweep_mdps`` MDPs of the α sweep, from
+    ``SWEEP_SEED_OFFSET + 1000 seed + n_states`` (disjoint from every evaluation seed, since
+    seed < 1000 and |S| < 1000)."""
+    base = cfg.seed * 1000 + n_states
+    gen = torch.Generator().manual_seed(base + (SWEEP_SEED_OFFSET if held_out else 0))
+    n = cfg.sweep_mdps if held_out else cfg.n_mdps
+    return random_mdp(n_states, batch_shape=(n,), generator=gen)
+
+
+def _repeat_mdps(mdp: FiniteMDP, k: int) -> FiniteMDP:
+    """``k`` copies of a batch ``[M]`` of MDPs as one batch ``[k M]`` (copy-major)."""
+
+    def rep(x: torch.Tensor) -> torch.Tensor:
+        return x.repeat(k, *([1] * (x.ndim - 1)))
+
+    return FiniteMDP(
+        rep(mdp.P), rep(mdp.R), rep(mdp.features), rep(mdp.theta0), mdp.name, dict(mdp.info)
+    )
 
 
 def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torch.nn.Module:
-    """The loss of algorithm ``name`` (a key of :data:`ALGORITHMS`) for ``policy`` ``[N]``."""
-    if name in ("nsg", "kakade_lsd"):
-        iota = 1.0 if name == "nsg" else 0.0
+    """The loss of algorithm ``name`` (a key of :data:`ALGORITHMS`) for ``policy`` ``[N]``.
+
+    The exact-LSD learners get a critic that is never trained (``train_critic=False``); its Ω
+    is kept at the exact LSD by an :class:`ExactLSD` (:func:`run_population`); the box of
+    ``*_active_set`` keys is the learner's, not the loss's."""
+    name, _ = _base(name)
+    if name in _SPECS:
+        spec = _SPECS[name]
         # the critic re-checks its switch to rank-two updates every 10 steps (not every step:
         # on ill-conditioned statistics the failing checks dominated the run time)
         critic = LSDCritic(
@@ -186,9 +300,12 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
             policy,
             critic,
             estimator="least_squares",
-            iota=iota,
+            iota=spec.iota,
             beta=cfg.beta,
-            baseline=cfg.nsg_baseline,
+            baseline="b" if spec.td else cfg.nsg_baseline,
+            train_critic=not spec.exact_lsd,
+            baseline_fit="td" if spec.td else "least_squares",
+            target_lsd=not spec.td,
         )
     if name == "kakade_ntd":
         critic = LSTDLambdaValueCritic(
@@ -199,6 +316,116 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
         )
         return NTDLoss(policy, critic, gamma=cfg.gamma, beta=cfg.beta, estimator="least_squares")
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
+
+
+def _exact_lsd(policy: SigmoidPolicy, mdp: FiniteMDP) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(∇ln d [N, S, d], d [N, S])`` of the current θ on each learner's own MDP."""
+    with torch.no_grad():
+        pi, score = policy.table(mdp.features)
+        d = stationary_distribution(policy_chain(mdp.P, pi))
+        return log_stationary_derivative(mdp.P, pi, score, d), d
+
+
+def lsd_relative_error(omega: torch.Tensor, policy: SigmoidPolicy, mdp: FiniteMDP) -> torch.Tensor:
+    """‖L̂ − ∇ln d‖_d / ‖∇ln d‖_d ``[N]`` of an LSD estimate L̂(s) = Ωᵀφ(s) (``omega [N, S, d]``,
+    the critic's basis = the policy's features), with ‖L‖²_d = Σ_s d(s)‖L(s)‖² at the current θ
+    (the d-weighted norm of F_s = Σ d LLᵀ: tr F_s = ‖L‖²_d)."""
+    L, d = _exact_lsd(policy, mdp)
+    Lh = mdp.features.to(omega.dtype) @ omega
+    num = (d * (Lh - L).pow(2).sum(-1)).sum(-1)
+    den = (d * L.pow(2).sum(-1)).sum(-1)
+    return (num / den.clamp_min(torch.finfo(den.dtype).tiny)).sqrt()
+
+
+class ExactLSD:
+    """The oracle of the ablation: keeps a frozen :class:`LSDCritic`'s Ω at the exact LSD of
+    the current θ, Ω = Φ⁻¹∇ln d (so that Ωᵀφ(s) = ∇ln d(s) exactly; ``Φ [N, S, S]``: the random
+    MDPs' square invertible features, which the critic uses as its basis). The loss reads it
+    where it reads the learned estimate, so only the LSD source differs from the learned NSG:
+    the sampled regression statistics are the same. Call :meth:`refresh` after every change
+    of θ."""
+
+    def __init__(self, critic: LSDCritic, policy: SigmoidPolicy, mdp: FiniteMDP) -> None:
+        S, e = mdp.features.shape[-2], mdp.features.shape[-1]
+        if S != e or critic.n_features != e:
+            raise ValueError(
+                f"critic: the exact LSD needs square features used as the critic's basis, got "
+                f"features {tuple(mdp.features.shape)} and a critic on {critic.n_features}"
+            )
+        self.critic, self.policy, self.mdp = critic, policy, mdp
+        self.refresh()
+
+    @torch.no_grad()
+    def refresh(self) -> None:
+        L, _ = _exact_lsd(self.policy, self.mdp)
+        self.critic.omega.copy_(torch.linalg.solve(self.mdp.features, L))
+
+
+class SplitHalfIota:
+    """A reliability criterion for the LSD estimate that sets ι per learner (ch. 4.5's
+    interpolated metric with a data-driven ι; module docstring, *ι criterion*).
+
+    Two extra LSLSD(0) critics (the same basis and constants as the loss's, forgetting β² per
+    own transition so that both cover the main critic's window) are fed alternate blocks of
+    ``block`` transitions. Every ``every`` steps, with W = Σ x xᵀ the loss's forgotten
+    state-feature moments (its window's visitation) and Ω_A, Ω_B the halves' estimates,
+
+        D = tr(ΔᵀWΔ) / (tr(Ω_AᵀWΩ_A) + tr(Ω_BᵀWΩ_B)),    Δ = Ω_A − Ω_B,
+
+    estimates the noise fraction σ²/(s² + σ²) of one half (independent halves with signal
+    energy s² and noise σ² each), and the full-window estimate, with half the noise, gets the
+    reliability ι = s²/(s² + σ²/2) = 2(1 − D)/(2 − D) ∈ [0, 1] (D clipped to [0, 1]; ι = 0
+    before both halves have data). No exact quantity enters."""
+
+    def __init__(self, loss: NSGLoss, block: int, every: int = 10) -> None:
+        critic = loss.lsd_critic
+        e, d, pop = critic.n_features, critic.n_params, critic.population_shape
+        self.loss, self.block, self.every = loss, block, every
+        self.halves = [
+            LSDCritic(
+                e,
+                d,
+                beta=critic.beta**2,
+                population_shape=pop,
+                recursive=False,
+                dtype=critic.A.dtype,
+            )
+            for _ in range(2)
+        ]
+        self.iota = torch.zeros(loss.actor_network.population_shape, dtype=critic.A.dtype)
+        self.disagreement = torch.ones_like(self.iota)
+        loss.set_iota(self.iota)
+
+    @torch.no_grad()
+    def on_step(self, t: int, transition) -> None:
+        dt = self.iota.dtype
+        half = self.halves[(t // self.block) % 2]
+        half.step(
+            transition.observation.to(dt), transition.next_observation.to(dt),
+            transition.score.to(dt),
+        )  # fmt: skip
+        if (t + 1) % self.every == 0:
+            self.update()
+
+    @torch.no_grad()
+    def update(self) -> torch.Tensor:
+        """Recompute D and ι from the current statistics; returns ι ``[N]``."""
+        loss = self.loss
+        d, e = loss.w.shape[-1], loss.lsd_critic.n_features
+        W = loss.M[..., d : d + e, d : d + e]  # Σ x xᵀ [N, e, e]
+        oa, ob = (h.estimate() for h in self.halves)
+
+        def energy(om: torch.Tensor) -> torch.Tensor:
+            return torch.einsum("...ij,...ik,...kj->...", om, W, om)
+
+        num, den = energy(oa - ob), energy(oa) + energy(ob)
+        have = (den > 0) & (self.halves[0].n > 0) & (self.halves[1].n > 0)
+        D = torch.where(have, num / den.clamp_min(torch.finfo(den.dtype).tiny), 1.0)
+        D = D.clamp(0.0, 1.0)
+        self.disagreement = D
+        self.iota = 2.0 * (1.0 - D) / (2.0 - D)
+        loss.set_iota(self.iota)
+        return self.iota
 
 
 class _Learner(torch.nn.Module):
@@ -212,10 +439,14 @@ class _Learner(torch.nn.Module):
         mdp: FiniteMDP,
         every: int,
         cfg: ModelFreeNSGConfig,
+        box: str = "clip",
     ) -> None:
         super().__init__()
+        if box not in BOXES:
+            raise ValueError(f"box: must be one of {list(BOXES)}, got {box!r}")
         self.loss, self.policy, self.mdp, self.every = loss, policy, mdp, every
-        self.max_step, self.max_logit = cfg.max_step, cfg.max_logit
+        self.max_step, self.max_logit, self.box = cfg.max_step, cfg.max_logit, box
+        self.features_inv = torch.linalg.inv(mdp.features) if box == "active_set" else None
         self.calls = 0
         self.theta_before = policy.theta.detach().clone()
         self.clipped = torch.zeros(policy.population_shape, dtype=torch.long)
@@ -241,11 +472,42 @@ class _Learner(torch.nn.Module):
         self.theta_before = self.policy.theta.detach().clone()
 
     @torch.no_grad()
+    def free_step(self, step: torch.Tensor) -> torch.Tensor:
+        """The box's active-set step (module docstring, *Box*) of a natural step Δθ = αŵ
+        ``[N, d]``: in the logits u = Φθ, the coordinates at the bound whose metric gradient
+        g_u = G_u Δu points outward are held (Δu_A = 0) and the free ones take the step of the
+        natural gradient restricted to them, Δu_F + G_FF⁺G_FA Δu_A (the solution of
+        G_FF Δu_F = g_F); G_u = Φ⁻ᵀ Ā Φ⁻¹ with Ā the loss's metric (:meth:`NSGLoss.metric`) or,
+        for NTD, diagonal (Σψψᵀ is diagonal in u for a logistic policy on its logits: ψ_u(s, a)
+        = (a − π(1|s)) e_s), where the step is Δu with the held coordinates zeroed."""
+        feats, finv = self.mdp.features, self.features_inv
+        u0 = (feats @ self.theta_before.unsqueeze(-1)).squeeze(-1)
+        du = (feats @ step.unsqueeze(-1)).squeeze(-1)
+        metric = getattr(self.loss, "metric", None)
+        G = metric() if callable(metric) else None
+        Gu = None if G is None else finv.transpose(-1, -2) @ G.to(du.dtype) @ finv
+        gu = du if Gu is None else (Gu @ du.unsqueeze(-1)).squeeze(-1)
+        held = (u0.abs() >= self.max_logit * (1.0 - 1e-9)) & (gu * u0 > 0)
+        if not bool(held.any()):
+            return step
+        if Gu is not None:
+            free = (~held).to(du.dtype)
+            GFF = Gu * free.unsqueeze(-1) * free.unsqueeze(-2) + torch.diag_embed(held.to(du.dtype))
+            rhs = (Gu @ (du * held).unsqueeze(-1)).squeeze(-1) * free
+            x = (torch.linalg.pinv(GFF, hermitian=True) @ rhs.unsqueeze(-1)).squeeze(-1)
+            du = du + x
+        du = torch.where(held, 0.0, du)
+        return (finv @ du.unsqueeze(-1)).squeeze(-1)
+
+    @torch.no_grad()
     def after_step(self) -> None:
         """Shorten the last update to ‖Δθ‖ ≤ ``max_step`` and clip the logits to
-        |Φθ| ≤ ``max_logit`` (module docstring)."""
+        |Φθ| ≤ ``max_logit`` (module docstring); ``box="active_set"``: the step is first
+        restricted to the free logits (:meth:`free_step`)."""
         theta = self.policy.theta
         step = theta - self.theta_before
+        if self.box == "active_set":
+            step = self.free_step(step)
         norm = step.norm(dim=-1, keepdim=True)
         scale = torch.where(norm > self.max_step, self.max_step / norm.clamp_min(1e-300), 1.0)
         theta.copy_(self.theta_before + scale * step)
@@ -260,45 +522,99 @@ class _Learner(torch.nn.Module):
 
 
 def run_population(
-    name: str, n_states: int, cfg: ModelFreeNSGConfig, mdp: FiniteMDP, seed: int
+    name: str,
+    n_states: int,
+    cfg: ModelFreeNSGConfig,
+    mdp: FiniteMDP,
+    seed: int,
+    alpha: float | torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """One population of algorithm ``name`` on the ``n_mdps`` MDPs of size ``n_states``.
+    """One population of algorithm ``name`` on the MDPs ``mdp`` (batch ``[N]``) of size
+    ``n_states``, with step size ``alpha`` (default ``cfg.alphas[name]``; per-step runner: one
+    number or one per learner ``[N]``).
 
     Returns ``step`` ``[K]`` (env steps since pre-learning), ``average_reward`` ``[K, N]`` (exact
     R(θ_t); the last row is after the final update), ``diverged`` ``[N]``, ``clipped`` ``[N]``
-    (number of updates whose logits were clipped) and ``wall_s`` (a 0-d tensor)."""
+    (number of updates whose logits were clipped), ``wall_s`` (a 0-d tensor) and, per-step
+    runner and a learned LSD critic, ``lsd_error`` ``[K, N]`` (:func:`lsd_relative_error` of
+    the critic's Ω at the recorded steps; row 0 after pre-learning) and, for
+    ``nsg_adaptive``, ``iota`` ``[K, N]`` (the criterion's ι at those steps)."""
+    alpha = cfg.alphas[name] if alpha is None else alpha
+    N = mdp.P.shape[0]
     with threads(cfg.threads):
         t0 = time.perf_counter()
         torch.manual_seed(seed)
-        policy = SigmoidPolicy(n_states, population_shape=(cfg.n_mdps,), theta0=mdp.theta0)
+        policy = SigmoidPolicy(n_states, population_shape=(N,), theta0=mdp.theta0)
         env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
         loss = make_loss(name, policy, cfg)
         T = cfg.slice_len
         updates = max(1, cfg.steps // T)
         every = max(1, updates // cfg.n_records)
+        base, box = _base(name)
         if T == 1:  # the per-step runner
-            learner = _Learner(loss, policy, mdp, every, cfg)
+            spec = _SPECS.get(base)
+            learner = _Learner(loss, policy, mdp, every, cfg, box=box)
+            oracle = ExactLSD(loss.lsd_critic, policy, mdp) if spec and spec.exact_lsd else None
+            rule = SplitHalfIota(loss, cfg.iota_block) if spec and spec.adaptive else None
+            grid = [*range(0, updates, every), updates]
+            at = set(grid[1:])
+            learned = spec is not None and not spec.exact_lsd
+            probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
+
+            def probe() -> None:
+                if learned:
+                    om = loss.lsd_critic.estimate()
+                    probes["lsd_error"].append(lsd_relative_error(om, policy, mdp))
+                if rule is not None:
+                    probes["iota"].append(rule.iota.clone())
+
+            def on_step(t: int, transition: object) -> None:
+                learner.on_step(t, transition)
+                if oracle is not None:
+                    oracle.refresh()
+                if rule is not None:
+                    rule.on_step(t, transition)
+                if t + 1 in at:
+                    probe()
+
+            first = {"done": False}
+
+            def on_first(t: int, transition: object) -> None:
+                if not first["done"]:  # after pre-learning, before the first update's hook
+                    first["done"] = True
+                    with torch.no_grad():
+                        probe()
+                on_step(t, transition)
+
             res = train_population(
                 loss,
                 policy,
                 env,
                 mdp,
-                cfg.alphas[name],
-                [*range(0, updates, every), updates],
+                alpha,
+                grid,
                 progress=cfg.progress,
                 desc=f"{name} |S|={n_states}",
                 max_abs_theta=None,
                 pre_steps=cfg.pre_steps,
-                on_step=learner.on_step,
+                on_step=on_first,
             )
             reward = res["average_reward"]
-            return {
+            out = {
                 "step": res["step"],
                 "average_reward": reward,
                 "diverged": res["diverged"] | ~torch.isfinite(reward).all(0),
                 "clipped": learner.clipped,
                 "wall_s": torch.tensor(time.perf_counter() - t0),
             }
+            for k, v in probes.items():
+                if v:
+                    out[k] = torch.stack(v)
+            return out
+        if torch.is_tensor(alpha):
+            raise ValueError("alpha: one number per population on the slice path (slice_len > 1)")
+        if box != "clip" or (base in _SPECS and (_SPECS[base].exact_lsd or _SPECS[base].adaptive)):
+            raise ValueError(f"algorithms: {name!r} needs the per-step runner (slice_len = 1)")
         data = env_slices(env, policy, T)
         pre = math.ceil(cfg.pre_steps / T)
         if pre:
@@ -308,7 +624,7 @@ def run_population(
         learner = _Learner(loss, policy, mdp, every, cfg)
         out = train_online(
             learner,
-            torch.optim.SGD(policy.parameters(), lr=cfg.alphas[name]),
+            torch.optim.SGD(policy.parameters(), lr=alpha),
             steps=updates,
             data=data,
             record=("average_reward", "diverged"),
@@ -329,18 +645,142 @@ def run_population(
     }
 
 
+def sweep_population(
+    name: str, n_states: int, cfg: ModelFreeNSGConfig, seed: int
+) -> tuple[list[dict], dict[str, torch.Tensor]]:
+    """The α sweep of algorithm ``name`` at size ``n_states``: one population of
+    ``len(sweep_alphas) × sweep_mdps`` learners, learner k·M + m running α_k on held-out MDP m
+    (:func:`make_mdps` with ``held_out=True``), the same steps as the evaluation. Returns one
+    row per α (``alpha``, ``success_rate`` = fraction with R(θ_T) > threshold,
+    ``steps_to_success_median`` = median over the M learners of the first recorded step with
+    R > threshold, ``inf`` where more than half never cross, ``final_mean_R``) and the
+    population's results."""
+    held = make_mdps(n_states, cfg, held_out=True)
+    K, M = len(cfg.sweep_alphas), held.P.shape[0]
+    mdp = _repeat_mdps(held, K)
+    alpha = torch.tensor(cfg.sweep_alphas, dtype=mdp.P.dtype).repeat_interleave(M)
+    res = run_population(name, n_states, cfg, mdp, seed, alpha=alpha)
+    r = res["average_reward"]
+    ok = ~res["diverged"]
+    final = torch.where(ok, r[-1], torch.zeros_like(r[-1]))
+    rows = []
+    for k, a in enumerate(cfg.sweep_alphas):
+        sl = slice(k * M, (k + 1) * M)
+        hits = []
+        for i in range(k * M, (k + 1) * M):
+            h = first_crossing(res["step"], r[:, i], cfg.success_threshold)
+            hits.append(math.inf if (h is None or not bool(ok[i])) else float(h))
+        hits.sort()
+        med = hits[(M - 1) // 2] if M % 2 else 0.5 * (hits[M // 2 - 1] + hits[M // 2])
+        rows.append(
+            {
+                "n_states": n_states,
+                "algorithm": name,
+                "alpha": float(a),
+                "success_rate": (final[sl] > cfg.success_threshold).double().mean().item(),
+                "steps_to_success_median": med,
+                "final_mean_R": final[sl].mean().item(),
+            }
+        )
+    return rows, res
+
+
+def choose_alphas(rows: list[dict]) -> dict[tuple[int, str], float]:
+    """Per (``n_states``, ``algorithm``) the α of the sweep rows with the largest success rate,
+    then the fewest median steps to success, then the smaller α — the rule of
+    ``experiments/metric_comparison.py::choose_lrs`` for the exact learners (there averaged
+    over the swept envs; here one held-out population per size)."""
+    best: dict[tuple[int, str], tuple] = {}
+    for r in rows:
+        key = (int(r["n_states"]), r["algorithm"])
+        rank = (round(r["success_rate"], 12), -r["steps_to_success_median"], -r["alpha"])
+        if key not in best or rank > best[key][0]:
+            best[key] = (rank, r["alpha"])
+    return {k: v[1] for k, v in best.items()}
+
+
 def run(cfg: ModelFreeNSGConfig, out_dir: str | Path) -> dict:
-    """Run every (|S|, algorithm) population; write ``model_free_nsg.png`` (mean R(θ_t) per size,
-    and the success rates), ``model_free_nsg.csv`` (per size, algorithm and recorded step: mean
-    and std of R and the fraction above the threshold) and ``summary.json`` (success rates,
-    final mean R, divergences, wall times); return the summary."""
+    """Run the α sweep (``alpha_sweep``) and every (|S|, algorithm) population; write
+    ``model_free_nsg.png`` (mean R(θ_t) per size, the success rates, the LSD critics' relative
+    error), ``model_free_nsg.csv`` (per size, algorithm and recorded step: mean and std of R,
+    the fraction above the threshold, the median LSD relative error), ``alpha_sweep.csv``
+    (with ``alpha_sweep``: one row per size, algorithm and swept α, the chosen ones marked)
+    and ``summary.json`` (per size and algorithm: α used, success rate and its standard error,
+    the paired success difference to ``kakade_ntd``, final mean R, divergences, the LSD error
+    and ι trajectories, wall times); return the summary. Finished populations are kept in
+    ``checkpoints/`` and reused by a rerun of the same config (``resume``)."""
     with threads(cfg.threads):
         return _run(cfg, Path(out_dir))
 
 
+def _cached(cfg: ModelFreeNSGConfig, ckpt: Path, tag: str, fn):
+    """``fn()``, or its saved value from a finished population of the same config and steps."""
+    from torchrl_nsg._io import atomic_save
+
+    key = f"{run_hash(cfg)}:{cfg.steps}"
+    path = ckpt / f"{tag}.pt"
+    if cfg.resume and path.exists():
+        saved = torch.load(path, weights_only=False)
+        if saved.get("key") == key:
+            return saved["value"]
+    value = fn()
+    atomic_save({"key": key, "value": value}, path)
+    return value
+
+
+def _quartiles(x: torch.Tensor) -> list[list[float]]:
+    """``[[q25, median, q75], ...]`` per row of ``x [K, N]`` (finite entries)."""
+    out = []
+    for row in x:
+        row = row[torch.isfinite(row)]
+        if row.numel() == 0:
+            out.append([math.nan] * 3)
+            continue
+        q = torch.quantile(row.double(), torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64))
+        out.append([round(v, 4) for v in q.tolist()])
+    return out
+
+
 def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt = out_dir / "checkpoints"
+    ckpt.mkdir(exist_ok=True)
     t0 = time.perf_counter()
+    chosen: dict[tuple[int, str], float] = {}
+    sweep_wall: dict[str, dict[str, float]] = {}
+    if cfg.alpha_sweep:
+        rows = []
+        for S in cfg.n_states:
+            for name in cfg.algorithms:
+                r, wall = _cached(
+                    cfg,
+                    ckpt,
+                    f"sweep_{S}_{name}",
+                    lambda S=S, name=name: (lambda out: (out[0], out[1]["wall_s"].item()))(
+                        sweep_population(name, S, cfg, seed=cfg.seed + 500 + S)
+                    ),
+                )
+                rows.extend(r)
+                sweep_wall.setdefault(str(S), {})[name] = round(wall, 2)
+        chosen = choose_alphas(rows)
+        header = [
+            "n_states", "algorithm", "alpha", "success_rate", "steps_to_success_median",
+            "final_mean_R", "chosen",
+        ]  # fmt: skip
+        write_csv(
+            out_dir / "alpha_sweep.csv",
+            header,
+            [
+                [
+                    r["n_states"], r["algorithm"], r["alpha"], f"{r['success_rate']:.4f}",
+                    r["steps_to_success_median"], f"{r['final_mean_R']:.6f}",
+                    int(chosen[(r["n_states"], r["algorithm"])] == r["alpha"]),
+                ]
+                for r in rows
+            ],
+        )  # fmt: skip
+    else:
+        chosen = {(S, a): cfg.alphas[a] for S in cfg.n_states for a in cfg.algorithms}
     curves: dict[int, dict[str, dict[str, torch.Tensor]]] = {}
     rows = []
     summary: dict = {
@@ -348,50 +788,93 @@ def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
         "steps": cfg.steps,
         "pre_steps": cfg.pre_steps,
         "slice_len": cfg.slice_len,
-        "alphas": {a: cfg.alphas[a] for a in cfg.algorithms},
+        "alpha_sweep": cfg.alpha_sweep,
+        "alphas": {},
         "success_threshold": cfg.success_threshold,
         "initial_mean_R": {},
         "success_rate": {},
+        "success_se": {},
+        "success_diff_vs_kakade_ntd": {},
         "final_mean_R": {},
+        "final_R_se": {},
         "n_diverged": {},
         "n_clipped_learners": {},
+        "lsd_error_quartiles": {},
+        "iota_mean": {},
+        "record_steps": {},
         "wall_time_s": {},
+        "sweep_wall_time_s": sweep_wall,
     }
     for S in cfg.n_states:
         mdp = make_mdps(S, cfg)
         curves[S] = {}
         key = str(S)
-        for k, name in enumerate(cfg.algorithms):
-            res = run_population(name, S, cfg, mdp, seed=cfg.seed + 1 + 1000 * k + S)
+        for name in cfg.algorithms:
+            alpha = chosen[(S, name)]
+            res = _cached(
+                cfg,
+                ckpt,
+                f"eval_{S}_{name}",
+                lambda S=S, name=name, alpha=alpha, mdp=mdp: run_population(
+                    name, S, cfg, mdp, seed=cfg.seed + 1 + S, alpha=alpha
+                ),
+            )
             curves[S][name] = res
             r, ok = res["average_reward"], ~res["diverged"]
+            lsd = res.get("lsd_error")
             for i, s in enumerate(res["step"].tolist()):
                 ri = r[i, ok]
                 succ = (ri > cfg.success_threshold).double().mean().item() if ok.any() else 0.0
+                err = "" if lsd is None else f"{lsd[i].median():.6f}"
                 rows.append(
                     [
-                        S,
-                        name,
-                        s,
-                        f"{ri.mean():.6f}",
-                        f"{ri.std():.6f}",
-                        f"{succ:.4f}",
-                        int((~ok).sum()),
+                        S, name, s, f"{ri.mean():.6f}", f"{ri.std():.6f}", f"{succ:.4f}",
+                        int((~ok).sum()), err,
                     ]
-                )
+                )  # fmt: skip
             final = torch.where(ok, r[-1], torch.zeros_like(r[-1]))
+            hit = (final > cfg.success_threshold).double()
+            p, n = hit.mean().item(), hit.numel()
+            summary["record_steps"].setdefault(key, res["step"].tolist())
+            summary["alphas"].setdefault(key, {})[name] = alpha
             summary["initial_mean_R"].setdefault(key, r[0].mean().item())
-            summary["success_rate"].setdefault(key, {})[name] = (
-                (final > cfg.success_threshold).double().mean().item()
-            )
+            summary["success_rate"].setdefault(key, {})[name] = p
+            summary["success_se"].setdefault(key, {})[name] = math.sqrt(p * (1 - p) / n)
             summary["final_mean_R"].setdefault(key, {})[name] = r[-1, ok].mean().item()
+            summary["final_R_se"].setdefault(key, {})[name] = r[-1, ok].std().item() / math.sqrt(
+                max(int(ok.sum()), 1)
+            )
             summary["n_diverged"].setdefault(key, {})[name] = int((~ok).sum())
             summary["n_clipped_learners"].setdefault(key, {})[name] = int(
                 (res["clipped"] > 0).sum()
             )
+            if lsd is not None:
+                summary["lsd_error_quartiles"].setdefault(key, {})[name] = _quartiles(lsd)
+            if "iota" in res:
+                summary["iota_mean"].setdefault(key, {})[name] = [
+                    round(v, 4) for v in res["iota"].mean(-1).tolist()
+                ]
             summary["wall_time_s"].setdefault(key, {})[name] = round(res["wall_s"].item(), 2)
+        if "kakade_ntd" in curves[S]:
+            ref = curves[S]["kakade_ntd"]
+            ref_hit = (torch.where(~ref["diverged"], ref["average_reward"][-1], 0.0)) > (
+                cfg.success_threshold
+            )
+            for name, res in curves[S].items():
+                hit = torch.where(~res["diverged"], res["average_reward"][-1], 0.0) > (
+                    cfg.success_threshold
+                )
+                diff = hit.double() - ref_hit.double()
+                se = diff.std().item() / math.sqrt(diff.numel()) if diff.numel() > 1 else 0.0
+                summary["success_diff_vs_kakade_ntd"].setdefault(key, {})[name] = [
+                    diff.mean().item(),
+                    se,
+                ]
     summary["total_wall_time_s"] = round(time.perf_counter() - t0, 1)
-    header = ["n_states", "algorithm", "step", "mean_R", "std_R", "success_rate", "n_diverged"]
+    header = [
+        "n_states", "algorithm", "step", "mean_R", "std_R", "success_rate", "n_diverged",
+        "lsd_error_median",
+    ]  # fmt: skip
     write_csv(out_dir / "model_free_nsg.csv", header, rows)
     write_json(out_dir / "summary.json", summary)
     if cfg.plot:
@@ -406,7 +889,7 @@ def _plot(cfg: ModelFreeNSGConfig, curves: dict, summary: dict, path: Path) -> N
     import matplotlib.pyplot as plt
 
     n = len(cfg.n_states)
-    fig, axes = plt.subplots(1, n + 1, figsize=(4.2 * (n + 1), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, n + 2, figsize=(4.2 * (n + 2), 3.8), squeeze=False)
     for ax, S in zip(axes[0], cfg.n_states, strict=False):
         for name, res in curves[S].items():
             ok = ~res["diverged"]
@@ -417,14 +900,25 @@ def _plot(cfg: ModelFreeNSGConfig, curves: dict, summary: dict, path: Path) -> N
         ax.set_xlabel("environment steps")
         ax.set_ylabel("mean R(θ)")
         ax.set_ylim(0, 1.02)
-    axes[0][0].legend(fontsize=7)
-    ax = axes[0][-1]
+    axes[0][0].legend(fontsize=6)
+    ax = axes[0][n]
     for name in cfg.algorithms:
         rates = [summary["success_rate"][str(S)][name] for S in cfg.n_states]
-        ax.plot(cfg.n_states, rates, marker="o", label=ALGORITHMS[name])
+        ses = [summary["success_se"][str(S)][name] for S in cfg.n_states]
+        ax.errorbar(cfg.n_states, rates, yerr=ses, marker="o", capsize=3, label=ALGORITHMS[name])
     ax.set_xlabel("|S|")
-    ax.set_ylabel(f"success rate (R(θ_T) > {cfg.success_threshold})")
+    ax.set_ylabel(f"success rate (R(θ_T) > {cfg.success_threshold}) ± s.e.")
     ax.set_ylim(-0.02, 1.02)
-    ax.legend(fontsize=7)
+    ax = axes[0][n + 1]
+    for S in cfg.n_states:
+        for name, res in curves[S].items():
+            if "lsd_error" in res:
+                med = res["lsd_error"].nanmedian(-1).values
+                ax.plot(res["step"].numpy(), med.numpy(), label=f"{name} |S|={S}")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("median ‖L̂ − ∇ln d‖_d / ‖∇ln d‖_d")
+    ax.set_yscale("log")
+    if ax.lines:
+        ax.legend(fontsize=6)
     fig.tight_layout()
     save_figure(fig, path)

@@ -128,6 +128,7 @@ __all__ = ["NSG_BASELINES", "NSG_ESTIMATORS", "NSGLoss", "exact_interpolated_npg
 
 NSG_ESTIMATORS = ("least_squares", "gradient")
 NSG_BASELINES = ("mean", "b")
+NSG_BASELINE_FITS = ("least_squares", "td")
 
 
 def exact_interpolated_npg(
@@ -292,6 +293,8 @@ class NSGLoss(StreamingLoss):
         R: torch.Tensor | None = None,
         features: torch.Tensor | None = None,
         update: bool = True,
+        baseline_fit: str = "least_squares",
+        target_lsd: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(actor_network, FinitePolicy):
@@ -362,6 +365,18 @@ class NSGLoss(StreamingLoss):
                 raise ValueError("P: P, R and features must be given together (or none)")
             self.set_exact_reference(P, R, features)
         self.register_load_state_dict_post_hook(_forget_fault_summary)
+        if baseline_fit not in NSG_BASELINE_FITS:
+            raise ValueError(
+                f"baseline_fit: must be one of {list(NSG_BASELINE_FITS)}, got {baseline_fit!r}"
+            )
+        if baseline_fit == "td" and baseline != "b":
+            raise ValueError("baseline_fit: 'td' fits the pair-feature baseline (baseline='b')")
+        self.baseline_fit = baseline_fit
+        if not isinstance(target_lsd, bool):
+            raise ValueError(f"target_lsd: expected a bool, got {target_lsd!r}")
+        if not target_lsd and estimator != "least_squares":
+            raise ValueError("target_lsd: False is available with estimator='least_squares' only")
+        self.target_lsd = target_lsd
 
     # ------------------------------------------------------------------------------------------
     def set_exact_reference(
@@ -586,6 +601,8 @@ class NSGLoss(StreamingLoss):
                 eye = torch.eye(k, dtype=X.dtype, device=X.device)
                 u, _ = torch.linalg.solve_ex(X + self.ridge * eye, y.unsqueeze(-1))
                 b["upsilon"].copy_(u.squeeze(-1))
+                if self.baseline_fit == "td":
+                    b["upsilon"].copy_(self._td_baseline())
             b["w"].copy_(self._solve())
         any_fault = self.__dict__.get("_any_fault")
         if any_fault is None:
@@ -638,12 +655,20 @@ class NSGLoss(StreamingLoss):
             b_psi = s_psir - rh * M[..., sp, one]
             b_x = s_xr - rh * M[..., sx, one]
         b = b_psi + (omt @ b_x.unsqueeze(-1)).squeeze(-1)
+        if not self.target_lsd:
+            b = b_psi
         C = omt @ M[..., sx, sp]  # [*cpop, d, d]
         A = M[..., sp, sp] + k * (C + C.transpose(-1, -2)) + self.iota * (omt @ M[..., sx, sx] @ om)
+        it = self.__dict__.get("_iota_now")
+        if it is not None:  # a per-learner ι [*pop] (set_iota)
+            it = (self._per_chain(it, 0) if nrest else it)[..., None, None]
+            quad = omt @ M[..., sx, sx] @ om
+            A = M[..., sp, sp] + it.sqrt() * (C + C.transpose(-1, -2)) + it * quad
         n = self._mean(M[..., one, one], 0)
         A, b = self._mean(A, 2), self._mean(b, 1)
         nn = n.clamp_min(1e-300)
         A, b = A / nn[..., None, None], b / nn[..., None]
+        self.__dict__["_metric"] = A  # Ā = Σφ_ιφ_ιᵀ/n of this solve (metric())
         pop = self.actor_network.population_shape
         Af, bf = A.reshape(-1, d, d), b.reshape(-1, d)
         ok = torch.isfinite(Af).all(-1).all(-1) & torch.isfinite(bf).all(-1)
@@ -653,6 +678,45 @@ class NSGLoss(StreamingLoss):
         w = _scaled_pinv_solve(Af, bf, self.rcond)
         w = torch.where(ok[:, None], w, torch.full_like(w, math.nan))
         return w.reshape(*pop, d)
+
+    def metric(self) -> torch.Tensor | None:
+        """The metric estimate Ā = Σ φ_ι φ_ιᵀ / n ``[*pop, d, d]`` of the last least-squares
+        solve (ŵ = Ā⁺b̄; ``None`` before one), e.g. for a step restricted to the free logits
+        of a box (``experiments/model_free_nsg.py``)."""
+        return self.__dict__.get("_metric")
+
+    def set_iota(self, iota: torch.Tensor | None) -> None:
+        """Per-learner ι ``[*pop]`` in [0, 1] for the next least-squares solves (e.g. from a
+        reliability criterion of the LSD estimate, updated while learning); ``None`` returns to
+        the constructor's ``iota``. Only the metric G_ι changes: b = Σφ(r − ρ) does not depend
+        on ι (module docstring)."""
+        if iota is None:
+            self.__dict__["_iota_now"] = None
+            return
+        if self.estimator != "least_squares":
+            raise ValueError("iota: a per-learner ι is available with estimator='least_squares'")
+        pop = self.actor_network.population_shape
+        if not torch.is_tensor(iota) or tuple(iota.shape) != tuple(pop):
+            raise ValueError(f"iota: expected a tensor of shape {tuple(pop)}")
+        if not bool(((iota >= 0) & (iota <= 1)).all()):
+            raise ValueError("iota: every entry must lie in [0, 1]")
+        self.__dict__["_iota_now"] = iota.to(self.w.dtype).clone()
+
+    def _td_baseline(self) -> torch.Tensor:
+        """υ = [v; R̂] ``[*pop, e + 1]`` of ``baseline_fit="td"``: the average-reward LSTD(0)
+        fixed point Σ x(x − x')ᵀ v = Σ x (r − R̂) (minimum-norm solution: v is defined up to
+        the constants in span x, which leave v·(x − x') unchanged), so that
+        υᵀp = R̂ + ĥ(s) − ĥ(s') with ĥ = vᵀx and r − υᵀp is the TD error (module docstring,
+        *Value baseline*)."""
+        M = self._buffers["M"]
+        d, e = self.w.shape[-1], self.lsd_critic.n_features
+        sx, spp = slice(d, d + e), slice(d + e, d + 2 * e + 1)
+        H = self._mean(M[..., sx, spp], 2)  # Σ x pᵀ [*pop, e, e + 1]
+        sxr = self._mean(M[..., sx, self._r], 1)  # Σ x r [*pop, e]
+        r_hat = self._reward_estimate(M)  # [*pop]
+        rhs = sxr - r_hat.unsqueeze(-1) * H[..., e]
+        v = (torch.linalg.pinv(H[..., :e], rtol=1e-10) @ rhs.unsqueeze(-1)).squeeze(-1)
+        return torch.cat([v, r_hat.unsqueeze(-1)], -1)
 
     def estimate(self) -> torch.Tensor:
         """ŵ ``[*pop, d]`` (least squares: solved from the statistics now; gradient: w), NaN for
