@@ -164,7 +164,7 @@ class ModelFreeNSGConfig:
 
     n_states: list[int] = field(default_factory=lambda: [3, 10, 20])
     n_mdps: int = 100
-    steps: int = 4000
+    steps: int = 3000
     pre_steps: int = 500
     #: steps per update: 1 = per step on run_online; T > 1 = TorchRL slices (module docstring)
     slice_len: int = 1
@@ -181,7 +181,7 @@ class ModelFreeNSGConfig:
     alphas: dict[str, float] = field(default_factory=lambda: {a: 0.1 for a in ALGORITHMS})
     #: choose α per (|S|, algorithm) by a sweep on held-out MDPs (module docstring)
     alpha_sweep: bool = False
-    sweep_alphas: list[float] = field(default_factory=lambda: [0.03, 0.1, 0.3, 1.0])
+    sweep_alphas: list[float] = field(default_factory=lambda: [0.1, 0.3, 1.0])
     sweep_mdps: int = 10
     beta: float = 0.999
     gamma: float = 0.95
