@@ -15,13 +15,14 @@ from test_nsg import make_case, onehot_loss, rollout
 
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.exact import analyze, differential_action_values
+from torchrl_nsg.exact import analyze, average_reward, differential_action_values
 from torchrl_nsg.experiments.model_free_nsg import (
     ExactLSD,
     ModelFreeNSGConfig,
     SplitHalfIota,
     _Learner,
     choose_alphas,
+    exact_population,
     lsd_relative_error,
     make_loss,
     make_mdps,
@@ -418,3 +419,18 @@ def test_active_set_step_is_the_restricted_natural_step():
     heldd = du.squeeze(-1)[:, 0] > 0
     expect = torch.where(heldd.unsqueeze(-1) & (torch.arange(3) == 0), 0.0, du.squeeze(-1))
     torch.testing.assert_close(out, expect, atol=1e-10, rtol=0)
+
+
+def test_exact_population_is_the_capped_exact_step():
+    """One exact step with a box that does not bind is θ0 + min(1, max_step/‖αw‖)·αw with
+    w = analyze(...)["nsg"] (the cap of the study); R(θ_1) agrees to rounding (1e-12)."""
+    cfg = ModelFreeNSGConfig(**{**TINY, "n_mdps": 3, "max_logit": 600.0, "max_step": 0.05})
+    mdp = make_mdps(3, cfg)
+    R1 = exact_population("nsg", mdp, cfg, 1.0, 1, "clip")
+    policy = SigmoidPolicy(3, population_shape=(3,), theta0=mdp.theta0)
+    w = analyze(mdp.P, mdp.R, *policy.table(mdp.features))["nsg"].detach()
+    step = w * (0.05 / w.norm(dim=-1, keepdim=True)).clamp(max=1.0)
+    pi, _ = policy.table(mdp.features, theta=mdp.theta0 + step)
+    torch.testing.assert_close(R1, average_reward(mdp.P, mdp.R, pi).detach(), atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match=r"^name"):
+        exact_population("ntd", mdp, cfg, 1.0, 1, "clip")

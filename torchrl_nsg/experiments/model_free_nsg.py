@@ -2,59 +2,126 @@
 
 The thesis compares the natural gradients on F_sa (NSG) and on Kakade's F̄_a only with the exact
 model (figs 5.3–5.5; :mod:`torchrl_nsg.experiments.metric_comparison`). Here both are estimated from
-samples:
+samples (beyond the thesis: ch. 5.3 says the implementation "has not been discussed"). The
+learners (keys of :data:`ALGORITHMS`):
 
-* ``nsg`` — :class:`~torchrl_nsg.objectives.nsg.NSGLoss` (Theorem 3's reward regression on
-  ψ + ∇̂ln d, LSLSD(0) critic on the policy's features, least-squares estimator, ι = 1, reward
-  baseline ``nsg_baseline``, default the pair-feature fit ``"b"``);
+* ``nsg`` — the thesis-exact estimate: :class:`~torchrl_nsg.objectives.nsg.NSGLoss` (Theorem 3's
+  reward regression on ψ + ∇̂ln d, LSLSD(0) critic on the policy's features, least squares,
+  ι = 1, reward baseline ``nsg_baseline``, default the pair-feature fit ``"b"``);
+* ``nsg_exact_lsd`` — the ablation: the same sampled regression with the exact ∇ln d of the
+  current θ where the learned Ωᵀφ(s) goes (:class:`ExactLSD`: a frozen critic whose Ω is kept
+  at Φ⁻¹∇ln d), which separates the LSD error from the regression's own sampling error;
 * ``kakade_ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (ch. 3.2, Algorithm 2: least-squares
   regression of TD errors on ψ, an LSTD(0) value critic, discount γ, λ_w = 0, ι = 0): Kakade's NPG
   of the discounted gradient, the thesis's model-free NPG;
-* ``kakade_lsd`` — ``NSGLoss`` with ι = 0: Kakade's metric with the same γ-free gradient estimate
-  as ``nsg``, which separates the effect of the metric from that of the gradient estimate.
+* ``*_active_set`` — the same learner with the active-set box step (*Box* below), the
+  improvement this study found: ``nsg_active_set``, ``nsg_exact_lsd_active_set``,
+  ``kakade_ntd_active_set``;
+* options kept available (not in the default study): ``kakade_lsd`` (``NSGLoss`` with ι = 0:
+  Kakade's metric with the γ-free gradient estimate of ``nsg``), ``nsg_td`` / ``kakade_td``
+  (``baseline_fit="td"``: the pair-feature baseline fitted as an average-reward LSTD(0) value,
+  so that r − ρ is the TD error, and the LSD-free target ``target_lsd=False``: b = Σψδ, since
+  E[∇ln d(s) δ] = 0 for the exact value), ``nsg_adaptive`` (``nsg_td`` with ι per learner from
+  :class:`SplitHalfIota`, *ι criterion* below).
 
 **Populations.** For each |S| ∈ ``n_states`` one population of ``n_mdps`` learners: learner i has
 its own MDP (:func:`~torchrl_nsg.envs.random_mdp`, R normalized so that max_θ R = 1, min_θ R = 0),
 features, θ0 ~ N(0, 1) and chain (one :class:`~torchrl_nsg.envs.FiniteMDPEnv` with batch
-``[n_mdps]``, one MDP per chain). The draws are shared by the algorithms (common random numbers).
+``[n_mdps]``, one MDP per chain). The MDPs and the action uniforms' seed are shared by the
+algorithms (common random numbers: success differences are paired, their standard error is
+that of the per-MDP differences).
 
-**Learning-rate rule** (stated, not the thesis's: it prints none for ch. 5.5). After
-``pre_steps`` environment steps with α = 0 (the estimators' statistics fill up), every slice of
-``slice_len`` steps gives one update θ := θ + α ŵ with a constant α per algorithm (``alphas``),
-followed by two safeguards: the step is shortened to
-‖Δθ‖₂ ≤ ``max_step`` (a trust region against the huge estimates of poorly conditioned
-regressions), and the logits u = Φθ are clipped to |u| ≤ ``max_logit`` (θ = Φ⁻¹u; the random
-features are square and invertible). Natural-gradient estimates near saturated policies are large
-(the metrics shrink), so in practice most updates are capped: the rule acts as a normalized step
-of length ``max_step`` along ŵ, and α ∈ [0.02, 1] gave the same success rates at |S| = 10.
-The logit bound is 5, not the 50 of the exact learners: a sampled learner has to keep exploring —
-at |u| = 50 an action of probability e⁻⁵⁰ is never tried again and a wrongly saturated state is
-never corrected (with the bound 50 the success rates at |S| = 10 were 0.28/0.22 instead of
-0.36/0.36 after 5000 steps), while |u| ≤ 5 (every action ≥ 0.67%) still allows R > 0.95 on most
-MDPs. Statistics are forgotten at rate ``beta`` per step (LSD critic, NSG regression and
-baseline, NTD's A, b and its LSTD critic) since the policy moves.
+**Update rule** (stated, not the thesis's: it prints none for ch. 5.5). After ``pre_steps``
+environment steps with α = 0 (the estimators' statistics fill up), every step gives one update
+θ := θ + α ŵ with a constant α per algorithm and size, followed by two safeguards: the step is
+shortened to ‖Δθ‖₂ ≤ ``max_step`` (a trust region against the huge estimates of poorly
+conditioned regressions; near saturated policies most updates are capped, so the rule acts
+as a normalized step along ŵ), and the logits u = Φθ are kept in the box |u| ≤ ``max_logit``
+(θ = Φ⁻¹u; the random features are square and invertible). The bound is 5, not the 50 of the
+exact learners: a sampled learner has to keep exploring (every action ≥ 0.67 %), while
+|u| ≤ 5 still allows R > 0.95 on most MDPs. Statistics are forgotten at rate ``beta`` per step
+(LSD critic, NSG regression and baseline, NTD's A, b and its LSTD critic) since the policy moves.
+
+**α per algorithm** (``alpha_sweep``; otherwise ``alphas`` as given). For every size and
+algorithm, one population of ``len(sweep_alphas) × sweep_mdps`` learners (the per-learner α of
+the runner) on held-out MDPs — generator seeds ``SWEEP_SEED_OFFSET + 1000 seed + |S|``,
+disjoint from the evaluation's ``1000 seed + |S|`` — with the evaluation's steps; the α chosen
+(:func:`choose_alphas`) has the largest success rate, then the fewest median steps to success
+(first recorded step with R > threshold; ``inf`` where more than half never cross), then is the
+smaller — the rule of ``metric_comparison.choose_lrs`` for the exact learners. The table is
+``alpha_sweep.csv`` (chosen rows marked); the evaluation runs each algorithm at its α.
+
+**Box** (``box`` of the learner; docs/design.md, *Model-free NSG*). ``"clip"`` (the earlier
+rule, kept for ``nsg``, ``nsg_exact_lsd``, ``kakade_ntd``): the step is taken, then the logits
+are clipped to the box. Under a dense metric this is not an ascent step: the natural step
+G⁻¹g moves the free logits in a direction that is only right together with the move of the
+saturated ones, which the clip discards. F̄_a is diagonal in the logits of a logistic policy
+(ψ_u(s, a) = (a − π(1|s)) e_s, also for the sampled Σψψᵀ), so Kakade's step clipped is still
+coordinate-wise right; F_sa = F̄_a + F_s is dense. ``"active_set"`` (``*_active_set``): the
+step of a projected Newton method (Bertsekas 1982): logits at the bound whose metric gradient
+g_u = G_u Δu points outward are held, the free ones take the natural step restricted to them
+(G_FF Δu_F = g_F; :meth:`_Learner.free_step`, with G the loss's own metric estimate
+:meth:`~torchrl_nsg.objectives.nsg.NSGLoss.metric`), then the cap and the clip as before; for
+Kakade it only drops the held coordinates before the cap. With the exact model (α = 0.1, the
+same cap, 2000 steps, 100 MDPs of size 10) the clip leaves NSG at 53 % success against
+Kakade's 91 %, the active-set step gives 94 % / 94 % (87 % / 97 % with the bound 50).
+
+**ι criterion** (:class:`SplitHalfIota`, ch. 4.5's G = F̄_a + ιF_s with a measured ι). Two
+extra LSLSD(0) critics see alternate blocks of ``iota_block`` steps; their disagreement D in the
+metric of the window's visited features gives the reliability ι = 2(1 − D)/(2 − D) of the
+full-window LSD estimate (signal / (signal + noise) energy), per learner, from the critics'
+own statistics only.
 
 **Runners.** ``slice_len = 1`` (default: an update after every transition, as every thesis
 algorithm) runs on the per-step runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.experiments._common.train_population`; the two safeguards are its
-``on_step``). ``slice_len = T > 1`` keeps the TorchRL path it was written for:
-:func:`torchrl_nsg.training.train_online` on env slices ``[n_mdps, T]`` with
-``torch.optim.SGD(lr=α)`` and the safeguards in ``after_step``, the policy held fixed within a
-slice. Both draw the actions from torch's global RNG (seeded per population) and the chains from
-the env's own generator, so at T = 1 they give the same numbers to rounding.
+:func:`~torchrl_nsg.experiments._common.train_population`; the safeguards, the oracle's refresh
+and the ι criterion are its ``on_step``). ``slice_len = T > 1`` keeps the TorchRL path it was
+written for (``nsg``, ``kakade_*`` with the clip): :func:`torchrl_nsg.training.train_online` on
+env slices ``[n_mdps, T]`` with ``torch.optim.SGD(lr=α)`` and the safeguards in
+``after_step``, the policy held fixed within a slice. Both draw the actions from torch's global
+RNG (seeded per population) and the chains from the env's own generator, so at T = 1 they give
+the same numbers to rounding.
 
 **Measured.** The exact R(θ_t) of each learner's own MDP (:func:`torchrl_nsg.exact.average_reward`)
-on ``n_records`` + 1 update counts; success = R(θ_T) > ``success_threshold`` (0.95 as in fig 5.4);
-wall time per population.
+on ``n_records`` + 1 update counts; success = R(θ_T) > ``success_threshold`` (0.95 as in fig 5.4),
+with its binomial standard error and the paired difference to ``kakade_ntd``; for the learned
+LSD critics the d-weighted relative error ‖L̂ − ∇ln d‖_d/‖∇ln d‖_d (:func:`lsd_relative_error`)
+on the same steps; wall time per population. Finished populations are checkpointed
+(``checkpoints/``) and reused by a rerun of the same config.
 
-**Observed** (seed 0, 50 MDPs per size, 20000 steps, ``slice_len = 10``, the earlier default):
-success rates |S| = 3: nsg 0.86, kakade_ntd 0.96, kakade_lsd 0.98; |S| = 10: 0.36, 0.64, 0.64; |S| =
-20: 0.14, 0.26, 0.14 (mean R(θ_T) 0.96/0.98/0.99, 0.82/0.92/0.91, 0.79/0.81/0.83; no divergence);
-~10 min on a shared 2-core machine. Model-free, F_sa does *not* reproduce the advantage the exact
-metric has (exact NSG with α = 0.1 reaches R > 0.95 on all 50 of the |S| = 10 MDPs in 2000 updates,
-Kakade's exact NPG on 48): the F_s half of the estimated metric rests on the LSD estimate, whose
-error grows as the policy saturates and the chain mixes slowly, and NSG's mean R stalls at ~0.82
-from 5000 steps on while the Kakade learners keep improving.
+**Observed** (seed 0; 100 MDPs per size; 3000 steps after 500 pre-learning steps; α per size
+and algorithm from the sweep over {0.1, 0.3, 1} on 10 held-out MDPs; success ± binomial s.e.,
+Δ = paired success difference to ``kakade_ntd_active_set`` ± s.e. over the MDPs; α in
+parentheses)::
+
+    |S|  nsg          nsg_exact_lsd  nsg_active_set  nsg_exact_lsd_as  kakade_ntd    kakade_ntd_as
+     3   .84±.04 (.1) .80±.04 (.3)   .88±.03 (.1)    .89±.03 (.3)      .82±.04 (.1)  .83±.04 (.1)
+         Δ −.01±.03   Δ −.03±.04     Δ +.05±.03      Δ +.06±.03        Δ −.01±.02
+    10   .36±.05 (1)  .24±.04 (.3)   .50±.05 (.1)    .47±.05 (.3)      .35±.05 (.3)  .42±.05 (.3)
+         Δ −.06±.06   Δ −.18±.06     Δ +.08±.06      Δ +.05±.05        Δ −.07±.03
+    20   .15±.04 (1)  .05±.02 (.1)   .25±.04 (.1)    .09±.03 (.1)      .12±.03 (.1)  .24±.04 (.1)
+         Δ −.09±.05   Δ −.19±.05     Δ +.01±.05      Δ −.15±.05        Δ −.12±.04
+
+Mean R(θ_T): |S| = 3: .961/.946/.955/.966/.952/.951; 10: .844/.759/.854/.825/.828/.848;
+20: .770/.606/.808/.628/.711/.782 (same order; no divergence). The learned LSD's relative
+error (median over learners, at steps 150 / 1500 / 3000 of ``nsg``): |S| = 3: 2.4 / 1.1 / 0.50;
+10: 1.9 / 1.1 / 0.98; 20: 2.2 / 1.8 / 1.4 (interquartile ranges ~[0.6, 2] to [1, 5]).
+
+Reading: (i) with its own α, the thesis-exact NSG is as good as model-free Kakade NTD (paired
+difference to ``kakade_ntd`` +.02 ± .03, +.01 ± .06, +.03 ± .04); the earlier .36 vs .64 at
+|S| = 10 was a comparison at one α. (ii) The LSD estimate is poor (relative error ~1 and above
+from |S| = 10 on), but it is not what holds NSG back: the exact LSD in its place is *worse*
+(|S| = 20: .05 vs .15), because the sampled regression needs the window's state visitation to
+be stationary (E_d[∇ln d] = 0 and the L-weighted rewards' mean), and on these slowly mixing
+chains it is not; the learned L̂, fitted on the same window, partly cancels that error (the
+control-variate effect also seen on the torus in tests/test_nsg.py). (iii) The box is the
+lever: the active-set step lifts NSG by +.04/+.14/+.10 and Kakade by +.01/+.07/+.12; NSG with
+the active set is at least as good as Kakade with it at every size (+.05 ± .03, +.08 ± .06,
++.01 ± .05) and better than the thesis's Kakade NTD (+.06 ± .03, +.15 ± .06, +.13 ± .04).
+Exact-model check of (iii) (:func:`exact_population`, the |S| = 10 evaluation MDPs, α = 0.1, the
+same cap, 2000 steps): NSG/Kakade success .53/.91 with the clip at |u| ≤ 5, .94/.94 with the
+active set, .87/.97 with the clip at |u| ≤ 50. CPU time of the runs: 193 s (|S| = 3), 321 s
+(10), 630 s (20), on a shared 2-core machine (wall 26-35 min each at ~10 % of a core).
 """
 
 from __future__ import annotations
@@ -98,6 +165,7 @@ __all__ = [
     "ModelFreeNSGConfig",
     "SplitHalfIota",
     "choose_alphas",
+    "exact_population",
     "lsd_relative_error",
     "make_loss",
     "make_mdps",
@@ -521,6 +589,43 @@ class _Learner(torch.nn.Module):
             self.clipped += over.long()
 
 
+class _ExactMetric:
+    """The exact metric of the current θ as a loss-like ``metric()`` for :class:`_Learner`."""
+
+    def __init__(self) -> None:
+        self.G: torch.Tensor | None = None
+
+    def metric(self) -> torch.Tensor | None:
+        return self.G
+
+
+def exact_population(
+    name: str, mdp: FiniteMDP, cfg: ModelFreeNSGConfig, alpha: float, steps: int, box: str
+) -> torch.Tensor:
+    """The exact-model counterpart of the study's safeguards: θ := θ + α w with the exact
+    ``name`` ∈ {``"nsg"``, ``"kakade_npg"``} direction of :func:`~torchrl_nsg.exact.analyze`
+    (F_sa⁺∇R, F̄_a⁺∇R) for ``steps`` steps from θ0, each step followed by the same cap and box
+    (``box`` ``"clip"`` or ``"active_set"``, the exact metric in place of the estimate);
+    returns the exact R(θ_T) ``[N]`` (module docstring, *Box*)."""
+    from torchrl_nsg.exact import analyze
+
+    keys = {"nsg": "fisher_state_action", "kakade_npg": "fisher_action"}
+    if name not in keys:
+        raise ValueError(f"name: must be one of {list(keys)}, got {name!r}")
+    N, S = mdp.P.shape[0], mdp.n_states
+    policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
+    metric = _ExactMetric()
+    learner = _Learner(metric, policy, mdp, 1, cfg, box=box)
+    with torch.no_grad():
+        for _ in range(steps):
+            an = analyze(mdp.P, mdp.R, *policy.table(mdp.features))
+            metric.G = an[keys[name]]
+            learner.theta_before = policy.theta.detach().clone()
+            policy.theta.add_(alpha * an[name])
+            learner.after_step()
+        return learner.reward()
+
+
 def run_population(
     name: str,
     n_states: int,
@@ -580,10 +685,13 @@ def run_population(
             first = {"done": False}
 
             def on_first(t: int, transition: object) -> None:
-                if not first["done"]:  # after pre-learning, before the first update's hook
+                if not first["done"]:  # after pre-learning, at the θ before the first update
                     first["done"] = True
                     with torch.no_grad():
+                        moved = policy.theta.detach().clone()
+                        policy.theta.copy_(learner.theta_before)
                         probe()
+                        policy.theta.copy_(moved)
                 on_step(t, transition)
 
             res = train_population(

@@ -222,6 +222,11 @@ class NSGLoss(StreamingLoss):
         train_critic: update the critic with the slices (``False``: keep its Ω).
         P, R, features: optional exact reference (see :meth:`set_exact_reference`).
         update: default of ``forward``'s ``update``.
+        baseline_fit: ``"least_squares"`` (υ fitted to r) or ``"td"`` (υ the average-reward
+            LSTD(0) value, so that r − υᵀp is the TD error; ``baseline="b"`` only).
+        target_lsd: keep the LSD term L̂(s)(r − ρ) in the right side b (``False``: b = Σψ(r − ρ),
+            the same limit with the exact value baseline; least squares only). See
+            docs/design.md, *Model-free NSG centering*; :meth:`set_iota` sets ι per learner.
 
     Output keys: ``loss_actor`` (scalar); per learner ``nsg_estimate`` ŵ ``[*pop, d]``,
     ``nsg_norm`` ``[*pop]``, ``reward_estimate`` R̂ ``[*pop]``, ``baseline_param`` υ
@@ -706,8 +711,8 @@ class NSGLoss(StreamingLoss):
         """υ = [v; R̂] ``[*pop, e + 1]`` of ``baseline_fit="td"``: the average-reward LSTD(0)
         fixed point Σ x(x − x')ᵀ v = Σ x (r − R̂) (minimum-norm solution: v is defined up to
         the constants in span x, which leave v·(x − x') unchanged), so that
-        υᵀp = R̂ + ĥ(s) − ĥ(s') with ĥ = vᵀx and r − υᵀp is the TD error (module docstring,
-        *Value baseline*)."""
+        υᵀp = R̂ + ĥ(s) − ĥ(s') with ĥ = vᵀx and r − υᵀp is the TD error (docs/design.md,
+        *Model-free NSG centering*)."""
         M = self._buffers["M"]
         d, e = self.w.shape[-1], self.lsd_critic.n_features
         sx, spp = slice(d, d + e), slice(d + e, d + 2 * e + 1)
