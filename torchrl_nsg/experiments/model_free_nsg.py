@@ -182,6 +182,7 @@ ALGORITHMS = {
     "nsg_exact_lsd_active_set": "NSG, exact LSD, active-set box step",
     "nsg_td": "NSG, TD baseline, LSD-free target",
     "nsg_adaptive": "NSG, TD baseline, split-half iota",
+    "nsg_adaptive_active_set": "NSG, TD baseline, split-half iota, active-set box step",
     "kakade_ntd": "Kakade NPG (NTD)",
     "kakade_ntd_active_set": "Kakade NPG (NTD), active-set box step",
     "kakade_lsd": "Kakade metric, LSD gradient (NSGLoss, iota=0)",
