@@ -181,12 +181,14 @@ ALGORITHMS = {
     "nsg_active_set": "NSG, active-set box step",
     "nsg_exact_lsd_active_set": "NSG, exact LSD, active-set box step",
     "nsg_td": "NSG, TD baseline, LSD-free target",
+    "nsg_td_active_set": "NSG, TD baseline, LSD-free target, active-set box step",
     "nsg_adaptive": "NSG, TD baseline, split-half iota",
     "nsg_adaptive_active_set": "NSG, TD baseline, split-half iota, active-set box step",
     "kakade_ntd": "Kakade NPG (NTD)",
     "kakade_ntd_active_set": "Kakade NPG (NTD), active-set box step",
     "kakade_lsd": "Kakade metric, LSD gradient (NSGLoss, iota=0)",
     "kakade_td": "Kakade metric, TD baseline (NSGLoss, iota=0)",
+    "kakade_td_active_set": "Kakade metric, TD baseline, active-set box step",
 }
 
 #: how a learner keeps its logits in the box |u| <= max_logit (module docstring, *Box*)
