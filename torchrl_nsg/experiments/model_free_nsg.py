@@ -102,6 +102,13 @@ parentheses)::
     20   .15±.04 (1)  .05±.02 (.1)   .25±.04 (.1)    .09±.03 (.1)      .12±.03 (.1)  .24±.04 (.1)
          Δ −.09±.05   Δ −.19±.05     Δ +.01±.05      Δ −.15±.05        Δ −.12±.04
 
+With the TD baseline (``baseline_fit="td"``, ``target_lsd=False``) and the active set, same
+protocol (success ± s.e., α; Δ paired to ``kakade_td_active_set``): ``kakade_td_active_set``
+.86±.03 (.1) / .54±.05 (.1) / .30±.05 (1); ``nsg_adaptive_active_set`` .88±.03 (.1), Δ +.02±.01
+/ .57±.05 (.1), Δ +.03±.04 / .33±.05 (1), Δ +.03±.04 (mean ι at steps 150 / 1500 / 3000: .36 /
+.77 / .80, .19 / .49 / .57, .27 / .41 / .43); ``nsg_td_active_set`` (ι = 1) at |S| = 10 .52±.05,
+Δ −.02±.04; ``nsg_adaptive`` (clip) at |S| = 10 .43±.05.
+
 Mean R(θ_T): |S| = 3: .961/.946/.955/.966/.952/.951; 10: .844/.759/.854/.825/.828/.848;
 20: .770/.606/.808/.628/.711/.782 (same order; no divergence). The learned LSD's relative
 error (median over learners, at steps 150 / 1500 / 3000 of ``nsg``): |S| = 3: 2.4 / 1.1 / 0.50;
@@ -118,6 +125,10 @@ control-variate effect also seen on the torus in tests/test_nsg.py). (iii) The b
 lever: the active-set step lifts NSG by +.04/+.14/+.10 and Kakade by +.01/+.07/+.12; NSG with
 the active set is at least as good as Kakade with it at every size (+.05 ± .03, +.08 ± .06,
 +.01 ± .05) and better than the thesis's Kakade NTD (+.06 ± .03, +.15 ± .06, +.13 ± .04).
+(iv) The TD baseline helps both metrics about equally (Kakade +.03/+.12/+.06 over the NTD
+learner with the active set); with it and the split-half ι, NSG stays at least as good as Kakade
+under the same estimator and box (+.02 ± .01, +.03 ± .04, +.03 ± .04) — ahead, but within
+two standard errors at |S| = 10, 20.
 Exact-model check of (iii) (:func:`exact_population`, the |S| = 10 evaluation MDPs, α = 0.1, the
 same cap, 2000 steps): NSG/Kakade success .53/.91 with the clip at |u| ≤ 5, .94/.94 with the
 active set, .87/.97 with the clip at |u| ≤ 50. CPU time of the runs: 193 s (|S| = 3), 321 s
