@@ -11,7 +11,7 @@ with ``git show`` and loaded as private modules), so the numbers are comparable 
 one run. Every path runs from the same θ; the largest |Δθ| against the working tree after one
 step is printed.
 
-Usage: ``python bench/bench_exact.py --sizes 10 40 --population 900 --threads 1``
+Usage: ``python bench/bench_exact.py --sizes 10 40 --population 900 --threads 1 --clock cpu``
 """
 
 from __future__ import annotations
@@ -32,12 +32,15 @@ from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the revisions compared with the working tree: the exact layer before the batch-innermost
-#: eliminations, the per-step caches and the active-set line search; and before the shared
-#: triangular factors and the logit-coordinate closed forms
+#: revisions to compare with the working tree: the exact layer before the batch-innermost
+#: eliminations, the per-step caches and the active-set line search (984c17b); before the shared
+#: triangular factors and the logit-coordinate closed forms (cfe30c9); before the LSD's solve on
+#: the time-reversed factors of P_π's elimination and the one-matrix factors (0f5d177, the
+#: default)
 REVS = {
     "984c17b": "984c17b7e54218127543c2802c39d814aee765ff",
     "cfe30c9": "cfe30c9f9c61afa3af5ec2d8f529f7651fa860aa",
+    "0f5d177": "0f5d1778b6ceb18b4e0863c08cd9dc5702fa9fd3",
 }
 
 
@@ -75,10 +78,16 @@ def load_revision(rev: str) -> tuple[types.ModuleType, type]:
     return markov, loss_mod.ExactMetricLoss
 
 
+#: the clock of :func:`_timed` (``--clock``): wall time, or this process's CPU time (one thread:
+#: robust to other processes on a shared machine)
+CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
+_clock = time.perf_counter
+
+
 def _timed(fn) -> float:
-    t = time.perf_counter()
+    t = _clock()
     fn()
-    return time.perf_counter() - t
+    return _clock() - t
 
 
 def _learner(loss_cls, mdp, metric: str, protocol: str):
@@ -109,12 +118,18 @@ def main() -> None:
     ap.add_argument("--protocols", nargs="+", default=["thesis", "safeguarded"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--revs", nargs="+", default=list(REVS.values()), help="git revisions")
+    ap.add_argument("--revs", nargs="+", default=[REVS["0f5d177"]], help="git revisions")
+    ap.add_argument("--clock", choices=sorted(CLOCK), default="wall")
     args = ap.parse_args()
+    global _clock
+    _clock = CLOCK[args.clock]
     torch.set_num_threads(args.threads)
     revs = [(r[:7], *load_revision(r)) for r in args.revs]
     names = [r[0] for r in revs]
-    print(f"N={args.population}, threads={args.threads}, seconds per call (median of repeats)")
+    print(
+        f"N={args.population}, threads={args.threads}, {args.clock} seconds per call "
+        "(median of repeats)"
+    )
     head = f"{'|S|':>4} {'what':>26} " + " ".join(f"{n:>9}" for n in [*names, "current"])
     head += " " + " ".join(f"{n + '/cur':>12}" for n in names)
     print(head)
@@ -158,12 +173,17 @@ def main() -> None:
                 learners.append(_learner(ExactMetricLoss, mdp, metric, protocol))
                 for _, step in learners:
                     step()  # warm-up (and the first line search, which seeds the next cache)
-                gap = max(
-                    (p.theta - learners[-1][0].theta).abs().max().item() for p, _ in learners[:-1]
+                cur = learners[-1][0].theta.detach()
+                diffs = [(p.theta.detach() - cur).abs() for p, _ in learners[:-1]]
+                gap = max(d.max().item() for d in diffs)
+                rel = max((d.amax(-1) / cur.abs().amax(-1)).max().item() for d in diffs)
+                times = [tuple(_timed(step) for _, step in learners) for _ in range(args.repeats)]
+                show(
+                    S,
+                    f"{protocol} {metric} step",
+                    times,
+                    f"   after 1 step max|Δθ| {gap:.1e}, max|Δθ|/max|θ| {rel:.1e}",
                 )
-                reps = 1 if metric == "newton" else args.repeats
-                times = [tuple(_timed(step) for _, step in learners) for _ in range(reps)]
-                show(S, f"{protocol} {metric} step", times, f"   max|Δθ| after 1 step: {gap:.1e}")
 
 
 if __name__ == "__main__":

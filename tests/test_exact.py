@@ -27,6 +27,7 @@ from torchrl_nsg.exact import (
     average_reward,
     differential_action_values,
     discounted,
+    expected_reward,
     hessian,
     optimal_gain,
     policy_chain,
@@ -722,3 +723,61 @@ def test_analyze_is_differentiable(params):
         J = torch.autograd.functional.jacobian(lambda th, key=key: f(th, key), c.theta.clone())
         J_fd = fd_jacobian(lambda th, key=key: f(th, key), c.theta)
         assert record_fd(f"autograd of analyze[{key}]", rel_err(J, J_fd)) < tol
+
+
+# --------------------------------------------------------------------------------------------
+# one elimination per step: the backward chain's solves on P_π's factors; the logit closed forms
+# --------------------------------------------------------------------------------------------
+
+
+def test_reversed_solve_on_the_forward_factors_equals_eliminating_the_backward_chain():
+    """The LSD's backward chain Q = D⁻¹PᵀD solved with the transposed factors of P's elimination
+    (markov._Factors.solve_reversed_fundamental) equals fundamental_solve on Q itself (its own
+    elimination) to rounding; the single-right-hand-side substitution equals LAPACK's triangular
+    solves on the same factors. Well-mixing chains: measured 3e-16 and 2e-16 (residual 4e-15),
+    bounds 1e-12 (1e-13)."""
+    from torchrl_nsg.exact.markov import _factorize
+
+    gen = torch.Generator().manual_seed(7)
+    P = torch.softmax(3 * torch.randn(5, 9, 9, generator=gen, dtype=DTYPE), -1)
+    d, fac = _factorize(P, stationary=True)
+    torch.testing.assert_close(d, stationary_distribution(P), rtol=1e-14, atol=0)
+    Q = (d.unsqueeze(-1) * P).transpose(-1, -2) / d.unsqueeze(-1)
+    rhs = torch.randn(5, 9, 4, generator=gen, dtype=DTYPE)
+    rhs = rhs - (d.unsqueeze(-1) * rhs).sum(-2, keepdim=True)
+    x_ref = fundamental_solve(Q, d, rhs)
+    x = fac.solve_reversed_fundamental(d, d.unsqueeze(-1) * rhs)
+    assert rel_err(x, x_ref) < 1e-12
+    b = torch.randn(5, 9, 2, generator=gen, dtype=DTYPE)
+    b = b - (d.unsqueeze(-1) * b).sum(-2, keepdim=True)
+    both = fac.solve(b)  # k = 2: LAPACK on the one-matrix factors
+    one = fac.solve(b[..., :1].contiguous())  # k = 1: substitution in the batch-innermost layout
+    assert rel_err(one, both[..., :1]) < 1e-12
+    assert ((torch.eye(9, dtype=DTYPE) - P) @ one - b[..., :1]).abs().max() < 1e-13
+
+
+@pytest.mark.parametrize(
+    "n_states,seed,scale", [(8, 4, 40.0), (10, 1, 40.0), (8, 4, 50.0), (10, 1, 50.0)]
+)
+def test_logit_closed_forms_against_high_precision(n_states, seed, scale):
+    """The learners' logit-coordinate path (one elimination of P_π for d, h and the LSD) at logits
+    up to the study's bound ±50 (d(s) down to 4e-31) against mpmath at 50 digits. Measured: ∇R
+    and Kakade ≤ 1.3e-14, NSG ≤ 1e-11 (10 states, logits ±40; 9e-13 at ±50); bounds 1e-12 and
+    1e-10."""
+    pytest.importorskip("mpmath")
+    from exact_helpers import mp_logit_reference
+
+    from torchrl_nsg.envs.generators import random_mdp
+    from torchrl_nsg.exact.analysis import _sigmoid_logit_terms
+
+    m = random_mdp(n_states, generator=torch.Generator().manual_seed(seed))
+    gen = torch.Generator().manual_seed(100 + seed)
+    mag = scale * (0.5 + 0.5 * torch.rand(n_states, generator=gen, dtype=DTYPE))
+    u = mag * torch.sign(torch.randn(n_states, generator=gen, dtype=DTYPE))
+    d_ref, g_ref, nsg_ref, kak_ref = mp_logit_reference(m.P, m.R, u)
+    pi = torch.stack([torch.sigmoid(u), torch.sigmoid(-u)], -1)
+    out = _sigmoid_logit_terms(m.P, expected_reward(m.P, m.R), pi, natural=("kakade_npg", "nsg"))
+    assert ((out["stationary"] - d_ref).abs() / d_ref).max() < 1e-13
+    assert rel_err(out["grad"], g_ref) < 1e-12
+    assert rel_err(out["kakade_npg"], kak_ref) < 1e-12
+    assert rel_err(out["nsg"], nsg_ref) < 1e-10

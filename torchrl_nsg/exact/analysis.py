@@ -557,12 +557,21 @@ def pseudo_newton_direction(
     from torchrl_nsg._validation import check_positive
 
     check_positive("rel_floor", rel_floor)
+    w, evecs, mag = _pseudo_newton_solve(H, grad, rel_floor)
+    G = torch.einsum("...ij,...j,...kj->...ik", evecs, mag, evecs)
+    return w, G
+
+
+def _pseudo_newton_solve(
+    H: torch.Tensor, grad: torch.Tensor, rel_floor: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The arithmetic of :func:`pseudo_newton_direction` without forming ``-H̃`` (the learners
+    need only w): ``(w[..., n], V[..., n, n], max(|Λ|, floor)[..., n])``. Internal, no checks."""
     evals, evecs = torch.linalg.eigh(-0.5 * (H + H.transpose(-1, -2)))
     mag = evals.abs()
     mag = torch.maximum(mag, rel_floor * mag.amax(-1, keepdim=True).clamp_min(1e-300))
     w = torch.einsum("...ij,...j->...i", evecs, torch.einsum("...ji,...j->...i", evecs, grad) / mag)
-    G = torch.einsum("...ij,...j,...kj->...ik", evecs, mag, evecs)
-    return w, G
+    return w, evecs, mag
 
 
 def _sigmoid_logit_terms(
@@ -575,14 +584,15 @@ def _sigmoid_logit_terms(
     hessian: bool = False,
     free: torch.Tensor | None = None,
     rcond: float = DEFAULT_RCOND,
+    action_difference: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Internal (no checks, not differentiable): the exact quantities of a two-action policy in
     its logit coordinates ``u_s = ln π(a₀|s)/π(a₁|s)``, for the exact-metric learners.
 
     Same quantities as :func:`analyze` with the logit-coordinate scores
     ``ψ_u(s, a) = (1{a=a₀} - π(a₀|s)) e_s`` and as :func:`sigmoid_logit_hessian`, from the closed
-    forms this score allows, with one GTH elimination of ``P_π`` serving d, h and the Hessian's
-    solve (:func:`torchrl_nsg.exact.markov._factorize`). With ``c_s = π(a₀|s)π(a₁|s)`` and
+    forms this score allows, with one GTH elimination of ``P_π`` serving d, h, the LSD and the
+    Hessian's solve (:func:`torchrl_nsg.exact.markov._factorize`). With ``c_s = π(a₀|s)π(a₁|s)`` and
     ``Δ_s = Q(s, a₀) - Q(s, a₁)``:
 
     * ``grad`` ``[..., S]`` — ∂R/∂u_s = d(s) c_s Δ_s (eq 2.8),
@@ -599,7 +609,8 @@ def _sigmoid_logit_terms(
       :func:`weighted_least_squares` instead (minimum norm),
     * ``lsd`` ``[..., S, S]`` (when ``"nsg"`` or ``hessian``) — the backward-chain fixed point of
       :func:`log_stationary_derivative` with ``g(s', t) = d(t) c_t D(t, s') / d(s')``,
-      ``D(s, s') = p(s'|s, a₀) - p(s'|s, a₁)``,
+      ``D(s, s') = p(s'|s, a₀) - p(s'|s, a₁)``, solved with the factors of ``P_π``'s elimination
+      (the backward chain is its time reversal), so that one elimination serves every solve,
     * ``hessian`` ``[..., S, S]`` (when ``hessian``) — ∂²R/∂u∂u, the formula of
       :func:`sigmoid_logit_hessian`,
 
@@ -613,6 +624,8 @@ def _sigmoid_logit_terms(
         free: ``[..., S]`` bool, the coordinates whose logit is not clipped; a clipped logit has
             zero derivative (c_s := 0), so its gradient, metric rows/columns and direction
             entries are 0. ``None``: all free.
+        action_difference: ``D = P[..., 0, :] - P[..., 1, :]`` ``[..., S, S]`` when the caller
+            keeps it (it depends only on the MDP).
     """
     from torchrl_nsg.exact.markov import _factorize, _fundamental_factored
 
@@ -636,13 +649,15 @@ def _sigmoid_logit_terms(
     out = {"stationary": d, "average_reward": rho, "delta": delta, "grad": grad}
     if "kakade_npg" in natural:
         out["kakade_npg"] = torch.where(dc > 0, delta, torch.zeros_like(delta))
-    D = P[..., 0, :] - P[..., 1, :]  # [..., S, S]
+    D = P[..., 0, :] - P[..., 1, :] if action_difference is None else action_difference
     if "nsg" in natural or hessian:
+        # the backward chain Q(s|s') = d(s) p_π(s'|s) / d(s') is the time reversal of P_π: its
+        # solves reuse P_π's elimination (markov._Factors.solve_reversed_fundamental), no second one
         dcl = d.clamp_min(torch.finfo(d.dtype).tiny)
-        Q_back = (dcl.unsqueeze(-1) * P_pi).transpose(-1, -2) / dcl.unsqueeze(-1)
-        g = (dc.unsqueeze(-1) * D).transpose(-1, -2) / dcl.unsqueeze(-1)  # [..., s', t]
-        _, fac_back = _factorize(Q_back)
-        L = _fundamental_factored(fac_back, d, g)
+        # d(s') g(s', t) = d(t) c_t D(t, s'), the right-hand side the reversed solve works on
+        # (column-major view of a contiguous product: what LAPACK reads without a copy)
+        gd = (dc.unsqueeze(-1) * D).transpose(-1, -2)  # [..., s', t]
+        L = fac.solve_reversed_fundamental(dcl, gd)
         out["lsd"] = L
     if "nsg" in natural:
         out["nsg"] = _nsg_logit(d, dc, L, delta, rcond)
@@ -671,8 +686,10 @@ def _nsg_logit(
     y = torch.cat([torch.zeros_like(target), target], -1)  # [..., 2S]
     col = X.norm(dim=-2)
     col = torch.where(col > 0, col, torch.ones_like(col))
-    Xs = X / col.unsqueeze(-2)
-    R = torch.linalg.qr(Xs, mode="r").R
+    # column-major, the layout LAPACK's geqrf works in (no reordering copy); R as linalg.qr's
+    Xs = torch.empty(*X.shape[:-2], S, 2 * S, dtype=X.dtype, device=X.device).mT
+    torch.div(X, col.unsqueeze(-2), out=Xs)
+    R = torch.geqrf(Xs)[0][..., :S, :].triu()
     diag = R.diagonal(dim1=-2, dim2=-1).abs()
     full = (diag > rcond * diag.amax(-1, keepdim=True)).all(-1)
     eye = torch.eye(S, dtype=R.dtype, device=R.device)

@@ -43,8 +43,10 @@ def _batch_last(M: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
         # a single chain is padded to two, so that every learner goes through the same
         # (vectorized) kernels and a batched result equals the unbatched one bit for bit
         flat = flat.expand(2, *flat.shape[1:])
-    # always a copy: the eliminations are in place
-    return flat.permute(1, 2, 0).clone(memory_format=torch.contiguous_format), batch
+    # always a copy (the eliminations are in place), as one 2-D transpose [B, S·K] -> [S·K, B]
+    # (ATen's blocked transpose copy, several times faster than a 3-D permuted copy)
+    B, S, K = flat.shape
+    return flat.reshape(B, S * K).T.contiguous().view(S, K, B), batch
 
 
 def _eliminate(A: torch.Tensor) -> torch.Tensor:
@@ -54,7 +56,7 @@ def _eliminate(A: torch.Tensor) -> torch.Tensor:
 
     Afterwards row ``n`` of the strict lower triangle and column ``n`` of the strict upper triangle
     hold their values at the time state ``n`` was eliminated (later steps only touch the block of
-    the states before ``n``): the factors of :func:`_factors`. No subtractions, so small entries
+    the states before ``n``): the factors of :class:`_Factors`. No subtractions, so small entries
     keep full relative precision and structural zeros stay zero."""
     S, B = A.shape[0], A.shape[-1]
     tiny = torch.finfo(A.dtype).tiny
@@ -91,61 +93,126 @@ def _gth_back(A: torch.Tensor, exit_mass: torch.Tensor, n_out: int) -> torch.Ten
     return x[:, :n_out].T
 
 
-def _factors(
-    A: torch.Tensor, exit_mass: torch.Tensor, batch: torch.Size
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Triangular factors of ``(I - P)`` from an eliminated ``A[S, S, B]``: ``(lower, upper)``,
-    each ``[*batch, S, S]`` (batch outermost, for LAPACK's batched triangular solves).
+class _Factors:
+    """One GTH elimination of ``P[*batch, S, S]`` kept as it ran (``A[S, S, B]``, batch innermost,
+    and the exit masses, see :func:`_eliminate`), with solves by ``I - P`` (:meth:`solve`) and by
+    ``I - Q`` for the time reversal Q of P (:meth:`solve_reversed_fundamental`).
 
     Eliminating state ``n`` adds ``A[i, n] b_n / s_n`` to ``b_i`` (``i < n``), so the reduced
     right-hand side solves ``upper · b̃ = b`` with ``upper`` unit upper triangular,
     ``upper[i, n] = -A[i, n] / s_n``; the back substitution ``s_n x_n - Σ_{j<n} A[n, j] x_j = b̃_n``
     (``x_0 = 0``) is ``lower · x = b̃`` with ``lower[n, n] = s_n`` (``lower[0, 0] = 1``) and
-    ``lower[n, j] = -A[n, j]``. Same products and sums as the eliminations themselves."""
-    S = A.shape[0]
-    n_out = math.prod(batch)
-    tiny = torch.finfo(A.dtype).tiny
-    Ab = A[..., :n_out].permute(2, 0, 1).contiguous()  # [B, S, S]
-    s = exit_mass[:, :n_out].T.clamp_min(tiny)  # [B, S]
-    lower = torch.tril(Ab, -1).neg_()
-    lower.diagonal(dim1=-2, dim2=-1).copy_(s)
-    upper = Ab.triu_(1).div_(s.unsqueeze(-2)).neg_()
-    upper.diagonal(dim1=-2, dim2=-1).fill_(1.0)
-    lower[:, 0, 0] = 1.0
-    return lower.reshape(*batch, S, S), upper.reshape(*batch, S, S)
+    ``lower[n, j] = -A[n, j]``. Same products and sums as the eliminations themselves.
 
+    A single right-hand side per chain (the differential values h) is substituted in place in the
+    batch-innermost layout (:meth:`_substitute`: 2|S| vectorized steps, no factor matrices);
+    several (the LSD, the Hessian's solve) go through LAPACK's batched triangular solves on both
+    factors held in one matrix (:meth:`matrix`, built on first use)."""
 
-def _factor_solve(factors: tuple[torch.Tensor, torch.Tensor], b: torch.Tensor) -> torch.Tensor:
-    """Solve ``(I - P) x = b`` with ``x[..., 0, :] = 0`` from :func:`_factors` of ``P``, for a
-    consistent ``b[..., S, k]`` (``dᵀb = 0``); batch dims broadcast. Two triangular solves."""
-    lower, upper = factors
-    bt = torch.linalg.solve_triangular(upper, b, upper=True, unitriangular=True)
-    bt = bt.clone() if bt is b else bt
-    bt[..., 0, :] = 0.0  # x_0 = 0: state 0's reduced equation is not used
-    return torch.linalg.solve_triangular(lower, bt, upper=False)
+    def __init__(self, A: torch.Tensor, exit_mass: torch.Tensor, batch: torch.Size) -> None:
+        self.A, self.exit_mass, self.batch = A, exit_mass, batch
+        self.n_out = math.prod(batch)
+        self._matrix: torch.Tensor | None = None
+
+    def matrix(self) -> torch.Tensor:
+        """``M[*batch, S, S]`` (row-major): lower triangle with its diagonal = ``lower``, strict
+        upper triangle = that of ``upper`` (unit diagonal implied); a triangular solve reads only
+        its own triangle."""
+        if self._matrix is None:
+            A, S, n = self.A, self.A.shape[0], self.n_out
+            tiny = torch.finfo(A.dtype).tiny
+            s = self.exit_mass[:, :n].T.clamp_min(tiny)  # [B, S]
+            M = A.reshape(S * S, -1)[:, :n].T.contiguous().view(n, S, S)  # M[b, i, j] = A[i, j, b]
+            strict_upper = torch.ones(S, S, dtype=torch.bool, device=A.device).triu_(1)
+            M = torch.where(strict_upper, M / s.unsqueeze(-2), M).neg_()
+            M.diagonal(dim1=-2, dim2=-1).copy_(s)
+            M[:, 0, 0] = 1.0
+            self._matrix = M.reshape(*self.batch, S, S)
+        return self._matrix
+
+    def _substitute(self, b: torch.Tensor, *, upper: bool) -> torch.Tensor:
+        """``upper⁻¹ b`` (``upper=True``) or ``lower⁻¹ b`` for ``b[S, B]`` (batch innermost, in
+        place), column by column in the order of LAPACK's unblocked triangular solves."""
+        A, S, n = self.A, self.A.shape[0], self.n_out
+        if n != A.shape[-1]:
+            A = A[..., :n]
+        s = self.exit_mass[:, :n].clamp_min(torch.finfo(A.dtype).tiny).unbind(0)
+        cols, rows = A.unbind(1), b.unbind(0)  # cols[m] = A[:, m], rows[m] = b[m]
+        if upper:  # b[:m] -= upper[:m, m] b_m = -(A[:m, m] / s_m) b_m, m = S-1, ..., 1
+            for m in range(S - 1, 0, -1):
+                b[:m].addcmul_(cols[m][:m], rows[m] / s[m])
+        else:  # b_j /= s_j; b[j+1:] -= lower[j+1:, j] b_j = -A[j+1:, j] b_j, j = 0, ..., S-1
+            for j in range(S - 1):
+                rows[j].div_(s[j])
+                b[j + 1 :].addcmul_(cols[j][j + 1 :], rows[j])
+            rows[S - 1].div_(s[S - 1])
+        return b
+
+    def solve(self, b: torch.Tensor) -> torch.Tensor:
+        """Solve ``(I - P) x = b`` with ``x[..., 0, :] = 0``, for a consistent ``b[..., S, k]``
+        (``dᵀb = 0``); batch dims broadcast. Two triangular solves."""
+        S = self.A.shape[0]
+        if b.shape[-1] == 1 and b.shape[:-2] == self.batch:
+            x = b.reshape(self.n_out, S).T.contiguous()  # [S, B]
+            self._substitute(x, upper=True)
+            x[0] = 0.0  # x_0 = 0: state 0's reduced equation is not used
+            self._substitute(x, upper=False)
+            # batch outermost again: a strided result would send the batched matmuls that read
+            # it down a per-learner path
+            return x.T.contiguous().view(b.shape)
+        M = self.matrix()
+        bt = torch.linalg.solve_triangular(M, b, upper=True, unitriangular=True)
+        bt = bt.clone() if bt is b else bt
+        bt[..., 0, :] = 0.0
+        return torch.linalg.solve_triangular(M, bt, upper=False)
+
+    def solve_reversed_fundamental(self, d: torch.Tensor, rhs_d: torch.Tensor) -> torch.Tensor:
+        """:func:`fundamental_solve` for the time reversal ``Q = diag(d)⁻¹ Pᵀ diag(d)`` of ``P``
+        (the backward chain of :func:`torchrl_nsg.exact.log_stationary_derivative`), with the
+        right-hand side given scaled by d: ``x`` with ``(I - Q + 1dᵀ) x = rhs`` for
+        ``rhs_d = diag(d) rhs`` ``[..., S, k]``; ``d[..., S] > 0`` stationary for ``P`` (hence
+        for Q). As :func:`_fundamental_factored`: ``x = y - 1dᵀy + 1dᵀrhs`` with
+        ``(I - Q) y = rhs - 1dᵀrhs``, ``y[..., 0, :] = 0``.
+
+        GTH's elimination of ``Q`` is that of ``P`` reversed: censoring commutes with time
+        reversal, so after eliminating state ``n`` the reduced ``Q`` is
+        ``A_Q[i, j] = d_j A[j, i] / d_i`` with the same exit masses ``s_n``
+        (``d_n s_n = Σ_{j<n} d_j A[j, n]`` is the balance of the censored chain). Its factors are
+        ``upper_Q = D⁻¹ lowerᵀ D Λ⁻¹`` and ``lower_Q = Λ D⁻¹ upperᵀ D`` (``D = diag(d)``,
+        ``Λ = diag(s)``), so ``y = D⁻¹ upperᵀ⁻¹ Z₀ lowerᵀ⁻¹ D b`` (``Z₀`` zeroes row 0): two
+        triangular solves with the transposed factors of ``P``, no second elimination. Each
+        substitution step is that of the factors of ``Q`` scaled by d, so the result equals the
+        elimination of ``Q`` to rounding (relative accuracy in rare states included). The
+        scalings are folded in: ``D b = rhs_d - d 1ᵀrhs_d``, ``dᵀy = 1ᵀ(D y)``."""
+        MT = self.matrix().mT
+        dd = d.unsqueeze(-1)
+        c = rhs_d.sum(-2, keepdim=True)  # dᵀrhs
+        z = torch.linalg.solve_triangular(MT, torch.addcmul(rhs_d, dd, c, value=-1.0), upper=True)
+        z[..., 0, :] = 0.0
+        z = torch.linalg.solve_triangular(MT, z, upper=False, unitriangular=True)  # D y
+        return torch.addcdiv(c - z.sum(-2, keepdim=True), z, dd)
 
 
 def _factorize(
     P: torch.Tensor, *, stationary: bool = False
-) -> tuple[torch.Tensor | None, tuple[torch.Tensor, torch.Tensor]]:
+) -> tuple[torch.Tensor | None, _Factors]:
     """One GTH elimination of ``P[..., S, S]`` serving both the stationary distribution (when
-    ``stationary``; ``None`` otherwise) and any number of solves with ``I - P``
-    (:func:`_fundamental_factored`): ``(d[..., S] | None, factors)``. Internal: no checks (the
-    chain must have one recurrent class for ``d``, be irreducible for the solves)."""
+    ``stationary``; ``None`` otherwise) and any number of solves with ``I - P`` and with
+    ``I - Q`` for its time reversal Q (:class:`_Factors`, :func:`_fundamental_factored`):
+    ``(d[..., S] | None, factors)``. Internal: no checks (the chain must have one recurrent class
+    for ``d``, be irreducible for the solves)."""
     A, batch = _batch_last(P)
     exit_mass = _eliminate(A)
     d = _gth_back(A, exit_mass, math.prod(batch)).reshape(*batch, -1) if stationary else None
-    return d, _factors(A, exit_mass, batch)
+    return d, _Factors(A, exit_mass, batch)
 
 
-def _fundamental_factored(
-    factors: tuple[torch.Tensor, torch.Tensor], d: torch.Tensor, rhs: torch.Tensor
-) -> torch.Tensor:
+def _fundamental_factored(factors: _Factors, d: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
     """:func:`fundamental_solve` from the factors of :func:`_factorize` (same arithmetic; not
     differentiable): ``x = y - 1dᵀy + 1dᵀrhs`` with ``(I - P) y = rhs - 1dᵀrhs``."""
     dd = d.unsqueeze(-1)
     c = (dd * rhs).sum(-2, keepdim=True)
-    y = _factor_solve(factors, rhs - c)
+    y = factors.solve(rhs - c)
     return y - (dd * y).sum(-2, keepdim=True) + c
 
 
@@ -172,10 +239,10 @@ def _reduction_solve(P: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     self-loops of probability 1 - 1e-22, where ``I - P + 1dᵀ`` is singular in float64) is solved
     as accurately as a well-mixing one. The matrix is eliminated once per chain
     (:func:`_eliminate`, batch innermost) and the right-hand sides go through the two triangular
-    factors of that elimination (:func:`_factors`), broadcast over the batch dims of ``b``.
+    factors of that elimination (:class:`_Factors`), broadcast over the batch dims of ``b``.
     """
     _, factors = _factorize(P.detach())
-    return _factor_solve(factors, b.detach())
+    return factors.solve(b.detach())
 
 
 @checked(_checks.check_fundamental_solve_args)

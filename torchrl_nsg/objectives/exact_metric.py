@@ -28,10 +28,13 @@ from torchrl_nsg.exact import (
     has_unique_recurrent_class,
     hessian,
     policy_chain,
-    pseudo_newton_direction,
     stationary_distribution,
 )
-from torchrl_nsg.exact.analysis import _sigmoid_logit_terms, sigmoid_logit_hessian
+from torchrl_nsg.exact.analysis import (
+    _pseudo_newton_solve,
+    _sigmoid_logit_terms,
+    sigmoid_logit_hessian,
+)
 from torchrl_nsg.exact.markov import reachability
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
 from torchrl_nsg.objectives.common import LossConventions
@@ -183,6 +186,9 @@ class ExactMetricLoss(LossConventions, LossModule):
         # supports of p(·|s, a) has a single recurrent class — which is that of P_π for every
         # policy with π > 0 everywhere (the support of P_π is then that union)
         self.register_buffer("reward_mean", expected_reward(self.P, self.R), persistent=False)
+        # D(s, s') = p(s'|s, a₀) - p(s'|s, a₁) of the logit-coordinate closed forms (two actions)
+        D = self.P[..., 0, :] - self.P[..., 1, :] if self.P.shape[-2] == 2 else None
+        self.register_buffer("action_difference", D, persistent=False)
         union = (self.P > 0).any(-2).to(dtype)
         self.register_buffer("union_ok", reachability(union).all(-2).any(-1), persistent=False)
         # (θ, d) at the end of the last line search: the next forward starts from that θ
@@ -306,6 +312,7 @@ class ExactMetricLoss(LossConventions, LossModule):
                 hessian=self.metric == "newton",
                 free=free,
                 rcond=self.rcond,
+                action_difference=self.action_difference,
             )
             grad = torch.einsum("...sk,...s->...k", self.features, out["grad"])
             if self.metric == "identity":
@@ -313,7 +320,7 @@ class ExactMetricLoss(LossConventions, LossModule):
             if self.metric == "newton":
                 feats = self.features
                 H = feats.transpose(-1, -2) @ out["hessian"] @ feats
-                w, _ = pseudo_newton_direction(H, grad.expand(H.shape[:-1]), self.newton_floor)
+                w = _pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
                 return out, grad, w
             w_u = out[key]
             batch = torch.broadcast_shapes(w_u.shape[:-1], self.features_lu.shape[:-2])
@@ -344,10 +351,7 @@ class ExactMetricLoss(LossConventions, LossModule):
                 theta,
                 validate=False,
             )
-        w, _ = pseudo_newton_direction(
-            H, grad.expand(H.shape[:-1]), self.newton_floor, validate=False
-        )
-        return w
+        return _pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         out, grad, w = self._analyze()
