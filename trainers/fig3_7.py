@@ -2,6 +2,8 @@
 
 python trainers/fig3_7.py                 # the configured scale (30 runs per setting)
 python trainers/fig3_7.py episodes=150 runs=10    # reduced
+python trainers/fig3_7.py --config-name fig3_7_readings   # NTD and AC under both readings of
+                                          # the reward's velocity scale (50π, 5π), 1000 episodes
 """
 
 from __future__ import annotations
