@@ -71,27 +71,37 @@ def _deep_actor(n_in: int, n_act: int, seed: int = 0, dtype=DTYPE) -> Probabilis
     )
 
 
-@pytest.mark.parametrize("name", list(LOSSES))
-def test_linear_actor_equals_sigmoid_policy(name: str) -> None:
-    mdp = random_mdp(S, generator=torch.Generator().manual_seed(3))
+def flat_and_actor_runs(make_loss, mdp, record: Callable | None = None) -> list[tuple]:
+    """The same 300 runner steps on ``mdp`` by the loss ``make_loss`` builds on a
+    ``SigmoidPolicy`` and on the equal linear ``ProbabilisticActor`` (which the loss wraps
+    itself): per face ``(θ, recorded directions, run_online's output, *record(loss))``; checks
+    that the actor face's direction lands on the actor's own weight."""
     runs = []
     for kind in ("flat", "actor"):
         env = FiniteMDPEnv.from_mdp(mdp, seed=1)
         if kind == "flat":
             policy = SigmoidPolicy(S, theta0=mdp.theta0)
-            loss = LOSSES[name](policy)
+            loss = make_loss(policy)
         else:
             actor = _linear_actor(mdp.theta0)
-            loss = LOSSES[name](actor)  # the loss wraps the actor itself
+            loss = make_loss(actor)  # the loss wraps the actor itself
             policy = loss.actor_network
             assert isinstance(policy, ActorScorePolicy)
         gen = torch.Generator().manual_seed(5)
         out = run_online(env, loss, steps=300, lr=0.05, generator=gen, record={"w": loss.direction})
-        runs.append((policy.theta.detach().clone(), out["w"]))
+        extra = tuple(record(loss)) if record is not None else ()
+        runs.append((policy.theta.detach().clone(), out["w"], out, *extra))
         if kind == "actor":  # the direction went to the actor's own weight
             torch.testing.assert_close(
                 actor.module[0].module[0].weight.detach().reshape(-1), runs[-1][0]
             )
+    return runs
+
+
+@pytest.mark.parametrize("name", list(LOSSES))
+def test_linear_actor_equals_sigmoid_policy(name: str) -> None:
+    mdp = random_mdp(S, generator=torch.Generator().manual_seed(3))
+    runs = [r[:2] for r in flat_and_actor_runs(LOSSES[name], mdp)]
     (theta_flat, w_flat), (theta_actor, w_actor) = runs
     assert (theta_flat - mdp.theta0).abs().max() > 1e-3  # it learned something
     # relative; the least-squares estimates' early, nearly singular solves (condition numbers

@@ -26,13 +26,13 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from test_any_actor import _deep_actor, _linear_actor
+from test_any_actor import _deep_actor, _linear_actor, flat_and_actor_runs
 from test_run_online import assert_faces_agree
 from torch import nn
 from torchrl.collectors import Collector
 
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
-from torchrl_nsg.modules import ActorScorePolicy, LSDCritic, SigmoidPolicy
+from torchrl_nsg.modules import LSDCritic, SigmoidPolicy
 from torchrl_nsg.objectives import LSLSDPGLoss, NSGLoss
 from torchrl_nsg.training import run_online, train_online
 
@@ -94,24 +94,11 @@ class _RandomFourier(nn.Module):
 def test_linear_actor_equals_sigmoid_policy(name: str) -> None:
     mdp = random_mdp(S, generator=torch.Generator().manual_seed(3))
     runs = []
-    for kind in ("flat", "actor"):
-        env = FiniteMDPEnv.from_mdp(mdp, seed=1)
-        if kind == "flat":
-            policy = SigmoidPolicy(S, theta0=mdp.theta0)
-            loss = LOSSES[name](policy)
-        else:
-            actor = _linear_actor(mdp.theta0)
-            loss = LOSSES[name](actor)  # the loss wraps the actor itself
-            policy = loss.actor_network
-            assert isinstance(policy, ActorScorePolicy)
-        gen = torch.Generator().manual_seed(5)
-        out = run_online(env, loss, steps=300, lr=0.05, generator=gen, record={"w": loss.direction})
+    for theta, w, out, omega in flat_and_actor_runs(
+        LOSSES[name], mdp, record=lambda loss: (loss.lsd_critic.omega.clone(),)
+    ):
         assert not out["diverged"].any()
-        runs.append((policy.theta.detach().clone(), out["w"], loss.lsd_critic.omega.clone()))
-        if kind == "actor":  # the direction went to the actor's own weight
-            torch.testing.assert_close(
-                actor.module[0].module[0].weight.detach().reshape(-1), runs[-1][0]
-            )
+        runs.append((theta, w, omega))
     (theta_flat, w_flat, om_flat), (theta_actor, w_actor, om_actor) = runs
     assert (theta_flat - mdp.theta0).abs().max() > 1e-3  # it learned something
     # ψ agree to rounding (1e-16 relative, tests/test_actor_adapter.py); 300 steps of LSLSD's
