@@ -177,6 +177,51 @@ def test_run_tables_are_the_curves_statistics(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["n_mdps"] == 12
 
 
+def _tables(summary: dict) -> dict:
+    """The study's numbers of every variant (timings left out)."""
+    drop = {"wall_time_s", "from_cache"}
+    return {
+        v: {
+            S: {
+                m: {k: x for k, x in r.items() if k not in drop} if isinstance(r, dict) else r
+                for m, r in row.items()
+            }
+            for S, row in e["study"].items()
+        }
+        for v, e in summary["variants"].items()
+    }
+
+
+def test_variants_run_as_separate_jobs_share_one_cache(tmp_path, monkeypatch):
+    """Two jobs (one variant each) and a third with every variant, all pointed at one
+    ``cache_dir``: the third learns nothing (every population comes from the cache) and its
+    tables equal those of one uncached run; a changed step size is a different cell."""
+    import torchrl_nsg.experiments.fig5_3 as f53
+
+    cells = str(tmp_path / "cells")
+    whole = run(_tiny(cache_dir=None), tmp_path / "whole")
+    assert not (tmp_path / "whole" / "cells").exists()
+    run(_tiny(compare=[], cache_dir=cells), tmp_path / "a")
+    run(_tiny(protocol="safeguarded", compare=["thesis/clip"], cache_dir=cells), tmp_path / "b")
+    n_cells = len(list(Path(cells).glob("*.pt")))
+    assert n_cells == 1 * 4 + 3 * 2 * 4  # the sweep's (size, metric), the variants' cells
+
+    def no_learning(*args, **kwargs):
+        raise AssertionError("a cached population was learned again")
+
+    monkeypatch.setattr(f53, "learn", no_learning)
+    monkeypatch.setattr(f53, "examples", lambda cfg, lrs: {})
+    both = run(_tiny(cache_dir=cells), tmp_path / "c")
+    assert _tables(both) == _tables(whole)
+    assert both["sweep"]["choice"] == whole["sweep"]["choice"]
+    row = both["variants"]["thesis/clip"]["study"]["5"]["nsg"]
+    assert row["from_cache"] and row["wall_time_s"] > 0  # the time it took when it was learned
+    with pytest.raises(AssertionError, match="learned again"):
+        lrs = {"nsg": 0.7, "kakade": 0.3, "identity": 0.3, "newton": 0.3}
+        run(_tiny(cache_dir=cells, compare=[], run_sweep=False, thesis_lrs=lrs), tmp_path / "d")
+    assert len(list(Path(cells).glob("*.pt"))) == n_cells
+
+
 def test_choose_alphas_is_the_argmax():
     """Largest success averaged over sizes; ties by mean final R, then the smaller α."""
     rows = []

@@ -121,6 +121,11 @@ def config_hash(config: Any) -> str:
     """SHA-256 (hex, 16 characters) of a config: a mapping, a dataclass or an OmegaConf object
     (converted with ``OmegaConf.to_container`` when it is one); keys are sorted, so equal
     configs hash equally whatever their key order."""
+    return hashlib.sha256(canonical_json(config).encode("utf-8")).hexdigest()[:16]
+
+
+def canonical_json(config: Any) -> str:
+    """The text :func:`config_hash` hashes: compact JSON, keys sorted, tensors as lists."""
     try:
         from omegaconf import DictConfig, ListConfig, OmegaConf
 
@@ -128,8 +133,7 @@ def config_hash(config: Any) -> str:
             config = OmegaConf.to_container(config, resolve=True)
     except ImportError:  # pragma: no cover - hydra-core is a dependency
         pass
-    text = json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+    return json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
 
 
 def check_checkpoint(saved: Mapping[str, Any], config_hash_: str | None, steps: int) -> None:

@@ -233,7 +233,16 @@ def checkpoints(steps: int, n: int) -> list[int]:
 #: config fields that change neither a run's numbers nor its outputs' meaning (display, logging,
 #: checkpoint cadence) or that only extend it (``steps``, ``episodes``: the figures' own
 #: checkpoints refuse a shorter rerun).
-NOT_HASHED = ("progress", "plot", "resume", "checkpoint_every", "steps", "episodes", "logger")
+NOT_HASHED = (
+    "progress",
+    "plot",
+    "resume",
+    "checkpoint_every",
+    "steps",
+    "episodes",
+    "logger",
+    "cache_dir",
+)
 
 
 def run_hash(config: object) -> str:

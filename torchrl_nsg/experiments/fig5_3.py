@@ -40,7 +40,11 @@ thesis states neither; under a fixed α they differ (the default variants report
 Writes ``fig5_3.png`` (example learning curves), ``fig5_4.png`` (success rate and the paired
 NSG − Kakade difference per |S|, one column per variant), ``fig5_5.png`` (mean PE per |S|),
 ``fig5_4_5.csv`` (the tables), ``fig5_3.csv`` (the example curves), ``sweep.csv`` and
-``summary.json``.
+``summary.json``. Each finished population (a study cell: variant × |S| × metric; a sweep cell:
+|S| × metric) is kept in ``cache_dir`` (``cells/`` of the run directory): a killed run resumes
+at the population it was in, and runs that share one ``cache_dir`` share their populations, so
+the variants can be run as separate jobs (``compare=[]``, one ``protocol``/``saturation`` each)
+and a last run with every variant only reads them and draws the figures.
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_nsg._io import atomic_save, canonical_json, config_hash
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.experiments._common import plateau_extent, save_figure, write_csv, write_json
@@ -60,7 +65,15 @@ from torchrl_nsg.objectives import ExactMetricLoss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
 from torchrl_nsg.training import PopulationSGD
 
-__all__ = ["PROTOCOLS", "Fig53Config", "PopulationSGD", "choose_alphas", "learn", "run"]
+__all__ = [
+    "PROTOCOLS",
+    "Fig53Config",
+    "PopulationSGD",
+    "choose_alphas",
+    "learn",
+    "learn_cached",
+    "run",
+]
 
 #: plot labels, thesis order
 LABELS = {"nsg": "NSG (F_sa)", "kakade": "Kakade (F_a)", "identity": "PG (I)", "newton": "Newton"}
@@ -118,6 +131,11 @@ class Fig53Config:
     sweep_lrs: list[float] = field(default_factory=lambda: [0.03, 0.1, 0.3, 1.0])
     sweep_steps: list[int] = field(default_factory=lambda: [30, 100, 300])
     plot: bool = True
+    #: where each finished (variant, |S|, metric) population and sweep population is kept
+    #: (relative paths are under the run directory); a rerun, or another run pointed at the
+    #: same directory, reads a finished population instead of learning it again. ``None``: no
+    #: cache
+    cache_dir: str | None = "cells"
 
     def __post_init__(self) -> None:
         _positive_ints("sizes", self.sizes, 2)
@@ -176,6 +194,10 @@ class Fig53Config:
             raise ValueError(
                 f"threads: must be an integer >= 0 (0: torch's default), got {self.threads!r}"
             )
+        if self.cache_dir is not None and (
+            not isinstance(self.cache_dir, str) or not self.cache_dir
+        ):
+            raise ValueError(f"cache_dir: must be a non-empty path or null, got {self.cache_dir!r}")
 
     def variants(self) -> list[str]:
         """The primary variant first, then ``compare`` (duplicates dropped)."""
@@ -281,19 +303,53 @@ def _mdps(S: int, N: int, seed: int):
     return random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(seed))
 
 
-def _stats(curve: torch.Tensor, threshold: float) -> dict[str, float]:
-    """Success rate and mean PE (with standard errors) of ``curve[T+1, N]``."""
-    N = curve.shape[-1]
-    ok = (curve[-1] > threshold).double()
-    pe = plateau_extent(curve)
+def _stats(final: torch.Tensor, pe: torch.Tensor, threshold: float) -> dict[str, float]:
+    """Success rate and mean PE (with standard errors) of a population's final rewards
+    ``final [N]`` and plateau extents ``pe [N]``."""
+    N = final.shape[-1]
+    ok = (final > threshold).double()
     p = ok.mean().item()
     return {
         "success_rate": p,
         "success_se": math.sqrt(max(p * (1 - p), 0.0) / N),
         "pe_mean": pe.mean().item(),
         "pe_se": (pe.std().item() / math.sqrt(N)) if N > 1 else 0.0,
-        "final_reward_mean": curve[-1].mean().item(),
+        "final_reward_mean": final.mean().item(),
     }
+
+
+#: bump when a change to the learners changes the numbers a cached population holds
+CELL_FORMAT = 1
+
+
+def _cell_path(cache: Path, key: dict) -> Path:
+    return cache / f"{key['kind']}_S{key['n_states']}_{key['metric']}_{config_hash(key)}.pt"
+
+
+def learn_cached(
+    cache: Path | None, key: dict, *args, **kwargs
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, float], bool]:
+    """:func:`learn` through the population cache: ``(final R(θ_T) [N], PE [N], info,
+    from_cache)``. ``key`` names everything the population's numbers depend on (size, MDP seed,
+    metric, step sizes, horizon, protocol keywords; plus :data:`CELL_FORMAT`); a cached file
+    is used only when its stored key equals ``key``, so a cell belongs to one configuration. The
+    file is written atomically after the population finishes (a killed run loses at most the
+    population in progress)."""
+    key = {**key, "format": CELL_FORMAT}
+    text = canonical_json(key)
+    path = None
+    if cache is not None:
+        path = _cell_path(cache, key)
+        if path.exists():
+            saved = torch.load(path, weights_only=True)
+            if saved.get("key") == text:
+                return saved["final"], saved["pe"], dict(saved["info"]), True
+    curve, info = learn(*args, **kwargs)
+    final, pe = curve[-1].clone(), plateau_extent(curve)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_save({"key": text, "final": final, "pe": pe, "info": info}, path)
+    return final, pe, info, False
 
 
 def _protocol_kwargs(cfg: Fig53Config, protocol: str, saturation: str) -> dict:
@@ -312,19 +368,46 @@ def _replicate(t: torch.Tensor, K: int) -> torch.Tensor:
     return t.unsqueeze(0).expand(K, *t.shape).reshape(K * t.shape[0], *t.shape[1:])
 
 
-def sweep_alphas(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
+def sweep_alphas(
+    cfg: Fig53Config, cache: Path | None = None
+) -> tuple[list[dict], dict[str, float]]:
     """Thesis protocol's α grid: for each sweep size and metric one population of
     ``len(sweep_alphas) × sweep_mdps`` learners (every α on the same MDPs, seeds disjoint from
-    the study's), T = ``thesis_steps``. Returns the rows and the wall time per ``"|S|/metric"``."""
+    the study's), T = ``thesis_steps``, each population through the ``cache``
+    (:func:`learn_cached`). Returns the rows and the wall time per ``"|S|/metric"``."""
     rows, walls = [], {}
     T = cfg.thesis_steps
-    for S, metric, curve in _sweep_curves(cfg, cfg.sweep_alphas, T, "thesis", walls):
-        for k, a in enumerate(cfg.sweep_alphas):
-            s = _stats(curve[:, k], cfg.success_threshold)
-            rows.append(
-                {"protocol": "thesis", "n_states": S, "metric": metric, "lr": a, "steps": T} | s
+    K, M = len(cfg.sweep_alphas), cfg.sweep_mdps
+    lrs = torch.tensor(cfg.sweep_alphas, dtype=torch.float64)
+    kw = _protocol_kwargs(cfg, "thesis", cfg.saturation)
+    for S in cfg.sweep_sizes:
+        seed = _sweep_seed(cfg, S)
+        mdp = _mdps(S, M, seed)
+        for metric in cfg.metrics:
+            key = {"kind": "sweep", "n_states": S, "n_mdps": M, "mdp_seed": seed, "metric": metric}
+            key |= {"lr": cfg.sweep_alphas, "steps": T, "logit_bound": cfg.logit_bound, **kw}
+            final, pe, info, _ = learn_cached(
+                cache,
+                key,
+                *(_replicate(t, K) for t in (mdp.P, mdp.R, mdp.features, mdp.theta0)),
+                metric,
+                lrs.repeat_interleave(M),
+                T,
+                logit_bound=cfg.logit_bound,
+                **kw,
             )
+            walls[f"{S}/{metric}"] = info["wall_time_s"]
+            final, pe = final.reshape(K, M), pe.reshape(K, M)
+            for k, a in enumerate(cfg.sweep_alphas):
+                s = _stats(final[k], pe[k], cfg.success_threshold)
+                rows.append(
+                    {"protocol": "thesis", "n_states": S, "metric": metric, "lr": a, "steps": T} | s
+                )
     return rows, walls
+
+
+def _sweep_seed(cfg: Fig53Config, S: int) -> int:
+    return 10_000 + 1000 * cfg.seed + S  # not the study's MDPs
 
 
 def _sweep_curves(cfg: Fig53Config, values: list[float], T: int, protocol: str, walls: dict):
@@ -336,7 +419,7 @@ def _sweep_curves(cfg: Fig53Config, values: list[float], T: int, protocol: str, 
     K, M = len(values), cfg.sweep_mdps
     kw = _protocol_kwargs(cfg, protocol, cfg.saturation)
     for S in cfg.sweep_sizes:
-        mdp = _mdps(S, M, 10_000 + 1000 * cfg.seed + S)  # not the study's MDPs
+        mdp = _mdps(S, M, _sweep_seed(cfg, S))
         for metric in cfg.metrics:
             curve, info = learn(
                 *(_replicate(t, K) for t in (mdp.P, mdp.R, mdp.features, mdp.theta0)),
@@ -382,7 +465,8 @@ def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
     for S, metric, curve in _sweep_curves(cfg, cfg.sweep_lrs, T, "safeguarded", walls):
         for k, lr in enumerate(cfg.sweep_lrs):
             for horizon in sorted(cfg.sweep_steps):
-                s = _stats(curve[: horizon + 1, k], cfg.success_threshold)
+                c = curve[: horizon + 1, k]
+                s = _stats(c[-1], plateau_extent(c), cfg.success_threshold)
                 rows.append(
                     {
                         "protocol": "safeguarded",
@@ -454,20 +538,32 @@ def _slope(xs: list[float], ys: list[float], ses: list[float] | None = None) -> 
 
 
 def study(
-    cfg: Fig53Config, protocol: str, saturation: str, lrs: dict[str, float]
+    cfg: Fig53Config,
+    protocol: str,
+    saturation: str,
+    lrs: dict[str, float],
+    cache: Path | None = None,
 ) -> tuple[dict, dict]:
     """Success rate and PE per (|S|, metric) under one protocol, and the paired NSG − Kakade
-    success difference per |S|: ``(table, timing)``."""
+    success difference per |S|: ``(table, timing)``; each population goes through the
+    ``cache`` (:func:`learn_cached`; ``timing`` is the learning time, also of a cached one,
+    and ``table[S][metric]["from_cache"]`` says which)."""
     table: dict = {}
     timing: dict = {}
     kw = _protocol_kwargs(cfg, protocol, saturation)
     T = _steps(cfg, protocol)
     for S in cfg.sizes:
-        mdp = _mdps(S, cfg.n_mdps, 1000 * cfg.seed + S)
+        seed = 1000 * cfg.seed + S
+        mdp = _mdps(S, cfg.n_mdps, seed)
         table[S], timing[S] = {}, {}
         ok = {}
         for metric in cfg.metrics:
-            curve, info = learn(
+            key = {"kind": "study", "n_states": S, "n_mdps": cfg.n_mdps, "mdp_seed": seed}
+            key |= {"metric": metric, "lr": lrs[metric], "steps": T}
+            key |= {"logit_bound": cfg.logit_bound, **kw}
+            final, pe, info, cached = learn_cached(
+                cache,
+                key,
                 mdp.P,
                 mdp.R,
                 mdp.features,
@@ -478,9 +574,14 @@ def study(
                 logit_bound=cfg.logit_bound,
                 **kw,
             )
-            table[S][metric] = {**_stats(curve, cfg.success_threshold), **info, "lr": lrs[metric]}
+            table[S][metric] = {
+                **_stats(final, pe, cfg.success_threshold),
+                **info,
+                "lr": lrs[metric],
+                "from_cache": cached,
+            }
             timing[S][metric] = info["wall_time_s"]
-            ok[metric] = (curve[-1] > cfg.success_threshold).double()
+            ok[metric] = (final > cfg.success_threshold).double()
         if "nsg" in ok and "kakade" in ok:
             diff = ok["nsg"] - ok["kakade"]
             N = diff.numel()
@@ -550,6 +651,7 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
         "threads": torch.get_num_threads(),
     }
     t_all = time.perf_counter()
+    cache = None if cfg.cache_dir is None else out_dir / cfg.cache_dir
     sweep_rows: list[dict] = []
     chosen: dict[str, float] = {}
     needs_alpha = any(v.startswith("thesis/") for v in variants) and any(
@@ -557,7 +659,7 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
     )
     if cfg.run_sweep and needs_alpha:
         t0 = time.perf_counter()
-        rows, walls = sweep_alphas(cfg)
+        rows, walls = sweep_alphas(cfg, cache)
         sweep_rows += rows
         choice = choose_alphas(rows)
         chosen = {m: v["lr"] for m, v in choice.items()}
@@ -597,7 +699,7 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
             protocol, saturation = v.split("/")
             lrs = _lrs(cfg, protocol, chosen)
             t0 = time.perf_counter()
-            table, timing = study(cfg, protocol, saturation, lrs)
+            table, timing = study(cfg, protocol, saturation, lrs, cache)
             tables[v] = table
             entry: dict = {
                 "protocol": protocol,
@@ -605,7 +707,8 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
                 "steps": _steps(cfg, protocol),
                 "lr": lrs,
                 "study": {str(S): t for S, t in table.items()},
-                "wall_time_s": time.perf_counter() - t0,
+                "run_time_s": time.perf_counter() - t0,
+                "wall_time_s": sum(sum(t.values()) for t in timing.values()),
                 "wall_time_by_size_s": {str(S): sum(t.values()) for S, t in timing.items()},
             }
             if "nsg" in cfg.metrics and "kakade" in cfg.metrics and len(cfg.sizes) > 1:
