@@ -9,6 +9,8 @@ defaults:
   - deep_gym/algo@algos.ppo: ppo
   - deep_gym/algo@algos.ntd: ntd
   - deep_gym/algo@algos.extended_ntd: extended_ntd
+  - deep_gym/algo@algos.lslsd_pg: lslsd_pg
+  - deep_gym/algo@algos.nsg: nsg
   - _self_
 
 envs:

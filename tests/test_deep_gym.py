@@ -41,6 +41,8 @@ SMALL = {
     "ppo": {"frames_per_batch": 64, "epochs": 2, "minibatches": 2, "lr": 1e-3},
     "ntd": {"frames_per_batch": 16, "lr": 3e-3, "critic_features": 32},
     "extended_ntd": {"frames_per_batch": 16, "lr": 3e-3, "critic_features": 32},
+    "lslsd_pg": {"frames_per_batch": 16, "lr": 1e-3, "optimizer": "adam", "lsd_features": 8},
+    "nsg": {"frames_per_batch": 16, "lr": 0.3, "lsd_features": 8},
 }
 
 
@@ -158,6 +160,80 @@ def _compose(name: str) -> DeepGymConfig:
         return to_dataclass(compose(config_name=name), DeepGymConfig)
 
 
+def _episodic_batch(T: int, done_at: list[int], seed: int = 0):
+    """A CartPole-shaped slice ``[T]`` with episode ends at ``done_at`` (observations as
+    distinct numbers, so each can be traced)."""
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(seed)
+    done = torch.zeros(T, 1, dtype=torch.bool)
+    done[done_at] = True
+    return TensorDict(
+        {
+            "observation": torch.randn(T, 4, generator=g),
+            "action": torch.randint(0, 2, (T,), generator=g),
+            "next": {
+                "observation": torch.randn(T, 4, generator=g),
+                "reward": torch.rand(T, 1, generator=g),
+                "done": done,
+            },
+        },
+        batch_size=[T],
+    )
+
+
+def test_gamma_free_learners_read_the_task_as_one_continuing_chain():
+    """After an episode end the chain has one more transition, final observation → the next
+    row's (reset) observation, with reward ``reset_reward`` and ψ = 0; an end at a batch's last
+    frame opens the next batch. NSG's R̂ (plain mean, ``mean_forgetting = 1``) is then the
+    mean reward of that chain: (Σ r + resets · reset_reward) / (frames + resets)."""
+    task = GymTaskConfig(frames=16, seeds=[0], **CARTPOLE)
+    options = {"mean_forgetting": 1.0}
+    acfg = DeepAlgoConfig(algo="nsg", reset_reward=-0.5, options=options, **SMALL["nsg"])
+    env, _, learner = build(task, acfg, 0, acfg.lr)
+    env.close()
+    b1, b2 = _episodic_batch(6, [1, 5], 1), _episodic_batch(6, [3], 2)
+    trs = learner._transitions(b1)
+    assert len(trs) == 6 + 1  # the end at frame 5 waits for the next batch
+    reset = trs[2]
+    assert torch.equal(reset.observation, b1["next", "observation"][1])
+    assert torch.equal(reset.next_observation, b1["observation"][2])
+    assert float(reset.reward) == -0.5 and not reset.score.any()
+    assert all(tr.score.any() for i, tr in enumerate(trs) if i != 2)
+    trs2 = learner._transitions(b2)
+    assert len(trs2) == 1 + 6 + 1
+    assert torch.equal(trs2[0].observation, b1["next", "observation"][5])
+    assert torch.equal(trs2[0].next_observation, b2["observation"][0])
+    # R̂ on a fresh learner after the two updates
+    env, _, learner = build(task, acfg, 0, acfg.lr)
+    env.close()
+    learner.update(b1)
+    learner.update(b2)
+    rewards = torch.cat([b1["next", "reward"], b2["next", "reward"]]).double().sum()
+    n_resets = 3
+    want = (float(rewards) - 0.5 * n_resets) / (12 + n_resets)
+    assert float(learner.loss.reward_estimate()) == pytest.approx(want, rel=1e-6)
+    assert learner.reset_transitions == n_resets
+
+
+def test_gamma_free_learner_moves_the_actor_by_lr_times_its_direction():
+    """SGD (NSG) moves every actor parameter by lr · direction, and LSLSD-PG's direction is
+    the loss's own ∇̂R after the chain's transitions."""
+    task = GymTaskConfig(frames=16, seeds=[0], **CARTPOLE)
+    b = _episodic_batch(8, [3])
+    for algo in ("nsg", "lslsd_pg"):
+        acfg = DeepAlgoConfig(algo=algo, **{**SMALL[algo], "optimizer": "sgd", "lr": 0.05})
+        env, actor, learner = build(task, acfg, 0, acfg.lr)
+        env.close()
+        before = _params(actor)
+        learner.update(b)
+        w = learner.loss.direction().detach().clone()
+        assert float(w.norm()) > 0 and torch.isfinite(w).all()
+        parts = learner.policy.unflatten(w)
+        for (name, p), q in zip(actor.named_parameters(), before, strict=True):
+            torch.testing.assert_close(p.detach(), q + 0.05 * parts[name], rtol=1e-6, atol=1e-7)
+
+
 def test_the_configs_compose():
     """Default: reduced (CartPole only, every algorithm, 2 seeds); full: the stated budgets."""
     cfg = _compose("deep_gym")
@@ -198,6 +274,9 @@ def test_the_configs_compose():
         (lambda: DeepAlgoConfig(alpha_w=0.0), "alpha_w"),
         (lambda: DeepAlgoConfig(critic_features=-1), "critic_features"),
         (lambda: DeepAlgoConfig(optimizer="rmsprop"), "optimizer"),
+        (lambda: DeepAlgoConfig(lsd_features=-1), "lsd_features"),
+        (lambda: DeepAlgoConfig(lsd_bandwidth=0.0), "lsd_bandwidth"),
+        (lambda: DeepAlgoConfig(reset_reward=math.inf), "reset_reward"),
         (lambda: SweepConfig(seeds=[]), "sweep.seeds"),
         (lambda: SweepConfig(frames_fraction=0.0), "sweep.frames_fraction"),
         (lambda: DeepGymLoggerConfig(backend="stdout"), "logger.backend"),

@@ -13,6 +13,8 @@ defaults:
   - algo@algos.ppo: ppo
   - algo@algos.ntd: ntd
   - algo@algos.extended_ntd: extended_ntd
+  - algo@algos.lslsd_pg: lslsd_pg
+  - algo@algos.nsg: nsg
   - _self_
 
 sweep:

@@ -28,7 +28,14 @@ Pendulum's torque range [−2, 2] (the MLP outputs loc and a softplus scale,
   (ŵ's recursion once per transition, the thesis's per-step estimator), then the actor moves
   once along ŵ, ``loss_actor.backward()`` + ``torch.optim.SGD(lr)`` = θ := θ + lr·ŵ;
 * ``extended_ntd`` — :class:`~torchrl_nsg.objectives.ExtendedNTDLoss` (ch. 3.3, Fig. 3.9): NTD
-  with the baseline adjuster B̂(s) = bᵀφ(s) on the critic's features.
+  with the baseline adjuster B̂(s) = bᵀφ(s) on the critic's features;
+* ``lslsd_pg`` — :class:`~torchrl_nsg.objectives.LSLSDPGLoss` with the b* baseline (ch. 4.3,
+  eq 4.20/4.23): the γ-free gradient of the average reward, ∇̂R = E[(ψ + L̂(s))(r − b*)], from
+  the LSD critic's L̂(s) = Ωᵀφ(s) on ``lsd_features`` random Fourier features of the scaled
+  observation; no value critic; applied by Adam (its scale differs by decades between envs);
+* ``nsg`` — :class:`~torchrl_nsg.objectives.NSGLoss`, the inversion-free ``"gradient"``
+  estimator (ch. 5.4) of the natural stationary gradient with ι = 1 on the same LSD basis,
+  θ := θ + lr·ŵ (SGD).
 
 The estimators' own value critic is linear, V̂(s) = vᵀφ(s) with TD(λ_v)
 (:class:`~torchrl_nsg.modules.TDLambdaValueCritic`), on fixed random Fourier features
@@ -48,6 +55,19 @@ bootstrap term γV̂(s_{t+1}) when ``terminated`` (a truncation keeps it: the st
 limit is not terminal); ŵ itself (and the critic's v, b) carries over — it is a property of the
 policy, not of the episode. TorchRL's GAE uses the same two flags (``done`` cuts the λ-return,
 ``terminated`` drops the bootstrap).
+
+The γ-free estimators (``lslsd_pg``, ``nsg``) are defined for an ergodic chain's average
+reward, so the episodic task is read as one continuing chain: after every episode end
+(terminated or truncated) the chain makes one more transition, from the final observation to
+the reset one, with reward ``reset_reward`` (default 0) and ψ = 0 (the reset is not the policy's
+action), fed through the loss's per-step face (:class:`_ChainLearner`). The objective is then
+the reward per frame of that chain, E[episode return + reset_reward] / E[length + 1]. The
+reset transition is what makes CartPole learnable for them: without it every transition pays
+1 and the average reward does not depend on the policy (its gradient is zero by construction);
+with it the chain earns L/(L + 1) per frame for episodes of length L. On Acrobot (−1 per frame
+until the goal) it rewards shorter episodes, on Pendulum (fixed length 200) it is a constant
+offset. The time limit is not in the observation, so the chain is not exactly Markov in it at a
+truncation (the same holds for the discounted critics).
 
 **Learning-rate sweep** (``sweep.enabled``). Each algorithm's ``lr_sweep`` values are tried on
 ``sweep.seeds`` (seeds not used for the table) on every env, ``sweep.frames_fraction`` of the
@@ -130,6 +150,7 @@ __all__ = [
     "final_return",
     "format_table",
     "frames_to_threshold",
+    "gamma_free_estimator",
     "make_env",
     "make_networks",
     "run",
@@ -257,6 +278,15 @@ class DeepAlgoConfig:
     critic_bandwidth: float = 1.0
     #: optimizer applying the direction: ``sgd`` (θ += lr·direction) or ``adam``.
     optimizer: str = "sgd"
+    # -- γ-free estimators (LSLSD-PG, model-free NSG)
+    #: number of random Fourier features of the LSD critic's basis φ(s) (0: the raw
+    #: observation); e = this + 1.
+    lsd_features: int = 32
+    #: bandwidth of the LSD basis (in units of the scaled observation).
+    lsd_bandwidth: float = 1.0
+    #: reward of the reset transition s_terminal → s_0 of the continuing chain (module
+    #: docstring, *Episodes and resets*).
+    reset_reward: float = 0.0
     #: further keyword arguments of the estimator's loss.
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -293,6 +323,9 @@ class DeepAlgoConfig:
         check_int("critic_features", self.critic_features, 0)
         check_positive("critic_bandwidth", self.critic_bandwidth)
         _check_choice("optimizer", self.optimizer, ("sgd", "adam"))
+        check_int("lsd_features", self.lsd_features, 0)
+        check_positive("lsd_bandwidth", self.lsd_bandwidth)
+        _check_finite("reset_reward", self.reset_reward)
         if not isinstance(self.options, dict):
             raise ValueError(f"options: expected a mapping, got {type(self.options).__name__}")
 
@@ -571,6 +604,103 @@ def streaming_estimator(loss_path: str, fields: tuple[str, ...] = ()):
     return make
 
 
+class _ChainLearner(_StreamingLearner):
+    """A γ-free estimator (LSLSD-PG, model-free NSG) on the episodic task read as one continuing
+    chain: every collected transition, and after each episode end one more transition from
+    the final observation to the reset one, with reward ``reset_reward`` and ψ = 0 (the reset
+    is not an action of the policy). It is fed through the loss's per-step face
+    (``prepare``/``step``/``end_slice``), then the actor moves once along the direction. An
+    episode that ends at a batch's last frame has its reset observation in the next batch's
+    first row: that reset transition opens the next update."""
+
+    def __init__(self, loss, policy, acfg: DeepAlgoConfig, lr: float) -> None:
+        super().__init__(loss, policy, acfg, lr)
+        self.reset_reward = float(acfg.reset_reward)
+        self._pending: torch.Tensor | None = None  # final observation awaiting its reset one
+        self.reset_transitions = 0
+
+    def _transitions(self, batch) -> list:
+        from torchrl_nsg.objectives.common import Transition
+
+        obs, act = batch["observation"], batch["action"]
+        nxt = batch["next", "observation"]
+        rew = batch["next", "reward"].reshape(obs.shape[0]).to(self.loss_dtype)
+        done = batch["next", "done"].reshape(-1)
+        with torch.no_grad():
+            psi = self.policy.score(obs, act).to(self.loss_dtype)  # [T, d]
+        zero_psi = torch.zeros_like(psi[0])
+        r0 = torch.full_like(rew[0], self.reset_reward)
+
+        def reset(final: torch.Tensor, start: torch.Tensor) -> Transition:
+            self.reset_transitions += 1
+            return Transition(final, act[0], r0, start, zero_psi)
+
+        out = []
+        if self._pending is not None:
+            out.append(reset(self._pending, obs[0]))
+            self._pending = None
+        T = obs.shape[0]
+        for t in range(T):
+            out.append(Transition(obs[t], act[t], rew[t], nxt[t], psi[t]))
+            if bool(done[t]):
+                if t + 1 < T:
+                    out.append(reset(nxt[t], obs[t + 1]))
+                else:
+                    self._pending = nxt[t].clone()
+        return out
+
+    @property
+    def loss_dtype(self) -> torch.dtype:
+        return self.loss.lsd_critic.omega.dtype
+
+    def update(self, batch) -> dict[str, float]:
+        loss = self.loss
+        with torch.no_grad():
+            trs = self._transitions(batch)
+            loss.prepare(torch.Size(()))
+            for tr in trs:
+                loss.step(tr)
+            loss.end_slice()
+            w = loss.direction().detach().clone()
+        bad = not bool(torch.isfinite(w).all())
+        self.n_diverged += int(bad)
+        self.opt.zero_grad()
+        self.policy.loss_actor(torch.zeros_like(w) if bad else w).backward()
+        self.opt.step()
+        return {"direction_norm": float(w.norm()), "reset_transitions": self.reset_transitions}
+
+
+def gamma_free_estimator(loss_path: str, defaults: dict[str, Any]):
+    """The factory of a γ-free estimator's learner (:class:`_ChainLearner`): ``loss_path`` =
+    ``"module:Class"`` of an LSD-based loss taking ``(actor_network, *, lsd_feature_map,
+    **kwargs)`` (LSLSD-PG, NSG), built on ``ActorScorePolicy(actor)`` with the LSD basis φ(s)
+    = random Fourier features of the scaled observation (``lsd_features``, ``lsd_bandwidth``;
+    drawn from the run's seed, apart from the value critic's) and ``defaults`` updated by the
+    config's ``options``. No value critic and no γ: the estimators are those of the average
+    reward of the continuing chain."""
+    module, _, name = loss_path.partition(":")
+
+    def make(actor, value, env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float):
+        import importlib
+
+        from torchrl_nsg.modules import ActorScorePolicy
+
+        cls = getattr(importlib.import_module(module), name)
+        policy = ActorScorePolicy(actor, observation_spec=env.observation_spec)
+        n_obs = env.observation_spec["observation"].shape[-1]
+        phi = RandomFourierFeatures(
+            n_obs,
+            acfg.lsd_features,
+            bandwidth=acfg.lsd_bandwidth,
+            scale=task.obs_scale or None,
+            generator=torch.Generator().manual_seed(10_007 * seed + 2),
+        )
+        loss = cls(policy, lsd_feature_map=phi, **{**defaults, **acfg.options})
+        return _ChainLearner(loss, policy, acfg, lr)
+
+    return make
+
+
 def _make_a2c(actor, value, env, task, acfg: DeepAlgoConfig, seed: int, lr: float):
     from torchrl.objectives import A2CLoss
 
@@ -612,11 +742,10 @@ class Algorithm:
     make: Callable[..., Any]
 
 
-#: The algorithm table. A further streaming estimator of the package (LSLSD-PG, model-free NSG,
-#: …) is one row here — ``streaming_estimator("module:Class", fields)`` when its loss takes a
-#: value critic like NTD's, else a factory of its own building the loss on
-#: ``ActorScorePolicy(actor)`` with its critic and wrapping it in ``_StreamingLearner`` — and one
-#: ``conf/deep_gym/algo/<name>.yaml`` (its settings in ``options``).
+#: The algorithm table. A further estimator of the package is one row here —
+#: ``streaming_estimator("module:Class", fields)`` when its loss takes a value critic like
+#: NTD's, ``gamma_free_estimator("module:Class", defaults)`` when it is an LSD-based average-reward
+#: loss — and one ``conf/deep_gym/algo/<name>.yaml`` (its settings in ``options``).
 ALGORITHMS: dict[str, Algorithm] = {
     "a2c": Algorithm("A2C (TorchRL A2CLoss, GAE)", _make_a2c),
     "ppo": Algorithm("PPO (TorchRL ClipPPOLoss, GAE)", _make_ppo),
@@ -626,6 +755,16 @@ ALGORITHMS: dict[str, Algorithm] = {
     "extended_ntd": Algorithm(
         "extended NTD (ExtendedNTDLoss)",
         streaming_estimator("torchrl_nsg.objectives:ExtendedNTDLoss", ("alpha_b", "lam_b")),
+    ),
+    "lslsd_pg": Algorithm(
+        "LSLSD-PG:b* (LSLSDPGLoss, γ-free)",
+        gamma_free_estimator("torchrl_nsg.objectives:LSLSDPGLoss", {"baseline": "b_star"}),
+    ),
+    "nsg": Algorithm(
+        "model-free NSG (NSGLoss, γ-free)",
+        gamma_free_estimator(
+            "torchrl_nsg.objectives:NSGLoss", {"estimator": "gradient", "normalize_step": True}
+        ),
     ),
 }
 
