@@ -7,6 +7,11 @@ estimator's update, θ := θ + α·direction (no step for a learner whose direct
 Loops timed side by side in one run (sizes and loops interleaved in every repeat, median):
 
 * ``package`` — :func:`torchrl_nsg.training.run_online` with the package's env, policy and loss;
+  the env is wrapped in :class:`~torchrl_nsg.training.ContinuingChains`, so the repeated timed
+  calls continue one chain per learner, as the bare loops do (unwrapped, every call would
+  restart the chains from s₀: the LSD critic then sees a jump per call and spends most of its
+  time in the accumulate phase — at N = 1000, 422 of 1000 LSLSD-PG learners after 6 calls of
+  50 steps against 5 after one call of 300);
 * ``bare`` — the same math written below as a few bare torch ops per step (eager): the reference
   for the package's per-step overhead;
 * ``numpy`` (NTD, N = 1 only) — the same NTD step as a plain numpy loop, one learner;
@@ -34,7 +39,7 @@ import torch
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import NTDLoss
-from torchrl_nsg.training import run_online
+from torchrl_nsg.training import ContinuingChains, run_online
 
 S = 20
 GAMMA, LAM_W, BETA, ALPHA_W, ALPHA_V, ALPHA = 0.9, 0.5, 0.99, 0.05, 0.05, 0.05
@@ -47,7 +52,7 @@ def make_mdp(n: int):
 # ----- package ------------------------------------------------------------------------------------
 def package_ntd(n: int) -> Callable[[int], None]:
     mdp = make_mdp(n)
-    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    env = ContinuingChains(FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False))
     policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
     loss = NTDLoss(policy, gamma=GAMMA, lam_w=LAM_W, beta=BETA, alpha_w=ALPHA_W, alpha_v=ALPHA_V)
     gen = torch.Generator().manual_seed(1)
@@ -177,7 +182,7 @@ def package_gpomdp(n: int) -> Callable[[int], None]:
     from torchrl_nsg.objectives import GPOMDPLoss
 
     mdp = make_mdp(n)
-    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    env = ContinuingChains(FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False))
     policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
     loss = GPOMDPLoss(policy, gamma=BETA_G, baseline=None)
     gen = torch.Generator().manual_seed(1)
@@ -188,7 +193,7 @@ def package_kimura(n: int) -> Callable[[int], None]:
     from torchrl_nsg.objectives import KimuraACLoss
 
     mdp = make_mdp(n)
-    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    env = ContinuingChains(FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False))
     policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
     loss = KimuraACLoss(policy, gamma=GAMMA, lam=LAM_K, alpha_v=ALPHA_V)
     gen = torch.Generator().manual_seed(1)
@@ -286,7 +291,7 @@ def package_lslsd_bstar(n: int) -> Callable[[int], None]:
     from torchrl_nsg.objectives import LSLSDPGLoss
 
     mdp = make_mdp(n)
-    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    env = ContinuingChains(FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False))
     policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
     loss = LSLSDPGLoss(policy, baseline="b_star", beta=BETA)
     gen = torch.Generator().manual_seed(1)
@@ -297,7 +302,7 @@ def package_nsg(n: int) -> Callable[[int], None]:
     from torchrl_nsg.objectives import NSGLoss
 
     mdp = make_mdp(n)
-    env = FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False)
+    env = ContinuingChains(FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False))
     policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
     loss = NSGLoss(policy, estimator="least_squares", iota=1.0, beta=BETA)
     gen = torch.Generator().manual_seed(1)

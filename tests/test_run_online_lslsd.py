@@ -23,7 +23,7 @@ from test_run_online import LR, N, S, _setup, assert_faces_agree
 
 from torchrl_nsg.experiments._common import env_slices
 from torchrl_nsg.objectives import LSLSDPGLoss, NSGLoss
-from torchrl_nsg.training import run_online
+from torchrl_nsg.training import ContinuingChains, run_online
 
 #: loss factories ``policy -> loss`` (λ > 0 and forgetting, so every term of the recursions acts)
 LOSSES: dict[str, Callable] = {
@@ -189,3 +189,39 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path, name: str) -> None:
     _, _, _, fresh = _setup(make)
     loss.load_state_dict(fresh.state_dict())
     assert torch.equal(loss.estimate(), fresh.estimate())
+
+
+@pytest.mark.parametrize("name", ["lslsd_b_star", "nsg_ls_iota1"])
+def test_a_run_split_into_calls_equals_one_call(tmp_path, name: str) -> None:
+    """Through ContinuingChains, 120 steps as calls of 50 + 40 + 30 equal one call of 120 bit
+    for bit (θ, every buffer), also when the middle call writes a checkpoint that a new
+    wrapper resumes; without the wrapper every call restarts the chains from s₀ (run_online's
+    episodic default) and the run differs."""
+    make = LOSSES[name]
+
+    def run(pieces, wrap=True):
+        torch.manual_seed(5)
+        _, env, policy, loss = _setup(make)
+        env = ContinuingChains(env) if wrap else env
+        for k in pieces:
+            run_online(env, loss, steps=k, lr=LR)
+        return policy, loss
+
+    p1, l1 = run([120])
+    p2, l2 = run([50, 40, 30])
+    torch.testing.assert_close(p2.theta, p1.theta, rtol=0, atol=0)
+    for key, ref in l1.state_dict().items():
+        torch.testing.assert_close(l2.state_dict()[key], ref, rtol=0, atol=0, msg=key)
+    p3, _ = run([50, 40, 30], wrap=False)
+    assert not torch.equal(p3.theta, p1.theta)
+    # the wrapper's run state (checkpoints) carries the chains' current observation: killed at
+    # step 60 of 120 and resumed by new objects, the run equals the straight one
+    ckpt = tmp_path / "run.pt"
+    torch.manual_seed(5)
+    _, env, _, loss = _setup(make)
+    run_online(ContinuingChains(env), loss, steps=60, lr=LR, checkpoint_path=ckpt,
+               checkpoint_every=10)  # fmt: skip
+    torch.manual_seed(77)
+    _, env, p4, l4 = _setup(make)
+    run_online(ContinuingChains(env), l4, steps=120, lr=LR, checkpoint_path=ckpt)
+    torch.testing.assert_close(p4.theta, p1.theta, rtol=0, atol=0)

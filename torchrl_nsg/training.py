@@ -36,7 +36,14 @@ from torchrl_nsg._validation import check_int
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
-__all__ = ["PopulationSGD", "StopRun", "atomic_save", "run_online", "train_online"]
+__all__ = [
+    "ContinuingChains",
+    "PopulationSGD",
+    "StopRun",
+    "atomic_save",
+    "run_online",
+    "train_online",
+]
 
 
 class PopulationSGD(torch.optim.Optimizer):
@@ -188,6 +195,57 @@ def train_online(
     result = {k: torch.stack(v) if v else torch.empty(0) for k, v in records.items()}
     result["step"] = torch.tensor(rec_steps)
     return result
+
+
+class ContinuingChains:
+    """An env's tensor face whose chains continue across :func:`run_online` calls.
+
+    ``run_online`` starts every call (that does not resume a checkpoint) with
+    ``env.reset_tensors()``: right for an episodic driver that runs one episode per call, wrong
+    for a continuing chain run in pieces (a run split into calls of k steps, a pre-learning
+    period followed by the run proper, a benchmark timing repeated calls): each call would
+    restart every chain from s₀, and the LSD critic's statistics, which assume the φ(s_t) of a
+    transition is the φ(s_{t+1}) of the one before (:mod:`torchrl_nsg.modules.lsd_critic`),
+    would see a jump. Wrapped, a reset of every chain (``mask=None``) after the first returns the
+    current observation instead of drawing s₀ anew; a masked reset (an episode end) resets
+    those chains as the env does. A run split into calls then equals the run in one call, bit
+    for bit (tests/test_training.py). The wrapper has the tensor face and the run state
+    (checkpoints) only: compiled chunks (``compile=True``) need the env itself.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import NTDLoss
+        >>> mdp = kakade_two_state()
+        >>> env = ContinuingChains(FiniteMDPEnv.from_mdp(mdp, batch_size=(2,), seed=0))
+        >>> policy = SigmoidPolicy(2, population_shape=(2,), theta0=mdp.theta0)
+        >>> loss = NTDLoss(policy, gamma=0.9)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> _ = run_online(env, loss, steps=50, lr=0.1, generator=g)
+        >>> _ = run_online(env, loss, steps=50, lr=0.1, generator=g)  # steps 50..99 of one chain
+    """
+
+    def __init__(self, env) -> None:
+        self.env, self.obs = env, None
+
+    def reset_tensors(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if mask is None and self.obs is not None:
+            return self.obs
+        self.obs = self.env.reset_tensors(mask)
+        return self.obs
+
+    def step_tensors(self, action: torch.Tensor):
+        out = self.env.step_tensors(action)
+        self.obs = out[0]
+        return out
+
+    def get_run_state(self) -> dict:
+        return {"env": self.env.get_run_state(), "observation": self.obs}
+
+    def set_run_state(self, state: dict) -> None:
+        self.env.set_run_state(state["env"])
+        self.obs = state["observation"]
 
 
 class StopRun(Exception):

@@ -25,7 +25,7 @@ from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
 from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribution
 from torchrl_nsg.modules import FinitePolicy
 from torchrl_nsg.objectives.common import StreamingLoss
-from torchrl_nsg.training import run_online
+from torchrl_nsg.training import ContinuingChains, run_online
 
 __all__ = [
     "NOT_HASHED",
@@ -135,7 +135,7 @@ def train_population(
     record.update({k: (lambda k=k: getattr(loss, k)) for k in buffers})
     pre_diverged = None
     if pre_steps:
-        env = _Continuing(env)
+        env = ContinuingChains(env)
         pre = run_online(env, loss, steps=int(pre_steps), lr=0.0, record={}, final_record=False)
         pre_diverged = pre["diverged"]
     out = run_online(
@@ -153,26 +153,6 @@ def train_population(
     if pre_diverged is not None:
         out["diverged"] = out["diverged"] | pre_diverged
     return out
-
-
-class _Continuing:
-    """An env's tensor face whose chains continue across :func:`run_online` calls: a reset of
-    every chain (``mask=None``) after the first returns the current observation instead of
-    drawing s₀ anew."""
-
-    def __init__(self, env) -> None:
-        self.env, self.obs = env, None
-
-    def reset_tensors(self, mask: torch.Tensor | None = None) -> torch.Tensor:
-        if mask is None and self.obs is not None:
-            return self.obs
-        self.obs = self.env.reset_tensors(mask)
-        return self.obs
-
-    def step_tensors(self, action: torch.Tensor):
-        out = self.env.step_tensors(action)
-        self.obs = out[0]
-        return out
 
 
 def simulate_chains(
