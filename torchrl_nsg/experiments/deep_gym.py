@@ -93,16 +93,19 @@ mean ± s.e. over seeds; wall and CPU time of every run (single-threaded torch, 
 moving for the rest of the run (a run whose parameters become non-finite is stopped).
 
 **Observed** (default reduced run, ``python trainers/deep_gym.py``: CartPole, 8192 frames,
-seeds 0 and 1, no sweep; shared 2-core machine, load 2–8): final return (last 10 episodes,
-mean ± s.e.) A2C 106.0 ± 12.6, PPO 84.0 ± 7.0, NTD 160.2 ± 28.2, extended NTD 119.0 ± 9.4;
-no run reached 475 and none diverged; CPU time per run 23–33 s (wall 29–101 s with the load),
-8 min 31 s in all. 8192 frames is a small fraction of what PPO usually needs on CartPole
-(16 batches of 512): the reduced run shows early learning speed only, and NTD's α_θ was
-picked by a sweep (``conf/deep_gym/algo/ntd.yaml``) while A2C and PPO ran with their published
-settings. With the sweep (``sweep.enabled=true``: lr_sweep of each ``conf/deep_gym/algo``
-file on seed 100, 8192 frames; 20 runs, 8 min wall, 380 s CPU) the chosen lrs are A2C 3e-3,
-PPO 3e-3 (both the top of their grids), NTD 1e-2, extended NTD 3e-3, and the final returns
-A2C 123.3 ± 32.6, PPO 194.9 ± 45.4, NTD 14.1 ± 4.5 (collapsed), extended NTD 119.0 ± 9.4.
+seeds 0 and 1, no sweep; shared 2-core machine, three jobs on it): final return (last 10
+episodes, mean ± s.e.) A2C 106.0 ± 12.6, PPO 84.0 ± 7.0, NTD 160.2 ± 28.2, extended NTD
+119.0 ± 9.4, LSLSD-PG:b* 181.2 ± 50.2, model-free NSG 47.0 ± 8.8 (the γ-free pair on the
+continuing-chain reading above); no run reached 475 and none diverged; CPU time per run 18–32 s
+(A2C, PPO, the NTD pair) and 59–69 s (LSLSD-PG, NSG: the LSD critic's Ω is e × d = 33 × 4610),
+446 s CPU and 14 min 18 s wall in all. 8192 frames is a small fraction of what PPO usually needs
+on CartPole (16 batches of 512): the reduced run shows early learning speed only, and the
+estimators' step sizes were picked by short sweeps (``conf/deep_gym/algo/*.yaml``) while A2C
+and PPO ran with their published settings. With the sweep (``sweep.enabled=true``: lr_sweep
+of each ``conf/deep_gym/algo`` file on seed 100, 8192 frames; measured before the γ-free pair
+was added: 20 runs, 8 min wall, 380 s CPU) the chosen lrs are A2C 3e-3, PPO 3e-3 (both the
+top of their grids), NTD 1e-2, extended NTD 3e-3, and the final returns A2C 123.3 ± 32.6, PPO
+194.9 ± 45.4, NTD 14.1 ± 4.5 (collapsed), extended NTD 119.0 ± 9.4.
 The full benchmark (``conf/deep_gym/full.yaml``) was not run here.
 
 **Outputs** (``run``): ``deep_gym.png`` (curves, one panel per env), ``deep_gym.csv`` (per env,
