@@ -367,3 +367,66 @@ def test_sweep_score_is_the_mean_of_the_late_curve():
     steady = torch.tensor([20.0, 40.0, 60.0, 80.0], dtype=torch.float64)
     assert collapse.mean() > steady.mean() - 25  # similar areas under the whole curve
     assert sweep_score(collapse) < sweep_score(steady)
+
+
+def _numbers(summary: dict) -> dict:
+    """The table's and sweep's numbers (wall and CPU times left out)."""
+    drop = {"wall_s_per_run", "cpu_s_per_run", "frames_per_s"}
+    table = {
+        env: {a: {k: v for k, v in t.items() if k not in drop} for a, t in algos.items()}
+        for env, algos in summary["table"].items()
+    }
+    sweep = {
+        env: {a: {k: v for k, v in r.items() if k != "wall_s"} for a, r in algos.items()}
+        for env, algos in summary["sweep"].items()
+    }
+    return {"table": table, "sweep": sweep}
+
+
+def test_split_benchmark_jobs_share_one_run_cache(tmp_path, monkeypatch):
+    """Two jobs (``only_algos``) given one ``cache_dir``, then a job with every algorithm: the
+    last trains nothing (every run, sweep runs included, comes from the cache) and its table
+    equals that of one uncached run; a changed setting is a new run."""
+    import torchrl_nsg.experiments.deep_gym as dg
+
+    def cfg(**kw):
+        return DeepGymConfig(
+            envs={"cartpole": GymTaskConfig(frames=96, seeds=[0], **CARTPOLE)},
+            algos={
+                "a2c": DeepAlgoConfig(algo="a2c", **SMALL["a2c"]),
+                "ntd": DeepAlgoConfig(algo="ntd", **{**SMALL["ntd"], "lr_sweep": [1e-3, 3e-3]}),
+            },
+            sweep=SweepConfig(enabled=True, seeds=[100], frames_fraction=0.5),
+            n_points=4,
+            plot=False,
+            logger=DeepGymLoggerConfig(backend="none"),
+            **kw,
+        )
+
+    whole = run(cfg(cache_dir=None), tmp_path / "whole")
+    cache = str(tmp_path / "cache")
+    a = run(cfg(cache_dir=cache, only_algos=["a2c"]), tmp_path / "a")
+    assert set(a["table"]["cartpole"]) == {"a2c"}
+    run(cfg(cache_dir=cache, only_algos=["ntd"]), tmp_path / "b")
+    assert len(list(Path(cache).glob("*.pt"))) == 1 + 2 + 1  # a2c; ntd's sweep (2 lrs), table
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a cached run was trained again")
+
+    monkeypatch.setattr(dg, "train_one", no_training)
+    both = run(cfg(cache_dir=cache), tmp_path / "c")
+    assert _numbers(both) == _numbers(whole)
+    with pytest.raises(AssertionError, match="trained again"):
+        changed = cfg(cache_dir=cache, only_algos=["a2c"])
+        changed.algos["a2c"].entropy_coeff = 0.02
+        run(changed, tmp_path / "d")
+
+
+def test_bad_run_selection_is_refused():
+    base = {"envs": {"c": GymTaskConfig()}, "algos": {"ppo": DeepAlgoConfig()}}
+    with pytest.raises(ValueError, match="only_algos"):
+        DeepGymConfig(**base, only_algos=["sac"])
+    with pytest.raises(ValueError, match="only_envs"):
+        DeepGymConfig(**base, only_envs=["acrobot"])
+    with pytest.raises(ValueError, match="cache_dir"):
+        DeepGymConfig(**base, cache_dir="")

@@ -1,10 +1,16 @@
-"""Deep-policy benchmark: NTD and extended NTD on MLP actors against TorchRL's A2C and PPO on
-gymnasium tasks (see conf/deep_gym.yaml and torchrl_nsg/experiments/deep_gym.py).
+"""Deep-policy benchmark: NTD, extended NTD, LSLSD-PG:b* and model-free NSG on MLP actors against
+TorchRL's A2C and PPO on gymnasium tasks (see conf/deep_gym.yaml and
+torchrl_nsg/experiments/deep_gym.py).
 
 python trainers/deep_gym.py                          # reduced: CartPole, all algorithms, 2 seeds
 python trainers/deep_gym.py --config-name deep_gym/full   # CartPole 100k x 5, Acrobot 150k x 3,
                                                      # Pendulum 200k x 3, with the lr sweep
 python trainers/deep_gym.py envs.cartpole.frames=20480 sweep.enabled=true logger.backend=none
+python trainers/deep_gym.py --config-name deep_gym/full -m hydra/launcher=local \
+    cache_dir=/tmp/deep_gym_runs only_algos=[a2c,ppo],[ntd,extended_ntd],[lslsd_pg,nsg]
+                                                     # 3 jobs sharing one run cache; then the
+                                                     # same command without -m and only_algos
+                                                     # assembles the whole table
 """
 
 from __future__ import annotations

@@ -108,6 +108,19 @@ top of their grids), NTD 1e-2, extended NTD 3e-3, and the final returns A2C 123.
 194.9 ± 45.4, NTD 14.1 ± 4.5 (collapsed), extended NTD 119.0 ± 9.4.
 The full benchmark (``conf/deep_gym/full.yaml``) was not run here.
 
+**Splitting the benchmark.** Every finished run (table and sweep runs alike) is kept in
+``cache_dir`` (``runs/`` of the run directory), bound to everything its numbers depend on
+(:func:`run_key`): a killed benchmark resumes at the run it was in, and jobs pointed at one
+absolute ``cache_dir`` share their runs. So the full benchmark (≈ 21 CPU hours) can be spread
+over cores or machines with Hydra's multirun, one job per algorithm (``only_algos``) or env
+(``only_envs``), e.g. with the Slurm launcher (the ``launchers`` extra)::
+
+    python trainers/deep_gym.py --config-name deep_gym/full -m hydra/launcher=slurm \
+        cache_dir=/shared/deep_gym_runs only_algos=[a2c],[ppo],[ntd],[extended_ntd],[lslsd_pg],[nsg]
+
+and a last job without a selection (same ``cache_dir``) only reads the runs and writes the
+whole table and figure. A job's table covers its selection.
+
 **Outputs** (``run``): ``deep_gym.png`` (curves, one panel per env), ``deep_gym.csv`` (per env,
 algorithm and grid frame: mean, s.e., number of seeds), ``deep_gym_runs.csv`` (per run: env,
 algorithm, lr, seed, frames to threshold, final return, wall and CPU time), ``summary.json``
@@ -120,13 +133,14 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from torchrl_nsg._io import atomic_save, canonical_json, config_hash
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.config import LoggerConfig
 from torchrl_nsg.experiments._common import (
@@ -157,6 +171,7 @@ __all__ = [
     "make_env",
     "make_networks",
     "run",
+    "run_key",
     "streaming_estimator",
     "sweep_lr",
     "sweep_score",
@@ -380,12 +395,32 @@ class DeepGymConfig:
     threads: int = 1
     progress: bool = False
     plot: bool = True
+    #: where every finished run (table and sweep) is kept (a relative path is under the run
+    #: directory; ``None``: nowhere). A rerun reads the finished runs instead of training them
+    #: again (a killed benchmark resumes at the run it was in), and jobs given one absolute
+    #: ``cache_dir`` share their runs (module docstring, *Splitting the benchmark*).
+    cache_dir: str | None = "runs"
+    #: run only these envs / algorithms (keys of ``envs`` / ``algos``; empty: all). The table,
+    #: curves and sweep cover the selection.
+    only_envs: list[str] = field(default_factory=list)
+    only_algos: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if not self.envs:
             raise ValueError("envs: at least one env is needed")
         if not self.algos:
             raise ValueError("algos: at least one algorithm is needed")
+        for name, keys, pool in (
+            ("only_envs", self.only_envs, self.envs),
+            ("only_algos", self.only_algos, self.algos),
+        ):
+            unknown = [k for k in keys if k not in pool]
+            if unknown:
+                raise ValueError(f"{name}: {unknown} are not among {sorted(pool)}")
+        if self.cache_dir is not None and (
+            not isinstance(self.cache_dir, str) or not self.cache_dir
+        ):
+            raise ValueError(f"cache_dir: must be a non-empty path or null, got {self.cache_dir!r}")
         check_int("window", self.window, 1)
         check_int("n_points", self.n_points, 2)
         check_int("threads", self.threads, 1)
@@ -943,8 +978,42 @@ def _grid(frames: int, n_points: int) -> torch.Tensor:
     return torch.linspace(frames / n_points, frames, n_points).round().long()
 
 
-def _train(cfg: DeepGymConfig, task, acfg, seed: int, lr: float, logger, tag: str, **kw):
-    return train_one(
+#: bump when a change to the learners changes what a cached run holds
+RUN_FORMAT = 1
+
+
+def run_key(task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float, frames: int) -> dict:
+    """Everything one run's numbers depend on: the env (id, observation and reward scales), the
+    algorithm's settings (its label, lr grid and the table's seeds left out), the seed, the lr
+    and the frame budget, plus :data:`RUN_FORMAT`."""
+    env = {"env_id": task.env_id, "obs_scale": task.obs_scale, "reward_scale": task.reward_scale}
+    algo = {k: v for k, v in asdict(acfg).items() if k not in ("label", "lr", "lr_sweep")}
+    return {
+        "env": env,
+        "algo": algo,
+        "seed": seed,
+        "lr": lr,
+        "frames": frames,
+        "format": RUN_FORMAT,
+    }
+
+
+def _train(
+    cfg: DeepGymConfig, task, acfg, seed: int, lr: float, logger, tag: str, cache=None, **kw
+):
+    """One run through the run cache (:func:`run_key`; a cached run is read, its wall and CPU
+    times those of when it ran)."""
+    frames = kw.get("frames") or task.frames
+    path = text = None
+    if cache is not None:
+        key = run_key(task, acfg, seed, lr, frames)
+        text = canonical_json(key)
+        path = cache / f"{task.env_id}__{acfg.algo}__seed{seed}__{config_hash(key)}.pt"
+        if path.exists():
+            saved = torch.load(path, weights_only=True)
+            if saved.get("key") == text:
+                return RunResult(**saved["result"])
+    res = train_one(
         task,
         acfg,
         seed,
@@ -955,6 +1024,10 @@ def _train(cfg: DeepGymConfig, task, acfg, seed: int, lr: float, logger, tag: st
         progress=cfg.progress,
         **kw,
     )
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_save({"key": text, "result": asdict(res)}, path)
+    return res
 
 
 def sweep_score(c: torch.Tensor) -> float:
@@ -966,7 +1039,13 @@ def sweep_score(c: torch.Tensor) -> float:
 
 
 def sweep_lr(
-    cfg: DeepGymConfig, env_name: str, task: GymTaskConfig, name: str, acfg, logger
+    cfg: DeepGymConfig,
+    env_name: str,
+    task: GymTaskConfig,
+    name: str,
+    acfg,
+    logger,
+    cache: Path | None = None,
 ) -> tuple[float, dict]:
     """The sweep of one algorithm on one env: every lr of ``acfg.lrs`` on ``cfg.sweep.seeds``
     for ``sweep.frames_fraction`` of the budget, scored by :func:`sweep_score` averaged over
@@ -978,7 +1057,7 @@ def sweep_lr(
         vals = []
         for seed in cfg.sweep.seeds:
             tag = f"sweep/{env_name}/{name}/lr{lr:g}/seed{seed}"
-            res = _train(cfg, task, acfg, seed, lr, logger, tag, frames=frames)
+            res = _train(cfg, task, acfg, seed, lr, logger, tag, cache, frames=frames)
             vals.append(sweep_score(curve(res, grid, cfg.window)))
             walls.setdefault(f"{lr:g}", []).append(round(res.wall_s, 1))
         scores[f"{lr:g}"] = sum(vals) / len(vals)
@@ -1024,19 +1103,25 @@ def _run(cfg: DeepGymConfig, out: Path) -> dict:
     curves: dict[str, dict[str, torch.Tensor]] = {}
     grids: dict[str, torch.Tensor] = {}
     rows, run_rows = [], []
+    cache = None if cfg.cache_dir is None else out / cfg.cache_dir
     for env_name, task in cfg.envs.items():
+        if cfg.only_envs and env_name not in cfg.only_envs:
+            continue
         grids[env_name] = grid = _grid(task.frames, cfg.n_points)
         curves[env_name] = {}
         summary["sweep"][env_name] = {}
         summary["table"][env_name] = {}
         for name, acfg in cfg.algos.items():
+            if cfg.only_algos and name not in cfg.only_algos:
+                continue
             lr = acfg.lr
             if cfg.sweep.enabled and len(acfg.lrs) > 1:
-                lr, record = sweep_lr(cfg, env_name, task, name, acfg, logger)
+                lr, record = sweep_lr(cfg, env_name, task, name, acfg, logger, cache)
                 summary["sweep"][env_name][name] = record
             results = []
             for seed in task.seeds:
-                res = _train(cfg, task, acfg, seed, lr, logger, f"{env_name}/{name}/seed{seed}")
+                tag = f"{env_name}/{name}/seed{seed}"
+                res = _train(cfg, task, acfg, seed, lr, logger, tag, cache)
                 results.append(res)
                 ftt = frames_to_threshold(res, task.threshold, cfg.window)
                 run_rows.append(
