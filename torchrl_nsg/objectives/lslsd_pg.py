@@ -218,9 +218,12 @@ class LSLSDPGLoss(StreamingLoss):
     ``action [*pop, *rest, T, *action_shape]``, ``("next", "reward") [*pop, *rest, T, 1]``; φ
     ``[*pop, *rest, T, e]``, ψ ``[*pop, *rest, T, d]`` (written into the slice under the
     critic's ``score_key``), Ω ``[*pop, *rest, e, d]``, ∇̂R ``[*pop, d]``. ``in_keys`` are the
-    four accepted keys; ``done`` is not read: the task is read as continuing (average reward;
-    an episodic env's reset is one more transition of the chain, from the terminal observation
-    to the reset one).
+    four accepted keys; ``done`` is not read: the task is read as continuing (average reward).
+    On an episodic env the step from the final observation to the reset one is not a
+    transition of the slice, so the critic sees the chain jump there; to make the reset one more
+    transition of the chain (reward of the experiment's choosing, ψ = 0), feed it through the
+    per-step face (:meth:`step` with a :class:`~torchrl_nsg.objectives.common.Transition`), as
+    ``experiments/deep_gym.py`` does.
 
     Output keys (``out_keys``): ``loss_actor`` (scalar); per learner ``pg_estimate``
     ``[*pop, d]``, ``pg_norm`` ``[*pop]``, ``baseline_param`` υ ``[*pop, e + 1]`` (zeros for

@@ -262,7 +262,9 @@ class NSGLoss(StreamingLoss):
     critic's ``score_key``), Ω ``[*pop, *rest, e, d]``, ŵ ``[*pop, d]``. ``in_keys``:
     ``observation``, ``reward``, ``action`` and the two ``lsd_observation`` keys (the
     ``next_observation`` key is the per-step face's); ``done`` is not read: the task is read as
-    continuing (an episodic env's reset is one more transition of the chain).
+    continuing; on an episodic env the step from the final observation to the reset one is not
+    a transition of the slice (the critic sees the chain jump), unless it is fed as one through
+    :meth:`step` (ψ = 0, as ``experiments/deep_gym.py`` does).
 
     Output keys (``out_keys``): ``loss_actor`` (scalar); per learner ``nsg_estimate`` ŵ
     ``[*pop, d]``, ``nsg_norm`` ``[*pop]``, ``reward_estimate`` R̂ ``[*pop]``, ``baseline_param`` υ
