@@ -209,7 +209,7 @@ class ContinuingChains:
     would see a jump. Wrapped, a reset of every chain (``mask=None``) after the first returns the
     current observation instead of drawing s₀ anew; a masked reset (an episode end) resets
     those chains as the env does. A run split into calls then equals the run in one call, bit
-    for bit (tests/test_training.py). The wrapper has the tensor face and the run state
+    for bit (tests/test_run_online_lslsd.py). The wrapper has the tensor face and the run state
     (checkpoints) only: compiled chunks (``compile=True``) need the env itself.
 
     Examples:
