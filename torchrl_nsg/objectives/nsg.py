@@ -665,15 +665,15 @@ class NSGLoss(StreamingLoss):
         critic's current Ω (read here, once per slice). Faulted learners get ŵ = NaN."""
         b = self._buffers
         if self.estimator == "least_squares":
-            if self.baseline == "b":
+            if self.baseline == "b" and self.baseline_fit == "td":
+                b["upsilon"].copy_(self._td_baseline())
+            elif self.baseline == "b":
                 M, spp = b["M"], slice(self._one - self.lsd_critic.n_features, self._one + 1)
                 X, y = self._mean(M[..., spp, spp], 2), self._mean(M[..., spp, self._r], 1)
                 k = X.shape[-1]
                 eye = torch.eye(k, dtype=X.dtype, device=X.device)
                 u, _ = torch.linalg.solve_ex(X + self.ridge * eye, y.unsqueeze(-1))
                 b["upsilon"].copy_(u.squeeze(-1))
-                if self.baseline_fit == "td":
-                    b["upsilon"].copy_(self._td_baseline())
             b["w"].copy_(self._solve())
         any_fault = self.__dict__.get("_any_fault")
         if any_fault is None:
@@ -725,16 +725,15 @@ class NSGLoss(StreamingLoss):
             rh = (self._per_chain(rh, 0) if nrest else rh).unsqueeze(-1)  # [*pop, *1, 1]
             b_psi = s_psir - rh * M[..., sp, one]
             b_x = s_xr - rh * M[..., sx, one]
-        b = b_psi + (omt @ b_x.unsqueeze(-1)).squeeze(-1)
-        if not self.target_lsd:
-            b = b_psi
+        b = b_psi + (omt @ b_x.unsqueeze(-1)).squeeze(-1) if self.target_lsd else b_psi
         C = omt @ M[..., sx, sp]  # [*cpop, d, d]
-        A = M[..., sp, sp] + k * (C + C.transpose(-1, -2)) + self.iota * (omt @ M[..., sx, sx] @ om)
         it = self.__dict__.get("_iota_now")
-        if it is not None:  # a per-learner ι [*pop] (set_iota)
-            it = (self._per_chain(it, 0) if nrest else it)[..., None, None]
-            quad = omt @ M[..., sx, sx] @ om
-            A = M[..., sp, sp] + it.sqrt() * (C + C.transpose(-1, -2)) + it * quad
+        if it is None:
+            ck, ci = k, self.iota
+        else:  # a per-learner ι [*pop] (set_iota)
+            ci = (self._per_chain(it, 0) if nrest else it)[..., None, None]
+            ck = ci.sqrt()
+        A = M[..., sp, sp] + ck * (C + C.transpose(-1, -2)) + ci * (omt @ M[..., sx, sx] @ om)
         n = self._mean(M[..., one, one], 0)
         A, b = self._mean(A, 2), self._mean(b, 1)
         nn = n.clamp_min(1e-300)
