@@ -39,6 +39,32 @@ __all__ = [
 ]
 
 
+def load_or_compute(
+    path: str | os.PathLike,
+    key: str,
+    compute: Any,
+    *,
+    read: bool = True,
+    weights_only: bool = True,
+) -> tuple[Any, bool]:
+    """A finished piece of work kept at ``path``: ``(value, from_file)``. The value saved there
+    is returned when the file holds this ``key`` (a text naming everything the value depends on;
+    another key, or another layout, is a miss); otherwise ``compute()`` runs and its value is
+    saved atomically with the key (parent directories created). ``read=False`` always computes
+    (and overwrites)."""
+    import torch
+
+    path = Path(path)
+    if read and path.exists():
+        saved = torch.load(path, weights_only=weights_only)
+        if isinstance(saved, dict) and saved.get("key") == key and "value" in saved:
+            return saved["value"], True
+    value = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_save({"key": key, "value": value}, path)
+    return value, False
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and an atomic rename."""
     path = Path(path)

@@ -140,7 +140,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from torchrl_nsg._io import atomic_save, canonical_json, config_hash
+from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.config import LoggerConfig
 from torchrl_nsg.experiments._common import (
@@ -1004,30 +1004,26 @@ def _train(
     """One run through the run cache (:func:`run_key`; a cached run is read, its wall and CPU
     times those of when it ran)."""
     frames = kw.get("frames") or task.frames
-    path = text = None
-    if cache is not None:
-        key = run_key(task, acfg, seed, lr, frames)
-        text = canonical_json(key)
-        path = cache / f"{task.env_id}__{acfg.algo}__seed{seed}__{config_hash(key)}.pt"
-        if path.exists():
-            saved = torch.load(path, weights_only=True)
-            if saved.get("key") == text:
-                return RunResult(**saved["result"])
-    res = train_one(
-        task,
-        acfg,
-        seed,
-        lr,
-        logger=logger,
-        tag=tag,
-        log_every=cfg.logger.log_every,
-        progress=cfg.progress,
-        **kw,
-    )
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_save({"key": text, "result": asdict(res)}, path)
-    return res
+
+    def compute() -> dict:
+        res = train_one(
+            task,
+            acfg,
+            seed,
+            lr,
+            logger=logger,
+            tag=tag,
+            log_every=cfg.logger.log_every,
+            progress=cfg.progress,
+            **kw,
+        )
+        return asdict(res)
+
+    if cache is None:
+        return RunResult(**compute())
+    key = run_key(task, acfg, seed, lr, frames)
+    path = cache / f"{task.env_id}__{acfg.algo}__seed{seed}__{config_hash(key)}.pt"
+    return RunResult(**load_or_compute(path, canonical_json(key), compute)[0])
 
 
 def sweep_score(c: torch.Tensor) -> float:

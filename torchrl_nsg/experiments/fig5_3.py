@@ -56,7 +56,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._io import atomic_save, canonical_json, config_hash
+from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.experiments._common import plateau_extent, save_figure, write_csv, write_json
@@ -336,20 +336,16 @@ def learn_cached(
     file is written atomically after the population finishes (a killed run loses at most the
     population in progress)."""
     key = {**key, "format": CELL_FORMAT}
-    text = canonical_json(key)
-    path = None
-    if cache is not None:
-        path = _cell_path(cache, key)
-        if path.exists():
-            saved = torch.load(path, weights_only=True)
-            if saved.get("key") == text:
-                return saved["final"], saved["pe"], dict(saved["info"]), True
-    curve, info = learn(*args, **kwargs)
-    final, pe = curve[-1].clone(), plateau_extent(curve)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_save({"key": text, "final": final, "pe": pe, "info": info}, path)
-    return final, pe, info, False
+
+    def compute() -> dict:
+        curve, info = learn(*args, **kwargs)
+        return {"final": curve[-1].clone(), "pe": plateau_extent(curve), "info": info}
+
+    if cache is None:
+        value, cached = compute(), False
+    else:
+        value, cached = load_or_compute(_cell_path(cache, key), canonical_json(key), compute)
+    return value["final"], value["pe"], dict(value["info"]), cached
 
 
 def _protocol_kwargs(cfg: Fig53Config, protocol: str, saturation: str) -> dict:

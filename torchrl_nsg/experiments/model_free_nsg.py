@@ -145,6 +145,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_nsg._io import load_or_compute
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
@@ -837,17 +838,8 @@ def run(cfg: ModelFreeNSGConfig, out_dir: str | Path) -> dict:
 
 def _cached(cfg: ModelFreeNSGConfig, ckpt: Path, tag: str, fn):
     """``fn()``, or its saved value from a finished population of the same config and steps."""
-    from torchrl_nsg._io import atomic_save
-
     key = f"{run_hash(cfg)}:{cfg.steps}"
-    path = ckpt / f"{tag}.pt"
-    if cfg.resume and path.exists():
-        saved = torch.load(path, weights_only=False)
-        if saved.get("key") == key:
-            return saved["value"]
-    value = fn()
-    atomic_save({"key": key, "value": value}, path)
-    return value
+    return load_or_compute(ckpt / f"{tag}.pt", key, fn, read=cfg.resume, weights_only=False)[0]
 
 
 def _quartiles(x: torch.Tensor) -> list[list[float]]:
