@@ -146,7 +146,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_nsg._io import load_or_compute
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.exact import (
@@ -289,10 +289,7 @@ class ModelFreeNSGConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
-        if not isinstance(self.iota_block, int) or isinstance(self.iota_block, bool):
-            raise ValueError(f"iota_block: must be a positive integer, got {self.iota_block!r}")
-        if self.iota_block < 1:
-            raise ValueError(f"iota_block: must be a positive integer, got {self.iota_block!r}")
+        check_int("iota_block", self.iota_block, 1)
         for name in ("pre_steps", "seed"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
