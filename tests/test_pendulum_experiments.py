@@ -216,6 +216,33 @@ def test_run_writes_outputs(tmp_path):
     assert summary["settings"]["NTD"]["final_criterion"] is None  # NTD has no B̂
 
 
+def test_figure_split_across_jobs_shares_checkpoints(tmp_path, monkeypatch):
+    """Two jobs that train disjoint settings into one ``checkpoint_dir``, then the whole figure
+    pointed at it: the last run trains nothing (it only reads the finished populations) and its
+    summary equals that of one uninterrupted run; a setting changed after the fact is refused."""
+    algos = {
+        "NTD": PendulumAlgoConfig(algo="ntd", rbf=[3, 3]),
+        "AC": PendulumAlgoConfig(algo="kimura_ac", rbf=[3, 3]),
+    }
+    ck = str(tmp_path / "ck")
+    whole = run(tiny(algos=algos, tail=2), tmp_path / "whole")
+    for name in algos:
+        run(tiny(algos={name: algos[name]}, tail=2, checkpoint_dir=ck), tmp_path / name)
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished population was trained again")
+
+    monkeypatch.setattr("torchrl_nsg.experiments.swing_up.run_online", no_training)
+    split = run(tiny(algos=algos, tail=2, checkpoint_dir=ck), tmp_path / "all")
+    for name, s in whole["settings"].items():
+        for k in ("final_average_reward", "final_rotations", "diverged", "final_hold_fraction"):
+            assert split["settings"][name][k] == pytest.approx(s[k], rel=1e-12, abs=1e-12)
+    # a population's checkpoint is bound to its settings, not to the figure's name or tail
+    changed = {**algos, "AC": PendulumAlgoConfig(algo="kimura_ac", rbf=[3, 3], lam_w=0.5)}
+    with pytest.raises(ValueError, match="another config"):
+        run(tiny(algos=changed, tail=2, checkpoint_dir=ck), tmp_path / "bad")
+
+
 @pytest.mark.parametrize(
     ("field", "value"),
     [

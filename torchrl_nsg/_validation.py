@@ -81,6 +81,15 @@ def check_positive(name: str, value: float, *, allow_zero: bool = False) -> floa
     )
 
 
+def check_path(name: str, value: object, *, allow_none: bool = False) -> None:
+    """Refuse anything but a non-empty path string (or ``None`` when ``allow_none``)."""
+    if value is None and allow_none:
+        return
+    if not isinstance(value, str) or not value:
+        what = "a non-empty path or null" if allow_none else "a non-empty path"
+        raise ValueError(f"{name}: must be {what}, got {value!r}")
+
+
 def check_int(name: str, value: object, low: int, *, strict: bool = True) -> int:
     """Refuse anything but an integer ``>= low`` (bools are refused); return it as int.
 

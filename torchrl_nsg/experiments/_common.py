@@ -222,6 +222,7 @@ NOT_HASHED = (
     "episodes",
     "logger",
     "cache_dir",
+    "checkpoint_dir",
 )
 
 

@@ -141,7 +141,7 @@ import torch
 from torch import nn
 
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
 from torchrl_nsg.config import LoggerConfig
 from torchrl_nsg.experiments._common import (
     make_logger,
@@ -417,10 +417,7 @@ class DeepGymConfig:
             unknown = [k for k in keys if k not in pool]
             if unknown:
                 raise ValueError(f"{name}: {unknown} are not among {sorted(pool)}")
-        if self.cache_dir is not None and (
-            not isinstance(self.cache_dir, str) or not self.cache_dir
-        ):
-            raise ValueError(f"cache_dir: must be a non-empty path or null, got {self.cache_dir!r}")
+        check_path("cache_dir", self.cache_dir, allow_none=True)
         check_int("window", self.window, 1)
         check_int("n_points", self.n_points, 2)
         check_int("threads", self.threads, 1)

@@ -57,7 +57,7 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_path, check_positive
 from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.experiments._common import plateau_extent, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
@@ -194,10 +194,7 @@ class Fig53Config:
             raise ValueError(
                 f"threads: must be an integer >= 0 (0: torch's default), got {self.threads!r}"
             )
-        if self.cache_dir is not None and (
-            not isinstance(self.cache_dir, str) or not self.cache_dir
-        ):
-            raise ValueError(f"cache_dir: must be a non-empty path or null, got {self.cache_dir!r}")
+        check_path("cache_dir", self.cache_dir, allow_none=True)
 
     def variants(self) -> list[str]:
         """The primary variant first, then ``compare`` (duplicates dropped)."""

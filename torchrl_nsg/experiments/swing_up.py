@@ -34,7 +34,8 @@ per learner.
 α_θ, α̃_w, λ_w; Kimura's α_θ, λ; every algorithm's reward velocity scale v_s, one per pendulum —
 :data:`SWEEPABLE`) train as one population of
 ``settings × runs`` learners (fig 3.8's four λ_w cost about as much as one); run i starts from
-the same θ0 in every setting. ``wall_time_s`` in the summary is that of the whole population.
+the same θ0 in every setting. ``wall_time_s`` in the summary is the training time of the
+whole population (summed over the processes that resumed it).
 
 **Hidden units** (§3.4, figs 3.13–3.15): with ``adjust_hidden`` the policy has ``max_hidden``
 slots and :class:`~torchrl_nsg.modules.HiddenUnitAdjuster` (Algorithm 3) runs on extended NTD's
@@ -42,10 +43,19 @@ slots and :class:`~torchrl_nsg.modules.HiddenUnitAdjuster` (Algorithm 3) runs on
 
 **Checkpoints.** Every ``checkpoint_every`` episodes (and at the end) the whole state of the
 setting (policy, loss with its critics, optimizer, adjuster, divergence bookkeeping, records,
-the global RNG that samples the actions) is saved atomically to
-``<out_dir>/checkpoints/<name>.pt``; with ``resume`` a run restarts from there and gives the
-same results as an uninterrupted one (checkpoints sit at episode boundaries, where the
-pendulums are reset deterministically).
+the global RNG that samples the actions, the training time so far) is saved atomically to
+``<checkpoint_dir>/<name>.pt`` (``checkpoints/`` of the run directory unless absolute); with
+``resume`` a run restarts from there and gives the same results as an uninterrupted one
+(checkpoints sit at episode boundaries, where the pendulums are reset deterministically). A
+checkpoint is bound to its population (:func:`setting_hash`: the protocol and the settings
+trained together), not to the whole figure, so one figure can be split across processes::
+
+    python trainers/fig3_11.py '~algos.NAC' '~algos.AC' checkpoint_dir=/abs/ckpt hydra.run.dir=A
+    python trainers/fig3_11.py '~algos.extended_NTD' '~algos.extended_NTD_star' '~algos.NTD' \
+        checkpoint_dir=/abs/ckpt hydra.run.dir=B
+    python trainers/fig3_11.py checkpoint_dir=/abs/ckpt     # trains nothing: reads, plots
+
+(the jobs must train disjoint settings; a population that is finished is only read).
 
 **Swing up and hold** (our definition; the thesis shows curves, not a success count). A run
 *holds* in an episode when the pendulum ends the episode upright, |x| < ``hold_angle`` (π/4),
@@ -74,13 +84,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import torch
 
 from torchrl_nsg._io import atomic_save, check_checkpoint
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_path, check_positive
 from torchrl_nsg.envs import PendulumSwingUpEnv
 from torchrl_nsg.experiments._common import run_hash, save_figure, threads, write_csv, write_json
 from torchrl_nsg.modules import (
@@ -204,6 +214,9 @@ class PendulumConfig:
     tail: int = 50
     seed: int = 0
     checkpoint_every: int = 50
+    #: where the populations' checkpoints live, relative to the run directory unless absolute;
+    #: not part of the run hash (module docstring, *Checkpoints*).
+    checkpoint_dir: str = "checkpoints"
     resume: bool = True
     progress: bool = True
     plot: bool = True
@@ -225,6 +238,7 @@ class PendulumConfig:
             check_positive(name, getattr(self, name))
         check_in_range("hold_angle", self.hold_angle, 0.0, math.pi, low_inclusive=False)
         check_positive("hold_seconds", self.hold_seconds, allow_zero=True)
+        check_path("checkpoint_dir", self.checkpoint_dir)
 
 
 #: fields that may differ between the settings of one population (per-learner values).
@@ -249,6 +263,20 @@ def group_settings(algos: dict[str, PendulumAlgoConfig]) -> list[list[str]]:
         )
         groups.setdefault(fixed, []).append(name)
     return list(groups.values())
+
+
+#: :class:`PendulumConfig` fields that change no population's records (the settings are bound
+#: one population at a time; the rest only shape the summary).
+_SUMMARY_ONLY = ("figure", "algos", "tail", "hold_seconds")
+
+
+def setting_hash(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]) -> str:
+    """The hash that binds a population's checkpoint: the protocol (``cfg`` without its
+    settings and the summary-only fields) and the settings trained together, in order. A
+    population's numbers depend on nothing else (each is seeded by ``cfg.seed``), so figures or
+    jobs that train the same population share its checkpoint."""
+    protocol = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in _SUMMARY_ONLY}
+    return run_hash({**protocol, "settings": list(settings)})
 
 
 def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
@@ -367,7 +395,8 @@ def train_setting(
     ``hidden`` (active units at its end), ``criterion`` (mean |B̂(s_t)| over it; NaN without B̂),
     ``upright`` (steps at the episode's end during which the pendulum has stayed within
     ``hold_angle`` of upright, |x| < hold_angle without interruption: 0 if it is not upright at
-    the last step) and ``diverged_at`` ``[G·runs]`` (episode of divergence, −1 if never)."""
+    the last step), ``diverged_at`` ``[G·runs]`` (episode of divergence, −1 if never) and
+    ``train_seconds`` (0-d: the training time, summed over the processes that resumed it)."""
     settings = a if isinstance(a, list) else [a]
     env, policy, loss, adjuster, alpha_theta = _build(cfg, settings)
     R = cfg.runs * len(settings)
@@ -376,8 +405,8 @@ def train_setting(
     alive = torch.ones(R, dtype=torch.bool)
     diverged_at = torch.full((R,), -1, dtype=torch.long)
     good = policy.theta.detach().clone()
-    chash = run_hash(cfg)
-    start = 0
+    chash = setting_hash(cfg, settings)
+    start, trained_s = 0, 0.0
     if checkpoint is not None and cfg.resume and checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
         check_checkpoint(state, chash, cfg.episodes)
@@ -388,7 +417,8 @@ def train_setting(
         alive, diverged_at, good = state["alive"], state["diverged_at"], state["good"]
         rec = {k: list(v) for k, v in state["records"].items()}
         torch.set_rng_state(state["rng"])
-        start = state["step"]
+        start, trained_s = state["step"], state["train_seconds"]
+    t0 = time.perf_counter()
 
     def save(episode: int) -> None:
         if checkpoint is None:
@@ -406,6 +436,7 @@ def train_setting(
                 "good": good,
                 "records": {k: torch.stack(v) if v else torch.empty(0) for k, v in rec.items()},
                 "rng": torch.get_rng_state(),
+                "train_seconds": trained_s + time.perf_counter() - t0,
             },
             checkpoint,
         )
@@ -481,6 +512,7 @@ def train_setting(
         bar.close()
     out = {k: torch.stack(v) for k, v in rec.items()}
     out["diverged_at"] = diverged_at
+    out["train_seconds"] = torch.tensor(trained_s + time.perf_counter() - t0)
     return out
 
 
@@ -506,15 +538,14 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
     trained: dict[str, tuple[dict[str, torch.Tensor], float]] = {}
     for names in group_settings(cfg.algos):
         torch.manual_seed(cfg.seed)
-        t0 = time.perf_counter()
         tag = "+".join(names)
         res = train_setting(
             cfg,
             [cfg.algos[n] for n in names],
-            out_dir / "checkpoints" / f"{_file_name(tag)}.pt",
+            out_dir / cfg.checkpoint_dir / f"{_file_name(tag)}.pt",
             desc=tag,
         )
-        wall = time.perf_counter() - t0
+        wall = float(res.pop("train_seconds"))
         R = cfg.runs
         for g, name in enumerate(names):
             part = {k: v[..., g * R : (g + 1) * R] for k, v in res.items()}
