@@ -168,6 +168,18 @@ def test_batch_shape_int_and_tuple():
     assert c.P.shape == (3, 2, 3)
 
 
+def test_repeat_is_copy_major():
+    """Entry j·M + m of ``repeat(k)`` is MDP m (every field); a batch that is not [M] is refused."""
+    mdp = random_mdp(3, batch_shape=4, generator=_gen(0))
+    rep = mdp.repeat(3)
+    assert rep.P.shape == (12, 3, 2, 3) and rep.theta0.shape == (12, 3)
+    for j in range(3):
+        for f in ("P", "R", "features", "theta0"):
+            assert torch.equal(getattr(rep, f)[4 * j : 4 * (j + 1)], getattr(mdp, f))
+    with pytest.raises(ValueError, match=r"^repeat"):
+        random_mdp(3, generator=_gen(0)).repeat(2)
+
+
 # --------------------------------------------------------------------------------------------
 # γ-trap (fig 4.2)
 # --------------------------------------------------------------------------------------------

@@ -65,6 +65,26 @@ class FiniteMDP:
     def batch_shape(self) -> torch.Size:
         return self.P.shape[:-3]
 
+    def repeat(self, k: int) -> FiniteMDP:
+        """``k`` copies of a batch ``[M]`` of MDPs as one batch ``[k·M]``, copy-major (MDP ``m``
+        of copy ``j`` is entry ``j·M + m``): the layout of a population that runs ``k``
+        hyper-parameter values on the same MDPs.
+
+        >>> from torchrl_nsg.envs.generators import random_mdp
+        >>> random_mdp(3, batch_shape=4, normalize=False).repeat(5).P.shape
+        torch.Size([20, 3, 2, 3])
+        """
+        if len(self.batch_shape) != 1:
+            raise ValueError(f"repeat: expected a batch [M] of MDPs, got batch {self.batch_shape}")
+
+        def rep(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x.repeat(k, *([1] * (x.ndim - 1)))
+
+        return FiniteMDP(
+            rep(self.P), rep(self.R), rep(self.features), rep(self.theta0), self.name,
+            dict(self.info),
+        )  # fmt: skip
+
 
 def _batch(batch_shape: Sequence[int] | int) -> tuple[int, ...]:
     if isinstance(batch_shape, int):

@@ -356,11 +356,6 @@ def _steps(cfg: Fig53Config, protocol: str) -> int:
     return cfg.thesis_steps if protocol == "thesis" else cfg.safeguarded_steps
 
 
-def _replicate(t: torch.Tensor, K: int) -> torch.Tensor:
-    """``t[M, ...]`` -> ``[K·M, ...]`` (K copies of the M MDPs, copy-major)."""
-    return t.unsqueeze(0).expand(K, *t.shape).reshape(K * t.shape[0], *t.shape[1:])
-
-
 def sweep_alphas(
     cfg: Fig53Config, cache: Path | None = None
 ) -> tuple[list[dict], dict[str, float]]:
@@ -375,14 +370,14 @@ def sweep_alphas(
     kw = _protocol_kwargs(cfg, "thesis", cfg.saturation)
     for S in cfg.sweep_sizes:
         seed = _sweep_seed(cfg, S)
-        mdp = _mdps(S, M, seed)
+        mdp = _mdps(S, M, seed).repeat(K)
         for metric in cfg.metrics:
             key = {"kind": "sweep", "n_states": S, "n_mdps": M, "mdp_seed": seed, "metric": metric}
             key |= {"lr": cfg.sweep_alphas, "steps": T, "logit_bound": cfg.logit_bound, **kw}
             final, pe, info, _ = learn_cached(
                 cache,
                 key,
-                *(_replicate(t, K) for t in (mdp.P, mdp.R, mdp.features, mdp.theta0)),
+                *(mdp.P, mdp.R, mdp.features, mdp.theta0),
                 metric,
                 lrs.repeat_interleave(M),
                 T,
@@ -412,10 +407,10 @@ def _sweep_curves(cfg: Fig53Config, values: list[float], T: int, protocol: str, 
     K, M = len(values), cfg.sweep_mdps
     kw = _protocol_kwargs(cfg, protocol, cfg.saturation)
     for S in cfg.sweep_sizes:
-        mdp = _mdps(S, M, _sweep_seed(cfg, S))
+        mdp = _mdps(S, M, _sweep_seed(cfg, S)).repeat(K)
         for metric in cfg.metrics:
             curve, info = learn(
-                *(_replicate(t, K) for t in (mdp.P, mdp.R, mdp.features, mdp.theta0)),
+                *(mdp.P, mdp.R, mdp.features, mdp.theta0),
                 metric,
                 lrs.repeat_interleave(M),
                 T,

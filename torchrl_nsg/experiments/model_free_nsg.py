@@ -347,17 +347,6 @@ def make_mdps(n_states: int, cfg: ModelFreeNSGConfig, held_out: bool = False) ->
     return random_mdp(n_states, batch_shape=(n,), generator=gen)
 
 
-def _repeat_mdps(mdp: FiniteMDP, k: int) -> FiniteMDP:
-    """``k`` copies of a batch ``[M]`` of MDPs as one batch ``[k M]`` (copy-major)."""
-
-    def rep(x: torch.Tensor) -> torch.Tensor:
-        return x.repeat(k, *([1] * (x.ndim - 1)))
-
-    return FiniteMDP(
-        rep(mdp.P), rep(mdp.R), rep(mdp.features), rep(mdp.theta0), mdp.name, dict(mdp.info)
-    )
-
-
 def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torch.nn.Module:
     """The loss of algorithm ``name`` (a key of :data:`ALGORITHMS`) for ``policy`` ``[N]``.
 
@@ -777,7 +766,7 @@ def sweep_population(
     population's results."""
     held = make_mdps(n_states, cfg, held_out=True)
     K, M = len(cfg.sweep_alphas), held.P.shape[0]
-    mdp = _repeat_mdps(held, K)
+    mdp = held.repeat(K)
     alpha = torch.tensor(cfg.sweep_alphas, dtype=mdp.P.dtype).repeat_interleave(M)
     res = run_population(name, n_states, cfg, mdp, seed, alpha=alpha)
     r = res["average_reward"]
