@@ -318,22 +318,28 @@ def test_bad_estimator_option_is_refused_before_any_run():
         check_builds(cfg)
 
 
-def test_run_writes_the_table_curves_and_logs(tmp_path):
-    """A tiny benchmark end to end (2 algorithms × 1 seed × 128 frames, a 2-value sweep for
-    NTD on another seed): the outputs exist and the table is consistent with the runs CSV."""
-    import csv
-    import json
-
-    cfg = DeepGymConfig(
-        envs={"cartpole": GymTaskConfig(frames=128, seeds=[0], **CARTPOLE)},
+def _tiny_benchmark(frames: int, **kw) -> DeepGymConfig:
+    """A2C and NTD on CartPole, one seed of ``frames`` frames, NTD's lr swept over two values
+    on another seed for half the frames, 4 curve points."""
+    return DeepGymConfig(
+        envs={"cartpole": GymTaskConfig(frames=frames, seeds=[0], **CARTPOLE)},
         algos={
             "a2c": DeepAlgoConfig(algo="a2c", **SMALL["a2c"]),
             "ntd": DeepAlgoConfig(algo="ntd", **{**SMALL["ntd"], "lr_sweep": [1e-3, 3e-3]}),
         },
         sweep=SweepConfig(enabled=True, seeds=[100], frames_fraction=0.5),
         n_points=4,
+        **kw,
     )
-    summary = run(cfg, tmp_path)
+
+
+def test_run_writes_the_table_curves_and_logs(tmp_path):
+    """A tiny benchmark end to end (2 algorithms × 1 seed × 128 frames, a 2-value sweep for
+    NTD on another seed): the outputs exist and the table is consistent with the runs CSV."""
+    import csv
+    import json
+
+    summary = run(_tiny_benchmark(128), tmp_path)
     for f in ("deep_gym.png", "deep_gym.csv", "deep_gym_runs.csv", "summary.json"):
         assert (tmp_path / f).stat().st_size > 0
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
@@ -390,18 +396,7 @@ def test_split_benchmark_jobs_share_one_run_cache(tmp_path, monkeypatch):
     import torchrl_nsg.experiments.deep_gym as dg
 
     def cfg(**kw):
-        return DeepGymConfig(
-            envs={"cartpole": GymTaskConfig(frames=96, seeds=[0], **CARTPOLE)},
-            algos={
-                "a2c": DeepAlgoConfig(algo="a2c", **SMALL["a2c"]),
-                "ntd": DeepAlgoConfig(algo="ntd", **{**SMALL["ntd"], "lr_sweep": [1e-3, 3e-3]}),
-            },
-            sweep=SweepConfig(enabled=True, seeds=[100], frames_fraction=0.5),
-            n_points=4,
-            plot=False,
-            logger=DeepGymLoggerConfig(backend="none"),
-            **kw,
-        )
+        return _tiny_benchmark(96, plot=False, logger=DeepGymLoggerConfig(backend="none"), **kw)
 
     whole = run(cfg(cache_dir=None), tmp_path / "whole")
     cache = str(tmp_path / "cache")
