@@ -49,7 +49,8 @@ checkpoint draws the same units); actions are sampled from the global torch RNG.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -223,14 +224,23 @@ class GaussianMLPPolicy(ScorePolicy):
             W2h = W2[..., :H]
             return W1.mT, W2h.mT, W2h, W2[..., H].unsqueeze(-2)
         key = (theta.data_ptr(), theta.shape, theta.dtype, theta.device)
-        cached = self.__dict__.get("_views_of")
-        if cached is None or cached[0] is not theta or cached[1] != key:
-            with torch.no_grad():
-                W1, W2 = self._split(theta)
-                W2h = W2[..., :H]
-                views = (W1.mT, W2h.mT, W2h, W2[..., H].unsqueeze(-2))
-            cached = (theta, key, views)
-            self.__dict__["_views_of"] = cached
+        return self._memo("_views_of", theta, key, self._detached_views)
+
+    def _detached_views(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        H = self.max_hidden
+        with torch.no_grad():
+            W1, W2 = self._split(self.theta)
+            W2h = W2[..., :H]
+            return W1.mT, W2h.mT, W2h, W2[..., H].unsqueeze(-2)
+
+    def _memo(self, slot: str, owner: object, key: tuple, make: Callable[[], Any]) -> Any:
+        """``make()``, kept in ``slot`` until ``owner`` (``is``) or ``key`` (``==``) changes:
+        the per-step caches of the views, mask and ones column (outside ``nn.Module``'s
+        attributes, so that they are neither state nor submodules)."""
+        cached = self.__dict__.get(slot)
+        if cached is None or cached[0] is not owner or cached[1] != key:
+            cached = (owner, key, make())
+            self.__dict__[slot] = cached
         return cached[2]
 
     @property
@@ -243,29 +253,23 @@ class GaussianMLPPolicy(ScorePolicy):
         every slot (multiplying by it would change nothing: 1·x = x exactly); made again only
         when ``n_active`` changes."""
         n = self.n_active
-        key = (n._version, dtype, n.device)
-        cached = self.__dict__.get("_mask_of")
-        if cached is None or cached[0] is not n or cached[1] != key:
+
+        def make() -> torch.Tensor | None:
             full = bool((n >= self.max_hidden).all())
-            m = None if full else self.hidden_mask.to(dtype).unsqueeze(-2)
-            cached = (n, key, m)
-            self.__dict__["_mask_of"] = cached
-        return cached[2]
+            return None if full else self.hidden_mask.to(dtype).unsqueeze(-2)
+
+        return self._memo("_mask_of", n, (n._version, dtype, n.device), make)
 
     def _ones(self, like: torch.Tensor) -> torch.Tensor:
         """A ones column ``[*like.shape[:-1], 1]`` (cached per shape, dtype and device; never
         written to: it only enters ``torch.cat``)."""
         shape = (*like.shape[:-1], 1)
-        cached = self.__dict__.get("_ones_of")
-        if (
-            cached is None
-            or cached.shape != shape
-            or cached.dtype != like.dtype
-            or cached.device != like.device
-        ):
-            cached = torch.ones(shape, dtype=like.dtype, device=like.device)
-            self.__dict__["_ones_of"] = cached
-        return cached
+        return self._memo(
+            "_ones_of",
+            None,
+            (shape, like.dtype, like.device),
+            lambda: torch.ones(shape, dtype=like.dtype, device=like.device),
+        )
 
     # ----- network pass ------------------------------------------------------------------------
     def _check_observation(self, observation: torch.Tensor) -> torch.Size:
