@@ -28,7 +28,8 @@ agree (relative 1e-12) before timing is reported. Times are wall-clock per step 
 ``--repeats`` runs), the solve step separately for ``pendulum``.
 
 Usage: ``python bench/bench_nac.py --steps 1000 --threads 2``;
-``python bench/bench_nac.py --only online --threads 1 --repeats 5``
+``python bench/bench_nac.py --only online --threads 1 --repeats 5`` (``--compile`` adds NTD's
+compiled chunks, ``run_online(compile=True)``, against NAC's eager runner)
 """
 
 from __future__ import annotations
@@ -155,6 +156,11 @@ def main() -> None:
     parser.add_argument("--online-n", type=int, default=100, help="online: feature dimension")
     parser.add_argument("--online-ntd-steps", type=int, default=3000)
     parser.add_argument("--online-nac-steps", type=int, default=300)
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="online: add NTD through run_online(compile=True) (tens of seconds to compile)",
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -241,15 +247,18 @@ def _fig34_one_learner(algo: str, n: int, seed: int):
     return env, loss, lr, cfg, features
 
 
-def _online_step_time(algo: str, n: int, steps: int, seed: int) -> tuple[float, float]:
+def _online_step_time(
+    algo: str, n: int, steps: int, seed: int, compile: bool = False
+) -> tuple[float, float]:
     """(wall, CPU) seconds per step of ``run_online`` (sample, env step, loss.step, end_slice,
-    θ update)."""
+    θ update), with ``compile`` as compiled chunks (the graph compiled beforehand: see
+    :func:`online`)."""
     from torchrl_nsg.training import run_online
 
     env, loss, lr, _, _ = _fig34_one_learner(algo, n, seed)
     torch.manual_seed(seed)
     t0, c0 = time.perf_counter(), time.process_time()
-    out = run_online(env, loss, steps=steps, lr=lr, final_record=False)
+    out = run_online(env, loss, steps=steps, lr=lr, final_record=False, compile=compile)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     assert not out["diverged"].any(), algo
     return wall / steps, cpu / steps
@@ -275,6 +284,12 @@ def online(args) -> None:
     n, reps = args.online_n, max(args.repeats, 1)
     steps = {"NTD": args.online_ntd_steps, "NAC": args.online_nac_steps}
     times: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    if args.compile:  # trace and compile NTD's chunk graph once, outside the timings
+        t0 = time.perf_counter()
+        for _ in range(2):
+            _online_step_time("NTD", n, steps["NTD"], 10, compile=True)
+        took = time.perf_counter() - t0
+        print(f"NTD compiled chunks: first two calls (trace + compile) {took:.1f} s")
     for r in range(reps):  # interleaved, so that machine noise hits every variant alike
         for algo in ("NTD", "NAC"):
             seed = 11 + r
@@ -283,6 +298,10 @@ def online(args) -> None:
             )
             times.setdefault((algo, "tensordict"), []).append(
                 _tensordict_step_time(algo, n, steps[algo], seed)
+            )
+        if args.compile:
+            times.setdefault(("NTD", "compiled"), []).append(
+                _online_step_time("NTD", n, steps["NTD"], 11 + r, compile=True)
             )
     print(
         f"\nfig 3.4 setting, one learner, n = {n} (NAC: D = {2 * n}, full SVD solve + angle test "
@@ -296,6 +315,10 @@ def online(args) -> None:
         print(f"{clock + ' clock':>34} {'NTD ms/step':>12} {'NAC ms/step':>12} {'NAC/NTD':>9}")
         for path, label in (("runner", "run_online"), ("tensordict", "TensorDict loop (fig3_4)")):
             a, b = med[("NTD", path)], med[("NAC", path)]
+            print(f"{label:>34} {a * 1e3:12.4f} {b * 1e3:12.3f} {b / a:8.1f}x")
+        if args.compile:  # NAC's SVD solve stays eager: its runner row is the reference
+            a, b = med[("NTD", "compiled")], med[("NAC", "runner")]
+            label = "NTD compile=True / NAC run_online"
             print(f"{label:>34} {a * 1e3:12.4f} {b * 1e3:12.3f} {b / a:8.1f}x")
         for algo in ("NTD", "NAC"):
             ratio = med[(algo, "tensordict")] / med[(algo, "runner")]
