@@ -46,6 +46,27 @@ def test_ntd_beta0_is_kimura_lambda0():
     assert (ntd["theta"][-1] - ntd["theta"][0]).abs().max() > 1e-3  # it did learn
 
 
+def test_compiled_chunks_keep_the_beta0_identity(monkeypatch):
+    """``compile=true`` runs both populations through run_online's compiled chunks (here with
+    ``torch.compile`` replaced by the identity, so the chunk path runs eagerly in the default
+    suite): the β = 0 NTD / λ = 0 AC identity above holds on that path too, per-learner β and
+    λ (two settings per population) included."""
+    import torchrl_nsg._compiled as compiled
+
+    monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
+    monkeypatch.setattr(compiled, "_CACHE", {})
+    monkeypatch.setattr(compiled, "_COMPILE_SECONDS", {})
+    cfg = Fig33Config(n_runs=3, progress=False, plot=False, compile=True)
+    grid = record_grid(150, 10)
+    ntd = _setting(cfg, "ntd", [0.0, 0.0], [0.3, 0.3], grid)
+    ac = _setting(cfg, "ac", [0.0, 0.0], [0.03, 0.03], grid)
+    assert {k[2] for k in compiled._CACHE} == {"NTDLoss", "KimuraACLoss"}  # the chunk path ran
+    torch.testing.assert_close(ntd["theta"], ac["theta"], atol=1e-12, rtol=0)
+    assert (ntd["theta"][-1] - ntd["theta"][0]).abs().max() > 1e-3
+    eager = _setting(Fig33Config(n_runs=3, progress=False, plot=False), "ntd", 0.0, 0.3, grid)
+    assert not torch.equal(ntd["theta"][:, :3], eager["theta"])  # its own draws, not eager's
+
+
 def test_settings_share_one_population():
     """Two β settings in one population: each learner gets its setting's α_θ (a tiny α_θ
     keeps θ0 to 1e-9 while the other setting's learners move)."""
@@ -92,6 +113,7 @@ def test_run_outputs(tmp_path):
         ({"betas": [1.0, 0.9]}, "ntd_alpha_theta"),
         ({"ac_alpha_theta": [0.03, 0.015, 0.005, 0.004, -1.0]}, r"ac_alpha_theta\[4\]"),
         ({"gamma": 1.0}, "gamma"),
+        ({"compile": "yes"}, "compile"),
     ],
 )
 def test_bad_config(kwargs, field):

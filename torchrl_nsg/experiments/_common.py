@@ -112,6 +112,7 @@ def train_population(
     max_abs_theta: float | None = 1e3,
     pre_steps: int = 0,
     on_step: Callable | None = None,
+    compile: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Per-step training (θ := θ + α_θ·direction after every transition, ``alpha_theta`` one
     number or one per learner ``[*pop]``) through :func:`~torchrl_nsg.training.run_online`,
@@ -120,7 +121,9 @@ def train_population(
     ``pre_steps`` > 0 first runs that many transitions with α = 0 (a pre-learning period: the
     estimators' statistics fill up, θ stays; ch. 4.4.2), the chains continuing into the run
     proper, whose steps (and ``grid``) count from its end. ``on_step`` is run_online's (called
-    after each update of the run proper).
+    after each update of the run proper); ``compile`` runs the run proper as run_online's
+    compiled chunks (not with ``on_step``; the numbers are a compiled run's, not the eager
+    run's, see :func:`~torchrl_nsg.training.run_online`).
 
     Returns ``step [K]``, ``average_reward [K, *pop]``, ``theta [K, *pop, d]``, for each name
     in ``buffers`` that attribute of ``loss`` (e.g. ``"w"``, NTD's ŵ) ``[K, *pop, ...]``, and
@@ -149,6 +152,7 @@ def train_population(
         progress=progress,
         desc=desc,
         on_step=on_step,
+        compile=compile,
     )
     if pre_diverged is not None:
         out["diverged"] = out["diverged"] | pre_diverged

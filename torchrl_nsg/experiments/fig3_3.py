@@ -89,10 +89,14 @@ class Fig33Config:
     ntd_alpha_theta: list[float] = field(default_factory=lambda: list(NTD_ALPHA_THETA.values()))
     lams: list[float] = field(default_factory=lambda: list(AC_ALPHA_THETA))
     ac_alpha_theta: list[float] = field(default_factory=lambda: list(AC_ALPHA_THETA.values()))
+    #: run each population as compiled chunks (``run_online(compile=True)``; module docstring)
+    compile: bool = False
     progress: bool = True
     plot: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.compile, bool):
+            raise ValueError(f"compile: expected a bool, got {self.compile!r}")
         for name in ("steps", "n_runs", "n_records"):
             check_int(name, getattr(self, name), 1)
         check_int("seed", self.seed, 0)
@@ -153,7 +157,9 @@ def _setting(
             policy, gamma=cfg.gamma, lam=per_learner(values), alpha_v=cfg.alpha_v, lam_v=0.0
         )
         desc = f"AC lambda={values}"
-    return train_population(loss, policy, env, mdp, per_learner(alphas), grid, cfg.progress, desc)
+    return train_population(
+        loss, policy, env, mdp, per_learner(alphas), grid, cfg.progress, desc, compile=cfg.compile
+    )
 
 
 def run(cfg: Fig33Config, out_dir: str | Path) -> dict:
