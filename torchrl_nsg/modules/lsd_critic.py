@@ -109,6 +109,16 @@ happen at fixed step counts, so feeding T steps at once or T single steps gives 
 switches (re-solve at every read, the reference the bench ``bench/bench_lsd_update.py`` compares
 with).
 
+*Known limitation: forgetting and the visited span.* With β < 1 a direction of V that the chain
+stops visiting keeps decaying (its weight in G falls as β^t) but stays in V, so after about
+``ln(switch_rcond)/ln β`` steps without a visit (≈ 1800 at β = .99) G restricted to V fails the
+condition test and the learner stays in accumulate-and-solve, paying a ``pinv`` per read. On
+``random_mdp(20)`` with β = .99 (100 learners, LSLSD-PG:b*'s critic) the tracked learners fall
+from 89 to 8 of 100 between steps 500 and 6000 and the step cost doubles. The estimate is right
+(it is the minimum-norm solve); only the cost grows. ``refresh_every = k`` bounds it to one
+``pinv`` per k transitions. Dropping decayed directions from V would need them to be exactly
+orthogonal to the revisited features, which dense features do not give; not done.
+
 Two faces, one recursion: :meth:`LSDCritic.step` consumes one transition of every learner from
 plain tensors (no TensorDict, no validation, buffers updated in place), :meth:`LSDCritic.update`
 validates a ``[*pop, T]`` TensorDict once and runs the same private step body T times, then
