@@ -218,20 +218,18 @@ class GaussianMLPPolicy(ScorePolicy):
         views into ``theta`` (they follow its in-place updates), made again only when ``theta``
         is another tensor or storage (``load_state_dict`` copies in place and keeps them)."""
         theta = self.theta
-        H = self.max_hidden
         if theta.requires_grad and torch.is_grad_enabled():  # a graph to θ: fresh views
-            W1, W2 = self._split(theta)
-            W2h = W2[..., :H]
-            return W1.mT, W2h.mT, W2h, W2[..., H].unsqueeze(-2)
+            return self._make_views(theta)
         key = (theta.data_ptr(), theta.shape, theta.dtype, theta.device)
-        return self._memo("_views_of", theta, key, self._detached_views)
+        return self._memo("_views_of", theta, key, lambda: self._make_views(theta.detach()))
 
-    def _detached_views(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _make_views(
+        self, theta: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         H = self.max_hidden
-        with torch.no_grad():
-            W1, W2 = self._split(self.theta)
-            W2h = W2[..., :H]
-            return W1.mT, W2h.mT, W2h, W2[..., H].unsqueeze(-2)
+        W1, W2 = self._split(theta)
+        W2h = W2[..., :H]
+        return W1.mT, W2h.mT, W2h, W2[..., H].unsqueeze(-2)
 
     def _memo(self, slot: str, owner: object, key: tuple, make: Callable[[], Any]) -> Any:
         """``make()``, kept in ``slot`` until ``owner`` (``is``) or ``key`` (``==``) changes:
