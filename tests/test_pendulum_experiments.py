@@ -233,7 +233,9 @@ def test_figure_split_across_jobs_shares_checkpoints(tmp_path, monkeypatch):
         raise AssertionError("a finished population was trained again")
 
     monkeypatch.setattr("torchrl_nsg.experiments.swing_up.run_online", no_training)
+    written = {p.name: p.stat().st_mtime_ns for p in Path(ck).iterdir()}
     split = run(tiny(algos=algos, tail=2, checkpoint_dir=ck), tmp_path / "all")
+    assert {p.name: p.stat().st_mtime_ns for p in Path(ck).iterdir()} == written  # only read
     for name, s in whole["settings"].items():
         for k in ("final_average_reward", "final_rotations", "diverged", "final_hold_fraction"):
             assert split["settings"][name][k] == pytest.approx(s[k], rel=1e-12, abs=1e-12)

@@ -507,12 +507,14 @@ def train_setting(
             bar.set_postfix(R=f"{r:.3f}", live=live)
         if cfg.checkpoint_every and (episode + 1) % cfg.checkpoint_every == 0:
             save(episode + 1)
-    save(cfg.episodes)
+    if start < cfg.episodes:  # a finished population that was only read is not rewritten
+        save(cfg.episodes)
+        trained_s += time.perf_counter() - t0
     if bar is not None:
         bar.close()
     out = {k: torch.stack(v) for k, v in rec.items()}
     out["diverged_at"] = diverged_at
-    out["train_seconds"] = torch.tensor(trained_s + time.perf_counter() - t0)
+    out["train_seconds"] = torch.tensor(trained_s)
     return out
 
 
