@@ -4,16 +4,20 @@ layer 5, and issue 10 item 3).
 One chunk is K consecutive steps of :func:`torchrl_nsg.training.run_online`'s eager loop —
 ``policy.sample_with_score`` → ``env.step_tensors`` → ``loss.step`` → ``loss.end_slice`` →
 ``loss.direction`` → θ := θ + α·direction for the learners whose direction is finite (the others
-take no step and are flagged ``diverged``) — traced by dynamo as one graph and compiled by
-inductor (C++ on CPU). The body below calls the very methods the eager loop calls, so each
-recursion is still written once (in its loss); nothing of the algorithm is restated here.
+take no step and are flagged ``diverged``) → the runner's ``step_hook``, if any — traced by
+dynamo as one graph and compiled by inductor (C++ on CPU). The body below calls the very methods
+the eager loop calls, so each recursion is still written once (in its loss); nothing of the
+algorithm is restated here.
 
 **Random numbers.** A graph cannot hold a ``torch.Generator`` draw per step without a graph
-break, so a chunk's uniforms are drawn up front, one ``torch.rand`` per chunk for the policy
-(``[K, *chains]`` from the runner's ``generator``, or torch's global RNG) and one for the env
-(:meth:`~torchrl_nsg.envs.FiniteMDPEnv.step_uniforms`, from the env's generator), and fed to
-``sample_with_score(..., uniform=u[k])`` and ``step_tensors(a, uniform=u[k])``, which use them
-in the inverse-CDF draws they would otherwise make themselves. The compiled path therefore does
+break, so a chunk's random numbers are drawn up front, one draw per chunk for the policy
+(:meth:`~torchrl_nsg.modules.ScorePolicy.chunk_draws`: uniforms ``[K, *chains]`` for the
+finite policies' inverse-CDF draws, standard normals for
+:class:`~torchrl_nsg.modules.GaussianMLPPolicy`; from the runner's ``generator``, or torch's
+global RNG) and one for the env (:meth:`~torchrl_nsg.envs.FiniteMDPEnv.step_uniforms`, from the
+env's generator; ``None`` for the pendulum, whose dynamics draw nothing), and fed row by row as
+the third argument of ``sample_with_score`` and to ``step_tensors(a, uniform=u[k])``, which use
+them where they would otherwise draw themselves. The compiled path therefore does
 not reproduce the eager path's bits: it is the same process with other (equally distributed,
 independent) uniforms. Given the same uniforms it gives the eager loop's numbers to rounding
 (tests/test_compiled.py). A checkpointed and resumed compiled run equals the uninterrupted one:
@@ -25,27 +29,36 @@ a stretch shorter than K (up to the next record or checkpoint step, or the end) 
 steps of a second, one-step graph, so at most two graphs are built per setting. Compiled
 functions are cached for the process per key: the types of env, policy and loss, the chain and
 observation shapes, dtype, device, K, and the plain (non-tensor) settings of env, policy, loss
-and its submodules (e.g. NTD's estimator, γ, ι; per-learner tensors are graph inputs, not part of
-the key). Each key gets its own copy of the traced function's code object, so dynamo's
-recompile limit (8 per code object) applies per key, and new env/policy/loss objects of one key
-reuse its graphs (no recompilation). A key whose loss does not trace into one graph (a graph
-break, e.g. a ``bool(tensor)`` in its ``step``) runs eagerly with a warning, once per key.
-Building a graph is the first call of a key: on CPU, seconds for the one-step graph and
-minutes for the 16-step one when inductor's on-disk cache is cold (≈4 min measured on a busy
-2-core machine; ≈10 s in a later process with the cache warm). bench/bench_step.py
-``--compile`` reports it apart from the per-step times.
+and its submodules and of an ``nn.Module`` step hook (e.g. NTD's estimator, γ, ι; per-learner
+tensors are graph inputs, not part of the key; a module lists memo attributes that are not
+settings in ``_not_graph_settings``). Each key gets its own copy of the traced function's code
+object, so dynamo's recompile limit (8 per code object) applies per key, and new
+env/policy/loss objects of one key reuse its graphs (no recompilation). A key whose loss does
+not trace into one graph (a graph break, e.g. a ``bool(tensor)`` in its ``step``) runs eagerly
+with a warning, once per key. Building a graph is the first call of a key: on CPU, seconds for
+the one-step graph and minutes for the 16-step one when inductor's on-disk cache is cold (≈4 min
+measured on a busy 2-core machine; ≈10 s in a later process with the cache warm).
+bench/bench_step.py ``--compile`` reports it apart from the per-step times.
 
 **Losses that compile** (one graph, no break; ``torch._dynamo.explain`` over two steps): every
 :class:`~torchrl_nsg.objectives.NTDLoss` setting — ``"gradient"`` (with ι, per-learner
 hyper-parameters, ``normalize_step``) and ``"least_squares"`` —, with the TD(λ) or the LSTD(λ)
-critic (either ``solve``), and :class:`~torchrl_nsg.objectives.ExtendedNTDLoss`. (The
+critic (either ``solve``), and :class:`~torchrl_nsg.objectives.ExtendedNTDLoss`; on the
+pendulum (:class:`~torchrl_nsg.modules.GaussianMLPPolicy`, the RBF TD(λ) critic, the figures'
+step hook) NTD, extended NTD (both b₂ readings) and :class:`~torchrl_nsg.objectives.KimuraACLoss`.
+Traced code skips its memo caches and host-read shortcuts under
+``torch.compiler.is_compiling()`` (each shortcut there only skips work that changes nothing, e.g.
+multiplying traces by an all-ones mask). (The
 per-slice solves of NTD's least squares and of LSTD skip themselves before any step with an
 ``int(steps)`` host read; in a compiled chunk they run after a step, so the read is skipped
 under ``torch.compiler.is_compiling()``.)
 
 **Requirements.** An env with ``step_uniforms(k)`` and ``step_tensors(action, uniform=...)``
-whose task is continuing (``done is None``, e.g. :class:`~torchrl_nsg.envs.FiniteMDPEnv`) and a
-policy whose ``sample_with_score`` takes ``uniform`` (the finite policies). Inside a chunk the
+whose task is continuing (``done is None``, e.g. :class:`~torchrl_nsg.envs.FiniteMDPEnv`), or
+episodic with runs that end where the episodes do (:class:`~torchrl_nsg.envs.PendulumSwingUpEnv`
+in the pendulum figures: one run per episode; a chain done before the run's last step is
+refused after its chunk), and a policy whose ``sample_with_score`` takes the chunk's draws as its
+third argument (the finite policies, the Gaussian MLP policy). Inside a chunk the
 env's per-step action check (``validate=True``, a host sync) is skipped: the actions are the
 policy's own inverse-CDF draws, in range by construction.
 """
@@ -75,24 +88,39 @@ _INDUCTOR_OPTIONS = {"cpp.enable_floating_point_contract_flag": "fast"}
 _PLAIN = (bool, int, float, str, type(None), torch.dtype, torch.device, torch.Size)
 
 
-def _steps(env, policy, loss, theta, alpha, diverged, obs, u_pol, u_env):
-    """``u_pol.shape[0]`` steps of run_online's eager loop with the given uniforms
-    ``u_pol``, ``u_env [K, *chains]``; θ, α ``[*pop, 1...]``, ``diverged [*pop]`` and the
-    modules' buffers in place; returns the last next-observation."""
+def _steps(env, policy, loss, hook, theta, alpha, diverged, obs, u_pol, u_env):
+    """``u_pol.shape[0]`` steps of run_online's eager loop with the given draws ``u_pol
+    [K, *chains]`` (the policy's, :meth:`~torchrl_nsg.modules.ScorePolicy.chunk_draws`) and
+    ``u_env [K, *chains]`` (``None``: deterministic dynamics); θ, α ``[*pop, 1...]``,
+    ``diverged [*pop]`` and the modules' buffers in place. Returns the last next-observation,
+    the last step's ``done`` (``None`` for a continuing task) and whether some chain was done
+    before the last step (a 0-d bool, ``None`` likewise)."""
+    early = None
+    done = None
     for k in range(u_pol.shape[0]):
-        a, psi = policy.sample_with_score(obs, None, u_pol[k])
-        nobs, r, done, term = env.step_tensors(a, u_env[k])
         if done is not None:
-            raise ValueError("env: compiled chunks need a continuing task (done is None)")
-        loss.step(Transition(obs, a, r, nobs, psi, done, term))
+            early = done.any() if early is None else early | done.any()
+        a, psi = policy.sample_with_score(obs, None, u_pol[k])
+        if u_env is None:
+            nobs, r, done, term = env.step_tensors(a)
+        else:
+            nobs, r, done, term = env.step_tensors(a, u_env[k])
+        tr = Transition(obs, a, r, nobs, psi, done, term)
+        loss.step(tr)
         loss.end_slice()
         w = loss.direction()
         ok = torch.isfinite(w).all(-1, keepdim=True)
         alpha.mul_(ok)  # a learner whose direction was not finite stops for good (as eager)
         theta.addcmul_(alpha, torch.where(ok, w, 0.0))
         diverged |= ~ok.squeeze(-1)
+        if hook is not None:
+            stop = hook(tr)
+            if stop is not None:
+                alpha.mul_(~stop.reshape(alpha.shape))
         obs = nobs
-    return obs
+    if done is not None and early is None:
+        early = torch.zeros((), dtype=torch.bool, device=done.device)
+    return obs, done, early
 
 
 def _settings(*objects: torch.nn.Module) -> tuple:
@@ -102,8 +130,9 @@ def _settings(*objects: torch.nn.Module) -> tuple:
     for top in objects:
         for name, m in top.named_modules():
             items = []
+            skip = getattr(type(m), "_not_graph_settings", ())  # e.g. a checked-shape memo
             for k, v in vars(m).items():
-                if k.startswith("_is_") or k in ("is_closed", "training"):
+                if k.startswith("_is_") or k in ("is_closed", "training") or k in skip:
                     continue
                 if isinstance(v, _PLAIN) or (
                     isinstance(v, tuple) and all(isinstance(x, _PLAIN) for x in v)
@@ -164,17 +193,22 @@ def compiled_chunks(
     chunk: int,
     stop: Callable[[int], bool],
     bar=None,
-) -> Iterator[tuple[int, torch.Tensor]]:
-    """Run steps ``start … steps − 1`` in compiled chunks; yields ``(t, observation)`` at
-    ``t = start``, at every ``t`` with ``stop(t)`` (a record or checkpoint step: the chunk ends
-    there) and at ``t = steps``, with the steps before ``t`` done.
+    hook: Callable[[Transition], torch.Tensor | None] | None = None,
+) -> Iterator[tuple[int, torch.Tensor, torch.Tensor | None]]:
+    """Run steps ``start … steps − 1`` in compiled chunks; yields ``(t, observation, done)``
+    at ``t = start``, at every ``t`` with ``stop(t)`` (a record or checkpoint step: the chunk
+    ends there) and at ``t = steps``, with the steps before ``t`` done; ``done`` is the last
+    step's (``None`` before any step and for a continuing task).
 
     ``alpha [*pop, 1...]`` and ``diverged [*pop]`` are the runner's, updated in place (a record
     step may zero a learner's α between chunks); ``obs`` is the current observation
-    ``[*chains, *obs_shape]``.
+    ``[*chains, *obs_shape]``; ``hook`` is run_online's ``step_hook``, traced into the graph.
+    An env that reports ``done`` (an episodic task) is accepted when no chain is done before the
+    run's last step (e.g. the pendulum figures, one run per episode): a chain done earlier
+    raises ValueError after its chunk.
     """
     check_compilable(env)
-    return _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, stop, bar)
+    return _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, stop, bar, hook)
 
 
 def check_compilable(env) -> None:
@@ -186,16 +220,18 @@ def check_compilable(env) -> None:
         )
 
 
-def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, stop, bar):
+def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, stop, bar, hook):
     policy = loss.actor_network
     theta = policy.theta
     chains = torch.Size(env.batch_size)
     loss.prepare(chains)
-    settings = _settings(env, loss)
+    hooks = () if not isinstance(hook, torch.nn.Module) else (hook,)
+    settings = _settings(env, loss, *hooks)
     base = (
         type(env).__qualname__,
         type(policy).__qualname__,
         type(loss).__qualname__,
+        None if hook is None else getattr(hook, "__qualname__", type(hook).__qualname__),
         chains,
         tuple(obs.shape),
         theta.dtype,
@@ -205,15 +241,13 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
     name = type(loss).__name__
     graphs = {}  # chunk length -> its graph, resolved once per run (the key's hash is not free)
     validate = getattr(env, "validate", False)
-    yield start, obs
+    yield start, obs, None
     t = start
     while t < steps:
         n = 1
         while n < chunk and t + n < steps and not stop(t + n):
             n += 1
-        u_pol = torch.rand(
-            (n, *chains), dtype=theta.dtype, device=theta.device, generator=generator
-        )
+        u_pol = policy.chunk_draws(n, chains, generator)
         u_env = env.step_uniforms(n)
         length = chunk if n == chunk else 1
         graph = graphs.get(length)
@@ -223,19 +257,33 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
             env.validate = False  # the policy's draws are in range (module docstring)
         try:
             if n == chunk:
-                obs = graph(env, policy, loss, theta, alpha, diverged, obs, u_pol, u_env)
+                obs, done, early = graph(
+                    env, policy, loss, hook, theta, alpha, diverged, obs, u_pol, u_env
+                )
             else:
+                early = None
                 for k in range(n):
-                    args = (env, policy, loss, theta, alpha, diverged, obs)
-                    obs = graph(*args, u_pol[k : k + 1], u_env[k : k + 1])
+                    if k and done is not None:
+                        early = done.any() if early is None else early | done.any()
+                    args = (env, policy, loss, hook, theta, alpha, diverged, obs)
+                    ue = None if u_env is None else u_env[k : k + 1]
+                    obs, done, _ = graph(*args, u_pol[k : k + 1], ue)
         finally:
             if validate:
                 env.validate = True
         t += n
+        if done is not None and (
+            (early is not None and bool(early)) or (t < steps and bool(done.any()))
+        ):
+            raise ValueError(
+                f"env: an episode ended before step {t} of a compiled run of {steps} steps; "
+                "compiled chunks need a continuing task or a run that ends where its episodes "
+                "do (steps = the episode's length)"
+            )
         if bar is not None:
             bar.update(n)
         if t == steps or stop(t):
-            yield t, obs
+            yield t, obs, done
 
 
 def compile_times() -> dict[tuple, float]:

@@ -291,6 +291,7 @@ def run_online(
     progress: bool | tqdm = False,
     desc: str | None = None,
     on_step: Callable[[int, Transition], torch.Tensor | None] | None = None,
+    step_hook: Callable[[Transition], torch.Tensor | None] | None = None,
     compile: bool = False,
     chunk: int = 16,
     num_threads: int | None = 1,
@@ -322,7 +323,13 @@ def run_online(
         on_step: optional ``fn(t, transition)`` called after step t's update (per-step
             bookkeeping of an experiment, e.g. Algorithm 3's hidden-unit criterion); it may
             return a bool ``[*pop]`` mask of learners to stop for good (e.g. θ past a limit),
-            or raise :class:`StopRun` to end the whole run after step t.
+            or raise :class:`StopRun` to end the whole run after step t. Eager only.
+        step_hook: optional ``fn(transition)`` called after each step's update (before
+            ``on_step``), in the eager loop and traced into compiled chunks alike: per-step
+            bookkeeping written as tensor ops only (no host reads, no branching on tensor
+            values; e.g. the pendulum figures' reward sums and divergence checks); it may
+            return a bool ``[*pop]`` mask of learners to stop for good. An ``nn.Module`` hook
+            keys the compiled graphs by its plain settings, as the loss does.
 
         num_threads: torch's intra-op threads during the run, restored after (default 1: a
             step is a few dozen small ops, where more threads only add synchronization — on
@@ -333,11 +340,14 @@ def run_online(
             chunk's uniforms drawn up front (one ``torch.rand`` for the policy's from
             ``generator``, one from the env's generator); a chunk ends at every record and
             checkpoint step. Same process, other random bits than the eager default: a
-            compiled run does not reproduce an eager run's numbers (given the same uniforms it
+            compiled run does not reproduce an eager run's numbers (given the same draws it
             does, to rounding). Needs an env with ``step_uniforms`` (a continuing
-            :class:`~torchrl_nsg.envs.FiniteMDPEnv`); the first call of a setting compiles
-            (minutes for K = 16 with inductor's on-disk cache cold, seconds with it warm); a
-            loss that does not trace into one graph runs eagerly with a warning.
+            :class:`~torchrl_nsg.envs.FiniteMDPEnv`, or an episodic env such as
+            :class:`~torchrl_nsg.envs.PendulumSwingUpEnv` when the run ends where its episodes
+            do) and no ``on_step`` (``step_hook`` runs in the graph); the first call of a
+            setting compiles (minutes for K = 16 with inductor's on-disk cache cold, seconds
+            with it warm); a loss that does not trace into one graph runs eagerly with a
+            warning.
 
     Episodes: where ``step_tensors`` reports ``done``, those chains are reset
     (``reset_tensors(done)``) before the next step; a reset due after the last step of a call
@@ -375,7 +385,8 @@ def run_online(
                 max_abs_theta=max_abs_theta, checkpoint_path=checkpoint_path,
                 checkpoint_every=checkpoint_every, config=config, resume=resume, logger=logger,
                 log_every=log_every, log_prefix=log_prefix, progress=progress, desc=desc,
-                on_step=on_step, compile=compile, chunk=chunk, num_threads=None,
+                on_step=on_step, step_hook=step_hook, compile=compile, chunk=chunk,
+                num_threads=None,
             )  # fmt: skip
         finally:
             torch.set_num_threads(before)
@@ -395,7 +406,12 @@ def run_online(
 
         check_compilable(env)
         if on_step is not None:
-            raise ValueError("on_step: a per-step hook cannot run inside compiled chunks")
+            raise ValueError(
+                "on_step: a per-step hook cannot run inside compiled chunks (a step_hook of "
+                "tensor ops can)"
+            )
+    if step_hook is not None and not callable(step_hook):
+        raise ValueError(f"step_hook: expected a callable or None, got {type(step_hook).__name__}")
     if not isinstance(loss, StreamingLoss):
         raise ValueError(f"loss: expected a StreamingLoss, got {type(loss).__name__}")
     for name in ("reset_tensors", "step_tensors"):
@@ -496,11 +512,13 @@ def run_online(
             light = not record and max_abs_theta is None
             chunks = compiled_chunks(
                 env, loss, alpha, diverged, obs, start, steps, generator, chunk,
-                lambda t: saved(t) or (recorded(t) and not light), bar,
+                lambda t: saved(t) or (recorded(t) and not light), bar, step_hook,
             )  # fmt: skip
             noted = start
-            for t, now in chunks:
+            for t, now, done in chunks:
                 obs = now  # the observation a checkpoint saves
+                if t == steps and done is not None and bool(done.any()):
+                    pending_reset = done  # the next call (or a resumed run) starts with it
                 if light:
                     rec_steps.extend(s for s in range(noted, t) if recorded(s))
                     noted = t
@@ -533,6 +551,8 @@ def run_online(
                 theta.addcmul_(alpha, torch.where(ok, w, 0.0))
             else:  # e.g. an ActorScorePolicy: the direction goes to the actor's own parameters
                 apply(torch.where(ok, w, 0.0), alpha.reshape(policy.population_shape))
+            if step_hook is not None and (stop := step_hook(tr)) is not None:
+                alpha.mul_(~stop.reshape(alpha.shape))
             if on_step is not None:
                 try:
                     stop = on_step(t, tr)

@@ -554,6 +554,13 @@ class PendulumSwingUpEnv(EnvBase):
         obs, reward, done = self._advance(u)
         return obs, reward.squeeze(-1), done.squeeze(-1), None
 
+    def step_uniforms(self, k: int) -> None:
+        """``None``: a step draws nothing (the dynamics are deterministic; the env's generator
+        is used by resets only). The hook by which compiled chunks
+        (:func:`torchrl_nsg.training.run_online` with ``compile=True``) draw an env's random
+        numbers up front; ``k`` is unused."""
+        del k
+
     _RUN_STATE = ("_x", "_v", "_k", "_rot", "_steps")
 
     def get_run_state(self) -> dict[str, torch.Tensor | None]:

@@ -109,6 +109,9 @@ class GaussianMLPPolicy(ScorePolicy):
         (torch.Size([4, 3]), torch.Size([4]))
     """
 
+    #: memo of the last checked observation shape: not a setting of a compiled graph's key
+    _not_graph_settings = ("_checked_shape",)
+
     def __init__(
         self,
         n_inputs: int = 3,
@@ -234,7 +237,10 @@ class GaussianMLPPolicy(ScorePolicy):
     def _memo(self, slot: str, owner: object, key: tuple, make: Callable[[], Any]) -> Any:
         """``make()``, kept in ``slot`` until ``owner`` (``is``) or ``key`` (``==``) changes:
         the per-step caches of the views, mask and ones column (outside ``nn.Module``'s
-        attributes, so that they are neither state nor submodules)."""
+        attributes, so that they are neither state nor submodules). Inside a traced graph
+        (run_online's compiled chunks) nothing is cached: ``make()`` is traced."""
+        if torch.compiler.is_compiling():
+            return make()
         cached = self.__dict__.get(slot)
         if cached is None or cached[0] is not owner or cached[1] != key:
             cached = (owner, key, make())
@@ -253,6 +259,8 @@ class GaussianMLPPolicy(ScorePolicy):
         n = self.n_active
 
         def make() -> torch.Tensor | None:
+            if torch.compiler.is_compiling():  # no host read in a graph: always the mask
+                return self.hidden_mask.to(dtype).unsqueeze(-2)
             full = bool((n >= self.max_hidden).all())
             return None if full else self.hidden_mask.to(dtype).unsqueeze(-2)
 
@@ -387,12 +395,26 @@ class GaussianMLPPolicy(ScorePolicy):
         c_z = (e * e - 1) / sigma * ((self.sigma_max - self.sigma_min) * s * (1 - s))
         return self._grad(net, torch.stack([e / sigma, c_z], -1))
 
-    def _draw(self, net: dict, generator: torch.Generator | None) -> torch.Tensor:
+    def _draw(
+        self, net: dict, generator: torch.Generator | None, noise: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """u = µ + σ ε ``[*pop, R]``, ε ~ N(0, 1) drawn ``[*batch]`` as :meth:`forward` does
-        (same numbers in the same order from the same RNG state)."""
+        (same numbers in the same order from the same RNG state), or ε = ``noise [*batch]``."""
         mu = net["mu"]
-        eps = torch.randn(net["batch"], dtype=mu.dtype, device=mu.device, generator=generator)
+        eps = noise
+        if eps is None:
+            eps = torch.randn(net["batch"], dtype=mu.dtype, device=mu.device, generator=generator)
         return mu + net["sigma"] * eps.reshape(mu.shape)
+
+    def chunk_draws(
+        self, n: int, chains: torch.Size, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Standard normals ε ``[n, *chains]`` (θ's dtype) from ``generator`` (``None``: torch's
+        global RNG): the noise of ``n`` steps drawn up front for compiled chunks (row k is
+        :meth:`sample_with_score`'s ``noise``). One draw of ``n`` rows does not give the
+        numbers of ``n`` per-step draws (torch fills normals in blocks of 16)."""
+        t = self.theta
+        return torch.randn((n, *chains), dtype=t.dtype, device=t.device, generator=generator)
 
     def sample(
         self, observation: torch.Tensor, generator: torch.Generator | None = None
@@ -405,12 +427,17 @@ class GaussianMLPPolicy(ScorePolicy):
         return self._unflatten(net, self._draw(net, generator)).unsqueeze(-1)
 
     def sample_with_score(
-        self, observation: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        observation: torch.Tensor,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(action [*batch, 1], ψ [*batch, d])``: :meth:`sample` and :meth:`score` of that
-        action from one network pass (the same numbers as the two calls)."""
+        action from one network pass (the same numbers as the two calls). With ``noise``
+        (standard normals ``[*batch]``, e.g. a row of :meth:`chunk_draws`) the action is
+        µ + σ·noise and nothing is drawn."""
         net = self._net(observation)
-        u = self._draw(net, generator)
+        u = self._draw(net, generator, noise)
         psi = self._score(net, u)
         return self._unflatten(net, u).unsqueeze(-1), self._unflatten(net, psi, 1)
 

@@ -131,6 +131,9 @@ class NormalizedRBF(nn.Module):
         """The grid's axes ``(c_x [n_x], c_v [n_v])``: views into ``centers``, made again only
         when ``centers`` is replaced or modified (``.to()``, ``load_state_dict``)."""
         c = self.centers
+        if torch.compiler.is_compiling():  # traced: no cache (its checks read the host)
+            grid = c.reshape(*self.grid, 2)
+            return grid[:, 0, 0], grid[0, :, 1]
         cached = self.__dict__["_axes_of"]
         if cached is None or cached[0] is not c or cached[1] != c._version:
             grid = c.reshape(*self.grid, 2)

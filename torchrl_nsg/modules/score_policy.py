@@ -89,6 +89,18 @@ class ScorePolicy(TensorDictModuleBase):
         action = self.sample(observation, generator)
         return action, self.score(observation, action)
 
+    def chunk_draws(
+        self, n: int, chains: torch.Size, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """The random numbers of ``n`` steps of ``chains`` drawn up front, for the compiled
+        chunks of :func:`torchrl_nsg.training.run_online` (``compile=True``), which pass row k
+        as the third argument of :meth:`sample_with_score`. Default: uniforms ``[n, *chains]``
+        in [0, 1) from ``generator`` (``None``: torch's global RNG), the inverse-CDF draws of the
+        finite policies; a policy that samples otherwise overrides it (e.g.
+        :class:`~torchrl_nsg.modules.GaussianMLPPolicy`: standard normals)."""
+        t = self.theta
+        return torch.rand((n, *chains), dtype=t.dtype, device=t.device, generator=generator)
+
     def loss_actor(self, direction: torch.Tensor) -> torch.Tensor:
         """−Σ θ·direction with ``direction [*population, d]`` detached: its gradient is
         −direction, so ``torch.optim.SGD(policy.parameters(), lr=α)`` performs

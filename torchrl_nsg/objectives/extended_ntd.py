@@ -311,7 +311,7 @@ class ExtendedNTDLoss(NTDLoss):
 
     def _reset_chains(self, mask: torch.Tensor) -> None:
         super()._reset_chains(mask)
-        if bool(mask.any()):
+        if torch.compiler.is_compiling() or bool(mask.any()):
             self.z_b.mul_((~mask).unsqueeze(-1).to(self.z_b.dtype))
 
     def _outputs(self, step_outputs: list, updated: bool) -> dict:

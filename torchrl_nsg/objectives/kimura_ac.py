@@ -240,7 +240,8 @@ class KimuraACLoss(StreamingLoss):
         b["direction_sum"].add_(g)
         b["direction_count"].add_(1.0)
         done = transition.done
-        if done is not None and bool(done.any()):
+        # traced (compiled chunks) without the host read: multiplying by 1 changes nothing
+        if done is not None and (torch.compiler.is_compiling() or bool(done.any())):
             z.mul_((~done).unsqueeze(-1).to(z.dtype))
             self._critic.reset_traces(done)
         b["steps"].add_(1)

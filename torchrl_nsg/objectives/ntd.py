@@ -279,8 +279,9 @@ class NTDLoss(StreamingLoss):
         return self.w
 
     def _reset_chains(self, mask: torch.Tensor) -> None:
-        """Zero the traces of the chains ``mask [*pop, *rest]`` whose episode ended."""
-        if bool(mask.any()):
+        """Zero the traces of the chains ``mask [*pop, *rest]`` whose episode ended (traced
+        into compiled chunks without the host read: multiplying by 1 changes nothing)."""
+        if torch.compiler.is_compiling() or bool(mask.any()):
             self.z_w.mul_((~mask).unsqueeze(-1).to(self.z_w.dtype))
             self.value_critic.reset_traces(mask)
 
