@@ -24,7 +24,10 @@ REF ("before"), timed interleaved in one run:
   divergence checks, ``step_mdp``): issue 10's "today";
 * ``driver`` — the figure driver itself, ``swing_up.train_setting`` for one episode of
   ``--steps`` steps (``run_online`` + its per-step hook), the env eager;
-* ``driver compiled`` — the same with the env's RK4 kernel compiled (``env.compile()``).
+* ``driver compiled`` — the same with the env's RK4 kernel compiled (``env.compile()``);
+* ``driver chunks`` — the driver with ``compile=True``: each episode as run_online's compiled
+  chunks (policy, env, NTD, θ update and the step hook in one inductor graph per 8 steps;
+  compile time reported apart); a revision without the option shows "—".
 
 The acceptance ratio (issue 10: ≥ 5× the episodes per second of today) is the driver's
 episodes/s over the "before" TorchRL-face loop's. Part 2 times the workers' CPU time by default
@@ -210,7 +213,7 @@ def loop_torchrl_face(state, steps: int) -> None:
         td = step_mdp(td, keep_other=True)
 
 
-def driver_loop(compile_env: bool) -> Callable:
+def driver_loop(compile_env: bool, chunks: bool = False) -> Callable:
     """The figure driver itself: ``train_setting`` for one episode of ``steps`` control steps
     after the warm-up (policy updates on), with the env's RK4 kernel eager or compiled. The
     compiled env is switched on after ``_build`` (``env.compile()``) so that the same loop
@@ -220,8 +223,9 @@ def driver_loop(compile_env: bool) -> Callable:
         from torchrl_nsg.experiments import swing_up
 
         runs = state
+        extra = {"compile": True} if chunks else {}
         cfg, algo, _ = build_fig37_ntd(
-            runs, episodes=1, warmup_episodes=0, episode_seconds=0.02 * steps, plot=False
+            runs, episodes=1, warmup_episodes=0, episode_seconds=0.02 * steps, plot=False, **extra
         )
         if compile_env:
             build = swing_up._build
@@ -242,7 +246,8 @@ def driver_loop(compile_env: bool) -> Callable:
     return loop
 
 
-LEARNER_LOOPS = ("TorchRL face", "driver", "driver compiled")
+LEARNER_LOOPS = ("TorchRL face", "driver", "driver compiled", "driver chunks")
+COMPILED_LOOPS = ("driver compiled", "driver chunks")
 
 
 def worker(args) -> None:
@@ -251,26 +256,31 @@ def worker(args) -> None:
     import sys
 
     import torchrl_nsg
+    from torchrl_nsg.experiments.swing_up import PendulumConfig
 
     R = args.learners
     loops = {
         "TorchRL face": (loop_torchrl_face, lambda: build_fig37_ntd(R)),
         "driver": (driver_loop(False), lambda: R),
         "driver compiled": (driver_loop(True), lambda: R),
+        "driver chunks": (driver_loop(False, chunks=True), lambda: R),
     }
+    if "compile" not in PendulumConfig.__dataclass_fields__:  # a revision before the option
+        loops.pop("driver chunks")
     states = {}
-    compile_s = None
+    compile_s = {}
     for name, (fn, make_state) in loops.items():
-        if name == "driver compiled" and args.no_compile:
+        if name in COMPILED_LOOPS and args.no_compile:
             continue
         states[name] = make_state()
         t0 = time.perf_counter()
         # warm-up at the timed length (the env's parameters, hence its compiled kernel, depend
         # on the episode length; the compiled env's first call compiles it)
         fn(states[name], args.steps)
-        if name == "driver compiled":
-            compile_s = time.perf_counter() - t0
-    print(json.dumps({"ready": torchrl_nsg.__file__, "compile_s": compile_s}), flush=True)
+        if name in COMPILED_LOOPS:
+            compile_s[name] = time.perf_counter() - t0
+    ready = {"ready": torchrl_nsg.__file__, "compile_s": compile_s, "loops": list(states)}
+    print(json.dumps(ready), flush=True)
     for line in sys.stdin:
         name, steps = line.rsplit(" ", 1)
         t0, c0 = time.perf_counter(), time.process_time()
@@ -310,14 +320,16 @@ def learner_part(args) -> None:
         )
         info[version] = json.loads(w.stdout.readline())
         workers[version] = w
-    names = [n for n in LEARNER_LOOPS if not (args.no_compile and n == "driver compiled")]
+    names = [n for n in LEARNER_LOOPS if not (args.no_compile and n in COMPILED_LOOPS)]
     # CPU time of the worker process (time.process_time; the loops run on one thread): on a
     # shared machine the wall time also counts the time spent waiting for a core
     clock = "cpu" if args.clock == "cpu" else "seconds"
-    times: dict = {(v, n): [] for v in workers for n in names}
+    times: dict = {(v, n): [] for v in workers for n in names if n in info[v]["loops"]}
     for _ in range(args.repeats):
         for n in names:
             for v, w in workers.items():
+                if (v, n) not in times:
+                    continue
                 w.stdin.write(f"{n} {args.steps}\n")
                 w.stdin.flush()
                 times[(v, n)].append(json.loads(w.stdout.readline())[clock])
@@ -336,7 +348,7 @@ def learner_part(args) -> None:
     )
     for v, i in info.items():
         rev = f" ({args.before})" if v == "before" else " (working tree)"
-        comp = f", env kernel compile {i['compile_s']:.1f} s" if i["compile_s"] else ""
+        comp = "".join(f", {n}: first call {t:.1f} s" for n, t in i["compile_s"].items())
         print(f"  {v}{rev}: {i['ready']}{comp}")
     ref_key = ("before", "TorchRL face") if "before" in workers else ("after", "TorchRL face")
     ref = per[ref_key]
@@ -346,10 +358,11 @@ def learner_part(args) -> None:
     for n in names:
         row = f"{n:<18}"
         for v in workers:
-            t = per[(v, n)]
-            row += f"{t * 1e6:>18.0f}{1 / (1000 * t):>8.3f}"
+            t = per.get((v, n))
+            row += f"{'—':>18}{'—':>8}" if t is None else f"{t * 1e6:>18.0f}{1 / (1000 * t):>8.3f}"
         if "before" in workers:
-            row += f"{per[('before', n)] / per[('after', n)]:>13.2f}x"
+            both = ("before", n) in per and ("after", n) in per
+            row += f"{per[('before', n)] / per[('after', n)]:>13.2f}x" if both else f"{'—':>14}"
         row += f"{ref / per[('after', n)]:>25.2f}x"
         print(row)
     print(

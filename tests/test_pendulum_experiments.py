@@ -5,6 +5,7 @@ grow only under Algorithm 3, and the Hydra entry points refuse bad configs."""
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,15 +13,20 @@ from pathlib import Path
 import pytest
 import torch
 
+import torchrl_nsg._compiled as compiled
+from torchrl_nsg.experiments._common import run_hash
 from torchrl_nsg.experiments.swing_up import (
     ALGOS,
+    CHUNK,
     PendulumAlgoConfig,
     PendulumConfig,
     _build,
     group_settings,
     run,
+    setting_hash,
     train_setting,
 )
+from torchrl_nsg.modules import GaussianMLPPolicy
 
 ROOT = Path(__file__).parents[1]
 
@@ -64,23 +70,40 @@ def test_every_algorithm_learns_something(algo):
     assert torch.equal(policy.theta, theta0)  # building is deterministic in the seed
 
 
-def test_resume_equals_uninterrupted(tmp_path):
+@pytest.fixture
+def eager_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Compiled chunks with ``torch.compile`` replaced by the identity: the chunk path (draws up
+    front, the traced step hook, the 8-step and 1-step stretches) runs eagerly in milliseconds."""
+    monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
+    monkeypatch.setattr(compiled, "_CACHE", {})
+    monkeypatch.setattr(compiled, "_COMPILE_SECONDS", {})
+
+
+@pytest.mark.parametrize("chunks", [False, True])
+def test_resume_equals_uninterrupted(tmp_path, chunks, request):
     """Stop after 2 of 4 episodes, resume from the checkpoint: the records equal those of a
-    straight 4-episode run (checkpoints sit at episode boundaries; tolerance: rounding)."""
+    straight 4-episode run (checkpoints sit at episode boundaries; tolerance: rounding), eager
+    and through compiled chunks (``torch.compile`` as the identity)."""
+    if chunks:
+        request.getfixturevalue("eager_chunks")
     a = PendulumAlgoConfig(algo="extended_ntd", rbf=[3, 3])
     torch.manual_seed(0)
-    straight = train_setting(tiny(), a)
+    straight = train_setting(tiny(compile=chunks), a)
     ckpt = tmp_path / "ck.pt"
     torch.manual_seed(0)
-    train_setting(tiny(episodes=2, checkpoint_every=1), a, ckpt)
+    train_setting(tiny(episodes=2, checkpoint_every=1, compile=chunks), a, ckpt)
     torch.manual_seed(123)  # the resumed run must restore the RNG itself
-    resumed = train_setting(tiny(checkpoint_every=1), a, ckpt)
+    resumed = train_setting(tiny(checkpoint_every=1, compile=chunks), a, ckpt)
     for k in ("reward", "rotations", "alive", "hidden", "criterion", "upright"):
         torch.testing.assert_close(resumed[k], straight[k], rtol=1e-12, atol=1e-12)
 
 
-def test_divergence_is_contained():
-    """Learners whose θ leaves |θ| ≤ theta_limit are stopped and counted; the others go on."""
+@pytest.mark.parametrize("chunks", [False, True])
+def test_divergence_is_contained(chunks, request):
+    """Learners whose θ leaves |θ| ≤ theta_limit are stopped and counted; the others go on
+    (eager, and inside compiled chunks with ``torch.compile`` as the identity)."""
+    if chunks:
+        request.getfixturevalue("eager_chunks")
     a = PendulumAlgoConfig(algo="ntd", rbf=[3, 3], alpha_theta=1e-4)
     base = tiny(runs=6)
     _, policy, *_ = _build(base, [a])
@@ -92,7 +115,7 @@ def test_divergence_is_contained():
     limit = float((s[i] + s[i + 1]) / 2)
     # every step moves each θ entry by at most α_θ‖ŵ‖∞; over 30 steps that stays ≪ the gap
     assert gaps[i] > 0.01
-    cfg = tiny(runs=6, theta_limit=limit)
+    cfg = tiny(runs=6, theta_limit=limit, compile=chunks)
     torch.manual_seed(0)
     res = train_setting(cfg, a)
     expect = peak > limit
@@ -121,6 +144,96 @@ def test_hidden_units_grow_only_with_algorithm_3():
     assert (res["hidden"][-1] > 2).all() and (res["hidden"][-1] <= 6).all()
     assert (res["hidden"][1:] >= res["hidden"][:-1]).all()
     assert torch.isfinite(res["criterion"]).all()
+
+
+@pytest.mark.parametrize("algo", ["ntd", "extended_ntd", "kimura_ac"])
+def test_compiled_chunks_equal_eager_fed_the_same_noise(eager_chunks, monkeypatch, algo):
+    """``compile=True`` with ``torch.compile`` as the identity: the chunks' path (noise drawn
+    up front per stretch, the step hook inside the chunk, an episode of 10 steps = one 8-step
+    chunk and two single steps) gives the eager driver's records when the eager policy is fed
+    the same standard normals, for every record; and it differs from the eager default (other
+    draws). Exact: both paths run the same ops on the same numbers."""
+    drawn: list[torch.Tensor] = []
+    draws = GaussianMLPPolicy.chunk_draws
+
+    def record(self, n, chains, generator=None):
+        out = draws(self, n, chains, generator)
+        drawn.extend(out.unbind(0))
+        return out
+
+    monkeypatch.setattr(GaussianMLPPolicy, "chunk_draws", record)
+    a = PendulumAlgoConfig(algo=algo, rbf=[3, 3], alpha_theta=0.01)
+    torch.manual_seed(0)
+    chunked = train_setting(tiny(compile=True), a)
+    assert len(drawn) == 4 * 10 and CHUNK == 8
+    sample = GaussianMLPPolicy.sample_with_score
+    fed = iter(drawn)
+    monkeypatch.setattr(
+        GaussianMLPPolicy,
+        "sample_with_score",
+        lambda self, obs, generator=None, noise=None: sample(self, obs, None, next(fed)),
+    )
+    torch.manual_seed(0)
+    eager = train_setting(tiny(), a)
+    monkeypatch.setattr(GaussianMLPPolicy, "sample_with_score", sample)
+    torch.manual_seed(0)
+    default = train_setting(tiny(), a)
+    for k in ("reward", "rotations", "alive", "hidden", "criterion", "upright", "diverged_at"):
+        torch.testing.assert_close(chunked[k], eager[k], rtol=0, atol=0, equal_nan=True)
+    assert (chunked["reward"][1:] - default["reward"][1:]).abs().max() > 1e-6
+
+
+@pytest.mark.skipif(
+    os.environ.get("TORCHRL_NSG_TEST_COMPILE") != "1",
+    reason="compiles with inductor (minutes with a cold cache); set TORCHRL_NSG_TEST_COMPILE=1",
+)
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:torch.*")
+def test_compiled_chunks_equal_the_identity_path(monkeypatch):
+    """The real inductor graphs of NTD on the pendulum give the records of the same chunks run
+    eagerly (``torch.compile`` as the identity, same draws) to 1e-9: the graph may round sums
+    and products differently (≈1e-16 per op over 40 steps); an action flip would show as O(α)."""
+    a = PendulumAlgoConfig(algo="ntd", rbf=[3, 3], alpha_theta=0.01)
+    torch.manual_seed(0)
+    real = train_setting(tiny(compile=True), a)
+    assert compiled.compiled_losses().get("NTDLoss") is True
+    monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
+    monkeypatch.setattr(compiled, "_CACHE", {})
+    torch.manual_seed(0)
+    eager = train_setting(tiny(compile=True), a)
+    for k in ("reward", "criterion"):
+        torch.testing.assert_close(real[k], eager[k], rtol=0, atol=1e-9, equal_nan=True)
+    for k in ("rotations", "alive", "upright", "diverged_at"):
+        assert torch.equal(real[k], eager[k]), k
+
+
+def test_compile_enters_the_hash_only_when_on():
+    """The eager protocol's checkpoints keep the hash they had before ``compile`` existed;
+    compiled chunks (other draws) are bound to their own, with the chunk length."""
+    from dataclasses import fields
+
+    a = PendulumAlgoConfig(rbf=[3, 3])
+    cfg = tiny()
+    old = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+    for name in ("figure", "algos", "tail", "hold_seconds", "compile"):
+        old.pop(name)
+    assert setting_hash(cfg, [a]) == run_hash({**old, "settings": [a]})
+    on = setting_hash(tiny(compile=True), [a])
+    assert (
+        on == run_hash({**old, "compile_chunk": CHUNK, "settings": [a]}) != setting_hash(cfg, [a])
+    )
+
+
+def test_compiled_run_refuses_an_episode_ending_inside(eager_chunks):
+    """A compiled run longer than the episode would reset pendulums inside a chunk: refused
+    after the chunk, naming the env; a run of exactly the episode's length is fine."""
+    from torchrl_nsg.training import run_online
+
+    cfg = tiny()
+    env, _policy, loss, _adj, alpha = _build(cfg, [PendulumAlgoConfig(rbf=[3, 3])])
+    with pytest.raises(ValueError, match=r"^env: an episode ended before step"):
+        run_online(env, loss, steps=env.episode_steps + 3, lr=alpha, compile=True, chunk=4)
+    out = run_online(env, loss, steps=env.episode_steps, lr=alpha, compile=True, chunk=4)
+    assert not out["diverged"].any()
 
 
 def test_sweeps_train_as_one_population():
@@ -265,7 +378,15 @@ def test_bad_algo_config(field, value):
 
 
 @pytest.mark.parametrize(
-    ("field", "value"), [("runs", 0), ("episodes", -1), ("episode_seconds", 0.0), ("algos", {})]
+    ("field", "value"),
+    [
+        ("runs", 0),
+        ("episodes", -1),
+        ("episode_seconds", 0.0),
+        ("algos", {}),
+        ("compile", "yes"),
+        ("compile_env", 1),
+    ],
 )
 def test_bad_config(field, value):
     kw = {"algos": {"NTD": PendulumAlgoConfig()}, field: value}

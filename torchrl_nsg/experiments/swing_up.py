@@ -66,11 +66,19 @@ the rotating plateau never holds. A run *has obtained the swing-up policy* when 
 holds in at least half of the last ``tail`` episodes.
 
 **Speed.** The per-step path is :func:`~torchrl_nsg.training.run_online` (no TensorDict, no
-autograd) with a hook of a dozen tensor ops; the env is built with ``validate=False`` (every
-torque comes from a finite, bounded θ, see *Divergence*), and ``compile_env`` runs its RK4
-step as one compiled kernel (:meth:`~torchrl_nsg.envs.PendulumSwingUpEnv.compile`: inductor,
-equal to the eager step to rounding, not bit for bit; tens of seconds to compile once per
-process). bench/bench_pendulum.py measures it.
+autograd) with a ``step_hook`` of a dozen tensor ops (:class:`_EpisodeStats`: the sums, the
+upright streak, the divergence check); the env is built with ``validate=False`` (every torque
+comes from a finite, bounded θ, see *Divergence*), and ``compile_env`` runs its RK4 step as one
+compiled kernel (:meth:`~torchrl_nsg.envs.PendulumSwingUpEnv.compile`: inductor, equal to the
+eager step to rounding, not bit for bit; tens of seconds to compile once per process).
+``compile`` runs each episode as run_online's compiled chunks of :data:`CHUNK` steps (policy,
+env, loss, θ update and the hook in one inductor graph; :mod:`torchrl_nsg._compiled`): the
+same process with other random draws (the action noise of a chunk is drawn up front), so it is
+part of the checkpoints' hash and does not reproduce an eager run's numbers; given the same
+noise it does (tests). Algorithm 3's populations (``adjust_hidden``) add units by a host
+decision per step and stay eager under ``compile``; NAC's per-episode solve does not trace into
+one graph and runs its chunks eagerly (with a warning). The first episode compiles (minutes with
+inductor's on-disk cache cold, seconds warm). bench/bench_pendulum.py measures both.
 
 **Outputs** (``run``): ``<figure>.png`` (average reward per episode, rotations per episode and,
 when relevant, hidden units and ĉ(π)), ``<figure>.csv`` (per setting and episode: mean/std of the
@@ -211,6 +219,8 @@ class PendulumConfig:
     hold_angle: float = math.pi / 4
     hold_seconds: float = 5.0
     compile_env: bool = False
+    #: run each episode as run_online's compiled chunks (module docstring, *Speed*).
+    compile: bool = False
     tail: int = 50
     seed: int = 0
     checkpoint_every: int = 50
@@ -239,6 +249,9 @@ class PendulumConfig:
         check_in_range("hold_angle", self.hold_angle, 0.0, math.pi, low_inclusive=False)
         check_positive("hold_seconds", self.hold_seconds, allow_zero=True)
         check_path("checkpoint_dir", self.checkpoint_dir)
+        for name in ("compile_env", "compile"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: must be true or false, got {getattr(self, name)!r}")
 
 
 #: fields that may differ between the settings of one population (per-learner values).
@@ -265,6 +278,9 @@ def group_settings(algos: dict[str, PendulumAlgoConfig]) -> list[list[str]]:
     return list(groups.values())
 
 
+#: steps per compiled chunk (``compile=True``; a 1000-step episode is 125 chunks).
+CHUNK = 8
+
 #: :class:`PendulumConfig` fields that change no population's records (the settings are bound
 #: one population at a time; the rest only shape the summary).
 _SUMMARY_ONLY = ("figure", "algos", "tail", "hold_seconds")
@@ -276,6 +292,11 @@ def setting_hash(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]) -> str
     population's numbers depend on nothing else (each is seeded by ``cfg.seed``), so figures or
     jobs that train the same population share its checkpoint."""
     protocol = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in _SUMMARY_ONLY}
+    # compiled chunks draw other random numbers (they depend on the chunk length): hashed with
+    # it, and only when on, so that the eager protocol's checkpoints keep the hash they had
+    # before the option existed
+    if protocol.pop("compile"):
+        protocol["compile_chunk"] = CHUNK
     return run_hash({**protocol, "settings": list(settings)})
 
 
@@ -383,6 +404,61 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
 _RECORDS = ("reward", "rotations", "alive", "hidden", "criterion", "upright")
 
 
+class _EpisodeStats(torch.nn.Module):
+    """The per-step bookkeeping of :func:`train_setting`, as run_online's ``step_hook`` (tensor
+    ops only, so that compiled chunks trace it): the episode's reward and ĉ sums and upright
+    streak, and (``learn`` on, after the warm-up) the divergence check of the module docstring:
+    a learner whose θ is not finite or past ``theta_limit``, or whose direction is not finite,
+    gets its last good θ back and is stopped (the returned mask). Buffers ``[R]``; ``criterion``
+    is the step's ĉ (Algorithm 3 reads it), ``episode`` and ``learn`` are 0-d."""
+
+    def __init__(self, loss, R: int, dtype: torch.dtype, cos_hold: float, limit: float) -> None:
+        super().__init__()
+        self.__dict__["_loss"] = loss  # not a submodule: neither state nor part of the key
+        self.cos_hold, self.limit = cos_hold, limit
+        self.has_b = isinstance(loss, ExtendedNTDLoss)
+        theta = loss.actor_network.theta
+        for name in ("reward_sum", "crit_sum", "streak", "criterion"):
+            self.register_buffer(name, torch.zeros(R, dtype=dtype))
+        self.register_buffer("alive", torch.ones(R, dtype=torch.bool))
+        self.register_buffer("diverged_at", torch.full((R,), -1, dtype=torch.long))
+        self.register_buffer("good", theta.detach().clone())
+        self.register_buffer("episode", torch.zeros((), dtype=torch.long))
+        self.register_buffer("learn", torch.zeros((), dtype=torch.bool))
+
+    def begin(self, episode: int, learn: bool) -> None:
+        """Zero the episode's sums and streak; set the episode number and ``learn``."""
+        for b in (self.reward_sum, self.crit_sum, self.streak):
+            b.zero_()
+        self.episode.fill_(episode)
+        self.learn.fill_(learn)
+
+    def forward(self, tr) -> torch.Tensor:
+        loss = self._loss
+        self.reward_sum.add_(tr.reward)
+        # cos x > cos(hold_angle): the streak of steps upright without interruption
+        self.streak.add_(1.0).mul_(tr.next_observation[..., 2] > self.cos_hold)
+        if self.has_b:
+            c_t = loss.criterion()
+            loss.reset_criterion()
+            self.crit_sum.add_(c_t)
+            self.criterion.copy_(c_t)
+        theta = loss.actor_network.theta
+        # amax propagates NaN, and NaN ≤ limit, NaN < inf are false: the two reductions flag a
+        # θ that is not finite or past the limit and a direction that is not finite (which
+        # run_online did not apply; the learner is stopped all the same)
+        bad = ~(theta.abs().amax(-1) <= self.limit)
+        bad |= ~(loss.direction().abs().amax(-1) < math.inf)
+        new = bad & self.alive & self.learn
+        theta.copy_(torch.where(new.unsqueeze(-1), self.good, theta))
+        self.alive.logical_and_(~new)
+        self.diverged_at.copy_(torch.where(new, self.episode, self.diverged_at))
+        # θ of a stopped learner never moves again (its α is 0 from here), so this equals
+        # keeping its last good θ; in the warm-up θ does not move (α = 0)
+        self.good.copy_(theta)
+        return new
+
+
 def train_setting(
     cfg: PendulumConfig,
     a: PendulumAlgoConfig | list[PendulumAlgoConfig],
@@ -402,9 +478,7 @@ def train_setting(
     R = cfg.runs * len(settings)
     dtype = policy.theta.dtype
     rec: dict[str, list[torch.Tensor]] = {k: [] for k in _RECORDS}
-    alive = torch.ones(R, dtype=torch.bool)
-    diverged_at = torch.full((R,), -1, dtype=torch.long)
-    good = policy.theta.detach().clone()
+    stats = _EpisodeStats(loss, R, dtype, math.cos(cfg.hold_angle), cfg.theta_limit)
     chash = setting_hash(cfg, settings)
     start, trained_s = 0, 0.0
     if checkpoint is not None and cfg.resume and checkpoint.exists():
@@ -414,10 +488,12 @@ def train_setting(
         if adjuster is not None:
             adjuster.load_state_dict(state["adjuster"])
         env.set_run_state(state["env"])
-        alive, diverged_at, good = state["alive"], state["diverged_at"], state["good"]
+        for name in ("alive", "diverged_at", "good"):
+            getattr(stats, name).copy_(state[name])
         rec = {k: list(v) for k, v in state["records"].items()}
         torch.set_rng_state(state["rng"])
         start, trained_s = state["step"], state["train_seconds"]
+    alive = stats.alive
     t0 = time.perf_counter()
 
     def save(episode: int) -> None:
@@ -432,8 +508,8 @@ def train_setting(
                 "adjuster": None if adjuster is None else adjuster.state_dict(),
                 "env": env.get_run_state(),
                 "alive": alive,
-                "diverged_at": diverged_at,
-                "good": good,
+                "diverged_at": stats.diverged_at,
+                "good": stats.good,
                 "records": {k: torch.stack(v) if v else torch.empty(0) for k, v in rec.items()},
                 "rng": torch.get_rng_state(),
                 "train_seconds": trained_s + time.perf_counter() - t0,
@@ -446,60 +522,33 @@ def train_setting(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=cfg.episodes, initial=start, desc=desc, leave=False, mininterval=1.0)
-    has_b = isinstance(loss, ExtendedNTDLoss)
     T = env.episode_steps
-    theta = policy.theta
-    cos_hold, limit = math.cos(cfg.hold_angle), cfg.theta_limit
-    direction = loss.direction
-    for episode in range(start, cfg.episodes):
-        learn = episode >= cfg.warmup_episodes
-        reward_sum = torch.zeros(R, dtype=dtype)
-        crit_sum = torch.zeros(R, dtype=dtype)
-        streak = torch.zeros(R, dtype=dtype)  # steps upright without interruption, so far
+    on_step = None
+    if adjuster is not None:  # Algorithm 3: a host decision per step, so never compiled
 
-        def on_step(
-            t: int, tr, learn=learn, episode=episode, reward_sum=reward_sum, crit_sum=crit_sum,
-            streak=streak,
-        ) -> torch.Tensor | None:  # fmt: skip
-            """Per step: the episode's sums and upright streak, and (after the warm-up)
-            divergence and Algorithm 3 (module docstring)."""
-            reward_sum.add_(tr.reward)
-            streak.add_(1.0).mul_(tr.next_observation[..., 2] > cos_hold)  # cos x > cos(angle)
-            c_t = None
-            if has_b:
-                c_t = loss.criterion()
-                loss.reset_criterion()
-                crit_sum.add_(c_t)
-            if not learn:
-                return None
-            # amax propagates NaN, and NaN ≤ limit, NaN < inf are false: the two reductions
-            # flag a θ that is not finite or past the limit and a direction that is not finite
-            # (which run_online did not apply; the learner is stopped all the same)
-            bad = ~(theta.abs().amax(-1) <= limit)
-            bad |= ~(direction().abs().amax(-1) < math.inf)
-            new = bad & alive
-            if bool(new.any()):
-                theta[new] = good[new]
-                alive.logical_and_(~new)
-                diverged_at[new] = episode
-            # θ of a stopped learner never moves again (its α is 0 from here), so this equals
-            # keeping its last good θ
-            good.copy_(theta)
-            if adjuster is not None:
-                add = adjuster.step(torch.where(alive, c_t, 0.0)) & alive
+        def on_step(t: int, tr) -> None:
+            if bool(stats.learn):
+                add = adjuster.step(torch.where(alive, stats.criterion, 0.0)) & alive
                 if bool(add.any()):
                     adjuster.apply(policy, add)
-            return new
 
+    compiled = cfg.compile and adjuster is None
+    for episode in range(start, cfg.episodes):
+        learn = episode >= cfg.warmup_episodes
+        stats.begin(episode, learn)
         lr = alpha_theta * alive if learn else torch.zeros_like(alpha_theta)
-        run_online(env, loss, steps=T, lr=lr, on_step=on_step)
+        run_online(
+            env, loss, steps=T, lr=lr, step_hook=stats, on_step=on_step, compile=compiled,
+            chunk=CHUNK,
+        )  # fmt: skip
+        reward_sum = stats.reward_sum
         rec["reward"].append(reward_sum / T)
         rec["rotations"].append(env.rotations.squeeze(-1).to(torch.long).clone())
         rec["alive"].append(alive.clone())
         rec["hidden"].append(policy.n_active.clone())
-        crit = crit_sum / T if has_b else torch.full((R,), math.nan)
+        crit = stats.crit_sum / T if stats.has_b else torch.full((R,), math.nan)
         rec["criterion"].append(crit)
-        rec["upright"].append(streak.to(torch.long))
+        rec["upright"].append(stats.streak.to(torch.long))
         if bar is not None:
             bar.update(1)
             live = alive.sum().item()
@@ -513,7 +562,7 @@ def train_setting(
     if bar is not None:
         bar.close()
     out = {k: torch.stack(v) for k, v in rec.items()}
-    out["diverged_at"] = diverged_at
+    out["diverged_at"] = stats.diverged_at.clone()
     out["train_seconds"] = torch.tensor(trained_s)
     return out
 
