@@ -16,7 +16,11 @@ alternating between the two critics so that both are timed side by side under th
 
 Reported: median time per step of each, their ratio, the recursive critic's time through the
 TensorDict face (``update`` of a ``[*pop, 1]`` slice), and max |ΔΩ| between the two over all timed
-steps (absolute, and relative to max |Ω|).
+steps (absolute, and relative to max |Ω|). Beside them, the floors in bare torch: the rank-two
+step of M and Ω alone (``bare_rank_two`` below) and ``inv(G) @ B`` alone, timed in the same
+loop. Their ratio is what the recursion can gain at best on the machine: its O(e² + ed) work is
+a dozen skinny matrix products (BLAS-2 speed) where the O(e³) inverse runs at BLAS-3 speed, so
+the flop ratio (≈ e) overstates the time ratio.
 
 **Part 2 — rank-deficient regime** (``--mdp-population``). N learners, each on its own
 ``random_mdp(20)`` (features ψ(i) ∈ R²⁰ used as the critic basis, e = d = 20) under a sigmoid
@@ -123,9 +127,21 @@ def run(e: int, steps: int, warmup: int, lam: float, seed: int, pop: int) -> dic
     for c in (rec, sol, via_td):
         c.update(td[..., :W])
     x, xn, psi = td["observation"], td["next", "observation"], td["score"]
-    t_rec, t_sol, t_td, dmax, omax = [], [], [], 0.0, 0.0
+    N = max(pop, 1)
+    flat = [rec.M, rec.omega, rec.c, rec.n, rec.z, rec.g]
+    bare = [t.detach().reshape(N, *t.shape[len(shape) :]).clone() for t in flat]
+    G, Bs = sol.system_matrix().reshape(N, e, e), sol.B.reshape(N, e, e)
+    t_rec, t_sol, t_td, t_br, t_bs, dmax, omax = [], [], [], [], [], 0.0, 0.0
     for t in range(W, W + steps):
         a, b, p = x[..., t, :], xn[..., t, :], psi[..., t, :]
+        a1, b1, p1 = a.reshape(N, e), b.reshape(N, e), p.reshape(N, e)
+        t0 = time.perf_counter()
+        bare = list(bare_rank_two(*bare, a1, b1, p1, lam, 1.0))
+        t1 = time.perf_counter()
+        torch.linalg.inv(G) @ Bs
+        t2 = time.perf_counter()
+        t_br.append(t1 - t0)
+        t_bs.append(t2 - t1)
         t0 = time.perf_counter()
         rec.step(a, b, p)
         om_rec = rec.estimate()
@@ -145,6 +161,8 @@ def run(e: int, steps: int, warmup: int, lam: float, seed: int, pop: int) -> dic
         "rec_us": 1e6 * statistics.median(t_rec),
         "sol_us": 1e6 * statistics.median(t_sol),
         "td_us": 1e6 * statistics.median(t_td),
+        "bare_r2_us": 1e6 * statistics.median(t_br),
+        "bare_inv_us": 1e6 * statistics.median(t_bs),
         "dmax": dmax,
         "drel": dmax / omax,
     }
@@ -262,7 +280,8 @@ def main() -> None:
     )
     print(
         f"{'pop':>4} {'e':>5} {'switched':>9} {'recursive µs':>13} {'re-solve µs':>12} "
-        f"{'ratio':>7} {'update() µs':>12} {'max|ΔΩ|':>10} {'max|ΔΩ|/max|Ω|':>15}"
+        f"{'ratio':>7} {'update() µs':>12} {'max|ΔΩ|':>10} {'max|ΔΩ|/max|Ω|':>15} "
+        f"{'bare r2 µs':>11} {'bare inv µs':>12} {'bare ratio':>11}"
     )
     for pop in args.population:
         for e in args.sizes:
@@ -270,8 +289,14 @@ def main() -> None:
             print(
                 f"{pop:>4} {e:>5} {r['switched']!s:>9} {r['rec_us']:>13.1f} "
                 f"{r['sol_us']:>12.1f} {r['sol_us'] / r['rec_us']:>7.2f} {r['td_us']:>12.1f} "
-                f"{r['dmax']:>10.2e} {r['drel']:>15.2e}"
+                f"{r['dmax']:>10.2e} {r['drel']:>15.2e} {r['bare_r2_us']:>11.1f} "
+                f"{r['bare_inv_us']:>12.1f} {r['bare_inv_us'] / r['bare_r2_us']:>11.2f}"
             )
+    print(
+        "bare r2: the rank-two Woodbury step of M and Ω alone in bare torch (bare_rank_two, no "
+        "checks, no statistics); bare inv: inv(G) @ B alone; their ratio bounds what any "
+        "implementation of the recursion can gain over re-solving on this machine"
+    )
     Old = load_baseline(args.baseline_rev)
     print(
         f"\nPart 2: random_mdp(20), e = d = 20, λ = 0, β = 1, {args.mdp_steps} timed steps after "
