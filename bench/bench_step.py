@@ -482,9 +482,11 @@ def main() -> None:
     if npy:
         print()
         for n in args.sizes:
-            if ("ntd/package", n) in med:
+            for loop in ("ntd/package", "ntd/compiled"):
+                if (loop, n) not in med:
+                    continue
                 print(
-                    f"ntd/package N={n}: {n / med[('ntd/package', n)] / (1 / npy):.1f}x the "
+                    f"{loop} N={n}: {n / med[(loop, n)] / (1 / npy):.1f}x the "
                     "learner-steps/s of the numpy single-learner loop"
                 )
 
