@@ -86,7 +86,8 @@ def test_resume_equals_uninterrupted(tmp_path, chunks, request):
     and through compiled chunks (``torch.compile`` as the identity)."""
     if chunks:
         request.getfixturevalue("eager_chunks")
-    a = PendulumAlgoConfig(algo="extended_ntd", rbf=[3, 3])
+    # extended NTD runs eagerly under compile (swing_up's *Speed*): the chunks resume NTD
+    a = PendulumAlgoConfig(algo="ntd" if chunks else "extended_ntd", rbf=[3, 3])
     torch.manual_seed(0)
     straight = train_setting(tiny(compile=chunks), a)
     ckpt = tmp_path / "ck.pt"
@@ -95,7 +96,7 @@ def test_resume_equals_uninterrupted(tmp_path, chunks, request):
     torch.manual_seed(123)  # the resumed run must restore the RNG itself
     resumed = train_setting(tiny(checkpoint_every=1, compile=chunks), a, ckpt)
     for k in ("reward", "rotations", "alive", "hidden", "criterion", "upright"):
-        torch.testing.assert_close(resumed[k], straight[k], rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(resumed[k], straight[k], rtol=1e-12, atol=1e-12, equal_nan=True)
 
 
 @pytest.mark.parametrize("chunks", [False, True])
@@ -146,7 +147,7 @@ def test_hidden_units_grow_only_with_algorithm_3():
     assert torch.isfinite(res["criterion"]).all()
 
 
-@pytest.mark.parametrize("algo", ["ntd", "extended_ntd", "kimura_ac"])
+@pytest.mark.parametrize("algo", ["ntd", "kimura_ac"])
 def test_compiled_chunks_equal_eager_fed_the_same_noise(eager_chunks, monkeypatch, algo):
     """``compile=True`` with ``torch.compile`` as the identity: the chunks' path (noise drawn
     up front per stretch, the step hook inside the chunk, an episode of 10 steps = one 8-step
@@ -188,14 +189,16 @@ def test_compiled_chunks_equal_eager_fed_the_same_noise(eager_chunks, monkeypatc
     reason="compiles with inductor (minutes with a cold cache); set TORCHRL_NSG_TEST_COMPILE=1",
 )
 @pytest.mark.filterwarnings("ignore::DeprecationWarning:torch.*")
-def test_compiled_chunks_equal_the_identity_path(monkeypatch):
-    """The real inductor graphs of NTD on the pendulum give the records of the same chunks run
-    eagerly (``torch.compile`` as the identity, same draws) to 1e-9: the graph may round sums
-    and products differently (≈1e-16 per op over 40 steps); an action flip would show as O(α)."""
-    a = PendulumAlgoConfig(algo="ntd", rbf=[3, 3], alpha_theta=0.01)
+@pytest.mark.parametrize(("algo", "loss"), [("ntd", "NTDLoss"), ("kimura_ac", "KimuraACLoss")])
+def test_compiled_chunks_equal_the_identity_path(monkeypatch, algo, loss):
+    """The real inductor graphs of NTD and Kimura's AC on the pendulum give the records of the
+    same chunks run eagerly (``torch.compile`` as the identity, same draws) to 1e-9: the graph
+    may round sums and products differently (≈1e-16 per op over 40 steps); an action flip would
+    show as O(α)."""
+    a = PendulumAlgoConfig(algo=algo, rbf=[3, 3], alpha_theta=0.01)
     torch.manual_seed(0)
     real = train_setting(tiny(compile=True), a)
-    assert compiled.compiled_losses().get("NTDLoss") is True
+    assert compiled.compiled_losses().get(loss) is True
     monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
     monkeypatch.setattr(compiled, "_CACHE", {})
     torch.manual_seed(0)
@@ -204,6 +207,21 @@ def test_compiled_chunks_equal_the_identity_path(monkeypatch):
         torch.testing.assert_close(real[k], eager[k], rtol=0, atol=1e-9, equal_nan=True)
     for k in ("rotations", "alive", "upright", "diverged_at"):
         assert torch.equal(real[k], eager[k]), k
+
+
+@pytest.mark.parametrize("algo", ["extended_ntd", "extended_ntd_star"])
+def test_extended_ntd_stays_eager_under_compile(eager_chunks, monkeypatch, algo):
+    """Extended NTD's populations run eagerly under ``compile=True`` (swing_up's *Speed*): no
+    chunk draws, and the records are the eager default's exactly, ĉ(π) included."""
+    monkeypatch.setattr(GaussianMLPPolicy, "chunk_draws", lambda *a, **k: pytest.fail("drawn"))
+    a = PendulumAlgoConfig(algo=algo, rbf=[3, 3], alpha_theta=0.01)
+    torch.manual_seed(0)
+    under = train_setting(tiny(compile=True), a)
+    torch.manual_seed(0)
+    eager = train_setting(tiny(), a)
+    for k in ("reward", "criterion", "upright", "diverged_at"):
+        torch.testing.assert_close(under[k], eager[k], rtol=0, atol=0, equal_nan=True)
+    assert torch.isfinite(under["criterion"]).all()
 
 
 def test_compile_enters_the_hash_only_when_on():

@@ -45,7 +45,9 @@ bench/bench_step.py ``--compile`` reports it apart from the per-step times.
 hyper-parameters, ``normalize_step``) and ``"least_squares"`` —, with the TD(λ) or the LSTD(λ)
 critic (either ``solve``), and :class:`~torchrl_nsg.objectives.ExtendedNTDLoss`; on the
 pendulum (:class:`~torchrl_nsg.modules.GaussianMLPPolicy`, the RBF TD(λ) critic, the figures'
-step hook) NTD, extended NTD (both b₂ readings) and :class:`~torchrl_nsg.objectives.KimuraACLoss`.
+step hook) NTD and :class:`~torchrl_nsg.objectives.KimuraACLoss` (extended NTD traces too, but the
+ĉ(π) the figures' hook reads from it after each step comes out NaN once AOT functionalizes the
+graph, so the figures run it eagerly).
 Traced code skips its memo caches and host-read shortcuts under
 ``torch.compiler.is_compiling()`` (each shortcut there only skips work that changes nothing, e.g.
 multiplying traces by an all-ones mask). (The

@@ -232,10 +232,10 @@ class ExtendedNTDLoss(NTDLoss):
         return torch.where(den > 0, num / torch.where(den > 0, den, 1.0), 0.0)
 
     def criterion(self) -> torch.Tensor:
-        """ĉ(π) ``[*pop]``: mean |B̂(s_t)| over the steps since :meth:`reset_criterion`."""
-        if float(self.criterion_count) == 0.0:
-            return torch.full_like(self.criterion_sum, math.nan)
-        return self.criterion_sum / self.criterion_count
+        """ĉ(π) ``[*pop]``: mean |B̂(s_t)| over the steps since :meth:`reset_criterion` (NaN
+        before any; no host read)."""
+        count = self.criterion_count
+        return torch.where(count > 0, self.criterion_sum / count, math.nan)
 
     # ----- recursion ---------------------------------------------------------------------------
     def prepare(self, chains: torch.Size) -> None:
