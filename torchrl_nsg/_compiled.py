@@ -47,22 +47,20 @@ critic (either ``solve``), and :class:`~torchrl_nsg.objectives.ExtendedNTDLoss`;
 pendulum (:class:`~torchrl_nsg.modules.GaussianMLPPolicy`, the RBF TD(λ) critic, the figures'
 step hook) NTD and :class:`~torchrl_nsg.objectives.KimuraACLoss` (extended NTD traces too, but the
 ĉ(π) the figures' hook reads from it after each step comes out NaN once AOT functionalizes the
-graph, so the figures run it eagerly).
-Traced code skips its memo caches and host-read shortcuts under
-``torch.compiler.is_compiling()`` (each shortcut there only skips work that changes nothing, e.g.
-multiplying traces by an all-ones mask). (The
-per-slice solves of NTD's least squares and of LSTD skip themselves before any step with an
-``int(steps)`` host read; in a compiled chunk they run after a step, so the read is skipped
-under ``torch.compiler.is_compiling()``.)
+graph, so the figures run it eagerly). Traced code skips its memo caches and host-read
+shortcuts under ``torch.compiler.is_compiling()``; each skipped shortcut only avoided work that
+changes nothing (e.g. multiplying traces by an all-ones mask; the per-slice solves of NTD's least
+squares and of LSTD, which skip themselves before any step with an ``int(steps)`` read, run
+after a step inside a chunk).
 
 **Requirements.** An env with ``step_uniforms(k)`` and ``step_tensors(action, uniform=...)``
 whose task is continuing (``done is None``, e.g. :class:`~torchrl_nsg.envs.FiniteMDPEnv`), or
 episodic with runs that end where the episodes do (:class:`~torchrl_nsg.envs.PendulumSwingUpEnv`
 in the pendulum figures: one run per episode; a chain done before the run's last step is
 refused after its chunk), and a policy whose ``sample_with_score`` takes the chunk's draws as its
-third argument (the finite policies, the Gaussian MLP policy). Inside a chunk the
-env's per-step action check (``validate=True``, a host sync) is skipped: the actions are the
-policy's own inverse-CDF draws, in range by construction.
+third argument (the finite policies, the Gaussian MLP policy). Inside a chunk the env's
+per-step action check (``validate=True``, a host sync) is skipped: the actions are the policy's
+own draws (in range by construction for the finite policies; the pendulum clips any torque).
 """
 
 from __future__ import annotations
