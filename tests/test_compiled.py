@@ -197,6 +197,30 @@ def test_chunk_and_env_are_checked() -> None:
 
     with pytest.raises(ValueError, match=r"^env:"):
         run_online(NoUniforms(), loss, steps=4, lr=LR, compile=True)
+    with pytest.raises(ValueError, match=r"^step_hook:"):
+        run_online(env, loss, steps=4, lr=LR, step_hook=3)
+    with pytest.raises(ValueError, match=r"^on_step: .*step_hook"):
+        run_online(env, loss, steps=4, lr=LR, compile=True, on_step=lambda t, tr: None)
+
+
+def test_step_hook_runs_in_chunks_and_may_stop_learners(eager_chunks) -> None:
+    """A step hook is called once per step inside the chunks (as in the eager loop) and the
+    learners it flags take no further step: learner 0, stopped by the hook of the first step
+    (which runs after that step's update), keeps the θ of that moment."""
+    env, policy, loss = _setup()
+    theta0 = policy.theta.detach().clone()
+    seen = []
+
+    def hook(tr):
+        seen.append(policy.theta.detach().clone())
+        return torch.tensor([True] + [False] * (N - 1))
+
+    run_online(env, loss, steps=10, lr=LR, compile=True, chunk=4, step_hook=hook)
+    assert len(seen) == 10
+    assert not torch.equal(seen[0][0], theta0[0])  # the first update happened
+    assert all(torch.equal(th[0], seen[0][0]) for th in seen)
+    assert torch.equal(policy.theta[0], seen[0][0])
+    assert (policy.theta[1:] - seen[0][1:]).abs().max() > 1e-4
 
 
 # ----- compiled (opt-in: TORCHRL_NSG_TEST_COMPILE=1) ---------------------------------------------

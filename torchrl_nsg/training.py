@@ -337,11 +337,11 @@ def run_online(
             than on two); ``None`` leaves the setting alone.
         compile, chunk: with ``compile=True``, ``chunk`` = K consecutive steps run as one
             ``torch.compile``d graph (inductor; :mod:`torchrl_nsg._compiled`), with the
-            chunk's uniforms drawn up front (one ``torch.rand`` for the policy's from
-            ``generator``, one from the env's generator); a chunk ends at every record and
-            checkpoint step. Same process, other random bits than the eager default: a
-            compiled run does not reproduce an eager run's numbers (given the same draws it
-            does, to rounding). Needs an env with ``step_uniforms`` (a continuing
+            chunk's random numbers drawn up front (the policy's ``chunk_draws`` from
+            ``generator``, the env's ``step_uniforms`` from its generator); a chunk ends at
+            every record and checkpoint step. Same process, other random bits than the eager
+            default: a compiled run does not reproduce an eager run's numbers (given the same
+            draws it does, to rounding). Needs an env with ``step_uniforms`` (a continuing
             :class:`~torchrl_nsg.envs.FiniteMDPEnv`, or an episodic env such as
             :class:`~torchrl_nsg.envs.PendulumSwingUpEnv` when the run ends where its episodes
             do) and no ``on_step`` (``step_hook`` runs in the graph); the first call of a
