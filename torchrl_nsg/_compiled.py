@@ -260,30 +260,34 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
                 obs, done, early = graph(
                     env, policy, loss, hook, theta, alpha, diverged, obs, u_pol, u_env
                 )
+                _check_done(done, early, t + n, steps)
             else:
-                early = None
                 for k in range(n):
-                    if k and done is not None:
-                        early = done.any() if early is None else early | done.any()
                     args = (env, policy, loss, hook, theta, alpha, diverged, obs)
                     ue = None if u_env is None else u_env[k : k + 1]
                     obs, done, _ = graph(*args, u_pol[k : k + 1], ue)
+                    _check_done(done, None, t + k + 1, steps)
         finally:
             if validate:
                 env.validate = True
         t += n
-        if done is not None and (
-            (early is not None and bool(early)) or (t < steps and bool(done.any()))
-        ):
-            raise ValueError(
-                f"env: an episode ended before step {t} of a compiled run of {steps} steps; "
-                "compiled chunks need a continuing task or a run that ends where its episodes "
-                "do (steps = the episode's length)"
-            )
         if bar is not None:
             bar.update(n)
         if t == steps or stop(t):
             yield t, obs, done
+
+
+def _check_done(done: torch.Tensor | None, early: torch.Tensor | None, t: int, steps: int) -> None:
+    """Refuse an episode that ended inside a compiled run: some chain done before the graph
+    call's last step (``early``), or at that step (step ``t``) before the run's end."""
+    if done is not None and (
+        (early is not None and bool(early)) or (t < steps and bool(done.any()))
+    ):
+        raise ValueError(
+            f"env: an episode ended before step {t} of a compiled run of {steps} steps; "
+            "compiled chunks need a continuing task or a run that ends where its episodes "
+            "do (steps = the episode's length)"
+        )
 
 
 def compile_times() -> dict[tuple, float]:

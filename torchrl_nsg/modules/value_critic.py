@@ -261,17 +261,16 @@ class LinearValueCritic(nn.Module):
         if self.feature_map is not None:
             # φ(s_t) of a step is φ(s_{t+1}) of the one before (the same tensor, unchanged, on
             # the runner's path): map it once
-            if torch.compiler.is_compiling():  # traced (compiled chunks): map both, no cache
-                features = self.feature_map(features)
-                next_features = self.feature_map(next_features)
+            # (traced in compiled chunks: no memo, both mapped)
+            traced = torch.compiler.is_compiling()
+            last = None if traced else self.__dict__.get("_last_next")
+            if last is not None and last[0] is features and last[1] == features._version:
+                features = last[2]
             else:
-                last = self.__dict__.get("_last_next")
-                if last is not None and last[0] is features and last[1] == features._version:
-                    features = last[2]
-                else:
-                    features = self.feature_map(features)
-                raw_next = next_features
-                next_features = self.feature_map(raw_next)
+                features = self.feature_map(features)
+            raw_next = next_features
+            next_features = self.feature_map(raw_next)
+            if not traced:
                 self.__dict__["_last_next"] = (raw_next, raw_next._version, next_features)
         if features.dtype != v.dtype:
             features, next_features = features.to(v.dtype), next_features.to(v.dtype)
