@@ -416,7 +416,10 @@ class _EpisodeStats(torch.nn.Module):
 
     def __init__(self, loss, R: int, dtype: torch.dtype, cos_hold: float, limit: float) -> None:
         super().__init__()
-        self.__dict__["_loss"] = loss  # not a submodule: neither state nor part of the key
+        # not submodules: neither state nor part of the key; θ keeps its identity (growth and
+        # load_state_dict write in place), so it and the direction method are looked up once
+        dd = self.__dict__
+        dd["_loss"], dd["_theta"], dd["_direction"] = loss, loss.actor_network.theta, loss.direction
         self.cos_hold, self.limit = cos_hold, limit
         self.has_b = isinstance(loss, ExtendedNTDLoss)
         theta = loss.actor_network.theta
@@ -436,28 +439,31 @@ class _EpisodeStats(torch.nn.Module):
         self.learn.fill_(learn)
 
     def forward(self, tr) -> torch.Tensor:
-        loss = self._loss
-        self.reward_sum.add_(tr.reward)
+        b, dd = self._buffers, self.__dict__  # (nn.Module's attribute lookup is slow per step)
+        b["reward_sum"].add_(tr.reward)
         # cos x > cos(hold_angle): the streak of steps upright without interruption
-        self.streak.add_(1.0).mul_(tr.next_observation[..., 2] > self.cos_hold)
+        b["streak"].add_(1.0).mul_(tr.next_observation[..., 2] > self.cos_hold)
         if self.has_b:
+            loss = dd["_loss"]
             c_t = loss.criterion()
             loss.reset_criterion()
-            self.crit_sum.add_(c_t)
-            self.criterion.copy_(c_t)
-        theta = loss.actor_network.theta
+            b["crit_sum"].add_(c_t)
+            b["criterion"].copy_(c_t)
+        theta, alive, good = dd["_theta"], b["alive"], b["good"]
         # amax propagates NaN, and NaN ≤ limit, NaN < inf are false: the two reductions flag a
         # θ that is not finite or past the limit and a direction that is not finite (which
         # run_online did not apply; the learner is stopped all the same)
         bad = ~(theta.abs().amax(-1) <= self.limit)
-        bad |= ~(loss.direction().abs().amax(-1) < math.inf)
-        new = bad & self.alive & self.learn
-        theta.copy_(torch.where(new.unsqueeze(-1), self.good, theta))
-        self.alive.logical_and_(~new)
-        self.diverged_at.copy_(torch.where(new, self.episode, self.diverged_at))
+        bad |= ~(dd["_direction"]().abs().amax(-1) < math.inf)
+        new = bad & alive & b["learn"]
+        # eager: nothing to restore unless a learner stops (the traced graph cannot branch)
+        if torch.compiler.is_compiling() or bool(new.any()):
+            theta.copy_(torch.where(new.unsqueeze(-1), good, theta))
+            alive.logical_and_(~new)
+            b["diverged_at"].copy_(torch.where(new, b["episode"], b["diverged_at"]))
         # θ of a stopped learner never moves again (its α is 0 from here), so this equals
         # keeping its last good θ; in the warm-up θ does not move (α = 0)
-        self.good.copy_(theta)
+        good.copy_(theta)
         return new
 
 
