@@ -6,7 +6,8 @@
   chunks end, records, checkpoint/resume) with ``torch.compile`` replaced by the identity, so
   that these run eagerly in milliseconds.
 * ``TORCHRL_NSG_TEST_COMPILE=1`` only (compiling takes tens of seconds): the compiled chunks of
-  NTD equal an eager loop fed the same pre-drawn uniforms to 1e-10.
+  NTD equal an eager loop fed the same pre-drawn uniforms to 1e-10; torch's dropped in-place
+  writes to 0-d float64 inputs, the reason such state runs eagerly.
 """
 
 from __future__ import annotations
@@ -223,7 +224,54 @@ def test_step_hook_runs_in_chunks_and_may_stop_learners(eager_chunks) -> None:
     assert (policy.theta[1:] - seen[0][1:]).abs().max() > 1e-4
 
 
+def test_zero_dim_float64_state_runs_eagerly(eager_chunks, monkeypatch) -> None:
+    """A loss holding 0-d float64 state (here an extra buffer) runs its chunks eagerly, with a
+    warning naming the buffer: a compiled graph would drop its in-place updates
+    (torchrl_nsg._compiled, *0-d float64 state*). The run is the chunk path's, bit for bit."""
+    monkeypatch.setattr(compiled, "_LOSS_COMPILED", {})
+    env, policy, loss = _setup()
+    loss.register_buffer("count", torch.zeros((), dtype=torch.float64))
+    with pytest.warns(RuntimeWarning, match=r"^loss: NTDLoss holds 0-d float64 state \(NTDLoss"):
+        run_online(env, loss, steps=10, lr=LR, generator=torch.Generator().manual_seed(7),
+                   compile=True, chunk=4)  # fmt: skip
+    assert compiled.compiled_losses() == {"NTDLoss": False}
+    env2, policy2, loss2 = _setup()
+    _reference(env2, policy2, loss2, 10, [4, 4, 1, 1], torch.Generator().manual_seed(7))
+    _assert_same(env, policy, loss, env2, policy2, loss2, atol=0)
+    # the package's own losses keep no such state (counts are integers)
+    from torchrl_nsg.objectives import ExtendedNTDLoss, KimuraACLoss
+
+    for cls in (ExtendedNTDLoss, KimuraACLoss):
+        loss3 = cls(SigmoidPolicy(S, population_shape=(N,)), gamma=0.9, alpha_v=0.1)
+        assert compiled._zero_dim_float64(loss3) == [], cls.__name__
+
+
 # ----- compiled (opt-in: TORCHRL_NSG_TEST_COMPILE=1) ---------------------------------------------
+@pytest.mark.skipif(
+    os.environ.get("TORCHRL_NSG_TEST_COMPILE") != "1",
+    reason="compiles (seconds); set TORCHRL_NSG_TEST_COMPILE=1",
+)
+def test_torch_drops_in_place_writes_to_0d_float64_inputs() -> None:
+    """Why 0-d float64 state runs eagerly: torch 2.13's compiled graphs drop an in-place update
+    of a 0-d float64 input (the add is lost, the graph reads the old value), while a 0-d int64
+    or a 1-d float64 input is updated. If this starts failing, torch has fixed it and the check
+    in torchrl_nsg._compiled can go."""
+
+    def f(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        x.add_(y.sum())
+        return x * 2
+
+    y = torch.ones(3, dtype=torch.float64)
+    for shape, dtype, lost in [((), torch.float64, True), ((), torch.long, False),
+                               ((1,), torch.float64, False)]:  # fmt: skip
+        torch._dynamo.reset()
+        x = torch.full(shape, 5, dtype=dtype)
+        out = torch.compile(f, backend="aot_eager", fullgraph=True)(x, y.to(dtype))
+        assert out.sum().item() == (10 if lost else 16), (shape, dtype)
+        assert x.sum().item() == (5 if lost else 8), (shape, dtype)
+    torch._dynamo.reset()
+
+
 @pytest.mark.skipif(
     os.environ.get("TORCHRL_NSG_TEST_COMPILE") != "1",
     reason="compiles with inductor (tens of seconds); set TORCHRL_NSG_TEST_COMPILE=1",

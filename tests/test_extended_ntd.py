@@ -90,6 +90,13 @@ def test_recursion_and_criterion_by_hand():
     torch.testing.assert_close(out["baseline_criterion"], c, atol=1e-12, rtol=0)
     torch.testing.assert_close(out["baseline_parameter"], b, atol=1e-12, rtol=0)
     assert (b.abs() > 1e-3).any()
+    # a state_dict saved when the count was a float64 tensor loads into the integer count
+    state = loss.state_dict()
+    assert state["criterion_count"].dtype == torch.long and int(state["criterion_count"]) == 12
+    state["criterion_count"] = state["criterion_count"].double()
+    again = ExtendedNTDLoss(policy, frozen, gamma=GAMMA, **kw)
+    again.load_state_dict(state)
+    torch.testing.assert_close(again.criterion(), c, atol=1e-12, rtol=0)
     loss.reset_criterion()
     assert torch.isnan(loss.criterion()).all()
 

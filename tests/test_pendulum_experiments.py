@@ -147,7 +147,7 @@ def test_hidden_units_grow_only_with_algorithm_3():
     assert torch.isfinite(res["criterion"]).all()
 
 
-@pytest.mark.parametrize("algo", ["ntd", "kimura_ac"])
+@pytest.mark.parametrize("algo", ["ntd", "kimura_ac", "extended_ntd", "extended_ntd_star"])
 def test_compiled_chunks_equal_eager_fed_the_same_noise(eager_chunks, monkeypatch, algo):
     """``compile=True`` with ``torch.compile`` as the identity: the chunks' path (noise drawn
     up front per stretch, the step hook inside the chunk, an episode of 10 steps = one 8-step
@@ -182,6 +182,8 @@ def test_compiled_chunks_equal_eager_fed_the_same_noise(eager_chunks, monkeypatc
     for k in ("reward", "rotations", "alive", "hidden", "criterion", "upright", "diverged_at"):
         torch.testing.assert_close(chunked[k], eager[k], rtol=0, atol=0, equal_nan=True)
     assert (chunked["reward"][1:] - default["reward"][1:]).abs().max() > 1e-6
+    if algo.startswith("extended"):
+        assert torch.isfinite(chunked["criterion"]).all()
 
 
 @pytest.mark.skipif(
@@ -189,12 +191,20 @@ def test_compiled_chunks_equal_eager_fed_the_same_noise(eager_chunks, monkeypatc
     reason="compiles with inductor (minutes with a cold cache); set TORCHRL_NSG_TEST_COMPILE=1",
 )
 @pytest.mark.filterwarnings("ignore::DeprecationWarning:torch.*")
-@pytest.mark.parametrize(("algo", "loss"), [("ntd", "NTDLoss"), ("kimura_ac", "KimuraACLoss")])
+@pytest.mark.parametrize(
+    ("algo", "loss"),
+    [
+        ("ntd", "NTDLoss"),
+        ("kimura_ac", "KimuraACLoss"),
+        ("extended_ntd", "ExtendedNTDLoss"),
+        ("extended_ntd_star", "ExtendedNTDLoss"),
+    ],
+)
 def test_compiled_chunks_equal_the_identity_path(monkeypatch, algo, loss):
-    """The real inductor graphs of NTD and Kimura's AC on the pendulum give the records of the
-    same chunks run eagerly (``torch.compile`` as the identity, same draws) to 1e-9: the graph
-    may round sums and products differently (≈1e-16 per op over 40 steps); an action flip would
-    show as O(α)."""
+    """The real inductor graphs of NTD, Kimura's AC and extended NTD/NTD* on the pendulum give
+    the records of the same chunks run eagerly (``torch.compile`` as the identity, same draws)
+    to 1e-9, ĉ(π) included: the graph may round sums and products differently (≈1e-16 per op
+    over 40 steps); an action flip would show as O(α)."""
     a = PendulumAlgoConfig(algo=algo, rbf=[3, 3], alpha_theta=0.01)
     torch.manual_seed(0)
     real = train_setting(tiny(compile=True), a)
@@ -205,23 +215,37 @@ def test_compiled_chunks_equal_the_identity_path(monkeypatch, algo, loss):
     eager = train_setting(tiny(compile=True), a)
     for k in ("reward", "criterion"):
         torch.testing.assert_close(real[k], eager[k], rtol=0, atol=1e-9, equal_nan=True)
+    if algo.startswith("extended"):
+        assert torch.isfinite(real["criterion"]).all()
     for k in ("rotations", "alive", "upright", "diverged_at"):
         assert torch.equal(real[k], eager[k]), k
 
 
-@pytest.mark.parametrize("algo", ["extended_ntd", "extended_ntd_star"])
-def test_extended_ntd_stays_eager_under_compile(eager_chunks, monkeypatch, algo):
-    """Extended NTD's populations run eagerly under ``compile=True`` (swing_up's *Speed*): no
-    chunk draws, and the records are the eager default's exactly, ĉ(π) included."""
+def test_algorithm_3_stays_eager_under_compile(eager_chunks, monkeypatch):
+    """Algorithm 3's populations run eagerly under ``compile=True`` (swing_up's *Speed*: a
+    host decision per step): no chunk draws, and the records are the eager default's exactly,
+    ĉ(π) and the hidden units included."""
     monkeypatch.setattr(GaussianMLPPolicy, "chunk_draws", lambda *a, **k: pytest.fail("drawn"))
-    a = PendulumAlgoConfig(algo=algo, rbf=[3, 3], alpha_theta=0.01)
+    a = PendulumAlgoConfig(
+        algo="extended_ntd",
+        rbf=[3, 3],
+        alpha_theta=0.01,
+        n_hidden=2,
+        max_hidden=6,
+        adjust_hidden=True,
+        k=5,
+        c_max=1e-12,
+        chi_max=100,
+        e_max=1,
+    )
     torch.manual_seed(0)
     under = train_setting(tiny(compile=True), a)
     torch.manual_seed(0)
     eager = train_setting(tiny(), a)
-    for k in ("reward", "criterion", "upright", "diverged_at"):
+    for k in ("reward", "criterion", "upright", "diverged_at", "hidden"):
         torch.testing.assert_close(under[k], eager[k], rtol=0, atol=0, equal_nan=True)
     assert torch.isfinite(under["criterion"]).all()
+    assert (under["hidden"][-1] > 2).all()  # units were added
 
 
 def test_compile_enters_the_hash_only_when_on():

@@ -45,13 +45,20 @@ bench/bench_step.py ``--compile`` reports it apart from the per-step times.
 hyper-parameters, ``normalize_step``) and ``"least_squares"`` —, with the TD(λ) or the LSTD(λ)
 critic (either ``solve``), and :class:`~torchrl_nsg.objectives.ExtendedNTDLoss`; on the
 pendulum (:class:`~torchrl_nsg.modules.GaussianMLPPolicy`, the RBF TD(λ) critic, the figures'
-step hook) NTD and :class:`~torchrl_nsg.objectives.KimuraACLoss` (extended NTD traces too, but the
-ĉ(π) the figures' hook reads from it after each step comes out NaN once AOT functionalizes the
-graph, so the figures run it eagerly). Traced code skips its memo caches and host-read
-shortcuts under ``torch.compiler.is_compiling()``; each skipped shortcut only avoided work that
-changes nothing (e.g. multiplying traces by an all-ones mask; the per-slice solves of NTD's least
-squares and of LSTD, which skip themselves before any step with an ``int(steps)`` read, run
-after a step inside a chunk).
+step hook) NTD, extended NTD/NTD* and :class:`~torchrl_nsg.objectives.KimuraACLoss`. Traced
+code skips its memo caches and host-read shortcuts under ``torch.compiler.is_compiling()``; each
+skipped shortcut only avoided work that changes nothing (e.g. multiplying traces by an all-ones
+mask; the per-slice solves of NTD's least squares and of LSTD, which skip themselves before any
+step with an ``int(steps)`` read, run after a step inside a chunk).
+
+**0-d float64 state.** torch 2.13's compiled graphs (AOT autograd, so inductor too) drop an
+in-place update of a 0-d float64 graph input: ``x.add_(1.0)`` on a 0-d float64 buffer neither
+changes it nor is seen by later reads in the graph (0-d integer and 1-d float64 inputs are
+updated; tests/test_compiled.py shows it). Extended NTD's running count behind ĉ(π) was such a
+buffer, and its ĉ came out NaN; the package's running counts are now integers. A loss, env or
+hook that still holds a 0-d float64 buffer or parameter (e.g. GPOMDP's and Konda's forgetting
+weight n, or ``[*pop]`` state of a population of shape ``()``) runs its chunks eagerly, with a
+warning that names the tensors.
 
 **Requirements.** An env with ``step_uniforms(k)`` and ``step_tensors(action, uniform=...)``
 whose task is continuing (``done is None``, e.g. :class:`~torchrl_nsg.envs.FiniteMDPEnv`), or
@@ -123,6 +130,18 @@ def _steps(env, policy, loss, hook, theta, alpha, diverged, obs, u_pol, u_env):
     return obs, done, early
 
 
+def _zero_dim_float64(*objects: torch.nn.Module) -> list[str]:
+    """The 0-d float64 buffers and parameters of ``objects`` and their submodules (module
+    docstring, *0-d float64 state*), as ``Type.name``."""
+    out = []
+    for top in objects:
+        for _, m in top.named_modules():
+            for k, v in (*m._buffers.items(), *m._parameters.items()):
+                if v is not None and v.ndim == 0 and v.dtype == torch.float64:
+                    out.append(f"{type(m).__name__}.{k}")
+    return out
+
+
 def _settings(*objects: torch.nn.Module) -> tuple:
     """The plain (non-tensor) attributes of ``objects`` and their submodules: what a traced
     graph bakes in as constants."""
@@ -146,26 +165,34 @@ class _Graph:
     """The compiled function of one key (its own copy of :func:`_steps`' code object, so that
     dynamo's cache and recompile limit are per key), run eagerly after a failed trace."""
 
-    def __init__(self, key: tuple, loss_name: str) -> None:
+    def __init__(self, key: tuple, loss_name: str, zero_dim: list[str]) -> None:
         fn = types.FunctionType(_steps.__code__.replace(), _steps.__globals__, "_steps")
         self.fn = torch.compile(fn, fullgraph=True, dynamic=False, options=dict(_INDUCTOR_OPTIONS))
         self.key, self.loss_name, self.first = key, loss_name, True
+        self.zero_dim = zero_dim
+
+    def _eager(self, why: str) -> None:
+        self.fn, self.first = _steps, False
+        _LOSS_COMPILED[self.loss_name] = False
+        msg = f"loss: {self.loss_name} {why}; running its chunks eagerly"
+        warnings.warn(msg, RuntimeWarning, stacklevel=5)
 
     def __call__(self, *args) -> torch.Tensor:
         if not self.first:
             return self.fn(*args)
+        if self.zero_dim:
+            self._eager(
+                f"holds 0-d float64 state ({', '.join(self.zero_dim)}), whose in-place updates "
+                "a compiled graph would drop"
+            )
+            return _steps(*args)
         t0 = time.perf_counter()
         try:
             out = self.fn(*args)
         except Exception as err:  # any trace/compile failure: eager from now on, with a warning
-            self.fn, self.first = _steps, False
-            _LOSS_COMPILED[self.loss_name] = False
-            warnings.warn(
-                f"loss: {self.loss_name} does not compile into one graph "
-                f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); "
-                "running its chunks eagerly",
-                RuntimeWarning,
-                stacklevel=4,
+            self._eager(
+                f"does not compile into one graph "
+                f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
             )
             return _steps(*args)
         _COMPILE_SECONDS[self.key] = time.perf_counter() - t0
@@ -174,10 +201,10 @@ class _Graph:
         return out
 
 
-def _graph(key: tuple, loss_name: str) -> _Graph:
+def _graph(key: tuple, loss_name: str, zero_dim: list[str]) -> _Graph:
     graph = _CACHE.get(key)
     if graph is None:
-        graph = _CACHE[key] = _Graph(key, loss_name)
+        graph = _CACHE[key] = _Graph(key, loss_name, zero_dim)
     return graph
 
 
@@ -227,6 +254,8 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
     loss.prepare(chains)
     hooks = () if not isinstance(hook, torch.nn.Module) else (hook,)
     settings = _settings(env, loss, *hooks)
+    modules = (m for m in (env, loss, *hooks) if isinstance(m, torch.nn.Module))
+    zero_dim = _zero_dim_float64(*modules)
     base = (
         type(env).__qualname__,
         type(policy).__qualname__,
@@ -252,7 +281,7 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
         length = chunk if n == chunk else 1
         graph = graphs.get(length)
         if graph is None:
-            graph = graphs[length] = _graph((*base, length), name)
+            graph = graphs[length] = _graph((*base, length), name, zero_dim)
         if validate:
             env.validate = False  # the policy's draws are in range (module docstring)
         try:

@@ -75,12 +75,11 @@ eager step to rounding, not bit for bit; tens of seconds to compile once per pro
 env, loss, θ update and the hook in one inductor graph; :mod:`torchrl_nsg._compiled`): the
 same process with other random draws (the action noise of a chunk is drawn up front), so it is
 part of the checkpoints' hash and does not reproduce an eager run's numbers; given the same
-noise it does (tests). Compiled: NTD and Kimura's AC. Eager under ``compile``: extended NTD
-and NTD* (the ĉ(π) the hook reads after each step comes out NaN from the inductor graph, though
-right under dynamo alone; not resolved), hence Algorithm 3 too, which also adds units by a host
-decision per step; NAC's per-episode solve does not trace into one graph and runs its chunks
-eagerly (with a warning). The first episode compiles (minutes with
-inductor's on-disk cache cold, seconds warm). bench/bench_pendulum.py measures both.
+noise it does (tests). Compiled: NTD, extended NTD and NTD*, Kimura's AC. Eager under
+``compile``: Algorithm 3 (it adds units by a host decision per step); NAC's per-episode solve
+does not trace into one graph and runs its chunks eagerly (with a warning). The first episode
+compiles (minutes with inductor's on-disk cache cold, seconds warm). bench/bench_pendulum.py
+measures both.
 
 **Outputs** (``run``): ``<figure>.png`` (average reward per episode, rotations per episode and,
 when relevant, hidden units and ĉ(π)), ``<figure>.csv`` (per setting and episode: mean/std of the
@@ -540,10 +539,7 @@ def train_setting(
                 if bool(add.any()):
                     adjuster.apply(policy, add)
 
-    # extended NTD's ĉ, read by the hook after the loss's step, comes out NaN from inductor
-    # graphs (correct under dynamo alone, NaN once AOT functionalizes the graph; not resolved):
-    # those populations stay eager, as Algorithm 3's
-    compiled = cfg.compile and adjuster is None and not stats.has_b
+    compiled = cfg.compile and adjuster is None
     for episode in range(start, cfg.episodes):
         learn = episode >= cfg.warmup_episodes
         stats.begin(episode, learn)

@@ -189,7 +189,9 @@ class ExtendedNTDLoss(NTDLoss):
         #: baseline-adjuster traces ``[*pop, *rest, e]`` (chain dims fixed by the first slice).
         self.register_buffer("z_b", torch.zeros(shape, dtype=dtype))
         self.register_buffer("criterion_sum", torch.zeros(pop, dtype=dtype))
-        self.register_buffer("criterion_count", torch.zeros((), dtype=dtype))
+        # an integer count: torch 2.13's compiled graphs drop in-place writes to 0-d float64
+        # inputs (torchrl_nsg._compiled, *0-d float64 state*)
+        self.register_buffer("criterion_count", torch.zeros((), dtype=torch.long))
 
     # ----- state handling --------------------------------------------------------------------
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
@@ -306,7 +308,7 @@ class ExtendedNTDLoss(NTDLoss):
             B = B - b2
         B = B.abs()
         bufs["criterion_sum"].add_(B if dd["_nrest_b"] == 0 else self._mean(B, 0))
-        bufs["criterion_count"].add_(1.0)
+        bufs["criterion_count"].add_(1)
         return delta_w
 
     def _reset_chains(self, mask: torch.Tensor) -> None:

@@ -169,7 +169,9 @@ class KimuraACLoss(StreamingLoss):
             "slice_direction", torch.zeros((*pop, d), dtype=dtype), persistent=False
         )
         self.register_buffer("direction_sum", torch.zeros((*pop, d), dtype=dtype))
-        self.register_buffer("direction_count", torch.zeros((), dtype=dtype))
+        # an integer count: torch 2.13's compiled graphs drop in-place writes to 0-d float64
+        # inputs (torchrl_nsg._compiled, *0-d float64 state*)
+        self.register_buffer("direction_count", torch.zeros((), dtype=torch.long))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
         #: steps consumed in the current slice (plain attribute: no Module.__setattr__ per step)
         self.__dict__["_slice_steps"] = 0
@@ -238,7 +240,7 @@ class KimuraACLoss(StreamingLoss):
             b["slice_direction"].add_(g)
         self.__dict__["_slice_steps"] += 1
         b["direction_sum"].add_(g)
-        b["direction_count"].add_(1.0)
+        b["direction_count"].add_(1)
         done = transition.done
         # traced (compiled chunks) without the host read: multiplying by 1 changes nothing
         if done is not None and (torch.compiler.is_compiling() or bool(done.any())):
