@@ -126,19 +126,15 @@ def test_divergence_is_contained(chunks, request):
     assert torch.isfinite(res["reward"]).all()
 
 
+def growing_alg3(**kw) -> PendulumAlgoConfig:
+    """Algorithm 3 from 2 units (cap 6) that adds units: a tiny c_max and e_max = 1."""
+    base = dict(algo="extended_ntd", rbf=[3, 3], n_hidden=2, max_hidden=6, adjust_hidden=True)
+    return PendulumAlgoConfig(**base, k=5, c_max=1e-12, chi_max=100, e_max=1, **kw)
+
+
 def test_hidden_units_grow_only_with_algorithm_3():
     """A tiny c_max and e_max = 1 make Algorithm 3 add units; the fixed policy keeps 10."""
-    a = PendulumAlgoConfig(
-        algo="extended_ntd",
-        rbf=[3, 3],
-        n_hidden=2,
-        max_hidden=6,
-        adjust_hidden=True,
-        k=5,
-        c_max=1e-12,
-        chi_max=100,
-        e_max=1,
-    )
+    a = growing_alg3()
     torch.manual_seed(0)
     res = train_setting(tiny(), a)
     assert (res["hidden"][0] == 2).all()  # the warm-up episode adds nothing
@@ -226,18 +222,7 @@ def test_algorithm_3_stays_eager_under_compile(eager_chunks, monkeypatch):
     host decision per step): no chunk draws, and the records are the eager default's exactly,
     ĉ(π) and the hidden units included."""
     monkeypatch.setattr(GaussianMLPPolicy, "chunk_draws", lambda *a, **k: pytest.fail("drawn"))
-    a = PendulumAlgoConfig(
-        algo="extended_ntd",
-        rbf=[3, 3],
-        alpha_theta=0.01,
-        n_hidden=2,
-        max_hidden=6,
-        adjust_hidden=True,
-        k=5,
-        c_max=1e-12,
-        chi_max=100,
-        e_max=1,
-    )
+    a = growing_alg3(alpha_theta=0.01)
     torch.manual_seed(0)
     under = train_setting(tiny(compile=True), a)
     torch.manual_seed(0)
