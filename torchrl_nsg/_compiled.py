@@ -165,11 +165,11 @@ class _Graph:
     """The compiled function of one key (its own copy of :func:`_steps`' code object, so that
     dynamo's cache and recompile limit are per key), run eagerly after a failed trace."""
 
-    def __init__(self, key: tuple, loss_name: str, zero_dim: list[str]) -> None:
+    def __init__(self, key: tuple, loss_name: str, modules: tuple[torch.nn.Module, ...]) -> None:
         fn = types.FunctionType(_steps.__code__.replace(), _steps.__globals__, "_steps")
         self.fn = torch.compile(fn, fullgraph=True, dynamic=False, options=dict(_INDUCTOR_OPTIONS))
         self.key, self.loss_name, self.first = key, loss_name, True
-        self.zero_dim = zero_dim
+        self.zero_dim = _zero_dim_float64(*modules)  # once per key: the key fixes the buffers
 
     def _eager(self, why: str) -> None:
         self.fn, self.first = _steps, False
@@ -201,10 +201,10 @@ class _Graph:
         return out
 
 
-def _graph(key: tuple, loss_name: str, zero_dim: list[str]) -> _Graph:
+def _graph(key: tuple, loss_name: str, modules: tuple[torch.nn.Module, ...]) -> _Graph:
     graph = _CACHE.get(key)
     if graph is None:
-        graph = _CACHE[key] = _Graph(key, loss_name, zero_dim)
+        graph = _CACHE[key] = _Graph(key, loss_name, modules)
     return graph
 
 
@@ -253,9 +253,8 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
     chains = torch.Size(env.batch_size)
     loss.prepare(chains)
     hooks = () if not isinstance(hook, torch.nn.Module) else (hook,)
-    settings = _settings(env, loss, *hooks)
-    modules = (m for m in (env, loss, *hooks) if isinstance(m, torch.nn.Module))
-    zero_dim = _zero_dim_float64(*modules)
+    modules = (env, loss, *hooks)
+    settings = _settings(*modules)
     base = (
         type(env).__qualname__,
         type(policy).__qualname__,
@@ -281,7 +280,7 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
         length = chunk if n == chunk else 1
         graph = graphs.get(length)
         if graph is None:
-            graph = graphs[length] = _graph((*base, length), name, zero_dim)
+            graph = graphs[length] = _graph((*base, length), name, modules)
         if validate:
             env.validate = False  # the policy's draws are in range (module docstring)
         try:

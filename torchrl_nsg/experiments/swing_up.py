@@ -421,12 +421,11 @@ class _EpisodeStats(torch.nn.Module):
         dd["_loss"], dd["_theta"], dd["_direction"] = loss, loss.actor_network.theta, loss.direction
         self.cos_hold, self.limit = cos_hold, limit
         self.has_b = isinstance(loss, ExtendedNTDLoss)
-        theta = loss.actor_network.theta
         for name in ("reward_sum", "crit_sum", "streak", "criterion"):
             self.register_buffer(name, torch.zeros(R, dtype=dtype))
         self.register_buffer("alive", torch.ones(R, dtype=torch.bool))
         self.register_buffer("diverged_at", torch.full((R,), -1, dtype=torch.long))
-        self.register_buffer("good", theta.detach().clone())
+        self.register_buffer("good", dd["_theta"].detach().clone())
         self.register_buffer("episode", torch.zeros((), dtype=torch.long))
         self.register_buffer("learn", torch.zeros((), dtype=torch.bool))
 
