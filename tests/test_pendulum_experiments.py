@@ -336,6 +336,26 @@ def test_upright_streak_and_hold(monkeypatch, tmp_path):
         assert {r.split(",")[-1] for r in rows[1:]} == {f"{runs / 3:.4f}"}
 
 
+@pytest.mark.parametrize("runs", [3, 4])
+def test_summary_median_run(tmp_path, runs):
+    """``final_median_reward`` is the middle run's mean reward over the tail (the midpoint of
+    the two middle runs for an even count), next to the live runs' mean; ``None`` when every
+    run diverged (θ bound 1e-9: all stop at the end of the warm-up episode)."""
+    cfg = tiny(runs=runs, tail=2)
+    summary = run(cfg, tmp_path / "live")
+    torch.manual_seed(cfg.seed)
+    res = train_setting(cfg, cfg.algos["NTD"])
+    assert res["alive"][-1].all()
+    per_run = res["reward"][-2:].double().mean(0).sort().values
+    mid = per_run[runs // 2] if runs % 2 else (per_run[runs // 2 - 1] + per_run[runs // 2]) / 2
+    s = summary["settings"]["NTD"]
+    assert s["final_median_reward"] == pytest.approx(float(mid), rel=1e-12)
+    assert s["final_average_reward"] == pytest.approx(float(per_run.mean()), rel=1e-12)
+    dead = run(tiny(runs=runs, tail=2, theta_limit=1e-9), tmp_path / "dead")["settings"]["NTD"]
+    assert dead["live_runs"] == 0 and dead["diverged"] == runs
+    assert dead["final_median_reward"] is None and dead["final_average_reward"] is None
+
+
 def test_run_writes_outputs(tmp_path):
     cfg = tiny(
         episodes=2,

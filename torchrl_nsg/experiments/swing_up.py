@@ -85,8 +85,8 @@ measures both.
 when relevant, hidden units and ĉ(π)), ``<figure>.csv`` (per setting and episode: mean/std of the
 episode's average reward over the live runs, mean rotations, live runs, mean hidden units, mean
 ĉ, the fraction of live runs that hold) and ``summary.json`` (final average reward over the last
-``tail`` episodes, rotations, hold fraction, runs that obtained the swing-up policy, divergence
-rate, hidden units, wall time).
+``tail`` episodes — the live runs' mean and the median run —, rotations, hold fraction, runs
+that obtained the swing-up policy, divergence rate, hidden units, wall time).
 """
 
 from __future__ import annotations
@@ -622,6 +622,7 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
             "rbf": list(a.rbf),
             "velocity_scale": cfg.velocity_scale if a.velocity_scale is None else a.velocity_scale,
             "final_average_reward": _nanmean(mean[tail]),
+            "final_median_reward": _median_run(reward[tail], live_end),
             "final_rotations": _nanmean(_live_mean(res["rotations"].double(), alive)[tail]),
             "diverged": int((res["diverged_at"] >= 0).sum()),
             "divergence_rate": float((res["diverged_at"] >= 0).double().mean()),
@@ -695,6 +696,17 @@ def _live_std(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
 def _nanmean(x: torch.Tensor) -> float | None:
     v = x[torch.isfinite(x)]
     return float(v.mean()) if v.numel() else None
+
+
+def _median_run(reward: torch.Tensor, live: torch.Tensor) -> float | None:
+    """Median over the ``live [runs]`` runs of each run's mean of ``reward [E, runs]`` (the
+    midpoint of the two middle runs for an even count; ``None`` when no run is live). A run
+    that diverges passes through episodes of fast spinning (average reward near −5 under 5π)
+    before the θ bound stops it, which moves the live runs' mean by several tenths with one
+    run; the median does not follow it."""
+    per_run = reward.double().mean(0)[live]
+    per_run = per_run[torch.isfinite(per_run)]
+    return float(per_run.quantile(0.5)) if per_run.numel() else None
 
 
 def _plot(cfg: PendulumConfig, results: dict, path: Path) -> None:
