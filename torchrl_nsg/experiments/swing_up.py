@@ -736,7 +736,7 @@ def _plot(cfg: PendulumConfig, results: dict, path: Path) -> None:
         ax.axvline(cfg.warmup_episodes, color="gray", ls=":", lw=0.8)
         ax.set_xlabel("episode")
     axes[0].set_ylabel("average reward per step")
-    axes[0].set_title(f"(a) average reward, mean of {cfg.runs} runs")
+    axes[0].set_title(f"(a) average reward, mean over the live runs of {cfg.runs}")
     axes[0].legend(fontsize=8)
     axes[1].set_ylabel("rotations per episode")
     axes[1].set_title("(b) rotations")
