@@ -33,6 +33,7 @@ MODULES = [
     "torchrl_nsg.envs.finite_mdp",
     "torchrl_nsg.envs.pendulum",
     "torchrl_nsg.training",
+    "torchrl_nsg._lms",
 ]
 
 

@@ -3,8 +3,8 @@ layer 5, and issue 10 item 3).
 
 One chunk is K consecutive steps of :func:`torchrl_nsg.training.run_online`'s eager loop —
 ``policy.sample_with_score`` → ``env.step_tensors`` → ``loss.step`` → ``loss.end_slice`` →
-``loss.direction`` → θ := θ + α·direction for the learners whose direction is finite (the others
-take no step and are flagged ``diverged``) → the runner's ``step_hook``, if any — traced by
+``loss.actor_direction`` → θ := θ + α·direction for the learners whose direction is finite (the
+others take no step and are flagged ``diverged``) → the runner's ``step_hook``, if any — traced by
 dynamo as one graph and compiled by inductor (C++ on CPU). The body below calls the very methods
 the eager loop calls, so each recursion is still written once (in its loss); nothing of the
 algorithm is restated here.
@@ -115,7 +115,7 @@ def _steps(env, policy, loss, hook, theta, alpha, diverged, obs, u_pol, u_env):
         tr = Transition(obs, a, r, nobs, psi, done, term)
         loss.step(tr)
         loss.end_slice()
-        w = loss.direction()
+        w = loss.actor_direction(psi)
         ok = torch.isfinite(w).all(-1, keepdim=True)
         alpha.mul_(ok)  # a learner whose direction was not finite stops for good (as eager)
         theta.addcmul_(alpha, torch.where(ok, w, 0.0))

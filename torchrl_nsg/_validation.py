@@ -81,6 +81,11 @@ def check_positive(name: str, value: float, *, allow_zero: bool = False) -> floa
     )
 
 
+def check_positive_or_none(name: str, value: float | None) -> float | None:
+    """``None``, or a finite number > 0 (e.g. an optional bound such as ``max_gain``)."""
+    return None if value is None else check_positive(name, value)
+
+
 def check_path(name: str, value: object, *, allow_none: bool = False) -> None:
     """Refuse anything but a non-empty path string (or ``None`` when ``allow_none``)."""
     if value is None and allow_none:

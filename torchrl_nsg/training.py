@@ -493,7 +493,7 @@ def run_online(
     if bar is None and progress:
         bar = tqdm(total=steps, initial=start, desc=desc, leave=False, mininterval=0.5)
     sample, env_step, loss_step = policy.sample_with_score, env.step_tensors, loss.step
-    end_slice, direction = loss.end_slice, loss.direction
+    end_slice, direction, actor_direction = loss.end_slice, loss.direction, loss.actor_direction
     step_mask = getattr(loss, "step_mask", None)
     # flat-θ policies: θ is the parameter itself, updated here in place
     flat = type(policy).apply_direction_ is ScorePolicy.apply_direction_
@@ -542,7 +542,7 @@ def run_online(
             tr = Transition(obs, a, r, nobs, psi, done, term)
             loss_step(tr)
             end_slice()
-            w = direction()
+            w = actor_direction(psi)  # direction(), Fisher-length bounded when configured
             ok = torch.isfinite(w).all(-1, keepdim=True)
             alpha.mul_(ok)  # a learner whose direction was not finite stops for good
             if step_mask is not None and (m := step_mask()) is not None:

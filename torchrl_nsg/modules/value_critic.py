@@ -39,6 +39,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_nsg._lms import GainMonitor, check_max_gain
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 
 __all__ = [
@@ -355,6 +356,10 @@ class TDLambdaValueCritic(LinearValueCritic):
 
     Args:
         alpha_v: learning rate α_v > 0.
+        max_gain: ``None`` (the recursion above, bit for bit) or a bound on the per-step gain
+            α_v·φ(s_t)ᵀz_v (a number > 0 or one per learner; ``torchrl_nsg._lms``, a deviation
+            from the thesis): that learner's step is scaled down to meet it; the gains are
+            recorded in ``gain_monitor``.
         Others: see :class:`LinearValueCritic`.
 
     Cost O(e) per step and chain.
@@ -374,9 +379,20 @@ class TDLambdaValueCritic(LinearValueCritic):
         (torch.Size([3, 20]), torch.Size([3, 2]), 2.3841)
     """
 
-    def __init__(self, n_features: int, *, alpha_v: float, gamma: float, **kwargs) -> None:
+    def __init__(
+        self,
+        n_features: int,
+        *,
+        alpha_v: float,
+        gamma: float,
+        max_gain: float | torch.Tensor | None = None,
+        **kwargs,
+    ) -> None:
         super().__init__(n_features, gamma=gamma, **kwargs)
         self.alpha_v = check_positive("alpha_v", alpha_v)
+        self.max_gain = check_max_gain(max_gain, self.population_shape)
+        if self.max_gain is not None:
+            self.gain_monitor = GainMonitor(self.max_gain, self.population_shape, self.v.dtype)
 
     def _step_impl(
         self,
@@ -391,7 +407,12 @@ class TDLambdaValueCritic(LinearValueCritic):
         inc = delta.unsqueeze(-1) * z
         if z.ndim != b["v"].ndim:
             inc = self._mean(inc, 1)
-        b["v"].add_(inc, alpha=self.alpha_v)
+        mon = self._modules.get("gain_monitor")
+        if mon is None:
+            b["v"].add_(inc, alpha=self.alpha_v)
+        else:  # max_gain: α_v·|φ(s_t)ᵀz_v| ≤ max_gain (torchrl_nsg._lms)
+            rate = mon.rate(self.alpha_v, features, z, len(self.population_shape))
+            b["v"].add_(rate.unsqueeze(-1) * inc)
 
 
 class LSTDLambdaValueCritic(LinearValueCritic):

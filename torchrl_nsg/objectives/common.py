@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -43,10 +44,21 @@ from tensordict.utils import NestedKey, unravel_key, unravel_key_list
 from torch import nn
 from torchrl.objectives import LossModule
 
+from torchrl_nsg._validation import check_in_range, per_learner
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import step_flag
 
-__all__ = ["LossConventions", "StreamingLoss", "Transition", "read_slice"]
+__all__ = [
+    "DEFAULT_FISHER_FORGETTING",
+    "LossConventions",
+    "StreamingLoss",
+    "Transition",
+    "read_slice",
+]
+
+#: forgetting ρ of the running Fisher length ‖d‖_F̂ (:meth:`StreamingLoss.configure_fisher_step`):
+#: an exponential window of about 1 / (1 − ρ) = 1000 transitions.
+DEFAULT_FISHER_FORGETTING = 0.999
 
 
 class Transition(NamedTuple):
@@ -294,14 +306,158 @@ class StreamingLoss(LossConventions, LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
     actor_network: ScorePolicy
+    #: the Fisher-length bound c of the actor step (``None``: the thesis's step; see
+    #: :meth:`configure_fisher_step`).
+    max_fisher_norm: float | torch.Tensor | None = None
+    #: the bounded-gain monitors a loss may own (``torchrl_nsg._lms``) and the prefix of their
+    #: output keys: ``gain``, ``gain_peak``, ``capped_share``.
+    _gain_monitors: tuple[tuple[str, str], ...] = (
+        ("gain_monitor", ""),
+        ("baseline_gain_monitor", "baseline_"),
+        ("value_critic.gain_monitor", "critic_"),
+    )
 
     def _output_keys(self) -> list[NestedKey]:
-        """``loss_actor``, ``diverged`` and the keys of :meth:`_outputs` (a dry call: its keys
-        do not depend on the slice, only on the configuration)."""
+        """``loss_actor``, ``diverged`` and the keys of :meth:`_outputs` and of the stability
+        options (a dry call: its keys do not depend on the slice, only on the configuration)."""
         keys = ["loss_actor", "diverged"]
         with torch.no_grad():
-            keys += [k for k in self._outputs([], False) if k not in keys]
+            out = {**self._outputs([], False), **self._stability_outputs()}
+            keys += [k for k in out if k not in keys]
         return keys
+
+    # ----- the Fisher-length actor step (a stability option beyond the thesis) -----------------
+    def configure_fisher_step(
+        self,
+        max_fisher_norm: float | torch.Tensor | None,
+        fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
+    ) -> None:
+        """Bound the Fisher length of the actor's direction (docs/design.md, *Stability
+        options*; off, ``None``, by default: the thesis's step, bit for bit).
+
+        The direction d_t the actor moves along becomes d_t·min(1, c/‖d_t‖_F̂) with c =
+        ``max_fisher_norm`` (one number or one per learner ``[*pop]``) and
+        ‖d_t‖_F̂² = ‖d_t‖²·m/n, m/n the running mean of the Rayleigh quotient
+        (ψ_kᵀd_k)²/‖d_k‖² over the learner's recent transitions k ≤ t
+        (m := ρm + (1 − ρ)(ψ_tᵀd_t)²/‖d_t‖², n := ρn + (1 − ρ), both from 0, so m/n is the mean
+        with weights ρᵏ; ρ = ``fisher_forgetting`` ∈ (0, 1); several chains: the mean over
+        them). Since E{(ψᵀd)²} = dᵀF̄_a d (F̄_a the policy's Fisher matrix under the state
+        distribution of the samples, eq 5.7), ‖d‖_F̂² estimates dᵀF̄_a d, and one step
+        θ := θ + α·d·min(1, c/‖d‖_F̂) changes the policy by a KL divergence of about
+        ½α²·min(‖d‖_F̂, c)² ≤ α²c²/2: α then bounds the step's KL as the metric-length rule of
+        chapter 5 does for the exact learners. (Averaging the quotient, not (ψᵀd)² itself,
+        lets the estimate follow a change of ‖d‖ at once; the plain running mean of (ψᵀd)²
+        lags behind a direction that grows and let single steps exceed the bound twelvefold
+        in tests/test_stability.py's setting, the quotient's 1.6-fold.) Both faces apply it
+        (:meth:`actor_direction`). Outputs ``fisher_norm`` ‖d‖_F̂ and ``fisher_scale`` ``[*pop]``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+            >>> from torchrl_nsg.modules import SigmoidPolicy
+            >>> from torchrl_nsg.objectives import NTDLoss
+            >>> mdp = kakade_two_state()
+            >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+            >>> loss = NTDLoss(policy, gamma=0.9, alpha_w=0.5, max_fisher_norm=0.01)
+            >>> _ = torch.manual_seed(0)
+            >>> out = loss(FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0).rollout(50, policy))
+            >>> bool((out["fisher_norm"] > 0.01).all()), bool((out["fisher_scale"] < 1).all())
+            (True, True)
+        """
+        pop = self.actor_network.population_shape
+        if max_fisher_norm is not None:
+            max_fisher_norm = per_learner(
+                "max_fisher_norm", max_fisher_norm, 0.0, math.inf, pop,
+                low_inclusive=False, high_inclusive=False,
+            )  # fmt: skip
+        rho = check_in_range(
+            "fisher_forgetting", fisher_forgetting, 0.0, 1.0,
+            low_inclusive=False, high_inclusive=False,
+        )  # fmt: skip
+        self.max_fisher_norm, self.fisher_forgetting = max_fisher_norm, rho
+        if max_fisher_norm is None:
+            return
+        dtype = self.actor_network.theta.dtype
+        self.fisher_weight_step = 1.0 - rho
+        c2 = torch.as_tensor(max_fisher_norm, dtype=dtype) ** 2
+        if c2.ndim:  # per learner: a graph input of the compiled chunks, not a setting
+            self.register_buffer("fisher_c2", c2, persistent=False)
+        else:
+            self.fisher_c2 = float(c2)
+        for name in ("fisher_sum", "fisher_weight"):
+            self.register_buffer(name, torch.zeros(pop, dtype=dtype))
+        self.register_buffer("fisher_scale", torch.ones(pop, dtype=dtype))
+
+    def actor_direction(self, *scores: torch.Tensor) -> torch.Tensor:
+        """The direction the actor moves along ``[*pop, d]``: :meth:`direction`, scaled to a
+        Fisher length of at most ``max_fisher_norm`` when that is set (after the running mean
+        took in the transitions' scores ψ ``[*pop, *rest, d]``, one tensor per time step, in
+        order); without it, :meth:`direction` itself."""
+        w = self.direction()
+        if self.max_fisher_norm is None:
+            return w
+        b, dd = self._buffers, self.__dict__
+        npop = len(self.actor_network.population_shape)
+        m, n, a = b["fisher_sum"], b["fisher_weight"], dd["fisher_weight_step"]
+        for psi in scores:
+            wv = (
+                w
+                if psi.ndim == w.ndim
+                else w.reshape(*w.shape[:-1], *[1] * (psi.ndim - w.ndim), -1)
+            )
+        ww, tiny = torch.linalg.vecdot(w, w), torch.finfo(w.dtype).tiny
+        for psi in scores:
+            wv = (
+                w
+                if psi.ndim == w.ndim
+                else w.reshape(*w.shape[:-1], *[1] * (psi.ndim - w.ndim), -1)
+            )
+            q = torch.linalg.vecdot(psi, wv).square()
+            if q.ndim > npop:
+                q = q.flatten(npop).mean(-1)
+            m.lerp_(q / ww.clamp_min(tiny), a)  # the Rayleigh quotient (ψᵀd)²/‖d‖²
+            n.mul_(1.0 - a).add_(a)
+        c2 = b["fisher_c2"] if "fisher_c2" in b else dd["fisher_c2"]
+        # min(1, c/‖d‖_F̂) = sqrt(min(1, c²n/(m‖d‖²))); m = 0 gives 1, a NaN direction stays NaN
+        scale = torch.sqrt((c2 * n / (m * ww)).clamp_max_(1.0), out=b["fisher_scale"])
+        return w * scale.unsqueeze(-1)
+
+    def _stability_outputs(self) -> dict[str, torch.Tensor]:
+        """The diagnostics of the stability options in force (none by default): each bounded
+        recursion's ``*gain``, ``*gain_peak``, ``*capped_share`` and the Fisher step's
+        ``fisher_norm``, ``fisher_scale`` ``[*pop]``."""
+        out: dict[str, torch.Tensor] = {}
+        for mon, prefix in self._monitors():
+            out.update(mon.outputs(prefix))
+        if self.max_fisher_norm is not None:
+            out["fisher_norm"] = self.fisher_norm()
+            out["fisher_scale"] = self.fisher_scale.clone()
+        return out
+
+    def reset_gain_diagnostics(self) -> None:
+        """Restart the peak gain and the capped share of every bounded recursion the loss owns
+        (``max_gain``; e.g. once per episode or record interval)."""
+        for mon, _ in self._monitors():
+            mon.reset()
+
+    def _monitors(self) -> list:
+        """The bounded-gain monitors the loss owns, with their output prefixes."""
+        out = []
+        for path, prefix in self._gain_monitors:
+            mon = self
+            for part in path.split("."):
+                mon = getattr(mon, part, None)
+            if mon is not None:
+                out.append((mon, prefix))
+        return out
+
+    def fisher_norm(self) -> torch.Tensor | None:
+        """The running Fisher length ‖d‖_F̂ of the current direction ``[*pop]`` (NaN before any
+        step; ``None`` unless ``max_fisher_norm`` is set)."""
+        if self.max_fisher_norm is None:
+            return None
+        w = self.direction()
+        return (torch.linalg.vecdot(w, w) * self.fisher_sum / self.fisher_weight).sqrt()
 
     # ----- to implement ------------------------------------------------------------------------
     def prepare(self, chains: torch.Size) -> None:
@@ -336,16 +492,26 @@ class StreamingLoss(LossConventions, LossModule):
             self.prepare(trs[0].score.shape[:-1])
             outs = [self.step(tr) for tr in trs]
             self.end_slice()
+        self._keep_scores(tr.score for tr in trs)
         return outs
+
+    def _keep_scores(self, scores) -> None:
+        """Hand the consumed slice's scores ψ_t ``[*pop, *rest, d]`` (in time order) to the
+        Fisher-length step of :meth:`forward` (kept only when that option is on); every
+        ``consume`` calls it."""
+        if self.max_fisher_norm is not None:
+            self.__dict__["_slice_scores"] = tuple(scores)
 
     def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
         """Consume ``tensordict`` (unless ``update=False``) and return ``loss_actor`` with the
         subclass's diagnostics."""
         update = self.update_default if update is None else bool(update)
         outs = self.consume(tensordict) if update else []
-        w = self.direction().detach().clone()
+        with torch.no_grad():
+            w = self.actor_direction(*self.__dict__.pop("_slice_scores", ())).detach().clone()
         diverged = ~torch.isfinite(w).all(-1)
         step = torch.where(diverged.unsqueeze(-1), torch.zeros_like(w), w)
         entries = {"loss_actor": self.actor_network.loss_actor(step), "diverged": diverged}
         entries.update(self._outputs(outs, update))
+        entries.update(self._stability_outputs())
         return TensorDict(entries, batch_size=[])

@@ -72,6 +72,7 @@ from collections.abc import Callable
 
 import torch
 
+from torchrl_nsg._lms import GainMonitor
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -86,7 +87,10 @@ class ExtendedNTDLoss(NTDLoss):
 
     Args:
         actor_network, value_critic, gamma, lam_w, beta, alpha_w, lam_v, alpha_v,
-            normalize_step, norm_forgetting, update: as for :class:`NTDLoss`.
+            normalize_step, norm_forgetting, max_fisher_norm, fisher_forgetting, update: as for
+            :class:`NTDLoss`.
+        max_gain: as for :class:`NTDLoss`, and it bounds B̂'s recursion too: the gain
+            α_b·φ(s_t)ᵀz_b (= α_b‖ψ_t‖²‖φ(s_t)‖² at λ_b = 0) of each step is capped at it.
         feature_map: φ(s) of B̂ from the observation (default: the value critic's
             ``feature_map``; with neither, the observation, which must then be 1-D).
         b2: ``"learned"`` (Fig. 3.9: B̂ learns all of B) or ``"analytic"`` (extended NTD*:
@@ -192,6 +196,9 @@ class ExtendedNTDLoss(NTDLoss):
         # an integer count: torch 2.13's compiled graphs drop in-place writes to 0-d float64
         # inputs (torchrl_nsg._compiled, *0-d float64 state*)
         self.register_buffer("criterion_count", torch.zeros((), dtype=torch.long))
+        if self.max_gain is not None:
+            #: the bounded gain α_b·φ(s_t)ᵀz_b of the B̂ recursion (NTDLoss's ``max_gain``)
+            self.baseline_gain_monitor = GainMonitor(self.max_gain, pop, dtype)
 
     # ----- state handling --------------------------------------------------------------------
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
@@ -256,6 +263,7 @@ class ExtendedNTDLoss(NTDLoss):
         dd = self.__dict__  # plain attributes: LossModule's __getattr__ is slow per step
         dd["_nrest_b"] = len(chains) - len(self.actor_network.population_shape)
         dd["_gl_b"] = self.gamma * self.lam_b
+        dd["_b_gain"] = self._modules.get("baseline_gain_monitor")
 
     def _b_view(self, b: torch.Tensor) -> torch.Tensor:
         """b ``[*pop, e]`` broadcast against ``[*pop, *rest, e]``."""
@@ -298,7 +306,11 @@ class ExtendedNTDLoss(NTDLoss):
         else:
             torch.mul((psi_t * psi_t).sum(-1, keepdim=True), phi, out=z_b)
         if self.alpha_b != 0.0:
-            if dd["_nrest_b"] == 0:
+            mon = dd["_b_gain"]
+            if mon is not None:  # max_gain: α_b·|φ(s_t)ᵀz_b| ≤ max_gain (torchrl_nsg._lms)
+                rate = mon.rate(self.alpha_b, phi, z_b, self._npop).unsqueeze(-1)
+                b.add_(rate * self._mean(delta_b.unsqueeze(-1) * z_b, 1))
+            elif dd["_nrest_b"] == 0:
                 b.addcmul_(delta_b.unsqueeze(-1), z_b, value=self.alpha_b)
             else:
                 b.add_(self.alpha_b * self._mean(delta_b.unsqueeze(-1) * z_b, 1))

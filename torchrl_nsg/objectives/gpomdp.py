@@ -55,7 +55,7 @@ from torchrl_nsg.modules.value_critic import (
     resolve_value_critic,
 )
 from torchrl_nsg.objectives._exact_reference import ExactReference
-from torchrl_nsg.objectives.common import StreamingLoss, Transition
+from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 
 __all__ = ["BASELINES", "GPOMDPLoss"]
 
@@ -78,6 +78,8 @@ class GPOMDPLoss(StreamingLoss):
             the critic's γ).
         baseline: ``None`` (original GPOMDP) or ``"value"`` (TD-error baseline, see module doc).
         mean_forgetting: ρ ∈ (0, 1] of the running mean Δ.
+        max_fisher_norm, fisher_forgetting: the Fisher-length actor step (``None``: off;
+            :meth:`~torchrl_nsg.objectives.common.StreamingLoss.configure_fisher_step`).
         update: default of ``forward``'s ``update``.
         beta, forgetting: deprecated aliases of ``gamma`` and ``mean_forgetting`` (they warn;
             removed in the next release).
@@ -122,6 +124,8 @@ class GPOMDPLoss(StreamingLoss):
         gamma: float = 0.9,
         baseline: str | None = "value",
         mean_forgetting: float = 1.0,
+        max_fisher_norm: float | torch.Tensor | None = None,
+        fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
         update: bool = True,
         beta: float | object = UNSET,
         forgetting: float | object = UNSET,
@@ -171,6 +175,7 @@ class GPOMDPLoss(StreamingLoss):
         #: effective sample count n = Σρᵏ.
         self.register_buffer("n", torch.zeros((), dtype=dtype))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
         adopt_saved_shapes(self, state_dict, prefix, ("z",))

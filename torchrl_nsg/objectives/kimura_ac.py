@@ -57,7 +57,7 @@ from torchrl_nsg.modules.value_critic import (
     mean_over_chains,
     resolve_value_critic,
 )
-from torchrl_nsg.objectives.common import StreamingLoss, Transition
+from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 
 __all__ = ["KimuraACLoss", "exact_direction"]
 
@@ -103,6 +103,11 @@ class KimuraACLoss(StreamingLoss):
         lam: decay λ ∈ [0, 1] of the policy trace z; one number, or one value per learner (a
             sequence or tensor ``[*population]``: a λ sweep as one population, fig 3.3).
         lam_v, alpha_v: of the default critic (λ_v ∈ [0, 1], α_v > 0).
+        max_gain: the default critic's gain bound (``None``: TD(λ) as printed; see
+            :class:`~torchrl_nsg.modules.TDLambdaValueCritic`); a critic passed in keeps its own.
+            The actor's recursion θ += α_θδ_v z is no regression and has no gain to bound.
+        max_fisher_norm, fisher_forgetting: the Fisher-length actor step (``None``: off;
+            :meth:`~torchrl_nsg.objectives.common.StreamingLoss.configure_fisher_step`).
         update: default of ``forward``'s ``update``.
 
     Keys read (``tensor_keys``, :class:`~torchrl_nsg.objectives.common.StreamingLoss`):
@@ -140,6 +145,9 @@ class KimuraACLoss(StreamingLoss):
         lam: float = 0.9,
         lam_v: float = 0.0,
         alpha_v: float = 0.05,
+        max_gain: float | torch.Tensor | None = None,
+        max_fisher_norm: float | torch.Tensor | None = None,
+        fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
         update: bool = True,
     ) -> None:
         super().__init__()
@@ -154,7 +162,13 @@ class KimuraACLoss(StreamingLoss):
             value_critic,
             self.gamma,
             lambda n, pop, dtype: TDLambdaValueCritic(
-                n, alpha_v=alpha_v, gamma=self.gamma, lam=lam_v, population_shape=pop, dtype=dtype
+                n,
+                alpha_v=alpha_v,
+                gamma=self.gamma,
+                lam=lam_v,
+                population_shape=pop,
+                dtype=dtype,
+                max_gain=max_gain,
             ),
         )
         self.actor_network = actor_network
@@ -175,6 +189,7 @@ class KimuraACLoss(StreamingLoss):
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
         #: steps consumed in the current slice (plain attribute: no Module.__setattr__ per step)
         self.__dict__["_slice_steps"] = 0
+        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
         adopt_saved_shapes(self, state_dict, prefix, ("z",))

@@ -54,7 +54,7 @@ from torchrl_nsg.modules.value_critic import (
     resolve_value_critic,
 )
 from torchrl_nsg.objectives._exact_reference import ExactReference
-from torchrl_nsg.objectives.common import StreamingLoss, Transition
+from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 from torchrl_nsg.objectives.ntd import NTDLoss
 
 __all__ = ["KondaActorCriticLoss"]
@@ -81,6 +81,8 @@ class KondaActorCriticLoss(StreamingLoss):
         beta: forgetting ρ ∈ [0, 1] of the statistics A, b, F̂, n (the thesis's β, NTD's
             ``beta``; 1 in fig 4.3).
         ridge: ϱ ≥ 0 of the compatible solve ŵ = (A + ϱI)⁻¹b (see ``NTDLoss``).
+        max_fisher_norm, fisher_forgetting: the Fisher-length actor step (``None``: off;
+            :meth:`~torchrl_nsg.objectives.common.StreamingLoss.configure_fisher_step`).
         update: default of ``forward``'s ``update``.
         lam, forgetting: deprecated aliases of ``lam_w`` and ``beta`` (they warn; removed in
             the next release).
@@ -123,6 +125,8 @@ class KondaActorCriticLoss(StreamingLoss):
         lam_w: float = 0.0,
         beta: float = 1.0,
         ridge: float = 1e-8,
+        max_fisher_norm: float | torch.Tensor | None = None,
+        fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
         update: bool = True,
         lam: float | object = UNSET,
         forgetting: float | object = UNSET,
@@ -164,6 +168,7 @@ class KondaActorCriticLoss(StreamingLoss):
         #: F̂ numerator Σρᵏ ψψᵀ ``[*pop, d, d]`` and n = Σρᵏ.
         self.register_buffer("F", torch.zeros((*pop, d, d), dtype=dtype))
         self.register_buffer("n", torch.zeros((), dtype=dtype))
+        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
     @property
     def value_critic(self) -> LinearValueCritic:

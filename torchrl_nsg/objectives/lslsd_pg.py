@@ -92,7 +92,7 @@ from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import LinearValueCritic, mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference
-from torchrl_nsg.objectives.common import StreamingLoss, Transition
+from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 
 __all__ = ["BASELINES", "LSLSDPGLoss", "estimate_epsilon"]
 
@@ -212,6 +212,8 @@ class LSLSDPGLoss(StreamingLoss):
             critic; with a given critic they are its population shape after ``*pop``.
         P, R, features: optional exact reference (see :meth:`set_exact_reference`;
             :class:`~torchrl_nsg.modules.FinitePolicy` only, refused naming ``P`` otherwise).
+        max_fisher_norm, fisher_forgetting: the Fisher-length actor step (``None``: off;
+            :meth:`~torchrl_nsg.objectives.common.StreamingLoss.configure_fisher_step`).
         update: default of ``forward``'s ``update``.
 
     Shapes: a slice ``[*pop, *rest, T]`` with ``observation [*pop, *rest, T, *obs_shape]``,
@@ -305,6 +307,8 @@ class LSLSDPGLoss(StreamingLoss):
         P: torch.Tensor | None = None,
         R: torch.Tensor | None = None,
         features: torch.Tensor | None = None,
+        max_fisher_norm: float | torch.Tensor | None = None,
+        fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
         update: bool = True,
         lsd_feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
@@ -357,6 +361,7 @@ class LSLSDPGLoss(StreamingLoss):
                 raise ValueError("P: P, R and features must be given together (or none)")
             self.set_exact_reference(P, R, features)
         self.register_load_state_dict_post_hook(_forget_fault_summary)
+        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
     # ----- views of the fused statistics --------------------------------------------------------
     @property
@@ -592,6 +597,7 @@ class LSLSDPGLoss(StreamingLoss):
                     phi.select(tdim, t), phin.select(tdim, t), psi[..., t, :], rew[..., t]
                 )
             self.end_slice()
+        self._keep_scores(psi.unbind(-2))
         return [None] * T
 
     def _outputs(self, step_outputs: list, updated: bool) -> dict:

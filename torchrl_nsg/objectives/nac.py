@@ -167,7 +167,12 @@ from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import adopt_saved_shapes
-from torchrl_nsg.objectives.common import StreamingLoss, Transition, read_slice
+from torchrl_nsg.objectives.common import (
+    DEFAULT_FISHER_FORGETTING,
+    StreamingLoss,
+    Transition,
+    read_slice,
+)
 
 __all__ = ["DEFAULT_NAC_MAX_PENDING", "DEFAULT_NAC_RCOND", "NACLoss"]
 
@@ -223,6 +228,8 @@ class NACLoss(StreamingLoss):
         rcond: relative singular-value cutoff of the pseudo-inverse, in (0, 1) (default 1e-10).
         angle: Peters' angle criterion ε ∈ (0, π] in radians (``None``: every candidate is an
             update).
+        max_fisher_norm, fisher_forgetting: the Fisher-length actor step (``None``: off;
+            :meth:`~torchrl_nsg.objectives.common.StreamingLoss.configure_fisher_step`).
         update: default of ``forward``'s ``update``.
         max_pending: at most this many consumed steps (≥ 1) are held before their increments
             are folded into A, b (module docstring, "Deferred rank-one updates"). Default 1:
@@ -275,6 +282,8 @@ class NACLoss(StreamingLoss):
         update_at_done: bool = True,
         rcond: float = DEFAULT_NAC_RCOND,
         angle: float | None = None,
+        max_fisher_norm: float | torch.Tensor | None = None,
+        fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
         update: bool = True,
         max_pending: int = 1,
         basis: torch.Tensor | None = None,
@@ -355,6 +364,7 @@ class NACLoss(StreamingLoss):
         self._fresh, self._dirty = True, False
         #: ``int(steps)`` kept as a plain int by :meth:`step` (re-read by :meth:`prepare`).
         self._steps_int = 0
+        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
     @staticmethod
     def _check_basis(basis: torch.Tensor, pop: torch.Size, D: int) -> torch.Tensor:
@@ -518,6 +528,7 @@ class NACLoss(StreamingLoss):
                 self.__dict__["_span_checked"] = True
             outs = [self.step(tr) for tr in trs]
             self.end_slice()
+        self._keep_scores(tr.score for tr in trs)
         return outs
 
     def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:

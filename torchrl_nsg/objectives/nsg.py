@@ -132,7 +132,7 @@ from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference, angle_degrees
-from torchrl_nsg.objectives.common import StreamingLoss, Transition
+from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 from torchrl_nsg.objectives.lslsd_pg import (
     _forget_fault_summary,
     exact_reference_policy,
@@ -249,6 +249,8 @@ class NSGLoss(StreamingLoss):
         train_critic: update the critic with the slices (``False``: keep its Ω).
         P, R, features: optional exact reference (see :meth:`set_exact_reference`;
             :class:`~torchrl_nsg.modules.FinitePolicy` only, refused naming ``P`` otherwise).
+        max_fisher_norm, fisher_forgetting: the Fisher-length actor step (``None``: off;
+            :meth:`~torchrl_nsg.objectives.common.StreamingLoss.configure_fisher_step`).
         update: default of ``forward``'s ``update``.
         baseline_fit: ``"least_squares"`` (υ fitted to r) or ``"td"`` (υ the average-reward
             LSTD(0) value, so that r − υᵀp is the TD error; ``baseline="b"`` only).
@@ -360,6 +362,8 @@ class NSGLoss(StreamingLoss):
         P: torch.Tensor | None = None,
         R: torch.Tensor | None = None,
         features: torch.Tensor | None = None,
+        max_fisher_norm: float | torch.Tensor | None = None,
+        fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
         update: bool = True,
         lsd_feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
         baseline_fit: str = "least_squares",
@@ -447,6 +451,7 @@ class NSGLoss(StreamingLoss):
         if not target_lsd and estimator != "least_squares":
             raise ValueError("target_lsd: False is available with estimator='least_squares' only")
         self.target_lsd = target_lsd
+        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
     # ------------------------------------------------------------------------------------------
     def set_exact_reference(
@@ -817,6 +822,7 @@ class NSGLoss(StreamingLoss):
             for t in range(T):
                 self._advance(psi[..., t, :], x[..., t, :], xn[..., t, :], rew[..., t])
             self.end_slice()
+        self._keep_scores(psi.unbind(-2))
         return [None] * T
 
     def _outputs(self, step_outputs: list, updated: bool) -> dict:

@@ -61,6 +61,7 @@ import math
 
 import torch
 
+from torchrl_nsg._lms import GainMonitor, check_max_gain
 from torchrl_nsg._validation import check_in_range, check_positive, per_learner, per_learner_view
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -71,7 +72,7 @@ from torchrl_nsg.modules.value_critic import (
     mean_over_chains,
     resolve_value_critic,
 )
-from torchrl_nsg.objectives.common import StreamingLoss, Transition
+from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 
 __all__ = ["ESTIMATORS", "NTDLoss"]
 
@@ -105,6 +106,14 @@ class NTDLoss(StreamingLoss):
             makes the early, singular statistics solvable and its relative weight decays like
             ϱ/n with n steps at β = 1; a learner whose solve fails keeps its previous ŵ).
         normalize_step, norm_forgetting: see the module docstring (ρ ∈ (0, 1]).
+        max_gain: ``None`` (Table 3.1 as printed, bit for bit) or a bound on the per-step gain
+            α_w·ψ_tᵀz_w of the ŵ recursion (a number > 0 or one per learner): the step of that
+            learner at that step is scaled down to meet it (normalised LMS,
+            ``torchrl_nsg._lms``; a deviation from the thesis, whose α̃_w/E‖ψ‖ bounds only the
+            mean gain). It bounds the default critic's TD(λ) recursion as well (α_v·φᵀz_v);
+            a critic passed in keeps its own ``max_gain``. Gradient estimator only.
+        max_fisher_norm, fisher_forgetting: the Fisher-length actor step (``None``: off;
+            :meth:`~torchrl_nsg.objectives.common.StreamingLoss.configure_fisher_step`).
 
     ``lam_w``, ``beta`` and ``alpha_w`` may each be one number for all learners or one value per
     learner (a sequence or tensor broadcastable to ``[*population]``, each checked): a
@@ -115,7 +124,10 @@ class NTDLoss(StreamingLoss):
     ``npg_norm`` ‖ŵ‖ ``[*pop]``, ``td_error`` mean δ_v over the slice ``[*pop]`` (NaN when
     nothing was consumed), ``step_size`` the α_w of the last step ``[*pop]``, ``diverged``
     ``[*pop]`` (bool: ŵ is not finite; that learner's actor step is zero, the others are
-    unaffected — every recursion is per learner).
+    unaffected — every recursion is per learner). With ``max_gain``: ``gain`` (the last
+    step's uncapped α_w·|ψᵀz_w|), ``gain_peak`` (its maximum since
+    ``gain_monitor.reset()``) and ``capped_share`` ``[*pop]``, and ``critic_*`` the same for
+    the default critic; with ``max_fisher_norm``: ``fisher_norm`` ‖ŵ‖_F̂ and ``fisher_scale``.
 
     Examples:
         >>> import torch
@@ -153,6 +165,9 @@ class NTDLoss(StreamingLoss):
         ridge: float = 1e-8,
         normalize_step: bool = False,
         norm_forgetting: float = 1.0,
+        max_gain: float | torch.Tensor | None = None,
+        max_fisher_norm: float | torch.Tensor | None = None,
+        fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
         update: bool = True,
     ) -> None:
         super().__init__()
@@ -174,6 +189,7 @@ class NTDLoss(StreamingLoss):
         )
         lam_v = check_in_range("lam_v", lam_v, 0.0, 1.0)
         alpha_v = check_positive("alpha_v", alpha_v)
+        self.max_gain = check_max_gain(max_gain, pop)
         self.ridge = check_positive("ridge", ridge, allow_zero=True)
         self.norm_forgetting = check_in_range(
             "norm_forgetting", norm_forgetting, 0.0, 1.0, low_inclusive=False
@@ -183,7 +199,13 @@ class NTDLoss(StreamingLoss):
             value_critic,
             self.gamma,
             lambda n, pop, dtype: TDLambdaValueCritic(
-                n, alpha_v=alpha_v, gamma=self.gamma, lam=lam_v, population_shape=pop, dtype=dtype
+                n,
+                alpha_v=alpha_v,
+                gamma=self.gamma,
+                lam=lam_v,
+                population_shape=pop,
+                dtype=dtype,
+                max_gain=self.max_gain,
             ),
         )
         self.actor_network = actor_network
@@ -208,6 +230,10 @@ class NTDLoss(StreamingLoss):
             self.register_buffer("A", torch.zeros((*pop, d, d), dtype=dtype))
             self.register_buffer("b", torch.zeros((*pop, d), dtype=dtype))
             self.register_buffer("solve_failed", torch.zeros(pop, dtype=torch.bool))
+        if self.max_gain is not None and estimator == "gradient":
+            #: the bounded gain of the ŵ recursion (torchrl_nsg._lms), only when asked for
+            self.gain_monitor = GainMonitor(self.max_gain, pop, dtype)
+        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
         adopt_saved_shapes(self, state_dict, prefix, ("z_w",))
@@ -234,6 +260,7 @@ class NTDLoss(StreamingLoss):
         self._ensure_trace(chains)
         # plain attribute: LossModule's __getattr__ costs more than a small tensor op per step
         self.__dict__["_critic"] = self.value_critic
+        self.__dict__["_w_gain"] = self._modules.get("gain_monitor")
         npop = len(self.actor_network.population_shape)
         nrest = len(chains) - npop
         key = (nrest, self.z_w.dtype)
@@ -327,12 +354,15 @@ class NTDLoss(StreamingLoss):
         inc = delta_w.unsqueeze(-1) * z
         if nrest:
             inc = self._mean(inc, 1)
-        if self._alpha_const is not None:  # one α_w for all learners
+        mon = self.__dict__["_w_gain"]
+        if self._alpha_const is not None and mon is None:  # one α_w for all learners
             if self.iota != 0.0:
                 b["pending"].copy_(w).mul_(self._alpha_const * self.iota)
             w.add_(inc, alpha=self._alpha_const)
         else:
             alpha = self._step_size(psi_t)
+            if mon is not None:  # max_gain: α_w·|ψ_tᵀz_w| ≤ max_gain (torchrl_nsg._lms)
+                alpha = mon.rate(alpha, psi_t, z, self._npop)
             if self.iota != 0.0:
                 b["pending"].copy_((alpha * self.iota).unsqueeze(-1) * w)
             w.add_(alpha.unsqueeze(-1) * inc)

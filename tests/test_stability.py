@@ -1,0 +1,335 @@
+"""The stability options beyond the thesis: ``max_gain`` (bounded LMS gain) and
+``max_fisher_norm`` (Fisher-length actor step); docs/design.md, *Stability options*.
+
+* Off by default, the thesis's recursions bit for bit: short runs of every loss on both faces
+  (the per-step runner and the TorchRL face) hash to the digests the package produced before
+  the options existed (``_GOLDEN``, computed with commit 01d17ba by ``python
+  tests/test_stability.py``, which prints the digests of the installed package).
+* A stream with one huge score: the uncapped ŵ recursion overshoots by the gain − 1 times the
+  residual, the capped one (``max_gain=1``) lands exactly on the sample.
+* The Fisher-length step bounds the exact KL divergence of one policy step on a finite MDP.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import pytest
+import torch
+
+from torchrl_nsg.envs import FiniteMDPEnv, PendulumSwingUpEnv, random_mdp
+from torchrl_nsg.exact import policy_chain, stationary_distribution
+from torchrl_nsg.modules import (
+    GaussianMLPPolicy,
+    NormalizedRBF,
+    SigmoidPolicy,
+    TDLambdaValueCritic,
+)
+from torchrl_nsg.objectives import (
+    ExtendedNTDLoss,
+    GPOMDPLoss,
+    KimuraACLoss,
+    KondaActorCriticLoss,
+    LSLSDPGLoss,
+    NACLoss,
+    NSGLoss,
+    NTDLoss,
+)
+from torchrl_nsg.objectives.common import Transition
+from torchrl_nsg.training import run_online
+
+S, N = 5, 3
+
+FINITE = {
+    "ntd": lambda p, **kw: NTDLoss(p, gamma=0.9, lam_w=0.5, beta=0.999, alpha_w=0.2, **kw),
+    "ntd_normalized": lambda p, **kw: NTDLoss(p, gamma=0.9, alpha_w=0.2, normalize_step=True, **kw),
+    "ntd_ls": lambda p, **kw: NTDLoss(p, gamma=0.9, estimator="least_squares", **kw),
+    "extended_ntd": lambda p, **kw: ExtendedNTDLoss(p, gamma=0.9, alpha_w=0.2, alpha_b=0.05, **kw),
+    "nac": lambda p, **kw: NACLoss(p, gamma=0.9, update_every=5, **kw),
+    "kimura_ac": lambda p, **kw: KimuraACLoss(p, gamma=0.9, lam=0.5, alpha_v=0.2, **kw),
+    "gpomdp": lambda p, **kw: GPOMDPLoss(p, gamma=0.9, baseline="value", **kw),
+    "konda_ac": lambda p, **kw: KondaActorCriticLoss(p, gamma=0.9, **kw),
+    "lslsd_b_star": lambda p, **kw: LSLSDPGLoss(p, baseline="b_star", beta=0.99, **kw),
+    "nsg": lambda p, **kw: NSGLoss(p, **kw),
+}
+
+
+def _finite(make, steps: int, face: str, **options) -> torch.Tensor:
+    """θ after ``steps`` transitions of one loss on 3 random 5-state MDPs (seeded), either by
+    the per-step runner or by the TorchRL face (slices of 4 steps, ``loss_actor`` + SGD)."""
+    mdp = random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(0))
+    env = FiniteMDPEnv.from_mdp(mdp, seed=1)
+    policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
+    loss = make(policy, **options)
+    if face == "runner":
+        out = run_online(
+            env,
+            loss,
+            steps=steps,
+            lr=0.1,
+            record={"theta": lambda: policy.theta},
+            generator=torch.Generator().manual_seed(2),
+        )
+        return out["theta"]
+    torch.manual_seed(2)
+    opt = torch.optim.SGD(policy.parameters(), lr=0.1)
+    thetas = []
+    td = env.reset()
+    for _ in range(steps // 4):
+        roll = env.rollout(4, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
+        td = roll[..., -1]["next"].clone()
+        out = loss(roll)
+        opt.zero_grad()
+        out["loss_actor"].backward()
+        opt.step()
+        thetas.append(policy.theta.detach().clone())
+    return torch.stack(thetas)
+
+
+def _pendulum(algo: str, steps: int, **options) -> torch.Tensor:
+    """θ of 3 pendulum learners (the swing-up figures' NTD / extended NTD*) after ``steps``."""
+    env = PendulumSwingUpEnv(batch_size=[N], seed=1, episode_seconds=steps * 0.02)
+    policy = GaussianMLPPolicy(
+        3, 4, population_shape=(N,), generator=torch.Generator().manual_seed(0)
+    )
+    rbf = NormalizedRBF((5, 5))
+    critic_options = {k: v for k, v in options.items() if k == "max_gain"}
+    critic = TDLambdaValueCritic(
+        rbf.n_features,
+        alpha_v=0.5,
+        gamma=0.98,
+        lam=0.9,
+        population_shape=(N,),
+        feature_map=rbf.from_observation,
+        **critic_options,
+    )
+    kwargs = dict(gamma=0.98, alpha_w=0.05, normalize_step=True, beta=0.9999, **options)
+    if algo == "ntd":
+        loss = NTDLoss(policy, critic, **kwargs)
+    else:
+        loss = ExtendedNTDLoss(policy, critic, alpha_b=0.05, b2="analytic", **kwargs)
+    torch.manual_seed(3)
+    out = run_online(env, loss, steps=steps, lr=0.05, record={"theta": lambda: policy.theta})
+    return out["theta"]
+
+
+def _digest(x: torch.Tensor) -> str:
+    return hashlib.sha256(x.detach().double().contiguous().numpy().tobytes()).hexdigest()[:16]
+
+
+def _all_digests() -> dict[str, str]:
+    out = {}
+    for name, make in FINITE.items():
+        for face in ("runner", "torchrl"):
+            out[f"{name}/{face}"] = _digest(_finite(make, 40, face))
+    for algo in ("ntd", "extended_ntd_star"):
+        out[f"pendulum_{algo}"] = _digest(_pendulum(algo, 60))
+    return out
+
+
+#: digests of the runs above, produced by the package before the stability options existed.
+_GOLDEN: dict[str, str] = {
+    "ntd/runner": "ffa01a4bb69ca472",
+    "ntd/torchrl": "1bc4b9e798408159",
+    "ntd_normalized/runner": "ec553aa93f4c212a",
+    "ntd_normalized/torchrl": "2ba52a4d14cfa927",
+    "ntd_ls/runner": "4b9dec926674104a",
+    "ntd_ls/torchrl": "08b8c76e8c5e53b1",
+    "extended_ntd/runner": "8f227c1d222c6d95",
+    "extended_ntd/torchrl": "6cb8ccd01451e464",
+    "nac/runner": "6fe9c85b0fc558d6",
+    "nac/torchrl": "60173991485cb449",
+    "kimura_ac/runner": "008856342537dd5a",
+    "kimura_ac/torchrl": "9dad2835334de849",
+    "gpomdp/runner": "fa3119b62c75ecef",
+    "gpomdp/torchrl": "dd524e5e3691f155",
+    "konda_ac/runner": "e9994e553a8c26f3",
+    "konda_ac/torchrl": "e9222db95afdd228",
+    "lslsd_b_star/runner": "b6adec6d73b13895",
+    "lslsd_b_star/torchrl": "b442a9e6a64559ec",
+    "nsg/runner": "d78ff036af6facb2",
+    "nsg/torchrl": "c451883cc8e43df4",
+    "pendulum_ntd": "ae0323c6f0933964",
+    "pendulum_extended_ntd_star": "86136c2ac5315a19",
+}
+
+
+@pytest.mark.parametrize("key", sorted(_GOLDEN))
+def test_options_off_are_the_thesis_recursions_bit_for_bit(key: str) -> None:
+    name, _, face = key.partition("/")
+    if name.startswith("pendulum_"):
+        got = _pendulum(name.removeprefix("pendulum_"), 60)
+    else:
+        got = _finite(FINITE[name], 40, face)
+    assert _digest(got) == _GOLDEN[key]
+
+
+# ----- max_gain: a stream with one huge score ------------------------------------------------
+def _huge_score_stream(max_gain):
+    """One learner's NTD (λ_w = 0, α_w = 0.1) fed 40 ordinary transitions of a 2-feature chain
+    (ψ ~ N(0, 0.25 I)) and then one with ψ = (30, 40), ‖ψ‖² = 2500: the gain of that step is
+    α_w‖ψ‖² = 250. Returns (the loss, ŵ before that step, δ_w of that step, ψ)."""
+    g = torch.Generator().manual_seed(0)
+    policy = SigmoidPolicy(2, theta0=torch.zeros(2, dtype=torch.float64))
+    loss = NTDLoss(policy, gamma=0.9, alpha_w=0.1, alpha_v=0.1, max_gain=max_gain)
+    loss.prepare(torch.Size([]))
+    one_hot = torch.eye(2, dtype=torch.float64)
+
+    def transition(t: int, psi: torch.Tensor) -> Transition:
+        s, s2 = one_hot[t % 2], one_hot[(t + 1) % 2]
+        r = torch.tensor(1.0 + (t % 3), dtype=torch.float64)
+        return Transition(s, torch.tensor(0), r, s2, psi)
+
+    for t in range(40):
+        loss.step(transition(t, 0.5 * torch.randn(2, generator=g, dtype=torch.float64)))
+    w_before = loss.w.clone()
+    psi = torch.tensor([30.0, 40.0], dtype=torch.float64)
+    tr = transition(40, psi)
+    # δ_w of the step: δ_v (the critic's TD error with its v before the step) − ψᵀŵ
+    delta_v = tr.reward + 0.9 * loss.value_critic.value(tr.next_observation)
+    delta_v = delta_v - loss.value_critic.value(tr.observation)
+    delta_w = delta_v - psi @ w_before
+    loss.step(tr)
+    return loss, w_before, delta_w, psi
+
+
+def test_huge_score_uncapped_overshoots_and_capped_lands_on_the_sample() -> None:
+    loss, w0, delta_w, psi = _huge_score_stream(None)
+    # the thesis's step: the residual on the sample becomes (1 − 250)·δ_w
+    residual = (delta_w + psi @ w0) - psi @ loss.w
+    assert abs(residual / delta_w + 249.0) < 1e-9
+    assert loss.w.norm() > 100 * w0.norm()
+    capped, w0c, delta_wc, _ = _huge_score_stream(1.0)
+    # the 40 ordinary steps had gains below 1: nothing capped (equal to rounding: the capped
+    # path multiplies by its step instead of fusing it into the add)
+    torch.testing.assert_close(w0c, w0, rtol=1e-12, atol=0.0)
+    # max_gain = 1: the step zeroes the residual exactly and moves ŵ by δ_w/‖ψ‖ at most
+    residual = (delta_wc + psi @ w0c) - psi @ capped.w
+    assert abs(residual) < 1e-9 * abs(delta_wc)
+    assert (capped.w - w0c).norm() <= abs(delta_wc) / psi.norm() * (1 + 1e-12)
+    out = capped._stability_outputs()
+    assert out["gain"].item() == pytest.approx(250.0, rel=1e-12)
+    assert out["gain_peak"].item() == pytest.approx(250.0, rel=1e-12)
+    assert out["capped_share"].item() == pytest.approx(1 / 41, rel=1e-12)
+
+
+def test_max_gain_inf_records_gains_and_changes_nothing() -> None:
+    make = FINITE["ntd"]
+    base = _finite(make, 40, "runner")
+    inf = _finite(make, 40, "runner", max_gain=math.inf)
+    torch.testing.assert_close(inf, base, rtol=1e-12, atol=1e-14)
+    mdp = random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(0))
+    policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
+    loss = make(policy, max_gain=math.inf)
+    torch.manual_seed(0)
+    out = loss(FiniteMDPEnv.from_mdp(mdp, seed=1).rollout(20, policy))
+    assert set(out.keys()) >= {"gain", "gain_peak", "capped_share", "critic_gain_peak"}
+    assert (out["gain_peak"] > 0).all() and (out["gain_peak"] >= out["gain"]).all()
+    assert (out["capped_share"] == 0).all()
+    assert list(out.keys()) == loss.out_keys
+
+
+def test_max_gain_per_learner_is_contained() -> None:
+    """Learner 0 uncapped (inf), learners 1, 2 capped hard: learner 0's θ is the uncapped run's
+    to rounding, the others move differently."""
+    make = FINITE["extended_ntd"]
+    base = _finite(make, 40, "runner")
+    mixed = _finite(make, 40, "runner", max_gain=torch.tensor([math.inf, 0.05, 0.01]))
+    torch.testing.assert_close(mixed[..., 0, :], base[..., 0, :], rtol=1e-12, atol=1e-14)
+    for i in (1, 2):
+        assert (mixed[-1, i] - base[-1, i]).abs().max() > 1e-6
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"max_gain": 0.0}, "max_gain"),
+        ({"max_gain": -1.0}, "max_gain"),
+        ({"max_gain": "big"}, "max_gain"),
+        ({"max_gain": True}, "max_gain"),
+        ({"max_gain": [1.0, 2.0]}, "max_gain"),
+        ({"max_fisher_norm": 0.0}, "max_fisher_norm"),
+        ({"max_fisher_norm": math.inf}, "max_fisher_norm"),
+        ({"max_fisher_norm": 0.1, "fisher_forgetting": 1.0}, "fisher_forgetting"),
+    ],
+)
+def test_bad_stability_options_are_refused_naming_the_field(kwargs, field) -> None:
+    policy = SigmoidPolicy(S, population_shape=(N,))
+    with pytest.raises(ValueError, match=f"^{field}"):
+        NTDLoss(policy, gamma=0.9, **kwargs)
+
+
+def test_options_on_checkpoint_and_resume_bit_for_bit(tmp_path) -> None:
+    def run(steps: int, **kw) -> torch.Tensor:
+        mdp = random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(0))
+        env = FiniteMDPEnv.from_mdp(mdp, seed=1)
+        policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
+        loss = ExtendedNTDLoss(
+            policy, gamma=0.9, alpha_w=0.2, alpha_b=0.05, max_gain=0.5, max_fisher_norm=0.05
+        )
+        gen = torch.Generator().manual_seed(2)
+        run_online(env, loss, steps=steps, lr=0.1, generator=gen, **kw)
+        return torch.cat([policy.theta.detach(), loss.fisher_sum.unsqueeze(-1)], -1)
+
+    whole = run(60)
+    ckpt = tmp_path / "run.pt"
+    run(60, checkpoint_path=ckpt, checkpoint_every=25)
+    state = torch.load(ckpt, weights_only=False)
+    assert "gain_monitor.peak" in state["loss"] and "fisher_sum" in state["loss"]
+    ckpt.unlink()
+    run(25, checkpoint_path=ckpt)  # stopped after 25 steps ...
+    resumed = run(60, checkpoint_path=ckpt)  # ... and resumed
+    assert torch.equal(resumed, whole)
+
+
+# ----- max_fisher_norm: the KL of one step, exactly ---------------------------------------------
+def _step_kls(max_fisher_norm, steps: int = 1500, lr: float = 0.1):
+    """Exact KL divergence E_{s~d_θt} KL(π_θt(·|s) ‖ π_θt+1(·|s)) of every step ``[steps, N]``
+    of NTD (λ_w = 0.5, α_w = 0.2) on 3 random 5-state MDPs from θ = 0, and the Fisher scales."""
+    mdp = random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(0))
+    env = FiniteMDPEnv.from_mdp(mdp, seed=1)
+    policy = SigmoidPolicy(S, population_shape=(N,))
+    loss = NTDLoss(policy, gamma=0.9, lam_w=0.5, alpha_w=0.2, max_fisher_norm=max_fisher_norm)
+    scale = (lambda: loss.fisher_scale) if max_fisher_norm else (lambda: torch.ones(N))
+    out = run_online(
+        env,
+        loss,
+        steps=steps,
+        lr=lr,
+        record={"theta": lambda: policy.theta, "scale": scale},
+        generator=torch.Generator().manual_seed(2),
+    )
+    th = out["theta"]  # [steps + 1, N, d]
+    K = th.shape[0]
+    tables = SigmoidPolicy(S, population_shape=(K * N,), theta0=th.reshape(K * N, -1))
+    feats = mdp.features.expand(K, *mdp.features.shape).reshape(K * N, S, -1)
+    pi = tables.table(feats)[0].detach().reshape(K, N, S, 2)
+    d = stationary_distribution(policy_chain(mdp.P.expand(K, *mdp.P.shape), pi))
+    xlogy = torch.special.xlogy
+    kl = (xlogy(pi[:-1], pi[:-1]) - xlogy(pi[:-1], pi[1:])).sum(-1)
+    return (d[:-1] * kl).sum(-1), out["scale"][1:]
+
+
+def test_fisher_length_step_bounds_the_exact_kl_of_each_step() -> None:
+    """With c = 0.02, α = 0.1 the bound α²c²/2 binds at every step after the first few; the
+    exact KL of a step stays within it up to the estimate's error: at most 2× the bound over
+    the 3 × 1300 steps after a warm-up of 200, at most 1.5× at the 99th percentile, and about
+    a third of it on average (measured: 1.62, 1.31 and 0.37; ‖d‖_F̂ is a running mean over
+    ~1000 transitions of a heavy-tailed quotient, and KL ≈ ½ΔθᵀF̄_aΔθ holds to second order).
+    Without the option the same run's early steps exceed the bound by orders of magnitude."""
+    c, lr, warm = 0.02, 0.1, 200
+    bound = lr**2 * c**2 / 2
+    kl, scale = _step_kls(c, lr=lr)
+    ratio = kl[warm:] / bound
+    assert (scale[warm:] < 1).double().mean() > 0.99  # the bound is what moves θ
+    assert ratio.max() < 2.0
+    assert ratio.quantile(0.99) < 1.5
+    assert 0.2 < ratio.mean() < 0.6
+    free, _ = _step_kls(None, lr=lr)
+    assert (free / bound).amax() > 1e3  # (then it saturates: the later steps barely move π)
+
+
+if __name__ == "__main__":  # print the digests of the installed package (see the docstring)
+    for k, v in _all_digests().items():
+        print(f'    "{k}": "{v}",')
