@@ -21,12 +21,14 @@ from torchrl_nsg.experiments.swing_up import (
     PendulumAlgoConfig,
     PendulumConfig,
     _build,
+    _EpisodeStats,
     group_settings,
     run,
     setting_hash,
     train_setting,
 )
 from torchrl_nsg.modules import GaussianMLPPolicy
+from torchrl_nsg.training import run_online
 
 ROOT = Path(__file__).parents[1]
 
@@ -332,8 +334,35 @@ def test_upright_streak_and_hold(monkeypatch, tmp_path):
         s = summary["settings"]["NTD"]
         assert s["swing_up_runs"] == runs and s["final_hold_fraction"] == runs / 3
         rows = (tmp_path / str(hold_s) / f"{cfg.figure}.csv").read_text().splitlines()
-        assert rows[0].split(",")[-1] == "hold_fraction"
-        assert {r.split(",")[-1] for r in rows[1:]} == {f"{runs / 3:.4f}"}
+        col = rows[0].split(",").index("hold_fraction")
+        assert {r.split(",")[col] for r in rows[1:]} == {f"{runs / 3:.4f}"}
+
+
+def test_stability_diagnostics_per_episode(tmp_path):
+    """The per-episode gain peak of the ŵ recursion recorded by the step hook is the largest
+    α_w·|ψ_tᵀz_w| of the episode: with ``max_gain`` far above every gain (nothing capped) it
+    equals the loss's own GainMonitor peak over the same steps; the Fisher length is recorded
+    when ``max_fisher_norm`` is set, NaN otherwise; AC has no ŵ (NaN)."""
+    cfg = tiny(episodes=3, warmup_episodes=1)
+    a = PendulumAlgoConfig(rbf=[3, 3], max_gain=1e9, max_fisher_norm=0.5)
+    torch.manual_seed(0)
+    res = train_setting(cfg, a)
+    assert torch.isfinite(res["gain_peak"]).all() and (res["gain_peak"] > 0).all()
+    assert ((res["overshoot"] >= 0) & (res["overshoot"] <= 1)).all()
+    assert torch.isfinite(res["fisher_norm"][1:]).all()
+    # the same steps through the loss's monitor: one episode, peak since construction
+    env, policy, loss, _, alpha = _build(cfg, [a])
+    stats = _EpisodeStats(loss, cfg.runs, policy.theta.dtype, 0.0, 1e3)
+    torch.manual_seed(0)
+    run_online(env, loss, steps=env.episode_steps, lr=alpha, step_hook=stats)
+    torch.testing.assert_close(stats.gain_peak, loss.gain_monitor.peak, rtol=1e-12, atol=0.0)
+    assert (loss.gain_monitor.capped == 0).all()
+    torch.manual_seed(0)
+    ac = train_setting(cfg, PendulumAlgoConfig(algo="kimura_ac", rbf=[3, 3]))
+    assert torch.isnan(ac["gain_peak"]).all() and torch.isnan(ac["fisher_norm"]).all()
+    summary = run(tiny(episodes=3), tmp_path / "s")["settings"]["NTD"]
+    assert summary["max_gain"] is None and summary["gain_peak_max"] > 0
+    assert "theta_limit = 1000" in summary["divergence_criterion"]
 
 
 @pytest.mark.parametrize("runs", [3, 4])

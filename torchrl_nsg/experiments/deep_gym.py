@@ -141,7 +141,13 @@ import torch
 from torch import nn
 
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
-from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_int,
+    check_path,
+    check_positive,
+    check_positive_or_none,
+)
 from torchrl_nsg.config import LoggerConfig
 from torchrl_nsg.experiments._common import (
     make_logger,
@@ -305,6 +311,12 @@ class DeepAlgoConfig:
     #: reward of the reset transition s_terminal → s_0 of the continuing chain (module
     #: docstring, *Episodes and resets*).
     reset_reward: float = 0.0
+    # -- stability options beyond the thesis (docs/design.md, *Stability options*)
+    #: bound on the per-step gain of the NTD family's LMS recursions (ŵ, B̂, the TD critic);
+    #: null: the thesis's recursions.
+    max_gain: float | None = None
+    #: bound c on the Fisher length of the actor's direction (every thesis estimator); null: off.
+    max_fisher_norm: float | None = None
     #: further keyword arguments of the estimator's loss.
     options: dict[str, Any] = field(default_factory=dict)
 
@@ -343,6 +355,8 @@ class DeepAlgoConfig:
         _check_choice("optimizer", self.optimizer, ("sgd", "adam"))
         check_int("lsd_features", self.lsd_features, 0)
         check_positive("lsd_bandwidth", self.lsd_bandwidth)
+        for name in ("max_gain", "max_fisher_norm"):
+            check_positive_or_none(name, getattr(self, name))
         _check_finite("reset_reward", self.reset_reward)
         if not isinstance(self.options, dict):
             raise ValueError(f"options: expected a mapping, got {type(self.options).__name__}")
@@ -581,9 +595,18 @@ class _StreamingLearner:
         self.opt.step()
         self.n_diverged += int(out["diverged"].any())
         stats = {}
-        for key in ("npg_norm", "td_error", "step_size", "baseline_criterion"):
+        for key in (
+            "npg_norm",
+            "td_error",
+            "step_size",
+            "baseline_criterion",
+            "gain_peak",
+            "capped_share",
+            "fisher_norm",
+        ):
             if key in out.keys():
                 stats[key] = float(out[key].double().mean())
+        self.loss.reset_gain_diagnostics()  # gain_peak, capped_share: per batch
         return stats
 
 
@@ -622,6 +645,7 @@ def streaming_estimator(loss_path: str, fields: tuple[str, ...] = ()):
             lam=acfg.lam_v,
             feature_map=phi,
             dtype=torch.float32,
+            max_gain=acfg.max_gain,
         )
         kwargs = {
             "gamma": acfg.gamma,
@@ -630,6 +654,8 @@ def streaming_estimator(loss_path: str, fields: tuple[str, ...] = ()):
             "alpha_w": acfg.alpha_w,
             "normalize_step": acfg.normalize_step,
             "norm_forgetting": acfg.norm_forgetting,
+            "max_gain": acfg.max_gain,
+            "max_fisher_norm": acfg.max_fisher_norm,
         }
         kwargs.update({f: getattr(acfg, f) for f in fields})
         kwargs.update(acfg.options)
@@ -696,7 +722,7 @@ class _ChainLearner(_StreamingLearner):
             for tr in trs:
                 loss.step(tr)
             loss.end_slice()
-            w = loss.direction().detach().clone()
+            w = loss.actor_direction(*(tr.score for tr in trs)).detach().clone()
         bad = not bool(torch.isfinite(w).all())
         self.n_diverged += int(bad)
         self.opt.zero_grad()
@@ -730,7 +756,8 @@ def gamma_free_estimator(loss_path: str, defaults: dict[str, Any]):
             scale=task.obs_scale or None,
             generator=torch.Generator().manual_seed(10_007 * seed + 2),
         )
-        loss = cls(policy, lsd_feature_map=phi, **{**defaults, **acfg.options})
+        options = {"max_fisher_norm": acfg.max_fisher_norm, **defaults, **acfg.options}
+        loss = cls(policy, lsd_feature_map=phi, **options)
         return _ChainLearner(loss, policy, acfg, lr)
 
     return make

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_positive, check_positive_or_none
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import three_state
 from torchrl_nsg.exact import average_reward
@@ -70,11 +70,18 @@ class Fig310Config:
     alpha_w: float = 0.005
     alpha_b: float = 3e-5
     alpha_v: float = 0.002
+    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
+    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
+    #: the Fisher length of the actor's direction.
+    max_gain: float | None = None
+    max_fisher_norm: float | None = None
     n_shade: int = 61
     progress: bool = True
     plot: bool = True
 
     def __post_init__(self) -> None:
+        for name in ("max_gain", "max_fisher_norm"):
+            check_positive_or_none(name, getattr(self, name))
         for name in ("steps", "n_records"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -109,7 +116,15 @@ def _train(cfg: Fig310Config, algo: str, grid: list[int]) -> dict[str, torch.Ten
     policy = SigmoidPolicy(2, population_shape=(n,), theta0=theta0)
     env = FiniteMDPEnv.from_mdp(mdp, batch_size=[n], seed=cfg.seed + 1)
     torch.manual_seed(cfg.seed)
-    kw = dict(gamma=cfg.gamma, lam_w=0.0, beta=cfg.beta, alpha_w=cfg.alpha_w, alpha_v=cfg.alpha_v)
+    kw = dict(
+        gamma=cfg.gamma,
+        lam_w=0.0,
+        beta=cfg.beta,
+        alpha_w=cfg.alpha_w,
+        alpha_v=cfg.alpha_v,
+        max_gain=cfg.max_gain,
+        max_fisher_norm=cfg.max_fisher_norm,
+    )
     if algo == "extended_ntd":
         loss = ExtendedNTDLoss(policy, alpha_b=cfg.alpha_b, lam_b=0.0, **kw)
     else:

@@ -44,7 +44,12 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_int,
+    check_positive,
+    check_positive_or_none,
+)
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import (
@@ -91,10 +96,17 @@ class Fig33Config:
     ac_alpha_theta: list[float] = field(default_factory=lambda: list(AC_ALPHA_THETA.values()))
     #: run each population as compiled chunks (``run_online(compile=True)``; module docstring)
     compile: bool = False
+    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
+    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
+    #: the Fisher length of the actor's direction.
+    max_gain: float | None = None
+    max_fisher_norm: float | None = None
     progress: bool = True
     plot: bool = True
 
     def __post_init__(self) -> None:
+        for name in ("max_gain", "max_fisher_norm"):
+            check_positive_or_none(name, getattr(self, name))
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected a bool, got {self.compile!r}")
         for name in ("steps", "n_runs", "n_records"):
@@ -150,11 +162,19 @@ def _setting(
             alpha_w=cfg.alpha_w,
             alpha_v=cfg.alpha_v,
             lam_v=0.0,
+            max_gain=cfg.max_gain,
+            max_fisher_norm=cfg.max_fisher_norm,
         )
         desc = f"NTD beta={values}"
     else:
         loss = KimuraACLoss(
-            policy, gamma=cfg.gamma, lam=per_learner(values), alpha_v=cfg.alpha_v, lam_v=0.0
+            policy,
+            gamma=cfg.gamma,
+            lam=per_learner(values),
+            alpha_v=cfg.alpha_v,
+            lam_v=0.0,
+            max_gain=cfg.max_gain,
+            max_fisher_norm=cfg.max_fisher_norm,
         )
         desc = f"AC lambda={values}"
     return train_population(

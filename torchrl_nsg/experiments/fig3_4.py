@@ -78,7 +78,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_positive, check_positive_or_none
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
@@ -132,11 +132,18 @@ class Fig34Config:
     #: stop a population early after this many seconds (``None``: never); its runs that have not
     #: succeeded by then count as failures within ``steps_run`` steps (see the summary).
     wall_limit_s: float | None = None
+    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
+    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
+    #: the Fisher length of the actor's direction.
+    max_gain: float | None = None
+    max_fisher_norm: float | None = None
     seed: int = 0
     progress: bool = False
     plot: bool = True
 
     def __post_init__(self) -> None:
+        for name in ("max_gain", "max_fisher_norm"):
+            check_positive_or_none(name, getattr(self, name))
         if not self.dims or any(
             isinstance(n, bool) or not isinstance(n, int) or n < 2 for n in self.dims
         ):
@@ -213,6 +220,8 @@ def _loss(
             alpha_w=cfg.ntd_alpha_w,
             lam_v=0.0,
             alpha_v=cfg.ntd_alpha_v,
+            max_gain=cfg.max_gain,
+            max_fisher_norm=cfg.max_fisher_norm,
         )
         return loss, cfg.ntd_alpha_theta
     loss = NACLoss(
@@ -224,6 +233,7 @@ def _loss(
         rcond=cfg.nac_rcond,
         angle=cfg.nac_angle,
         basis=nac_basis(features) if cfg.nac_basis else None,
+        max_fisher_norm=cfg.max_fisher_norm,
     )
     return loss, cfg.nac_alpha_theta
 

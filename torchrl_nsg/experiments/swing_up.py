@@ -99,7 +99,12 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import atomic_save, check_checkpoint
-from torchrl_nsg._validation import check_in_range, check_path, check_positive
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_path,
+    check_positive,
+    check_positive_or_none,
+)
 from torchrl_nsg.envs import PendulumSwingUpEnv
 from torchrl_nsg.experiments._common import run_hash, save_figure, threads, write_csv, write_json
 from torchrl_nsg.modules import (
@@ -146,7 +151,13 @@ class PendulumAlgoConfig:
     ``alpha_b``, ``lam_b`` are extended NTD's; ``k``, ``c_max``, ``chi_max``, ``e_max`` are
     Algorithm 3's (with ``adjust_hidden``). ``velocity_scale`` overrides the figure's v_s of the
     reward for this setting (``None``: :attr:`PendulumConfig.velocity_scale`), so both readings
-    (50π, 5π) of one algorithm train as one population."""
+    (50π, 5π) of one algorithm train as one population.
+
+    ``max_gain`` and ``max_fisher_norm`` are the stability options beyond the thesis
+    (docs/design.md, *Stability options*; ``None``, the default, is the thesis's algorithm):
+    the bound on the per-step gain of every LMS-type recursion of the setting (NTD's ŵ,
+    extended NTD's B̂, the TD(λ) critic; NAC's recursions are least squares and have none),
+    and the Fisher-length bound of the actor's direction (every algorithm)."""
 
     algo: str = "ntd"
     rbf: list[int] = field(default_factory=lambda: [15, 15])
@@ -168,6 +179,8 @@ class PendulumAlgoConfig:
     chi_max: int = 5
     e_max: int = 20
     velocity_scale: float | None = None
+    max_gain: float | None = None
+    max_fisher_norm: float | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -184,6 +197,13 @@ class PendulumAlgoConfig:
         check_in_range("angle", self.angle, 0.0, math.pi)
         if self.velocity_scale is not None:
             check_positive("velocity_scale", self.velocity_scale)
+        for name in ("max_gain", "max_fisher_norm"):
+            check_positive_or_none(name, getattr(self, name))
+        if self.max_gain is not None and self.algo == "nac":
+            raise ValueError(
+                "max_gain: NAC's recursions are least squares (no gain to bound); use "
+                "max_fisher_norm, or null"
+            )
         for name, low in (("n_hidden", 1), ("max_hidden", 0), ("k", 1), ("chi_max", 1)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
@@ -365,6 +385,7 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
             angle=a.angle or None,
             # updates only at episode ends: fold the rank-one statistics in blocks
             max_pending=DEFAULT_NAC_MAX_PENDING,
+            max_fisher_norm=a.max_fisher_norm,
         )
     else:
         critic = TDLambdaValueCritic(
@@ -374,9 +395,12 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
             lam=a.lam_v,
             population_shape=(N,),
             feature_map=fmap,
+            max_gain=a.max_gain,
         )
         if a.algo == "kimura_ac":
-            loss = KimuraACLoss(policy, critic, gamma=a.gamma, lam=sweep("lam_w"))
+            loss = KimuraACLoss(
+                policy, critic, gamma=a.gamma, lam=sweep("lam_w"), max_fisher_norm=a.max_fisher_norm
+            )
         else:
             kwargs = dict(
                 gamma=a.gamma,
@@ -385,6 +409,8 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
                 alpha_w=sweep("alpha_w"),
                 normalize_step=True,
                 norm_forgetting=1.0 - 1.0 / (cfg.norm_window_episodes * steps_per_episode),
+                max_gain=a.max_gain,
+                max_fisher_norm=a.max_fisher_norm,
             )
             if a.algo == "ntd":
                 loss = NTDLoss(policy, critic, **kwargs)
@@ -403,6 +429,8 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
 
 
 _RECORDS = ("reward", "rotations", "alive", "hidden", "criterion", "upright")
+#: per-episode diagnostics of the estimators' stability (docs/design.md, *Stability options*).
+_DIAGNOSTICS = ("gain_peak", "overshoot", "direction_norm", "fisher_norm")
 
 
 class _EpisodeStats(torch.nn.Module):
@@ -411,7 +439,12 @@ class _EpisodeStats(torch.nn.Module):
     streak, and (``learn`` on, after the warm-up) the divergence check of the module docstring:
     a learner whose θ is not finite or past ``theta_limit``, or whose direction is not finite,
     gets its last good θ back and is stopped (the returned mask). Buffers ``[R]``; ``criterion``
-    is the step's ĉ (Algorithm 3 reads it), ``episode`` and ``learn`` are 0-d."""
+    is the step's ĉ (Algorithm 3 reads it), ``episode`` and ``learn`` are 0-d.
+
+    Stability diagnostics (NTD family): ``gain_peak`` the episode's largest gain
+    α_w·|ψ_tᵀz_w| of the ŵ recursion *before* any ``max_gain`` cap (so faithful and bounded runs
+    report the same quantity, read from the loss's buffers after the step), ``overshoots`` the
+    number of its steps with that gain above 2 (where the thesis's recursion overshoots)."""
 
     def __init__(self, loss, R: int, dtype: torch.dtype, cos_hold: float, limit: float) -> None:
         super().__init__()
@@ -421,7 +454,8 @@ class _EpisodeStats(torch.nn.Module):
         dd["_loss"], dd["_theta"], dd["_direction"] = loss, loss.actor_network.theta, loss.direction
         self.cos_hold, self.limit = cos_hold, limit
         self.has_b = isinstance(loss, ExtendedNTDLoss)
-        for name in ("reward_sum", "crit_sum", "streak", "criterion"):
+        self.has_w = isinstance(loss, NTDLoss)
+        for name in ("reward_sum", "crit_sum", "streak", "criterion", "gain_peak", "overshoots"):
             self.register_buffer(name, torch.zeros(R, dtype=dtype))
         self.register_buffer("alive", torch.ones(R, dtype=torch.bool))
         self.register_buffer("diverged_at", torch.full((R,), -1, dtype=torch.long))
@@ -431,7 +465,7 @@ class _EpisodeStats(torch.nn.Module):
 
     def begin(self, episode: int, learn: bool) -> None:
         """Zero the episode's sums and streak; set the episode number and ``learn``."""
-        for b in (self.reward_sum, self.crit_sum, self.streak):
+        for b in (self.reward_sum, self.crit_sum, self.streak, self.gain_peak, self.overshoots):
             b.zero_()
         self.episode.fill_(episode)
         self.learn.fill_(learn)
@@ -447,6 +481,11 @@ class _EpisodeStats(torch.nn.Module):
             loss.reset_criterion()
             b["crit_sum"].add_(c_t)
             b["criterion"].copy_(c_t)
+        if self.has_w:  # the ŵ step's uncapped gain α_w·|ψ_tᵀz_w| (z_w, α_w of this step)
+            lb = dd["_loss"]._buffers
+            g = torch.linalg.vecdot(tr.score, lb["z_w"]).abs_().mul_(lb["step_size"])
+            torch.maximum(b["gain_peak"], g, out=b["gain_peak"])
+            b["overshoots"].add_(g > 2.0)
         theta, alive, good = dd["_theta"], b["alive"], b["good"]
         # amax propagates NaN, and NaN ≤ limit, NaN < inf are false: the two reductions flag a
         # θ that is not finite or past the limit and a direction that is not finite (which
@@ -477,13 +516,17 @@ def train_setting(
     ``hidden`` (active units at its end), ``criterion`` (mean |B̂(s_t)| over it; NaN without B̂),
     ``upright`` (steps at the episode's end during which the pendulum has stayed within
     ``hold_angle`` of upright, |x| < hold_angle without interruption: 0 if it is not upright at
-    the last step), ``diverged_at`` ``[G·runs]`` (episode of divergence, −1 if never) and
-    ``train_seconds`` (0-d: the training time, summed over the processes that resumed it)."""
+    the last step), the stability diagnostics ``gain_peak`` (the episode's largest uncapped gain
+    of the ŵ recursion, :class:`_EpisodeStats`), ``overshoot`` (the share of its steps with that
+    gain above 2), ``direction_norm`` (‖direction‖ at its end) and ``fisher_norm`` (the running
+    ‖direction‖_F̂ at its end; NaN unless ``max_fisher_norm``), ``diverged_at`` ``[G·runs]``
+    (episode of divergence, −1 if never) and ``train_seconds`` (0-d: the training time, summed
+    over the processes that resumed it)."""
     settings = a if isinstance(a, list) else [a]
     env, policy, loss, adjuster, alpha_theta = _build(cfg, settings)
     R = cfg.runs * len(settings)
     dtype = policy.theta.dtype
-    rec: dict[str, list[torch.Tensor]] = {k: [] for k in _RECORDS}
+    rec: dict[str, list[torch.Tensor]] = {k: [] for k in (*_RECORDS, *_DIAGNOSTICS)}
     stats = _EpisodeStats(loss, R, dtype, math.cos(cfg.hold_angle), cfg.theta_limit)
     chash = setting_hash(cfg, settings)
     start, trained_s = 0, 0.0
@@ -555,6 +598,12 @@ def train_setting(
         crit = stats.crit_sum / T if stats.has_b else torch.full((R,), math.nan)
         rec["criterion"].append(crit)
         rec["upright"].append(stats.streak.to(torch.long))
+        nan = torch.full((R,), math.nan, dtype=dtype)
+        rec["gain_peak"].append(stats.gain_peak.clone() if stats.has_w else nan)
+        rec["overshoot"].append(stats.overshoots / T if stats.has_w else nan)
+        rec["direction_norm"].append(loss.direction().norm(dim=-1))
+        fisher = loss.fisher_norm()
+        rec["fisher_norm"].append(nan if fisher is None else fisher)
         if bar is not None:
             bar.update(1)
             live = alive.sum().item()
@@ -631,6 +680,7 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
             "final_hold_fraction": _nanmean(hold[tail]),
             "swing_up_runs": int(((held_tail >= 0.5) & live_end).sum()),
             "live_runs": int(live_end.sum()),
+            **_stability_summary(cfg, a, res),
             "wall_time_s": round(wall, 1),
             "population": "+".join(next(g for g in group_settings(cfg.algos) if name in g)),
         }
@@ -638,6 +688,10 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
         hid = res["hidden"].double().mean(-1)
         crit = _live_mean(res["criterion"], alive)
         std = _live_std(reward, alive)
+        gain = _live_median(res["gain_peak"], alive)
+        over = _live_mean(res["overshoot"], alive)
+        dnorm = _live_median(res["direction_norm"], alive)
+        fnorm = _live_median(res["fisher_norm"], alive)
         for e in range(reward.shape[0]):
             rows.append(
                 [
@@ -651,10 +705,15 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
                     f"{hid[e]:.3f}",
                     f"{crit[e]:.6g}",
                     f"{hold[e]:.4f}",
+                    f"{gain[e]:.6g}",
+                    f"{over[e]:.6g}",
+                    f"{dnorm[e]:.6g}",
+                    f"{fnorm[e]:.6g}",
                 ]
             )
     header = ["setting", "algo", "episode", "reward_mean", "reward_std", "rotations_mean"]
     header += ["live_runs", "hidden_mean", "criterion_mean", "hold_fraction"]
+    header += ["gain_peak_median", "overshoot_share", "direction_norm_median", "fisher_norm_median"]
     write_csv(out_dir / f"{cfg.figure}.csv", header, rows)
     write_json(out_dir / "summary.json", summary)
     if cfg.plot:
@@ -686,6 +745,46 @@ def _live_mean(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
     n = use.sum(-1)
     s = torch.where(use, x, 0.0).sum(-1)
     return torch.where(n > 0, s / n.clamp_min(1), math.nan)
+
+
+def _live_median(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+    """Median over the live runs per episode ``[E]`` (NaN entries skipped; NaN when none)."""
+    return torch.where(alive, x.double(), math.nan).nanmedian(-1).values
+
+
+#: what the summaries count as a diverged run (module docstring, *Divergence*).
+DIVERGENCE_CRITERION = (
+    "after a policy step, theta not finite or some |theta_i| > theta_limit, or the loss's "
+    "direction not finite"
+)
+
+
+def _stability_summary(cfg: PendulumConfig, a: PendulumAlgoConfig, res: dict) -> dict:
+    """The setting's stability options and diagnostics over its live episodes after the
+    warm-up: the largest and the median episode peak of the ŵ recursion's uncapped gain, the
+    share of those episodes whose peak exceeded 2, the share of steps above 2, and the median
+    over the live runs at the end of ‖direction‖ and of its Fisher length."""
+    learn = torch.arange(res["reward"].shape[0]) >= cfg.warmup_episodes
+    live = res["alive"] & learn.unsqueeze(-1)
+    peaks = res["gain_peak"][live]
+    peaks = peaks[torch.isfinite(peaks)]
+
+    def num(x: torch.Tensor) -> float | None:
+        x = x[torch.isfinite(x)]
+        return float(x.median()) if x.numel() else None
+
+    end = res["alive"][-1]
+    return {
+        "max_gain": a.max_gain,
+        "max_fisher_norm": a.max_fisher_norm,
+        "divergence_criterion": f"{DIVERGENCE_CRITERION} (theta_limit = {cfg.theta_limit:g})",
+        "gain_peak_max": float(peaks.max()) if peaks.numel() else None,
+        "gain_peak_median": float(peaks.median()) if peaks.numel() else None,
+        "overshoot_episodes": float((peaks > 2.0).double().mean()) if peaks.numel() else None,
+        "overshoot_steps": _nanmean(res["overshoot"][live]),
+        "final_direction_norm_median": num(res["direction_norm"][-1][end]),
+        "final_fisher_norm_median": num(res["fisher_norm"][-1][end]),
+    }
 
 
 def _live_std(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
