@@ -15,6 +15,8 @@ Loops timed side by side in one run (sizes and loops interleaved in every repeat
 * ``bare`` — the same math written below as a few bare torch ops per step (eager): the reference
   for the package's per-step overhead;
 * ``numpy`` (NTD, N = 1 only) — the same NTD step as a plain numpy loop, one learner;
+* ``max_gain``, ``fisher``, ``both`` — the package's NTD with the stability options
+  (``max_gain=1``, ``max_fisher_norm=0.05``, both): their cost per step against ``package``;
 * ``compiled`` (``--compile``) — ``run_online(..., compile=True)``: chunks of 16 steps per
   ``torch.compile``d call (inductor), the chunk's uniforms drawn up front; its compile time (the
   first call of each graph) is printed apart.
@@ -50,13 +52,23 @@ def make_mdp(n: int):
 
 
 # ----- package ------------------------------------------------------------------------------------
-def package_ntd(n: int) -> Callable[[int], None]:
+def package_ntd(n: int, **options) -> Callable[[int], None]:
     mdp = make_mdp(n)
     env = ContinuingChains(FiniteMDPEnv.from_mdp(mdp, seed=0, validate=False))
     policy = SigmoidPolicy(S, population_shape=(n,), theta0=mdp.theta0)
-    loss = NTDLoss(policy, gamma=GAMMA, lam_w=LAM_W, beta=BETA, alpha_w=ALPHA_W, alpha_v=ALPHA_V)
+    loss = NTDLoss(
+        policy, gamma=GAMMA, lam_w=LAM_W, beta=BETA, alpha_w=ALPHA_W, alpha_v=ALPHA_V, **options
+    )
     gen = torch.Generator().manual_seed(1)
     return lambda steps: run_online(env, loss, steps=steps, lr=ALPHA, generator=gen)
+
+
+#: the stability options (docs/design.md, *Stability options*) on the same NTD step.
+OPTIONS = {
+    "ntd/max_gain": {"max_gain": 1.0},
+    "ntd/fisher": {"max_fisher_norm": 0.05},
+    "ntd/both": {"max_gain": 1.0, "max_fisher_norm": 0.05},
+}
 
 
 # ----- bare torch -------------------------------------------------------------------------------
@@ -166,6 +178,7 @@ LOOPS: dict[str, Callable[[int], Callable[[int], None]]] = {
     "ntd/bare": bare_ntd,
     "ntd/numpy": numpy_ntd,
     "ntd/compiled": compiled_ntd,
+    **{k: (lambda n, o=o: package_ntd(n, **o)) for k, o in OPTIONS.items()},
 }
 #: loops run only when asked for (``--compile``)
 OPT_IN = {"ntd/compiled": "compile"}
@@ -478,6 +491,11 @@ def main() -> None:
             f"ntd/compiled N={n}: first call (trace + compile) {k_graph:.1f} s for the "
             f"{CHUNK}-step graph, {one_graph:.1f} s for the 1-step graph (not in the times above)"
         )
+    for n in args.sizes:
+        base = med.get(("ntd/package", n))
+        for k in OPTIONS:
+            if base and (k, n) in med:
+                print(f"{k} N={n}: {med[(k, n)] / base:.3f}x the ntd/package step (option cost)")
     npy = med.get(("ntd/numpy", 1))
     if npy:
         print()
