@@ -98,17 +98,16 @@ class GainMonitor(nn.Module):
     ) -> torch.Tensor:
         """The bounded step a·min(1, max_gain/g) ``[*pop]`` for the step a (a number or
         ``[*pop]``), the regressor ``f`` and trace ``z`` ``[*pop, *rest, e]``; records g."""
-        g = torch.linalg.vecdot(f, z).abs()
+        b = self._buffers
+        g = torch.linalg.vecdot(f, z).abs_()
         if g.ndim > npop:
             g = g.flatten(npop).mean(-1)
-        g = g * a
-        b = self._buffers
-        b["gain"].copy_(g)
+        g = torch.mul(g, a, out=b["gain"])
         torch.maximum(b["peak"], g, out=b["peak"])
-        over = g * self.inv_max_gain
+        over = g * (b["inv_max_gain"] if "inv_max_gain" in b else self.inv_max_gain)
         b["capped"].add_(over > 1.0)
         b["steps"].add_(1)
-        return a / over.clamp_min(1.0)
+        return a / over.clamp_min_(1.0)
 
     def reset(self) -> None:
         """Restart the peak and the capped share (e.g. at an episode's start)."""

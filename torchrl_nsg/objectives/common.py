@@ -92,6 +92,11 @@ def _entry(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
     return x
 
 
+def _check_tensordict(td: object) -> None:
+    if not isinstance(td, TensorDictBase):
+        raise ValueError(f"tensordict: expected a TensorDict, got {type(td).__name__}")
+
+
 def read_slice(
     td: TensorDictBase, keys, policy: ScorePolicy, dtype: torch.dtype
 ) -> list[Transition]:
@@ -100,7 +105,11 @@ def read_slice(
     ``keys`` is a loss's ``tensor_keys`` (``observation``, ``action``, ``reward``,
     ``next_observation``, ``done``, ``terminated``). ψ is computed for the whole slice in one
     :meth:`~torchrl_nsg.modules.ScorePolicy.score` call; rewards become ``[*pop, *rest]`` in
-    ``dtype``. A missing key or a reward of the wrong shape is refused naming the key."""
+    ``dtype``. A missing key or a reward of the wrong shape is refused naming the key; anything
+    but a TensorDict is refused naming ``tensordict``. The values are not read back: a NaN
+    observation or reward of one learner is contained by the losses (that learner is flagged
+    ``diverged``, the others are unchanged)."""
+    _check_tensordict(td)
     if td.batch_dims < 1:
         raise ValueError(
             "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
@@ -379,11 +388,10 @@ class StreamingLoss(LossConventions, LossModule):
             return
         dtype = self.actor_network.theta.dtype
         self.fisher_weight_step = 1.0 - rho
-        c2 = torch.as_tensor(max_fisher_norm, dtype=dtype) ** 2
-        if c2.ndim:  # per learner: a graph input of the compiled chunks, not a setting
-            self.register_buffer("fisher_c2", c2, persistent=False)
-        else:
-            self.fisher_c2 = float(c2)
+        c2 = (torch.as_tensor(max_fisher_norm, dtype=dtype) ** 2).expand(pop).clone()
+        # c² per learner (a graph input of the compiled chunks, not a setting); the weight n
+        # runs towards c² rather than 1 (n = c²Σ(1 − ρ)ρᵏ), which saves a product per step
+        self.register_buffer("fisher_c2", c2, persistent=False)
         for name in ("fisher_sum", "fisher_weight"):
             self.register_buffer(name, torch.zeros(pop, dtype=dtype))
         self.register_buffer("fisher_scale", torch.ones(pop, dtype=dtype))
@@ -396,30 +404,24 @@ class StreamingLoss(LossConventions, LossModule):
         w = self.direction()
         if self.max_fisher_norm is None:
             return w
-        b, dd = self._buffers, self.__dict__
+        b = self._buffers
         npop = len(self.actor_network.population_shape)
-        m, n, a = b["fisher_sum"], b["fisher_weight"], dd["fisher_weight_step"]
+        m, n, a = b["fisher_sum"], b["fisher_weight"], self.__dict__["fisher_weight_step"]
+        ww = torch.linalg.vecdot(w, w)
+        inv_ww = ww.clamp_min(torch.finfo(w.dtype).tiny).reciprocal_()
         for psi in scores:
-            wv = (
-                w
-                if psi.ndim == w.ndim
-                else w.reshape(*w.shape[:-1], *[1] * (psi.ndim - w.ndim), -1)
-            )
-        ww, tiny = torch.linalg.vecdot(w, w), torch.finfo(w.dtype).tiny
-        for psi in scores:
-            wv = (
-                w
-                if psi.ndim == w.ndim
-                else w.reshape(*w.shape[:-1], *[1] * (psi.ndim - w.ndim), -1)
-            )
-            q = torch.linalg.vecdot(psi, wv).square()
-            if q.ndim > npop:
-                q = q.flatten(npop).mean(-1)
-            m.lerp_(q / ww.clamp_min(tiny), a)  # the Rayleigh quotient (ψᵀd)²/‖d‖²
-            n.mul_(1.0 - a).add_(a)
-        c2 = b["fisher_c2"] if "fisher_c2" in b else dd["fisher_c2"]
-        # min(1, c/‖d‖_F̂) = sqrt(min(1, c²n/(m‖d‖²))); m = 0 gives 1, a NaN direction stays NaN
-        scale = torch.sqrt((c2 * n / (m * ww)).clamp_max_(1.0), out=b["fisher_scale"])
+            if psi.ndim != w.ndim:
+                q = torch.linalg.vecdot(
+                    psi, w.reshape(*w.shape[:-1], *[1] * (psi.ndim - w.ndim), -1)
+                )
+                q = q.square_().flatten(npop).mean(-1)
+            else:
+                q = torch.linalg.vecdot(psi, w).square_()
+            m.lerp_(q.mul_(inv_ww), a)  # the Rayleigh quotient (ψᵀd)²/‖d‖²
+            n.lerp_(b["fisher_c2"], a)
+        # min(1, c/‖d‖_F̂)² = min(1, c²·n₁/(m‖d‖²)) with n = c²·n₁; m = 0 gives 1, a NaN
+        # direction stays NaN
+        scale = torch.div(n, m * ww, out=b["fisher_scale"]).clamp_max_(1.0).sqrt_()
         return w * scale.unsqueeze(-1)
 
     def _stability_outputs(self) -> dict[str, torch.Tensor]:
@@ -457,7 +459,8 @@ class StreamingLoss(LossConventions, LossModule):
         if self.max_fisher_norm is None:
             return None
         w = self.direction()
-        return (torch.linalg.vecdot(w, w) * self.fisher_sum / self.fisher_weight).sqrt()
+        m, n = self.fisher_sum, self.fisher_weight / self.fisher_c2
+        return (torch.linalg.vecdot(w, w) * m / n).sqrt()
 
     # ----- to implement ------------------------------------------------------------------------
     def prepare(self, chains: torch.Size) -> None:
@@ -504,8 +507,11 @@ class StreamingLoss(LossConventions, LossModule):
 
     def forward(self, tensordict: TensorDictBase, update: bool | None = None) -> TensorDict:
         """Consume ``tensordict`` (unless ``update=False``) and return ``loss_actor`` with the
-        subclass's diagnostics."""
+        subclass's diagnostics. Anything but a TensorDict, a missing key or an entry of the
+        wrong shape is refused with a ValueError naming it (see :func:`read_slice`)."""
         update = self.update_default if update is None else bool(update)
+        if update:
+            _check_tensordict(tensordict)  # before a subclass's consume reads its batch size
         outs = self.consume(tensordict) if update else []
         with torch.no_grad():
             w = self.actor_direction(*self.__dict__.pop("_slice_scores", ())).detach().clone()
