@@ -330,6 +330,65 @@ def test_fisher_length_step_bounds_the_exact_kl_of_each_step() -> None:
     assert (free / bound).amax() > 1e3  # (then it saturates: the later steps barely move π)
 
 
+# ----- max_gain on a deep policy: the collapse guard ---------------------------------------------
+def _cartpole_ntd(max_gain: float, frames: int = 1024):
+    """NTD on a 2×16 tanh MLP actor (through the any-actor adapter) on CartPole-v1 for
+    ``frames`` frames in slices of 16 (the default TD(0) critic on the raw observation), then one
+    constructed slice: a collected slice with its observations scaled by 10, so that the
+    critic's gain α_v‖φ‖² grows 100-fold, its TD errors explode and with them ŵ. Returns
+    (‖ŵ‖ before that slice, the loss's outputs after it)."""
+    from tensordict.nn import TensorDictModule
+    from torch import nn
+    from torchrl.collectors import Collector
+    from torchrl.envs import GymEnv
+    from torchrl.modules import ProbabilisticActor
+
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(4, 16), nn.Tanh(), nn.Linear(16, 2))
+    actor = ProbabilisticActor(
+        TensorDictModule(net, ["observation"], ["logits"]),
+        in_keys=["logits"],
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+    )
+    env = GymEnv("CartPole-v1", categorical_action_encoding=True)
+    env.set_seed(0)
+    loss = NTDLoss(actor, gamma=0.99, alpha_w=0.05, normalize_step=True, max_gain=max_gain)
+    opt = torch.optim.SGD(actor.parameters(), lr=0.003)
+    collector = Collector(
+        env, actor, frames_per_batch=16, total_frames=frames, auto_register_policy_transforms=False
+    )
+    try:
+        for batch in collector:
+            out = loss(batch)
+            opt.zero_grad()
+            out["loss_actor"].backward()
+            opt.step()
+    finally:
+        collector.shutdown()
+    before = loss.w.norm().item()
+    huge = batch.clone()
+    huge["observation"] = huge["observation"] * 10.0
+    huge["next", "observation"] = huge["next", "observation"] * 10.0
+    loss.reset_gain_diagnostics()
+    return before, loss(huge)
+
+
+def test_bounded_gain_keeps_ntd_finite_on_a_deep_policy() -> None:
+    """The unbounded recursions (``max_gain=inf``: the thesis's steps, gains recorded) are
+    driven past their bound by the constructed slice (the critic's gain reaches 33: measured)
+    and ‖ŵ‖ jumps from 1.4 to 2e6 (the deep-gym collapse, in one slice); with ``max_gain=1`` the
+    critic's steps of that slice are capped and ‖ŵ‖ stays within 100× (measured: 23)."""
+    before, free = _cartpole_ntd(math.inf)
+    assert math.isfinite(before) and 0 < before < 1e2
+    assert free["critic_gain_peak"].item() > 10.0 and free["critic_capped_share"].item() == 0
+    assert not (free["npg_norm"].item() < 1e4 * before)  # an overflow (inf/NaN) counts too
+    before_c, capped = _cartpole_ntd(1.0)
+    assert capped["critic_capped_share"].item() > 0.5
+    assert math.isfinite(capped["npg_norm"].item())
+    assert capped["npg_norm"].item() < 100 * before_c
+
+
 if __name__ == "__main__":  # print the digests of the installed package (see the docstring)
     for k, v in _all_digests().items():
         print(f'    "{k}": "{v}",')
