@@ -12,9 +12,11 @@ nothing above it.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import subprocess
 import sys
+import tempfile
 import textwrap
 from collections.abc import Callable
 from pathlib import Path
@@ -147,6 +149,74 @@ def _hessian_policy(out_shape):
         return torch.full(out_shape, 1.0 / out_shape[-1], dtype=DTYPE) + 0 * theta.sum()
 
     return policy
+
+
+def _finite_env_td_step(n_actions: int, td_batch: tuple[int, ...]) -> Callable[[], object]:
+    """``env.step`` (TorchRL's public step) of a 4-chain env given ``n_actions`` actions in a
+    tensordict of batch size ``td_batch``."""
+
+    def call():
+        m = three_state()
+        env = FiniteMDPEnv(m.P, m.R, m.features, batch_size=(4,), seed=0)
+        env.reset()
+        a = torch.zeros(n_actions, dtype=torch.long)
+        return env.step(TensorDict({"action": a}, batch_size=td_batch))
+
+    return call
+
+
+def _finite_env_reset(td_batch: tuple[int, ...]) -> Callable[[], object]:
+    def call():
+        m = three_state()
+        env = FiniteMDPEnv(m.P, m.R, m.features, batch_size=(4,), seed=0)
+        return env.reset(TensorDict({}, batch_size=td_batch))
+
+    return call
+
+
+def _gym_make(env_id: str, **kwargs) -> Callable[[], object]:
+    def call():
+        import gymnasium
+
+        import torchrl_nsg.envs  # noqa: F401  (registers the ids)
+
+        return gymnasium.make(env_id, **kwargs)
+
+    return call
+
+
+def _gym_from_tensors(**kwargs) -> FiniteMDPGymEnv:
+    m = three_state()
+    return FiniteMDPGymEnv(m.P, m.R, m.features, **kwargs)
+
+
+def _nan_obs(shape=(2, 5, N_FEAT), value: float = NAN) -> torch.Tensor:
+    """Random features with one non-finite entry (in learner 1's row 3)."""
+    obs = torch.randn(*shape, dtype=DTYPE, generator=torch.Generator().manual_seed(0))
+    obs[(1, 3, *([0] * (len(shape) - 2)))] = value
+    return obs
+
+
+def _policy_forward(obs: torch.Tensor | None, policy=None) -> Callable[[], object]:
+    def call():
+        pol = policy() if policy is not None else SigmoidPolicy(N_FEAT, population_shape=(2,))
+        td = TensorDict({} if obs is None else {"observation": obs}, batch_size=(2, 5))
+        return pol(td)
+
+    return call
+
+
+def _exact_metric(features=None, actor=None) -> Callable[[], object]:
+    """An ExactMetricLoss on _mdp's MDPs (4 states, 4 features); ``features(f)`` replaces the
+    feature table, ``actor()`` the policy."""
+
+    def call():
+        m = random_mdp(S, batch_shape=(2,), generator=torch.Generator().manual_seed(0))
+        pol = actor() if actor is not None else SigmoidPolicy(N_FEAT, population_shape=(2,))
+        feats = m.features if features is None else features(m.features)
+        return ExactMetricLoss(pol, m.P, m.R, feats)
+
+    return call
 
 
 #: (id, call, field): ``call()`` raises ValueError("<field>: ...").
@@ -372,6 +442,28 @@ BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
     ("gym action string", _gym_step("1"), "action"),
     ("gym action bool", _gym_step(True), "action"),
     ("gym action 2 of 2", _gym_step(2), "action"),
+    # TorchRL's public step: a tensordict of another batch (the wrong number of actions)
+    ("FiniteMDPEnv.step 3 actions for 4 chains", _finite_env_td_step(3, (3,)), "action"),
+    ("FiniteMDPEnv.step 5 actions for 4 chains", _finite_env_td_step(5, (5,)), "action"),
+    ("FiniteMDPEnv.step 4 actions, unbatched tensordict", _finite_env_td_step(4, ()), "action"),
+    ("FiniteMDPEnv.reset tensordict of batch 3", _finite_env_reset((3,)), "tensordict"),
+    (
+        "gym.make KakadeTwoState bogus keyword",
+        _gym_make("torchrl_nsg/KakadeTwoState-v0", bogus=1),
+        "bogus",
+    ),
+    ("gym.make RandomMDP bogus keyword", _gym_make("torchrl_nsg/RandomMDP-v0", bogus=1), "bogus"),
+    ("gym.make Torus misspelt n_state", _gym_make("torchrl_nsg/Torus-v0", n_state=5), "n_state"),
+    (
+        "gym.make PendulumSwingUp bogus keyword",
+        _gym_make("torchrl_nsg/PendulumSwingUp-v0", bogus=1),
+        "bogus",
+    ),
+    (
+        "FiniteMDPGymEnv tensors with a generator keyword",
+        lambda: _gym_from_tensors(n_states=3),
+        "n_states",
+    ),
     ("pendulum torque +inf", _pendulum_step(INF), "action"),
     ("pendulum torque -inf", _pendulum_step(-INF), "action"),
     ("pendulum torque nan", _pendulum_step(NAN), "action"),
@@ -399,7 +491,61 @@ BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
         _policy_call("score", torch.full((2, 5), 3), (2, 5, 3, 2), _softmax),
         "action",
     ),
+    # a non-finite observation on the TorchRL face (the per-step face contains it instead:
+    # test_nan_observation_is_contained_on_the_per_step_path)
+    ("SigmoidPolicy.forward observation nan", _policy_forward(_nan_obs()), "observation"),
+    ("SigmoidPolicy.forward observation +inf", _policy_forward(_nan_obs(value=INF)), "observation"),
+    ("SigmoidPolicy.forward observation missing", _policy_forward(None), "observation"),
+    (
+        "SoftmaxPolicy.forward observation nan",
+        _policy_forward(_nan_obs((2, 5, 3, 2)), _softmax),
+        "observation",
+    ),
+    (
+        "SigmoidPolicy.log_prob observation nan",
+        lambda: SigmoidPolicy(N_FEAT, population_shape=(2,)).log_prob(
+            _nan_obs(), torch.zeros(2, 5, dtype=torch.long)
+        ),
+        "observation",
+    ),
+    (
+        "SigmoidPolicy.probs observation -inf",
+        lambda: SigmoidPolicy(N_FEAT, population_shape=(2,)).probs(_nan_obs(value=-INF)),
+        "observation",
+    ),
+    # ExactMetricLoss: a feature table that does not fit the policy
+    (
+        "ExactMetricLoss features 3 for a 4-feature policy",
+        _exact_metric(features=lambda f: f[..., :3]),
+        "features",
+    ),
+    (
+        "ExactMetricLoss features 5 for a 4-feature policy",
+        _exact_metric(features=lambda f: torch.cat([f, f[..., :1]], -1)),
+        "features",
+    ),
+    (
+        "ExactMetricLoss features 4 for a 2-feature policy",
+        _exact_metric(actor=lambda: SigmoidPolicy(2, population_shape=(2,))),
+        "features",
+    ),
+    (
+        "ExactMetricLoss features batch 3 vs population 2",
+        _exact_metric(features=lambda f: f[:1].expand(3, -1, -1)),
+        "features",
+    ),
+    (
+        "ExactMetricLoss actor not a FinitePolicy",
+        _exact_metric(actor=lambda: _pol_module()),
+        "actor_network",
+    ),
 ]
+
+
+def _pol_module() -> torch.nn.Module:
+    m = torch.nn.Linear(2, 2)
+    m.population_shape = torch.Size((2,))
+    return m
 
 
 @pytest.mark.parametrize("call,field", [r[1:] for r in BAD_INPUTS], ids=[r[0] for r in BAD_INPUTS])
@@ -625,19 +771,180 @@ def _losses():
     return NTDLoss, ExtendedNTDLoss, KimuraACLoss, GPOMDPLoss, KondaActorCriticLoss
 
 
-def _run_online(**kw):
+def _run_online(n: int = 2, loss=None, env=None, **kw):
+    """``run_online`` of NTD on ``n`` learners (2 steps unless ``steps`` is given)."""
     from torchrl_nsg.objectives import NTDLoss
     from torchrl_nsg.training import run_online
 
-    m = random_mdp(S, batch_shape=(2,), generator=torch.Generator().manual_seed(1))
-    env = FiniteMDPEnv.from_mdp(m, seed=0)
-    loss = NTDLoss(SigmoidPolicy(N_FEAT, population_shape=(2,)))
+    m = random_mdp(S, batch_shape=(n,), generator=torch.Generator().manual_seed(1))
+    env = FiniteMDPEnv.from_mdp(m, seed=0) if env is None else env
+    loss = NTDLoss(SigmoidPolicy(N_FEAT, population_shape=(n,))) if loss is None else loss
     return run_online(env, loss, **{"steps": 2, "lr": 0.1, **kw})
+
+
+def _train_online(n: int = 2, **kw):
+    """``train_online`` of the exact learner on ``n`` learners (2 steps unless given)."""
+    from torchrl_nsg.training import train_online
+
+    m = random_mdp(S, batch_shape=(n,), generator=torch.Generator().manual_seed(1))
+    pol = SigmoidPolicy(N_FEAT, population_shape=(n,), theta0=m.theta0)
+    loss = ExactMetricLoss(pol, m.P, m.R, m.features)
+    opt = torch.optim.SGD(pol.parameters(), lr=0.1)
+    return train_online(loss, opt, **{"steps": 2, **kw})
+
+
+#: the directory the table's rows write their checkpoints in (removed at exit).
+_TMP_ROOT: tempfile.TemporaryDirectory | None = None
+
+
+def _tmp() -> Path:
+    """A fresh empty directory (the rows take no pytest fixtures)."""
+    global _TMP_ROOT
+    if _TMP_ROOT is None:
+        _TMP_ROOT = tempfile.TemporaryDirectory(prefix="bad-inputs-")
+    return Path(tempfile.mkdtemp(dir=_TMP_ROOT.name))
+
+
+def _under_a_file(runner: Callable) -> Callable[[], object]:
+    """A checkpoint path whose parent "directory" is a regular file."""
+
+    def call():
+        blocker = _tmp() / "file"
+        blocker.write_text("not a directory")
+        return runner(checkpoint_path=blocker / "ckpt.pt")
+
+    return call
+
+
+def _resume_after(write: Callable, resume: Callable, spoil=None) -> Callable[[], object]:
+    """``write(path)`` makes a checkpoint, ``spoil(path)`` (optional) damages it, then
+    ``resume(path)`` must refuse it."""
+
+    def call():
+        path = _tmp() / "ckpt.pt"
+        write(path)
+        if spoil is not None:
+            spoil(path)
+        return resume(path)
+
+    return call
+
+
+def _truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def _ntd_least_squares(n: int = 2):
+    from torchrl_nsg.objectives import NTDLoss
+
+    return NTDLoss(SigmoidPolicy(N_FEAT, population_shape=(n,)), estimator="least_squares")
+
+
+def _chains_env(batch_size: tuple[int, ...]) -> FiniteMDPEnv:
+    """One random MDP shared by ``batch_size`` chains (e.g. 3 chains for each of 2 learners)."""
+    m = random_mdp(S, generator=torch.Generator().manual_seed(1))
+    return FiniteMDPEnv.from_mdp(m, batch_size=batch_size, seed=0)
+
+
+class _NoRunState:
+    """An env's tensor face without get_run_state/set_run_state."""
+
+    def __init__(self, env) -> None:
+        self.reset_tensors, self.step_tensors = env.reset_tensors, env.step_tensors
 
 
 def _ntd(**kw):
     return _losses()[0](_pol(), **kw)
 
+
+def _critic(kind: str = "td", **kw):
+    from torchrl_nsg.modules import LSTDLambdaValueCritic, TDLambdaValueCritic
+
+    if kind == "td":
+        return TDLambdaValueCritic(N_FEAT, alpha_v=0.1, gamma=0.9, population_shape=(2,), **kw)
+    return LSTDLambdaValueCritic(N_FEAT, gamma=0.9, population_shape=(2,), **kw)
+
+
+def _critic_update(kind: str = "td", critic=None, **changes) -> Callable[[], object]:
+    """A value critic's ``update`` on :func:`_slice` with keys (``a__b`` for ``("a", "b")``)
+    dropped (``None``) or with one entry, learner 1 at t = 2, set to a number."""
+
+    def call():
+        td = _slice()
+        for name, value in changes.items():
+            key = tuple(name.split("__")) if "__" in name else name
+            if value is None:
+                td.del_(key)
+            else:
+                x = td.get(key).clone()
+                x[(1, 2, *([0] * (x.ndim - 2)))] = value
+                td.set(key, x)
+        return (critic() if critic is not None else _critic(kind)).update(td)
+
+    return call
+
+
+def _rbf_critic():
+    """A TD critic whose φ is the RBF of a [ẋ, sin x, cos x] reading of the first 3 features."""
+    from torchrl_nsg.modules import NormalizedRBF, TDLambdaValueCritic
+
+    rbf = NormalizedRBF((3, 3))
+    return TDLambdaValueCritic(
+        rbf.n_features,
+        alpha_v=0.1,
+        gamma=0.9,
+        population_shape=(2,),
+        feature_map=lambda obs: rbf.from_observation(obs[..., :3]),
+    )
+
+
+def _loss_missing(loss_name: str, key) -> Callable[[], object]:
+    def call():
+        import torchrl_nsg.objectives as objectives
+
+        loss = getattr(objectives, loss_name)(_pol())
+        td = _slice()
+        td.del_(key)
+        return loss(td)
+
+    return call
+
+
+#: (loss, key dropped from the slice, field named): every streaming loss; the losses reading
+#: their slice with ``read_slice`` name the key, the LSD losses (``read_lsd_slice``) their field.
+_MISSING_KEYS = [
+    (loss, key, field)
+    for loss in (
+        "NTDLoss",
+        "ExtendedNTDLoss",
+        "KimuraACLoss",
+        "GPOMDPLoss",
+        "KondaActorCriticLoss",
+        "NACLoss",
+    )
+    for key, field in (
+        ("observation", "observation"),
+        ("action", "action"),
+        (("next", "reward"), "('next', 'reward')"),
+        (("next", "observation"), "('next', 'observation')"),
+    )
+] + [
+    (loss, key, field)
+    for loss, nxt in (("LSLSDPGLoss", "next_observation"), ("NSGLoss", "next_lsd_observation"))
+    for key, field in (
+        ("observation", "observation"),
+        ("action", "action"),
+        (("next", "reward"), "reward"),
+        (("next", "observation"), nxt),
+    )
+]
+
+
+#: what a resume into another population size says (the field, then what differs).
+_POP_MISMATCH = (
+    "checkpoint_path: the checkpoint holds a population of shape (2,), this run's has shape (3,)"
+)
 
 LOSS_BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
     ("ntd-gamma-1", lambda: _ntd(gamma=1.0), "gamma"),
@@ -673,7 +980,151 @@ LOSS_BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
     ("run-max-abs-theta", lambda: _run_online(max_abs_theta=-1.0), "max_abs_theta"),
     ("run-num-threads", lambda: _run_online(num_threads=0), "num_threads"),
     ("run-chunk", lambda: _run_online(chunk=0), "chunk"),
+    # step counts that are not integers
+    ("run-steps-2.5", lambda: _run_online(steps=2.5), "steps"),
+    ("run-steps-str", lambda: _run_online(steps="10"), "steps"),
+    ("run-steps-bool", lambda: _run_online(steps=True), "steps"),
+    ("run-log-every-str", lambda: _run_online(log_every="2"), "log_every"),
+    ("run-max-abs-theta-str", lambda: _run_online(max_abs_theta="big"), "max_abs_theta"),
+    ("train-steps-2.5", lambda: _train_online(steps=2.5), "steps"),
+    ("train-steps-str", lambda: _train_online(steps="10"), "steps"),
+    ("train-steps-bool", lambda: _train_online(steps=True), "steps"),
+    ("train-steps-neg", lambda: _train_online(steps=-1), "steps"),
+    ("train-record-every-1.5", lambda: _train_online(record_every=1.5), "record_every"),
+    ("train-checkpoint-every-str", lambda: _train_online(checkpoint_every="2"), "checkpoint_every"),
+    ("train-log-every-neg", lambda: _train_online(log_every=-1), "log_every"),
+    # checkpoint paths refused before any work (a missing directory is created instead:
+    # test_checkpoint_directory_is_created)
+    ("run-checkpoint-path-int", lambda: _run_online(checkpoint_path=3), "checkpoint_path"),
+    ("run-checkpoint-path-empty", lambda: _run_online(checkpoint_path=""), "checkpoint_path"),
+    ("run-checkpoint-path-dir", lambda: _run_online(checkpoint_path=_tmp()), "checkpoint_path"),
+    ("run-checkpoint-under-a-file", _under_a_file(_run_online), "checkpoint_path"),
+    ("train-checkpoint-path-dir", lambda: _train_online(checkpoint_path=_tmp()), "checkpoint_path"),
+    ("train-checkpoint-under-a-file", _under_a_file(_train_online), "checkpoint_path"),
+    (
+        "run-checkpoint-env-without-run-state",
+        lambda: _run_online(
+            env=_NoRunState(FiniteMDPEnv.from_mdp(random_mdp(S, batch_shape=(2,)), seed=0)),
+            checkpoint_path=_tmp() / "ckpt.pt",
+        ),
+        "env",
+    ),
+    # resuming from a checkpoint that does not fit
+    (
+        "run-resume-population-3-from-2",
+        _resume_after(
+            lambda p: _run_online(checkpoint_path=p),
+            lambda p: _run_online(3, steps=4, checkpoint_path=p),
+        ),
+        _POP_MISMATCH,
+    ),
+    (
+        "train-resume-population-3-from-2",
+        _resume_after(
+            lambda p: _train_online(checkpoint_path=p),
+            lambda p: _train_online(3, steps=4, checkpoint_path=p),
+        ),
+        _POP_MISMATCH,
+    ),
+    (
+        "run-resume-another-estimator",
+        _resume_after(
+            lambda p: _run_online(checkpoint_path=p),
+            lambda p: _run_online(loss=_ntd_least_squares(), steps=4, checkpoint_path=p),
+        ),
+        "checkpoint_path: the checkpoint's loss state does not fit this run's NTDLoss",
+    ),
+    (
+        "run-resume-3-chains-per-learner",
+        _resume_after(
+            lambda p: _run_online(checkpoint_path=p),
+            lambda p: _run_online(env=_chains_env((2, 3)), steps=4, checkpoint_path=p),
+        ),
+        "checkpoint_path: the checkpoint's env state does not fit this run's FiniteMDPEnv",
+    ),
+    (
+        "run-resume-train-checkpoint",
+        _resume_after(
+            lambda p: _train_online(checkpoint_path=p),
+            lambda p: _run_online(steps=4, checkpoint_path=p),
+        ),
+        "checkpoint_path",
+    ),
+    (
+        "run-resume-truncated",
+        _resume_after(
+            lambda p: _run_online(checkpoint_path=p),
+            lambda p: _run_online(steps=4, checkpoint_path=p),
+            _truncate,
+        ),
+        "checkpoint_path",
+    ),
+    (
+        "train-resume-truncated",
+        _resume_after(
+            lambda p: _train_online(checkpoint_path=p),
+            lambda p: _train_online(steps=4, checkpoint_path=p),
+            _truncate,
+        ),
+        "checkpoint_path",
+    ),
+    (
+        "run-resume-garbage",
+        _resume_after(
+            lambda p: p.write_bytes(b"\x80\x02not a pickle"),
+            lambda p: _run_online(checkpoint_path=p),
+        ),
+        "checkpoint_path",
+    ),
+    (
+        "train-resume-empty-file",
+        _resume_after(lambda p: p.write_bytes(b""), lambda p: _train_online(checkpoint_path=p)),
+        "checkpoint_path",
+    ),
+    (
+        "run-resume-not-a-mapping",
+        _resume_after(lambda p: torch.save([1, 2], p), lambda p: _run_online(checkpoint_path=p)),
+        "checkpoint_path",
+    ),
+    # a value critic's update (the TorchRL face): missing or non-finite entries
+    ("td-critic-update-observation-nan", _critic_update(observation=NAN), "observation"),
+    (
+        "td-critic-update-next-observation-inf",
+        _critic_update(next__observation=INF),
+        "('next', 'observation')",
+    ),
+    ("td-critic-update-reward-nan", _critic_update(next__reward=NAN), "('next', 'reward')"),
+    ("td-critic-update-missing-reward", _critic_update(next__reward=None), "('next', 'reward')"),
+    ("td-critic-update-missing-observation", _critic_update(observation=None), "observation"),
+    ("lstd-critic-update-observation-nan", _critic_update("lstd", observation=NAN), "observation"),
+    (
+        "rbf-critic-update-observation-nan",
+        _critic_update(critic=_rbf_critic, observation=NAN),
+        "observation",
+    ),
+    (
+        "td-critic-update-not-a-tensordict",
+        lambda: _critic().update({"observation": 1}),
+        "tensordict",
+    ),
+    # a loss given a slice without a key it reads (every streaming loss)
+    *[
+        (
+            f"{loss}-missing-{key if isinstance(key, str) else '.'.join(key)}",
+            _loss_missing(loss, key),
+            field,
+        )
+        for loss, key, field in _MISSING_KEYS
+    ],
+    ("ntd-not-a-tensordict", lambda: _ntd()({"observation": 1}), "tensordict"),
+    ("nac-not-a-tensordict", lambda: _losses_nac()({"observation": 1}), "tensordict"),
 ]
+
+
+def _losses_nac():
+    from torchrl_nsg.objectives import NACLoss
+
+    return NACLoss(_pol())
 
 
 @pytest.mark.parametrize(
@@ -682,6 +1133,144 @@ LOSS_BAD_INPUTS: list[tuple[str, Callable[[], object], str]] = [
 def test_loss_bad_input_refused_by_name(case: str, call: Callable[[], object], field: str) -> None:
     with pytest.raises(ValueError, match="^" + __import__("re").escape(field)):
         call()
+
+
+# ----- checkpoints: a missing directory is created, a refused resume changes nothing -------------
+@pytest.mark.parametrize("runner", ["run_online", "train_online"])
+def test_checkpoint_directory_is_created(runner: str, tmp_path: Path) -> None:
+    """A checkpoint path in a directory that does not exist: the directory is created before
+    any work (as ``check_writable`` creates a run directory), the run writes its checkpoint
+    there and a longer run resumes from it."""
+    run = _run_online if runner == "run_online" else _train_online
+    path = tmp_path / "not" / "there" / "ckpt.pt"
+    run(steps=2, checkpoint_path=path)
+    assert path.is_file()
+    out = run(steps=4, checkpoint_path=path)
+    assert out["step"].tolist()[-1] == 4
+
+
+def test_refused_resume_leaves_the_loss_as_it_was(tmp_path: Path) -> None:
+    """A checkpoint whose loss state does not fit (NTD's gradient estimator resumed by its
+    least-squares one: the shared entries fit, the others are missing) is refused naming
+    ``checkpoint_path`` and the loss keeps every entry of its own state, bit for bit (PyTorch
+    copies the entries that fit before it raises; they are put back)."""
+    path = tmp_path / "ckpt.pt"
+    _run_online(steps=3, checkpoint_path=path)
+    loss = _ntd_least_squares()
+    _run_online(loss=loss, steps=2)  # a state of its own
+    before = {k: v.clone() for k, v in loss.state_dict().items()}
+    with pytest.raises(ValueError, match=r"^checkpoint_path: the checkpoint's loss state"):
+        _run_online(loss=loss, steps=5, checkpoint_path=path)
+    after = loss.state_dict()
+    assert after.keys() == before.keys()
+    for k, v in before.items():
+        assert torch.equal(after[k], v), k
+
+
+# ----- a non-finite observation on the per-step path: contained to its learner ---------------
+class _SensorFault:
+    """The env's tensor face with the next observation of learner ``who`` replaced by NaN
+    after its ``at``-th step (a sensor fault, once)."""
+
+    def __init__(self, env, who: int, at: int) -> None:
+        self.env, self.who, self.at, self.t = env, who, at, 0
+
+    def reset_tensors(self, mask=None):
+        return self.env.reset_tensors(mask)
+
+    def step_tensors(self, action):
+        nobs, r, done, term = self.env.step_tensors(action)
+        self.t += 1
+        if self.t == self.at:
+            nobs = nobs.clone()
+            nobs[self.who] = NAN
+        return nobs, r, done, term
+
+
+def _rbf_ntd_run(fault: bool, spy=None):
+    """NTD on 3 learners, each its own 5-state MDP observed through 3 features read as
+    ``[ẋ, sin x, cos x]``: a SigmoidPolicy on them and a TD(0) critic on their NormalizedRBF
+    (3 x 3) features. 120 steps; with ``fault`` learner 1's observation is NaN after step 40.
+    ``spy``: a mock of ``_validation._all_finite`` in force during the run itself."""
+    from torchrl_nsg.modules import NormalizedRBF, TDLambdaValueCritic
+    from torchrl_nsg.objectives import NTDLoss
+    from torchrl_nsg.training import run_online
+
+    gen = torch.Generator().manual_seed(11)
+    m = random_mdp(5, batch_shape=(3,), generator=gen)
+    feats = torch.randn(3, 5, 3, dtype=DTYPE, generator=gen)
+    env = FiniteMDPEnv(m.P, m.R, feats, batch_size=(3,), seed=0)
+    policy = SigmoidPolicy(3, population_shape=(3,))
+    rbf = NormalizedRBF((3, 3))
+    critic = TDLambdaValueCritic(
+        rbf.n_features, alpha_v=0.1, gamma=0.9, population_shape=(3,),
+        feature_map=rbf.from_observation,
+    )  # fmt: skip
+    loss = NTDLoss(policy, critic, gamma=0.9, alpha_w=0.1)
+    record = {"theta": lambda: policy.theta}
+    with (
+        contextlib.nullcontext()
+        if spy is None
+        else mock.patch.object(validation, "_all_finite", spy)
+    ):
+        out = run_online(
+            _SensorFault(env, 1, 40) if fault else env, loss, steps=120, lr=0.5,
+            record=record, generator=torch.Generator().manual_seed(5),
+        )  # fmt: skip
+    return out, policy, loss
+
+
+def test_nan_observation_is_contained_on_the_per_step_path() -> None:
+    """Learner 1 of 3 reads a NaN observation after its 40th env step (the next observation of
+    step t = 39). The per-step path reads nothing back to check it (no finiteness check runs
+    during the run): the NaN reaches learner 1's SigmoidPolicy score, its NormalizedRBF
+    features and its TD critic, so its direction is not finite; it is flagged ``diverged``
+    and keeps the θ it had before step 39, while learners 0 and 2 end bit for bit where the
+    fault-free run ends (θ, critic v, every per-learner buffer of the loss)."""
+    clean, policy0, loss0 = _rbf_ntd_run(False)
+    spy = mock.Mock(wraps=validation._all_finite)
+    out, policy, loss = _rbf_ntd_run(True, spy)
+    assert spy.call_count == 0
+    assert out["diverged"].tolist() == [False, True, False]
+    assert not clean["diverged"].any()
+    assert not torch.isfinite(loss.value_critic.v[1]).all()
+    assert torch.isfinite(loss.value_critic.v[[0, 2]]).all()
+    theta = out["theta"][:, 1]
+    assert torch.equal(theta[39:], theta[39:40].expand_as(theta[39:]))
+    assert (theta[39] != theta[38]).any()  # it was learning before the fault
+    assert torch.isfinite(policy.theta).all()
+    assert torch.equal(policy.theta[[0, 2]], policy0.theta[[0, 2]])
+    assert (policy.theta[[0, 2]] != out["theta"][0][[0, 2]]).any()  # they learned
+    ref = loss0.state_dict()
+    n_compared = 0
+    for key, v in loss.state_dict().items():
+        if v.is_floating_point() and v.ndim >= 1 and v.shape[0] == 3:
+            assert torch.equal(v[[0, 2]], ref[key][[0, 2]]), key
+            n_compared += 1
+    assert n_compared >= 4  # w, z_w, the critic's v and z at least
+
+
+def test_rbf_maps_a_non_finite_state_to_a_nan_row_only() -> None:
+    """NormalizedRBF is a per-step feature map: it reads nothing back. A NaN or infinite
+    state gives a row of NaN features for that state only (never finite wrong numbers); the
+    other rows are bit for bit those of the clean states. The TorchRL face that feeds it (a
+    value critic's ``update``) refuses such observations (table above)."""
+    from torchrl_nsg.modules import NormalizedRBF
+
+    rbf = NormalizedRBF((5, 5))
+    gen = torch.Generator().manual_seed(2)
+    states = torch.randn(6, 2, dtype=DTYPE, generator=gen)
+    bad = states.clone()
+    bad[1, 0], bad[3, 1], bad[4, 1] = NAN, INF, -INF
+    phi, phi_bad = rbf(states), rbf(bad)
+    assert torch.isnan(phi_bad[[1, 3, 4]]).all()
+    assert torch.equal(phi_bad[[0, 2, 5]], phi[[0, 2, 5]])
+    obs = torch.stack([states[:, 1], states[:, 0].sin(), states[:, 0].cos()], -1)
+    obs_bad = obs.clone()
+    obs_bad[2, 1] = NAN
+    b, b_bad = rbf.from_observation(obs), rbf.from_observation(obs_bad)
+    assert torch.isnan(b_bad[2]).all()
+    assert torch.equal(b_bad[[0, 1, 3, 4, 5]], b[[0, 1, 3, 4, 5]])
 
 
 # ----- renamed arguments: the old names are deprecated aliases for one release ---------------
@@ -697,8 +1286,8 @@ def _renames():
         (KondaActorCriticLoss, {"forgetting": 0.9}, {"beta": 0.9}, "beta", 0.9),
         (
             lambda **kw: ExactMetricLoss(P=m.P, R=m.R, features=m.features, **kw),
-            {"policy": _pol()},
-            {"actor_network": _pol()},
+            {"policy": SigmoidPolicy(2, population_shape=(2,))},  # three_state: 2 features
+            {"actor_network": SigmoidPolicy(2, population_shape=(2,))},
             "actor_network",
             None,
         ),

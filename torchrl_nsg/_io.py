@@ -34,8 +34,11 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_text",
     "check_checkpoint",
+    "check_checkpoint_path",
     "check_writable",
     "config_hash",
+    "load_checkpoint",
+    "load_module_state",
 ]
 
 
@@ -182,9 +185,9 @@ def check_checkpoint(saved: Mapping[str, Any], config_hash_: str | None, steps: 
         )
 
 
-def check_writable(directory: str | os.PathLike) -> Path:
+def check_writable(directory: str | os.PathLike, *, name: str = "out_dir") -> Path:
     """Create ``directory`` if needed and check that a file can be written in it (before any
-    work); a ``ValueError`` naming ``out_dir`` otherwise."""
+    work); a ``ValueError`` naming ``name`` (default ``out_dir``) otherwise."""
     d = Path(directory)
     try:
         d.mkdir(parents=True, exist_ok=True)
@@ -192,8 +195,88 @@ def check_writable(directory: str | os.PathLike) -> Path:
         os.close(fd)
         os.unlink(tmp)
     except OSError as e:
-        raise ValueError(f"out_dir: {str(d)!r} is not writable ({e.strerror})") from None
+        raise ValueError(f"{name}: {str(d)!r} is not writable ({e.strerror})") from None
     return d
+
+
+def check_checkpoint_path(value: object) -> Path | None:
+    """The checkpoint file of a run as a :class:`~pathlib.Path` (``None``: no checkpoints),
+    checked before any work: anything but a non-empty path string or ``os.PathLike`` is
+    refused, and so is a path that is a directory; the parent directory is created when it
+    does not exist (as :func:`check_writable` creates a run directory) and must be writable.
+    Every refusal is a ``ValueError`` naming ``checkpoint_path``."""
+    if value is None:
+        return None
+    if not isinstance(value, (str, os.PathLike)) or not os.fspath(value):
+        raise ValueError(f"checkpoint_path: expected a file path or None, got {value!r}")
+    path = Path(value)
+    if path.is_dir():
+        raise ValueError(f"checkpoint_path: {str(path)!r} is a directory, not a file path")
+    check_writable(path.parent, name="checkpoint_path")
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, required: Iterable[str]) -> dict[str, Any]:
+    """The checkpoint saved at ``path`` (``torch.load``, full unpickling: the runners' own
+    files), checked to be a mapping holding the entries ``required``. A file that cannot be
+    read (truncated, corrupt, not a checkpoint) or lacks an entry is refused with a
+    ``ValueError`` naming ``checkpoint_path`` (delete the file, or resume=False, to start
+    afresh)."""
+    import torch
+
+    try:
+        saved = torch.load(path, weights_only=False)
+    except Exception as e:  # any failure to unpickle: a truncated or foreign file
+        raise ValueError(
+            f"checkpoint_path: {str(path)!r} is not a readable checkpoint, it may be truncated "
+            f"or corrupt ({type(e).__name__}: {str(e)[:200]}); delete it or use resume=False "
+            "to start afresh"
+        ) from None
+    if not isinstance(saved, Mapping):
+        raise ValueError(
+            f"checkpoint_path: {str(path)!r} holds a {type(saved).__name__}, not a checkpoint "
+            "of this runner; delete it or use resume=False to start afresh"
+        )
+    missing = [k for k in required if k not in saved]
+    if missing:
+        raise ValueError(
+            f"checkpoint_path: {str(path)!r} is not a checkpoint of this runner (no entries "
+            f"{missing}); delete it or use resume=False to start afresh"
+        )
+    return dict(saved)
+
+
+def _shape(x: Any) -> Any:
+    return tuple(x.shape) if hasattr(x, "shape") else type(x).__name__
+
+
+def load_module_state(module: Any, state: Mapping[str, Any], what: str) -> None:
+    """``module.load_state_dict(state)``, a mismatch refused with a ``ValueError`` naming
+    ``checkpoint_path`` that lists what differs (entries of other shapes, missing or
+    unexpected entries); ``what`` names the part of the checkpoint (e.g. ``"loss"``). On a
+    refusal the module is left as it was (its state before the attempt is put back)."""
+    before = {k: v.clone() if hasattr(v, "clone") else v for k, v in module.state_dict().items()}
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, ValueError, KeyError) as e:
+        module.load_state_dict(before)
+        diffs = [
+            f"{k}: {_shape(state[k])} in the checkpoint, {_shape(v)} here"
+            for k, v in before.items()
+            if k in state and _shape(state[k]) != _shape(v)
+        ]
+        missing = [k for k in before if k not in state]
+        unexpected = [k for k in state if k not in before]
+        if missing:
+            diffs.append(f"missing entries {missing[:5]}")
+        if unexpected:
+            diffs.append(f"unexpected entries {unexpected[:5]}")
+        detail = "; ".join(diffs[:5]) or str(e).strip().splitlines()[-1][:300]
+        raise ValueError(
+            f"checkpoint_path: the checkpoint's {what} state does not fit this run's "
+            f"{type(module).__name__} ({detail}); use another checkpoint path or resume=False "
+            "to start afresh"
+        ) from None
 
 
 class RunLock:

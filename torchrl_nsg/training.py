@@ -22,17 +22,24 @@ killed and resumed run equals the uninterrupted one bit for bit.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
-from torchrl_nsg._io import atomic_save, check_checkpoint, config_hash
-from torchrl_nsg._validation import check_int
+from torchrl_nsg._io import (
+    atomic_save,
+    check_checkpoint,
+    check_checkpoint_path,
+    config_hash,
+    load_checkpoint,
+    load_module_state,
+)
+from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
 
@@ -66,6 +73,37 @@ def _loss_sum(out: TensorDictBase) -> torch.Tensor:
     if not losses:
         raise ValueError("loss module output has no 'loss_*' entry")
     return torch.stack([loss.sum() for loss in losses]).sum()
+
+
+#: the entries every checkpoint of :func:`train_online` holds.
+_TRAIN_ENTRIES = ("step", "loss", "optimizer", "records", "record_steps", "rng")
+#: the entries every checkpoint of :func:`run_online` holds.
+_RUN_ENTRIES = (
+    "step", "loss", "env", "observation", "records", "record_steps", "diverged", "alpha_live",
+    "rng",
+)  # fmt: skip
+
+
+def _check_population(saved: torch.Size | None, here: torch.Size | None) -> None:
+    """Refuse a checkpoint of another population shape (``None``: not known), naming
+    ``checkpoint_path``, before any of it is loaded."""
+    if saved is not None and here is not None and tuple(saved) != tuple(here):
+        raise ValueError(
+            f"checkpoint_path: the checkpoint holds a population of shape {tuple(saved)}, "
+            f"this run's has shape {tuple(here)}; use another checkpoint path or resume=False "
+            "to start afresh"
+        )
+
+
+def _saved_population(loss_state: Mapping[str, Any], module: torch.nn.Module) -> torch.Size | None:
+    """The population shape of a saved loss state: the leading dims of its actor's
+    ``actor_network.theta`` (``None`` when the module has no such actor or entry)."""
+    actor = getattr(module, "actor_network", None)
+    pop = getattr(actor, "population_shape", None)
+    theta = loss_state.get("actor_network.theta") if isinstance(loss_state, Mapping) else None
+    if pop is None or not torch.is_tensor(theta) or theta.ndim < 1:
+        return None
+    return theta.shape[:-1]
 
 
 def train_online(
@@ -112,31 +150,45 @@ def train_online(
     A ``data`` stream (a collector) cannot be rewound: resuming a run fed by ``data`` is refused
     unless ``data`` has ``set_run_state``/``get_run_state`` (then its state is checkpointed
     too); use :func:`run_online` for resumable per-step runs.
+
+    Refused before any work, with a ValueError naming the argument: ``steps``,
+    ``record_every``, ``checkpoint_every`` and ``log_every`` that are not integers (``2.5``,
+    ``"10"``, bools) or out of range; a ``checkpoint_path`` that is not a path, is a
+    directory or lies in a directory that cannot be created or written (a missing directory
+    is created); and, when resuming, a checkpoint that cannot be read (truncated, corrupt, not
+    one of this runner), of another config, of a longer run, of another population shape, or
+    whose loss or optimizer state does not fit (what differs is named; ``checkpoint_path``).
     """
-    if int(steps) < 0:
-        raise ValueError(f"steps: must be >= 0, got {steps!r}")
-    if int(record_every) < 1:
-        raise ValueError(f"record_every: must be >= 1, got {record_every!r}")
-    if int(checkpoint_every) < 0:
-        raise ValueError(f"checkpoint_every: must be >= 0, got {checkpoint_every!r}")
+    steps = check_int("steps", steps, 0, strict=False)
+    record_every = check_int("record_every", record_every, 1, strict=False)
+    checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
+    log_every = check_int("log_every", log_every, 0, strict=False)
+    path = check_checkpoint_path(checkpoint_path)
     records: dict[str, list[torch.Tensor]] = {k: [] for k in record}
     rec_steps: list[int] = []
     start = 0
-    path = Path(checkpoint_path) if checkpoint_path is not None else None
     chash = None if config is None else config_hash(config)
     restorable = data is not None and hasattr(data, "set_run_state")
     if path is not None and path.exists() and resume:
-        state = torch.load(path, weights_only=False)
-        check_checkpoint(state, chash, int(steps))
+        state = load_checkpoint(path, (*_TRAIN_ENTRIES, *(("data",) if restorable else ())))
+        check_checkpoint(state, chash, steps)
         if data is not None and not restorable:
             raise ValueError(
                 "data: a run fed by a data stream that cannot be restored (no set_run_state) "
                 "cannot resume from a checkpoint; use run_online, or resume=False"
             )
+        pop = getattr(getattr(loss_module, "actor_network", None), "population_shape", None)
+        _check_population(_saved_population(state["loss"], loss_module), pop)
+        load_module_state(loss_module, state["loss"], "loss")
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as e:
+            raise ValueError(
+                f"checkpoint_path: the checkpoint's optimizer state does not fit this run's "
+                f"{type(optimizer).__name__} ({e}); use another checkpoint path or resume=False"
+            ) from None
         if restorable:
             data.set_run_state(state["data"])
-        loss_module.load_state_dict(state["loss"])
-        optimizer.load_state_dict(state["optimizer"])
         records = state["records"]
         rec_steps = state["record_steps"]
         start = state["step"]
@@ -360,6 +412,19 @@ def run_online(
         marks the learners whose direction was ever not finite (they stopped at their last
         finite θ); ``steps_run`` is ``steps`` unless ``on_step`` raised :class:`StopRun`.
 
+    Refused before any work, with a ValueError naming the argument: the integer arguments
+    (``steps``, ``record_every``, ``checkpoint_every``, ``log_every``, ``chunk``,
+    ``num_threads``) when not integers (``2.5``, ``"10"``, bools) or out of range, ``lr``
+    and ``max_abs_theta`` out of range, a ``checkpoint_path`` that is not a path, is a
+    directory or lies in a directory that cannot be created or written (a missing directory is
+    created), an env without ``get_run_state`` when checkpoints are asked for; and, when
+    resuming, a checkpoint that cannot be read (truncated, corrupt, not one of this runner),
+    of another config, of a longer run, of another population shape, or whose loss or env
+    state does not fit (what differs is named; ``checkpoint_path``). Bad values met during the
+    run (a NaN observation, reward or score of one learner) are not refused: the learner
+    whose direction is not finite is flagged ``diverged`` and stops, the others go on
+    unchanged (no host read per step is spent on checks).
+
     Examples:
         >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
@@ -397,9 +462,12 @@ def run_online(
     else:
         record_every = check_int("record_every", record_every, 1, strict=False)
         record_at = None
-    if max_abs_theta is not None and not float(max_abs_theta) > 0:
-        raise ValueError(f"max_abs_theta: must be a positive number or None, got {max_abs_theta!r}")
+    if max_abs_theta is not None:
+        max_abs_theta = check_in_range(
+            "max_abs_theta", max_abs_theta, 0.0, math.inf, low_inclusive=False
+        )
     checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
+    log_every = check_int("log_every", log_every, 0, strict=False)
     chunk = check_int("chunk", chunk, 1, strict=False)
     if compile:
         from torchrl_nsg._compiled import check_compilable
@@ -424,22 +492,37 @@ def run_online(
     npop = len(policy.population_shape)
     alpha = _per_learner_rate(lr, theta, npop)
     alpha0 = alpha.reshape(policy.population_shape).clone()
+    path = check_checkpoint_path(checkpoint_path)  # last: it creates a missing directory
+    if path is not None and not callable(getattr(env, "get_run_state", None)):
+        raise ValueError(f"env: {type(env).__name__} cannot save its state (get_run_state)")
     pending_reset = None
     record = dict(record or {})
     records: dict[str, list[torch.Tensor]] = {k: [] for k in record}
     rec_steps: list[int] = []
     diverged = torch.zeros(policy.population_shape, dtype=torch.bool, device=theta.device)
-    path = Path(checkpoint_path) if checkpoint_path is not None else None
     chash = None if config is None else config_hash(config)
     start = 0
     obs = None
     if path is not None and path.exists() and resume:
-        state = torch.load(path, weights_only=False)
+        state = load_checkpoint(path, _RUN_ENTRIES)
         check_checkpoint(state, chash, steps)
         if not callable(getattr(env, "set_run_state", None)):
             raise ValueError(f"env: {type(env).__name__} cannot restore its state (set_run_state)")
-        loss.load_state_dict(state["loss"])
-        env.set_run_state(state["env"])
+        saved_pop = state["diverged"].shape if torch.is_tensor(state["diverged"]) else None
+        _check_population(saved_pop, policy.population_shape)
+        env_before = env.get_run_state()  # put back if the loss's state does not fit
+        try:
+            env.set_run_state(state["env"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(
+                f"checkpoint_path: the checkpoint's env state does not fit this run's "
+                f"{type(env).__name__} ({e}); use another checkpoint path or resume=False"
+            ) from None
+        try:
+            load_module_state(loss, state["loss"], "loss")
+        except ValueError:
+            env.set_run_state(env_before)
+            raise
         obs = state["observation"]
         pending_reset = state.get("pending_reset")
         records, rec_steps = state["records"], state["record_steps"]
@@ -457,8 +540,6 @@ def run_online(
     def save(step: int) -> None:
         if path is None:
             return
-        if not callable(getattr(env, "get_run_state", None)):
-            raise ValueError(f"env: {type(env).__name__} cannot save its state (get_run_state)")
         atomic_save(
             {
                 "step": step,

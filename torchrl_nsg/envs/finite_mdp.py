@@ -376,6 +376,25 @@ class FiniteMDPEnv(EnvBase):
         self._set_state(s0)
         return self._output(s0)
 
+    def _assert_tensordict_shape(self, tensordict: TensorDictBase) -> None:
+        """The check :meth:`step` and :meth:`reset` make first (TorchRL's, whose RuntimeError
+        named no field): a tensordict whose batch size is not ``batch_size`` is refused with a
+        ValueError naming ``action`` when it carries one (the wrong number of actions: one per
+        chain is expected), ``tensordict`` otherwise."""
+        if tensordict.batch_size == self.batch_size:
+            return
+        action = tensordict.get("action", None)
+        have = f"batch size {tuple(tensordict.batch_size)}"
+        if torch.is_tensor(action):
+            raise ValueError(
+                f"action: expected one action per chain, a tensordict of batch size "
+                f"{tuple(self.batch_size)} (the env's batch_size); got {have} with action "
+                f"shape {tuple(action.shape)}"
+            )
+        raise ValueError(
+            f"tensordict: expected the env's batch_size {tuple(self.batch_size)}, got {have}"
+        )
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One transition s' ~ p(·|s, a) per chain, reward r(s, a, s')."""
         if self._state is None:

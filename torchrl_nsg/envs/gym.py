@@ -22,7 +22,14 @@ from torchrl_nsg._validation import check_action_index
 from torchrl_nsg.envs.finite_mdp import check_mdp_tensors
 from torchrl_nsg.envs.generators import _GENERATORS, FiniteMDP, make_mdp
 
-__all__ = ["ENV_IDS", "PENDULUM_ID", "FiniteMDPGymEnv", "register_envs"]
+__all__ = [
+    "ENV_IDS",
+    "PENDULUM_ID",
+    "FiniteMDPGymEnv",
+    "UnknownKeywordError",
+    "make_pendulum_gym_env",
+    "register_envs",
+]
 
 #: registered id -> kwargs of :class:`FiniteMDPGymEnv` (the generic id needs the caller's kwargs).
 ENV_IDS: dict[str, dict[str, Any]] = {
@@ -40,7 +47,50 @@ _ENTRY_POINT = "torchrl_nsg.envs.gym:FiniteMDPGymEnv"
 
 #: the pendulum swing-up of thesis §3.2.5 (an episodic task: the env itself truncates at 20 s).
 PENDULUM_ID = "torchrl_nsg/PendulumSwingUp-v0"
-_PENDULUM_ENTRY_POINT = "torchrl_nsg.envs.pendulum:PendulumSwingUpGymEnv"
+_PENDULUM_ENTRY_POINT = "torchrl_nsg.envs.gym:make_pendulum_gym_env"
+
+
+def _keyword_names(fn: Any) -> set[str] | None:
+    """The keyword arguments ``fn`` accepts (``None``: any, it takes ``**kwargs``)."""
+    params = inspect.signature(fn).parameters.values()
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return None
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return {p.name for p in params if p.kind in kinds}
+
+
+class UnknownKeywordError(ValueError, TypeError):
+    """An unknown keyword argument of an environment constructor: a ValueError naming the
+    keyword (the package's convention) that is also the TypeError Python raises for an
+    unexpected keyword, and says so in its message, so that the tools that retry without a
+    keyword they pass (``gymnasium.make``'s ``render_mode``, ``torchrl.envs.GymEnv``'s
+    ``frameskip``) still do."""
+
+
+def _refuse_unknown(kwargs: dict[str, Any], accepted: set[str], owner: str, what: str) -> None:
+    """An :class:`UnknownKeywordError` naming the first keyword of ``kwargs`` not in
+    ``accepted`` (``what`` introduces the accepted ones in the message, or, when none are,
+    says why)."""
+    unknown = [k for k in kwargs if k not in accepted]
+    if unknown:
+        k = unknown[0]
+        note = f"{what}: {sorted(accepted)}" if accepted else what
+        raise UnknownKeywordError(
+            f"{k}: {owner}.__init__() got an unexpected keyword argument {k!r} ({note})"
+        )
+
+
+def make_pendulum_gym_env(**params: Any) -> gymnasium.Env:
+    """The entry point of :data:`PENDULUM_ID`: a
+    :class:`~torchrl_nsg.envs.PendulumSwingUpGymEnv` with the physical parameters ``params``
+    (those of :func:`~torchrl_nsg.envs.check_pendulum_params`); an unknown keyword is refused
+    with a ValueError naming it (``gymnasium.make(PENDULUM_ID, bogus=1)``)."""
+    from torchrl_nsg.envs.pendulum import PendulumSwingUpGymEnv, check_pendulum_params
+
+    accepted = _keyword_names(check_pendulum_params)
+    if accepted is not None:
+        _refuse_unknown(params, accepted, "PendulumSwingUpGymEnv", "its parameters")
+    return PendulumSwingUpGymEnv(**params)
 
 
 class FiniteMDPGymEnv(gymnasium.Env):
@@ -51,6 +101,10 @@ class FiniteMDPGymEnv(gymnasium.Env):
     by generator name (``task=``, one of :func:`~torchrl_nsg.envs.make_mdp`'s names) with the
     generator's keyword arguments (``n_states=...`` etc.); ``mdp_seed`` seeds the
     ``torch.Generator`` of random generators (the registered random tasks use ``mdp_seed=0``).
+    A keyword that is neither an argument of this class nor of the task's generator (e.g.
+    ``gymnasium.make("torchrl_nsg/KakadeTwoState-v0", bogus=1)``) is refused with an
+    :class:`UnknownKeywordError` naming that keyword (a ValueError, and the TypeError of an
+    unexpected keyword that gymnasium and ``torchrl.envs.GymEnv`` expect).
 
     Observation: the feature vector φ(s) (a ``Box`` of shape ``feature_shape`` whose bounds are
     the smallest and largest entry of the feature table). Action:
@@ -93,10 +147,18 @@ class FiniteMDPGymEnv(gymnasium.Env):
                 "kakade_two_state, three_state, torus, random_mdp, gamma_trap_three_state)"
             )
         if task_kwargs and task is None:
-            raise ValueError(f"task: keyword arguments {sorted(task_kwargs)} need task=")
+            _refuse_unknown(
+                task_kwargs, set(), "FiniteMDPGymEnv", "a generator's keywords need task="
+            )
         if task is not None:
+            fn = _GENERATORS.get(task) if isinstance(task, str) else None
+            accepted = None if fn is None else _keyword_names(fn)  # unknown task: make_mdp's
+            if accepted is not None:
+                _refuse_unknown(
+                    task_kwargs, accepted, "FiniteMDPGymEnv",
+                    f"the keywords of task {task!r}" if accepted else f"task {task!r} takes none",
+                )  # fmt: skip
             if mdp_seed is not None:
-                fn = _GENERATORS.get(task)
                 if fn is not None and "generator" not in inspect.signature(fn).parameters:
                     raise ValueError(f"mdp_seed: task {task!r} is deterministic (takes no seed)")
                 task_kwargs["generator"] = torch.Generator().manual_seed(int(mdp_seed))

@@ -9,6 +9,15 @@ learner with its own θ. An actor input of batch shape ``[*population, *rest]`` 
 chains, ``[N, T]`` for a collected slice) is matched to the learners by its leading dims; with an
 empty population (``population_shape=()``) any batch shape works and the policy is an ordinary
 TorchRL actor. Tables (:meth:`table`) broadcast θ ``[*pop, 1, n]`` against features ``[..., S, n]``.
+
+**Non-finite observations.** The TorchRL face (:meth:`~FinitePolicy.forward`,
+:meth:`~FinitePolicy.log_prob`, :meth:`~FinitePolicy.probs`) refuses an observation with a NaN or
+infinite entry (a ValueError naming the observation key; one host read per call). The per-step
+face (:meth:`~FinitePolicy.sample`, :meth:`~FinitePolicy.sample_with_score`) and
+:meth:`~FinitePolicy.score` (which the losses call on a collected slice) read nothing back: a
+non-finite observation of one chain gives a non-finite score ψ for that chain only, and the
+losses and :func:`torchrl_nsg.training.run_online` flag that learner ``diverged`` while the others
+go on unchanged.
 """
 
 from __future__ import annotations
@@ -21,7 +30,7 @@ from tensordict.nn import InteractionType
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 
-from torchrl_nsg._validation import check_action_tensor, check_int
+from torchrl_nsg._validation import check_action_tensor, check_finite_tensor, check_int
 from torchrl_nsg.modules.score_policy import ScorePolicy
 
 __all__ = ["FinitePolicy", "SigmoidPolicy", "SoftmaxPolicy"]
@@ -139,12 +148,21 @@ class FinitePolicy(ScorePolicy):
             )
         return theta.reshape(*self.population_shape, *([1] * (nb - npop)), self.n_features)
 
+    def _check_finite(self, features: torch.Tensor) -> None:
+        """Refuse a floating observation with a NaN or infinite entry, naming the observation
+        key (the TorchRL face only: one host read; integer features are always finite)."""
+        if torch.is_tensor(features) and features.is_floating_point():
+            check_finite_tensor(str(self.observation_key), features)
+
     def probs(self, features: torch.Tensor) -> torch.Tensor:
         """π(·|s) ``[*batch, A]``.
 
-        Actor-style input: ``features[*population, *rest, *feature_shape]``.
+        Actor-style input: ``features[*population, *rest, *feature_shape]``; a NaN or infinite
+        entry is refused (a ValueError naming the observation key).
         """
-        return self.log_probs(features, self._theta_for(features)).exp()
+        theta = self._theta_for(features)
+        self._check_finite(features)
+        return self.log_probs(features, theta).exp()
 
     def _action_index(self, action: torch.Tensor, batch: torch.Size) -> torch.Tensor:
         """``action`` ``[*batch]`` as int64 indices: the shape is checked (free); a floating
@@ -173,14 +191,19 @@ class FinitePolicy(ScorePolicy):
 
     def log_prob(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """ln π(a|s) ``[*batch]`` (actor-style input; ``action`` ``[*batch]`` integer indices in
-        ``[0, A)``, else a ValueError naming ``action``)."""
-        lp = self.log_probs(features, self._theta_for(features))
+        ``[0, A)``, else a ValueError naming ``action``; an observation with a NaN or infinite
+        entry is refused naming the observation key)."""
+        theta = self._theta_for(features)
+        self._check_finite(features)
+        lp = self.log_probs(features, theta)
         a = self._action_index(action, lp.shape[:-1])
         return self._gather(lp, -1, a.unsqueeze(-1)).squeeze(-1)
 
     def score(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """ψ = ∇θ ln π(a|s) ``[*batch, n]`` for the taken actions (actor-style input; ``action``
-        ``[*batch]`` integer indices in ``[0, A)``, else a ValueError naming ``action``)."""
+        ``[*batch]`` integer indices in ``[0, A)``, else a ValueError naming ``action``). The
+        observation's values are not read back: a non-finite entry gives a non-finite ψ for
+        that chain only (contained per learner by the losses, see the module docstring)."""
         sc = self.scores(features, self._theta_for(features))
         a = self._action_index(action, sc.shape[:-2])
         idx = a[..., None, None].expand(*a.shape, 1, self.n_features)
@@ -205,7 +228,8 @@ class FinitePolicy(ScorePolicy):
         by inverting the CDF with one uniform per chain from ``generator`` (``None``: torch's
         global RNG, the draw :meth:`forward` makes), or the given ``uniform [*batch]`` in
         [0, 1) (no draw at all). No TensorDict, no checks beyond the feature shape: the
-        per-step path of :func:`torchrl_nsg.training.run_online`."""
+        per-step path of :func:`torchrl_nsg.training.run_online` (a non-finite observation is
+        not read back: it is contained per learner, see the module docstring)."""
         lp = self.log_probs(observation, self._theta_for(observation))
         return self._draw(lp, generator, uniform)
 
@@ -234,9 +258,14 @@ class FinitePolicy(ScorePolicy):
         ``action_log_prob``. Under ``tensordict.nn.set_interaction_type`` with ``MODE``,
         ``DETERMINISTIC``, ``MEDIAN`` or ``MEAN`` (no mean exists on a finite action set) the
         action is the most probable one; otherwise (``RANDOM`` or unset) it is sampled with the
-        global torch RNG."""
-        features = tensordict.get(self.observation_key)
-        lp = self.log_probs(features, self._theta_for(features))
+        global torch RNG. A missing observation entry, or one with a NaN or infinite entry, is
+        refused (a ValueError naming the observation key) rather than acted on."""
+        features = tensordict.get(self.observation_key, None)
+        if features is None:
+            raise ValueError(f"{self.observation_key}: key not found in the tensordict")
+        theta = self._theta_for(features)
+        self._check_finite(features)
+        lp = self.log_probs(features, theta)
         itype = interaction_type()
         if itype in (
             InteractionType.MODE,

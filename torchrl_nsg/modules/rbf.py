@@ -66,6 +66,15 @@ class NormalizedRBF(nn.Module):
     observation ``[*batch, 3]`` instead. Buffers: ``centers [n_features, 2]`` (x, ẋ),
     ``widths [2]``.
 
+    Non-finite inputs: both are the per-step feature maps of the critics (called inside
+    ``step`` on :func:`~torchrl_nsg.training.run_online`'s path), so they read nothing back to
+    check their input. A state with a NaN or infinite entry gives a row of NaN features for
+    that state only (never finite wrong numbers; the other rows are unchanged, bit for bit),
+    which the losses and the runner contain to its learner (flagged ``diverged``). The
+    TorchRL face that feeds them, a value critic's ``update`` on a collected slice, refuses
+    such an observation with a ValueError naming its key. A wrong shape is always refused
+    (naming ``state`` or ``observation``).
+
     Examples:
         >>> import torch
         >>> from torchrl_nsg.modules import NormalizedRBF

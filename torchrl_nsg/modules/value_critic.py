@@ -40,7 +40,12 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_nsg._lms import GainMonitor, check_max_gain
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import (
+    check_finite_tensor,
+    check_in_range,
+    check_int,
+    check_positive,
+)
 
 __all__ = [
     "LSTDLambdaValueCritic",
@@ -256,7 +261,9 @@ class LinearValueCritic(nn.Module):
         ``feature_map`` when there is one); returns the TD errors δ_t ``[*pop, *rest]``
         computed with v *before* this step's update. ``terminal`` (bool ``[*pop, *rest]``,
         optional) marks chains whose s_{t+1} is terminal (no bootstrap). Unlike :meth:`update`
-        it does not call :meth:`_finish` (see :meth:`finish`)."""
+        it does not call :meth:`_finish` (see :meth:`finish`). The per-step face: the values
+        are not read back (no host read), a non-finite input of one chain makes that learner's
+        δ and v non-finite and leaves the other learners unchanged."""
         buffers = self._buffers
         v = buffers["v"]
         if self.feature_map is not None:
@@ -299,15 +306,23 @@ class LinearValueCritic(nn.Module):
     @torch.no_grad()
     def update(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Consume a ``[*population, *rest, T]`` slice in time order; returns the TD errors
-        ``[*population, *rest, T]`` (each with the v in force at its step)."""
+        ``[*population, *rest, T]`` (each with the v in force at its step).
+
+        The TorchRL face: before anything is consumed, a missing entry, or an observation,
+        next observation or reward with a NaN or infinite entry, is refused with a ValueError
+        naming its key (one host read per entry and slice). :meth:`step`, the per-step face,
+        reads nothing back: a non-finite input of one chain makes that learner's v non-finite
+        and leaves the others unchanged."""
+        if not isinstance(tensordict, TensorDictBase):
+            raise ValueError(f"tensordict: expected a TensorDict, got {type(tensordict).__name__}")
         if tensordict.batch_dims < 1:
             raise ValueError(
                 "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
                 f"got batch size {tuple(tensordict.batch_size)}"
             )
-        obs = tensordict.get(self.observation_key)
-        nxt = tensordict.get(self.next_observation_key)
-        rew = tensordict.get(self.reward_key)
+        obs = self._finite_entry(tensordict, self.observation_key)
+        nxt = self._finite_entry(tensordict, self.next_observation_key)
+        rew = self._finite_entry(tensordict, self.reward_key)
         T = tensordict.batch_size[-1]
         tdim = tensordict.batch_dims - 1
         deltas = [
@@ -322,6 +337,18 @@ class LinearValueCritic(nn.Module):
         if not deltas:
             return torch.zeros(tensordict.batch_size, dtype=self.v.dtype, device=self.v.device)
         return torch.stack(deltas, -1)
+
+    @staticmethod
+    def _finite_entry(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
+        """The entry ``key`` of a slice; refused naming the key when it is missing or (a
+        floating tensor) has a NaN or infinite entry. Integer entries (state indices a
+        ``feature_map`` looks up) are finite by construction."""
+        x = tensordict.get(key, None)
+        if x is None:
+            raise ValueError(f"{key}: key not found in the tensordict")
+        if torch.is_tensor(x) and x.is_floating_point():
+            check_finite_tensor(str(key), x)
+        return x
 
     @staticmethod
     def _time_slice(reward: torch.Tensor, batch: torch.Size, t: int) -> torch.Tensor:

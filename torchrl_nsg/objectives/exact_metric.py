@@ -16,7 +16,9 @@ from torchrl.objectives import LossModule
 
 from torchrl_nsg._validation import (
     UNSET,
+    check_batch_broadcast,
     check_features,
+    check_finite_tensor,
     check_positive,
     check_transition_tensor,
     renamed,
@@ -70,7 +72,9 @@ class ExactMetricLoss(LossConventions, LossModule):
             ``[*pop, n]`` (``policy``: its deprecated alias, removed in the next release).
         P, R: ``[*M, S, A, S]`` with ``*M`` broadcastable to the population shape (one MDP per
             learner, or one shared MDP).
-        features: ``[*M, S, *feature_shape]`` feature table of the policy.
+        features: ``[*M, S, *feature_shape]`` feature table of the policy (its
+            ``feature_shape``, e.g. ``(n_features,)``: a table of another size is refused, naming
+            ``features``).
         metric: ``"identity"``, ``"kakade"``, ``"nsg"`` or ``"newton"`` (the pseudo-Newton metric
             -H̃ of ch. 5.5.1 (iv), see :func:`torchrl_nsg.exact.pseudo_newton_direction`; the
             Hessian is analytic for a :class:`SigmoidPolicy`, else n backward passes per step).
@@ -144,6 +148,11 @@ class ExactMetricLoss(LossConventions, LossModule):
         for name, value in (("actor_network", policy), ("P", P), ("R", R), ("features", features)):
             if value is None:
                 raise ValueError(f"{name}: required")
+        if not isinstance(policy, FinitePolicy):
+            raise ValueError(
+                f"actor_network: expected a FinitePolicy (its π and ψ tables give the exact "
+                f"direction), got {type(policy).__name__}"
+            )
         if metric not in METRICS:
             raise ValueError(f"metric: must be one of {sorted(METRICS)}, got {metric!r}")
         if step_rule not in STEP_RULES:
@@ -163,7 +172,13 @@ class ExactMetricLoss(LossConventions, LossModule):
             raise ValueError(
                 f"R: expected finite tensor of shape {tuple(P.shape)}, got {tuple(R.shape)}"
             )
-        check_features("features", features, P.shape[-1])
+        S, fs = P.shape[-1], tuple(policy.feature_shape)
+        if len(fs) == 1:
+            check_features("features", features, S, fs[0])
+        else:
+            check_finite_tensor(
+                "features", features, (S, *fs), what=f"[*M, S={S}, *feature_shape={fs}]"
+            )
         try:
             torch.broadcast_shapes(P.shape[:-3], policy.population_shape)
         except RuntimeError:
@@ -171,6 +186,11 @@ class ExactMetricLoss(LossConventions, LossModule):
                 f"P: batch shape {tuple(P.shape[:-3])} does not broadcast with the policy "
                 f"population {tuple(policy.population_shape)}"
             ) from None
+        check_batch_broadcast(
+            actor_network=policy.population_shape,
+            P=P.shape[:-3],
+            features=features.shape[: features.ndim - 1 - len(fs)],
+        )
         self.actor_network = policy
         self.metric = metric
         self.step_rule = step_rule
