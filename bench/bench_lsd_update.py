@@ -1,26 +1,39 @@
 """Per-step cost of the LSLSD(λ) critic: low-rank updates vs re-solving, and the rank-deficient
 regime on ``random_mdp(20)`` against the previous critic and a bare-torch loop.
 
-**Part 1 — recursive vs re-solve** (``--sizes``, ``--population``). Both critics
-(:class:`torchrl_nsg.modules.LSDCritic`, float64, d = e) see the same stream: a random dense MDP
-with S = 2e states (p(·|s, a) ~ softmax of N(0, 1) logits), Gaussian e-dim state features used
-both as the critic's basis and by the sigmoid policy (θ ~ N(0, 1/e)), scores ψ = ∇θ ln π(a|s). A
-warm-up of ``--warmup`` × e steps is fed in one ``update`` to both critics (the recursive one
-switches to rank-two updates there); then ``--steps`` further transitions are fed one at a time
-through the step-function face (``step`` then ``estimate``: Ω read after every transition),
-alternating between the two critics so that both are timed side by side under the same load:
+**Part 1 — the critic's step against the bare update** (``--sizes``, ``--population``). The
+critics (:class:`torchrl_nsg.modules.LSDCritic`, float64, d = e) see the same stream: a random
+dense MDP with S = 2e states (p(·|s, a) ~ softmax of N(0, 1) logits), Gaussian e-dim state
+features used both as the critic's basis and by the sigmoid policy (θ ~ N(0, 1/e)), scores
+ψ = ∇θ ln π(a|s). A warm-up of ``--warmup`` × e steps is fed in one ``update`` (the recursive
+critic switches to rank-two updates there); then ``--steps`` further transitions are fed one at
+a time, and each of the following runs once per transition, in a fresh random order every
+transition (none always runs after another: the cost of a call depends on what ran before it, by
+the caches), so that all are timed side by side under the same load:
 
-* ``recursive``: ``LSDCritic(...)`` — O(e² + ed) Woodbury update of G⁻¹ and Ω;
-* ``re-solve``: ``LSDCritic(..., recursive=False)`` — Ω from the statistics at every read
-  (inverse with a condition check, O(e³), then Ω = G⁻¹B).
+* ``bare``: the rank-two update of ``M = G⁻¹`` and Ω alone, in a few bare torch ops written
+  here (:func:`bare_step_one` for one learner: ``addmm_``/``addr_`` on ``[e, e]`` matrices;
+  :func:`bare_step_pop` for a population: their batched forms ``baddbmm_``), with the traces it
+  needs (z, c, n, g), the 2×2 capacitance inverted in closed form (on the host for one learner,
+  in tensor ops for a population), no statistics A, B, no checks, no phases, β = 1, plus sign.
+  The products with M are taken in the row layout (``UᵀMᵀ`` rather than ``MU``: on MKL the
+  narrow right factor is several times slower); started from the recursive critic's M, Ω and
+  traces after the warm-up, it computes the same Ω (checked, below);
+* ``critic``: ``LSDCritic(...)``, ``step`` then ``estimate`` (Ω read after every transition):
+  the same update plus the statistics A and B (two rank-one updates), the capacitance's
+  condition test, the finiteness check of the read and the critic's bookkeeping. The bare
+  update forms ``MU K⁻¹`` once and applies it to ``VᵀM`` and ``VᵀΩ``; the critic keeps the
+  association of its module docstring, ``MU (K⁻¹ VᵀM)`` and ``MU (K⁻¹ VᵀΩ)`` (its numbers are
+  pinned, bit for bit, by ``tests/test_stability.py``): two 2×k products more per step;
+* ``re-solve``: ``LSDCritic(..., recursive=False)``, ``step`` then ``estimate``: Ω from the
+  statistics at every read (inverse with a condition check, O(e³), then Ω = G⁻¹B);
+* ``update()``: the recursive critic through the TensorDict face (``update`` of a
+  ``[*pop, 1]`` slice);
+* ``bare inv``: ``inv(G) @ B`` alone, the floor of re-solving.
 
-Reported: median time per step of each, their ratio, the recursive critic's time through the
-TensorDict face (``update`` of a ``[*pop, 1]`` slice), and max |ΔΩ| between the two over all timed
-steps (absolute, and relative to max |Ω|). Beside them, the floors in bare torch: the rank-two
-step of M and Ω alone (``bare_rank_two`` below) and ``inv(G) @ B`` alone, timed in the same
-loop. Their ratio is what the recursion can gain at best on the machine: its O(e² + ed) work is
-a dozen skinny matrix products (BLAS-2 speed) where the O(e³) inverse runs at BLAS-3 speed, so
-the flop ratio (≈ e) overstates the time ratio.
+Reported: median µs per step of each, the ratios critic / bare and re-solve / critic, and the
+largest relative differences of Ω over all timed steps, ``max|Ω_critic - Ω_bare| / max|Ω|`` and
+``max|Ω_critic - Ω_re-solve| / max|Ω|``; the run fails when either exceeds ``--tol`` (1e-10).
 
 **Part 2 — rank-deficient regime** (``--mdp-population``). N learners, each on its own
 ``random_mdp(20)`` (features ψ(i) ∈ R²⁰ used as the critic basis, e = d = 20) under a sigmoid
@@ -34,19 +47,19 @@ chains that visit few states, so ``G = A + ccᵀ/n`` stays singular). After a wa
 * ``update``: the current critic through the same ``update`` call;
 * ``step+est``: ``step`` then ``estimate`` (the fast runner's calls);
 * ``step``: ``step`` alone (Ω read rarely);
-* ``bare``: a bare-torch loop of the rank-two Woodbury update of M and Ω written here (no checks,
-  no phases: the arithmetic floor of a step).
+* ``bare``: :func:`bare_step_pop` (the arithmetic floor of a step).
 
 Also reported: the fraction of learners the current critic tracks by low-rank updates
 (``recursive`` or ``subspace``), and max |ΔΩ|/max |Ω| between old and current after the timed
 steps.
 
-Usage: ``python bench/bench_lsd_update.py --sizes 10 50 100 --population 1 16 --steps 300``
+Usage: ``python bench/bench_lsd_update.py --part 1 --sizes 20 100 --population 1 16 --steps 300``
 """
 
 from __future__ import annotations
 
 import argparse
+import random
 import statistics
 import subprocess
 import sys
@@ -114,6 +127,55 @@ def make_stream(e: int, T: int, seed: int) -> TensorDict:
     )
 
 
+def bare_step_one(M, Om, c, n, z, g, x, xn, psi, lam) -> float:
+    """One rank-two step of ``M = G⁻¹ [e, e]`` and ``Ω [e, d]`` in place (β = 1, plus sign),
+    with the traces ``c, z [e]``, ``g [d]`` (in place) and the count ``n`` (a float, returned):
+    ``G' = G + UVᵀ``, ``U = [x, x - m]``, ``V = [2x - z, -w(x - m)]``,
+    ``M' = M - MU K⁻¹ VᵀM``, ``Ω' = Ω - MU K⁻¹ VᵀΩ + (M'x) gᵀ``, ``K = I₂ + VᵀMU``."""
+    z.mul_(lam).add_(x, alpha=1.0 - lam)
+    u = xn - c / n  # x - m
+    c.add_(xn)
+    n += 1.0
+    g.mul_(lam).add_(psi)
+    Ut = torch.stack([xn, u])  # Uᵀ [2, e]
+    Vt = torch.stack([2.0 * xn - z, u * (1.0 / n - 1.0)])  # Vᵀ, -w = 1/n' - 1
+    MUt = Ut @ M.T  # (MU)ᵀ
+    VM = Vt @ M
+    VO = Vt @ Om
+    (a, b), (cc, d) = (Vt @ MUt.T).tolist()
+    a, d = a + 1.0, d + 1.0
+    det = a * d - b * cc
+    Q = MUt.T @ torch.tensor([[d / det, -b / det], [-cc / det, a / det]], dtype=M.dtype)
+    M.addmm_(Q, VM, alpha=-1.0)
+    Om.addmm_(Q, VO, alpha=-1.0)
+    Om.addr_(M @ xn, g)
+    return n
+
+
+def bare_step_pop(M, Om, c, n, z, g, x, xn, psi, lam) -> float:
+    """:func:`bare_step_one` for N learners, batched: ``M [N, e, e]``, ``Om [N, e, d]``,
+    ``c, z, x, xn [N, e]``, ``g, psi [N, d]``; ``n`` (a float) is every learner's count."""
+    z.mul_(lam).add_(x, alpha=1.0 - lam)
+    u = xn - c / n
+    c.add_(xn)
+    n += 1.0
+    g.mul_(lam).add_(psi)
+    Ut = torch.stack([xn, u], 1)  # Uᵀ [N, 2, e]
+    Vt = torch.stack([2.0 * xn - z, u * (1.0 / n - 1.0)], 1)
+    MUt = torch.bmm(Ut, M.mT)  # (MU)ᵀ
+    VM = torch.bmm(Vt, M)
+    VO = torch.bmm(Vt, Om)
+    K = torch.baddbmm(torch.eye(2, dtype=M.dtype), Vt, MUt.mT)
+    k00, k01, k10, k11 = K.view(-1, 4).unbind(-1)
+    det = (k00 * k11 - k01 * k10)[:, None, None]
+    KinvT = torch.stack([k11, -k10, -k01, k00], -1).view(-1, 2, 2) / det  # K⁻ᵀ
+    Q = torch.bmm(KinvT, MUt).mT  # MU K⁻¹ [N, e, 2]
+    M.baddbmm_(Q, VM, alpha=-1.0)
+    Om.baddbmm_(Q, VO, alpha=-1.0)
+    Om.baddbmm_(torch.bmm(xn.unsqueeze(1), M.mT).mT, g.unsqueeze(1))  # (M'x) gᵀ
+    return n
+
+
 def run(e: int, steps: int, warmup: int, lam: float, seed: int, pop: int) -> dict[str, float]:
     W = warmup * e
     if pop == 1:
@@ -128,44 +190,45 @@ def run(e: int, steps: int, warmup: int, lam: float, seed: int, pop: int) -> dic
         c.update(td[..., :W])
     x, xn, psi = td["observation"], td["next", "observation"], td["score"]
     N = max(pop, 1)
-    flat = [rec.M, rec.omega, rec.c, rec.n, rec.z, rec.g]
-    bare = [t.detach().reshape(N, *t.shape[len(shape) :]).clone() for t in flat]
+    bare_step = bare_step_one if pop == 1 else bare_step_pop
+    bM, bO, bc, bz, bg = (t.detach().clone() for t in (rec.M, rec.omega, rec.c, rec.z, rec.g))
+    bn = float(rec.n.reshape(-1)[0])
     G, Bs = sol.system_matrix().reshape(N, e, e), sol.B.reshape(N, e, e)
-    t_rec, t_sol, t_td, t_br, t_bs, dmax, omax = [], [], [], [], [], 0.0, 0.0
+    state = {"bn": bn}
+
+    def call(k: str, a: torch.Tensor, b: torch.Tensor, p: torch.Tensor, t: int):
+        if k == "bare":
+            state["bn"] = bare_step(bM, bO, bc, state["bn"], bz, bg, a, b, p, lam)
+            return bO
+        if k == "rec":
+            rec.step(a, b, p)
+            return rec.estimate()
+        if k == "sol":
+            sol.step(a, b, p)
+            return sol.estimate()
+        if k == "td":
+            return via_td.update(td[..., t : t + 1])
+        return torch.linalg.inv(G) @ Bs
+
+    times: dict[str, list[float]] = {k: [] for k in ("bare", "rec", "sol", "td", "inv")}
+    rng = random.Random(seed)  # a fresh order per step: no contender always follows another
+    d_bare = d_sol = 0.0
     for t in range(W, W + steps):
         a, b, p = x[..., t, :], xn[..., t, :], psi[..., t, :]
-        a1, b1, p1 = a.reshape(N, e), b.reshape(N, e), p.reshape(N, e)
-        t0 = time.perf_counter()
-        bare = list(bare_rank_two(*bare, a1, b1, p1, lam, 1.0))
-        t1 = time.perf_counter()
-        torch.linalg.inv(G) @ Bs
-        t2 = time.perf_counter()
-        t_br.append(t1 - t0)
-        t_bs.append(t2 - t1)
-        t0 = time.perf_counter()
-        rec.step(a, b, p)
-        om_rec = rec.estimate()
-        t1 = time.perf_counter()
-        sol.step(a, b, p)
-        om_sol = sol.estimate()
-        t2 = time.perf_counter()
-        via_td.update(td[..., t : t + 1])
-        t3 = time.perf_counter()
-        t_rec.append(t1 - t0)
-        t_sol.append(t2 - t1)
-        t_td.append(t3 - t2)
-        dmax = max(dmax, (om_rec - om_sol).abs().max().item())
-        omax = max(omax, om_sol.abs().max().item())
-    return {
-        "switched": f"{int(rec.recursive.sum())}/{pop}",
-        "rec_us": 1e6 * statistics.median(t_rec),
-        "sol_us": 1e6 * statistics.median(t_sol),
-        "td_us": 1e6 * statistics.median(t_td),
-        "bare_r2_us": 1e6 * statistics.median(t_br),
-        "bare_inv_us": 1e6 * statistics.median(t_bs),
-        "dmax": dmax,
-        "drel": dmax / omax,
-    }
+        order = list(times)
+        rng.shuffle(order)
+        got = {}
+        for k in order:
+            t0 = time.perf_counter()
+            got[k] = call(k, a, b, p, t)
+            times[k].append(time.perf_counter() - t0)
+        om_rec, om_sol = got["rec"], got["sol"]
+        scale = om_sol.abs().max().item()
+        d_bare = max(d_bare, (om_rec - got["bare"]).abs().max().item() / scale)
+        d_sol = max(d_sol, (om_rec - om_sol).abs().max().item() / scale)
+    out = {k: 1e6 * statistics.median(v) for k, v in times.items()}
+    out.update(switched=f"{int(rec.recursive.sum())}/{pop}", d_bare=d_bare, d_sol=d_sol)
+    return out
 
 
 # ----- part 2 ------------------------------------------------------------------------------------
@@ -184,29 +247,6 @@ def mdp_stream(N: int, T: int, seed: int) -> TensorDict:
     return td.select("observation", ("next", "observation"), "score")
 
 
-def bare_rank_two(M, Om, c, n, z, g, x, xn, psi, lam, beta) -> tuple:
-    """One rank-two Woodbury step of ``M = G⁻¹`` and Ω (plus sign) and the statistics it
-    needs, in bare torch (no checks): ``M [N, e, e]``, ``Om [N, e, d]``, rest ``[N, ·]``."""
-    z = lam * z + (1.0 - lam) * x
-    m = c / n.unsqueeze(-1)
-    w = (beta * n / (beta * n + 1.0)).unsqueeze(-1)
-    c = beta * c + xn
-    n = beta * n + 1.0
-    g = lam * g + psi
-    xm = xn - m
-    U = torch.stack([xn, xm], -1)
-    Vt = torch.stack([2.0 * xn - z, -w * xm], -2)
-    MU = (M @ U) / beta
-    VM = (Vt @ M) / beta
-    K = Vt @ MU
-    K.diagonal(dim1=-2, dim2=-1).add_(1.0)
-    Kinv = torch.linalg.inv(K)
-    M = torch.baddbmm(M, MU, Kinv @ VM, beta=1.0 / beta, alpha=-1.0)
-    Om = torch.baddbmm(Om, MU, Kinv @ (Vt @ Om), alpha=-1.0)
-    Om = torch.baddbmm(Om, M @ xn.unsqueeze(-1), g.unsqueeze(-2))
-    return M, Om, c, n, z, g
-
-
 def run_mdp(N: int, steps: int, old_steps: int, warmup: int, seed: int, Old: type) -> dict:
     td = mdp_stream(N, warmup + steps, seed)
     old, new = Old(20, 20, population_shape=(N,)), LSDCritic(20, 20, population_shape=(N,))
@@ -216,8 +256,8 @@ def run_mdp(N: int, steps: int, old_steps: int, warmup: int, seed: int, Old: typ
     x, xn, psi = (td[k] for k in ("observation", ("next", "observation"), "score"))
     # bare loop state: from the (regularised) statistics, only its cost is of interest
     G = new.system_matrix() + torch.eye(20, dtype=DTYPE)
-    bare = [torch.linalg.inv(G), torch.zeros(N, 20, 20, dtype=DTYPE)]
-    bare += [new.c.clone(), new.n.clone(), new.z.clone(), new.g.clone()]
+    bM, bO = torch.linalg.inv(G), torch.zeros(N, 20, 20, dtype=DTYPE)
+    bc, bz, bg, bn = new.c.clone(), new.z.clone(), new.g.clone(), float(new.n[0])
     times: dict[str, list[float]] = {k: [] for k in ("old", "update", "step+est", "step", "bare")}
     for t in range(warmup, warmup + steps):
         a, b, p = x[:, t], xn[:, t], psi[:, t]
@@ -232,7 +272,7 @@ def run_mdp(N: int, steps: int, old_steps: int, warmup: int, seed: int, Old: typ
         t3 = time.perf_counter()
         lone.step(a, b, p)
         t4 = time.perf_counter()
-        bare = list(bare_rank_two(*bare, a, b, p, 0.0, 1.0))
+        bn = bare_step_pop(bM, bO, bc, bn, bz, bg, a, b, p, 0.0)
         t5 = time.perf_counter()
         if t < warmup + old_steps:
             times["old"].append(t1 - t0)
@@ -253,12 +293,14 @@ def run_mdp(N: int, steps: int, old_steps: int, warmup: int, seed: int, Old: typ
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 50, 100])
+    ap.add_argument("--part", choices=("1", "2", "both"), default="both")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[20, 100])
     ap.add_argument("--steps", type=int, default=300, help="timed steps per size")
     ap.add_argument("--warmup", type=int, default=10, help="warm-up steps, in multiples of e")
     ap.add_argument("--lam", type=float, default=0.5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--tol", type=float, default=1e-10, help="largest relative |ΔΩ| of part 1")
     ap.add_argument(
         "--population", type=int, nargs="+", default=[1, 16], help="learners per critic"
     )
@@ -274,29 +316,42 @@ def main() -> None:
     ap.add_argument("--baseline-rev", default=BASELINE_REV)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.part in ("1", "both"):
+        part1(args)
+    if args.part in ("2", "both"):
+        part2(args)
+
+
+def part1(args: argparse.Namespace) -> None:
     print(
-        f"Part 1: LSLSD(λ={args.lam}) critic, float64, d = e, {args.steps} timed steps "
-        f"(step + estimate) after {args.warmup}·e warm-up, {args.threads} thread(s)"
+        f"Part 1: LSLSD(λ={args.lam}) critic, float64, d = e, β = 1, {args.steps} timed steps "
+        f"(step + estimate) after {args.warmup}·e warm-up, {args.threads} thread(s); µs per "
+        "step (median), ΔΩ relative to max|Ω|"
     )
     print(
-        f"{'pop':>4} {'e':>5} {'switched':>9} {'recursive µs':>13} {'re-solve µs':>12} "
-        f"{'ratio':>7} {'update() µs':>12} {'max|ΔΩ|':>10} {'max|ΔΩ|/max|Ω|':>15} "
-        f"{'bare r2 µs':>11} {'bare inv µs':>12} {'bare ratio':>11}"
+        f"{'pop':>4} {'e':>4} {'switched':>8} {'bare':>8} {'critic':>8} {'critic/bare':>12} "
+        f"{'re-solve':>9} {'re-solve/critic':>16} {'update()':>9} {'bare inv':>9} "
+        f"{'ΔΩ bare':>9} {'ΔΩ re-solve':>12}"
     )
+    worst = 0.0
     for pop in args.population:
         for e in args.sizes:
             r = run(e, args.steps, args.warmup, args.lam, args.seed, pop)
             print(
-                f"{pop:>4} {e:>5} {r['switched']!s:>9} {r['rec_us']:>13.1f} "
-                f"{r['sol_us']:>12.1f} {r['sol_us'] / r['rec_us']:>7.2f} {r['td_us']:>12.1f} "
-                f"{r['dmax']:>10.2e} {r['drel']:>15.2e} {r['bare_r2_us']:>11.1f} "
-                f"{r['bare_inv_us']:>12.1f} {r['bare_inv_us'] / r['bare_r2_us']:>11.2f}"
+                f"{pop:>4} {e:>4} {r['switched']!s:>8} {r['bare']:>8.1f} {r['rec']:>8.1f} "
+                f"{r['rec'] / r['bare']:>12.2f} {r['sol']:>9.1f} {r['sol'] / r['rec']:>16.2f} "
+                f"{r['td']:>9.1f} {r['inv']:>9.1f} {r['d_bare']:>9.1e} {r['d_sol']:>12.1e}"
             )
+            worst = max(worst, r["d_bare"], r["d_sol"])
     print(
-        "bare r2: the rank-two Woodbury step of M and Ω alone in bare torch (bare_rank_two, no "
-        "checks, no statistics); bare inv: inv(G) @ B alone; their ratio bounds what any "
-        "implementation of the recursion can gain over re-solving on this machine"
+        "bare: the in-place rank-two update of M and Ω alone (bare_step_one / bare_step_pop); "
+        "critic: LSDCritic step + estimate; re-solve: recursive=False; bare inv: inv(G) @ B"
     )
+    if not worst <= args.tol:
+        raise SystemExit(f"part 1: Ω differs by {worst:.2e} (relative) > --tol {args.tol:.0e}")
+
+
+def part2(args: argparse.Namespace) -> None:
     Old = load_baseline(args.baseline_rev)
     print(
         f"\nPart 2: random_mdp(20), e = d = 20, λ = 0, β = 1, {args.mdp_steps} timed steps after "

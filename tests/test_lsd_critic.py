@@ -621,6 +621,53 @@ def test_switch_check_backs_off_geometrically():
     assert torch.allclose(crit.estimate(), ref[-1], rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("kw", [{"lam": 0.5, "beta": 0.98}, {"lam": 0.3, "sign": "printed"}])
+@pytest.mark.parametrize("N", [1, 40])
+def test_one_learner_and_large_population_match_re_solving(N, kw):
+    """The rank-two step of one learner (no population: 2-D products, the capacitance on the
+    host) and of a population beyond ``_HOST_MAX`` (the capacitance in tensor ops), Ω read
+    after every transition, equals the plain re-solve to 1e-10 relative (rounding only)."""
+    td = _small_stream(N=N)
+    sign = -1.0 if kw.get("sign") == "printed" else 1.0
+    ref = resolve_reference(td, kw["lam"], kw.get("beta", 1.0), sign)
+    crit = LSDCritic(5, 5, population_shape=() if N == 1 else (N,), **kw)
+    x, xn, psi = td["observation"], td["next", "observation"], td["score"]
+    worst = 0.0
+    for t in range(td.shape[1]):
+        if N == 1:
+            crit.step(x[0, t], xn[0, t], psi[0, t])
+            om = crit.estimate().unsqueeze(0)
+        else:
+            crit.step(x[:, t], xn[:, t], psi[:, t])
+            om = crit.estimate()
+        scale = ref[t].abs().amax((-1, -2))
+        worst = max(worst, ((om - ref[t]).abs().amax((-1, -2)) / scale).max().item())
+    assert crit.recursive.all()
+    assert worst < 1e-10
+
+
+def test_reset_and_rebound_buffers_continue_identically():
+    """``reset`` starts every learner afresh (the same buffers, bit for bit, as a new critic fed
+    the same stream), and a critic whose buffers are rebound (``load_state_dict(assign=True)``)
+    continues bit for bit as the one it was loaded from."""
+    td = _small_stream(T=200)
+    kw = {"lam": 0.5, "beta": 0.99, "population_shape": (4,)}
+    a, fresh = LSDCritic(5, 5, **kw), LSDCritic(5, 5, **kw)
+    a.update(td[:, 100:])
+    a.reset()
+    a.update(td[:, :120])
+    fresh.update(td[:, :120])
+    b = LSDCritic(5, 5, **kw)
+    b.update(td[:, 150:])  # other statistics, replaced below
+    b.load_state_dict({k: v.clone() for k, v in a.state_dict().items()}, assign=True)
+    for c in (a, fresh, b):
+        c.update(td[:, 120:])
+    assert a.recursive.all()
+    for name, buf in fresh.state_dict().items():
+        assert torch.equal(buf, a.state_dict()[name]), name
+        assert torch.equal(buf, b.state_dict()[name]), name
+
+
 def test_bad_refresh_every_raises():
     with pytest.raises(ValueError, match="refresh_every"):
         LSDCritic(3, 2, refresh_every=0)

@@ -87,7 +87,14 @@ i.e. ``G' = βG + UVᵀ`` with ``U = [x, x - m]`` and ``V = [2x - z, -w(x - m)]`
 ``V = [-z, w(x - m)]`` (printed), all ``[e, 2]``. Woodbury gives ``M' = M̃ - M̃U K⁻¹ VᵀM̃`` with
 ``M̃ = M/β`` and ``K = I₂ + VᵀM̃U``, and, since ``M̃ βB = MB = Ω``, the estimate follows as
 ``Ω' = Ω - M̃U K⁻¹ (VᵀΩ) + (M'x) g_tᵀ``: O(e² + ed) per step, no O(e³) solve and no O(e²d)
-product. *Subspace phase:* the same update of ``M = (G + μP)⁻¹``, with the complement block
+product. The step computes these very terms in this order (the 2×2 K inverted in closed form,
+on the host for small CPU populations), with the products with M in the row layout ``UᵀM̃ᵀ``,
+``xᵀM'ᵀ``, M updated in place and, for one learner, unbatched 2-D products: the numbers are
+those of the plain batched formulas bit for bit where the products run through the same kernels
+(small populations, e.g. e = 5), and can differ in the last bits elsewhere (larger e, one
+learner).
+
+*Subspace phase:* the same update of ``M = (G + μP)⁻¹``, with the complement block
 kept from decaying with β: ``(βG + μP)⁻¹ = M/β - (1-β)/(βμ) P`` (exact by the block structure) is
 the ``M̃`` used. When a step adds a direction to V, the learner is switch-checked at once on the
 grown span (a fresh inverse; V grows at most e times) rather than updated through the rank-one
@@ -167,6 +174,9 @@ _SPAN_RTOL = 1e-8
 _MAX_GAP = 2**40
 #: ``solved_at`` of an estimate that must be solved at the next read whatever ``refresh_every``
 _NEVER = -(2**62)
+#: largest population whose 2×2 capacitance arithmetic runs on the host (CPU)
+_HOST_MAX = 32
+_NAN4 = (math.nan,) * 4
 
 
 _FLOAT = ("c", "z", "g", "A", "B", "n", "M", "omega", "P", "mu", "m_norm")
@@ -174,12 +184,69 @@ _INT = ("steps", "rank", "next_check", "check_gap", "failed_at", "solved_at", "r
 _BUFFERS = (*_FLOAT, *_INT, "subspace")
 
 
-class _Flat:
-    """Flat ``[N, ...]`` views of a critic's buffers (rebuilt when a buffer object changes);
-    ``rec``/``sub``/``gap`` name the ``recursive``/``subspace``/``check_gap`` buffers."""
+class _Buffers(dict):
+    """``nn.Module._buffers`` counting its rebindings: ``version`` grows whenever a buffer is set
+    or removed (``register_buffer``, attribute assignment, ``to``/``_apply`` and
+    ``load_state_dict(assign=True)`` all write through ``__setitem__``), so that the flat views
+    of ``_Flat`` are revalidated by one comparison per step."""
 
-    __slots__ = ("src", *_FLOAT, "steps", "rank", "next_check", "gap", "failed_at")
-    __slots__ += ("solved_at", "rec", "sub")
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.version = 0
+
+    def __setitem__(self, key, value) -> None:
+        super().__setitem__(key, value)
+        self.version += 1
+
+    def __delitem__(self, key) -> None:
+        super().__delitem__(key)
+        self.version += 1
+
+    def __ior__(self, other):
+        self.version += 1
+        return super().__ior__(other)
+
+    def pop(self, *args):
+        self.version += 1
+        return super().pop(*args)
+
+    def popitem(self):
+        self.version += 1
+        return super().popitem()
+
+    def clear(self) -> None:
+        self.version += 1
+        super().clear()
+
+    def update(self, *args, **kwargs) -> None:
+        self.version += 1
+        super().update(*args, **kwargs)
+
+    def setdefault(self, key, default=None):
+        self.version += 1
+        return super().setdefault(key, default)
+
+
+class _Flat:
+    """Flat ``[N, ...]`` views of a critic's buffers, built for ``bufs`` at its ``version``
+    (rebuilt when a buffer is rebound); ``rec``/``sub``/``gap`` name the
+    ``recursive``/``subspace``/``check_gap`` buffers. ``omega`` is Ω in the step's shape.
+
+    The step's operands (``s*``): the same buffers in the shapes the step computes in, which
+    for one learner (``one``) drop the learner dim (``[e]``, ``[e, e]``, ...: 2-D products, no
+    batch) and otherwise are the flat views; ``sn`` (n as ``[N, 1]``, ``[]``), ``sgrow`` (g as
+    a row), ``smu`` (μ as ``[N, 1, 1]``, ``[]``), ``smix`` (``[N, 5, 3]``: the rows Uᵀ, V₁ᵀ,
+    (x - z)ᵀ of ``_advance`` from [x; m; z], a zero row for V₂), ``sel`` (the
+    shape of a per-learner mask against them), and the products ``mm``/``addmm``/``iaddmm``
+    (``torch.mm``/``addmm``/``Tensor.addmm_`` or their batched forms) with the stacking dim
+    ``sd``. For a float64 population of at most ``_HOST_MAX`` on the CPU, ``skinv`` (``[N, 2, 2]``
+    workspace of the closed-form capacitance inverse) with ``kinv_host`` (the same memory as a
+    numpy array ``[4N]``); None elsewhere (tensor ops)."""
+
+    __slots__ = ("bufs", "version", *_FLOAT, "steps", "rank", "next_check", "gap", "failed_at")
+    __slots__ += ("solved_at", "rec", "sub", "one", "sc", "sz", "sg", "sn", "sA", "sB", "sM")
+    __slots__ += ("sMT", "sP", "smu", "sgrow", "smix", "sel", "mm", "addmm", "iaddmm")
+    __slots__ += ("sd", "skinv", "kinv_host")
 
 
 _ALIAS = {"recursive": "rec", "subspace": "sub", "check_gap": "gap"}
@@ -283,6 +350,7 @@ class LSDCritic(nn.Module):
         feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
         super().__init__()
+        self.__dict__["_buffers"] = _Buffers()
         if feature_map is not None and not callable(feature_map):
             raise ValueError(
                 f"feature_map: expected a callable or None, got {type(feature_map).__name__}"
@@ -323,6 +391,9 @@ class LSDCritic(nn.Module):
         if not dtype.is_floating_point:
             raise ValueError(f"dtype: must be a floating point dtype, got {dtype}")
         self._n_learners = max(1, math.prod(pop))
+        # the step's Ω ([e, d] for one learner, else [N, e, d]) has the buffer's shape
+        self._om_is_buf = not pop or (len(pop) == 1 and self._n_learners > 1)
+        self._omega_shape = (*pop, e, d)
         self._can_recurse = recursive and self.beta > 0.0
         kw = {"dtype": dtype, "device": device}
         ikw = {"dtype": torch.int64, "device": device}
@@ -369,7 +440,7 @@ class LSDCritic(nn.Module):
         self.steps.zero_()
         self.rank.zero_()
         self.next_check.fill_(self.min_steps)
-        self.gap.fill_(self.check_every)
+        self.check_gap.fill_(self.check_every)
         self.failed_at.fill_(-1)
         self.solved_at.zero_()
         self.recursive.zero_()
@@ -391,23 +462,53 @@ class LSDCritic(nn.Module):
     def _views(self) -> _Flat:
         f = self._flat
         bufs = self._buffers
-        if f is not None and all(a is bufs[k] for a, k in zip(f.src, _BUFFERS, strict=True)):
+        if f is not None and f.bufs is bufs and f.version == bufs.version:
             return f
+        if not isinstance(bufs, _Buffers):  # replaced wholesale (an old pickle): count again
+            bufs = self.__dict__["_buffers"] = _Buffers(bufs)
         f = _Flat()
-        f.src = tuple(bufs[k] for k in _BUFFERS)
         N, e, d = self._n_learners, self.n_features, self.n_params
         shapes = {"c": (N, e), "z": (N, e), "g": (N, d), "A": (N, e, e), "B": (N, e, d)}
         shapes.update(M=(N, e, e), omega=(N, e, d), P=(N, e, e))
         for k in _BUFFERS:
             setattr(f, _ALIAS.get(k, k), bufs[k].view(shapes.get(k, (N,))))
+        A = f.A
+        kw = {"dtype": A.dtype, "device": A.device}
+        v1 = (2, 0, -1) if self.sign == "plus" else (0, 0, -1)  # V₁ = 2x - z or -z
+        mix = ((1, 0, 0), (1, -1, 0), v1, (0, 0, 0), (1, 0, -1))  # x, x - m, V₁, (V₂), x - z
+        mix = torch.tensor(mix, **kw).expand(N, 5, 3).contiguous()
+        f.one = N == 1
+        f.skinv = f.kinv_host = None
+        if N <= _HOST_MAX and A.device.type == "cpu" and A.dtype == torch.float64:
+            f.skinv = torch.zeros(N, 2, 2, dtype=A.dtype)
+            f.kinv_host = f.skinv.numpy().reshape(4 * N)
+        if f.one:
+            f.sc, f.sz, f.sg, f.sn = f.c.view(e), f.z.view(e), f.g.view(d), f.n.view(())
+            f.sA, f.sB, f.sM, f.sP = A.view(e, e), f.B.view(e, d), f.M.view(e, e), f.P.view(e, e)
+            f.smu, f.sgrow, f.smix = f.mu.view(()), f.g.view(1, d), mix[0]
+            f.omega, f.sel, f.sd = f.omega.view(e, d), (), 0
+            f.mm, f.addmm, f.iaddmm = torch.mm, torch.addmm, torch.Tensor.addmm_
+            if f.skinv is not None:
+                f.skinv = f.skinv[0]
+        else:
+            f.sc, f.sz, f.sg, f.sn = f.c, f.z, f.g, f.n.view(N, 1)
+            f.sA, f.sB, f.sM, f.sP = A, f.B, f.M, f.P
+            f.smu, f.sgrow, f.smix = f.mu.view(N, 1, 1), f.g.view(N, 1, d), mix
+            f.sel, f.sd = (N, 1, 1), 1
+            f.mm, f.addmm, f.iaddmm = torch.bmm, torch.baddbmm, torch.Tensor.baddbmm_
+        f.sMT = f.sM.mT
+        f.bufs, f.version = bufs, bufs.version
         self._flat = f
         return f
 
     def _set_omega(self, f: _Flat, om: torch.Tensor) -> None:
-        """Rebind Ω (estimates handed out earlier keep their values)."""
-        self.omega = om.view(self.omega.shape)
+        """Rebind Ω to ``om``, in the step's shape or ``[N, e, d]`` (estimates handed out earlier
+        keep their values)."""
+        if f.one and om.ndim == 3:
+            om = om[0]
+        view = om if self._om_is_buf else om.view(self._omega_shape)
+        dict.__setitem__(self._buffers, "omega", view)  # (the flat views stay valid)
         f.omega = om
-        f.src = (*f.src[:7], self.omega, *f.src[8:])
 
     @property
     def _s(self) -> float:
@@ -461,11 +562,12 @@ class LSDCritic(nn.Module):
 
     # ------------------------------------------------------------------------------------------
     def _advance(self, f: _Flat, x: torch.Tensor, xn: torch.Tensor, p: torch.Tensor) -> None:
-        """One transition ``(φ(s_t), φ(s_{t+1}), ψ_t)`` ``[N, e], [N, e], [N, d]`` of every
-        learner: the recursion of the module docstring, written once (``step`` and ``update``
-        both call it). Statistics are updated in place; Ω and M are rebound."""
+        """One transition ``(φ(s_t), φ(s_{t+1}), ψ_t)`` ``[N, e], [N, e], [N, d]`` (one learner:
+        ``[e], [e], [d]``) of every learner: the recursion of the module docstring, written once
+        (``step`` and ``update`` both call it). Statistics and M are updated in place; Ω is
+        rebound."""
         lam, beta, e = self.lam, self.beta, self.n_features
-        c, z, g, A, B, n = f.c, f.z, f.g, f.A, f.B, f.n
+        c, z, g, n = f.sc, f.sz, f.sg, f.n
         if lam == 0.0:  # the λ = 0 and β = 1 special cases below are the same numbers
             z.copy_(x)
         else:
@@ -473,34 +575,50 @@ class LSDCritic(nn.Module):
         if self._maybe_fresh:  # a learner is fresh only before its first transition
             fresh = n == 0
             if bool(fresh.any()):
-                z.copy_(torch.where(fresh[:, None], x, z))
-                c.copy_(torch.where(fresh[:, None], x, c))
+                f.z.copy_(torch.where(fresh[:, None], x, f.z))
+                f.c.copy_(torch.where(fresh[:, None], x, f.c))
                 n.masked_fill_(fresh, 1.0)
                 if not self._all_full:
                     self._grow_span(f, x, fresh)
             self._maybe_fresh = False
         tracked = self._any_tracked
-        if tracked:
-            m = c / n.unsqueeze(-1)
-            w = (beta * n / (beta * n + 1.0)).unsqueeze(-1)
+        if tracked and f.one:  # n and w = βn/(βn + 1) as floats (the same IEEE operations)
+            nf = f.sn.item()
+            m = c / nf  # the mean c/n before this transition
+            bn = nf * beta
+            f.sn.fill_(bn + 1.0)  # n := βn + 1
+            w = bn / (bn + 1.0)
+        elif tracked:
+            m = c / f.sn
+            bn = f.sn * beta
+            torch.add(bn, 1.0, out=f.sn)
+            w = bn.div_(f.sn)  # [N, 1]
+        else:
+            n.mul_(beta).add_(1.0)
         if beta != 1.0:
             c.mul_(beta)
         c.add_(xn)
-        n.mul_(beta).add_(1.0)
         if lam == 0.0:
             g.copy_(p)
         else:
             g.mul_(lam).add_(p)
+        if tracked:  # rows Uᵀ = [x; x - m], Vᵀ, (x - z)ᵀ: one product of [x; m; z], then V₂
+            R = f.mm(f.smix, torch.stack([xn, m, z], f.sd))  # [N, 5, e]
+            rows = R.unbind(f.sd)  # rows[1] = x - m, rows[3] = V₂ (zero so far)
+            torch.mul(rows[1], -w if self.sign == "plus" else w, out=rows[3])
+            Ut, Vt, dz = R.split_with_sizes((2, 2, 1), f.sd)
+        else:
+            dz = (xn - z).unsqueeze(-2)
         xcol = xn.unsqueeze(-1)  # [N, e, 1]
-        A.baddbmm_(xcol, (xn - z).unsqueeze(-2), beta=beta)
-        B.baddbmm_(xcol, g.unsqueeze(-2), beta=beta)
+        f.iaddmm(f.sA, xcol, dz, beta=beta)
+        f.iaddmm(f.sB, xcol, f.sgrow, beta=beta)
         f.steps.add_(1)
-        self._dirty = True
+        self.__dict__["_dirty"] = True  # (plain attributes: no nn.Module.__setattr__ per step)
         if not self._can_recurse:
             return
         q = None if self._all_full else self._new_direction(f, xn)
         if tracked:
-            self._low_rank(f, xn, z, m, w, g, xcol, q)
+            self._low_rank(f, xn, Ut, Vt)
         if q is not None:
             new = q.ne(0).any(-1)
             f.P.sub_(q.unsqueeze(-1) * q.unsqueeze(-2))
@@ -542,62 +660,116 @@ class LSDCritic(nn.Module):
         f.P.masked_fill_((new & (f.rank == self.n_features))[:, None, None], 0.0)
         self._all_full = bool((f.rank == self.n_features).all())
 
-    def _low_rank(
-        self,
-        f: _Flat,
-        xn: torch.Tensor,
-        z: torch.Tensor,
-        m: torch.Tensor,
-        w: torch.Tensor,
-        g: torch.Tensor,
-        xcol: torch.Tensor,
-        q: torch.Tensor | None,
-    ) -> None:
-        """Woodbury rank-two update of ``M = (G + μP)⁻¹`` and Ω for the tracked learners, then
-        Sherman–Morrison on ``-μqqᵀ`` where the span grew (module docstring)."""
-        beta, s = self.beta, self._s
-        M, Om, P = f.M, f.omega, f.P
-        tr = f.rec | f.sub
-        xm = xn - m
-        U = torch.stack([xn, xm], -1)  # [N, e, 2]
-        if s > 0:
-            V = torch.stack([2.0 * xn - z, -w * xm], -1)
-        else:
-            V = torch.stack([-z, w * xm], -1)
-        Vt = V.transpose(-1, -2)  # [N, 2, e]
-        MU = M @ U  # M̃U [N, e, 2]
-        VM = Vt @ M  # VᵀM̃ [N, 2, e]
+    def _low_rank(self, f: _Flat, xn: torch.Tensor, Ut: torch.Tensor, Vt: torch.Tensor) -> None:
+        """Woodbury rank-two update of ``M = (G + μP)⁻¹`` and Ω for the tracked learners
+        (module docstring, *Rank-two update*), after the statistics took the transition.
+
+        ``Uᵀ = [x; x - m]`` and ``Vᵀ = [2x - z; -w(x - m)]`` (plus) or ``[-z; w(x - m)]``
+        (printed), ``[N, 2, e]`` (one learner: ``[2, e]``; x = φ(s_{t+1}), m = c/n before the
+        transition, z = z_t). The arithmetic is that of the module docstring, term for term:
+        ``M̃U``, ``VᵀM̃``, ``K = I₂ + VᵀM̃U``, ``M' = M/β - M̃U (K⁻¹ VᵀM̃)``,
+        ``Ω' = Ω - M̃U (K⁻¹ (VᵀΩ)) + (M'x) gᵀ``; the products with M are taken in the row layout
+        (``(M̃U)ᵀ = UᵀM̃ᵀ``, ``(M'x)ᵀ = xᵀM'ᵀ``: the same sums, several times faster on MKL than
+        a narrow right factor), M is updated in place, Ω' is a new tensor."""
+        beta = self.beta
+        M, Om, mm, addmm = f.sM, f.omega, f.mm, f.addmm
+        MUt = mm(Ut, f.sMT)  # (MU)ᵀ [N, 2, e]
+        VM = mm(Vt, M)  # VᵀM [N, 2, e]
         if beta != 1.0:
-            MU, VM = MU / beta, VM / beta
+            MUt, VM = MUt / beta, VM / beta  # M̃ = M/β
         decay = self._any_sub and beta < 1.0
         if decay:  # (βG + μP)⁻¹ = M/β - (1-β)/(βμ) P; P = 0 (exact zeros) in rank two
-            cP = ((1.0 - beta) / (beta * f.mu))[:, None, None] * P
-            MU = MU - cP @ U
-            VM = VM - Vt @ cP
-        K = Vt @ MU  # [N, 2, 2], then K = I₂ + VᵀM̃U
-        K.diagonal(dim1=-2, dim2=-1).add_(1.0)
-        k00, k01, k10, k11 = K.view(-1, 4).unbind(-1)
-        a00, a01, a10, a11 = K.abs().view(-1, 4).unbind(-1)
-        det = k00 * k11 - k01 * k10
-        # ‖K‖₁ ‖K‖_∞ (‖K⁻¹‖₁ = ‖adj K‖₁/|det| = ‖K‖_∞/|det|)
-        knorms = torch.maximum(a00 + a10, a01 + a11) * torch.maximum(a00 + a01, a10 + a11)
-        good = tr & torch.isfinite(det) & (det.abs() >= self.switch_rcond * knorms)
-        safe = torch.where(good, det, 1.0)
-        Kinv = torch.stack([k11, -k01, -k10, k00], -1).view(-1, 2, 2) / safe[:, None, None]
-        Mnew = torch.baddbmm(M, MU, Kinv @ VM, beta=1.0 / beta, alpha=-1.0)
-        if decay:
-            Mnew = Mnew - cP
+            cP = ((1.0 - beta) / (beta * f.smu)) * f.sP
+            MUt = MUt - mm(Ut, cP.mT)
+            VM = VM - mm(Vt, cP)
+        MU = MUt.mT
+        Kinv, good = self._capacitance(f, mm(Vt, MU))  # K = I₂ + VᵀM̃U [N, 2, 2]
+        Omnew = addmm(Om, MU, mm(Kinv, mm(Vt, Om)), alpha=-1.0)  # Ω - M̃U K⁻¹ VᵀΩ
+        tr = None if self._all_tracked else f.rec | f.sub
+        if tr is not None:
+            good = tr if good is None else good & tr
+        if good is None and not decay:
+            Mnew = f.iaddmm(M, MU, mm(Kinv, VM), beta=1.0 / beta, alpha=-1.0)
+        else:
+            Mnew = addmm(M, MU, mm(Kinv, VM), beta=1.0 / beta, alpha=-1.0)
+            if decay:
+                Mnew = Mnew - cP
         # Ω' = M'(βB + x gᵀ) = Ω - M̃U K⁻¹ VᵀΩ + (M'x) gᵀ, since M̃βB = MB = Ω
-        Omnew = torch.baddbmm(Om, MU, Kinv @ (Vt @ Om), alpha=-1.0)
-        Omnew = torch.baddbmm(Omnew, Mnew @ xcol, g.unsqueeze(-2))
-        if bool(good.all()):
-            M.copy_(Mnew)
+        if f.one:
+            Omnew.addr_(torch.mv(Mnew, xn), f.sg)
+        else:
+            MT = f.sMT if Mnew is M else Mnew.mT
+            Omnew.baddbmm_(torch.bmm(Ut.narrow(1, 0, 1), MT).mT, f.sgrow)
+        if good is None:
+            if Mnew is not M:
+                M.copy_(Mnew)
             self._set_omega(f, Omnew)
             return
-        sel = good[:, None, None]
+        sel = good.view(f.sel)
         M.copy_(torch.where(sel, Mnew, M))
         self._set_omega(f, torch.where(sel, Omnew, Om))
-        self._fall_back(f, tr & ~good)
+        self._fall_back(f, ~good if tr is None else tr & ~good)
+
+    def _capacitance(self, f: _Flat, VMU: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(K⁻¹, good)`` for ``K = I₂ + VMU = [[a, b], [c, d]]`` (``VMU = VᵀM̃U [N, 2, 2]``,
+        overwritten for the tensor ops) in closed form,
+        ``K⁻¹ = [[d, -b], [-c, a]]/det``: ``good [N]`` marks the learners whose K passes the
+        condition test (``None``: all of them), ``rcond₁ = |det|/(‖K‖₁‖K‖_∞) ≥ switch_rcond``
+        with a finite det (``‖K⁻¹‖₁ = ‖adj K‖₁/|det| = ‖K‖_∞/|det|``); the other learners get
+        placeholder values (discarded by the caller). A small float64 population on the CPU does
+        the 2×2 arithmetic on the host (Python floats: the same IEEE double operations as the
+        tensor ops, bit for bit, into the workspace ``skinv``; a few µs where a dozen tensor ops
+        on [N] cost tens); otherwise tensor ops."""
+        rc = self.switch_rcond
+        out = f.skinv
+        if out is None:
+            K = VMU
+            K.diagonal(dim1=-2, dim2=-1).add_(1.0)
+            kf = K.view(-1, 4)
+            k00, k01, k10, k11 = kf.unbind(-1)
+            a00, a01, a10, a11 = kf.abs().unbind(-1)
+            det = k00 * k11 - k01 * k10
+            # ‖K‖₁ ‖K‖_∞ (‖K⁻¹‖₁ = ‖adj K‖₁/|det| = ‖K‖_∞/|det|)
+            knorms = torch.maximum(a00 + a10, a01 + a11) * torch.maximum(a00 + a01, a10 + a11)
+            good = torch.isfinite(det) & (det.abs() >= rc * knorms)
+            if bool(good.all()):
+                safe, good = det, None
+            else:
+                safe = torch.where(good, det, 1.0)
+            Kinv = torch.stack([k11, -k01, -k10, k00], -1).view(-1, 2, 2) / safe[:, None, None]
+            return Kinv.view(K.shape), good
+        inf = math.inf
+        if f.one:  # VMU [2, 2]
+            ((a, b), (c, d)) = VMU.tolist()
+            a, d = a + 1.0, d + 1.0
+            det = a * d - b * c
+            if -inf < det < inf:
+                aa, ab, ac, a_d = abs(a), abs(b), abs(c), abs(d)
+                n1, n2, i1, i2 = aa + ac, ab + a_d, aa + ab, ac + a_d  # columns, rows
+                if abs(det) >= rc * (n1 if n1 > n2 else n2) * (i1 if i1 > i2 else i2):
+                    # det = 0 passes only for K = 0, whose tensor-op inverse is 0/0
+                    f.kinv_host[:] = (d / det, -b / det, -c / det, a / det) if det else _NAN4
+                    return out, None
+            return out, torch.zeros(1, dtype=torch.bool)
+        vals: list[float] = []
+        bad: list[int] = []
+        for i, ((a, b), (c, d)) in enumerate(VMU.tolist()):
+            a, d = a + 1.0, d + 1.0
+            det = a * d - b * c
+            if -inf < det < inf:
+                aa, ab, ac, a_d = abs(a), abs(b), abs(c), abs(d)
+                n1, n2, i1, i2 = aa + ac, ab + a_d, aa + ab, ac + a_d
+                if abs(det) >= rc * (n1 if n1 > n2 else n2) * (i1 if i1 > i2 else i2):
+                    vals += (d / det, -b / det, -c / det, a / det) if det else _NAN4
+                    continue
+            vals += (0.0, 0.0, 0.0, 0.0)
+            bad.append(i)
+        f.kinv_host[:] = vals
+        if not bad:
+            return out, None
+        good = torch.ones(len(vals) // 4, dtype=torch.bool)
+        good[bad] = False
+        return out, good
 
     def _fall_back(self, f: _Flat, lost: torch.Tensor) -> None:
         """Send the learners ``lost [N]`` back to accumulate-and-solve, re-checked at once."""
@@ -632,8 +804,8 @@ class LSDCritic(nn.Module):
         Ginv, ok = self._inverse_check(G)
         okm = ok[:, None, None]
         f.M.index_copy_(0, idx, torch.where(okm, Ginv, f.M[idx]))
-        om = f.omega.index_copy(0, idx, torch.where(okm, Ginv @ f.B[idx], f.omega[idx]))
-        self._set_omega(f, om)
+        om = f.omega.view(f.B.shape)  # [N, e, d]
+        self._set_omega(f, om.index_copy(0, idx, torch.where(okm, Ginv @ f.B[idx], om[idx])))
         f.mu.index_copy_(0, idx, torch.where(ok, mu, f.mu[idx]))
         f.m_norm.index_copy_(0, idx, torch.where(ok, Ginv.pow(2).sum((-1, -2)), f.m_norm[idx]))
         f.rec.index_copy_(0, idx, ok & full)
@@ -651,7 +823,6 @@ class LSDCritic(nn.Module):
             self._any_sub = bool(f.sub.any())
 
     # ------------------------------------------------------------------------------------------
-    @torch.no_grad()
     def step(self, x: torch.Tensor, x_next: torch.Tensor, psi: torch.Tensor) -> None:
         """One transition of every learner from plain tensors, in place on the buffers.
 
@@ -659,37 +830,56 @@ class LSDCritic(nn.Module):
         the critic's dtype and device (the caller's contract: nothing is validated or
         converted). Ω is not solved here: read it with :meth:`estimate` (the rank-two and
         subspace phases keep it current at O(e² + ed) per step; the accumulate phase solves it
-        at the read).
+        at the read). Runs without autograd (inputs that require grad are read as constants).
         """
-        N, e = self._n_learners, self.n_features
+        if torch.is_grad_enabled() and (
+            x.requires_grad or x_next.requires_grad or psi.requires_grad
+        ):
+            with torch.no_grad():
+                return self.step(x, x_next, psi)
         f = self._views()
-        self._advance(f, x.reshape(N, e), x_next.reshape(N, e), psi.reshape(N, self.n_params))
+        if x_next.ndim != (1 if f.one else 2):  # the step's shapes: [e] or [N, e]
+            shape = () if f.one else (self._n_learners,)
+            e, d = self.n_features, self.n_params
+            x, x_next, psi = x.reshape(*shape, e), x_next.reshape(*shape, e), psi.reshape(*shape, d)
+        self._advance(f, x, x_next, psi)
 
-    @torch.no_grad()
     def estimate(self) -> torch.Tensor:
         """Ω ``[*pop, e, d]`` of the statistics so far.
 
         Tracked learners (rank-two or subspace phase) whose M or Ω is not finite fall back to
         accumulate-and-solve; accumulate-phase learners whose last solve is ``refresh_every`` or
         more transitions old are solved now (``G⁻¹B`` or ``pinv(G)B``, module docstring). The
-        returned tensor is the ``omega`` buffer, which later steps rebind, not modify.
+        returned tensor is the ``omega`` buffer, which later steps rebind, not modify (it reads
+        the buffers only: no autograd).
         """
+        bufs = self._buffers
         if not self._dirty:
-            return self.omega
+            return bufs["omega"]
+        f = self._flat
+        if self._all_tracked and f is not None and f.bufs is bufs and f.version == bufs.version:
+            # every learner tracked (the common case, at no cost beyond the check below)
+            if math.isfinite(float(f.M.sum()) + float(f.omega.sum())):
+                self.__dict__["_dirty"] = False
+                return bufs["omega"]
         f = self._views()
         if self._any_tracked:
-            # a sum is finite only if every term is (an overflowing sum only re-solves)
-            fin = torch.isfinite(f.M.sum((-1, -2)) + f.omega.sum((-1, -2)))
-            if not bool(fin.all()):
-                self._fall_back(f, (f.rec | f.sub) & ~fin)
+            # a sum is finite only if every term is (an overflowing sum only re-solves); one
+            # sum over all learners first, per learner only when it is not finite
+            if not math.isfinite(float(f.M.sum()) + float(f.omega.sum())):
+                fin = torch.isfinite(f.M.sum((-1, -2)) + f.omega.sum((-1, -2)))
+                if not bool(fin.all()):
+                    self._fall_back(f, (f.rec | f.sub) & ~fin)
         if not self._all_tracked:
             stale = ~(f.rec | f.sub) & (f.steps - f.solved_at >= self.refresh_every)
             if bool(stale.any()):
                 idx = stale.nonzero().squeeze(-1)
-                self._set_omega(f, f.omega.index_copy(0, idx, self._solve(f, idx)))
+                with torch.no_grad():
+                    omega = f.omega.view(f.B.shape).index_copy(0, idx, self._solve(f, idx))
+                self._set_omega(f, omega)
                 f.solved_at.index_copy_(0, idx, f.steps[idx])
-        self._dirty = False
-        return self.omega
+        self.__dict__["_dirty"] = False
+        return self._buffers["omega"]
 
     def _solve(self, f: _Flat, idx: torch.Tensor) -> torch.Tensor:
         """Accumulate-phase estimate ``G⁻¹B`` (well conditioned) or ``pinv(G)B`` ``[k, e, d]``
@@ -739,10 +929,15 @@ class LSDCritic(nn.Module):
         )
         psi = self._get(tensordict, self.score_key, "score_key", d)
         T, N = bs[-1], self._n_learners
-        phi, phin, psi = phi.reshape(N, T, e), phin.reshape(N, T, e), psi.reshape(N, T, d)
         f = self._views()
-        for t in range(T):
-            self._advance(f, phi[:, t], phin[:, t], psi[:, t])
+        if f.one:  # the step's shapes [e], [e], [d]
+            phi, phin, psi = phi.reshape(T, e), phin.reshape(T, e), psi.reshape(T, d)
+            for t in range(T):
+                self._advance(f, phi[t], phin[t], psi[t])
+        else:
+            phi, phin, psi = phi.reshape(N, T, e), phin.reshape(N, T, e), psi.reshape(N, T, d)
+            for t in range(T):
+                self._advance(f, phi[:, t], phin[:, t], psi[:, t])
         return self.estimate()
 
     # ------------------------------------------------------------------------------------------
