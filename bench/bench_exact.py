@@ -4,14 +4,17 @@ One learner-step of :class:`torchrl_nsg.objectives.ExactMetricLoss` on N random 
 (thesis ch. 5.5.1) under both protocols of the chapter-5 study — ``safeguarded`` (metric length,
 monotone line search) and ``thesis`` (fixed α, no line search) — and the two kernels that
 dominated it, GTH (``stationary_distribution``) and the state-reduction solve
-(``fundamental_solve``), for each revision in ``--revs`` and the working tree, interleaved in
-every repeat (median over repeats). A revision's exact layer is the committed source of
+(``fundamental_solve``), for each revision in ``--revs`` (default ``HEAD``, the committed code)
+and the working tree, interleaved in every repeat (median over repeats). Each step row ends with
+the working tree's time over the per-step target of :data:`TARGETS` (``--revs`` with no
+revision: the working tree alone). A revision's exact layer is the committed source of
 ``torchrl_nsg/exact/{markov,analysis}.py`` and ``torchrl_nsg/objectives/exact_metric.py`` (read
 with ``git show`` and loaded as private modules), so the numbers are comparable on one machine in
 one run. Every path runs from the same θ; the largest |Δθ| against the working tree after one
 step is printed.
 
-Usage: ``python bench/bench_exact.py --sizes 10 40 --population 900 --threads 1 --clock cpu``
+Usage: ``OMP_NUM_THREADS=1 python bench/bench_exact.py --sizes 10 40 --population 900 --threads 1
+--clock cpu`` (``--protocols thesis safeguarded`` adds the safeguarded protocol)
 """
 
 from __future__ import annotations
@@ -42,6 +45,9 @@ REVS = {
     "cfe30c9": "cfe30c9f9c61afa3af5ec2d8f529f7651fa860aa",
     "0f5d177": "0f5d1778b6ceb18b4e0863c08cd9dc5702fa9fd3",
 }
+#: per-step targets (seconds) of one learner-step of 900 MDPs at |S| = 40 on one thread under the
+#: thesis protocol (fig 5.3-5.5 study, ``protocol=thesis``); the ratio column divides by these
+TARGETS = {"nsg": 0.150, "kakade": 0.080, "identity": 0.080, "newton": 0.150}
 
 
 def _load(name: str, source: str) -> types.ModuleType:
@@ -115,30 +121,45 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 40])
     ap.add_argument("--population", type=int, default=900)
     ap.add_argument("--metrics", nargs="+", default=["identity", "kakade", "nsg", "newton"])
-    ap.add_argument("--protocols", nargs="+", default=["thesis", "safeguarded"])
+    ap.add_argument("--protocols", nargs="+", default=["thesis"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--revs", nargs="+", default=[REVS["0f5d177"]], help="git revisions")
+    ap.add_argument(
+        "--revs", nargs="*", default=["HEAD"], help=f"git revisions (e.g. HEAD, {', '.join(REVS)})"
+    )
     ap.add_argument("--clock", choices=sorted(CLOCK), default="wall")
     args = ap.parse_args()
     global _clock
     _clock = CLOCK[args.clock]
     torch.set_num_threads(args.threads)
-    revs = [(r[:7], *load_revision(r)) for r in args.revs]
+    shas = [
+        subprocess.run(
+            ["git", "rev-parse", REVS.get(r, r)],
+            cwd=ROOT,
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+        for r in args.revs
+    ]
+    revs = [(sha[:7], *load_revision(sha)) for sha in shas]
     names = [r[0] for r in revs]
     print(
         f"N={args.population}, threads={args.threads}, {args.clock} seconds per call "
         "(median of repeats)"
     )
     head = f"{'|S|':>4} {'what':>26} " + " ".join(f"{n:>9}" for n in [*names, "current"])
-    head += " " + " ".join(f"{n + '/cur':>12}" for n in names)
+    head += " " + " ".join(f"{n + '/cur':>12}" for n in names) + f" {'cur/target':>11}"
     print(head)
 
-    def show(S: int, name: str, times: list[tuple[float, ...]], extra: str = "") -> None:
+    def show(
+        S: int, name: str, times: list[tuple[float, ...]], extra: str = "", target: float = 0.0
+    ) -> None:
         med = [statistics.median(t[i] for t in times) for i in range(len(times[0]))]
         cols = " ".join(f"{t:>9.4f}" for t in med)
         ratios = " ".join(f"{t / med[-1]:>11.2f}x" for t in med[:-1])
-        print(f"{S:>4} {name:>26} {cols} {ratios}{extra}", flush=True)
+        goal = f" {med[-1] / target:>10.2f}x" if target else f" {'':>11}"
+        print(f"{S:>4} {name:>26} {cols} {ratios}{goal}{extra}", flush=True)
 
     for S in args.sizes:
         mdp = random_mdp(
@@ -164,7 +185,7 @@ def main() -> None:
         }
         for name, fns in kernels.items():
             outs = [f() for f in fns]
-            gap = max((o - outs[-1]).abs().max().item() for o in outs[:-1])
+            gap = max(((o - outs[-1]).abs().max().item() for o in outs[:-1]), default=0.0)
             times = [tuple(_timed(f) for f in fns) for _ in range(args.repeats)]
             show(S, name, times, f"   max|Δ| vs current: {gap:.1e}")
         for protocol in args.protocols:
@@ -175,14 +196,17 @@ def main() -> None:
                     step()  # warm-up (and the first line search, which seeds the next cache)
                 cur = learners[-1][0].theta.detach()
                 diffs = [(p.theta.detach() - cur).abs() for p, _ in learners[:-1]]
-                gap = max(d.max().item() for d in diffs)
-                rel = max((d.amax(-1) / cur.abs().amax(-1)).max().item() for d in diffs)
+                gap = max((d.max().item() for d in diffs), default=0.0)
+                rel = max(
+                    ((d.amax(-1) / cur.abs().amax(-1)).max().item() for d in diffs), default=0.0
+                )
                 times = [tuple(_timed(step) for _, step in learners) for _ in range(args.repeats)]
                 show(
                     S,
                     f"{protocol} {metric} step",
                     times,
                     f"   after 1 step max|Δθ| {gap:.1e}, max|Δθ|/max|θ| {rel:.1e}",
+                    TARGETS[metric] if protocol == "thesis" and metric in TARGETS else 0.0,
                 )
 
 

@@ -781,3 +781,31 @@ def test_logit_closed_forms_against_high_precision(n_states, seed, scale):
     assert rel_err(out["grad"], g_ref) < 1e-12
     assert rel_err(out["kakade_npg"], kak_ref) < 1e-12
     assert rel_err(out["nsg"], nsg_ref) < 1e-10
+
+
+@pytest.mark.parametrize("n_states,scale", [(6, 1.0), (12, 1.0), (12, 8.0)])
+def test_nsg_logit_structured_products_match_full_design(n_states, scale):
+    """The learners' NSG solve (the design's diagonal lower block and zero target block used in
+    the semi-normal products, a clipped coordinate included) against the full-design
+    least squares of :func:`weighted_least_squares` on X = [√d L; diag(√(dc))]: relative 1e-12;
+    and the action-by-action :func:`policy_chain` equals the broadcast sum bit for bit."""
+    from torchrl_nsg.envs.generators import random_mdp
+    from torchrl_nsg.exact import DEFAULT_RCOND, weighted_least_squares
+    from torchrl_nsg.exact.analysis import _nsg_logit, _sigmoid_logit_terms
+
+    m = random_mdp(n_states, batch_shape=(5,), generator=torch.Generator().manual_seed(n_states))
+    u = scale * torch.randn(5, n_states, generator=torch.Generator().manual_seed(7), dtype=DTYPE)
+    pi = torch.stack([torch.sigmoid(u), torch.sigmoid(-u)], -1)
+    assert torch.equal(policy_chain(m.P, pi), (pi.unsqueeze(-1) * m.P).sum(-2))
+    free = torch.ones(5, n_states, dtype=torch.bool)
+    free[0, 1] = False  # a clipped logit: its entry of the minimum-norm direction is 0
+    out = _sigmoid_logit_terms(m.P, expected_reward(m.P, m.R), pi, natural=("nsg",), free=free)
+    d, L, delta = out["stationary"], out["lsd"], out["delta"]
+    dc = d * torch.where(free, pi[..., 0] * pi[..., 1], torch.zeros_like(d))
+    w = _nsg_logit(d, dc, L, delta, DEFAULT_RCOND)
+    assert torch.equal(w, out["nsg"])
+    X = torch.cat([d.sqrt().unsqueeze(-1) * L, torch.diag_embed(dc.sqrt())], -2)
+    y = torch.cat([torch.zeros_like(dc), dc.sqrt() * delta], -1)
+    w_ref, _ = weighted_least_squares(torch.ones_like(y), X, y)
+    assert w[0, 1] == 0.0
+    assert rel_err(w, w_ref) < 1e-12

@@ -66,9 +66,14 @@ def _expand_inputs(P: torch.Tensor, R: torch.Tensor, pi: torch.Tensor, score: to
 @checked(_checks.check_policy_chain_args)
 def policy_chain(P: torch.Tensor, pi: torch.Tensor) -> torch.Tensor:
     """State chain of a policy: ``P_pi[..., s, s'] = Σ_a π(a|s) p(s'|s, a)``."""
-    # a broadcast product summed over the (short) action axis: einsum would route this through
-    # a batched matmul with inner dimension |A|, several times slower on population batches
-    return (pi.unsqueeze(-1) * P).sum(-2)
+    # Σ_a π(a|s) p(·|s, a) accumulated action by action, in the order (and with the bits) of
+    # ``(pi.unsqueeze(-1) * P).sum(-2)``: no [..., S, A, S] temporary and no strided reduction
+    # over the short action axis (einsum would route it through a batched matmul with inner
+    # dimension |A|); several times faster on population batches
+    out = pi[..., 0, None] * P[..., 0, :]
+    for a in range(1, P.shape[-2]):
+        out = out + pi[..., a, None] * P[..., a, :]
+    return out
 
 
 @checked(_checks.check_expected_reward_args)
@@ -674,38 +679,61 @@ def _nsg_logit(
     d: torch.Tensor, dc: torch.Tensor, L: torch.Tensor, delta: torch.Tensor, rcond: float
 ) -> torch.Tensor:
     """``argmin_w Σ_s d(s)(L_s·w)² + Σ_s d(s)c_s(w_s - Δ_s)²`` (minimum norm) -> ``[..., S]``;
-    see :func:`_sigmoid_logit_terms`. A coordinate with d(s)c_s = 0 and a zero LSD column (a
-    clipped logit) gets the row ``e_s`` with target 0 in place of its empty column, i.e. w_s = 0,
-    without changing the other coordinates."""
+    see :func:`_sigmoid_logit_terms`. ``d, dc, delta [..., S]``, ``L [..., S, S]``. A coordinate
+    with d(s)c_s = 0 and a zero LSD column (a clipped logit) gets the row ``e_s`` with target 0 in
+    place of its empty column, i.e. w_s = 0, without changing the other coordinates.
+
+    The design ``X = [√d L; diag(√(dc))]`` ``[..., 2S, S]`` is assembled once, column-scaled, in
+    the column-major layout LAPACK's ``geqrf`` works in; the products of the corrected
+    semi-normal equations use its structure (the lower block is diagonal, the target's upper
+    block is zero) instead of products with the whole ``2S × S`` matrix."""
     S = d.shape[-1]
     sq = dc.sqrt()
-    empty = (dc == 0) & (L == 0).all(-2)
-    sq = torch.where(empty, torch.ones_like(sq), sq)
+    empty = dc == 0
+    if bool(empty.any()):
+        empty = empty & (L == 0).all(-2)
+        sq = torch.where(empty, torch.ones_like(sq), sq)
     target = torch.where(empty, torch.zeros_like(sq), sq * delta)
-    X = torch.cat([d.sqrt().unsqueeze(-1) * L, torch.diag_embed(sq)], -2)  # [..., 2S, S]
-    y = torch.cat([torch.zeros_like(target), target], -1)  # [..., 2S]
-    col = X.norm(dim=-2)
+    top = d.sqrt().unsqueeze(-1) * L  # [..., S, S]
+    # column norms of X, as ``X.norm(dim=-2)`` (the same bits: its zeros add nothing)
+    col = torch.cat([top, sq.unsqueeze(-2)], -2).norm(dim=-2)
     col = torch.where(col > 0, col, torch.ones_like(col))
-    # column-major, the layout LAPACK's geqrf works in (no reordering copy); R as linalg.qr's
-    Xs = torch.empty(*X.shape[:-2], S, 2 * S, dtype=X.dtype, device=X.device).mT
-    torch.div(X, col.unsqueeze(-2), out=Xs)
-    R = torch.geqrf(Xs)[0][..., :S, :].triu()
+    # Xs = X / col, column-major (what LAPACK reads without a reordering copy)
+    Xs = torch.empty(*top.shape[:-2], S, 2 * S, dtype=top.dtype, device=top.device).mT
+    Xt = Xs[..., :S, :]  # the scaled upper block √d L / col (a view)
+    torch.div(top, col.unsqueeze(-2), out=Xt)
+    bottom = sq / col  # the scaled lower block's diagonal
+    Xb = Xs[..., S:, :]
+    Xb.zero_()
+    Xb.diagonal(dim1=-2, dim2=-1).copy_(bottom)
+    a = torch.geqrf(Xs)[0]
+    # R (upper triangle of a, the Householder vectors below it are never read by the triangular
+    # solves), in a column-major matrix of its own
+    R = torch.empty(*top.shape[:-2], S, S, dtype=top.dtype, device=top.device).mT
+    R.copy_(a[..., :S, :])
     diag = R.diagonal(dim1=-2, dim2=-1).abs()
     full = (diag > rcond * diag.amax(-1, keepdim=True)).all(-1)
-    eye = torch.eye(S, dtype=R.dtype, device=R.device)
-    R = torch.where(full[..., None, None], R, eye)
-    XsT = Xs.transpose(-1, -2)
+    all_full = bool(full.all())
+    if not all_full:
+        eye = torch.eye(S, dtype=R.dtype, device=R.device)
+        R = torch.where(full[..., None, None], R.triu(), eye)
+    Rt = R.transpose(-1, -2)
 
     def seminormal(b: torch.Tensor) -> torch.Tensor:  # R⁻¹R⁻ᵀ b
-        t = torch.linalg.solve_triangular(R.transpose(-1, -2), b.unsqueeze(-1), upper=False)
+        t = torch.linalg.solve_triangular(Rt, b.unsqueeze(-1), upper=False)
         return torch.linalg.solve_triangular(R, t, upper=True).squeeze(-1)
 
-    z = seminormal((XsT @ y.unsqueeze(-1)).squeeze(-1))
-    r = y - (Xs @ z.unsqueeze(-1)).squeeze(-1)
-    z = z + seminormal((XsT @ r.unsqueeze(-1)).squeeze(-1))
+    # Xsᵀy = bottom·target (y = [0; target]); r = y - Xs z = [-Xt z; target - bottom·z]
+    z = seminormal(bottom * target)
+    r_top = (Xt @ z.unsqueeze(-1)).squeeze(-1)  # minus the upper block of r
+    r_bottom = target - bottom * z
+    b = bottom * r_bottom - (Xt.transpose(-1, -2) @ r_top.unsqueeze(-1)).squeeze(-1)  # Xsᵀr
+    z = z + seminormal(b)
     w = z / col
-    if not bool(full.all()):
+    if not all_full:
         bad = (~full).nonzero(as_tuple=True)
+        X = torch.cat([top, torch.diag_embed(sq)], -2)  # [..., 2S, S]
+        y = torch.cat([torch.zeros_like(target), target], -1)  # [..., 2S]
         ones = torch.ones(X[bad].shape[:-1], dtype=X.dtype, device=X.device)
         w[bad] = weighted_least_squares(ones, X[bad], y[bad], rcond)[0]
     return w
