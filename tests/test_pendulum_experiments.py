@@ -350,12 +350,17 @@ def test_stability_diagnostics_per_episode(tmp_path):
     assert torch.isfinite(res["gain_peak"]).all() and (res["gain_peak"] > 0).all()
     assert ((res["overshoot"] >= 0) & (res["overshoot"] <= 1)).all()
     assert torch.isfinite(res["fisher_norm"][1:]).all()
-    # the same steps through the loss's monitor: one episode, peak since construction
-    env, policy, loss, _, alpha = _build(cfg, [a])
-    stats = _EpisodeStats(loss, cfg.runs, policy.theta.dtype, 0.0, 1e3)
-    torch.manual_seed(0)
-    run_online(env, loss, steps=env.episode_steps, lr=alpha, step_hook=stats)
-    torch.testing.assert_close(stats.gain_peak, loss.gain_monitor.peak, rtol=1e-12, atol=0.0)
+    # the hook's own gain (a faithful loss: no monitor) against the loss's monitor over the
+    # same episode (max_gain far above every gain: nothing capped, the same steps)
+    peaks = []
+    for setting in (PendulumAlgoConfig(rbf=[3, 3]), a):
+        env, policy, loss, _, alpha = _build(cfg, [setting])
+        stats = _EpisodeStats(loss, cfg.runs, policy.theta.dtype, 0.0, 1e3)
+        torch.manual_seed(0)
+        run_online(env, loss, steps=env.episode_steps, lr=alpha, step_hook=stats)
+        peaks.append(stats.gain_peak)
+    torch.testing.assert_close(peaks[0], loss.gain_monitor.peak, rtol=1e-12, atol=0.0)
+    assert torch.equal(peaks[1], loss.gain_monitor.peak)  # the hook reads the monitor
     assert (loss.gain_monitor.capped == 0).all()
     torch.manual_seed(0)
     ac = train_setting(cfg, PendulumAlgoConfig(algo="kimura_ac", rbf=[3, 3]))

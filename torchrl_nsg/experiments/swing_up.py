@@ -455,6 +455,8 @@ class _EpisodeStats(torch.nn.Module):
         self.cos_hold, self.limit = cos_hold, limit
         self.has_b = isinstance(loss, ExtendedNTDLoss)
         self.has_w = isinstance(loss, NTDLoss)
+        # with max_gain the loss's own monitor already holds the step's uncapped gain
+        dd["_w_gain"] = loss._modules.get("gain_monitor") if self.has_w else None
         for name in ("reward_sum", "crit_sum", "streak", "criterion", "gain_peak", "overshoots"):
             self.register_buffer(name, torch.zeros(R, dtype=dtype))
         self.register_buffer("alive", torch.ones(R, dtype=torch.bool))
@@ -482,8 +484,12 @@ class _EpisodeStats(torch.nn.Module):
             b["crit_sum"].add_(c_t)
             b["criterion"].copy_(c_t)
         if self.has_w:  # the ŵ step's uncapped gain α_w·|ψ_tᵀz_w| (z_w, α_w of this step)
-            lb = dd["_loss"]._buffers
-            g = torch.linalg.vecdot(tr.score, lb["z_w"]).abs_().mul_(lb["step_size"])
+            mon = dd["_w_gain"]
+            if mon is not None:
+                g = mon._buffers["gain"]
+            else:
+                lb = dd["_loss"]._buffers
+                g = torch.linalg.vecdot(tr.score, lb["z_w"]).abs_().mul_(lb["step_size"])
             torch.maximum(b["gain_peak"], g, out=b["gain_peak"])
             b["overshoots"].add_(g > 2.0)
         theta, alive, good = dd["_theta"], b["alive"], b["good"]
@@ -779,7 +785,7 @@ def _stability_summary(cfg: PendulumConfig, a: PendulumAlgoConfig, res: dict) ->
         "max_fisher_norm": a.max_fisher_norm,
         "divergence_criterion": f"{DIVERGENCE_CRITERION} (theta_limit = {cfg.theta_limit:g})",
         "gain_peak_max": float(peaks.max()) if peaks.numel() else None,
-        "gain_peak_median": float(peaks.median()) if peaks.numel() else None,
+        "gain_peak_median": num(peaks),
         "overshoot_episodes": float((peaks > 2.0).double().mean()) if peaks.numel() else None,
         "overshoot_steps": _nanmean(res["overshoot"][live]),
         "final_direction_norm_median": num(res["direction_norm"][-1][end]),

@@ -126,8 +126,9 @@ class NTDLoss(StreamingLoss):
     ``[*pop]`` (bool: ŵ is not finite; that learner's actor step is zero, the others are
     unaffected — every recursion is per learner). With ``max_gain``: ``gain`` (the last
     step's uncapped α_w·|ψᵀz_w|), ``gain_peak`` (its maximum since
-    ``gain_monitor.reset()``) and ``capped_share`` ``[*pop]``, and ``critic_*`` the same for
-    the default critic; with ``max_fisher_norm``: ``fisher_norm`` ‖ŵ‖_F̂ and ``fisher_scale``.
+    :meth:`~torchrl_nsg.objectives.common.StreamingLoss.reset_gain_diagnostics`) and
+    ``capped_share`` ``[*pop]``, and ``critic_*`` the same for the default critic; with
+    ``max_fisher_norm``: ``fisher_norm`` ‖ŵ‖_F̂ and ``fisher_scale``.
 
     Examples:
         >>> import torch
