@@ -46,10 +46,11 @@ hyper-parameters, ``normalize_step``) and ``"least_squares"`` —, with the TD(�
 critic (either ``solve``), and :class:`~torchrl_nsg.objectives.ExtendedNTDLoss`; on the
 pendulum (:class:`~torchrl_nsg.modules.GaussianMLPPolicy`, the RBF TD(λ) critic, the figures'
 step hook) NTD, extended NTD/NTD* and :class:`~torchrl_nsg.objectives.KimuraACLoss`. Traced
-code skips its memo caches and host-read shortcuts under ``torch.compiler.is_compiling()``; each
-skipped shortcut only avoided work that changes nothing (e.g. multiplying traces by an all-ones
-mask; the per-slice solves of NTD's least squares and of LSTD, which skip themselves before any
-step with an ``int(steps)`` read, run after a step inside a chunk).
+code skips its memo caches and host-read shortcuts through ``_tracing`` (``host_any``, ``tracing``;
+the rules are in docs/design.md, *Rules for a compilable loss*); each skipped shortcut only avoided
+work that changes nothing (e.g. multiplying traces by an all-ones mask; the per-slice solves of
+NTD's least squares and of LSTD, which skip themselves before any step with an ``int(steps)`` read,
+run after a step inside a chunk).
 
 **0-d float64 state.** torch 2.13's compiled graphs (AOT autograd, so inductor too) drop an
 in-place update of a 0-d float64 graph input: ``x.add_(1.0)`` on a 0-d float64 buffer neither

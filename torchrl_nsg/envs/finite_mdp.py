@@ -29,6 +29,8 @@ from torchrl_nsg._validation import (
 )
 from torchrl_nsg.envs.generators import FiniteMDP
 
+from .._tracing import tracing
+
 __all__ = ["FiniteMDPEnv", "MDPTensors", "check_mdp_tensors"]
 
 
@@ -344,7 +346,7 @@ class FiniteMDPEnv(EnvBase):
             )
         else:
             u = u.reshape(cdf.shape[0], 1).to(cdf.dtype)
-        if torch.compiler.is_compiling():  # the same count, fused (searchsorted is an extern call)
+        if tracing():  # the same count, fused (searchsorted is an extern call)
             idx = (cdf <= u).sum(-1, keepdim=True)
         else:
             idx = torch.searchsorted(cdf, u, right=True)

@@ -122,6 +122,8 @@ from torchrl_nsg.objectives import (
 )
 from torchrl_nsg.training import run_online
 
+from .._tracing import host_any
+
 __all__ = [
     "ALGOS",
     "SWEEPABLE",
@@ -500,7 +502,7 @@ class _EpisodeStats(torch.nn.Module):
         bad |= ~(dd["_direction"]().abs().amax(-1) < math.inf)
         new = bad & alive & b["learn"]
         # eager: nothing to restore unless a learner stops (the traced graph cannot branch)
-        if torch.compiler.is_compiling() or bool(new.any()):
+        if host_any(new):
             theta.copy_(torch.where(new.unsqueeze(-1), good, theta))
             alive.logical_and_(~new)
             b["diverged_at"].copy_(torch.where(new, b["episode"], b["diverged_at"]))

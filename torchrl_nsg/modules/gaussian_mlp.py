@@ -61,6 +61,8 @@ from torch import nn
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.modules.score_policy import ScorePolicy
 
+from .._tracing import tracing
+
 __all__ = ["GaussianMLPPolicy"]
 
 _LOG_SQRT_2PI = 0.9189385332046727  # ln √(2π)
@@ -239,7 +241,7 @@ class GaussianMLPPolicy(ScorePolicy):
         the per-step caches of the views, mask and ones column (outside ``nn.Module``'s
         attributes, so that they are neither state nor submodules). Inside a traced graph
         (run_online's compiled chunks) nothing is cached: ``make()`` is traced."""
-        if torch.compiler.is_compiling():
+        if tracing():
             return make()
         cached = self.__dict__.get(slot)
         if cached is None or cached[0] is not owner or cached[1] != key:
@@ -259,7 +261,7 @@ class GaussianMLPPolicy(ScorePolicy):
         n = self.n_active
 
         def make() -> torch.Tensor | None:
-            if torch.compiler.is_compiling():  # no host read in a graph: always the mask
+            if tracing():  # no host read in a graph: always the mask
                 return self.hidden_mask.to(dtype).unsqueeze(-2)
             full = bool((n >= self.max_hidden).all())
             return None if full else self.hidden_mask.to(dtype).unsqueeze(-2)

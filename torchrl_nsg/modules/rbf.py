@@ -39,6 +39,8 @@ from torch import nn
 
 from torchrl_nsg._validation import check_positive
 
+from .._tracing import tracing
+
 __all__ = ["NormalizedRBF", "state_from_observation"]
 
 
@@ -140,7 +142,7 @@ class NormalizedRBF(nn.Module):
         """The grid's axes ``(c_x [n_x], c_v [n_v])``: views into ``centers``, made again only
         when ``centers`` is replaced or modified (``.to()``, ``load_state_dict``)."""
         c = self.centers
-        if torch.compiler.is_compiling():  # traced: no cache (its checks read the host)
+        if tracing():  # traced: no cache (its checks read the host)
             grid = c.reshape(*self.grid, 2)
             return grid[:, 0, 0], grid[0, :, 1]
         cached = self.__dict__["_axes_of"]

@@ -47,6 +47,8 @@ from torchrl_nsg._validation import (
     check_positive,
 )
 
+from .._tracing import host_any, tracing
+
 __all__ = [
     "LSTDLambdaValueCritic",
     "LinearValueCritic",
@@ -270,7 +272,7 @@ class LinearValueCritic(nn.Module):
             # φ(s_t) of a step is φ(s_{t+1}) of the one before (the same tensor, unchanged, on
             # the runner's path): map it once
             # (traced in compiled chunks: no memo, both mapped)
-            traced = torch.compiler.is_compiling()
+            traced = tracing()
             last = None if traced else self.__dict__.get("_last_next")
             if last is not None and last[0] is features and last[1] == features._version:
                 features = last[2]
@@ -524,7 +526,7 @@ class LSTDLambdaValueCritic(LinearValueCritic):
 
     def _finish(self) -> None:
         # compiled (run_online's chunks) only after a step: no int() host sync in the graph
-        if self.solve_every == "update" and (torch.compiler.is_compiling() or int(self.steps)):
+        if self.solve_every == "update" and host_any(self.steps):
             self._solve()
 
     @torch.no_grad()

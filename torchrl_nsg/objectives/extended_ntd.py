@@ -79,6 +79,8 @@ from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import LinearValueCritic, adopt_saved_shapes
 from torchrl_nsg.objectives.ntd import NTDLoss
 
+from .._tracing import host_any
+
 __all__ = ["ExtendedNTDLoss"]
 
 
@@ -325,7 +327,7 @@ class ExtendedNTDLoss(NTDLoss):
 
     def _reset_chains(self, mask: torch.Tensor) -> None:
         super()._reset_chains(mask)
-        if torch.compiler.is_compiling() or bool(mask.any()):
+        if host_any(mask):
             self.z_b.mul_((~mask).unsqueeze(-1).to(self.z_b.dtype))
 
     def _outputs(self, step_outputs: list, updated: bool) -> dict:

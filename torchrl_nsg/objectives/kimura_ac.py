@@ -59,6 +59,8 @@ from torchrl_nsg.modules.value_critic import (
 )
 from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 
+from .._tracing import host_any
+
 __all__ = ["KimuraACLoss", "exact_direction"]
 
 
@@ -258,7 +260,7 @@ class KimuraACLoss(StreamingLoss):
         b["direction_count"].add_(1)
         done = transition.done
         # traced (compiled chunks) without the host read: multiplying by 1 changes nothing
-        if done is not None and (torch.compiler.is_compiling() or bool(done.any())):
+        if done is not None and host_any(done):
             z.mul_((~done).unsqueeze(-1).to(z.dtype))
             self._critic.reset_traces(done)
         b["steps"].add_(1)

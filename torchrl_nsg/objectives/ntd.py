@@ -74,6 +74,8 @@ from torchrl_nsg.modules.value_critic import (
 )
 from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 
+from .._tracing import host_any
+
 __all__ = ["ESTIMATORS", "NTDLoss"]
 
 ESTIMATORS = ("gradient", "least_squares")
@@ -299,7 +301,7 @@ class NTDLoss(StreamingLoss):
         ŵ = (A + ϱI)⁻¹b."""
         self._critic.finish()
         # compiled (run_online's chunks) only after a step: no int() host sync in the graph
-        if self.estimator == "least_squares" and (torch.compiler.is_compiling() or int(self.steps)):
+        if self.estimator == "least_squares" and host_any(self.steps):
             self._solve()
 
     def direction(self) -> torch.Tensor:
@@ -309,7 +311,7 @@ class NTDLoss(StreamingLoss):
     def _reset_chains(self, mask: torch.Tensor) -> None:
         """Zero the traces of the chains ``mask [*pop, *rest]`` whose episode ended (traced
         into compiled chunks without the host read: multiplying by 1 changes nothing)."""
-        if torch.compiler.is_compiling() or bool(mask.any()):
+        if host_any(mask):
             self.z_w.mul_((~mask).unsqueeze(-1).to(self.z_w.dtype))
             self.value_critic.reset_traces(mask)
 
