@@ -22,9 +22,10 @@ killed and resumed run equals the uninterrupted one bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -49,8 +50,37 @@ __all__ = [
     "StopRun",
     "atomic_save",
     "run_online",
+    "threads",
     "train_online",
 ]
+
+
+@contextlib.contextmanager
+def threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads, restoring the previous number after
+    (``None``: leave the setting alone). Small population tensors gain nothing from more threads
+    than one; they only add synchronisation.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_nsg.training import threads
+        >>> before = torch.get_num_threads()
+        >>> with threads(1):
+        ...     torch.get_num_threads()
+        1
+        >>> torch.get_num_threads() == before
+        True
+    """
+    if n is None:
+        yield
+        return
+    n = check_int("num_threads", n, 1, strict=False)
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class PopulationSGD(torch.optim.Optimizer):

@@ -8,7 +8,6 @@ file behind.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import os
@@ -25,7 +24,7 @@ from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
 from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribution
 from torchrl_nsg.modules import FinitePolicy
 from torchrl_nsg.objectives.common import StreamingLoss
-from torchrl_nsg.training import ContinuingChains, run_online
+from torchrl_nsg.training import ContinuingChains, run_online, threads
 
 __all__ = [
     "NOT_HASHED",
@@ -45,18 +44,6 @@ __all__ = [
     "write_csv",
     "write_json",
 ]
-
-
-@contextlib.contextmanager
-def threads(n: int) -> Iterator[None]:
-    """Run with ``n`` torch intra-op threads, restoring the previous number after (small
-    population tensors: extra threads only add synchronization)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def env_slices(env: FiniteMDPEnv, policy: FinitePolicy, T: int = 1) -> Iterator[TensorDictBase]:
