@@ -72,6 +72,56 @@ def test_each_algorithm_trains_a_few_hundred_cartpole_frames(algo):
     assert float((res.final_actor - before).abs().max()) > 1e-6
 
 
+@pytest.mark.parametrize("algo", ["ntd", "ppo"])
+def test_one_vectorised_env_equals_the_plain_env_bit_for_bit(algo):
+    """The vectorised path (gymnasium's SyncVectorEnv through GymWrapper, batch [1, T]) with
+    one env runs the same episodes and ends at the same actor, bit for bit, as the plain
+    GymEnv (batch [T]): the same env seed, the same draws, the same arithmetic."""
+    task = GymTaskConfig(frames=128, seeds=[0], **CARTPOLE)
+    acfg = DeepAlgoConfig(algo=algo, **SMALL[algo])
+    plain = train_one(task, acfg, 3, acfg.lr)
+    vec = train_one(task, acfg, 3, acfg.lr, vectorized=True)
+    assert torch.equal(plain.final_actor, vec.final_actor)
+    assert torch.equal(plain.episode_frames, vec.episode_frames)
+    assert torch.equal(plain.episode_returns, vec.episode_returns)
+
+
+def test_vectorised_envs_keep_one_trace_per_chain_and_average_the_increments():
+    """Three CartPole envs, one shared actor. A run: the batch is [3, T], every env runs its own
+    episodes (each at least 5 steps long), frames are counted exactly. One step of the three
+    chains from the initial state (ŵ = 0, V̂ = 0, so δ_c = r_c = 1; λ_w = 0, so z_c = ψ_c): NTD
+    keeps one trace per chain (z_w is [3, d], each chain's own ψ_c) and ŵ becomes α_w times the
+    mean over the chains of δ_c ψ_c — the increments averaged, not summed."""
+    from torchrl.collectors import Collector
+
+    from torchrl_nsg.objectives.common import read_slice
+
+    task = GymTaskConfig(frames=96, seeds=[0], **CARTPOLE)
+    small = {"lr": 3e-3, "critic_features": 32, "normalize_step": False, "alpha_w": 0.01}
+    acfg = DeepAlgoConfig(algo="ntd", num_envs=3, frames_per_batch=48, **small)
+    res = train_one(task, acfg, 1, acfg.lr)
+    assert res.frames == 96 and not res.diverged
+    assert res.episode_returns.numel() >= 3 and (res.episode_returns >= 5).all()
+    assert (res.episode_frames.diff() >= 0).all() and int(res.episode_frames[-1]) <= 96
+
+    one = DeepAlgoConfig(algo="ntd", num_envs=3, frames_per_batch=3, **small)
+    env, actor, learner = build(task, one, 1, one.lr)
+    collector = Collector(
+        env, actor, frames_per_batch=3, total_frames=3, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == (3, 1)
+    loss = learner.loss
+    (tr,) = read_slice(batch, loss.tensor_keys, loss.actor_network, loss.w.dtype)
+    psi = tr.score  # [3, d]: each chain's own score
+    assert not (torch.equal(psi[0], psi[1]) and torch.equal(psi[1], psi[2]))
+    assert torch.equal(loss.w, torch.zeros_like(loss.w))
+    loss(batch)
+    torch.testing.assert_close(loss.z_w, psi, rtol=0, atol=0)
+    torch.testing.assert_close(loss.w, 0.01 * psi.mean(0), rtol=1e-6, atol=1e-9)
+
+
 def test_same_initial_actor_for_every_algorithm():
     task = GymTaskConfig(frames=16, seeds=[0], **CARTPOLE)
     first = None
@@ -277,6 +327,9 @@ def test_the_configs_compose():
         (lambda: DeepAlgoConfig(lsd_features=-1), "lsd_features"),
         (lambda: DeepAlgoConfig(lsd_bandwidth=0.0), "lsd_bandwidth"),
         (lambda: DeepAlgoConfig(reset_reward=math.inf), "reset_reward"),
+        (lambda: DeepAlgoConfig(num_envs=0), "num_envs"),
+        (lambda: DeepAlgoConfig(frames_per_batch=16, num_envs=3), "num_envs"),
+        (lambda: DeepAlgoConfig(algo="nsg", frames_per_batch=16, num_envs=2), "num_envs"),
         (lambda: SweepConfig(seeds=[]), "sweep.seeds"),
         (lambda: SweepConfig(frames_fraction=0.0), "sweep.frames_fraction"),
         (lambda: DeepGymLoggerConfig(backend="stdout"), "logger.backend"),

@@ -69,6 +69,18 @@ until the goal) it rewards shorter episodes, on Pendulum (fixed length 200) it i
 offset. The time limit is not in the observation, so the chain is not exactly Markov in it at a
 truncation (the same holds for the discounted critics).
 
+**Vectorised envs** (``num_envs``). With ``num_envs = N > 1`` the Collector steps gymnasium's
+``SyncVectorEnv`` of N copies (autoreset off: TorchRL resets each env whose episode ended, so
+every env runs the episodes it would run alone; env i is seeded ``seed + i``) and one batch is
+``[N, frames_per_batch / N]``: one policy call and one env call per N frames. A2C and PPO
+flatten it (GAE runs along each env's time). The NTD pair reads the N envs as N chains of one
+learner sharing θ: one score trace (z_w, the critic's z_v, extended NTD's z_b) per chain, the
+increments of ŵ, v and b averaged over the chains at each step (with ``max_gain`` the bound is
+applied to the averaged gain, ``torchrl_nsg._lms``), one actor step per batch. The γ-free pair
+runs one env: its LSD critic holds one chain's statistics and its reset transitions would
+shift one chain's steps against the others'. ``num_envs = 1`` is the plain ``GymEnv``; the
+vectorised path with one env equals it bit for bit (tests/test_deep_gym.py).
+
 **Learning-rate sweep** (``sweep.enabled``). Each algorithm's ``lr_sweep`` values are tried on
 ``sweep.seeds`` (seeds not used for the table) on every env, ``sweep.frames_fraction`` of the
 env's budget each; the lr with the highest score is used for the table's seeds. Score: the
@@ -170,6 +182,7 @@ __all__ = [
     "build",
     "check_builds",
     "curve",
+    "env_specs",
     "final_return",
     "format_table",
     "frames_to_threshold",
@@ -253,8 +266,13 @@ class DeepAlgoConfig:
     lr: float = 2.5e-4
     #: learning rates tried by the sweep (empty: only ``lr``).
     lr_sweep: list[float] = field(default_factory=list)
-    #: frames per collected batch (T of the slice).
+    #: frames per collected batch, over all envs (``num_envs`` × T of the slice).
     frames_per_batch: int = 512
+    #: envs stepped side by side (gymnasium's ``SyncVectorEnv`` when > 1): the batch is
+    #: ``[num_envs, frames_per_batch // num_envs]``; the streaming estimators keep one trace per
+    #: env (chain) and average their increments over the chains (module docstring,
+    #: *Vectorised envs*).
+    num_envs: int = 1
     #: discount γ of GAE and of the NTD family.
     gamma: float = 0.99
     # -- TorchRL losses
@@ -327,6 +345,12 @@ class DeepAlgoConfig:
         if len(set(self.lr_sweep)) != len(self.lr_sweep):
             raise ValueError(f"lr_sweep: has repeats, got {self.lr_sweep!r}")
         check_int("frames_per_batch", self.frames_per_batch, 1)
+        check_int("num_envs", self.num_envs, 1)
+        if self.frames_per_batch % self.num_envs:
+            raise ValueError(
+                f"num_envs: must divide frames_per_batch ({self.frames_per_batch}), "
+                f"got {self.num_envs}"
+            )
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_in_range("gae_lambda", self.gae_lambda, 0.0, 1.0)
         check_int("epochs", self.epochs, 1)
@@ -357,6 +381,11 @@ class DeepAlgoConfig:
         check_positive("lsd_bandwidth", self.lsd_bandwidth)
         for name in ("max_gain", "max_fisher_norm"):
             check_positive_or_none(name, getattr(self, name))
+        if self.num_envs > 1 and self.algo in GAMMA_FREE:
+            raise ValueError(
+                f"num_envs: {self.algo} runs one env (its LSD critic holds one chain's "
+                f"statistics and the reset transitions are per chain), got {self.num_envs}"
+            )
         _check_finite("reset_reward", self.reset_reward)
         if not isinstance(self.options, dict):
             raise ValueError(f"options: expected a mapping, got {type(self.options).__name__}")
@@ -480,19 +509,41 @@ class RandomFourierFeatures(nn.Module):
         return torch.cat([torch.ones_like(x[..., :1]), x], -1)
 
 
-def make_env(task: GymTaskConfig, seed: int):
+def make_env(task: GymTaskConfig, seed: int, num_envs: int = 1, *, vectorized: bool | None = None):
     """``GymEnv(task.env_id)`` (categorical actions as indices) with ``RewardSum`` (the raw
     episode return, ``episode_reward``) and, when ``reward_scale != 1``, ``RewardScaling``
-    after it; seeded with ``seed``."""
-    from torchrl.envs import GymEnv, RewardScaling, RewardSum, TransformedEnv
+    after it; seeded with ``seed``.
 
-    env = TransformedEnv(
-        GymEnv(task.env_id, categorical_action_encoding=True), RewardSum(reset_keys=["_reset"])
-    )
+    With ``num_envs > 1`` (or ``vectorized=True``) the base env is gymnasium's
+    ``SyncVectorEnv`` of ``num_envs`` copies (batch ``[num_envs]``, env ``i`` seeded
+    ``seed + i``) with autoreset off, wrapped by ``GymWrapper``: TorchRL then resets the envs
+    whose episode ended, as for one env, so every env's episodes are those it would run alone."""
+    import gymnasium as gym
+    from torchrl.envs import GymEnv, GymWrapper, RewardScaling, RewardSum, TransformedEnv
+
+    if vectorized is None:
+        vectorized = num_envs > 1
+    if vectorized:
+        vec = gym.vector.SyncVectorEnv(
+            [lambda: gym.make(task.env_id)] * num_envs,
+            autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+        )
+        base = GymWrapper(vec, categorical_action_encoding=True)
+    else:
+        base = GymEnv(task.env_id, categorical_action_encoding=True)
+    env = TransformedEnv(base, RewardSum(reset_keys=["_reset"]))
     if task.reward_scale != 1.0:
         env.append_transform(RewardScaling(loc=0.0, scale=task.reward_scale))
     env.set_seed(seed)
     return env
+
+
+def env_specs(env):
+    """``(observation_spec, action_spec)`` of one of ``env``'s envs (batch dims removed)."""
+    obs, act = env.observation_spec, env.action_spec
+    for _ in env.batch_size:
+        obs, act = obs[0], act[0]
+    return obs, act
 
 
 def make_networks(env) -> tuple[nn.Module, nn.Module]:
@@ -503,8 +554,8 @@ def make_networks(env) -> tuple[nn.Module, nn.Module]:
     from torchrl.data import Categorical as CategoricalSpec
     from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
-    n_obs = env.observation_spec["observation"].shape[-1]
-    spec = env.action_spec
+    obs_spec, spec = env_specs(env)
+    n_obs = obs_spec["observation"].shape[-1]
     body = {"num_cells": [64, 64], "activation_class": nn.Tanh}
     if isinstance(spec, CategoricalSpec):
         n_act = int(spec.space.n)
@@ -636,7 +687,7 @@ def streaming_estimator(loss_path: str, fields: tuple[str, ...] = ()):
         from torchrl_nsg.modules import ActorScorePolicy, TDLambdaValueCritic
 
         cls = getattr(importlib.import_module(module), name)
-        policy = ActorScorePolicy(actor, observation_spec=env.observation_spec)
+        policy = ActorScorePolicy(actor, observation_spec=env_specs(env)[0])
         phi = _feature_map(env, task, acfg, seed)
         critic = TDLambdaValueCritic(
             phi.n_out,
@@ -747,7 +798,7 @@ def gamma_free_estimator(loss_path: str, defaults: dict[str, Any]):
         from torchrl_nsg.modules import ActorScorePolicy
 
         cls = getattr(importlib.import_module(module), name)
-        policy = ActorScorePolicy(actor, observation_spec=env.observation_spec)
+        policy = ActorScorePolicy(actor, observation_spec=env_specs(env)[0])
         n_obs = env.observation_spec["observation"].shape[-1]
         phi = RandomFourierFeatures(
             n_obs,
@@ -831,6 +882,10 @@ ALGORITHMS: dict[str, Algorithm] = {
 }
 
 
+#: the γ-free learners (one continuing chain; ``num_envs`` must be 1).
+GAMMA_FREE = ("lslsd_pg", "nsg")
+
+
 # ----- one run -----------------------------------------------------------------------------------
 @dataclass
 class RunResult:
@@ -849,10 +904,18 @@ class RunResult:
     final_actor: torch.Tensor | None = None
 
 
-def build(task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float):
+def build(
+    task: GymTaskConfig,
+    acfg: DeepAlgoConfig,
+    seed: int,
+    lr: float,
+    *,
+    vectorized: bool | None = None,
+):
     """``(env, actor, learner)`` of one run, seeded with ``seed`` (the same env seed and initial
-    networks for every algorithm)."""
-    env = make_env(task, seed)
+    networks for every algorithm); ``acfg.num_envs`` envs (``vectorized``: see
+    :func:`make_env`)."""
+    env = make_env(task, seed, acfg.num_envs, vectorized=vectorized)
     torch.manual_seed(seed)
     actor, value = make_networks(env)
     learner = ALGORITHMS[acfg.algo].make(actor, value, env, task, acfg, seed, lr)
@@ -870,13 +933,16 @@ def train_one(
     tag: str = "",
     log_every: int = 1,
     progress: bool = False,
+    vectorized: bool | None = None,
 ) -> RunResult:
     """Train one learner for ``frames`` (default ``task.frames``, rounded up to whole batches)
-    env frames with a ``Collector``; returns the finished training episodes."""
+    env frames with a ``Collector``; returns the finished training episodes. With ``num_envs``
+    envs an episode that ends at env step t of a batch is counted as finished at the batch's
+    frames so far plus (t + 1)·num_envs (every env has made t + 1 steps by then)."""
     from torchrl.collectors import Collector
 
     t0, c0 = time.perf_counter(), time.process_time()
-    env, actor, learner = build(task, acfg, seed, lr)
+    env, actor, learner = build(task, acfg, seed, lr, vectorized=vectorized)
     T = acfg.frames_per_batch
     total = math.ceil((frames or task.frames) / T) * T
     torch.manual_seed(seed)
@@ -898,11 +964,14 @@ def train_one(
     try:
         for i, batch in enumerate(collector):
             n = batch.numel()
-            done = batch["next", "done"].reshape(-1)
+            n_envs = n // batch.shape[-1]
+            done = batch["next", "done"].reshape(n_envs, -1)
             if done.any():
-                idx = done.nonzero().squeeze(-1)
-                ends.extend((done_frames + idx + 1).tolist())
-                rets.extend(batch["next", "episode_reward"].reshape(-1)[idx].tolist())
+                env_i, t = done.nonzero().unbind(-1)
+                order = torch.argsort(t * n_envs + env_i)  # time order, then env order
+                ends.extend((done_frames + (t[order] + 1) * n_envs).tolist())
+                ret = batch["next", "episode_reward"].reshape(n_envs, -1)[env_i, t]
+                rets.extend(ret[order].tolist())
             done_frames += n
             stats = learner.update(batch)
             if not all(torch.isfinite(p).all() for p in actor.parameters()):
@@ -1012,6 +1081,8 @@ def run_key(task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float, fra
     and the frame budget, plus :data:`RUN_FORMAT`."""
     env = {"env_id": task.env_id, "obs_scale": task.obs_scale, "reward_scale": task.reward_scale}
     algo = {k: v for k, v in asdict(acfg).items() if k not in ("label", "lr", "lr_sweep")}
+    if algo["num_envs"] == 1:  # the key of a one-env run is the one it had before the field
+        del algo["num_envs"]
     return {
         "env": env,
         "algo": algo,
