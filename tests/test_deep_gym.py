@@ -19,7 +19,6 @@ from torchrl_nsg.experiments.deep_gym import (
     DeepGymConfig,
     DeepGymLoggerConfig,
     GymTaskConfig,
-    RandomFourierFeatures,
     RunResult,
     SweepConfig,
     build,
@@ -31,6 +30,7 @@ from torchrl_nsg.experiments.deep_gym import (
     sweep_score,
     train_one,
 )
+from torchrl_nsg.modules import RandomFourierFeatures
 
 CONF = Path(__file__).parents[1] / "conf"
 CARTPOLE = {"env_id": "CartPole-v1", "threshold": 475.0, "obs_scale": [2.4, 3.0, 0.21, 3.5]}

@@ -41,7 +41,8 @@ The estimators' own value critic is linear, V̂(s) = vᵀφ(s) with TD(λ_v)
 (:class:`~torchrl_nsg.modules.TDLambdaValueCritic`), on fixed random Fourier features
 φ(s) = [1, √(2/D) cos(W s̃ + c)] of the scaled observation s̃ = s / ``obs_scale``,
 W ~ N(0, 1/σ²) (σ = ``critic_bandwidth``), c ~ U[0, 2π), drawn from the run's seed
-(:class:`RandomFourierFeatures`; ``critic_features=0`` uses the raw observation plus a constant).
+(:class:`~torchrl_nsg.modules.RandomFourierFeatures`; ``critic_features=0`` uses the raw
+observation plus a constant).
 They do not use the value MLP: the thesis's critics are linear in their parameters. The value
 network is A2C's and PPO's.
 
@@ -168,6 +169,7 @@ from torchrl_nsg.experiments._common import (
     write_csv,
     write_json,
 )
+from torchrl_nsg.modules.random_features import RandomFourierFeatures
 
 __all__ = [
     "ALGORITHMS",
@@ -176,7 +178,6 @@ __all__ = [
     "DeepGymConfig",
     "DeepGymLoggerConfig",
     "GymTaskConfig",
-    "RandomFourierFeatures",
     "RunResult",
     "SweepConfig",
     "build",
@@ -475,40 +476,6 @@ class DeepGymConfig:
 
 
 # ----- components --------------------------------------------------------------------------------
-class RandomFourierFeatures(nn.Module):
-    """φ(s) = [1, √(2/D) cos(W (s / scale) + c)] ``[*batch, D + 1]`` for ``s [*batch, k]``,
-    W ``[D, k]`` ~ N(0, 1/σ²), c ``[D]`` ~ U[0, 2π) drawn from ``generator`` (fixed buffers;
-    Rahimi & Recht's approximation of a Gaussian kernel of width σ). ``n_features = 0``: the
-    raw (scaled) observation with a constant, ``[*batch, k + 1]``."""
-
-    def __init__(
-        self,
-        n_in: int,
-        n_features: int,
-        *,
-        bandwidth: float = 1.0,
-        scale: list[float] | None = None,
-        generator: torch.Generator | None = None,
-    ) -> None:
-        super().__init__()
-        check_int("n_in", n_in, 1, strict=False)
-        check_int("n_features", n_features, 0, strict=False)
-        check_positive("bandwidth", bandwidth)
-        s = torch.ones(n_in) if not scale else torch.as_tensor(scale, dtype=torch.float32)
-        if s.shape != (n_in,):
-            raise ValueError(f"scale: expected {n_in} entries, got {tuple(s.shape)}")
-        self.register_buffer("scale", s)
-        self.register_buffer("W", torch.randn(n_features, n_in, generator=generator) / bandwidth)
-        self.register_buffer("c", torch.rand(n_features, generator=generator) * (2 * math.pi))
-        self.n_out = (n_features if n_features else n_in) + 1
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs.to(self.W.dtype) / self.scale
-        if self.W.shape[0]:
-            x = math.sqrt(2.0 / self.W.shape[0]) * torch.cos(x @ self.W.T + self.c)
-        return torch.cat([torch.ones_like(x[..., :1]), x], -1)
-
-
 def make_env(task: GymTaskConfig, seed: int, num_envs: int = 1, *, vectorized: bool | None = None):
     """``GymEnv(task.env_id)`` (categorical actions as indices) with ``RewardSum`` (the raw
     episode return, ``episode_reward``) and, when ``reward_scale != 1``, ``RewardScaling``

@@ -5,6 +5,7 @@ from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy, Sof
 from torchrl_nsg.modules.gaussian_mlp import GaussianMLPPolicy
 from torchrl_nsg.modules.hidden_unit_adjustment import HiddenUnitAdjuster
 from torchrl_nsg.modules.lsd_critic import LSDCritic
+from torchrl_nsg.modules.random_features import RandomFourierFeatures
 from torchrl_nsg.modules.rbf import NormalizedRBF, state_from_observation
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
@@ -22,6 +23,7 @@ __all__ = [
     "LSTDLambdaValueCritic",
     "LinearValueCritic",
     "NormalizedRBF",
+    "RandomFourierFeatures",
     "ScorePolicy",
     "SigmoidPolicy",
     "SoftmaxPolicy",
