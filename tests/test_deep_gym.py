@@ -200,6 +200,10 @@ def test_random_fourier_features():
 
 
 def _compose(name: str) -> DeepGymConfig:
+    return _compose_overrides(name, [])
+
+
+def _compose_overrides(name: str, overrides: list[str]) -> DeepGymConfig:
     from hydra import compose, initialize_config_dir
     from hydra.core.config_store import ConfigStore
 
@@ -207,7 +211,7 @@ def _compose(name: str) -> DeepGymConfig:
 
     ConfigStore.instance().store(name="base_deep_gym", node=DeepGymConfig)
     with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        return to_dataclass(compose(config_name=name), DeepGymConfig)
+        return to_dataclass(compose(config_name=name, overrides=overrides), DeepGymConfig)
 
 
 def _episodic_batch(T: int, done_at: list[int], seed: int = 0):
@@ -300,6 +304,20 @@ def test_the_configs_compose():
     assert full.sweep.enabled and all(len(a.lr_sweep) >= 2 for a in full.algos.values())
     # every algorithm has the same frame budget on a given env: frames are the env's
     assert {a.algo for a in full.algos.values()} == set(ALGORITHMS)
+
+
+@pytest.mark.parametrize("algo", ["ntd", "extended_ntd"])
+def test_stable_defaults_and_their_faithful_configs(algo):
+    """The NTD pair's default configs bound the LMS gain (max_gain = 1); ``<algo>_faithful``
+    (``'+deep_gym/algo@algos.<algo>_faithful=<algo>_faithful'``) is the same setting with the
+    thesis's recursion (max_gain null) and nothing else changed but its legend."""
+    from dataclasses import asdict
+
+    cfg = _compose_overrides("deep_gym", [f"+deep_gym/algo@algos.{algo}_faithful={algo}_faithful"])
+    stable, faithful = asdict(cfg.algos[algo]), asdict(cfg.algos[f"{algo}_faithful"])
+    assert stable["max_gain"] == 1.0 and faithful["max_gain"] is None
+    diff = {k for k in stable if stable[k] != faithful[k]}
+    assert diff == {"max_gain", "label"}
 
 
 @pytest.mark.parametrize(

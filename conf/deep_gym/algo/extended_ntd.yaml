@@ -21,3 +21,7 @@ lam_v: 0.0
 critic_features: 256
 critic_bandwidth: 1.0
 optimizer: sgd
+# Stability option beyond the thesis (docs/design.md, *Stability options*): the per-step gain
+# of the LMS recursions (w, the TD critic, extended NTD's B) bounded at 1. Without it the
+# policy collapses on CartPole (w overflows, docs/results.md); *_faithful.yaml runs without.
+max_gain: 1.0
