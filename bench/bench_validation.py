@@ -25,7 +25,7 @@ from unittest import mock
 import torch
 
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.exact import _checks, analysis, analyze
+from torchrl_nsg.exact import analysis, analyze
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 
@@ -89,7 +89,7 @@ def main() -> None:
             return lambda: analyze(mdp.P, mdp.R, pi, score, validate=validate)
 
         def checks(pi=pi, score=score, mdp=mdp):
-            return _checks.check_analyze_args(mdp.P, mdp.R, pi, score, rcond=1e-12)
+            return analyze.checker(mdp.P, mdp.R, pi, score, rcond=1e-12)
 
         t_off, t_on = _median_pair(run(False), run(True), args.repeats)
         _row(S, "analyze: validate=False vs True", t_off, t_on)
@@ -104,13 +104,13 @@ def main() -> None:
             X, y = _design(mdp, pol, lsd)
             ta, tb = _median_pair(
                 lambda X=X, y=y: _gelsy(X, y, 1e-12),
-                lambda X=X, y=y: analysis._min_norm_lstsq(X, y, 1e-12),
+                lambda X=X, y=y: analysis.min_norm_lstsq(X, y, 1e-12),
                 args.repeats,
             )
-            w_ref, _ = analysis._min_norm_lstsq(X, y, 1e-12)
+            w_ref, _ = analysis.min_norm_lstsq(X, y, 1e-12)
             g_ref, _ = _gelsy(X, y, 1e-12)
             n_diff_new = sum(
-                not torch.equal(analysis._min_norm_lstsq(X.clone(), y.clone(), 1e-12)[0], w_ref)
+                not torch.equal(analysis.min_norm_lstsq(X.clone(), y.clone(), 1e-12)[0], w_ref)
                 for _ in range(5)
             )
             n_diff_old = sum(
@@ -149,7 +149,7 @@ def main() -> None:
                     return step
 
                 def f():
-                    with mock.patch.object(analysis, "_min_norm_lstsq", patch):
+                    with mock.patch.object(analysis, "min_norm_lstsq", patch):
                         step()
 
                 return f

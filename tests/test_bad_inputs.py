@@ -635,9 +635,9 @@ def test_least_squares_bitwise_reproducible_and_accurate():
     gen = torch.Generator().manual_seed(0)
     X = torch.randn(64, 30, 12, generator=gen, dtype=DTYPE) * torch.logspace(0, -4, 12)
     y = torch.randn(64, 30, generator=gen, dtype=DTYPE)
-    w0, r0 = analysis._min_norm_lstsq(X, y, exact.DEFAULT_RCOND)
+    w0, r0 = analysis.min_norm_lstsq(X, y, exact.DEFAULT_RCOND)
     for k in range(1, 6):
-        w, r = analysis._min_norm_lstsq(_offset_copy(X, k), _offset_copy(y, k), exact.DEFAULT_RCOND)
+        w, r = analysis.min_norm_lstsq(_offset_copy(X, k), _offset_copy(y, k), exact.DEFAULT_RCOND)
         assert torch.equal(w, w0) and torch.equal(r, r0)
     w_svd, r_svd = analysis._svd_lstsq(X, y, exact.DEFAULT_RCOND)
     assert torch.equal(r0, r_svd) and (r0 == 12).all()
@@ -655,7 +655,7 @@ def test_least_squares_rank_test():
     small = torch.cat([B, 1e-10 * torch.randn(20, 1, generator=gen, dtype=DTYPE)], -1)
     X = torch.stack([dup, tiny, small])
     y = torch.randn(3, 20, generator=gen, dtype=DTYPE)
-    w, rank = analysis._min_norm_lstsq(X, y, exact.DEFAULT_RCOND)
+    w, rank = analysis.min_norm_lstsq(X, y, exact.DEFAULT_RCOND)
     assert rank.tolist() == [5, 5, 6]
     for i in range(2):
         torch.testing.assert_close(w[i], torch.linalg.pinv(X[i], rtol=1e-12) @ y[i])

@@ -768,7 +768,7 @@ def test_logit_closed_forms_against_high_precision(n_states, seed, scale):
     from exact_helpers import mp_logit_reference
 
     from torchrl_nsg.envs.generators import random_mdp
-    from torchrl_nsg.exact.analysis import _sigmoid_logit_terms
+    from torchrl_nsg.exact.analysis import sigmoid_logit_terms
 
     m = random_mdp(n_states, generator=torch.Generator().manual_seed(seed))
     gen = torch.Generator().manual_seed(100 + seed)
@@ -776,7 +776,7 @@ def test_logit_closed_forms_against_high_precision(n_states, seed, scale):
     u = mag * torch.sign(torch.randn(n_states, generator=gen, dtype=DTYPE))
     d_ref, g_ref, nsg_ref, kak_ref = mp_logit_reference(m.P, m.R, u)
     pi = torch.stack([torch.sigmoid(u), torch.sigmoid(-u)], -1)
-    out = _sigmoid_logit_terms(m.P, expected_reward(m.P, m.R), pi, natural=("kakade_npg", "nsg"))
+    out = sigmoid_logit_terms(m.P, expected_reward(m.P, m.R), pi, natural=("kakade_npg", "nsg"))
     assert ((out["stationary"] - d_ref).abs() / d_ref).max() < 1e-13
     assert rel_err(out["grad"], g_ref) < 1e-12
     assert rel_err(out["kakade_npg"], kak_ref) < 1e-12
@@ -791,7 +791,7 @@ def test_nsg_logit_structured_products_match_full_design(n_states, scale):
     and the action-by-action :func:`policy_chain` equals the broadcast sum bit for bit."""
     from torchrl_nsg.envs.generators import random_mdp
     from torchrl_nsg.exact import DEFAULT_RCOND, weighted_least_squares
-    from torchrl_nsg.exact.analysis import _nsg_logit, _sigmoid_logit_terms
+    from torchrl_nsg.exact.analysis import _nsg_logit, sigmoid_logit_terms
 
     m = random_mdp(n_states, batch_shape=(5,), generator=torch.Generator().manual_seed(n_states))
     u = scale * torch.randn(5, n_states, generator=torch.Generator().manual_seed(7), dtype=DTYPE)
@@ -799,7 +799,7 @@ def test_nsg_logit_structured_products_match_full_design(n_states, scale):
     assert torch.equal(policy_chain(m.P, pi), (pi.unsqueeze(-1) * m.P).sum(-2))
     free = torch.ones(5, n_states, dtype=torch.bool)
     free[0, 1] = False  # a clipped logit: its entry of the minimum-norm direction is 0
-    out = _sigmoid_logit_terms(m.P, expected_reward(m.P, m.R), pi, natural=("nsg",), free=free)
+    out = sigmoid_logit_terms(m.P, expected_reward(m.P, m.R), pi, natural=("nsg",), free=free)
     d, L, delta = out["stationary"], out["lsd"], out["delta"]
     dc = d * torch.where(free, pi[..., 0] * pi[..., 1], torch.zeros_like(d))
     w = _nsg_logit(d, dc, L, delta, DEFAULT_RCOND)

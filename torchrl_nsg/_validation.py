@@ -391,7 +391,13 @@ def checked(checker: Callable[..., None]) -> Callable[[F], F]:
     The decorated function takes one more keyword, ``validate`` (default ``True``);
     ``validate=False`` skips the check (and those of the nested calls), for hot loops whose
     inputs were checked once (e.g. the chapter-5 learners of ``objectives/exact_metric.py``).
-    The overhead of the skipped path is a context-variable read and write.
+    The overhead of the skipped path is a context-variable read and write. The checker itself
+    is the entry point's ``checker`` attribute (e.g. to time the checks alone).
+
+    Examples:
+        >>> from torchrl_nsg.exact import average_reward
+        >>> average_reward.checker.__name__
+        'check_average_reward_args'
     """
 
     def wrap(fn: F) -> F:
@@ -436,6 +442,7 @@ def checked(checker: Callable[..., None]) -> Callable[[F], F]:
                 + f"\n\n{indent}``validate`` (keyword, default True): check the inputs first "
                 f"(ValueError naming the field):\n{body}\n"
             )
+        entry.checker = checker  # type: ignore[attr-defined]
         return entry  # type: ignore[return-value]
 
     return wrap

@@ -17,6 +17,7 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 
 __all__ = [
+    "GENERATORS",
     "FiniteMDP",
     "gamma_trap_three_state",
     "kakade_two_state",
@@ -314,7 +315,9 @@ def gamma_trap_three_state(
     )
 
 
-_GENERATORS = {
+#: the thesis MDPs by name: generator name -> the function that builds it (what :func:`make_mdp`
+#: dispatches on; the gymnasium env reads a task's keywords from it).
+GENERATORS = {
     "kakade_two_state": kakade_two_state,
     "three_state": three_state,
     "torus": torus,
@@ -326,6 +329,6 @@ _GENERATORS = {
 def make_mdp(name: str, **kwargs) -> FiniteMDP:
     """Build a thesis MDP by generator name (``kakade_two_state``, ``three_state``, ``torus``,
     ``random_mdp``, ``gamma_trap_three_state``)."""
-    if name not in _GENERATORS:
-        raise ValueError(f"name: unknown MDP {name!r}; choose one of {sorted(_GENERATORS)}")
-    return _GENERATORS[name](**kwargs)
+    if name not in GENERATORS:
+        raise ValueError(f"name: unknown MDP {name!r}; choose one of {sorted(GENERATORS)}")
+    return GENERATORS[name](**kwargs)

@@ -20,7 +20,7 @@ from gymnasium import spaces
 
 from torchrl_nsg._validation import check_action_index
 from torchrl_nsg.envs.finite_mdp import check_mdp_tensors
-from torchrl_nsg.envs.generators import _GENERATORS, FiniteMDP, make_mdp
+from torchrl_nsg.envs.generators import GENERATORS, FiniteMDP, make_mdp
 
 __all__ = [
     "ENV_IDS",
@@ -151,7 +151,7 @@ class FiniteMDPGymEnv(gymnasium.Env):
                 task_kwargs, set(), "FiniteMDPGymEnv", "a generator's keywords need task="
             )
         if task is not None:
-            fn = _GENERATORS.get(task) if isinstance(task, str) else None
+            fn = GENERATORS.get(task) if isinstance(task, str) else None
             accepted = None if fn is None else _keyword_names(fn)  # unknown task: make_mdp's
             if accepted is not None:
                 _refuse_unknown(

@@ -33,9 +33,12 @@ __all__ = [
     "expected_reward",
     "hessian",
     "log_stationary_derivative",
+    "min_norm_lstsq",
     "policy_chain",
     "pseudo_newton_direction",
+    "pseudo_newton_solve",
     "sigmoid_logit_hessian",
+    "sigmoid_logit_terms",
     "solve_metric",
     "weighted_least_squares",
 ]
@@ -171,13 +174,13 @@ def weighted_least_squares(
     col = X.norm(dim=-2)  # [..., n]
     col = torch.where(col > 0, col, torch.ones_like(col))
     Xs = X / col.unsqueeze(-2)
-    z, rank = _min_norm_lstsq(Xs, y, rcond)
+    z, rank = min_norm_lstsq(Xs, y, rcond)
     full = rank == n
     if m >= n and bool(full.any()):
         z = _seminormal_refinement(Xs, y, z, full)
     if bool(full.all()):
         return z / col, rank
-    w0, rank0 = _min_norm_lstsq(X, y, rcond)
+    w0, rank0 = min_norm_lstsq(X, y, rcond)
     return torch.where(full.unsqueeze(-1), z / col, w0), torch.where(full, rank, rank0)
 
 
@@ -210,15 +213,25 @@ def _seminormal_refinement(
     return torch.where(better.unsqueeze(-1), z1, z)
 
 
-def _min_norm_lstsq(
+def min_norm_lstsq(
     X: torch.Tensor, y: torch.Tensor, rcond: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Minimum-norm ``argmin ‖X w - y‖`` with relative rank cutoff ``rcond`` -> ``(w, rank)``.
 
+    ``X [..., m, n]``, ``y [..., m]`` -> ``w [..., n]``, ``rank [...]``. The least-squares solve
+    of :func:`weighted_least_squares` (the Theorem 3 / Kakade regressions), without input checks.
     Same inputs give the same bits: on CPU a Householder QR (:func:`_qr_lstsq`; LAPACK's
     ``gelsy``, the column-pivoted QR used before, differs by ~1e-12 between identical calls under
     MKL), elsewhere, when ``X`` is wide or when a derivative is needed an SVD
-    (:func:`_svd_lstsq`)."""
+    (:func:`_svd_lstsq`).
+
+    Examples:
+        >>> import torch
+        >>> X = torch.tensor([[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> w, rank = min_norm_lstsq(X, torch.tensor([2.0, 2.0, 0.0], dtype=torch.float64), 1e-12)
+        >>> w.round(decimals=12).tolist(), int(rank)  # rank 1: the minimum-norm solution
+        ([1.0, 1.0], 1)
+    """
     m, n = X.shape[-2], X.shape[-1]
     needs_grad = torch.is_grad_enabled() and (X.requires_grad or y.requires_grad)
     if X.device.type == "cpu" and m >= n >= 1 and not needs_grad:
@@ -562,16 +575,26 @@ def pseudo_newton_direction(
     from torchrl_nsg._validation import check_positive
 
     check_positive("rel_floor", rel_floor)
-    w, evecs, mag = _pseudo_newton_solve(H, grad, rel_floor)
+    w, evecs, mag = pseudo_newton_solve(H, grad, rel_floor)
     G = torch.einsum("...ij,...j,...kj->...ik", evecs, mag, evecs)
     return w, G
 
 
-def _pseudo_newton_solve(
+def pseudo_newton_solve(
     H: torch.Tensor, grad: torch.Tensor, rel_floor: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The arithmetic of :func:`pseudo_newton_direction` without forming ``-H̃`` (the learners
-    need only w): ``(w[..., n], V[..., n, n], max(|Λ|, floor)[..., n])``. Internal, no checks."""
+    need only w; no input checks): ``H [..., n, n]``, ``grad [..., n]`` ->
+    ``(w[..., n], V[..., n, n], max(|Λ|, floor)[..., n])`` with −H = VΛVᵀ, the floor
+    ``rel_floor·max|Λ|`` and w = V diag(1/max(|Λ|, floor)) Vᵀ ∇R.
+
+    Examples:
+        >>> import torch
+        >>> H = torch.tensor([[-2.0, 0.0], [0.0, 4.0]], dtype=torch.float64)
+        >>> w, V, mag = pseudo_newton_solve(H, torch.tensor([2.0, 4.0], dtype=torch.float64), 1e-3)
+        >>> w.tolist(), mag.tolist()  # |eigenvalues| of -H: an ascent direction
+        ([1.0, 1.0], [4.0, 2.0])
+    """
     evals, evecs = torch.linalg.eigh(-0.5 * (H + H.transpose(-1, -2)))
     mag = evals.abs()
     mag = torch.maximum(mag, rel_floor * mag.amax(-1, keepdim=True).clamp_min(1e-300))
@@ -579,7 +602,7 @@ def _pseudo_newton_solve(
     return w, evecs, mag
 
 
-def _sigmoid_logit_terms(
+def sigmoid_logit_terms(
     P: torch.Tensor,
     rbar: torch.Tensor,
     pi: torch.Tensor,
@@ -591,8 +614,9 @@ def _sigmoid_logit_terms(
     rcond: float = DEFAULT_RCOND,
     action_difference: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Internal (no checks, not differentiable): the exact quantities of a two-action policy in
-    its logit coordinates ``u_s = ln π(a₀|s)/π(a₁|s)``, for the exact-metric learners.
+    """The exact quantities of a two-action policy in its logit coordinates
+    ``u_s = ln π(a₀|s)/π(a₁|s)``, for the exact-metric learners (no input checks, not
+    differentiable: the learners check their tables once).
 
     Same quantities as :func:`analyze` with the logit-coordinate scores
     ``ψ_u(s, a) = (1{a=a₀} - π(a₀|s)) e_s`` and as :func:`sigmoid_logit_hessian`, from the closed
@@ -631,6 +655,15 @@ def _sigmoid_logit_terms(
             entries are 0. ``None``: all free.
         action_difference: ``D = P[..., 0, :] - P[..., 1, :]`` ``[..., S, S]`` when the caller
             keeps it (it depends only on the MDP).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import kakade_two_state
+        >>> m = kakade_two_state()
+        >>> pi = torch.stack([torch.sigmoid(m.theta0), torch.sigmoid(-m.theta0)], -1)
+        >>> out = sigmoid_logit_terms(m.P, expected_reward(m.P, m.R), pi, natural=("nsg",))
+        >>> out["stationary"].round(decimals=2).tolist(), out["nsg"].shape
+        ([0.82, 0.18], torch.Size([2]))
     """
     from torchrl_nsg.exact.markov import _factorize, _fundamental_factored
 
@@ -679,7 +712,7 @@ def _nsg_logit(
     d: torch.Tensor, dc: torch.Tensor, L: torch.Tensor, delta: torch.Tensor, rcond: float
 ) -> torch.Tensor:
     """``argmin_w Σ_s d(s)(L_s·w)² + Σ_s d(s)c_s(w_s - Δ_s)²`` (minimum norm) -> ``[..., S]``;
-    see :func:`_sigmoid_logit_terms`. ``d, dc, delta [..., S]``, ``L [..., S, S]``. A coordinate
+    see :func:`sigmoid_logit_terms`. ``d, dc, delta [..., S]``, ``L [..., S, S]``. A coordinate
     with d(s)c_s = 0 and a zero LSD column (a clipped logit) gets the row ``e_s`` with target 0 in
     place of its empty column, i.e. w_s = 0, without changing the other coordinates.
 

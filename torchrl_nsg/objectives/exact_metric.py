@@ -33,9 +33,9 @@ from torchrl_nsg.exact import (
     stationary_distribution,
 )
 from torchrl_nsg.exact.analysis import (
-    _pseudo_newton_solve,
-    _sigmoid_logit_terms,
+    pseudo_newton_solve,
     sigmoid_logit_hessian,
+    sigmoid_logit_terms,
 )
 from torchrl_nsg.exact.markov import reachability
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
@@ -320,10 +320,10 @@ class ExactMetricLoss(LossConventions, LossModule):
             # under the reparameterization: w_θ = Φ⁻¹ w_u, and ∇_θR = Φᵀ ∇_uR. In u coordinates
             # F̄_a is diagonal and the ill-conditioning of saturated states is a column scaling;
             # the closed forms of the sigmoid policy's score in these coordinates
-            # (torchrl_nsg.exact.analysis._sigmoid_logit_terms) give every quantity with one
+            # (torchrl_nsg.exact.analysis.sigmoid_logit_terms) give every quantity with one
             # elimination of the chain.
             S = self.features.shape[-2]
-            out = _sigmoid_logit_terms(
+            out = sigmoid_logit_terms(
                 self.P,
                 self.reward_mean,
                 pi,
@@ -340,7 +340,7 @@ class ExactMetricLoss(LossConventions, LossModule):
             if self.metric == "newton":
                 feats = self.features
                 H = feats.transpose(-1, -2) @ out["hessian"] @ feats
-                w = _pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
+                w = pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
                 return out, grad, w
             w_u = out[key]
             batch = torch.broadcast_shapes(w_u.shape[:-1], self.features_lu.shape[:-2])
@@ -371,7 +371,7 @@ class ExactMetricLoss(LossConventions, LossModule):
                 theta,
                 validate=False,
             )
-        return _pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
+        return pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         out, grad, w = self._analyze()
