@@ -36,7 +36,7 @@ class PerStepNAC(NACLoss):
         psi = self.actor_network.score(obs_raw, td.get(keys.action)).to(dtype)
         done = step_flag(td, keys.done, td.batch_size) if self.update_at_done else None
         term = step_flag(td, keys.terminated, td.batch_size)
-        self._ensure_trace(psi.shape[:-2])
+        self._ensure_trace("z", psi.shape[:-2], self.n_score + self.n_value, self._buffers["A"])
         gl = self.gamma * self.lam
         total = torch.zeros_like(self.x)
         count = torch.zeros(pop, dtype=torch.long)

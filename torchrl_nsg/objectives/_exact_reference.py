@@ -14,11 +14,12 @@ import math
 
 import torch
 
-from torchrl_nsg._validation import _check_finite, check_features, check_transition_tensor
+from torchrl_nsg._validation import check_features, check_finite_tensor, check_transition_tensor
 from torchrl_nsg.exact import analyze
 from torchrl_nsg.modules.finite_policies import FinitePolicy
+from torchrl_nsg.modules.score_policy import ScorePolicy
 
-__all__ = ["ExactReference", "angle_degrees"]
+__all__ = ["ExactReference", "ExactReferenceHooks", "angle_degrees", "exact_reference_policy"]
 
 
 def angle_degrees(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -34,6 +35,23 @@ def angle_degrees(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.where(ok, ang, torch.full_like(ang, math.nan))
 
 
+def exact_reference_policy(policy: ScorePolicy) -> FinitePolicy:
+    """``policy`` when it can tabulate π and ψ (a :class:`FinitePolicy`), as an exact reference
+    (P, R, features) needs; otherwise a ValueError naming ``P``.
+
+    Examples:
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> exact_reference_policy(SigmoidPolicy(2)).n_actions
+        2
+    """
+    if not isinstance(policy, FinitePolicy):
+        raise ValueError(
+            "P: an exact reference (P, R, features) needs a FinitePolicy, whose π and ψ tables "
+            f"the exact layer evaluates; the actor is a {type(policy).__name__}"
+        )
+    return policy
+
+
 class ExactReference:
     """A finite MDP ``(P, R, features)`` to evaluate the exact ∇R of ``policy`` on demand."""
 
@@ -44,20 +62,17 @@ class ExactReference:
         if not torch.is_tensor(R) or R.shape[-3:] != P.shape[-3:]:
             shape = tuple(R.shape) if torch.is_tensor(R) else type(R).__name__
             raise ValueError(f"R: expected trailing shape {tuple(P.shape[-3:])}, got {shape}")
-        _check_finite("R", R)
+        check_finite_tensor("R", R)
         S, A = P.shape[-3], P.shape[-2]
         if A != policy.n_actions:
             raise ValueError(f"P: {A} actions, the policy has {policy.n_actions}")
         if len(policy.feature_shape) == 1:
             check_features("features", features, S, policy.feature_shape[0])
         else:
-            _check_finite("features", features)
-            nf = len(policy.feature_shape)
+            nf, want = len(policy.feature_shape), f"[..., {S}, *{tuple(policy.feature_shape)}]"
+            check_finite_tensor("features", features, what=want)
             if features.ndim < 1 + nf or features.shape[-1 - nf :] != (S, *policy.feature_shape):
-                raise ValueError(
-                    f"features: expected a table [..., {S}, *{tuple(policy.feature_shape)}], "
-                    f"got {tuple(features.shape)}"
-                )
+                raise ValueError(f"features: expected a table {want}, got {tuple(features.shape)}")
         dtype = policy.theta.dtype
         self.P, self.R, self.features = P.to(dtype), R.to(dtype), features.to(dtype)
         self.policy = policy
@@ -76,3 +91,50 @@ class ExactReference:
         reports too)."""
         grad = self.gradient()
         return {"exact_gradient": grad, "angle_to_exact": angle_degrees(estimate, grad)}
+
+
+class ExactReferenceHooks:
+    """``set_exact_reference`` / ``clear_exact_reference`` of a loss that reports exact
+    quantities (a mixin placed before the loss's base; GPOMDP, Konda's actor-critic, LSLSD-PG,
+    NSG). The reference is a :attr:`_reference_class` built on the loss's ``actor_network``
+    (a :class:`FinitePolicy` only); the loss's ``_outputs`` add its keys while one is attached
+    (:meth:`_reference_outputs` for ``exact_gradient``/``angle_to_exact``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import GPOMDPLoss
+        >>> mdp = kakade_two_state()
+        >>> loss = GPOMDPLoss(SigmoidPolicy(2, theta0=mdp.theta0), gamma=0.9)
+        >>> "angle_to_exact" in loss.set_exact_reference(mdp.P, mdp.R, mdp.features).out_keys
+        True
+        >>> loss.clear_exact_reference()
+        >>> "angle_to_exact" in loss.out_keys
+        False
+    """
+
+    #: the class of the attached reference (NSG's also gives the exact G_ι⁺∇R).
+    _reference_class: type[ExactReference] = ExactReference
+    _reference: ExactReference | None = None
+
+    def set_exact_reference(self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor):
+        """Attach a finite MDP (``P, R [..., S, A, S]``, ``features [..., S, n]``; ``...`` empty
+        or broadcasting against the population): ``forward`` then reports the exact quantities
+        at the current θ named in the loss's *Output keys* (``exact_gradient`` ∇R, eq 2.8, from
+        :func:`torchrl_nsg.exact.analyze`, ``[*pop, d]``, and ``angle_to_exact``, the angle in
+        degrees between the estimate and it, ``[*pop]``, for the policy-gradient losses).
+        Returns ``self``. A :class:`~torchrl_nsg.modules.FinitePolicy` only (ValueError naming
+        ``P`` otherwise)."""
+        policy = exact_reference_policy(self.actor_network)
+        self._reference = self._reference_class(policy, P, R, features)
+        return self
+
+    def clear_exact_reference(self) -> None:
+        """Detach the exact reference (no more exact keys in the output)."""
+        self._reference = None
+
+    def _reference_outputs(self, estimate: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``exact_gradient`` and ``angle_to_exact`` for ``estimate [*pop, d]`` while a
+        reference is attached (``{}`` otherwise)."""
+        return {} if self._reference is None else self._reference.report(estimate)

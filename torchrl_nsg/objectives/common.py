@@ -462,6 +462,21 @@ class StreamingLoss(LossConventions, LossModule):
         m, n = self.fisher_sum, self.fisher_weight / self.fisher_c2
         return (torch.linalg.vecdot(w, w) * m / n).sqrt()
 
+    def _ensure_trace(self, name: str, chains: torch.Size, width: int, like: torch.Tensor) -> None:
+        """Give the trace buffer ``name`` the shape ``[*chains, width]`` (zeros with ``like``'s
+        dtype and device) when it has another one; refused naming the observation key once the
+        loss has taken a step (``steps`` > 0): the chain shape is fixed by the first slice."""
+        trace = getattr(self, name)
+        want = (*chains, width)
+        if trace.shape == want:
+            return
+        if int(self.steps) != 0:
+            raise ValueError(
+                f"{self.tensor_keys.observation}: the chain shape changed from "
+                f"{tuple(trace.shape[:-1])} to {tuple(chains)} after {int(self.steps)} steps"
+            )
+        setattr(self, name, torch.zeros(want, dtype=like.dtype, device=like.device))
+
     # ----- to implement ------------------------------------------------------------------------
     def prepare(self, chains: torch.Size) -> None:
         """Shape the per-chain state for chains ``[*pop, *rest]``."""

@@ -54,7 +54,7 @@ from torchrl_nsg.modules.value_critic import (
     mean_over_chains,
     resolve_value_critic,
 )
-from torchrl_nsg.objectives._exact_reference import ExactReference
+from torchrl_nsg.objectives._exact_reference import ExactReferenceHooks
 from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 
 __all__ = ["BASELINES", "GPOMDPLoss"]
@@ -62,7 +62,7 @@ __all__ = ["BASELINES", "GPOMDPLoss"]
 BASELINES = (None, "value")
 
 
-class GPOMDPLoss(StreamingLoss):
+class GPOMDPLoss(ExactReferenceHooks, StreamingLoss):
     """GPOMDP's online estimate Δ of ∇^γR (eq 2.10) as a TorchRL loss.
 
     ``forward(td)`` consumes the slice in time order (unless ``update=False``) and returns
@@ -166,7 +166,6 @@ class GPOMDPLoss(StreamingLoss):
         self.value_critic = value_critic
         self.baseline = baseline
         self.update_default = bool(update)
-        self._reference: ExactReference | None = None
         d, dtype = actor_network.n_params, actor_network.theta.dtype
         #: Δ ``[*pop, d]``.
         self.register_buffer("estimate", torch.zeros((*pop, d), dtype=dtype))
@@ -181,43 +180,17 @@ class GPOMDPLoss(StreamingLoss):
         adopt_saved_shapes(self, state_dict, prefix, ("z",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def set_exact_reference(
-        self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor
-    ) -> GPOMDPLoss:
-        """Attach a finite MDP (``P, R [..., S, A, S]``, ``features [..., S, n]``; ``...``
-        broadcasting against the population): ``forward`` then reports ``exact_gradient`` ∇R
-        (eq 2.8, :func:`torchrl_nsg.exact.analyze` at the current θ) ``[*pop, d]`` and
-        ``angle_to_exact``, the angle (degrees) between the estimate and it ``[*pop]``. Returns
-        ``self``."""
-        self._reference = ExactReference(self.actor_network, P, R, features)
-        return self
-
-    def clear_exact_reference(self) -> None:
-        """Detach the exact reference (no more ``exact_gradient``/``angle_to_exact``)."""
-        self._reference = None
-
     # ----- the recursion (one transition; both faces call it) ---------------------------------
-    def _ensure_trace(self, batch: torch.Size) -> None:
-        pop = self.actor_network.population_shape
-        if batch[: len(pop)] != pop:
-            raise ValueError(
-                f"{self.tensor_keys.observation}: batch shape {tuple(batch)} must start with the "
-                f"population shape {tuple(pop)}"
-            )
-        want = (*batch, self.estimate.shape[-1])
-        if self.z.shape == want:
-            return
-        if int(self.steps) != 0:
-            raise ValueError(
-                f"{self.tensor_keys.observation}: the chain shape changed from "
-                f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
-            )
-        self.z = torch.zeros(want, dtype=self.estimate.dtype, device=self.estimate.device)
-
     def prepare(self, chains: torch.Size) -> None:
         """Shape the trace for chains ``[*pop, *rest]`` (checked against the population) and
         cache the critic and the no-op flags γ = 1, ρ = 1 (once, not per step)."""
-        self._ensure_trace(chains)
+        pop = self.actor_network.population_shape
+        if chains[: len(pop)] != pop:
+            raise ValueError(
+                f"{self.tensor_keys.observation}: batch shape {tuple(chains)} must start with "
+                f"the population shape {tuple(pop)}"
+            )
+        self._ensure_trace("z", chains, self.estimate.shape[-1], self.estimate)
         # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
         d = self.__dict__
         d["_critic"] = self.value_critic
@@ -264,6 +237,5 @@ class GPOMDPLoss(StreamingLoss):
     def _outputs(self, step_outputs: list, updated: bool) -> dict:
         est = self.estimate.detach().clone()
         out = {"gradient_estimate": est, "gradient_norm": est.norm(dim=-1)}
-        if self._reference is not None:
-            out.update(self._reference.report(est))
+        out.update(self._reference_outputs(est))
         return out

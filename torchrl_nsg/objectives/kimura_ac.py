@@ -202,22 +202,11 @@ class KimuraACLoss(StreamingLoss):
         self.direction_sum.zero_()
         self.direction_count.zero_()
 
-    def _ensure_trace(self, batch: torch.Size) -> None:
-        want = (*batch, self.z.shape[-1])
-        if self.z.shape == want:
-            return
-        if int(self.steps) != 0:
-            raise ValueError(
-                f"{self.tensor_keys.observation}: the chain shape changed from "
-                f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
-            )
-        self.z = torch.zeros(want, dtype=self.z.dtype, device=self.z.device)
-
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:
         """Shape the policy trace for chains ``[*pop, *rest]`` and precompute the per-learner
         view of γλ for that shape (once, not per step)."""
-        self._ensure_trace(chains)
+        self._ensure_trace("z", chains, self.z.shape[-1], self.z)
         # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
         self.__dict__["_critic"] = self.value_critic
         self.__dict__["_slice_steps"] = 0

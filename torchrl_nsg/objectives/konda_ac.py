@@ -53,14 +53,14 @@ from torchrl_nsg.modules.value_critic import (
     mean_over_chains,
     resolve_value_critic,
 )
-from torchrl_nsg.objectives._exact_reference import ExactReference
+from torchrl_nsg.objectives._exact_reference import ExactReferenceHooks
 from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 from torchrl_nsg.objectives.ntd import NTDLoss
 
 __all__ = ["KondaActorCriticLoss"]
 
 
-class KondaActorCriticLoss(StreamingLoss):
+class KondaActorCriticLoss(ExactReferenceHooks, StreamingLoss):
     """Konda's actor-critic gradient estimate ĝ = F̂ŵ (see the module docstring) as a loss.
 
     ``forward(td)`` consumes the slice (updating V̂, the compatible fit and F̂, unless
@@ -163,7 +163,6 @@ class KondaActorCriticLoss(StreamingLoss):
         self.actor_network = actor_network
         self.gamma, self.lam_w, self.beta, self.ridge = gamma, lam_w, beta, ridge
         self.update_default = bool(update)
-        self._reference: ExactReference | None = None
         d, dtype = actor_network.n_params, actor_network.theta.dtype
         #: F̂ numerator Σρᵏ ψψᵀ ``[*pop, d, d]`` and n = Σρᵏ.
         self.register_buffer("F", torch.zeros((*pop, d, d), dtype=dtype))
@@ -178,21 +177,6 @@ class KondaActorCriticLoss(StreamingLoss):
         """Forward renamed keys to the compatible fit."""
         if "compatible" in self._modules:
             self.compatible.set_keys(**kwargs)
-
-    def set_exact_reference(
-        self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor
-    ) -> KondaActorCriticLoss:
-        """Attach a finite MDP (``P, R [..., S, A, S]``, ``features [..., S, n]``; ``...``
-        broadcasting against the population): ``forward`` then reports ``exact_gradient`` ∇R
-        (eq 2.8, :func:`torchrl_nsg.exact.analyze` at the current θ) ``[*pop, d]`` and
-        ``angle_to_exact``, the angle (degrees) between the estimate and it ``[*pop]``. Returns
-        ``self``."""
-        self._reference = ExactReference(self.actor_network, P, R, features)
-        return self
-
-    def clear_exact_reference(self) -> None:
-        """Detach the exact reference (no more ``exact_gradient``/``angle_to_exact``)."""
-        self._reference = None
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:
@@ -255,6 +239,5 @@ class KondaActorCriticLoss(StreamingLoss):
             "compatible_weights": w,
             "td_error": self.compatible._outputs(step_outputs, updated)["td_error"],
         }
-        if self._reference is not None:
-            out.update(self._reference.report(est))
+        out.update(self._reference_outputs(est))
         return out

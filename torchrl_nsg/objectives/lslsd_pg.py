@@ -78,105 +78,24 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
-from tensordict.utils import NestedKey
 
 from torchrl_nsg._validation import check_in_range, check_positive
-from torchrl_nsg.modules.actor_adapter import as_score_policy
-from torchrl_nsg.modules.finite_policies import FinitePolicy
-from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
+from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import LinearValueCritic, mean_over_chains
-from torchrl_nsg.objectives._exact_reference import ExactReference
-from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
+from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING
+from torchrl_nsg.objectives.lsd_loss import LSDStreamingLoss
 
 __all__ = ["BASELINES", "LSLSDPGLoss", "estimate_epsilon"]
 
 BASELINES = ("none", "b", "b_star")
 
 
-def _get(td: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
-    x = td.get(key, None)
-    if x is None:
-        raise ValueError(f"{name}: key {key!r} not found in the tensordict")
-    return x
-
-
-def read_lsd_slice(
-    td: TensorDictBase,
-    keys,
-    names: Sequence[str],
-    policy: ScorePolicy,
-    critic: LSDCritic,
-    dtype: torch.dtype,
-) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """The entries ``names`` of a slice ``[*pop, *rest, T]`` (checked against the critic's
-    population ``(*pop, *rest)``, each refused by name when missing), the reward as ``[*pop,
-    *rest, T]`` in ``dtype``, and ψ ``[*pop, *rest, T, d]`` from one ``policy.score`` call
-    (also written into ``td`` under the critic's ``score_key``). The LSD losses' slice reader
-    (``forward``'s face; the runner gives plain tensors)."""
-    cpop = critic.population_shape
-    bs = td.batch_size
-    if len(bs) != len(cpop) + 1 or bs[:-1] != cpop:
-        want = [*map(str, cpop), "T"]
-        raise ValueError(
-            f"tensordict: batch size must be [*population, *chains, T] = [{', '.join(want)}],"
-            f" got {list(bs)}"
-        )
-    got = {name: _get(td, getattr(keys, name), name) for name in names}
-    rew = got["reward"].to(dtype)
-    if rew.shape == (*bs, 1):
-        rew = rew.squeeze(-1)
-    if rew.shape != bs:
-        raise ValueError(
-            f"reward: expected shape {tuple(bs)} or {(*bs, 1)}, got {tuple(rew.shape)}"
-        )
-    got["reward"] = rew
-    psi = policy.score(got["observation"], got["action"]).to(dtype)
-    td.set(critic.score_key, psi)
-    return got, psi
-
-
-def _forget_fault_summary(module: torch.nn.Module, incompatible_keys: object) -> None:
-    """After a load, the Python-side fault summary is re-read from the ``faulted`` buffer."""
-    module.__dict__.pop("_any_fault", None)
-
-
-def exact_reference_policy(policy: ScorePolicy) -> FinitePolicy:
-    """``policy`` when it can tabulate π and ψ (a :class:`FinitePolicy`), as an exact reference
-    (P, R, features) needs; otherwise a ValueError naming ``P``. The LSD losses' check."""
-    if not isinstance(policy, FinitePolicy):
-        raise ValueError(
-            "P: an exact reference (P, R, features) needs a FinitePolicy, whose π and ψ tables "
-            f"the exact layer evaluates; the actor is a {type(policy).__name__}"
-        )
-    return policy
-
-
-def flag_faults(
-    faulted: torch.Tensor, npop: int, nrest: int, *tensors: torch.Tensor
-) -> torch.Tensor | None:
-    """The chains ``[*pop, *rest]`` with a non-finite entry in one of ``tensors`` (each
-    ``[*pop, *rest]`` or ``[*pop, *rest, k]``), their learners marked in ``faulted [*pop]`` (in
-    place); ``None`` when every entry is finite. The LSD losses' fault containment."""
-    bad = None
-    for t in tensors:
-        ok = torch.isfinite(t)
-        if ok.ndim > npop + nrest:
-            ok = ok.all(-1)
-        bad = ~ok if bad is None else bad | ~ok
-    if not bool(bad.any()):
-        return None
-    per_learner = bad.flatten(npop).any(-1) if nrest else bad
-    faulted.logical_or_(per_learner.reshape(faulted.shape))
-    return bad
-
-
-class LSLSDPGLoss(StreamingLoss):
+class LSLSDPGLoss(LSDStreamingLoss):
     """LSLSD(λ)-PG (ch. 4.3, eq 4.15/4.20, Algorithms 2/3) as a TorchRL loss.
 
     ``forward(td)`` computes ψ_t from the policy (written into ``td`` under the critic's
@@ -274,24 +193,7 @@ class LSLSDPGLoss(StreamingLoss):
         torch.Size([8, 3])
     """
 
-    @dataclass
-    class _AcceptedKeys:
-        """Tensordict keys read by ``forward``.
-
-        Attributes:
-            observation: φ(s_t), ``[*pop, *rest, T, e]``.
-            action: a_t, ``[*pop, *rest, T]``.
-            reward: r_{t+1}, ``[*pop, *rest, T, 1]`` or ``[*pop, *rest, T]``.
-            next_observation: φ(s_{t+1}).
-        """
-
-        observation: NestedKey = "observation"
-        action: NestedKey = "action"
-        reward: NestedKey = ("next", "reward")
-        next_observation: NestedKey = ("next", "observation")
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
+    _stat_buffer = "K"
 
     def __init__(
         self,
@@ -313,10 +215,8 @@ class LSLSDPGLoss(StreamingLoss):
         lsd_feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
         super().__init__()
-        actor_network = as_score_policy(actor_network)
         has_reference = P is not None or R is not None or features is not None
-        if has_reference:
-            exact_reference_policy(actor_network)
+        actor_network = self._score_policy(actor_network, has_reference)
         if baseline not in BASELINES:
             raise ValueError(f"baseline: must be one of {list(BASELINES)}, got {baseline!r}")
         if beta is not None:
@@ -324,26 +224,23 @@ class LSLSDPGLoss(StreamingLoss):
         self.ridge = check_positive("ridge", ridge, allow_zero=True)
         pop = actor_network.population_shape
         d = actor_network.n_params
-        lsd_critic = resolve_lsd_critic(
+        kw = self._build_lsd(
             actor_network,
             lsd_critic,
             chain_shape,
+            update,
             lam=lam,
             beta=1.0 if beta is None else beta,
             sign=sign,
             feature_map=lsd_feature_map,
         )
+        lsd_critic = self.lsd_critic
         if beta is not None and beta != lsd_critic.beta:  # a given critic with another β
             raise ValueError(f"beta: {beta} differs from the critic's {lsd_critic.beta}")
-        self.actor_network = actor_network
-        self.lsd_critic = lsd_critic
         self.baseline = baseline
         self.beta = lsd_critic.beta
-        self.update_default = bool(update)
         cpop = lsd_critic.population_shape  # (*pop, *rest)
-        self.chain_shape = cpop[len(pop) :]
         e = lsd_critic.n_features
-        kw = {"dtype": lsd_critic.omega.dtype, "device": lsd_critic.omega.device}
         cols = e + 2 if baseline != "none" else 1
         self.register_buffer("n", torch.zeros(cpop, **kw))
         #: fused statistics Σ [ψ; φ][x; r]ᵀ (module docstring): a, f, C, H are views of it.
@@ -353,15 +250,7 @@ class LSLSDPGLoss(StreamingLoss):
         self.register_buffer("upsilon", torch.zeros(*pop, e + 1, **kw))
         #: the current estimate ∇̂R (after :meth:`end_slice`).
         self.register_buffer("gradient", torch.zeros(*pop, d, **kw))
-        self.register_buffer("faulted", torch.zeros(pop, dtype=torch.bool, device=kw["device"]))
-        self.register_buffer("steps", torch.zeros((), dtype=torch.long, device=kw["device"]))
-        self._reference: ExactReference | None = None
-        if has_reference:
-            if P is None or R is None or features is None:
-                raise ValueError("P: P, R and features must be given together (or none)")
-            self.set_exact_reference(P, R, features)
-        self.register_load_state_dict_post_hook(_forget_fault_summary)
-        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
+        self._finish_lsd(P, R, features, max_fisher_norm, fisher_forgetting)
 
     # ----- views of the fused statistics --------------------------------------------------------
     @property
@@ -402,61 +291,28 @@ class LSLSDPGLoss(StreamingLoss):
         return self.XY[..., -1]
 
     # ------------------------------------------------------------------------------------------
-    def set_exact_reference(
-        self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor
-    ) -> LSLSDPGLoss:
-        """Attach a finite MDP (``P, R [*M, S, A, S]``, ``features [*M, S, n]``, ``*M`` empty or
-        the population shape) so that ``forward`` reports the exact ∇R (eq 2.8, from
-        :func:`torchrl_nsg.exact.analyze` with the current θ) and the angle to it (see
-        :class:`~torchrl_nsg.objectives._exact_reference.ExactReference`). Returns ``self``.
-        A :class:`~torchrl_nsg.modules.FinitePolicy` only (ValueError naming ``P`` otherwise)."""
-        self._reference = ExactReference(exact_reference_policy(self.actor_network), P, R, features)
-        return self
-
-    def clear_exact_reference(self) -> None:
-        """Detach the exact reference (no more ``exact_gradient``/``angle_to_exact``)."""
-        self._reference = None
-
     def exact_gradient(self) -> torch.Tensor | None:
         """∇R ``[*pop, d]`` of the attached reference with the current θ (``None`` if none)."""
         return None if self._reference is None else self._reference.gradient()
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:
-        """Check the chains ``[*pop, *rest]`` against the critic's population and cache what
-        the per-step path reads (once, not per step)."""
-        cpop = self.lsd_critic.population_shape
-        if tuple(chains) != tuple(cpop):
-            raise ValueError(
-                f"{self.tensor_keys.observation}: chain shape {tuple(chains)} differs from the "
-                f"critic's population (*population, *chains) = {tuple(cpop)}"
-            )
-        d = self.__dict__
-        # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
-        d["_critic"] = self.lsd_critic
-        d["_npop"] = len(self.actor_network.population_shape)
-        d["_nrest"] = len(cpop) - d["_npop"]
-        d["_beta_mul"] = None if self.beta == 1.0 else self.beta
-        d["_dt"] = self.K.dtype
-        d["_featurize"] = self.lsd_critic.featurize_pair
-        d["_ones"] = torch.ones((*cpop, 1), dtype=self.K.dtype, device=self.K.device)
+        """The shared checks and caches (:meth:`LSDStreamingLoss.prepare`) and the baseline
+        solve's ridge ϱI."""
+        super().prepare(chains)
         k = self.XY.shape[-2]
-        d["_ridge_eye"] = self.ridge * torch.eye(k, dtype=self.K.dtype, device=self.K.device)
-        d["_any_fault"] = bool(self.faulted.any())
-
-    def step(self, transition: Transition) -> None:
-        """Eq 4.20's statistics (Algorithm 3's order) for one transition of every chain: the
-        critic's step with (φ(s_t), φ(s_{t+1}), ψ_t), then, for b*, w_t = ‖ψ_t + Ω_tᵀφ(s_t)‖²
-        with Ω_t after that step, and S := βS + inc_t for K (and XY). Call :meth:`prepare`
-        first (``forward`` and the runner do)."""
-        phi, phin = self._featurize(transition.observation, transition.next_observation)
-        self._advance(phi, phin, transition.score, transition.reward)
+        self.__dict__["_ridge_eye"] = self.ridge * torch.eye(
+            k, dtype=self.K.dtype, device=self.K.device
+        )
 
     def _advance(
         self, phi: torch.Tensor, phin: torch.Tensor, psi: torch.Tensor, r: torch.Tensor
     ) -> None:
-        """The step body: ``phi``, ``phin`` = φ(s_t), φ(s_{t+1}) ``[*cpop, e]`` (mapped, in the
-        statistics' dtype), ``psi [*cpop, d]``, ``r [*cpop]``."""
+        """Eq 4.20's statistics (Algorithm 3's order) for one transition of every chain (the
+        step body of both faces): the critic's step with (φ(s_t), φ(s_{t+1}), ψ_t), then, for
+        b*, w_t = ‖ψ_t + Ω_tᵀφ(s_t)‖² with Ω_t after that step, and S := βS + inc_t for K (and
+        XY). ``phi``, ``phin`` = φ(s_t), φ(s_{t+1}) ``[*cpop, e]`` (mapped, in the statistics'
+        dtype), ``psi [*cpop, d]``, ``r [*cpop]``."""
         dt = self._dt
         psi, r = psi.to(dt), r.to(dt)
         b = self._buffers
@@ -496,22 +352,6 @@ class LSLSDPGLoss(StreamingLoss):
                 XY.mul_(self._beta_mul)
             XY.add_(incx)
         b["steps"].add_(1)
-
-    def _contain(
-        self, phi: torch.Tensor, phin: torch.Tensor, psi: torch.Tensor, r: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Flag the learners with a non-finite entry in this transition and return the
-        critic's inputs with those chains zeroed (module docstring, *Faults*)."""
-        bad = flag_faults(self.faulted, self._npop, self._nrest, phi, phin, psi, r)
-        if bad is None:  # the sum overflowed: every entry is finite
-            return phi, phin, psi
-        self.__dict__["_any_fault"] = True
-        m = bad.unsqueeze(-1)
-        return (
-            torch.where(m, 0.0, phi),
-            torch.where(m, 0.0, phin),
-            torch.where(m, 0.0, psi),
-        )
 
     def end_slice(self) -> None:
         """The baseline solve υ = (X + ϱI)⁻¹y (``"b"``, ``"b_star"``) and the estimate ∇̂R with
@@ -565,46 +405,17 @@ class LSLSDPGLoss(StreamingLoss):
         else:
             per_chain = torch.where(n > 0, num / n.clamp_min(torch.finfo(n.dtype).tiny), 0.0)
             g = mean_over_chains(per_chain, npop, 1)
-        any_fault = cache.get("_any_fault")
-        if any_fault is None:
-            any_fault = cache["_any_fault"] = bool(b["faulted"].any())
-        if any_fault:
+        if self._any_faulted():
             g = torch.where(b["faulted"].unsqueeze(-1), math.nan, g)
         if out is not None and g is not out:
             out.copy_(g)
         return g
 
     # ----- the TorchRL face ----------------------------------------------------------------------
-    def consume(self, tensordict: TensorDictBase) -> list[None]:
-        """Feed the slice ``[*pop, *rest, T]`` to :meth:`step` in time order (then
-        :meth:`end_slice`); ψ is written into ``tensordict`` under the critic's ``score_key``."""
-        names = ("observation", "next_observation", "reward", "action")
-        dtype = self.K.dtype
-        got, psi = read_lsd_slice(
-            tensordict, self.tensor_keys, names, self.actor_network, self.lsd_critic, dtype
-        )
-        T = tensordict.batch_size[-1]
-        if T == 0:
-            return []
-        self.prepare(psi.shape[:-2])
-        critic = self.lsd_critic
-        with torch.no_grad():  # φ of the whole slice in one call of the feature map
-            phi = critic.featurize(got["observation"]).to(dtype)
-            phin = critic.featurize(got["next_observation"]).to(dtype)
-            rew, tdim = got["reward"], tensordict.batch_dims - 1
-            for t in range(T):
-                self._advance(
-                    phi.select(tdim, t), phin.select(tdim, t), psi[..., t, :], rew[..., t]
-                )
-            self.end_slice()
-        self._keep_scores(psi.unbind(-2))
-        return [None] * T
-
     def _outputs(self, step_outputs: list, updated: bool) -> dict:
         g = self.direction().detach().clone()
         out = {"pg_estimate": g, "pg_norm": g.norm(dim=-1), "baseline_param": self.upsilon.clone()}
-        if self._reference is not None:
-            out.update(self._reference.report(g))
+        out.update(self._reference_outputs(g))
         return out
 
     def extra_repr(self) -> str:

@@ -482,18 +482,6 @@ class NACLoss(StreamingLoss):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self.__dict__["_fresh"] = True  # a loaded state starts a new slice
 
-    def _ensure_trace(self, batch: torch.Size) -> None:
-        A = self._buffers["A"]  # (not self.A: that would fold the pending steps)
-        want = (*batch, self.n_score + self.n_value)
-        if self.z.shape == want:
-            return
-        if int(self.steps) != 0:
-            raise ValueError(
-                f"{self.tensor_keys.observation}: the chain shape changed from "
-                f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
-            )
-        self.z = torch.zeros(want, dtype=A.dtype, device=A.device)
-
     def _value_features(self, observation: torch.Tensor) -> torch.Tensor:
         """φ(s) ``[..., e]`` of the value part, in the statistics' dtype."""
         if self.feature_map is not None:
@@ -551,7 +539,8 @@ class NACLoss(StreamingLoss):
                 f"{self.tensor_keys.observation}: expected chains [*population, *rest] with "
                 f"population {tuple(pop)}, got {tuple(chains)}"
             )
-        self._ensure_trace(chains)
+        # the statistics' dtype from the buffer (not self.A: that would fold the pending steps)
+        self._ensure_trace("z", chains, self.n_score + self.n_value, self._buffers["A"])
         P, C = math.prod(pop), math.prod(chains[npop:])
         self._ensure_pending(C)
         dd = self.__dict__  # plain attributes: LossModule's __getattr__ is slow per step

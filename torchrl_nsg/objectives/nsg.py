@@ -121,24 +121,17 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.exact import analyze, differential_action_values, weighted_least_squares
-from torchrl_nsg.modules.actor_adapter import as_score_policy
-from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
+from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import mean_over_chains
 from torchrl_nsg.objectives._exact_reference import ExactReference, angle_degrees
-from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
-from torchrl_nsg.objectives.lslsd_pg import (
-    _forget_fault_summary,
-    exact_reference_policy,
-    flag_faults,
-    read_lsd_slice,
-)
+from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, Transition
+from torchrl_nsg.objectives.lsd_loss import LSDStreamingLoss
 
 __all__ = ["NSG_BASELINES", "NSG_ESTIMATORS", "NSGLoss", "exact_interpolated_npg"]
 
@@ -205,7 +198,7 @@ def _scaled_pinv_solve(A: torch.Tensor, b: torch.Tensor, rcond: float) -> torch.
     return scale * y
 
 
-class NSGLoss(StreamingLoss):
+class NSGLoss(LSDStreamingLoss):
     """Model-free NSG estimate ŵ ≈ G_ι⁻¹∇R (Theorem 3 with an LSLSD critic) as a TorchRL loss.
 
     ``forward(td)`` computes ψ_t (written into ``td`` under the critic's ``score_key``), updates
@@ -339,6 +332,10 @@ class NSGLoss(StreamingLoss):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
     _in_key_fields = ("observation", "reward", "action", "lsd_observation", "next_lsd_observation")
+    _slice_fields = _in_key_fields
+    _critic_input_fields = ("lsd_observation", "next_lsd_observation")
+    _stat_buffer = "w"
+    _reference_class = _NSGReference
 
     def __init__(
         self,
@@ -370,10 +367,8 @@ class NSGLoss(StreamingLoss):
         target_lsd: bool = True,
     ) -> None:
         super().__init__()
-        actor_network = as_score_policy(actor_network)
         has_reference = P is not None or R is not None or features is not None
-        if has_reference:
-            exact_reference_policy(actor_network)
+        actor_network = self._score_policy(actor_network, has_reference)
         if estimator not in NSG_ESTIMATORS:
             raise ValueError(f"estimator: must be one of {list(NSG_ESTIMATORS)}, got {estimator!r}")
         self.estimator = estimator
@@ -398,27 +393,33 @@ class NSGLoss(StreamingLoss):
         if not isinstance(train_critic, bool):
             raise ValueError(f"train_critic: expected a bool, got {train_critic!r}")
         self.train_critic = train_critic
+        if baseline_fit not in NSG_BASELINE_FITS:
+            raise ValueError(
+                f"baseline_fit: must be one of {list(NSG_BASELINE_FITS)}, got {baseline_fit!r}"
+            )
+        if baseline_fit == "td" and baseline != "b":
+            raise ValueError("baseline_fit: 'td' fits the pair-feature baseline (baseline='b')")
+        self.baseline_fit = baseline_fit
+        if not isinstance(target_lsd, bool):
+            raise ValueError(f"target_lsd: expected a bool, got {target_lsd!r}")
+        if not target_lsd and estimator != "least_squares":
+            raise ValueError("target_lsd: False is available with estimator='least_squares' only")
+        self.target_lsd = target_lsd
         pop = actor_network.population_shape
         d = actor_network.n_params
-        lsd_critic = resolve_lsd_critic(
+        kw = self._build_lsd(
             actor_network,
             lsd_critic,
             chain_shape,
+            update,
             lam=lam,
             beta=self.beta if lsd_beta is None else lsd_beta,
             sign=sign,
             feature_map=lsd_feature_map,
         )
-        self.actor_network = actor_network
-        self.lsd_critic = lsd_critic
-        self.update_default = bool(update)
-        cpop = lsd_critic.population_shape
-        self.chain_shape = cpop[len(pop) :]
-        e = lsd_critic.n_features
-        kw = {"dtype": lsd_critic.omega.dtype, "device": lsd_critic.omega.device}
-        self.register_buffer("steps", torch.zeros((), dtype=torch.long, device=kw["device"]))
+        cpop = self.lsd_critic.population_shape
+        e = self.lsd_critic.n_features
         self.register_buffer("w", torch.zeros((*pop, d), **kw))
-        self.register_buffer("faulted", torch.zeros(pop, dtype=torch.bool, device=kw["device"]))
         if estimator == "least_squares":
             # u = [ψ; x; 1; r] or [ψ; x; p; r] (p = [x − x'; 1]): index of the 1 and of r
             self._one = d + e if baseline == "mean" else d + 2 * e
@@ -433,41 +434,9 @@ class NSGLoss(StreamingLoss):
             self.register_buffer("r_count", torch.zeros(pop, **kw))
             self.register_buffer("phi_sq_sum", torch.zeros(pop, **kw))
             self.register_buffer("step_size", torch.full(pop, self.alpha_w, **kw))
-        self._reference: _NSGReference | None = None
-        if has_reference:
-            if P is None or R is None or features is None:
-                raise ValueError("P: P, R and features must be given together (or none)")
-            self.set_exact_reference(P, R, features)
-        self.register_load_state_dict_post_hook(_forget_fault_summary)
-        if baseline_fit not in NSG_BASELINE_FITS:
-            raise ValueError(
-                f"baseline_fit: must be one of {list(NSG_BASELINE_FITS)}, got {baseline_fit!r}"
-            )
-        if baseline_fit == "td" and baseline != "b":
-            raise ValueError("baseline_fit: 'td' fits the pair-feature baseline (baseline='b')")
-        self.baseline_fit = baseline_fit
-        if not isinstance(target_lsd, bool):
-            raise ValueError(f"target_lsd: expected a bool, got {target_lsd!r}")
-        if not target_lsd and estimator != "least_squares":
-            raise ValueError("target_lsd: False is available with estimator='least_squares' only")
-        self.target_lsd = target_lsd
-        self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
+        self._finish_lsd(P, R, features, max_fisher_norm, fisher_forgetting)
 
     # ------------------------------------------------------------------------------------------
-    def set_exact_reference(
-        self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor
-    ) -> NSGLoss:
-        """Attach a finite MDP (``P, R [*M, S, A, S]``, ``features [*M, S, n]``) so that
-        ``forward`` reports the exact G_ι⁺∇R (:func:`exact_interpolated_npg` at the current θ),
-        the angle and the relative error to it. Returns ``self``. A
-        :class:`~torchrl_nsg.modules.FinitePolicy` only (ValueError naming ``P`` otherwise)."""
-        self._reference = _NSGReference(exact_reference_policy(self.actor_network), P, R, features)
-        return self
-
-    def clear_exact_reference(self) -> None:
-        """Detach the exact reference."""
-        self._reference = None
-
     def exact_natural_gradient(self) -> torch.Tensor | None:
         """G_ι⁺∇R ``[*pop, d]`` of the attached reference at the current θ (``None`` if none)."""
         return None if self._reference is None else self._reference.natural_gradient(self.iota)
@@ -549,43 +518,28 @@ class NSGLoss(StreamingLoss):
         return self._mean(self._block(self._sl[2], self._r), 1)
 
     # ------------------------------------------------------------------------------------------
-    def _npop(self) -> int:
-        npop = self.__dict__.get("_npop_")
+    def _pop_dims(self) -> int:
+        npop = self.__dict__.get("_npop")
         return len(self.actor_network.population_shape) if npop is None else npop
 
     def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
-        return mean_over_chains(x, self._npop(), ntrail)
+        return mean_over_chains(x, self._pop_dims(), ntrail)
 
     def _per_chain(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
         """Reshape a per-learner ``x [*pop, *trail]`` to broadcast against ``[*pop, *rest, …]``."""
-        npop = self._npop()
+        npop = self._pop_dims()
         return x.reshape((*x.shape[:npop], *([1] * len(self.chain_shape)), *x.shape[npop:]))
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:
-        """Check the chains ``[*pop, *rest]`` against the critic's population and cache what
-        the per-step path reads (once, not per step)."""
-        cpop = self.lsd_critic.population_shape
-        if tuple(chains) != tuple(cpop):
-            raise ValueError(
-                f"{self.tensor_keys.observation}: chain shape {tuple(chains)} differs from the "
-                f"critic's population (*population, *chains) = {tuple(cpop)}"
-            )
-        c = self.__dict__
-        # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
-        c["_critic"] = self.lsd_critic
-        c["_npop_"] = self._npop()
-        c["_nrest"] = len(cpop) - c["_npop_"]
-        c["_beta_mul"] = None if self.beta == 1.0 else self.beta
-        c["_dt"] = self.w.dtype
-        c["_featurize"] = self.lsd_critic.featurize_pair
-        c["_ones"] = torch.ones((*cpop, 1), dtype=self.w.dtype, device=self.w.device)
+        """The shared checks and caches (:meth:`LSDStreamingLoss.prepare`) and whether the
+        critic's input keys are the observation's (what the per-step face needs)."""
+        super().prepare(chains)
         keys = self.tensor_keys
-        c["_lsd_is_obs"] = (keys.lsd_observation, keys.next_lsd_observation) == (
+        self.__dict__["_lsd_is_obs"] = (keys.lsd_observation, keys.next_lsd_observation) == (
             keys.observation,
             keys.next_observation,
         )
-        c["_any_fault"] = bool(self.faulted.any())
 
     def step(self, transition: Transition) -> None:
         """One transition of every chain (the per-step face): the observation is the critic's
@@ -596,13 +550,14 @@ class NSGLoss(StreamingLoss):
                 "lsd_observation: the per-step face feeds the observation as the critic's basis; "
                 "keys set apart from the observation need forward() on a slice"
             )
-        x, xn = self._featurize(transition.observation, transition.next_observation)
-        self._advance(transition.score, x, xn, transition.reward)
+        super().step(transition)
 
     def _advance(
-        self, psi: torch.Tensor, x: torch.Tensor, xn: torch.Tensor, r: torch.Tensor
+        self, x: torch.Tensor, xn: torch.Tensor, psi: torch.Tensor, r: torch.Tensor
     ) -> None:
-        """The step body: ``psi [*cpop, d]``, ``x``, ``xn [*cpop, e]``, ``r [*cpop]``."""
+        """The step body of both faces (module docstring, *Estimators*): the critic's step,
+        then the moment matrix M (least squares) or the inversion-free step (gradient).
+        ``x``, ``xn [*cpop, e]``, ``psi [*cpop, d]``, ``r [*cpop]``."""
         dt = self._dt
         psi, x, xn, r = psi.to(dt), x.to(dt), xn.to(dt), r.to(dt)
         b = self._buffers
@@ -618,11 +573,7 @@ class NSGLoss(StreamingLoss):
         # a sum is finite only if every term is (an overflowing sum only takes the slow path)
         cx, cxn, cpsi = x, xn, psi
         if not math.isfinite(chk.sum().item()):
-            bad = flag_faults(b["faulted"], self._npop_, self._nrest, psi, x, xn, r)
-            if bad is not None:
-                self.__dict__["_any_fault"] = True
-                m = bad.unsqueeze(-1)
-                cx, cxn, cpsi = (torch.where(m, 0.0, t) for t in (x, xn, psi))
+            cx, cxn, cpsi = self._contain(x, xn, psi, r)
         critic = self._critic
         if self.train_critic:
             critic.step(cx, cxn, cpsi)
@@ -680,10 +631,7 @@ class NSGLoss(StreamingLoss):
                 u, _ = torch.linalg.solve_ex(X + self.ridge * eye, y.unsqueeze(-1))
                 b["upsilon"].copy_(u.squeeze(-1))
             b["w"].copy_(self._solve())
-        any_fault = self.__dict__.get("_any_fault")
-        if any_fault is None:
-            any_fault = self.__dict__["_any_fault"] = bool(b["faulted"].any())
-        if any_fault:
+        if self._any_faulted():
             b["w"].masked_fill_(b["faulted"].unsqueeze(-1), math.nan)
 
     def direction(self) -> torch.Tensor:
@@ -802,29 +750,6 @@ class NSGLoss(StreamingLoss):
         return w
 
     # ----- the TorchRL face ----------------------------------------------------------------------
-    def consume(self, tensordict: TensorDictBase) -> list[None]:
-        """Feed the slice ``[*pop, *rest, T]`` to the step body in time order (then
-        :meth:`end_slice`); the critic's basis is read from the ``lsd_observation`` keys, ψ is
-        written into ``tensordict`` under the critic's ``score_key``."""
-        names = self._in_key_fields
-        dtype = self.w.dtype
-        got, psi = read_lsd_slice(
-            tensordict, self.tensor_keys, names, self.actor_network, self.lsd_critic, dtype
-        )
-        T = tensordict.batch_size[-1]
-        if T == 0:
-            return []
-        self.prepare(psi.shape[:-2])
-        critic, rew = self.lsd_critic, got["reward"]
-        with torch.no_grad():  # x of the whole slice in one call of the feature map
-            x = critic.featurize(got["lsd_observation"]).to(dtype)
-            xn = critic.featurize(got["next_lsd_observation"]).to(dtype)
-            for t in range(T):
-                self._advance(psi[..., t, :], x[..., t, :], xn[..., t, :], rew[..., t])
-            self.end_slice()
-        self._keep_scores(psi.unbind(-2))
-        return [None] * T
-
     def _outputs(self, step_outputs: list, updated: bool) -> dict:
         w = self.direction().detach().clone()
         out = {

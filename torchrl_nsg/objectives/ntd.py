@@ -242,17 +242,6 @@ class NTDLoss(StreamingLoss):
         adopt_saved_shapes(self, state_dict, prefix, ("z_w",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def _ensure_trace(self, batch: torch.Size) -> None:
-        want = (*batch, self.w.shape[-1])
-        if self.z_w.shape == want:
-            return
-        if int(self.steps) != 0:
-            raise ValueError(
-                f"{self.tensor_keys.observation}: the chain shape changed from "
-                f"{tuple(self.z_w.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
-            )
-        self.z_w = torch.zeros(want, dtype=self.w.dtype, device=self.w.device)
-
     def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
         return mean_over_chains(x, len(self.actor_network.population_shape), ntrail)
 
@@ -260,7 +249,7 @@ class NTDLoss(StreamingLoss):
     def prepare(self, chains: torch.Size) -> None:
         """Shape the score trace for chains ``[*pop, *rest]`` and precompute the per-learner
         views of γλ_w and β for that shape (once, not per step)."""
-        self._ensure_trace(chains)
+        self._ensure_trace("z_w", chains, self.w.shape[-1], self.w)
         # plain attribute: LossModule's __getattr__ costs more than a small tensor op per step
         self.__dict__["_critic"] = self.value_critic
         self.__dict__["_w_gain"] = self._modules.get("gain_monitor")
