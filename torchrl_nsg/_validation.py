@@ -19,6 +19,7 @@ from typing import TypeVar
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
 from torchrl_nsg._markov_base import is_ergodic
 
@@ -31,18 +32,24 @@ __all__ = [
     "check_distribution_tensor",
     "check_features",
     "check_finite_tensor",
+    "check_float_dtype",
     "check_in_range",
     "check_int",
     "check_nonnegative_matrix",
     "check_policy_tensor",
     "check_positive",
     "check_probabilities",
+    "check_shape",
+    "check_slice",
     "check_stochastic_matrix",
+    "check_tensordict",
     "check_transition_tensor",
     "checked",
+    "initial_tensor",
     "per_learner",
     "per_learner_view",
     "renamed",
+    "tensordict_entry",
 ]
 
 #: Tolerance on row sums of stochastic tensors (P, π, d: ``|Σ_j p_ij - 1| ≤ 1e-6``). float32
@@ -95,21 +102,118 @@ def check_path(name: str, value: object, *, allow_none: bool = False) -> None:
         raise ValueError(f"{name}: must be {what}, got {value!r}")
 
 
+def _is_integral(value: object) -> bool:
+    """Any integral number (``3``, ``3.0``, a numpy or 0-d torch integer), not a bool."""
+    try:
+        return not isinstance(value, bool) and bool(int(value) == value)
+    except (TypeError, ValueError, OverflowError, RuntimeError):
+        return False
+
+
 def check_int(name: str, value: object, low: int, *, strict: bool = True) -> int:
     """Refuse anything but an integer ``>= low`` (bools are refused); return it as int.
 
     ``strict`` (config fields) accepts only ``int`` objects; otherwise (constructor arguments)
-    any integral number, e.g. ``3.0`` or a numpy integer, is accepted."""
+    any integral number, e.g. ``3.0`` or a numpy integer, is accepted.
+
+    Examples:
+        >>> check_int("n_states", 3.0, 2, strict=False)
+        3
+        >>> check_int("n_states", 1, 2)
+        Traceback (most recent call last):
+        ...
+        ValueError: n_states: must be an integer >= 2, got 1
+    """
     if strict:
         ok = isinstance(value, int) and not isinstance(value, bool) and value >= low
     else:
-        try:
-            ok = not isinstance(value, bool) and int(value) == value and int(value) >= low
-        except (TypeError, ValueError, OverflowError):
-            ok = False
+        ok = _is_integral(value) and int(value) >= low
     if not ok:
         raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
     return int(value)
+
+
+def check_float_dtype(name: str, dtype: object) -> torch.dtype:
+    """Refuse anything but a floating-point ``torch.dtype`` (e.g. a module's ``dtype``
+    argument); return it.
+
+    Examples:
+        >>> check_float_dtype("dtype", torch.float32)
+        torch.float32
+        >>> check_float_dtype("dtype", torch.int64)
+        Traceback (most recent call last):
+        ...
+        ValueError: dtype: expected a floating point torch.dtype, got torch.int64
+    """
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ValueError(f"{name}: expected a floating point torch.dtype, got {dtype!r}")
+    return dtype
+
+
+def _as_tensor(name: str, value: object, dtype: torch.dtype, expected: str) -> torch.Tensor:
+    """``torch.as_tensor(value, dtype)``, refused naming ``name`` (``expected``: what it should
+    be) when ``value`` cannot be converted."""
+    try:
+        return torch.as_tensor(value, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{name}: expected {expected}, got {value!r}") from None
+
+
+def initial_tensor(
+    name: str, value: object, shape: Sequence[int], dtype: torch.dtype, *, match_last: bool = False
+) -> torch.Tensor:
+    """An initial parameter (``theta0``, ``v0``, …): ``value`` as a finite ``dtype`` tensor of
+    ``shape``, broadcast and copied. Refused naming ``name`` when it is not a tensor (or
+    convertible), does not broadcast, or has a NaN or infinite entry; with ``match_last`` its
+    last dim must already be ``shape[-1]`` (no broadcasting of the parameter dim).
+
+    Examples:
+        >>> initial_tensor("theta0", [1.0, -2.0], (3, 2), torch.float64).shape
+        torch.Size([3, 2])
+        >>> initial_tensor("theta0", [1.0], (3, 2), torch.float64, match_last=True)
+        Traceback (most recent call last):
+        ...
+        ValueError: theta0: last dim must be 2, got (1,)
+    """
+    shape = tuple(shape)
+    t = _as_tensor(name, value, dtype, f"a tensor broadcasting to {shape}")
+    if match_last and (t.ndim == 0 or t.shape[-1] != shape[-1]):
+        raise ValueError(f"{name}: last dim must be {shape[-1]}, got {tuple(t.shape)}")
+    try:
+        out = t.expand(shape).clone()
+    except RuntimeError:
+        raise ValueError(f"{name}: shape {tuple(t.shape)} does not broadcast to {shape}") from None
+    if not torch.isfinite(out).all():
+        raise ValueError(f"{name}: contains NaN or infinite entries")
+    return out
+
+
+def check_shape(name: str, shape: object, *, allow_int: bool = False) -> torch.Size:
+    """Refuse anything but a sequence of integral sizes ``>= 1`` (a population, chain or batch
+    shape; with ``allow_int`` one integer n, read as ``(n,)``); return it as a ``torch.Size``.
+
+    Examples:
+        >>> check_shape("population_shape", (2, 3.0))
+        torch.Size([2, 3])
+        >>> check_shape("batch_size", 4, allow_int=True)
+        torch.Size([4])
+        >>> check_shape("population_shape", (2, 0))
+        Traceback (most recent call last):
+        ...
+        ValueError: population_shape: sizes must be positive, got (2, 0)
+    """
+    if allow_int and _is_integral(shape) and not torch.is_tensor(shape):
+        shape = (shape,)
+    try:
+        sizes = tuple(shape)  # type: ignore[arg-type]
+    except TypeError:
+        sizes = None
+    if sizes is None or not all(_is_integral(p) for p in sizes):
+        raise ValueError(f"{name}: expected a sequence of positive ints, got {shape!r}")
+    size = torch.Size([int(p) for p in sizes])
+    if any(p < 1 for p in size):
+        raise ValueError(f"{name}: sizes must be positive, got {tuple(size)}")
+    return size
 
 
 def per_learner(
@@ -132,12 +236,7 @@ def per_learner(
         return check_in_range(
             name, value, low, high, low_inclusive=low_inclusive, high_inclusive=high_inclusive
         )
-    try:
-        t = torch.as_tensor(value, dtype=dtype)
-    except (TypeError, ValueError, RuntimeError):
-        raise ValueError(
-            f"{name}: expected a number or one number per learner, got {value!r}"
-        ) from None
+    t = _as_tensor(name, value, dtype, "a number or one number per learner")
     if t.ndim == 0:
         return check_in_range(
             name, float(t), low, high, low_inclusive=low_inclusive, high_inclusive=high_inclusive
@@ -205,6 +304,73 @@ def check_finite_tensor(
             )
     _check_finite(name, t)
     return t
+
+
+def check_slice(
+    td: object, population_shape: Sequence[int] | None = None, dims: str = "*population"
+) -> torch.Size:
+    """A collected slice, refused naming ``tensordict`` unless it is a TensorDict with a time
+    dim last: batch dims ``[*population, *rest, T]`` (at least the time dim), or, given
+    ``population_shape``, exactly ``[*population_shape, T]`` (``dims`` names the leading dims
+    in the message). Returns its batch size.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> check_slice(TensorDict({}, batch_size=[3, 5]), (3,))
+        torch.Size([3, 5])
+        >>> check_slice(TensorDict({}, batch_size=[5]), (3,))
+        Traceback (most recent call last):
+        ...
+        ValueError: tensordict: batch size must be [*population, T] = [3, T], got [5]
+    """
+    check_tensordict(td)
+    bs = td.batch_size  # type: ignore[attr-defined]
+    if population_shape is None:
+        if len(bs) < 1:
+            raise ValueError(
+                "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
+                f"got batch size {tuple(bs)}"
+            )
+    elif len(bs) != len(population_shape) + 1 or bs[:-1] != tuple(population_shape):
+        want = ", ".join([*map(str, population_shape), "T"])
+        raise ValueError(f"tensordict: batch size must be [{dims}, T] = [{want}], got {list(bs)}")
+    return bs
+
+
+def check_tensordict(td: object) -> None:
+    """Refuse anything but a TensorDict (naming ``tensordict``)."""
+    if not isinstance(td, TensorDictBase):
+        raise ValueError(f"tensordict: expected a TensorDict, got {type(td).__name__}")
+
+
+def tensordict_entry(td, key, name: str | None = None, *, finite: bool = False) -> torch.Tensor:
+    """The entry ``key`` of the TensorDict ``td`` (a slice a loss or critic reads).
+
+    Refused with a ValueError naming ``name`` (default: the key itself) when it is missing (the
+    message lists the entries there are), and with ``finite=True`` when it is a floating-point
+    tensor with a NaN or infinite entry (integer entries, e.g. the state indices a feature map
+    looks up, are finite by construction).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": torch.ones(2)}, batch_size=[2])
+        >>> tensordict_entry(td, "observation", finite=True).tolist()
+        [1.0, 1.0]
+        >>> tensordict_entry(td, ("next", "reward"))
+        Traceback (most recent call last):
+        ...
+        ValueError: ('next', 'reward'): key not found in the tensordict (entries: ['observation'])
+    """
+    x = td.get(key, None)
+    if x is None:
+        where = f"{key}: key" if name is None else f"{name}: key {key!r}"
+        entries = sorted(map(str, td.keys(True)))
+        raise ValueError(f"{where} not found in the tensordict (entries: {entries})")
+    if finite and torch.is_tensor(x) and x.is_floating_point():
+        check_finite_tensor(str(key) if name is None else name, x)
+    return x
 
 
 def check_probabilities(name: str, p: torch.Tensor, *, atol: float = STOCHASTIC_ATOL) -> None:

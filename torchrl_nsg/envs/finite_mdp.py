@@ -24,7 +24,9 @@ from torchrl_nsg._validation import (
     check_action_tensor,
     check_distribution_tensor,
     check_features,
+    check_float_dtype,
     check_int,
+    check_shape,
     check_transition_tensor,
 )
 from torchrl_nsg.envs.generators import FiniteMDP
@@ -98,14 +100,7 @@ def check_mdp_tensors(
     message starts with the offending field.
     """
     device = torch.device(device)
-    if isinstance(batch_size, int):
-        batch_size = (batch_size,)
-    try:
-        batch_size = torch.Size([int(b) for b in batch_size])
-    except (TypeError, ValueError):
-        raise ValueError(f"batch_size: expected a sequence of ints, got {batch_size!r}") from None
-    if any(b < 1 for b in batch_size):
-        raise ValueError(f"batch_size: sizes must be positive, got {tuple(batch_size)}")
+    batch_size = check_shape("batch_size", batch_size, allow_int=True)
     feature_ndim = check_int("feature_ndim", feature_ndim, 1, strict=False)
 
     P = _as_tensor("P", P, device)
@@ -238,8 +233,7 @@ class FiniteMDPEnv(EnvBase):
         validate: bool = True,
     ) -> None:
         device = torch.device(device)
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"dtype: expected a floating point torch.dtype, got {dtype!r}")
+        check_float_dtype("dtype", dtype)
         m = check_mdp_tensors(
             P,
             R,

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive, check_shape
 
 __all__ = [
     "GENERATORS",
@@ -88,12 +88,7 @@ class FiniteMDP:
 
 
 def _batch(batch_shape: Sequence[int] | int) -> tuple[int, ...]:
-    if isinstance(batch_shape, int):
-        batch_shape = (batch_shape,)
-    batch_shape = tuple(int(b) for b in batch_shape)
-    if any(b < 1 for b in batch_shape):
-        raise ValueError(f"batch_shape: sizes must be positive, got {batch_shape}")
-    return batch_shape
+    return tuple(check_shape("batch_shape", batch_shape, allow_int=True))
 
 
 def _check_states(n_states: int, minimum: int = 2) -> int:

@@ -54,7 +54,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_nsg._validation import check_positive
+from torchrl_nsg._validation import check_float_dtype, check_int, check_positive, check_shape
 
 __all__ = [
     "PendulumParams",
@@ -137,14 +137,7 @@ def check_pendulum_params(
     init_velocity_noise = check_positive(
         "init_velocity_noise", init_velocity_noise, allow_zero=True
     )
-    if (
-        isinstance(substeps, bool)
-        or not isinstance(substeps, (int, float, np.integer))
-        or int(substeps) != substeps
-        or int(substeps) < 1
-    ):
-        raise ValueError(f"substeps: must be a positive integer, got {substeps!r}")
-    substeps = int(substeps)
+    substeps = check_int("substeps", substeps, 1, strict=False)
     ratio = episode_seconds / dt
     episode_steps = round(ratio)
     if episode_steps < 1 or abs(ratio - episode_steps) > 1e-9 * max(1.0, ratio):
@@ -280,18 +273,8 @@ class PendulumSwingUpEnv(EnvBase):
         validate: bool = True,
     ) -> None:
         device = torch.device(device)
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"dtype: expected a floating point torch.dtype, got {dtype!r}")
-        if isinstance(batch_size, int):
-            batch_size = (batch_size,)
-        try:
-            batch_size = torch.Size([int(b) for b in batch_size])
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"batch_size: expected a sequence of ints, got {batch_size!r}"
-            ) from None
-        if any(b < 1 for b in batch_size):
-            raise ValueError(f"batch_size: sizes must be positive, got {tuple(batch_size)}")
+        check_float_dtype("dtype", dtype)
+        batch_size = check_shape("batch_size", batch_size, allow_int=True)
         scales = None
         if torch.is_tensor(velocity_scale) or isinstance(velocity_scale, (list, tuple)):
             try:

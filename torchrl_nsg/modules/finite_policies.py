@@ -30,7 +30,14 @@ from tensordict.nn import InteractionType
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 
-from torchrl_nsg._validation import check_action_tensor, check_finite_tensor, check_int
+from torchrl_nsg._validation import (
+    check_action_tensor,
+    check_finite_tensor,
+    check_int,
+    check_shape,
+    initial_tensor,
+    tensordict_entry,
+)
 from torchrl_nsg.modules.score_policy import ScorePolicy
 
 __all__ = ["FinitePolicy", "SigmoidPolicy", "SoftmaxPolicy"]
@@ -60,34 +67,12 @@ class FinitePolicy(ScorePolicy):
     ) -> None:
         super().__init__()
         self.n_features = check_int("n_features", n_features, 1, strict=False)
-        self.population_shape = torch.Size(population_shape)
-        if any(int(p) < 1 for p in self.population_shape):
-            raise ValueError(
-                f"population_shape: sizes must be positive, got {tuple(population_shape)}"
-            )
+        self.population_shape = check_shape("population_shape", population_shape)
         shape = (*self.population_shape, self.n_features)
         if theta0 is None:
             theta = torch.zeros(shape, dtype=dtype)
         else:
-            try:
-                theta0 = torch.as_tensor(theta0, dtype=dtype)
-            except (TypeError, ValueError, RuntimeError):
-                raise ValueError(
-                    f"theta0: expected a tensor [..., n_features], got {theta0!r}"
-                ) from None
-            if theta0.ndim == 0 or theta0.shape[-1] != self.n_features:
-                raise ValueError(
-                    f"theta0: last dim must be n_features={self.n_features}, "
-                    f"got {tuple(theta0.shape)}"
-                )
-            try:
-                theta = theta0.expand(shape).clone()
-            except RuntimeError:
-                raise ValueError(
-                    f"theta0: shape {tuple(theta0.shape)} does not broadcast to {shape}"
-                ) from None
-        if not torch.isfinite(theta).all():
-            raise ValueError("theta0: contains NaN or infinite entries")
+            theta = initial_tensor("theta0", theta0, shape, dtype, match_last=True)
         self.theta = nn.Parameter(theta)
         self.observation_key = observation_key
         self.action_key = action_key
@@ -260,9 +245,7 @@ class FinitePolicy(ScorePolicy):
         action is the most probable one; otherwise (``RANDOM`` or unset) it is sampled with the
         global torch RNG. A missing observation entry, or one with a NaN or infinite entry, is
         refused (a ValueError naming the observation key) rather than acted on."""
-        features = tensordict.get(self.observation_key, None)
-        if features is None:
-            raise ValueError(f"{self.observation_key}: key not found in the tensordict")
+        features = tensordict_entry(tensordict, self.observation_key)
         theta = self._theta_for(features)
         self._check_finite(features)
         lp = self.log_probs(features, theta)
@@ -360,9 +343,7 @@ class SoftmaxPolicy(FinitePolicy):
     """
 
     def __init__(self, n_actions: int, n_features: int, **kwargs) -> None:
-        if int(n_actions) < 2:
-            raise ValueError(f"n_actions: must be at least 2, got {n_actions!r}")
-        self.n_actions = int(n_actions)
+        self.n_actions = check_int("n_actions", n_actions, 2, strict=False)
         self.feature_shape = (self.n_actions, int(n_features))
         super().__init__(n_features, **kwargs)
 

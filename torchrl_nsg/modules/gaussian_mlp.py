@@ -58,7 +58,14 @@ from tensordict.nn import InteractionType
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import (
+    check_float_dtype,
+    check_in_range,
+    check_int,
+    check_positive,
+    check_shape,
+    initial_tensor,
+)
 from torchrl_nsg.modules.score_policy import ScorePolicy
 
 from .._tracing import tracing
@@ -146,13 +153,8 @@ class GaussianMLPPolicy(ScorePolicy):
             low_inclusive=False,
             high_inclusive=False,
         )
-        if not dtype.is_floating_point:
-            raise ValueError(f"dtype: expected a floating point dtype, got {dtype}")
-        self.population_shape = torch.Size(population_shape)
-        if any(int(p) < 1 for p in self.population_shape):
-            raise ValueError(
-                f"population_shape: sizes must be positive, got {tuple(population_shape)}"
-            )
+        check_float_dtype("dtype", dtype)
+        self.population_shape = check_shape("population_shape", population_shape)
         self.feature_shape = (self.n_inputs,)
         H, k = self.max_hidden, self.n_inputs + 1
         self._n_w1 = H * k
@@ -180,16 +182,7 @@ class GaussianMLPPolicy(ScorePolicy):
             W2[..., H] = w2[..., n]
             theta = torch.cat([W1.flatten(-2), W2.flatten(-2)], -1).to(dtype)
         else:
-            try:
-                theta0 = torch.as_tensor(theta0, dtype=dtype)
-                theta = theta0.expand(*pop, d).clone()
-            except (TypeError, ValueError, RuntimeError):
-                raise ValueError(
-                    f"theta0: expected a tensor [..., d={d}] broadcasting to {(*pop, d)}, got "
-                    f"{tuple(theta0.shape) if torch.is_tensor(theta0) else theta0!r}"
-                ) from None
-            if not torch.isfinite(theta).all():
-                raise ValueError("theta0: contains NaN or infinite entries")
+            theta = initial_tensor("theta0", theta0, (*pop, d), dtype)
             W1, W2 = self._split(theta)
             W1[..., ~active, :] = 0
             W2[..., :H][..., ~active] = 0

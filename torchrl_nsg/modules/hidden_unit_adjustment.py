@@ -95,7 +95,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from torchrl_nsg._validation import check_int, check_positive
+from torchrl_nsg._validation import check_float_dtype, check_int, check_positive, check_shape
 
 __all__ = ["HiddenUnitAdjuster"]
 
@@ -146,18 +146,8 @@ class HiddenUnitAdjuster(nn.Module):
         self.c_max = check_positive("c_max", c_max)
         self.chi_max = check_int("chi_max", chi_max, 1, strict=False)
         self.e_max = check_int("e_max", e_max, 1, strict=False)
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"dtype: expected a floating point dtype, got {dtype}")
-        try:
-            self.population_shape = torch.Size(population_shape)
-        except TypeError:
-            raise ValueError(
-                f"population_shape: expected a sequence of sizes, got {population_shape!r}"
-            ) from None
-        if any(int(p) < 1 for p in self.population_shape):
-            raise ValueError(
-                f"population_shape: sizes must be positive, got {tuple(population_shape)}"
-            )
+        check_float_dtype("dtype", dtype)
+        self.population_shape = check_shape("population_shape", population_shape)
         pop = tuple(self.population_shape)
         long = torch.long
         self.register_buffer("chi", torch.zeros(pop, dtype=long))

@@ -150,7 +150,14 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from torchrl_nsg._validation import check_in_range, check_int
+from torchrl_nsg._validation import (
+    check_float_dtype,
+    check_in_range,
+    check_int,
+    check_shape,
+    check_slice,
+    tensordict_entry,
+)
 
 __all__ = ["LSDCritic", "resolve_lsd_critic"]
 
@@ -364,15 +371,7 @@ class LSDCritic(nn.Module):
         if sign not in _SIGNS:
             raise ValueError(f"sign: must be one of {_SIGNS}, got {sign!r}")
         self.sign = sign
-        try:
-            pop = torch.Size([int(p) for p in population_shape])
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"population_shape: expected a sequence of positive ints, got {population_shape!r}"
-            ) from None
-        if any(p < 1 for p in pop):
-            raise ValueError(f"population_shape: sizes must be positive, got {tuple(pop)}")
-        self.population_shape = pop
+        self.population_shape = pop = check_shape("population_shape", population_shape)
         if not isinstance(recursive, bool):
             raise ValueError(f"recursive: expected a bool, got {recursive!r}")
         self.use_recursive = recursive
@@ -388,8 +387,7 @@ class LSDCritic(nn.Module):
         self.observation_key = _check_key("observation_key", observation_key)
         self.next_observation_key = _check_key("next_observation_key", next_observation_key)
         self.score_key = _check_key("score_key", score_key)
-        if not dtype.is_floating_point:
-            raise ValueError(f"dtype: must be a floating point dtype, got {dtype}")
+        check_float_dtype("dtype", dtype)
         self._n_learners = max(1, math.prod(pop))
         # the step's Ω ([e, d] for one learner, else [N, e, d]) has the buffer's shape
         self._om_is_buf = not pop or (len(pop) == 1 and self._n_learners > 1)
@@ -523,12 +521,7 @@ class LSDCritic(nn.Module):
     def _get(
         self, td: TensorDictBase, key: NestedKey, name: str, last: int, mapped: bool = False
     ) -> torch.Tensor:
-        try:
-            x = td.get(key)
-        except KeyError:
-            x = None
-        if x is None:
-            raise ValueError(f"{name}: key {key!r} not found in the tensordict")
+        x = tensordict_entry(td, key, name)
         if mapped and self.feature_map is not None:
             if not torch.is_tensor(x):
                 raise ValueError(f"{name}: entry {key!r} must be a tensor")
@@ -910,18 +903,7 @@ class LSDCritic(nn.Module):
         learner's chain must continue where its previous update stopped (the traces carry over).
         Validates once, runs the step body of :meth:`step` T times and returns :meth:`estimate`.
         """
-        if not isinstance(tensordict, TensorDictBase):
-            raise ValueError(
-                f"tensordict: expected a TensorDictBase, got {type(tensordict).__name__}"
-            )
-        pop = self.population_shape
-        bs = tensordict.batch_size
-        if len(bs) != len(pop) + 1 or bs[:-1] != pop:
-            want = [*map(str, pop), "T"]
-            raise ValueError(
-                f"tensordict: batch size must be [*population_shape, T] = [{', '.join(want)}], "
-                f"got {list(bs)}"
-            )
+        bs = check_slice(tensordict, self.population_shape, "*population_shape")
         e, d = self.n_features, self.n_params
         phi = self._get(tensordict, self.observation_key, "observation_key", e, mapped=True)
         phin = self._get(
@@ -1053,14 +1035,7 @@ def resolve_lsd_critic(
                     f"lsd_feature_map: must map an observation {fshape} to a vector [e], got {got}"
                 )
             e = int(probe.shape[0])
-        try:
-            chains = torch.Size([int(c) for c in chain_shape])
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"chain_shape: expected a sequence of positive ints, got {chain_shape!r}"
-            ) from None
-        if any(c < 1 for c in chains):
-            raise ValueError(f"chain_shape: sizes must be positive, got {tuple(chains)}")
+        chains = check_shape("chain_shape", chain_shape)
         return LSDCritic(
             e,
             d,

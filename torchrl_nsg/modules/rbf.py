@@ -37,7 +37,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from torchrl_nsg._validation import check_positive
+from torchrl_nsg._validation import check_float_dtype, check_positive
 
 from .._tracing import tracing
 
@@ -103,8 +103,7 @@ class NormalizedRBF(nn.Module):
         if not ok or n_x < 2 or n_v < 2:
             raise ValueError(f"grid: expected two integers (n_x, n_v), each >= 2, got {grid!r}")
         self.v_max = check_positive("v_max", v_max)
-        if not dtype.is_floating_point:
-            raise ValueError(f"dtype: expected a floating point dtype, got {dtype}")
+        check_float_dtype("dtype", dtype)
         self.grid = (n_x, n_v)
         self.n_features = n_x * n_v
         dx = 2 * math.pi / n_x

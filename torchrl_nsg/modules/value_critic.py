@@ -41,10 +41,14 @@ from torch import nn
 
 from torchrl_nsg._lms import GainMonitor, check_max_gain
 from torchrl_nsg._validation import (
-    check_finite_tensor,
+    check_float_dtype,
     check_in_range,
     check_int,
     check_positive,
+    check_shape,
+    check_slice,
+    initial_tensor,
+    tensordict_entry,
 )
 
 from .._tracing import host_any, tracing
@@ -57,16 +61,6 @@ __all__ = [
     "resolve_value_critic",
     "step_flag",
 ]
-
-
-def _population(shape: Sequence[int]) -> torch.Size:
-    try:
-        size = torch.Size([int(p) for p in shape])
-    except (TypeError, ValueError):
-        raise ValueError(f"population_shape: expected a sequence of ints, got {shape!r}") from None
-    if any(p < 1 for p in size):
-        raise ValueError(f"population_shape: sizes must be positive, got {tuple(size)}")
-    return size
 
 
 def mean_over_chains(x: torch.Tensor, npop: int, ntrail: int) -> torch.Tensor:
@@ -124,12 +118,11 @@ class LinearValueCritic(nn.Module):
             )
         self.feature_map = feature_map
         check_int("n_features", n_features, 1, strict=False)
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"dtype: expected a floating point torch.dtype, got {dtype!r}")
+        check_float_dtype("dtype", dtype)
         self.n_features = int(n_features)
         self.gamma = check_in_range("gamma", gamma, 0.0, 1.0, high_inclusive=False)
         self.lam = check_in_range("lam", lam, 0.0, 1.0)
-        self.population_shape = _population(population_shape)
+        self.population_shape = check_shape("population_shape", population_shape)
         self.frozen = bool(frozen)
         self.observation_key = observation_key
         self.next_observation_key = next_observation_key
@@ -138,15 +131,7 @@ class LinearValueCritic(nn.Module):
         if v0 is None:
             v = torch.zeros(shape, dtype=dtype)
         else:
-            try:
-                v = torch.as_tensor(v0, dtype=dtype).expand(shape).clone()
-            except (TypeError, ValueError, RuntimeError):
-                raise ValueError(
-                    f"v0: expected a tensor broadcastable to {tuple(shape)}, got "
-                    f"{tuple(v0.shape) if torch.is_tensor(v0) else type(v0).__name__}"
-                ) from None
-            if not torch.isfinite(v).all():
-                raise ValueError("v0: contains NaN or infinite entries")
+            v = initial_tensor("v0", v0, shape, dtype)
         self.register_buffer("v", v)
         #: eligibility traces ``[*population, *rest, e]``; the chain dims are fixed by the first
         #: update (or by a loaded state_dict).
@@ -315,16 +300,10 @@ class LinearValueCritic(nn.Module):
         naming its key (one host read per entry and slice). :meth:`step`, the per-step face,
         reads nothing back: a non-finite input of one chain makes that learner's v non-finite
         and leaves the others unchanged."""
-        if not isinstance(tensordict, TensorDictBase):
-            raise ValueError(f"tensordict: expected a TensorDict, got {type(tensordict).__name__}")
-        if tensordict.batch_dims < 1:
-            raise ValueError(
-                "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
-                f"got batch size {tuple(tensordict.batch_size)}"
-            )
-        obs = self._finite_entry(tensordict, self.observation_key)
-        nxt = self._finite_entry(tensordict, self.next_observation_key)
-        rew = self._finite_entry(tensordict, self.reward_key)
+        check_slice(tensordict)
+        obs = tensordict_entry(tensordict, self.observation_key, finite=True)
+        nxt = tensordict_entry(tensordict, self.next_observation_key, finite=True)
+        rew = tensordict_entry(tensordict, self.reward_key, finite=True)
         T = tensordict.batch_size[-1]
         tdim = tensordict.batch_dims - 1
         deltas = [
@@ -339,18 +318,6 @@ class LinearValueCritic(nn.Module):
         if not deltas:
             return torch.zeros(tensordict.batch_size, dtype=self.v.dtype, device=self.v.device)
         return torch.stack(deltas, -1)
-
-    @staticmethod
-    def _finite_entry(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
-        """The entry ``key`` of a slice; refused naming the key when it is missing or (a
-        floating tensor) has a NaN or infinite entry. Integer entries (state indices a
-        ``feature_map`` looks up) are finite by construction."""
-        x = tensordict.get(key, None)
-        if x is None:
-            raise ValueError(f"{key}: key not found in the tensordict")
-        if torch.is_tensor(x) and x.is_floating_point():
-            check_finite_tensor(str(key), x)
-        return x
 
     @staticmethod
     def _time_slice(reward: torch.Tensor, batch: torch.Size, t: int) -> torch.Tensor:
@@ -543,14 +510,27 @@ def resolve_value_critic(
     actor_network,
     value_critic: LinearValueCritic | None,
     gamma: float,
-    default: Callable[[int, torch.Size, torch.dtype], LinearValueCritic],
+    default: type[LinearValueCritic] | Callable[[int, torch.Size, torch.dtype], LinearValueCritic],
     *,
     gamma_owner: str = "the loss's gamma",
+    **options,
 ) -> LinearValueCritic:
     """The value critic of a loss: ``value_critic`` checked against ``actor_network`` (a
     :class:`LinearValueCritic` with the policy's population shape and discount ``gamma``), or,
-    when ``None``, ``default(n_features, population_shape, dtype)`` for a policy whose
-    observation is a feature vector. Every refusal is a ValueError naming ``value_critic``."""
+    when ``None``, the default one for a policy whose observation is a feature vector:
+    ``default(n_features, gamma=gamma, population_shape=..., dtype=..., **options)`` for a
+    critic class (the loss's own options, e.g. ``alpha_v``, ``lam``), or
+    ``default(n_features, population_shape, dtype)`` for any other callable. Every refusal is a
+    ValueError naming ``value_critic``.
+
+    Examples:
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> critic = resolve_value_critic(
+        ...     SigmoidPolicy(2, population_shape=(3,)), None, 0.9, TDLambdaValueCritic, alpha_v=0.1
+        ... )
+        >>> type(critic).__name__, critic.gamma, tuple(critic.v.shape)
+        ('TDLambdaValueCritic', 0.9, (3, 2))
+    """
     pop = actor_network.population_shape
     if value_critic is None:
         if len(actor_network.feature_shape) != 1:
@@ -558,7 +538,10 @@ def resolve_value_critic(
                 "value_critic: required for policies whose observation is not a feature "
                 f"vector (feature shape {actor_network.feature_shape})"
             )
-        return default(actor_network.feature_shape[0], pop, actor_network.theta.dtype)
+        n, dtype = actor_network.feature_shape[0], actor_network.theta.dtype
+        if isinstance(default, type):
+            return default(n, gamma=gamma, population_shape=pop, dtype=dtype, **options)
+        return default(n, pop, dtype)
     if not isinstance(value_critic, LinearValueCritic):
         raise ValueError(
             f"value_critic: expected a LinearValueCritic, got {type(value_critic).__name__}"

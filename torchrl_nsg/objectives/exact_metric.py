@@ -19,6 +19,7 @@ from torchrl_nsg._validation import (
     check_batch_broadcast,
     check_features,
     check_finite_tensor,
+    check_int,
     check_positive,
     check_transition_tensor,
     renamed,
@@ -222,9 +223,7 @@ class ExactMetricLoss(LossConventions, LossModule):
         self._reward_before: torch.Tensor | None = None
         self.monotone = bool(monotone)
         self.newton_floor = check_positive("newton_floor", newton_floor)
-        if int(max_backtracks) < 0:
-            raise ValueError(f"max_backtracks: must be >= 0, got {max_backtracks!r}")
-        self.max_backtracks = int(max_backtracks)
+        self.max_backtracks = check_int("max_backtracks", max_backtracks, 0, strict=False)
         self.register_buffer(
             "rejected_steps", torch.zeros(policy.population_shape, dtype=torch.long)
         )
