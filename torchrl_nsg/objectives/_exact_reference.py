@@ -102,16 +102,16 @@ class ExactReferenceHooks:
 
     Examples:
         >>> import torch
-        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.envs import torus
+        >>> from torchrl_nsg.objectives import KondaActorCriticLoss
         >>> from torchrl_nsg.modules import SigmoidPolicy
-        >>> from torchrl_nsg.objectives import GPOMDPLoss
-        >>> mdp = kakade_two_state()
-        >>> loss = GPOMDPLoss(SigmoidPolicy(2, theta0=mdp.theta0), gamma=0.9)
-        >>> "angle_to_exact" in loss.set_exact_reference(mdp.P, mdp.R, mdp.features).out_keys
-        True
+        >>> m = torus(3, generator=torch.Generator().manual_seed(0))
+        >>> loss = KondaActorCriticLoss(SigmoidPolicy(3, theta0=m.theta0))
+        >>> [k for k in loss.set_exact_reference(m.P, m.R, m.features).out_keys if "exact" in k]
+        ['exact_gradient', 'angle_to_exact']
         >>> loss.clear_exact_reference()
-        >>> "angle_to_exact" in loss.out_keys
-        False
+        >>> [k for k in loss.out_keys if "exact" in k]
+        []
     """
 
     #: the class of the attached reference (NSG's also gives the exact G_ι⁺∇R).

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -44,15 +45,22 @@ from tensordict.utils import NestedKey, unravel_key, unravel_key_list
 from torch import nn
 from torchrl.objectives import LossModule
 
-from torchrl_nsg._validation import check_in_range, per_learner
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_slice,
+    check_tensordict,
+    per_learner,
+    tensordict_entry,
+)
 from torchrl_nsg.modules.score_policy import ScorePolicy
-from torchrl_nsg.modules.value_critic import step_flag
+from torchrl_nsg.modules.value_critic import adopt_saved_shapes, step_flag
 
 __all__ = [
     "DEFAULT_FISHER_FORGETTING",
     "LossConventions",
     "StreamingLoss",
     "Transition",
+    "basis_size",
     "read_slice",
 ]
 
@@ -83,18 +91,22 @@ class Transition(NamedTuple):
     terminated: torch.Tensor | None = None
 
 
-def _entry(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
-    x = td.get(key, None)
-    if x is None:
-        raise ValueError(
-            f"{key}: key not found in the tensordict (entries: {sorted(map(str, td.keys(True)))})"
-        )
-    return x
+def basis_size(actor_network: ScorePolicy, feature_map: Callable | None, dtype: torch.dtype) -> int:
+    """The number e of features of a critic's basis on the policy's observation: the
+    observation's own length without ``feature_map``, else the last dim of the map's output
+    on a zero observation (one call, no graph).
 
-
-def _check_tensordict(td: object) -> None:
-    if not isinstance(td, TensorDictBase):
-        raise ValueError(f"tensordict: expected a TensorDict, got {type(td).__name__}")
+    Examples:
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> policy, dtype = SigmoidPolicy(3), torch.float64
+        >>> basis_size(policy, None, dtype), basis_size(policy, lambda s: s[..., :2], dtype)
+        (3, 2)
+    """
+    if feature_map is None:
+        return actor_network.feature_shape[0]
+    with torch.no_grad():
+        probe = torch.zeros(actor_network.feature_shape, dtype=dtype)
+        return int(feature_map(probe).shape[-1])
 
 
 def read_slice(
@@ -109,17 +121,11 @@ def read_slice(
     but a TensorDict is refused naming ``tensordict``. The values are not read back: a NaN
     observation or reward of one learner is contained by the losses (that learner is flagged
     ``diverged``, the others are unchanged)."""
-    _check_tensordict(td)
-    if td.batch_dims < 1:
-        raise ValueError(
-            "tensordict: expected batch dims [*population, *rest, T] with a time dim last, "
-            f"got batch size {tuple(td.batch_size)}"
-        )
-    batch = td.batch_size
-    obs = _entry(td, keys.observation)
-    act = _entry(td, keys.action)
-    nxt = _entry(td, keys.next_observation)
-    rew = _entry(td, keys.reward)
+    batch = check_slice(td)
+    obs = tensordict_entry(td, keys.observation)
+    act = tensordict_entry(td, keys.action)
+    nxt = tensordict_entry(td, keys.next_observation)
+    rew = tensordict_entry(td, keys.reward)
     if rew.shape == (*batch, 1):
         rew = rew.squeeze(-1)
     if rew.shape != batch:
@@ -270,7 +276,6 @@ class StreamingLoss(LossConventions, LossModule):
     ``functional = False`` and ``make_value_estimator`` naming the loss's critic.
 
     Examples:
-        >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
         >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import NTDLoss
@@ -280,6 +285,7 @@ class StreamingLoss(LossConventions, LossModule):
         >>> loss.in_keys  # doctest: +NORMALIZE_WHITESPACE
         ['observation', 'action', ('next', 'reward'), ('next', 'observation'),
          ('next', 'done'), ('next', 'terminated')]
+        >>> import torch
         >>> _ = torch.manual_seed(0)
         >>> td = FiniteMDPEnv.from_mdp(mdp, seed=0).rollout(5, policy)  # a slice [T = 5]
         >>> list(loss(td).keys()) == loss.out_keys, loss.out_keys[:3]
@@ -361,13 +367,13 @@ class StreamingLoss(LossConventions, LossModule):
         (:meth:`actor_direction`). Outputs ``fisher_norm`` ‖d‖_F̂ and ``fisher_scale`` ``[*pop]``.
 
         Examples:
-            >>> import torch
             >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
             >>> from torchrl_nsg.modules import SigmoidPolicy
             >>> from torchrl_nsg.objectives import NTDLoss
             >>> mdp = kakade_two_state()
             >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
             >>> loss = NTDLoss(policy, gamma=0.9, alpha_w=0.5, max_fisher_norm=0.01)
+            >>> import torch
             >>> _ = torch.manual_seed(0)
             >>> out = loss(FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0).rollout(50, policy))
             >>> bool((out["fisher_norm"] > 0.01).all()), bool((out["fisher_scale"] < 1).all())
@@ -462,6 +468,14 @@ class StreamingLoss(LossConventions, LossModule):
         m, n = self.fisher_sum, self.fisher_weight / self.fisher_c2
         return (torch.linalg.vecdot(w, w) * m / n).sqrt()
 
+    #: the trace buffers whose chain dims the first slice fixes: a checkpoint gives them its
+    #: saved shapes before the values are loaded (``modules.value_critic.adopt_saved_shapes``).
+    _traces: tuple[str, ...] = ()
+
+    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
+        adopt_saved_shapes(self, state_dict, prefix, self._traces)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def _ensure_trace(self, name: str, chains: torch.Size, width: int, like: torch.Tensor) -> None:
         """Give the trace buffer ``name`` the shape ``[*chains, width]`` (zeros with ``like``'s
         dtype and device) when it has another one; refused naming the observation key once the
@@ -526,7 +540,7 @@ class StreamingLoss(LossConventions, LossModule):
         wrong shape is refused with a ValueError naming it (see :func:`read_slice`)."""
         update = self.update_default if update is None else bool(update)
         if update:
-            _check_tensordict(tensordict)  # before a subclass's consume reads its batch size
+            check_tensordict(tensordict)  # before a subclass's consume reads its batch size
         outs = self.consume(tensordict) if update else []
         with torch.no_grad():
             w = self.actor_direction(*self.__dict__.pop("_slice_scores", ())).detach().clone()

@@ -76,7 +76,8 @@ from torchrl_nsg._lms import GainMonitor
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
-from torchrl_nsg.modules.value_critic import LinearValueCritic, adopt_saved_shapes
+from torchrl_nsg.modules.value_critic import LinearValueCritic
+from torchrl_nsg.objectives.common import basis_size
 from torchrl_nsg.objectives.ntd import NTDLoss
 
 from .._tracing import host_any
@@ -107,17 +108,17 @@ class ExtendedNTDLoss(NTDLoss):
     before any step) and ``baseline_parameter`` b ``[*pop, e]``.
 
     Examples:
+        Three learners on Kakade's two-state MDP, a 2-step slice ``[3, 2]``:
+
         >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
-        >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import ExtendedNTDLoss
-        >>> mdp = kakade_two_state()
-        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
-        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
-        >>> _ = torch.manual_seed(0)
-        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=kakade_two_state().theta0)
         >>> loss = ExtendedNTDLoss(policy, gamma=0.9, alpha_w=0.1, alpha_b=0.1)
-        >>> out = loss(td)
+        >>> _ = torch.manual_seed(0)
+        >>> env = FiniteMDPEnv.from_mdp(kakade_two_state(), batch_size=(3,), seed=0)
+        >>> out = loss(env.rollout(2, policy))
         >>> out["baseline_parameter"].shape, round(out["loss_actor"].item(), 4)
         (torch.Size([3, 2]), -0.1101)
     """
@@ -174,13 +175,7 @@ class ExtendedNTDLoss(NTDLoss):
         self.feature_map = feature_map
         pop = actor_network.population_shape
         dtype = self.w.dtype
-        if feature_map is None:
-            e = actor_network.feature_shape[0]
-        else:
-            with torch.no_grad():
-                e = int(
-                    feature_map(torch.zeros(actor_network.feature_shape, dtype=dtype)).shape[-1]
-                )
+        e = basis_size(actor_network, feature_map, dtype)
         shape = (*pop, e)
         if b0 is None:
             b = torch.zeros(shape, dtype=dtype)
@@ -201,11 +196,6 @@ class ExtendedNTDLoss(NTDLoss):
         if self.max_gain is not None:
             #: the bounded gain α_b·φ(s_t)ᵀz_b of the B̂ recursion (NTDLoss's ``max_gain``)
             self.baseline_gain_monitor = GainMonitor(self.max_gain, pop, dtype)
-
-    # ----- state handling --------------------------------------------------------------------
-    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        adopt_saved_shapes(self, state_dict, prefix, ("z_b",))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def reset_criterion(self) -> None:
         """Restart the running mean ĉ(π) (Algorithm 3 restarts it every k steps)."""
@@ -247,6 +237,9 @@ class ExtendedNTDLoss(NTDLoss):
         before any; no host read)."""
         count = self.criterion_count
         return torch.where(count > 0, self.criterion_sum / count, math.nan)
+
+    #: the trace buffers a checkpoint may resize (the chain dims of the slice that saved it)
+    _traces = ("z_w", "z_b")
 
     # ----- recursion ---------------------------------------------------------------------------
     def prepare(self, chains: torch.Size) -> None:

@@ -50,7 +50,6 @@ from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     LSTDLambdaValueCritic,
-    adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
 )
@@ -94,26 +93,28 @@ class GPOMDPLoss(ExactReferenceHooks, StreamingLoss):
     ``angle_to_exact`` ``[*pop]`` (degrees), only after :meth:`set_exact_reference`.
 
     Examples:
+        The three-state MDP of tables 3.5/3.6 (rewards on states, φ(S3) = [1, 10]), four
+        learners, on the per-step face (θ := θ + αΔ after each step) and on a slice:
+
         >>> import torch
-        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, three_state
         >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import GPOMDPLoss
-        >>> mdp = kakade_two_state()
-        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
-        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
-        >>> _ = torch.manual_seed(0)
-        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> mdp = three_state()
+        >>> policy = SigmoidPolicy(2, population_shape=(4,))  # θ0 = 0
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(4,), seed=0)
         >>> loss = GPOMDPLoss(policy, gamma=0.9)  # value baseline: an LSTD(0) critic
-        >>> out = loss(td)
-        >>> out["gradient_estimate"].shape, round(out["loss_actor"].item(), 4)
-        (torch.Size([3, 2]), -0.2769)
-        >>> from torchrl_nsg.training import run_online  # per step: θ := θ + αΔ after each one
+        >>> from torchrl_nsg.training import run_online
         >>> g = torch.Generator().manual_seed(1)
         >>> rec = run_online(
         ...     env, loss, steps=100, lr=0.1, generator=g, record={"theta": lambda: policy.theta}
         ... )
         >>> rec["theta"].shape, rec["diverged"].tolist()  # θ before every step and after the last
-        (torch.Size([101, 3, 2]), [False, False, False])
+        (torch.Size([101, 4, 2]), [False, False, False, False])
+        >>> _ = torch.manual_seed(0)
+        >>> out = loss(env.rollout(3, policy))  # a 3-step slice [4, 3]
+        >>> out["gradient_estimate"].shape
+        torch.Size([4, 2])
     """
 
     def __init__(
@@ -156,9 +157,9 @@ class GPOMDPLoss(ExactReferenceHooks, StreamingLoss):
                 actor_network,
                 value_critic,
                 self.gamma,
-                lambda n, pop, dtype: LSTDLambdaValueCritic(
-                    n, gamma=self.gamma, lam=0.0, solve="step", population_shape=pop, dtype=dtype
-                ),
+                LSTDLambdaValueCritic,
+                lam=0.0,
+                solve="step",
                 gamma_owner="gamma (the TD-error baseline is unbiased only with the trace's "
                 "discount)",
             )
@@ -176,9 +177,8 @@ class GPOMDPLoss(ExactReferenceHooks, StreamingLoss):
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
         self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
-    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        adopt_saved_shapes(self, state_dict, prefix, ("z",))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+    #: the trace buffers a checkpoint may resize (the chain dims of the slice that saved it)
+    _traces = ("z",)
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:

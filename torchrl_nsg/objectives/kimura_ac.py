@@ -53,7 +53,6 @@ from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     TDLambdaValueCritic,
-    adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
 )
@@ -123,19 +122,20 @@ class KimuraACLoss(StreamingLoss):
     slice's ḡ is also :meth:`direction` ``()``.
 
     Examples:
+        Three learners with two chains each (every chain has its own traces; a learner's
+        direction is the mean over its chains):
+
         >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
         >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import KimuraACLoss
         >>> mdp = kakade_two_state()
-        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
         >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3, 2), seed=0)  # [learners, chains]
         >>> _ = torch.manual_seed(0)
-        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
-        >>> loss = KimuraACLoss(policy, gamma=0.9, lam=0.9)
-        >>> out = loss(td)
-        >>> out["direction"].shape, round(out["loss_actor"].item(), 4)
-        (torch.Size([3, 2]), -0.7757)
+        >>> out = KimuraACLoss(policy, gamma=0.9, lam=0.9)(env.rollout(5, policy))  # [3, 2, 5]
+        >>> out["direction"].shape, out["td_error"].shape, round(out["loss_actor"].item(), 4)
+        (torch.Size([3, 2]), torch.Size([3]), -1.2152)
     """
 
     def __init__(
@@ -163,15 +163,10 @@ class KimuraACLoss(StreamingLoss):
             actor_network,
             value_critic,
             self.gamma,
-            lambda n, pop, dtype: TDLambdaValueCritic(
-                n,
-                alpha_v=alpha_v,
-                gamma=self.gamma,
-                lam=lam_v,
-                population_shape=pop,
-                dtype=dtype,
-                max_gain=max_gain,
-            ),
+            TDLambdaValueCritic,
+            alpha_v=alpha_v,
+            lam=lam_v,
+            max_gain=max_gain,
         )
         self.actor_network = actor_network
         self.value_critic = value_critic
@@ -193,14 +188,13 @@ class KimuraACLoss(StreamingLoss):
         self.__dict__["_slice_steps"] = 0
         self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
-    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        adopt_saved_shapes(self, state_dict, prefix, ("z",))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
     def reset_estimate(self) -> None:
         """Restart the running mean ``pg_estimate``."""
         self.direction_sum.zero_()
         self.direction_count.zero_()
+
+    #: the trace buffers a checkpoint may resize (the chain dims of the slice that saved it)
+    _traces = ("z",)
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:

@@ -99,21 +99,22 @@ class KondaActorCriticLoss(ExactReferenceHooks, StreamingLoss):
     ``[*pop, d]`` and ``angle_to_exact`` ``[*pop]`` (degrees), after :meth:`set_exact_reference`.
 
     Examples:
+        One learner (no population dims) on a 50-step slice:
+
         >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
         >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import KondaActorCriticLoss
         >>> mdp = kakade_two_state()
-        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
-        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> policy = SigmoidPolicy(2, theta0=mdp.theta0)
         >>> _ = torch.manual_seed(0)
-        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
-        >>> loss = KondaActorCriticLoss(policy, gamma=0.9)
-        >>> out = loss(td)
+        >>> out = KondaActorCriticLoss(policy, gamma=0.9)(
+        ...     FiniteMDPEnv.from_mdp(mdp, seed=0).rollout(50, policy)
+        ... )
         >>> out["gradient_estimate"].shape, out["compatible_weights"].shape
-        (torch.Size([3, 2]), torch.Size([3, 2]))
+        (torch.Size([2]), torch.Size([2]))
         >>> round(out["loss_actor"].item(), 4)
-        -0.2769
+        -0.1594
     """
 
     def __init__(
@@ -145,9 +146,9 @@ class KondaActorCriticLoss(ExactReferenceHooks, StreamingLoss):
             actor_network,
             value_critic,
             gamma,
-            lambda n, pop, dtype: LSTDLambdaValueCritic(
-                n, gamma=gamma, lam=0.0, solve="step", population_shape=pop, dtype=dtype
-            ),
+            LSTDLambdaValueCritic,
+            lam=0.0,
+            solve="step",
         )
         # the compatible fit: NTD's least-squares regression (checks the critic's shape and γ)
         self.compatible = NTDLoss(

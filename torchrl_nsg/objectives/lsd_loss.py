@@ -20,7 +20,7 @@ policy parameters, ``e`` the critic's number of features.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -28,6 +28,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 
+from torchrl_nsg._validation import check_slice, tensordict_entry
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -50,15 +51,8 @@ def read_lsd_slice(
     *rest, T]`` in ``dtype``, and ψ ``[*pop, *rest, T, d]`` from one ``policy.score`` call
     (also written into ``td`` under the critic's ``score_key``). The LSD losses' slice reader
     (``forward``'s face; the runner gives plain tensors)."""
-    cpop = critic.population_shape
-    bs = td.batch_size
-    if len(bs) != len(cpop) + 1 or bs[:-1] != cpop:
-        want = [*map(str, cpop), "T"]
-        raise ValueError(
-            f"tensordict: batch size must be [*population, *chains, T] = [{', '.join(want)}],"
-            f" got {list(bs)}"
-        )
-    got = {name: _get(td, getattr(keys, name), name) for name in names}
+    bs = check_slice(td, critic.population_shape, "*population, *chains")
+    got = {name: tensordict_entry(td, getattr(keys, name), name) for name in names}
     rew = got["reward"].to(dtype)
     if rew.shape == (*bs, 1):
         rew = rew.squeeze(-1)
@@ -70,13 +64,6 @@ def read_lsd_slice(
     psi = policy.score(got["observation"], got["action"]).to(dtype)
     td.set(critic.score_key, psi)
     return got, psi
-
-
-def _get(td: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
-    x = td.get(key, None)
-    if x is None:
-        raise ValueError(f"{name}: key {key!r} not found in the tensordict")
-    return x
 
 
 def flag_faults(
@@ -184,26 +171,14 @@ class LSDStreamingLoss(ExactReferenceHooks, StreamingLoss):
         lsd_critic: LSDCritic | None,
         chain_shape: Sequence[int],
         update: bool,
-        *,
-        lam: float,
-        beta: float,
-        sign: str,
-        feature_map: Callable[[torch.Tensor], torch.Tensor] | None,
+        **critic_options,
     ) -> dict:
         """Resolve the critic (:func:`~torchrl_nsg.modules.lsd_critic.resolve_lsd_critic`: the
-        given one, checked, or a default one with ``lam``, ``beta``, ``sign``, ``feature_map``),
-        set ``actor_network``, ``lsd_critic``, ``update_default``, ``chain_shape`` and register
-        the ``steps`` count and the ``faulted [*pop]`` flags. Returns the keywords (dtype,
-        device) of the statistics' buffers: the critic's."""
-        lsd_critic = resolve_lsd_critic(
-            actor_network,
-            lsd_critic,
-            chain_shape,
-            lam=lam,
-            beta=beta,
-            sign=sign,
-            feature_map=feature_map,
-        )
+        given one, checked, or a default one with ``critic_options``: ``lam``, ``beta``,
+        ``sign``, ``feature_map``), set ``actor_network``, ``lsd_critic``, ``update_default``,
+        ``chain_shape`` and register the ``steps`` count and the ``faulted [*pop]`` flags.
+        Returns the keywords (dtype, device) of the statistics' buffers: the critic's."""
+        lsd_critic = resolve_lsd_critic(actor_network, lsd_critic, chain_shape, **critic_options)
         self.actor_network = actor_network
         self.lsd_critic = lsd_critic
         self.update_default = bool(update)

@@ -158,11 +158,11 @@ class LSLSDPGLoss(LSDStreamingLoss):
         >>> from torchrl_nsg.envs import FiniteMDPEnv, torus
         >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import LSLSDPGLoss
-        >>> from torchrl_nsg.training import run_online
         >>> mdp = torus(3, generator=torch.Generator().manual_seed(0))
         >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(4,), seed=0)
         >>> policy = SigmoidPolicy(3, population_shape=(4,), theta0=mdp.theta0)
         >>> loss = LSLSDPGLoss(policy, baseline="b_star", beta=0.99)
+        >>> from torchrl_nsg.training import run_online  # the per-step face
         >>> out = run_online(env, loss, steps=100, lr=0.1)
         >>> loss.direction().shape, bool(out["diverged"].any())
         (torch.Size([4, 3]), False)

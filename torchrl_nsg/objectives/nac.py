@@ -166,11 +166,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
-from torchrl_nsg.modules.value_critic import adopt_saved_shapes
 from torchrl_nsg.objectives.common import (
     DEFAULT_FISHER_FORGETTING,
     StreamingLoss,
     Transition,
+    basis_size,
     read_slice,
 )
 
@@ -255,19 +255,19 @@ class NACLoss(StreamingLoss):
     others are unaffected).
 
     Examples:
+        Three learners, each on its own random 4-state MDP:
+
         >>> import torch
-        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
         >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import NACLoss
-        >>> mdp = kakade_two_state()
-        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
-        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> mdp = random_mdp(4, batch_shape=(3,), generator=torch.Generator().manual_seed(0))
+        >>> policy = SigmoidPolicy(4, population_shape=(3,), theta0=mdp.theta0)
         >>> _ = torch.manual_seed(0)
-        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
-        >>> loss = NACLoss(policy, gamma=0.9, beta=0.999)  # a solve after every step
-        >>> out = loss(td)
+        >>> td = FiniteMDPEnv.from_mdp(mdp, seed=0).rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> out = NACLoss(policy, gamma=0.9, beta=0.999)(td)  # a solve after every step
         >>> out["npg_estimate"].shape, out["n_updates"].tolist(), out["updated"].all().item()
-        (torch.Size([3, 2]), [2, 2, 2], True)
+        (torch.Size([3, 4]), [2, 2, 2], True)
     """
 
     def __init__(
@@ -325,13 +325,7 @@ class NACLoss(StreamingLoss):
         pop = actor_network.population_shape
         d = actor_network.n_params
         dtype = actor_network.theta.dtype
-        if feature_map is None:
-            e = actor_network.feature_shape[0]
-        else:
-            with torch.no_grad():
-                e = int(
-                    feature_map(torch.zeros(actor_network.feature_shape, dtype=dtype)).shape[-1]
-                )
+        e = basis_size(actor_network, feature_map, dtype)
         self.n_score, self.n_value = d, e
         D = d + e
         if basis is None:
@@ -478,7 +472,6 @@ class NACLoss(StreamingLoss):
 
     def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
         self.flush()  # the loaded A, b replace the folded ones (and keep them if absent)
-        adopt_saved_shapes(self, state_dict, prefix, ("z",))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self.__dict__["_fresh"] = True  # a loaded state starts a new slice
 
@@ -527,6 +520,9 @@ class NACLoss(StreamingLoss):
             self.end_slice()
             self._clear_slice()
         return super().forward(tensordict, update)
+
+    #: the trace buffers a checkpoint may resize (the chain dims of the slice that saved it)
+    _traces = ("z",)
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:

@@ -68,7 +68,6 @@ from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     TDLambdaValueCritic,
-    adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
 )
@@ -201,15 +200,10 @@ class NTDLoss(StreamingLoss):
             actor_network,
             value_critic,
             self.gamma,
-            lambda n, pop, dtype: TDLambdaValueCritic(
-                n,
-                alpha_v=alpha_v,
-                gamma=self.gamma,
-                lam=lam_v,
-                population_shape=pop,
-                dtype=dtype,
-                max_gain=self.max_gain,
-            ),
+            TDLambdaValueCritic,
+            alpha_v=alpha_v,
+            lam=lam_v,
+            max_gain=self.max_gain,
         )
         self.actor_network = actor_network
         self.value_critic = value_critic
@@ -238,12 +232,11 @@ class NTDLoss(StreamingLoss):
             self.gain_monitor = GainMonitor(self.max_gain, pop, dtype)
         self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
-    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        adopt_saved_shapes(self, state_dict, prefix, ("z_w",))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
     def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
         return mean_over_chains(x, len(self.actor_network.population_shape), ntrail)
+
+    #: the trace buffers a checkpoint may resize (the chain dims of the slice that saved it)
+    _traces = ("z_w",)
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:
