@@ -365,11 +365,11 @@ class TDLambdaValueCritic(LinearValueCritic):
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
         >>> from torchrl_nsg.modules import TDLambdaValueCritic, SigmoidPolicy
         >>> mdp = kakade_two_state()
+        >>> critic = TDLambdaValueCritic(2, alpha_v=0.5, gamma=0.9, lam=0.5, population_shape=(3,))
         >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
         >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
         >>> _ = torch.manual_seed(0)
         >>> td = env.rollout(20, policy)  # a slice [3, 20]; observation = one-hot φ(s)
-        >>> critic = TDLambdaValueCritic(2, alpha_v=0.5, gamma=0.9, lam=0.5, population_shape=(3,))
         >>> delta = critic.update(td)  # TD errors δ_v, one per step
         >>> delta.shape, critic.v.shape, round(critic.v[0, 0].item(), 4)
         (torch.Size([3, 20]), torch.Size([3, 2]), 2.3841)
@@ -439,18 +439,19 @@ class LSTDLambdaValueCritic(LinearValueCritic):
     algorithm whatever the slice length (O(e³) per step: only when asked for).
 
     Examples:
+        One learner fed by four chains (their increments averaged):
+
         >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
         >>> from torchrl_nsg.modules import LSTDLambdaValueCritic, SigmoidPolicy
         >>> mdp = kakade_two_state()
-        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
-        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
+        >>> policy = SigmoidPolicy(2, theta0=mdp.theta0)
         >>> _ = torch.manual_seed(0)
-        >>> td = env.rollout(20, policy)  # a slice [3, 20]; observation = one-hot φ(s)
-        >>> critic = LSTDLambdaValueCritic(2, gamma=0.9, population_shape=(3,))
+        >>> td = FiniteMDPEnv.from_mdp(mdp, batch_size=(4,), seed=0).rollout(20, policy)  # [4, 20]
+        >>> critic = LSTDLambdaValueCritic(2, gamma=0.9)
         >>> delta = critic.update(td)  # accumulates A, b, then solves v = (A + ϱI)⁻¹b
-        >>> critic.v.shape, [round(v, 4) for v in critic.v[0].tolist()]
-        (torch.Size([3, 2]), [7.1066, 6.3959])
+        >>> delta.shape, [round(v, 4) for v in critic.v.tolist()]
+        (torch.Size([4, 20]), [7.8382, 7.0544])
     """
 
     def __init__(
