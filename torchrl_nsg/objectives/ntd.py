@@ -132,6 +132,8 @@ class NTDLoss(StreamingLoss):
     ``max_fisher_norm``: ``fisher_norm`` ‖ŵ‖_F̂ and ``fisher_scale``.
 
     Examples:
+        Three learners on Kakade's two-state MDP (fig 3.2), one TorchRL step on a 2-step slice:
+
         >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
         >>> from torchrl_nsg.modules import SigmoidPolicy
