@@ -33,7 +33,7 @@ from torchrl_nsg.envs.generators import FiniteMDP
 
 from .._tracing import tracing
 
-__all__ = ["FiniteMDPEnv", "MDPTensors", "check_mdp_tensors"]
+__all__ = ["FiniteMDPEnv", "MDPTensors", "check_mdp_tensors", "env_generator"]
 
 
 def _as_tensor(name: str, value, device: torch.device) -> torch.Tensor:
@@ -162,6 +162,26 @@ def check_mdp_tensors(
         A,
         (p_batched, r_batched, f_batched, d_batched),
     )
+
+
+def env_generator(seed: int | None, device: torch.device | str = "cpu") -> torch.Generator:
+    """An env's own generator for ``seed`` (``None``: a nondeterministic seed). The seed is
+    mixed (splitmix64 constants) so that an env with ``seed=k`` next to ``torch.manual_seed(k)``
+    does not draw the same uniforms for its transitions as the policy does for its actions
+    (which silently biases the samples). The envs of this package seed themselves with it.
+
+    Examples:
+        >>> import torch
+        >>> a, b = env_generator(3), torch.Generator().manual_seed(3)
+        >>> bool(torch.rand(1, generator=a) != torch.rand(1, generator=b))
+        True
+    """
+    rng = torch.Generator(device=device)
+    if seed is None:
+        rng.seed()
+    else:
+        rng.manual_seed((int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) % (1 << 63))
+    return rng
 
 
 class FiniteMDPEnv(EnvBase):
@@ -313,15 +333,8 @@ class FiniteMDPEnv(EnvBase):
 
     # ----- EnvBase API ---------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
-        """Seed the env's own generator. The seed is mixed (splitmix64 constants) so that
-        ``FiniteMDPEnv(seed=k)`` next to ``torch.manual_seed(k)`` does not draw the same uniforms
-        for transitions as the policy does for actions (which silently biases the samples)."""
-        rng = torch.Generator(device=self.device)
-        if seed is None:
-            rng.seed()
-        else:
-            rng.manual_seed((int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) % (1 << 63))
-        self._rng = rng
+        """Seed the env's own generator (:func:`env_generator`)."""
+        self._rng = env_generator(seed, self.device)
 
     def _draw(
         self, table: torch.Tensor, rows: torch.Tensor, u: torch.Tensor | None = None

@@ -55,6 +55,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_nsg._validation import check_float_dtype, check_int, check_positive, check_shape
+from torchrl_nsg.envs.finite_mdp import env_generator
 
 __all__ = [
     "PendulumParams",
@@ -352,14 +353,9 @@ class PendulumSwingUpEnv(EnvBase):
 
     # ----- EnvBase API ---------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
-        """Seed the env's own generator (mixed as :class:`FiniteMDPEnv` does, so that
-        ``seed=k`` next to ``torch.manual_seed(k)`` draws other numbers than the policy)."""
-        rng = torch.Generator(device=self.device)
-        if seed is None:
-            rng.seed()
-        else:
-            rng.manual_seed((int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) % (1 << 63))
-        self._rng = rng
+        """Seed the env's own generator (:func:`~torchrl_nsg.envs.finite_mdp.env_generator`, so
+        that ``seed=k`` next to ``torch.manual_seed(k)`` draws other numbers than the policy)."""
+        self._rng = env_generator(seed, self.device)
 
     def _set(self, **state: torch.Tensor) -> None:
         # plain attribute writes: nn.Module.__setattr__ costs more than a tensor op
