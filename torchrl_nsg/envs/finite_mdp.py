@@ -24,14 +24,16 @@ from torchrl_nsg._validation import (
     check_action_tensor,
     check_distribution_tensor,
     check_features,
+    check_float_dtype,
     check_int,
+    check_shape,
     check_transition_tensor,
 )
 from torchrl_nsg.envs.generators import FiniteMDP
 
 from .._tracing import tracing
 
-__all__ = ["FiniteMDPEnv", "MDPTensors", "check_mdp_tensors"]
+__all__ = ["FiniteMDPEnv", "MDPTensors", "check_mdp_tensors", "env_generator"]
 
 
 def _as_tensor(name: str, value, device: torch.device) -> torch.Tensor:
@@ -98,14 +100,7 @@ def check_mdp_tensors(
     message starts with the offending field.
     """
     device = torch.device(device)
-    if isinstance(batch_size, int):
-        batch_size = (batch_size,)
-    try:
-        batch_size = torch.Size([int(b) for b in batch_size])
-    except (TypeError, ValueError):
-        raise ValueError(f"batch_size: expected a sequence of ints, got {batch_size!r}") from None
-    if any(b < 1 for b in batch_size):
-        raise ValueError(f"batch_size: sizes must be positive, got {tuple(batch_size)}")
+    batch_size = check_shape("batch_size", batch_size, allow_int=True)
     feature_ndim = check_int("feature_ndim", feature_ndim, 1, strict=False)
 
     P = _as_tensor("P", P, device)
@@ -167,6 +162,26 @@ def check_mdp_tensors(
         A,
         (p_batched, r_batched, f_batched, d_batched),
     )
+
+
+def env_generator(seed: int | None, device: torch.device | str = "cpu") -> torch.Generator:
+    """An env's own generator for ``seed`` (``None``: a nondeterministic seed). The seed is
+    mixed (splitmix64 constants) so that an env with ``seed=k`` next to ``torch.manual_seed(k)``
+    does not draw the same uniforms for its transitions as the policy does for its actions
+    (which silently biases the samples). The envs of this package seed themselves with it.
+
+    Examples:
+        >>> import torch
+        >>> a, b = env_generator(3), torch.Generator().manual_seed(3)
+        >>> bool(torch.rand(1, generator=a) != torch.rand(1, generator=b))
+        True
+    """
+    rng = torch.Generator(device=device)
+    if seed is None:
+        rng.seed()
+    else:
+        rng.manual_seed((int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) % (1 << 63))
+    return rng
 
 
 class FiniteMDPEnv(EnvBase):
@@ -238,8 +253,7 @@ class FiniteMDPEnv(EnvBase):
         validate: bool = True,
     ) -> None:
         device = torch.device(device)
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"dtype: expected a floating point torch.dtype, got {dtype!r}")
+        check_float_dtype("dtype", dtype)
         m = check_mdp_tensors(
             P,
             R,
@@ -319,15 +333,8 @@ class FiniteMDPEnv(EnvBase):
 
     # ----- EnvBase API ---------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
-        """Seed the env's own generator. The seed is mixed (splitmix64 constants) so that
-        ``FiniteMDPEnv(seed=k)`` next to ``torch.manual_seed(k)`` does not draw the same uniforms
-        for transitions as the policy does for actions (which silently biases the samples)."""
-        rng = torch.Generator(device=self.device)
-        if seed is None:
-            rng.seed()
-        else:
-            rng.manual_seed((int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) % (1 << 63))
-        self._rng = rng
+        """Seed the env's own generator (:func:`env_generator`)."""
+        self._rng = env_generator(seed, self.device)
 
     def _draw(
         self, table: torch.Tensor, rows: torch.Tensor, u: torch.Tensor | None = None

@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive, check_shape
 
 __all__ = [
+    "GENERATORS",
     "FiniteMDP",
     "gamma_trap_three_state",
     "kakade_two_state",
@@ -87,12 +88,7 @@ class FiniteMDP:
 
 
 def _batch(batch_shape: Sequence[int] | int) -> tuple[int, ...]:
-    if isinstance(batch_shape, int):
-        batch_shape = (batch_shape,)
-    batch_shape = tuple(int(b) for b in batch_shape)
-    if any(b < 1 for b in batch_shape):
-        raise ValueError(f"batch_shape: sizes must be positive, got {batch_shape}")
-    return batch_shape
+    return tuple(check_shape("batch_shape", batch_shape, allow_int=True))
 
 
 def _check_states(n_states: int, minimum: int = 2) -> int:
@@ -314,7 +310,9 @@ def gamma_trap_three_state(
     )
 
 
-_GENERATORS = {
+#: the thesis MDPs by name: generator name -> the function that builds it (what :func:`make_mdp`
+#: dispatches on; the gymnasium env reads a task's keywords from it).
+GENERATORS = {
     "kakade_two_state": kakade_two_state,
     "three_state": three_state,
     "torus": torus,
@@ -326,6 +324,6 @@ _GENERATORS = {
 def make_mdp(name: str, **kwargs) -> FiniteMDP:
     """Build a thesis MDP by generator name (``kakade_two_state``, ``three_state``, ``torus``,
     ``random_mdp``, ``gamma_trap_three_state``)."""
-    if name not in _GENERATORS:
-        raise ValueError(f"name: unknown MDP {name!r}; choose one of {sorted(_GENERATORS)}")
-    return _GENERATORS[name](**kwargs)
+    if name not in GENERATORS:
+        raise ValueError(f"name: unknown MDP {name!r}; choose one of {sorted(GENERATORS)}")
+    return GENERATORS[name](**kwargs)

@@ -54,7 +54,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_nsg._validation import check_positive
+from torchrl_nsg._validation import check_float_dtype, check_int, check_positive, check_shape
+from torchrl_nsg.envs.finite_mdp import env_generator
 
 __all__ = [
     "PendulumParams",
@@ -137,14 +138,7 @@ def check_pendulum_params(
     init_velocity_noise = check_positive(
         "init_velocity_noise", init_velocity_noise, allow_zero=True
     )
-    if (
-        isinstance(substeps, bool)
-        or not isinstance(substeps, (int, float, np.integer))
-        or int(substeps) != substeps
-        or int(substeps) < 1
-    ):
-        raise ValueError(f"substeps: must be a positive integer, got {substeps!r}")
-    substeps = int(substeps)
+    substeps = check_int("substeps", substeps, 1, strict=False)
     ratio = episode_seconds / dt
     episode_steps = round(ratio)
     if episode_steps < 1 or abs(ratio - episode_steps) > 1e-9 * max(1.0, ratio):
@@ -280,18 +274,8 @@ class PendulumSwingUpEnv(EnvBase):
         validate: bool = True,
     ) -> None:
         device = torch.device(device)
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise ValueError(f"dtype: expected a floating point torch.dtype, got {dtype!r}")
-        if isinstance(batch_size, int):
-            batch_size = (batch_size,)
-        try:
-            batch_size = torch.Size([int(b) for b in batch_size])
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"batch_size: expected a sequence of ints, got {batch_size!r}"
-            ) from None
-        if any(b < 1 for b in batch_size):
-            raise ValueError(f"batch_size: sizes must be positive, got {tuple(batch_size)}")
+        check_float_dtype("dtype", dtype)
+        batch_size = check_shape("batch_size", batch_size, allow_int=True)
         scales = None
         if torch.is_tensor(velocity_scale) or isinstance(velocity_scale, (list, tuple)):
             try:
@@ -369,14 +353,9 @@ class PendulumSwingUpEnv(EnvBase):
 
     # ----- EnvBase API ---------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
-        """Seed the env's own generator (mixed as :class:`FiniteMDPEnv` does, so that
-        ``seed=k`` next to ``torch.manual_seed(k)`` draws other numbers than the policy)."""
-        rng = torch.Generator(device=self.device)
-        if seed is None:
-            rng.seed()
-        else:
-            rng.manual_seed((int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) % (1 << 63))
-        self._rng = rng
+        """Seed the env's own generator (:func:`~torchrl_nsg.envs.finite_mdp.env_generator`, so
+        that ``seed=k`` next to ``torch.manual_seed(k)`` draws other numbers than the policy)."""
+        self._rng = env_generator(seed, self.device)
 
     def _set(self, **state: torch.Tensor) -> None:
         # plain attribute writes: nn.Module.__setattr__ costs more than a tensor op

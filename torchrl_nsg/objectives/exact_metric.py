@@ -19,6 +19,7 @@ from torchrl_nsg._validation import (
     check_batch_broadcast,
     check_features,
     check_finite_tensor,
+    check_int,
     check_positive,
     check_transition_tensor,
     renamed,
@@ -33,9 +34,9 @@ from torchrl_nsg.exact import (
     stationary_distribution,
 )
 from torchrl_nsg.exact.analysis import (
-    _pseudo_newton_solve,
-    _sigmoid_logit_terms,
+    pseudo_newton_solve,
     sigmoid_logit_hessian,
+    sigmoid_logit_terms,
 )
 from torchrl_nsg.exact.markov import reachability
 from torchrl_nsg.modules.finite_policies import FinitePolicy, SigmoidPolicy
@@ -222,9 +223,7 @@ class ExactMetricLoss(LossConventions, LossModule):
         self._reward_before: torch.Tensor | None = None
         self.monotone = bool(monotone)
         self.newton_floor = check_positive("newton_floor", newton_floor)
-        if int(max_backtracks) < 0:
-            raise ValueError(f"max_backtracks: must be >= 0, got {max_backtracks!r}")
-        self.max_backtracks = int(max_backtracks)
+        self.max_backtracks = check_int("max_backtracks", max_backtracks, 0, strict=False)
         self.register_buffer(
             "rejected_steps", torch.zeros(policy.population_shape, dtype=torch.long)
         )
@@ -320,10 +319,10 @@ class ExactMetricLoss(LossConventions, LossModule):
             # under the reparameterization: w_θ = Φ⁻¹ w_u, and ∇_θR = Φᵀ ∇_uR. In u coordinates
             # F̄_a is diagonal and the ill-conditioning of saturated states is a column scaling;
             # the closed forms of the sigmoid policy's score in these coordinates
-            # (torchrl_nsg.exact.analysis._sigmoid_logit_terms) give every quantity with one
+            # (torchrl_nsg.exact.analysis.sigmoid_logit_terms) give every quantity with one
             # elimination of the chain.
             S = self.features.shape[-2]
-            out = _sigmoid_logit_terms(
+            out = sigmoid_logit_terms(
                 self.P,
                 self.reward_mean,
                 pi,
@@ -340,7 +339,7 @@ class ExactMetricLoss(LossConventions, LossModule):
             if self.metric == "newton":
                 feats = self.features
                 H = feats.transpose(-1, -2) @ out["hessian"] @ feats
-                w = _pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
+                w = pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
                 return out, grad, w
             w_u = out[key]
             batch = torch.broadcast_shapes(w_u.shape[:-1], self.features_lu.shape[:-2])
@@ -371,7 +370,7 @@ class ExactMetricLoss(LossConventions, LossModule):
                 theta,
                 validate=False,
             )
-        return _pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
+        return pseudo_newton_solve(H, grad.expand(H.shape[:-1]), self.newton_floor)[0]
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         out, grad, w = self._analyze()

@@ -50,11 +50,10 @@ from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     LSTDLambdaValueCritic,
-    adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
 )
-from torchrl_nsg.objectives._exact_reference import ExactReference
+from torchrl_nsg.objectives._exact_reference import ExactReferenceHooks
 from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
 
 __all__ = ["BASELINES", "GPOMDPLoss"]
@@ -62,7 +61,7 @@ __all__ = ["BASELINES", "GPOMDPLoss"]
 BASELINES = (None, "value")
 
 
-class GPOMDPLoss(StreamingLoss):
+class GPOMDPLoss(ExactReferenceHooks, StreamingLoss):
     """GPOMDP's online estimate Δ of ∇^γR (eq 2.10) as a TorchRL loss.
 
     ``forward(td)`` consumes the slice in time order (unless ``update=False``) and returns
@@ -94,26 +93,28 @@ class GPOMDPLoss(StreamingLoss):
     ``angle_to_exact`` ``[*pop]`` (degrees), only after :meth:`set_exact_reference`.
 
     Examples:
+        The three-state MDP of tables 3.5/3.6 (rewards on states, φ(S3) = [1, 10]), four
+        learners, on the per-step face (θ := θ + αΔ after each step) and on a slice:
+
         >>> import torch
-        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
+        >>> from torchrl_nsg.envs import FiniteMDPEnv, three_state
         >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import GPOMDPLoss
-        >>> mdp = kakade_two_state()
-        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(3,), seed=0)  # 3 learners, one chain each
-        >>> policy = SigmoidPolicy(2, population_shape=(3,), theta0=mdp.theta0)
-        >>> _ = torch.manual_seed(0)
-        >>> td = env.rollout(2, policy)  # a 2-step slice [3, 2]
+        >>> mdp = three_state()
+        >>> policy = SigmoidPolicy(2, population_shape=(4,))  # θ0 = 0
+        >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(4,), seed=0)
         >>> loss = GPOMDPLoss(policy, gamma=0.9)  # value baseline: an LSTD(0) critic
-        >>> out = loss(td)
-        >>> out["gradient_estimate"].shape, round(out["loss_actor"].item(), 4)
-        (torch.Size([3, 2]), -0.2769)
-        >>> from torchrl_nsg.training import run_online  # per step: θ := θ + αΔ after each one
+        >>> from torchrl_nsg.training import run_online
         >>> g = torch.Generator().manual_seed(1)
         >>> rec = run_online(
         ...     env, loss, steps=100, lr=0.1, generator=g, record={"theta": lambda: policy.theta}
         ... )
         >>> rec["theta"].shape, rec["diverged"].tolist()  # θ before every step and after the last
-        (torch.Size([101, 3, 2]), [False, False, False])
+        (torch.Size([101, 4, 2]), [False, False, False, False])
+        >>> _ = torch.manual_seed(0)
+        >>> out = loss(env.rollout(3, policy))  # a 3-step slice [4, 3]
+        >>> out["gradient_estimate"].shape
+        torch.Size([4, 2])
     """
 
     def __init__(
@@ -156,9 +157,9 @@ class GPOMDPLoss(StreamingLoss):
                 actor_network,
                 value_critic,
                 self.gamma,
-                lambda n, pop, dtype: LSTDLambdaValueCritic(
-                    n, gamma=self.gamma, lam=0.0, solve="step", population_shape=pop, dtype=dtype
-                ),
+                LSTDLambdaValueCritic,
+                lam=0.0,
+                solve="step",
                 gamma_owner="gamma (the TD-error baseline is unbiased only with the trace's "
                 "discount)",
             )
@@ -166,7 +167,6 @@ class GPOMDPLoss(StreamingLoss):
         self.value_critic = value_critic
         self.baseline = baseline
         self.update_default = bool(update)
-        self._reference: ExactReference | None = None
         d, dtype = actor_network.n_params, actor_network.theta.dtype
         #: Δ ``[*pop, d]``.
         self.register_buffer("estimate", torch.zeros((*pop, d), dtype=dtype))
@@ -177,47 +177,20 @@ class GPOMDPLoss(StreamingLoss):
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
         self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
-    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        adopt_saved_shapes(self, state_dict, prefix, ("z",))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
-    def set_exact_reference(
-        self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor
-    ) -> GPOMDPLoss:
-        """Attach a finite MDP (``P, R [..., S, A, S]``, ``features [..., S, n]``; ``...``
-        broadcasting against the population): ``forward`` then reports ``exact_gradient`` ∇R
-        (eq 2.8, :func:`torchrl_nsg.exact.analyze` at the current θ) ``[*pop, d]`` and
-        ``angle_to_exact``, the angle (degrees) between the estimate and it ``[*pop]``. Returns
-        ``self``."""
-        self._reference = ExactReference(self.actor_network, P, R, features)
-        return self
-
-    def clear_exact_reference(self) -> None:
-        """Detach the exact reference (no more ``exact_gradient``/``angle_to_exact``)."""
-        self._reference = None
+    #: the trace buffers a checkpoint may resize (the chain dims of the slice that saved it)
+    _traces = ("z",)
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
-    def _ensure_trace(self, batch: torch.Size) -> None:
-        pop = self.actor_network.population_shape
-        if batch[: len(pop)] != pop:
-            raise ValueError(
-                f"{self.tensor_keys.observation}: batch shape {tuple(batch)} must start with the "
-                f"population shape {tuple(pop)}"
-            )
-        want = (*batch, self.estimate.shape[-1])
-        if self.z.shape == want:
-            return
-        if int(self.steps) != 0:
-            raise ValueError(
-                f"{self.tensor_keys.observation}: the chain shape changed from "
-                f"{tuple(self.z.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
-            )
-        self.z = torch.zeros(want, dtype=self.estimate.dtype, device=self.estimate.device)
-
     def prepare(self, chains: torch.Size) -> None:
         """Shape the trace for chains ``[*pop, *rest]`` (checked against the population) and
         cache the critic and the no-op flags γ = 1, ρ = 1 (once, not per step)."""
-        self._ensure_trace(chains)
+        pop = self.actor_network.population_shape
+        if chains[: len(pop)] != pop:
+            raise ValueError(
+                f"{self.tensor_keys.observation}: batch shape {tuple(chains)} must start with "
+                f"the population shape {tuple(pop)}"
+            )
+        self._ensure_trace("z", chains, self.estimate.shape[-1], self.estimate)
         # plain attributes: LossModule's __getattr__ costs more than a small tensor op per step
         d = self.__dict__
         d["_critic"] = self.value_critic
@@ -264,6 +237,5 @@ class GPOMDPLoss(StreamingLoss):
     def _outputs(self, step_outputs: list, updated: bool) -> dict:
         est = self.estimate.detach().clone()
         out = {"gradient_estimate": est, "gradient_norm": est.norm(dim=-1)}
-        if self._reference is not None:
-            out.update(self._reference.report(est))
+        out.update(self._reference_outputs(est))
         return out

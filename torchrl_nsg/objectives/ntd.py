@@ -68,7 +68,6 @@ from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import (
     LinearValueCritic,
     TDLambdaValueCritic,
-    adopt_saved_shapes,
     mean_over_chains,
     resolve_value_critic,
 )
@@ -133,6 +132,8 @@ class NTDLoss(StreamingLoss):
     ``max_fisher_norm``: ``fisher_norm`` ‖ŵ‖_F̂ and ``fisher_scale``.
 
     Examples:
+        Three learners on Kakade's two-state MDP (fig 3.2), one TorchRL step on a 2-step slice:
+
         >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
         >>> from torchrl_nsg.modules import SigmoidPolicy
@@ -201,15 +202,10 @@ class NTDLoss(StreamingLoss):
             actor_network,
             value_critic,
             self.gamma,
-            lambda n, pop, dtype: TDLambdaValueCritic(
-                n,
-                alpha_v=alpha_v,
-                gamma=self.gamma,
-                lam=lam_v,
-                population_shape=pop,
-                dtype=dtype,
-                max_gain=self.max_gain,
-            ),
+            TDLambdaValueCritic,
+            alpha_v=alpha_v,
+            lam=lam_v,
+            max_gain=self.max_gain,
         )
         self.actor_network = actor_network
         self.value_critic = value_critic
@@ -238,29 +234,17 @@ class NTDLoss(StreamingLoss):
             self.gain_monitor = GainMonitor(self.max_gain, pop, dtype)
         self.configure_fisher_step(max_fisher_norm, fisher_forgetting)
 
-    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        adopt_saved_shapes(self, state_dict, prefix, ("z_w",))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
-    def _ensure_trace(self, batch: torch.Size) -> None:
-        want = (*batch, self.w.shape[-1])
-        if self.z_w.shape == want:
-            return
-        if int(self.steps) != 0:
-            raise ValueError(
-                f"{self.tensor_keys.observation}: the chain shape changed from "
-                f"{tuple(self.z_w.shape[:-1])} to {tuple(batch)} after {int(self.steps)} steps"
-            )
-        self.z_w = torch.zeros(want, dtype=self.w.dtype, device=self.w.device)
-
     def _mean(self, x: torch.Tensor, ntrail: int) -> torch.Tensor:
         return mean_over_chains(x, len(self.actor_network.population_shape), ntrail)
+
+    #: the trace buffers a checkpoint may resize (the chain dims of the slice that saved it)
+    _traces = ("z_w",)
 
     # ----- the recursion (one transition; both faces call it) ---------------------------------
     def prepare(self, chains: torch.Size) -> None:
         """Shape the score trace for chains ``[*pop, *rest]`` and precompute the per-learner
         views of γλ_w and β for that shape (once, not per step)."""
-        self._ensure_trace(chains)
+        self._ensure_trace("z_w", chains, self.w.shape[-1], self.w)
         # plain attribute: LossModule's __getattr__ costs more than a small tensor op per step
         self.__dict__["_critic"] = self.value_critic
         self.__dict__["_w_gain"] = self._modules.get("gain_monitor")
