@@ -17,9 +17,10 @@ from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.exact import analyze, average_reward, hessian, pseudo_newton_direction
 from torchrl_nsg.exact.analysis import sigmoid_logit_hessian
 from torchrl_nsg.experiments._common import plateau_extent
-from torchrl_nsg.experiments.fig5_3 import Fig53Config, PopulationSGD, choose_alphas, learn, run
+from torchrl_nsg.experiments.fig5_3 import Fig53Config, choose_alphas, learn, run
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
+from torchrl_nsg.training import PopulationSGD
 
 ROOT = Path(__file__).resolve().parents[1]
 

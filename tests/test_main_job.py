@@ -230,7 +230,11 @@ def test_main_job_refuses_a_directory_another_job_holds(tmp_path):
 
 def test_main_job_rerun_with_another_config_is_refused(tmp_path):
     small = ("envs.kakade_two_state.steps=5", "envs.random10.steps=5", "plot=false")
-    assert _run(tmp_path, *small).returncode == 0
+    first = _run(tmp_path, *small)
+    assert first.returncode == 0
+    # plot=false: no PNG, and the closing line names only what was written
+    assert not (tmp_path / "learning_curves.png").exists()
+    assert "metrics.csv, summary.json in" in first.stdout and ".png" not in first.stdout
     before = (tmp_path / "metrics.csv").read_bytes()
     proc = _run(tmp_path, *small, "algos.nsg.lr=0.5")
     assert proc.returncode == 2 and "config error: out_dir" in proc.stderr

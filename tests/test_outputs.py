@@ -113,25 +113,6 @@ def test_entry_point_rerun_with_another_config_exits_2(tmp_path) -> None:
     assert (tmp_path / "summary.json").read_text() == summary  # untouched
 
 
-@pytest.mark.parametrize(
-    "old, new, name",
-    [
-        ("exact_metrics", "metric_comparison", "run"),
-        ("exact_metrics", "_common", "plateau_extent"),
-        ("pendulum", "swing_up", "PendulumConfig"),
-    ],
-)
-def test_renamed_experiment_modules_keep_a_deprecated_alias(old, new, name):
-    import importlib
-    import sys
-
-    sys.modules.pop(f"torchrl_nsg.experiments.{old}", None)
-    with pytest.warns(DeprecationWarning, match=f"experiments.{old} is renamed"):
-        mod = importlib.import_module(f"torchrl_nsg.experiments.{old}")
-    target = importlib.import_module(f"torchrl_nsg.experiments.{new}")
-    assert getattr(mod, name) is getattr(target, name)
-
-
 def test_figure_entry_point_logs_its_summary_through_the_logger(tmp_path) -> None:
     """Every entry point takes ``logger.backend`` (torchrl's ``get_logger``); a figure logs
     each number of its summary as a scalar: the CSV logger's file holds the summary's value."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import inspect
 import typing
 from dataclasses import dataclass, field
 
@@ -23,12 +24,12 @@ __all__ = [
     "LoggerConfig",
     "TrainConfig",
     "check_keys",
+    "env_names",
     "register_configs",
     "to_config",
     "to_dataclass",
 ]
 
-ENV_NAMES = ("kakade_two_state", "three_state", "torus", "random_mdp", "gamma_trap_three_state")
 METRIC_NAMES = ("identity", "kakade", "nsg", "newton")
 STEP_RULE_NAMES = ("fixed", "metric_length")
 #: logger backend (``torchrl.record.loggers.get_logger``) -> the package it needs beyond torchrl.
@@ -40,6 +41,27 @@ LOGGER_BACKENDS: dict[str, str | None] = {
     "none": None,
 }
 LOGGER_NAMES = tuple(LOGGER_BACKENDS)
+
+
+def env_names() -> tuple[str, ...]:
+    """The MDP names :func:`~torchrl_nsg.envs.generators.make_mdp` builds, read from the
+    generators module itself (every function it exports that returns a ``FiniteMDP``, but
+    ``make_mdp``), so that a new generator is a valid ``env.name`` without an edit here.
+
+    Examples:
+        >>> from torchrl_nsg.config import env_names
+        >>> "kakade_two_state" in env_names() and "random_mdp" in env_names()
+        True
+    """
+    from torchrl_nsg.envs import generators  # lazy: the envs package imports torchrl
+
+    return tuple(
+        name
+        for name in generators.__all__
+        if name != "make_mdp"
+        and inspect.isfunction(fn := getattr(generators, name))
+        and fn.__annotations__.get("return") in ("FiniteMDP", generators.FiniteMDP)
+    )
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -66,7 +88,7 @@ class EnvConfig:
     success_threshold: float = 0.95
 
     def __post_init__(self) -> None:
-        _check_choice("env.name", self.name, ENV_NAMES)
+        _check_choice("env.name", self.name, env_names())
         check_int("env.n_states", self.n_states, 2)
         check_int("env.population", self.population, 1)
         check_int("env.steps", self.steps, 1)

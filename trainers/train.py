@@ -57,7 +57,8 @@ def main(cfg: DictConfig) -> None:
     finally:
         lock.release()
     print(format_table(summary))
-    print(f"\nmetrics.csv, summary.json, learning_curves.png in {out_dir}")
+    written = "metrics.csv, summary.json" + (", learning_curves.png" if config.plot else "")
+    print(f"\n{written} in {out_dir}")
 
 
 if __name__ == "__main__":

@@ -68,7 +68,6 @@ from torchrl_nsg.training import PopulationSGD
 __all__ = [
     "PROTOCOLS",
     "Fig53Config",
-    "PopulationSGD",
     "choose_alphas",
     "learn",
     "learn_cached",
