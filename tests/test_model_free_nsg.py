@@ -17,10 +17,7 @@ from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.exact import analyze, average_reward, differential_action_values
 from torchrl_nsg.experiments.model_free_nsg import (
-    ExactLSD,
     ModelFreeNSGConfig,
-    SplitHalfIota,
-    _Learner,
     choose_alphas,
     exact_population,
     lsd_relative_error,
@@ -32,7 +29,7 @@ from torchrl_nsg.experiments.model_free_nsg import (
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
-from torchrl_nsg.objectives.nsg import NSGLoss
+from torchrl_nsg.objectives import ExactLSD, LogitBox, NSGLoss, SplitHalfIota
 from torchrl_nsg.training import run_online
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,16 +103,15 @@ def test_step_cap_and_logit_clip():
     cfg = ModelFreeNSGConfig(**TINY, max_step=0.5, max_logit=2.0)
     mdp = make_mdps(3, cfg)
     policy = SigmoidPolicy(3, population_shape=(16,), theta0=mdp.theta0)
-    learner = _Learner(torch.nn.Identity(), policy, mdp, 1, cfg)
+    box = LogitBox(mdp.features, cfg.max_step, cfg.max_logit)
     before = policy.theta.detach().clone()
-    learner.theta_before = before
     with torch.no_grad():
         policy.theta.add_(torch.randn(16, 3, generator=torch.Generator().manual_seed(0)) * 5)
-    learner.after_step()
+        box.apply(policy.theta, before)
     theta = policy.theta.detach()
     logits = (mdp.features @ theta.unsqueeze(-1)).squeeze(-1)
     assert (logits.abs() <= 2.0 + 1e-9).all()
-    unclipped = learner.clipped == 0
+    unclipped = box.clipped == 0
     assert ((theta - before).norm(dim=-1)[unclipped] <= 0.5 + 1e-12).all()
 
 
@@ -230,7 +226,7 @@ def test_exact_lsd_oracle_feeds_the_exact_lsd():
     moves and ``refresh``; the relative error of the oracle is 0 and of Ω = 0 is 1."""
     P, R, feats, mdp, policy = _torus_population(2)
     critic = LSDCritic(3, 3, population_shape=(2,))
-    oracle = ExactLSD(critic, policy, mdp)
+    oracle = ExactLSD(critic, policy, mdp.P, mdp.features)
     for _ in range(2):
         L = analyze(P, R, *policy.table(feats), natural=())["lsd"].detach()
         torch.testing.assert_close(critic.lsd(mdp.features), L, atol=1e-10, rtol=0)
@@ -257,7 +253,7 @@ def test_exact_lsd_ablation_is_the_exact_lsd_regression(baseline):
     P, R, feats, mdp, policy = _torus_population(64)
     td = rollout(P, R, feats, policy, 2000, seed=1)
     critic = LSDCritic(3, 3, population_shape=(64,))
-    ExactLSD(critic, policy, mdp)
+    ExactLSD(critic, policy, mdp.P, mdp.features)
     loss = NSGLoss(policy, critic, train_critic=False, baseline=baseline)
     ref = onehot_loss(policy, P, R, feats, exact_lsd=True, baseline=baseline)
     out, out_ref = loss(td), ref(td)
@@ -294,7 +290,7 @@ def test_td_baseline_is_the_differential_value():
     ka = an["kakade_npg"][0].detach()
     rel_k = ((out["nsg_estimate"].mean(0) - ka).norm() / ka.norm()).item()
     critic = LSDCritic(3, 3, population_shape=(64,))
-    ExactLSD(critic, policy, mdp)
+    ExactLSD(critic, policy, mdp.P, mdp.features)
     nsg = NSGLoss(policy, critic, train_critic=False, baseline="b", baseline_fit="td",
                   target_lsd=False)  # fmt: skip
     ex = an["nsg"][0].detach()
@@ -386,22 +382,16 @@ def test_active_set_step_is_the_restricted_natural_step():
     diagonal in the logits) the step is Δu with the held coordinates zeroed."""
     cfg = ModelFreeNSGConfig(**TINY, max_logit=2.0)
     mdp = make_mdps(3, cfg)
-    policy = SigmoidPolicy(3, population_shape=(16,), theta0=mdp.theta0)
     g = torch.Generator().manual_seed(0)
     X = torch.randn(16, 3, 3, generator=g, dtype=torch.float64)
     G = X @ X.transpose(-1, -2) + 0.1 * torch.eye(3, dtype=torch.float64)
 
-    class _Loss(torch.nn.Module):
-        def metric(self):
-            return G
-
     u = torch.randn(16, 3, generator=g, dtype=torch.float64).clamp(-1.5, 1.5)
     u[:, 0] = 2.0  # the first logit at the upper bound, the others inside
     theta = torch.linalg.solve(mdp.features, u.unsqueeze(-1)).squeeze(-1)
-    learner = _Learner(_Loss(), policy, mdp, 1, cfg, box="active_set")
-    learner.theta_before = theta
+    box = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, active_set=True)
     step = torch.randn(16, 3, generator=g, dtype=torch.float64)
-    out = learner.free_step(step)
+    out = box.free_step(step, theta, G)
     Phi, Pinv = mdp.features, torch.linalg.inv(mdp.features)
     du, du2 = Phi @ step.unsqueeze(-1), (Phi @ out.unsqueeze(-1)).squeeze(-1)
     Gu = Pinv.transpose(-1, -2) @ G @ Pinv
@@ -413,9 +403,7 @@ def test_active_set_step_is_the_restricted_natural_step():
     # relative to g: G_u = Φ⁻ᵀGΦ⁻¹ has a condition number of ~1e5 here
     assert (resid[held][:, 1:].abs().amax(-1) < 1e-10 * gu[held].abs().amax(-1)).all()
     torch.testing.assert_close(out[~held], step[~held], atol=1e-12, rtol=0)
-    diag = _Learner(torch.nn.Identity(), policy, mdp, 1, cfg, box="active_set")
-    diag.theta_before = theta
-    out = (Phi @ diag.free_step(step).unsqueeze(-1)).squeeze(-1)
+    out = (Phi @ box.free_step(step, theta).unsqueeze(-1)).squeeze(-1)
     heldd = du.squeeze(-1)[:, 0] > 0
     expect = torch.where(heldd.unsqueeze(-1) & (torch.arange(3) == 0), 0.0, du.squeeze(-1))
     torch.testing.assert_close(out, expect, atol=1e-10, rtol=0)

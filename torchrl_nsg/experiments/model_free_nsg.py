@@ -9,8 +9,9 @@ learners (keys of :data:`ALGORITHMS`):
   reward regression on ψ + ∇̂ln d, LSLSD(0) critic on the policy's features, least squares,
   ι = 1, reward baseline ``nsg_baseline``, default the pair-feature fit ``"b"``);
 * ``nsg_exact_lsd`` — the ablation: the same sampled regression with the exact ∇ln d of the
-  current θ where the learned Ωᵀφ(s) goes (:class:`ExactLSD`: a frozen critic whose Ω is kept
-  at Φ⁻¹∇ln d), which separates the LSD error from the regression's own sampling error;
+  current θ where the learned Ωᵀφ(s) goes (:class:`~torchrl_nsg.objectives.ExactLSD`: a
+  frozen critic whose Ω is kept at Φ⁻¹∇ln d), which separates the LSD error from the
+  regression's own sampling error;
 * ``kakade_ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (ch. 3.2, Algorithm 2: least-squares
   regression of TD errors on ψ, an LSTD(0) value critic, discount γ, λ_w = 0, ι = 0): Kakade's NPG
   of the discounted gradient, the thesis's model-free NPG;
@@ -22,7 +23,7 @@ learners (keys of :data:`ALGORITHMS`):
   (``baseline_fit="td"``: the pair-feature baseline fitted as an average-reward LSTD(0) value,
   so that r − ρ is the TD error, and the LSD-free target ``target_lsd=False``: b = Σψδ, since
   E[∇ln d(s) δ] = 0 for the exact value), ``nsg_adaptive`` (``nsg_td`` with ι per learner from
-  :class:`SplitHalfIota`, *ι criterion* below).
+  :class:`~torchrl_nsg.objectives.SplitHalfIota`, *ι criterion* below).
 
 **Populations.** For each |S| ∈ ``n_states`` one population of ``n_mdps`` learners: learner i has
 its own MDP (:func:`~torchrl_nsg.envs.random_mdp`, R normalized so that max_θ R = 1, min_θ R = 0),
@@ -53,24 +54,24 @@ smaller — the rule of ``metric_comparison.choose_lrs`` for the exact learners.
 
 **Box** (``box`` of the learner; docs/design.md, *Model-free NSG*). ``"clip"`` (the earlier
 rule, kept for ``nsg``, ``nsg_exact_lsd``, ``kakade_ntd``): the step is taken, then the logits
-are clipped to the box. Under a dense metric this is not an ascent step: the natural step
-G⁻¹g moves the free logits in a direction that is only right together with the move of the
-saturated ones, which the clip discards. F̄_a is diagonal in the logits of a logistic policy
-(ψ_u(s, a) = (a − π(1|s)) e_s, also for the sampled Σψψᵀ), so Kakade's step clipped is still
-coordinate-wise right; F_sa = F̄_a + F_s is dense. ``"active_set"`` (``*_active_set``): the
-step of a projected Newton method (Bertsekas 1982): logits at the bound whose metric gradient
-g_u = G_u Δu points outward are held, the free ones take the natural step restricted to them
-(G_FF Δu_F = g_F; :meth:`_Learner.free_step`, with G the loss's own metric estimate
+are clipped to the box. Under a dense metric this is not an ascent step: the natural step G⁻¹g
+moves the free logits in a direction that is only right together with the move of the saturated
+ones, which the clip discards. F̄_a is diagonal in the logits of a logistic policy (ψ_u(s, a) =
+(a − π(1|s)) e_s, also for the sampled Σψψᵀ), so Kakade's step clipped is still coordinate-wise
+right; F_sa = F̄_a + F_s is dense. ``"active_set"`` (``*_active_set``): the step of a projected
+Newton method (Bertsekas 1982): logits at the bound whose metric gradient g_u = G_u Δu points
+outward are held, the free ones take the natural step restricted to them (G_FF Δu_F = g_F;
+:meth:`~torchrl_nsg.objectives.LogitBox.free_step`, with G the loss's own metric estimate
 :meth:`~torchrl_nsg.objectives.nsg.NSGLoss.metric`), then the cap and the clip as before; for
 Kakade it only drops the held coordinates before the cap. With the exact model (α = 0.1, the
-same cap, 2000 steps, 100 MDPs of size 10) the clip leaves NSG at 53 % success against
-Kakade's 91 %, the active-set step gives 94 % / 94 % (87 % / 97 % with the bound 50).
+same cap, 2000 steps, 100 MDPs of size 10) the clip leaves NSG at 53 % success against Kakade's
+91 %, the active-set step gives 94 % / 94 % (87 % / 97 % with the bound 50).
 
-**ι criterion** (:class:`SplitHalfIota`, ch. 4.5's G = F̄_a + ιF_s with a measured ι). Two
-extra LSLSD(0) critics see alternate blocks of ``iota_block`` steps; their disagreement D in the
-metric of the window's visited features gives the reliability ι = 2(1 − D)/(2 − D) of the
-full-window LSD estimate (signal / (signal + noise) energy), per learner, from the critics'
-own statistics only.
+**ι criterion** (:class:`~torchrl_nsg.objectives.SplitHalfIota`, ch. 4.5's G = F̄_a + ιF_s with
+a measured ι). Two extra LSLSD(0) critics see alternate blocks of ``iota_block`` steps; their
+disagreement D in the metric of the window's visited features gives the reliability ι = 2(1 −
+D)/(2 − D) of the full-window LSD estimate (signal / (signal + noise) energy), per learner, from
+the critics' own statistics only.
 
 **Runners.** ``slice_len = 1`` (default: an update after every transition, as every thesis
 algorithm) runs on the per-step runner :func:`torchrl_nsg.training.run_online` (through
@@ -149,12 +150,7 @@ from torchrl_nsg._io import load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.exact import (
-    average_reward,
-    log_stationary_derivative,
-    policy_chain,
-    stationary_distribution,
-)
+from torchrl_nsg.exact import average_reward
 from torchrl_nsg.experiments._common import (
     env_slices,
     first_crossing,
@@ -167,15 +163,20 @@ from torchrl_nsg.experiments._common import (
 )
 from torchrl_nsg.modules import LSTDLambdaValueCritic, SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
-from torchrl_nsg.objectives import NTDLoss
-from torchrl_nsg.objectives.nsg import NSG_BASELINES, NSGLoss
+from torchrl_nsg.objectives import (
+    NSG_BASELINES,
+    ExactLSD,
+    LogitBox,
+    NSGLoss,
+    NTDLoss,
+    SplitHalfIota,
+    exact_lsd,
+)
 from torchrl_nsg.training import train_online
 
 __all__ = [
     "ALGORITHMS",
-    "ExactLSD",
     "ModelFreeNSGConfig",
-    "SplitHalfIota",
     "choose_alphas",
     "exact_population",
     "lsd_relative_error",
@@ -387,114 +388,15 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
 
 
-def _exact_lsd(policy: SigmoidPolicy, mdp: FiniteMDP) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(∇ln d [N, S, d], d [N, S])`` of the current θ on each learner's own MDP."""
-    with torch.no_grad():
-        pi, score = policy.table(mdp.features)
-        d = stationary_distribution(policy_chain(mdp.P, pi))
-        return log_stationary_derivative(mdp.P, pi, score, d), d
-
-
 def lsd_relative_error(omega: torch.Tensor, policy: SigmoidPolicy, mdp: FiniteMDP) -> torch.Tensor:
     """‖L̂ − ∇ln d‖_d / ‖∇ln d‖_d ``[N]`` of an LSD estimate L̂(s) = Ωᵀφ(s) (``omega [N, S, d]``,
     the critic's basis = the policy's features), with ‖L‖²_d = Σ_s d(s)‖L(s)‖² at the current θ
     (the d-weighted norm of F_s = Σ d LLᵀ: tr F_s = ‖L‖²_d)."""
-    L, d = _exact_lsd(policy, mdp)
+    L, d = exact_lsd(policy, mdp.P, mdp.features)
     Lh = mdp.features.to(omega.dtype) @ omega
     num = (d * (Lh - L).pow(2).sum(-1)).sum(-1)
     den = (d * L.pow(2).sum(-1)).sum(-1)
     return (num / den.clamp_min(torch.finfo(den.dtype).tiny)).sqrt()
-
-
-class ExactLSD:
-    """The oracle of the ablation: keeps a frozen :class:`LSDCritic`'s Ω at the exact LSD of
-    the current θ, Ω = Φ⁻¹∇ln d (so that Ωᵀφ(s) = ∇ln d(s) exactly; ``Φ [N, S, S]``: the random
-    MDPs' square invertible features, which the critic uses as its basis). The loss reads it
-    where it reads the learned estimate, so only the LSD source differs from the learned NSG:
-    the sampled regression statistics are the same. Call :meth:`refresh` after every change
-    of θ."""
-
-    def __init__(self, critic: LSDCritic, policy: SigmoidPolicy, mdp: FiniteMDP) -> None:
-        S, e = mdp.features.shape[-2], mdp.features.shape[-1]
-        if S != e or critic.n_features != e:
-            raise ValueError(
-                f"critic: the exact LSD needs square features used as the critic's basis, got "
-                f"features {tuple(mdp.features.shape)} and a critic on {critic.n_features}"
-            )
-        self.critic, self.policy, self.mdp = critic, policy, mdp
-        self.refresh()
-
-    @torch.no_grad()
-    def refresh(self) -> None:
-        L, _ = _exact_lsd(self.policy, self.mdp)
-        self.critic.omega.copy_(torch.linalg.solve(self.mdp.features, L))
-
-
-class SplitHalfIota:
-    """A reliability criterion for the LSD estimate that sets ι per learner (ch. 4.5's
-    interpolated metric with a data-driven ι; module docstring, *ι criterion*).
-
-    Two extra LSLSD(0) critics (the same basis and constants as the loss's, forgetting β² per
-    own transition so that both cover the main critic's window) are fed alternate blocks of
-    ``block`` transitions. Every ``every`` steps, with W = Σ x xᵀ the loss's forgotten
-    state-feature moments (its window's visitation) and Ω_A, Ω_B the halves' estimates,
-
-        D = tr(ΔᵀWΔ) / (tr(Ω_AᵀWΩ_A) + tr(Ω_BᵀWΩ_B)),    Δ = Ω_A − Ω_B,
-
-    estimates the noise fraction σ²/(s² + σ²) of one half (independent halves with signal
-    energy s² and noise σ² each), and the full-window estimate, with half the noise, gets the
-    reliability ι = s²/(s² + σ²/2) = 2(1 − D)/(2 − D) ∈ [0, 1] (D clipped to [0, 1]; ι = 0
-    before both halves have data). No exact quantity enters."""
-
-    def __init__(self, loss: NSGLoss, block: int, every: int = 10) -> None:
-        critic = loss.lsd_critic
-        e, d, pop = critic.n_features, critic.n_params, critic.population_shape
-        self.loss, self.block, self.every = loss, block, every
-        self.halves = [
-            LSDCritic(
-                e,
-                d,
-                beta=critic.beta**2,
-                population_shape=pop,
-                recursive=False,
-                dtype=critic.A.dtype,
-            )
-            for _ in range(2)
-        ]
-        self.iota = torch.zeros(loss.actor_network.population_shape, dtype=critic.A.dtype)
-        self.disagreement = torch.ones_like(self.iota)
-        loss.set_iota(self.iota)
-
-    @torch.no_grad()
-    def on_step(self, t: int, transition) -> None:
-        dt = self.iota.dtype
-        half = self.halves[(t // self.block) % 2]
-        half.step(
-            transition.observation.to(dt), transition.next_observation.to(dt),
-            transition.score.to(dt),
-        )  # fmt: skip
-        if (t + 1) % self.every == 0:
-            self.update()
-
-    @torch.no_grad()
-    def update(self) -> torch.Tensor:
-        """Recompute D and ι from the current statistics; returns ι ``[N]``."""
-        loss = self.loss
-        d, e = loss.w.shape[-1], loss.lsd_critic.n_features
-        W = loss.M[..., d : d + e, d : d + e]  # Σ x xᵀ [N, e, e]
-        oa, ob = (h.estimate() for h in self.halves)
-
-        def energy(om: torch.Tensor) -> torch.Tensor:
-            return torch.einsum("...ij,...ik,...kj->...", om, W, om)
-
-        num, den = energy(oa - ob), energy(oa) + energy(ob)
-        have = (den > 0) & (self.halves[0].n > 0) & (self.halves[1].n > 0)
-        D = torch.where(have, num / den.clamp_min(torch.finfo(den.dtype).tiny), 1.0)
-        D = D.clamp(0.0, 1.0)
-        self.disagreement = D
-        self.iota = 2.0 * (1.0 - D) / (2.0 - D)
-        loss.set_iota(self.iota)
-        return self.iota
 
 
 class _Learner(torch.nn.Module):
@@ -514,11 +416,10 @@ class _Learner(torch.nn.Module):
         if box not in BOXES:
             raise ValueError(f"box: must be one of {list(BOXES)}, got {box!r}")
         self.loss, self.policy, self.mdp, self.every = loss, policy, mdp, every
-        self.max_step, self.max_logit, self.box = cfg.max_step, cfg.max_logit, box
-        self.features_inv = torch.linalg.inv(mdp.features) if box == "active_set" else None
+        self.box = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
+        self.clipped = self.box.clipped
         self.calls = 0
         self.theta_before = policy.theta.detach().clone()
-        self.clipped = torch.zeros(policy.population_shape, dtype=torch.long)
 
     def reward(self) -> torch.Tensor:
         with torch.no_grad():
@@ -540,54 +441,16 @@ class _Learner(torch.nn.Module):
         self.after_step()
         self.theta_before = self.policy.theta.detach().clone()
 
-    @torch.no_grad()
-    def free_step(self, step: torch.Tensor) -> torch.Tensor:
-        """The box's active-set step (module docstring, *Box*) of a natural step Δθ = αŵ
-        ``[N, d]``: in the logits u = Φθ, the coordinates at the bound whose metric gradient
-        g_u = G_u Δu points outward are held (Δu_A = 0) and the free ones take the step of the
-        natural gradient restricted to them, Δu_F + G_FF⁺G_FA Δu_A (the solution of
-        G_FF Δu_F = g_F); G_u = Φ⁻ᵀ Ā Φ⁻¹ with Ā the loss's metric (:meth:`NSGLoss.metric`) or,
-        for NTD, diagonal (Σψψᵀ is diagonal in u for a logistic policy on its logits: ψ_u(s, a)
-        = (a − π(1|s)) e_s), where the step is Δu with the held coordinates zeroed."""
-        feats, finv = self.mdp.features, self.features_inv
-        u0 = (feats @ self.theta_before.unsqueeze(-1)).squeeze(-1)
-        du = (feats @ step.unsqueeze(-1)).squeeze(-1)
+    def metric(self) -> torch.Tensor | None:
         metric = getattr(self.loss, "metric", None)
-        G = metric() if callable(metric) else None
-        Gu = None if G is None else finv.transpose(-1, -2) @ G.to(du.dtype) @ finv
-        gu = du if Gu is None else (Gu @ du.unsqueeze(-1)).squeeze(-1)
-        held = (u0.abs() >= self.max_logit * (1.0 - 1e-9)) & (gu * u0 > 0)
-        if not bool(held.any()):
-            return step
-        if Gu is not None:
-            free = (~held).to(du.dtype)
-            GFF = Gu * free.unsqueeze(-1) * free.unsqueeze(-2) + torch.diag_embed(held.to(du.dtype))
-            rhs = (Gu @ (du * held).unsqueeze(-1)).squeeze(-1) * free
-            x = (torch.linalg.pinv(GFF, hermitian=True) @ rhs.unsqueeze(-1)).squeeze(-1)
-            du = du + x
-        du = torch.where(held, 0.0, du)
-        return (finv @ du.unsqueeze(-1)).squeeze(-1)
+        return metric() if callable(metric) else None
 
     @torch.no_grad()
     def after_step(self) -> None:
-        """Shorten the last update to ‖Δθ‖ ≤ ``max_step`` and clip the logits to
-        |Φθ| ≤ ``max_logit`` (module docstring); ``box="active_set"``: the step is first
-        restricted to the free logits (:meth:`free_step`)."""
-        theta = self.policy.theta
-        step = theta - self.theta_before
-        if self.box == "active_set":
-            step = self.free_step(step)
-        norm = step.norm(dim=-1, keepdim=True)
-        scale = torch.where(norm > self.max_step, self.max_step / norm.clamp_min(1e-300), 1.0)
-        theta.copy_(self.theta_before + scale * step)
-        feats = self.mdp.features  # [N, S, S], square and invertible
-        u = (feats @ theta.unsqueeze(-1)).squeeze(-1)
-        over = (u.abs() > self.max_logit).any(-1)
-        if over.any():
-            uc = u.clamp(-self.max_logit, self.max_logit)
-            fixed = torch.linalg.solve(feats[over], uc[over].unsqueeze(-1)).squeeze(-1)
-            theta[over] = fixed
-            self.clipped += over.long()
+        """The safeguards of :class:`~torchrl_nsg.objectives.logit_box.LogitBox` on the last
+        update (the cap, the box; the active-set restriction with the loss's metric)."""
+        metric = self.metric() if self.box.active_set else None
+        self.box.apply(self.policy.theta, self.theta_before, metric)
 
 
 class _ExactMetric:
@@ -660,7 +523,11 @@ def run_population(
         if T == 1:  # the per-step runner
             spec = _SPECS.get(base)
             learner = _Learner(loss, policy, mdp, every, cfg, box=box)
-            oracle = ExactLSD(loss.lsd_critic, policy, mdp) if spec and spec.exact_lsd else None
+            oracle = (
+                ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features)
+                if spec and spec.exact_lsd
+                else None
+            )
             rule = SplitHalfIota(loss, cfg.iota_block) if spec and spec.adaptive else None
             grid = [*range(0, updates, every), updates]
             at = set(grid[1:])
