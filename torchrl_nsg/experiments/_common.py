@@ -23,19 +23,23 @@ from torchrl_nsg._io import atomic_savefig, atomic_write_csv, atomic_write_json,
 from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
 from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribution
 from torchrl_nsg.modules import FinitePolicy
+from torchrl_nsg.objectives import RecordingLoss
 from torchrl_nsg.objectives.common import StreamingLoss
-from torchrl_nsg.training import ContinuingChains, run_online, threads
+from torchrl_nsg.training import ContinuingChains, run_online, threads, train_online
 
 __all__ = [
     "NOT_HASHED",
     "checkpoints",
     "env_slices",
+    "exact_reward",
     "first_crossing",
     "log_summary",
     "make_logger",
     "plateau_extent",
+    "pyplot",
     "record_grid",
     "run_hash",
+    "run_population",
     "save_figure",
     "simulate_chains",
     "threads",
@@ -86,6 +90,27 @@ def plateau_extent(curve: torch.Tensor) -> torch.Tensor:
     return (curve[2:] - 2 * curve[1:-1] + curve[:-2]).abs().sum(0)
 
 
+def exact_reward(policy: FinitePolicy, mdp: FiniteMDP) -> Callable[[], torch.Tensor]:
+    """A function of no arguments that returns the exact average reward R(θ) (eq 2.1)
+    ``[*pop]`` of every learner's own MDP (``mdp.P, mdp.R [*pop, S, A, S]``, ``mdp.features``)
+    at the policy's current θ, without gradient tracking.
+
+    Examples:
+        >>> from torchrl_nsg.envs import three_state
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> reward = exact_reward(SigmoidPolicy(2), three_state())
+        >>> round(reward().item() * 35, 9)  # R(θ = 0) = 32/35
+        32.0
+    """
+
+    def reward() -> torch.Tensor:
+        with torch.no_grad():
+            pi, _ = policy.table(mdp.features)
+            return average_reward(mdp.P, mdp.R, pi)
+
+    return reward
+
+
 def train_population(
     loss: StreamingLoss,
     policy: FinitePolicy,
@@ -117,11 +142,7 @@ def train_population(
     ``diverged [*pop]`` (a non-finite direction, or some |θ_i| > ``max_abs_theta`` at a grid
     point: that learner stopped there)."""
 
-    def reward() -> torch.Tensor:
-        pi, _ = policy.table(mdp.features)
-        return average_reward(mdp.P, mdp.R, pi)
-
-    record = {"average_reward": reward, "theta": lambda: policy.theta}
+    record = {"average_reward": exact_reward(policy, mdp), "theta": lambda: policy.theta}
     record.update({k: (lambda k=k: getattr(loss, k)) for k in buffers})
     pre_diverged = None
     if pre_steps:
@@ -144,6 +165,84 @@ def train_population(
     if pre_diverged is not None:
         out["diverged"] = out["diverged"] | pre_diverged
     return out
+
+
+def run_population(
+    loss: torch.nn.Module,
+    policy: FinitePolicy,
+    env: FiniteMDPEnv,
+    mdp: FiniteMDP,
+    alpha: float | torch.Tensor,
+    *,
+    updates: int,
+    every: int,
+    slice_len: int = 1,
+    pre_steps: int = 0,
+    progress: bool = False,
+    desc: str | None = None,
+    on_step: Callable | None = None,
+    after_step: Callable[[], None] | None = None,
+) -> dict[str, torch.Tensor]:
+    """One population of learners on their own MDPs (``mdp`` batch ``[N]``): a pre-learning
+    period of ``pre_steps`` env steps with α = 0, then ``updates`` updates at rate ``alpha``,
+    with the exact R(θ) of each learner's own MDP recorded every ``every`` updates.
+
+    ``slice_len = 1``: per step on :func:`~torchrl_nsg.training.run_online` (through
+    :func:`train_population`; ``alpha`` one number or one per learner ``[N]``; ``on_step`` is
+    run_online's). ``slice_len = T > 1``: the TorchRL face, :func:`~torchrl_nsg.training.
+    train_online` on env slices ``[N, T]`` (:func:`env_slices`, the policy held fixed within
+    a slice; pre-learning ``ceil(pre_steps / T)`` slices) with ``SGD(lr=alpha)``, the loss
+    wrapped in a :class:`~torchrl_nsg.objectives.RecordingLoss` and ``after_step`` run after
+    each optimizer step. Both draw the actions from torch's global RNG and the chains from
+    the env's generator, so at T = 1 they agree to rounding.
+
+    Returns ``step [K]`` (env steps since pre-learning: updates × T), ``average_reward
+    [K, N]`` (the last row after the final update) and ``diverged [N]`` (a non-finite
+    direction or reward)."""
+    reward = exact_reward(policy, mdp)
+    if slice_len == 1:
+        grid = [*range(0, updates, every), updates]
+        res = train_population(
+            loss,
+            policy,
+            env,
+            mdp,
+            alpha,
+            grid,
+            progress=progress,
+            desc=desc,
+            max_abs_theta=None,
+            pre_steps=pre_steps,
+            on_step=on_step,
+        )
+        r = res["average_reward"]
+        return {
+            "step": res["step"],
+            "average_reward": r,
+            "diverged": res["diverged"] | ~torch.isfinite(r).all(0),
+        }
+    data = env_slices(env, policy, slice_len)
+    pre = math.ceil(pre_steps / slice_len)
+    if pre:
+        train_online(
+            loss, torch.optim.SGD(policy.parameters(), lr=0.0), steps=pre, data=data, record=()
+        )
+    out = train_online(
+        RecordingLoss(loss, {"average_reward": reward}, every=every, after_step=after_step),
+        torch.optim.SGD(policy.parameters(), lr=alpha),
+        steps=updates,
+        data=data,
+        record=("average_reward", "diverged"),
+        record_every=every,
+        progress=progress,
+        desc=desc,
+    )
+    r = torch.cat([out["average_reward"], reward().unsqueeze(0)])
+    return {
+        "step": torch.cat([out["step"], torch.tensor([updates])]) * slice_len,
+        "average_reward": r,
+        "diverged": out["diverged"].any(0) | ~torch.isfinite(r).all(0),
+    }
 
 
 def simulate_chains(
@@ -268,6 +367,17 @@ def write_csv(path: str | os.PathLike, header: Sequence[str], rows: Sequence[Seq
 def write_json(path: str | os.PathLike, obj: Any) -> None:
     """Atomic JSON (indent 2)."""
     atomic_write_json(path, obj)
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the file-only Agg backend (the figures are written, never
+    shown), imported when a figure is drawn, not when its module is."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 110) -> None:

@@ -39,6 +39,7 @@ from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import three_state
 from torchrl_nsg.exact import average_reward
 from torchrl_nsg.experiments._common import (
+    pyplot,
     save_figure,
     threads,
     train_population,
@@ -199,10 +200,7 @@ def _run(cfg: Fig310Config, out_dir: Path) -> dict:
 
 
 def _plot(cfg: Fig310Config, results: dict, summary: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     th_all = torch.cat([results[a]["theta"].reshape(-1, 2) for a in ALGOS])
     lo = th_all.min(0).values - 0.5

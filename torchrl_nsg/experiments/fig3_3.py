@@ -54,6 +54,7 @@ from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import (
     first_crossing,
+    pyplot,
     record_grid,
     save_figure,
     threads,
@@ -265,10 +266,7 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
 
 
 def _plot(cfg: Fig33Config, results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 9.5))
     titles = {"ntd": r"NTD, $\beta$", "ac": r"Kimura AC, $\lambda$"}

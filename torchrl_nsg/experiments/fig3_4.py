@@ -81,7 +81,7 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_positive, check_positive_or_none
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
-from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import NACLoss, NTDLoss
 from torchrl_nsg.training import StopRun, run_online
@@ -394,10 +394,7 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
 
 
 def _plot(cfg: Fig34Config, rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     panels = [

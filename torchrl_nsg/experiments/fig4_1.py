@@ -43,6 +43,7 @@ from torchrl_nsg.envs.generators import torus
 from torchrl_nsg.exact import analyze
 from torchrl_nsg.experiments._common import (
     checkpoints,
+    pyplot,
     save_figure,
     simulate_chains,
     transitions,
@@ -238,10 +239,7 @@ def run(cfg: Fig41Config, out_dir: str | Path) -> dict:
 
 
 def _plot(cfg: Fig41Config, course: dict, curves: dict, marks: list[int], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     n_sets = len(curves)
     fig, axes = plt.subplots(1, 1 + n_sets, figsize=(5.2 * (1 + n_sets), 4.4))

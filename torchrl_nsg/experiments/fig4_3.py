@@ -45,6 +45,7 @@ from torchrl_nsg.envs.generators import gamma_trap_three_state
 from torchrl_nsg.exact import analyze, discounted
 from torchrl_nsg.experiments._common import (
     checkpoints,
+    pyplot,
     save_figure,
     simulate_chains,
     transitions,
@@ -175,10 +176,7 @@ def run(cfg: Fig43Config, out_dir: str | Path) -> dict:
 
 
 def _plot(cfg: Fig43Config, res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
     for name, a in res["angles"].items():

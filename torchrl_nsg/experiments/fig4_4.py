@@ -14,7 +14,7 @@ thesis's chosen rates (α = .16 for b, .08 for b*, .08 for Actor-Critic:V, .007 
 and θ0 are the same for every (algorithm, α) (common random numbers); the chains differ. With
 ``slice_len = 1`` (default, the thesis's per-step update) each population runs on the per-step
 runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.experiments._common.train_population`: θ := θ + α·direction after every
+:func:`~torchrl_nsg.experiments._common.run_population`: θ := θ + α·direction after every
 transition, no TensorDict, no autograd). ``slice_len = T > 1`` keeps the TorchRL path it was
 written for: :func:`torchrl_nsg.training.train_online` on env slices ``[N, T]`` with
 ``torch.optim.SGD(lr=α)``, the policy held fixed within a slice. Both paths draw the actions
@@ -49,23 +49,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
 
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments._common import (
-    env_slices,
-    save_figure,
-    threads,
-    train_population,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments import _common
+from torchrl_nsg.experiments._common import pyplot, save_figure, threads, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import GPOMDPLoss, KondaActorCriticLoss, LSLSDPGLoss
-from torchrl_nsg.training import train_online
 
 __all__ = ["ALGORITHMS", "Fig44Config", "make_loss", "run", "run_population"]
 
@@ -149,28 +140,6 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: Fig44Config) -> torch.nn.Mo
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
 
 
-class _ExactRewardRecorder(torch.nn.Module):
-    """Wraps a loss: every ``every``-th call adds ``average_reward`` ``[N]``, the exact R(θ) of
-    each learner's own MDP at the θ the call sees (before that call's optimizer step)."""
-
-    def __init__(self, loss: torch.nn.Module, policy: SigmoidPolicy, mdp: FiniteMDP, every: int):
-        super().__init__()
-        self.loss, self.policy, self.mdp, self.every = loss, policy, mdp, every
-        self.calls = 0
-
-    def reward(self) -> torch.Tensor:
-        with torch.no_grad():
-            pi, _ = self.policy.table(self.mdp.features)
-            return average_reward(self.mdp.P, self.mdp.R, pi)
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        out = self.loss(td)
-        if self.calls % self.every == 0:
-            out["average_reward"] = self.reward()
-        self.calls += 1
-        return out
-
-
 def run_population(
     name: str, alpha: float, cfg: Fig44Config, mdp: FiniteMDP, seed: int
 ) -> dict[str, torch.Tensor]:
@@ -181,56 +150,22 @@ def run_population(
     updates × T), ``average_reward`` ``[K, N]`` (exact R(θ_t); the last row is after the final
     update) and ``diverged`` ``[N]``."""
     with threads(cfg.threads):
-        return _population(name, alpha, cfg, mdp, seed)
-
-
-def _population(
-    name: str, alpha: float, cfg: Fig44Config, mdp: FiniteMDP, seed: int
-) -> dict[str, torch.Tensor]:
-    torch.manual_seed(seed)
-    policy = SigmoidPolicy(3, population_shape=(cfg.n_runs,), theta0=mdp.theta0)
-    env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
-    loss = make_loss(name, policy, cfg)
-    T = cfg.slice_len
-    every = max(1, cfg.steps // cfg.n_records)
-    if T == 1:  # the per-step runner
-        grid = [*range(0, cfg.steps, every), cfg.steps]
-        res = train_population(
-            loss,
+        torch.manual_seed(seed)
+        policy = SigmoidPolicy(3, population_shape=(cfg.n_runs,), theta0=mdp.theta0)
+        env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
+        return _common.run_population(
+            make_loss(name, policy, cfg),
             policy,
             env,
             mdp,
             alpha,
-            grid,
+            updates=cfg.steps,
+            every=max(1, cfg.steps // cfg.n_records),
+            slice_len=cfg.slice_len,
+            pre_steps=cfg.pre_steps,
             progress=cfg.progress,
             desc=f"{name} a={alpha:g}",
-            max_abs_theta=None,
-            pre_steps=cfg.pre_steps,
         )
-        reward = res["average_reward"]
-        diverged = res["diverged"] | ~torch.isfinite(reward).all(0)
-        return {"step": res["step"], "average_reward": reward, "diverged": diverged}
-    data = env_slices(env, policy, T)
-    pre = math.ceil(cfg.pre_steps / T)
-    if pre:
-        train_online(
-            loss, torch.optim.SGD(policy.parameters(), lr=0.0), steps=pre, data=data, record=()
-        )
-    rec = _ExactRewardRecorder(loss, policy, mdp, every)
-    out = train_online(
-        rec,
-        torch.optim.SGD(policy.parameters(), lr=alpha),
-        steps=cfg.steps,
-        data=data,
-        record=("average_reward", "diverged"),
-        record_every=every,
-        progress=cfg.progress,
-        desc=f"{name} a={alpha:g}",
-    )
-    reward = torch.cat([out["average_reward"], rec.reward().unsqueeze(0)])
-    diverged = out["diverged"].any(0) | ~torch.isfinite(reward).all(0)
-    steps = torch.cat([out["step"], torch.tensor([cfg.steps])]) * T
-    return {"step": steps, "average_reward": reward, "diverged": diverged}
 
 
 def run(cfg: Fig44Config, out_dir: str | Path) -> dict:
@@ -298,10 +233,7 @@ def _run(cfg: Fig44Config, out_dir: Path) -> dict:
 
 
 def _plot(cfg: Fig44Config, curves: dict, out_dir: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 4.2))
     for name, per_alpha in curves.items():

@@ -21,7 +21,7 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.exact import analyze
-from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 
 __all__ = ["Fig51Config", "metric_ellipses", "run"]
@@ -134,10 +134,7 @@ def run(cfg: Fig51Config, out_dir: str | Path) -> dict:
 
 
 def _plot(cfg: Fig51Config, centres: torch.Tensor, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     shade = _grid(cfg.theta_min, cfg.theta_max, cfg.n_shade)
     ratio = metric_ellipses(shade)["log_ratio"].reshape(cfg.n_shade, cfg.n_shade)

@@ -59,7 +59,14 @@ import torch
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
 from torchrl_nsg._validation import check_in_range, check_path, check_positive
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments._common import plateau_extent, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import (
+    plateau_extent,
+    pyplot,
+    save_figure,
+    threads,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExactMetricLoss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
@@ -623,11 +630,14 @@ _SWEEP_KEYS = [
 
 def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
     """Run the sweeps, the study under every variant and the fig 5.3 examples; write the
-    outputs; return the summary."""
-    out_dir = Path(out_dir)
+    outputs; return the summary. Runs with ``cfg.threads`` torch threads (0: torch's
+    default), restored after."""
+    with threads(cfg.threads or None):
+        return _run(cfg, Path(out_dir))
+
+
+def _run(cfg: Fig53Config, out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     variants = cfg.variants()
     summary: dict = {
         "protocol": cfg.protocol,
@@ -781,10 +791,7 @@ def _variant_title(summary: dict, v: str) -> str:
 
 
 def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, len(ex), figsize=(4 * len(ex), 3.4), squeeze=False)
     for ax, (m, curve) in zip(axes[0], ex.items(), strict=True):

@@ -34,7 +34,9 @@ from torchrl_nsg.exact import reward_range
 from torchrl_nsg.experiments._common import (
     make_logger,
     plateau_extent,
+    pyplot,
     save_figure,
+    threads,
     write_csv,
     write_json,
 )
@@ -186,10 +188,7 @@ def format_table(summary: dict) -> str:
 
 
 def _plot(curves: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, len(curves), figsize=(5.5 * len(curves), 4), squeeze=False)
     for ax, (env_name, algos) in zip(axes[0], curves.items(), strict=True):
@@ -229,11 +228,14 @@ def run(cfg: TrainConfig, out_dir: str | Path) -> dict:
     ``cfg.checkpoint_every`` steps, and when it ends), so a killed run, rerun in the same
     directory, resumes where it stopped: finished pairs are read back, the interrupted one goes
     on from its last checkpoint (the same numbers as an uninterrupted run; ``wall_time_s`` is
-    the resumed part's). The outputs are written once, at the end, each atomically."""
-    out_dir = Path(out_dir)
+    the resumed part's). The outputs are written once, at the end, each atomically. Runs
+    with ``cfg.threads`` torch threads (0: torch's default), restored after."""
+    with threads(cfg.threads or None):
+        return _run(cfg, Path(out_dir))
+
+
+def _run(cfg: TrainConfig, out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     logger = make_logger(cfg.logger, out_dir, "metric_comparison")
     summary: dict = {}
     curves: dict = {}
@@ -325,9 +327,8 @@ def lr_sweep(cfg: TrainConfig) -> list[dict]:
 def write_sweep(cfg: TrainConfig, out_dir: str | Path) -> list[dict]:
     """:func:`lr_sweep` (with ``cfg.threads``), its rows written atomically to
     ``<out_dir>/sweep.csv`` with the chosen α per algo marked (``chosen``); returns the rows."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    rows = lr_sweep(cfg)
+    with threads(cfg.threads or None):
+        rows = lr_sweep(cfg)
     choice = choose_lrs(rows)
     keys = ("env", "algo", "lr", "success_rate", "steps_to_success_median", "final_normalized_mean")
     write_csv(

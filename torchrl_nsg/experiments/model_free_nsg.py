@@ -75,7 +75,7 @@ the critics' own statistics only.
 
 **Runners.** ``slice_len = 1`` (default: an update after every transition, as every thesis
 algorithm) runs on the per-step runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.experiments._common.train_population`; the safeguards, the oracle's refresh
+:func:`~torchrl_nsg.experiments._common.run_population`; the safeguards, the oracle's refresh
 and the ι criterion are its ``on_step``). ``slice_len = T > 1`` keeps the TorchRL path it was
 written for (``nsg``, ``kakade_*`` with the clip): :func:`torchrl_nsg.training.train_online` on
 env slices ``[n_mdps, T]`` with ``torch.optim.SGD(lr=α)`` and the safeguards in
@@ -144,20 +144,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
 
 from torchrl_nsg._io import load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.exact import average_reward
+from torchrl_nsg.experiments import _common
 from torchrl_nsg.experiments._common import (
-    env_slices,
+    exact_reward,
     first_crossing,
+    pyplot,
     run_hash,
     save_figure,
     threads,
-    train_population,
     write_csv,
     write_json,
 )
@@ -172,7 +171,6 @@ from torchrl_nsg.objectives import (
     SplitHalfIota,
     exact_lsd,
 )
-from torchrl_nsg.training import train_online
 
 __all__ = [
     "ALGORITHMS",
@@ -399,68 +397,21 @@ def lsd_relative_error(omega: torch.Tensor, policy: SigmoidPolicy, mdp: FiniteMD
     return (num / den.clamp_min(torch.finfo(den.dtype).tiny)).sqrt()
 
 
-class _Learner(torch.nn.Module):
-    """Wraps a loss: records the exact ``average_reward`` ``[N]`` every ``every``-th call (at the
-    θ that call sees) and, in ``after_step``, applies the step cap and the logit clip."""
-
-    def __init__(
-        self,
-        loss: torch.nn.Module,
-        policy: SigmoidPolicy,
-        mdp: FiniteMDP,
-        every: int,
-        cfg: ModelFreeNSGConfig,
-        box: str = "clip",
-    ) -> None:
-        super().__init__()
-        if box not in BOXES:
-            raise ValueError(f"box: must be one of {list(BOXES)}, got {box!r}")
-        self.loss, self.policy, self.mdp, self.every = loss, policy, mdp, every
-        self.box = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
-        self.clipped = self.box.clipped
-        self.calls = 0
-        self.theta_before = policy.theta.detach().clone()
-
-    def reward(self) -> torch.Tensor:
-        with torch.no_grad():
-            pi, _ = self.policy.table(self.mdp.features)
-            return average_reward(self.mdp.P, self.mdp.R, pi)
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        out = self.loss(td)
-        if self.calls % self.every == 0:
-            out["average_reward"] = self.reward()
-        self.calls += 1
-        self.theta_before = self.policy.theta.detach().clone()
-        return out
+def _safeguard(loss: torch.nn.Module, policy: SigmoidPolicy, box: LogitBox):
+    """The step hook of a learner: :meth:`LogitBox.apply` on the update just taken (from the θ
+    after the previous hook; the active set with the loss's own ``metric()`` where it has
+    one), then that θ is the next step's start. Returns the hook and a function that returns
+    the current start θ."""
+    before = [policy.theta.detach().clone()]
+    metric = getattr(loss, "metric", None)
 
     @torch.no_grad()
-    def on_step(self, t: int, transition: object) -> None:
-        """The per-step runner's hook (after step t's update): the safeguards of
-        :meth:`after_step`, then θ as the next step's ``theta_before``."""
-        self.after_step()
-        self.theta_before = self.policy.theta.detach().clone()
+    def hook() -> None:
+        G = metric() if box.active_set and callable(metric) else None
+        box.apply(policy.theta, before[0], G)
+        before[0] = policy.theta.detach().clone()
 
-    def metric(self) -> torch.Tensor | None:
-        metric = getattr(self.loss, "metric", None)
-        return metric() if callable(metric) else None
-
-    @torch.no_grad()
-    def after_step(self) -> None:
-        """The safeguards of :class:`~torchrl_nsg.objectives.logit_box.LogitBox` on the last
-        update (the cap, the box; the active-set restriction with the loss's metric)."""
-        metric = self.metric() if self.box.active_set else None
-        self.box.apply(self.policy.theta, self.theta_before, metric)
-
-
-class _ExactMetric:
-    """The exact metric of the current θ as a loss-like ``metric()`` for :class:`_Learner`."""
-
-    def __init__(self) -> None:
-        self.G: torch.Tensor | None = None
-
-    def metric(self) -> torch.Tensor | None:
-        return self.G
+    return hook, lambda: before[0]
 
 
 def exact_population(
@@ -476,18 +427,22 @@ def exact_population(
     keys = {"nsg": "fisher_state_action", "kakade_npg": "fisher_action"}
     if name not in keys:
         raise ValueError(f"name: must be one of {list(keys)}, got {name!r}")
+    _check_box(box)
     N, S = mdp.P.shape[0], mdp.n_states
     policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
-    metric = _ExactMetric()
-    learner = _Learner(metric, policy, mdp, 1, cfg, box=box)
+    safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
     with torch.no_grad():
         for _ in range(steps):
             an = analyze(mdp.P, mdp.R, *policy.table(mdp.features))
-            metric.G = an[keys[name]]
-            learner.theta_before = policy.theta.detach().clone()
+            before = policy.theta.detach().clone()
             policy.theta.add_(alpha * an[name])
-            learner.after_step()
-        return learner.reward()
+            safe.apply(policy.theta, before, an[keys[name]] if safe.active_set else None)
+        return exact_reward(policy, mdp)()
+
+
+def _check_box(box: str) -> None:
+    if box not in BOXES:
+        raise ValueError(f"box: must be one of {list(BOXES)}, got {box!r}")
 
 
 def run_population(
@@ -500,7 +455,9 @@ def run_population(
 ) -> dict[str, torch.Tensor]:
     """One population of algorithm ``name`` on the MDPs ``mdp`` (batch ``[N]``) of size
     ``n_states``, with step size ``alpha`` (default ``cfg.alphas[name]``; per-step runner: one
-    number or one per learner ``[N]``).
+    number or one per learner ``[N]``), through :func:`~torchrl_nsg.experiments._common.
+    run_population` with the learner's :class:`~torchrl_nsg.objectives.LogitBox` after every
+    update.
 
     Returns ``step`` ``[K]`` (env steps since pre-learning), ``average_reward`` ``[K, N]`` (exact
     R(θ_t); the last row is after the final update), ``diverged`` ``[N]``, ``clipped`` ``[N]``
@@ -509,6 +466,13 @@ def run_population(
     the critic's Ω at the recorded steps; row 0 after pre-learning) and, for
     ``nsg_adaptive``, ``iota`` ``[K, N]`` (the criterion's ι at those steps)."""
     alpha = cfg.alphas[name] if alpha is None else alpha
+    base, box = _base(name)
+    spec = _SPECS.get(base)
+    T = cfg.slice_len
+    if T > 1 and torch.is_tensor(alpha):
+        raise ValueError("alpha: one number per population on the slice path (slice_len > 1)")
+    if T > 1 and (box != "clip" or (spec is not None and (spec.exact_lsd or spec.adaptive))):
+        raise ValueError(f"algorithms: {name!r} needs the per-step runner (slice_len = 1)")
     N = mdp.P.shape[0]
     with threads(cfg.threads):
         t0 = time.perf_counter()
@@ -516,109 +480,63 @@ def run_population(
         policy = SigmoidPolicy(n_states, population_shape=(N,), theta0=mdp.theta0)
         env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
         loss = make_loss(name, policy, cfg)
-        T = cfg.slice_len
         updates = max(1, cfg.steps // T)
         every = max(1, updates // cfg.n_records)
-        base, box = _base(name)
-        if T == 1:  # the per-step runner
-            spec = _SPECS.get(base)
-            learner = _Learner(loss, policy, mdp, every, cfg, box=box)
-            oracle = (
-                ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features)
-                if spec and spec.exact_lsd
-                else None
-            )
-            rule = SplitHalfIota(loss, cfg.iota_block) if spec and spec.adaptive else None
-            grid = [*range(0, updates, every), updates]
-            at = set(grid[1:])
-            learned = spec is not None and not spec.exact_lsd
-            probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
+        safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
+        hook, start = _safeguard(loss, policy, safe)
+        oracle = (
+            ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features)
+            if spec and spec.exact_lsd
+            else None
+        )
+        rule = SplitHalfIota(loss, cfg.iota_block) if spec and spec.adaptive else None
+        at = set(range(every, updates, every)) | {updates}
+        learned = spec is not None and not spec.exact_lsd
+        probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
 
-            def probe() -> None:
-                if learned:
-                    om = loss.lsd_critic.estimate()
-                    probes["lsd_error"].append(lsd_relative_error(om, policy, mdp))
-                if rule is not None:
-                    probes["iota"].append(rule.iota.clone())
+        def probe() -> None:
+            if learned:
+                om = loss.lsd_critic.estimate()
+                probes["lsd_error"].append(lsd_relative_error(om, policy, mdp))
+            if rule is not None:
+                probes["iota"].append(rule.iota.clone())
 
-            def on_step(t: int, transition: object) -> None:
-                learner.on_step(t, transition)
-                if oracle is not None:
-                    oracle.refresh()
-                if rule is not None:
-                    rule.on_step(t, transition)
-                if t + 1 in at:
+        def on_step(t: int, transition: object) -> None:
+            if t == 0:  # after pre-learning, at the θ before the first update
+                with torch.no_grad():
+                    moved = policy.theta.detach().clone()
+                    policy.theta.copy_(start())
                     probe()
+                    policy.theta.copy_(moved)
+            hook()
+            if oracle is not None:
+                oracle.refresh()
+            if rule is not None:
+                rule.on_step(t, transition)
+            if t + 1 in at:
+                probe()
 
-            first = {"done": False}
-
-            def on_first(t: int, transition: object) -> None:
-                if not first["done"]:  # after pre-learning, at the θ before the first update
-                    first["done"] = True
-                    with torch.no_grad():
-                        moved = policy.theta.detach().clone()
-                        policy.theta.copy_(learner.theta_before)
-                        probe()
-                        policy.theta.copy_(moved)
-                on_step(t, transition)
-
-            res = train_population(
-                loss,
-                policy,
-                env,
-                mdp,
-                alpha,
-                grid,
-                progress=cfg.progress,
-                desc=f"{name} |S|={n_states}",
-                max_abs_theta=None,
-                pre_steps=cfg.pre_steps,
-                on_step=on_first,
-            )
-            reward = res["average_reward"]
-            out = {
-                "step": res["step"],
-                "average_reward": reward,
-                "diverged": res["diverged"] | ~torch.isfinite(reward).all(0),
-                "clipped": learner.clipped,
-                "wall_s": torch.tensor(time.perf_counter() - t0),
-            }
-            for k, v in probes.items():
-                if v:
-                    out[k] = torch.stack(v)
-            return out
-        if torch.is_tensor(alpha):
-            raise ValueError("alpha: one number per population on the slice path (slice_len > 1)")
-        if box != "clip" or (base in _SPECS and (_SPECS[base].exact_lsd or _SPECS[base].adaptive)):
-            raise ValueError(f"algorithms: {name!r} needs the per-step runner (slice_len = 1)")
-        data = env_slices(env, policy, T)
-        pre = math.ceil(cfg.pre_steps / T)
-        if pre:
-            train_online(
-                loss, torch.optim.SGD(policy.parameters(), lr=0.0), steps=pre, data=data, record=()
-            )
-        learner = _Learner(loss, policy, mdp, every, cfg)
-        out = train_online(
-            learner,
-            torch.optim.SGD(policy.parameters(), lr=alpha),
-            steps=updates,
-            data=data,
-            record=("average_reward", "diverged"),
-            record_every=every,
+        out = _common.run_population(
+            loss,
+            policy,
+            env,
+            mdp,
+            alpha,
+            updates=updates,
+            every=every,
+            slice_len=T,
+            pre_steps=cfg.pre_steps,
             progress=cfg.progress,
             desc=f"{name} |S|={n_states}",
+            on_step=on_step if T == 1 else None,
+            after_step=hook,
         )
-        reward = torch.cat([out["average_reward"], learner.reward().unsqueeze(0)])
-        diverged = out["diverged"].any(0) | ~torch.isfinite(reward).all(0)
-        steps = torch.cat([out["step"], torch.tensor([updates])]) * T
-        wall = time.perf_counter() - t0
-    return {
-        "step": steps,
-        "average_reward": reward,
-        "diverged": diverged,
-        "clipped": learner.clipped,
-        "wall_s": torch.tensor(wall),
-    }
+        out["clipped"] = safe.clipped
+        out["wall_s"] = torch.tensor(time.perf_counter() - t0)
+        for k, v in probes.items():
+            if v:
+                out[k] = torch.stack(v)
+        return out
 
 
 def sweep_population(
@@ -850,10 +768,7 @@ def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
 
 
 def _plot(cfg: ModelFreeNSGConfig, curves: dict, summary: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     n = len(cfg.n_states)
     fig, axes = plt.subplots(1, n + 2, figsize=(4.2 * (n + 2), 3.8), squeeze=False)

@@ -106,7 +106,14 @@ from torchrl_nsg._validation import (
     check_positive_or_none,
 )
 from torchrl_nsg.envs import PendulumSwingUpEnv
-from torchrl_nsg.experiments._common import run_hash, save_figure, threads, write_csv, write_json
+from torchrl_nsg.experiments._common import (
+    pyplot,
+    run_hash,
+    save_figure,
+    threads,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import (
     GaussianMLPPolicy,
     HiddenUnitAdjuster,
@@ -817,10 +824,7 @@ def _median_run(reward: torch.Tensor, live: torch.Tensor) -> float | None:
 
 
 def _plot(cfg: PendulumConfig, results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     show_hidden = any(a.adjust_hidden for a in cfg.algos.values())
     show_crit = any(torch.isfinite(r["criterion"]).any() for r in results.values())

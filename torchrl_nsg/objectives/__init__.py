@@ -16,6 +16,7 @@ from torchrl_nsg.objectives.nsg import (
     exact_interpolated_npg,
 )
 from torchrl_nsg.objectives.ntd import NTDLoss
+from torchrl_nsg.objectives.recording import RecordingLoss
 from torchrl_nsg.objectives.split_half_iota import SplitHalfIota
 
 __all__ = [
@@ -36,6 +37,7 @@ __all__ = [
     "NACLoss",
     "NSGLoss",
     "NTDLoss",
+    "RecordingLoss",
     "SplitHalfIota",
     "estimate_epsilon",
     "exact_interpolated_npg",
