@@ -23,12 +23,14 @@ from torchrl_nsg._io import atomic_savefig, atomic_write_csv, atomic_write_json,
 from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
 from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribution
 from torchrl_nsg.modules import FinitePolicy
-from torchrl_nsg.objectives import RecordingLoss
+from torchrl_nsg.objectives import RecordingLoss, build_loss
 from torchrl_nsg.objectives.common import StreamingLoss
 from torchrl_nsg.training import ContinuingChains, run_online, threads, train_online
 
 __all__ = [
+    "CHAPTER4_LEARNERS",
     "NOT_HASHED",
+    "chapter4_loss",
     "checkpoints",
     "env_slices",
     "exact_reward",
@@ -48,6 +50,34 @@ __all__ = [
     "write_csv",
     "write_json",
 ]
+
+
+#: the chapter-4 learners of figs 4.3-4.5, λ = 0 (key -> the registry's name and its fixed
+#: arguments; ``konda_v`` and ``actor_critic_v`` are the two figures' names of one learner)
+CHAPTER4_LEARNERS: dict[str, tuple[str, dict[str, Any]]] = {
+    "lslsd_none": ("lslsd_pg", {"baseline": "none", "lam": 0.0}),
+    "lslsd_b": ("lslsd_pg", {"baseline": "b", "lam": 0.0}),
+    "lslsd_b_star": ("lslsd_pg", {"baseline": "b_star", "lam": 0.0}),
+    "gpomdp_v": ("gpomdp", {"baseline": "value"}),
+    "konda_v": ("konda_ac", {"lam_w": 0.0}),
+    "actor_critic_v": ("konda_ac", {"lam_w": 0.0}),
+}
+
+
+def chapter4_loss(name: str, policy: FinitePolicy, gamma: float, beta: float) -> StreamingLoss:
+    """The learner ``name`` of :data:`CHAPTER4_LEARNERS` for ``policy``: LSLSD(0)-PG (ch. 4.3,
+    forgetting β on A, B, c, n and the baseline's statistics), GPOMDP:V (discount γ, the
+    running mean forgotten at β) or Konda's actor-critic:V (discount γ, forgetting β), built
+    through :func:`~torchrl_nsg.objectives.build_loss`."""
+    if name not in CHAPTER4_LEARNERS:
+        raise ValueError(f"algorithms: unknown algorithm {name!r}")
+    algo, fixed = CHAPTER4_LEARNERS[name]
+    rates = {
+        "lslsd_pg": {"beta": beta},
+        "gpomdp": {"gamma": gamma, "mean_forgetting": beta},
+        "konda_ac": {"gamma": gamma, "beta": beta},
+    }
+    return build_loss(algo, policy, **fixed, **rates[algo])
 
 
 def env_slices(env: FiniteMDPEnv, policy: FinitePolicy, T: int = 1) -> Iterator[TensorDictBase]:

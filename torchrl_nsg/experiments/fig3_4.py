@@ -83,7 +83,7 @@ from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import NACLoss, NTDLoss
+from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.training import StopRun, run_online
 
 __all__ = [
@@ -97,7 +97,8 @@ __all__ = [
     "success_mask",
 ]
 
-ALGORITHMS = ("NTD", "NAC")
+#: the figure's learners: its name -> the registry's (:mod:`torchrl_nsg.objectives.registry`)
+ALGORITHMS = {"NTD": "ntd", "NAC": "nac"}
 #: θᵀφ(sᵢ) at θ0 (fig 3.2's θ0 = [1.4, −2.2] with one-hot features).
 LOGITS0 = (1.4, -2.2)
 
@@ -211,9 +212,9 @@ def success_mask(logits: torch.Tensor, cfg: Fig34Config) -> torch.Tensor:
 def _loss(
     algo: str, policy: SigmoidPolicy, cfg: Fig34Config, features: torch.Tensor
 ) -> tuple[torch.nn.Module, float]:
+    """The loss of ``algo`` (Table 3.3's meta-parameters) and its α_θ."""
     if algo == "NTD":
-        loss = NTDLoss(
-            policy,
+        kwargs = dict(
             gamma=cfg.gamma,
             lam_w=0.0,
             beta=cfg.ntd_beta,
@@ -221,21 +222,21 @@ def _loss(
             lam_v=0.0,
             alpha_v=cfg.ntd_alpha_v,
             max_gain=cfg.max_gain,
-            max_fisher_norm=cfg.max_fisher_norm,
         )
-        return loss, cfg.ntd_alpha_theta
-    loss = NACLoss(
-        policy,
-        gamma=cfg.gamma,
-        lam=0.0,
-        beta=cfg.nac_beta,
-        update_every=1,
-        rcond=cfg.nac_rcond,
-        angle=cfg.nac_angle,
-        basis=nac_basis(features) if cfg.nac_basis else None,
-        max_fisher_norm=cfg.max_fisher_norm,
-    )
-    return loss, cfg.nac_alpha_theta
+        lr = cfg.ntd_alpha_theta
+    else:
+        kwargs = dict(
+            gamma=cfg.gamma,
+            lam=0.0,
+            beta=cfg.nac_beta,
+            update_every=1,
+            rcond=cfg.nac_rcond,
+            angle=cfg.nac_angle,
+            basis=nac_basis(features) if cfg.nac_basis else None,
+        )
+        lr = cfg.nac_alpha_theta
+    loss = build_loss(ALGORITHMS[algo], policy, max_fisher_norm=cfg.max_fisher_norm, **kwargs)
+    return loss, lr
 
 
 def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> dict:

@@ -44,6 +44,7 @@ from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.envs.generators import gamma_trap_three_state
 from torchrl_nsg.exact import analyze, discounted
 from torchrl_nsg.experiments._common import (
+    chapter4_loss,
     checkpoints,
     pyplot,
     save_figure,
@@ -53,7 +54,6 @@ from torchrl_nsg.experiments._common import (
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import GPOMDPLoss, KondaActorCriticLoss, LSLSDPGLoss
 from torchrl_nsg.objectives._exact_reference import angle_degrees
 
 __all__ = ["ESTIMATORS", "Fig43Config", "angle_curves", "run"]
@@ -99,14 +99,6 @@ class Fig43Config:
         check_in_range("theta_std", self.theta_std, 0.0, 10.0)
 
 
-def _make_loss(name: str, policy: SigmoidPolicy, gamma: float):
-    if name.startswith("lslsd_"):
-        return LSLSDPGLoss(policy, baseline=name[len("lslsd_") :], lam=0.0, beta=1.0)
-    if name == "gpomdp_v":
-        return GPOMDPLoss(policy, gamma=gamma, baseline="value", mean_forgetting=1.0)
-    return KondaActorCriticLoss(policy, gamma=gamma, lam_w=0.0, beta=1.0)
-
-
 def angle_curves(cfg: Fig43Config) -> dict:
     """Angles ``[K, N]`` (degrees) per estimator at :func:`~fig4_1.checkpoints`, plus the exact
     angle between ∇^γR and ∇R ``[N]`` (``bias_floor``) and the step list."""
@@ -125,7 +117,9 @@ def angle_curves(cfg: Fig43Config) -> dict:
     marks = checkpoints(cfg.steps, cfg.n_checkpoints)
     out: dict = {"steps": marks, "bias_floor": angle_degrees(biased, grad), "angles": {}}
     for name in cfg.estimators:
-        loss = _make_loss(name, policy, cfg.gamma).set_exact_reference(mdp.P, mdp.R, mdp.features)
+        loss = chapter4_loss(name, policy, cfg.gamma, 1.0).set_exact_reference(
+            mdp.P, mdp.R, mdp.features
+        )
         angles, t0 = [], 0
         for t in marks:
             res = loss(td[:, t0:t])

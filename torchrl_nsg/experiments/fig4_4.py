@@ -56,7 +56,6 @@ from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.experiments import _common
 from torchrl_nsg.experiments._common import pyplot, save_figure, threads, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import GPOMDPLoss, KondaActorCriticLoss, LSLSDPGLoss
 
 __all__ = ["ALGORITHMS", "Fig44Config", "make_loss", "run", "run_population"]
 
@@ -130,14 +129,11 @@ def make_mdps(cfg: Fig44Config) -> FiniteMDP:
 
 
 def make_loss(name: str, policy: SigmoidPolicy, cfg: Fig44Config) -> torch.nn.Module:
-    """The loss of algorithm ``name`` (a key of :data:`ALGORITHMS`) for ``policy`` ``[N]``."""
-    if name.startswith("lslsd_"):
-        return LSLSDPGLoss(policy, baseline=name[len("lslsd_") :], lam=0.0, beta=cfg.beta)
-    if name == "gpomdp_v":
-        return GPOMDPLoss(policy, gamma=cfg.gamma, baseline="value", mean_forgetting=cfg.beta)
-    if name == "konda_v":
-        return KondaActorCriticLoss(policy, gamma=cfg.gamma, lam_w=0.0, beta=cfg.beta)
-    raise ValueError(f"algorithms: unknown algorithm {name!r}")
+    """The loss of algorithm ``name`` (a key of :data:`ALGORITHMS`) for ``policy`` ``[N]``
+    (:func:`~torchrl_nsg.experiments._common.chapter4_loss` with ``cfg.gamma``, ``cfg.beta``)."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"algorithms: unknown algorithm {name!r}")
+    return _common.chapter4_loss(name, policy, cfg.gamma, cfg.beta)
 
 
 def run_population(

@@ -68,7 +68,7 @@ from torchrl_nsg.experiments._common import (
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import ExactMetricLoss
+from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
 from torchrl_nsg.training import PopulationSGD
 
@@ -254,7 +254,7 @@ def learn(
 
     def build(idx: torch.Tensor, theta: torch.Tensor):
         policy = SigmoidPolicy(S, population_shape=(len(idx),), theta0=theta)
-        loss = ExactMetricLoss(policy, P[idx], R[idx], features[idx], **kw)
+        loss = build_loss("exact_metric", policy, P[idx], R[idx], features[idx], **kw)
         return policy, loss, PopulationSGD(policy.parameters(), lr_all[idx])
 
     t0 = time.perf_counter()

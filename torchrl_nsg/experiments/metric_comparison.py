@@ -41,7 +41,7 @@ from torchrl_nsg.experiments._common import (
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import ExactMetricLoss
+from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.training import PopulationSGD, train_online
 
 __all__ = [
@@ -102,7 +102,8 @@ def run_pair(
     bound to the pair's config, and resumes from there (``cfg.resume``)."""
     mdp, theta0, (lo, hi) = build_population(env)
     policy = SigmoidPolicy(mdp.n_features, population_shape=(env.population,), theta0=theta0)
-    loss = ExactMetricLoss(
+    loss = build_loss(
+        "exact_metric",
         policy,
         mdp.P,
         mdp.R,
@@ -292,7 +293,8 @@ def lr_sweep(cfg: TrainConfig) -> list[dict]:
 
         for algo_name, algo in cfg.algos.items():
             policy = SigmoidPolicy(mdp.n_features, population_shape=(K * N,), theta0=rep(theta0))
-            loss = ExactMetricLoss(
+            loss = build_loss(
+                "exact_metric",
                 policy,
                 rep(mdp.P),
                 rep(mdp.R),

@@ -166,9 +166,8 @@ from torchrl_nsg.objectives import (
     NSG_BASELINES,
     ExactLSD,
     LogitBox,
-    NSGLoss,
-    NTDLoss,
     SplitHalfIota,
+    build_loss,
     exact_lsd,
 )
 
@@ -364,7 +363,8 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
             population_shape=policy.population_shape,
             check_every=10,
         )
-        return NSGLoss(
+        return build_loss(
+            "nsg",
             policy,
             critic,
             estimator="least_squares",
@@ -382,7 +382,9 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
             beta=cfg.beta,
             population_shape=policy.population_shape,
         )
-        return NTDLoss(policy, critic, gamma=cfg.gamma, beta=cfg.beta, estimator="least_squares")
+        return build_loss(
+            "ntd", policy, critic, gamma=cfg.gamma, beta=cfg.beta, estimator="least_squares"
+        )
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
 
 

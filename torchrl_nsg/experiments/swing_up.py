@@ -123,9 +123,8 @@ from torchrl_nsg.modules import (
 from torchrl_nsg.objectives import (
     DEFAULT_NAC_MAX_PENDING,
     ExtendedNTDLoss,
-    KimuraACLoss,
-    NACLoss,
     NTDLoss,
+    build_loss,
 )
 from torchrl_nsg.training import run_online
 
@@ -141,7 +140,15 @@ __all__ = [
     "train_setting",
 ]
 
-ALGOS = ("ntd", "extended_ntd", "extended_ntd_star", "nac", "kimura_ac")
+#: the figure's algorithms -> the registry's names (:mod:`torchrl_nsg.objectives.registry`;
+#: extended NTD* is extended NTD with the analytic b2)
+ALGOS = {
+    "ntd": "ntd",
+    "extended_ntd": "extended_ntd",
+    "extended_ntd_star": "extended_ntd",
+    "nac": "nac",
+    "kimura_ac": "kimura_ac",
+}
 _LABELS = {
     "ntd": "NTD",
     "extended_ntd": "extended NTD",
@@ -382,9 +389,10 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     rbf = NormalizedRBF(tuple(a.rbf))
     fmap = rbf.from_observation
     steps_per_episode = env.episode_steps
-    if a.algo == "nac":
-        loss = NACLoss(
-            policy,
+    name = ALGOS[a.algo]
+    if name == "nac":
+        networks: tuple = (policy,)
+        kwargs = dict(
             feature_map=fmap,
             gamma=a.gamma,
             lam=a.lam_w,
@@ -394,7 +402,6 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
             angle=a.angle or None,
             # updates only at episode ends: fold the rank-one statistics in blocks
             max_pending=DEFAULT_NAC_MAX_PENDING,
-            max_fisher_norm=a.max_fisher_norm,
         )
     else:
         critic = TDLambdaValueCritic(
@@ -406,10 +413,9 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
             feature_map=fmap,
             max_gain=a.max_gain,
         )
-        if a.algo == "kimura_ac":
-            loss = KimuraACLoss(
-                policy, critic, gamma=a.gamma, lam=sweep("lam_w"), max_fisher_norm=a.max_fisher_norm
-            )
+        networks = (policy, critic)
+        if name == "kimura_ac":
+            kwargs = dict(gamma=a.gamma, lam=sweep("lam_w"))
         else:
             kwargs = dict(
                 gamma=a.gamma,
@@ -419,15 +425,11 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
                 normalize_step=True,
                 norm_forgetting=1.0 - 1.0 / (cfg.norm_window_episodes * steps_per_episode),
                 max_gain=a.max_gain,
-                max_fisher_norm=a.max_fisher_norm,
             )
-            if a.algo == "ntd":
-                loss = NTDLoss(policy, critic, **kwargs)
-            else:
-                b2 = "analytic" if a.algo == "extended_ntd_star" else "learned"
-                loss = ExtendedNTDLoss(
-                    policy, critic, alpha_b=a.alpha_b, lam_b=a.lam_b, b2=b2, **kwargs
-                )
+        if name == "extended_ntd":
+            b2 = "analytic" if a.algo == "extended_ntd_star" else "learned"
+            kwargs.update(alpha_b=a.alpha_b, lam_b=a.lam_b, b2=b2)
+    loss = build_loss(name, *networks, max_fisher_norm=a.max_fisher_norm, **kwargs)
     alpha_theta = torch.as_tensor(sweep("alpha_theta"), dtype=policy.theta.dtype).expand(N)
     adjuster = None
     if a.adjust_hidden:

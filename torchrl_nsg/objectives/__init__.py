@@ -17,11 +17,13 @@ from torchrl_nsg.objectives.nsg import (
 )
 from torchrl_nsg.objectives.ntd import NTDLoss
 from torchrl_nsg.objectives.recording import RecordingLoss
+from torchrl_nsg.objectives.registry import LOSSES, build_loss, loss_class, loss_schema
 from torchrl_nsg.objectives.split_half_iota import SplitHalfIota
 
 __all__ = [
     "DEFAULT_NAC_MAX_PENDING",
     "DEFAULT_NAC_RCOND",
+    "LOSSES",
     "METRICS",
     "NSG_BASELINES",
     "NSG_ESTIMATORS",
@@ -39,7 +41,10 @@ __all__ = [
     "NTDLoss",
     "RecordingLoss",
     "SplitHalfIota",
+    "build_loss",
     "estimate_epsilon",
     "exact_interpolated_npg",
     "exact_lsd",
+    "loss_class",
+    "loss_schema",
 ]
