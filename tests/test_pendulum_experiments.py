@@ -101,6 +101,28 @@ def test_resume_equals_uninterrupted(tmp_path, chunks, request):
         torch.testing.assert_close(resumed[k], straight[k], rtol=1e-12, atol=1e-12, equal_nan=True)
 
 
+def test_bad_checkpoint_is_refused_naming_checkpoint_path(tmp_path):
+    """A truncated checkpoint, one of another population or one holding another setting's
+    state is refused with a ValueError naming ``checkpoint_path`` (the runner's checks,
+    :mod:`torchrl_nsg._io`), before any episode runs."""
+    a = PendulumAlgoConfig(algo="ntd", rbf=[3, 3])
+    ckpt = tmp_path / "ck.pt"
+    torch.manual_seed(0)
+    train_setting(tiny(episodes=2, checkpoint_every=1), a, ckpt)
+    good = ckpt.read_bytes()
+    ckpt.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match=r"^checkpoint_path: .* not a readable checkpoint"):
+        train_setting(tiny(), a, ckpt)
+    ckpt.write_bytes(good)
+    with pytest.raises(ValueError, match=r"^checkpoint_path: .*another config"):
+        train_setting(tiny(runs=4), a, ckpt)
+    state = torch.load(ckpt, weights_only=False)
+    state["loss"].pop(next(iter(state["loss"])))  # a state of another loss
+    torch.save(state, ckpt)
+    with pytest.raises(ValueError, match=r"^checkpoint_path: the checkpoint's loss state"):
+        train_setting(tiny(), a, ckpt)
+
+
 @pytest.mark.parametrize("chunks", [False, True])
 def test_divergence_is_contained(chunks, request):
     """Learners whose θ leaves |θ| ≤ theta_limit are stopped and counted; the others go on

@@ -1,4 +1,4 @@
-"""What the figure experiments share: one home for slices, grids, threads, records and outputs.
+"""What the figure experiments share: one home for slices, grids, runs, records and outputs.
 
 No figure module imports another figure's module; what two of them need lives here (see
 docs/design.md, *Layers*). Outputs go through :mod:`torchrl_nsg._io`: every CSV, JSON and PNG is
@@ -25,7 +25,7 @@ from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribut
 from torchrl_nsg.modules import FinitePolicy
 from torchrl_nsg.objectives import RecordingLoss, build_loss
 from torchrl_nsg.objectives.common import StreamingLoss
-from torchrl_nsg.training import ContinuingChains, run_online, threads, train_online
+from torchrl_nsg.training import ContinuingChains, run_online, train_online
 
 __all__ = [
     "CHAPTER4_LEARNERS",
@@ -44,7 +44,6 @@ __all__ = [
     "run_population",
     "save_figure",
     "simulate_chains",
-    "threads",
     "train_population",
     "transitions",
     "write_csv",

@@ -41,13 +41,13 @@ from torchrl_nsg.exact import average_reward
 from torchrl_nsg.experiments._common import (
     pyplot,
     save_figure,
-    threads,
     train_population,
     write_csv,
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import ExtendedNTDLoss, NTDLoss
+from torchrl_nsg.training import threads
 
 __all__ = ["ALGOS", "Fig310Config", "run"]
 

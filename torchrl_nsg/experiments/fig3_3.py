@@ -57,13 +57,13 @@ from torchrl_nsg.experiments._common import (
     pyplot,
     record_grid,
     save_figure,
-    threads,
     train_population,
     write_csv,
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import KimuraACLoss, NTDLoss
+from torchrl_nsg.training import threads
 
 __all__ = ["Fig33Config", "run"]
 

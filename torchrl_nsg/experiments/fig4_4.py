@@ -54,8 +54,9 @@ from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.experiments import _common
-from torchrl_nsg.experiments._common import pyplot, save_figure, threads, write_csv, write_json
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
+from torchrl_nsg.training import threads
 
 __all__ = ["ALGORITHMS", "Fig44Config", "make_loss", "run", "run_population"]
 

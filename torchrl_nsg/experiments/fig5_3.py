@@ -63,14 +63,13 @@ from torchrl_nsg.experiments._common import (
     plateau_extent,
     pyplot,
     save_figure,
-    threads,
     write_csv,
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
-from torchrl_nsg.training import PopulationSGD
+from torchrl_nsg.training import PopulationSGD, threads
 
 __all__ = [
     "PROTOCOLS",

@@ -36,13 +36,12 @@ from torchrl_nsg.experiments._common import (
     plateau_extent,
     pyplot,
     save_figure,
-    threads,
     write_csv,
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
-from torchrl_nsg.training import PopulationSGD, train_online
+from torchrl_nsg.training import PopulationSGD, threads, train_online
 
 __all__ = [
     "build_population",

@@ -156,7 +156,6 @@ from torchrl_nsg.experiments._common import (
     pyplot,
     run_hash,
     save_figure,
-    threads,
     write_csv,
     write_json,
 )
@@ -170,6 +169,7 @@ from torchrl_nsg.objectives import (
     build_loss,
     exact_lsd,
 )
+from torchrl_nsg.training import threads
 
 __all__ = [
     "ALGORITHMS",

@@ -46,7 +46,12 @@ setting (policy, loss with its critics, optimizer, adjuster, divergence bookkeep
 the global RNG that samples the actions, the training time so far) is saved atomically to
 ``<checkpoint_dir>/<name>.pt`` (``checkpoints/`` of the run directory unless absolute); with
 ``resume`` a run restarts from there and gives the same results as an uninterrupted one
-(checkpoints sit at episode boundaries, where the pendulums are reset deterministically). A
+(checkpoints sit at episode boundaries, where the pendulums are reset deterministically). The
+file is read and checked with the runner's helpers (:mod:`torchrl_nsg._io`: a truncated or
+foreign file, another config or a state that does not fit is refused naming
+``checkpoint_path``); run_online's own ``checkpoint_path`` is not used, since one call of it
+is one episode and the setting's state (adjuster, divergence bookkeeping, per-episode
+records) lives outside the runner. A
 checkpoint is bound to its population (:func:`setting_hash`: the protocol and the settings
 trained together), not to the whole figure, so one figure can be split across processes::
 
@@ -98,7 +103,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._io import atomic_save, check_checkpoint
+from torchrl_nsg._io import atomic_save, check_checkpoint, load_checkpoint, load_module_state
 from torchrl_nsg._validation import (
     check_in_range,
     check_path,
@@ -110,7 +115,6 @@ from torchrl_nsg.experiments._common import (
     pyplot,
     run_hash,
     save_figure,
-    threads,
     write_csv,
     write_json,
 )
@@ -126,7 +130,7 @@ from torchrl_nsg.objectives import (
     NTDLoss,
     build_loss,
 )
-from torchrl_nsg.training import run_online
+from torchrl_nsg.training import run_online, threads
 
 from .._tracing import host_any
 
@@ -439,6 +443,11 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     return env, policy, loss, adjuster, alpha_theta
 
 
+#: the entries of a setting's checkpoint (:func:`train_setting`)
+_SAVED = (
+    "step", "config_hash", "loss", "adjuster", "env", "alive", "diverged_at", "good", "records",
+    "rng", "train_seconds",
+)  # fmt: skip
 _RECORDS = ("reward", "rotations", "alive", "hidden", "criterion", "upright")
 #: per-episode diagnostics of the estimators' stability (docs/design.md, *Stability options*).
 _DIAGNOSTICS = ("gain_peak", "overshoot", "direction_norm", "fisher_norm")
@@ -548,11 +557,11 @@ def train_setting(
     chash = setting_hash(cfg, settings)
     start, trained_s = 0, 0.0
     if checkpoint is not None and cfg.resume and checkpoint.exists():
-        state = torch.load(checkpoint, weights_only=False)
+        state = load_checkpoint(checkpoint, _SAVED)
         check_checkpoint(state, chash, cfg.episodes)
-        loss.load_state_dict(state["loss"])  # the policy is the loss's actor_network
+        load_module_state(loss, state["loss"], "loss")  # the policy is the loss's actor_network
         if adjuster is not None:
-            adjuster.load_state_dict(state["adjuster"])
+            load_module_state(adjuster, state["adjuster"], "adjuster")
         env.set_run_state(state["env"])
         for name in ("alive", "diverged_at", "good"):
             getattr(stats, name).copy_(state[name])

@@ -25,20 +25,19 @@ class RecordingLoss(torch.nn.Module):
 
     Examples:
         >>> import torch
-        >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
-        >>> from torchrl_nsg.exact import average_reward
-        >>> from torchrl_nsg.modules import SigmoidPolicy
-        >>> from torchrl_nsg.objectives import NTDLoss
-        >>> from torchrl_nsg.training import train_online
-        >>> m = kakade_two_state()
-        >>> policy = SigmoidPolicy(2, population_shape=(2,), theta0=m.theta0)
+        >>> from torchrl_nsg import envs, exact, modules, objectives, training
+        >>> m = envs.kakade_two_state()
+        >>> policy = modules.SigmoidPolicy(2, population_shape=(2,), theta0=m.theta0)
         >>> def reward():
-        ...     return average_reward(m.P, m.R, policy.table(m.features)[0]).detach()
-        >>> loss = RecordingLoss(NTDLoss(policy, gamma=0.9), {"average_reward": reward}, every=5)
-        >>> env = FiniteMDPEnv.from_mdp(m, batch_size=(2,), seed=0)
+        ...     return exact.average_reward(m.P, m.R, policy.table(m.features)[0]).detach()
+        >>> ntd = objectives.NTDLoss(policy, gamma=0.9)
+        >>> loss = RecordingLoss(ntd, {"average_reward": reward}, every=5)
+        >>> env = envs.FiniteMDPEnv.from_mdp(m, batch_size=(2,), seed=0)
         >>> data = iter(lambda: env.rollout(1, policy), None)  # slices [2, 1]
-        >>> out = train_online(loss, torch.optim.SGD(policy.parameters(), lr=0.1), steps=10,
-        ...                    data=data, record=("average_reward",), record_every=5)
+        >>> sgd = torch.optim.SGD(policy.parameters(), lr=0.1)
+        >>> out = training.train_online(
+        ...     loss, sgd, steps=10, data=data, record=("average_reward",), record_every=5
+        ... )
         >>> out["step"].tolist(), tuple(out["average_reward"].shape)
         ([0, 5], (2, 2))
     """
