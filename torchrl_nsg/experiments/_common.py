@@ -25,7 +25,7 @@ from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribut
 from torchrl_nsg.modules import FinitePolicy
 from torchrl_nsg.objectives import RecordingLoss, build_loss
 from torchrl_nsg.objectives.common import StreamingLoss
-from torchrl_nsg.training import ContinuingChains, run_online, train_online
+from torchrl_nsg.training import ContinuingChains, run_online, threads, train_online
 
 __all__ = [
     "CHAPTER4_LEARNERS",
@@ -44,6 +44,7 @@ __all__ = [
     "run_population",
     "save_figure",
     "simulate_chains",
+    "threads",
     "train_population",
     "transitions",
     "write_csv",

@@ -34,7 +34,12 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive, check_positive_or_none
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_int,
+    check_positive,
+    check_positive_or_none,
+)
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import three_state
 from torchrl_nsg.exact import average_reward
@@ -46,7 +51,7 @@ from torchrl_nsg.experiments._common import (
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import ExtendedNTDLoss, NTDLoss
+from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.training import threads
 
 __all__ = ["ALGOS", "Fig310Config", "run"]
@@ -84,15 +89,10 @@ class Fig310Config:
         for name in ("max_gain", "max_fisher_norm"):
             check_positive_or_none(name, getattr(self, name))
         for name in ("steps", "n_records"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
-        if not isinstance(self.n_runs, int) or self.n_runs < 2:
-            raise ValueError(f"n_runs: must be an integer >= 2 (a variance), got {self.n_runs!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed: must be a non-negative integer, got {self.seed!r}")
-        if not isinstance(self.n_shade, int) or self.n_shade < 2:
-            raise ValueError(f"n_shade: must be an integer >= 2, got {self.n_shade!r}")
+            check_int(name, getattr(self, name), 1)
+        check_int("n_runs", self.n_runs, 2)
+        check_int("seed", self.seed, 0)
+        check_int("n_shade", self.n_shade, 2)
         if not self.starts or any(len(s) != 2 for s in self.starts):
             raise ValueError(f"starts: must be a non-empty list of [θ1, θ2], got {self.starts!r}")
         for i, s in enumerate(self.starts):
@@ -127,9 +127,8 @@ def _train(cfg: Fig310Config, algo: str, grid: list[int]) -> dict[str, torch.Ten
         max_fisher_norm=cfg.max_fisher_norm,
     )
     if algo == "extended_ntd":
-        loss = ExtendedNTDLoss(policy, alpha_b=cfg.alpha_b, lam_b=0.0, **kw)
-    else:
-        loss = NTDLoss(policy, **kw)
+        kw.update(alpha_b=cfg.alpha_b, lam_b=0.0)
+    loss = build_loss(algo, policy, **kw)  # ALGOS are the registry's names
     res = train_population(
         loss, policy, env, mdp, cfg.alpha_theta, grid, cfg.progress, algo, buffers=("w",)
     )

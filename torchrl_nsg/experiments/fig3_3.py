@@ -62,7 +62,7 @@ from torchrl_nsg.experiments._common import (
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import KimuraACLoss, NTDLoss
+from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.training import threads
 
 __all__ = ["Fig33Config", "run"]
@@ -155,29 +155,21 @@ def _setting(
         return torch.tensor(v, dtype=torch.float64).repeat_interleave(cfg.n_runs)
 
     if algo == "ntd":
-        loss = NTDLoss(
-            policy,
-            gamma=cfg.gamma,
-            lam_w=0.0,
-            beta=per_learner(values),
-            alpha_w=cfg.alpha_w,
-            alpha_v=cfg.alpha_v,
-            lam_v=0.0,
-            max_gain=cfg.max_gain,
-            max_fisher_norm=cfg.max_fisher_norm,
-        )
+        name, own = "ntd", dict(lam_w=0.0, beta=per_learner(values), alpha_w=cfg.alpha_w)
         desc = f"NTD beta={values}"
     else:
-        loss = KimuraACLoss(
-            policy,
-            gamma=cfg.gamma,
-            lam=per_learner(values),
-            alpha_v=cfg.alpha_v,
-            lam_v=0.0,
-            max_gain=cfg.max_gain,
-            max_fisher_norm=cfg.max_fisher_norm,
-        )
+        name, own = "kimura_ac", dict(lam=per_learner(values))
         desc = f"AC lambda={values}"
+    loss = build_loss(
+        name,
+        policy,
+        gamma=cfg.gamma,
+        alpha_v=cfg.alpha_v,
+        lam_v=0.0,
+        max_gain=cfg.max_gain,
+        max_fisher_norm=cfg.max_fisher_norm,
+        **own,
+    )
     return train_population(
         loss, policy, env, mdp, per_learner(alphas), grid, cfg.progress, desc, compile=cfg.compile
     )

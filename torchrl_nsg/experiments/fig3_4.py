@@ -78,7 +78,12 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive, check_positive_or_none
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_int,
+    check_positive,
+    check_positive_or_none,
+)
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
@@ -150,9 +155,7 @@ class Fig34Config:
         ):
             raise ValueError(f"dims: must be a non-empty list of integers >= 2, got {self.dims!r}")
         for name in ("n_runs", "max_steps", "nac_full_timing_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         bad = [a for a in self.algorithms if a not in ALGORITHMS]
         if bad or not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
             raise ValueError(

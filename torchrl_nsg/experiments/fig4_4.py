@@ -50,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.experiments import _common
@@ -99,13 +99,9 @@ class Fig44Config:
 
     def __post_init__(self) -> None:
         for name in ("n_runs", "steps", "slice_len", "n_records", "threads"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         for name in ("pre_steps", "seed"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"{name}: must be an integer >= 0, got {v!r}")
+            check_int(name, getattr(self, name), 0)
         if not self.alphas:
             raise ValueError("alphas: must be a non-empty list")
         for i, a in enumerate(self.alphas):

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.exact import analyze
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
@@ -47,10 +47,8 @@ class Fig51Config:
     def __post_init__(self) -> None:
         check_in_range("theta_min", self.theta_min, -50.0, 50.0)
         check_in_range("theta_max", self.theta_max, self.theta_min, 50.0, low_inclusive=False)
-        if not isinstance(self.n_centres, int) or self.n_centres < 1:
-            raise ValueError(f"n_centres: must be a positive integer, got {self.n_centres!r}")
-        if not isinstance(self.n_shade, int) or self.n_shade < 2:
-            raise ValueError(f"n_shade: must be an integer >= 2, got {self.n_shade!r}")
+        check_int("n_centres", self.n_centres, 1)
+        check_int("n_shade", self.n_shade, 2)
         unknown = set(self.eps2) - set(_METRIC_KEYS)
         if unknown or not self.eps2:
             raise ValueError(

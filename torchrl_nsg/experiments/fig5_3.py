@@ -57,7 +57,7 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
-from torchrl_nsg._validation import check_in_range, check_path, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
 from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.experiments._common import (
     plateau_extent,
@@ -154,11 +154,8 @@ class Fig53Config:
             "example_features",
             "example_theta0",
         ):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
-        if not isinstance(self.example_size, int) or self.example_size < 2:
-            raise ValueError(f"example_size: must be an integer >= 2, got {self.example_size!r}")
+            check_int(name, getattr(self, name), 1)
+        check_int("example_size", self.example_size, 2)
         if not self.metrics or set(self.metrics) - set(METRICS):
             raise ValueError(f"metrics: must be among {sorted(METRICS)}, got {self.metrics!r}")
         if self.protocol not in PROTOCOLS:
@@ -195,10 +192,7 @@ class Fig53Config:
                 raise ValueError(f"{name}: must be a non-empty list")
             for i, v in enumerate(values):
                 check_positive(f"{name}[{i}]", v)
-        if not isinstance(self.threads, int) or self.threads < 0:
-            raise ValueError(
-                f"threads: must be an integer >= 0 (0: torch's default), got {self.threads!r}"
-            )
+        check_int("threads", self.threads, 0)
         check_path("cache_dir", self.cache_dir, allow_none=True)
 
     def variants(self) -> list[str]:

@@ -284,14 +284,10 @@ class ModelFreeNSGConfig:
 
     def __post_init__(self) -> None:
         for name in ("n_mdps", "steps", "slice_len", "n_records", "threads", "sweep_mdps"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         check_int("iota_block", self.iota_block, 1)
         for name in ("pre_steps", "seed"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"{name}: must be an integer >= 0, got {v!r}")
+            check_int(name, getattr(self, name), 0)
         if self.seed >= 1000:
             raise ValueError(f"seed: must be < 1000 (held-out MDP seeds), got {self.seed}")
         if not self.n_states or len(set(self.n_states)) != len(self.n_states):

@@ -106,6 +106,7 @@ import torch
 from torchrl_nsg._io import atomic_save, check_checkpoint, load_checkpoint, load_module_state
 from torchrl_nsg._validation import (
     check_in_range,
+    check_int,
     check_path,
     check_positive,
     check_positive_or_none,
@@ -225,11 +226,8 @@ class PendulumAlgoConfig:
                 "max_fisher_norm, or null"
             )
         for name, low in (("n_hidden", 1), ("max_hidden", 0), ("k", 1), ("chi_max", 1)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < low:
-                raise ValueError(f"{name}: must be an integer >= {low}, got {v!r}")
-        if not isinstance(self.e_max, int) or self.e_max < 1:
-            raise ValueError(f"e_max: must be an integer >= 1, got {self.e_max!r}")
+            check_int(name, getattr(self, name), low)
+        check_int("e_max", self.e_max, 1)
         if self.max_hidden and self.max_hidden < self.n_hidden:
             raise ValueError(
                 f"max_hidden: must be 0 or >= n_hidden ({self.n_hidden}), got {self.max_hidden}"
@@ -278,13 +276,9 @@ class PendulumConfig:
         if not self.algos:
             raise ValueError("algos: at least one setting is required")
         for name in ("runs", "episodes", "norm_window_episodes", "tail"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         for name in ("warmup_episodes", "seed", "checkpoint_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"{name}: must be a non-negative integer, got {v!r}")
+            check_int(name, getattr(self, name), 0)
         for name in ("episode_seconds", "velocity_scale", "sigma_min", "theta_limit"):
             check_positive(name, getattr(self, name))
         check_in_range("hold_angle", self.hold_angle, 0.0, math.pi, low_inclusive=False)
