@@ -205,26 +205,21 @@ ALGORITHMS = {
 BOXES = ("clip", "active_set")
 
 
-@dataclass(frozen=True)
-class _Spec:
-    """How an :class:`NSGLoss` learner is built: its ι, LSD source (exact or learned), whether
-    the baseline is the TD fit with an LSD-free target, and whether ι follows
-    :class:`SplitHalfIota`."""
-
-    iota: float
-    exact_lsd: bool = False
-    td: bool = False
-    adaptive: bool = False
-
-
-_SPECS = {
-    "nsg": _Spec(1.0),
-    "nsg_exact_lsd": _Spec(1.0, exact_lsd=True),
-    "nsg_td": _Spec(1.0, td=True),
-    "nsg_adaptive": _Spec(1.0, td=True, adaptive=True),
-    "kakade_lsd": _Spec(0.0),
-    "kakade_td": _Spec(0.0, td=True),
+#: the :class:`NSGLoss` learners and their ι (the others: ``kakade_ntd``, an NTDLoss)
+_NSG_IOTA = {
+    "nsg": 1.0,
+    "nsg_exact_lsd": 1.0,
+    "nsg_td": 1.0,
+    "nsg_adaptive": 1.0,
+    "kakade_lsd": 0.0,
+    "kakade_td": 0.0,
 }
+#: ... whose baseline is the TD fit with the LSD-free target
+_TD = {"nsg_td", "nsg_adaptive", "kakade_td"}
+#: ... whose LSD is the exact one (:class:`~torchrl_nsg.objectives.ExactLSD`)
+_EXACT_LSD = {"nsg_exact_lsd"}
+#: ... whose ι follows :class:`~torchrl_nsg.objectives.SplitHalfIota`
+_ADAPTIVE = {"nsg_adaptive"}
 
 
 def _base(name: str) -> tuple[str, str]:
@@ -348,8 +343,8 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
     is kept at the exact LSD by an :class:`ExactLSD` (:func:`run_population`); the box of
     ``*_active_set`` keys is the learner's, not the loss's."""
     name, _ = _base(name)
-    if name in _SPECS:
-        spec = _SPECS[name]
+    if name in _NSG_IOTA:
+        td = name in _TD
         # the critic re-checks its switch to rank-two updates every 10 steps (not every step:
         # on ill-conditioned statistics the failing checks dominated the run time)
         critic = LSDCritic(
@@ -364,12 +359,12 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
             policy,
             critic,
             estimator="least_squares",
-            iota=spec.iota,
+            iota=_NSG_IOTA[name],
             beta=cfg.beta,
-            baseline="b" if spec.td else cfg.nsg_baseline,
-            train_critic=not spec.exact_lsd,
-            baseline_fit="td" if spec.td else "least_squares",
-            target_lsd=not spec.td,
+            baseline="b" if td else cfg.nsg_baseline,
+            train_critic=name not in _EXACT_LSD,
+            baseline_fit="td" if td else "least_squares",
+            target_lsd=not td,
         )
     if name == "kakade_ntd":
         critic = LSTDLambdaValueCritic(
@@ -465,11 +460,10 @@ def run_population(
     ``nsg_adaptive``, ``iota`` ``[K, N]`` (the criterion's ι at those steps)."""
     alpha = cfg.alphas[name] if alpha is None else alpha
     base, box = _base(name)
-    spec = _SPECS.get(base)
     T = cfg.slice_len
     if T > 1 and torch.is_tensor(alpha):
         raise ValueError("alpha: one number per population on the slice path (slice_len > 1)")
-    if T > 1 and (box != "clip" or (spec is not None and (spec.exact_lsd or spec.adaptive))):
+    if T > 1 and (box != "clip" or base in _EXACT_LSD | _ADAPTIVE):
         raise ValueError(f"algorithms: {name!r} needs the per-step runner (slice_len = 1)")
     N = mdp.P.shape[0]
     with threads(cfg.threads):
@@ -482,14 +476,11 @@ def run_population(
         every = max(1, updates // cfg.n_records)
         safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
         hook, start = _safeguard(loss, policy, safe)
-        oracle = (
-            ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features)
-            if spec and spec.exact_lsd
-            else None
-        )
-        rule = SplitHalfIota(loss, cfg.iota_block) if spec and spec.adaptive else None
+        exact = base in _EXACT_LSD
+        oracle = ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features) if exact else None
+        rule = SplitHalfIota(loss, cfg.iota_block) if base in _ADAPTIVE else None
         at = set(range(every, updates, every)) | {updates}
-        learned = spec is not None and not spec.exact_lsd
+        learned = base in _NSG_IOTA and not exact
         probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
 
         def probe() -> None:
