@@ -59,13 +59,8 @@ import torch
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments._common import (
-    plateau_extent,
-    pyplot,
-    save_figure,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments import _common
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
@@ -335,7 +330,7 @@ def learn_cached(
 
     def compute() -> dict:
         curve, info = learn(*args, **kwargs)
-        return {"final": curve[-1].clone(), "pe": plateau_extent(curve), "info": info}
+        return {"final": curve[-1].clone(), "pe": _common.plateau_extent(curve), "info": info}
 
     if cache is None:
         value, cached = compute(), False
@@ -453,7 +448,7 @@ def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
         for k, lr in enumerate(cfg.sweep_lrs):
             for horizon in sorted(cfg.sweep_steps):
                 c = curve[: horizon + 1, k]
-                s = _stats(c[-1], plateau_extent(c), cfg.success_threshold)
+                s = _stats(c[-1], _common.plateau_extent(c), cfg.success_threshold)
                 rows.append(
                     {
                         "protocol": "safeguarded",
@@ -738,21 +733,7 @@ def _run(cfg: Fig53Config, out_dir: Path) -> dict:
                     )
         write_csv(
             out_dir / "fig5_4_5.csv",
-            [
-                "variant",
-                "n_states",
-                "metric",
-                "lr",
-                "steps",
-                "success_rate",
-                "success_se",
-                "pe_mean",
-                "pe_se",
-                "final_reward_mean",
-                "rejected_steps",
-                "diverged",
-                "wall_time_s",
-            ],
+            ["variant", *_SWEEP_KEYS[1:], "rejected_steps", "diverged", "wall_time_s"],
             rows,
         )
         ex = examples(cfg, primary["lr"])
