@@ -54,15 +54,16 @@ from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import (
     first_crossing,
+    pyplot,
     record_grid,
     save_figure,
-    threads,
     train_population,
     write_csv,
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import KimuraACLoss, NTDLoss
+from torchrl_nsg.objectives import build_loss
+from torchrl_nsg.training import threads
 
 __all__ = ["Fig33Config", "run"]
 
@@ -154,29 +155,21 @@ def _setting(
         return torch.tensor(v, dtype=torch.float64).repeat_interleave(cfg.n_runs)
 
     if algo == "ntd":
-        loss = NTDLoss(
-            policy,
-            gamma=cfg.gamma,
-            lam_w=0.0,
-            beta=per_learner(values),
-            alpha_w=cfg.alpha_w,
-            alpha_v=cfg.alpha_v,
-            lam_v=0.0,
-            max_gain=cfg.max_gain,
-            max_fisher_norm=cfg.max_fisher_norm,
-        )
+        name, own = "ntd", dict(lam_w=0.0, beta=per_learner(values), alpha_w=cfg.alpha_w)
         desc = f"NTD beta={values}"
     else:
-        loss = KimuraACLoss(
-            policy,
-            gamma=cfg.gamma,
-            lam=per_learner(values),
-            alpha_v=cfg.alpha_v,
-            lam_v=0.0,
-            max_gain=cfg.max_gain,
-            max_fisher_norm=cfg.max_fisher_norm,
-        )
+        name, own = "kimura_ac", dict(lam=per_learner(values))
         desc = f"AC lambda={values}"
+    loss = build_loss(
+        name,
+        policy,
+        gamma=cfg.gamma,
+        alpha_v=cfg.alpha_v,
+        lam_v=0.0,
+        max_gain=cfg.max_gain,
+        max_fisher_norm=cfg.max_fisher_norm,
+        **own,
+    )
     return train_population(
         loss, policy, env, mdp, per_learner(alphas), grid, cfg.progress, desc, compile=cfg.compile
     )
@@ -265,10 +258,7 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
 
 
 def _plot(cfg: Fig33Config, results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 9.5))
     titles = {"ntd": r"NTD, $\beta$", "ac": r"Kimura AC, $\lambda$"}

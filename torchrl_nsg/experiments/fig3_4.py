@@ -78,12 +78,17 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive, check_positive_or_none
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_int,
+    check_positive,
+    check_positive_or_none,
+)
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
-from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import NACLoss, NTDLoss
+from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.training import StopRun, run_online
 
 __all__ = [
@@ -97,7 +102,8 @@ __all__ = [
     "success_mask",
 ]
 
-ALGORITHMS = ("NTD", "NAC")
+#: the figure's learners: its name -> the registry's (:mod:`torchrl_nsg.objectives.registry`)
+ALGORITHMS = {"NTD": "ntd", "NAC": "nac"}
 #: θᵀφ(sᵢ) at θ0 (fig 3.2's θ0 = [1.4, −2.2] with one-hot features).
 LOGITS0 = (1.4, -2.2)
 
@@ -149,9 +155,7 @@ class Fig34Config:
         ):
             raise ValueError(f"dims: must be a non-empty list of integers >= 2, got {self.dims!r}")
         for name in ("n_runs", "max_steps", "nac_full_timing_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         bad = [a for a in self.algorithms if a not in ALGORITHMS]
         if bad or not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
             raise ValueError(
@@ -211,9 +215,9 @@ def success_mask(logits: torch.Tensor, cfg: Fig34Config) -> torch.Tensor:
 def _loss(
     algo: str, policy: SigmoidPolicy, cfg: Fig34Config, features: torch.Tensor
 ) -> tuple[torch.nn.Module, float]:
+    """The loss of ``algo`` (Table 3.3's meta-parameters) and its α_θ."""
     if algo == "NTD":
-        loss = NTDLoss(
-            policy,
+        kwargs = dict(
             gamma=cfg.gamma,
             lam_w=0.0,
             beta=cfg.ntd_beta,
@@ -221,21 +225,21 @@ def _loss(
             lam_v=0.0,
             alpha_v=cfg.ntd_alpha_v,
             max_gain=cfg.max_gain,
-            max_fisher_norm=cfg.max_fisher_norm,
         )
-        return loss, cfg.ntd_alpha_theta
-    loss = NACLoss(
-        policy,
-        gamma=cfg.gamma,
-        lam=0.0,
-        beta=cfg.nac_beta,
-        update_every=1,
-        rcond=cfg.nac_rcond,
-        angle=cfg.nac_angle,
-        basis=nac_basis(features) if cfg.nac_basis else None,
-        max_fisher_norm=cfg.max_fisher_norm,
-    )
-    return loss, cfg.nac_alpha_theta
+        lr = cfg.ntd_alpha_theta
+    else:
+        kwargs = dict(
+            gamma=cfg.gamma,
+            lam=0.0,
+            beta=cfg.nac_beta,
+            update_every=1,
+            rcond=cfg.nac_rcond,
+            angle=cfg.nac_angle,
+            basis=nac_basis(features) if cfg.nac_basis else None,
+        )
+        lr = cfg.nac_alpha_theta
+    loss = build_loss(ALGORITHMS[algo], policy, max_fisher_norm=cfg.max_fisher_norm, **kwargs)
+    return loss, lr
 
 
 def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> dict:
@@ -394,10 +398,7 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
 
 
 def _plot(cfg: Fig34Config, rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     panels = [

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.exact import analyze
-from torchrl_nsg.experiments._common import save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 
 __all__ = ["Fig51Config", "metric_ellipses", "run"]
@@ -47,10 +47,8 @@ class Fig51Config:
     def __post_init__(self) -> None:
         check_in_range("theta_min", self.theta_min, -50.0, 50.0)
         check_in_range("theta_max", self.theta_max, self.theta_min, 50.0, low_inclusive=False)
-        if not isinstance(self.n_centres, int) or self.n_centres < 1:
-            raise ValueError(f"n_centres: must be a positive integer, got {self.n_centres!r}")
-        if not isinstance(self.n_shade, int) or self.n_shade < 2:
-            raise ValueError(f"n_shade: must be an integer >= 2, got {self.n_shade!r}")
+        check_int("n_centres", self.n_centres, 1)
+        check_int("n_shade", self.n_shade, 2)
         unknown = set(self.eps2) - set(_METRIC_KEYS)
         if unknown or not self.eps2:
             raise ValueError(
@@ -134,10 +132,7 @@ def run(cfg: Fig51Config, out_dir: str | Path) -> dict:
 
 
 def _plot(cfg: Fig51Config, centres: torch.Tensor, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     shade = _grid(cfg.theta_min, cfg.theta_max, cfg.n_shade)
     ratio = metric_ellipses(shade)["log_ratio"].reshape(cfg.n_shade, cfg.n_shade)

@@ -57,18 +57,18 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
-from torchrl_nsg._validation import check_in_range, check_path, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments._common import plateau_extent, save_figure, write_csv, write_json
+from torchrl_nsg.experiments import _common
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import ExactMetricLoss
+from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
-from torchrl_nsg.training import PopulationSGD
+from torchrl_nsg.training import PopulationSGD, threads
 
 __all__ = [
     "PROTOCOLS",
     "Fig53Config",
-    "PopulationSGD",
     "choose_alphas",
     "learn",
     "learn_cached",
@@ -149,11 +149,8 @@ class Fig53Config:
             "example_features",
             "example_theta0",
         ):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
-        if not isinstance(self.example_size, int) or self.example_size < 2:
-            raise ValueError(f"example_size: must be an integer >= 2, got {self.example_size!r}")
+            check_int(name, getattr(self, name), 1)
+        check_int("example_size", self.example_size, 2)
         if not self.metrics or set(self.metrics) - set(METRICS):
             raise ValueError(f"metrics: must be among {sorted(METRICS)}, got {self.metrics!r}")
         if self.protocol not in PROTOCOLS:
@@ -190,10 +187,7 @@ class Fig53Config:
                 raise ValueError(f"{name}: must be a non-empty list")
             for i, v in enumerate(values):
                 check_positive(f"{name}[{i}]", v)
-        if not isinstance(self.threads, int) or self.threads < 0:
-            raise ValueError(
-                f"threads: must be an integer >= 0 (0: torch's default), got {self.threads!r}"
-            )
+        check_int("threads", self.threads, 0)
         check_path("cache_dir", self.cache_dir, allow_none=True)
 
     def variants(self) -> list[str]:
@@ -248,7 +242,7 @@ def learn(
 
     def build(idx: torch.Tensor, theta: torch.Tensor):
         policy = SigmoidPolicy(S, population_shape=(len(idx),), theta0=theta)
-        loss = ExactMetricLoss(policy, P[idx], R[idx], features[idx], **kw)
+        loss = build_loss("exact_metric", policy, P[idx], R[idx], features[idx], **kw)
         return policy, loss, PopulationSGD(policy.parameters(), lr_all[idx])
 
     t0 = time.perf_counter()
@@ -336,7 +330,7 @@ def learn_cached(
 
     def compute() -> dict:
         curve, info = learn(*args, **kwargs)
-        return {"final": curve[-1].clone(), "pe": plateau_extent(curve), "info": info}
+        return {"final": curve[-1].clone(), "pe": _common.plateau_extent(curve), "info": info}
 
     if cache is None:
         value, cached = compute(), False
@@ -454,7 +448,7 @@ def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
         for k, lr in enumerate(cfg.sweep_lrs):
             for horizon in sorted(cfg.sweep_steps):
                 c = curve[: horizon + 1, k]
-                s = _stats(c[-1], plateau_extent(c), cfg.success_threshold)
+                s = _stats(c[-1], _common.plateau_extent(c), cfg.success_threshold)
                 rows.append(
                     {
                         "protocol": "safeguarded",
@@ -624,11 +618,14 @@ _SWEEP_KEYS = [
 
 def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
     """Run the sweeps, the study under every variant and the fig 5.3 examples; write the
-    outputs; return the summary."""
-    out_dir = Path(out_dir)
+    outputs; return the summary. Runs with ``cfg.threads`` torch threads (0: torch's
+    default), restored after."""
+    with threads(cfg.threads or None):
+        return _run(cfg, Path(out_dir))
+
+
+def _run(cfg: Fig53Config, out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     variants = cfg.variants()
     summary: dict = {
         "protocol": cfg.protocol,
@@ -736,21 +733,7 @@ def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
                     )
         write_csv(
             out_dir / "fig5_4_5.csv",
-            [
-                "variant",
-                "n_states",
-                "metric",
-                "lr",
-                "steps",
-                "success_rate",
-                "success_se",
-                "pe_mean",
-                "pe_se",
-                "final_reward_mean",
-                "rejected_steps",
-                "diverged",
-                "wall_time_s",
-            ],
+            ["variant", *_SWEEP_KEYS[1:], "rejected_steps", "diverged", "wall_time_s"],
             rows,
         )
         ex = examples(cfg, primary["lr"])
@@ -782,10 +765,7 @@ def _variant_title(summary: dict, v: str) -> str:
 
 
 def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, len(ex), figsize=(4 * len(ex), 3.4), squeeze=False)
     for ax, (m, curve) in zip(axes[0], ex.items(), strict=True):

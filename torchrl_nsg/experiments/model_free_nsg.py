@@ -9,8 +9,9 @@ learners (keys of :data:`ALGORITHMS`):
   reward regression on ψ + ∇̂ln d, LSLSD(0) critic on the policy's features, least squares,
   ι = 1, reward baseline ``nsg_baseline``, default the pair-feature fit ``"b"``);
 * ``nsg_exact_lsd`` — the ablation: the same sampled regression with the exact ∇ln d of the
-  current θ where the learned Ωᵀφ(s) goes (:class:`ExactLSD`: a frozen critic whose Ω is kept
-  at Φ⁻¹∇ln d), which separates the LSD error from the regression's own sampling error;
+  current θ where the learned Ωᵀφ(s) goes (:class:`~torchrl_nsg.objectives.ExactLSD`: a
+  frozen critic whose Ω is kept at Φ⁻¹∇ln d), which separates the LSD error from the
+  regression's own sampling error;
 * ``kakade_ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (ch. 3.2, Algorithm 2: least-squares
   regression of TD errors on ψ, an LSTD(0) value critic, discount γ, λ_w = 0, ι = 0): Kakade's NPG
   of the discounted gradient, the thesis's model-free NPG;
@@ -22,7 +23,7 @@ learners (keys of :data:`ALGORITHMS`):
   (``baseline_fit="td"``: the pair-feature baseline fitted as an average-reward LSTD(0) value,
   so that r − ρ is the TD error, and the LSD-free target ``target_lsd=False``: b = Σψδ, since
   E[∇ln d(s) δ] = 0 for the exact value), ``nsg_adaptive`` (``nsg_td`` with ι per learner from
-  :class:`SplitHalfIota`, *ι criterion* below).
+  :class:`~torchrl_nsg.objectives.SplitHalfIota`, *ι criterion* below).
 
 **Populations.** For each |S| ∈ ``n_states`` one population of ``n_mdps`` learners: learner i has
 its own MDP (:func:`~torchrl_nsg.envs.random_mdp`, R normalized so that max_θ R = 1, min_θ R = 0),
@@ -53,28 +54,28 @@ smaller — the rule of ``metric_comparison.choose_lrs`` for the exact learners.
 
 **Box** (``box`` of the learner; docs/design.md, *Model-free NSG*). ``"clip"`` (the earlier
 rule, kept for ``nsg``, ``nsg_exact_lsd``, ``kakade_ntd``): the step is taken, then the logits
-are clipped to the box. Under a dense metric this is not an ascent step: the natural step
-G⁻¹g moves the free logits in a direction that is only right together with the move of the
-saturated ones, which the clip discards. F̄_a is diagonal in the logits of a logistic policy
-(ψ_u(s, a) = (a − π(1|s)) e_s, also for the sampled Σψψᵀ), so Kakade's step clipped is still
-coordinate-wise right; F_sa = F̄_a + F_s is dense. ``"active_set"`` (``*_active_set``): the
-step of a projected Newton method (Bertsekas 1982): logits at the bound whose metric gradient
-g_u = G_u Δu points outward are held, the free ones take the natural step restricted to them
-(G_FF Δu_F = g_F; :meth:`_Learner.free_step`, with G the loss's own metric estimate
+are clipped to the box. Under a dense metric this is not an ascent step: the natural step G⁻¹g
+moves the free logits in a direction that is only right together with the move of the saturated
+ones, which the clip discards. F̄_a is diagonal in the logits of a logistic policy (ψ_u(s, a) =
+(a − π(1|s)) e_s, also for the sampled Σψψᵀ), so Kakade's step clipped is still coordinate-wise
+right; F_sa = F̄_a + F_s is dense. ``"active_set"`` (``*_active_set``): the step of a projected
+Newton method (Bertsekas 1982): logits at the bound whose metric gradient g_u = G_u Δu points
+outward are held, the free ones take the natural step restricted to them (G_FF Δu_F = g_F;
+:meth:`~torchrl_nsg.objectives.LogitBox.free_step`, with G the loss's own metric estimate
 :meth:`~torchrl_nsg.objectives.nsg.NSGLoss.metric`), then the cap and the clip as before; for
 Kakade it only drops the held coordinates before the cap. With the exact model (α = 0.1, the
-same cap, 2000 steps, 100 MDPs of size 10) the clip leaves NSG at 53 % success against
-Kakade's 91 %, the active-set step gives 94 % / 94 % (87 % / 97 % with the bound 50).
+same cap, 2000 steps, 100 MDPs of size 10) the clip leaves NSG at 53 % success against Kakade's
+91 %, the active-set step gives 94 % / 94 % (87 % / 97 % with the bound 50).
 
-**ι criterion** (:class:`SplitHalfIota`, ch. 4.5's G = F̄_a + ιF_s with a measured ι). Two
-extra LSLSD(0) critics see alternate blocks of ``iota_block`` steps; their disagreement D in the
-metric of the window's visited features gives the reliability ι = 2(1 − D)/(2 − D) of the
-full-window LSD estimate (signal / (signal + noise) energy), per learner, from the critics'
-own statistics only.
+**ι criterion** (:class:`~torchrl_nsg.objectives.SplitHalfIota`, ch. 4.5's G = F̄_a + ιF_s with
+a measured ι). Two extra LSLSD(0) critics see alternate blocks of ``iota_block`` steps; their
+disagreement D in the metric of the window's visited features gives the reliability ι = 2(1 −
+D)/(2 − D) of the full-window LSD estimate (signal / (signal + noise) energy), per learner, from
+the critics' own statistics only.
 
 **Runners.** ``slice_len = 1`` (default: an update after every transition, as every thesis
 algorithm) runs on the per-step runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.experiments._common.train_population`; the safeguards, the oracle's refresh
+:func:`~torchrl_nsg.experiments._common.run_population`; the safeguards, the oracle's refresh
 and the ι criterion are its ``on_step``). ``slice_len = T > 1`` keeps the TorchRL path it was
 written for (``nsg``, ``kakade_*`` with the clip): :func:`torchrl_nsg.training.train_online` on
 env slices ``[n_mdps, T]`` with ``torch.optim.SGD(lr=α)`` and the safeguards in
@@ -143,39 +144,36 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
 
 from torchrl_nsg._io import load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.exact import (
-    average_reward,
-    log_stationary_derivative,
-    policy_chain,
-    stationary_distribution,
-)
+from torchrl_nsg.experiments import _common
 from torchrl_nsg.experiments._common import (
-    env_slices,
+    exact_reward,
     first_crossing,
+    pyplot,
     run_hash,
     save_figure,
-    threads,
-    train_population,
     write_csv,
     write_json,
 )
 from torchrl_nsg.modules import LSTDLambdaValueCritic, SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
-from torchrl_nsg.objectives import NTDLoss
-from torchrl_nsg.objectives.nsg import NSG_BASELINES, NSGLoss
-from torchrl_nsg.training import train_online
+from torchrl_nsg.objectives import (
+    NSG_BASELINES,
+    ExactLSD,
+    LogitBox,
+    SplitHalfIota,
+    build_loss,
+    exact_lsd,
+)
+from torchrl_nsg.training import threads
 
 __all__ = [
     "ALGORITHMS",
-    "ExactLSD",
     "ModelFreeNSGConfig",
-    "SplitHalfIota",
     "choose_alphas",
     "exact_population",
     "lsd_relative_error",
@@ -207,26 +205,21 @@ ALGORITHMS = {
 BOXES = ("clip", "active_set")
 
 
-@dataclass(frozen=True)
-class _Spec:
-    """How an :class:`NSGLoss` learner is built: its ι, LSD source (exact or learned), whether
-    the baseline is the TD fit with an LSD-free target, and whether ι follows
-    :class:`SplitHalfIota`."""
-
-    iota: float
-    exact_lsd: bool = False
-    td: bool = False
-    adaptive: bool = False
-
-
-_SPECS = {
-    "nsg": _Spec(1.0),
-    "nsg_exact_lsd": _Spec(1.0, exact_lsd=True),
-    "nsg_td": _Spec(1.0, td=True),
-    "nsg_adaptive": _Spec(1.0, td=True, adaptive=True),
-    "kakade_lsd": _Spec(0.0),
-    "kakade_td": _Spec(0.0, td=True),
+#: the :class:`NSGLoss` learners and their ι (the others: ``kakade_ntd``, an NTDLoss)
+_NSG_IOTA = {
+    "nsg": 1.0,
+    "nsg_exact_lsd": 1.0,
+    "nsg_td": 1.0,
+    "nsg_adaptive": 1.0,
+    "kakade_lsd": 0.0,
+    "kakade_td": 0.0,
 }
+#: ... whose baseline is the TD fit with the LSD-free target
+_TD = {"nsg_td", "nsg_adaptive", "kakade_td"}
+#: ... whose LSD is the exact one (:class:`~torchrl_nsg.objectives.ExactLSD`)
+_EXACT_LSD = {"nsg_exact_lsd"}
+#: ... whose ι follows :class:`~torchrl_nsg.objectives.SplitHalfIota`
+_ADAPTIVE = {"nsg_adaptive"}
 
 
 def _base(name: str) -> tuple[str, str]:
@@ -286,14 +279,10 @@ class ModelFreeNSGConfig:
 
     def __post_init__(self) -> None:
         for name in ("n_mdps", "steps", "slice_len", "n_records", "threads", "sweep_mdps"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         check_int("iota_block", self.iota_block, 1)
         for name in ("pre_steps", "seed"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"{name}: must be an integer >= 0, got {v!r}")
+            check_int(name, getattr(self, name), 0)
         if self.seed >= 1000:
             raise ValueError(f"seed: must be < 1000 (held-out MDP seeds), got {self.seed}")
         if not self.n_states or len(set(self.n_states)) != len(self.n_states):
@@ -354,8 +343,8 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
     is kept at the exact LSD by an :class:`ExactLSD` (:func:`run_population`); the box of
     ``*_active_set`` keys is the learner's, not the loss's."""
     name, _ = _base(name)
-    if name in _SPECS:
-        spec = _SPECS[name]
+    if name in _NSG_IOTA:
+        td = name in _TD
         # the critic re-checks its switch to rank-two updates every 10 steps (not every step:
         # on ill-conditioned statistics the failing checks dominated the run time)
         critic = LSDCritic(
@@ -365,16 +354,17 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
             population_shape=policy.population_shape,
             check_every=10,
         )
-        return NSGLoss(
+        return build_loss(
+            "nsg",
             policy,
             critic,
             estimator="least_squares",
-            iota=spec.iota,
+            iota=_NSG_IOTA[name],
             beta=cfg.beta,
-            baseline="b" if spec.td else cfg.nsg_baseline,
-            train_critic=not spec.exact_lsd,
-            baseline_fit="td" if spec.td else "least_squares",
-            target_lsd=not spec.td,
+            baseline="b" if td else cfg.nsg_baseline,
+            train_critic=name not in _EXACT_LSD,
+            baseline_fit="td" if td else "least_squares",
+            target_lsd=not td,
         )
     if name == "kakade_ntd":
         critic = LSTDLambdaValueCritic(
@@ -383,221 +373,38 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
             beta=cfg.beta,
             population_shape=policy.population_shape,
         )
-        return NTDLoss(policy, critic, gamma=cfg.gamma, beta=cfg.beta, estimator="least_squares")
+        return build_loss(
+            "ntd", policy, critic, gamma=cfg.gamma, beta=cfg.beta, estimator="least_squares"
+        )
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
-
-
-def _exact_lsd(policy: SigmoidPolicy, mdp: FiniteMDP) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(∇ln d [N, S, d], d [N, S])`` of the current θ on each learner's own MDP."""
-    with torch.no_grad():
-        pi, score = policy.table(mdp.features)
-        d = stationary_distribution(policy_chain(mdp.P, pi))
-        return log_stationary_derivative(mdp.P, pi, score, d), d
 
 
 def lsd_relative_error(omega: torch.Tensor, policy: SigmoidPolicy, mdp: FiniteMDP) -> torch.Tensor:
     """‖L̂ − ∇ln d‖_d / ‖∇ln d‖_d ``[N]`` of an LSD estimate L̂(s) = Ωᵀφ(s) (``omega [N, S, d]``,
     the critic's basis = the policy's features), with ‖L‖²_d = Σ_s d(s)‖L(s)‖² at the current θ
     (the d-weighted norm of F_s = Σ d LLᵀ: tr F_s = ‖L‖²_d)."""
-    L, d = _exact_lsd(policy, mdp)
+    L, d = exact_lsd(policy, mdp.P, mdp.features)
     Lh = mdp.features.to(omega.dtype) @ omega
     num = (d * (Lh - L).pow(2).sum(-1)).sum(-1)
     den = (d * L.pow(2).sum(-1)).sum(-1)
     return (num / den.clamp_min(torch.finfo(den.dtype).tiny)).sqrt()
 
 
-class ExactLSD:
-    """The oracle of the ablation: keeps a frozen :class:`LSDCritic`'s Ω at the exact LSD of
-    the current θ, Ω = Φ⁻¹∇ln d (so that Ωᵀφ(s) = ∇ln d(s) exactly; ``Φ [N, S, S]``: the random
-    MDPs' square invertible features, which the critic uses as its basis). The loss reads it
-    where it reads the learned estimate, so only the LSD source differs from the learned NSG:
-    the sampled regression statistics are the same. Call :meth:`refresh` after every change
-    of θ."""
-
-    def __init__(self, critic: LSDCritic, policy: SigmoidPolicy, mdp: FiniteMDP) -> None:
-        S, e = mdp.features.shape[-2], mdp.features.shape[-1]
-        if S != e or critic.n_features != e:
-            raise ValueError(
-                f"critic: the exact LSD needs square features used as the critic's basis, got "
-                f"features {tuple(mdp.features.shape)} and a critic on {critic.n_features}"
-            )
-        self.critic, self.policy, self.mdp = critic, policy, mdp
-        self.refresh()
+def _safeguard(loss: torch.nn.Module, policy: SigmoidPolicy, box: LogitBox):
+    """The step hook of a learner: :meth:`LogitBox.apply` on the update just taken (from the θ
+    after the previous hook; the active set with the loss's own ``metric()`` where it has
+    one), then that θ is the next step's start. Returns the hook and a function that returns
+    the current start θ."""
+    before = [policy.theta.detach().clone()]
+    metric = getattr(loss, "metric", None)
 
     @torch.no_grad()
-    def refresh(self) -> None:
-        L, _ = _exact_lsd(self.policy, self.mdp)
-        self.critic.omega.copy_(torch.linalg.solve(self.mdp.features, L))
+    def hook() -> None:
+        G = metric() if box.active_set and callable(metric) else None
+        box.apply(policy.theta, before[0], G)
+        before[0] = policy.theta.detach().clone()
 
-
-class SplitHalfIota:
-    """A reliability criterion for the LSD estimate that sets ι per learner (ch. 4.5's
-    interpolated metric with a data-driven ι; module docstring, *ι criterion*).
-
-    Two extra LSLSD(0) critics (the same basis and constants as the loss's, forgetting β² per
-    own transition so that both cover the main critic's window) are fed alternate blocks of
-    ``block`` transitions. Every ``every`` steps, with W = Σ x xᵀ the loss's forgotten
-    state-feature moments (its window's visitation) and Ω_A, Ω_B the halves' estimates,
-
-        D = tr(ΔᵀWΔ) / (tr(Ω_AᵀWΩ_A) + tr(Ω_BᵀWΩ_B)),    Δ = Ω_A − Ω_B,
-
-    estimates the noise fraction σ²/(s² + σ²) of one half (independent halves with signal
-    energy s² and noise σ² each), and the full-window estimate, with half the noise, gets the
-    reliability ι = s²/(s² + σ²/2) = 2(1 − D)/(2 − D) ∈ [0, 1] (D clipped to [0, 1]; ι = 0
-    before both halves have data). No exact quantity enters."""
-
-    def __init__(self, loss: NSGLoss, block: int, every: int = 10) -> None:
-        critic = loss.lsd_critic
-        e, d, pop = critic.n_features, critic.n_params, critic.population_shape
-        self.loss, self.block, self.every = loss, block, every
-        self.halves = [
-            LSDCritic(
-                e,
-                d,
-                beta=critic.beta**2,
-                population_shape=pop,
-                recursive=False,
-                dtype=critic.A.dtype,
-            )
-            for _ in range(2)
-        ]
-        self.iota = torch.zeros(loss.actor_network.population_shape, dtype=critic.A.dtype)
-        self.disagreement = torch.ones_like(self.iota)
-        loss.set_iota(self.iota)
-
-    @torch.no_grad()
-    def on_step(self, t: int, transition) -> None:
-        dt = self.iota.dtype
-        half = self.halves[(t // self.block) % 2]
-        half.step(
-            transition.observation.to(dt), transition.next_observation.to(dt),
-            transition.score.to(dt),
-        )  # fmt: skip
-        if (t + 1) % self.every == 0:
-            self.update()
-
-    @torch.no_grad()
-    def update(self) -> torch.Tensor:
-        """Recompute D and ι from the current statistics; returns ι ``[N]``."""
-        loss = self.loss
-        d, e = loss.w.shape[-1], loss.lsd_critic.n_features
-        W = loss.M[..., d : d + e, d : d + e]  # Σ x xᵀ [N, e, e]
-        oa, ob = (h.estimate() for h in self.halves)
-
-        def energy(om: torch.Tensor) -> torch.Tensor:
-            return torch.einsum("...ij,...ik,...kj->...", om, W, om)
-
-        num, den = energy(oa - ob), energy(oa) + energy(ob)
-        have = (den > 0) & (self.halves[0].n > 0) & (self.halves[1].n > 0)
-        D = torch.where(have, num / den.clamp_min(torch.finfo(den.dtype).tiny), 1.0)
-        D = D.clamp(0.0, 1.0)
-        self.disagreement = D
-        self.iota = 2.0 * (1.0 - D) / (2.0 - D)
-        loss.set_iota(self.iota)
-        return self.iota
-
-
-class _Learner(torch.nn.Module):
-    """Wraps a loss: records the exact ``average_reward`` ``[N]`` every ``every``-th call (at the
-    θ that call sees) and, in ``after_step``, applies the step cap and the logit clip."""
-
-    def __init__(
-        self,
-        loss: torch.nn.Module,
-        policy: SigmoidPolicy,
-        mdp: FiniteMDP,
-        every: int,
-        cfg: ModelFreeNSGConfig,
-        box: str = "clip",
-    ) -> None:
-        super().__init__()
-        if box not in BOXES:
-            raise ValueError(f"box: must be one of {list(BOXES)}, got {box!r}")
-        self.loss, self.policy, self.mdp, self.every = loss, policy, mdp, every
-        self.max_step, self.max_logit, self.box = cfg.max_step, cfg.max_logit, box
-        self.features_inv = torch.linalg.inv(mdp.features) if box == "active_set" else None
-        self.calls = 0
-        self.theta_before = policy.theta.detach().clone()
-        self.clipped = torch.zeros(policy.population_shape, dtype=torch.long)
-
-    def reward(self) -> torch.Tensor:
-        with torch.no_grad():
-            pi, _ = self.policy.table(self.mdp.features)
-            return average_reward(self.mdp.P, self.mdp.R, pi)
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        out = self.loss(td)
-        if self.calls % self.every == 0:
-            out["average_reward"] = self.reward()
-        self.calls += 1
-        self.theta_before = self.policy.theta.detach().clone()
-        return out
-
-    @torch.no_grad()
-    def on_step(self, t: int, transition: object) -> None:
-        """The per-step runner's hook (after step t's update): the safeguards of
-        :meth:`after_step`, then θ as the next step's ``theta_before``."""
-        self.after_step()
-        self.theta_before = self.policy.theta.detach().clone()
-
-    @torch.no_grad()
-    def free_step(self, step: torch.Tensor) -> torch.Tensor:
-        """The box's active-set step (module docstring, *Box*) of a natural step Δθ = αŵ
-        ``[N, d]``: in the logits u = Φθ, the coordinates at the bound whose metric gradient
-        g_u = G_u Δu points outward are held (Δu_A = 0) and the free ones take the step of the
-        natural gradient restricted to them, Δu_F + G_FF⁺G_FA Δu_A (the solution of
-        G_FF Δu_F = g_F); G_u = Φ⁻ᵀ Ā Φ⁻¹ with Ā the loss's metric (:meth:`NSGLoss.metric`) or,
-        for NTD, diagonal (Σψψᵀ is diagonal in u for a logistic policy on its logits: ψ_u(s, a)
-        = (a − π(1|s)) e_s), where the step is Δu with the held coordinates zeroed."""
-        feats, finv = self.mdp.features, self.features_inv
-        u0 = (feats @ self.theta_before.unsqueeze(-1)).squeeze(-1)
-        du = (feats @ step.unsqueeze(-1)).squeeze(-1)
-        metric = getattr(self.loss, "metric", None)
-        G = metric() if callable(metric) else None
-        Gu = None if G is None else finv.transpose(-1, -2) @ G.to(du.dtype) @ finv
-        gu = du if Gu is None else (Gu @ du.unsqueeze(-1)).squeeze(-1)
-        held = (u0.abs() >= self.max_logit * (1.0 - 1e-9)) & (gu * u0 > 0)
-        if not bool(held.any()):
-            return step
-        if Gu is not None:
-            free = (~held).to(du.dtype)
-            GFF = Gu * free.unsqueeze(-1) * free.unsqueeze(-2) + torch.diag_embed(held.to(du.dtype))
-            rhs = (Gu @ (du * held).unsqueeze(-1)).squeeze(-1) * free
-            x = (torch.linalg.pinv(GFF, hermitian=True) @ rhs.unsqueeze(-1)).squeeze(-1)
-            du = du + x
-        du = torch.where(held, 0.0, du)
-        return (finv @ du.unsqueeze(-1)).squeeze(-1)
-
-    @torch.no_grad()
-    def after_step(self) -> None:
-        """Shorten the last update to ‖Δθ‖ ≤ ``max_step`` and clip the logits to
-        |Φθ| ≤ ``max_logit`` (module docstring); ``box="active_set"``: the step is first
-        restricted to the free logits (:meth:`free_step`)."""
-        theta = self.policy.theta
-        step = theta - self.theta_before
-        if self.box == "active_set":
-            step = self.free_step(step)
-        norm = step.norm(dim=-1, keepdim=True)
-        scale = torch.where(norm > self.max_step, self.max_step / norm.clamp_min(1e-300), 1.0)
-        theta.copy_(self.theta_before + scale * step)
-        feats = self.mdp.features  # [N, S, S], square and invertible
-        u = (feats @ theta.unsqueeze(-1)).squeeze(-1)
-        over = (u.abs() > self.max_logit).any(-1)
-        if over.any():
-            uc = u.clamp(-self.max_logit, self.max_logit)
-            fixed = torch.linalg.solve(feats[over], uc[over].unsqueeze(-1)).squeeze(-1)
-            theta[over] = fixed
-            self.clipped += over.long()
-
-
-class _ExactMetric:
-    """The exact metric of the current θ as a loss-like ``metric()`` for :class:`_Learner`."""
-
-    def __init__(self) -> None:
-        self.G: torch.Tensor | None = None
-
-    def metric(self) -> torch.Tensor | None:
-        return self.G
+    return hook, lambda: before[0]
 
 
 def exact_population(
@@ -613,18 +420,22 @@ def exact_population(
     keys = {"nsg": "fisher_state_action", "kakade_npg": "fisher_action"}
     if name not in keys:
         raise ValueError(f"name: must be one of {list(keys)}, got {name!r}")
+    _check_box(box)
     N, S = mdp.P.shape[0], mdp.n_states
     policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
-    metric = _ExactMetric()
-    learner = _Learner(metric, policy, mdp, 1, cfg, box=box)
+    safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
     with torch.no_grad():
         for _ in range(steps):
             an = analyze(mdp.P, mdp.R, *policy.table(mdp.features))
-            metric.G = an[keys[name]]
-            learner.theta_before = policy.theta.detach().clone()
+            before = policy.theta.detach().clone()
             policy.theta.add_(alpha * an[name])
-            learner.after_step()
-        return learner.reward()
+            safe.apply(policy.theta, before, an[keys[name]] if safe.active_set else None)
+        return exact_reward(policy, mdp)()
+
+
+def _check_box(box: str) -> None:
+    if box not in BOXES:
+        raise ValueError(f"box: must be one of {list(BOXES)}, got {box!r}")
 
 
 def run_population(
@@ -637,7 +448,9 @@ def run_population(
 ) -> dict[str, torch.Tensor]:
     """One population of algorithm ``name`` on the MDPs ``mdp`` (batch ``[N]``) of size
     ``n_states``, with step size ``alpha`` (default ``cfg.alphas[name]``; per-step runner: one
-    number or one per learner ``[N]``).
+    number or one per learner ``[N]``), through :func:`~torchrl_nsg.experiments._common.
+    run_population` with the learner's :class:`~torchrl_nsg.objectives.LogitBox` after every
+    update.
 
     Returns ``step`` ``[K]`` (env steps since pre-learning), ``average_reward`` ``[K, N]`` (exact
     R(θ_t); the last row is after the final update), ``diverged`` ``[N]``, ``clipped`` ``[N]``
@@ -646,6 +459,12 @@ def run_population(
     the critic's Ω at the recorded steps; row 0 after pre-learning) and, for
     ``nsg_adaptive``, ``iota`` ``[K, N]`` (the criterion's ι at those steps)."""
     alpha = cfg.alphas[name] if alpha is None else alpha
+    base, box = _base(name)
+    T = cfg.slice_len
+    if T > 1 and torch.is_tensor(alpha):
+        raise ValueError("alpha: one number per population on the slice path (slice_len > 1)")
+    if T > 1 and (box != "clip" or base in _EXACT_LSD | _ADAPTIVE):
+        raise ValueError(f"algorithms: {name!r} needs the per-step runner (slice_len = 1)")
     N = mdp.P.shape[0]
     with threads(cfg.threads):
         t0 = time.perf_counter()
@@ -653,105 +472,60 @@ def run_population(
         policy = SigmoidPolicy(n_states, population_shape=(N,), theta0=mdp.theta0)
         env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
         loss = make_loss(name, policy, cfg)
-        T = cfg.slice_len
         updates = max(1, cfg.steps // T)
         every = max(1, updates // cfg.n_records)
-        base, box = _base(name)
-        if T == 1:  # the per-step runner
-            spec = _SPECS.get(base)
-            learner = _Learner(loss, policy, mdp, every, cfg, box=box)
-            oracle = ExactLSD(loss.lsd_critic, policy, mdp) if spec and spec.exact_lsd else None
-            rule = SplitHalfIota(loss, cfg.iota_block) if spec and spec.adaptive else None
-            grid = [*range(0, updates, every), updates]
-            at = set(grid[1:])
-            learned = spec is not None and not spec.exact_lsd
-            probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
+        safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
+        hook, start = _safeguard(loss, policy, safe)
+        exact = base in _EXACT_LSD
+        oracle = ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features) if exact else None
+        rule = SplitHalfIota(loss, cfg.iota_block) if base in _ADAPTIVE else None
+        at = set(range(every, updates, every)) | {updates}
+        learned = base in _NSG_IOTA and not exact
+        probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
 
-            def probe() -> None:
-                if learned:
-                    om = loss.lsd_critic.estimate()
-                    probes["lsd_error"].append(lsd_relative_error(om, policy, mdp))
-                if rule is not None:
-                    probes["iota"].append(rule.iota.clone())
+        def probe() -> None:
+            if learned:
+                om = loss.lsd_critic.estimate()
+                probes["lsd_error"].append(lsd_relative_error(om, policy, mdp))
+            if rule is not None:
+                probes["iota"].append(rule.iota.clone())
 
-            def on_step(t: int, transition: object) -> None:
-                learner.on_step(t, transition)
-                if oracle is not None:
-                    oracle.refresh()
-                if rule is not None:
-                    rule.on_step(t, transition)
-                if t + 1 in at:
+        def on_step(t: int, transition: object) -> None:
+            if t == 0:  # after pre-learning, at the θ before the first update
+                with torch.no_grad():
+                    moved = policy.theta.detach().clone()
+                    policy.theta.copy_(start())
                     probe()
+                    policy.theta.copy_(moved)
+            hook()
+            if oracle is not None:
+                oracle.refresh()
+            if rule is not None:
+                rule.on_step(t, transition)
+            if t + 1 in at:
+                probe()
 
-            first = {"done": False}
-
-            def on_first(t: int, transition: object) -> None:
-                if not first["done"]:  # after pre-learning, at the θ before the first update
-                    first["done"] = True
-                    with torch.no_grad():
-                        moved = policy.theta.detach().clone()
-                        policy.theta.copy_(learner.theta_before)
-                        probe()
-                        policy.theta.copy_(moved)
-                on_step(t, transition)
-
-            res = train_population(
-                loss,
-                policy,
-                env,
-                mdp,
-                alpha,
-                grid,
-                progress=cfg.progress,
-                desc=f"{name} |S|={n_states}",
-                max_abs_theta=None,
-                pre_steps=cfg.pre_steps,
-                on_step=on_first,
-            )
-            reward = res["average_reward"]
-            out = {
-                "step": res["step"],
-                "average_reward": reward,
-                "diverged": res["diverged"] | ~torch.isfinite(reward).all(0),
-                "clipped": learner.clipped,
-                "wall_s": torch.tensor(time.perf_counter() - t0),
-            }
-            for k, v in probes.items():
-                if v:
-                    out[k] = torch.stack(v)
-            return out
-        if torch.is_tensor(alpha):
-            raise ValueError("alpha: one number per population on the slice path (slice_len > 1)")
-        if box != "clip" or (base in _SPECS and (_SPECS[base].exact_lsd or _SPECS[base].adaptive)):
-            raise ValueError(f"algorithms: {name!r} needs the per-step runner (slice_len = 1)")
-        data = env_slices(env, policy, T)
-        pre = math.ceil(cfg.pre_steps / T)
-        if pre:
-            train_online(
-                loss, torch.optim.SGD(policy.parameters(), lr=0.0), steps=pre, data=data, record=()
-            )
-        learner = _Learner(loss, policy, mdp, every, cfg)
-        out = train_online(
-            learner,
-            torch.optim.SGD(policy.parameters(), lr=alpha),
-            steps=updates,
-            data=data,
-            record=("average_reward", "diverged"),
-            record_every=every,
+        out = _common.run_population(
+            loss,
+            policy,
+            env,
+            mdp,
+            alpha,
+            updates=updates,
+            every=every,
+            slice_len=T,
+            pre_steps=cfg.pre_steps,
             progress=cfg.progress,
             desc=f"{name} |S|={n_states}",
+            on_step=on_step if T == 1 else None,
+            after_step=hook,
         )
-        reward = torch.cat([out["average_reward"], learner.reward().unsqueeze(0)])
-        diverged = out["diverged"].any(0) | ~torch.isfinite(reward).all(0)
-        steps = torch.cat([out["step"], torch.tensor([updates])]) * T
-        wall = time.perf_counter() - t0
-    return {
-        "step": steps,
-        "average_reward": reward,
-        "diverged": diverged,
-        "clipped": learner.clipped,
-        "wall_s": torch.tensor(wall),
-    }
+        out["clipped"] = safe.clipped
+        out["wall_s"] = torch.tensor(time.perf_counter() - t0)
+        for k, v in probes.items():
+            if v:
+                out[k] = torch.stack(v)
+        return out
 
 
 def sweep_population(
@@ -983,10 +757,7 @@ def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
 
 
 def _plot(cfg: ModelFreeNSGConfig, curves: dict, summary: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     n = len(cfg.n_states)
     fig, axes = plt.subplots(1, n + 2, figsize=(4.2 * (n + 2), 3.8), squeeze=False)

@@ -46,7 +46,12 @@ setting (policy, loss with its critics, optimizer, adjuster, divergence bookkeep
 the global RNG that samples the actions, the training time so far) is saved atomically to
 ``<checkpoint_dir>/<name>.pt`` (``checkpoints/`` of the run directory unless absolute); with
 ``resume`` a run restarts from there and gives the same results as an uninterrupted one
-(checkpoints sit at episode boundaries, where the pendulums are reset deterministically). A
+(checkpoints sit at episode boundaries, where the pendulums are reset deterministically). The
+file is read and checked with the runner's helpers (:mod:`torchrl_nsg._io`: a truncated or
+foreign file, another config or a state that does not fit is refused naming
+``checkpoint_path``); run_online's own ``checkpoint_path`` is not used, since one call of it
+is one episode and the setting's state (adjuster, divergence bookkeeping, per-episode
+records) lives outside the runner. A
 checkpoint is bound to its population (:func:`setting_hash`: the protocol and the settings
 trained together), not to the whole figure, so one figure can be split across processes::
 
@@ -98,15 +103,22 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._io import atomic_save, check_checkpoint
+from torchrl_nsg._io import atomic_save, check_checkpoint, load_checkpoint, load_module_state
 from torchrl_nsg._validation import (
     check_in_range,
+    check_int,
     check_path,
     check_positive,
     check_positive_or_none,
 )
 from torchrl_nsg.envs import PendulumSwingUpEnv
-from torchrl_nsg.experiments._common import run_hash, save_figure, threads, write_csv, write_json
+from torchrl_nsg.experiments._common import (
+    pyplot,
+    run_hash,
+    save_figure,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import (
     GaussianMLPPolicy,
     HiddenUnitAdjuster,
@@ -116,11 +128,10 @@ from torchrl_nsg.modules import (
 from torchrl_nsg.objectives import (
     DEFAULT_NAC_MAX_PENDING,
     ExtendedNTDLoss,
-    KimuraACLoss,
-    NACLoss,
     NTDLoss,
+    build_loss,
 )
-from torchrl_nsg.training import run_online
+from torchrl_nsg.training import run_online, threads
 
 from .._tracing import host_any
 
@@ -134,7 +145,15 @@ __all__ = [
     "train_setting",
 ]
 
-ALGOS = ("ntd", "extended_ntd", "extended_ntd_star", "nac", "kimura_ac")
+#: the figure's algorithms -> the registry's names (:mod:`torchrl_nsg.objectives.registry`;
+#: extended NTD* is extended NTD with the analytic b2)
+ALGOS = {
+    "ntd": "ntd",
+    "extended_ntd": "extended_ntd",
+    "extended_ntd_star": "extended_ntd",
+    "nac": "nac",
+    "kimura_ac": "kimura_ac",
+}
 _LABELS = {
     "ntd": "NTD",
     "extended_ntd": "extended NTD",
@@ -207,11 +226,8 @@ class PendulumAlgoConfig:
                 "max_fisher_norm, or null"
             )
         for name, low in (("n_hidden", 1), ("max_hidden", 0), ("k", 1), ("chi_max", 1)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < low:
-                raise ValueError(f"{name}: must be an integer >= {low}, got {v!r}")
-        if not isinstance(self.e_max, int) or self.e_max < 1:
-            raise ValueError(f"e_max: must be an integer >= 1, got {self.e_max!r}")
+            check_int(name, getattr(self, name), low)
+        check_int("e_max", self.e_max, 1)
         if self.max_hidden and self.max_hidden < self.n_hidden:
             raise ValueError(
                 f"max_hidden: must be 0 or >= n_hidden ({self.n_hidden}), got {self.max_hidden}"
@@ -260,13 +276,9 @@ class PendulumConfig:
         if not self.algos:
             raise ValueError("algos: at least one setting is required")
         for name in ("runs", "episodes", "norm_window_episodes", "tail"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         for name in ("warmup_episodes", "seed", "checkpoint_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise ValueError(f"{name}: must be a non-negative integer, got {v!r}")
+            check_int(name, getattr(self, name), 0)
         for name in ("episode_seconds", "velocity_scale", "sigma_min", "theta_limit"):
             check_positive(name, getattr(self, name))
         check_in_range("hold_angle", self.hold_angle, 0.0, math.pi, low_inclusive=False)
@@ -375,9 +387,10 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     rbf = NormalizedRBF(tuple(a.rbf))
     fmap = rbf.from_observation
     steps_per_episode = env.episode_steps
-    if a.algo == "nac":
-        loss = NACLoss(
-            policy,
+    name = ALGOS[a.algo]
+    if name == "nac":
+        networks: tuple = (policy,)
+        kwargs = dict(
             feature_map=fmap,
             gamma=a.gamma,
             lam=a.lam_w,
@@ -387,7 +400,6 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
             angle=a.angle or None,
             # updates only at episode ends: fold the rank-one statistics in blocks
             max_pending=DEFAULT_NAC_MAX_PENDING,
-            max_fisher_norm=a.max_fisher_norm,
         )
     else:
         critic = TDLambdaValueCritic(
@@ -399,10 +411,9 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
             feature_map=fmap,
             max_gain=a.max_gain,
         )
-        if a.algo == "kimura_ac":
-            loss = KimuraACLoss(
-                policy, critic, gamma=a.gamma, lam=sweep("lam_w"), max_fisher_norm=a.max_fisher_norm
-            )
+        networks = (policy, critic)
+        if name == "kimura_ac":
+            kwargs = dict(gamma=a.gamma, lam=sweep("lam_w"))
         else:
             kwargs = dict(
                 gamma=a.gamma,
@@ -412,15 +423,11 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
                 normalize_step=True,
                 norm_forgetting=1.0 - 1.0 / (cfg.norm_window_episodes * steps_per_episode),
                 max_gain=a.max_gain,
-                max_fisher_norm=a.max_fisher_norm,
             )
-            if a.algo == "ntd":
-                loss = NTDLoss(policy, critic, **kwargs)
-            else:
-                b2 = "analytic" if a.algo == "extended_ntd_star" else "learned"
-                loss = ExtendedNTDLoss(
-                    policy, critic, alpha_b=a.alpha_b, lam_b=a.lam_b, b2=b2, **kwargs
-                )
+        if name == "extended_ntd":
+            b2 = "analytic" if a.algo == "extended_ntd_star" else "learned"
+            kwargs.update(alpha_b=a.alpha_b, lam_b=a.lam_b, b2=b2)
+    loss = build_loss(name, *networks, max_fisher_norm=a.max_fisher_norm, **kwargs)
     alpha_theta = torch.as_tensor(sweep("alpha_theta"), dtype=policy.theta.dtype).expand(N)
     adjuster = None
     if a.adjust_hidden:
@@ -430,6 +437,11 @@ def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     return env, policy, loss, adjuster, alpha_theta
 
 
+#: the entries of a setting's checkpoint (:func:`train_setting`)
+_SAVED = (
+    "step", "config_hash", "loss", "adjuster", "env", "alive", "diverged_at", "good", "records",
+    "rng", "train_seconds",
+)  # fmt: skip
 _RECORDS = ("reward", "rotations", "alive", "hidden", "criterion", "upright")
 #: per-episode diagnostics of the estimators' stability (docs/design.md, *Stability options*).
 _DIAGNOSTICS = ("gain_peak", "overshoot", "direction_norm", "fisher_norm")
@@ -539,11 +551,11 @@ def train_setting(
     chash = setting_hash(cfg, settings)
     start, trained_s = 0, 0.0
     if checkpoint is not None and cfg.resume and checkpoint.exists():
-        state = torch.load(checkpoint, weights_only=False)
+        state = load_checkpoint(checkpoint, _SAVED)
         check_checkpoint(state, chash, cfg.episodes)
-        loss.load_state_dict(state["loss"])  # the policy is the loss's actor_network
+        load_module_state(loss, state["loss"], "loss")  # the policy is the loss's actor_network
         if adjuster is not None:
-            adjuster.load_state_dict(state["adjuster"])
+            load_module_state(adjuster, state["adjuster"], "adjuster")
         env.set_run_state(state["env"])
         for name in ("alive", "diverged_at", "good"):
             getattr(stats, name).copy_(state[name])
@@ -817,10 +829,7 @@ def _median_run(reward: torch.Tensor, live: torch.Tensor) -> float | None:
 
 
 def _plot(cfg: PendulumConfig, results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     show_hidden = any(a.adjust_hidden for a in cfg.algos.values())
     show_crit = any(torch.isfinite(r["criterion"]).any() for r in results.values())
