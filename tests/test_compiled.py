@@ -184,6 +184,40 @@ def test_chunks_checkpoint_resume_equals_uninterrupted(tmp_path) -> None:
     _assert_same(env, policy, loss, env3, policy3, loss3, atol=0)
 
 
+@pytest.mark.usefixtures("eager_chunks")
+def test_chunks_start_with_the_reset_due_after_a_resume(tmp_path) -> None:
+    """A compiled run of one 30-step pendulum episode, checkpointed at its end, then resumed for
+    60 steps: the resumed run first resets the chains whose episode ended at step 30 (the reset
+    due after the last step of a call, as in the eager loop), so its second episode runs its
+    30 steps and ends at the run's last step."""
+    from torchrl_nsg.envs import PendulumSwingUpEnv
+    from torchrl_nsg.modules import GaussianMLPPolicy, NormalizedRBF, TDLambdaValueCritic
+
+    def setup():
+        env = PendulumSwingUpEnv(batch_size=[2], seed=1, episode_seconds=0.6)  # 30 steps
+        policy = GaussianMLPPolicy(3, 4, population_shape=(2,),
+                                   generator=torch.Generator().manual_seed(0))  # fmt: skip
+        rbf = NormalizedRBF((5, 4))
+        critic = TDLambdaValueCritic(
+            rbf.n_features, alpha_v=0.1, gamma=0.95, population_shape=(2,),
+            feature_map=rbf.from_observation,
+        )  # fmt: skip
+        return env, policy, NTDLoss(policy, critic, gamma=0.95, alpha_w=0.01)
+
+    path, gen = tmp_path / "p.pt", torch.Generator().manual_seed(3)
+    env, policy, loss = setup()
+    run_online(env, loss, steps=30, lr=LR, generator=gen, compile=True, chunk=8,
+               checkpoint_path=path)  # fmt: skip
+    theta30 = policy.theta.detach().clone()
+    env2, policy2, loss2 = setup()
+    out = run_online(env2, loss2, steps=60, lr=LR, generator=gen, compile=True, chunk=8,
+                     checkpoint_path=path)  # fmt: skip
+    assert out["steps_run"] == 60 and not out["diverged"].any()
+    assert (policy2.theta - theta30).abs().max() > 1e-6  # the second episode learned
+    # the chains were reset at step 30 and counted 30 steps again (not 60 past an ended episode)
+    assert env2.get_run_state()["_steps"].flatten().tolist() == [30, 30]
+
+
 def test_chunk_and_env_are_checked() -> None:
     env, _, loss = _setup()
     for bad in (0, -1, 2.5, True):

@@ -1,13 +1,13 @@
 """Compiled chunks of the per-step runner (``run_online(..., compile=True)``; docs/design.md,
 layer 5, and issue 10 item 3).
 
-One chunk is K consecutive steps of :func:`torchrl_nsg.training.run_online`'s eager loop —
-``policy.sample_with_score`` → ``env.step_tensors`` → ``loss.step`` → ``loss.end_slice`` →
-``loss.actor_direction`` → θ := θ + α·direction for the learners whose direction is finite (the
-others take no step and are flagged ``diverged``) → the runner's ``step_hook``, if any — traced by
-dynamo as one graph and compiled by inductor (C++ on CPU). The body below calls the very methods
-the eager loop calls, so each recursion is still written once (in its loss); nothing of the
-algorithm is restated here.
+One chunk is K consecutive steps of :func:`torchrl_nsg.training.run_online`, each the eager
+loop's own step function ``training._learn_step`` — ``policy.sample_with_score`` →
+``env.step_tensors`` → ``loss.step`` → ``loss.end_slice`` → ``loss.actor_direction`` →
+θ := θ + α·direction for the learners whose direction is finite (the others take no step and
+are flagged ``diverged`` at the end of the run) → the runner's ``step_hook``, if any — traced
+by dynamo as one graph and compiled by inductor (C++ on CPU). The step is written once, for
+both paths, and each recursion once, in its loss; nothing of the algorithm is restated here.
 
 **Random numbers.** A graph cannot hold a ``torch.Generator`` draw per step without a graph
 break, so a chunk's random numbers are drawn up front, one draw per chunk for the policy
@@ -81,6 +81,7 @@ from collections.abc import Callable, Iterator
 import torch
 
 from torchrl_nsg.objectives.common import StreamingLoss, Transition
+from torchrl_nsg.training import _learn_step
 
 __all__ = ["check_compilable", "compile_times", "compiled_chunks", "compiled_losses"]
 
@@ -96,36 +97,22 @@ _INDUCTOR_OPTIONS = {"cpp.enable_floating_point_contract_flag": "fast"}
 _PLAIN = (bool, int, float, str, type(None), torch.dtype, torch.device, torch.Size)
 
 
-def _steps(env, policy, loss, hook, theta, alpha, diverged, obs, u_pol, u_env):
-    """``u_pol.shape[0]`` steps of run_online's eager loop with the given draws ``u_pol
-    [K, *chains]`` (the policy's, :meth:`~torchrl_nsg.modules.ScorePolicy.chunk_draws`) and
-    ``u_env [K, *chains]`` (``None``: deterministic dynamics); θ, α ``[*pop, 1...]``,
-    ``diverged [*pop]`` and the modules' buffers in place. Returns the last next-observation,
-    the last step's ``done`` (``None`` for a continuing task) and whether some chain was done
-    before the last step (a 0-d bool, ``None`` likewise)."""
+def _steps(env, policy, loss, hook, theta, alpha, obs, u_pol, u_env):
+    """``u_pol.shape[0]`` steps of :func:`~torchrl_nsg.training._learn_step` (the eager loop's
+    step) with the given draws ``u_pol [K, *chains]`` (the policy's,
+    :meth:`~torchrl_nsg.modules.ScorePolicy.chunk_draws`) and ``u_env [K, *chains]``
+    (``None``: deterministic dynamics); θ, α ``[*pop, 1...]`` and the modules' buffers in
+    place. Returns the last next-observation, the last step's ``done`` (``None`` for a
+    continuing task) and whether some chain was done before the last step (a 0-d bool,
+    ``None`` likewise)."""
     early = None
     done = None
     for k in range(u_pol.shape[0]):
         if done is not None:
             early = done.any() if early is None else early | done.any()
-        a, psi = policy.sample_with_score(obs, None, u_pol[k])
-        if u_env is None:
-            nobs, r, done, term = env.step_tensors(a)
-        else:
-            nobs, r, done, term = env.step_tensors(a, u_env[k])
-        tr = Transition(obs, a, r, nobs, psi, done, term)
-        loss.step(tr)
-        loss.end_slice()
-        w = loss.actor_direction(psi)
-        ok = torch.isfinite(w).all(-1, keepdim=True)
-        alpha.mul_(ok)  # a learner whose direction was not finite stops for good (as eager)
-        theta.addcmul_(alpha, torch.where(ok, w, 0.0))
-        diverged |= ~ok.squeeze(-1)
-        if hook is not None:
-            stop = hook(tr)
-            if stop is not None:
-                alpha.mul_(~stop.reshape(alpha.shape))
-        obs = nobs
+        ue = None if u_env is None else u_env[k]
+        tr = _learn_step(env, policy, loss, hook, theta, alpha, obs, None, u_pol[k], ue)
+        obs, done = tr.next_observation, tr.done
     if done is not None and early is None:
         early = torch.zeros((), dtype=torch.bool, device=done.device)
     return obs, done, early
@@ -213,7 +200,6 @@ def compiled_chunks(
     env,
     loss: StreamingLoss,
     alpha: torch.Tensor,
-    diverged: torch.Tensor,
     obs: torch.Tensor,
     start: int,
     steps: int,
@@ -223,20 +209,21 @@ def compiled_chunks(
     bar=None,
     hook: Callable[[Transition], torch.Tensor | None] | None = None,
 ) -> Iterator[tuple[int, torch.Tensor, torch.Tensor | None]]:
-    """Run steps ``start … steps − 1`` in compiled chunks; yields ``(t, observation, done)``
+    """Run steps ``start … steps − 1`` in compiled chunks (the caller has run
+    ``loss.prepare`` for the env's chains); yields ``(t, observation, done)``
     at ``t = start``, at every ``t`` with ``stop(t)`` (a record or checkpoint step: the chunk
     ends there) and at ``t = steps``, with the steps before ``t`` done; ``done`` is the last
     step's (``None`` before any step and for a continuing task).
 
-    ``alpha [*pop, 1...]`` and ``diverged [*pop]`` are the runner's, updated in place (a record
-    step may zero a learner's α between chunks); ``obs`` is the current observation
+    ``alpha [*pop, 1...]`` is the runner's, updated in place (a record step may zero a
+    learner's α between chunks); ``obs`` is the current observation
     ``[*chains, *obs_shape]``; ``hook`` is run_online's ``step_hook``, traced into the graph.
     An env that reports ``done`` (an episodic task) is accepted when no chain is done before the
     run's last step (e.g. the pendulum figures, one run per episode): a chain done earlier
     raises ValueError after its chunk.
     """
     check_compilable(env)
-    return _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, stop, bar, hook)
+    return _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, hook)
 
 
 def check_compilable(env) -> None:
@@ -248,11 +235,10 @@ def check_compilable(env) -> None:
         )
 
 
-def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, stop, bar, hook):
+def _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, hook):
     policy = loss.actor_network
     theta = policy.theta
-    chains = torch.Size(env.batch_size)
-    loss.prepare(chains)
+    chains = torch.Size(env.batch_size)  # the runner prepared the loss for them
     hooks = () if not isinstance(hook, torch.nn.Module) else (hook,)
     modules = (env, loss, *hooks)
     settings = _settings(*modules)
@@ -286,13 +272,11 @@ def _chunks(env, loss, alpha, diverged, obs, start, steps, generator, chunk, sto
             env.validate = False  # the policy's draws are in range (module docstring)
         try:
             if n == chunk:
-                obs, done, early = graph(
-                    env, policy, loss, hook, theta, alpha, diverged, obs, u_pol, u_env
-                )
+                obs, done, early = graph(env, policy, loss, hook, theta, alpha, obs, u_pol, u_env)
                 _check_done(done, early, t + n, steps)
             else:
                 for k in range(n):
-                    args = (env, policy, loss, hook, theta, alpha, diverged, obs)
+                    args = (env, policy, loss, hook, theta, alpha, obs)
                     ue = None if u_env is None else u_env[k : k + 1]
                     obs, done, _ = graph(*args, u_pol[k : k + 1], ue)
                     _check_done(done, None, t + k + 1, steps)

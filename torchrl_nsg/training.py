@@ -136,6 +136,81 @@ def _saved_population(loss_state: Mapping[str, Any], module: torch.nn.Module) ->
     return theta.shape[:-1]
 
 
+class _Records:
+    """What a run records: the recorded steps, one list of values per name (each detached and
+    cloned when taken; a checkpoint holds both lists as ``records`` and ``record_steps``), and
+    the population mean of every value logged at the steps that are multiples of ``log_every``
+    (0: never) as ``log_prefix + name``."""
+
+    def __init__(self, names: Iterable[str], logger, log_every: int, log_prefix: str) -> None:
+        self.values: dict[str, list[torch.Tensor]] = {k: [] for k in names}
+        self.steps: list[int] = []
+        self.logger, self.log_every, self.log_prefix = logger, log_every, log_prefix
+
+    def add(self, step: int, values: Iterable[tuple[str, torch.Tensor]]) -> None:
+        """Record the ``(name, value)`` pairs of step ``step``, each cloned as it comes."""
+        self.steps.append(step)
+        log = self.logger is not None and self.log_every and step % self.log_every == 0
+        for k, v in values:
+            v = v.detach().clone()
+            self.values[k].append(v)
+            if log:
+                self.logger.log_scalar(self.log_prefix + k, v.double().mean().item(), step=step)
+
+    def state(self) -> dict[str, Any]:
+        return {"records": self.values, "record_steps": self.steps}
+
+    def load(self, state: Mapping[str, Any]) -> None:
+        self.values, self.steps = state["records"], state["record_steps"]
+
+    def result(self) -> dict[str, torch.Tensor]:
+        """``{"step": [K], name: [K, ...]}`` (an empty tensor for a name never recorded)."""
+        out = {k: torch.stack(v) if v else torch.empty(0) for k, v in self.values.items()}
+        out["step"] = torch.tensor(self.steps)
+        return out
+
+
+def _progress_bar(progress: bool | tqdm, steps: int, start: int, desc: str | None) -> tqdm | None:
+    """The bar a run advances: ``progress`` itself when it is a tqdm bar, a new one (closed by
+    the run) when it is true, none otherwise."""
+    if isinstance(progress, tqdm):
+        return progress
+    if not progress:
+        return None
+    return tqdm(total=steps, initial=start, desc=desc, leave=False, mininterval=0.5)
+
+
+def _resume_train(
+    path, chash: str | None, steps: int, loss_module, optimizer, data, records: _Records
+) -> int:
+    """Load :func:`train_online`'s checkpoint at ``path`` into the loss, the optimizer, a
+    restorable ``data`` stream, ``records`` and torch's RNG (each refused with a ValueError
+    when it does not fit); returns the step it holds."""
+    restorable = data is not None and hasattr(data, "set_run_state")
+    state = load_checkpoint(path, (*_TRAIN_ENTRIES, *(("data",) if restorable else ())))
+    check_checkpoint(state, chash, steps)
+    if data is not None and not restorable:
+        raise ValueError(
+            "data: a run fed by a data stream that cannot be restored (no set_run_state) "
+            "cannot resume from a checkpoint; use run_online, or resume=False"
+        )
+    pop = getattr(getattr(loss_module, "actor_network", None), "population_shape", None)
+    _check_population(_saved_population(state["loss"], loss_module), pop)
+    load_module_state(loss_module, state["loss"], "loss")
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as e:
+        raise ValueError(
+            f"checkpoint_path: the checkpoint's optimizer state does not fit this run's "
+            f"{type(optimizer).__name__} ({e}); use another checkpoint path or resume=False"
+        ) from None
+    if restorable:
+        data.set_run_state(state["data"])
+    records.load(state)
+    torch.set_rng_state(state["rng"])
+    return state["step"]
+
+
 def train_online(
     loss_module: torch.nn.Module,
     optimizer: torch.optim.Optimizer,
@@ -194,70 +269,35 @@ def train_online(
     checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
     log_every = check_int("log_every", log_every, 0, strict=False)
     path = check_checkpoint_path(checkpoint_path)
-    records: dict[str, list[torch.Tensor]] = {k: [] for k in record}
-    rec_steps: list[int] = []
+    records = _Records(record, logger, log_every, log_prefix)
     start = 0
     chash = None if config is None else config_hash(config)
     restorable = data is not None and hasattr(data, "set_run_state")
     if path is not None and path.exists() and resume:
-        state = load_checkpoint(path, (*_TRAIN_ENTRIES, *(("data",) if restorable else ())))
-        check_checkpoint(state, chash, steps)
-        if data is not None and not restorable:
-            raise ValueError(
-                "data: a run fed by a data stream that cannot be restored (no set_run_state) "
-                "cannot resume from a checkpoint; use run_online, or resume=False"
-            )
-        pop = getattr(getattr(loss_module, "actor_network", None), "population_shape", None)
-        _check_population(_saved_population(state["loss"], loss_module), pop)
-        load_module_state(loss_module, state["loss"], "loss")
-        try:
-            optimizer.load_state_dict(state["optimizer"])
-        except (RuntimeError, ValueError, KeyError) as e:
-            raise ValueError(
-                f"checkpoint_path: the checkpoint's optimizer state does not fit this run's "
-                f"{type(optimizer).__name__} ({e}); use another checkpoint path or resume=False"
-            ) from None
-        if restorable:
-            data.set_run_state(state["data"])
-        records = state["records"]
-        rec_steps = state["record_steps"]
-        start = state["step"]
-        torch.set_rng_state(state["rng"])
+        start = _resume_train(path, chash, steps, loss_module, optimizer, data, records)
 
     def save(step: int) -> None:
-        if path is None:
-            return
-        atomic_save(
-            {
-                "step": step,
-                "loss": loss_module.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "records": records,
-                "record_steps": rec_steps,
-                "rng": torch.get_rng_state(),
-                "config_hash": chash,
-                **({"data": data.get_run_state()} if restorable else {}),
-            },
-            path,
-        )
+        if path is not None:
+            atomic_save(
+                {
+                    "step": step,
+                    "loss": loss_module.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    **records.state(),
+                    "rng": torch.get_rng_state(),
+                    "config_hash": chash,
+                    **({"data": data.get_run_state()} if restorable else {}),
+                },
+                path,
+            )
 
-    def keep(step: int, out: TensorDictBase) -> None:
-        rec_steps.append(step)
-        for k in record:
-            records[k].append(out[k].detach().clone())
-        if logger is not None and log_every and step % log_every == 0:
-            for k in record:
-                logger.log_scalar(log_prefix + k, out[k].double().mean().item(), step=step)
-
-    bar = progress if isinstance(progress, tqdm) else None
-    if bar is None and progress:
-        bar = tqdm(total=steps, initial=start, desc=desc, leave=False, mininterval=0.5)
+    bar = _progress_bar(progress, steps, start, desc)
     it = iter(data) if data is not None else None
     for step in range(start, steps):
         td = next(it) if it is not None else TensorDict({}, batch_size=[])
         out = loss_module(td)
         if step % record_every == 0:
-            keep(step, out)
+            records.add(step, ((k, out[k]) for k in record))
         optimizer.zero_grad(set_to_none=True)
         _loss_sum(out).backward()
         optimizer.step()
@@ -269,14 +309,13 @@ def train_online(
         if checkpoint_every and (step + 1) % checkpoint_every == 0:
             save(step + 1)
     save(steps)  # before the final record: a resumed run records step ``steps`` itself
-    if final_record and data is None and (not rec_steps or rec_steps[-1] != steps):
+    if final_record and data is None and (not records.steps or records.steps[-1] != steps):
         with torch.no_grad():
-            keep(steps, loss_module(TensorDict({}, batch_size=[])))
+            out = loss_module(TensorDict({}, batch_size=[]))
+            records.add(steps, ((k, out[k]) for k in record))
     if bar is not None and not isinstance(progress, tqdm):
         bar.close()
-    result = {k: torch.stack(v) if v else torch.empty(0) for k, v in records.items()}
-    result["step"] = torch.tensor(rec_steps)
-    return result
+    return records.result()
 
 
 class ContinuingChains:
@@ -352,6 +391,276 @@ def _per_learner_rate(lr: float | torch.Tensor, theta: torch.Tensor, npop: int) 
     return a.reshape(*pop, *([1] * (theta.ndim - npop))).clone()
 
 
+def _learn_step(
+    env,
+    policy: ScorePolicy,
+    loss: StreamingLoss,
+    hook: Callable[[Transition], torch.Tensor | None] | None,
+    theta: torch.Tensor | None,
+    alpha: torch.Tensor,
+    obs: torch.Tensor,
+    generator: torch.Generator | None = None,
+    u_pol: torch.Tensor | None = None,
+    u_env: torch.Tensor | None = None,
+) -> Transition:
+    """One step of :func:`run_online`, the same in its eager loop and in every step of a
+    compiled chunk (:mod:`torchrl_nsg._compiled`): a ~ π(·|s) and ψ = ∇θ ln π(a|s)
+    ``[*chains, d]`` in one pass (``policy.sample_with_score``, drawing from ``generator``, or
+    fed the chunk's draws ``u_pol [*chains]``), the env's transition (``env.step_tensors``, fed
+    ``u_env [*chains]`` when given), the estimator's recursion (``loss.step``,
+    ``loss.end_slice``), the direction d = ``loss.actor_direction(ψ)`` ``[*pop, d]`` and
+    θ := θ + α·d in place, then ``hook(transition)``, whose bool ``[*pop]`` mask (or ``None``)
+    stops learners for good. A learner whose d is not finite takes no step and keeps α = 0.
+
+    ``theta [*pop, d]`` is the flat θ of a :class:`~torchrl_nsg.modules.ScorePolicy`
+    (``None``: ``policy.apply_direction_`` moves the actor's own parameters); ``alpha
+    [*pop, 1...]`` is updated in place. No host read: the step traces into one graph. Returns
+    the step's :class:`~torchrl_nsg.objectives.common.Transition`.
+    """
+    if u_pol is None:
+        a, psi = policy.sample_with_score(obs, generator)
+    else:
+        a, psi = policy.sample_with_score(obs, None, u_pol)
+    nobs, r, done, term = env.step_tensors(a) if u_env is None else env.step_tensors(a, u_env)
+    tr = Transition(obs, a, r, nobs, psi, done, term)
+    loss.step(tr)
+    loss.end_slice()
+    w = loss.actor_direction(psi)  # direction(), Fisher-length bounded when configured
+    ok = torch.isfinite(w).all(-1, keepdim=True)
+    alpha.mul_(ok)  # a learner whose direction was not finite stops for good
+    w = torch.where(ok, w, 0.0)
+    if theta is not None:
+        theta.addcmul_(alpha, w)
+    else:  # e.g. an ActorScorePolicy: the direction goes to the actor's own parameters
+        policy.apply_direction_(w, alpha.reshape(policy.population_shape))
+    if hook is not None and (stop := hook(tr)) is not None:
+        alpha.mul_(~stop.reshape(alpha.shape))
+    return tr
+
+
+def _check_run_args(env, loss, steps, record_every, max_abs_theta, checkpoint_every, log_every,
+                    chunk, compile, on_step, step_hook) -> tuple:  # fmt: skip
+    """:func:`run_online`'s checks of its plain arguments, env and loss, in the order a bad
+    call meets them; returns ``steps, record_every, record_at, max_abs_theta,
+    checkpoint_every, log_every, chunk`` as checked."""
+    steps = check_int("steps", steps, 0, strict=False)
+    if isinstance(record_every, Sequence):
+        record_at = {check_int(f"record_every[{i}]", k, 0) for i, k in enumerate(record_every)}
+        record_every = 0
+    else:
+        record_every = check_int("record_every", record_every, 1, strict=False)
+        record_at = None
+    if max_abs_theta is not None:
+        max_abs_theta = check_in_range(
+            "max_abs_theta", max_abs_theta, 0.0, math.inf, low_inclusive=False
+        )
+    checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
+    log_every = check_int("log_every", log_every, 0, strict=False)
+    chunk = check_int("chunk", chunk, 1, strict=False)
+    if compile:
+        from torchrl_nsg._compiled import check_compilable
+
+        check_compilable(env)
+        if on_step is not None:
+            raise ValueError(
+                "on_step: a per-step hook cannot run inside compiled chunks (a step_hook of "
+                "tensor ops can)"
+            )
+    if step_hook is not None and not callable(step_hook):
+        raise ValueError(f"step_hook: expected a callable or None, got {type(step_hook).__name__}")
+    if not isinstance(loss, StreamingLoss):
+        raise ValueError(f"loss: expected a StreamingLoss, got {type(loss).__name__}")
+    for name in ("reset_tensors", "step_tensors"):
+        if not callable(getattr(env, name, None)):
+            raise ValueError(f"env: {type(env).__name__} has no tensor face ({name})")
+    flat = type(loss.actor_network).apply_direction_ is ScorePolicy.apply_direction_
+    if compile and not flat:
+        raise ValueError("loss: compiled chunks need a policy with a flat θ (a ScorePolicy)")
+    return steps, record_every, record_at, max_abs_theta, checkpoint_every, log_every, chunk
+
+
+class _OnlineRun:
+    """One call of :func:`run_online` after its checks: the state a checkpoint holds (α
+    ``[*pop, 1...]``, ``diverged [*pop]``, the observation, a reset due, the records), the
+    resume, the record points and the two loops (eager, compiled chunks)."""
+
+    def __init__(self, env, loss: StreamingLoss, kw: dict[str, Any]) -> None:
+        (self.steps, self.record_every, self.record_at, self.max_abs_theta,
+         self.checkpoint_every, log_every, self.chunk) = _check_run_args(
+            env, loss, kw["steps"], kw["record_every"], kw["max_abs_theta"],
+            kw["checkpoint_every"], kw["log_every"], kw["chunk"], kw["compile"], kw["on_step"],
+            kw["step_hook"],
+        )  # fmt: skip
+        self.env, self.loss, self.policy = env, loss, loss.actor_network
+        self.generator, self.on_step = kw["generator"], kw["on_step"]
+        self.step_hook = kw["step_hook"]
+        pop = self.policy.population_shape
+        flat = type(self.policy).apply_direction_ is ScorePolicy.apply_direction_
+        theta = self.policy.theta
+        self.theta = theta if flat else None  # flat θ: the parameter itself, updated in place
+        self.alpha = _per_learner_rate(kw["lr"], theta, len(pop))
+        self.alpha0 = self.alpha.reshape(pop).clone()
+        self.path = check_checkpoint_path(kw["checkpoint_path"])  # last: creates a directory
+        if self.path is not None and not callable(getattr(env, "get_run_state", None)):
+            raise ValueError(f"env: {type(env).__name__} cannot save its state (get_run_state)")
+        self.record = dict(kw["record"] or {})
+        self.records = _Records(self.record, kw["logger"], log_every, kw["log_prefix"])
+        self.diverged = torch.zeros(pop, dtype=torch.bool, device=theta.device)
+        self.chash = None if kw["config"] is None else config_hash(kw["config"])
+        self.start, self.obs, self.pending_reset = 0, None, None
+
+    def resume(self) -> None:
+        """Load the checkpoint at ``path``: env, loss, observation, records, α, ``diverged``,
+        the generator; refused (ValueError, env put back) where it does not fit this run."""
+        env, loss = self.env, self.loss
+        state = load_checkpoint(self.path, _RUN_ENTRIES)
+        check_checkpoint(state, self.chash, self.steps)
+        if not callable(getattr(env, "set_run_state", None)):
+            raise ValueError(f"env: {type(env).__name__} cannot restore its state (set_run_state)")
+        saved_pop = state["diverged"].shape if torch.is_tensor(state["diverged"]) else None
+        _check_population(saved_pop, self.policy.population_shape)
+        env_before = env.get_run_state()  # put back if the loss's state does not fit
+        try:
+            env.set_run_state(state["env"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(
+                f"checkpoint_path: the checkpoint's env state does not fit this run's "
+                f"{type(env).__name__} ({e}); use another checkpoint path or resume=False"
+            ) from None
+        try:
+            load_module_state(loss, state["loss"], "loss")
+        except ValueError:
+            env.set_run_state(env_before)
+            raise
+        self.obs, self.pending_reset = state["observation"], state.get("pending_reset")
+        self.records.load(state)
+        self.diverged = diverged = state["diverged"]
+        alpha = self.alpha
+        alpha.mul_((~diverged).to(alpha.dtype).reshape(alpha.shape))
+        alpha.mul_(state["alpha_live"].to(alpha.dtype))
+        self.start = int(state["step"])
+        if self.generator is None:
+            torch.set_rng_state(state["rng"])
+        else:
+            self.generator.set_state(state["rng"])
+
+    def save(self, step: int) -> None:
+        """Checkpoint the run after ``step`` steps (nothing without ``checkpoint_path``)."""
+        if self.path is None:
+            return
+        gen = self.generator
+        atomic_save(
+            {
+                "step": step,
+                "loss": self.loss.state_dict(),
+                "env": self.env.get_run_state(),
+                "observation": self.obs,
+                "pending_reset": self.pending_reset,
+                **self.records.state(),
+                "diverged": self.diverged,
+                "alpha_live": (self.alpha != 0).reshape(self.alpha.shape),
+                "rng": torch.get_rng_state() if gen is None else gen.get_state(),
+                "config_hash": self.chash,
+            },
+            self.path,
+        )
+
+    def recorded(self, t: int) -> bool:
+        """Whether step ``t`` is a record point."""
+        return (t in self.record_at) if self.record_at is not None else (t % self.record_every == 0)
+
+    def keep(self, step: int) -> None:
+        """Record at ``step``; with ``max_abs_theta``, stop the learners past it first."""
+        if self.max_abs_theta is not None:
+            npop = len(self.policy.population_shape)
+            blown = (self.policy.theta.abs() > self.max_abs_theta).flatten(npop).any(-1)
+            if bool(blown.any()):
+                self.diverged.logical_or_(blown)
+                alpha = self.alpha
+                alpha.mul_((~self.diverged).to(alpha.dtype).reshape(alpha.shape))
+        self.records.add(step, ((k, fn()) for k, fn in self.record.items()))
+
+    def eager(self, bar: tqdm | None) -> None:
+        """Steps ``start … steps − 1`` one :func:`_learn_step` at a time, with ``on_step``,
+        episode resets, records and checkpoints between them."""
+        env, loss, policy, theta, alpha = self.env, self.loss, self.policy, self.theta, self.alpha
+        generator, hook, on_step, steps = self.generator, self.step_hook, self.on_step, self.steps
+        record_at, record_every, every = self.record_at, self.record_every, self.checkpoint_every
+        obs = self.obs
+        for t in range(self.start, steps):
+            if (t in record_at) if record_at is not None else (t % record_every == 0):
+                self.keep(t)
+            tr = _learn_step(env, policy, loss, hook, theta, alpha, obs, generator)
+            if on_step is not None:
+                try:
+                    stop = on_step(t, tr)
+                except StopRun:
+                    stop, steps = None, t + 1  # ends the loop after this step's bookkeeping
+                if stop is not None:
+                    alpha.mul_(~stop.reshape(alpha.shape))
+            obs, done = tr.next_observation, tr.done
+            if done is not None and bool(done.any()):
+                if t + 1 < steps:
+                    obs = env.reset_tensors(done)
+                else:  # the next call (or a resumed run) starts with this reset
+                    self.pending_reset = done
+            self.obs = obs
+            if bar is not None:
+                bar.update(1)
+            if every and (t + 1) % every == 0:
+                self.save(t + 1)
+            if t + 1 == steps:
+                break
+        self.steps = steps
+
+    def compiled(self, bar: tqdm | None) -> None:
+        """Steps ``start … steps − 1`` in compiled chunks (:mod:`torchrl_nsg._compiled`; each
+        step a :func:`_learn_step`), the records and checkpoints between chunks."""
+        from torchrl_nsg._compiled import compiled_chunks  # torch._dynamo only when asked
+
+        start, steps, every, recorded = self.start, self.steps, self.checkpoint_every, self.recorded
+
+        def saved(t: int) -> bool:
+            return bool(every) and t % every == 0
+
+        # without record fns and θ bound, keep() only notes the step: no chunk ends there
+        light = not self.record and self.max_abs_theta is None
+        chunks = compiled_chunks(
+            self.env, self.loss, self.alpha, self.obs, start, steps, self.generator, self.chunk,
+            lambda t: saved(t) or (recorded(t) and not light), bar, self.step_hook,
+        )  # fmt: skip
+        noted = start
+        for t, now, done in chunks:
+            self.obs = now  # the observation a checkpoint saves
+            if t == steps and done is not None and bool(done.any()):
+                self.pending_reset = done  # the next call (or a resumed run) starts with it
+            if light:
+                self.records.steps.extend(s for s in range(noted, t) if recorded(s))
+                noted = t
+            if t > start and saved(t):
+                self.save(t)
+            if not light and t < steps and recorded(t):
+                self.keep(t)
+
+    def run(self, compiled: bool, final_record: bool, bar: tqdm | None) -> dict[str, Any]:
+        """The steps (after a reset due), the last checkpoint and record; the result."""
+        with torch.no_grad():
+            if self.start < self.steps:
+                if self.pending_reset is not None:
+                    self.obs = self.env.reset_tensors(self.pending_reset)
+                    self.pending_reset = None
+                obs, nfeat = self.obs, len(self.policy.feature_shape)
+                self.loss.prepare(obs.shape[: obs.ndim - nfeat])  # the chains [*pop, *rest]
+                (self.compiled if compiled else self.eager)(bar)
+            self.save(self.steps)
+            if final_record and (not self.records.steps or self.records.steps[-1] != self.steps):
+                self.keep(self.steps)
+        diverged, alpha = self.diverged, self.alpha
+        diverged |= (alpha == 0).reshape(diverged.shape) & (self.alpha0 != 0)
+        diverged |= ~torch.isfinite(self.loss.direction()).all(-1)
+        return {**self.records.result(), "diverged": diverged, "steps_run": self.steps}
+
+
 def run_online(
     env,
     loss: StreamingLoss,
@@ -404,38 +713,26 @@ def run_online(
         progress, desc: a tqdm bar.
         on_step: optional ``fn(t, transition)`` called after step t's update (per-step
             bookkeeping of an experiment, e.g. Algorithm 3's hidden-unit criterion); it may
-            return a bool ``[*pop]`` mask of learners to stop for good (e.g. θ past a limit),
-            or raise :class:`StopRun` to end the whole run after step t. Eager only.
+            return a bool ``[*pop]`` mask of learners to stop for good, or raise
+            :class:`StopRun` to end the whole run after step t. Eager only.
         step_hook: optional ``fn(transition)`` called after each step's update (before
-            ``on_step``), in the eager loop and traced into compiled chunks alike: per-step
-            bookkeeping written as tensor ops only (no host reads, no branching on tensor
-            values; e.g. the pendulum figures' reward sums and divergence checks); it may
-            return a bool ``[*pop]`` mask of learners to stop for good. An ``nn.Module`` hook
-            keys the compiled graphs by its plain settings, as the loss does.
-
+            ``on_step``), eager and traced into compiled chunks alike: tensor ops only (no host
+            reads, no branching on tensor values; e.g. the pendulum figures' reward sums); it
+            may return a bool ``[*pop]`` mask of learners to stop for good. An ``nn.Module``
+            hook keys the compiled graphs by its plain settings, as the loss does.
+        compile, chunk: ``compile=True`` runs ``chunk`` = K consecutive steps as one
+            ``torch.compile``d graph (:mod:`torchrl_nsg._compiled`: the chunk's random numbers
+            drawn up front, so other bits than the eager default, the same to rounding given the
+            same draws; an env with ``step_uniforms``, no ``on_step``; the first call of a
+            setting compiles; a loss that does not trace into one graph runs eagerly with a
+            warning). A chunk ends at every record and checkpoint step.
         num_threads: torch's intra-op threads during the run, restored after (default 1: a
-            step is a few dozen small ops, where more threads only add synchronization — on
-            2 cores, N = 100 learners of random_mdp(10) run 5x faster per step on one thread
-            than on two); ``None`` leaves the setting alone.
-        compile, chunk: with ``compile=True``, ``chunk`` = K consecutive steps run as one
-            ``torch.compile``d graph (inductor; :mod:`torchrl_nsg._compiled`), with the
-            chunk's random numbers drawn up front (the policy's ``chunk_draws`` from
-            ``generator``, the env's ``step_uniforms`` from its generator); a chunk ends at
-            every record and checkpoint step. Same process, other random bits than the eager
-            default: a compiled run does not reproduce an eager run's numbers (given the same
-            draws it does, to rounding). Needs an env with ``step_uniforms`` (a continuing
-            :class:`~torchrl_nsg.envs.FiniteMDPEnv`, or an episodic env such as
-            :class:`~torchrl_nsg.envs.PendulumSwingUpEnv` when the run ends where its episodes
-            do) and no ``on_step`` (``step_hook`` runs in the graph); the first call of a
-            setting compiles (minutes for K = 16 with inductor's on-disk cache cold, seconds
-            with it warm); a loss that does not trace into one graph runs eagerly with a
-            warning.
+            step is a few dozen small ops, where more threads only add synchronization);
+            ``None`` leaves the setting alone.
 
     Episodes: where ``step_tensors`` reports ``done``, those chains are reset
     (``reset_tensors(done)``) before the next step; a reset due after the last step of a call
-    is done at the start of the next call (or of the resumed run). A loss may expose
-    ``step_mask() -> [*pop] bool | None``: the learners it marks False take no step this time
-    (NAC between its solves).
+    is done at the start of the next call (or of the resumed run).
 
     Returns:
         ``{"step": [K], name: [K, ...], "diverged": [*pop], "steps_run": int}`` — ``diverged``
@@ -444,23 +741,18 @@ def run_online(
 
     Refused before any work, with a ValueError naming the argument: the integer arguments
     (``steps``, ``record_every``, ``checkpoint_every``, ``log_every``, ``chunk``,
-    ``num_threads``) when not integers (``2.5``, ``"10"``, bools) or out of range, ``lr``
-    and ``max_abs_theta`` out of range, a ``checkpoint_path`` that is not a path, is a
-    directory or lies in a directory that cannot be created or written (a missing directory is
-    created), an env without ``get_run_state`` when checkpoints are asked for; and, when
-    resuming, a checkpoint that cannot be read (truncated, corrupt, not one of this runner),
-    of another config, of a longer run, of another population shape, or whose loss or env
-    state does not fit (what differs is named; ``checkpoint_path``). Bad values met during the
-    run (a NaN observation, reward or score of one learner) are not refused: the learner
-    whose direction is not finite is flagged ``diverged`` and stops, the others go on
-    unchanged (no host read per step is spent on checks).
+    ``num_threads``) when not integers or out of range, ``lr`` and ``max_abs_theta`` out of
+    range, a ``checkpoint_path`` that is not a writable file path, an env without
+    ``get_run_state`` when checkpoints are asked for; when resuming, a checkpoint that cannot
+    be read, of another config, of a longer run, of another population shape, or whose loss
+    or env state does not fit (``checkpoint_path``). A NaN observation, reward or score of
+    one learner met during the run is not refused: that learner is flagged ``diverged`` and
+    stops, the others go on unchanged (no host read per step is spent on checks).
 
     Examples:
-        >>> import torch
         >>> from torchrl_nsg.envs import FiniteMDPEnv, kakade_two_state
         >>> from torchrl_nsg.modules import SigmoidPolicy
         >>> from torchrl_nsg.objectives import NTDLoss
-        >>> from torchrl_nsg.training import run_online
         >>> mdp = kakade_two_state()
         >>> env = FiniteMDPEnv.from_mdp(mdp, batch_size=(4,), seed=0)
         >>> policy = SigmoidPolicy(2, population_shape=(4,), theta0=mdp.theta0)
@@ -469,229 +761,21 @@ def run_online(
         >>> out["theta"].shape, out["step"][-1].item()
         (torch.Size([201, 4, 2]), 200)
     """
-    if num_threads is not None:
-        n = check_int("num_threads", num_threads, 1, strict=False)
-        before = torch.get_num_threads()
-        torch.set_num_threads(n)
+    kw = dict(
+        steps=steps, lr=lr, generator=generator, record=record, record_every=record_every,
+        max_abs_theta=max_abs_theta, checkpoint_path=checkpoint_path,
+        checkpoint_every=checkpoint_every, config=config, logger=logger, log_every=log_every,
+        log_prefix=log_prefix, on_step=on_step, step_hook=step_hook, compile=compile, chunk=chunk,
+    )  # fmt: skip
+    with threads(num_threads):
+        run = _OnlineRun(env, loss, kw)
+        if run.path is not None and run.path.exists() and resume:
+            run.resume()
+        if run.obs is None:
+            run.obs = env.reset_tensors()
+        bar = _progress_bar(progress, run.steps, run.start, desc)
         try:
-            return run_online(
-                env, loss, steps=steps, lr=lr, generator=generator, record=record,
-                record_every=record_every, final_record=final_record,
-                max_abs_theta=max_abs_theta, checkpoint_path=checkpoint_path,
-                checkpoint_every=checkpoint_every, config=config, resume=resume, logger=logger,
-                log_every=log_every, log_prefix=log_prefix, progress=progress, desc=desc,
-                on_step=on_step, step_hook=step_hook, compile=compile, chunk=chunk,
-                num_threads=None,
-            )  # fmt: skip
+            return run.run(compile, final_record, bar)
         finally:
-            torch.set_num_threads(before)
-    steps = check_int("steps", steps, 0, strict=False)
-    if isinstance(record_every, Sequence):
-        record_at = {check_int(f"record_every[{i}]", k, 0) for i, k in enumerate(record_every)}
-        record_every = 0
-    else:
-        record_every = check_int("record_every", record_every, 1, strict=False)
-        record_at = None
-    if max_abs_theta is not None:
-        max_abs_theta = check_in_range(
-            "max_abs_theta", max_abs_theta, 0.0, math.inf, low_inclusive=False
-        )
-    checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
-    log_every = check_int("log_every", log_every, 0, strict=False)
-    chunk = check_int("chunk", chunk, 1, strict=False)
-    if compile:
-        from torchrl_nsg._compiled import check_compilable
-
-        check_compilable(env)
-        if on_step is not None:
-            raise ValueError(
-                "on_step: a per-step hook cannot run inside compiled chunks (a step_hook of "
-                "tensor ops can)"
-            )
-    if step_hook is not None and not callable(step_hook):
-        raise ValueError(f"step_hook: expected a callable or None, got {type(step_hook).__name__}")
-    if not isinstance(loss, StreamingLoss):
-        raise ValueError(f"loss: expected a StreamingLoss, got {type(loss).__name__}")
-    for name in ("reset_tensors", "step_tensors"):
-        if not callable(getattr(env, name, None)):
-            raise ValueError(f"env: {type(env).__name__} has no tensor face ({name})")
-    policy = loss.actor_network
-    if compile and type(policy).apply_direction_ is not ScorePolicy.apply_direction_:
-        raise ValueError("loss: compiled chunks need a policy with a flat θ (a ScorePolicy)")
-    theta = policy.theta
-    npop = len(policy.population_shape)
-    alpha = _per_learner_rate(lr, theta, npop)
-    alpha0 = alpha.reshape(policy.population_shape).clone()
-    path = check_checkpoint_path(checkpoint_path)  # last: it creates a missing directory
-    if path is not None and not callable(getattr(env, "get_run_state", None)):
-        raise ValueError(f"env: {type(env).__name__} cannot save its state (get_run_state)")
-    pending_reset = None
-    record = dict(record or {})
-    records: dict[str, list[torch.Tensor]] = {k: [] for k in record}
-    rec_steps: list[int] = []
-    diverged = torch.zeros(policy.population_shape, dtype=torch.bool, device=theta.device)
-    chash = None if config is None else config_hash(config)
-    start = 0
-    obs = None
-    if path is not None and path.exists() and resume:
-        state = load_checkpoint(path, _RUN_ENTRIES)
-        check_checkpoint(state, chash, steps)
-        if not callable(getattr(env, "set_run_state", None)):
-            raise ValueError(f"env: {type(env).__name__} cannot restore its state (set_run_state)")
-        saved_pop = state["diverged"].shape if torch.is_tensor(state["diverged"]) else None
-        _check_population(saved_pop, policy.population_shape)
-        env_before = env.get_run_state()  # put back if the loss's state does not fit
-        try:
-            env.set_run_state(state["env"])
-        except (RuntimeError, ValueError, KeyError, TypeError) as e:
-            raise ValueError(
-                f"checkpoint_path: the checkpoint's env state does not fit this run's "
-                f"{type(env).__name__} ({e}); use another checkpoint path or resume=False"
-            ) from None
-        try:
-            load_module_state(loss, state["loss"], "loss")
-        except ValueError:
-            env.set_run_state(env_before)
-            raise
-        obs = state["observation"]
-        pending_reset = state.get("pending_reset")
-        records, rec_steps = state["records"], state["record_steps"]
-        diverged = state["diverged"]
-        alpha.mul_((~diverged).to(alpha.dtype).reshape(alpha.shape))
-        alpha.mul_(state["alpha_live"].to(alpha.dtype))
-        start = int(state["step"])
-        if generator is None:
-            torch.set_rng_state(state["rng"])
-        else:
-            generator.set_state(state["rng"])
-    if obs is None:
-        obs = env.reset_tensors()
-
-    def save(step: int) -> None:
-        if path is None:
-            return
-        atomic_save(
-            {
-                "step": step,
-                "loss": loss.state_dict(),
-                "env": env.get_run_state(),
-                "observation": obs,
-                "pending_reset": pending_reset,
-                "records": records,
-                "record_steps": rec_steps,
-                "diverged": diverged,
-                "alpha_live": (alpha != 0).reshape(alpha.shape),
-                "rng": torch.get_rng_state() if generator is None else generator.get_state(),
-                "config_hash": chash,
-            },
-            path,
-        )
-
-    def keep(step: int) -> None:
-        if max_abs_theta is not None:
-            blown = (policy.theta.abs() > max_abs_theta).flatten(npop).any(-1)
-            if bool(blown.any()):
-                diverged.logical_or_(blown)
-                alpha.mul_((~diverged).to(alpha.dtype).reshape(alpha.shape))
-        rec_steps.append(step)
-        for k, fn in record.items():
-            v = fn().detach().clone()
-            records[k].append(v)
-            if logger is not None and log_every and step % log_every == 0:
-                logger.log_scalar(log_prefix + k, v.double().mean().item(), step=step)
-
-    bar = progress if isinstance(progress, tqdm) else None
-    if bar is None and progress:
-        bar = tqdm(total=steps, initial=start, desc=desc, leave=False, mininterval=0.5)
-    sample, env_step, loss_step = policy.sample_with_score, env.step_tensors, loss.step
-    end_slice, direction, actor_direction = loss.end_slice, loss.direction, loss.actor_direction
-    step_mask = getattr(loss, "step_mask", None)
-    # flat-θ policies: θ is the parameter itself, updated here in place
-    flat = type(policy).apply_direction_ is ScorePolicy.apply_direction_
-    apply = policy.apply_direction_
-    with torch.no_grad():
-        if compile and start < steps:  # K steps per torch.compile'd call (torchrl_nsg._compiled)
-            from torchrl_nsg._compiled import compiled_chunks  # torch._dynamo only when asked
-
-            def recorded(t: int) -> bool:
-                return (t in record_at) if record_at is not None else (t % record_every == 0)
-
-            def saved(t: int) -> bool:
-                return bool(checkpoint_every) and t % checkpoint_every == 0
-
-            # without record fns and θ bound, keep() only notes the step: no chunk ends there
-            light = not record and max_abs_theta is None
-            chunks = compiled_chunks(
-                env, loss, alpha, diverged, obs, start, steps, generator, chunk,
-                lambda t: saved(t) or (recorded(t) and not light), bar, step_hook,
-            )  # fmt: skip
-            noted = start
-            for t, now, done in chunks:
-                obs = now  # the observation a checkpoint saves
-                if t == steps and done is not None and bool(done.any()):
-                    pending_reset = done  # the next call (or a resumed run) starts with it
-                if light:
-                    rec_steps.extend(s for s in range(noted, t) if recorded(s))
-                    noted = t
-                if t > start and saved(t):
-                    save(t)
-                if not light and t < steps and recorded(t):
-                    keep(t)
-            start = steps  # every step is done: the eager loop below runs none
-        if start < steps:
-            if pending_reset is not None:
-                obs = env.reset_tensors(pending_reset)
-                pending_reset = None
-            a, psi = sample(obs, generator)
-            loss.prepare(psi.shape[:-1])
-        for t in range(start, steps):
-            if t > start:
-                a, psi = sample(obs, generator)
-            if (t in record_at) if record_at is not None else (t % record_every == 0):
-                keep(t)
-            nobs, r, done, term = env_step(a)
-            tr = Transition(obs, a, r, nobs, psi, done, term)
-            loss_step(tr)
-            end_slice()
-            w = actor_direction(psi)  # direction(), Fisher-length bounded when configured
-            ok = torch.isfinite(w).all(-1, keepdim=True)
-            alpha.mul_(ok)  # a learner whose direction was not finite stops for good
-            if step_mask is not None and (m := step_mask()) is not None:
-                ok = ok & m.unsqueeze(-1)  # e.g. NAC between its solves: no step
-            if flat:
-                theta.addcmul_(alpha, torch.where(ok, w, 0.0))
-            else:  # e.g. an ActorScorePolicy: the direction goes to the actor's own parameters
-                apply(torch.where(ok, w, 0.0), alpha.reshape(policy.population_shape))
-            if step_hook is not None and (stop := step_hook(tr)) is not None:
-                alpha.mul_(~stop.reshape(alpha.shape))
-            if on_step is not None:
-                try:
-                    stop = on_step(t, tr)
-                except StopRun:
-                    stop, steps = None, t + 1  # ends the loop after this step's bookkeeping
-                if stop is not None:
-                    alpha.mul_(~stop.reshape(alpha.shape))
-            if done is not None and bool(done.any()):
-                if t + 1 < steps:
-                    nobs = env.reset_tensors(done)
-                else:  # the next call (or a resumed run) starts with this reset
-                    pending_reset = done
-            obs = nobs
-            if bar is not None:
-                bar.update(1)
-            if checkpoint_every and (t + 1) % checkpoint_every == 0:
-                save(t + 1)
-            if t + 1 == steps:
-                break
-        save(steps)
-        if final_record and (not rec_steps or rec_steps[-1] != steps):
-            keep(steps)
-    diverged |= (alpha == 0).reshape(diverged.shape) & (alpha0 != 0)
-    diverged |= ~torch.isfinite(direction()).all(-1)
-    if bar is not None and not isinstance(progress, tqdm):
-        bar.close()
-    result = {k: torch.stack(v) if v else torch.empty(0) for k, v in records.items()}
-    result["step"] = torch.tensor(rec_steps)
-    result["diverged"] = diverged
-    result["steps_run"] = steps
-    return result
+            if bar is not None and not isinstance(progress, tqdm):
+                bar.close()
