@@ -504,6 +504,8 @@ class _OnlineRun:
         if self.path is not None and not callable(getattr(env, "get_run_state", None)):
             raise ValueError(f"env: {type(env).__name__} cannot save its state (get_run_state)")
         self.record = dict(kw["record"] or {})
+        # without record fns and θ bound, keep() only notes the step
+        self.light = not self.record and self.max_abs_theta is None
         self.records = _Records(self.record, kw["logger"], log_every, kw["log_prefix"])
         self.diverged = torch.zeros(pop, dtype=torch.bool, device=theta.device)
         self.chash = None if kw["config"] is None else config_hash(kw["config"])
@@ -586,10 +588,11 @@ class _OnlineRun:
         env, loss, policy, theta, alpha = self.env, self.loss, self.policy, self.theta, self.alpha
         generator, hook, on_step, steps = self.generator, self.step_hook, self.on_step, self.steps
         record_at, record_every, every = self.record_at, self.record_every, self.checkpoint_every
+        keep = self.records.steps.append if self.light else self.keep
         obs = self.obs
         for t in range(self.start, steps):
             if (t in record_at) if record_at is not None else (t % record_every == 0):
-                self.keep(t)
+                keep(t)
             tr = _learn_step(env, policy, loss, hook, theta, alpha, obs, generator)
             if on_step is not None:
                 try:
@@ -623,8 +626,7 @@ class _OnlineRun:
         def saved(t: int) -> bool:
             return bool(every) and t % every == 0
 
-        # without record fns and θ bound, keep() only notes the step: no chunk ends there
-        light = not self.record and self.max_abs_theta is None
+        light = self.light  # a record step that is only noted ends no chunk
         chunks = compiled_chunks(
             self.env, self.loss, self.alpha, self.obs, start, steps, self.generator, self.chunk,
             lambda t: saved(t) or (recorded(t) and not light), bar, self.step_hook,
