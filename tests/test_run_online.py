@@ -225,6 +225,40 @@ def test_refuses_a_loss_or_env_without_the_tensor_face() -> None:
         run_online(object(), loss, steps=1, lr=LR)
 
 
+def test_num_threads_is_set_for_the_run_and_restored_after() -> None:
+    """``num_threads`` holds during the run (the step hook sees it) and the previous setting is
+    back after a run, after a refused call and after a run whose hook raised; ``None`` leaves
+    the setting alone; a bad value is refused naming the field."""
+    _, env, _, loss = _setup(LOSSES["ntd_gradient"])
+    before = torch.get_num_threads()
+    seen: list[int] = []
+
+    def hook(tr):
+        seen.append(torch.get_num_threads())
+
+    try:
+        torch.set_num_threads(2)
+        run_online(env, loss, steps=2, lr=LR, step_hook=hook, num_threads=1)
+        assert seen == [1, 1] and torch.get_num_threads() == 2
+        run_online(env, loss, steps=1, lr=LR, step_hook=hook, num_threads=None)
+        assert seen[-1] == 2
+        with pytest.raises(ValueError, match=r"^steps: "):
+            run_online(env, loss, steps=-1, lr=LR, num_threads=1)
+        assert torch.get_num_threads() == 2
+
+        def fail(tr):
+            raise RuntimeError("hook failed")
+
+        with pytest.raises(RuntimeError, match="hook failed"):
+            run_online(env, loss, steps=1, lr=LR, step_hook=fail, num_threads=1)
+        assert torch.get_num_threads() == 2
+        for bad in (0, 1.5, True):
+            with pytest.raises(ValueError, match=r"^num_threads: "):
+                run_online(env, loss, steps=1, lr=LR, num_threads=bad)
+    finally:
+        torch.set_num_threads(before)
+
+
 def _pendulum(seed: int = 0):
     from torchrl_nsg.envs import PendulumSwingUpEnv
     from torchrl_nsg.modules import GaussianMLPPolicy, NormalizedRBF, TDLambdaValueCritic
