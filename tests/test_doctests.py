@@ -23,6 +23,14 @@ MODULES = [
     "torchrl_nsg.objectives.nac",
     "torchrl_nsg.objectives.lslsd_pg",
     "torchrl_nsg.objectives.nsg",
+    "torchrl_nsg.objectives.exact_metric",
+    "torchrl_nsg.objectives.lsd_loss",
+    "torchrl_nsg.objectives.registry",
+    "torchrl_nsg.objectives.exact_lsd",
+    "torchrl_nsg.objectives.logit_box",
+    "torchrl_nsg.objectives.recording",
+    "torchrl_nsg.objectives.split_half_iota",
+    "torchrl_nsg.modules.random_features",
     "torchrl_nsg.modules.value_critic",
     "torchrl_nsg.modules.lsd_critic",
     "torchrl_nsg.modules.finite_policies",
@@ -34,7 +42,24 @@ MODULES = [
     "torchrl_nsg.envs.pendulum",
     "torchrl_nsg.training",
     "torchrl_nsg._lms",
+    "torchrl_nsg._tracing",
 ]
+
+
+def test_every_public_library_module_is_listed() -> None:
+    """Each public module of objectives/ and modules/ carries examples, so it is listed above."""
+    import pkgutil
+
+    import torchrl_nsg.modules
+    import torchrl_nsg.objectives
+
+    found = {
+        f"{pkg.__name__}.{m.name}"
+        for pkg in (torchrl_nsg.objectives, torchrl_nsg.modules)
+        for m in pkgutil.iter_modules(pkg.__path__)
+        if not m.name.startswith("_") and m.name != "score_policy"  # an interface only
+    }
+    assert found - set(MODULES) == set()
 
 
 @pytest.mark.parametrize("name", MODULES)

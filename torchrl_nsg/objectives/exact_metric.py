@@ -112,6 +112,24 @@ class ExactMetricLoss(LossConventions, LossModule):
     Output keys of ``forward``: ``loss_actor`` (scalar), and per learner ``average_reward``,
     ``grad_norm`` (‖∇R‖), ``direction_norm`` (‖Δ‖), ``diverged`` (bool: a non-finite direction was
     met; that learner's step is zero from then on and the others are unaffected).
+
+    Example (20 exact NSG steps on two random MDPs raise both learners' average reward):
+        >>> import torch
+        >>> from torchrl_nsg.envs import random_mdp
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> from torchrl_nsg.objectives import ExactMetricLoss
+        >>> mdp = random_mdp(5, batch_shape=(2,), generator=torch.Generator().manual_seed(0))
+        >>> policy = SigmoidPolicy(5, population_shape=(2,), theta0=mdp.theta0)
+        >>> loss = ExactMetricLoss(policy, mdp.P, mdp.R, mdp.features, metric="nsg")
+        >>> opt = torch.optim.SGD(policy.parameters(), lr=0.5)
+        >>> before = loss(None)["average_reward"]
+        >>> for _ in range(20):
+        ...     opt.zero_grad()
+        ...     loss(None)["loss_actor"].backward()
+        ...     opt.step()
+        ...     loss.after_step()
+        >>> bool((loss(None)["average_reward"] > before).all()), tuple(before.shape)
+        (True, (2,))
     """
 
     @dataclass
