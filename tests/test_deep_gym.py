@@ -385,7 +385,7 @@ def test_bad_estimator_option_is_refused_before_any_run():
     with pytest.raises(ValueError, match=r"^algos\.ntd\.iota: "):
         check_builds(cfg)
     cfg.algos["ntd"].options = {"no_such_argument": 1}
-    with pytest.raises(ValueError, match=r"^algos\.ntd\.options: "):
+    with pytest.raises(ValueError, match=r"^algos\.ntd\.options\.no_such_argument: not an"):
         check_builds(cfg)
 
 

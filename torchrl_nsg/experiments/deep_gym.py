@@ -170,6 +170,7 @@ from torchrl_nsg.experiments._common import (
     write_json,
 )
 from torchrl_nsg.modules.random_features import RandomFourierFeatures
+from torchrl_nsg.objectives.registry import build_loss
 
 __all__ = [
     "ALGORITHMS",
@@ -640,20 +641,17 @@ def _feature_map(env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int):
     )
 
 
-def streaming_estimator(loss_path: str, fields: tuple[str, ...] = ()):
-    """The factory of a streaming estimator's learner: ``loss_path`` = ``"module:Class"`` of a
+def streaming_estimator(name: str, fields: tuple[str, ...] = ()):
+    """The factory of a streaming estimator's learner: ``name`` = its name in
+    :data:`torchrl_nsg.objectives.registry.LOSSES` of a
     :class:`~torchrl_nsg.objectives.common.StreamingLoss` taking ``(policy, value_critic,
-    **kwargs)`` (imported on first use), built on ``ActorScorePolicy(actor)`` with the TD(λ_v)
+    **kwargs)``, built on ``ActorScorePolicy(actor)`` with the TD(λ_v)
     random-feature critic, the NTD-family settings (γ, λ_w, β, α_w, step normalisation), the
     config fields ``fields`` (e.g. extended NTD's ``alpha_b``, ``lam_b``) and ``options``."""
-    module, _, name = loss_path.partition(":")
 
     def make(actor, value, env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float):
-        import importlib
-
         from torchrl_nsg.modules import ActorScorePolicy, TDLambdaValueCritic
 
-        cls = getattr(importlib.import_module(module), name)
         policy = ActorScorePolicy(actor, observation_spec=env_specs(env)[0])
         phi = _feature_map(env, task, acfg, seed)
         critic = TDLambdaValueCritic(
@@ -677,7 +675,7 @@ def streaming_estimator(loss_path: str, fields: tuple[str, ...] = ()):
         }
         kwargs.update({f: getattr(acfg, f) for f in fields})
         kwargs.update(acfg.options)
-        loss = cls(policy, critic, **kwargs)
+        loss = build_loss(name, policy, critic, **kwargs)
         return _StreamingLearner(loss, policy, acfg, lr)
 
     return make
@@ -749,22 +747,18 @@ class _ChainLearner(_StreamingLearner):
         return {"direction_norm": float(w.norm()), "reset_transitions": self.reset_transitions}
 
 
-def gamma_free_estimator(loss_path: str, defaults: dict[str, Any]):
-    """The factory of a γ-free estimator's learner (:class:`_ChainLearner`): ``loss_path`` =
-    ``"module:Class"`` of an LSD-based loss taking ``(actor_network, *, lsd_feature_map,
+def gamma_free_estimator(name: str, defaults: dict[str, Any]):
+    """The factory of a γ-free estimator's learner (:class:`_ChainLearner`): ``name`` = the
+    registry name of an LSD-based loss taking ``(actor_network, *, lsd_feature_map,
     **kwargs)`` (LSLSD-PG, NSG), built on ``ActorScorePolicy(actor)`` with the LSD basis φ(s)
     = random Fourier features of the scaled observation (``lsd_features``, ``lsd_bandwidth``;
     drawn from the run's seed, apart from the value critic's) and ``defaults`` updated by the
     config's ``options``. No value critic and no γ: the estimators are those of the average
     reward of the continuing chain."""
-    module, _, name = loss_path.partition(":")
 
     def make(actor, value, env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float):
-        import importlib
-
         from torchrl_nsg.modules import ActorScorePolicy
 
-        cls = getattr(importlib.import_module(module), name)
         policy = ActorScorePolicy(actor, observation_spec=env_specs(env)[0])
         n_obs = env.observation_spec["observation"].shape[-1]
         phi = RandomFourierFeatures(
@@ -775,7 +769,7 @@ def gamma_free_estimator(loss_path: str, defaults: dict[str, Any]):
             generator=torch.Generator().manual_seed(10_007 * seed + 2),
         )
         options = {"max_fisher_norm": acfg.max_fisher_norm, **defaults, **acfg.options}
-        loss = cls(policy, lsd_feature_map=phi, **options)
+        loss = build_loss(name, policy, lsd_feature_map=phi, **options)
         return _ChainLearner(loss, policy, acfg, lr)
 
     return make
@@ -823,28 +817,24 @@ class Algorithm:
 
 
 #: The algorithm table. A further estimator of the package is one row here —
-#: ``streaming_estimator("module:Class", fields)`` when its loss takes a value critic like
-#: NTD's, ``gamma_free_estimator("module:Class", defaults)`` when it is an LSD-based average-reward
-#: loss — and one ``conf/deep_gym/algo/<name>.yaml`` (its settings in ``options``).
+#: ``streaming_estimator("<registry name>", fields)`` when its loss takes a value critic
+#: like NTD's, ``gamma_free_estimator("<registry name>", defaults)`` when it is an LSD-based
+#: average-reward loss — and one ``conf/deep_gym/algo/<name>.yaml`` (its settings in ``options``).
 ALGORITHMS: dict[str, Algorithm] = {
     "a2c": Algorithm("A2C (TorchRL A2CLoss, GAE)", _make_a2c),
     "ppo": Algorithm("PPO (TorchRL ClipPPOLoss, GAE)", _make_ppo),
-    "ntd": Algorithm(
-        "NTD (NTDLoss, ActorScorePolicy)", streaming_estimator("torchrl_nsg.objectives:NTDLoss")
-    ),
+    "ntd": Algorithm("NTD (NTDLoss, ActorScorePolicy)", streaming_estimator("ntd")),
     "extended_ntd": Algorithm(
         "extended NTD (ExtendedNTDLoss)",
-        streaming_estimator("torchrl_nsg.objectives:ExtendedNTDLoss", ("alpha_b", "lam_b")),
+        streaming_estimator("extended_ntd", ("alpha_b", "lam_b")),
     ),
     "lslsd_pg": Algorithm(
         "LSLSD-PG:b* (LSLSDPGLoss, γ-free)",
-        gamma_free_estimator("torchrl_nsg.objectives:LSLSDPGLoss", {"baseline": "b_star"}),
+        gamma_free_estimator("lslsd_pg", {"baseline": "b_star"}),
     ),
     "nsg": Algorithm(
         "model-free NSG (NSGLoss, γ-free)",
-        gamma_free_estimator(
-            "torchrl_nsg.objectives:NSGLoss", {"estimator": "gradient", "normalize_step": True}
-        ),
+        gamma_free_estimator("nsg", {"estimator": "gradient", "normalize_step": True}),
     ),
 }
 
@@ -1017,7 +1007,11 @@ def check_builds(cfg: DeepGymConfig) -> None:
             try:
                 env, _, _ = build(task, acfg, 0, acfg.lr)
             except ValueError as err:
-                raise ValueError(f"algos.{name}.{err}") from None
+                msg = str(err)
+                if msg.startswith(f"{acfg.algo}.") and ": not an argument of " in msg:
+                    # the registry's refusal of a keyword: it came from ``options``
+                    msg = "options." + msg[len(acfg.algo) + 1 :]
+                raise ValueError(f"algos.{name}.{msg}") from None
             except TypeError as err:  # an option the loss does not take
                 raise ValueError(f"algos.{name}.options: {err}") from None
             env.close()
