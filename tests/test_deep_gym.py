@@ -346,6 +346,8 @@ def test_stable_defaults_and_their_faithful_configs(algo):
         (lambda: DeepAlgoConfig(lsd_bandwidth=0.0), "lsd_bandwidth"),
         (lambda: DeepAlgoConfig(reset_reward=math.inf), "reset_reward"),
         (lambda: DeepAlgoConfig(num_envs=0), "num_envs"),
+        (lambda: DeepAlgoConfig(algo="ppo", max_gain=1.0), "max_gain"),
+        (lambda: DeepAlgoConfig(algo="lslsd_pg", max_gain=1.0), "max_gain"),
         (lambda: DeepAlgoConfig(frames_per_batch=16, num_envs=3), "num_envs"),
         (lambda: DeepAlgoConfig(algo="nsg", frames_per_batch=16, num_envs=2), "num_envs"),
         (lambda: SweepConfig(seeds=[]), "sweep.seeds"),

@@ -52,6 +52,9 @@ FINITE = {
     "konda_ac": lambda p, **kw: KondaActorCriticLoss(p, gamma=0.9, **kw),
     "lslsd_b_star": lambda p, **kw: LSLSDPGLoss(p, baseline="b_star", beta=0.99, **kw),
     "nsg": lambda p, **kw: NSGLoss(p, **kw),
+    "nsg_gradient": lambda p, **kw: NSGLoss(
+        p, estimator="gradient", alpha_w=0.1, beta=0.999, mean_forgetting=0.99, **kw
+    ),
 }
 
 
@@ -150,6 +153,9 @@ _GOLDEN: dict[str, str] = {
     "lslsd_b_star/torchrl": "b442a9e6a64559ec",
     "nsg/runner": "d78ff036af6facb2",
     "nsg/torchrl": "c451883cc8e43df4",
+    # produced by the package before NSG's "gradient" estimator had max_gain
+    "nsg_gradient/runner": "5fe1fa99519bdb45",
+    "nsg_gradient/torchrl": "8a891d72c0d23b64",
     "pendulum_ntd": "ae0323c6f0933964",
     "pendulum_extended_ntd_star": "86136c2ac5315a19",
 }
@@ -239,6 +245,35 @@ def test_max_gain_per_learner_is_contained() -> None:
     torch.testing.assert_close(mixed[..., 0, :], base[..., 0, :], rtol=1e-12, atol=1e-14)
     for i in (1, 2):
         assert (mixed[-1, i] - base[-1, i]).abs().max() > 1e-6
+
+
+def test_max_gain_keeps_nsg_gradient_estimator_finite() -> None:
+    """NSG's inversion-free w recursion is an LMS filter on φ_ι = ψ + √ι L̂(s): at α_w = 3
+    (no normalisation) its per-step gain α_w‖φ_ι‖² reaches 23–58 on 3 random 5-state MDPs and ŵ
+    overflows within 200 steps (θ held fixed, lr = 0); max_gain = 1 keeps ‖ŵ‖ of order one and
+    records the same uncapped gains; ``math.inf`` records them and changes nothing; the least
+    squares estimator refuses the option (it has no gain to bound)."""
+    mdp = random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(0))
+
+    def run(max_gain):
+        env = FiniteMDPEnv.from_mdp(mdp, seed=1)
+        policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
+        loss = NSGLoss(policy, estimator="gradient", alpha_w=3.0, beta=0.999,
+                       mean_forgetting=0.99, max_gain=max_gain)  # fmt: skip
+        run_online(env, loss, steps=200, lr=0.0, generator=torch.Generator().manual_seed(2))
+        return loss.w.clone(), loss._stability_outputs()
+
+    w_free, _ = run(None)
+    w_inf, out_inf = run(math.inf)
+    w_cap, out_cap = run(1.0)
+    assert (w_free.norm(dim=-1) > 1e10).all()
+    torch.testing.assert_close(w_inf, w_free, rtol=1e-9, atol=0.0)
+    assert (out_inf["capped_share"] == 0).all()
+    assert (w_cap.norm(dim=-1) < 10).all()
+    assert (out_cap["gain_peak"] > 20).all() and (out_cap["capped_share"] > 0).all()
+    torch.testing.assert_close(out_cap["gain_peak"], out_inf["gain_peak"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"^max_gain: "):
+        NSGLoss(SigmoidPolicy(S, population_shape=(N,)), max_gain=1.0)
 
 
 @pytest.mark.parametrize(

@@ -332,8 +332,8 @@ class DeepAlgoConfig:
     #: docstring, *Episodes and resets*).
     reset_reward: float = 0.0
     # -- stability options beyond the thesis (docs/design.md, *Stability options*)
-    #: bound on the per-step gain of the NTD family's LMS recursions (ŵ, B̂, the TD critic);
-    #: null: the thesis's recursions.
+    #: bound on the per-step gain of the LMS recursions (the NTD pair's ŵ, B̂ and TD critic,
+    #: model-free NSG's w); null: the recursions as printed. Refused for a2c, ppo, lslsd_pg.
     max_gain: float | None = None
     #: bound c on the Fisher length of the actor's direction (every thesis estimator); null: off.
     max_fisher_norm: float | None = None
@@ -383,6 +383,10 @@ class DeepAlgoConfig:
         check_positive("lsd_bandwidth", self.lsd_bandwidth)
         for name in ("max_gain", "max_fisher_norm"):
             check_positive_or_none(name, getattr(self, name))
+        if self.max_gain is not None and self.algo in ("a2c", "ppo", "lslsd_pg"):
+            raise ValueError(
+                f"max_gain: {self.algo} has no LMS recursion to bound (got {self.max_gain})"
+            )
         if self.num_envs > 1 and self.algo in GAMMA_FREE:
             raise ValueError(
                 f"num_envs: {self.algo} runs one env (its LSD critic holds one chain's "
@@ -769,6 +773,8 @@ def gamma_free_estimator(name: str, defaults: dict[str, Any]):
             generator=torch.Generator().manual_seed(10_007 * seed + 2),
         )
         options = {"max_fisher_norm": acfg.max_fisher_norm, **defaults, **acfg.options}
+        if acfg.max_gain is not None:  # NSG's inversion-free w recursion (LSLSD-PG: refused)
+            options["max_gain"] = acfg.max_gain
         loss = build_loss(name, policy, lsd_feature_map=phi, **options)
         return _ChainLearner(loss, policy, acfg, lr)
 

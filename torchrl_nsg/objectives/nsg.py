@@ -124,6 +124,7 @@ import torch
 from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 
+from torchrl_nsg._lms import GainMonitor, check_max_gain
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.exact import analyze, differential_action_values, weighted_least_squares
 from torchrl_nsg.modules.lsd_critic import LSDCritic
@@ -244,6 +245,12 @@ class NSGLoss(LSDStreamingLoss):
             :class:`~torchrl_nsg.modules.FinitePolicy` only, refused naming ``P`` otherwise).
         max_fisher_norm, fisher_forgetting: the Fisher-length actor step (``None``: off;
             :meth:`~torchrl_nsg.objectives.common.StreamingLoss.configure_fisher_step`).
+        max_gain: ``None`` (the recursion as written, bit for bit) or a bound on the per-step
+            gain α_w·‖φ_ι‖² of the ``"gradient"`` estimator's w recursion (an LMS filter on the
+            regressor φ_ι = ψ + √ι L̂(s); the step is cut to α_w·min(1, max_gain/gain) on that
+            learner and step: a deviation from the thesis, docs/design.md, *Stability
+            options*); one number or one per learner. Outputs ``gain``, ``gain_peak``,
+            ``capped_share``.
         update: default of ``forward``'s ``update``.
         baseline_fit: ``"least_squares"`` (υ fitted to r) or ``"td"`` (υ the average-reward
             LSTD(0) value, so that r − υᵀp is the TD error; ``baseline="b"`` only).
@@ -361,6 +368,7 @@ class NSGLoss(LSDStreamingLoss):
         features: torch.Tensor | None = None,
         max_fisher_norm: float | torch.Tensor | None = None,
         fisher_forgetting: float = DEFAULT_FISHER_FORGETTING,
+        max_gain: float | torch.Tensor | None = None,
         update: bool = True,
         lsd_feature_map: Callable[[torch.Tensor], torch.Tensor] | None = None,
         baseline_fit: str = "least_squares",
@@ -434,6 +442,15 @@ class NSGLoss(LSDStreamingLoss):
             self.register_buffer("r_count", torch.zeros(pop, **kw))
             self.register_buffer("phi_sq_sum", torch.zeros(pop, **kw))
             self.register_buffer("step_size", torch.full(pop, self.alpha_w, **kw))
+        self.max_gain = check_max_gain(max_gain, pop)
+        if self.max_gain is not None:
+            if estimator != "gradient":
+                raise ValueError(
+                    "max_gain: bounds the gain of the 'gradient' estimator's w recursion; "
+                    f"estimator={estimator!r} solves its statistics"
+                )
+            #: the bounded gain of the w recursion (torchrl_nsg._lms), only when asked for
+            self.gain_monitor = GainMonitor(self.max_gain, pop, kw["dtype"])
         self._finish_lsd(P, R, features, max_fisher_norm, fisher_forgetting)
 
     # ------------------------------------------------------------------------------------------
@@ -613,6 +630,9 @@ class NSGLoss(LSDStreamingLoss):
             m = phi_sq / r_count
             tiny = torch.finfo(m.dtype).tiny
             step_size.copy_(torch.where(m > 0, self.alpha_w / m.clamp_min(tiny), 0.0))
+        mon = self._modules.get("gain_monitor")
+        if mon is not None:  # max_gain: α_w·|φ_ιᵀφ_ι| ≤ max_gain (torchrl_nsg._lms)
+            step_size = mon.rate(step_size, phi_i, phi_i, self._npop)
         w.add_(step_size.unsqueeze(-1) * (self._mean(inc, 1) if nrest else inc))
         r_sum.mul_(rho).add_(self._mean(rew, 0) if nrest else rew)
 
