@@ -105,28 +105,15 @@ mean ± s.e. over seeds; wall and CPU time of every run (single-threaded torch, 
 (``diverged`` output of the streaming losses) and, since ŵ stays non-finite, the actor stops
 moving for the rest of the run (a run whose parameters become non-finite is stopped).
 
-**Observed** (default reduced run, ``python trainers/deep_gym.py``: CartPole, 8192 frames,
-seeds 0 and 1, no sweep; shared 2-core machine, three jobs on it): final return (last 10
-episodes, mean ± s.e.) A2C 106.0 ± 12.6, PPO 84.0 ± 7.0, NTD 160.2 ± 28.2, extended NTD
-119.0 ± 9.4, LSLSD-PG:b* 181.2 ± 50.2, model-free NSG 47.0 ± 8.8 (the γ-free pair on the
-continuing-chain reading above); no run reached 475 and none diverged; CPU time per run 18–32 s
-(A2C, PPO, the NTD pair) and 59–69 s (LSLSD-PG, NSG: the LSD critic's Ω is e × d = 33 × 4610),
-446 s CPU and 14 min 18 s wall in all. 8192 frames is a small fraction of what PPO usually needs
-on CartPole (16 batches of 512): the reduced run shows early learning speed only, and the
-estimators' step sizes were picked by short sweeps (``conf/deep_gym/algo/*.yaml``) while A2C
-and PPO ran with their published settings. With the sweep (``sweep.enabled=true``: lr_sweep
-of each ``conf/deep_gym/algo`` file on seed 100, 8192 frames; measured before the γ-free pair
-was added: 20 runs, 8 min wall, 380 s CPU) the chosen lrs are A2C 3e-3, PPO 3e-3 (both the
-top of their grids), NTD 1e-2, extended NTD 3e-3, and the final returns A2C 123.3 ± 32.6, PPO
-194.9 ± 45.4, NTD 14.1 ± 4.5 (collapsed), extended NTD 119.0 ± 9.4.
-The full benchmark (``conf/deep_gym/full.yaml``) was not run here.
+**Observed**: docs/results.md, *Deep-gym benchmark* (the reduced default, the full benchmark's
+CartPole part, stable NTD, vectorised envs, the reset transition).
 
 **Splitting the benchmark.** Every finished run (table and sweep runs alike) is kept in
 ``cache_dir`` (``runs/`` of the run directory), bound to everything its numbers depend on
 (:func:`run_key`): a killed benchmark resumes at the run it was in, and jobs pointed at one
-absolute ``cache_dir`` share their runs. So the full benchmark (≈ 21 CPU hours) can be spread
-over cores or machines with Hydra's multirun, one job per algorithm (``only_algos``) or env
-(``only_envs``), e.g. with the Slurm launcher (the ``launchers`` extra)::
+absolute ``cache_dir`` share their runs. So the full benchmark (≈ 21 CPU hours with one env
+per run) can be spread over cores or machines with Hydra's multirun, one job per algorithm
+(``only_algos``) or env (``only_envs``), e.g. with the Slurm launcher (the ``launchers`` extra)::
 
     python trainers/deep_gym.py --config-name deep_gym/full -m hydra/launcher=slurm \
         cache_dir=/shared/deep_gym_runs only_algos=[a2c],[ppo],[ntd],[extended_ntd],[lslsd_pg],[nsg]

@@ -90,50 +90,8 @@ LSD critics the d-weighted relative error ‖L̂ − ∇ln d‖_d/‖∇ln d‖_
 on the same steps; wall time per population. Finished populations are checkpointed
 (``checkpoints/``) and reused by a rerun of the same config.
 
-**Observed** (seed 0; 100 MDPs per size; 3000 steps after 500 pre-learning steps; α per size
-and algorithm from the sweep over {0.1, 0.3, 1} on 10 held-out MDPs; success ± binomial s.e.,
-Δ = paired success difference to ``kakade_ntd_active_set`` ± s.e. over the MDPs; α in
-parentheses)::
-
-    |S|  nsg          nsg_exact_lsd  nsg_active_set  nsg_exact_lsd_as  kakade_ntd    kakade_ntd_as
-     3   .84±.04 (.1) .80±.04 (.3)   .88±.03 (.1)    .89±.03 (.3)      .82±.04 (.1)  .83±.04 (.1)
-         Δ −.01±.03   Δ −.03±.04     Δ +.05±.03      Δ +.06±.03        Δ −.01±.02
-    10   .36±.05 (1)  .24±.04 (.3)   .50±.05 (.1)    .47±.05 (.3)      .35±.05 (.3)  .42±.05 (.3)
-         Δ −.06±.06   Δ −.18±.06     Δ +.08±.06      Δ +.05±.05        Δ −.07±.03
-    20   .15±.04 (1)  .05±.02 (.1)   .25±.04 (.1)    .09±.03 (.1)      .12±.03 (.1)  .24±.04 (.1)
-         Δ −.09±.05   Δ −.19±.05     Δ +.01±.05      Δ −.15±.05        Δ −.12±.04
-
-With the TD baseline (``baseline_fit="td"``, ``target_lsd=False``) and the active set, same
-protocol (success ± s.e., α; Δ paired to ``kakade_td_active_set``): ``kakade_td_active_set``
-.86±.03 (.1) / .54±.05 (.1) / .30±.05 (1); ``nsg_adaptive_active_set`` .88±.03 (.1), Δ +.02±.01
-/ .57±.05 (.1), Δ +.03±.04 / .33±.05 (1), Δ +.03±.04 (mean ι at steps 150 / 1500 / 3000: .36 /
-.77 / .80, .19 / .49 / .57, .27 / .41 / .43); ``nsg_td_active_set`` (ι = 1) at |S| = 10 .52±.05,
-Δ −.02±.04; ``nsg_adaptive`` (clip) at |S| = 10 .43±.05.
-
-Mean R(θ_T): |S| = 3: .961/.946/.955/.966/.952/.951; 10: .844/.759/.854/.825/.828/.848;
-20: .770/.606/.808/.628/.711/.782 (same order; no divergence). The learned LSD's relative
-error (median over learners, at steps 150 / 1500 / 3000 of ``nsg``): |S| = 3: 2.4 / 1.1 / 0.50;
-10: 1.9 / 1.1 / 0.98; 20: 2.2 / 1.8 / 1.4 (interquartile ranges ~[0.6, 2] to [1, 5]).
-
-Reading: (i) with its own α, the thesis-exact NSG is as good as model-free Kakade NTD (paired
-difference to ``kakade_ntd`` +.02 ± .03, +.01 ± .06, +.03 ± .04); the earlier .36 vs .64 at
-|S| = 10 was a comparison at one α. (ii) The LSD estimate is poor (relative error ~1 and above
-from |S| = 10 on), but it is not what holds NSG back: the exact LSD in its place is *worse*
-(|S| = 20: .05 vs .15), because the sampled regression needs the window's state visitation to
-be stationary (E_d[∇ln d] = 0 and the L-weighted rewards' mean), and on these slowly mixing
-chains it is not; the learned L̂, fitted on the same window, partly cancels that error (the
-control-variate effect also seen on the torus in tests/test_nsg.py). (iii) The box is the
-lever: the active-set step lifts NSG by +.04/+.14/+.10 and Kakade by +.01/+.07/+.12; NSG with
-the active set is at least as good as Kakade with it at every size (+.05 ± .03, +.08 ± .06,
-+.01 ± .05) and better than the thesis's Kakade NTD (+.06 ± .03, +.15 ± .06, +.13 ± .04).
-(iv) The TD baseline helps both metrics about equally (Kakade +.03/+.12/+.06 over the NTD
-learner with the active set); with it and the split-half ι, NSG stays at least as good as Kakade
-under the same estimator and box (+.02 ± .01, +.03 ± .04, +.03 ± .04) — ahead, but within
-two standard errors at |S| = 10, 20.
-Exact-model check of (iii) (:func:`exact_population`, the |S| = 10 evaluation MDPs, α = 0.1, the
-same cap, 2000 steps): NSG/Kakade success .53/.91 with the clip at |u| ≤ 5, .94/.94 with the
-active set, .87/.97 with the clip at |u| ≤ 50. CPU time of the runs: 193 s (|S| = 3), 321 s
-(10), 630 s (20), on a shared 2-core machine (wall 26-35 min each at ~10 % of a core).
+**Observed**: docs/results.md, *Model-free NSG, fairly compared* (the numbers of the default
+run, per size and method, and the reading of them).
 """
 
 from __future__ import annotations
