@@ -169,14 +169,18 @@ def env_part(args) -> None:
 
 
 def build_fig37_ntd(runs: int, **cfg_kw):
-    from torchrl_nsg.experiments.swing_up import PendulumAlgoConfig, PendulumConfig, _build
+    from torchrl_nsg.experiments.swing_up import (
+        PendulumAlgoConfig,
+        PendulumConfig,
+        build_population,
+    )
 
     algo = PendulumAlgoConfig(
         algo="ntd", rbf=[15, 15], gamma=0.98, beta=0.99997, alpha_theta=0.001,
         alpha_w=0.005, alpha_v=0.05, lam_w=0.0, lam_v=0.95,
     )  # fmt: skip
     cfg = PendulumConfig(figure="bench", algos={"NTD": algo}, runs=runs, progress=False, **cfg_kw)
-    return cfg, algo, _build(cfg, [algo])
+    return cfg, algo, build_population(cfg, [algo])
 
 
 def loop_torchrl_face(state, steps: int) -> None:
@@ -216,7 +220,7 @@ def loop_torchrl_face(state, steps: int) -> None:
 def driver_loop(compile_env: bool, chunks: bool = False) -> Callable:
     """The figure driver itself: ``train_setting`` for one episode of ``steps`` control steps
     after the warm-up (policy updates on), with the env's RK4 kernel eager or compiled. The
-    compiled env is switched on after ``_build`` (``env.compile()``) so that the same loop
+    compiled env is switched on after ``build_population`` (``env.compile()``) so that the same loop
     runs on a package without the ``compile_env`` option."""
 
     def loop(state, steps: int) -> None:
@@ -228,18 +232,18 @@ def driver_loop(compile_env: bool, chunks: bool = False) -> Callable:
             runs, episodes=1, warmup_episodes=0, episode_seconds=0.02 * steps, plot=False, **extra
         )
         if compile_env:
-            build = swing_up._build
+            build = swing_up.build_population
 
             def compiled_build(c, settings):
                 out = build(c, settings)
                 out[0].compile()
                 return out
 
-            swing_up._build = compiled_build
+            swing_up.build_population = compiled_build
             try:
                 swing_up.train_setting(cfg, algo)
             finally:
-                swing_up._build = build
+                swing_up.build_population = build
         else:
             swing_up.train_setting(cfg, algo)
 

@@ -140,6 +140,7 @@ __all__ = [
     "SWEEPABLE",
     "PendulumAlgoConfig",
     "PendulumConfig",
+    "build_population",
     "group_settings",
     "run",
     "train_setting",
@@ -335,7 +336,7 @@ def setting_hash(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]) -> str
     return run_hash({**protocol, "settings": list(settings)})
 
 
-def _build(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
+def build_population(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     """Env, policy, loss and adjuster of a population of ``len(settings) × runs``
     learners (seeded by ``cfg.seed``; learner ``g·runs + i`` is run i of setting g, and run i
     starts from the same θ0 in every setting). Returns also the per-learner α_θ ``[G·runs]``."""
@@ -543,7 +544,7 @@ def train_setting(
     (episode of divergence, −1 if never) and ``train_seconds`` (0-d: the training time, summed
     over the processes that resumed it)."""
     settings = a if isinstance(a, list) else [a]
-    env, policy, loss, adjuster, alpha_theta = _build(cfg, settings)
+    env, policy, loss, adjuster, alpha_theta = build_population(cfg, settings)
     R = cfg.runs * len(settings)
     dtype = policy.theta.dtype
     rec: dict[str, list[torch.Tensor]] = {k: [] for k in (*_RECORDS, *_DIAGNOSTICS)}
