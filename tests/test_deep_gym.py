@@ -122,6 +122,30 @@ def test_vectorised_envs_keep_one_trace_per_chain_and_average_the_increments():
     torch.testing.assert_close(loss.w, 0.01 * psi.mean(0), rtol=1e-6, atol=1e-9)
 
 
+def test_anneal_lr_moves_the_actor_by_the_annealed_step():
+    """``anneal_lr``: the k-th of K updates uses lr·(1 − k/K) (logged as ``lr``), so the run
+    differs from the plain one; without it every update logs the configured lr."""
+
+    class Scalars:
+        def __init__(self) -> None:
+            self.lr: list[float] = []
+
+        def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+            if name.endswith("/lr"):
+                self.lr.append(value)
+
+    task = GymTaskConfig(frames=64, seeds=[0], **CARTPOLE)
+    plain = DeepAlgoConfig(algo="ntd", **SMALL["ntd"])
+    annealed = DeepAlgoConfig(algo="ntd", **SMALL["ntd"], anneal_lr=True)
+    logs = Scalars(), Scalars()
+    a = train_one(task, plain, 0, plain.lr, logger=logs[0])
+    b = train_one(task, annealed, 0, annealed.lr, logger=logs[1])
+    assert not torch.equal(a.final_actor, b.final_actor)
+    K = 64 // SMALL["ntd"]["frames_per_batch"]
+    assert logs[0].lr == [plain.lr] * K
+    assert logs[1].lr == pytest.approx([annealed.lr * (1 - k / K) for k in range(K)], rel=1e-12)
+
+
 def test_same_initial_actor_for_every_algorithm():
     task = GymTaskConfig(frames=16, seeds=[0], **CARTPOLE)
     first = None
@@ -346,6 +370,7 @@ def test_stable_defaults_and_their_faithful_configs(algo):
         (lambda: DeepAlgoConfig(lsd_bandwidth=0.0), "lsd_bandwidth"),
         (lambda: DeepAlgoConfig(reset_reward=math.inf), "reset_reward"),
         (lambda: DeepAlgoConfig(num_envs=0), "num_envs"),
+        (lambda: DeepAlgoConfig(anneal_lr="yes"), "anneal_lr"),
         (lambda: DeepAlgoConfig(algo="ppo", max_gain=1.0), "max_gain"),
         (lambda: DeepAlgoConfig(algo="lslsd_pg", max_gain=1.0), "max_gain"),
         (lambda: DeepAlgoConfig(frames_per_batch=16, num_envs=3), "num_envs"),

@@ -309,6 +309,9 @@ class DeepAlgoConfig:
     critic_bandwidth: float = 1.0
     #: optimizer applying the direction: ``sgd`` (θ += lr·direction) or ``adam``.
     optimizer: str = "sgd"
+    #: anneal the step size linearly from ``lr`` to 0 over the run's frames (CleanRL's PPO
+    #: default), set before each update from the frames collected so far; every algorithm.
+    anneal_lr: bool = False
     # -- γ-free estimators (LSLSD-PG, model-free NSG)
     #: number of random Fourier features of the LSD critic's basis φ(s) (0: the raw
     #: observation); e = this + 1.
@@ -366,6 +369,8 @@ class DeepAlgoConfig:
         check_int("critic_features", self.critic_features, 0)
         check_positive("critic_bandwidth", self.critic_bandwidth)
         _check_choice("optimizer", self.optimizer, ("sgd", "adam"))
+        if not isinstance(self.anneal_lr, bool):
+            raise ValueError(f"anneal_lr: expected a bool, got {self.anneal_lr!r}")
         check_int("lsd_features", self.lsd_features, 0)
         check_positive("lsd_bandwidth", self.lsd_bandwidth)
         for name in ("max_gain", "max_fisher_norm"):
@@ -923,7 +928,13 @@ def train_one(
                 ret = batch["next", "episode_reward"].reshape(n_envs, -1)[env_i, t]
                 rets.extend(ret[order].tolist())
             done_frames += n
+            step_lr = lr
+            if acfg.anneal_lr:  # lr · (1 − frames before this batch / total)
+                step_lr = lr * (1.0 - (done_frames - n) / total)
+                for group in learner.opt.param_groups:
+                    group["lr"] = step_lr
             stats = learner.update(batch)
+            stats["lr"] = step_lr
             if not all(torch.isfinite(p).all() for p in actor.parameters()):
                 diverged = True
                 break
@@ -1035,8 +1046,10 @@ def run_key(task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float, fra
     and the frame budget, plus :data:`RUN_FORMAT`."""
     env = {"env_id": task.env_id, "obs_scale": task.obs_scale, "reward_scale": task.reward_scale}
     algo = {k: v for k, v in asdict(acfg).items() if k not in ("label", "lr", "lr_sweep")}
-    if algo["num_envs"] == 1:  # the key of a one-env run is the one it had before the field
-        del algo["num_envs"]
+    # fields added later are left out at their defaults: a run keeps the key it had before
+    for name, default in (("num_envs", 1), ("anneal_lr", False)):
+        if algo[name] == default:
+            del algo[name]
     return {
         "env": env,
         "algo": algo,
