@@ -3,6 +3,8 @@ summary of the largest relative errors seen against finite differences."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 from exact_helpers import ALL_CASES, FD_ERRORS, SMALL_CASES, Case, case_id, make_case
@@ -34,6 +36,18 @@ def small_case(request) -> Case:
 def any_case(request) -> Case:
     """The small cases plus two 20-state random MDPs."""
     return make_case(*request.param)
+
+
+_SLOW_LIST = Path(__file__).with_name("slow_tests.txt")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the tests listed in ``slow_tests.txt`` (node ids) with ``slow``."""
+    lines = _SLOW_LIST.read_text().splitlines()
+    slow = {ln.strip() for ln in lines if ln.strip() and not ln.startswith("#")}
+    for item in items:
+        if item.nodeid in slow:
+            item.add_marker(pytest.mark.slow)
 
 
 def pytest_terminal_summary(terminalreporter):

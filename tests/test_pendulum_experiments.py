@@ -20,8 +20,8 @@ from torchrl_nsg.experiments.swing_up import (
     CHUNK,
     PendulumAlgoConfig,
     PendulumConfig,
-    _build,
     _EpisodeStats,
+    build_population,
     group_settings,
     run,
     setting_hash,
@@ -54,7 +54,7 @@ def test_every_algorithm_learns_something(algo):
     """Each algorithm runs and moves θ after the warm-up (and not during it)."""
     cfg = tiny(episodes=3)
     a = PendulumAlgoConfig(algo=algo, rbf=[3, 3], angle=0.0)
-    _, policy0, *_ = _build(cfg, [a])
+    _, policy0, *_ = build_population(cfg, [a])
     theta0 = policy0.theta.detach().clone()
     torch.manual_seed(0)
     warm = train_setting(tiny(episodes=1), a)  # warm-up only: the policy is never stepped
@@ -68,7 +68,7 @@ def test_every_algorithm_learns_something(algo):
     assert (res["hidden"] == 10).all()
     # the warm-up does not move θ: the first episode's rewards agree between both runs
     torch.testing.assert_close(warm["reward"][0], res["reward"][0], rtol=0, atol=0)
-    _, policy, *_ = _build(cfg, [a])
+    _, policy, *_ = build_population(cfg, [a])
     assert torch.equal(policy.theta, theta0)  # building is deterministic in the seed
 
 
@@ -131,7 +131,7 @@ def test_divergence_is_contained(chunks, request):
         request.getfixturevalue("eager_chunks")
     a = PendulumAlgoConfig(algo="ntd", rbf=[3, 3], alpha_theta=1e-4)
     base = tiny(runs=6)
-    _, policy, *_ = _build(base, [a])
+    _, policy, *_ = build_population(base, [a])
     peak = policy.theta.detach().abs().amax(-1)  # [6], max |θ0| per learner, all < .5
     # put the threshold in the widest gap between the learners' peaks
     s = peak.sort().values
@@ -280,7 +280,7 @@ def test_compiled_run_refuses_an_episode_ending_inside(eager_chunks):
     from torchrl_nsg.training import run_online
 
     cfg = tiny()
-    env, _policy, loss, _adj, alpha = _build(cfg, [PendulumAlgoConfig(rbf=[3, 3])])
+    env, _policy, loss, _adj, alpha = build_population(cfg, [PendulumAlgoConfig(rbf=[3, 3])])
     with pytest.raises(ValueError, match=r"^env: an episode ended before step"):
         run_online(env, loss, steps=env.episode_steps + 3, lr=alpha, compile=True, chunk=4)
     out = run_online(env, loss, steps=env.episode_steps, lr=alpha, compile=True, chunk=4)
@@ -304,11 +304,11 @@ def test_sweeps_train_as_one_population():
     still = PendulumAlgoConfig(algo="ntd", rbf=[3, 3], alpha_theta=1e-12, lam_w=0.5)
     assert group_settings({"a": moving, "b": still}) == [["a", "b"]]
     cfg = tiny()
-    _, policy, *_ = _build(cfg, [moving, still])
+    _, policy, *_ = build_population(cfg, [moving, still])
     theta0 = policy.theta.detach().clone()
     torch.testing.assert_close(theta0[:3], theta0[3:], rtol=0, atol=0)
     torch.manual_seed(0)
-    _, policy, loss, _, alpha = _build(cfg, [moving, still])
+    _, policy, loss, _, alpha = build_population(cfg, [moving, still])
     assert alpha.tolist() == [0.01] * 3 + [1e-12] * 3
     assert loss.lam_w.tolist() == [0.0] * 3 + [0.5] * 3
 
@@ -376,7 +376,7 @@ def test_stability_diagnostics_per_episode(tmp_path):
     # same episode (max_gain far above every gain: nothing capped, the same steps)
     peaks = []
     for setting in (PendulumAlgoConfig(rbf=[3, 3]), a):
-        env, policy, loss, _, alpha = _build(cfg, [setting])
+        env, policy, loss, _, alpha = build_population(cfg, [setting])
         stats = _EpisodeStats(loss, cfg.runs, policy.theta.dtype, 0.0, 1e3)
         torch.manual_seed(0)
         run_online(env, loss, steps=env.episode_steps, lr=alpha, step_hook=stats)
