@@ -330,9 +330,9 @@ def test_the_configs_compose():
     assert {a.algo for a in full.algos.values()} == set(ALGORITHMS)
 
 
-@pytest.mark.parametrize("algo", ["ntd", "extended_ntd"])
+@pytest.mark.parametrize("algo", ["ntd", "extended_ntd", "nsg"])
 def test_stable_defaults_and_their_faithful_configs(algo):
-    """The NTD pair's default configs bound the LMS gain (max_gain = 1); ``<algo>_faithful``
+    """The LMS-type estimators' default configs bound the gain (max_gain = 1); ``<algo>_faithful``
     (``'+deep_gym/algo@algos.<algo>_faithful=<algo>_faithful'``) is the same setting with the
     thesis's recursion (max_gain null) and nothing else changed but its legend."""
     from dataclasses import asdict

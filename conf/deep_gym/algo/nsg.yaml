@@ -21,3 +21,8 @@ options:
   beta: 1.0
   mean_forgetting: 0.9999
   lsd_beta: 0.999
+# Stability option beyond the thesis (docs/design.md, *Stability options*): the per-step gain
+# of the inversion-free w recursion bounded at 1. CartPole, 8192 frames, lr 0.3: seed 1 diverged
+# without it (final return 38) and ends at 104 with it; seed 0 is unchanged (56);
+# nsg_faithful.yaml runs without.
+max_gain: 1.0
