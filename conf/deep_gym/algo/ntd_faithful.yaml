@@ -15,7 +15,10 @@ frames_per_batch: 16
 gamma: 0.99
 lam_w: 0.0
 beta: 1.0
-alpha_w: 0.05
+# alpha_w 0.01 (was 0.05): with max_gain 1, CartPole, 100k frames, final return (last 10
+# episodes) at 0.05 / 0.01: seed 100 (not a table seed) 442 at 60k frames / 467, seed 7 414 / 480,
+# seed 0 - / 222 (docs/results.md, *Stable NTD on the MLP actor*).
+alpha_w: 0.01
 normalize_step: true
 norm_forgetting: 0.9999
 alpha_v: 0.1
