@@ -20,6 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from torchrl_nsg._tracing import tracing
 from torchrl_nsg._validation import (
     check_action_tensor,
     check_distribution_tensor,
@@ -30,8 +31,6 @@ from torchrl_nsg._validation import (
     check_transition_tensor,
 )
 from torchrl_nsg.envs.generators import FiniteMDP
-
-from .._tracing import tracing
 
 __all__ = ["FiniteMDPEnv", "MDPTensors", "check_mdp_tensors", "env_generator"]
 

@@ -130,6 +130,7 @@ algorithm, lr, seed, frames to threshold, final return, wall and CPU time), ``su
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -157,7 +158,7 @@ from torchrl_nsg.experiments._common import (
     write_json,
 )
 from torchrl_nsg.modules.random_features import RandomFourierFeatures
-from torchrl_nsg.objectives.registry import build_loss
+from torchrl_nsg.objectives.registry import build_loss, loss_schema
 
 __all__ = [
     "ALGORITHMS",
@@ -375,11 +376,12 @@ class DeepAlgoConfig:
         check_positive("lsd_bandwidth", self.lsd_bandwidth)
         for name in ("max_gain", "max_fisher_norm"):
             check_positive_or_none(name, getattr(self, name))
-        if self.max_gain is not None and self.algo in ("a2c", "ppo", "lslsd_pg"):
+        algorithm = ALGORITHMS[self.algo]
+        if self.max_gain is not None and not algorithm.bounds_gain:
             raise ValueError(
                 f"max_gain: {self.algo} has no LMS recursion to bound (got {self.max_gain})"
             )
-        if self.num_envs > 1 and self.algo in GAMMA_FREE:
+        if self.num_envs > 1 and algorithm.one_chain:
             raise ValueError(
                 f"num_envs: {self.algo} runs one env (its LSD critic holds one chain's "
                 f"statistics and the reset transitions are per chain), got {self.num_envs}"
@@ -637,8 +639,8 @@ def _feature_map(env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int):
     )
 
 
-def streaming_estimator(name: str, fields: tuple[str, ...] = ()):
-    """The factory of a streaming estimator's learner: ``name`` = its name in
+def streaming_estimator(label: str, name: str, fields: tuple[str, ...] = ()) -> Algorithm:
+    """The :class:`Algorithm` (legend ``label``) of a streaming estimator: ``name`` = its name in
     :data:`torchrl_nsg.objectives.registry.LOSSES` of a
     :class:`~torchrl_nsg.objectives.common.StreamingLoss` taking ``(policy, value_critic,
     **kwargs)``, built on ``ActorScorePolicy(actor)`` with the TD(λ_v)
@@ -674,7 +676,7 @@ def streaming_estimator(name: str, fields: tuple[str, ...] = ()):
         loss = build_loss(name, policy, critic, **kwargs)
         return _StreamingLearner(loss, policy, acfg, lr)
 
-    return make
+    return Algorithm(label, make, loss=name)
 
 
 class _ChainLearner(_StreamingLearner):
@@ -743,8 +745,9 @@ class _ChainLearner(_StreamingLearner):
         return {"direction_norm": float(w.norm()), "reset_transitions": self.reset_transitions}
 
 
-def gamma_free_estimator(name: str, defaults: dict[str, Any]):
-    """The factory of a γ-free estimator's learner (:class:`_ChainLearner`): ``name`` = the
+def gamma_free_estimator(label: str, name: str, defaults: dict[str, Any]) -> Algorithm:
+    """The :class:`Algorithm` (legend ``label``, one chain) of a γ-free estimator's learner
+    (:class:`_ChainLearner`): ``name`` = the
     registry name of an LSD-based loss taking ``(actor_network, *, lsd_feature_map,
     **kwargs)`` (LSLSD-PG, NSG), built on ``ActorScorePolicy(actor)`` with the LSD basis φ(s)
     = random Fourier features of the scaled observation (``lsd_features``, ``lsd_bandwidth``;
@@ -770,7 +773,7 @@ def gamma_free_estimator(name: str, defaults: dict[str, Any]):
         loss = build_loss(name, policy, lsd_feature_map=phi, **options)
         return _ChainLearner(loss, policy, acfg, lr)
 
-    return make
+    return Algorithm(label, make, loss=name, one_chain=True)
 
 
 def _make_a2c(actor, value, env, task, acfg: DeepAlgoConfig, seed: int, lr: float):
@@ -812,33 +815,39 @@ class Algorithm:
 
     label: str
     make: Callable[..., Any]
+    #: the registry name of the thesis loss it builds (``None``: a TorchRL loss).
+    loss: str | None = None
+    #: a γ-free learner of one continuing chain (``num_envs`` must be 1).
+    one_chain: bool = False
+
+    @property
+    def bounds_gain(self) -> bool:
+        """Whether its loss has an LMS recursion that ``max_gain`` bounds (the loss takes it)."""
+        if self.loss is None:
+            return False
+        return any(f.name == "max_gain" for f in dataclasses.fields(loss_schema(self.loss)))
 
 
 #: The algorithm table. A further estimator of the package is one row here —
-#: ``streaming_estimator("<registry name>", fields)`` when its loss takes a value critic
-#: like NTD's, ``gamma_free_estimator("<registry name>", defaults)`` when it is an LSD-based
+#: ``streaming_estimator(label, "<registry name>", fields)`` when its loss takes a value critic
+#: like NTD's, ``gamma_free_estimator(label, "<registry name>", defaults)`` when it is an LSD-based
 #: average-reward loss — and one ``conf/deep_gym/algo/<name>.yaml`` (its settings in ``options``).
 ALGORITHMS: dict[str, Algorithm] = {
     "a2c": Algorithm("A2C (TorchRL A2CLoss, GAE)", _make_a2c),
     "ppo": Algorithm("PPO (TorchRL ClipPPOLoss, GAE)", _make_ppo),
-    "ntd": Algorithm("NTD (NTDLoss, ActorScorePolicy)", streaming_estimator("ntd")),
-    "extended_ntd": Algorithm(
-        "extended NTD (ExtendedNTDLoss)",
-        streaming_estimator("extended_ntd", ("alpha_b", "lam_b")),
+    "ntd": streaming_estimator("NTD (NTDLoss, ActorScorePolicy)", "ntd"),
+    "extended_ntd": streaming_estimator(
+        "extended NTD (ExtendedNTDLoss)", "extended_ntd", ("alpha_b", "lam_b")
     ),
-    "lslsd_pg": Algorithm(
-        "LSLSD-PG:b* (LSLSDPGLoss, γ-free)",
-        gamma_free_estimator("lslsd_pg", {"baseline": "b_star"}),
+    "lslsd_pg": gamma_free_estimator(
+        "LSLSD-PG:b* (LSLSDPGLoss, γ-free)", "lslsd_pg", {"baseline": "b_star"}
     ),
-    "nsg": Algorithm(
+    "nsg": gamma_free_estimator(
         "model-free NSG (NSGLoss, γ-free)",
-        gamma_free_estimator("nsg", {"estimator": "gradient", "normalize_step": True}),
+        "nsg",
+        {"estimator": "gradient", "normalize_step": True},
     ),
 }
-
-
-#: the γ-free learners (one continuing chain; ``num_envs`` must be 1).
-GAMMA_FREE = ("lslsd_pg", "nsg")
 
 
 # ----- one run -----------------------------------------------------------------------------------

@@ -104,6 +104,7 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import atomic_save, check_checkpoint, load_checkpoint, load_module_state
+from torchrl_nsg._tracing import host_any
 from torchrl_nsg._validation import (
     check_in_range,
     check_int,
@@ -132,8 +133,6 @@ from torchrl_nsg.objectives import (
     build_loss,
 )
 from torchrl_nsg.training import run_online, threads
-
-from .._tracing import host_any
 
 __all__ = [
     "ALGOS",

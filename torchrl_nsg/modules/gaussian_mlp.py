@@ -58,6 +58,7 @@ from tensordict.nn import InteractionType
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 
+from torchrl_nsg._tracing import tracing
 from torchrl_nsg._validation import (
     check_float_dtype,
     check_in_range,
@@ -67,8 +68,6 @@ from torchrl_nsg._validation import (
     initial_tensor,
 )
 from torchrl_nsg.modules.score_policy import ScorePolicy
-
-from .._tracing import tracing
 
 __all__ = ["GaussianMLPPolicy"]
 

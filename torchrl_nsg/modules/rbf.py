@@ -37,9 +37,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from torchrl_nsg._tracing import tracing
 from torchrl_nsg._validation import check_float_dtype, check_positive
-
-from .._tracing import tracing
 
 __all__ = ["NormalizedRBF", "state_from_observation"]
 

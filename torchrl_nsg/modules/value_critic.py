@@ -40,6 +40,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_nsg._lms import GainMonitor, check_max_gain
+from torchrl_nsg._tracing import host_any, tracing
 from torchrl_nsg._validation import (
     check_float_dtype,
     check_in_range,
@@ -50,8 +51,6 @@ from torchrl_nsg._validation import (
     initial_tensor,
     tensordict_entry,
 )
-
-from .._tracing import host_any, tracing
 
 __all__ = [
     "LSTDLambdaValueCritic",

@@ -73,14 +73,13 @@ from collections.abc import Callable
 import torch
 
 from torchrl_nsg._lms import GainMonitor
+from torchrl_nsg._tracing import host_any
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
 from torchrl_nsg.modules.value_critic import LinearValueCritic
 from torchrl_nsg.objectives.common import basis_size
 from torchrl_nsg.objectives.ntd import NTDLoss
-
-from .._tracing import host_any
 
 __all__ = ["ExtendedNTDLoss"]
 

@@ -62,6 +62,7 @@ import math
 import torch
 
 from torchrl_nsg._lms import GainMonitor, check_max_gain
+from torchrl_nsg._tracing import host_any
 from torchrl_nsg._validation import check_in_range, check_positive, per_learner, per_learner_view
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -72,8 +73,6 @@ from torchrl_nsg.modules.value_critic import (
     resolve_value_critic,
 )
 from torchrl_nsg.objectives.common import DEFAULT_FISHER_FORGETTING, StreamingLoss, Transition
-
-from .._tracing import host_any
 
 __all__ = ["ESTIMATORS", "NTDLoss"]
 
