@@ -52,7 +52,7 @@ def main() -> None:
     print(f"CartPole-v1, {args.frames} frames per run, seed 0, {args.repeats} repeat(s)")
     print(f"{'algorithm':<14}{'envs':>5}{'frames/s wall':>15}{'frames/s CPU':>14}{'CPU ratio':>11}")
     for algo in args.algos:
-        counts = [1] if ALGORITHMS[algo].one_chain else [1, args.num_envs]
+        counts = [1, args.num_envs]
         rates: dict[int, list[tuple[float, float]]] = {n: [] for n in counts}
         for _ in range(args.repeats):
             for n in counts:

@@ -73,7 +73,7 @@ def test_each_algorithm_trains_a_few_hundred_cartpole_frames(algo):
     assert float((res.final_actor - before).abs().max()) > 1e-6
 
 
-@pytest.mark.parametrize("algo", ["ntd", "ppo"])
+@pytest.mark.parametrize("algo", ["ntd", "ppo", "lslsd_pg", "nsg"])
 def test_one_vectorised_env_equals_the_plain_env_bit_for_bit(algo):
     """The vectorised path (gymnasium's SyncVectorEnv through GymWrapper, batch [1, T]) with
     one env runs the same episodes and ends at the same actor, bit for bit, as the plain
@@ -293,6 +293,51 @@ def test_gamma_free_learners_read_the_task_as_one_continuing_chain():
     assert chain.reset_transitions == n_resets
 
 
+def test_gamma_free_learner_of_two_chains_queues_each_chains_resets():
+    """Two envs, one LSLSD-PG learner (``chain_shape = (2,)``, no baseline: each chain's
+    statistics and LSD critic are its own). Batch 1 ends an episode of chain 0 mid-batch:
+    chain 0 has T + 1 transitions, chain 1 T, so T steps are fed and chain 0's last one waits
+    (``queued_transitions`` 1). Batch 2 ends one of chain 1: both have T + 1, nothing waits.
+    Then every chain's statistics, Ω and estimate equal those of a one-chain learner fed that
+    chain alone, and the two-chain direction is the mean of the two."""
+    task = GymTaskConfig(frames=16, seeds=[0], **CARTPOLE)
+    T, NONE = 6, {"baseline": "none"}
+    two = DeepAlgoConfig(
+        algo="lslsd_pg",
+        num_envs=2,
+        **{**SMALL["lslsd_pg"], "frames_per_batch": 2 * T},
+        options=NONE,
+    )
+    env, _, chain, _, _ = build(task, two, 0, two.lr)
+    env.close()
+    b1 = torch.stack([_episodic_batch(T, [2], 1), _episodic_batch(T, [], 2)])
+    b2 = torch.stack([_episodic_batch(T, [], 3), _episodic_batch(T, [4], 4)])
+    out1 = chain(b1)
+    assert int(out1["queued_transitions"]) == 1 and int(out1["reset_transitions"]) == 1
+    assert int(chain.loss.steps) == T
+    out2 = chain(b2)
+    assert int(out2["queued_transitions"]) == 0 and int(out2["reset_transitions"]) == 2
+    assert int(chain.loss.steps) == 2 * T + 1
+    one = DeepAlgoConfig(algo="lslsd_pg", **SMALL["lslsd_pg"], options=NONE)
+    for c in range(2):
+        env, _, single, _, _ = build(task, one, 0, one.lr)
+        env.close()
+        single(b1[c])
+        single(b2[c])
+        # float32 statistics: the batched two-chain ops round apart from the one-chain ones
+        torch.testing.assert_close(chain.loss.K[c], single.loss.K, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(
+            chain.loss.lsd_critic.omega[c], single.loss.lsd_critic.omega, rtol=1e-4, atol=1e-5
+        )
+        if c == 0:
+            w0 = single.loss.direction().clone()
+    torch.testing.assert_close(
+        chain.loss.direction(), (w0 + single.loss.direction()) / 2, rtol=1e-4, atol=1e-6
+    )
+    with pytest.raises(ValueError, match=r"^batch: .*2 chains"):
+        chain(b1[0])
+
+
 def test_gamma_free_learner_moves_the_actor_by_lr_times_its_direction():
     """SGD (NSG) moves every actor parameter by lr · direction, and LSLSD-PG's direction is
     the loss's own ∇̂R after the chain's transitions."""
@@ -373,7 +418,6 @@ def test_stable_defaults_and_their_faithful_configs(algo):
         (lambda: DeepAlgoConfig(algo="ppo", max_gain=1.0), "max_gain"),
         (lambda: DeepAlgoConfig(algo="lslsd_pg", max_gain=1.0), "max_gain"),
         (lambda: DeepAlgoConfig(frames_per_batch=16, num_envs=3), "num_envs"),
-        (lambda: DeepAlgoConfig(algo="nsg", frames_per_batch=16, num_envs=2), "num_envs"),
         (lambda: SweepConfig(seeds=[]), "sweep.seeds"),
         (lambda: SweepConfig(frames_fraction=0.0), "sweep.frames_fraction"),
         (lambda: DeepGymLoggerConfig(backend="stdout"), "logger.backend"),

@@ -79,9 +79,11 @@ flatten it (GAE runs along each env's time). The NTD pair reads the N envs as N 
 learner sharing θ: one score trace (z_w, the critic's z_v, extended NTD's z_b) per chain, the
 increments of ŵ, v and b averaged over the chains at each step (with ``max_gain`` the bound is
 applied to the averaged gain, ``torchrl_nsg._lms``), one actor step per batch. The γ-free pair
-runs one env: its LSD critic holds one chain's statistics and its reset transitions would
-shift one chain's steps against the others'. ``num_envs = 1`` is the plain ``GymEnv``; the
-vectorised path with one env equals it bit for bit (tests/test_deep_gym.py).
+reads them as N continuing chains too (``chain_shape = (N,)``): an LSD critic and statistics
+per chain, the estimate averaged over the chains, each chain's reset transitions queued so that
+every step feeds one transition of each chain
+(:class:`~torchrl_nsg.objectives.ContinuingChainLoss`). ``num_envs = 1`` is the plain
+``GymEnv``; the vectorised path with one env equals it bit for bit (tests/test_deep_gym.py).
 
 **Learning-rate sweep** (``sweep.enabled``). Each algorithm's ``lr_sweep`` values are tried on
 ``sweep.seeds`` (seeds not used for the table) on every env, ``sweep.frames_fraction`` of the
@@ -384,11 +386,6 @@ class DeepAlgoConfig:
             raise ValueError(
                 f"max_gain: {self.algo} has no LMS recursion to bound (got {self.max_gain})"
             )
-        if self.num_envs > 1 and algorithm.one_chain:
-            raise ValueError(
-                f"num_envs: {self.algo} runs one env (its LSD critic holds one chain's "
-                f"statistics and the reset transitions are per chain), got {self.num_envs}"
-            )
         _check_finite("reset_reward", self.reset_reward)
         if not isinstance(self.options, dict):
             raise ValueError(f"options: expected a mapping, got {type(self.options).__name__}")
@@ -621,14 +618,15 @@ def streaming_estimator(label: str, name: str, fields: tuple[str, ...] = ()) -> 
 
 
 def gamma_free_estimator(label: str, name: str, defaults: dict[str, Any]) -> Algorithm:
-    """The :class:`Algorithm` (legend ``label``, one chain) of a γ-free estimator's learner
+    """The :class:`Algorithm` (legend ``label``) of a γ-free estimator's learner
     (:class:`~torchrl_nsg.objectives.ContinuingChainLoss`): ``name`` = the
     registry name of an LSD-based loss taking ``(actor_network, *, lsd_feature_map,
     **kwargs)`` (LSLSD-PG, NSG), built on ``ActorScorePolicy(actor)`` with the LSD basis φ(s)
     = random Fourier features of the scaled observation (``lsd_features``, ``lsd_bandwidth``;
     drawn from the run's seed, apart from the value critic's) and ``defaults`` updated by the
-    config's ``options``. No value critic and no γ: the estimators are those of the average
-    reward of the continuing chain."""
+    config's ``options``; on a vectorised env of N copies the loss has ``chain_shape = (N,)``. No
+    value critic and no γ: the estimators are those of the average reward of the continuing
+    chain."""
 
     def make(actor, value, env, task: GymTaskConfig, acfg: DeepAlgoConfig, seed: int, lr: float):
         from torchrl_nsg.modules import ActorScorePolicy
@@ -645,11 +643,13 @@ def gamma_free_estimator(label: str, name: str, defaults: dict[str, Any]) -> Alg
         options = {"max_fisher_norm": acfg.max_fisher_norm, **defaults, **acfg.options}
         if acfg.max_gain is not None:  # NSG's inversion-free w recursion (LSLSD-PG: refused)
             options["max_gain"] = acfg.max_gain
+        if env.batch_size:  # vectorised: one LSD critic and one set of statistics per env
+            options["chain_shape"] = tuple(env.batch_size)
         loss = build_loss(name, policy, lsd_feature_map=phi, **options)
         chain = ContinuingChainLoss(loss, policy, acfg.reset_reward)
         return chain, _actor_optimizer(policy, acfg, lr), {}
 
-    return Algorithm(label, make, loss=name, one_chain=True)
+    return Algorithm(label, make, loss=name)
 
 
 def _torchrl_update(actor, value, acfg: DeepAlgoConfig, lr: float) -> tuple:
@@ -710,8 +710,6 @@ class Algorithm:
     make: Callable[..., Any]
     #: the registry name of the thesis loss it builds (``None``: a TorchRL loss).
     loss: str | None = None
-    #: a γ-free learner of one continuing chain (``num_envs`` must be 1).
-    one_chain: bool = False
 
     @property
     def bounds_gain(self) -> bool:

@@ -19,6 +19,15 @@ replaced by zeros (no step) and reported as ``diverged``.
 One chain: the batch is ``[T]`` (one env). An episode that ends at a batch's last frame has its
 reset observation in the next batch's first row, so that reset transition opens the next
 forward call.
+
+Several chains (``N`` envs of one learner, a loss built with ``chain_shape = (N,)``): the batch
+is ``[N, T]`` and the loss steps all chains at once, one transition of each per step (its LSD
+critic and statistics per chain, the estimate averaged over them). A chain whose episodes ended
+within the batch has more transitions than the others (one per reset), so each chain has a
+queue: a forward call feeds the K = min_c(queued + new) first transitions of every chain and
+keeps the rest of each queue for the next call. A queue holds (the chain's resets so far) −
+(the fewest resets of any chain), a few transitions; their ψ were taken with the θ of the
+batch they were collected in, as the chain's other transitions of that batch.
 """
 
 from __future__ import annotations
@@ -39,16 +48,19 @@ class ContinuingChainLoss(torch.nn.Module):
 
     Args:
         loss: an LSD-based streaming loss (LSLSD-PG, NSG: ``lsd_critic``, ``prepare``, ``step``,
-            ``end_slice``, ``actor_direction``) of one learner (no population dim).
+            ``end_slice``, ``actor_direction``) of one learner (no population dim), of one chain
+            or of ``chain_shape = (N,)`` chains.
         policy: the loss's score policy (e.g.
             :class:`~torchrl_nsg.modules.ActorScorePolicy`): ``score(obs, action) [T, d]``
             and ``loss_actor(direction)``.
         reset_reward: the reward of each reset transition.
 
-    Input keys: ``observation [T, o]``, ``action [T, ...]``, ``("next", "observation")``,
-    ``("next", "reward") [T, 1]``, ``("next", "done") [T, 1]``. Output keys (``out_keys``):
-    ``loss_actor`` (scalar), ``direction_norm``, ``diverged`` (bool) and
-    ``reset_transitions`` (the count so far), all 0-d.
+    Input keys (``[*chains] = []`` or ``[N]``): ``observation [*chains, T, o]``, ``action
+    [*chains, T, ...]``, ``("next", "observation")``, ``("next", "reward") [*chains, T, 1]``,
+    ``("next", "done") [*chains, T, 1]``. Output keys (``out_keys``): ``loss_actor`` (scalar),
+    ``direction_norm``, ``diverged`` (bool), ``reset_transitions`` (the count so far, over all
+    chains) and ``queued_transitions`` (the longest chain queue after the call; 0 for one
+    chain), all 0-d.
 
     Example:
         >>> import torch
@@ -81,6 +93,7 @@ class ContinuingChainLoss(torch.nn.Module):
         "direction_norm",
         "diverged",
         "reset_transitions",
+        "queued_transitions",
     ]
 
     def __init__(self, loss: torch.nn.Module, policy, reset_reward: float = 0.0) -> None:
@@ -93,11 +106,19 @@ class ContinuingChainLoss(torch.nn.Module):
                 )
         if tuple(getattr(policy, "population_shape", ())):
             raise ValueError("policy: ContinuingChainLoss runs one learner (no population dim)")
+        chains = tuple(getattr(loss, "chain_shape", ()))
+        if len(chains) > 1:
+            raise ValueError(f"loss: chain_shape must be () or (N,), got {chains}")
         if not math.isfinite(float(reset_reward)):
             raise ValueError(f"reset_reward: must be finite, got {reset_reward}")
         self.loss, self.policy = loss, policy
         self.reset_reward = float(reset_reward)
-        self._pending: torch.Tensor | None = None  # a final observation awaiting its reset one
+        #: the chains' shape: () for one chain, (N,) for N.
+        self.chain_shape = chains
+        n = chains[0] if chains else 1
+        # per chain: a final observation awaiting its reset one, and the queued transitions
+        self._pending: list[torch.Tensor | None] = [None] * n
+        self._queue: list[Transition | None] = [None] * n
         self.reset_transitions = 0
 
     @property
@@ -105,45 +126,82 @@ class ContinuingChainLoss(torch.nn.Module):
         """The wrapped loss's floating dtype (its LSD estimate's)."""
         return self.loss.lsd_critic.omega.dtype
 
+    def _chain_rows(self, c: int, obs, act, rew, nxt, psi, done) -> Transition:
+        """Chain ``c``'s transitions of one batch (``obs [T, o]``, …, ``done [T]``) as rows
+        ``[L, ...]``: its queue, then the batch's transitions with a reset transition after
+        every episode end (one at the last frame waits for the next batch)."""
+        T = obs.shape[0]
+        zero_psi = psi.new_zeros((1, psi.shape[-1]))
+        r0 = torch.full_like(rew[:1], self.reset_reward)
+        parts: list[tuple] = []
+        if self._queue[c] is not None:
+            parts.append(self._queue[c][:5])
+
+        def reset(final: torch.Tensor, start: torch.Tensor) -> None:
+            self.reset_transitions += 1
+            parts.append((final.unsqueeze(0), act[:1], r0, start.unsqueeze(0), zero_psi))
+
+        if self._pending[c] is not None:
+            reset(self._pending[c], obs[0])
+            self._pending[c] = None
+        cols, t0 = (obs, act, rew, nxt, psi), 0
+        for t in done.nonzero().flatten().tolist():
+            parts.append(tuple(x[t0 : t + 1] for x in cols))
+            if t + 1 < T:
+                reset(nxt[t], obs[t + 1])
+            else:
+                self._pending[c] = nxt[t].clone()
+            t0 = t + 1
+        if t0 < T:
+            parts.append(tuple(x[t0:] for x in cols))
+        return Transition(*(torch.cat(col) for col in zip(*parts, strict=True)))
+
     def transitions(self, batch: TensorDictBase) -> list[Transition]:
-        """The chain's transitions in ``batch [T]``, a reset transition after every episode
-        end (the one of an end at the last frame waits for the next batch)."""
+        """The transitions fed for ``batch`` (``[T]`` or ``[N, T]``), one per step in time
+        order: one chain's, a reset transition after every episode end; for N chains each
+        step stacks one transition of every chain (``[N, ...]``) and the chains' surplus
+        stays queued (module docstring)."""
         obs, act = batch["observation"], batch["action"]
         nxt = batch["next", "observation"]
-        rew = batch["next", "reward"].reshape(obs.shape[0]).to(self.dtype)
-        done = batch["next", "done"].reshape(-1)
+        rew = batch["next", "reward"].reshape(batch.shape).to(self.dtype)
+        done = batch["next", "done"].reshape(batch.shape)
         with torch.no_grad():
-            psi = self.policy.score(obs, act).to(self.dtype)  # [T, d]
-        zero_psi = torch.zeros_like(psi[0])
-        r0 = torch.full_like(rew[0], self.reset_reward)
+            psi = self.policy.score(obs, act).to(self.dtype)  # [*chains, T, d]
+        if not self.chain_shape:
+            rows = self._chain_rows(0, obs, act, rew, nxt, psi, done)
+            return [Transition(*col) for col in zip(*rows[:5], strict=True)]
+        rows = [
+            self._chain_rows(c, obs[c], act[c], rew[c], nxt[c], psi[c], done[c])
+            for c in range(batch.shape[0])
+        ]
+        K = min(r.observation.shape[0] for r in rows)
+        for c, r in enumerate(rows):
+            self._queue[c] = (
+                Transition(*(x[K:] for x in r[:5])) if r.observation.shape[0] > K else None
+            )
+        fed = Transition(
+            *(
+                torch.stack([x[:K] for x in col], 1)
+                for col in zip(*(r[:5] for r in rows), strict=True)
+            )
+        )
+        return [Transition(*col) for col in zip(*fed[:5], strict=True)]
 
-        def reset(final: torch.Tensor, start: torch.Tensor) -> Transition:
-            self.reset_transitions += 1
-            return Transition(final, act[0], r0, start, zero_psi)
-
-        out = []
-        if self._pending is not None:
-            out.append(reset(self._pending, obs[0]))
-            self._pending = None
-        T = obs.shape[0]
-        for t in range(T):
-            out.append(Transition(obs[t], act[t], rew[t], nxt[t], psi[t]))
-            if bool(done[t]):
-                if t + 1 < T:
-                    out.append(reset(nxt[t], obs[t + 1]))
-                else:
-                    self._pending = nxt[t].clone()
-        return out
+    def queued(self) -> int:
+        """The longest chain queue (transitions waiting for the next call)."""
+        return max((0 if q is None else q.observation.shape[0]) for q in self._queue)
 
     def forward(self, batch: TensorDictBase) -> TensorDictBase:
         loss = self.loss
-        if batch.ndim != 1:
-            raise ValueError(
-                f"batch: ContinuingChainLoss reads one chain, a batch [T]; got {tuple(batch.shape)}"
-            )
+        want = len(self.chain_shape) + 1
+        if batch.ndim != want or tuple(batch.shape[:-1]) != self.chain_shape:
+            what = "one chain, a batch [T]"
+            if self.chain_shape:
+                what = f"{self.chain_shape[0]} chains, a batch [N, T]"
+            raise ValueError(f"batch: ContinuingChainLoss reads {what}; got {tuple(batch.shape)}")
         with torch.no_grad():
             trs = self.transitions(batch)
-            loss.prepare(torch.Size(()))
+            loss.prepare(torch.Size(self.chain_shape))
             for tr in trs:
                 loss.step(tr)
             loss.end_slice()
@@ -155,6 +213,7 @@ class ContinuingChainLoss(torch.nn.Module):
                 "direction_norm": w.norm(),
                 "diverged": torch.tensor(bad),
                 "reset_transitions": torch.tensor(self.reset_transitions),
+                "queued_transitions": torch.tensor(self.queued()),
             },
             batch_size=[],
         )
