@@ -357,7 +357,8 @@ def test_gamma_free_learner_moves_the_actor_by_lr_times_its_direction():
 
 
 def test_the_configs_compose():
-    """Default: reduced (CartPole only, every algorithm, 2 seeds); full: the stated budgets."""
+    """Default: reduced (CartPole only, every algorithm, 2 seeds); full: the stated budgets on
+    8 envs."""
     cfg = _compose("deep_gym")
     assert list(cfg.envs) == ["cartpole"]
     assert cfg.envs["cartpole"].seeds == [0, 1]
@@ -365,13 +366,19 @@ def test_the_configs_compose():
     full = _compose("deep_gym/full")
     budgets = {k: (v.env_id, v.frames, len(v.seeds)) for k, v in full.envs.items()}
     assert budgets == {
-        "cartpole": ("CartPole-v1", 100_000, 5),
+        "cartpole": ("CartPole-v1", 100_000, 3),
         "acrobot": ("Acrobot-v1", 150_000, 3),
         "pendulum": ("Pendulum-v1", 200_000, 3),
     }
     assert full.sweep.enabled and all(len(a.lr_sweep) >= 2 for a in full.algos.values())
     # every algorithm has the same frame budget on a given env: frames are the env's
     assert {a.algo for a in full.algos.values()} == set(ALGORITHMS)
+    # every algorithm on 8 envs, the streaming recursions' steps 8 times the one-env ones
+    assert {a.num_envs for a in full.algos.values()} == {8}
+    one = _compose("deep_gym")
+    for name in ("ntd", "extended_ntd"):
+        assert full.algos[name].alpha_v == pytest.approx(8 * one.algos[name].alpha_v)
+    assert full.algos["ntd"].alpha_w == pytest.approx(8 * one.algos["ntd"].alpha_w)
 
 
 @pytest.mark.parametrize("algo", ["ntd", "extended_ntd", "nsg"])

@@ -1,9 +1,18 @@
 # @package _global_
-# The full deep-policy benchmark (hours on a 2-core machine; run it where there are cores):
+# The full deep-policy benchmark:
 #   python trainers/deep_gym.py --config-name deep_gym/full
-# CartPole 100k frames x 5 seeds, Acrobot 150k x 3, Pendulum 200k x 3, every algorithm, each
-# with its lr_sweep tried first on seeds 100 and 101 (not table seeds) over half the env's
-# budget.
+# CartPole 100k frames, Acrobot 150k, Pendulum 200k, 3 seeds each, every algorithm on 8
+# vectorised envs (one Collector batch = 8 envs x frames_per_batch / 8 steps), each with its
+# lr_sweep tried first on seed 100 (not a table seed) over a quarter of the env's budget.
+# Resumable: every finished run is kept in runs/ of the run directory (cache_dir); rerun the
+# same command with the same hydra.run.dir to go on.
+#
+# 8 envs of one streaming learner: each step averages the increments of the 8 chains, so every
+# LMS recursion (NTD's w, the TD critic's v, extended NTD's B, NSG's w) takes one step per 8
+# frames. Its step size is 8 times the one-env default, so that it moves as far per frame
+# (CartPole, seed 100, 40k frames, NTD: final return 207 with the one-env alpha_w, alpha_v and
+# 326 with 8 times them). The forgetting factors of the gamma-free pair are raised to the 8th
+# power for the same reason: the statistics then span as many actor updates as with one env.
 defaults:
   - /base_deep_gym
   - env@envs.cartpole: cartpole
@@ -17,10 +26,38 @@ defaults:
   - algo@algos.nsg: nsg
   - _self_
 
+envs:
+  cartpole:
+    seeds: [0, 1, 2]
+algos:
+  a2c:
+    num_envs: 8
+  ppo:
+    num_envs: 8
+  ntd:
+    num_envs: 8
+    alpha_w: 0.08
+    alpha_v: 0.8
+  extended_ntd:
+    num_envs: 8
+    alpha_w: 0.08
+    alpha_v: 0.8
+    alpha_b: 0.008
+  lslsd_pg:
+    num_envs: 8
+    options:
+      beta: 0.992
+  nsg:
+    num_envs: 8
+    options:
+      alpha_w: 0.4
+      lsd_beta: 0.992
+      mean_forgetting: 0.9992
+
 sweep:
   enabled: true
-  seeds: [100, 101]
-  frames_fraction: 0.5
+  seeds: [100]
+  frames_fraction: 0.25
 logger:
   backend: csv
 window: 10
