@@ -6,129 +6,23 @@ same frame budget per env for every algorithm. The estimators reach the actor th
 adapter and its ``loss_actor`` (docs/design.md, *Loss convention*); this module is config →
 components → Collector loop → table and figure (docs/design.md, *Layers*).
 
-**Networks (shared).** Actor: an MLP with two hidden layers of 64 tanh units
-(``torchrl.modules.MLP``) in a ``ProbabilisticActor``; a ``Categorical`` over the discrete
-actions (CartPole, Acrobot; ``categorical_action_encoding=True``) or a ``TanhNormal`` on
-Pendulum's torque range [−2, 2] (the MLP outputs loc and a softplus scale,
-``NormalParamExtractor``). Value network: the same MLP body with one output
-(``ValueOperator``). For a given seed every algorithm starts from the same initial weights
-(``torch.manual_seed(seed)`` before the networks are built) and the same env seed.
+**Algorithms** (:data:`ALGORITHMS`; one entry of ``conf/deep_gym/algo/`` each): ``a2c`` and
+``ppo`` (``torchrl.objectives.A2CLoss`` / ``ClipPPOLoss`` with ``GAE``, Adam, TorchRL's and
+CleanRL's layout), ``ntd`` and ``extended_ntd`` (:class:`~torchrl_nsg.objectives.NTDLoss`,
+:class:`~torchrl_nsg.objectives.ExtendedNTDLoss`: the discounted natural gradient with a linear
+TD(λ_v) critic on random Fourier features), ``lslsd_pg`` and ``nsg``
+(:class:`~torchrl_nsg.objectives.LSLSDPGLoss` with b*, :class:`~torchrl_nsg.objectives.NSGLoss`:
+the γ-free estimators on an LSD critic, the episodic task read as one continuing chain by
+:class:`~torchrl_nsg.objectives.ContinuingChainLoss`). The estimators reach the actor through
+:class:`~torchrl_nsg.modules.ActorScorePolicy`. ``num_envs`` envs per run (gymnasium's
+``SyncVectorEnv``; the streaming estimators read them as chains of one learner), an optional
+learning-rate sweep on seeds apart from the table's, every finished run kept in ``cache_dir``
+(a killed benchmark resumes; jobs with ``only_algos`` / ``only_envs`` share one cache).
 
-**Algorithms** (:data:`ALGORITHMS`; one entry of ``conf/deep_gym/algo/`` each):
-
-* ``a2c`` — ``torchrl.objectives.A2CLoss`` on the advantages of ``GAE`` (γ, λ_GAE), one Adam step
-  on the whole batch per collected batch (TorchRL's sota-implementations layout);
-* ``ppo`` — ``torchrl.objectives.ClipPPOLoss`` with ``GAE`` recomputed every epoch, ``epochs``
-  passes of ``minibatches`` minibatches per batch, advantage normalisation, Adam, gradient-norm
-  clipping (CleanRL's classic-control settings: 512-frame batches, 4 × 4, clip 0.2, entropy
-  0.01, value coefficient 0.5);
-* ``ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (thesis ch. 3.2, Table 3.1) on the actor
-  through :class:`~torchrl_nsg.modules.ActorScorePolicy` (ψ by ``torch.func``, d = 4610 on
-  CartPole): the collected slice of ``frames_per_batch`` transitions is consumed step by step
-  (ŵ's recursion once per transition, the thesis's per-step estimator), then the actor moves
-  once along ŵ, ``loss_actor.backward()`` + ``torch.optim.SGD(lr)`` = θ := θ + lr·ŵ;
-* ``extended_ntd`` — :class:`~torchrl_nsg.objectives.ExtendedNTDLoss` (ch. 3.3, Fig. 3.9): NTD
-  with the baseline adjuster B̂(s) = bᵀφ(s) on the critic's features;
-* ``lslsd_pg`` — :class:`~torchrl_nsg.objectives.LSLSDPGLoss` with the b* baseline (ch. 4.3,
-  eq 4.20/4.23): the γ-free gradient of the average reward, ∇̂R = E[(ψ + L̂(s))(r − b*)], from
-  the LSD critic's L̂(s) = Ωᵀφ(s) on ``lsd_features`` random Fourier features of the scaled
-  observation; no value critic; applied by Adam (its scale differs by decades between envs);
-* ``nsg`` — :class:`~torchrl_nsg.objectives.NSGLoss`, the inversion-free ``"gradient"``
-  estimator (ch. 5.4) of the natural stationary gradient with ι = 1 on the same LSD basis,
-  θ := θ + lr·ŵ (SGD).
-
-The estimators' own value critic is linear, V̂(s) = vᵀφ(s) with TD(λ_v)
-(:class:`~torchrl_nsg.modules.TDLambdaValueCritic`), on fixed random Fourier features
-φ(s) = [1, √(2/D) cos(W s̃ + c)] of the scaled observation s̃ = s / ``obs_scale``,
-W ~ N(0, 1/σ²) (σ = ``critic_bandwidth``), c ~ U[0, 2π), drawn from the run's seed
-(:class:`~torchrl_nsg.modules.RandomFourierFeatures`; ``critic_features=0`` uses the raw
-observation plus a constant).
-They do not use the value MLP: the thesis's critics are linear in their parameters. The value
-network is A2C's and PPO's.
-
-**Episodes and resets.** The tasks are episodic; NTD is the thesis's discounted method (γ as for
-GAE). The Collector resets an env whose episode ended and marks the step with
-``("next", "done")``; ``("next", "terminated")`` is set when the episode ended in a terminal
-state (pole fallen, goal reached) and ``("next", "truncated")`` at the time limit (CartPole 500,
-Acrobot 500, Pendulum 200 steps). The NTD losses zero their traces (z_w, the critic's z_v,
-extended NTD's z_b) after a ``done`` step, so no credit crosses an episode boundary, and drop the
-bootstrap term γV̂(s_{t+1}) when ``terminated`` (a truncation keeps it: the state after a time
-limit is not terminal); ŵ itself (and the critic's v, b) carries over — it is a property of the
-policy, not of the episode. TorchRL's GAE uses the same two flags (``done`` cuts the λ-return,
-``terminated`` drops the bootstrap).
-
-The γ-free estimators (``lslsd_pg``, ``nsg``) are defined for an ergodic chain's average
-reward, so the episodic task is read as one continuing chain: after every episode end
-(terminated or truncated) the chain makes one more transition, from the final observation to
-the reset one, with reward ``reset_reward`` (default 0) and ψ = 0 (the reset is not the policy's
-action), fed through the loss's per-step face
-(:class:`~torchrl_nsg.objectives.ContinuingChainLoss`). The objective is then
-the reward per frame of that chain, E[episode return + reset_reward] / E[length + 1]. The
-reset transition is what makes CartPole learnable for them: without it every transition pays
-1 and the average reward does not depend on the policy (its gradient is zero by construction);
-with it the chain earns L/(L + 1) per frame for episodes of length L. On Acrobot (−1 per frame
-until the goal) it rewards shorter episodes, on Pendulum (fixed length 200) it is a constant
-offset. The time limit is not in the observation, so the chain is not exactly Markov in it at a
-truncation (the same holds for the discounted critics).
-
-**Vectorised envs** (``num_envs``). With ``num_envs = N > 1`` the Collector steps gymnasium's
-``SyncVectorEnv`` of N copies (autoreset off: TorchRL resets each env whose episode ended, so
-every env runs the episodes it would run alone; env i is seeded ``seed + i``) and one batch is
-``[N, frames_per_batch / N]``: one policy call and one env call per N frames. A2C and PPO
-flatten it (GAE runs along each env's time). The NTD pair reads the N envs as N chains of one
-learner sharing θ: one score trace (z_w, the critic's z_v, extended NTD's z_b) per chain, the
-increments of ŵ, v and b averaged over the chains at each step (with ``max_gain`` the bound is
-applied to the averaged gain, ``torchrl_nsg._lms``), one actor step per batch. The γ-free pair
-reads them as N continuing chains too (``chain_shape = (N,)``): an LSD critic and statistics
-per chain, the estimate averaged over the chains, each chain's reset transitions queued so that
-every step feeds one transition of each chain
-(:class:`~torchrl_nsg.objectives.ContinuingChainLoss`). ``num_envs = 1`` is the plain
-``GymEnv``; the vectorised path with one env equals it bit for bit (tests/test_deep_gym.py).
-
-**Learning-rate sweep** (``sweep.enabled``). Each algorithm's ``lr_sweep`` values are tried on
-``sweep.seeds`` (seeds not used for the table) on every env, ``sweep.frames_fraction`` of the
-env's budget each; the lr with the highest score is used for the table's seeds. Score: the
-mean of the learning curve over the second half of the sweep's budget (:func:`sweep_score`),
-averaged over the sweep seeds — the area under the late curve, which rewards learning within
-the budget and penalises a step size that learns fast and then collapses. One sweep seed is
-noisy: in the reduced run NTD's lr 0.01 scored best on seed 100 and its policy collapsed to one
-action (return ≈ 10) on both table seeds; the full benchmark sweeps on two seeds. The lr is
-the Adam step size of A2C/PPO and α_θ of the NTD family (SGD along ŵ). Without the sweep each
-algorithm runs with its ``lr``.
-
-**Measured.** The return of every finished *training* episode (the stochastic policy being
-learned; no separate evaluation episodes) and the frame at which it finished. Curves: on a grid
-of ``n_points`` frame counts, the mean return of the last ``window`` episodes finished by then,
-mean ± standard error over the table's seeds. Table: frames to reach the env's ``threshold``
-(CartPole 475, Acrobot −100, Pendulum −200): the first episode end at which the mean of the last
-``window`` episode returns is ≥ the threshold, per seed (``null``: not reached within the
-budget), and the final return (mean of the last ``window`` episodes at the end of the budget),
-mean ± s.e. over seeds; wall and CPU time of every run (single-threaded torch, ``threads``).
-``diverged`` counts runs whose estimate became non-finite: the loss zeroes that step
-(``diverged`` output of the streaming losses) and, since ŵ stays non-finite, the actor stops
-moving for the rest of the run (a run whose parameters become non-finite is stopped).
-
-**Observed**: docs/results.md, *Deep-gym benchmark* (the reduced default, the full benchmark's
-CartPole part, stable NTD, vectorised envs, the reset transition).
-
-**Splitting the benchmark.** Every finished run (table and sweep runs alike) is kept in
-``cache_dir`` (``runs/`` of the run directory), bound to everything its numbers depend on
-(:func:`run_key`): a killed benchmark resumes at the run it was in, and jobs pointed at one
-absolute ``cache_dir`` share their runs. So the full benchmark (≈ 21 CPU hours with one env
-per run) can be spread over cores or machines with Hydra's multirun, one job per algorithm
-(``only_algos``) or env (``only_envs``), e.g. with the Slurm launcher (the ``launchers`` extra)::
-
-    python trainers/deep_gym.py --config-name deep_gym/full -m hydra/launcher=slurm \
-        cache_dir=/shared/deep_gym_runs only_algos=[a2c],[ppo],[ntd],[extended_ntd],[lslsd_pg],[nsg]
-
-and a last job without a selection (same ``cache_dir``) only reads the runs and writes the
-whole table and figure. A job's table covers its selection.
-
-**Outputs** (``run``): ``deep_gym.png`` (curves, one panel per env), ``deep_gym.csv`` (per env,
-algorithm and grid frame: mean, s.e., number of seeds), ``deep_gym_runs.csv`` (per run: env,
-algorithm, lr, seed, frames to threshold, final return, wall and CPU time), ``summary.json``
-(the table, the sweep's scores and chosen lrs, wall times); scalars through
-``torchrl.record.loggers.get_logger`` (``logger.backend``).
+The readings (networks, episodes and resets, the reset transition of the γ-free pair,
+vectorised chains, the sweep's score, what is measured, how to split the benchmark, the outputs)
+are in docs/design.md, *The deep-policy benchmark*; the results in docs/results.md,
+*Deep-gym benchmark*.
 """
 
 from __future__ import annotations
@@ -265,8 +159,8 @@ class DeepAlgoConfig:
     frames_per_batch: int = 512
     #: envs stepped side by side (gymnasium's ``SyncVectorEnv`` when > 1): the batch is
     #: ``[num_envs, frames_per_batch // num_envs]``; the streaming estimators keep one trace per
-    #: env (chain) and average their increments over the chains (module docstring,
-    #: *Vectorised envs*).
+    #: env (chain) and average their increments over the chains (docs/design.md, *The
+    #: deep-policy benchmark*, *Vectorised envs*).
     num_envs: int = 1
     #: discount γ of GAE and of the NTD family.
     gamma: float = 0.99
@@ -398,7 +292,8 @@ class DeepAlgoConfig:
 
 @dataclass
 class SweepConfig:
-    """The learning-rate sweep run before the table (see the module docstring)."""
+    """The learning-rate sweep run before the table (docs/design.md, *The deep-policy
+    benchmark*)."""
 
     enabled: bool = True
     #: seeds of the sweep runs (must not overlap any env's table seeds).
@@ -441,7 +336,7 @@ class DeepGymConfig:
     #: where every finished run (table and sweep) is kept (a relative path is under the run
     #: directory; ``None``: nowhere). A rerun reads the finished runs instead of training them
     #: again (a killed benchmark resumes at the run it was in), and jobs given one absolute
-    #: ``cache_dir`` share their runs (module docstring, *Splitting the benchmark*).
+    #: ``cache_dir`` share their runs (docs/design.md, *The deep-policy benchmark*).
     cache_dir: str | None = "runs"
     #: run only these envs / algorithms (keys of ``envs`` / ``algos``; empty: all). The table,
     #: curves and sweep cover the selection.
@@ -913,7 +808,7 @@ def check_builds(cfg: DeepGymConfig) -> None:
 
 def run(cfg: DeepGymConfig, out_dir: str | Path) -> dict:
     """The sweep (if enabled), then every (env, algorithm) on the env's table seeds; writes the
-    outputs listed in the module docstring and returns the summary."""
+    outputs listed in docs/design.md, *The deep-policy benchmark*, and returns the summary."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     with threads(cfg.threads):
