@@ -29,11 +29,14 @@ defaults:
 envs:
   cartpole:
     seeds: [0, 1, 2]
+# The lr grids of ppo and lslsd_pg are extended by one point: on CartPole their sweeps chose the
+# grid's end (ppo 0.003 of [0.00025, 0.001, 0.003], lslsd_pg 0.0003 of [0.0003, 0.001, 0.003]).
 algos:
   a2c:
     num_envs: 8
   ppo:
     num_envs: 8
+    lr_sweep: [0.00025, 0.001, 0.003, 0.01]
   ntd:
     num_envs: 8
     alpha_w: 0.08
@@ -45,6 +48,7 @@ algos:
     alpha_b: 0.008
   lslsd_pg:
     num_envs: 8
+    lr_sweep: [0.0001, 0.0003, 0.001, 0.003]
     options:
       beta: 0.992
   nsg:
