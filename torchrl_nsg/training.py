@@ -322,15 +322,154 @@ def _recorded(out: TensorDictBase, key: str, optimizer: torch.optim.Optimizer) -
     return out[key]
 
 
-def _check_train_args(epochs, minibatches, max_grad_norm, episodes, data) -> tuple:
-    epochs = check_int("epochs", epochs, 1, strict=False)
+def _check_train_args(kw: Mapping[str, Any], data) -> tuple:
+    """:func:`train_online`'s checks of its plain arguments, in the order a bad call meets them;
+    returns ``steps, record_every, checkpoint_every, log_every, epochs, minibatches,
+    max_grad_norm`` as checked."""
+    steps = check_int("steps", kw["steps"], 0, strict=False)
+    record_every = check_int("record_every", kw["record_every"], 1, strict=False)
+    checkpoint_every = check_int("checkpoint_every", kw["checkpoint_every"], 0, strict=False)
+    log_every = check_int("log_every", kw["log_every"], 0, strict=False)
+    epochs = check_int("epochs", kw["epochs"], 1, strict=False)
+    minibatches, max_grad_norm = kw["minibatches"], kw["max_grad_norm"]
     if minibatches is not None:
         minibatches = check_int("minibatches", minibatches, 1, strict=False)
     if max_grad_norm is not None:
         max_grad_norm = check_positive("max_grad_norm", max_grad_norm)
-    if episodes and data is None:
+    if kw["episodes"] and data is None:
         raise ValueError("episodes: counting episodes needs a data stream (data=None)")
-    return epochs, minibatches, max_grad_norm
+    return steps, record_every, checkpoint_every, log_every, epochs, minibatches, max_grad_norm
+
+
+class _TrainRun:
+    """One call of :func:`train_online` after its checks: the state a checkpoint holds (the
+    loss, the optimizer and its scheduler, a restorable ``data`` stream, the records, the
+    episodes counted), the resume, the update of one batch with the hooks after it, and the
+    loop."""
+
+    def __init__(self, loss_module, optimizer, data, kw: dict[str, Any]) -> None:
+        (self.steps, self.record_every, self.checkpoint_every, log_every, self.epochs,
+         self.minibatches, self.max_grad_norm) = _check_train_args(kw, data)  # fmt: skip
+        self.path = check_checkpoint_path(kw["checkpoint_path"])  # last: creates a directory
+        self.loss, self.optimizer, self.data = loss_module, optimizer, data
+        self.record, self.scheduler, self.advantage = kw["record"], kw["scheduler"], kw["advantage"]
+        self.stop_nonfinite = kw["stop_nonfinite"]
+        self.records = _Records(self.record, kw["logger"], log_every, kw["log_prefix"])
+        self.episodes = _Episodes() if kw["episodes"] else None
+        self.chash = None if kw["config"] is None else config_hash(kw["config"])
+        self.restorable = data is not None and hasattr(data, "set_run_state")
+        self.start = 0
+
+    def resume(self) -> None:
+        """Load the checkpoint at ``path`` (:func:`_resume_train`)."""
+        self.start = _resume_train(
+            self.path, self.chash, self.steps, self.loss, self.optimizer, self.data,
+            self.records, self.scheduler, self.episodes,
+        )  # fmt: skip
+
+    def save(self, step: int) -> None:
+        """Checkpoint the run after ``step`` updates (nothing without ``checkpoint_path``)."""
+        if self.path is None:
+            return
+        data, scheduler, episodes = self.data, self.scheduler, self.episodes
+        atomic_save(
+            {
+                "step": step,
+                "loss": self.loss.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                **self.records.state(),
+                "rng": torch.get_rng_state(),
+                "config_hash": self.chash,
+                **({"data": data.get_run_state()} if self.restorable else {}),
+                **({"scheduler": scheduler.state_dict()} if scheduler is not None else {}),
+                **(episodes.state() if episodes is not None else {}),
+            },
+            self.path,
+        )
+
+    def keep(self, step: int, out: TensorDictBase) -> None:
+        """Record the ``record`` keys of the output ``out`` at ``step``."""
+        self.records.add(step, ((k, _recorded(out, k, self.optimizer)) for k in self.record))
+
+    def batch(self, step: int, td: TensorDictBase, params: list[torch.Tensor]) -> None:
+        """Update ``step`` on the batch ``td``: count its episodes, :func:`_update` (recording
+        at a record step), log the return of the episodes it finished."""
+        finished = self.episodes.add(td) if self.episodes is not None else None
+        recorded = step % self.record_every == 0
+
+        def keep(out: TensorDictBase) -> None:
+            if recorded:
+                self.keep(step, out)
+
+        _update(
+            self.loss,
+            self.optimizer,
+            td,
+            epochs=self.epochs,
+            minibatches=self.minibatches,
+            advantage=self.advantage,
+            max_grad_norm=self.max_grad_norm,
+            params=params,
+            keep=keep,
+        )
+        records = self.records
+        if finished is not None and recorded and records.log(step):
+            name = records.log_prefix + "episode_return"
+            records.logger.log_scalar(name, finished.mean().item(), step=step)
+
+    def run(
+        self, resume: bool, final_record: bool, progress: bool | tqdm, desc: str | None
+    ) -> dict[str, Any]:
+        """The resume (where a checkpoint exists and ``resume``), the updates (with a progress
+        bar), the last checkpoint and record; the result."""
+        if self.path is not None and self.path.exists() and resume:
+            self.resume()
+        bar = _progress_bar(progress, self.steps, self.start, desc)
+        try:
+            stopped = self.loop(bar)
+            if stopped is None:
+                self.save(self.steps)  # before the final record: a resumed run records it
+            steps, records = self.steps, self.records
+            if final_record and self.data is None and records.steps[-1:] != [steps]:
+                with torch.no_grad():
+                    self.keep(steps, self.loss(TensorDict({}, batch_size=[])))
+        finally:
+            if bar is not None and not isinstance(progress, tqdm):
+                bar.close()
+        result = records.result()
+        if self.episodes is not None:
+            result.update(self.episodes.result())
+        if stopped is not None:
+            result["stopped_at"] = torch.tensor(stopped)
+        return result
+
+    def loop(self, bar: tqdm | None) -> int | None:
+        """Updates ``start … steps − 1``, each followed by the loss's ``after_step`` and
+        ``reset_gain_diagnostics``, the scheduler's step and the stream's
+        ``update_policy_weights_`` (those there are), and the checkpoints between them; returns
+        the number of updates made when ``stop_nonfinite`` stopped the run (else ``None``)."""
+        loss, data, steps, every = self.loss, self.data, self.steps, self.checkpoint_every
+        hooks = [
+            getattr(loss, "after_step", None),
+            getattr(loss, "reset_gain_diagnostics", None),
+            self.scheduler.step if self.scheduler is not None else None,
+            getattr(data, "update_policy_weights_", None),
+        ]
+        hooks = [h for h in hooks if h is not None]
+        params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        it = iter(data) if data is not None else None
+        for step in range(self.start, steps):
+            td = next(it) if it is not None else TensorDict({}, batch_size=[])
+            self.batch(step, td, params)
+            for hook in hooks:
+                hook()
+            if bar is not None:
+                bar.update(1)
+            if self.stop_nonfinite and not all(bool(torch.isfinite(p).all()) for p in params):
+                return step + 1
+            if every and (step + 1) % every == 0:
+                self.save(step + 1)
+        return None
 
 
 def train_online(
@@ -362,7 +501,10 @@ def train_online(
     """Run ``steps`` updates; returns ``{"step": [K], key: [K, *per_learner]}`` for ``record``.
 
     Args:
-        loss_module: a loss whose ``forward(td)`` returns ``loss_*`` entries and the recorded keys.
+        loss_module: a loss whose ``forward(td)`` returns ``loss_*`` entries and the recorded keys;
+            its ``after_step`` (e.g. a projection of θ) and ``reset_gain_diagnostics`` (so a
+            streaming loss's ``gain_peak`` and ``capped_share`` are those of one update) are
+            called after every update where it has them.
         optimizer: any torch optimizer over the actor parameters (SGD with lr=α gives
             θ := θ + α·direction for the losses of this package).
         steps: number of updates.
@@ -390,7 +532,10 @@ def train_online(
         stop_nonfinite: stop the run after an update that leaves a parameter of the optimizer
             non-finite; the result then holds ``stopped_at`` (the number of updates made).
         checkpoint_path, checkpoint_every: save every ``checkpoint_every`` updates (0: only at the
-            end) and resume from ``checkpoint_path`` when it exists.
+            end) and resume from ``checkpoint_path`` when it exists. A ``data`` stream (a
+            collector) cannot be rewound: resuming a run fed by ``data`` is refused unless it has
+            ``set_run_state``/``get_run_state`` (its state is then checkpointed too); use
+            :func:`run_online` for resumable per-step runs.
         logger: a ``torchrl.record.loggers.Logger``; the population mean of each recorded key is
             logged every ``log_every`` updates (0: never) as ``log_prefix + key``.
         progress: show a tqdm bar (or pass one to advance).
@@ -398,14 +543,6 @@ def train_online(
             :func:`~torchrl_nsg._io.config_hash` is stored in the checkpoint and a checkpoint of
             another config is refused.
         resume: resume from an existing checkpoint (``False``: start afresh, overwriting it).
-
-    After every update the loss's ``after_step`` is called when it has one (e.g. a projection
-    of θ), and its ``reset_gain_diagnostics`` too (so a streaming loss's ``gain_peak`` and
-    ``capped_share`` are those of one update).
-
-    A ``data`` stream (a collector) cannot be rewound: resuming a run fed by ``data`` is refused
-    unless ``data`` has ``set_run_state``/``get_run_state`` (then its state is checkpointed
-    too); use :func:`run_online` for resumable per-step runs.
 
     Refused before any work, with a ValueError naming the argument: ``steps``,
     ``record_every``, ``checkpoint_every``, ``log_every``, ``epochs`` and ``minibatches`` that
@@ -446,98 +583,14 @@ def train_online(
         >>> int(out["frames"]), out["loss_objective"].shape
         (128, torch.Size([2]))
     """
-    steps = check_int("steps", steps, 0, strict=False)
-    record_every = check_int("record_every", record_every, 1, strict=False)
-    checkpoint_every = check_int("checkpoint_every", checkpoint_every, 0, strict=False)
-    log_every = check_int("log_every", log_every, 0, strict=False)
-    epochs, minibatches, max_grad_norm = _check_train_args(
-        epochs, minibatches, max_grad_norm, episodes, data
-    )
-    path = check_checkpoint_path(checkpoint_path)
-    records = _Records(record, logger, log_every, log_prefix)
-    counted = _Episodes() if episodes else None
-    start = 0
-    chash = None if config is None else config_hash(config)
-    restorable = data is not None and hasattr(data, "set_run_state")
-    if path is not None and path.exists() and resume:
-        start = _resume_train(
-            path, chash, steps, loss_module, optimizer, data, records, scheduler, counted
-        )
-
-    def save(step: int) -> None:
-        if path is not None:
-            atomic_save(
-                {
-                    "step": step,
-                    "loss": loss_module.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    **records.state(),
-                    "rng": torch.get_rng_state(),
-                    "config_hash": chash,
-                    **({"data": data.get_run_state()} if restorable else {}),
-                    **({"scheduler": scheduler.state_dict()} if scheduler is not None else {}),
-                    **(counted.state() if counted is not None else {}),
-                },
-                path,
-            )
-
-    after = getattr(loss_module, "after_step", None)
-    reset_gain = getattr(loss_module, "reset_gain_diagnostics", None)
-    sync = getattr(data, "update_policy_weights_", None)
-    params = [p for g in optimizer.param_groups for p in g["params"]]
-    stopped = None
-    bar = _progress_bar(progress, steps, start, desc)
-    it = iter(data) if data is not None else None
-    for step in range(start, steps):
-        td = next(it) if it is not None else TensorDict({}, batch_size=[])
-        finished = counted.add(td) if counted is not None else None
-
-        def keep(out: TensorDictBase, step: int = step) -> None:
-            if step % record_every == 0:
-                records.add(step, ((k, _recorded(out, k, optimizer)) for k in record))
-
-        _update(
-            loss_module,
-            optimizer,
-            td,
-            epochs=epochs,
-            minibatches=minibatches,
-            advantage=advantage,
-            max_grad_norm=max_grad_norm,
-            params=params,
-            keep=keep,
-        )
-        if finished is not None and step % record_every == 0 and records.log(step):
-            logger.log_scalar(log_prefix + "episode_return", finished.mean().item(), step=step)
-        if after is not None:
-            after()
-        if reset_gain is not None:
-            reset_gain()
-        if scheduler is not None:
-            scheduler.step()
-        if sync is not None:
-            sync()
-        if bar is not None:
-            bar.update(1)
-        if stop_nonfinite and not all(bool(torch.isfinite(p).all()) for p in params):
-            stopped = step + 1
-            break
-        if checkpoint_every and (step + 1) % checkpoint_every == 0:
-            save(step + 1)
-    if stopped is None:
-        save(steps)  # before the final record: a resumed run records step ``steps`` itself
-    if final_record and data is None and (not records.steps or records.steps[-1] != steps):
-        with torch.no_grad():
-            out = loss_module(TensorDict({}, batch_size=[]))
-            records.add(steps, ((k, _recorded(out, k, optimizer)) for k in record))
-    if bar is not None and not isinstance(progress, tqdm):
-        bar.close()
-    result = records.result()
-    if counted is not None:
-        result.update(counted.result())
-    if stopped is not None:
-        result["stopped_at"] = torch.tensor(stopped)
-    return result
+    kw = dict(
+        steps=steps, record=record, record_every=record_every, epochs=epochs,
+        minibatches=minibatches, advantage=advantage, max_grad_norm=max_grad_norm,
+        scheduler=scheduler, episodes=episodes, stop_nonfinite=stop_nonfinite,
+        checkpoint_path=checkpoint_path, checkpoint_every=checkpoint_every, logger=logger,
+        log_every=log_every, log_prefix=log_prefix, config=config,
+    )  # fmt: skip
+    return _TrainRun(loss_module, optimizer, data, kw).run(resume, final_record, progress, desc)
 
 
 class ContinuingChains:
