@@ -58,6 +58,65 @@ STEP_RULES = ("fixed", "metric_length")
 SATURATIONS = ("project", "clip")
 
 
+def _check_args(
+    policy, P, R, features, metric, step_rule, logit_bound, saturation, rcond, newton_floor,
+    max_backtracks, coordinates,
+) -> tuple[float | None, float, int]:  # fmt: skip
+    """:class:`ExactMetricLoss`'s checks of its arguments, in the order a bad call meets them;
+    returns ``logit_bound``, ``newton_floor`` and ``max_backtracks`` as checked."""
+    for name, value in (("actor_network", policy), ("P", P), ("R", R), ("features", features)):
+        if value is None:
+            raise ValueError(f"{name}: required")
+    if not isinstance(policy, FinitePolicy):
+        raise ValueError(
+            f"actor_network: expected a FinitePolicy (its π and ψ tables give the exact "
+            f"direction), got {type(policy).__name__}"
+        )
+    if metric not in METRICS:
+        raise ValueError(f"metric: must be one of {sorted(METRICS)}, got {metric!r}")
+    if step_rule not in STEP_RULES:
+        raise ValueError(f"step_rule: must be one of {list(STEP_RULES)}, got {step_rule!r}")
+    if logit_bound is not None:
+        logit_bound = check_positive("logit_bound", logit_bound)
+    if saturation not in SATURATIONS:
+        raise ValueError(f"saturation: must be one of {list(SATURATIONS)}, got {saturation!r}")
+    if saturation == "clip" and (logit_bound is None or not isinstance(policy, SigmoidPolicy)):
+        raise ValueError(
+            "saturation: 'clip' needs a SigmoidPolicy and a logit_bound, got "
+            f"{type(policy).__name__} with logit_bound={logit_bound!r}"
+        )
+    check_positive("rcond", rcond)
+    check_transition_tensor("P", P)
+    if R.shape != P.shape or not torch.isfinite(R).all():
+        raise ValueError(
+            f"R: expected finite tensor of shape {tuple(P.shape)}, got {tuple(R.shape)}"
+        )
+    S, fs = P.shape[-1], tuple(policy.feature_shape)
+    if len(fs) == 1:
+        check_features("features", features, S, fs[0])
+    else:
+        check_finite_tensor(
+            "features", features, (S, *fs), what=f"[*M, S={S}, *feature_shape={fs}]"
+        )
+    try:
+        torch.broadcast_shapes(P.shape[:-3], policy.population_shape)
+    except RuntimeError:
+        raise ValueError(
+            f"P: batch shape {tuple(P.shape[:-3])} does not broadcast with the policy "
+            f"population {tuple(policy.population_shape)}"
+        ) from None
+    check_batch_broadcast(
+        actor_network=policy.population_shape,
+        P=P.shape[:-3],
+        features=features.shape[: features.ndim - 1 - len(fs)],
+    )
+    newton_floor = check_positive("newton_floor", newton_floor)
+    max_backtracks = check_int("max_backtracks", max_backtracks, 0, strict=False)
+    if coordinates not in ("auto", "theta", "logit"):
+        raise ValueError(f"coordinates: must be 'auto', 'theta' or 'logit', got {coordinates!r}")
+    return logit_bound, newton_floor, max_backtracks
+
+
 class ExactMetricLoss(LossConventions, LossModule):
     """Loss whose gradient w.r.t. the policy parameters is minus the exact direction G⁺∇R.
 
@@ -164,98 +223,65 @@ class ExactMetricLoss(LossConventions, LossModule):
         policy = renamed(
             type(self).__name__, "policy", "actor_network", policy, actor_network, None
         )
-        for name, value in (("actor_network", policy), ("P", P), ("R", R), ("features", features)):
-            if value is None:
-                raise ValueError(f"{name}: required")
-        if not isinstance(policy, FinitePolicy):
-            raise ValueError(
-                f"actor_network: expected a FinitePolicy (its π and ψ tables give the exact "
-                f"direction), got {type(policy).__name__}"
-            )
-        if metric not in METRICS:
-            raise ValueError(f"metric: must be one of {sorted(METRICS)}, got {metric!r}")
-        if step_rule not in STEP_RULES:
-            raise ValueError(f"step_rule: must be one of {list(STEP_RULES)}, got {step_rule!r}")
-        if logit_bound is not None:
-            logit_bound = check_positive("logit_bound", logit_bound)
-        if saturation not in SATURATIONS:
-            raise ValueError(f"saturation: must be one of {list(SATURATIONS)}, got {saturation!r}")
-        if saturation == "clip" and (logit_bound is None or not isinstance(policy, SigmoidPolicy)):
-            raise ValueError(
-                "saturation: 'clip' needs a SigmoidPolicy and a logit_bound, got "
-                f"{type(policy).__name__} with logit_bound={logit_bound!r}"
-            )
-        check_positive("rcond", rcond)
-        check_transition_tensor("P", P)
-        if R.shape != P.shape or not torch.isfinite(R).all():
-            raise ValueError(
-                f"R: expected finite tensor of shape {tuple(P.shape)}, got {tuple(R.shape)}"
-            )
-        S, fs = P.shape[-1], tuple(policy.feature_shape)
-        if len(fs) == 1:
-            check_features("features", features, S, fs[0])
-        else:
-            check_finite_tensor(
-                "features", features, (S, *fs), what=f"[*M, S={S}, *feature_shape={fs}]"
-            )
-        try:
-            torch.broadcast_shapes(P.shape[:-3], policy.population_shape)
-        except RuntimeError:
-            raise ValueError(
-                f"P: batch shape {tuple(P.shape[:-3])} does not broadcast with the policy "
-                f"population {tuple(policy.population_shape)}"
-            ) from None
-        check_batch_broadcast(
-            actor_network=policy.population_shape,
-            P=P.shape[:-3],
-            features=features.shape[: features.ndim - 1 - len(fs)],
-        )
+        logit_bound, newton_floor, max_backtracks = _check_args(
+            policy, P, R, features, metric, step_rule, logit_bound, saturation, rcond,
+            newton_floor, max_backtracks, coordinates,
+        )  # fmt: skip
         self.actor_network = policy
         self.metric = metric
         self.step_rule = step_rule
         self.logit_bound = logit_bound
         self.saturation = saturation
         self.rcond = rcond
+        self._register_mdp(P, R, features)
+        # (θ, d) at the end of the last line search: the next forward starts from that θ
+        self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._stationary_before: torch.Tensor | None = None
+        self._theta_before: torch.Tensor | None = None
+        self._reward_before: torch.Tensor | None = None
+        self.monotone = bool(monotone)
+        self.newton_floor, self.max_backtracks = newton_floor, max_backtracks
+        self.register_buffer(
+            "rejected_steps", torch.zeros(policy.population_shape, dtype=torch.long)
+        )
+        self._factor_features(coordinates)
+
+    def _register_mdp(self, P: torch.Tensor, R: torch.Tensor, features: torch.Tensor) -> None:
+        """The MDP's buffers in θ's dtype (``P``, ``R`` ``[*M, S, A, S]``, ``features``), the
+        ``diverged`` flags ``[*pop]`` and the θ-independent per-step constants: r̄(s, a)
+        ``reward_mean``, D(s, s') = p(s'|s, a₀) − p(s'|s, a₁) ``action_difference`` of the
+        logit-coordinate closed forms (two actions, else ``None``), and ``union_ok``: whether
+        the chain on the union of the supports of p(·|s, a) has a single recurrent class —
+        which is that of P_π for every policy with π > 0 everywhere (the support of P_π is then
+        that union)."""
+        policy = self.actor_network
         dtype = policy.theta.dtype
         self.register_buffer("P", P.to(dtype))
         self.register_buffer("R", R.to(dtype))
         self.register_buffer("features", features.to(dtype))
         self.register_buffer("diverged", torch.zeros(policy.population_shape, dtype=torch.bool))
-        # θ-independent per-step constants: r̄(s, a), and whether the chain on the union of the
-        # supports of p(·|s, a) has a single recurrent class — which is that of P_π for every
-        # policy with π > 0 everywhere (the support of P_π is then that union)
         self.register_buffer("reward_mean", expected_reward(self.P, self.R), persistent=False)
-        # D(s, s') = p(s'|s, a₀) - p(s'|s, a₁) of the logit-coordinate closed forms (two actions)
         D = self.P[..., 0, :] - self.P[..., 1, :] if self.P.shape[-2] == 2 else None
         self.register_buffer("action_difference", D, persistent=False)
         union = (self.P > 0).any(-2).to(dtype)
         self.register_buffer("union_ok", reachability(union).all(-2).any(-1), persistent=False)
-        # (θ, d) at the end of the last line search: the next forward starts from that θ
-        self._cache: tuple[torch.Tensor, torch.Tensor] | None = None
-        self._stationary_before: torch.Tensor | None = None
+
+    def _factor_features(self, coordinates: str) -> None:
+        """The feature tables' factors a SigmoidPolicy's logit coordinates use:
+        ``features_pinv`` (Φ⁺, for the projection of a saturated step) and, for square features
+        with cond < 1e10 unless ``coordinates="theta"``, their LU factors (``features_lu``,
+        ``features_piv``; ``None`` otherwise); refused where ``saturation="clip"`` with the
+        pseudo-Newton metric or ``coordinates="logit"`` needs them and they are not there."""
         feats = self.features
-        sigmoid = isinstance(policy, SigmoidPolicy)
+        sigmoid = isinstance(self.actor_network, SigmoidPolicy)
         self.features_pinv = torch.linalg.pinv(feats) if sigmoid else None
         self.features_lu = self.features_piv = None
-        self._theta_before: torch.Tensor | None = None
-        self._reward_before: torch.Tensor | None = None
-        self.monotone = bool(monotone)
-        self.newton_floor = check_positive("newton_floor", newton_floor)
-        self.max_backtracks = check_int("max_backtracks", max_backtracks, 0, strict=False)
-        self.register_buffer(
-            "rejected_steps", torch.zeros(policy.population_shape, dtype=torch.long)
-        )
         S, n = feats.shape[-2], feats.shape[-1]
-        if coordinates not in ("auto", "theta", "logit"):
-            raise ValueError(
-                f"coordinates: must be 'auto', 'theta' or 'logit', got {coordinates!r}"
-            )
-        square = sigmoid and S == n
-        if square and coordinates != "theta":
+        if sigmoid and S == n and coordinates != "theta":
             cond = torch.linalg.cond(feats)
             if bool((cond < 1e10).all()):
                 self.features_lu, self.features_piv = torch.linalg.lu_factor(feats)
-        if saturation == "clip" and metric == "newton" and self.features_lu is None:
+        if self.saturation == "clip" and self.metric == "newton" and self.features_lu is None:
             raise ValueError(
                 "saturation: 'clip' with the pseudo-Newton metric needs square, well-conditioned "
                 f"features (logit coordinates); got features {tuple(feats.shape)}"
