@@ -43,6 +43,13 @@ from torchrl_nsg.modules.score_policy import ScorePolicy
 __all__ = ["FinitePolicy", "SigmoidPolicy", "SoftmaxPolicy"]
 
 
+def _uniform_like(t: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Uniforms in [0, 1) of ``t``'s shape, dtype and device, the same numbers as
+    ``torch.rand(t.shape, dtype=t.dtype, device=t.device, generator=generator)`` (which is an
+    empty contiguous tensor filled by ``uniform_``) without parsing a shape."""
+    return torch.empty_like(t, memory_format=torch.contiguous_format).uniform_(generator=generator)
+
+
 class FinitePolicy(ScorePolicy):
     """Base class: a linear-in-θ policy over ``n_actions`` actions with analytic scores
     (a :class:`~torchrl_nsg.modules.ScorePolicy` with d = ``n_features`` parameters).
@@ -74,6 +81,9 @@ class FinitePolicy(ScorePolicy):
         else:
             theta = initial_tensor("theta0", theta0, shape, dtype, match_last=True)
         self.theta = nn.Parameter(theta)
+        #: ``[*population, *feature_shape]``: the observation shape of one chain per learner,
+        #: whose θ needs no reshape (the per-step path's shape, checked by one comparison)
+        self._chain_shape = torch.Size((*self.population_shape, *self.feature_shape))
         self.observation_key = observation_key
         self.action_key = action_key
         self.log_prob_key = log_prob_key
@@ -93,7 +103,9 @@ class FinitePolicy(ScorePolicy):
     ) -> torch.Tensor:
         """θ (or the given ``theta[*pop, n]``) reshaped to broadcast against
         ``features[*batch, *feature_shape]``."""
-        theta = self.theta if theta is None else theta
+        theta = self._parameters["theta"] if theta is None else theta
+        if not table and features.shape == self._chain_shape:
+            return theta  # one chain per learner (the checks below would all pass)
         nb = features.ndim - len(self.feature_shape)  # number of batch dims of the input
         if features.shape[nb:] != torch.Size(self.feature_shape):
             raise ValueError(
@@ -234,7 +246,7 @@ class FinitePolicy(ScorePolicy):
         lp: torch.Tensor, generator: torch.Generator | None, u: torch.Tensor | None = None
     ) -> torch.Tensor:
         if u is None:
-            u = torch.rand(lp.shape[:-1], dtype=lp.dtype, device=lp.device, generator=generator)
+            u = _uniform_like(lp[..., 0], generator)
         cdf = lp.exp().cumsum(-1)
         return (u.unsqueeze(-1) > cdf[..., :-1]).sum(-1)
 
@@ -308,12 +320,16 @@ class SigmoidPolicy(FinitePolicy):
         """One logit evaluation for both: a = 1 iff U > π(a₀|s) (the draw of
         :meth:`FinitePolicy.sample`, bit for bit; U is ``uniform [*batch]`` when given) and
         ψ = (1[a=0] − π(a₀|s)) φ(s), written as σ(−u)φ or −σ(u)φ like :meth:`scores`."""
-        u = self.logits(observation)
-        p0 = nn.functional.logsigmoid(u).exp()
-        if uniform is None:
-            uniform = torch.rand(u.shape, dtype=u.dtype, device=u.device, generator=generator)
+        theta = self._parameters["theta"]
+        if observation.shape != self._chain_shape:  # else _theta_for(observation) is θ itself
+            theta = self._theta_for(observation)
+        u = (observation * theta).sum(-1)  # logits()
+        p0 = nn.functional.logsigmoid(u).exp_()
+        if uniform is None:  # the draw of torch.rand(u.shape, dtype=u.dtype, ...), parsed faster
+            uniform = _uniform_like(u, generator)
         a = uniform > p0
-        coef = torch.where(a, -torch.sigmoid(u), torch.sigmoid(-u))
+        # −σ(u) and σ(−u), each computed in the tensor it allocates
+        coef = torch.where(a, torch.sigmoid(u).neg_(), torch.neg(u).sigmoid_())
         return a.long(), coef.unsqueeze(-1) * observation
 
     def scores(self, features: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
