@@ -281,7 +281,7 @@ class FiniteMDPEnv(EnvBase):
         cdf = P.cumsum(-1)
         cdf = cdf / cdf[..., -1:]
         self._cdf = cdf.reshape(-1, S)[:, :-1].contiguous()  # [Mp*S*A, S-1]
-        self._rew = R.reshape(-1)  # [Mr*S*A*S]
+        self._rew = R.to(dtype).reshape(-1)  # [Mr*S*A*S], in the reward's dtype (dtype)
         self._feat = features.to(dtype).reshape(-1, *feature_shape)  # [Mf*S, *feature_shape]
         cdf0 = d0.cumsum(-1)
         cdf0 = cdf0 / cdf0[..., -1:]
@@ -289,13 +289,19 @@ class FiniteMDPEnv(EnvBase):
         n = math.prod(batch_size)
         chain = torch.arange(n, device=device).reshape(batch_size)  # [*batch]
         zero = torch.zeros(batch_size, dtype=torch.long, device=device)
-        self._p_base = chain * (S * A) if p_batched else zero  # row offset of each chain's P
-        self._r_base = chain * (S * A) if r_batched else zero
-        self._f_base = chain * S if f_batched else zero
+        # row offsets of each chain's P, R and features (None: all 0, one table or one chain)
+        several = n > 1
+        self._p_base = chain * (S * A) if p_batched and several else None
+        self._r_base = chain * (S * A) if r_batched and several else None
+        self._f_base = chain * S if f_batched and several else None
         self._d_row = chain if d_batched else zero
         self._state: torch.Tensor | None = None  # [*batch] current states
         self._flat = len(batch_size) == 1  # [n] chains: no reshapes needed per step
+        self._flat_observation = self._flat and len(feature_shape) == 1
         self._dev = device
+        #: ``[n, 1]`` templates of the transition and reset uniforms (their dtype and device)
+        self._u_step = torch.empty((n, 1), dtype=self._cdf.dtype, device=device)
+        self._u_reset = torch.empty((n, 1), dtype=self._cdf0.dtype, device=device)
 
         # ---- specs ---------------------------------------------------------------------------
         self.observation_spec = Composite(
@@ -336,20 +342,25 @@ class FiniteMDPEnv(EnvBase):
         self._rng = env_generator(seed, self.device)
 
     def _draw(
-        self, table: torch.Tensor, rows: torch.Tensor, u: torch.Tensor | None = None
+        self,
+        table: torch.Tensor,
+        rows: torch.Tensor,
+        like: torch.Tensor,
+        u: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Inverse-CDF draw, one uniform per chain from the env's generator (or from ``u``).
 
         ``table[K, S-1]`` holds cumulative probabilities (without the final 1), ``rows[*batch]``
         the row of each chain; returns indices ``[*batch]`` in ``[0, S)``: the number of entries
-        of the row that are <= u. ``u [*batch]`` in [0, 1), when given, replaces the draw.
+        of the row that are <= u, drawn as ``torch.rand((n, 1), dtype=table.dtype)`` would
+        (``like``: an ``[n, 1]`` tensor of that dtype and the env's device, ``_u_step`` or
+        ``_u_reset``). ``u [*batch]`` in [0, 1), when given, replaces the draw.
         """
         flat = self._flat
         cdf = torch.index_select(table, 0, rows if flat else rows.reshape(-1))  # [n, S-1]
-        if u is None:
-            u = torch.rand(
-                (cdf.shape[0], 1), generator=self._rng, dtype=cdf.dtype, device=self._dev
-            )
+        if u is None:  # torch.rand's numbers (an empty tensor filled), without parsing a shape
+            u = torch.empty_like(like, memory_format=torch.contiguous_format)
+            u.uniform_(generator=self._rng)
         else:
             u = u.reshape(cdf.shape[0], 1).to(cdf.dtype)
         if tracing():  # the same count, fused (searchsorted is an extern call)
@@ -377,7 +388,7 @@ class FiniteMDPEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         """Draw s₀ ~ ``initial_distribution`` for every chain (or those flagged by ``_reset``)."""
-        s0 = self._draw(self._cdf0, self._d_row)
+        s0 = self._draw(self._cdf0, self._d_row, self._u_reset)
         mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is not None and self._state is not None:
             s0 = torch.where(mask.reshape(self.batch_size), s0, self._state)
@@ -414,7 +425,7 @@ class FiniteMDPEnv(EnvBase):
         if mask is not None:
             s_next = torch.where(mask.reshape(self.batch_size), s_next, s)
         self._set_state(s_next)
-        return self._output(s_next, reward=reward.to(self._dtype).unsqueeze(-1))
+        return self._output(s_next, reward=reward.unsqueeze(-1))  # the table is in _dtype
 
     def _transition(
         self, s: torch.Tensor, a: torch.Tensor, u: torch.Tensor | None = None
@@ -422,17 +433,20 @@ class FiniteMDPEnv(EnvBase):
         """s' ~ p(·|s, a) and r(s, a, s') ``[*batch]`` for states and actions ``[*batch]``
         (``u [*batch]``: the uniforms of the draw, default from the env's generator)."""
         sa = torch.add(a, s, alpha=self.n_actions)  # s·A + a
-        s_next = self._draw(self._cdf, self._p_base + sa, u)
-        r_idx = torch.add(s_next, self._r_base + sa, alpha=self.n_states)  # (base + sa)·S + s'
+        p_base, r_base = self._p_base, self._r_base
+        s_next = self._draw(self._cdf, sa if p_base is None else p_base + sa, self._u_step, u)
+        r_row = sa if r_base is None else r_base + sa
+        r_idx = torch.add(s_next, r_row, alpha=self.n_states)  # (base + sa)·S + s'
         if self._flat:
             return s_next, torch.index_select(self._rew, 0, r_idx)
         reward = torch.index_select(self._rew, 0, r_idx.reshape(-1)).reshape(self.batch_size)
         return s_next, reward
 
     def _observe(self, state: torch.Tensor) -> torch.Tensor:
-        if self._flat and len(self.feature_shape) == 1:
-            return torch.index_select(self._feat, 0, self._f_base + state)
-        return torch.index_select(self._feat, 0, (self._f_base + state).reshape(-1)).reshape(
+        rows = state if self._f_base is None else self._f_base + state
+        if self._flat_observation:
+            return torch.index_select(self._feat, 0, rows)
+        return torch.index_select(self._feat, 0, rows.reshape(-1)).reshape(
             *self.batch_size, *self.feature_shape
         )
 
@@ -440,7 +454,7 @@ class FiniteMDPEnv(EnvBase):
     def reset_tensors(self, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Draw s₀ for every chain (or those of the bool ``mask [*batch]``) as :meth:`reset`
         does, with the same draws; returns the observation ``[*batch, *feature_shape]``."""
-        s0 = self._draw(self._cdf0, self._d_row)
+        s0 = self._draw(self._cdf0, self._d_row, self._u_reset)
         if mask is not None and self._state is not None:
             s0 = torch.where(mask.reshape(self.batch_size), s0, self._state)
         self._set_state(s0)
@@ -465,7 +479,7 @@ class FiniteMDPEnv(EnvBase):
             a = action if action.dtype == torch.long else action.long()
         s_next, reward = self._transition(self._state, a, uniform)
         self._set_state(s_next)
-        return self._observe(s_next), reward.to(self._dtype), None, None
+        return self._observe(s_next), reward, None, None  # the reward table is in _dtype
 
     def step_uniforms(self, k: int) -> torch.Tensor:
         """``k`` steps' uniforms ``[k, *batch]`` for :meth:`step_tensors` ``(uniform=...)``,
