@@ -65,6 +65,48 @@ def test_run_dir_refuses_another_config_and_a_concurrent_run(tmp_path) -> None:
     claim_run_dir(tmp_path, "fig", {"seed": 0}).release()
 
 
+def test_run_hash_leaves_out_fields_at_their_default(tmp_path) -> None:
+    """A field added with a default keeps the hash of every config that does not set it (also
+    inside a nested config); a config with every field set hashes as it did with the defaults
+    included; a run directory claimed under that earlier hash is still this config's."""
+    import dataclasses
+
+    from torchrl_nsg.experiments._common import run_hash
+
+    @dataclasses.dataclass
+    class Inner:
+        a: int = 1
+
+    @dataclasses.dataclass
+    class Old:
+        lr: float = 0.1
+        inner: dict = dataclasses.field(default_factory=lambda: {"x": Inner()})
+        progress: bool = True
+
+    @dataclasses.dataclass
+    class InnerNew(Inner):
+        b: float = 2.0
+
+    @dataclasses.dataclass
+    class New(Old):
+        new: str = "off"
+        inner: dict = dataclasses.field(default_factory=lambda: {"x": InnerNew()})
+
+    set_all = {"lr": 0.3, "inner": {"x": {"a": 5}}}
+    assert run_hash(Old()) == run_hash(New()) == run_hash({}) != run_hash(set_all)
+    old = Old(lr=0.3, inner={"x": Inner(a=5)})
+    assert run_hash(old) == run_hash(New(lr=0.3, inner={"x": InnerNew(a=5)})) == run_hash(set_all)
+    assert run_hash(New(new="on")) != run_hash(New())
+    assert run_hash(Old(), keep_defaults=True) == run_hash({"lr": 0.1, "inner": {"x": {"a": 1}}})
+    marker = tmp_path / "run.json"
+    marker.write_text(
+        json.dumps({"entry_point": "fig", "config_hash": run_hash(Old(), keep_defaults=True)})
+    )
+    claim_run_dir(tmp_path, "fig", Old()).release()
+    with pytest.raises(ValueError, match=r"^out_dir: .*another run"):
+        claim_run_dir(tmp_path, "fig", Old(lr=0.2))
+
+
 def test_run_dir_lock_dies_with_its_process(tmp_path) -> None:
     """``kill -9`` of the holder frees the directory (a kernel flock, no stale lock file)."""
     code = (

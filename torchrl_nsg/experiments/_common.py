@@ -19,7 +19,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import step_mdp
 
-from torchrl_nsg._io import atomic_savefig, atomic_write_csv, atomic_write_json, config_hash
+from torchrl_nsg._io import (
+    atomic_savefig,
+    atomic_write_csv,
+    atomic_write_json,
+    canonical_json,
+    config_hash,
+)
 from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
 from torchrl_nsg.exact import average_reward, policy_chain, stationary_distribution
 from torchrl_nsg.modules import FinitePolicy
@@ -346,11 +352,50 @@ NOT_HASHED = (
 )
 
 
-def run_hash(config: object) -> str:
+def _off_default(config: Any) -> Any:
+    """``config`` with every dataclass field at its default left out, nested dataclasses (also
+    inside mappings and lists) reduced the same way; anything else as it is."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        out = {}
+        for f in dataclasses.fields(config):
+            value = getattr(config, f.name)
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:  # no default: always hashed
+                out[f.name] = _off_default(value)
+                continue
+            if canonical_json(value) != canonical_json(default):
+                out[f.name] = _off_default(value)
+        return out
+    if isinstance(config, dict):
+        return {k: _off_default(v) for k, v in config.items()}
+    if isinstance(config, (list, tuple)):
+        return [_off_default(v) for v in config]
+    return config
+
+
+def run_hash(config: object, *, keep_defaults: bool = False) -> str:
     """The config hash that binds a run directory and its checkpoints: :data:`NOT_HASHED`
-    fields left out (a dataclass or mapping)."""
+    fields left out (a dataclass or mapping), and so is every dataclass field at its default
+    (nested configs too), so that a field added later with a default keeps the hash of every
+    run that does not set it. A config with every field off its default hashes as before this
+    rule; ``keep_defaults=True`` gives that earlier hash (defaults included) for any config.
+
+    Examples:
+        >>> from torchrl_nsg.experiments.fig5_1 import Fig51Config
+        >>> run_hash(Fig51Config()) == run_hash({})
+        True
+        >>> run_hash(Fig51Config(n_shade=9)) == run_hash({"n_shade": 9})
+        True
+    """
     if dataclasses.is_dataclass(config):
-        config = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+        config = (
+            {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+            if keep_defaults
+            else _off_default(config)
+        )
     if isinstance(config, dict):
         config = {k: v for k, v in config.items() if k not in NOT_HASHED}
     return config_hash(config)

@@ -30,7 +30,9 @@ def claim_run_dir(out_dir: str | Path, name: str, config: object):
                 old = json.loads(marker.read_text())
             except (OSError, ValueError):
                 old = {}
-            if old.get("entry_point") != name or old.get("config_hash") != h:
+            # a directory claimed before defaults were left out of the hash keeps its claim
+            legacy = run_hash(config, keep_defaults=True)
+            if old.get("entry_point") != name or old.get("config_hash") not in (h, legacy):
                 raise ValueError(
                     f"out_dir: {str(d)!r} holds the outputs of another run "
                     f"({old.get('entry_point')}, config hash {old.get('config_hash')}; this one "
