@@ -43,15 +43,10 @@ from torchrl_nsg._validation import (
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import three_state
 from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments._common import (
-    pyplot,
-    save_figure,
-    train_population,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
+from torchrl_nsg.populations import train_population
 from torchrl_nsg.training import threads
 
 __all__ = ["ALGOS", "Fig310Config", "run"]

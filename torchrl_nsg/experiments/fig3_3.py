@@ -52,17 +52,10 @@ from torchrl_nsg._validation import (
 )
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
-from torchrl_nsg.experiments._common import (
-    first_crossing,
-    pyplot,
-    record_grid,
-    save_figure,
-    train_population,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
+from torchrl_nsg.populations import first_crossing, record_grid, train_population
 from torchrl_nsg.training import threads
 
 __all__ = ["Fig33Config", "run"]

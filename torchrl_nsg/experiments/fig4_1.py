@@ -41,17 +41,10 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.envs.generators import torus
 from torchrl_nsg.exact import analyze
-from torchrl_nsg.experiments._common import (
-    checkpoints,
-    pyplot,
-    save_figure,
-    simulate_chains,
-    transitions,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
+from torchrl_nsg.populations import checkpoints, simulate_chains, transitions
 
 __all__ = [
     "Fig41Config",

@@ -45,16 +45,14 @@ from torchrl_nsg.envs.generators import gamma_trap_three_state
 from torchrl_nsg.exact import analyze, discounted
 from torchrl_nsg.experiments._common import (
     chapter4_loss,
-    checkpoints,
     pyplot,
     save_figure,
-    simulate_chains,
-    transitions,
     write_csv,
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives._exact_reference import angle_degrees
+from torchrl_nsg.populations import checkpoints, simulate_chains, transitions
 
 __all__ = ["ESTIMATORS", "Fig43Config", "angle_curves", "run"]
 

@@ -14,7 +14,7 @@ thesis's chosen rates (α = .16 for b, .08 for b*, .08 for Actor-Critic:V, .007 
 and θ0 are the same for every (algorithm, α) (common random numbers); the chains differ. With
 ``slice_len = 1`` (default, the thesis's per-step update) each population runs on the per-step
 runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.experiments._common.run_population`: θ := θ + α·direction after every
+:func:`~torchrl_nsg.populations.run_population`: θ := θ + α·direction after every
 transition, no TensorDict, no autograd). ``slice_len = T > 1`` keeps the TorchRL path it was
 written for: :func:`torchrl_nsg.training.train_online` on env slices ``[N, T]`` with
 ``torch.optim.SGD(lr=α)``, the policy held fixed within a slice. Both paths draw the actions
@@ -50,6 +50,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_nsg import populations
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
@@ -146,7 +147,7 @@ def run_population(
         torch.manual_seed(seed)
         policy = SigmoidPolicy(3, population_shape=(cfg.n_runs,), theta0=mdp.theta0)
         env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
-        return _common.run_population(
+        return populations.run_population(
             make_loss(name, policy, cfg),
             policy,
             env,

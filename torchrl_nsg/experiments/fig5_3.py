@@ -32,7 +32,7 @@ thesis states neither; under a fixed α they differ (the default variants report
   of 1{NSG succeeds} − 1{Kakade succeeds} and its standard error; its trend over |S| is the
   least-squares slope with the standard error propagated from the sizes' standard errors.
 * **Plateau extent** — PE = Σ_{t=1}^{T-1} |R(θ_{t+1}) − 2R(θ_t) + R(θ_{t−1})| of the recorded
-  curve (every step), :func:`torchrl_nsg.experiments._common.plateau_extent`.
+  curve (every step), :func:`torchrl_nsg.populations.plateau_extent`.
 * **Fig 5.3** — "six episodes on (p_k, r_k, ψ_k,1) and (p_k, r_k, ψ_k,2)" at |S| = 30: one MDP
   (p, r), ``example_features`` feature sets ψ, ``example_theta0`` initial θ0 per feature set,
   under ``protocol``.
@@ -59,11 +59,11 @@ import torch
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments import _common
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
+from torchrl_nsg.populations import plateau_extent
 from torchrl_nsg.training import PopulationSGD, threads
 
 __all__ = [
@@ -338,7 +338,7 @@ def learn_cached(
 
     def compute() -> dict:
         curve, info = learn(*args, **kwargs)
-        return {"final": curve[-1].clone(), "pe": _common.plateau_extent(curve), "info": info}
+        return {"final": curve[-1].clone(), "pe": plateau_extent(curve), "info": info}
 
     if cache is None:
         value, cached = compute(), False
@@ -456,7 +456,7 @@ def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
         for k, lr in enumerate(cfg.sweep_lrs):
             for horizon in sorted(cfg.sweep_steps):
                 c = curve[: horizon + 1, k]
-                s = _stats(c[-1], _common.plateau_extent(c), cfg.success_threshold)
+                s = _stats(c[-1], plateau_extent(c), cfg.success_threshold)
                 rows.append(
                     {
                         "protocol": "safeguarded",

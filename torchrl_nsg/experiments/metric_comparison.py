@@ -31,16 +31,10 @@ import torch
 from torchrl_nsg.config import AlgoConfig, EnvConfig, TrainConfig
 from torchrl_nsg.envs.generators import FiniteMDP, make_mdp
 from torchrl_nsg.exact import reward_range
-from torchrl_nsg.experiments._common import (
-    make_logger,
-    plateau_extent,
-    pyplot,
-    save_figure,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments._common import make_logger, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
+from torchrl_nsg.populations import plateau_extent
 from torchrl_nsg.training import PopulationSGD, threads, train_online
 
 __all__ = [

@@ -75,7 +75,7 @@ the critics' own statistics only.
 
 **Runners.** ``slice_len = 1`` (default: an update after every transition, as every thesis
 algorithm) runs on the per-step runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.experiments._common.run_population`; the safeguards, the oracle's refresh
+:func:`~torchrl_nsg.populations.run_population`; the safeguards, the oracle's refresh
 and the ι criterion are its ``on_step``). ``slice_len = T > 1`` keeps the TorchRL path it was
 written for (``nsg``, ``kakade_*`` with the clip): :func:`torchrl_nsg.training.train_online` on
 env slices ``[n_mdps, T]`` with ``torch.optim.SGD(lr=α)`` and the safeguards in
@@ -103,20 +103,12 @@ from pathlib import Path
 
 import torch
 
+from torchrl_nsg import populations
 from torchrl_nsg._io import load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.experiments import _common
-from torchrl_nsg.experiments._common import (
-    exact_reward,
-    first_crossing,
-    pyplot,
-    run_hash,
-    save_figure,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments._common import pyplot, run_hash, save_figure, write_csv, write_json
 from torchrl_nsg.modules import LSTDLambdaValueCritic, SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.objectives import (
@@ -127,6 +119,7 @@ from torchrl_nsg.objectives import (
     build_loss,
     exact_lsd,
 )
+from torchrl_nsg.populations import exact_reward, first_crossing
 from torchrl_nsg.training import threads
 
 __all__ = [
@@ -406,9 +399,8 @@ def run_population(
 ) -> dict[str, torch.Tensor]:
     """One population of algorithm ``name`` on the MDPs ``mdp`` (batch ``[N]``) of size
     ``n_states``, with step size ``alpha`` (default ``cfg.alphas[name]``; per-step runner: one
-    number or one per learner ``[N]``), through :func:`~torchrl_nsg.experiments._common.
-    run_population` with the learner's :class:`~torchrl_nsg.objectives.LogitBox` after every
-    update.
+    number or one per learner ``[N]``), through :func:`~torchrl_nsg.populations.run_population`
+    with the learner's :class:`~torchrl_nsg.objectives.LogitBox` after every update.
 
     Returns ``step`` ``[K]`` (env steps since pre-learning), ``average_reward`` ``[K, N]`` (exact
     R(θ_t); the last row is after the final update), ``diverged`` ``[N]``, ``clipped`` ``[N]``
@@ -463,7 +455,7 @@ def run_population(
             if t + 1 in at:
                 probe()
 
-        out = _common.run_population(
+        out = populations.run_population(
             loss,
             policy,
             env,

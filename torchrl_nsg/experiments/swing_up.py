@@ -119,13 +119,7 @@ from torchrl_nsg._validation import (
     check_positive_or_none,
 )
 from torchrl_nsg.envs import PendulumSwingUpEnv
-from torchrl_nsg.experiments._common import (
-    pyplot,
-    run_hash,
-    save_figure,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments._common import pyplot, run_hash, save_figure, write_csv, write_json
 from torchrl_nsg.modules import (
     GaussianMLPPolicy,
     HiddenUnitAdjuster,
