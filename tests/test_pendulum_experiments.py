@@ -14,13 +14,13 @@ import pytest
 import torch
 
 import torchrl_nsg._compiled as compiled
+from torchrl_nsg.episodic import EpisodeStats
 from torchrl_nsg.experiments._common import run_hash
 from torchrl_nsg.experiments.swing_up import (
     ALGOS,
     CHUNK,
     PendulumAlgoConfig,
     PendulumConfig,
-    _EpisodeStats,
     build_population,
     group_settings,
     run,
@@ -463,7 +463,7 @@ def test_stability_diagnostics_per_episode(tmp_path):
     peaks = []
     for setting in (PendulumAlgoConfig(rbf=[3, 3]), a):
         env, policy, loss, _, alpha = build_population(cfg, [setting])
-        stats = _EpisodeStats(loss, cfg.runs, policy.theta.dtype, 0.0, 1e3)
+        stats = EpisodeStats(loss, cfg.runs, policy.theta.dtype, 0.0, 1e3)
         torch.manual_seed(0)
         run_online(env, loss, steps=env.episode_steps, lr=alpha, step_hook=stats)
         peaks.append(stats.gain_peak)
@@ -534,7 +534,7 @@ def test_figure_split_across_jobs_shares_checkpoints(tmp_path, monkeypatch):
     def no_training(*args, **kwargs):
         raise AssertionError("a finished population was trained again")
 
-    monkeypatch.setattr("torchrl_nsg.experiments.swing_up.run_online", no_training)
+    monkeypatch.setattr("torchrl_nsg.episodic.run_online", no_training)
     written = {p.name: p.stat().st_mtime_ns for p in Path(ck).iterdir()}
     split = run(tiny(algos=algos, tail=2, checkpoint_dir=ck), tmp_path / "all")
     assert {p.name: p.stat().st_mtime_ns for p in Path(ck).iterdir()} == written  # only read

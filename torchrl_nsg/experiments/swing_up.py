@@ -4,113 +4,77 @@ One runner serves every pendulum figure: each entry of ``algos`` (NTD, extended 
 NTD*, NAC or Kimura's AC, with its RBF grid and meta-parameters) trains a population of ``runs``
 independent learners — policy ``theta [runs, d]``, a batch of ``runs`` pendulums
 (:class:`~torchrl_nsg.envs.PendulumSwingUpEnv`), critics per learner — for ``episodes`` episodes
-of 20 s (1000 control steps), with per-step updates (slices of T = 1, as Table 3.1).
+of 20 s (1000 control steps), with per-step updates (slices of T = 1, as Table 3.1), through
+:func:`~torchrl_nsg.episodic.run_episodes`.
 
-**Protocol, as the thesis states it.**
+**Protocol, as the thesis states it.** Policy :class:`~torchrl_nsg.modules.GaussianMLPPolicy`
+(fig 3.6b, 10 hidden units, θ_i ~ U[−.5, .5] per run); value critic TD(λ_v) on a normalized RBF
+network (:class:`~torchrl_nsg.modules.NormalizedRBF`, grid ``rbf``), v = 0 initially. The first
+``warmup_episodes`` (100) episodes update the critics only. NTD's α_w = α̃_w / E{‖ψ‖}, E‖ψ‖ a
+running mean over a ten-episode exponential window (``norm_window_episodes``). NAC solves and
+updates only at episode ends (Peters' angle criterion ε = ``angle``). Table 3.4's
+meta-parameters are the defaults of each figure's config (``conf/fig3_*.yaml``; its "λ" column
+and the 5×5 figures' rows: docs/design.md, *Lambda columns*, *Pendulum readings*). Episode ends
+are truncations: the losses reset their traces there and bootstrap from V̂ of the last state.
+Where the thesis is silent the readings are fields defaulting to the ones taken
+(docs/design.md, *Pendulum readings*).
 
-* Policy: :class:`~torchrl_nsg.modules.GaussianMLPPolicy` (fig 3.6b, 10 hidden units, θ_i ~
-  U[−.5, .5] per run). Value critic: TD(λ_v) on a normalized RBF network
-  (:class:`~torchrl_nsg.modules.NormalizedRBF`, grid ``rbf``), v = 0 initially.
-* The first ``warmup_episodes`` (100) episodes update the critics only, not the policy.
-* NTD's α_w = α̃_w / E{‖ψ‖}: the thesis re-computes the mean of ‖ψ‖ every ten episodes over the
-  last ten; here it is :class:`~torchrl_nsg.objectives.NTDLoss`'s running mean with forgetting
-  ρ = 1 − 1/(10 · 1000) per step (an exponential window of ten episodes), updated every step.
-* NAC solves and updates the policy only at the end of each episode (``update_every=None``,
-  Peters' angle criterion ε = ``angle``).
-* Table 3.4's meta-parameters are the defaults of each figure's config (``conf/fig3_*.yaml``);
-  the table's single "λ" column is NTD's λ_w, Kimura's policy-trace λ and NAC's LSTD-Q λ.
-* Episode ends are truncations (the 20 s limit): the losses reset their traces there
-  (``("next", "done")``) and bootstrap from V̂ of the last state.
-* Where the thesis is silent, the readings are fields whose defaults are the ones taken
-  (docs/design.md, *Pendulum readings*): the policy's ẋ input unscaled
-  (:attr:`PendulumAlgoConfig.policy_velocity_scale`), σ = σ_min + (σ_max − σ_min)·sig(z)
-  (``sigma_min``, ``sigma_max``, ``sigma_map``), each episode starting hanging down at rest
-  (``init_angle_noise``, ``init_velocity_noise``), the 5×5 figures on Table 3.4's 15×15 rows
-  (their configs).
-
-**Divergence** (fig 3.8 reports divergence rates). After every policy step a learner whose θ is
-not finite or exceeds ``theta_limit`` in absolute value, or whose loss reports ``diverged``, is
-stopped: θ is restored to its last good value and never updated again (its pendulum keeps
-swinging, so the population's tensors keep their shape), it is counted in ``diverged``, and its
+**Divergence** (fig 3.8 reports divergence rates; :data:`DIVERGENCE_CRITERION`). A learner
+whose θ is not finite or exceeds ``theta_limit`` after a policy step, or whose direction is not
+finite, gets its last good θ back and is never updated again (its pendulum keeps swinging); its
 episodes from then on are left out of the averages ("Figure 3.8 does not use the results of the
-episodes where the parameters diverged"). The other learners are unaffected: every recursion is
-per learner.
+episodes where the parameters diverged"). The other learners are unaffected.
 
-**Sweeps as populations.** Settings that differ only in per-learner hyper-parameters (NTD's β,
-α_θ, α̃_w, λ_w; Kimura's α_θ, λ; every algorithm's reward velocity scale v_s, one per pendulum —
-:data:`SWEEPABLE`) train as one population of
-``settings × runs`` learners (fig 3.8's four λ_w cost about as much as one); run i starts from
-the same θ0 in every setting. ``wall_time_s`` in the summary is the training time of the
-whole population (summed over the processes that resumed it).
+**Sweeps as populations.** Settings that differ only in per-learner hyper-parameters
+(:data:`SWEEPABLE`) train as one population of ``settings × runs`` learners (fig 3.8's four λ_w
+cost about as much as one); run i starts from the same θ0 in every setting. ``wall_time_s`` is
+the training time of the whole population (summed over the processes that resumed it).
 
 **Hidden units** (§3.4, figs 3.13–3.15): with ``adjust_hidden`` the policy has ``max_hidden``
 slots and :class:`~torchrl_nsg.modules.HiddenUnitAdjuster` (Algorithm 3) runs on extended NTD's
 |B̂(s_t)| after the warm-up, calling ``add_hidden_unit`` per learner.
 
-**Checkpoints.** Every ``checkpoint_every`` episodes (and at the end) the whole state of the
-setting (policy, loss with its critics, optimizer, adjuster, divergence bookkeeping, records,
-the global RNG that samples the actions, the training time so far) is saved atomically to
-``<checkpoint_dir>/<name>.pt`` (``checkpoints/`` of the run directory unless absolute); with
-``resume`` a run restarts from there and gives the same results as an uninterrupted one
-(checkpoints sit at episode boundaries, where the pendulums are reset deterministically). The
-file is read and checked with the runner's helpers (:mod:`torchrl_nsg._io`: a truncated or
-foreign file, another config or a state that does not fit is refused naming
-``checkpoint_path``); run_online's own ``checkpoint_path`` is not used, since one call of it
-is one episode and the setting's state (adjuster, divergence bookkeeping, per-episode
-records) lives outside the runner. A
-checkpoint is bound to its population (:func:`setting_hash`: the protocol and the settings
-trained together), not to the whole figure, so one figure can be split across processes::
+**Checkpoints** (docs/design.md, *Outputs and run directories*): every ``checkpoint_every``
+episodes each population's whole state goes to ``<checkpoint_dir>/<name>.pt``, bound to
+:func:`setting_hash` (the protocol and the settings trained together), so one figure can be
+split across processes that train disjoint settings::
 
     python trainers/fig3_11.py '~algos.NAC' '~algos.AC' checkpoint_dir=/abs/ckpt hydra.run.dir=A
     python trainers/fig3_11.py '~algos.extended_NTD' '~algos.extended_NTD_star' '~algos.NTD' \
         checkpoint_dir=/abs/ckpt hydra.run.dir=B
     python trainers/fig3_11.py checkpoint_dir=/abs/ckpt     # trains nothing: reads, plots
 
-(the jobs must train disjoint settings; a population that is finished is only read).
-
 **Swing up and hold** (our definition; the thesis shows curves, not a success count). A run
-*holds* in an episode when the pendulum ends the episode upright, |x| < ``hold_angle`` (π/4),
-and has stayed so without interruption for at least the last ``hold_seconds`` (5 s, a quarter of
-the episode): the driver records per step the length of the current upright streak, and its
-value at the episode's end (``upright``). A rotating pendulum passes the bottom every turn, so
-the rotating plateau never holds. A run *has obtained the swing-up policy* when it is live and
-holds in at least half of the last ``tail`` episodes.
+*holds* in an episode when the pendulum ends it upright, |x| < ``hold_angle`` (π/4), and has
+stayed so without interruption for at least the last ``hold_seconds`` (5 s); a rotating
+pendulum passes the bottom every turn, so the rotating plateau never holds. A run *has obtained
+the swing-up policy* when it is live and holds in at least half of the last ``tail`` episodes.
 
-**Speed.** The per-step path is :func:`~torchrl_nsg.training.run_online` (no TensorDict, no
-autograd) with a ``step_hook`` of a dozen tensor ops (:class:`_EpisodeStats`: the sums, the
-upright streak, the divergence check); the env is built with ``validate=False`` (every torque
-comes from a finite, bounded θ, see *Divergence*), and ``compile_env`` runs its RK4 step as one
-compiled kernel (:meth:`~torchrl_nsg.envs.PendulumSwingUpEnv.compile`: inductor, equal to the
-eager step to rounding, not bit for bit; tens of seconds to compile once per process).
-``compile`` runs each episode as run_online's compiled chunks of :data:`CHUNK` steps (policy,
-env, loss, θ update and the hook in one inductor graph; :mod:`torchrl_nsg._compiled`): the
-same process with other random draws (the action noise of a chunk is drawn up front), so it is
-part of the checkpoints' hash and does not reproduce an eager run's numbers; given the same
-noise it does (tests). Compiled: NTD, extended NTD and NTD*, Kimura's AC. Eager under
-``compile``: Algorithm 3 (it adds units by a host decision per step); NAC's per-episode solve
-does not trace into one graph and runs its chunks eagerly (with a warning). The first episode
-compiles (minutes with inductor's on-disk cache cold, seconds warm). bench/bench_pendulum.py
-measures both.
+**Speed.** The env is built with ``validate=False`` (every torque comes from a finite, bounded
+θ); ``compile_env`` runs its RK4 step as one compiled kernel (equal to the eager step to
+rounding). ``compile`` runs each episode as run_online's compiled chunks of :data:`CHUNK` steps
+(:mod:`torchrl_nsg._compiled`): other random draws (a chunk's action noise is drawn up front),
+so it is part of the checkpoints' hash and does not reproduce an eager run's numbers. Compiled:
+the NTD family and Kimura's AC; Algorithm 3 stays eager, NAC's per-episode solve runs its chunks
+eagerly (with a warning). bench/bench_pendulum.py measures both.
 
 **Outputs** (``run``): ``<figure>.png`` (average reward per episode, rotations per episode and,
 when relevant, hidden units and ĉ(π)), ``<figure>.csv`` (per setting and episode: mean/std of the
 episode's average reward over the live runs, mean rotations, live runs, mean hidden units, mean
-ĉ, the fraction of live runs that hold) and ``summary.json`` (final average reward over the last
-``tail`` episodes — the live runs' mean and the median run —, rotations, hold fraction, runs
-that obtained the swing-up policy, divergence rate, hidden units, wall time).
+ĉ, the fraction of live runs that hold, the stability diagnostics) and ``summary.json`` (final
+average reward over the last ``tail`` episodes — the live runs' mean and the median run —,
+rotations, hold fraction, runs that obtained the swing-up policy, divergence rate, hidden units,
+the stability options and diagnostics, wall time).
 """
 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import torch
 
-from torchrl_nsg._io import atomic_save, check_checkpoint, load_checkpoint, load_module_state
-from torchrl_nsg._tracing import host_any
 from torchrl_nsg._validation import (
     check_in_range,
     check_int,
@@ -119,6 +83,15 @@ from torchrl_nsg._validation import (
     check_positive_or_none,
 )
 from torchrl_nsg.envs import PendulumSwingUpEnv
+from torchrl_nsg.episodic import (
+    EpisodeStats,
+    live_mean,
+    live_median,
+    live_std,
+    median_run,
+    nanmean,
+    run_episodes,
+)
 from torchrl_nsg.experiments._common import pyplot, run_hash, save_figure, write_csv, write_json
 from torchrl_nsg.modules import (
     GaussianMLPPolicy,
@@ -128,11 +101,9 @@ from torchrl_nsg.modules import (
 )
 from torchrl_nsg.objectives import (
     DEFAULT_NAC_MAX_PENDING,
-    ExtendedNTDLoss,
-    NTDLoss,
     build_loss,
 )
-from torchrl_nsg.training import run_online, threads
+from torchrl_nsg.training import threads
 
 __all__ = [
     "ALGOS",
@@ -496,93 +467,6 @@ def build_population(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     return env, policy, loss, adjuster, alpha_theta
 
 
-#: the entries of a setting's checkpoint (:func:`train_setting`)
-_SAVED = (
-    "step", "config_hash", "loss", "adjuster", "env", "alive", "diverged_at", "good", "records",
-    "rng", "train_seconds",
-)  # fmt: skip
-_RECORDS = ("reward", "rotations", "alive", "hidden", "criterion", "upright")
-#: per-episode diagnostics of the estimators' stability (docs/design.md, *Stability options*).
-_DIAGNOSTICS = ("gain_peak", "overshoot", "direction_norm", "fisher_norm")
-
-
-class _EpisodeStats(torch.nn.Module):
-    """The per-step bookkeeping of :func:`train_setting`, as run_online's ``step_hook`` (tensor
-    ops only, so that compiled chunks trace it): the episode's reward and ĉ sums and upright
-    streak, and (``learn`` on, after the warm-up) the divergence check of the module docstring:
-    a learner whose θ is not finite or past ``theta_limit``, or whose direction is not finite,
-    gets its last good θ back and is stopped (the returned mask). Buffers ``[R]``; ``criterion``
-    is the step's ĉ (Algorithm 3 reads it), ``episode`` and ``learn`` are 0-d.
-
-    Stability diagnostics (NTD family): ``gain_peak`` the episode's largest gain
-    α_w·|ψ_tᵀz_w| of the ŵ recursion *before* any ``max_gain`` cap (so faithful and bounded runs
-    report the same quantity, read from the loss's buffers after the step), ``overshoots`` the
-    number of its steps with that gain above 2 (where the thesis's recursion overshoots)."""
-
-    def __init__(self, loss, R: int, dtype: torch.dtype, cos_hold: float, limit: float) -> None:
-        super().__init__()
-        # not submodules: neither state nor part of the key; θ keeps its identity (growth and
-        # load_state_dict write in place), so it and the direction method are looked up once
-        dd = self.__dict__
-        dd["_loss"], dd["_theta"], dd["_direction"] = loss, loss.actor_network.theta, loss.direction
-        self.cos_hold, self.limit = cos_hold, limit
-        self.has_b = isinstance(loss, ExtendedNTDLoss)
-        self.has_w = isinstance(loss, NTDLoss)
-        # with max_gain the loss's own monitor already holds the step's uncapped gain
-        dd["_w_gain"] = loss._modules.get("gain_monitor") if self.has_w else None
-        for name in ("reward_sum", "crit_sum", "streak", "criterion", "gain_peak", "overshoots"):
-            self.register_buffer(name, torch.zeros(R, dtype=dtype))
-        self.register_buffer("alive", torch.ones(R, dtype=torch.bool))
-        self.register_buffer("diverged_at", torch.full((R,), -1, dtype=torch.long))
-        self.register_buffer("good", dd["_theta"].detach().clone())
-        self.register_buffer("episode", torch.zeros((), dtype=torch.long))
-        self.register_buffer("learn", torch.zeros((), dtype=torch.bool))
-
-    def begin(self, episode: int, learn: bool) -> None:
-        """Zero the episode's sums and streak; set the episode number and ``learn``."""
-        for b in (self.reward_sum, self.crit_sum, self.streak, self.gain_peak, self.overshoots):
-            b.zero_()
-        self.episode.fill_(episode)
-        self.learn.fill_(learn)
-
-    def forward(self, tr) -> torch.Tensor:
-        b, dd = self._buffers, self.__dict__  # (nn.Module's attribute lookup is slow per step)
-        b["reward_sum"].add_(tr.reward)
-        # cos x > cos(hold_angle): the streak of steps upright without interruption
-        b["streak"].add_(1.0).mul_(tr.next_observation[..., 2] > self.cos_hold)
-        if self.has_b:
-            loss = dd["_loss"]
-            c_t = loss.criterion()
-            loss.reset_criterion()
-            b["crit_sum"].add_(c_t)
-            b["criterion"].copy_(c_t)
-        if self.has_w:  # the ŵ step's uncapped gain α_w·|ψ_tᵀz_w| (z_w, α_w of this step)
-            mon = dd["_w_gain"]
-            if mon is not None:
-                g = mon._buffers["gain"]
-            else:
-                lb = dd["_loss"]._buffers
-                g = torch.linalg.vecdot(tr.score, lb["z_w"]).abs_().mul_(lb["step_size"])
-            torch.maximum(b["gain_peak"], g, out=b["gain_peak"])
-            b["overshoots"].add_(g > 2.0)
-        theta, alive, good = dd["_theta"], b["alive"], b["good"]
-        # amax propagates NaN, and NaN ≤ limit, NaN < inf are false: the two reductions flag a
-        # θ that is not finite or past the limit and a direction that is not finite (which
-        # run_online did not apply; the learner is stopped all the same)
-        bad = ~(theta.abs().amax(-1) <= self.limit)
-        bad |= ~(dd["_direction"]().abs().amax(-1) < math.inf)
-        new = bad & alive & b["learn"]
-        # eager: nothing to restore unless a learner stops (the traced graph cannot branch)
-        if host_any(new):
-            theta.copy_(torch.where(new.unsqueeze(-1), good, theta))
-            alive.logical_and_(~new)
-            b["diverged_at"].copy_(torch.where(new, b["episode"], b["diverged_at"]))
-        # θ of a stopped learner never moves again (its α is 0 from here), so this equals
-        # keeping its last good θ; in the warm-up θ does not move (α = 0)
-        good.copy_(theta)
-        return new
-
-
 def train_setting(
     cfg: PendulumConfig,
     a: PendulumAlgoConfig | list[PendulumAlgoConfig],
@@ -590,115 +474,30 @@ def train_setting(
     desc: str | None = None,
 ) -> dict[str, torch.Tensor]:
     """Train one setting (or a group of settings as one population, see
-    :func:`group_settings`); returns per-episode records ``[episodes, G·runs]``: ``reward``
-    (the episode's average reward), ``rotations``, ``alive`` (not diverged during or before it),
-    ``hidden`` (active units at its end), ``criterion`` (mean |B̂(s_t)| over it; NaN without B̂),
-    ``upright`` (steps at the episode's end during which the pendulum has stayed within
-    ``hold_angle`` of upright, |x| < hold_angle without interruption: 0 if it is not upright at
-    the last step), the stability diagnostics ``gain_peak`` (the episode's largest uncapped gain
-    of the ŵ recursion, :class:`_EpisodeStats`), ``overshoot`` (the share of its steps with that
-    gain above 2), ``direction_norm`` (‖direction‖ at its end) and ``fisher_norm`` (the running
-    ‖direction‖_F̂ at its end; NaN unless ``max_fisher_norm``), ``diverged_at`` ``[G·runs]``
-    (episode of divergence, −1 if never) and ``train_seconds`` (0-d: the training time, summed
-    over the processes that resumed it)."""
+    :func:`group_settings`) through :func:`~torchrl_nsg.episodic.run_episodes`, its checkpoint
+    bound to :func:`setting_hash`; returns its per-episode records ``[episodes, G·runs]``
+    (``upright`` counts the steps within ``hold_angle`` of upright)."""
     settings = a if isinstance(a, list) else [a]
     env, policy, loss, adjuster, alpha_theta = build_population(cfg, settings)
     R = cfg.runs * len(settings)
-    dtype = policy.theta.dtype
-    rec: dict[str, list[torch.Tensor]] = {k: [] for k in (*_RECORDS, *_DIAGNOSTICS)}
-    stats = _EpisodeStats(loss, R, dtype, math.cos(cfg.hold_angle), cfg.theta_limit)
-    chash = setting_hash(cfg, settings)
-    start, trained_s = 0, 0.0
-    if checkpoint is not None and cfg.resume and checkpoint.exists():
-        state = load_checkpoint(checkpoint, _SAVED)
-        check_checkpoint(state, chash, cfg.episodes)
-        load_module_state(loss, state["loss"], "loss")  # the policy is the loss's actor_network
-        if adjuster is not None:
-            load_module_state(adjuster, state["adjuster"], "adjuster")
-        env.set_run_state(state["env"])
-        for name in ("alive", "diverged_at", "good"):
-            getattr(stats, name).copy_(state[name])
-        rec = {k: list(v) for k, v in state["records"].items()}
-        torch.set_rng_state(state["rng"])
-        start, trained_s = state["step"], state["train_seconds"]
-    alive = stats.alive
-    t0 = time.perf_counter()
-
-    def save(episode: int) -> None:
-        if checkpoint is None:
-            return
-        checkpoint.parent.mkdir(parents=True, exist_ok=True)
-        atomic_save(
-            {
-                "step": episode,  # episodes (the run length check_checkpoint compares)
-                "config_hash": chash,
-                "loss": loss.state_dict(),
-                "adjuster": None if adjuster is None else adjuster.state_dict(),
-                "env": env.get_run_state(),
-                "alive": alive,
-                "diverged_at": stats.diverged_at,
-                "good": stats.good,
-                "records": {k: torch.stack(v) if v else torch.empty(0) for k, v in rec.items()},
-                "rng": torch.get_rng_state(),
-                "train_seconds": trained_s + time.perf_counter() - t0,
-            },
-            checkpoint,
-        )
-
-    bar = None
-    if cfg.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.episodes, initial=start, desc=desc, leave=False, mininterval=1.0)
-    T = env.episode_steps
-    on_step = None
-    if adjuster is not None:  # Algorithm 3: a host decision per step, so never compiled
-
-        def on_step(t: int, tr) -> None:
-            if bool(stats.learn):
-                add = adjuster.step(torch.where(alive, stats.criterion, 0.0)) & alive
-                if bool(add.any()):
-                    adjuster.apply(policy, add)
-
-    compiled = cfg.compile and adjuster is None
-    for episode in range(start, cfg.episodes):
-        learn = episode >= cfg.warmup_episodes
-        stats.begin(episode, learn)
-        lr = alpha_theta * alive if learn else torch.zeros_like(alpha_theta)
-        run_online(
-            env, loss, steps=T, lr=lr, step_hook=stats, on_step=on_step, compile=compiled,
-            chunk=CHUNK,
-        )  # fmt: skip
-        reward_sum = stats.reward_sum
-        rec["reward"].append(reward_sum / T)
-        rec["rotations"].append(env.rotations.squeeze(-1).to(torch.long).clone())
-        rec["alive"].append(alive.clone())
-        rec["hidden"].append(policy.n_active.clone())
-        crit = stats.crit_sum / T if stats.has_b else torch.full((R,), math.nan)
-        rec["criterion"].append(crit)
-        rec["upright"].append(stats.streak.to(torch.long))
-        nan = torch.full((R,), math.nan, dtype=dtype)
-        rec["gain_peak"].append(stats.gain_peak.clone() if stats.has_w else nan)
-        rec["overshoot"].append(stats.overshoots / T if stats.has_w else nan)
-        rec["direction_norm"].append(loss.direction().norm(dim=-1))
-        fisher = loss.fisher_norm()
-        rec["fisher_norm"].append(nan if fisher is None else fisher)
-        if bar is not None:
-            bar.update(1)
-            live = alive.sum().item()
-            r = (reward_sum / T)[alive].mean().item() if live else math.nan
-            bar.set_postfix(R=f"{r:.3f}", live=live)
-        if cfg.checkpoint_every and (episode + 1) % cfg.checkpoint_every == 0:
-            save(episode + 1)
-    if start < cfg.episodes:  # a finished population that was only read is not rewritten
-        save(cfg.episodes)
-        trained_s += time.perf_counter() - t0
-    if bar is not None:
-        bar.close()
-    out = {k: torch.stack(v) for k, v in rec.items()}
-    out["diverged_at"] = stats.diverged_at.clone()
-    out["train_seconds"] = torch.tensor(trained_s)
-    return out
+    stats = EpisodeStats(loss, R, policy.theta.dtype, math.cos(cfg.hold_angle), cfg.theta_limit)
+    return run_episodes(
+        env,
+        loss,
+        alpha_theta,
+        stats,
+        episodes=cfg.episodes,
+        warmup_episodes=cfg.warmup_episodes,
+        adjuster=adjuster,
+        checkpoint=checkpoint,
+        config_hash=setting_hash(cfg, settings),
+        resume=cfg.resume,
+        checkpoint_every=cfg.checkpoint_every,
+        compile=cfg.compile,
+        chunk=CHUNK,
+        progress=cfg.progress,
+        desc=desc,
+    )
 
 
 def run(cfg: PendulumConfig, out_dir: str | Path) -> dict:
@@ -739,38 +538,38 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
         res, wall = trained[name]
         results[name] = res
         reward, alive = res["reward"], res["alive"]
-        mean = _live_mean(reward, alive)
+        mean = live_mean(reward, alive)
         tail = slice(max(cfg.episodes - cfg.tail, 0), cfg.episodes)
         held = _held(cfg, res["upright"])  # [E, runs]
-        hold = _live_mean(held.double(), alive)
+        hold = live_mean(held.double(), alive)
         live_end = alive[-1]
         held_tail = held[tail].double().mean(0)  # per run: fraction of the tail episodes held
         summary["settings"][name] = {
             "algo": a.algo,
             "rbf": list(a.rbf),
             "velocity_scale": cfg.velocity_scale if a.velocity_scale is None else a.velocity_scale,
-            "final_average_reward": _nanmean(mean[tail]),
-            "final_median_reward": _median_run(reward[tail], live_end),
-            "final_rotations": _nanmean(_live_mean(res["rotations"].double(), alive)[tail]),
+            "final_average_reward": nanmean(mean[tail]),
+            "final_median_reward": median_run(reward[tail], live_end),
+            "final_rotations": nanmean(live_mean(res["rotations"].double(), alive)[tail]),
             "diverged": int((res["diverged_at"] >= 0).sum()),
             "divergence_rate": float((res["diverged_at"] >= 0).double().mean()),
             "final_hidden_units": float(res["hidden"][-1].double().mean()),
-            "final_criterion": _nanmean(_live_mean(res["criterion"], alive)[tail]),
-            "final_hold_fraction": _nanmean(hold[tail]),
+            "final_criterion": nanmean(live_mean(res["criterion"], alive)[tail]),
+            "final_hold_fraction": nanmean(hold[tail]),
             "swing_up_runs": int(((held_tail >= 0.5) & live_end).sum()),
             "live_runs": int(live_end.sum()),
             **_stability_summary(cfg, a, res),
             "wall_time_s": round(wall, 1),
             "population": "+".join(next(g for g in group_settings(cfg.algos) if name in g)),
         }
-        rot = _live_mean(res["rotations"].double(), alive)
+        rot = live_mean(res["rotations"].double(), alive)
         hid = res["hidden"].double().mean(-1)
-        crit = _live_mean(res["criterion"], alive)
-        std = _live_std(reward, alive)
-        gain = _live_median(res["gain_peak"], alive)
-        over = _live_mean(res["overshoot"], alive)
-        dnorm = _live_median(res["direction_norm"], alive)
-        fnorm = _live_median(res["fisher_norm"], alive)
+        crit = live_mean(res["criterion"], alive)
+        std = live_std(reward, alive)
+        gain = live_median(res["gain_peak"], alive)
+        over = live_mean(res["overshoot"], alive)
+        dnorm = live_median(res["direction_norm"], alive)
+        fnorm = live_median(res["fisher_norm"], alive)
         for e in range(reward.shape[0]):
             rows.append(
                 [
@@ -817,21 +616,6 @@ def _file_name(tag: str) -> str:
     return "".join(c if c.isalnum() or c in "-_+." else "_" for c in tag)
 
 
-def _live_mean(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
-    """Mean over the live runs per episode ``[E]`` (NaN entries skipped; NaN when none)."""
-    x = x.double()
-    use = alive & torch.isfinite(x)
-    n = use.sum(-1)
-    s = torch.where(use, x, 0.0).sum(-1)
-    return torch.where(n > 0, s / n.clamp_min(1), math.nan)
-
-
-def _live_median(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
-    """Median over the live runs per episode ``[E]`` (NaN entries skipped; NaN when none)."""
-    return torch.where(alive, x.double(), math.nan).nanmedian(-1).values
-
-
-#: what the summaries count as a diverged run (module docstring, *Divergence*).
 DIVERGENCE_CRITERION = (
     "after a policy step, theta not finite or some |theta_i| > theta_limit, or the loss's "
     "direction not finite"
@@ -860,31 +644,10 @@ def _stability_summary(cfg: PendulumConfig, a: PendulumAlgoConfig, res: dict) ->
         "gain_peak_max": float(peaks.max()) if peaks.numel() else None,
         "gain_peak_median": num(peaks),
         "overshoot_episodes": float((peaks > 2.0).double().mean()) if peaks.numel() else None,
-        "overshoot_steps": _nanmean(res["overshoot"][live]),
+        "overshoot_steps": nanmean(res["overshoot"][live]),
         "final_direction_norm_median": num(res["direction_norm"][-1][end]),
         "final_fisher_norm_median": num(res["fisher_norm"][-1][end]),
     }
-
-
-def _live_std(x: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
-    m = _live_mean(x, alive).unsqueeze(-1)
-    return _live_mean((x.double() - m) ** 2, alive).sqrt()
-
-
-def _nanmean(x: torch.Tensor) -> float | None:
-    v = x[torch.isfinite(x)]
-    return float(v.mean()) if v.numel() else None
-
-
-def _median_run(reward: torch.Tensor, live: torch.Tensor) -> float | None:
-    """Median over the ``live [runs]`` runs of each run's mean of ``reward [E, runs]`` (the
-    midpoint of the two middle runs for an even count; ``None`` when no run is live). A run
-    that diverges passes through episodes of fast spinning (average reward near −5 under 5π)
-    before the θ bound stops it, which moves the live runs' mean by several tenths with one
-    run; the median does not follow it."""
-    per_run = reward.double().mean(0)[live]
-    per_run = per_run[torch.isfinite(per_run)]
-    return float(per_run.quantile(0.5)) if per_run.numel() else None
 
 
 def _plot(cfg: PendulumConfig, results: dict, path: Path) -> None:
@@ -899,14 +662,14 @@ def _plot(cfg: PendulumConfig, results: dict, path: Path) -> None:
         alive = res["alive"]
         ep = torch.arange(1, res["reward"].shape[0] + 1).numpy()
         label = f"{name} ({int((res['diverged_at'] >= 0).sum())} div.)"
-        axes[0].plot(ep, _live_mean(res["reward"], alive).numpy(), label=label, lw=1.2)
-        axes[1].plot(ep, _live_mean(res["rotations"].double(), alive).numpy(), lw=1.2)
+        axes[0].plot(ep, live_mean(res["reward"], alive).numpy(), label=label, lw=1.2)
+        axes[1].plot(ep, live_mean(res["rotations"].double(), alive).numpy(), lw=1.2)
         i = 2
         if show_hidden:
             axes[i].plot(ep, res["hidden"].double().mean(-1).numpy(), lw=1.2)
             i += 1
         if show_crit:
-            axes[i].plot(ep, _live_mean(res["criterion"], alive).numpy(), lw=1.2)
+            axes[i].plot(ep, live_mean(res["criterion"], alive).numpy(), lw=1.2)
     for ax in axes:
         ax.axvline(cfg.warmup_episodes, color="gray", ls=":", lw=0.8)
         ax.set_xlabel("episode")
