@@ -42,6 +42,7 @@ MODULES = [
     "torchrl_nsg.envs.finite_mdp",
     "torchrl_nsg.envs.pendulum",
     "torchrl_nsg.training",
+    "torchrl_nsg.populations",
     "torchrl_nsg._lms",
     "torchrl_nsg._tracing",
 ]

@@ -60,11 +60,10 @@ from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
 from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
-from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
+from torchrl_nsg.populations import exact_metric_curves as learn
 from torchrl_nsg.populations import plateau_extent
-from torchrl_nsg.training import PopulationSGD, threads
+from torchrl_nsg.training import threads
 
 __all__ = [
     "PROTOCOLS",
@@ -198,104 +197,6 @@ class Fig53Config:
             if f"{prot}/{sat}" not in out:
                 out.append(f"{prot}/{sat}")
         return out
-
-
-def learn(
-    P: torch.Tensor,
-    R: torch.Tensor,
-    features: torch.Tensor,
-    theta0: torch.Tensor,
-    metric: str,
-    lr: float | torch.Tensor,
-    steps: int,
-    *,
-    step_rule: str = "metric_length",
-    logit_bound: float = 50.0,
-    monotone: bool = True,
-    saturation: str = "project",
-    compact: bool = True,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """One population of exact-metric learners: ``P, R [N, S, 2, S]``, ``features [N, S, S]``,
-    ``theta0 [N, S]``, ``lr`` scalar or ``[N]``. Returns the curves R(θ_t) ``[steps + 1, N]``
-    and counters (``wall_time_s``, ``rejected_steps``, ``diverged``, ``frozen``).
-
-    The loop is the one of :func:`torchrl_nsg.training.train_online` (forward, SGD step,
-    ``after_step``) with one addition, ``compact``: a learner whose step left θ exactly unchanged
-    (every logit at the bound and pushed outward, a rejected line-search step, a diverged learner)
-    is at a fixed point of its deterministic update, so its R stays R(θ_t) at every later step;
-    it is recorded as such and dropped from the population when a quarter of the population has
-    stopped (the loss is rebuilt on the others, line-search cache included). The curves are those
-    of the plain loop to rounding, not bit for bit in general: a learner's arithmetic does not
-    depend on the other learners' values, but the exact layer's reductions over the
-    batch-innermost layout (GTH's sums) round differently for another population size, so a
-    learner's last bits change when the batch shrinks. Where the update is chaotic (the thesis
-    protocol at large α, pseudo-Newton near its eigenvalue floor) such a change grows to an O(1)
-    difference in θ within tens of steps, as any rounding change does (θ₀·(1 + 1e-15) moves
-    pseudo-Newton's θ by 10–200 % relative in 50 steps at |S| = 10–40); the study's statistics
-    over 900 MDPs are unaffected beyond their standard errors. tests/test_fig5_3.py checks the
-    two loops agree at |S| = 4 (bit for bit under the thesis protocol, to 1e-13 with the line
-    search)."""
-    N, S = theta0.shape
-    lr_all = torch.as_tensor(lr, dtype=torch.float64).expand(N).clone()
-    curve = torch.empty(steps + 1, N, dtype=torch.float64)
-    alive = torch.arange(N)
-    totals = {"rejected_steps": 0, "diverged": 0, "frozen": 0}
-    kw = dict(
-        metric=metric,
-        step_rule=step_rule,
-        logit_bound=logit_bound,
-        monotone=monotone,
-        saturation=saturation,
-    )
-
-    def build(idx: torch.Tensor, theta: torch.Tensor):
-        policy = SigmoidPolicy(S, population_shape=(len(idx),), theta0=theta)
-        loss = build_loss("exact_metric", policy, P[idx], R[idx], features[idx], **kw)
-        return policy, loss, PopulationSGD(policy.parameters(), lr_all[idx])
-
-    t0 = time.perf_counter()
-    policy, loss, opt = build(alive, theta0)
-    stopped = torch.zeros(N, dtype=torch.bool)  # at a fixed point, still in the population
-    for t in range(steps):
-        out = loss()
-        R_t = out["average_reward"].detach()
-        curve[t, alive] = R_t
-        opt.zero_grad(set_to_none=True)
-        out["loss_actor"].backward()
-        before = policy.theta.detach().clone()
-        opt.step()
-        loss.after_step()
-        if not compact:
-            continue
-        fixed = (policy.theta.detach() == before).all(-1) | loss.diverged
-        new = fixed & ~stopped[alive]
-        if bool(new.any()):
-            idx = alive[new]
-            curve[t + 1 :, idx] = R_t[new].unsqueeze(0)
-            stopped[idx] = True
-        if int(stopped[alive].sum()) * 4 >= len(alive) and t + 1 < steps:
-            keep = ~stopped[alive]
-            totals["rejected_steps"] += int(loss.rejected_steps[~keep].sum())
-            totals["diverged"] += int(loss.diverged[~keep].sum())
-            totals["frozen"] += int((~keep).sum())
-            if not bool(keep.any()):
-                alive = alive[:0]
-                break
-            cache = loss._cache
-            alive = alive[keep]
-            policy, loss, opt = build(alive, policy.theta.detach()[keep].clone())
-            if cache is not None:
-                loss._cache = (cache[0][keep].clone(), cache[1][keep].clone())
-    if len(alive):
-        with torch.no_grad():
-            out = loss()
-        live = ~stopped[alive]
-        curve[steps, alive[live]] = out["average_reward"].detach()[live]
-        totals["rejected_steps"] += int(loss.rejected_steps.sum())
-        totals["diverged"] += int(out["diverged"].sum())
-        totals["frozen"] += int(stopped[alive].sum())
-    info = {"wall_time_s": time.perf_counter() - t0, **totals}
-    return curve, info
 
 
 def _mdps(S: int, N: int, seed: int):

@@ -117,9 +117,9 @@ from torchrl_nsg.objectives import (
     LogitBox,
     SplitHalfIota,
     build_loss,
-    exact_lsd,
 )
-from torchrl_nsg.populations import exact_reward, first_crossing
+from torchrl_nsg.objectives.exact_lsd import lsd_relative_error
+from torchrl_nsg.populations import exact_boxed_reward, first_crossing
 from torchrl_nsg.training import threads
 
 __all__ = [
@@ -330,58 +330,15 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
 
 
-def lsd_relative_error(omega: torch.Tensor, policy: SigmoidPolicy, mdp: FiniteMDP) -> torch.Tensor:
-    """‖L̂ − ∇ln d‖_d / ‖∇ln d‖_d ``[N]`` of an LSD estimate L̂(s) = Ωᵀφ(s) (``omega [N, S, d]``,
-    the critic's basis = the policy's features), with ‖L‖²_d = Σ_s d(s)‖L(s)‖² at the current θ
-    (the d-weighted norm of F_s = Σ d LLᵀ: tr F_s = ‖L‖²_d)."""
-    L, d = exact_lsd(policy, mdp.P, mdp.features)
-    Lh = mdp.features.to(omega.dtype) @ omega
-    num = (d * (Lh - L).pow(2).sum(-1)).sum(-1)
-    den = (d * L.pow(2).sum(-1)).sum(-1)
-    return (num / den.clamp_min(torch.finfo(den.dtype).tiny)).sqrt()
-
-
-def _safeguard(loss: torch.nn.Module, policy: SigmoidPolicy, box: LogitBox):
-    """The step hook of a learner: :meth:`LogitBox.apply` on the update just taken (from the θ
-    after the previous hook; the active set with the loss's own ``metric()`` where it has
-    one), then that θ is the next step's start. Returns the hook and a function that returns
-    the current start θ."""
-    before = [policy.theta.detach().clone()]
-    metric = getattr(loss, "metric", None)
-
-    @torch.no_grad()
-    def hook() -> None:
-        G = metric() if box.active_set and callable(metric) else None
-        box.apply(policy.theta, before[0], G)
-        before[0] = policy.theta.detach().clone()
-
-    return hook, lambda: before[0]
-
-
 def exact_population(
     name: str, mdp: FiniteMDP, cfg: ModelFreeNSGConfig, alpha: float, steps: int, box: str
 ) -> torch.Tensor:
-    """The exact-model counterpart of the study's safeguards: θ := θ + α w with the exact
-    ``name`` ∈ {``"nsg"``, ``"kakade_npg"``} direction of :func:`~torchrl_nsg.exact.analyze`
-    (F_sa⁺∇R, F̄_a⁺∇R) for ``steps`` steps from θ0, each step followed by the same cap and box
-    (``box`` ``"clip"`` or ``"active_set"``, the exact metric in place of the estimate);
-    returns the exact R(θ_T) ``[N]`` (module docstring, *Box*)."""
-    from torchrl_nsg.exact import analyze
-
-    keys = {"nsg": "fisher_state_action", "kakade_npg": "fisher_action"}
-    if name not in keys:
-        raise ValueError(f"name: must be one of {list(keys)}, got {name!r}")
+    """The exact-model counterpart of the study's safeguards
+    (:func:`~torchrl_nsg.populations.exact_boxed_reward` with ``cfg``'s cap and box, ``box``
+    ``"clip"`` or ``"active_set"``): the exact R(θ_T) ``[N]`` (module docstring, *Box*)."""
     _check_box(box)
-    N, S = mdp.P.shape[0], mdp.n_states
-    policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
     safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
-    with torch.no_grad():
-        for _ in range(steps):
-            an = analyze(mdp.P, mdp.R, *policy.table(mdp.features))
-            before = policy.theta.detach().clone()
-            policy.theta.add_(alpha * an[name])
-            safe.apply(policy.theta, before, an[keys[name]] if safe.active_set else None)
-        return exact_reward(policy, mdp)()
+    return exact_boxed_reward(name, mdp, alpha, steps, safe)
 
 
 def _check_box(box: str) -> None:
@@ -425,7 +382,7 @@ def run_population(
         updates = max(1, cfg.steps // T)
         every = max(1, updates // cfg.n_records)
         safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
-        hook, start = _safeguard(loss, policy, safe)
+        hook, start = safe.step_hook(policy.theta, getattr(loss, "metric", None))
         exact = base in _EXACT_LSD
         oracle = ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features) if exact else None
         rule = SplitHalfIota(loss, cfg.iota_block) if base in _ADAPTIVE else None

@@ -9,13 +9,15 @@ exact LSD, so the loss reads it where it reads the learned estimate and nothing 
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from torchrl_nsg.exact import log_stationary_derivative, policy_chain, stationary_distribution
 from torchrl_nsg.modules.finite_policies import FinitePolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 
-__all__ = ["ExactLSD", "exact_lsd"]
+__all__ = ["ExactLSD", "exact_lsd", "lsd_relative_error"]
 
 
 def exact_lsd(
@@ -39,6 +41,32 @@ def exact_lsd(
         pi, score = policy.table(features)
         d = stationary_distribution(policy_chain(P, pi))
         return log_stationary_derivative(P, pi, score, d), d
+
+
+def lsd_relative_error(omega: torch.Tensor, policy: FinitePolicy, mdp: Any) -> torch.Tensor:
+    """‖L̂ − ∇ln d‖_d / ‖∇ln d‖_d ``[N]`` of an LSD estimate L̂(s) = Ωᵀφ(s) (``omega [N, S, d]``,
+    the critic's basis = the policy's features), with ‖L‖²_d = Σ_s d(s)‖L(s)‖² at the current θ
+    (the d-weighted norm of F_s = Σ d LLᵀ: tr F_s = ‖L‖²_d); ``mdp`` has ``P [N, S, A, S]`` and
+    ``features [N, S, d]`` (a :class:`~torchrl_nsg.envs.FiniteMDP`).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsg.envs import random_mdp
+        >>> from torchrl_nsg.modules import SigmoidPolicy
+        >>> m = random_mdp(3, batch_shape=(2,), generator=torch.Generator().manual_seed(0))
+        >>> policy = SigmoidPolicy(3, population_shape=(2,), theta0=m.theta0)
+        >>> L, _ = exact_lsd(policy, m.P, m.features)
+        >>> omega = torch.linalg.solve(m.features, L)  # Ωᵀφ(s) = ∇ln d(s) exactly
+        >>> lsd_relative_error(omega, policy, m).max().item() < 1e-10
+        True
+        >>> lsd_relative_error(torch.zeros_like(omega), policy, m).tolist()
+        [1.0, 1.0]
+    """
+    L, d = exact_lsd(policy, mdp.P, mdp.features)
+    Lh = mdp.features.to(omega.dtype) @ omega
+    num = (d * (Lh - L).pow(2).sum(-1)).sum(-1)
+    den = (d * L.pow(2).sum(-1)).sum(-1)
+    return (num / den.clamp_min(torch.finfo(den.dtype).tiny)).sqrt()
 
 
 class ExactLSD:

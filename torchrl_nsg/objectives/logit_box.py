@@ -20,6 +20,8 @@ coordinates are only zeroed. See docs/design.md, *Model-free NSG*.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 __all__ = ["LogitBox"]
@@ -105,3 +107,32 @@ class LogitBox:
             fixed = torch.linalg.solve(feats[over], uc[over].unsqueeze(-1)).squeeze(-1)
             theta[over] = fixed
             self.clipped += over.long()
+
+    def step_hook(
+        self, theta: torch.Tensor, metric: Callable[[], torch.Tensor] | None = None
+    ) -> tuple[Callable[[], None], Callable[[], torch.Tensor]]:
+        """A hook to run after every update of ``theta`` ``[*pop, d]`` (changed in place): it
+        :meth:`apply` s the box to the step since its previous call (the first from ``theta``'s
+        value now), with ``metric()`` as the active set's metric where ``active_set`` and
+        ``metric`` is given (e.g. :meth:`~torchrl_nsg.objectives.nsg.NSGLoss.metric`). Returns
+        the hook and a function that returns the start θ of the next step.
+
+        Examples:
+            >>> import torch
+            >>> box = LogitBox(torch.eye(2).expand(1, 2, 2), max_step=1.0, max_logit=0.7)
+            >>> theta = torch.zeros(1, 2)
+            >>> hook, start = box.step_hook(theta)
+            >>> theta += torch.tensor([[3.0, 4.0]])
+            >>> hook()
+            >>> theta, start()
+            (tensor([[0.6000, 0.7000]]), tensor([[0.6000, 0.7000]]))
+        """
+        before = [theta.detach().clone()]
+
+        @torch.no_grad()
+        def hook() -> None:
+            G = metric() if self.active_set and callable(metric) else None
+            self.apply(theta, before[0], G)
+            before[0] = theta.detach().clone()
+
+        return hook, lambda: before[0]
