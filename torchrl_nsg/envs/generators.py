@@ -23,6 +23,8 @@ __all__ = [
     "kakade_two_state",
     "make_mdp",
     "random_mdp",
+    "redundant_features",
+    "redundant_theta0",
     "three_state",
     "torus",
 ]
@@ -132,6 +134,30 @@ def kakade_two_state() -> FiniteMDP:
         name="kakade_two_state",
         info={"reward_min": 0.0, "reward_max": 2.0},
     )
+
+
+def redundant_features(n_runs: int, n: int, generator: torch.Generator) -> torch.Tensor:
+    """Figs 3.4/3.5's redundant features of Kakade's two states, φ(s₁), φ(s₂) per run
+    ``[n_runs, 2, n]``: elements U[0, 1], then each vector normalized to unit length (thesis
+    ch. 3.2.5)."""
+    phi = torch.rand(n_runs, 2, n, generator=generator, dtype=DTYPE)
+    return phi / phi.norm(dim=-1, keepdim=True)
+
+
+def redundant_theta0(features: torch.Tensor, logits: Sequence[float] = (1.4, -2.2)) -> torch.Tensor:
+    """The minimum-norm θ0 ``[N, n]`` with θ0ᵀφ(sᵢ) = ``logits`` for ``features [N, 2, n]``:
+    θ0 = Φᵀ(ΦΦᵀ)⁻¹u, so every run starts from fig 3.2's policy (docs/design.md, *Success
+    criterion with redundant features*).
+
+    Examples:
+        >>> phi = redundant_features(3, 5, torch.Generator().manual_seed(0))
+        >>> u = (phi @ redundant_theta0(phi).unsqueeze(-1)).squeeze(-1)
+        >>> torch.allclose(u, torch.tensor([1.4, -2.2], dtype=u.dtype).expand(3, 2))
+        True
+    """
+    u = torch.tensor(logits, dtype=features.dtype).expand(features.shape[0], 2)
+    gram = features @ features.transpose(-1, -2)  # [N, 2, 2]
+    return (features.transpose(-1, -2) @ torch.linalg.solve(gram, u).unsqueeze(-1)).squeeze(-1)
 
 
 def three_state() -> FiniteMDP:

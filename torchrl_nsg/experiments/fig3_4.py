@@ -13,53 +13,38 @@ Both learners update per step (T = 1), as in the thesis, on the per-step runner
 :func:`~torchrl_nsg.training.run_online` (the whole population stops once every run has
 succeeded: the ``on_step`` hook raises :class:`~torchrl_nsg.training.StopRun`).
 
-**NAC's solve** (``nac_basis``). The thesis's NAC solves the (d+e)×(d+e) = 2n×2n LSTD-Q system
-at every step: an SVD of a 200×200 matrix per step and run at n = 100 (~0.25 s per step for 30
-runs, ~11 h for the figure on one core). Every joint feature x(s, a) = [ψ(s, a); φ(s)] of this
-task lies in the 4-dim span of Q = blockdiag(orth{φ(s₁), φ(s₂)}, orth{φ(s₁), φ(s₂)}) (ψ(s, a)
-= (1{a = self} − π(self|s)) φ(s) for the sigmoid policy), so with ``nac_basis = true`` (the
-default) each run's NAC keeps its statistics in those coordinates (``NACLoss(basis=Q)``, 4×4,
-:func:`nac_basis`) and solves A⁺b = Q Ã⁺ b̃. That is the same minimum-norm estimate as the full
-solve with the 1e-10 cutoff, without the rounding noise the cutoff removes; the two agree to
-~1e-13 relative while that noise is below the cutoff (``tests/test_nac_subspace.py``). With
-β = .999 (an effective memory of ~1000 steps) the noise does not grow with the run length
-(measured at n = 100, fixed θ0: 5th singular value 6.6e-15·σ_max after 5000 steps, 7.8e-15
-after 20 000; at β = 1 it grows linearly, 1.1e-14 to 4.9e-14), so the full solve keeps the
-exact rank over the 50 000 steps and the learning curves are those of the thesis's algorithm
-(run by run until the angle test meets a ŵ that is exactly 0 and computed as rounding noise,
-see ``NACLoss``; in distribution after). ``nac_basis = false`` runs the full SVD solve.
-Either way fig 3.5's *computational time* must be the thesis algorithm's, so the full solve's
-per-step cost is always measured: a population of the full NAC on the same features runs
-``nac_full_timing_steps`` steps (default 300) from θ0, and its amortized per-step cost is the
-``thesis_wall_per_run_step_s`` of the NAC row, used for ``median_time_to_success_s`` and the
-NAC/NTD wall-time ratio (the subspace solve's own cost is reported beside it).
+**NAC's solve** (``nac_basis``). The thesis's NAC solves the 2n×2n LSTD-Q system at every step
+(an SVD of a 200×200 matrix per step and run at n = 100, ~11 h for the figure on one core).
+Every joint feature [ψ(s, a); φ(s)] of this task lies in the 4-dim span of
+Q = blockdiag(orth{φ(s₁), φ(s₂)}, orth{φ(s₁), φ(s₂)}), so with ``nac_basis = true`` (the
+default) each run's NAC keeps its statistics in those coordinates (``NACLoss(basis=Q)``,
+:func:`~torchrl_nsg.objectives.nac.sigmoid_joint_basis`): the same minimum-norm estimate as the
+full solve with the 1e-10 cutoff, without the rounding noise the cutoff removes (the two agree
+to ~1e-13 relative, ``tests/test_nac_subspace.py``; with β = .999 that noise stays below the
+cutoff over the 50 000 steps: 5th singular value 6.6e-15·σ_max after 5000 steps, 7.8e-15 after
+20 000 at n = 100). Fig 3.5's *computational time* is the thesis algorithm's all the same: a
+population of the full NAC on the same features runs ``nac_full_timing_steps`` steps (default
+300) from θ0, and its amortized per-step cost is the NAC row's ``thesis_wall_per_run_step_s``,
+used for ``median_time_to_success_s`` and the NAC/NTD wall-time ratio (the subspace solve's own
+cost is reported beside it).
 
 Figure 3.4 is the success rate per n; figure 3.5 (a) the computational time and (b) the time
 steps to success, over the successful runs only.
 
-**Readings taken** (docs/design.md#success-criterion-with-redundant-features):
+**Readings taken** (docs/design.md, *Success criterion with redundant features*): a run
+succeeds at the first step t ≤ ``max_steps`` after whose actor update the log-odds
+θᵀφ(s₁) < ``s1_below`` (0: leave s₁, index 0, the reward-1 self-loop) and θᵀφ(s₂) >
+``s2_above`` (5: stay in s₂, the reward-2 self-loop), from the minimum-norm θ0 with
+θᵀφ(sᵢ) = (1.4, −2.2) (:func:`~torchrl_nsg.envs.generators.redundant_theta0`, the plateau
+policy of fig 3.2). Further:
 
-- The printed θ̃ᵢ = ln π(self|sᵢ) / ln π(cross|sᵢ) is a ratio of two negative numbers, always
-  positive, so "θ̃₁ < 0" could never hold. We use the log-odds
-  θ̃ᵢ = θᵀφ(sᵢ) = ln(π(self|sᵢ)/π(cross|sᵢ)), which gives the printed condition its meaning: a run
-  succeeds at the first step t ≤ ``max_steps`` after whose actor update θᵀφ(s₁) < 0 (leave s₁,
-  index 0, the state with the reward-1 self-loop) and θᵀφ(s₂) > 5 (stay in s₂, index 1, the
-  reward-2 self-loop, the optimum R = 2). s₁ is the state that θ0 makes frequent
-  (d(θ0) ≈ (.82, .18)); the index order is :func:`kakade_two_state`'s.
-- The thesis gives no θ0 for n-dimensional features; θ0 is the minimum-norm θ with
-  θᵀφ(sᵢ) = (1.4, −2.2), θ0 = Φᵀ(ΦΦᵀ)⁻¹(1.4, −2.2)ᵀ with Φ = [φ(s₁); φ(s₂)] ``[2, n]``, so every
-  run starts from the policy of fig 3.2 (the plateau).
-- "Computational time" per run: the runs of one (algorithm, n) are one population (a leading
-  batch dim ``[N]``, one chain per learner, each with its own features), so a single run's time is
-  not measured on its own. We measure the wall time ``wall_s`` of the whole population loop (it
-  stops when every run has succeeded or at ``max_steps``) and report the amortized per-run cost
+- "Computational time" per run: the runs of one (algorithm, n) are one population, so a single
+  run's time is not measured on its own. The wall time ``wall_s`` of the whole population loop
+  (it stops when every run has succeeded or at ``max_steps``) gives the amortized per-run cost
   ``wall_per_run_step_s = wall_s / (steps run · N)``; the time to success of a run is its step
-  count times that cost (``median_time_to_success_s``). NTD and NAC of one n are timed in the same
-  process, one after the other, on the same features and with the same seed.
-- NAC's cost per step hardly depends on θ (the SVD's cost is that of its size), so timing the
-  full solve over its first steps stands for the whole run; the subspace run's own cost is
-  ``wall_per_run_step_s``, the full solve's ``thesis_wall_per_run_step_s`` (for NTD the two
-  are the same number).
+  count times that cost. NTD and NAC of one n are timed in the same process, one after the
+  other, on the same features and with the same seed. NAC's cost per step hardly depends on θ,
+  so timing the full solve over its first steps stands for the whole run.
 - ``wall_limit_s`` (not in the thesis) caps a population's wall time; such a row is marked
   ``truncated`` and its success rate and medians cover only the ``steps_run`` steps it ran
   (a lower bound on the success rate; medians over the runs that succeeded that early).
@@ -86,9 +71,12 @@ from torchrl_nsg._validation import (
 )
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
+from torchrl_nsg.envs.generators import redundant_features as random_features
+from torchrl_nsg.envs.generators import redundant_theta0 as initial_theta
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
+from torchrl_nsg.objectives.nac import sigmoid_joint_basis as nac_basis
 from torchrl_nsg.training import StopRun, run_online
 
 __all__ = [
@@ -104,8 +92,6 @@ __all__ = [
 
 #: the figure's learners: its name -> the registry's (:mod:`torchrl_nsg.objectives.registry`)
 ALGORITHMS = {"NTD": "ntd", "NAC": "nac"}
-#: θᵀφ(sᵢ) at θ0 (fig 3.2's θ0 = [1.4, −2.2] with one-hot features).
-LOGITS0 = (1.4, -2.2)
 
 
 @dataclass
@@ -178,33 +164,6 @@ class Fig34Config:
         check_in_range("s2_above", self.s2_above, -50.0, 50.0)
         if self.wall_limit_s is not None:
             check_positive("wall_limit_s", self.wall_limit_s)
-
-
-def random_features(n_runs: int, n: int, generator: torch.Generator) -> torch.Tensor:
-    """φ(s₁), φ(s₂) per run ``[n_runs, 2, n]``: elements U[0, 1], then each vector normalized to
-    unit length (thesis ch. 3.2.5)."""
-    phi = torch.rand(n_runs, 2, n, generator=generator, dtype=torch.float64)
-    return phi / phi.norm(dim=-1, keepdim=True)
-
-
-def initial_theta(features: torch.Tensor) -> torch.Tensor:
-    """Minimum-norm θ0 ``[N, n]`` with θ0ᵀφ(sᵢ) = (1.4, −2.2) for ``features[N, 2, n]``."""
-    u = torch.tensor(LOGITS0, dtype=features.dtype).expand(features.shape[0], 2)
-    gram = features @ features.transpose(-1, -2)  # [N, 2, 2]
-    return (features.transpose(-1, -2) @ torch.linalg.solve(gram, u).unsqueeze(-1)).squeeze(-1)
-
-
-def nac_basis(features: torch.Tensor) -> torch.Tensor:
-    """Orthonormal Q ``[N, 2n, 4]`` = blockdiag(U, U) spanning every joint feature
-    [ψ(s, a); φ(s)] of the sigmoid policy on ``features[N, 2, n]`` (U ``[N, n, 2]``: an
-    orthonormal basis of span{φ(s₁), φ(s₂)}, by QR; the features are linearly independent with
-    probability 1)."""
-    u, _ = torch.linalg.qr(features.transpose(-1, -2))
-    N, n, _ = u.shape
-    Q = features.new_zeros(N, 2 * n, 4)
-    Q[:, :n, :2] = u
-    Q[:, n:, 2:] = u
-    return Q
 
 
 def success_mask(logits: torch.Tensor, cfg: Fig34Config) -> torch.Tensor:

@@ -2,96 +2,60 @@
 
 The thesis compares the natural gradients on F_sa (NSG) and on Kakade's F̄_a only with the exact
 model (figs 5.3–5.5; :mod:`torchrl_nsg.experiments.metric_comparison`). Here both are estimated from
-samples (beyond the thesis: ch. 5.3 says the implementation "has not been discussed"). The
+samples (beyond the thesis: ch. 5.3 says the implementation "has not been discussed"; the
+estimator's readings and the study's findings: docs/design.md, *Model-free NSG centering*). The
 learners (keys of :data:`ALGORITHMS`):
 
 * ``nsg`` — the thesis-exact estimate: :class:`~torchrl_nsg.objectives.nsg.NSGLoss` (Theorem 3's
   reward regression on ψ + ∇̂ln d, LSLSD(0) critic on the policy's features, least squares,
   ι = 1, reward baseline ``nsg_baseline``, default the pair-feature fit ``"b"``);
-* ``nsg_exact_lsd`` — the ablation: the same sampled regression with the exact ∇ln d of the
-  current θ where the learned Ωᵀφ(s) goes (:class:`~torchrl_nsg.objectives.ExactLSD`: a
-  frozen critic whose Ω is kept at Φ⁻¹∇ln d), which separates the LSD error from the
-  regression's own sampling error;
-* ``kakade_ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (ch. 3.2, Algorithm 2: least-squares
-  regression of TD errors on ψ, an LSTD(0) value critic, discount γ, λ_w = 0, ι = 0): Kakade's NPG
-  of the discounted gradient, the thesis's model-free NPG;
-* ``*_active_set`` — the same learner with the active-set box step (*Box* below), the
-  improvement this study found: ``nsg_active_set``, ``nsg_exact_lsd_active_set``,
-  ``kakade_ntd_active_set``;
-* options kept available (not in the default study): ``kakade_lsd`` (``NSGLoss`` with ι = 0:
-  Kakade's metric with the γ-free gradient estimate of ``nsg``), ``nsg_td`` / ``kakade_td``
-  (``baseline_fit="td"``: the pair-feature baseline fitted as an average-reward LSTD(0) value,
-  so that r − ρ is the TD error, and the LSD-free target ``target_lsd=False``: b = Σψδ, since
-  E[∇ln d(s) δ] = 0 for the exact value), ``nsg_adaptive`` (``nsg_td`` with ι per learner from
-  :class:`~torchrl_nsg.objectives.SplitHalfIota`, *ι criterion* below).
+* ``nsg_exact_lsd`` — the ablation with the exact ∇ln d of the current θ where the learned
+  Ωᵀφ(s) goes (:class:`~torchrl_nsg.objectives.ExactLSD`);
+* ``kakade_ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (ch. 3.2, Algorithm 2, an LSTD(0)
+  value critic, discount γ, λ_w = 0, ι = 0): the thesis's model-free NPG;
+* ``*_active_set`` — the same learner with the active-set box step
+  (:class:`~torchrl_nsg.objectives.LogitBox`, ``active_set=True``; the others clip);
+* options kept available: ``kakade_lsd`` (``NSGLoss`` with ι = 0), ``nsg_td`` / ``kakade_td``
+  (``baseline_fit="td"`` with ``target_lsd=False``), ``nsg_adaptive`` (``nsg_td`` with ι per
+  learner from :class:`~torchrl_nsg.objectives.SplitHalfIota`, blocks of ``iota_block``).
 
-**Populations.** For each |S| ∈ ``n_states`` one population of ``n_mdps`` learners: learner i has
-its own MDP (:func:`~torchrl_nsg.envs.random_mdp`, R normalized so that max_θ R = 1, min_θ R = 0),
-features, θ0 ~ N(0, 1) and chain (one :class:`~torchrl_nsg.envs.FiniteMDPEnv` with batch
-``[n_mdps]``, one MDP per chain). The MDPs and the action uniforms' seed are shared by the
-algorithms (common random numbers: success differences are paired, their standard error is
-that of the per-MDP differences).
+**Populations.** For each |S| ∈ ``n_states`` one population of ``n_mdps`` learners, each with
+its own MDP (:func:`~torchrl_nsg.envs.random_mdp`), features, θ0 ~ N(0, 1) and chain. The MDPs
+and the action uniforms' seed are shared by the algorithms (common random numbers: success
+differences are paired).
 
-**Update rule** (stated, not the thesis's: it prints none for ch. 5.5). After ``pre_steps``
-environment steps with α = 0 (the estimators' statistics fill up), every step gives one update
-θ := θ + α ŵ with a constant α per algorithm and size, followed by two safeguards: the step is
-shortened to ‖Δθ‖₂ ≤ ``max_step`` (a trust region against the huge estimates of poorly
-conditioned regressions; near saturated policies most updates are capped, so the rule acts
-as a normalized step along ŵ), and the logits u = Φθ are kept in the box |u| ≤ ``max_logit``
-(θ = Φ⁻¹u; the random features are square and invertible). The bound is 5, not the 50 of the
-exact learners: a sampled learner has to keep exploring (every action ≥ 0.67 %), while
-|u| ≤ 5 still allows R > 0.95 on most MDPs. Statistics are forgotten at rate ``beta`` per step
-(LSD critic, NSG regression and baseline, NTD's A, b and its LSTD critic) since the policy moves.
+**Update rule** (stated, not the thesis's). After ``pre_steps`` environment steps with α = 0,
+every step gives one update θ := θ + α ŵ with a constant α per algorithm and size, then the step
+is shortened to ‖Δθ‖₂ ≤ ``max_step`` and the logits u = Φθ kept in |u| ≤ ``max_logit`` (5, not
+the exact learners' 50: a sampled learner has to keep exploring; every action ≥ 0.67 %).
+Statistics are forgotten at rate ``beta`` per step since the policy moves.
 
-**α per algorithm** (``alpha_sweep``; otherwise ``alphas`` as given). For every size and
-algorithm, one population of ``len(sweep_alphas) × sweep_mdps`` learners (the per-learner α of
-the runner) on held-out MDPs — generator seeds ``SWEEP_SEED_OFFSET + 1000 seed + |S|``,
-disjoint from the evaluation's ``1000 seed + |S|`` — with the evaluation's steps; the α chosen
-(:func:`choose_alphas`) has the largest success rate, then the fewest median steps to success
-(first recorded step with R > threshold; ``inf`` where more than half never cross), then is the
-smaller — the rule of ``metric_comparison.choose_lrs`` for the exact learners. The table is
-``alpha_sweep.csv`` (chosen rows marked); the evaluation runs each algorithm at its α.
+**Box** (``box`` of the learner; docs/design.md, *Model-free NSG centering*): ``"clip"`` takes
+the step, then clips the logits; ``"active_set"`` holds the logits at the bound whose metric
+gradient points outward and takes the natural step restricted to the free ones
+(:meth:`~torchrl_nsg.objectives.LogitBox.free_step`, with the loss's own metric estimate). With
+the exact model (:func:`exact_population`; α = 0.1, the same cap, 2000 steps, 100 MDPs of size
+10) the clip leaves NSG at 53 % success against Kakade's 91 %, the active-set step gives 94 % /
+94 % (87 % / 97 % with the bound 50).
 
-**Box** (``box`` of the learner; docs/design.md, *Model-free NSG*). ``"clip"`` (the earlier
-rule, kept for ``nsg``, ``nsg_exact_lsd``, ``kakade_ntd``): the step is taken, then the logits
-are clipped to the box. Under a dense metric this is not an ascent step: the natural step G⁻¹g
-moves the free logits in a direction that is only right together with the move of the saturated
-ones, which the clip discards. F̄_a is diagonal in the logits of a logistic policy (ψ_u(s, a) =
-(a − π(1|s)) e_s, also for the sampled Σψψᵀ), so Kakade's step clipped is still coordinate-wise
-right; F_sa = F̄_a + F_s is dense. ``"active_set"`` (``*_active_set``): the step of a projected
-Newton method (Bertsekas 1982): logits at the bound whose metric gradient g_u = G_u Δu points
-outward are held, the free ones take the natural step restricted to them (G_FF Δu_F = g_F;
-:meth:`~torchrl_nsg.objectives.LogitBox.free_step`, with G the loss's own metric estimate
-:meth:`~torchrl_nsg.objectives.nsg.NSGLoss.metric`), then the cap and the clip as before; for
-Kakade it only drops the held coordinates before the cap. With the exact model (α = 0.1, the
-same cap, 2000 steps, 100 MDPs of size 10) the clip leaves NSG at 53 % success against Kakade's
-91 %, the active-set step gives 94 % / 94 % (87 % / 97 % with the bound 50).
+**α per algorithm** (``alpha_sweep``; otherwise ``alphas``). Per size and algorithm one
+population of ``len(sweep_alphas) × sweep_mdps`` learners on held-out MDPs (seeds
+``SWEEP_SEED_OFFSET + 1000 seed + |S|``, disjoint from the evaluation's ``1000 seed + |S|``);
+:func:`choose_alphas` takes the largest success rate, then the fewest median steps to success,
+then the smaller α. The table is ``alpha_sweep.csv`` (chosen rows marked).
 
-**ι criterion** (:class:`~torchrl_nsg.objectives.SplitHalfIota`, ch. 4.5's G = F̄_a + ιF_s with
-a measured ι). Two extra LSLSD(0) critics see alternate blocks of ``iota_block`` steps; their
-disagreement D in the metric of the window's visited features gives the reliability ι = 2(1 −
-D)/(2 − D) of the full-window LSD estimate (signal / (signal + noise) energy), per learner, from
-the critics' own statistics only.
+**Runners.** ``slice_len = 1`` (default) runs per step on
+:func:`~torchrl_nsg.populations.run_population` (the safeguards, the oracle's refresh and the
+ι criterion are its ``on_step``); ``slice_len = T > 1`` trains on env slices ``[n_mdps, T]``
+through :func:`torchrl_nsg.training.train_online` (``nsg``, ``kakade_*`` with the clip); at T = 1
+the two give the same numbers to rounding.
 
-**Runners.** ``slice_len = 1`` (default: an update after every transition, as every thesis
-algorithm) runs on the per-step runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.populations.run_population`; the safeguards, the oracle's refresh
-and the ι criterion are its ``on_step``). ``slice_len = T > 1`` keeps the TorchRL path it was
-written for (``nsg``, ``kakade_*`` with the clip): :func:`torchrl_nsg.training.train_online` on
-env slices ``[n_mdps, T]`` with ``torch.optim.SGD(lr=α)`` and the safeguards in
-``after_step``, the policy held fixed within a slice. Both draw the actions from torch's global
-RNG (seeded per population) and the chains from the env's own generator, so at T = 1 they give
-the same numbers to rounding.
-
-**Measured.** The exact R(θ_t) of each learner's own MDP (:func:`torchrl_nsg.exact.average_reward`)
-on ``n_records`` + 1 update counts; success = R(θ_T) > ``success_threshold`` (0.95 as in fig 5.4),
-with its binomial standard error and the paired difference to ``kakade_ntd``; for the learned
-LSD critics the d-weighted relative error ‖L̂ − ∇ln d‖_d/‖∇ln d‖_d (:func:`lsd_relative_error`)
-on the same steps; wall time per population. Finished populations are checkpointed
-(``checkpoints/``) and reused by a rerun of the same config.
-
-**Observed**: docs/results.md, *Model-free NSG, fairly compared* (the numbers of the default
-run, per size and method, and the reading of them).
+**Measured.** The exact R(θ_t) of each learner's own MDP on ``n_records`` + 1 update counts;
+success = R(θ_T) > ``success_threshold`` with its binomial standard error and the paired
+difference to ``kakade_ntd``; for the learned LSD critics the d-weighted relative error
+(:func:`~torchrl_nsg.objectives.exact_lsd.lsd_relative_error`); wall time per population.
+Finished populations are checkpointed (``checkpoints/``) and reused by a rerun of the same
+config. Observed: docs/results.md, *Model-free NSG, fairly compared*.
 """
 
 from __future__ import annotations

@@ -174,7 +174,7 @@ from torchrl_nsg.objectives.common import (
     read_slice,
 )
 
-__all__ = ["DEFAULT_NAC_MAX_PENDING", "DEFAULT_NAC_RCOND", "NACLoss"]
+__all__ = ["DEFAULT_NAC_MAX_PENDING", "DEFAULT_NAC_RCOND", "NACLoss", "sigmoid_joint_basis"]
 
 #: Relative singular-value cutoff of the LSTD-Q pseudo-inverse (see the module docstring).
 DEFAULT_NAC_RCOND = 1e-10
@@ -701,3 +701,24 @@ class NACLoss(StreamingLoss):
             "rank": bufs["rank"].clone(),
             "diverged": diverged,
         }
+
+
+def sigmoid_joint_basis(features: torch.Tensor) -> torch.Tensor:
+    """Orthonormal Q ``[N, 2n, 2k]`` = blockdiag(U, U) spanning every joint feature
+    x(s, a) = [ψ(s, a); φ(s)] of a sigmoid policy on ``features [N, S, n]`` (ψ(s, a) =
+    (1{a = 0} − π(0|s)) φ(s) lies in the span of the φ(s) too), for ``NACLoss(basis=Q)``:
+    U ``[N, n, k]`` is an orthonormal basis of span{φ(s)} by QR, k = min(S, n) (the features
+    linearly independent, as random ones are with probability 1).
+
+    Examples:
+        >>> phi = torch.rand(3, 2, 6, dtype=torch.float64)
+        >>> Q = sigmoid_joint_basis(phi)
+        >>> Q.shape, torch.allclose(Q.transpose(-1, -2) @ Q, torch.eye(4, dtype=Q.dtype))
+        (torch.Size([3, 12, 4]), True)
+    """
+    u, _ = torch.linalg.qr(features.transpose(-1, -2))
+    N, n, k = u.shape
+    Q = features.new_zeros(N, 2 * n, 2 * k)
+    Q[:, :n, :k] = u
+    Q[:, n:, k:] = u
+    return Q
