@@ -35,8 +35,10 @@ __all__ = [
     "record_grid",
     "run_population",
     "simulate_chains",
+    "success_and_pe",
     "train_population",
     "transitions",
+    "weighted_slope",
 ]
 
 
@@ -412,3 +414,36 @@ def exact_boxed_reward(
             policy.theta.add_(alpha * an[name])
             safe.apply(policy.theta, before, an[keys[name]] if safe.active_set else None)
         return exact_reward(policy, mdp)()
+
+
+def success_and_pe(final: torch.Tensor, pe: torch.Tensor, threshold: float) -> dict[str, float]:
+    """Success rate (R(θ_T) > ``threshold``) with its binomial standard error √(p(1-p)/N), the
+    mean plateau extent (:func:`plateau_extent`) with its standard error and the mean final
+    reward of a population's final rewards ``final [N]`` and plateau extents ``pe [N]``."""
+    N = final.shape[-1]
+    ok = (final > threshold).double()
+    p = ok.mean().item()
+    return {
+        "success_rate": p,
+        "success_se": math.sqrt(max(p * (1 - p), 0.0) / N),
+        "pe_mean": pe.mean().item(),
+        "pe_se": (pe.std().item() / math.sqrt(N)) if N > 1 else 0.0,
+        "final_reward_mean": final.mean().item(),
+    }
+
+
+def weighted_slope(
+    xs: list[float], ys: list[float], ses: list[float] | None = None
+) -> tuple[float, float]:
+    """Least-squares slope of ys on xs and its standard error from the ys' standard errors
+    (independent sizes): Var = Σ (x - x̄)² se² / (Σ (x - x̄)²)²."""
+    n = len(xs)
+    mx, my = sum(xs) / n, sum(ys) / n
+    sxx = sum((x - mx) ** 2 for x in xs)
+    if not sxx:
+        return 0.0, 0.0
+    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx
+    if ses is None:
+        return slope, 0.0
+    var = sum((x - mx) ** 2 * e**2 for x, e in zip(xs, ses, strict=True)) / sxx**2
+    return slope, math.sqrt(var)

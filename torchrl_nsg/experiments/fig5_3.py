@@ -62,7 +62,7 @@ from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
 from torchrl_nsg.populations import exact_metric_curves as learn
-from torchrl_nsg.populations import plateau_extent
+from torchrl_nsg.populations import plateau_extent, success_and_pe, weighted_slope
 from torchrl_nsg.training import threads
 
 __all__ = [
@@ -203,21 +203,6 @@ def _mdps(S: int, N: int, seed: int):
     return random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(seed))
 
 
-def _stats(final: torch.Tensor, pe: torch.Tensor, threshold: float) -> dict[str, float]:
-    """Success rate and mean PE (with standard errors) of a population's final rewards
-    ``final [N]`` and plateau extents ``pe [N]``."""
-    N = final.shape[-1]
-    ok = (final > threshold).double()
-    p = ok.mean().item()
-    return {
-        "success_rate": p,
-        "success_se": math.sqrt(max(p * (1 - p), 0.0) / N),
-        "pe_mean": pe.mean().item(),
-        "pe_se": (pe.std().item() / math.sqrt(N)) if N > 1 else 0.0,
-        "final_reward_mean": final.mean().item(),
-    }
-
-
 #: bump when a change to the learners changes the numbers a cached population holds
 CELL_FORMAT = 1
 
@@ -290,7 +275,7 @@ def sweep_alphas(
             walls[f"{S}/{metric}"] = info["wall_time_s"]
             final, pe = final.reshape(K, M), pe.reshape(K, M)
             for k, a in enumerate(cfg.sweep_alphas):
-                s = _stats(final[k], pe[k], cfg.success_threshold)
+                s = success_and_pe(final[k], pe[k], cfg.success_threshold)
                 rows.append(
                     {"protocol": "thesis", "n_states": S, "metric": metric, "lr": a, "steps": T} | s
                 )
@@ -357,7 +342,7 @@ def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
         for k, lr in enumerate(cfg.sweep_lrs):
             for horizon in sorted(cfg.sweep_steps):
                 c = curve[: horizon + 1, k]
-                s = _stats(c[-1], plateau_extent(c), cfg.success_threshold)
+                s = success_and_pe(c[-1], plateau_extent(c), cfg.success_threshold)
                 rows.append(
                     {
                         "protocol": "safeguarded",
@@ -413,21 +398,6 @@ def _lrs(cfg: Fig53Config, protocol: str, chosen: dict[str, float]) -> dict[str,
     return out
 
 
-def _slope(xs: list[float], ys: list[float], ses: list[float] | None = None) -> tuple[float, float]:
-    """Least-squares slope of ys on xs and its standard error from the ys' standard errors
-    (independent sizes): Var = Σ (x - x̄)² se² / (Σ (x - x̄)²)²."""
-    n = len(xs)
-    mx, my = sum(xs) / n, sum(ys) / n
-    sxx = sum((x - mx) ** 2 for x in xs)
-    if not sxx:
-        return 0.0, 0.0
-    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx
-    if ses is None:
-        return slope, 0.0
-    var = sum((x - mx) ** 2 * e**2 for x, e in zip(xs, ses, strict=True)) / sxx**2
-    return slope, math.sqrt(var)
-
-
 def study(
     cfg: Fig53Config,
     protocol: str,
@@ -466,7 +436,7 @@ def study(
                 **kw,
             )
             table[S][metric] = {
-                **_stats(final, pe, cfg.success_threshold),
+                **success_and_pe(final, pe, cfg.success_threshold),
                 **info,
                 "lr": lrs[metric],
                 "from_cache": cached,
@@ -523,6 +493,16 @@ _SWEEP_KEYS = [
     "pe_se",
     "final_reward_mean",
 ]
+
+
+#: the formats of the statistics columns of ``fig5_4_5.csv``
+_TABLE_FORMATS = {
+    "success_rate": ".6g",
+    "success_se": ".4g",
+    "pe_mean": ".6g",
+    "pe_se": ".4g",
+    "final_reward_mean": ".6g",
+}
 
 
 def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
@@ -606,7 +586,7 @@ def _run(cfg: Fig53Config, out_dir: Path) -> dict:
                 "wall_time_by_size_s": {str(S): sum(t.values()) for S, t in timing.items()},
             }
             if "nsg" in cfg.metrics and "kakade" in cfg.metrics and len(cfg.sizes) > 1:
-                slope, se = _slope(
+                slope, se = weighted_slope(
                     [float(S) for S in cfg.sizes],
                     [table[S]["nsg_minus_kakade_success"] for S in cfg.sizes],
                     [table[S]["nsg_minus_kakade_se"] for S in cfg.sizes],
@@ -624,21 +604,9 @@ def _run(cfg: Fig53Config, out_dir: Path) -> dict:
                 for m in cfg.metrics:
                     r = table[S][m]
                     rows.append(
-                        [
-                            v,
-                            S,
-                            m,
-                            f"{r['lr']:g}",
-                            summary["variants"][v]["steps"],
-                            f"{r['success_rate']:.6g}",
-                            f"{r['success_se']:.4g}",
-                            f"{r['pe_mean']:.6g}",
-                            f"{r['pe_se']:.4g}",
-                            f"{r['final_reward_mean']:.6g}",
-                            r["rejected_steps"],
-                            r["diverged"],
-                            f"{r['wall_time_s']:.3f}",
-                        ]
+                        [v, S, m, f"{r['lr']:g}", summary["variants"][v]["steps"]]
+                        + [format(r[k], f) for k, f in _TABLE_FORMATS.items()]
+                        + [r["rejected_steps"], r["diverged"], f"{r['wall_time_s']:.3f}"]
                     )
         write_csv(
             out_dir / "fig5_4_5.csv",
@@ -673,6 +641,14 @@ def _variant_title(summary: dict, v: str) -> str:
     return f"safeguarded ({e['saturation']}): ‖Δθ‖_G = {lr:g}, line search, T = {e['steps']}"
 
 
+def _per_size(ax, cfg: Fig53Config, table: dict, key: str, se: str) -> None:
+    """One line per metric of ``table[S][metric][key]`` over the sizes, ± ``se``."""
+    for m in cfg.metrics:
+        ys = [table[S][m][key] for S in cfg.sizes]
+        es = [table[S][m][se] for S in cfg.sizes]
+        ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(m, m))
+
+
 def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path) -> None:
     plt = pyplot()
 
@@ -697,10 +673,7 @@ def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path
     fig, axes = plt.subplots(rows, V, figsize=(5.2 * V, 3.8 * rows), squeeze=False)
     for j, (v, table) in enumerate(tables.items()):
         ax = axes[0][j]
-        for m in cfg.metrics:
-            ys = [table[S][m]["success_rate"] for S in cfg.sizes]
-            es = [table[S][m]["success_se"] for S in cfg.sizes]
-            ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(m, m))
+        _per_size(ax, cfg, table, "success_rate", "success_se")
         ax.set_xlabel("|S|")
         ax.set_ylabel(f"success rate (R(θ_T) > {cfg.success_threshold})")
         ax.set_title(_variant_title(summary, v), fontsize=8)
@@ -737,10 +710,7 @@ def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path
     fig, axes = plt.subplots(1, V, figsize=(5.2 * V, 3.8), squeeze=False)
     for j, (v, table) in enumerate(tables.items()):
         ax = axes[0][j]
-        for m in cfg.metrics:
-            ys = [table[S][m]["pe_mean"] for S in cfg.sizes]
-            es = [table[S][m]["pe_se"] for S in cfg.sizes]
-            ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(m, m))
+        _per_size(ax, cfg, table, "pe_mean", "pe_se")
         ax.set_xlabel("|S|")
         ax.set_ylabel("mean plateau extent PE")
         ax.set_title(_variant_title(summary, v), fontsize=8)
