@@ -20,11 +20,13 @@ from torchrl.envs.utils import step_mdp
 from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
 from torchrl_nsg.exact import analyze, average_reward, policy_chain, stationary_distribution
 from torchrl_nsg.modules import FinitePolicy, SigmoidPolicy
-from torchrl_nsg.objectives import LogitBox, RecordingLoss, build_loss
+from torchrl_nsg.objectives import ExactLSD, LogitBox, RecordingLoss, SplitHalfIota, build_loss
 from torchrl_nsg.objectives.common import StreamingLoss
+from torchrl_nsg.objectives.exact_lsd import lsd_relative_error
 from torchrl_nsg.training import ContinuingChains, PopulationSGD, run_online, train_online
 
 __all__ = [
+    "boxed_population",
     "checkpoints",
     "env_slices",
     "exact_boxed_reward",
@@ -447,3 +449,80 @@ def weighted_slope(
         return slope, 0.0
     var = sum((x - mx) ** 2 * e**2 for x, e in zip(xs, ses, strict=True)) / sxx**2
     return slope, math.sqrt(var)
+
+
+def boxed_population(
+    loss: StreamingLoss,
+    policy: SigmoidPolicy,
+    env: FiniteMDPEnv,
+    mdp: FiniteMDP,
+    alpha: float | torch.Tensor,
+    box: LogitBox,
+    *,
+    updates: int,
+    every: int,
+    slice_len: int = 1,
+    pre_steps: int = 0,
+    oracle: ExactLSD | None = None,
+    iota_rule: SplitHalfIota | None = None,
+    lsd_error: bool = False,
+    progress: bool = False,
+    desc: str | None = None,
+) -> dict[str, torch.Tensor]:
+    """:func:`run_population` with ``box`` (:meth:`~torchrl_nsg.objectives.LogitBox.step_hook`,
+    the active set on the loss's own ``metric()`` where it has one) after every update, the
+    ``oracle``'s refresh (:class:`~torchrl_nsg.objectives.ExactLSD`, an exact LSD in place of
+    the learned one) and the ``iota_rule``'s step (:class:`~torchrl_nsg.objectives.SplitHalfIota`)
+    per step (the per-step runner; ``slice_len > 1`` runs the box only, in ``after_step``).
+
+    Returns :func:`run_population`'s ``step [K]``, ``average_reward [K, N]``, ``diverged [N]``,
+    ``clipped [N]`` (updates whose logits were clipped) and, per-step runner, with
+    ``lsd_error`` the d-weighted relative error ``[K, N]`` of the loss's LSD critic
+    (:func:`~torchrl_nsg.objectives.exact_lsd.lsd_relative_error`; row 0 after pre-learning, at
+    the θ before the first update) and with an ``iota_rule`` its ι ``[K, N]`` at those steps."""
+    hook, start = box.step_hook(policy.theta, getattr(loss, "metric", None))
+    at = set(range(every, updates, every)) | {updates}
+    probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
+
+    def probe() -> None:
+        if lsd_error:
+            om = loss.lsd_critic.estimate()
+            probes["lsd_error"].append(lsd_relative_error(om, policy, mdp))
+        if iota_rule is not None:
+            probes["iota"].append(iota_rule.iota.clone())
+
+    def on_step(t: int, transition: object) -> None:
+        if t == 0:  # after pre-learning, at the θ before the first update
+            with torch.no_grad():
+                moved = policy.theta.detach().clone()
+                policy.theta.copy_(start())
+                probe()
+                policy.theta.copy_(moved)
+        hook()
+        if oracle is not None:
+            oracle.refresh()
+        if iota_rule is not None:
+            iota_rule.on_step(t, transition)
+        if t + 1 in at:
+            probe()
+
+    out = run_population(
+        loss,
+        policy,
+        env,
+        mdp,
+        alpha,
+        updates=updates,
+        every=every,
+        slice_len=slice_len,
+        pre_steps=pre_steps,
+        progress=progress,
+        desc=desc,
+        on_step=on_step if slice_len == 1 else None,
+        after_step=hook,
+    )
+    out["clipped"] = box.clipped
+    for k, v in probes.items():
+        if v:
+            out[k] = torch.stack(v)
+    return out

@@ -67,7 +67,6 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg import populations
 from torchrl_nsg._io import load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
@@ -83,7 +82,7 @@ from torchrl_nsg.objectives import (
     build_loss,
 )
 from torchrl_nsg.objectives.exact_lsd import lsd_relative_error
-from torchrl_nsg.populations import exact_boxed_reward, first_crossing
+from torchrl_nsg.populations import boxed_population, exact_boxed_reward, first_crossing
 from torchrl_nsg.training import threads
 
 __all__ = [
@@ -320,15 +319,9 @@ def run_population(
 ) -> dict[str, torch.Tensor]:
     """One population of algorithm ``name`` on the MDPs ``mdp`` (batch ``[N]``) of size
     ``n_states``, with step size ``alpha`` (default ``cfg.alphas[name]``; per-step runner: one
-    number or one per learner ``[N]``), through :func:`~torchrl_nsg.populations.run_population`
-    with the learner's :class:`~torchrl_nsg.objectives.LogitBox` after every update.
-
-    Returns ``step`` ``[K]`` (env steps since pre-learning), ``average_reward`` ``[K, N]`` (exact
-    R(θ_t); the last row is after the final update), ``diverged`` ``[N]``, ``clipped`` ``[N]``
-    (number of updates whose logits were clipped), ``wall_s`` (a 0-d tensor) and, per-step
-    runner and a learned LSD critic, ``lsd_error`` ``[K, N]`` (:func:`lsd_relative_error` of
-    the critic's Ω at the recorded steps; row 0 after pre-learning) and, for
-    ``nsg_adaptive``, ``iota`` ``[K, N]`` (the criterion's ι at those steps)."""
+    number or one per learner ``[N]``), through :func:`~torchrl_nsg.populations.boxed_population`
+    (its records; ``lsd_error`` for a learned LSD critic, ``iota`` for ``nsg_adaptive``) and
+    ``wall_s`` (a 0-d tensor)."""
     alpha = cfg.alphas[name] if alpha is None else alpha
     base, box = _base(name)
     T = cfg.slice_len
@@ -344,58 +337,26 @@ def run_population(
         env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
         loss = make_loss(name, policy, cfg)
         updates = max(1, cfg.steps // T)
-        every = max(1, updates // cfg.n_records)
         safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
-        hook, start = safe.step_hook(policy.theta, getattr(loss, "metric", None))
         exact = base in _EXACT_LSD
-        oracle = ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features) if exact else None
-        rule = SplitHalfIota(loss, cfg.iota_block) if base in _ADAPTIVE else None
-        at = set(range(every, updates, every)) | {updates}
-        learned = base in _NSG_IOTA and not exact
-        probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
-
-        def probe() -> None:
-            if learned:
-                om = loss.lsd_critic.estimate()
-                probes["lsd_error"].append(lsd_relative_error(om, policy, mdp))
-            if rule is not None:
-                probes["iota"].append(rule.iota.clone())
-
-        def on_step(t: int, transition: object) -> None:
-            if t == 0:  # after pre-learning, at the θ before the first update
-                with torch.no_grad():
-                    moved = policy.theta.detach().clone()
-                    policy.theta.copy_(start())
-                    probe()
-                    policy.theta.copy_(moved)
-            hook()
-            if oracle is not None:
-                oracle.refresh()
-            if rule is not None:
-                rule.on_step(t, transition)
-            if t + 1 in at:
-                probe()
-
-        out = populations.run_population(
+        out = boxed_population(
             loss,
             policy,
             env,
             mdp,
             alpha,
+            safe,
             updates=updates,
-            every=every,
+            every=max(1, updates // cfg.n_records),
             slice_len=T,
             pre_steps=cfg.pre_steps,
+            oracle=ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features) if exact else None,
+            iota_rule=SplitHalfIota(loss, cfg.iota_block) if base in _ADAPTIVE else None,
+            lsd_error=base in _NSG_IOTA and not exact,
             progress=cfg.progress,
             desc=f"{name} |S|={n_states}",
-            on_step=on_step if T == 1 else None,
-            after_step=hook,
         )
-        out["clipped"] = safe.clipped
         out["wall_s"] = torch.tensor(time.perf_counter() - t0)
-        for k, v in probes.items():
-            if v:
-                out[k] = torch.stack(v)
         return out
 
 

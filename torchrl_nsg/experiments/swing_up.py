@@ -562,33 +562,21 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
             "wall_time_s": round(wall, 1),
             "population": "+".join(next(g for g in group_settings(cfg.algos) if name in g)),
         }
-        rot = live_mean(res["rotations"].double(), alive)
-        hid = res["hidden"].double().mean(-1)
-        crit = live_mean(res["criterion"], alive)
-        std = live_std(reward, alive)
-        gain = live_median(res["gain_peak"], alive)
-        over = live_mean(res["overshoot"], alive)
-        dnorm = live_median(res["direction_norm"], alive)
-        fnorm = live_median(res["fisher_norm"], alive)
+        cols = [
+            (mean, ".6f"),
+            (live_std(reward, alive), ".6f"),
+            (live_mean(res["rotations"].double(), alive), ".4f"),
+            (alive.sum(-1), "d"),
+            (res["hidden"].double().mean(-1), ".3f"),
+            (live_mean(res["criterion"], alive), ".6g"),
+            (hold, ".4f"),
+            (live_median(res["gain_peak"], alive), ".6g"),
+            (live_mean(res["overshoot"], alive), ".6g"),
+            (live_median(res["direction_norm"], alive), ".6g"),
+            (live_median(res["fisher_norm"], alive), ".6g"),
+        ]
         for e in range(reward.shape[0]):
-            rows.append(
-                [
-                    name,
-                    a.algo,
-                    e + 1,
-                    f"{mean[e]:.6f}",
-                    f"{std[e]:.6f}",
-                    f"{rot[e]:.4f}",
-                    int(alive[e].sum()),
-                    f"{hid[e]:.3f}",
-                    f"{crit[e]:.6g}",
-                    f"{hold[e]:.4f}",
-                    f"{gain[e]:.6g}",
-                    f"{over[e]:.6g}",
-                    f"{dnorm[e]:.6g}",
-                    f"{fnorm[e]:.6g}",
-                ]
-            )
+            rows.append([name, a.algo, e + 1, *(format(c[e], f) for c, f in cols)])
     header = ["setting", "algo", "episode", "reward_mean", "reward_std", "rotations_mean"]
     header += ["live_runs", "hidden_mean", "criterion_mean", "hold_fraction"]
     header += ["gain_peak_median", "overshoot_share", "direction_norm_median", "fisher_norm_median"]
