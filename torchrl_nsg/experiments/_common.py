@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,7 @@ __all__ = [
     "CHAPTER4_LEARNERS",
     "NOT_HASHED",
     "chapter4_loss",
+    "choose_step_size",
     "env_slices",
     "log_summary",
     "make_logger",
@@ -73,6 +74,31 @@ def chapter4_loss(name: str, policy: FinitePolicy, gamma: float, beta: float) ->
         "konda_ac": {"gamma": gamma, "beta": beta},
     }
     return build_loss(algo, policy, **fixed, **rates[algo])
+
+
+def choose_step_size(rows: list[dict], group: Callable[[dict], Any], lr: str) -> dict[Any, float]:
+    """The step-size rule of the sweeps on held-out MDPs (main job, model-free NSG): per
+    ``group(row)``, the step size ``row[lr]`` with the largest ``success_rate`` averaged over
+    its rows, then the fewest ``steps_to_success_median`` (averaged; ``inf``: never), then the
+    smaller step size.
+
+    Examples:
+        >>> rows = [{"a": "x", "lr": 1.0, "success_rate": 0.9, "steps_to_success_median": 5}]
+        >>> rows += [{"a": "x", "lr": 3.0, "success_rate": 0.9, "steps_to_success_median": 2}]
+        >>> choose_step_size(rows, lambda r: r["a"], "lr")
+        {'x': 3.0}
+    """
+    acc: dict[Any, dict[float, list[dict]]] = {}
+    for r in rows:
+        acc.setdefault(group(r), {}).setdefault(r[lr], []).append(r)
+
+    def rank(item: tuple[float, list[dict]]) -> tuple:
+        value, rs = item
+        success = sum(r["success_rate"] for r in rs) / len(rs)
+        steps = sum(r["steps_to_success_median"] for r in rs) / len(rs)
+        return (round(success, 12), -steps, -value)
+
+    return {g: max(by_lr.items(), key=rank)[0] for g, by_lr in acc.items()}
 
 
 #: config fields that change neither a run's numbers nor its outputs' meaning (display, logging,

@@ -31,7 +31,14 @@ import torch
 from torchrl_nsg.config import AlgoConfig, EnvConfig, TrainConfig
 from torchrl_nsg.envs.generators import FiniteMDP, make_mdp
 from torchrl_nsg.exact import reward_range
-from torchrl_nsg.experiments._common import make_logger, pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import (
+    choose_step_size,
+    make_logger,
+    pyplot,
+    save_figure,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.populations import plateau_extent
@@ -335,22 +342,10 @@ def write_sweep(cfg: TrainConfig, out_dir: str | Path) -> list[dict]:
 
 
 def choose_lrs(rows: list[dict]) -> dict[str, float]:
-    """Per algo, the α with the largest success rate averaged over the swept envs, then the
-    fewest median steps to success (averaged), then the smaller α."""
-    acc: dict[str, dict[float, list[dict]]] = {}
-    for r in rows:
-        acc.setdefault(r["algo"], {}).setdefault(r["lr"], []).append(r)
-    out = {}
-    for algo, by_lr in acc.items():
-
-        def key(item, _n=len):
-            lr, rs = item
-            succ = sum(r["success_rate"] for r in rs) / _n(rs)
-            med = sum(r["steps_to_success_median"] for r in rs) / _n(rs)
-            return (round(succ, 12), -med, -lr)
-
-        out[algo] = max(by_lr.items(), key=key)[0]
-    return out
+    """Per algo, the α by :func:`~torchrl_nsg.experiments._common.choose_step_size`: the
+    largest success rate averaged over the swept envs, then the fewest median steps to success
+    (averaged), then the smaller α."""
+    return choose_step_size(rows, lambda r: r["algo"], "lr")
 
 
 def format_sweep(rows: list[dict], choice: dict[str, float]) -> str:

@@ -71,7 +71,14 @@ from torchrl_nsg._io import load_or_compute
 from torchrl_nsg._validation import check_in_range, check_int, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.experiments._common import pyplot, run_hash, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import (
+    choose_step_size,
+    pyplot,
+    run_hash,
+    save_figure,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import LSTDLambdaValueCritic, SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.objectives import (
@@ -401,17 +408,10 @@ def sweep_population(
 
 
 def choose_alphas(rows: list[dict]) -> dict[tuple[int, str], float]:
-    """Per (``n_states``, ``algorithm``) the α of the sweep rows with the largest success rate,
-    then the fewest median steps to success, then the smaller α — the rule of
-    ``experiments/metric_comparison.py::choose_lrs`` for the exact learners (there averaged
-    over the swept envs; here one held-out population per size)."""
-    best: dict[tuple[int, str], tuple] = {}
-    for r in rows:
-        key = (int(r["n_states"]), r["algorithm"])
-        rank = (round(r["success_rate"], 12), -r["steps_to_success_median"], -r["alpha"])
-        if key not in best or rank > best[key][0]:
-            best[key] = (rank, r["alpha"])
-    return {k: v[1] for k, v in best.items()}
+    """Per (``n_states``, ``algorithm``) the α of the sweep rows by
+    :func:`~torchrl_nsg.experiments._common.choose_step_size` (largest success rate, then the
+    fewest median steps to success, then the smaller α; one held-out population per size)."""
+    return choose_step_size(rows, lambda r: (int(r["n_states"]), r["algorithm"]), "alpha")
 
 
 def run(cfg: ModelFreeNSGConfig, out_dir: str | Path) -> dict:
@@ -538,39 +538,36 @@ def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
                         int((~ok).sum()), err,
                     ]
                 )  # fmt: skip
-            final = torch.where(ok, r[-1], torch.zeros_like(r[-1]))
-            hit = (final > cfg.success_threshold).double()
+            hit = (torch.where(ok, r[-1], 0.0) > cfg.success_threshold).double()
             p, n = hit.mean().item(), hit.numel()
             summary["record_steps"].setdefault(key, res["step"].tolist())
-            summary["alphas"].setdefault(key, {})[name] = alpha
             summary["initial_mean_R"].setdefault(key, r[0].mean().item())
-            summary["success_rate"].setdefault(key, {})[name] = p
-            summary["success_se"].setdefault(key, {})[name] = math.sqrt(p * (1 - p) / n)
-            summary["final_mean_R"].setdefault(key, {})[name] = r[-1, ok].mean().item()
-            summary["final_R_se"].setdefault(key, {})[name] = r[-1, ok].std().item() / math.sqrt(
-                max(int(ok.sum()), 1)
-            )
-            summary["n_diverged"].setdefault(key, {})[name] = int((~ok).sum())
-            summary["n_clipped_learners"].setdefault(key, {})[name] = int(
-                (res["clipped"] > 0).sum()
-            )
-            if lsd is not None:
-                summary["lsd_error_quartiles"].setdefault(key, {})[name] = _quartiles(lsd)
-            if "iota" in res:
-                summary["iota_mean"].setdefault(key, {})[name] = [
-                    round(v, 4) for v in res["iota"].mean(-1).tolist()
-                ]
-            summary["wall_time_s"].setdefault(key, {})[name] = round(res["wall_s"].item(), 2)
-        if "kakade_ntd" in curves[S]:
-            ref = curves[S]["kakade_ntd"]
-            ref_hit = (torch.where(~ref["diverged"], ref["average_reward"][-1], 0.0)) > (
-                cfg.success_threshold
-            )
-            for name, res in curves[S].items():
-                hit = torch.where(~res["diverged"], res["average_reward"][-1], 0.0) > (
-                    cfg.success_threshold
-                )
-                diff = hit.double() - ref_hit.double()
+            iota = res.get("iota")
+            entry = {
+                "alphas": alpha,
+                "success_rate": p,
+                "success_se": math.sqrt(p * (1 - p) / n),
+                "final_mean_R": r[-1, ok].mean().item(),
+                "final_R_se": r[-1, ok].std().item() / math.sqrt(max(int(ok.sum()), 1)),
+                "n_diverged": int((~ok).sum()),
+                "n_clipped_learners": int((res["clipped"] > 0).sum()),
+                "lsd_error_quartiles": None if lsd is None else _quartiles(lsd),
+                "iota_mean": None
+                if iota is None
+                else [round(v, 4) for v in iota.mean(-1).tolist()],
+                "wall_time_s": round(res["wall_s"].item(), 2),
+            }
+            for k, v in entry.items():
+                if v is not None:
+                    summary[k].setdefault(key, {})[name] = v
+        if "kakade_ntd" in curves[S]:  # paired success differences (the same MDPs)
+            thr = cfg.success_threshold
+            hits = {
+                n: (torch.where(~c["diverged"], c["average_reward"][-1], 0.0) > thr).double()
+                for n, c in curves[S].items()
+            }
+            for name, hit in hits.items():
+                diff = hit - hits["kakade_ntd"]
                 se = diff.std().item() / math.sqrt(diff.numel()) if diff.numel() > 1 else 0.0
                 summary["success_diff_vs_kakade_ntd"].setdefault(key, {})[name] = [
                     diff.mean().item(),
