@@ -23,7 +23,13 @@ from torchrl_nsg.modules import FinitePolicy, SigmoidPolicy
 from torchrl_nsg.objectives import ExactLSD, LogitBox, RecordingLoss, SplitHalfIota, build_loss
 from torchrl_nsg.objectives.common import StreamingLoss
 from torchrl_nsg.objectives.exact_lsd import lsd_relative_error
-from torchrl_nsg.training import ContinuingChains, PopulationSGD, run_online, train_online
+from torchrl_nsg.training import (
+    ContinuingChains,
+    PopulationSGD,
+    StopRun,
+    run_online,
+    train_online,
+)
 
 __all__ = [
     "boxed_population",
@@ -33,6 +39,7 @@ __all__ = [
     "exact_metric_curves",
     "exact_reward",
     "first_crossing",
+    "first_success",
     "plateau_extent",
     "record_grid",
     "run_population",
@@ -526,3 +533,51 @@ def boxed_population(
         if v:
             out[k] = torch.stack(v)
     return out
+
+
+def first_success(
+    env: FiniteMDPEnv,
+    loss: StreamingLoss,
+    lr: float | torch.Tensor,
+    success: Callable[[], torch.Tensor],
+    *,
+    steps: int,
+    wall_limit_s: float | None = None,
+    progress: bool = False,
+    desc: str | None = None,
+) -> dict:
+    """Per-step training on :func:`~torchrl_nsg.training.run_online` (θ := θ + lr·direction)
+    until ``success()`` ``[N]`` (bool, read after every update) has held once for every learner,
+    for at most ``steps`` updates or ``wall_limit_s`` seconds (the ``on_step`` hook raises
+    :class:`~torchrl_nsg.training.StopRun`).
+
+    Returns ``first_success [N]`` (long; the 1-based step after whose update ``success`` first
+    held, 0 = never), ``steps_run``, ``wall_s`` (the loop's wall time) and ``diverged [N]``."""
+    first = torch.zeros_like(success(), dtype=torch.long)
+    start = time.perf_counter()
+
+    def on_step(t: int, _transition) -> None:
+        first[success() & (first == 0)] = t + 1
+        if bool((first > 0).all()) or (
+            wall_limit_s is not None and time.perf_counter() - start > wall_limit_s
+        ):
+            raise StopRun
+
+    out = run_online(
+        env,
+        loss,
+        steps=steps,
+        lr=lr,
+        record={},
+        final_record=False,
+        on_step=on_step,
+        progress=progress,
+        desc=desc,
+    )
+    wall = time.perf_counter() - start
+    return {
+        "first_success": first,
+        "steps_run": out["steps_run"],
+        "wall_s": wall,
+        "diverged": out["diverged"],
+    }

@@ -77,7 +77,7 @@ from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, writ
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.nac import sigmoid_joint_basis as nac_basis
-from torchrl_nsg.training import StopRun, run_online
+from torchrl_nsg.populations import first_success
 
 __all__ = [
     "ALGORITHMS",
@@ -208,47 +208,27 @@ def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> 
     ``cfg.nac_basis``, else the full system. Actions are drawn with the global torch RNG seeded
     with ``seed`` (the draws of the TorchRL face), the chains with the env's own generator.
 
-    Returns ``first_success [N]`` (long; the 1-based step after whose update the criterion first
-    held, 0 = never), ``final_logits [N, 2]``, ``steps_run``, ``wall_s`` and ``diverged [N]``.
-    """
+    Returns :func:`~torchrl_nsg.populations.first_success`'s ``first_success [N]``,
+    ``steps_run``, ``wall_s``, ``diverged [N]``, and ``final_logits [N, 2]``."""
     torch.manual_seed(seed)
     N, _, n = features.shape
     mdp = kakade_two_state()
     policy = SigmoidPolicy(n, population_shape=(N,), theta0=initial_theta(features))
     loss, lr = _loss(algo, policy, cfg, features)
     env = FiniteMDPEnv(mdp.P, mdp.R, features, batch_size=[N], seed=seed, validate=False)
-    first = torch.zeros(N, dtype=torch.long)
-    start = time.perf_counter()
-
-    def on_step(t: int, _transition) -> None:
-        hit = success_mask(policy.logits(features), cfg) & (first == 0)
-        first[hit] = t + 1
-        if bool((first > 0).all()) or (
-            cfg.wall_limit_s is not None and time.perf_counter() - start > cfg.wall_limit_s
-        ):
-            raise StopRun
-
-    out = run_online(
+    out = first_success(
         env,
         loss,
+        lr,
+        lambda: success_mask(policy.logits(features), cfg),
         steps=cfg.max_steps,
-        lr=lr,
-        record={},
-        final_record=False,
-        on_step=on_step,
+        wall_limit_s=cfg.wall_limit_s,
         progress=cfg.progress,
         desc=f"{algo} n={n}",
     )
-    wall = time.perf_counter() - start
     with torch.no_grad():
-        final = policy.logits(features)
-    return {
-        "first_success": first,
-        "final_logits": final,
-        "steps_run": out["steps_run"],
-        "wall_s": wall,
-        "diverged": out["diverged"],
-    }
+        out["final_logits"] = policy.logits(features)
+    return out
 
 
 def _full_timing_config(cfg: Fig34Config) -> Fig34Config:
