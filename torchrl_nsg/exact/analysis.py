@@ -33,6 +33,8 @@ __all__ = [
     "expected_reward",
     "hessian",
     "log_stationary_derivative",
+    "lsd_projection",
+    "lsd_relative_error_d",
     "min_norm_lstsq",
     "policy_chain",
     "pseudo_newton_direction",
@@ -778,3 +780,19 @@ def _nsg_logit(
         ones = torch.ones(X[bad].shape[:-1], dtype=X.dtype, device=X.device)
         w[bad] = weighted_least_squares(ones, X[bad], y[bad], rcond)[0]
     return w
+
+
+def lsd_projection(d: torch.Tensor, lsd: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    """Proposition 7's Ω* ``[..., e, n]`` (thesis ch. 4.2, the limit of LSLSD(λ) as λ → 1): the
+    d-weighted least-squares fit Ω* = (ΦᵀDΦ)⁻¹ΦᵀD ∇ln d of the exact LSD ``lsd [..., S, n]`` on
+    ``features [..., S, e]`` with weights ``d [..., S]`` (ΦᵀDΦ invertible)."""
+    DPhi = d.unsqueeze(-1) * features
+    return torch.linalg.solve(features.transpose(-1, -2) @ DPhi, DPhi.transpose(-1, -2) @ lsd)
+
+
+def lsd_relative_error_d(d: torch.Tensor, f: torch.Tensor, f_star: torch.Tensor) -> torch.Tensor:
+    """The relative error E_d[‖f* − f‖²]/E_d[‖f*‖²] ``[...]`` of an LSD estimate ``f`` to
+    ``f_star`` (``[..., S, n]``, e.g. Φ Ω* of :func:`lsd_projection`) with the stationary
+    weights ``d [..., S]`` (fig 4.1's criterion)."""
+    num = (d * ((f_star - f) ** 2).sum(-1)).sum(-1)
+    return num / (d * (f_star**2).sum(-1)).sum(-1)

@@ -41,6 +41,8 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_int
 from torchrl_nsg.envs.generators import torus
 from torchrl_nsg.exact import analyze
+from torchrl_nsg.exact import lsd_projection as prop7_omega
+from torchrl_nsg.exact import lsd_relative_error_d as relative_error
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
@@ -105,19 +107,6 @@ class Fig41Config:
         check_in_range("q_low", self.q_low, 0.0, 1.0)
         check_in_range("q_high", self.q_high, self.q_low, 1.0)
         check_in_range("theta_std", self.theta_std, 0.0, 10.0)
-
-
-def prop7_omega(d: torch.Tensor, lsd: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-    """Proposition 7's Ω* ``[..., e, n]``: the d-weighted least-squares fit of the exact LSD
-    ``lsd [..., S, n]`` on ``features [..., S, e]`` with weights ``d [..., S]``."""
-    DPhi = d.unsqueeze(-1) * features
-    return torch.linalg.solve(features.transpose(-1, -2) @ DPhi, DPhi.transpose(-1, -2) @ lsd)
-
-
-def relative_error(d: torch.Tensor, f: torch.Tensor, f_star: torch.Tensor) -> torch.Tensor:
-    """Fig 4.1's criterion E_d[‖f* − f‖²]/E_d[‖f*‖²] per run ``[N]``; ``f, f_star [N, S, n]``."""
-    num = (d * ((f_star - f) ** 2).sum(-1)).sum(-1)
-    return num / (d * (f_star**2).sum(-1)).sum(-1)
 
 
 def _torus_population(S: int, e: int, N: int, cfg: Fig41Config, gen: torch.Generator) -> dict:
