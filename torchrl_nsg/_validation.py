@@ -14,8 +14,8 @@ import functools
 import inspect
 import math
 import warnings
-from collections.abc import Callable, Sequence
-from typing import TypeVar
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -29,12 +29,15 @@ __all__ = [
     "check_action_index",
     "check_action_tensor",
     "check_batch_broadcast",
+    "check_choice",
     "check_distribution_tensor",
     "check_features",
     "check_finite_tensor",
     "check_float_dtype",
     "check_in_range",
     "check_int",
+    "check_ints",
+    "check_list",
     "check_nonnegative_matrix",
     "check_policy_tensor",
     "check_positive",
@@ -91,6 +94,48 @@ def check_positive(name: str, value: float, *, allow_zero: bool = False) -> floa
 def check_positive_or_none(name: str, value: float | None) -> float | None:
     """``None``, or a finite number > 0 (e.g. an optional bound such as ``max_gain``)."""
     return None if value is None else check_positive(name, value)
+
+
+def check_choice(name: str, value: object, choices: Iterable) -> None:
+    """Refuse a ``value`` that is not one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name}: must be one of {list(choices)}, got {value!r}")
+
+
+def check_list(
+    name: str,
+    values: object,
+    *,
+    among: Iterable | None = None,
+    distinct: bool = False,
+    item: Callable[[str, Any], object] | None = None,
+) -> None:
+    """Refuse anything but a non-empty list (``distinct``: without repeats) whose entries are
+    ``among`` the allowed values and pass ``item(f"{name}[i]", value)`` (e.g. ``check_positive``).
+
+    Examples:
+        >>> check_list("lrs", [0.1, 1.0], distinct=True, item=check_positive)
+        >>> check_list("algos", ["ntd", "pg"], among=("ntd", "nac"))
+        Traceback (most recent call last):
+        ...
+        ValueError: algos[1]: must be one of ['ntd', 'nac'], got 'pg'
+    """
+    if isinstance(values, str) or not isinstance(values, Sequence) or not values:
+        raise ValueError(f"{name}: must be a non-empty list, got {values!r}")
+    if distinct and len(set(values)) != len(values):
+        raise ValueError(f"{name}: must be a list without repeats, got {values!r}")
+    allowed = None if among is None else list(among)
+    for i, v in enumerate(values):
+        if allowed is not None:
+            check_choice(f"{name}[{i}]", v, allowed)
+        if item is not None:
+            item(f"{name}[{i}]", v)
+
+
+def check_ints(obj: object, low: int, *names: str) -> None:
+    """:func:`check_int` of each attribute ``names`` of ``obj`` (a config) with bound ``low``."""
+    for name in names:
+        check_int(name, getattr(obj, name), low)
 
 
 def check_path(name: str, value: object, *, allow_none: bool = False) -> None:

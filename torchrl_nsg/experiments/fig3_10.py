@@ -36,7 +36,7 @@ import torch
 
 from torchrl_nsg._validation import (
     check_in_range,
-    check_int,
+    check_ints,
     check_positive,
     check_positive_or_none,
 )
@@ -83,11 +83,9 @@ class Fig310Config:
     def __post_init__(self) -> None:
         for name in ("max_gain", "max_fisher_norm"):
             check_positive_or_none(name, getattr(self, name))
-        for name in ("steps", "n_records"):
-            check_int(name, getattr(self, name), 1)
-        check_int("n_runs", self.n_runs, 2)
-        check_int("seed", self.seed, 0)
-        check_int("n_shade", self.n_shade, 2)
+        check_ints(self, 1, "steps", "n_records")
+        check_ints(self, 2, "n_runs", "n_shade")
+        check_ints(self, 0, "seed")
         if not self.starts or any(len(s) != 2 for s in self.starts):
             raise ValueError(f"starts: must be a non-empty list of [θ1, θ2], got {self.starts!r}")
         for i, s in enumerate(self.starts):

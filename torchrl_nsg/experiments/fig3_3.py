@@ -46,7 +46,7 @@ import torch
 
 from torchrl_nsg._validation import (
     check_in_range,
-    check_int,
+    check_ints,
     check_positive,
     check_positive_or_none,
 )
@@ -103,9 +103,8 @@ class Fig33Config:
             check_positive_or_none(name, getattr(self, name))
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected a bool, got {self.compile!r}")
-        for name in ("steps", "n_runs", "n_records"):
-            check_int(name, getattr(self, name), 1)
-        check_int("seed", self.seed, 0)
+        check_ints(self, 1, "steps", "n_runs", "n_records")
+        check_ints(self, 0, "seed")
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_positive("alpha_w", self.alpha_w)
         check_positive("alpha_v", self.alpha_v)
@@ -118,7 +117,7 @@ class Fig33Config:
                 raise ValueError(
                     f"{rname}: needs one α_θ per entry of {vname} ({len(values)}), got {len(rates)}"
                 )
-            for i, v in enumerate(values):
+            for i, v in enumerate(values):  # an empty list: that algorithm is not run
                 check_in_range(f"{vname}[{i}]", v, 0.0, 1.0)
             for i, a in enumerate(rates):
                 check_positive(f"{rname}[{i}]", a)

@@ -66,6 +66,8 @@ import torch
 from torchrl_nsg._validation import (
     check_in_range,
     check_int,
+    check_ints,
+    check_list,
     check_positive,
     check_positive_or_none,
 )
@@ -136,18 +138,9 @@ class Fig34Config:
     def __post_init__(self) -> None:
         for name in ("max_gain", "max_fisher_norm"):
             check_positive_or_none(name, getattr(self, name))
-        if not self.dims or any(
-            isinstance(n, bool) or not isinstance(n, int) or n < 2 for n in self.dims
-        ):
-            raise ValueError(f"dims: must be a non-empty list of integers >= 2, got {self.dims!r}")
-        for name in ("n_runs", "max_steps", "nac_full_timing_steps"):
-            check_int(name, getattr(self, name), 1)
-        bad = [a for a in self.algorithms if a not in ALGORITHMS]
-        if bad or not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
-            raise ValueError(
-                f"algorithms: must be distinct names among {list(ALGORITHMS)}, "
-                f"got {self.algorithms!r}"
-            )
+        check_list("dims", self.dims, item=lambda n, v: check_int(n, v, 2))
+        check_ints(self, 1, "n_runs", "max_steps", "nac_full_timing_steps")
+        check_list("algorithms", self.algorithms, among=ALGORITHMS, distinct=True)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_in_range("ntd_beta", self.ntd_beta, 0.0, 1.0)
         check_in_range("nac_beta", self.nac_beta, 0.0, 1.0)

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int
+from torchrl_nsg._validation import check_in_range, check_int, check_ints, check_list
 from torchrl_nsg.envs.generators import torus
 from torchrl_nsg.exact import analyze
 from torchrl_nsg.exact import lsd_projection as prop7_omega
@@ -84,17 +84,14 @@ class Fig41Config:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        check_int("states_a", self.states_a, 3)
-        check_int("steps_a", self.steps_a, 1)
-        check_int("states", self.states, 3)
-        check_int("n_runs", self.n_runs, 1)
-        check_int("steps", self.steps, 1)
-        check_int("n_checkpoints", self.n_checkpoints, 1)
-        check_int("seed", self.seed, 0)
-        if not self.lams:
-            raise ValueError("lams: must list at least one λ")
-        for i, lam in enumerate(self.lams):
-            check_in_range(f"lams[{i}]", lam, 0.0, 1.0, high_inclusive=False)
+        check_ints(self, 3, "states_a", "states")
+        check_ints(self, 1, "steps_a", "n_runs", "steps", "n_checkpoints")
+        check_ints(self, 0, "seed")
+        check_list(
+            "lams",
+            self.lams,
+            item=lambda n, v: check_in_range(n, v, 0.0, 1.0, high_inclusive=False),
+        )
         if not self.feature_sets:
             raise ValueError("feature_sets: must name at least one feature dimension")
         for name, e in self.feature_sets.items():

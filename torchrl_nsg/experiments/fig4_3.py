@@ -40,7 +40,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int
+from torchrl_nsg._validation import check_in_range, check_ints, check_list
 from torchrl_nsg.envs.generators import gamma_trap_three_state
 from torchrl_nsg.exact import analyze, discounted
 from torchrl_nsg.experiments._common import (
@@ -84,13 +84,9 @@ class Fig43Config:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        check_int("n_runs", self.n_runs, 1)
-        check_int("steps", self.steps, 1)
-        check_int("n_checkpoints", self.n_checkpoints, 1)
-        check_int("seed", self.seed, 0)
-        bad = [e for e in self.estimators if e not in ESTIMATORS]
-        if bad or not self.estimators:
-            raise ValueError(f"estimators: must be among {list(ESTIMATORS)}, got {self.estimators}")
+        check_ints(self, 1, "n_runs", "steps", "n_checkpoints")
+        check_ints(self, 0, "seed")
+        check_list("estimators", self.estimators, among=ESTIMATORS)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_in_range("q_low", self.q_low, 0.0, 1.0)
         check_in_range("q_high", self.q_high, self.q_low, 1.0)

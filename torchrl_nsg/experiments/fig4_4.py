@@ -51,7 +51,7 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg import populations
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import check_in_range, check_ints, check_list, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.experiments import _common
@@ -99,21 +99,10 @@ class Fig44Config:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("n_runs", "steps", "slice_len", "n_records", "threads"):
-            check_int(name, getattr(self, name), 1)
-        for name in ("pre_steps", "seed"):
-            check_int(name, getattr(self, name), 0)
-        if not self.alphas:
-            raise ValueError("alphas: must be a non-empty list")
-        for i, a in enumerate(self.alphas):
-            check_positive(f"alphas[{i}]", a)
-        if not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
-            raise ValueError(
-                f"algorithms: must be a non-empty list without repeats, got {self.algorithms!r}"
-            )
-        for a in self.algorithms:
-            if a not in ALGORITHMS:
-                raise ValueError(f"algorithms: must be among {list(ALGORITHMS)}, got {a!r}")
+        check_ints(self, 1, "n_runs", "steps", "slice_len", "n_records", "threads")
+        check_ints(self, 0, "pre_steps", "seed")
+        check_list("alphas", self.alphas, item=check_positive)
+        check_list("algorithms", self.algorithms, among=ALGORITHMS, distinct=True)
         check_in_range("beta", self.beta, 0.0, 1.0, low_inclusive=False)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_list, check_positive
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.exact import analyze
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
@@ -49,11 +49,7 @@ class Fig51Config:
         check_in_range("theta_max", self.theta_max, self.theta_min, 50.0, low_inclusive=False)
         check_int("n_centres", self.n_centres, 1)
         check_int("n_shade", self.n_shade, 2)
-        unknown = set(self.eps2) - set(_METRIC_KEYS)
-        if unknown or not self.eps2:
-            raise ValueError(
-                f"eps2: keys must be among {sorted(_METRIC_KEYS)}, got {sorted(self.eps2)}"
-            )
+        check_list("eps2", list(self.eps2), among=_METRIC_KEYS)
         for k, v in self.eps2.items():
             check_positive(f"eps2.{k}", v)
 

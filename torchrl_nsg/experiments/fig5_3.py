@@ -57,7 +57,15 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
-from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
+from torchrl_nsg._validation import (
+    check_choice,
+    check_in_range,
+    check_int,
+    check_ints,
+    check_list,
+    check_path,
+    check_positive,
+)
 from torchrl_nsg.envs.generators import random_mdp
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
@@ -77,11 +85,6 @@ __all__ = [
 #: plot labels, thesis order
 LABELS = {"nsg": "NSG (F_sa)", "kakade": "Kakade (F_a)", "identity": "PG (I)", "newton": "Newton"}
 PROTOCOLS = ("thesis", "safeguarded")
-
-
-def _positive_ints(name: str, values: list[int], low: int = 1) -> None:
-    if not values or any(not isinstance(v, int) or v < low for v in values):
-        raise ValueError(f"{name}: must be a non-empty list of integers >= {low}, got {values!r}")
 
 
 def parse_variant(name: str, default_saturation: str) -> tuple[str, str]:
@@ -137,27 +140,14 @@ class Fig53Config:
     cache_dir: str | None = "cells"
 
     def __post_init__(self) -> None:
-        _positive_ints("sizes", self.sizes, 2)
-        _positive_ints("sweep_sizes", self.sweep_sizes, 2)
-        _positive_ints("sweep_steps", self.sweep_steps)
-        for name in (
-            "n_mdps",
-            "thesis_steps",
-            "safeguarded_steps",
-            "sweep_mdps",
-            "example_features",
-            "example_theta0",
-        ):
-            check_int(name, getattr(self, name), 1)
+        for name, low in (("sizes", 2), ("sweep_sizes", 2), ("sweep_steps", 1)):
+            check_list(name, getattr(self, name), item=lambda n, v, low=low: check_int(n, v, low))
+        check_ints(self, 1, "n_mdps", "thesis_steps", "safeguarded_steps", "sweep_mdps")
+        check_ints(self, 1, "example_features", "example_theta0")
         check_int("example_size", self.example_size, 2)
-        if not self.metrics or set(self.metrics) - set(METRICS):
-            raise ValueError(f"metrics: must be among {sorted(METRICS)}, got {self.metrics!r}")
-        if self.protocol not in PROTOCOLS:
-            raise ValueError(f"protocol: must be one of {list(PROTOCOLS)}, got {self.protocol!r}")
-        if self.saturation not in SATURATIONS:
-            raise ValueError(
-                f"saturation: must be one of {list(SATURATIONS)}, got {self.saturation!r}"
-            )
+        check_list("metrics", self.metrics, among=METRICS)
+        check_choice("protocol", self.protocol, PROTOCOLS)
+        check_choice("saturation", self.saturation, SATURATIONS)
         for i, v in enumerate(self.compare):
             prot, sat = parse_variant(str(v), self.saturation)
             if prot not in PROTOCOLS or sat not in SATURATIONS:
@@ -166,26 +156,17 @@ class Fig53Config:
                     f"{list(PROTOCOLS)} and saturation in {list(SATURATIONS)}, got {v!r}"
                 )
         for k, v in self.thesis_lrs.items():
-            if k not in METRICS:
-                raise ValueError(f"thesis_lrs: unknown metric {k!r} (allowed: {sorted(METRICS)})")
+            check_choice("thesis_lrs", k, METRICS)
             if v is not None:
                 check_positive(f"thesis_lrs.{k}", v)
         check_positive("safeguarded_lr", self.safeguarded_lr)
         check_positive("logit_bound", self.logit_bound)
         check_in_range(
-            "success_threshold",
-            self.success_threshold,
-            0.0,
-            1.0,
-            low_inclusive=False,
+            "success_threshold", self.success_threshold, 0.0, 1.0, low_inclusive=False,
             high_inclusive=False,
-        )
+        )  # fmt: skip
         for name in ("sweep_alphas", "sweep_lrs"):
-            values = getattr(self, name)
-            if not values:
-                raise ValueError(f"{name}: must be a non-empty list")
-            for i, v in enumerate(values):
-                check_positive(f"{name}[{i}]", v)
+            check_list(name, getattr(self, name), item=check_positive)
         check_int("threads", self.threads, 0)
         check_path("cache_dir", self.cache_dir, allow_none=True)
 

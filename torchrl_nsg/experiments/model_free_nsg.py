@@ -68,7 +68,13 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import load_or_compute
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import (
+    check_choice,
+    check_in_range,
+    check_ints,
+    check_list,
+    check_positive,
+)
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.experiments._common import (
@@ -199,51 +205,33 @@ class ModelFreeNSGConfig:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("n_mdps", "steps", "slice_len", "n_records", "threads", "sweep_mdps"):
-            check_int(name, getattr(self, name), 1)
-        check_int("iota_block", self.iota_block, 1)
-        for name in ("pre_steps", "seed"):
-            check_int(name, getattr(self, name), 0)
+        check_ints(self, 1, "n_mdps", "steps", "slice_len", "n_records", "threads", "sweep_mdps")
+        check_ints(self, 1, "iota_block")
+        check_ints(self, 0, "pre_steps", "seed")
         if self.seed >= 1000:
             raise ValueError(f"seed: must be < 1000 (held-out MDP seeds), got {self.seed}")
-        if not self.n_states or len(set(self.n_states)) != len(self.n_states):
-            raise ValueError(
-                f"n_states: must be a non-empty list without repeats, got {self.n_states!r}"
-            )
-        for i, s in enumerate(self.n_states):
-            if not isinstance(s, int) or isinstance(s, bool) or s < 2 or s >= 1000:
-                raise ValueError(f"n_states[{i}]: must be an integer in [2, 999], got {s!r}")
-        if not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
-            raise ValueError(
-                f"algorithms: must be a non-empty list without repeats, got {self.algorithms!r}"
-            )
-        for a in self.algorithms:
-            if a not in ALGORITHMS:
-                raise ValueError(f"algorithms: must be among {list(ALGORITHMS)}, got {a!r}")
+        check_list("n_states", self.n_states, distinct=True, item=_check_size)
+        check_list("algorithms", self.algorithms, among=ALGORITHMS, distinct=True)
         for a, v in self.alphas.items():
-            if a not in ALGORITHMS:
-                raise ValueError(f"alphas: unknown algorithm {a!r}")
+            check_choice("alphas", a, ALGORITHMS)
             check_positive(f"alphas.{a}", v)
         for a in self.algorithms:
             if a not in self.alphas and not self.alpha_sweep:
                 raise ValueError(f"alphas: no learning rate for algorithm {a!r}")
-        if not self.sweep_alphas or len(set(self.sweep_alphas)) != len(self.sweep_alphas):
-            raise ValueError(
-                f"sweep_alphas: must be a non-empty list without repeats, got {self.sweep_alphas!r}"
-            )
-        for i, v in enumerate(self.sweep_alphas):
-            check_positive(f"sweep_alphas[{i}]", v)
+        check_list("sweep_alphas", self.sweep_alphas, distinct=True, item=check_positive)
         if self.alpha_sweep and self.slice_len != 1:
             raise ValueError("alpha_sweep: the sweep runs on the per-step runner (slice_len = 1)")
-        if self.nsg_baseline not in NSG_BASELINES:
-            raise ValueError(
-                f"nsg_baseline: must be one of {list(NSG_BASELINES)}, got {self.nsg_baseline!r}"
-            )
+        check_choice("nsg_baseline", self.nsg_baseline, NSG_BASELINES)
         check_in_range("beta", self.beta, 0.0, 1.0, low_inclusive=False)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_positive("max_step", self.max_step)
         check_in_range("max_logit", self.max_logit, 0.0, 700.0, low_inclusive=False)
         check_in_range("success_threshold", self.success_threshold, 0.0, 1.0)
+
+
+def _check_size(name: str, s: object) -> None:
+    if not isinstance(s, int) or isinstance(s, bool) or s < 2 or s >= 1000:
+        raise ValueError(f"{name}: must be an integer in [2, 999], got {s!r}")
 
 
 def make_mdps(n_states: int, cfg: ModelFreeNSGConfig, held_out: bool = False) -> FiniteMDP:
