@@ -15,13 +15,19 @@ from dataclasses import dataclass, field
 
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_int,
+    check_positive,
+    check_positive_or_none,
+)
 
 __all__ = [
     "LOGGER_BACKENDS",
     "AlgoConfig",
     "EnvConfig",
     "LoggerConfig",
+    "StabilityConfig",
     "TrainConfig",
     "check_keys",
     "env_names",
@@ -67,6 +73,21 @@ def env_names() -> tuple[str, ...]:
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ValueError(f"{name}: must be one of {list(choices)}, got {value!r}")
+
+
+@dataclass
+class StabilityConfig:
+    """The stability options beyond the thesis (docs/design.md, *Stability options*; ``None``,
+    the default, is the thesis's algorithm), the base of the figure configs that offer them:
+    ``max_gain`` bounds the per-step gain of the LMS-type recursions, ``max_fisher_norm`` the
+    Fisher length of the actor's direction."""
+
+    max_gain: float | None = None
+    max_fisher_norm: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("max_gain", "max_fisher_norm"):
+            check_positive_or_none(name, getattr(self, name))
 
 
 @dataclass

@@ -38,8 +38,8 @@ from torchrl_nsg._validation import (
     check_in_range,
     check_ints,
     check_positive,
-    check_positive_or_none,
 )
+from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import three_state
 from torchrl_nsg.exact import average_reward
@@ -55,7 +55,7 @@ ALGOS = ("extended_ntd", "ntd")
 
 
 @dataclass
-class Fig310Config:
+class Fig310Config(StabilityConfig):
     """Horizon, population, start points and step sizes (see the module docstring)."""
 
     steps: int = 20_000
@@ -71,18 +71,12 @@ class Fig310Config:
     alpha_w: float = 0.005
     alpha_b: float = 3e-5
     alpha_v: float = 0.002
-    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
-    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
-    #: the Fisher length of the actor's direction.
-    max_gain: float | None = None
-    max_fisher_norm: float | None = None
     n_shade: int = 61
     progress: bool = True
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("max_gain", "max_fisher_norm"):
-            check_positive_or_none(name, getattr(self, name))
+        super().__post_init__()  # the stability options
         check_ints(self, 1, "steps", "n_records")
         check_ints(self, 2, "n_runs", "n_shade")
         check_ints(self, 0, "seed")

@@ -48,8 +48,8 @@ from torchrl_nsg._validation import (
     check_in_range,
     check_ints,
     check_positive,
-    check_positive_or_none,
 )
+from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
@@ -73,7 +73,7 @@ AC_ALPHA_THETA = {0.0: 0.03, 0.5: 0.015, 0.9: 0.005, 0.99: 0.004, 0.999: 0.003}
 
 
 @dataclass
-class Fig33Config:
+class Fig33Config(StabilityConfig):
     """Horizon, population and Table 3.2's meta-parameters (see the module docstring)."""
 
     steps: int = 1_000_000
@@ -90,17 +90,11 @@ class Fig33Config:
     ac_alpha_theta: list[float] = field(default_factory=lambda: list(AC_ALPHA_THETA.values()))
     #: run each population as compiled chunks (``run_online(compile=True)``; module docstring)
     compile: bool = False
-    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
-    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
-    #: the Fisher length of the actor's direction.
-    max_gain: float | None = None
-    max_fisher_norm: float | None = None
     progress: bool = True
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("max_gain", "max_fisher_norm"):
-            check_positive_or_none(name, getattr(self, name))
+        super().__post_init__()  # the stability options
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected a bool, got {self.compile!r}")
         check_ints(self, 1, "steps", "n_runs", "n_records")

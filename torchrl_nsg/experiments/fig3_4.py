@@ -69,8 +69,8 @@ from torchrl_nsg._validation import (
     check_ints,
     check_list,
     check_positive,
-    check_positive_or_none,
 )
+from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.envs.generators import redundant_features as random_features
@@ -97,7 +97,7 @@ ALGORITHMS = {"NTD": "ntd", "NAC": "nac"}
 
 
 @dataclass
-class Fig34Config:
+class Fig34Config(StabilityConfig):
     """Feature dimensions, population size, run length and Table 3.3's meta-parameters."""
 
     dims: list[int] = field(default_factory=lambda: [2, 5, 15, 50, 100])
@@ -126,18 +126,12 @@ class Fig34Config:
     #: stop a population early after this many seconds (``None``: never); its runs that have not
     #: succeeded by then count as failures within ``steps_run`` steps (see the summary).
     wall_limit_s: float | None = None
-    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
-    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
-    #: the Fisher length of the actor's direction.
-    max_gain: float | None = None
-    max_fisher_norm: float | None = None
     seed: int = 0
     progress: bool = False
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("max_gain", "max_fisher_norm"):
-            check_positive_or_none(name, getattr(self, name))
+        super().__post_init__()  # the stability options
         check_list("dims", self.dims, item=lambda n, v: check_int(n, v, 2))
         check_ints(self, 1, "n_runs", "max_steps", "nac_full_timing_steps")
         check_list("algorithms", self.algorithms, among=ALGORITHMS, distinct=True)
