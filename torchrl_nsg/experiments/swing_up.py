@@ -80,8 +80,8 @@ from torchrl_nsg._validation import (
     check_int,
     check_path,
     check_positive,
-    check_positive_or_none,
 )
+from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import PendulumSwingUpEnv
 from torchrl_nsg.episodic import (
     EpisodeStats,
@@ -135,24 +135,19 @@ _LABELS = {
 
 
 @dataclass
-class PendulumAlgoConfig:
-    """One setting: algorithm, critic features and meta-parameters (Table 3.4's names).
+class PendulumAlgoConfig(StabilityConfig):
+    """One setting: algorithm, critic features and meta-parameters (Table 3.4's names; its "λ"
+    column is ``lam_w``: docs/design.md, *Lambda columns*).
 
-    ``lam_w`` is NTD's λ_w, Kimura's policy-trace λ and NAC's LSTD-Q λ; ``alpha_w`` is NTD's
-    α̃_w (normalized by E‖ψ‖); ``angle`` is NAC's ε in radians (0: update at every episode end);
-    ``alpha_b``, ``lam_b`` are extended NTD's; ``k``, ``c_max``, ``chi_max``, ``e_max`` are
-    Algorithm 3's (with ``adjust_hidden``). ``velocity_scale`` overrides the figure's v_s of the
-    reward for this setting (``None``: :attr:`PendulumConfig.velocity_scale`), so both readings
-    (50π, 5π) of one algorithm train as one population. ``policy_velocity_scale`` divides the
-    policy's ẋ input (fig 3.6b's network sees [ẋ/v_p, sin x, cos x]; ``None``, the default, feeds
-    ẋ unscaled as the figure draws it; docs/design.md, *Pendulum readings*); per
-    learner, so both readings train as one population too.
-
-    ``max_gain`` and ``max_fisher_norm`` are the stability options beyond the thesis
-    (docs/design.md, *Stability options*; ``None``, the default, is the thesis's algorithm):
-    the bound on the per-step gain of every LMS-type recursion of the setting (NTD's ŵ,
-    extended NTD's B̂, the TD(λ) critic; NAC's recursions are least squares and have none),
-    and the Fisher-length bound of the actor's direction (every algorithm)."""
+    ``alpha_w`` is NTD's α̃_w (normalized by E‖ψ‖); ``angle`` is NAC's ε in radians (0: update
+    at every episode end); ``alpha_b``, ``lam_b`` are extended NTD's; ``k``, ``c_max``,
+    ``chi_max``, ``e_max`` Algorithm 3's (with ``adjust_hidden``). ``velocity_scale`` (the
+    reward's v_s; ``None``: :attr:`PendulumConfig.velocity_scale`) and ``policy_velocity_scale``
+    (ẋ/v_p at the policy's input; ``None``: unscaled; docs/design.md, *Pendulum readings*) are
+    per learner, so both readings of one algorithm train as one population. The stability
+    options (:class:`~torchrl_nsg.config.StabilityConfig`) bound every LMS-type recursion of the
+    setting (NTD's ŵ, extended NTD's B̂, the TD(λ) critic; NAC has none) and the actor's Fisher
+    length."""
 
     algo: str = "ntd"
     rbf: list[int] = field(default_factory=lambda: [15, 15])
@@ -175,8 +170,6 @@ class PendulumAlgoConfig:
     e_max: int = 20
     velocity_scale: float | None = None
     policy_velocity_scale: float | None = None
-    max_gain: float | None = None
-    max_fisher_norm: float | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -194,8 +187,7 @@ class PendulumAlgoConfig:
         for name in ("velocity_scale", "policy_velocity_scale"):
             if getattr(self, name) is not None:
                 check_positive(name, getattr(self, name))
-        for name in ("max_gain", "max_fisher_norm"):
-            check_positive_or_none(name, getattr(self, name))
+        super().__post_init__()  # the stability options
         if self.max_gain is not None and self.algo == "nac":
             raise ValueError(
                 "max_gain: NAC's recursions are least squares (no gain to bound); use "
@@ -217,14 +209,11 @@ class PendulumAlgoConfig:
 
 @dataclass
 class PendulumConfig:
-    """A pendulum figure: its settings and the shared protocol (module docstring).
-
-    Readings where the thesis is silent (docs/design.md, *Pendulum readings*), each defaulting
-    to the one the figures have always run: ``sigma_min``, ``sigma_max`` and ``sigma_map``
-    (``"sigmoid"``: σ = σ_min + (σ_max − σ_min)·sig(z); ``"softplus"``: σ = σ_min + softplus(z),
-    no ceiling, ``sigma_max`` unused) of the policy's σ output;
-    ``init_angle_noise`` a, ``init_velocity_noise`` b of each episode's start x₀ = π + U(−a, a),
-    ẋ₀ = U(−b, b) (0, 0: hanging down at rest; a = π: an angle uniform on the circle)."""
+    """A pendulum figure: its settings and the shared protocol (module docstring); the σ map and
+    bounds and the start state are the readings of docs/design.md, *Pendulum readings*
+    (``sigma_map`` ``"sigmoid"``: σ = σ_min + (σ_max − σ_min)·sig(z), ``"softplus"``: σ = σ_min +
+    softplus(z); each episode starts at x₀ = π + U(−a, a), ẋ₀ = U(−b, b) with a =
+    ``init_angle_noise``, b = ``init_velocity_noise``)."""
 
     figure: str = "pendulum"
     #: the figure's settings (no default: a default entry would be merged into every
