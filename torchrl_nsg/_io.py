@@ -6,7 +6,7 @@ sees either the old file or the new one, never a truncated one. A run directory 
 :class:`RunLock` (an advisory ``flock``, released by the kernel when the process dies), so a
 second concurrent run in the same directory is refused instead of interleaving its rows.
 Checkpoints carry :func:`config_hash` of the config that produced them; resuming under another
-config is refused (see :func:`check_checkpoint`).
+config is refused (see :func:`check_checkpoint`); a run directory is bound to :func:`run_hash`.
 
 This module imports nothing from the rest of the package (it is a base every layer may use).
 """
@@ -14,6 +14,7 @@ This module imports nothing from the rest of the package (it is a base every lay
 from __future__ import annotations
 
 import csv
+import dataclasses
 import errno
 import hashlib
 import io
@@ -39,6 +40,9 @@ __all__ = [
     "config_hash",
     "load_checkpoint",
     "load_module_state",
+    "pyplot",
+    "run_hash",
+    "save_figure",
 ]
 
 
@@ -163,6 +167,93 @@ def canonical_json(config: Any) -> str:
     except ImportError:  # pragma: no cover - hydra-core is a dependency
         pass
     return json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
+
+
+#: config fields that change neither a run's numbers nor its outputs' meaning (display, logging,
+#: checkpoint cadence) or that only extend it (``steps``, ``episodes``: the figures' own
+#: checkpoints refuse a shorter rerun).
+NOT_HASHED = (
+    "progress",
+    "plot",
+    "resume",
+    "checkpoint_every",
+    "steps",
+    "episodes",
+    "logger",
+    "cache_dir",
+    "checkpoint_dir",
+)
+
+
+def _off_default(config: Any) -> Any:
+    """``config`` with every dataclass field at its default left out, nested dataclasses (also
+    inside mappings and lists) reduced the same way; anything else as it is."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        out = {}
+        for f in dataclasses.fields(config):
+            value = getattr(config, f.name)
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:  # no default: always hashed
+                out[f.name] = _off_default(value)
+                continue
+            if canonical_json(value) != canonical_json(default):
+                out[f.name] = _off_default(value)
+        return out
+    if isinstance(config, dict):
+        return {k: _off_default(v) for k, v in config.items()}
+    if isinstance(config, (list, tuple)):
+        return [_off_default(v) for v in config]
+    return config
+
+
+def run_hash(config: object, *, keep_defaults: bool = False) -> str:
+    """The config hash that binds a run directory and its checkpoints: :data:`NOT_HASHED`
+    fields left out (a dataclass or mapping), and so is every dataclass field at its default
+    (nested configs too), so that a field added later with a default keeps the hash of every
+    run that does not set it. A config with every field off its default hashes as before this
+    rule; ``keep_defaults=True`` gives that earlier hash (defaults included) for any config.
+
+    Examples:
+        >>> @dataclasses.dataclass
+        ... class Config:
+        ...     lr: float = 0.1
+        ...     progress: bool = True
+        >>> run_hash(Config()) == run_hash({}) == run_hash(Config(progress=False))
+        True
+        >>> run_hash(Config(lr=0.3)) == run_hash({"lr": 0.3, "progress": False})
+        True
+    """
+    if dataclasses.is_dataclass(config):
+        config = (
+            {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+            if keep_defaults
+            else _off_default(config)
+        )
+    if isinstance(config, dict):
+        config = {k: v for k, v in config.items() if k not in NOT_HASHED}
+    return config_hash(config)
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the file-only Agg backend (the figures are written, never
+    shown), imported when a figure is drawn, not when its module is."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 110) -> None:
+    """Atomic PNG of a matplotlib figure, then close it."""
+    import matplotlib.pyplot as plt
+
+    atomic_savefig(fig, Path(path), dpi=dpi)
+    plt.close(fig)
 
 
 def check_checkpoint(saved: Mapping[str, Any], config_hash_: str | None, steps: int) -> None:

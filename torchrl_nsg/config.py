@@ -10,8 +10,12 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import inspect
+import math
+import os
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -31,6 +35,8 @@ __all__ = [
     "TrainConfig",
     "check_keys",
     "env_names",
+    "log_summary",
+    "make_logger",
     "register_configs",
     "to_config",
     "to_dataclass",
@@ -157,6 +163,39 @@ class LoggerConfig:
                 f"installed (pip install {pkg}), or choose 'csv' or 'none'"
             )
         check_int("logger.log_every", self.log_every, 1)
+
+
+def make_logger(cfg: LoggerConfig, out_dir: str | os.PathLike, exp_name: str):
+    """The run's ``torchrl.record.loggers`` logger for a :class:`LoggerConfig`
+    (``get_logger(backend, <out_dir>/logs, exp_name)``; wandb offline unless configured), or
+    ``None`` for ``backend="none"``."""
+    if cfg.backend == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    kwargs: dict[str, Any] = {}
+    if cfg.backend == "wandb":
+        kwargs["wandb_kwargs"] = {"offline": cfg.offline, "project": "torchrl_nsg"}
+    return get_logger(cfg.backend, str(Path(out_dir) / "logs"), exp_name, **kwargs)
+
+
+def log_summary(logger: Any, summary: Any, prefix: str = "summary") -> int:
+    """Log every finite number of a (nested) summary as a scalar at step 0, under its path
+    joined by ``/`` (``summary/random10/nsg/success_rate``); returns how many were logged."""
+    n = 0
+
+    def walk(node: Any, path: str) -> None:
+        nonlocal n
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{path}/{k}")
+        elif isinstance(node, (int, float)) and not isinstance(node, bool):
+            if math.isfinite(node):
+                logger.log_scalar(path, float(node), step=0)
+                n += 1
+
+    walk(summary, prefix)
+    return n
 
 
 @dataclass

@@ -1,28 +1,22 @@
-"""What the figure experiments share: the chapter-4 learners, run hashes, logging and outputs.
+"""What the figure experiments share: the chapter-4 learners and the sweeps' step-size rule,
+and in one import the plumbing every driver uses: the run hash (:func:`torchrl_nsg._io.run_hash`),
+the atomic CSV, JSON and PNG writers of :mod:`torchrl_nsg._io` (a killed run never leaves a
+truncated file behind), the loggers (:func:`torchrl_nsg.config.make_logger`) and the
+population runners of :mod:`torchrl_nsg.populations`.
 
 No figure module imports another figure's module; what two of them need lives here (see
-docs/design.md, *Layers*); their population runners and chain samplers are
-:mod:`torchrl_nsg.populations`. Outputs go through :mod:`torchrl_nsg._io`: every CSV, JSON
-and PNG is written to a temporary file and renamed atomically, so a killed run never leaves a
-truncated file behind.
+docs/design.md, *Layers*).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
-import os
-from collections.abc import Callable, Sequence
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
-from torchrl_nsg._io import (
-    atomic_savefig,
-    atomic_write_csv,
-    atomic_write_json,
-    canonical_json,
-    config_hash,
-)
+from torchrl_nsg._io import NOT_HASHED, pyplot, run_hash, save_figure
+from torchrl_nsg._io import atomic_write_csv as write_csv
+from torchrl_nsg._io import atomic_write_json as write_json
+from torchrl_nsg.config import log_summary, make_logger
 from torchrl_nsg.modules import FinitePolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.common import StreamingLoss
@@ -99,130 +93,3 @@ def choose_step_size(rows: list[dict], group: Callable[[dict], Any], lr: str) ->
         return (round(success, 12), -steps, -value)
 
     return {g: max(by_lr.items(), key=rank)[0] for g, by_lr in acc.items()}
-
-
-#: config fields that change neither a run's numbers nor its outputs' meaning (display, logging,
-#: checkpoint cadence) or that only extend it (``steps``, ``episodes``: the figures' own
-#: checkpoints refuse a shorter rerun).
-NOT_HASHED = (
-    "progress",
-    "plot",
-    "resume",
-    "checkpoint_every",
-    "steps",
-    "episodes",
-    "logger",
-    "cache_dir",
-    "checkpoint_dir",
-)
-
-
-def _off_default(config: Any) -> Any:
-    """``config`` with every dataclass field at its default left out, nested dataclasses (also
-    inside mappings and lists) reduced the same way; anything else as it is."""
-    if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        out = {}
-        for f in dataclasses.fields(config):
-            value = getattr(config, f.name)
-            if f.default is not dataclasses.MISSING:
-                default = f.default
-            elif f.default_factory is not dataclasses.MISSING:
-                default = f.default_factory()
-            else:  # no default: always hashed
-                out[f.name] = _off_default(value)
-                continue
-            if canonical_json(value) != canonical_json(default):
-                out[f.name] = _off_default(value)
-        return out
-    if isinstance(config, dict):
-        return {k: _off_default(v) for k, v in config.items()}
-    if isinstance(config, (list, tuple)):
-        return [_off_default(v) for v in config]
-    return config
-
-
-def run_hash(config: object, *, keep_defaults: bool = False) -> str:
-    """The config hash that binds a run directory and its checkpoints: :data:`NOT_HASHED`
-    fields left out (a dataclass or mapping), and so is every dataclass field at its default
-    (nested configs too), so that a field added later with a default keeps the hash of every
-    run that does not set it. A config with every field off its default hashes as before this
-    rule; ``keep_defaults=True`` gives that earlier hash (defaults included) for any config.
-
-    Examples:
-        >>> from torchrl_nsg.experiments.fig5_1 import Fig51Config
-        >>> run_hash(Fig51Config()) == run_hash({})
-        True
-        >>> run_hash(Fig51Config(n_shade=9)) == run_hash({"n_shade": 9})
-        True
-    """
-    if dataclasses.is_dataclass(config):
-        config = (
-            {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-            if keep_defaults
-            else _off_default(config)
-        )
-    if isinstance(config, dict):
-        config = {k: v for k, v in config.items() if k not in NOT_HASHED}
-    return config_hash(config)
-
-
-def make_logger(cfg: Any, out_dir: str | os.PathLike, exp_name: str):
-    """The run's ``torchrl.record.loggers`` logger for a :class:`~torchrl_nsg.config.LoggerConfig`
-    (``get_logger(backend, <out_dir>/logs, exp_name)``; wandb offline unless configured), or
-    ``None`` for ``backend="none"``."""
-    if cfg.backend == "none":
-        return None
-    from torchrl.record.loggers import get_logger
-
-    kwargs: dict[str, Any] = {}
-    if cfg.backend == "wandb":
-        kwargs["wandb_kwargs"] = {"offline": cfg.offline, "project": "torchrl_nsg"}
-    return get_logger(cfg.backend, str(Path(out_dir) / "logs"), exp_name, **kwargs)
-
-
-def log_summary(logger: Any, summary: Any, prefix: str = "summary") -> int:
-    """Log every finite number of a (nested) summary as a scalar at step 0, under its path
-    joined by ``/`` (``summary/random10/nsg/success_rate``); returns how many were logged."""
-    n = 0
-
-    def walk(node: Any, path: str) -> None:
-        nonlocal n
-        if isinstance(node, dict):
-            for k, v in node.items():
-                walk(v, f"{path}/{k}")
-        elif isinstance(node, (int, float)) and not isinstance(node, bool):
-            if math.isfinite(node):
-                logger.log_scalar(path, float(node), step=0)
-                n += 1
-
-    walk(summary, prefix)
-    return n
-
-
-def write_csv(path: str | os.PathLike, header: Sequence[str], rows: Sequence[Sequence]) -> None:
-    """Atomic CSV (a killed run leaves the old file or none, never a truncated one)."""
-    atomic_write_csv(path, header, rows)
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Atomic JSON (indent 2)."""
-    atomic_write_json(path, obj)
-
-
-def pyplot():
-    """``matplotlib.pyplot`` on the file-only Agg backend (the figures are written, never
-    shown), imported when a figure is drawn, not when its module is."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 110) -> None:
-    """Atomic PNG of a matplotlib figure, then close it."""
-    import matplotlib.pyplot as plt
-
-    atomic_savefig(fig, Path(path), dpi=dpi)
-    plt.close(fig)

@@ -17,8 +17,7 @@ def claim_run_dir(out_dir: str | Path, name: str, config: object):
     and a directory written by another config (another seed, learning rate, …) is refused
     instead of silently returning its old results. Each refusal is a ValueError naming
     ``out_dir``."""
-    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable
-    from torchrl_nsg.experiments._common import run_hash
+    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable, run_hash
 
     d = check_writable(out_dir)
     lock = RunLock(d).acquire()
@@ -78,15 +77,14 @@ def figure_main(
     and exit code 2 on a bad key or value), the run directory is claimed
     (:func:`claim_run_dir`), then ``run(config, out_dir)`` writes ``outputs`` into Hydra's run
     directory, its summary is printed and, unless ``logger.backend=none``, its numbers are
-    logged as scalars (:func:`~torchrl_nsg.experiments._common.log_summary`; a schema without
+    logged as scalars (:func:`~torchrl_nsg.config.log_summary`; a schema without
     a ``logger`` field gets one, :func:`with_logger`)."""
     import hydra
     from hydra.core.config_store import ConfigStore
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import DictConfig
 
-    from torchrl_nsg.config import to_dataclass
-    from torchrl_nsg.experiments._common import log_summary, make_logger
+    from torchrl_nsg.config import log_summary, make_logger, to_dataclass
 
     schema = with_logger(schema)
     ConfigStore.instance().store(name=f"base_{schema_name or name}", node=schema)
