@@ -37,6 +37,7 @@ __all__ = [
     "check_checkpoint",
     "check_checkpoint_path",
     "check_writable",
+    "claim_run_dir",
     "config_hash",
     "load_checkpoint",
     "load_module_state",
@@ -414,3 +415,38 @@ class RunLock:
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+def claim_run_dir(out_dir: str | os.PathLike, name: str, config: object) -> RunLock:
+    """Make ``out_dir`` this run's, before any work: it must be writable, no other run may hold
+    it (a :class:`~torchrl_nsg._io.RunLock`, returned: release it when done), and it may hold
+    only outputs of the same entry point and config — ``run.json`` records the config's hash,
+    and a directory written by another config (another seed, learning rate, …) is refused
+    instead of silently returning its old results. Each refusal is a ValueError naming
+    ``out_dir``."""
+    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable, run_hash
+
+    d = check_writable(out_dir)
+    lock = RunLock(d).acquire()
+    try:
+        marker = d / "run.json"
+        h = run_hash(config)
+        if marker.exists():
+            try:
+                old = json.loads(marker.read_text())
+            except (OSError, ValueError):
+                old = {}
+            # a directory claimed before defaults were left out of the hash keeps its claim
+            legacy = run_hash(config, keep_defaults=True)
+            if old.get("entry_point") != name or old.get("config_hash") not in (h, legacy):
+                raise ValueError(
+                    f"out_dir: {str(d)!r} holds the outputs of another run "
+                    f"({old.get('entry_point')}, config hash {old.get('config_hash')}; this one "
+                    f"is {name}, {h}); choose another hydra.run.dir or remove it"
+                )
+        else:
+            atomic_write_json(marker, {"entry_point": name, "config_hash": h})
+    except BaseException:
+        lock.release()
+        raise
+    return lock

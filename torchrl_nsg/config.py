@@ -40,6 +40,7 @@ __all__ = [
     "register_configs",
     "to_config",
     "to_dataclass",
+    "with_logger",
 ]
 
 METRIC_NAMES = ("identity", "kakade", "nsg", "newton")
@@ -281,3 +282,17 @@ def to_dataclass(cfg: DictConfig, schema: type):
 def to_config(cfg: DictConfig) -> TrainConfig:
     """:func:`to_dataclass` for the main job's :class:`TrainConfig`."""
     return to_dataclass(cfg, TrainConfig)
+
+
+def with_logger(schema: type) -> type:
+    """``schema`` with a ``logger`` field (:class:`~torchrl_nsg.config.LoggerConfig`, default
+    csv) when it has none, so every entry point takes ``logger.backend=...`` (a subclass: the
+    figure's ``run`` sees its own schema's fields, and ``logger`` is not part of the run hash)."""
+    if any(f.name == "logger" for f in dataclasses.fields(schema)):
+        return schema
+    return dataclasses.make_dataclass(
+        schema.__name__,
+        [("logger", LoggerConfig, dataclasses.field(default_factory=LoggerConfig))],
+        bases=(schema,),
+        namespace={"__doc__": schema.__doc__, "__module__": schema.__module__},
+    )

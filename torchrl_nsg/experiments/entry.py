@@ -7,60 +7,10 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from torchrl_nsg._io import claim_run_dir
+from torchrl_nsg.config import with_logger
+
 __all__ = ["claim_run_dir", "figure_main", "with_logger"]
-
-
-def claim_run_dir(out_dir: str | Path, name: str, config: object):
-    """Make ``out_dir`` this run's, before any work: it must be writable, no other run may hold
-    it (a :class:`~torchrl_nsg._io.RunLock`, returned: release it when done), and it may hold
-    only outputs of the same entry point and config — ``run.json`` records the config's hash,
-    and a directory written by another config (another seed, learning rate, …) is refused
-    instead of silently returning its old results. Each refusal is a ValueError naming
-    ``out_dir``."""
-    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable, run_hash
-
-    d = check_writable(out_dir)
-    lock = RunLock(d).acquire()
-    try:
-        marker = d / "run.json"
-        h = run_hash(config)
-        if marker.exists():
-            try:
-                old = json.loads(marker.read_text())
-            except (OSError, ValueError):
-                old = {}
-            # a directory claimed before defaults were left out of the hash keeps its claim
-            legacy = run_hash(config, keep_defaults=True)
-            if old.get("entry_point") != name or old.get("config_hash") not in (h, legacy):
-                raise ValueError(
-                    f"out_dir: {str(d)!r} holds the outputs of another run "
-                    f"({old.get('entry_point')}, config hash {old.get('config_hash')}; this one "
-                    f"is {name}, {h}); choose another hydra.run.dir or remove it"
-                )
-        else:
-            atomic_write_json(marker, {"entry_point": name, "config_hash": h})
-    except BaseException:
-        lock.release()
-        raise
-    return lock
-
-
-def with_logger(schema: type) -> type:
-    """``schema`` with a ``logger`` field (:class:`~torchrl_nsg.config.LoggerConfig`, default
-    csv) when it has none, so every entry point takes ``logger.backend=...`` (a subclass: the
-    figure's ``run`` sees its own schema's fields, and ``logger`` is not part of the run hash)."""
-    import dataclasses
-
-    from torchrl_nsg.config import LoggerConfig
-
-    if any(f.name == "logger" for f in dataclasses.fields(schema)):
-        return schema
-    return dataclasses.make_dataclass(
-        schema.__name__,
-        [("logger", LoggerConfig, dataclasses.field(default_factory=LoggerConfig))],
-        bases=(schema,),
-        namespace={"__doc__": schema.__doc__, "__module__": schema.__module__},
-    )
 
 
 def figure_main(
