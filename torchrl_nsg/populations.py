@@ -12,13 +12,20 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import step_mdp
 
-from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv
-from torchrl_nsg.exact import analyze, average_reward, policy_chain, stationary_distribution
+from torchrl_nsg.envs import FiniteMDP, FiniteMDPEnv, make_mdp
+from torchrl_nsg.exact import (
+    analyze,
+    average_reward,
+    policy_chain,
+    reward_range,
+    stationary_distribution,
+)
 from torchrl_nsg.modules import FinitePolicy, SigmoidPolicy
 from torchrl_nsg.objectives import ExactLSD, LogitBox, RecordingLoss, SplitHalfIota, build_loss
 from torchrl_nsg.objectives.common import StreamingLoss
@@ -34,6 +41,7 @@ from torchrl_nsg.training import (
 __all__ = [
     "boxed_population",
     "checkpoints",
+    "env_population",
     "env_slices",
     "exact_boxed_reward",
     "exact_metric_curves",
@@ -44,6 +52,7 @@ __all__ = [
     "record_grid",
     "run_population",
     "simulate_chains",
+    "steps_to_threshold",
     "success_and_pe",
     "train_population",
     "transitions",
@@ -581,3 +590,40 @@ def first_success(
         "wall_s": wall,
         "diverged": out["diverged"],
     }
+
+
+def env_population(env: Any) -> tuple[FiniteMDP, torch.Tensor, tuple[float, float]]:
+    """The MDP(s) of an :class:`~torchrl_nsg.config.EnvConfig` for its ``population`` learners
+    (generator ``name``, ``n_states`` where the generator takes it, one draw per learner from
+    ``seed``), their θ0 ``[N, n]`` (the generator's, or 0, plus ``theta0_std`` Gaussian noise)
+    and the reward range (min R, max R) over the population."""
+    gen = torch.Generator().manual_seed(env.seed)
+    N = env.population
+    kwargs: dict = {}
+    if env.name in ("torus", "random_mdp"):
+        kwargs.update(n_states=env.n_states, batch_shape=(N,), generator=gen)
+    elif env.name == "gamma_trap_three_state":
+        kwargs.update(batch_shape=(N,), generator=gen)
+    mdp = make_mdp(env.name, **kwargs)
+    n = mdp.n_features
+    theta0 = mdp.theta0 if mdp.theta0 is not None else torch.zeros(n, dtype=torch.float64)
+    theta0 = theta0.expand(N, n).clone()
+    if env.theta0_std > 0:
+        theta0 += env.theta0_std * torch.randn(N, n, generator=gen, dtype=theta0.dtype)
+    if "reward_min" in mdp.info:
+        lo, hi = float(mdp.info["reward_min"]), float(mdp.info["reward_max"])
+    else:
+        lo_t, hi_t = reward_range(mdp.P, mdp.R)
+        lo, hi = float(lo_t.min()), float(hi_t.max())
+    return mdp, theta0, (lo, hi)
+
+
+def steps_to_threshold(
+    normalized: torch.Tensor, steps: torch.Tensor, threshold: float
+) -> torch.Tensor:
+    """First recorded step of ``steps [K]`` with ``normalized [K, N] > threshold`` per learner
+    ``[N]`` (NaN if never)."""
+    hit = normalized > threshold  # [K, N]
+    first = torch.where(hit.any(0), hit.float().argmax(0), -1)
+    out = steps[first.clamp_min(0)].double()
+    return torch.where(first >= 0, out, torch.nan)

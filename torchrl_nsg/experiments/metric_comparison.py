@@ -29,8 +29,6 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg.config import AlgoConfig, EnvConfig, TrainConfig
-from torchrl_nsg.envs.generators import FiniteMDP, make_mdp
-from torchrl_nsg.exact import reward_range
 from torchrl_nsg.experiments._common import (
     choose_step_size,
     make_logger,
@@ -41,11 +39,10 @@ from torchrl_nsg.experiments._common import (
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
-from torchrl_nsg.populations import plateau_extent
+from torchrl_nsg.populations import env_population, plateau_extent, steps_to_threshold
 from torchrl_nsg.training import PopulationSGD, threads, train_online
 
 __all__ = [
-    "build_population",
     "choose_lrs",
     "format_sweep",
     "format_table",
@@ -58,35 +55,12 @@ __all__ = [
 GENERATED = ("torus", "random_mdp", "gamma_trap_three_state")
 
 
-def build_population(env: EnvConfig) -> tuple[FiniteMDP, torch.Tensor, tuple[float, float]]:
-    """The env's MDP(s) for ``env.population`` learners, their θ0 ``[N, n]`` and reward range."""
-    gen = torch.Generator().manual_seed(env.seed)
-    N = env.population
-    kwargs: dict = {}
-    if env.name in ("torus", "random_mdp"):
-        kwargs.update(n_states=env.n_states, batch_shape=(N,), generator=gen)
-    elif env.name == "gamma_trap_three_state":
-        kwargs.update(batch_shape=(N,), generator=gen)
-    mdp = make_mdp(env.name, **kwargs)
-    n = mdp.n_features
-    theta0 = mdp.theta0 if mdp.theta0 is not None else torch.zeros(n, dtype=torch.float64)
-    theta0 = theta0.expand(N, n).clone()
-    if env.theta0_std > 0:
-        theta0 += env.theta0_std * torch.randn(N, n, generator=gen, dtype=theta0.dtype)
-    if "reward_min" in mdp.info:
-        lo, hi = float(mdp.info["reward_min"]), float(mdp.info["reward_max"])
-    else:
-        lo_t, hi_t = reward_range(mdp.P, mdp.R)
-        lo, hi = float(lo_t.min()), float(hi_t.max())
-    return mdp, theta0, (lo, hi)
-
-
-def _steps_to(normalized: torch.Tensor, steps: torch.Tensor, threshold: float) -> torch.Tensor:
-    """First recorded step with normalized R > threshold per learner (NaN if never)."""
-    hit = normalized > threshold  # [K, N]
-    first = torch.where(hit.any(0), hit.float().argmax(0), -1)
-    out = steps[first.clamp_min(0)].double()
-    return torch.where(first >= 0, out, torch.nan)
+def _learners(algo: AlgoConfig, P, R, features, theta0) -> tuple[SigmoidPolicy, torch.nn.Module]:
+    """Sigmoid policies ``[N]`` from ``theta0 [N, n]`` and their exact-metric loss on ``P, R
+    [N, S, 2, S]``, ``features [N, S, n]`` (``algo``'s metric, step rule and logit bound)."""
+    policy = SigmoidPolicy(features.shape[-1], population_shape=(theta0.shape[0],), theta0=theta0)
+    kw = dict(metric=algo.metric, step_rule=algo.step_rule, logit_bound=algo.logit_bound)
+    return policy, build_loss("exact_metric", policy, P, R, features, **kw)
 
 
 def run_pair(
@@ -100,18 +74,8 @@ def run_pair(
     """One (env, algo) population through :func:`~torchrl_nsg.training.train_online`; with
     ``checkpoint_path`` it checkpoints every ``cfg.checkpoint_every`` steps (and at the end),
     bound to the pair's config, and resumes from there (``cfg.resume``)."""
-    mdp, theta0, (lo, hi) = build_population(env)
-    policy = SigmoidPolicy(mdp.n_features, population_shape=(env.population,), theta0=theta0)
-    loss = build_loss(
-        "exact_metric",
-        policy,
-        mdp.P,
-        mdp.R,
-        mdp.features,
-        metric=algo.metric,
-        step_rule=algo.step_rule,
-        logit_bound=algo.logit_bound,
-    )
+    mdp, theta0, (lo, hi) = env_population(env)
+    policy, loss = _learners(algo, mdp.P, mdp.R, mdp.features, theta0)
     opt = torch.optim.SGD(policy.parameters(), lr=algo.lr)
     t0 = time.perf_counter()
     hist = train_online(
@@ -133,7 +97,7 @@ def run_pair(
     wall = time.perf_counter() - t0
     R = hist["average_reward"]  # [K, N]
     normalized = (R - lo) / (hi - lo)
-    to_success = _steps_to(normalized, hist["step"], env.success_threshold)
+    to_success = steps_to_threshold(normalized, hist["step"], env.success_threshold)
     final = normalized[-1]
     summary = {
         "final_reward_mean": R[-1].mean().item(),
@@ -285,29 +249,20 @@ def lr_sweep(cfg: TrainConfig) -> list[dict]:
         if env.name not in GENERATED:
             continue
         held = dataclasses.replace(env, seed=env.seed + cfg.sweep_seed_offset)
-        mdp, theta0, (lo, hi) = build_population(held)
+        mdp, theta0, (lo, hi) = env_population(held)
         N = env.population
 
         def rep(t: torch.Tensor) -> torch.Tensor:
             return t.unsqueeze(0).expand(K, *t.shape).reshape(K * t.shape[0], *t.shape[1:])
 
         for algo_name, algo in cfg.algos.items():
-            policy = SigmoidPolicy(mdp.n_features, population_shape=(K * N,), theta0=rep(theta0))
-            loss = build_loss(
-                "exact_metric",
-                policy,
-                rep(mdp.P),
-                rep(mdp.R),
-                rep(mdp.features),
-                metric=algo.metric,
-                step_rule=algo.step_rule,
-                logit_bound=algo.logit_bound,
-            )
+            tensors = (rep(mdp.P), rep(mdp.R), rep(mdp.features), rep(theta0))
+            policy, loss = _learners(algo, *tensors)
             opt = PopulationSGD(policy.parameters(), lrs.repeat_interleave(N))
             hist = train_online(loss, opt, steps=env.steps, record=("average_reward",))
             norm = ((hist["average_reward"] - lo) / (hi - lo)).reshape(-1, K, N)
             for k, lr in enumerate(cfg.sweep_lrs):
-                to = _steps_to(norm[:, k], hist["step"], env.success_threshold)
+                to = steps_to_threshold(norm[:, k], hist["step"], env.success_threshold)
                 rows.append(
                     {
                         "env": env_name,
