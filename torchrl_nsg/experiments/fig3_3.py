@@ -12,8 +12,8 @@ gradient) and Kimura's method stay on it.
 **Meta-parameters** (Table 3.2, read from the thesis text, which is legible): γ = .9, α_w = .1,
 α_v = .05, λ_w = 0, λ_v = 0 for every run; α_θ = .3, .0015, 7.5e-4, 1.5e-4, 7.5e-5, 4.5e-5 for
 β = 0, .99, .995, .999, .9995, 1; Kimura's AC α_θ = .03, .015, .005, .004, .003 for
-λ = 0, .5, .9, .99, .999 (α_v = .05, λ_v = 0). The table's single "λ" column is read as λ_w for
-NTD (all 0) and as the policy trace's λ for AC.
+λ = 0, .5, .9, .99, .999 (α_v = .05, λ_v = 0); the table's "λ" column: docs/design.md, *Lambda
+columns*.
 
 **Horizon.** The thesis text gives no horizon for fig 3.3; the default 10⁶ steps is a reading
 (the exact natural-gradient flow with β = 1's α_θ reaches R > 1.9 after ~5.6·10⁴ steps, so the

@@ -17,10 +17,8 @@ Readings taken:
   Ω* = (ΦᵀDΦ)⁻¹ΦᵀD ∇ln d. With proper features (|S| linearly independent φ(s)) the fit is exact,
   f* = ∇ln d; with deficient features f* is the projection, and the error of LSLSD(λ) to it
   contains the λ-dependent bias (zero in the limit λ → 1).
-* **λ = 1.** The thesis plots λ ∈ {0, .3, .9, 1}. The LSD critic accepts λ ∈ [0, 1) only (the
-  thesis's own range for LSLSD(λ), §4.2): at λ = 1 its feature trace never forgets φ(s₀) and its
-  score trace g is an unbounded random walk. The default list uses λ = .99 in place of 1
-  (``lams``; 1 is refused with a message naming the field).
+* **λ = 1.** The thesis plots λ ∈ {0, .3, .9, 1}; the LSD critic refuses λ = 1
+  (docs/design.md, *LSLSD*), so the default ``lams`` runs λ = .99 in its place.
 * **Start state.** Every chain starts from its stationary distribution (the thesis does not say);
   the estimator sees one transition per step and per run, β = 1, the critic's + sign
   (docs/design.md#lslsd-slip-2).

@@ -29,8 +29,8 @@ at T = 1 they give the same numbers to rounding.
   thesis names for fig 4.5 (.007, .08, .16), ``(0.001, 0.003, 0.007, 0.02, 0.04, 0.08, 0.16,
   0.32)``.
 * Discount of the comparators: not given; ``gamma = 0.99`` for GPOMDP's trace (= its value
-  critic's γ) and Konda's critic. On this MDP a discounted method can find the optimum only when
-  γ² + γ > 2c/(2 − c): γ = 0.99 satisfies it for c < 0.9925 (85% of the draws).
+  critic's γ) and Konda's critic; it meets the trap condition of docs/design.md, *Gamma-trap
+  MDP*, for 85% of the c draws.
 * Forgetting β = 0.99 is applied to every algorithm's sufficient statistics (LSLSD's A, B, c, n
   and baseline X, y; GPOMDP's running mean; Konda's A, b, F̂, n); λ = 0 everywhere.
 * The average reward recorded is the exact R(θ_t) of each learner's own MDP
