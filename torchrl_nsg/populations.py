@@ -48,10 +48,12 @@ __all__ = [
     "exact_reward",
     "first_crossing",
     "first_success",
+    "per_setting",
     "plateau_extent",
     "record_grid",
     "run_population",
     "simulate_chains",
+    "split_settings",
     "steps_to_threshold",
     "success_and_pe",
     "train_population",
@@ -627,3 +629,40 @@ def steps_to_threshold(
     first = torch.where(hit.any(0), hit.float().argmax(0), -1)
     out = steps[first.clamp_min(0)].double()
     return torch.where(first >= 0, out, torch.nan)
+
+
+def per_setting(values: Sequence[float], runs: int) -> float | torch.Tensor:
+    """A hyper-parameter of a population of ``len(values)`` settings × ``runs`` learners
+    (setting-major: learner ``g·runs + i`` is run i of setting g): one number when every
+    setting has the same value, else the per-learner values ``[G·runs]`` (float64).
+
+    Examples:
+        >>> per_setting([0.5, 0.5], runs=3)
+        0.5
+        >>> per_setting([0.0, 1.0], runs=2)
+        tensor([0., 0., 1., 1.], dtype=torch.float64)
+    """
+    if all(v == values[0] for v in values):
+        return float(values[0])
+    return torch.tensor(values, dtype=torch.float64).repeat_interleave(runs)
+
+
+def split_settings(
+    records: dict[str, Any], runs: int, shared: tuple[str, ...] = ("step", "steps_run")
+) -> list[dict[str, Any]]:
+    """The records of a setting-major population (:func:`per_setting`) split by setting: each
+    tensor's learner dim (dim 0 of a ``[N]`` tensor, dim 1 of ``[K, N, ...]``) cut into blocks
+    of ``runs``; the ``shared`` entries (the step grid) are every setting's."""
+    n = next(
+        v.shape[0] if v.dim() == 1 else v.shape[1] for k, v in records.items() if k not in shared
+    )
+    parts: list[dict[str, Any]] = []
+    for g in range(n // runs):
+        sl = slice(g * runs, (g + 1) * runs)
+        parts.append(
+            {
+                k: v if k in shared else (v[sl] if v.dim() == 1 else v[:, sl])
+                for k, v in records.items()
+            }
+        )
+    return parts

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -55,7 +56,13 @@ from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
-from torchrl_nsg.populations import first_crossing, record_grid, train_population
+from torchrl_nsg.populations import (
+    first_crossing,
+    per_setting,
+    record_grid,
+    split_settings,
+    train_population,
+)
 from torchrl_nsg.training import threads
 
 __all__ = ["Fig33Config", "run"]
@@ -134,12 +141,7 @@ def _setting(
     policy = SigmoidPolicy(2, population_shape=(N,), theta0=mdp.theta0)
     env = FiniteMDPEnv.from_mdp(mdp, batch_size=[N], seed=cfg.seed + 1)
     torch.manual_seed(cfg.seed)
-
-    def per_learner(v: list[float]) -> float | torch.Tensor:
-        if len(v) == 1:
-            return float(v[0])
-        return torch.tensor(v, dtype=torch.float64).repeat_interleave(cfg.n_runs)
-
+    per_learner = partial(per_setting, runs=cfg.n_runs)
     if algo == "ntd":
         name, own = "ntd", dict(lam_w=0.0, beta=per_learner(values), alpha_w=cfg.alpha_w)
         desc = f"NTD beta={values}"
@@ -195,13 +197,7 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         t0 = time.perf_counter()
         res = _setting(cfg, algo, [v for v, _ in group], [a for _, a in group], grid)
         wall = time.perf_counter() - t0
-        n = cfg.n_runs
-        for g, (v, _) in enumerate(group):
-            part = {
-                k: x if k in ("step", "steps_run") else x[..., g * n : (g + 1) * n]
-                for k, x in res.items()
-            }
-            part["theta"] = res["theta"][:, g * n : (g + 1) * n]
+        for (v, _), part in zip(group, split_settings(res, cfg.n_runs), strict=True):
             populations[algo, v] = (part, wall)
     for algo, value, alpha in settings:
         res, wall = populations[algo, value]
@@ -222,19 +218,8 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         summary["wall_time_s"][f"{algo}_population"] = round(wall, 2)
         theta = res["theta"].mean(1)
         for k in range(steps.numel()):
-            rows.append(
-                [
-                    algo,
-                    key,
-                    f"{alpha:g}",
-                    int(steps[k]),
-                    f"{mean_r[k]:.6f}",
-                    f"{r[k].min():.6f}",
-                    f"{r[k].max():.6f}",
-                    f"{theta[k, 0]:.6f}",
-                    f"{theta[k, 1]:.6f}",
-                ]
-            )
+            stats = (mean_r[k], r[k].min(), r[k].max(), theta[k, 0], theta[k, 1])
+            rows.append([algo, key, f"{alpha:g}", int(steps[k]), *(f"{x:.6f}" for x in stats)])
     header = ["algo", "param", "alpha_theta", "step", "R_mean", "R_min", "R_max"]
     write_csv(out_dir / "fig3_3.csv", [*header, "theta1_mean", "theta2_mean"], rows)
     write_json(out_dir / "summary.json", summary)

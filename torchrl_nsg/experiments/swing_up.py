@@ -103,6 +103,7 @@ from torchrl_nsg.objectives import (
     DEFAULT_NAC_MAX_PENDING,
     build_loss,
 )
+from torchrl_nsg.populations import per_setting, split_settings
 from torchrl_nsg.training import threads
 
 __all__ = [
@@ -353,10 +354,7 @@ def build_population(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     N = G * R
 
     def sweep(field_name: str) -> float | torch.Tensor:
-        values = [getattr(s, field_name) for s in settings]
-        if all(v == values[0] for v in values):
-            return float(values[0])
-        return torch.tensor(values, dtype=torch.float64).repeat_interleave(R)
+        return per_setting([getattr(s, field_name) for s in settings], R)
 
     # validate=False: every torque comes from a finite θ (a learner whose θ leaves the bound
     # is restored before its next action, see train_setting) and the runner resets every
@@ -519,9 +517,7 @@ def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
             desc=tag,
         )
         wall = float(res.pop("train_seconds"))
-        R = cfg.runs
-        for g, name in enumerate(names):
-            part = {k: v[..., g * R : (g + 1) * R] for k, v in res.items()}
+        for name, part in zip(names, split_settings(res, cfg.runs), strict=True):
             trained[name] = (part, wall)
     for name, a in cfg.algos.items():
         res, wall = trained[name]
