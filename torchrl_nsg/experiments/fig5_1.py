@@ -106,16 +106,8 @@ def run(cfg: Fig51Config, out_dir: str | Path) -> dict:
         # I has no preferred axis: its alignment is undefined
         summary["alignment_mean_abs_cos"][name] = None if name == "I" else cos.mean().item()
         for i in range(centres.shape[0]):
-            rows.append(
-                [
-                    name,
-                    f"{centres[i, 0]:.6g}",
-                    f"{centres[i, 1]:.6g}",
-                    f"{evals[i, 0]:.6e}",
-                    f"{evals[i, 1]:.6e}",
-                    f"{cos[i]:.6f}",
-                ]
-            )
+            at = [f"{centres[i, 0]:.6g}", f"{centres[i, 1]:.6g}"]
+            rows.append([name, *at, f"{evals[i, 0]:.6e}", f"{evals[i, 1]:.6e}", f"{cos[i]:.6f}"])
     write_csv(
         out_dir / "fig5_1.csv",
         ["metric", "theta1", "theta2", "eig_min", "eig_max", "abs_cos_minor_axis"],

@@ -23,6 +23,7 @@ under ``checkpoints/`` (:func:`run`: a rerun resumes from them) and the logger's
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -217,17 +218,9 @@ def _run(cfg: TrainConfig, out_dir: Path) -> dict:
             q10, q90 = norm.quantile(0.1, dim=-1), norm.quantile(0.9, dim=-1)
             succ = (norm > env.success_threshold).double().mean(-1)
             for k in range(len(steps)):
+                stats = (R[k].mean(), norm[k].mean(), q10[k], q90[k])
                 rows.append(
-                    [
-                        env_name,
-                        label,
-                        int(steps[k]),
-                        f"{R[k].mean():.8g}",
-                        f"{norm[k].mean():.8g}",
-                        f"{q10[k]:.8g}",
-                        f"{q90[k]:.8g}",
-                        f"{succ[k]:.4g}",
-                    ]
+                    [env_name, label, int(steps[k]), *(f"{x:.8g}" for x in stats), f"{succ[k]:.4g}"]
                 )
     write_csv(out_dir / "metrics.csv", METRICS_HEADER, rows)
     write_json(out_dir / "summary.json", summary)
@@ -250,31 +243,23 @@ def lr_sweep(cfg: TrainConfig) -> list[dict]:
             continue
         held = dataclasses.replace(env, seed=env.seed + cfg.sweep_seed_offset)
         mdp, theta0, (lo, hi) = env_population(held)
-        N = env.population
-
-        def rep(t: torch.Tensor) -> torch.Tensor:
-            return t.unsqueeze(0).expand(K, *t.shape).reshape(K * t.shape[0], *t.shape[1:])
-
+        N, big = env.population, mdp.repeat(K)  # every α on the same MDPs, copy-major
         for algo_name, algo in cfg.algos.items():
-            tensors = (rep(mdp.P), rep(mdp.R), rep(mdp.features), rep(theta0))
-            policy, loss = _learners(algo, *tensors)
+            policy, loss = _learners(algo, big.P, big.R, big.features, theta0.repeat(K, 1))
             opt = PopulationSGD(policy.parameters(), lrs.repeat_interleave(N))
             hist = train_online(loss, opt, steps=env.steps, record=("average_reward",))
             norm = ((hist["average_reward"] - lo) / (hi - lo)).reshape(-1, K, N)
             for k, lr in enumerate(cfg.sweep_lrs):
                 to = steps_to_threshold(norm[:, k], hist["step"], env.success_threshold)
+                success = (norm[-1, k] > env.success_threshold).double().mean().item()
+                med = torch.nanmedian(to).item() if bool(torch.isfinite(to).any()) else math.inf
                 rows.append(
                     {
                         "env": env_name,
                         "algo": algo.label or algo_name,
                         "lr": lr,
-                        "success_rate": (norm[-1, k] > env.success_threshold)
-                        .double()
-                        .mean()
-                        .item(),
-                        "steps_to_success_median": torch.nanmedian(to).item()
-                        if bool(torch.isfinite(to).any())
-                        else float("inf"),
+                        "success_rate": success,
+                        "steps_to_success_median": med,
                         "final_normalized_mean": norm[-1, k].mean().item(),
                     }
                 )
