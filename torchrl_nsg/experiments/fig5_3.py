@@ -180,6 +180,10 @@ class Fig53Config:
         return out
 
 
+def _tensors(mdp) -> tuple[torch.Tensor, ...]:
+    return mdp.P, mdp.R, mdp.features, mdp.theta0
+
+
 def _mdps(S: int, N: int, seed: int):
     return random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(seed))
 
@@ -215,10 +219,12 @@ def learn_cached(
 
 
 def _protocol_kwargs(cfg: Fig53Config, protocol: str, saturation: str) -> dict:
-    """``learn`` keywords and the horizon of a protocol."""
+    """``learn`` keywords of a protocol (with the logit bound; all part of a cell's key)."""
     if protocol == "thesis":
-        return {"step_rule": "fixed", "monotone": False, "saturation": saturation}
-    return {"step_rule": "metric_length", "monotone": True, "saturation": saturation}
+        kw = {"step_rule": "fixed", "monotone": False, "saturation": saturation}
+    else:
+        kw = {"step_rule": "metric_length", "monotone": True, "saturation": saturation}
+    return {**kw, "logit_bound": cfg.logit_bound}
 
 
 def _steps(cfg: Fig53Config, protocol: str) -> int:
@@ -242,17 +248,9 @@ def sweep_alphas(
         mdp = _mdps(S, M, seed).repeat(K)
         for metric in cfg.metrics:
             key = {"kind": "sweep", "n_states": S, "n_mdps": M, "mdp_seed": seed, "metric": metric}
-            key |= {"lr": cfg.sweep_alphas, "steps": T, "logit_bound": cfg.logit_bound, **kw}
-            final, pe, info, _ = learn_cached(
-                cache,
-                key,
-                *(mdp.P, mdp.R, mdp.features, mdp.theta0),
-                metric,
-                lrs.repeat_interleave(M),
-                T,
-                logit_bound=cfg.logit_bound,
-                **kw,
-            )
+            key |= {"lr": cfg.sweep_alphas, "steps": T, **kw}
+            lr = lrs.repeat_interleave(M)
+            final, pe, info, _ = learn_cached(cache, key, *_tensors(mdp), metric, lr, T, **kw)
             walls[f"{S}/{metric}"] = info["wall_time_s"]
             final, pe = final.reshape(K, M), pe.reshape(K, M)
             for k, a in enumerate(cfg.sweep_alphas):
@@ -278,14 +276,7 @@ def _sweep_curves(cfg: Fig53Config, values: list[float], T: int, protocol: str, 
     for S in cfg.sweep_sizes:
         mdp = _mdps(S, M, _sweep_seed(cfg, S)).repeat(K)
         for metric in cfg.metrics:
-            curve, info = learn(
-                *(mdp.P, mdp.R, mdp.features, mdp.theta0),
-                metric,
-                lrs.repeat_interleave(M),
-                T,
-                logit_bound=cfg.logit_bound,
-                **kw,
-            )
+            curve, info = learn(*_tensors(mdp), metric, lrs.repeat_interleave(M), T, **kw)
             walls[f"{S}/{metric}"] = info["wall_time_s"]
             yield S, metric, curve.reshape(T + 1, K, M)
 
@@ -402,20 +393,9 @@ def study(
         for metric in cfg.metrics:
             key = {"kind": "study", "n_states": S, "n_mdps": cfg.n_mdps, "mdp_seed": seed}
             key |= {"metric": metric, "lr": lrs[metric], "steps": T}
-            key |= {"logit_bound": cfg.logit_bound, **kw}
-            final, pe, info, cached = learn_cached(
-                cache,
-                key,
-                mdp.P,
-                mdp.R,
-                mdp.features,
-                mdp.theta0,
-                metric,
-                lrs[metric],
-                T,
-                logit_bound=cfg.logit_bound,
-                **kw,
-            )
+            key |= kw
+            lr = lrs[metric]
+            final, pe, info, cached = learn_cached(cache, key, *_tensors(mdp), metric, lr, T, **kw)
             table[S][metric] = {
                 **success_and_pe(final, pe, cfg.success_threshold),
                 **info,
@@ -447,18 +427,8 @@ def examples(cfg: Fig53Config, lrs: dict[str, float]) -> dict[str, torch.Tensor]
     kw = _protocol_kwargs(cfg, cfg.protocol, cfg.saturation)
     out = {}
     for metric in cfg.metrics:
-        curve, _ = learn(
-            P,
-            R,
-            phi,
-            theta0.reshape(N, S),
-            metric,
-            lrs[metric],
-            _steps(cfg, cfg.protocol),
-            logit_bound=cfg.logit_bound,
-            **kw,
-        )
-        out[metric] = curve
+        T = _steps(cfg, cfg.protocol)
+        out[metric] = learn(P, R, phi, theta0.reshape(N, S), metric, lrs[metric], T, **kw)[0]
     return out
 
 
