@@ -28,6 +28,7 @@ __all__ = [
     "DIAGNOSTICS",
     "RECORDS",
     "EpisodeStats",
+    "diagnostics_summary",
     "live_mean",
     "live_median",
     "live_std",
@@ -300,3 +301,29 @@ def median_run(reward: torch.Tensor, live: torch.Tensor) -> float | None:
     per_run = reward.double().mean(0)[live]
     per_run = per_run[torch.isfinite(per_run)]
     return float(per_run.quantile(0.5)) if per_run.numel() else None
+
+
+def diagnostics_summary(records: dict[str, torch.Tensor], warmup_episodes: int) -> dict:
+    """The stability diagnostics of :func:`run_episodes`' ``records`` over the live episodes
+    after ``warmup_episodes``: the largest and the median episode peak of the ŵ recursion's
+    uncapped gain, the share of those episodes whose peak exceeded 2, the share of steps above
+    2, and the median over the live runs at the end of ‖direction‖ and of its Fisher length
+    (``None`` where nothing finite was recorded)."""
+    learn = torch.arange(records["reward"].shape[0]) >= warmup_episodes
+    live = records["alive"] & learn.unsqueeze(-1)
+    peaks = records["gain_peak"][live]
+    peaks = peaks[torch.isfinite(peaks)]
+
+    def num(x: torch.Tensor) -> float | None:
+        x = x[torch.isfinite(x)]
+        return float(x.median()) if x.numel() else None
+
+    end = records["alive"][-1]
+    return {
+        "gain_peak_max": float(peaks.max()) if peaks.numel() else None,
+        "gain_peak_median": num(peaks),
+        "overshoot_episodes": float((peaks > 2.0).double().mean()) if peaks.numel() else None,
+        "overshoot_steps": nanmean(records["overshoot"][live]),
+        "final_direction_norm_median": num(records["direction_norm"][-1][end]),
+        "final_fisher_norm_median": num(records["fisher_norm"][-1][end]),
+    }

@@ -48,8 +48,10 @@ __all__ = [
     "exact_reward",
     "first_crossing",
     "first_success",
+    "nan_stats",
     "per_setting",
     "plateau_extent",
+    "quartiles",
     "record_grid",
     "run_population",
     "simulate_chains",
@@ -666,3 +668,27 @@ def split_settings(
             }
         )
     return parts
+
+
+def quartiles(x: torch.Tensor) -> list[list[float]]:
+    """``[[q25, median, q75], ...]`` per row of ``x [K, N]`` over its finite entries (rounded
+    to 4 digits; NaNs for a row without any)."""
+    out = []
+    for row in x:
+        row = row[torch.isfinite(row)]
+        if row.numel() == 0:
+            out.append([math.nan] * 3)
+            continue
+        q = torch.quantile(row.double(), torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64))
+        out.append([round(v, 4) for v in q.tolist()])
+    return out
+
+
+def nan_stats(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """NaN-aware mean, standard deviation (1/(n − 1)) and count of the defined values over the
+    last dim of ``a [..., N]``."""
+    ok = ~a.isnan()
+    n = ok.sum(-1)
+    mean = a.nansum(-1) / n
+    var = ((a - mean.unsqueeze(-1)).nan_to_num(0.0) ** 2).sum(-1) / (n - 1).clamp_min(1)
+    return mean, var.sqrt(), n

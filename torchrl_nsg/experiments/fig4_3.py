@@ -53,6 +53,7 @@ from torchrl_nsg.experiments._common import (
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives._exact_reference import angle_degrees
 from torchrl_nsg.populations import checkpoints, simulate_chains, transitions
+from torchrl_nsg.populations import nan_stats as _stats
 
 __all__ = ["ESTIMATORS", "Fig43Config", "angle_curves", "run"]
 
@@ -121,15 +122,6 @@ def angle_curves(cfg: Fig43Config) -> dict:
             t0 = t
         out["angles"][name] = torch.stack(angles)
     return out
-
-
-def _stats(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """NaN-aware mean, std (over the last dim) and count of defined values."""
-    ok = ~a.isnan()
-    n = ok.sum(-1)
-    mean = a.nansum(-1) / n
-    var = ((a - mean.unsqueeze(-1)).nan_to_num(0.0) ** 2).sum(-1) / (n - 1).clamp_min(1)
-    return mean, var.sqrt(), n
 
 
 def run(cfg: Fig43Config, out_dir: str | Path) -> dict:

@@ -95,7 +95,12 @@ from torchrl_nsg.objectives import (
     build_loss,
 )
 from torchrl_nsg.objectives.exact_lsd import lsd_relative_error
-from torchrl_nsg.populations import boxed_population, exact_boxed_reward, first_crossing
+from torchrl_nsg.populations import (
+    boxed_population,
+    exact_boxed_reward,
+    first_crossing,
+    quartiles,
+)
 from torchrl_nsg.training import threads
 
 __all__ = [
@@ -422,19 +427,6 @@ def _cached(cfg: ModelFreeNSGConfig, ckpt: Path, tag: str, fn):
     return load_or_compute(ckpt / f"{tag}.pt", key, fn, read=cfg.resume, weights_only=False)[0]
 
 
-def _quartiles(x: torch.Tensor) -> list[list[float]]:
-    """``[[q25, median, q75], ...]`` per row of ``x [K, N]`` (finite entries)."""
-    out = []
-    for row in x:
-        row = row[torch.isfinite(row)]
-        if row.numel() == 0:
-            out.append([math.nan] * 3)
-            continue
-        q = torch.quantile(row.double(), torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64))
-        out.append([round(v, 4) for v in q.tolist()])
-    return out
-
-
 def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = out_dir / "checkpoints"
@@ -539,7 +531,7 @@ def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
                 "final_R_se": r[-1, ok].std().item() / math.sqrt(max(int(ok.sum()), 1)),
                 "n_diverged": int((~ok).sum()),
                 "n_clipped_learners": int((res["clipped"] > 0).sum()),
-                "lsd_error_quartiles": None if lsd is None else _quartiles(lsd),
+                "lsd_error_quartiles": None if lsd is None else quartiles(lsd),
                 "iota_mean": None
                 if iota is None
                 else [round(v, 4) for v in iota.mean(-1).tolist()],

@@ -85,6 +85,7 @@ from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import PendulumSwingUpEnv
 from torchrl_nsg.episodic import (
     EpisodeStats,
+    diagnostics_summary,
     live_mean,
     live_median,
     live_std,
@@ -596,30 +597,13 @@ DIVERGENCE_CRITERION = (
 
 
 def _stability_summary(cfg: PendulumConfig, a: PendulumAlgoConfig, res: dict) -> dict:
-    """The setting's stability options and diagnostics over its live episodes after the
-    warm-up: the largest and the median episode peak of the ŵ recursion's uncapped gain, the
-    share of those episodes whose peak exceeded 2, the share of steps above 2, and the median
-    over the live runs at the end of ‖direction‖ and of its Fisher length."""
-    learn = torch.arange(res["reward"].shape[0]) >= cfg.warmup_episodes
-    live = res["alive"] & learn.unsqueeze(-1)
-    peaks = res["gain_peak"][live]
-    peaks = peaks[torch.isfinite(peaks)]
-
-    def num(x: torch.Tensor) -> float | None:
-        x = x[torch.isfinite(x)]
-        return float(x.median()) if x.numel() else None
-
-    end = res["alive"][-1]
+    """The setting's stability options, the divergence criterion and
+    :func:`~torchrl_nsg.episodic.diagnostics_summary` of its records after the warm-up."""
     return {
         "max_gain": a.max_gain,
         "max_fisher_norm": a.max_fisher_norm,
         "divergence_criterion": f"{DIVERGENCE_CRITERION} (theta_limit = {cfg.theta_limit:g})",
-        "gain_peak_max": float(peaks.max()) if peaks.numel() else None,
-        "gain_peak_median": num(peaks),
-        "overshoot_episodes": float((peaks > 2.0).double().mean()) if peaks.numel() else None,
-        "overshoot_steps": nanmean(res["overshoot"][live]),
-        "final_direction_norm_median": num(res["direction_norm"][-1][end]),
-        "final_fisher_norm_median": num(res["fisher_norm"][-1][end]),
+        **diagnostics_summary(res, cfg.warmup_episodes),
     }
 
 
