@@ -56,8 +56,6 @@ __all__ = [
     "transitions",
 ]
 
-DTYPE = torch.float64
-
 
 @dataclass
 class Fig41Config:

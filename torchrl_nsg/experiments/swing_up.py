@@ -127,13 +127,6 @@ ALGOS = {
     "nac": "nac",
     "kimura_ac": "kimura_ac",
 }
-_LABELS = {
-    "ntd": "NTD",
-    "extended_ntd": "extended NTD",
-    "extended_ntd_star": "extended NTD*",
-    "nac": "NAC",
-    "kimura_ac": "AC",
-}
 
 
 @dataclass
