@@ -20,7 +20,6 @@ from torchrl_nsg.experiments.model_free_nsg import (
     ModelFreeNSGConfig,
     choose_alphas,
     exact_population,
-    lsd_relative_error,
     make_loss,
     make_mdps,
     run,
@@ -30,6 +29,7 @@ from torchrl_nsg.experiments.model_free_nsg import (
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.objectives import ExactLSD, LogitBox, NSGLoss, SplitHalfIota
+from torchrl_nsg.objectives.exact_lsd import lsd_relative_error
 from torchrl_nsg.training import run_online
 
 ROOT = Path(__file__).resolve().parents[1]

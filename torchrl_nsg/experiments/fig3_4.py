@@ -81,16 +81,7 @@ from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.nac import sigmoid_joint_basis as nac_basis
 from torchrl_nsg.populations import first_success
 
-__all__ = [
-    "ALGORITHMS",
-    "Fig34Config",
-    "initial_theta",
-    "nac_basis",
-    "random_features",
-    "run",
-    "simulate",
-    "success_mask",
-]
+__all__ = ["ALGORITHMS", "Fig34Config", "run", "simulate", "success_mask"]
 
 #: the figure's learners: its name -> the registry's (:mod:`torchrl_nsg.objectives.registry`)
 ALGORITHMS = {"NTD": "ntd", "NAC": "nac"}

@@ -46,15 +46,7 @@ from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.populations import checkpoints, simulate_chains, transitions
 
-__all__ = [
-    "Fig41Config",
-    "checkpoints",
-    "prop7_omega",
-    "relative_error",
-    "run",
-    "simulate_chains",
-    "transitions",
-]
+__all__ = ["Fig41Config", "error_curves", "run", "time_course"]
 
 
 @dataclass

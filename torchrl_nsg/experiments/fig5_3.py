@@ -73,14 +73,7 @@ from torchrl_nsg.populations import exact_metric_curves as learn
 from torchrl_nsg.populations import plateau_extent, success_and_pe, weighted_slope
 from torchrl_nsg.training import threads
 
-__all__ = [
-    "PROTOCOLS",
-    "Fig53Config",
-    "choose_alphas",
-    "learn",
-    "learn_cached",
-    "run",
-]
+__all__ = ["PROTOCOLS", "Fig53Config", "choose_alphas", "learn_cached", "run"]
 
 #: plot labels, thesis order
 LABELS = {"nsg": "NSG (F_sa)", "kakade": "Kakade (F_a)", "identity": "PG (I)", "newton": "Newton"}

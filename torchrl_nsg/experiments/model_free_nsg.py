@@ -94,7 +94,6 @@ from torchrl_nsg.objectives import (
     SplitHalfIota,
     build_loss,
 )
-from torchrl_nsg.objectives.exact_lsd import lsd_relative_error
 from torchrl_nsg.populations import (
     boxed_population,
     exact_boxed_reward,
@@ -108,7 +107,6 @@ __all__ = [
     "ModelFreeNSGConfig",
     "choose_alphas",
     "exact_population",
-    "lsd_relative_error",
     "make_loss",
     "make_mdps",
     "run",
