@@ -258,22 +258,6 @@ def _sweep_seed(cfg: Fig53Config, S: int) -> int:
     return 10_000 + 1000 * cfg.seed + S  # not the study's MDPs
 
 
-def _sweep_curves(cfg: Fig53Config, values: list[float], T: int, protocol: str, walls: dict):
-    """For each sweep size and metric, one population of ``len(values) × sweep_mdps`` learners
-    (every step size on the same MDPs, seeds disjoint from the study's) run for T steps under
-    ``protocol``; yields ``(|S|, metric, curve [T+1, len(values), sweep_mdps])`` and records
-    each population's wall time in ``walls["|S|/metric"]``."""
-    lrs = torch.tensor(values, dtype=torch.float64)
-    K, M = len(values), cfg.sweep_mdps
-    kw = _protocol_kwargs(cfg, protocol, cfg.saturation)
-    for S in cfg.sweep_sizes:
-        mdp = _mdps(S, M, _sweep_seed(cfg, S)).repeat(K)
-        for metric in cfg.metrics:
-            curve, info = learn(*_tensors(mdp), metric, lrs.repeat_interleave(M), T, **kw)
-            walls[f"{S}/{metric}"] = info["wall_time_s"]
-            yield S, metric, curve.reshape(T + 1, K, M)
-
-
 def choose_alphas(rows: list[dict]) -> dict[str, dict[str, float]]:
     """Per metric, the α with the largest success rate averaged over the sweep sizes (ties:
     larger mean final R, then smaller α) -> ``{metric: {"lr", "mean_success",
@@ -300,24 +284,22 @@ def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
     ``len(sweep_lrs) × sweep_mdps`` learners (every ε on the same MDPs), run for max(sweep_steps)
     steps; success and PE are read at each T of ``sweep_steps`` from the same curves (a shorter
     run is a prefix of a longer one). Returns the rows and the wall time per ``"|S|/metric"``."""
-    rows = []
-    walls: dict[str, float] = {}
-    T = max(cfg.sweep_steps)
-    for S, metric, curve in _sweep_curves(cfg, cfg.sweep_lrs, T, "safeguarded", walls):
-        for k, lr in enumerate(cfg.sweep_lrs):
-            for horizon in sorted(cfg.sweep_steps):
-                c = curve[: horizon + 1, k]
-                s = success_and_pe(c[-1], plateau_extent(c), cfg.success_threshold)
-                rows.append(
-                    {
-                        "protocol": "safeguarded",
-                        "n_states": S,
-                        "metric": metric,
-                        "lr": lr,
-                        "steps": horizon,
-                    }
-                    | s
-                )
+    rows, walls = [], {}
+    T, K, M = max(cfg.sweep_steps), len(cfg.sweep_lrs), cfg.sweep_mdps
+    lrs = torch.tensor(cfg.sweep_lrs, dtype=torch.float64).repeat_interleave(M)
+    kw = _protocol_kwargs(cfg, "safeguarded", cfg.saturation)
+    for S in cfg.sweep_sizes:
+        mdp = _mdps(S, M, _sweep_seed(cfg, S)).repeat(K)
+        for metric in cfg.metrics:
+            curve, info = learn(*_tensors(mdp), metric, lrs, T, **kw)
+            walls[f"{S}/{metric}"] = info["wall_time_s"]
+            curve = curve.reshape(T + 1, K, M)
+            for k, lr in enumerate(cfg.sweep_lrs):
+                for horizon in sorted(cfg.sweep_steps):
+                    c = curve[: horizon + 1, k]
+                    s = success_and_pe(c[-1], plateau_extent(c), cfg.success_threshold)
+                    row = {"protocol": "safeguarded", "n_states": S, "metric": metric, "lr": lr}
+                    rows.append(row | {"steps": horizon} | s)
     return rows, walls
 
 
