@@ -267,20 +267,14 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
             entry[algo] = row
         if "NTD" in entry and "NAC" in entry:
             a, b = entry["NAC"], entry["NTD"]
+            keys = ("median_steps", "median_time_to_success_s")
+            ratio = {k: a[k] / b[k] if a[k] and b[k] else None for k in keys}
             entry["ratio_NAC_over_NTD"] = {
                 # the thesis algorithm's (full-solve) cost; the run's own cost beside it
                 "wall_per_step": a["thesis_wall_per_run_step_s"] / b["wall_per_run_step_s"],
                 "wall_per_step_as_run": a["wall_per_run_step_s"] / b["wall_per_run_step_s"],
-                "median_steps": (
-                    a["median_steps"] / b["median_steps"]
-                    if a["median_steps"] and b["median_steps"]
-                    else None
-                ),
-                "median_time_to_success": (
-                    a["median_time_to_success_s"] / b["median_time_to_success_s"]
-                    if a["median_time_to_success_s"] and b["median_time_to_success_s"]
-                    else None
-                ),
+                "median_steps": ratio["median_steps"],
+                "median_time_to_success": ratio["median_time_to_success_s"],
             }
         per_n[str(n)] = entry
     cols = list(rows[0])
