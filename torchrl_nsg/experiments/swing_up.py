@@ -369,32 +369,22 @@ def build_population(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     )
     if cfg.compile_env:
         env.compile()
-    max_hidden = a.max_hidden or a.n_hidden
     # the policy's input scaling [ẋ/v_p, sin x, cos x] per learner (None: unscaled, fig 3.6b)
     v_p = [s.policy_velocity_scale for s in settings]
     input_scale = None
     if any(v is not None for v in v_p):
         rows = [[1.0 if v is None else 1.0 / v, 1.0, 1.0] for v in v_p]
         input_scale = torch.tensor(rows, dtype=torch.float64).repeat_interleave(R, 0)
-    sigma = dict(sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max, sigma_map=cfg.sigma_map)
-    first = GaussianMLPPolicy(
-        3,
-        a.n_hidden,
-        max_hidden=max_hidden,
-        population_shape=(R,),
-        generator=torch.Generator().manual_seed(cfg.seed),
-        **sigma,
-    )
-    policy = GaussianMLPPolicy(
-        3,
-        a.n_hidden,
-        max_hidden=max_hidden,
-        population_shape=(N,),
-        generator=torch.Generator().manual_seed(cfg.seed),
-        theta0=first.theta.detach().repeat(G, 1),
-        input_scale=input_scale,
-        **sigma,
-    )
+    kw = dict(max_hidden=a.max_hidden or a.n_hidden, sigma_min=cfg.sigma_min)
+    kw.update(sigma_max=cfg.sigma_max, sigma_map=cfg.sigma_map)
+
+    def mlp(n: int, **more) -> GaussianMLPPolicy:
+        gen = torch.Generator().manual_seed(cfg.seed)
+        return GaussianMLPPolicy(3, a.n_hidden, population_shape=(n,), generator=gen, **kw, **more)
+
+    # run i of every setting starts from θ0 of run i of the first
+    first = mlp(R)
+    policy = mlp(N, theta0=first.theta.detach().repeat(G, 1), input_scale=input_scale)
     rbf = NormalizedRBF(tuple(a.rbf))
     fmap = rbf.from_observation
     steps_per_episode = env.episode_steps
