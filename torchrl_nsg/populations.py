@@ -39,6 +39,7 @@ from torchrl_nsg.training import (
 )
 
 __all__ = [
+    "at_marks",
     "boxed_population",
     "checkpoints",
     "env_population",
@@ -303,6 +304,22 @@ def transitions(
     if R is not None:
         data["next", "reward"] = R[ar, s, actions, s1].unsqueeze(-1)
     return TensorDict(data, batch_size=[N, T])
+
+
+def at_marks(
+    td: TensorDict,
+    marks: Sequence[int],
+    update: Callable[[TensorDict], Any],
+    read: Callable[[Any], torch.Tensor],
+) -> torch.Tensor:
+    """Feed ``td [N, T]`` to ``update`` (a critic's ``update``, a loss) in the consecutive
+    slices ``td[:, t_{k−1}:t_k]`` that end at each of ``marks`` (t_0 = 0), and stack
+    ``read(update's result)`` after each: ``[K, ...]``."""
+    out, t0 = [], 0
+    for t in marks:
+        out.append(read(update(td[:, t0:t])))
+        t0 = t
+    return torch.stack(out)
 
 
 def checkpoints(steps: int, n: int) -> list[int]:

@@ -44,7 +44,7 @@ from torchrl_nsg.exact import lsd_relative_error_d as relative_error
 from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
-from torchrl_nsg.populations import checkpoints, simulate_chains, transitions
+from torchrl_nsg.populations import at_marks, checkpoints, simulate_chains, transitions
 
 __all__ = ["Fig41Config", "error_curves", "run", "time_course"]
 
@@ -125,12 +125,8 @@ def time_course(cfg: Fig41Config) -> dict[str, torch.Tensor]:
     critic = LSDCritic(S, S, lam=0.0, population_shape=(1,))
     marks = sorted(set(range(0, cfg.steps_a + 1, max(1, cfg.steps_a // 400))) | {cfg.steps_a})
     marks = [m for m in marks if m > 0]
-    est, t0 = [], 0
-    for t in marks:
-        critic.update(td[:, t0:t])
-        est.append((pop["mdp"].features @ critic.omega)[0])
-        t0 = t
-    return {"steps": torch.tensor(marks), "estimate": torch.stack(est), "exact": pop["lsd"][0]}
+    est = at_marks(td, marks, critic.update, lambda _: (pop["mdp"].features @ critic.omega)[0])
+    return {"steps": torch.tensor(marks), "estimate": est, "exact": pop["lsd"][0]}
 
 
 def error_curves(cfg: Fig41Config) -> dict[str, dict[float, torch.Tensor]]:

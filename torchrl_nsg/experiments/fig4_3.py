@@ -52,7 +52,7 @@ from torchrl_nsg.experiments._common import (
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives._exact_reference import angle_degrees
-from torchrl_nsg.populations import checkpoints, simulate_chains, transitions
+from torchrl_nsg.populations import at_marks, checkpoints, simulate_chains, transitions
 from torchrl_nsg.populations import nan_stats as _stats
 
 __all__ = ["ESTIMATORS", "Fig43Config", "angle_curves", "run"]
@@ -115,12 +115,7 @@ def angle_curves(cfg: Fig43Config) -> dict:
         loss = chapter4_loss(name, policy, cfg.gamma, 1.0).set_exact_reference(
             mdp.P, mdp.R, mdp.features
         )
-        angles, t0 = [], 0
-        for t in marks:
-            res = loss(td[:, t0:t])
-            angles.append(res["angle_to_exact"].detach())
-            t0 = t
-        out["angles"][name] = torch.stack(angles)
+        out["angles"][name] = at_marks(td, marks, loss, lambda res: res["angle_to_exact"].detach())
     return out
 
 
