@@ -10,7 +10,9 @@ docs/design.md, *Layers*).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from torchrl_nsg._io import NOT_HASHED, pyplot, run_hash, save_figure
@@ -28,6 +30,7 @@ __all__ = [
     "NOT_HASHED",
     "chapter4_loss",
     "choose_step_size",
+    "driver",
     "env_slices",
     "log_summary",
     "make_logger",
@@ -68,6 +71,24 @@ def chapter4_loss(name: str, policy: FinitePolicy, gamma: float, beta: float) ->
         "konda_ac": {"gamma": gamma, "beta": beta},
     }
     return build_loss(algo, policy, **fixed, **rates[algo])
+
+
+def driver(n_threads: Callable[[Any], int | None]) -> Callable:
+    """Make ``body(cfg, out_dir: Path) -> dict`` a figure's ``run(cfg, out_dir)``: ``out_dir`` (a
+    path or string) is created, and the body runs with ``n_threads(cfg)`` torch intra-op threads
+    (:func:`~torchrl_nsg.training.threads`, restored after; ``None``: torch's setting)."""
+
+    def wrap(body: Callable[[Any, Path], dict]) -> Callable[[Any, str | Path], dict]:
+        @functools.wraps(body)
+        def run(cfg: Any, out_dir: str | Path) -> dict:
+            out_dir = Path(out_dir)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            with threads(n_threads(cfg)):
+                return body(cfg, out_dir)
+
+        return run
+
+    return wrap
 
 
 def choose_step_size(rows: list[dict], group: Callable[[dict], Any], lr: str) -> dict[Any, float]:

@@ -43,11 +43,10 @@ from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import three_state
 from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.populations import train_population
-from torchrl_nsg.training import threads
 
 __all__ = ["ALGOS", "Fig310Config", "run"]
 
@@ -126,15 +125,10 @@ def _train(cfg: Fig310Config, algo: str, grid: list[int]) -> dict[str, torch.Ten
     return res
 
 
-def run(cfg: Fig310Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: 1)  # tiny tensors: intra-op threads only add synchronization
+def run(cfg: Fig310Config, out_dir: Path) -> dict:
     """Write ``fig3_10.png``, ``fig3_10.csv`` (per algorithm, start and grid step: mean θ, mean
     and across-run variance of ŵ, mean R) and ``summary.json``; return the summary."""
-    with threads(1):  # tiny tensors: intra-op threads only add synchronization
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: Fig310Config, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     grid = _grid(cfg.steps, cfg.n_records)
     half = torch.tensor(grid) >= cfg.steps / 2
     results, summary = (

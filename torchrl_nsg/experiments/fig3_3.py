@@ -53,7 +53,7 @@ from torchrl_nsg._validation import (
 from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.populations import (
@@ -63,7 +63,6 @@ from torchrl_nsg.populations import (
     split_settings,
     train_population,
 )
-from torchrl_nsg.training import threads
 
 __all__ = ["Fig33Config", "run"]
 
@@ -163,15 +162,10 @@ def _setting(
     )
 
 
-def run(cfg: Fig33Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: 1)  # [10, 2] tensors: intra-op threads only add synchronization
+def run(cfg: Fig33Config, out_dir: Path) -> dict:
     """Write ``fig3_3.png``, ``fig3_3.csv`` (per setting and grid step: mean/min/max R over the
     runs, mean θ) and ``summary.json``; return the summary."""
-    with threads(1):  # [10, 2] tensors: intra-op threads only add synchronization
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: Fig33Config, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     grid = record_grid(cfg.steps, cfg.n_records)
     settings = [("ntd", b, a) for b, a in zip(cfg.betas, cfg.ntd_alpha_theta, strict=True)]
     settings += [("ac", lam, a) for lam, a in zip(cfg.lams, cfg.ac_alpha_theta, strict=True)]

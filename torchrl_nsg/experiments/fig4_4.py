@@ -55,7 +55,7 @@ from torchrl_nsg._validation import check_in_range, check_ints, check_list, chec
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.experiments import _common
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.training import threads
 
@@ -151,17 +151,12 @@ def run_population(
         )
 
 
-def run(cfg: Fig44Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: cfg.threads)
+def run(cfg: Fig44Config, out_dir: Path) -> dict:
     """Run every (algorithm, α) population; write ``fig4_4.png`` (final R vs α, fig 4.4),
     ``fig4_5.png`` (R vs steps per α, one panel per algorithm, fig 4.5), ``fig4_4.csv`` (per
     algorithm, α and recorded step: mean and std of R over the learners) and ``summary.json``
     (final mean R per algorithm and α, best α per algorithm); return the summary."""
-    with threads(cfg.threads):
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: Fig44Config, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     mdp = make_mdps(cfg)
     curves: dict[str, dict[float, dict[str, torch.Tensor]]] = {}
     t0 = time.perf_counter()

@@ -67,11 +67,10 @@ from torchrl_nsg._validation import (
     check_positive,
 )
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
 from torchrl_nsg.populations import exact_metric_curves as learn
 from torchrl_nsg.populations import plateau_extent, success_and_pe, weighted_slope
-from torchrl_nsg.training import threads
 
 __all__ = ["PROTOCOLS", "Fig53Config", "choose_alphas", "learn_cached", "run"]
 
@@ -431,16 +430,11 @@ _TABLE_FORMATS = {
 }
 
 
-def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: cfg.threads or None)
+def run(cfg: Fig53Config, out_dir: Path) -> dict:
     """Run the sweeps, the study under every variant and the fig 5.3 examples; write the
     outputs; return the summary. Runs with ``cfg.threads`` torch threads (0: torch's
     default), restored after."""
-    with threads(cfg.threads or None):
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: Fig53Config, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     variants = cfg.variants()
     summary: dict = {
         "protocol": cfg.protocol,

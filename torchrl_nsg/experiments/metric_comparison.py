@@ -32,6 +32,7 @@ import torch
 from torchrl_nsg.config import AlgoConfig, EnvConfig, TrainConfig
 from torchrl_nsg.experiments._common import (
     choose_step_size,
+    driver,
     make_logger,
     pyplot,
     save_figure,
@@ -187,7 +188,8 @@ METRICS_HEADER = (
 )
 
 
-def run(cfg: TrainConfig, out_dir: str | Path) -> dict:
+@driver(lambda cfg: cfg.threads or None)
+def run(cfg: TrainConfig, out_dir: Path) -> dict:
     """Run every (env, algo) pair; write the outputs into ``out_dir``; return the summary.
 
     Each pair checkpoints to ``<out_dir>/checkpoints/<env>__<algo>.pt`` (every
@@ -196,12 +198,6 @@ def run(cfg: TrainConfig, out_dir: str | Path) -> dict:
     on from its last checkpoint (the same numbers as an uninterrupted run; ``wall_time_s`` is
     the resumed part's). The outputs are written once, at the end, each atomically. Runs
     with ``cfg.threads`` torch threads (0: torch's default), restored after."""
-    with threads(cfg.threads or None):
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: TrainConfig, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     logger = make_logger(cfg.logger, out_dir, "metric_comparison")
     summary: dict = {}
     curves: dict = {}

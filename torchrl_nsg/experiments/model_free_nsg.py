@@ -79,6 +79,7 @@ from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.experiments._common import (
     choose_step_size,
+    driver,
     pyplot,
     run_hash,
     save_figure,
@@ -405,7 +406,14 @@ def choose_alphas(rows: list[dict]) -> dict[tuple[int, str], float]:
     return choose_step_size(rows, lambda r: (int(r["n_states"]), r["algorithm"]), "alpha")
 
 
-def run(cfg: ModelFreeNSGConfig, out_dir: str | Path) -> dict:
+def _cached(cfg: ModelFreeNSGConfig, ckpt: Path, tag: str, fn):
+    """``fn()``, or its saved value from a finished population of the same config and steps."""
+    key = f"{run_hash(cfg)}:{cfg.steps}"
+    return load_or_compute(ckpt / f"{tag}.pt", key, fn, read=cfg.resume, weights_only=False)[0]
+
+
+@driver(lambda cfg: cfg.threads)
+def run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
     """Run the α sweep (``alpha_sweep``) and every (|S|, algorithm) population; write
     ``model_free_nsg.png`` (mean R(θ_t) per size, the success rates, the LSD critics' relative
     error), ``model_free_nsg.csv`` (per size, algorithm and recorded step: mean and std of R,
@@ -415,18 +423,6 @@ def run(cfg: ModelFreeNSGConfig, out_dir: str | Path) -> dict:
     the paired success difference to ``kakade_ntd``, final mean R, divergences, the LSD error
     and ι trajectories, wall times); return the summary. Finished populations are kept in
     ``checkpoints/`` and reused by a rerun of the same config (``resume``)."""
-    with threads(cfg.threads):
-        return _run(cfg, Path(out_dir))
-
-
-def _cached(cfg: ModelFreeNSGConfig, ckpt: Path, tag: str, fn):
-    """``fn()``, or its saved value from a finished population of the same config and steps."""
-    key = f"{run_hash(cfg)}:{cfg.steps}"
-    return load_or_compute(ckpt / f"{tag}.pt", key, fn, read=cfg.resume, weights_only=False)[0]
-
-
-def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = out_dir / "checkpoints"
     ckpt.mkdir(exist_ok=True)
     t0 = time.perf_counter()

@@ -93,7 +93,14 @@ from torchrl_nsg.episodic import (
     nanmean,
     run_episodes,
 )
-from torchrl_nsg.experiments._common import pyplot, run_hash, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import (
+    driver,
+    pyplot,
+    run_hash,
+    save_figure,
+    write_csv,
+    write_json,
+)
 from torchrl_nsg.modules import (
     GaussianMLPPolicy,
     HiddenUnitAdjuster,
@@ -105,7 +112,6 @@ from torchrl_nsg.objectives import (
     build_loss,
 )
 from torchrl_nsg.populations import per_setting, split_settings
-from torchrl_nsg.training import threads
 
 __all__ = [
     "ALGOS",
@@ -471,15 +477,10 @@ def train_setting(
     )
 
 
-def run(cfg: PendulumConfig, out_dir: str | Path) -> dict:
+@driver(lambda cfg: 1)  # [30, 62] tensors: intra-op threads only add synchronization
+def run(cfg: PendulumConfig, out_dir: Path) -> dict:
     """Train every setting of ``cfg.algos``; write ``<figure>.png``, ``<figure>.csv`` and
     ``summary.json`` into ``out_dir`` and return the summary."""
-    with threads(1):  # [30, 62] tensors: intra-op threads only add synchronization
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: PendulumConfig, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, torch.Tensor]] = {}
     summary: dict = {
         "figure": cfg.figure,
