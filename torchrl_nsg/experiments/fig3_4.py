@@ -75,7 +75,7 @@ from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.envs.generators import redundant_features as random_features
 from torchrl_nsg.envs.generators import redundant_theta0 as initial_theta
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
 from torchrl_nsg.objectives.nac import sigmoid_joint_basis as nac_basis
@@ -223,12 +223,11 @@ def _median(x: torch.Tensor) -> float | None:
     return None if x.numel() == 0 else float(x.double().quantile(0.5))
 
 
-def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: None)  # torch's threads
+def run(cfg: Fig34Config, out_dir: Path) -> dict:
     """Write ``fig3_4.png`` (success rate, steps to success, time to success vs n),
     ``fig3_4.csv`` (one row per algorithm and n) and ``summary.json``; return the summary."""
     t_start = time.perf_counter()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     gen = torch.Generator().manual_seed(cfg.seed)
     rows: list[dict] = []
     per_n: dict[str, dict] = {}

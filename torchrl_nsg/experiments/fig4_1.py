@@ -41,7 +41,7 @@ from torchrl_nsg.envs.generators import torus
 from torchrl_nsg.exact import analyze
 from torchrl_nsg.exact import lsd_projection as prop7_omega
 from torchrl_nsg.exact import lsd_relative_error_d as relative_error
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.populations import at_marks, checkpoints, simulate_chains, transitions
@@ -154,12 +154,11 @@ def error_curves(cfg: Fig41Config) -> dict[str, dict[float, torch.Tensor]]:
     return out
 
 
-def run(cfg: Fig41Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: None)  # torch's threads
+def run(cfg: Fig41Config, out_dir: Path) -> dict:
     """Write ``fig4_1.png`` (3 panels), ``fig4_1.csv`` (mean and median relative error per step,
     λ and feature set) and ``summary.json`` (final errors, panel A's final max error); return
     the summary."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     course = time_course(cfg)
     curves = error_curves(cfg)
     marks = checkpoints(cfg.steps, cfg.n_checkpoints)

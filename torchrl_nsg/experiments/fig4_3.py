@@ -45,6 +45,7 @@ from torchrl_nsg.envs.generators import gamma_trap_three_state
 from torchrl_nsg.exact import analyze, discounted
 from torchrl_nsg.experiments._common import (
     chapter4_loss,
+    driver,
     pyplot,
     save_figure,
     write_csv,
@@ -119,12 +120,11 @@ def angle_curves(cfg: Fig43Config) -> dict:
     return out
 
 
-def run(cfg: Fig43Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: None)  # torch's threads
+def run(cfg: Fig43Config, out_dir: Path) -> dict:
     """Write ``fig4_3.png`` (mean and std panels), ``fig4_3.csv`` (per estimator and step: mean,
     std and count of the angles) and ``summary.json`` (final mean/std per estimator, the smallest,
     the biased-gradient floor); return the summary."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     res = angle_curves(cfg)
     marks = res["steps"]
     rows, final = [], {}

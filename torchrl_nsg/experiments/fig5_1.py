@@ -21,7 +21,7 @@ import torch
 from torchrl_nsg._validation import check_in_range, check_int, check_list, check_positive
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.exact import analyze
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 
 __all__ = ["Fig51Config", "metric_ellipses", "run"]
@@ -89,11 +89,10 @@ def _ellipse(G: torch.Tensor, eps2: float, n: int = 90) -> torch.Tensor:
     return (circle * (eps2 / evals.clamp_min(1e-300)).sqrt()) @ evecs.T
 
 
-def run(cfg: Fig51Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: None)  # torch's threads
+def run(cfg: Fig51Config, out_dir: Path) -> dict:
     """Write ``fig5_1.png``, ``fig5_1.csv`` (per centre and metric: eigenvalues and alignment) and
     ``summary.json``; return the summary."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     centres = _grid(cfg.theta_min, cfg.theta_max, cfg.n_centres)
     q = metric_ellipses(centres)
     direction = q["log_ratio_grad"] / q["log_ratio_grad"].norm(dim=-1, keepdim=True)
