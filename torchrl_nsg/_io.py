@@ -6,7 +6,7 @@ sees either the old file or the new one, never a truncated one. A run directory 
 :class:`RunLock` (an advisory ``flock``, released by the kernel when the process dies), so a
 second concurrent run in the same directory is refused instead of interleaving its rows.
 Checkpoints carry :func:`config_hash` of the config that produced them; resuming under another
-config is refused (see :func:`check_checkpoint`).
+config is refused (see :func:`check_checkpoint`); a run directory is bound to :func:`run_hash`.
 
 This module imports nothing from the rest of the package (it is a base every layer may use).
 """
@@ -14,6 +14,7 @@ This module imports nothing from the rest of the package (it is a base every lay
 from __future__ import annotations
 
 import csv
+import dataclasses
 import errno
 import hashlib
 import io
@@ -36,9 +37,13 @@ __all__ = [
     "check_checkpoint",
     "check_checkpoint_path",
     "check_writable",
+    "claim_run_dir",
     "config_hash",
     "load_checkpoint",
     "load_module_state",
+    "pyplot",
+    "run_hash",
+    "save_figure",
 ]
 
 
@@ -163,6 +168,93 @@ def canonical_json(config: Any) -> str:
     except ImportError:  # pragma: no cover - hydra-core is a dependency
         pass
     return json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
+
+
+#: config fields that change neither a run's numbers nor its outputs' meaning (display, logging,
+#: checkpoint cadence) or that only extend it (``steps``, ``episodes``: the figures' own
+#: checkpoints refuse a shorter rerun).
+NOT_HASHED = (
+    "progress",
+    "plot",
+    "resume",
+    "checkpoint_every",
+    "steps",
+    "episodes",
+    "logger",
+    "cache_dir",
+    "checkpoint_dir",
+)
+
+
+def _off_default(config: Any) -> Any:
+    """``config`` with every dataclass field at its default left out, nested dataclasses (also
+    inside mappings and lists) reduced the same way; anything else as it is."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        out = {}
+        for f in dataclasses.fields(config):
+            value = getattr(config, f.name)
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:  # no default: always hashed
+                out[f.name] = _off_default(value)
+                continue
+            if canonical_json(value) != canonical_json(default):
+                out[f.name] = _off_default(value)
+        return out
+    if isinstance(config, dict):
+        return {k: _off_default(v) for k, v in config.items()}
+    if isinstance(config, (list, tuple)):
+        return [_off_default(v) for v in config]
+    return config
+
+
+def run_hash(config: object, *, keep_defaults: bool = False) -> str:
+    """The config hash that binds a run directory and its checkpoints: :data:`NOT_HASHED`
+    fields left out (a dataclass or mapping), and so is every dataclass field at its default
+    (nested configs too), so that a field added later with a default keeps the hash of every
+    run that does not set it. A config with every field off its default hashes as before this
+    rule; ``keep_defaults=True`` gives that earlier hash (defaults included) for any config.
+
+    Examples:
+        >>> @dataclasses.dataclass
+        ... class Config:
+        ...     lr: float = 0.1
+        ...     progress: bool = True
+        >>> run_hash(Config()) == run_hash({}) == run_hash(Config(progress=False))
+        True
+        >>> run_hash(Config(lr=0.3)) == run_hash({"lr": 0.3, "progress": False})
+        True
+    """
+    if dataclasses.is_dataclass(config):
+        config = (
+            {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+            if keep_defaults
+            else _off_default(config)
+        )
+    if isinstance(config, dict):
+        config = {k: v for k, v in config.items() if k not in NOT_HASHED}
+    return config_hash(config)
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the file-only Agg backend (the figures are written, never
+    shown), imported when a figure is drawn, not when its module is."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 110) -> None:
+    """Atomic PNG of a matplotlib figure, then close it."""
+    import matplotlib.pyplot as plt
+
+    atomic_savefig(fig, Path(path), dpi=dpi)
+    plt.close(fig)
 
 
 def check_checkpoint(saved: Mapping[str, Any], config_hash_: str | None, steps: int) -> None:
@@ -323,3 +415,38 @@ class RunLock:
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+def claim_run_dir(out_dir: str | os.PathLike, name: str, config: object) -> RunLock:
+    """Make ``out_dir`` this run's, before any work: it must be writable, no other run may hold
+    it (a :class:`~torchrl_nsg._io.RunLock`, returned: release it when done), and it may hold
+    only outputs of the same entry point and config — ``run.json`` records the config's hash,
+    and a directory written by another config (another seed, learning rate, …) is refused
+    instead of silently returning its old results. Each refusal is a ValueError naming
+    ``out_dir``."""
+    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable, run_hash
+
+    d = check_writable(out_dir)
+    lock = RunLock(d).acquire()
+    try:
+        marker = d / "run.json"
+        h = run_hash(config)
+        if marker.exists():
+            try:
+                old = json.loads(marker.read_text())
+            except (OSError, ValueError):
+                old = {}
+            # a directory claimed before defaults were left out of the hash keeps its claim
+            legacy = run_hash(config, keep_defaults=True)
+            if old.get("entry_point") != name or old.get("config_hash") not in (h, legacy):
+                raise ValueError(
+                    f"out_dir: {str(d)!r} holds the outputs of another run "
+                    f"({old.get('entry_point')}, config hash {old.get('config_hash')}; this one "
+                    f"is {name}, {h}); choose another hydra.run.dir or remove it"
+                )
+        else:
+            atomic_write_json(marker, {"entry_point": name, "config_hash": h})
+    except BaseException:
+        lock.release()
+        raise
+    return lock

@@ -10,24 +10,37 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import inspect
+import math
+import os
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import (
+    check_in_range,
+    check_int,
+    check_positive,
+    check_positive_or_none,
+)
 
 __all__ = [
     "LOGGER_BACKENDS",
     "AlgoConfig",
     "EnvConfig",
     "LoggerConfig",
+    "StabilityConfig",
     "TrainConfig",
     "check_keys",
     "env_names",
+    "log_summary",
+    "make_logger",
     "register_configs",
     "to_config",
     "to_dataclass",
+    "with_logger",
 ]
 
 METRIC_NAMES = ("identity", "kakade", "nsg", "newton")
@@ -67,6 +80,21 @@ def env_names() -> tuple[str, ...]:
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ValueError(f"{name}: must be one of {list(choices)}, got {value!r}")
+
+
+@dataclass
+class StabilityConfig:
+    """The stability options beyond the thesis (docs/design.md, *Stability options*; ``None``,
+    the default, is the thesis's algorithm), the base of the figure configs that offer them:
+    ``max_gain`` bounds the per-step gain of the LMS-type recursions, ``max_fisher_norm`` the
+    Fisher length of the actor's direction."""
+
+    max_gain: float | None = None
+    max_fisher_norm: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("max_gain", "max_fisher_norm"):
+            check_positive_or_none(name, getattr(self, name))
 
 
 @dataclass
@@ -136,6 +164,39 @@ class LoggerConfig:
                 f"installed (pip install {pkg}), or choose 'csv' or 'none'"
             )
         check_int("logger.log_every", self.log_every, 1)
+
+
+def make_logger(cfg: LoggerConfig, out_dir: str | os.PathLike, exp_name: str):
+    """The run's ``torchrl.record.loggers`` logger for a :class:`LoggerConfig`
+    (``get_logger(backend, <out_dir>/logs, exp_name)``; wandb offline unless configured), or
+    ``None`` for ``backend="none"``."""
+    if cfg.backend == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    kwargs: dict[str, Any] = {}
+    if cfg.backend == "wandb":
+        kwargs["wandb_kwargs"] = {"offline": cfg.offline, "project": "torchrl_nsg"}
+    return get_logger(cfg.backend, str(Path(out_dir) / "logs"), exp_name, **kwargs)
+
+
+def log_summary(logger: Any, summary: Any, prefix: str = "summary") -> int:
+    """Log every finite number of a (nested) summary as a scalar at step 0, under its path
+    joined by ``/`` (``summary/random10/nsg/success_rate``); returns how many were logged."""
+    n = 0
+
+    def walk(node: Any, path: str) -> None:
+        nonlocal n
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{path}/{k}")
+        elif isinstance(node, (int, float)) and not isinstance(node, bool):
+            if math.isfinite(node):
+                logger.log_scalar(path, float(node), step=0)
+                n += 1
+
+    walk(summary, prefix)
+    return n
 
 
 @dataclass
@@ -221,3 +282,17 @@ def to_dataclass(cfg: DictConfig, schema: type):
 def to_config(cfg: DictConfig) -> TrainConfig:
     """:func:`to_dataclass` for the main job's :class:`TrainConfig`."""
     return to_dataclass(cfg, TrainConfig)
+
+
+def with_logger(schema: type) -> type:
+    """``schema`` with a ``logger`` field (:class:`~torchrl_nsg.config.LoggerConfig`, default
+    csv) when it has none, so every entry point takes ``logger.backend=...`` (a subclass: the
+    figure's ``run`` sees its own schema's fields, and ``logger`` is not part of the run hash)."""
+    if any(f.name == "logger" for f in dataclasses.fields(schema)):
+        return schema
+    return dataclasses.make_dataclass(
+        schema.__name__,
+        [("logger", LoggerConfig, dataclasses.field(default_factory=LoggerConfig))],
+        bases=(schema,),
+        namespace={"__doc__": schema.__doc__, "__module__": schema.__module__},
+    )

@@ -7,59 +7,10 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from torchrl_nsg._io import claim_run_dir
+from torchrl_nsg.config import with_logger
+
 __all__ = ["claim_run_dir", "figure_main", "with_logger"]
-
-
-def claim_run_dir(out_dir: str | Path, name: str, config: object):
-    """Make ``out_dir`` this run's, before any work: it must be writable, no other run may hold
-    it (a :class:`~torchrl_nsg._io.RunLock`, returned: release it when done), and it may hold
-    only outputs of the same entry point and config — ``run.json`` records the config's hash,
-    and a directory written by another config (another seed, learning rate, …) is refused
-    instead of silently returning its old results. Each refusal is a ValueError naming
-    ``out_dir``."""
-    from torchrl_nsg._io import RunLock, atomic_write_json, check_writable
-    from torchrl_nsg.experiments._common import run_hash
-
-    d = check_writable(out_dir)
-    lock = RunLock(d).acquire()
-    try:
-        marker = d / "run.json"
-        h = run_hash(config)
-        if marker.exists():
-            try:
-                old = json.loads(marker.read_text())
-            except (OSError, ValueError):
-                old = {}
-            if old.get("entry_point") != name or old.get("config_hash") != h:
-                raise ValueError(
-                    f"out_dir: {str(d)!r} holds the outputs of another run "
-                    f"({old.get('entry_point')}, config hash {old.get('config_hash')}; this one "
-                    f"is {name}, {h}); choose another hydra.run.dir or remove it"
-                )
-        else:
-            atomic_write_json(marker, {"entry_point": name, "config_hash": h})
-    except BaseException:
-        lock.release()
-        raise
-    return lock
-
-
-def with_logger(schema: type) -> type:
-    """``schema`` with a ``logger`` field (:class:`~torchrl_nsg.config.LoggerConfig`, default
-    csv) when it has none, so every entry point takes ``logger.backend=...`` (a subclass: the
-    figure's ``run`` sees its own schema's fields, and ``logger`` is not part of the run hash)."""
-    import dataclasses
-
-    from torchrl_nsg.config import LoggerConfig
-
-    if any(f.name == "logger" for f in dataclasses.fields(schema)):
-        return schema
-    return dataclasses.make_dataclass(
-        schema.__name__,
-        [("logger", LoggerConfig, dataclasses.field(default_factory=LoggerConfig))],
-        bases=(schema,),
-        namespace={"__doc__": schema.__doc__, "__module__": schema.__module__},
-    )
 
 
 def figure_main(
@@ -76,15 +27,14 @@ def figure_main(
     and exit code 2 on a bad key or value), the run directory is claimed
     (:func:`claim_run_dir`), then ``run(config, out_dir)`` writes ``outputs`` into Hydra's run
     directory, its summary is printed and, unless ``logger.backend=none``, its numbers are
-    logged as scalars (:func:`~torchrl_nsg.experiments._common.log_summary`; a schema without
+    logged as scalars (:func:`~torchrl_nsg.config.log_summary`; a schema without
     a ``logger`` field gets one, :func:`with_logger`)."""
     import hydra
     from hydra.core.config_store import ConfigStore
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import DictConfig
 
-    from torchrl_nsg.config import to_dataclass
-    from torchrl_nsg.experiments._common import log_summary, make_logger
+    from torchrl_nsg.config import log_summary, make_logger, to_dataclass
 
     schema = with_logger(schema)
     ConfigStore.instance().store(name=f"base_{schema_name or name}", node=schema)

@@ -36,23 +36,17 @@ import torch
 
 from torchrl_nsg._validation import (
     check_in_range,
-    check_int,
+    check_ints,
     check_positive,
-    check_positive_or_none,
 )
+from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import three_state
 from torchrl_nsg.exact import average_reward
-from torchrl_nsg.experiments._common import (
-    pyplot,
-    save_figure,
-    train_population,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
-from torchrl_nsg.training import threads
+from torchrl_nsg.populations import train_population
 
 __all__ = ["ALGOS", "Fig310Config", "run"]
 
@@ -60,7 +54,7 @@ ALGOS = ("extended_ntd", "ntd")
 
 
 @dataclass
-class Fig310Config:
+class Fig310Config(StabilityConfig):
     """Horizon, population, start points and step sizes (see the module docstring)."""
 
     steps: int = 20_000
@@ -76,23 +70,15 @@ class Fig310Config:
     alpha_w: float = 0.005
     alpha_b: float = 3e-5
     alpha_v: float = 0.002
-    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
-    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
-    #: the Fisher length of the actor's direction.
-    max_gain: float | None = None
-    max_fisher_norm: float | None = None
     n_shade: int = 61
     progress: bool = True
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("max_gain", "max_fisher_norm"):
-            check_positive_or_none(name, getattr(self, name))
-        for name in ("steps", "n_records"):
-            check_int(name, getattr(self, name), 1)
-        check_int("n_runs", self.n_runs, 2)
-        check_int("seed", self.seed, 0)
-        check_int("n_shade", self.n_shade, 2)
+        super().__post_init__()  # the stability options
+        check_ints(self, 1, "steps", "n_records")
+        check_ints(self, 2, "n_runs", "n_shade")
+        check_ints(self, 0, "seed")
         if not self.starts or any(len(s) != 2 for s in self.starts):
             raise ValueError(f"starts: must be a non-empty list of [θ1, θ2], got {self.starts!r}")
         for i, s in enumerate(self.starts):
@@ -139,15 +125,10 @@ def _train(cfg: Fig310Config, algo: str, grid: list[int]) -> dict[str, torch.Ten
     return res
 
 
-def run(cfg: Fig310Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: 1)  # tiny tensors: intra-op threads only add synchronization
+def run(cfg: Fig310Config, out_dir: Path) -> dict:
     """Write ``fig3_10.png``, ``fig3_10.csv`` (per algorithm, start and grid step: mean θ, mean
     and across-run variance of ŵ, mean R) and ``summary.json``; return the summary."""
-    with threads(1):  # tiny tensors: intra-op threads only add synchronization
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: Fig310Config, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     grid = _grid(cfg.steps, cfg.n_records)
     half = torch.tensor(grid) >= cfg.steps / 2
     results, summary = (

@@ -12,8 +12,8 @@ gradient) and Kimura's method stay on it.
 **Meta-parameters** (Table 3.2, read from the thesis text, which is legible): γ = .9, α_w = .1,
 α_v = .05, λ_w = 0, λ_v = 0 for every run; α_θ = .3, .0015, 7.5e-4, 1.5e-4, 7.5e-5, 4.5e-5 for
 β = 0, .99, .995, .999, .9995, 1; Kimura's AC α_θ = .03, .015, .005, .004, .003 for
-λ = 0, .5, .9, .99, .999 (α_v = .05, λ_v = 0). The table's single "λ" column is read as λ_w for
-NTD (all 0) and as the policy trace's λ for AC.
+λ = 0, .5, .9, .99, .999 (α_v = .05, λ_v = 0); the table's "λ" column: docs/design.md, *Lambda
+columns*.
 
 **Horizon.** The thesis text gives no horizon for fig 3.3; the default 10⁶ steps is a reading
 (the exact natural-gradient flow with β = 1's α_θ reaches R > 1.9 after ~5.6·10⁴ steps, so the
@@ -40,30 +40,29 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import torch
 
 from torchrl_nsg._validation import (
     check_in_range,
-    check_int,
+    check_ints,
     check_positive,
-    check_positive_or_none,
 )
+from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
-from torchrl_nsg.experiments._common import (
-    first_crossing,
-    pyplot,
-    record_grid,
-    save_figure,
-    train_population,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
-from torchrl_nsg.training import threads
+from torchrl_nsg.populations import (
+    first_crossing,
+    per_setting,
+    record_grid,
+    split_settings,
+    train_population,
+)
 
 __all__ = ["Fig33Config", "run"]
 
@@ -80,7 +79,7 @@ AC_ALPHA_THETA = {0.0: 0.03, 0.5: 0.015, 0.9: 0.005, 0.99: 0.004, 0.999: 0.003}
 
 
 @dataclass
-class Fig33Config:
+class Fig33Config(StabilityConfig):
     """Horizon, population and Table 3.2's meta-parameters (see the module docstring)."""
 
     steps: int = 1_000_000
@@ -97,22 +96,15 @@ class Fig33Config:
     ac_alpha_theta: list[float] = field(default_factory=lambda: list(AC_ALPHA_THETA.values()))
     #: run each population as compiled chunks (``run_online(compile=True)``; module docstring)
     compile: bool = False
-    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
-    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
-    #: the Fisher length of the actor's direction.
-    max_gain: float | None = None
-    max_fisher_norm: float | None = None
     progress: bool = True
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("max_gain", "max_fisher_norm"):
-            check_positive_or_none(name, getattr(self, name))
+        super().__post_init__()  # the stability options
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile: expected a bool, got {self.compile!r}")
-        for name in ("steps", "n_runs", "n_records"):
-            check_int(name, getattr(self, name), 1)
-        check_int("seed", self.seed, 0)
+        check_ints(self, 1, "steps", "n_runs", "n_records")
+        check_ints(self, 0, "seed")
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_positive("alpha_w", self.alpha_w)
         check_positive("alpha_v", self.alpha_v)
@@ -125,7 +117,7 @@ class Fig33Config:
                 raise ValueError(
                     f"{rname}: needs one α_θ per entry of {vname} ({len(values)}), got {len(rates)}"
                 )
-            for i, v in enumerate(values):
+            for i, v in enumerate(values):  # an empty list: that algorithm is not run
                 check_in_range(f"{vname}[{i}]", v, 0.0, 1.0)
             for i, a in enumerate(rates):
                 check_positive(f"{rname}[{i}]", a)
@@ -148,12 +140,7 @@ def _setting(
     policy = SigmoidPolicy(2, population_shape=(N,), theta0=mdp.theta0)
     env = FiniteMDPEnv.from_mdp(mdp, batch_size=[N], seed=cfg.seed + 1)
     torch.manual_seed(cfg.seed)
-
-    def per_learner(v: list[float]) -> float | torch.Tensor:
-        if len(v) == 1:
-            return float(v[0])
-        return torch.tensor(v, dtype=torch.float64).repeat_interleave(cfg.n_runs)
-
+    per_learner = partial(per_setting, runs=cfg.n_runs)
     if algo == "ntd":
         name, own = "ntd", dict(lam_w=0.0, beta=per_learner(values), alpha_w=cfg.alpha_w)
         desc = f"NTD beta={values}"
@@ -175,15 +162,10 @@ def _setting(
     )
 
 
-def run(cfg: Fig33Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: 1)  # [10, 2] tensors: intra-op threads only add synchronization
+def run(cfg: Fig33Config, out_dir: Path) -> dict:
     """Write ``fig3_3.png``, ``fig3_3.csv`` (per setting and grid step: mean/min/max R over the
     runs, mean θ) and ``summary.json``; return the summary."""
-    with threads(1):  # [10, 2] tensors: intra-op threads only add synchronization
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: Fig33Config, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     grid = record_grid(cfg.steps, cfg.n_records)
     settings = [("ntd", b, a) for b, a in zip(cfg.betas, cfg.ntd_alpha_theta, strict=True)]
     settings += [("ac", lam, a) for lam, a in zip(cfg.lams, cfg.ac_alpha_theta, strict=True)]
@@ -209,13 +191,7 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         t0 = time.perf_counter()
         res = _setting(cfg, algo, [v for v, _ in group], [a for _, a in group], grid)
         wall = time.perf_counter() - t0
-        n = cfg.n_runs
-        for g, (v, _) in enumerate(group):
-            part = {
-                k: x if k in ("step", "steps_run") else x[..., g * n : (g + 1) * n]
-                for k, x in res.items()
-            }
-            part["theta"] = res["theta"][:, g * n : (g + 1) * n]
+        for (v, _), part in zip(group, split_settings(res, cfg.n_runs), strict=True):
             populations[algo, v] = (part, wall)
     for algo, value, alpha in settings:
         res, wall = populations[algo, value]
@@ -236,19 +212,8 @@ def _run(cfg: Fig33Config, out_dir: Path) -> dict:
         summary["wall_time_s"][f"{algo}_population"] = round(wall, 2)
         theta = res["theta"].mean(1)
         for k in range(steps.numel()):
-            rows.append(
-                [
-                    algo,
-                    key,
-                    f"{alpha:g}",
-                    int(steps[k]),
-                    f"{mean_r[k]:.6f}",
-                    f"{r[k].min():.6f}",
-                    f"{r[k].max():.6f}",
-                    f"{theta[k, 0]:.6f}",
-                    f"{theta[k, 1]:.6f}",
-                ]
-            )
+            stats = (mean_r[k], r[k].min(), r[k].max(), theta[k, 0], theta[k, 1])
+            rows.append([algo, key, f"{alpha:g}", int(steps[k]), *(f"{x:.6f}" for x in stats)])
     header = ["algo", "param", "alpha_theta", "step", "R_mean", "R_min", "R_max"]
     write_csv(out_dir / "fig3_3.csv", [*header, "theta1_mean", "theta2_mean"], rows)
     write_json(out_dir / "summary.json", summary)

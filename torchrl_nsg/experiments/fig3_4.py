@@ -13,53 +13,38 @@ Both learners update per step (T = 1), as in the thesis, on the per-step runner
 :func:`~torchrl_nsg.training.run_online` (the whole population stops once every run has
 succeeded: the ``on_step`` hook raises :class:`~torchrl_nsg.training.StopRun`).
 
-**NAC's solve** (``nac_basis``). The thesis's NAC solves the (d+e)×(d+e) = 2n×2n LSTD-Q system
-at every step: an SVD of a 200×200 matrix per step and run at n = 100 (~0.25 s per step for 30
-runs, ~11 h for the figure on one core). Every joint feature x(s, a) = [ψ(s, a); φ(s)] of this
-task lies in the 4-dim span of Q = blockdiag(orth{φ(s₁), φ(s₂)}, orth{φ(s₁), φ(s₂)}) (ψ(s, a)
-= (1{a = self} − π(self|s)) φ(s) for the sigmoid policy), so with ``nac_basis = true`` (the
-default) each run's NAC keeps its statistics in those coordinates (``NACLoss(basis=Q)``, 4×4,
-:func:`nac_basis`) and solves A⁺b = Q Ã⁺ b̃. That is the same minimum-norm estimate as the full
-solve with the 1e-10 cutoff, without the rounding noise the cutoff removes; the two agree to
-~1e-13 relative while that noise is below the cutoff (``tests/test_nac_subspace.py``). With
-β = .999 (an effective memory of ~1000 steps) the noise does not grow with the run length
-(measured at n = 100, fixed θ0: 5th singular value 6.6e-15·σ_max after 5000 steps, 7.8e-15
-after 20 000; at β = 1 it grows linearly, 1.1e-14 to 4.9e-14), so the full solve keeps the
-exact rank over the 50 000 steps and the learning curves are those of the thesis's algorithm
-(run by run until the angle test meets a ŵ that is exactly 0 and computed as rounding noise,
-see ``NACLoss``; in distribution after). ``nac_basis = false`` runs the full SVD solve.
-Either way fig 3.5's *computational time* must be the thesis algorithm's, so the full solve's
-per-step cost is always measured: a population of the full NAC on the same features runs
-``nac_full_timing_steps`` steps (default 300) from θ0, and its amortized per-step cost is the
-``thesis_wall_per_run_step_s`` of the NAC row, used for ``median_time_to_success_s`` and the
-NAC/NTD wall-time ratio (the subspace solve's own cost is reported beside it).
+**NAC's solve** (``nac_basis``). The thesis's NAC solves the 2n×2n LSTD-Q system at every step
+(an SVD of a 200×200 matrix per step and run at n = 100, ~11 h for the figure on one core).
+Every joint feature [ψ(s, a); φ(s)] of this task lies in the 4-dim span of
+Q = blockdiag(orth{φ(s₁), φ(s₂)}, orth{φ(s₁), φ(s₂)}), so with ``nac_basis = true`` (the
+default) each run's NAC keeps its statistics in those coordinates (``NACLoss(basis=Q)``,
+:func:`~torchrl_nsg.objectives.nac.sigmoid_joint_basis`): the same minimum-norm estimate as the
+full solve with the 1e-10 cutoff, without the rounding noise the cutoff removes (the two agree
+to ~1e-13 relative, ``tests/test_nac_subspace.py``; with β = .999 that noise stays below the
+cutoff over the 50 000 steps: 5th singular value 6.6e-15·σ_max after 5000 steps, 7.8e-15 after
+20 000 at n = 100). Fig 3.5's *computational time* is the thesis algorithm's all the same: a
+population of the full NAC on the same features runs ``nac_full_timing_steps`` steps (default
+300) from θ0, and its amortized per-step cost is the NAC row's ``thesis_wall_per_run_step_s``,
+used for ``median_time_to_success_s`` and the NAC/NTD wall-time ratio (the subspace solve's own
+cost is reported beside it).
 
 Figure 3.4 is the success rate per n; figure 3.5 (a) the computational time and (b) the time
 steps to success, over the successful runs only.
 
-**Readings taken** (docs/design.md#success-criterion-with-redundant-features):
+**Readings taken** (docs/design.md, *Success criterion with redundant features*): a run
+succeeds at the first step t ≤ ``max_steps`` after whose actor update the log-odds
+θᵀφ(s₁) < ``s1_below`` (0: leave s₁, index 0, the reward-1 self-loop) and θᵀφ(s₂) >
+``s2_above`` (5: stay in s₂, the reward-2 self-loop), from the minimum-norm θ0 with
+θᵀφ(sᵢ) = (1.4, −2.2) (:func:`~torchrl_nsg.envs.generators.redundant_theta0`, the plateau
+policy of fig 3.2). Further:
 
-- The printed θ̃ᵢ = ln π(self|sᵢ) / ln π(cross|sᵢ) is a ratio of two negative numbers, always
-  positive, so "θ̃₁ < 0" could never hold. We use the log-odds
-  θ̃ᵢ = θᵀφ(sᵢ) = ln(π(self|sᵢ)/π(cross|sᵢ)), which gives the printed condition its meaning: a run
-  succeeds at the first step t ≤ ``max_steps`` after whose actor update θᵀφ(s₁) < 0 (leave s₁,
-  index 0, the state with the reward-1 self-loop) and θᵀφ(s₂) > 5 (stay in s₂, index 1, the
-  reward-2 self-loop, the optimum R = 2). s₁ is the state that θ0 makes frequent
-  (d(θ0) ≈ (.82, .18)); the index order is :func:`kakade_two_state`'s.
-- The thesis gives no θ0 for n-dimensional features; θ0 is the minimum-norm θ with
-  θᵀφ(sᵢ) = (1.4, −2.2), θ0 = Φᵀ(ΦΦᵀ)⁻¹(1.4, −2.2)ᵀ with Φ = [φ(s₁); φ(s₂)] ``[2, n]``, so every
-  run starts from the policy of fig 3.2 (the plateau).
-- "Computational time" per run: the runs of one (algorithm, n) are one population (a leading
-  batch dim ``[N]``, one chain per learner, each with its own features), so a single run's time is
-  not measured on its own. We measure the wall time ``wall_s`` of the whole population loop (it
-  stops when every run has succeeded or at ``max_steps``) and report the amortized per-run cost
+- "Computational time" per run: the runs of one (algorithm, n) are one population, so a single
+  run's time is not measured on its own. The wall time ``wall_s`` of the whole population loop
+  (it stops when every run has succeeded or at ``max_steps``) gives the amortized per-run cost
   ``wall_per_run_step_s = wall_s / (steps run · N)``; the time to success of a run is its step
-  count times that cost (``median_time_to_success_s``). NTD and NAC of one n are timed in the same
-  process, one after the other, on the same features and with the same seed.
-- NAC's cost per step hardly depends on θ (the SVD's cost is that of its size), so timing the
-  full solve over its first steps stands for the whole run; the subspace run's own cost is
-  ``wall_per_run_step_s``, the full solve's ``thesis_wall_per_run_step_s`` (for NTD the two
-  are the same number).
+  count times that cost. NTD and NAC of one n are timed in the same process, one after the
+  other, on the same features and with the same seed. NAC's cost per step hardly depends on θ,
+  so timing the full solve over its first steps stands for the whole run.
 - ``wall_limit_s`` (not in the thesis) caps a population's wall time; such a row is marked
   ``truncated`` and its success rate and medians cover only the ``steps_run`` steps it ran
   (a lower bound on the success rate; medians over the runs that succeeded that early).
@@ -81,35 +66,29 @@ import torch
 from torchrl_nsg._validation import (
     check_in_range,
     check_int,
+    check_ints,
+    check_list,
     check_positive,
-    check_positive_or_none,
 )
+from torchrl_nsg.config import StabilityConfig
 from torchrl_nsg.envs import FiniteMDPEnv
 from torchrl_nsg.envs.generators import kakade_two_state
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.envs.generators import redundant_features as random_features
+from torchrl_nsg.envs.generators import redundant_theta0 as initial_theta
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
-from torchrl_nsg.training import StopRun, run_online
+from torchrl_nsg.objectives.nac import sigmoid_joint_basis as nac_basis
+from torchrl_nsg.populations import first_success
 
-__all__ = [
-    "ALGORITHMS",
-    "Fig34Config",
-    "initial_theta",
-    "nac_basis",
-    "random_features",
-    "run",
-    "simulate",
-    "success_mask",
-]
+__all__ = ["ALGORITHMS", "Fig34Config", "run", "simulate", "success_mask"]
 
 #: the figure's learners: its name -> the registry's (:mod:`torchrl_nsg.objectives.registry`)
 ALGORITHMS = {"NTD": "ntd", "NAC": "nac"}
-#: θᵀφ(sᵢ) at θ0 (fig 3.2's θ0 = [1.4, −2.2] with one-hot features).
-LOGITS0 = (1.4, -2.2)
 
 
 @dataclass
-class Fig34Config:
+class Fig34Config(StabilityConfig):
     """Feature dimensions, population size, run length and Table 3.3's meta-parameters."""
 
     dims: list[int] = field(default_factory=lambda: [2, 5, 15, 50, 100])
@@ -138,30 +117,15 @@ class Fig34Config:
     #: stop a population early after this many seconds (``None``: never); its runs that have not
     #: succeeded by then count as failures within ``steps_run`` steps (see the summary).
     wall_limit_s: float | None = None
-    #: stability options beyond the thesis (docs/design.md, *Stability options*; null: the
-    #: thesis's algorithm): the bound on the per-step gain of the LMS-type recursions and on
-    #: the Fisher length of the actor's direction.
-    max_gain: float | None = None
-    max_fisher_norm: float | None = None
     seed: int = 0
     progress: bool = False
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("max_gain", "max_fisher_norm"):
-            check_positive_or_none(name, getattr(self, name))
-        if not self.dims or any(
-            isinstance(n, bool) or not isinstance(n, int) or n < 2 for n in self.dims
-        ):
-            raise ValueError(f"dims: must be a non-empty list of integers >= 2, got {self.dims!r}")
-        for name in ("n_runs", "max_steps", "nac_full_timing_steps"):
-            check_int(name, getattr(self, name), 1)
-        bad = [a for a in self.algorithms if a not in ALGORITHMS]
-        if bad or not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
-            raise ValueError(
-                f"algorithms: must be distinct names among {list(ALGORITHMS)}, "
-                f"got {self.algorithms!r}"
-            )
+        super().__post_init__()  # the stability options
+        check_list("dims", self.dims, item=lambda n, v: check_int(n, v, 2))
+        check_ints(self, 1, "n_runs", "max_steps", "nac_full_timing_steps")
+        check_list("algorithms", self.algorithms, among=ALGORITHMS, distinct=True)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_in_range("ntd_beta", self.ntd_beta, 0.0, 1.0)
         check_in_range("nac_beta", self.nac_beta, 0.0, 1.0)
@@ -178,33 +142,6 @@ class Fig34Config:
         check_in_range("s2_above", self.s2_above, -50.0, 50.0)
         if self.wall_limit_s is not None:
             check_positive("wall_limit_s", self.wall_limit_s)
-
-
-def random_features(n_runs: int, n: int, generator: torch.Generator) -> torch.Tensor:
-    """φ(s₁), φ(s₂) per run ``[n_runs, 2, n]``: elements U[0, 1], then each vector normalized to
-    unit length (thesis ch. 3.2.5)."""
-    phi = torch.rand(n_runs, 2, n, generator=generator, dtype=torch.float64)
-    return phi / phi.norm(dim=-1, keepdim=True)
-
-
-def initial_theta(features: torch.Tensor) -> torch.Tensor:
-    """Minimum-norm θ0 ``[N, n]`` with θ0ᵀφ(sᵢ) = (1.4, −2.2) for ``features[N, 2, n]``."""
-    u = torch.tensor(LOGITS0, dtype=features.dtype).expand(features.shape[0], 2)
-    gram = features @ features.transpose(-1, -2)  # [N, 2, 2]
-    return (features.transpose(-1, -2) @ torch.linalg.solve(gram, u).unsqueeze(-1)).squeeze(-1)
-
-
-def nac_basis(features: torch.Tensor) -> torch.Tensor:
-    """Orthonormal Q ``[N, 2n, 4]`` = blockdiag(U, U) spanning every joint feature
-    [ψ(s, a); φ(s)] of the sigmoid policy on ``features[N, 2, n]`` (U ``[N, n, 2]``: an
-    orthonormal basis of span{φ(s₁), φ(s₂)}, by QR; the features are linearly independent with
-    probability 1)."""
-    u, _ = torch.linalg.qr(features.transpose(-1, -2))
-    N, n, _ = u.shape
-    Q = features.new_zeros(N, 2 * n, 4)
-    Q[:, :n, :2] = u
-    Q[:, n:, 2:] = u
-    return Q
 
 
 def success_mask(logits: torch.Tensor, cfg: Fig34Config) -> torch.Tensor:
@@ -249,47 +186,27 @@ def simulate(algo: str, features: torch.Tensor, cfg: Fig34Config, seed: int) -> 
     ``cfg.nac_basis``, else the full system. Actions are drawn with the global torch RNG seeded
     with ``seed`` (the draws of the TorchRL face), the chains with the env's own generator.
 
-    Returns ``first_success [N]`` (long; the 1-based step after whose update the criterion first
-    held, 0 = never), ``final_logits [N, 2]``, ``steps_run``, ``wall_s`` and ``diverged [N]``.
-    """
+    Returns :func:`~torchrl_nsg.populations.first_success`'s ``first_success [N]``,
+    ``steps_run``, ``wall_s``, ``diverged [N]``, and ``final_logits [N, 2]``."""
     torch.manual_seed(seed)
     N, _, n = features.shape
     mdp = kakade_two_state()
     policy = SigmoidPolicy(n, population_shape=(N,), theta0=initial_theta(features))
     loss, lr = _loss(algo, policy, cfg, features)
     env = FiniteMDPEnv(mdp.P, mdp.R, features, batch_size=[N], seed=seed, validate=False)
-    first = torch.zeros(N, dtype=torch.long)
-    start = time.perf_counter()
-
-    def on_step(t: int, _transition) -> None:
-        hit = success_mask(policy.logits(features), cfg) & (first == 0)
-        first[hit] = t + 1
-        if bool((first > 0).all()) or (
-            cfg.wall_limit_s is not None and time.perf_counter() - start > cfg.wall_limit_s
-        ):
-            raise StopRun
-
-    out = run_online(
+    out = first_success(
         env,
         loss,
+        lr,
+        lambda: success_mask(policy.logits(features), cfg),
         steps=cfg.max_steps,
-        lr=lr,
-        record={},
-        final_record=False,
-        on_step=on_step,
+        wall_limit_s=cfg.wall_limit_s,
         progress=cfg.progress,
         desc=f"{algo} n={n}",
     )
-    wall = time.perf_counter() - start
     with torch.no_grad():
-        final = policy.logits(features)
-    return {
-        "first_success": first,
-        "final_logits": final,
-        "steps_run": out["steps_run"],
-        "wall_s": wall,
-        "diverged": out["diverged"],
-    }
+        out["final_logits"] = policy.logits(features)
+    return out
 
 
 def _full_timing_config(cfg: Fig34Config) -> Fig34Config:
@@ -306,12 +223,11 @@ def _median(x: torch.Tensor) -> float | None:
     return None if x.numel() == 0 else float(x.double().quantile(0.5))
 
 
-def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: None)  # torch's threads
+def run(cfg: Fig34Config, out_dir: Path) -> dict:
     """Write ``fig3_4.png`` (success rate, steps to success, time to success vs n),
     ``fig3_4.csv`` (one row per algorithm and n) and ``summary.json``; return the summary."""
     t_start = time.perf_counter()
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     gen = torch.Generator().manual_seed(cfg.seed)
     rows: list[dict] = []
     per_n: dict[str, dict] = {}
@@ -350,20 +266,14 @@ def run(cfg: Fig34Config, out_dir: str | Path) -> dict:
             entry[algo] = row
         if "NTD" in entry and "NAC" in entry:
             a, b = entry["NAC"], entry["NTD"]
+            keys = ("median_steps", "median_time_to_success_s")
+            ratio = {k: a[k] / b[k] if a[k] and b[k] else None for k in keys}
             entry["ratio_NAC_over_NTD"] = {
                 # the thesis algorithm's (full-solve) cost; the run's own cost beside it
                 "wall_per_step": a["thesis_wall_per_run_step_s"] / b["wall_per_run_step_s"],
                 "wall_per_step_as_run": a["wall_per_run_step_s"] / b["wall_per_run_step_s"],
-                "median_steps": (
-                    a["median_steps"] / b["median_steps"]
-                    if a["median_steps"] and b["median_steps"]
-                    else None
-                ),
-                "median_time_to_success": (
-                    a["median_time_to_success_s"] / b["median_time_to_success_s"]
-                    if a["median_time_to_success_s"] and b["median_time_to_success_s"]
-                    else None
-                ),
+                "median_steps": ratio["median_steps"],
+                "median_time_to_success": ratio["median_time_to_success_s"],
             }
         per_n[str(n)] = entry
     cols = list(rows[0])

@@ -17,10 +17,8 @@ Readings taken:
   Ω* = (ΦᵀDΦ)⁻¹ΦᵀD ∇ln d. With proper features (|S| linearly independent φ(s)) the fit is exact,
   f* = ∇ln d; with deficient features f* is the projection, and the error of LSLSD(λ) to it
   contains the λ-dependent bias (zero in the limit λ → 1).
-* **λ = 1.** The thesis plots λ ∈ {0, .3, .9, 1}. The LSD critic accepts λ ∈ [0, 1) only (the
-  thesis's own range for LSLSD(λ), §4.2): at λ = 1 its feature trace never forgets φ(s₀) and its
-  score trace g is an unbounded random walk. The default list uses λ = .99 in place of 1
-  (``lams``; 1 is refused with a message naming the field).
+* **λ = 1.** The thesis plots λ ∈ {0, .3, .9, 1}; the LSD critic refuses λ = 1
+  (docs/design.md, *LSLSD*), so the default ``lams`` runs λ = .99 in its place.
 * **Start state.** Every chain starts from its stationary distribution (the thesis does not say);
   the estimator sees one transition per step and per run, β = 1, the critic's + sign
   (docs/design.md#lslsd-slip-2).
@@ -38,32 +36,17 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int
+from torchrl_nsg._validation import check_in_range, check_int, check_ints, check_list
 from torchrl_nsg.envs.generators import torus
 from torchrl_nsg.exact import analyze
-from torchrl_nsg.experiments._common import (
-    checkpoints,
-    pyplot,
-    save_figure,
-    simulate_chains,
-    transitions,
-    write_csv,
-    write_json,
-)
+from torchrl_nsg.exact import lsd_projection as prop7_omega
+from torchrl_nsg.exact import lsd_relative_error_d as relative_error
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.modules.lsd_critic import LSDCritic
+from torchrl_nsg.populations import at_marks, checkpoints, simulate_chains, transitions
 
-__all__ = [
-    "Fig41Config",
-    "checkpoints",
-    "prop7_omega",
-    "relative_error",
-    "run",
-    "simulate_chains",
-    "transitions",
-]
-
-DTYPE = torch.float64
+__all__ = ["Fig41Config", "error_curves", "run", "time_course"]
 
 
 @dataclass
@@ -89,17 +72,14 @@ class Fig41Config:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        check_int("states_a", self.states_a, 3)
-        check_int("steps_a", self.steps_a, 1)
-        check_int("states", self.states, 3)
-        check_int("n_runs", self.n_runs, 1)
-        check_int("steps", self.steps, 1)
-        check_int("n_checkpoints", self.n_checkpoints, 1)
-        check_int("seed", self.seed, 0)
-        if not self.lams:
-            raise ValueError("lams: must list at least one λ")
-        for i, lam in enumerate(self.lams):
-            check_in_range(f"lams[{i}]", lam, 0.0, 1.0, high_inclusive=False)
+        check_ints(self, 3, "states_a", "states")
+        check_ints(self, 1, "steps_a", "n_runs", "steps", "n_checkpoints")
+        check_ints(self, 0, "seed")
+        check_list(
+            "lams",
+            self.lams,
+            item=lambda n, v: check_in_range(n, v, 0.0, 1.0, high_inclusive=False),
+        )
         if not self.feature_sets:
             raise ValueError("feature_sets: must name at least one feature dimension")
         for name, e in self.feature_sets.items():
@@ -112,19 +92,6 @@ class Fig41Config:
         check_in_range("q_low", self.q_low, 0.0, 1.0)
         check_in_range("q_high", self.q_high, self.q_low, 1.0)
         check_in_range("theta_std", self.theta_std, 0.0, 10.0)
-
-
-def prop7_omega(d: torch.Tensor, lsd: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-    """Proposition 7's Ω* ``[..., e, n]``: the d-weighted least-squares fit of the exact LSD
-    ``lsd [..., S, n]`` on ``features [..., S, e]`` with weights ``d [..., S]``."""
-    DPhi = d.unsqueeze(-1) * features
-    return torch.linalg.solve(features.transpose(-1, -2) @ DPhi, DPhi.transpose(-1, -2) @ lsd)
-
-
-def relative_error(d: torch.Tensor, f: torch.Tensor, f_star: torch.Tensor) -> torch.Tensor:
-    """Fig 4.1's criterion E_d[‖f* − f‖²]/E_d[‖f*‖²] per run ``[N]``; ``f, f_star [N, S, n]``."""
-    num = (d * ((f_star - f) ** 2).sum(-1)).sum(-1)
-    return num / (d * (f_star**2).sum(-1)).sum(-1)
 
 
 def _torus_population(S: int, e: int, N: int, cfg: Fig41Config, gen: torch.Generator) -> dict:
@@ -158,12 +125,8 @@ def time_course(cfg: Fig41Config) -> dict[str, torch.Tensor]:
     critic = LSDCritic(S, S, lam=0.0, population_shape=(1,))
     marks = sorted(set(range(0, cfg.steps_a + 1, max(1, cfg.steps_a // 400))) | {cfg.steps_a})
     marks = [m for m in marks if m > 0]
-    est, t0 = [], 0
-    for t in marks:
-        critic.update(td[:, t0:t])
-        est.append((pop["mdp"].features @ critic.omega)[0])
-        t0 = t
-    return {"steps": torch.tensor(marks), "estimate": torch.stack(est), "exact": pop["lsd"][0]}
+    est = at_marks(td, marks, critic.update, lambda _: (pop["mdp"].features @ critic.omega)[0])
+    return {"steps": torch.tensor(marks), "estimate": est, "exact": pop["lsd"][0]}
 
 
 def error_curves(cfg: Fig41Config) -> dict[str, dict[float, torch.Tensor]]:
@@ -191,12 +154,11 @@ def error_curves(cfg: Fig41Config) -> dict[str, dict[float, torch.Tensor]]:
     return out
 
 
-def run(cfg: Fig41Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: None)  # torch's threads
+def run(cfg: Fig41Config, out_dir: Path) -> dict:
     """Write ``fig4_1.png`` (3 panels), ``fig4_1.csv`` (mean and median relative error per step,
     λ and feature set) and ``summary.json`` (final errors, panel A's final max error); return
     the summary."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     course = time_course(cfg)
     curves = error_curves(cfg)
     marks = checkpoints(cfg.steps, cfg.n_checkpoints)

@@ -40,21 +40,21 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int
+from torchrl_nsg._validation import check_in_range, check_ints, check_list
 from torchrl_nsg.envs.generators import gamma_trap_three_state
 from torchrl_nsg.exact import analyze, discounted
 from torchrl_nsg.experiments._common import (
     chapter4_loss,
-    checkpoints,
+    driver,
     pyplot,
     save_figure,
-    simulate_chains,
-    transitions,
     write_csv,
     write_json,
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives._exact_reference import angle_degrees
+from torchrl_nsg.populations import at_marks, checkpoints, simulate_chains, transitions
+from torchrl_nsg.populations import nan_stats as _stats
 
 __all__ = ["ESTIMATORS", "Fig43Config", "angle_curves", "run"]
 
@@ -86,13 +86,9 @@ class Fig43Config:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        check_int("n_runs", self.n_runs, 1)
-        check_int("steps", self.steps, 1)
-        check_int("n_checkpoints", self.n_checkpoints, 1)
-        check_int("seed", self.seed, 0)
-        bad = [e for e in self.estimators if e not in ESTIMATORS]
-        if bad or not self.estimators:
-            raise ValueError(f"estimators: must be among {list(ESTIMATORS)}, got {self.estimators}")
+        check_ints(self, 1, "n_runs", "steps", "n_checkpoints")
+        check_ints(self, 0, "seed")
+        check_list("estimators", self.estimators, among=ESTIMATORS)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_in_range("q_low", self.q_low, 0.0, 1.0)
         check_in_range("q_high", self.q_high, self.q_low, 1.0)
@@ -120,30 +116,15 @@ def angle_curves(cfg: Fig43Config) -> dict:
         loss = chapter4_loss(name, policy, cfg.gamma, 1.0).set_exact_reference(
             mdp.P, mdp.R, mdp.features
         )
-        angles, t0 = [], 0
-        for t in marks:
-            res = loss(td[:, t0:t])
-            angles.append(res["angle_to_exact"].detach())
-            t0 = t
-        out["angles"][name] = torch.stack(angles)
+        out["angles"][name] = at_marks(td, marks, loss, lambda res: res["angle_to_exact"].detach())
     return out
 
 
-def _stats(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """NaN-aware mean, std (over the last dim) and count of defined values."""
-    ok = ~a.isnan()
-    n = ok.sum(-1)
-    mean = a.nansum(-1) / n
-    var = ((a - mean.unsqueeze(-1)).nan_to_num(0.0) ** 2).sum(-1) / (n - 1).clamp_min(1)
-    return mean, var.sqrt(), n
-
-
-def run(cfg: Fig43Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: None)  # torch's threads
+def run(cfg: Fig43Config, out_dir: Path) -> dict:
     """Write ``fig4_3.png`` (mean and std panels), ``fig4_3.csv`` (per estimator and step: mean,
     std and count of the angles) and ``summary.json`` (final mean/std per estimator, the smallest,
     the biased-gradient floor); return the summary."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     res = angle_curves(cfg)
     marks = res["steps"]
     rows, final = [], {}

@@ -14,7 +14,7 @@ thesis's chosen rates (α = .16 for b, .08 for b*, .08 for Actor-Critic:V, .007 
 and θ0 are the same for every (algorithm, α) (common random numbers); the chains differ. With
 ``slice_len = 1`` (default, the thesis's per-step update) each population runs on the per-step
 runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.experiments._common.run_population`: θ := θ + α·direction after every
+:func:`~torchrl_nsg.populations.run_population`: θ := θ + α·direction after every
 transition, no TensorDict, no autograd). ``slice_len = T > 1`` keeps the TorchRL path it was
 written for: :func:`torchrl_nsg.training.train_online` on env slices ``[N, T]`` with
 ``torch.optim.SGD(lr=α)``, the policy held fixed within a slice. Both paths draw the actions
@@ -29,8 +29,8 @@ at T = 1 they give the same numbers to rounding.
   thesis names for fig 4.5 (.007, .08, .16), ``(0.001, 0.003, 0.007, 0.02, 0.04, 0.08, 0.16,
   0.32)``.
 * Discount of the comparators: not given; ``gamma = 0.99`` for GPOMDP's trace (= its value
-  critic's γ) and Konda's critic. On this MDP a discounted method can find the optimum only when
-  γ² + γ > 2c/(2 − c): γ = 0.99 satisfies it for c < 0.9925 (85% of the draws).
+  critic's γ) and Konda's critic; it meets the trap condition of docs/design.md, *Gamma-trap
+  MDP*, for 85% of the c draws.
 * Forgetting β = 0.99 is applied to every algorithm's sufficient statistics (LSLSD's A, B, c, n
   and baseline X, y; GPOMDP's running mean; Konda's A, b, F̂, n); λ = 0 everywhere.
 * The average reward recorded is the exact R(θ_t) of each learner's own MDP
@@ -50,11 +50,12 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg import populations
+from torchrl_nsg._validation import check_in_range, check_ints, check_list, check_positive
 from torchrl_nsg.envs import FiniteMDPEnv, gamma_trap_three_state
 from torchrl_nsg.envs.generators import FiniteMDP
 from torchrl_nsg.experiments import _common
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.training import threads
 
@@ -98,21 +99,10 @@ class Fig44Config:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("n_runs", "steps", "slice_len", "n_records", "threads"):
-            check_int(name, getattr(self, name), 1)
-        for name in ("pre_steps", "seed"):
-            check_int(name, getattr(self, name), 0)
-        if not self.alphas:
-            raise ValueError("alphas: must be a non-empty list")
-        for i, a in enumerate(self.alphas):
-            check_positive(f"alphas[{i}]", a)
-        if not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
-            raise ValueError(
-                f"algorithms: must be a non-empty list without repeats, got {self.algorithms!r}"
-            )
-        for a in self.algorithms:
-            if a not in ALGORITHMS:
-                raise ValueError(f"algorithms: must be among {list(ALGORITHMS)}, got {a!r}")
+        check_ints(self, 1, "n_runs", "steps", "slice_len", "n_records", "threads")
+        check_ints(self, 0, "pre_steps", "seed")
+        check_list("alphas", self.alphas, item=check_positive)
+        check_list("algorithms", self.algorithms, among=ALGORITHMS, distinct=True)
         check_in_range("beta", self.beta, 0.0, 1.0, low_inclusive=False)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
 
@@ -146,7 +136,7 @@ def run_population(
         torch.manual_seed(seed)
         policy = SigmoidPolicy(3, population_shape=(cfg.n_runs,), theta0=mdp.theta0)
         env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
-        return _common.run_population(
+        return populations.run_population(
             make_loss(name, policy, cfg),
             policy,
             env,
@@ -161,17 +151,12 @@ def run_population(
         )
 
 
-def run(cfg: Fig44Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: cfg.threads)
+def run(cfg: Fig44Config, out_dir: Path) -> dict:
     """Run every (algorithm, α) population; write ``fig4_4.png`` (final R vs α, fig 4.4),
     ``fig4_5.png`` (R vs steps per α, one panel per algorithm, fig 4.5), ``fig4_4.csv`` (per
     algorithm, α and recorded step: mean and std of R over the learners) and ``summary.json``
     (final mean R per algorithm and α, best α per algorithm); return the summary."""
-    with threads(cfg.threads):
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: Fig44Config, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     mdp = make_mdps(cfg)
     curves: dict[str, dict[float, dict[str, torch.Tensor]]] = {}
     t0 = time.perf_counter()

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import torch
 
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import check_in_range, check_int, check_list, check_positive
 from torchrl_nsg.envs.generators import kakade_two_state
 from torchrl_nsg.exact import analyze
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.modules import SigmoidPolicy
 
 __all__ = ["Fig51Config", "metric_ellipses", "run"]
@@ -49,11 +49,7 @@ class Fig51Config:
         check_in_range("theta_max", self.theta_max, self.theta_min, 50.0, low_inclusive=False)
         check_int("n_centres", self.n_centres, 1)
         check_int("n_shade", self.n_shade, 2)
-        unknown = set(self.eps2) - set(_METRIC_KEYS)
-        if unknown or not self.eps2:
-            raise ValueError(
-                f"eps2: keys must be among {sorted(_METRIC_KEYS)}, got {sorted(self.eps2)}"
-            )
+        check_list("eps2", list(self.eps2), among=_METRIC_KEYS)
         for k, v in self.eps2.items():
             check_positive(f"eps2.{k}", v)
 
@@ -93,11 +89,10 @@ def _ellipse(G: torch.Tensor, eps2: float, n: int = 90) -> torch.Tensor:
     return (circle * (eps2 / evals.clamp_min(1e-300)).sqrt()) @ evecs.T
 
 
-def run(cfg: Fig51Config, out_dir: str | Path) -> dict:
+@driver(lambda cfg: None)  # torch's threads
+def run(cfg: Fig51Config, out_dir: Path) -> dict:
     """Write ``fig5_1.png``, ``fig5_1.csv`` (per centre and metric: eigenvalues and alignment) and
     ``summary.json``; return the summary."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     centres = _grid(cfg.theta_min, cfg.theta_max, cfg.n_centres)
     q = metric_ellipses(centres)
     direction = q["log_ratio_grad"] / q["log_ratio_grad"].norm(dim=-1, keepdim=True)
@@ -110,16 +105,8 @@ def run(cfg: Fig51Config, out_dir: str | Path) -> dict:
         # I has no preferred axis: its alignment is undefined
         summary["alignment_mean_abs_cos"][name] = None if name == "I" else cos.mean().item()
         for i in range(centres.shape[0]):
-            rows.append(
-                [
-                    name,
-                    f"{centres[i, 0]:.6g}",
-                    f"{centres[i, 1]:.6g}",
-                    f"{evals[i, 0]:.6e}",
-                    f"{evals[i, 1]:.6e}",
-                    f"{cos[i]:.6f}",
-                ]
-            )
+            at = [f"{centres[i, 0]:.6g}", f"{centres[i, 1]:.6g}"]
+            rows.append([name, *at, f"{evals[i, 0]:.6e}", f"{evals[i, 1]:.6e}", f"{cos[i]:.6f}"])
     write_csv(
         out_dir / "fig5_1.csv",
         ["metric", "theta1", "theta2", "eig_min", "eig_max", "abs_cos_minor_axis"],

@@ -32,7 +32,7 @@ thesis states neither; under a fixed α they differ (the default variants report
   of 1{NSG succeeds} − 1{Kakade succeeds} and its standard error; its trend over |S| is the
   least-squares slope with the standard error propagated from the sizes' standard errors.
 * **Plateau extent** — PE = Σ_{t=1}^{T-1} |R(θ_{t+1}) − 2R(θ_t) + R(θ_{t−1})| of the recorded
-  curve (every step), :func:`torchrl_nsg.experiments._common.plateau_extent`.
+  curve (every step), :func:`torchrl_nsg.populations.plateau_extent`.
 * **Fig 5.3** — "six episodes on (p_k, r_k, ψ_k,1) and (p_k, r_k, ψ_k,2)" at |S| = 30: one MDP
   (p, r), ``example_features`` feature sets ψ, ``example_theta0`` initial θ0 per feature set,
   under ``protocol``.
@@ -57,32 +57,26 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
-from torchrl_nsg._validation import check_in_range, check_int, check_path, check_positive
+from torchrl_nsg._validation import (
+    check_choice,
+    check_in_range,
+    check_int,
+    check_ints,
+    check_list,
+    check_path,
+    check_positive,
+)
 from torchrl_nsg.envs.generators import random_mdp
-from torchrl_nsg.experiments import _common
-from torchrl_nsg.experiments._common import pyplot, save_figure, write_csv, write_json
-from torchrl_nsg.modules import SigmoidPolicy
-from torchrl_nsg.objectives import build_loss
+from torchrl_nsg.experiments._common import driver, pyplot, save_figure, write_csv, write_json
 from torchrl_nsg.objectives.exact_metric import METRICS, SATURATIONS
-from torchrl_nsg.training import PopulationSGD, threads
+from torchrl_nsg.populations import exact_metric_curves as learn
+from torchrl_nsg.populations import plateau_extent, success_and_pe, weighted_slope
 
-__all__ = [
-    "PROTOCOLS",
-    "Fig53Config",
-    "choose_alphas",
-    "learn",
-    "learn_cached",
-    "run",
-]
+__all__ = ["PROTOCOLS", "Fig53Config", "choose_alphas", "learn_cached", "run"]
 
 #: plot labels, thesis order
 LABELS = {"nsg": "NSG (F_sa)", "kakade": "Kakade (F_a)", "identity": "PG (I)", "newton": "Newton"}
 PROTOCOLS = ("thesis", "safeguarded")
-
-
-def _positive_ints(name: str, values: list[int], low: int = 1) -> None:
-    if not values or any(not isinstance(v, int) or v < low for v in values):
-        raise ValueError(f"{name}: must be a non-empty list of integers >= {low}, got {values!r}")
 
 
 def parse_variant(name: str, default_saturation: str) -> tuple[str, str]:
@@ -138,27 +132,14 @@ class Fig53Config:
     cache_dir: str | None = "cells"
 
     def __post_init__(self) -> None:
-        _positive_ints("sizes", self.sizes, 2)
-        _positive_ints("sweep_sizes", self.sweep_sizes, 2)
-        _positive_ints("sweep_steps", self.sweep_steps)
-        for name in (
-            "n_mdps",
-            "thesis_steps",
-            "safeguarded_steps",
-            "sweep_mdps",
-            "example_features",
-            "example_theta0",
-        ):
-            check_int(name, getattr(self, name), 1)
+        for name, low in (("sizes", 2), ("sweep_sizes", 2), ("sweep_steps", 1)):
+            check_list(name, getattr(self, name), item=lambda n, v, low=low: check_int(n, v, low))
+        check_ints(self, 1, "n_mdps", "thesis_steps", "safeguarded_steps", "sweep_mdps")
+        check_ints(self, 1, "example_features", "example_theta0")
         check_int("example_size", self.example_size, 2)
-        if not self.metrics or set(self.metrics) - set(METRICS):
-            raise ValueError(f"metrics: must be among {sorted(METRICS)}, got {self.metrics!r}")
-        if self.protocol not in PROTOCOLS:
-            raise ValueError(f"protocol: must be one of {list(PROTOCOLS)}, got {self.protocol!r}")
-        if self.saturation not in SATURATIONS:
-            raise ValueError(
-                f"saturation: must be one of {list(SATURATIONS)}, got {self.saturation!r}"
-            )
+        check_list("metrics", self.metrics, among=METRICS)
+        check_choice("protocol", self.protocol, PROTOCOLS)
+        check_choice("saturation", self.saturation, SATURATIONS)
         for i, v in enumerate(self.compare):
             prot, sat = parse_variant(str(v), self.saturation)
             if prot not in PROTOCOLS or sat not in SATURATIONS:
@@ -167,26 +148,17 @@ class Fig53Config:
                     f"{list(PROTOCOLS)} and saturation in {list(SATURATIONS)}, got {v!r}"
                 )
         for k, v in self.thesis_lrs.items():
-            if k not in METRICS:
-                raise ValueError(f"thesis_lrs: unknown metric {k!r} (allowed: {sorted(METRICS)})")
+            check_choice("thesis_lrs", k, METRICS)
             if v is not None:
                 check_positive(f"thesis_lrs.{k}", v)
         check_positive("safeguarded_lr", self.safeguarded_lr)
         check_positive("logit_bound", self.logit_bound)
         check_in_range(
-            "success_threshold",
-            self.success_threshold,
-            0.0,
-            1.0,
-            low_inclusive=False,
+            "success_threshold", self.success_threshold, 0.0, 1.0, low_inclusive=False,
             high_inclusive=False,
-        )
+        )  # fmt: skip
         for name in ("sweep_alphas", "sweep_lrs"):
-            values = getattr(self, name)
-            if not values:
-                raise ValueError(f"{name}: must be a non-empty list")
-            for i, v in enumerate(values):
-                check_positive(f"{name}[{i}]", v)
+            check_list(name, getattr(self, name), item=check_positive)
         check_int("threads", self.threads, 0)
         check_path("cache_dir", self.cache_dir, allow_none=True)
 
@@ -200,121 +172,12 @@ class Fig53Config:
         return out
 
 
-def learn(
-    P: torch.Tensor,
-    R: torch.Tensor,
-    features: torch.Tensor,
-    theta0: torch.Tensor,
-    metric: str,
-    lr: float | torch.Tensor,
-    steps: int,
-    *,
-    step_rule: str = "metric_length",
-    logit_bound: float = 50.0,
-    monotone: bool = True,
-    saturation: str = "project",
-    compact: bool = True,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """One population of exact-metric learners: ``P, R [N, S, 2, S]``, ``features [N, S, S]``,
-    ``theta0 [N, S]``, ``lr`` scalar or ``[N]``. Returns the curves R(θ_t) ``[steps + 1, N]``
-    and counters (``wall_time_s``, ``rejected_steps``, ``diverged``, ``frozen``).
-
-    The loop is the one of :func:`torchrl_nsg.training.train_online` (forward, SGD step,
-    ``after_step``) with one addition, ``compact``: a learner whose step left θ exactly unchanged
-    (every logit at the bound and pushed outward, a rejected line-search step, a diverged learner)
-    is at a fixed point of its deterministic update, so its R stays R(θ_t) at every later step;
-    it is recorded as such and dropped from the population when a quarter of the population has
-    stopped (the loss is rebuilt on the others, line-search cache included). The curves are those
-    of the plain loop to rounding, not bit for bit in general: a learner's arithmetic does not
-    depend on the other learners' values, but the exact layer's reductions over the
-    batch-innermost layout (GTH's sums) round differently for another population size, so a
-    learner's last bits change when the batch shrinks. Where the update is chaotic (the thesis
-    protocol at large α, pseudo-Newton near its eigenvalue floor) such a change grows to an O(1)
-    difference in θ within tens of steps, as any rounding change does (θ₀·(1 + 1e-15) moves
-    pseudo-Newton's θ by 10–200 % relative in 50 steps at |S| = 10–40); the study's statistics
-    over 900 MDPs are unaffected beyond their standard errors. tests/test_fig5_3.py checks the
-    two loops agree at |S| = 4 (bit for bit under the thesis protocol, to 1e-13 with the line
-    search)."""
-    N, S = theta0.shape
-    lr_all = torch.as_tensor(lr, dtype=torch.float64).expand(N).clone()
-    curve = torch.empty(steps + 1, N, dtype=torch.float64)
-    alive = torch.arange(N)
-    totals = {"rejected_steps": 0, "diverged": 0, "frozen": 0}
-    kw = dict(
-        metric=metric,
-        step_rule=step_rule,
-        logit_bound=logit_bound,
-        monotone=monotone,
-        saturation=saturation,
-    )
-
-    def build(idx: torch.Tensor, theta: torch.Tensor):
-        policy = SigmoidPolicy(S, population_shape=(len(idx),), theta0=theta)
-        loss = build_loss("exact_metric", policy, P[idx], R[idx], features[idx], **kw)
-        return policy, loss, PopulationSGD(policy.parameters(), lr_all[idx])
-
-    t0 = time.perf_counter()
-    policy, loss, opt = build(alive, theta0)
-    stopped = torch.zeros(N, dtype=torch.bool)  # at a fixed point, still in the population
-    for t in range(steps):
-        out = loss()
-        R_t = out["average_reward"].detach()
-        curve[t, alive] = R_t
-        opt.zero_grad(set_to_none=True)
-        out["loss_actor"].backward()
-        before = policy.theta.detach().clone()
-        opt.step()
-        loss.after_step()
-        if not compact:
-            continue
-        fixed = (policy.theta.detach() == before).all(-1) | loss.diverged
-        new = fixed & ~stopped[alive]
-        if bool(new.any()):
-            idx = alive[new]
-            curve[t + 1 :, idx] = R_t[new].unsqueeze(0)
-            stopped[idx] = True
-        if int(stopped[alive].sum()) * 4 >= len(alive) and t + 1 < steps:
-            keep = ~stopped[alive]
-            totals["rejected_steps"] += int(loss.rejected_steps[~keep].sum())
-            totals["diverged"] += int(loss.diverged[~keep].sum())
-            totals["frozen"] += int((~keep).sum())
-            if not bool(keep.any()):
-                alive = alive[:0]
-                break
-            cache = loss._cache
-            alive = alive[keep]
-            policy, loss, opt = build(alive, policy.theta.detach()[keep].clone())
-            if cache is not None:
-                loss._cache = (cache[0][keep].clone(), cache[1][keep].clone())
-    if len(alive):
-        with torch.no_grad():
-            out = loss()
-        live = ~stopped[alive]
-        curve[steps, alive[live]] = out["average_reward"].detach()[live]
-        totals["rejected_steps"] += int(loss.rejected_steps.sum())
-        totals["diverged"] += int(out["diverged"].sum())
-        totals["frozen"] += int(stopped[alive].sum())
-    info = {"wall_time_s": time.perf_counter() - t0, **totals}
-    return curve, info
+def _tensors(mdp) -> tuple[torch.Tensor, ...]:
+    return mdp.P, mdp.R, mdp.features, mdp.theta0
 
 
 def _mdps(S: int, N: int, seed: int):
     return random_mdp(S, batch_shape=(N,), generator=torch.Generator().manual_seed(seed))
-
-
-def _stats(final: torch.Tensor, pe: torch.Tensor, threshold: float) -> dict[str, float]:
-    """Success rate and mean PE (with standard errors) of a population's final rewards
-    ``final [N]`` and plateau extents ``pe [N]``."""
-    N = final.shape[-1]
-    ok = (final > threshold).double()
-    p = ok.mean().item()
-    return {
-        "success_rate": p,
-        "success_se": math.sqrt(max(p * (1 - p), 0.0) / N),
-        "pe_mean": pe.mean().item(),
-        "pe_se": (pe.std().item() / math.sqrt(N)) if N > 1 else 0.0,
-        "final_reward_mean": final.mean().item(),
-    }
 
 
 #: bump when a change to the learners changes the numbers a cached population holds
@@ -338,7 +201,7 @@ def learn_cached(
 
     def compute() -> dict:
         curve, info = learn(*args, **kwargs)
-        return {"final": curve[-1].clone(), "pe": _common.plateau_extent(curve), "info": info}
+        return {"final": curve[-1].clone(), "pe": plateau_extent(curve), "info": info}
 
     if cache is None:
         value, cached = compute(), False
@@ -348,10 +211,12 @@ def learn_cached(
 
 
 def _protocol_kwargs(cfg: Fig53Config, protocol: str, saturation: str) -> dict:
-    """``learn`` keywords and the horizon of a protocol."""
+    """``learn`` keywords of a protocol (with the logit bound; all part of a cell's key)."""
     if protocol == "thesis":
-        return {"step_rule": "fixed", "monotone": False, "saturation": saturation}
-    return {"step_rule": "metric_length", "monotone": True, "saturation": saturation}
+        kw = {"step_rule": "fixed", "monotone": False, "saturation": saturation}
+    else:
+        kw = {"step_rule": "metric_length", "monotone": True, "saturation": saturation}
+    return {**kw, "logit_bound": cfg.logit_bound}
 
 
 def _steps(cfg: Fig53Config, protocol: str) -> int:
@@ -375,21 +240,13 @@ def sweep_alphas(
         mdp = _mdps(S, M, seed).repeat(K)
         for metric in cfg.metrics:
             key = {"kind": "sweep", "n_states": S, "n_mdps": M, "mdp_seed": seed, "metric": metric}
-            key |= {"lr": cfg.sweep_alphas, "steps": T, "logit_bound": cfg.logit_bound, **kw}
-            final, pe, info, _ = learn_cached(
-                cache,
-                key,
-                *(mdp.P, mdp.R, mdp.features, mdp.theta0),
-                metric,
-                lrs.repeat_interleave(M),
-                T,
-                logit_bound=cfg.logit_bound,
-                **kw,
-            )
+            key |= {"lr": cfg.sweep_alphas, "steps": T, **kw}
+            lr = lrs.repeat_interleave(M)
+            final, pe, info, _ = learn_cached(cache, key, *_tensors(mdp), metric, lr, T, **kw)
             walls[f"{S}/{metric}"] = info["wall_time_s"]
             final, pe = final.reshape(K, M), pe.reshape(K, M)
             for k, a in enumerate(cfg.sweep_alphas):
-                s = _stats(final[k], pe[k], cfg.success_threshold)
+                s = success_and_pe(final[k], pe[k], cfg.success_threshold)
                 rows.append(
                     {"protocol": "thesis", "n_states": S, "metric": metric, "lr": a, "steps": T} | s
                 )
@@ -398,29 +255,6 @@ def sweep_alphas(
 
 def _sweep_seed(cfg: Fig53Config, S: int) -> int:
     return 10_000 + 1000 * cfg.seed + S  # not the study's MDPs
-
-
-def _sweep_curves(cfg: Fig53Config, values: list[float], T: int, protocol: str, walls: dict):
-    """For each sweep size and metric, one population of ``len(values) × sweep_mdps`` learners
-    (every step size on the same MDPs, seeds disjoint from the study's) run for T steps under
-    ``protocol``; yields ``(|S|, metric, curve [T+1, len(values), sweep_mdps])`` and records
-    each population's wall time in ``walls["|S|/metric"]``."""
-    lrs = torch.tensor(values, dtype=torch.float64)
-    K, M = len(values), cfg.sweep_mdps
-    kw = _protocol_kwargs(cfg, protocol, cfg.saturation)
-    for S in cfg.sweep_sizes:
-        mdp = _mdps(S, M, _sweep_seed(cfg, S)).repeat(K)
-        for metric in cfg.metrics:
-            curve, info = learn(
-                *(mdp.P, mdp.R, mdp.features, mdp.theta0),
-                metric,
-                lrs.repeat_interleave(M),
-                T,
-                logit_bound=cfg.logit_bound,
-                **kw,
-            )
-            walls[f"{S}/{metric}"] = info["wall_time_s"]
-            yield S, metric, curve.reshape(T + 1, K, M)
 
 
 def choose_alphas(rows: list[dict]) -> dict[str, dict[str, float]]:
@@ -449,24 +283,22 @@ def sweep(cfg: Fig53Config) -> tuple[list[dict], dict[str, float]]:
     ``len(sweep_lrs) × sweep_mdps`` learners (every ε on the same MDPs), run for max(sweep_steps)
     steps; success and PE are read at each T of ``sweep_steps`` from the same curves (a shorter
     run is a prefix of a longer one). Returns the rows and the wall time per ``"|S|/metric"``."""
-    rows = []
-    walls: dict[str, float] = {}
-    T = max(cfg.sweep_steps)
-    for S, metric, curve in _sweep_curves(cfg, cfg.sweep_lrs, T, "safeguarded", walls):
-        for k, lr in enumerate(cfg.sweep_lrs):
-            for horizon in sorted(cfg.sweep_steps):
-                c = curve[: horizon + 1, k]
-                s = _stats(c[-1], _common.plateau_extent(c), cfg.success_threshold)
-                rows.append(
-                    {
-                        "protocol": "safeguarded",
-                        "n_states": S,
-                        "metric": metric,
-                        "lr": lr,
-                        "steps": horizon,
-                    }
-                    | s
-                )
+    rows, walls = [], {}
+    T, K, M = max(cfg.sweep_steps), len(cfg.sweep_lrs), cfg.sweep_mdps
+    lrs = torch.tensor(cfg.sweep_lrs, dtype=torch.float64).repeat_interleave(M)
+    kw = _protocol_kwargs(cfg, "safeguarded", cfg.saturation)
+    for S in cfg.sweep_sizes:
+        mdp = _mdps(S, M, _sweep_seed(cfg, S)).repeat(K)
+        for metric in cfg.metrics:
+            curve, info = learn(*_tensors(mdp), metric, lrs, T, **kw)
+            walls[f"{S}/{metric}"] = info["wall_time_s"]
+            curve = curve.reshape(T + 1, K, M)
+            for k, lr in enumerate(cfg.sweep_lrs):
+                for horizon in sorted(cfg.sweep_steps):
+                    c = curve[: horizon + 1, k]
+                    s = success_and_pe(c[-1], plateau_extent(c), cfg.success_threshold)
+                    row = {"protocol": "safeguarded", "n_states": S, "metric": metric, "lr": lr}
+                    rows.append(row | {"steps": horizon} | s)
     return rows, walls
 
 
@@ -512,21 +344,6 @@ def _lrs(cfg: Fig53Config, protocol: str, chosen: dict[str, float]) -> dict[str,
     return out
 
 
-def _slope(xs: list[float], ys: list[float], ses: list[float] | None = None) -> tuple[float, float]:
-    """Least-squares slope of ys on xs and its standard error from the ys' standard errors
-    (independent sizes): Var = Σ (x - x̄)² se² / (Σ (x - x̄)²)²."""
-    n = len(xs)
-    mx, my = sum(xs) / n, sum(ys) / n
-    sxx = sum((x - mx) ** 2 for x in xs)
-    if not sxx:
-        return 0.0, 0.0
-    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx
-    if ses is None:
-        return slope, 0.0
-    var = sum((x - mx) ** 2 * e**2 for x, e in zip(xs, ses, strict=True)) / sxx**2
-    return slope, math.sqrt(var)
-
-
 def study(
     cfg: Fig53Config,
     protocol: str,
@@ -550,22 +367,11 @@ def study(
         for metric in cfg.metrics:
             key = {"kind": "study", "n_states": S, "n_mdps": cfg.n_mdps, "mdp_seed": seed}
             key |= {"metric": metric, "lr": lrs[metric], "steps": T}
-            key |= {"logit_bound": cfg.logit_bound, **kw}
-            final, pe, info, cached = learn_cached(
-                cache,
-                key,
-                mdp.P,
-                mdp.R,
-                mdp.features,
-                mdp.theta0,
-                metric,
-                lrs[metric],
-                T,
-                logit_bound=cfg.logit_bound,
-                **kw,
-            )
+            key |= kw
+            lr = lrs[metric]
+            final, pe, info, cached = learn_cached(cache, key, *_tensors(mdp), metric, lr, T, **kw)
             table[S][metric] = {
-                **_stats(final, pe, cfg.success_threshold),
+                **success_and_pe(final, pe, cfg.success_threshold),
                 **info,
                 "lr": lrs[metric],
                 "from_cache": cached,
@@ -595,18 +401,8 @@ def examples(cfg: Fig53Config, lrs: dict[str, float]) -> dict[str, torch.Tensor]
     kw = _protocol_kwargs(cfg, cfg.protocol, cfg.saturation)
     out = {}
     for metric in cfg.metrics:
-        curve, _ = learn(
-            P,
-            R,
-            phi,
-            theta0.reshape(N, S),
-            metric,
-            lrs[metric],
-            _steps(cfg, cfg.protocol),
-            logit_bound=cfg.logit_bound,
-            **kw,
-        )
-        out[metric] = curve
+        T = _steps(cfg, cfg.protocol)
+        out[metric] = learn(P, R, phi, theta0.reshape(N, S), metric, lrs[metric], T, **kw)[0]
     return out
 
 
@@ -624,16 +420,21 @@ _SWEEP_KEYS = [
 ]
 
 
-def run(cfg: Fig53Config, out_dir: str | Path) -> dict:
+#: the formats of the statistics columns of ``fig5_4_5.csv``
+_TABLE_FORMATS = {
+    "success_rate": ".6g",
+    "success_se": ".4g",
+    "pe_mean": ".6g",
+    "pe_se": ".4g",
+    "final_reward_mean": ".6g",
+}
+
+
+@driver(lambda cfg: cfg.threads or None)
+def run(cfg: Fig53Config, out_dir: Path) -> dict:
     """Run the sweeps, the study under every variant and the fig 5.3 examples; write the
     outputs; return the summary. Runs with ``cfg.threads`` torch threads (0: torch's
     default), restored after."""
-    with threads(cfg.threads or None):
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: Fig53Config, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     variants = cfg.variants()
     summary: dict = {
         "protocol": cfg.protocol,
@@ -705,7 +506,7 @@ def _run(cfg: Fig53Config, out_dir: Path) -> dict:
                 "wall_time_by_size_s": {str(S): sum(t.values()) for S, t in timing.items()},
             }
             if "nsg" in cfg.metrics and "kakade" in cfg.metrics and len(cfg.sizes) > 1:
-                slope, se = _slope(
+                slope, se = weighted_slope(
                     [float(S) for S in cfg.sizes],
                     [table[S]["nsg_minus_kakade_success"] for S in cfg.sizes],
                     [table[S]["nsg_minus_kakade_se"] for S in cfg.sizes],
@@ -723,21 +524,9 @@ def _run(cfg: Fig53Config, out_dir: Path) -> dict:
                 for m in cfg.metrics:
                     r = table[S][m]
                     rows.append(
-                        [
-                            v,
-                            S,
-                            m,
-                            f"{r['lr']:g}",
-                            summary["variants"][v]["steps"],
-                            f"{r['success_rate']:.6g}",
-                            f"{r['success_se']:.4g}",
-                            f"{r['pe_mean']:.6g}",
-                            f"{r['pe_se']:.4g}",
-                            f"{r['final_reward_mean']:.6g}",
-                            r["rejected_steps"],
-                            r["diverged"],
-                            f"{r['wall_time_s']:.3f}",
-                        ]
+                        [v, S, m, f"{r['lr']:g}", summary["variants"][v]["steps"]]
+                        + [format(r[k], f) for k, f in _TABLE_FORMATS.items()]
+                        + [r["rejected_steps"], r["diverged"], f"{r['wall_time_s']:.3f}"]
                     )
         write_csv(
             out_dir / "fig5_4_5.csv",
@@ -772,6 +561,14 @@ def _variant_title(summary: dict, v: str) -> str:
     return f"safeguarded ({e['saturation']}): ‖Δθ‖_G = {lr:g}, line search, T = {e['steps']}"
 
 
+def _per_size(ax, cfg: Fig53Config, table: dict, key: str, se: str) -> None:
+    """One line per metric of ``table[S][metric][key]`` over the sizes, ± ``se``."""
+    for m in cfg.metrics:
+        ys = [table[S][m][key] for S in cfg.sizes]
+        es = [table[S][m][se] for S in cfg.sizes]
+        ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(m, m))
+
+
 def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path) -> None:
     plt = pyplot()
 
@@ -796,10 +593,7 @@ def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path
     fig, axes = plt.subplots(rows, V, figsize=(5.2 * V, 3.8 * rows), squeeze=False)
     for j, (v, table) in enumerate(tables.items()):
         ax = axes[0][j]
-        for m in cfg.metrics:
-            ys = [table[S][m]["success_rate"] for S in cfg.sizes]
-            es = [table[S][m]["success_se"] for S in cfg.sizes]
-            ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(m, m))
+        _per_size(ax, cfg, table, "success_rate", "success_se")
         ax.set_xlabel("|S|")
         ax.set_ylabel(f"success rate (R(θ_T) > {cfg.success_threshold})")
         ax.set_title(_variant_title(summary, v), fontsize=8)
@@ -836,10 +630,7 @@ def _plot(cfg: Fig53Config, summary: dict, tables: dict, ex: dict, out_dir: Path
     fig, axes = plt.subplots(1, V, figsize=(5.2 * V, 3.8), squeeze=False)
     for j, (v, table) in enumerate(tables.items()):
         ax = axes[0][j]
-        for m in cfg.metrics:
-            ys = [table[S][m]["pe_mean"] for S in cfg.sizes]
-            es = [table[S][m]["pe_se"] for S in cfg.sizes]
-            ax.errorbar(cfg.sizes, ys, yerr=es, marker="o", capsize=3, label=LABELS.get(m, m))
+        _per_size(ax, cfg, table, "pe_mean", "pe_se")
         ax.set_xlabel("|S|")
         ax.set_ylabel("mean plateau extent PE")
         ax.set_title(_variant_title(summary, v), fontsize=8)

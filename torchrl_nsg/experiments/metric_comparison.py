@@ -23,17 +23,17 @@ under ``checkpoints/`` (:func:`run`: a rerun resumes from them) and the logger's
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 
 import torch
 
 from torchrl_nsg.config import AlgoConfig, EnvConfig, TrainConfig
-from torchrl_nsg.envs.generators import FiniteMDP, make_mdp
-from torchrl_nsg.exact import reward_range
 from torchrl_nsg.experiments._common import (
+    choose_step_size,
+    driver,
     make_logger,
-    plateau_extent,
     pyplot,
     save_figure,
     write_csv,
@@ -41,10 +41,10 @@ from torchrl_nsg.experiments._common import (
 )
 from torchrl_nsg.modules import SigmoidPolicy
 from torchrl_nsg.objectives import build_loss
+from torchrl_nsg.populations import env_population, plateau_extent, steps_to_threshold
 from torchrl_nsg.training import PopulationSGD, threads, train_online
 
 __all__ = [
-    "build_population",
     "choose_lrs",
     "format_sweep",
     "format_table",
@@ -57,35 +57,12 @@ __all__ = [
 GENERATED = ("torus", "random_mdp", "gamma_trap_three_state")
 
 
-def build_population(env: EnvConfig) -> tuple[FiniteMDP, torch.Tensor, tuple[float, float]]:
-    """The env's MDP(s) for ``env.population`` learners, their θ0 ``[N, n]`` and reward range."""
-    gen = torch.Generator().manual_seed(env.seed)
-    N = env.population
-    kwargs: dict = {}
-    if env.name in ("torus", "random_mdp"):
-        kwargs.update(n_states=env.n_states, batch_shape=(N,), generator=gen)
-    elif env.name == "gamma_trap_three_state":
-        kwargs.update(batch_shape=(N,), generator=gen)
-    mdp = make_mdp(env.name, **kwargs)
-    n = mdp.n_features
-    theta0 = mdp.theta0 if mdp.theta0 is not None else torch.zeros(n, dtype=torch.float64)
-    theta0 = theta0.expand(N, n).clone()
-    if env.theta0_std > 0:
-        theta0 += env.theta0_std * torch.randn(N, n, generator=gen, dtype=theta0.dtype)
-    if "reward_min" in mdp.info:
-        lo, hi = float(mdp.info["reward_min"]), float(mdp.info["reward_max"])
-    else:
-        lo_t, hi_t = reward_range(mdp.P, mdp.R)
-        lo, hi = float(lo_t.min()), float(hi_t.max())
-    return mdp, theta0, (lo, hi)
-
-
-def _steps_to(normalized: torch.Tensor, steps: torch.Tensor, threshold: float) -> torch.Tensor:
-    """First recorded step with normalized R > threshold per learner (NaN if never)."""
-    hit = normalized > threshold  # [K, N]
-    first = torch.where(hit.any(0), hit.float().argmax(0), -1)
-    out = steps[first.clamp_min(0)].double()
-    return torch.where(first >= 0, out, torch.nan)
+def _learners(algo: AlgoConfig, P, R, features, theta0) -> tuple[SigmoidPolicy, torch.nn.Module]:
+    """Sigmoid policies ``[N]`` from ``theta0 [N, n]`` and their exact-metric loss on ``P, R
+    [N, S, 2, S]``, ``features [N, S, n]`` (``algo``'s metric, step rule and logit bound)."""
+    policy = SigmoidPolicy(features.shape[-1], population_shape=(theta0.shape[0],), theta0=theta0)
+    kw = dict(metric=algo.metric, step_rule=algo.step_rule, logit_bound=algo.logit_bound)
+    return policy, build_loss("exact_metric", policy, P, R, features, **kw)
 
 
 def run_pair(
@@ -99,18 +76,8 @@ def run_pair(
     """One (env, algo) population through :func:`~torchrl_nsg.training.train_online`; with
     ``checkpoint_path`` it checkpoints every ``cfg.checkpoint_every`` steps (and at the end),
     bound to the pair's config, and resumes from there (``cfg.resume``)."""
-    mdp, theta0, (lo, hi) = build_population(env)
-    policy = SigmoidPolicy(mdp.n_features, population_shape=(env.population,), theta0=theta0)
-    loss = build_loss(
-        "exact_metric",
-        policy,
-        mdp.P,
-        mdp.R,
-        mdp.features,
-        metric=algo.metric,
-        step_rule=algo.step_rule,
-        logit_bound=algo.logit_bound,
-    )
+    mdp, theta0, (lo, hi) = env_population(env)
+    policy, loss = _learners(algo, mdp.P, mdp.R, mdp.features, theta0)
     opt = torch.optim.SGD(policy.parameters(), lr=algo.lr)
     t0 = time.perf_counter()
     hist = train_online(
@@ -132,7 +99,7 @@ def run_pair(
     wall = time.perf_counter() - t0
     R = hist["average_reward"]  # [K, N]
     normalized = (R - lo) / (hi - lo)
-    to_success = _steps_to(normalized, hist["step"], env.success_threshold)
+    to_success = steps_to_threshold(normalized, hist["step"], env.success_threshold)
     final = normalized[-1]
     summary = {
         "final_reward_mean": R[-1].mean().item(),
@@ -221,7 +188,8 @@ METRICS_HEADER = (
 )
 
 
-def run(cfg: TrainConfig, out_dir: str | Path) -> dict:
+@driver(lambda cfg: cfg.threads or None)
+def run(cfg: TrainConfig, out_dir: Path) -> dict:
     """Run every (env, algo) pair; write the outputs into ``out_dir``; return the summary.
 
     Each pair checkpoints to ``<out_dir>/checkpoints/<env>__<algo>.pt`` (every
@@ -230,12 +198,6 @@ def run(cfg: TrainConfig, out_dir: str | Path) -> dict:
     on from its last checkpoint (the same numbers as an uninterrupted run; ``wall_time_s`` is
     the resumed part's). The outputs are written once, at the end, each atomically. Runs
     with ``cfg.threads`` torch threads (0: torch's default), restored after."""
-    with threads(cfg.threads or None):
-        return _run(cfg, Path(out_dir))
-
-
-def _run(cfg: TrainConfig, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     logger = make_logger(cfg.logger, out_dir, "metric_comparison")
     summary: dict = {}
     curves: dict = {}
@@ -252,17 +214,9 @@ def _run(cfg: TrainConfig, out_dir: Path) -> dict:
             q10, q90 = norm.quantile(0.1, dim=-1), norm.quantile(0.9, dim=-1)
             succ = (norm > env.success_threshold).double().mean(-1)
             for k in range(len(steps)):
+                stats = (R[k].mean(), norm[k].mean(), q10[k], q90[k])
                 rows.append(
-                    [
-                        env_name,
-                        label,
-                        int(steps[k]),
-                        f"{R[k].mean():.8g}",
-                        f"{norm[k].mean():.8g}",
-                        f"{q10[k]:.8g}",
-                        f"{q90[k]:.8g}",
-                        f"{succ[k]:.4g}",
-                    ]
+                    [env_name, label, int(steps[k]), *(f"{x:.8g}" for x in stats), f"{succ[k]:.4g}"]
                 )
     write_csv(out_dir / "metrics.csv", METRICS_HEADER, rows)
     write_json(out_dir / "summary.json", summary)
@@ -284,41 +238,24 @@ def lr_sweep(cfg: TrainConfig) -> list[dict]:
         if env.name not in GENERATED:
             continue
         held = dataclasses.replace(env, seed=env.seed + cfg.sweep_seed_offset)
-        mdp, theta0, (lo, hi) = build_population(held)
-        N = env.population
-
-        def rep(t: torch.Tensor) -> torch.Tensor:
-            return t.unsqueeze(0).expand(K, *t.shape).reshape(K * t.shape[0], *t.shape[1:])
-
+        mdp, theta0, (lo, hi) = env_population(held)
+        N, big = env.population, mdp.repeat(K)  # every α on the same MDPs, copy-major
         for algo_name, algo in cfg.algos.items():
-            policy = SigmoidPolicy(mdp.n_features, population_shape=(K * N,), theta0=rep(theta0))
-            loss = build_loss(
-                "exact_metric",
-                policy,
-                rep(mdp.P),
-                rep(mdp.R),
-                rep(mdp.features),
-                metric=algo.metric,
-                step_rule=algo.step_rule,
-                logit_bound=algo.logit_bound,
-            )
+            policy, loss = _learners(algo, big.P, big.R, big.features, theta0.repeat(K, 1))
             opt = PopulationSGD(policy.parameters(), lrs.repeat_interleave(N))
             hist = train_online(loss, opt, steps=env.steps, record=("average_reward",))
             norm = ((hist["average_reward"] - lo) / (hi - lo)).reshape(-1, K, N)
             for k, lr in enumerate(cfg.sweep_lrs):
-                to = _steps_to(norm[:, k], hist["step"], env.success_threshold)
+                to = steps_to_threshold(norm[:, k], hist["step"], env.success_threshold)
+                success = (norm[-1, k] > env.success_threshold).double().mean().item()
+                med = torch.nanmedian(to).item() if bool(torch.isfinite(to).any()) else math.inf
                 rows.append(
                     {
                         "env": env_name,
                         "algo": algo.label or algo_name,
                         "lr": lr,
-                        "success_rate": (norm[-1, k] > env.success_threshold)
-                        .double()
-                        .mean()
-                        .item(),
-                        "steps_to_success_median": torch.nanmedian(to).item()
-                        if bool(torch.isfinite(to).any())
-                        else float("inf"),
+                        "success_rate": success,
+                        "steps_to_success_median": med,
                         "final_normalized_mean": norm[-1, k].mean().item(),
                     }
                 )
@@ -341,22 +278,10 @@ def write_sweep(cfg: TrainConfig, out_dir: str | Path) -> list[dict]:
 
 
 def choose_lrs(rows: list[dict]) -> dict[str, float]:
-    """Per algo, the α with the largest success rate averaged over the swept envs, then the
-    fewest median steps to success (averaged), then the smaller α."""
-    acc: dict[str, dict[float, list[dict]]] = {}
-    for r in rows:
-        acc.setdefault(r["algo"], {}).setdefault(r["lr"], []).append(r)
-    out = {}
-    for algo, by_lr in acc.items():
-
-        def key(item, _n=len):
-            lr, rs = item
-            succ = sum(r["success_rate"] for r in rs) / _n(rs)
-            med = sum(r["steps_to_success_median"] for r in rs) / _n(rs)
-            return (round(succ, 12), -med, -lr)
-
-        out[algo] = max(by_lr.items(), key=key)[0]
-    return out
+    """Per algo, the α by :func:`~torchrl_nsg.experiments._common.choose_step_size`: the
+    largest success rate averaged over the swept envs, then the fewest median steps to success
+    (averaged), then the smaller α."""
+    return choose_step_size(rows, lambda r: r["algo"], "lr")
 
 
 def format_sweep(rows: list[dict], choice: dict[str, float]) -> str:

@@ -2,96 +2,60 @@
 
 The thesis compares the natural gradients on F_sa (NSG) and on Kakade's F̄_a only with the exact
 model (figs 5.3–5.5; :mod:`torchrl_nsg.experiments.metric_comparison`). Here both are estimated from
-samples (beyond the thesis: ch. 5.3 says the implementation "has not been discussed"). The
+samples (beyond the thesis: ch. 5.3 says the implementation "has not been discussed"; the
+estimator's readings and the study's findings: docs/design.md, *Model-free NSG centering*). The
 learners (keys of :data:`ALGORITHMS`):
 
 * ``nsg`` — the thesis-exact estimate: :class:`~torchrl_nsg.objectives.nsg.NSGLoss` (Theorem 3's
   reward regression on ψ + ∇̂ln d, LSLSD(0) critic on the policy's features, least squares,
   ι = 1, reward baseline ``nsg_baseline``, default the pair-feature fit ``"b"``);
-* ``nsg_exact_lsd`` — the ablation: the same sampled regression with the exact ∇ln d of the
-  current θ where the learned Ωᵀφ(s) goes (:class:`~torchrl_nsg.objectives.ExactLSD`: a
-  frozen critic whose Ω is kept at Φ⁻¹∇ln d), which separates the LSD error from the
-  regression's own sampling error;
-* ``kakade_ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (ch. 3.2, Algorithm 2: least-squares
-  regression of TD errors on ψ, an LSTD(0) value critic, discount γ, λ_w = 0, ι = 0): Kakade's NPG
-  of the discounted gradient, the thesis's model-free NPG;
-* ``*_active_set`` — the same learner with the active-set box step (*Box* below), the
-  improvement this study found: ``nsg_active_set``, ``nsg_exact_lsd_active_set``,
-  ``kakade_ntd_active_set``;
-* options kept available (not in the default study): ``kakade_lsd`` (``NSGLoss`` with ι = 0:
-  Kakade's metric with the γ-free gradient estimate of ``nsg``), ``nsg_td`` / ``kakade_td``
-  (``baseline_fit="td"``: the pair-feature baseline fitted as an average-reward LSTD(0) value,
-  so that r − ρ is the TD error, and the LSD-free target ``target_lsd=False``: b = Σψδ, since
-  E[∇ln d(s) δ] = 0 for the exact value), ``nsg_adaptive`` (``nsg_td`` with ι per learner from
-  :class:`~torchrl_nsg.objectives.SplitHalfIota`, *ι criterion* below).
+* ``nsg_exact_lsd`` — the ablation with the exact ∇ln d of the current θ where the learned
+  Ωᵀφ(s) goes (:class:`~torchrl_nsg.objectives.ExactLSD`);
+* ``kakade_ntd`` — :class:`~torchrl_nsg.objectives.NTDLoss` (ch. 3.2, Algorithm 2, an LSTD(0)
+  value critic, discount γ, λ_w = 0, ι = 0): the thesis's model-free NPG;
+* ``*_active_set`` — the same learner with the active-set box step
+  (:class:`~torchrl_nsg.objectives.LogitBox`, ``active_set=True``; the others clip);
+* options kept available: ``kakade_lsd`` (``NSGLoss`` with ι = 0), ``nsg_td`` / ``kakade_td``
+  (``baseline_fit="td"`` with ``target_lsd=False``), ``nsg_adaptive`` (``nsg_td`` with ι per
+  learner from :class:`~torchrl_nsg.objectives.SplitHalfIota`, blocks of ``iota_block``).
 
-**Populations.** For each |S| ∈ ``n_states`` one population of ``n_mdps`` learners: learner i has
-its own MDP (:func:`~torchrl_nsg.envs.random_mdp`, R normalized so that max_θ R = 1, min_θ R = 0),
-features, θ0 ~ N(0, 1) and chain (one :class:`~torchrl_nsg.envs.FiniteMDPEnv` with batch
-``[n_mdps]``, one MDP per chain). The MDPs and the action uniforms' seed are shared by the
-algorithms (common random numbers: success differences are paired, their standard error is
-that of the per-MDP differences).
+**Populations.** For each |S| ∈ ``n_states`` one population of ``n_mdps`` learners, each with
+its own MDP (:func:`~torchrl_nsg.envs.random_mdp`), features, θ0 ~ N(0, 1) and chain. The MDPs
+and the action uniforms' seed are shared by the algorithms (common random numbers: success
+differences are paired).
 
-**Update rule** (stated, not the thesis's: it prints none for ch. 5.5). After ``pre_steps``
-environment steps with α = 0 (the estimators' statistics fill up), every step gives one update
-θ := θ + α ŵ with a constant α per algorithm and size, followed by two safeguards: the step is
-shortened to ‖Δθ‖₂ ≤ ``max_step`` (a trust region against the huge estimates of poorly
-conditioned regressions; near saturated policies most updates are capped, so the rule acts
-as a normalized step along ŵ), and the logits u = Φθ are kept in the box |u| ≤ ``max_logit``
-(θ = Φ⁻¹u; the random features are square and invertible). The bound is 5, not the 50 of the
-exact learners: a sampled learner has to keep exploring (every action ≥ 0.67 %), while
-|u| ≤ 5 still allows R > 0.95 on most MDPs. Statistics are forgotten at rate ``beta`` per step
-(LSD critic, NSG regression and baseline, NTD's A, b and its LSTD critic) since the policy moves.
+**Update rule** (stated, not the thesis's). After ``pre_steps`` environment steps with α = 0,
+every step gives one update θ := θ + α ŵ with a constant α per algorithm and size, then the step
+is shortened to ‖Δθ‖₂ ≤ ``max_step`` and the logits u = Φθ kept in |u| ≤ ``max_logit`` (5, not
+the exact learners' 50: a sampled learner has to keep exploring; every action ≥ 0.67 %).
+Statistics are forgotten at rate ``beta`` per step since the policy moves.
 
-**α per algorithm** (``alpha_sweep``; otherwise ``alphas`` as given). For every size and
-algorithm, one population of ``len(sweep_alphas) × sweep_mdps`` learners (the per-learner α of
-the runner) on held-out MDPs — generator seeds ``SWEEP_SEED_OFFSET + 1000 seed + |S|``,
-disjoint from the evaluation's ``1000 seed + |S|`` — with the evaluation's steps; the α chosen
-(:func:`choose_alphas`) has the largest success rate, then the fewest median steps to success
-(first recorded step with R > threshold; ``inf`` where more than half never cross), then is the
-smaller — the rule of ``metric_comparison.choose_lrs`` for the exact learners. The table is
-``alpha_sweep.csv`` (chosen rows marked); the evaluation runs each algorithm at its α.
+**Box** (``box`` of the learner; docs/design.md, *Model-free NSG centering*): ``"clip"`` takes
+the step, then clips the logits; ``"active_set"`` holds the logits at the bound whose metric
+gradient points outward and takes the natural step restricted to the free ones
+(:meth:`~torchrl_nsg.objectives.LogitBox.free_step`, with the loss's own metric estimate). With
+the exact model (:func:`exact_population`; α = 0.1, the same cap, 2000 steps, 100 MDPs of size
+10) the clip leaves NSG at 53 % success against Kakade's 91 %, the active-set step gives 94 % /
+94 % (87 % / 97 % with the bound 50).
 
-**Box** (``box`` of the learner; docs/design.md, *Model-free NSG*). ``"clip"`` (the earlier
-rule, kept for ``nsg``, ``nsg_exact_lsd``, ``kakade_ntd``): the step is taken, then the logits
-are clipped to the box. Under a dense metric this is not an ascent step: the natural step G⁻¹g
-moves the free logits in a direction that is only right together with the move of the saturated
-ones, which the clip discards. F̄_a is diagonal in the logits of a logistic policy (ψ_u(s, a) =
-(a − π(1|s)) e_s, also for the sampled Σψψᵀ), so Kakade's step clipped is still coordinate-wise
-right; F_sa = F̄_a + F_s is dense. ``"active_set"`` (``*_active_set``): the step of a projected
-Newton method (Bertsekas 1982): logits at the bound whose metric gradient g_u = G_u Δu points
-outward are held, the free ones take the natural step restricted to them (G_FF Δu_F = g_F;
-:meth:`~torchrl_nsg.objectives.LogitBox.free_step`, with G the loss's own metric estimate
-:meth:`~torchrl_nsg.objectives.nsg.NSGLoss.metric`), then the cap and the clip as before; for
-Kakade it only drops the held coordinates before the cap. With the exact model (α = 0.1, the
-same cap, 2000 steps, 100 MDPs of size 10) the clip leaves NSG at 53 % success against Kakade's
-91 %, the active-set step gives 94 % / 94 % (87 % / 97 % with the bound 50).
+**α per algorithm** (``alpha_sweep``; otherwise ``alphas``). Per size and algorithm one
+population of ``len(sweep_alphas) × sweep_mdps`` learners on held-out MDPs (seeds
+``SWEEP_SEED_OFFSET + 1000 seed + |S|``, disjoint from the evaluation's ``1000 seed + |S|``);
+:func:`choose_alphas` takes the largest success rate, then the fewest median steps to success,
+then the smaller α. The table is ``alpha_sweep.csv`` (chosen rows marked).
 
-**ι criterion** (:class:`~torchrl_nsg.objectives.SplitHalfIota`, ch. 4.5's G = F̄_a + ιF_s with
-a measured ι). Two extra LSLSD(0) critics see alternate blocks of ``iota_block`` steps; their
-disagreement D in the metric of the window's visited features gives the reliability ι = 2(1 −
-D)/(2 − D) of the full-window LSD estimate (signal / (signal + noise) energy), per learner, from
-the critics' own statistics only.
+**Runners.** ``slice_len = 1`` (default) runs per step on
+:func:`~torchrl_nsg.populations.run_population` (the safeguards, the oracle's refresh and the
+ι criterion are its ``on_step``); ``slice_len = T > 1`` trains on env slices ``[n_mdps, T]``
+through :func:`torchrl_nsg.training.train_online` (``nsg``, ``kakade_*`` with the clip); at T = 1
+the two give the same numbers to rounding.
 
-**Runners.** ``slice_len = 1`` (default: an update after every transition, as every thesis
-algorithm) runs on the per-step runner :func:`torchrl_nsg.training.run_online` (through
-:func:`~torchrl_nsg.experiments._common.run_population`; the safeguards, the oracle's refresh
-and the ι criterion are its ``on_step``). ``slice_len = T > 1`` keeps the TorchRL path it was
-written for (``nsg``, ``kakade_*`` with the clip): :func:`torchrl_nsg.training.train_online` on
-env slices ``[n_mdps, T]`` with ``torch.optim.SGD(lr=α)`` and the safeguards in
-``after_step``, the policy held fixed within a slice. Both draw the actions from torch's global
-RNG (seeded per population) and the chains from the env's own generator, so at T = 1 they give
-the same numbers to rounding.
-
-**Measured.** The exact R(θ_t) of each learner's own MDP (:func:`torchrl_nsg.exact.average_reward`)
-on ``n_records`` + 1 update counts; success = R(θ_T) > ``success_threshold`` (0.95 as in fig 5.4),
-with its binomial standard error and the paired difference to ``kakade_ntd``; for the learned
-LSD critics the d-weighted relative error ‖L̂ − ∇ln d‖_d/‖∇ln d‖_d (:func:`lsd_relative_error`)
-on the same steps; wall time per population. Finished populations are checkpointed
-(``checkpoints/``) and reused by a rerun of the same config.
-
-**Observed**: docs/results.md, *Model-free NSG, fairly compared* (the numbers of the default
-run, per size and method, and the reading of them).
+**Measured.** The exact R(θ_t) of each learner's own MDP on ``n_records`` + 1 update counts;
+success = R(θ_T) > ``success_threshold`` with its binomial standard error and the paired
+difference to ``kakade_ntd``; for the learned LSD critics the d-weighted relative error
+(:func:`~torchrl_nsg.objectives.exact_lsd.lsd_relative_error`); wall time per population.
+Finished populations are checkpointed (``checkpoints/``) and reused by a rerun of the same
+config. Observed: docs/results.md, *Model-free NSG, fairly compared*.
 """
 
 from __future__ import annotations
@@ -104,13 +68,18 @@ from pathlib import Path
 import torch
 
 from torchrl_nsg._io import load_or_compute
-from torchrl_nsg._validation import check_in_range, check_int, check_positive
+from torchrl_nsg._validation import (
+    check_choice,
+    check_in_range,
+    check_ints,
+    check_list,
+    check_positive,
+)
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
 from torchrl_nsg.envs.generators import FiniteMDP
-from torchrl_nsg.experiments import _common
 from torchrl_nsg.experiments._common import (
-    exact_reward,
-    first_crossing,
+    choose_step_size,
+    driver,
     pyplot,
     run_hash,
     save_figure,
@@ -125,7 +94,12 @@ from torchrl_nsg.objectives import (
     LogitBox,
     SplitHalfIota,
     build_loss,
-    exact_lsd,
+)
+from torchrl_nsg.populations import (
+    boxed_population,
+    exact_boxed_reward,
+    first_crossing,
+    quartiles,
 )
 from torchrl_nsg.training import threads
 
@@ -134,7 +108,6 @@ __all__ = [
     "ModelFreeNSGConfig",
     "choose_alphas",
     "exact_population",
-    "lsd_relative_error",
     "make_loss",
     "make_mdps",
     "run",
@@ -236,51 +209,33 @@ class ModelFreeNSGConfig:
     plot: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("n_mdps", "steps", "slice_len", "n_records", "threads", "sweep_mdps"):
-            check_int(name, getattr(self, name), 1)
-        check_int("iota_block", self.iota_block, 1)
-        for name in ("pre_steps", "seed"):
-            check_int(name, getattr(self, name), 0)
+        check_ints(self, 1, "n_mdps", "steps", "slice_len", "n_records", "threads", "sweep_mdps")
+        check_ints(self, 1, "iota_block")
+        check_ints(self, 0, "pre_steps", "seed")
         if self.seed >= 1000:
             raise ValueError(f"seed: must be < 1000 (held-out MDP seeds), got {self.seed}")
-        if not self.n_states or len(set(self.n_states)) != len(self.n_states):
-            raise ValueError(
-                f"n_states: must be a non-empty list without repeats, got {self.n_states!r}"
-            )
-        for i, s in enumerate(self.n_states):
-            if not isinstance(s, int) or isinstance(s, bool) or s < 2 or s >= 1000:
-                raise ValueError(f"n_states[{i}]: must be an integer in [2, 999], got {s!r}")
-        if not self.algorithms or len(set(self.algorithms)) != len(self.algorithms):
-            raise ValueError(
-                f"algorithms: must be a non-empty list without repeats, got {self.algorithms!r}"
-            )
-        for a in self.algorithms:
-            if a not in ALGORITHMS:
-                raise ValueError(f"algorithms: must be among {list(ALGORITHMS)}, got {a!r}")
+        check_list("n_states", self.n_states, distinct=True, item=_check_size)
+        check_list("algorithms", self.algorithms, among=ALGORITHMS, distinct=True)
         for a, v in self.alphas.items():
-            if a not in ALGORITHMS:
-                raise ValueError(f"alphas: unknown algorithm {a!r}")
+            check_choice("alphas", a, ALGORITHMS)
             check_positive(f"alphas.{a}", v)
         for a in self.algorithms:
             if a not in self.alphas and not self.alpha_sweep:
                 raise ValueError(f"alphas: no learning rate for algorithm {a!r}")
-        if not self.sweep_alphas or len(set(self.sweep_alphas)) != len(self.sweep_alphas):
-            raise ValueError(
-                f"sweep_alphas: must be a non-empty list without repeats, got {self.sweep_alphas!r}"
-            )
-        for i, v in enumerate(self.sweep_alphas):
-            check_positive(f"sweep_alphas[{i}]", v)
+        check_list("sweep_alphas", self.sweep_alphas, distinct=True, item=check_positive)
         if self.alpha_sweep and self.slice_len != 1:
             raise ValueError("alpha_sweep: the sweep runs on the per-step runner (slice_len = 1)")
-        if self.nsg_baseline not in NSG_BASELINES:
-            raise ValueError(
-                f"nsg_baseline: must be one of {list(NSG_BASELINES)}, got {self.nsg_baseline!r}"
-            )
+        check_choice("nsg_baseline", self.nsg_baseline, NSG_BASELINES)
         check_in_range("beta", self.beta, 0.0, 1.0, low_inclusive=False)
         check_in_range("gamma", self.gamma, 0.0, 1.0, high_inclusive=False)
         check_positive("max_step", self.max_step)
         check_in_range("max_logit", self.max_logit, 0.0, 700.0, low_inclusive=False)
         check_in_range("success_threshold", self.success_threshold, 0.0, 1.0)
+
+
+def _check_size(name: str, s: object) -> None:
+    if not isinstance(s, int) or isinstance(s, bool) or s < 2 or s >= 1000:
+        raise ValueError(f"{name}: must be an integer in [2, 999], got {s!r}")
 
 
 def make_mdps(n_states: int, cfg: ModelFreeNSGConfig, held_out: bool = False) -> FiniteMDP:
@@ -337,58 +292,15 @@ def make_loss(name: str, policy: SigmoidPolicy, cfg: ModelFreeNSGConfig) -> torc
     raise ValueError(f"algorithms: unknown algorithm {name!r}")
 
 
-def lsd_relative_error(omega: torch.Tensor, policy: SigmoidPolicy, mdp: FiniteMDP) -> torch.Tensor:
-    """‖L̂ − ∇ln d‖_d / ‖∇ln d‖_d ``[N]`` of an LSD estimate L̂(s) = Ωᵀφ(s) (``omega [N, S, d]``,
-    the critic's basis = the policy's features), with ‖L‖²_d = Σ_s d(s)‖L(s)‖² at the current θ
-    (the d-weighted norm of F_s = Σ d LLᵀ: tr F_s = ‖L‖²_d)."""
-    L, d = exact_lsd(policy, mdp.P, mdp.features)
-    Lh = mdp.features.to(omega.dtype) @ omega
-    num = (d * (Lh - L).pow(2).sum(-1)).sum(-1)
-    den = (d * L.pow(2).sum(-1)).sum(-1)
-    return (num / den.clamp_min(torch.finfo(den.dtype).tiny)).sqrt()
-
-
-def _safeguard(loss: torch.nn.Module, policy: SigmoidPolicy, box: LogitBox):
-    """The step hook of a learner: :meth:`LogitBox.apply` on the update just taken (from the θ
-    after the previous hook; the active set with the loss's own ``metric()`` where it has
-    one), then that θ is the next step's start. Returns the hook and a function that returns
-    the current start θ."""
-    before = [policy.theta.detach().clone()]
-    metric = getattr(loss, "metric", None)
-
-    @torch.no_grad()
-    def hook() -> None:
-        G = metric() if box.active_set and callable(metric) else None
-        box.apply(policy.theta, before[0], G)
-        before[0] = policy.theta.detach().clone()
-
-    return hook, lambda: before[0]
-
-
 def exact_population(
     name: str, mdp: FiniteMDP, cfg: ModelFreeNSGConfig, alpha: float, steps: int, box: str
 ) -> torch.Tensor:
-    """The exact-model counterpart of the study's safeguards: θ := θ + α w with the exact
-    ``name`` ∈ {``"nsg"``, ``"kakade_npg"``} direction of :func:`~torchrl_nsg.exact.analyze`
-    (F_sa⁺∇R, F̄_a⁺∇R) for ``steps`` steps from θ0, each step followed by the same cap and box
-    (``box`` ``"clip"`` or ``"active_set"``, the exact metric in place of the estimate);
-    returns the exact R(θ_T) ``[N]`` (module docstring, *Box*)."""
-    from torchrl_nsg.exact import analyze
-
-    keys = {"nsg": "fisher_state_action", "kakade_npg": "fisher_action"}
-    if name not in keys:
-        raise ValueError(f"name: must be one of {list(keys)}, got {name!r}")
+    """The exact-model counterpart of the study's safeguards
+    (:func:`~torchrl_nsg.populations.exact_boxed_reward` with ``cfg``'s cap and box, ``box``
+    ``"clip"`` or ``"active_set"``): the exact R(θ_T) ``[N]`` (module docstring, *Box*)."""
     _check_box(box)
-    N, S = mdp.P.shape[0], mdp.n_states
-    policy = SigmoidPolicy(S, population_shape=(N,), theta0=mdp.theta0)
     safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
-    with torch.no_grad():
-        for _ in range(steps):
-            an = analyze(mdp.P, mdp.R, *policy.table(mdp.features))
-            before = policy.theta.detach().clone()
-            policy.theta.add_(alpha * an[name])
-            safe.apply(policy.theta, before, an[keys[name]] if safe.active_set else None)
-        return exact_reward(policy, mdp)()
+    return exact_boxed_reward(name, mdp, alpha, steps, safe)
 
 
 def _check_box(box: str) -> None:
@@ -406,16 +318,9 @@ def run_population(
 ) -> dict[str, torch.Tensor]:
     """One population of algorithm ``name`` on the MDPs ``mdp`` (batch ``[N]``) of size
     ``n_states``, with step size ``alpha`` (default ``cfg.alphas[name]``; per-step runner: one
-    number or one per learner ``[N]``), through :func:`~torchrl_nsg.experiments._common.
-    run_population` with the learner's :class:`~torchrl_nsg.objectives.LogitBox` after every
-    update.
-
-    Returns ``step`` ``[K]`` (env steps since pre-learning), ``average_reward`` ``[K, N]`` (exact
-    R(θ_t); the last row is after the final update), ``diverged`` ``[N]``, ``clipped`` ``[N]``
-    (number of updates whose logits were clipped), ``wall_s`` (a 0-d tensor) and, per-step
-    runner and a learned LSD critic, ``lsd_error`` ``[K, N]`` (:func:`lsd_relative_error` of
-    the critic's Ω at the recorded steps; row 0 after pre-learning) and, for
-    ``nsg_adaptive``, ``iota`` ``[K, N]`` (the criterion's ι at those steps)."""
+    number or one per learner ``[N]``), through :func:`~torchrl_nsg.populations.boxed_population`
+    (its records; ``lsd_error`` for a learned LSD critic, ``iota`` for ``nsg_adaptive``) and
+    ``wall_s`` (a 0-d tensor)."""
     alpha = cfg.alphas[name] if alpha is None else alpha
     base, box = _base(name)
     T = cfg.slice_len
@@ -431,58 +336,26 @@ def run_population(
         env = FiniteMDPEnv.from_mdp(mdp, seed=seed, validate=False)
         loss = make_loss(name, policy, cfg)
         updates = max(1, cfg.steps // T)
-        every = max(1, updates // cfg.n_records)
         safe = LogitBox(mdp.features, cfg.max_step, cfg.max_logit, box == "active_set")
-        hook, start = _safeguard(loss, policy, safe)
         exact = base in _EXACT_LSD
-        oracle = ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features) if exact else None
-        rule = SplitHalfIota(loss, cfg.iota_block) if base in _ADAPTIVE else None
-        at = set(range(every, updates, every)) | {updates}
-        learned = base in _NSG_IOTA and not exact
-        probes: dict[str, list[torch.Tensor]] = {"lsd_error": [], "iota": []}
-
-        def probe() -> None:
-            if learned:
-                om = loss.lsd_critic.estimate()
-                probes["lsd_error"].append(lsd_relative_error(om, policy, mdp))
-            if rule is not None:
-                probes["iota"].append(rule.iota.clone())
-
-        def on_step(t: int, transition: object) -> None:
-            if t == 0:  # after pre-learning, at the θ before the first update
-                with torch.no_grad():
-                    moved = policy.theta.detach().clone()
-                    policy.theta.copy_(start())
-                    probe()
-                    policy.theta.copy_(moved)
-            hook()
-            if oracle is not None:
-                oracle.refresh()
-            if rule is not None:
-                rule.on_step(t, transition)
-            if t + 1 in at:
-                probe()
-
-        out = _common.run_population(
+        out = boxed_population(
             loss,
             policy,
             env,
             mdp,
             alpha,
+            safe,
             updates=updates,
-            every=every,
+            every=max(1, updates // cfg.n_records),
             slice_len=T,
             pre_steps=cfg.pre_steps,
+            oracle=ExactLSD(loss.lsd_critic, policy, mdp.P, mdp.features) if exact else None,
+            iota_rule=SplitHalfIota(loss, cfg.iota_block) if base in _ADAPTIVE else None,
+            lsd_error=base in _NSG_IOTA and not exact,
             progress=cfg.progress,
             desc=f"{name} |S|={n_states}",
-            on_step=on_step if T == 1 else None,
-            after_step=hook,
         )
-        out["clipped"] = safe.clipped
         out["wall_s"] = torch.tensor(time.perf_counter() - t0)
-        for k, v in probes.items():
-            if v:
-                out[k] = torch.stack(v)
         return out
 
 
@@ -527,20 +400,20 @@ def sweep_population(
 
 
 def choose_alphas(rows: list[dict]) -> dict[tuple[int, str], float]:
-    """Per (``n_states``, ``algorithm``) the α of the sweep rows with the largest success rate,
-    then the fewest median steps to success, then the smaller α — the rule of
-    ``experiments/metric_comparison.py::choose_lrs`` for the exact learners (there averaged
-    over the swept envs; here one held-out population per size)."""
-    best: dict[tuple[int, str], tuple] = {}
-    for r in rows:
-        key = (int(r["n_states"]), r["algorithm"])
-        rank = (round(r["success_rate"], 12), -r["steps_to_success_median"], -r["alpha"])
-        if key not in best or rank > best[key][0]:
-            best[key] = (rank, r["alpha"])
-    return {k: v[1] for k, v in best.items()}
+    """Per (``n_states``, ``algorithm``) the α of the sweep rows by
+    :func:`~torchrl_nsg.experiments._common.choose_step_size` (largest success rate, then the
+    fewest median steps to success, then the smaller α; one held-out population per size)."""
+    return choose_step_size(rows, lambda r: (int(r["n_states"]), r["algorithm"]), "alpha")
 
 
-def run(cfg: ModelFreeNSGConfig, out_dir: str | Path) -> dict:
+def _cached(cfg: ModelFreeNSGConfig, ckpt: Path, tag: str, fn):
+    """``fn()``, or its saved value from a finished population of the same config and steps."""
+    key = f"{run_hash(cfg)}:{cfg.steps}"
+    return load_or_compute(ckpt / f"{tag}.pt", key, fn, read=cfg.resume, weights_only=False)[0]
+
+
+@driver(lambda cfg: cfg.threads)
+def run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
     """Run the α sweep (``alpha_sweep``) and every (|S|, algorithm) population; write
     ``model_free_nsg.png`` (mean R(θ_t) per size, the success rates, the LSD critics' relative
     error), ``model_free_nsg.csv`` (per size, algorithm and recorded step: mean and std of R,
@@ -550,31 +423,6 @@ def run(cfg: ModelFreeNSGConfig, out_dir: str | Path) -> dict:
     the paired success difference to ``kakade_ntd``, final mean R, divergences, the LSD error
     and ι trajectories, wall times); return the summary. Finished populations are kept in
     ``checkpoints/`` and reused by a rerun of the same config (``resume``)."""
-    with threads(cfg.threads):
-        return _run(cfg, Path(out_dir))
-
-
-def _cached(cfg: ModelFreeNSGConfig, ckpt: Path, tag: str, fn):
-    """``fn()``, or its saved value from a finished population of the same config and steps."""
-    key = f"{run_hash(cfg)}:{cfg.steps}"
-    return load_or_compute(ckpt / f"{tag}.pt", key, fn, read=cfg.resume, weights_only=False)[0]
-
-
-def _quartiles(x: torch.Tensor) -> list[list[float]]:
-    """``[[q25, median, q75], ...]`` per row of ``x [K, N]`` (finite entries)."""
-    out = []
-    for row in x:
-        row = row[torch.isfinite(row)]
-        if row.numel() == 0:
-            out.append([math.nan] * 3)
-            continue
-        q = torch.quantile(row.double(), torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64))
-        out.append([round(v, 4) for v in q.tolist()])
-    return out
-
-
-def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = out_dir / "checkpoints"
     ckpt.mkdir(exist_ok=True)
     t0 = time.perf_counter()
@@ -664,39 +512,36 @@ def _run(cfg: ModelFreeNSGConfig, out_dir: Path) -> dict:
                         int((~ok).sum()), err,
                     ]
                 )  # fmt: skip
-            final = torch.where(ok, r[-1], torch.zeros_like(r[-1]))
-            hit = (final > cfg.success_threshold).double()
+            hit = (torch.where(ok, r[-1], 0.0) > cfg.success_threshold).double()
             p, n = hit.mean().item(), hit.numel()
             summary["record_steps"].setdefault(key, res["step"].tolist())
-            summary["alphas"].setdefault(key, {})[name] = alpha
             summary["initial_mean_R"].setdefault(key, r[0].mean().item())
-            summary["success_rate"].setdefault(key, {})[name] = p
-            summary["success_se"].setdefault(key, {})[name] = math.sqrt(p * (1 - p) / n)
-            summary["final_mean_R"].setdefault(key, {})[name] = r[-1, ok].mean().item()
-            summary["final_R_se"].setdefault(key, {})[name] = r[-1, ok].std().item() / math.sqrt(
-                max(int(ok.sum()), 1)
-            )
-            summary["n_diverged"].setdefault(key, {})[name] = int((~ok).sum())
-            summary["n_clipped_learners"].setdefault(key, {})[name] = int(
-                (res["clipped"] > 0).sum()
-            )
-            if lsd is not None:
-                summary["lsd_error_quartiles"].setdefault(key, {})[name] = _quartiles(lsd)
-            if "iota" in res:
-                summary["iota_mean"].setdefault(key, {})[name] = [
-                    round(v, 4) for v in res["iota"].mean(-1).tolist()
-                ]
-            summary["wall_time_s"].setdefault(key, {})[name] = round(res["wall_s"].item(), 2)
-        if "kakade_ntd" in curves[S]:
-            ref = curves[S]["kakade_ntd"]
-            ref_hit = (torch.where(~ref["diverged"], ref["average_reward"][-1], 0.0)) > (
-                cfg.success_threshold
-            )
-            for name, res in curves[S].items():
-                hit = torch.where(~res["diverged"], res["average_reward"][-1], 0.0) > (
-                    cfg.success_threshold
-                )
-                diff = hit.double() - ref_hit.double()
+            iota = res.get("iota")
+            entry = {
+                "alphas": alpha,
+                "success_rate": p,
+                "success_se": math.sqrt(p * (1 - p) / n),
+                "final_mean_R": r[-1, ok].mean().item(),
+                "final_R_se": r[-1, ok].std().item() / math.sqrt(max(int(ok.sum()), 1)),
+                "n_diverged": int((~ok).sum()),
+                "n_clipped_learners": int((res["clipped"] > 0).sum()),
+                "lsd_error_quartiles": None if lsd is None else quartiles(lsd),
+                "iota_mean": None
+                if iota is None
+                else [round(v, 4) for v in iota.mean(-1).tolist()],
+                "wall_time_s": round(res["wall_s"].item(), 2),
+            }
+            for k, v in entry.items():
+                if v is not None:
+                    summary[k].setdefault(key, {})[name] = v
+        if "kakade_ntd" in curves[S]:  # paired success differences (the same MDPs)
+            thr = cfg.success_threshold
+            hits = {
+                n: (torch.where(~c["diverged"], c["average_reward"][-1], 0.0) > thr).double()
+                for n, c in curves[S].items()
+            }
+            for name, hit in hits.items():
+                diff = hit - hits["kakade_ntd"]
                 se = diff.std().item() / math.sqrt(diff.numel()) if diff.numel() > 1 else 0.0
                 summary["success_diff_vs_kakade_ntd"].setdefault(key, {})[name] = [
                     diff.mean().item(),
