@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_nsg.episodic import curve, final_return, frames_to_threshold
 from torchrl_nsg.experiments.deep_gym import (
     ALGORITHMS,
     DeepAlgoConfig,
@@ -23,9 +24,6 @@ from torchrl_nsg.experiments.deep_gym import (
     SweepConfig,
     build,
     check_builds,
-    curve,
-    final_return,
-    frames_to_threshold,
     run,
     sweep_score,
     train_one,

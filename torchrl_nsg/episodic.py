@@ -6,6 +6,12 @@ A population is ``R`` independent learners, each with its own pendulum of a
 per-step bookkeeping (episode sums, the upright streak, the ŵ gain diagnostics, the divergence
 stop), :func:`run_episodes` the episode loop with its per-episode records and checkpoints, and
 ``live_*`` the reductions over the learners still live in an episode.
+
+The measures of one run's finished episodes (:func:`curve`, :func:`frames_to_threshold`,
+:func:`final_return`; ``res`` is anything with ``episode_frames [E]``, the frame at which each
+episode ended, increasing, and ``episode_returns [E]``, as
+:func:`~torchrl_nsg.training.train_online` counts them) and :func:`mean_se` over seeds serve the
+deep-policy benchmark.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -28,10 +35,14 @@ __all__ = [
     "DIAGNOSTICS",
     "RECORDS",
     "EpisodeStats",
+    "curve",
     "diagnostics_summary",
+    "final_return",
+    "frames_to_threshold",
     "live_mean",
     "live_median",
     "live_std",
+    "mean_se",
     "median_run",
     "nanmean",
     "run_episodes",
@@ -327,3 +338,45 @@ def diagnostics_summary(records: dict[str, torch.Tensor], warmup_episodes: int) 
         "final_direction_norm_median": num(records["direction_norm"][-1][end]),
         "final_fisher_norm_median": num(records["fisher_norm"][-1][end]),
     }
+
+
+# ----- measures of one run's finished episodes ----------------------------------------------
+def curve(res: Any, grid: torch.Tensor, window: int) -> torch.Tensor:
+    """Mean return of the last ``window`` episodes finished by each frame of ``grid [K]``
+    (NaN before the first episode) ``[K]``."""
+    out = torch.full(grid.shape, math.nan, dtype=torch.float64)
+    n = torch.searchsorted(res.episode_frames, grid, right=True)  # episodes finished by then
+    csum = torch.cat([torch.zeros(1, dtype=torch.float64), res.episode_returns.cumsum(0)])
+    for k, m in enumerate(n.tolist()):
+        if m:
+            lo = max(0, m - window)
+            out[k] = (csum[m] - csum[lo]) / (m - lo)
+    return out
+
+
+def frames_to_threshold(res: Any, threshold: float, window: int) -> int | None:
+    """First episode end at which the mean of the last ``window`` returns is ≥ ``threshold``
+    (``None``: never)."""
+    r = res.episode_returns
+    csum = torch.cat([torch.zeros(1, dtype=torch.float64), r.cumsum(0)])
+    for m in range(1, r.numel() + 1):
+        lo = max(0, m - window)
+        if (csum[m] - csum[lo]) / (m - lo) >= threshold:
+            return int(res.episode_frames[m - 1])
+    return None
+
+
+def final_return(res: Any, window: int) -> float:
+    """Mean return of the last ``window`` finished episodes (NaN if none)."""
+    r = res.episode_returns
+    return float(r[-window:].mean()) if r.numel() else math.nan
+
+
+def mean_se(x: list[float]) -> tuple[float, float]:
+    """Mean and standard error of the non-NaN entries of ``x`` (NaN, NaN when none; s.e. NaN for
+    one)."""
+    t = torch.tensor([v for v in x if not math.isnan(v)], dtype=torch.float64)
+    if t.numel() == 0:
+        return math.nan, math.nan
+    se = float(t.std() / math.sqrt(t.numel())) if t.numel() > 1 else math.nan
+    return float(t.mean()), se

@@ -40,13 +40,16 @@ from torch import nn
 
 from torchrl_nsg._io import canonical_json, config_hash, load_or_compute
 from torchrl_nsg._validation import (
+    check_choice,
     check_in_range,
     check_int,
+    check_list,
     check_path,
     check_positive,
     check_positive_or_none,
 )
 from torchrl_nsg.config import LoggerConfig
+from torchrl_nsg.episodic import curve, final_return, frames_to_threshold, mean_se
 from torchrl_nsg.experiments._common import (
     make_logger,
     save_figure,
@@ -70,11 +73,8 @@ __all__ = [
     "SweepConfig",
     "build",
     "check_builds",
-    "curve",
     "env_specs",
-    "final_return",
     "format_table",
-    "frames_to_threshold",
     "gamma_free_estimator",
     "make_env",
     "make_networks",
@@ -88,23 +88,14 @@ __all__ = [
 
 
 # ----- config ------------------------------------------------------------------------------------
-def _check_choice(name: str, value: str, choices) -> None:
-    if value not in choices:
-        raise ValueError(f"{name}: must be one of {list(choices)}, got {value!r}")
+def _seed(name: str, value: int) -> int:
+    return check_int(name, value, 0)
 
 
 def _check_finite(name: str, value: float) -> float:
     return check_in_range(
         name, value, -math.inf, math.inf, low_inclusive=False, high_inclusive=False
     )
-
-
-def _check_float_list(name: str, values: list, *, positive: bool) -> None:
-    for i, v in enumerate(values):
-        if positive:
-            check_positive(f"{name}[{i}]", v)
-        else:
-            _check_finite(f"{name}[{i}]", v)
 
 
 @dataclass
@@ -129,12 +120,10 @@ class GymTaskConfig:
         if not isinstance(self.env_id, str) or not self.env_id:
             raise ValueError(f"env_id: expected a gymnasium id, got {self.env_id!r}")
         check_int("frames", self.frames, 1)
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(f"seeds: must be a non-empty list without repeats, got {self.seeds!r}")
-        for i, s in enumerate(self.seeds):
-            check_int(f"seeds[{i}]", s, 0)
+        check_list("seeds", self.seeds, distinct=True, item=_seed)
         _check_finite("threshold", self.threshold)
-        _check_float_list("obs_scale", self.obs_scale, positive=True)
+        if self.obs_scale:
+            check_list("obs_scale", self.obs_scale, item=check_positive)
         check_positive("reward_scale", self.reward_scale)
 
 
@@ -231,11 +220,10 @@ class DeepAlgoConfig:
     options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        _check_choice("algo", self.algo, ALGORITHMS)
+        check_choice("algo", self.algo, ALGORITHMS)
         check_positive("lr", self.lr)
-        _check_float_list("lr_sweep", self.lr_sweep, positive=True)
-        if len(set(self.lr_sweep)) != len(self.lr_sweep):
-            raise ValueError(f"lr_sweep: has repeats, got {self.lr_sweep!r}")
+        if self.lr_sweep:
+            check_list("lr_sweep", self.lr_sweep, distinct=True, item=check_positive)
         check_int("frames_per_batch", self.frames_per_batch, 1)
         check_int("num_envs", self.num_envs, 1)
         if self.frames_per_batch % self.num_envs:
@@ -255,7 +243,7 @@ class DeepAlgoConfig:
         check_in_range("clip_epsilon", self.clip_epsilon, 0.0, 1.0, low_inclusive=False)
         check_positive("entropy_coeff", self.entropy_coeff, allow_zero=True)
         check_positive("critic_coeff", self.critic_coeff)
-        _check_choice("loss_critic_type", self.loss_critic_type, ("l2", "l1", "smooth_l1"))
+        check_choice("loss_critic_type", self.loss_critic_type, ("l2", "l1", "smooth_l1"))
         check_positive("max_grad_norm", self.max_grad_norm, allow_zero=True)
         check_positive("adam_eps", self.adam_eps)
         check_in_range("lam_w", self.lam_w, 0.0, 1.0)
@@ -268,7 +256,7 @@ class DeepAlgoConfig:
         check_in_range("lam_v", self.lam_v, 0.0, 1.0)
         check_int("critic_features", self.critic_features, 0)
         check_positive("critic_bandwidth", self.critic_bandwidth)
-        _check_choice("optimizer", self.optimizer, ("sgd", "adam"))
+        check_choice("optimizer", self.optimizer, ("sgd", "adam"))
         if not isinstance(self.anneal_lr, bool):
             raise ValueError(f"anneal_lr: expected a bool, got {self.anneal_lr!r}")
         check_int("lsd_features", self.lsd_features, 0)
@@ -302,12 +290,7 @@ class SweepConfig:
     frames_fraction: float = 1.0
 
     def __post_init__(self) -> None:
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(
-                f"sweep.seeds: must be a non-empty list without repeats, got {self.seeds!r}"
-            )
-        for i, s in enumerate(self.seeds):
-            check_int(f"sweep.seeds[{i}]", s, 0)
+        check_list("sweep.seeds", self.seeds, distinct=True, item=_seed)
         check_in_range("sweep.frames_fraction", self.frames_fraction, 0.0, 1.0, low_inclusive=False)
 
 
@@ -747,46 +730,6 @@ def train_one(
     )
 
 
-# ----- measures ----------------------------------------------------------------------------------
-def curve(res: RunResult, grid: torch.Tensor, window: int) -> torch.Tensor:
-    """Mean return of the last ``window`` episodes finished by each frame of ``grid [K]``
-    (NaN before the first episode) ``[K]``."""
-    out = torch.full(grid.shape, math.nan, dtype=torch.float64)
-    n = torch.searchsorted(res.episode_frames, grid, right=True)  # episodes finished by then
-    csum = torch.cat([torch.zeros(1, dtype=torch.float64), res.episode_returns.cumsum(0)])
-    for k, m in enumerate(n.tolist()):
-        if m:
-            lo = max(0, m - window)
-            out[k] = (csum[m] - csum[lo]) / (m - lo)
-    return out
-
-
-def frames_to_threshold(res: RunResult, threshold: float, window: int) -> int | None:
-    """First episode end at which the mean of the last ``window`` returns is ≥ ``threshold``
-    (``None``: never)."""
-    r = res.episode_returns
-    csum = torch.cat([torch.zeros(1, dtype=torch.float64), r.cumsum(0)])
-    for m in range(1, r.numel() + 1):
-        lo = max(0, m - window)
-        if (csum[m] - csum[lo]) / (m - lo) >= threshold:
-            return int(res.episode_frames[m - 1])
-    return None
-
-
-def final_return(res: RunResult, window: int) -> float:
-    """Mean return of the last ``window`` finished episodes (NaN if none)."""
-    r = res.episode_returns
-    return float(r[-window:].mean()) if r.numel() else math.nan
-
-
-def _mean_se(x: list[float]) -> tuple[float, float]:
-    t = torch.tensor([v for v in x if not math.isnan(v)], dtype=torch.float64)
-    if t.numel() == 0:
-        return math.nan, math.nan
-    se = float(t.std() / math.sqrt(t.numel())) if t.numel() > 1 else math.nan
-    return float(t.mean()), se
-
-
 # ----- the benchmark -----------------------------------------------------------------------------
 def check_builds(cfg: DeepGymConfig) -> None:
     """Build every (env, algorithm) learner once before any run, so that a bad estimator
@@ -919,7 +862,7 @@ def _table_entry(task: GymTaskConfig, acfg, lr: float, results: list, window: in
     ftts = [frames_to_threshold(r, task.threshold, window) for r in results]
     reached = [f for f in ftts if f is not None]
     fins = [final_return(r, window) for r in results]
-    fm, fse = _mean_se(fins)
+    fm, fse = mean_se(fins)
     return {
         "label": acfg.label or ALGORITHMS[acfg.algo].label,
         "lr": lr,
@@ -984,7 +927,7 @@ def _run(cfg: DeepGymConfig, out: Path) -> dict:
             c = torch.stack([curve(r, grid, cfg.window) for r in results])  # [seeds, K]
             curves[env_name][name] = c
             for k, f in enumerate(grid.tolist()):
-                m, se = _mean_se(c[:, k].tolist())
+                m, se = mean_se(c[:, k].tolist())
                 rows.append(
                     [env_name, name, f, f"{m:.3f}", f"{se:.3f}", int((~c[:, k].isnan()).sum())]
                 )
