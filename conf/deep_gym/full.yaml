@@ -29,8 +29,9 @@ defaults:
 envs:
   cartpole:
     seeds: [0, 1, 2]
-# The lr grids of ppo and lslsd_pg are extended by one point: on CartPole their sweeps chose the
-# grid's end (ppo 0.003 of [0.00025, 0.001, 0.003], lslsd_pg 0.0003 of [0.0003, 0.001, 0.003]).
+# The lr grids of ppo and lslsd_pg are extended: on CartPole their sweeps chose the grid's end
+# (ppo 0.003 of [0.00025, 0.001, 0.003], then the middle of the grid with 0.01; lslsd_pg 0.0003
+# of [0.0003, 0.001, 0.003], then 0.0001 of the grid with 0.0001, so 0.00003 was added too).
 algos:
   a2c:
     num_envs: 8
@@ -48,7 +49,7 @@ algos:
     alpha_b: 0.008
   lslsd_pg:
     num_envs: 8
-    lr_sweep: [0.0001, 0.0003, 0.001, 0.003]
+    lr_sweep: [0.00003, 0.0001, 0.0003, 0.001, 0.003]
     options:
       beta: 0.992
   nsg:
