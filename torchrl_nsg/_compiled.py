@@ -45,16 +45,31 @@ bench/bench_step.py ``--compile`` reports it apart from the per-step times.
 hyper-parameters, ``normalize_step``) and ``"least_squares"`` —, with the TD(λ) or the LSTD(λ)
 critic (either ``solve``), :class:`~torchrl_nsg.objectives.ExtendedNTDLoss`,
 :class:`~torchrl_nsg.objectives.GPOMDPLoss` (either baseline),
-:class:`~torchrl_nsg.objectives.KimuraACLoss` and
-:class:`~torchrl_nsg.objectives.KondaActorCriticLoss`, each for a population of any shape and
-for one learner without a population dim (*0-d float64 state* below); on the
+:class:`~torchrl_nsg.objectives.KimuraACLoss`,
+:class:`~torchrl_nsg.objectives.KondaActorCriticLoss`,
+:class:`~torchrl_nsg.objectives.LSLSDPGLoss` (each baseline) and
+:class:`~torchrl_nsg.objectives.NSGLoss` (either estimator), each for a population of any shape
+and for one learner without a population dim (*0-d float64 state* below); on the
 pendulum (:class:`~torchrl_nsg.modules.GaussianMLPPolicy`, the RBF TD(λ) critic, the figures'
 step hook) NTD, extended NTD/NTD* and :class:`~torchrl_nsg.objectives.KimuraACLoss`. Traced
 code skips its memo caches and host-read shortcuts through ``_tracing`` (``host_any``, ``tracing``;
 the rules are in docs/design.md, *Rules for a compilable loss*); each skipped shortcut only avoided
 work that changes nothing (e.g. multiplying traces by an all-ones mask; the per-slice solves of
 NTD's least squares and of LSTD, which skip themselves before any step with an ``int(steps)`` read,
-run after a step inside a chunk).
+run after a step inside a chunk). The LSD critic of LSLSD-PG and NSG runs its phases
+(accumulate-and-solve, subspace, rank-two) in their masked form while traced: every learner's
+branches are formed and each keeps its own (torchrl_nsg/modules/lsd_critic.py, *Compiled
+chunks*), so each learner switches at the steps it would eagerly.
+
+**Host-side summaries.** Eager code may keep Python-side summaries of its buffers (the LSD
+critic's "some learner tracked / all tracked / …", the LSD losses' "some learner faulted") to
+skip work; traced code does not read them (it reads "maybe", above) and does not write them. A
+module with such summaries names them in ``_not_graph_settings`` (they are not part of the key)
+and defines ``_after_graph()``, which the chunk driver calls after every graph call to re-read
+them from the buffers, so the eager code that runs between and after the chunks (records, the
+end of the run, a later eager run) sees them right. The 0-d float64 swap below writes the
+buffer dict with ``dict.__setitem__`` (a module whose ``_buffers`` counts its rebindings, the
+LSD critic's, would otherwise make the count a guard that fails at every call).
 
 **0-d float64 state.** torch 2.13's graph capture reads every 0-d float64 CPU input as a Python
 float (its fake tensor carries an ``item()`` symbol, which the "tensorify python scalars" pass
@@ -118,8 +133,8 @@ def _steps(env, policy, loss, hook, theta, alpha, obs, u_pol, u_env, flat=()):
     the 0-d view of ``x`` before the first step (the caller puts the original back). Returns
     the last next-observation, the last step's ``done`` (``None`` for a continuing task) and
     whether some chain was done before the last step (a 0-d bool, ``None`` likewise)."""
-    for module, name, x in flat:
-        module._buffers[name] = x.view(())
+    for module, name, x in flat:  # (dict's own setitem: no override of a module's _buffers
+        dict.__setitem__(module._buffers, name, x.view(()))  # runs, e.g. a version count)
     early = None
     done = None
     for k in range(u_pol.shape[0]):
@@ -147,6 +162,18 @@ def _zero_dim_float64(*objects: torch.nn.Module) -> list[tuple[torch.nn.Module, 
                     if v is not None and v.ndim == 0 and v.dtype == torch.float64:
                         out.append((m, k, kind))
     return out
+
+
+def _with_after_graph(*objects: torch.nn.Module) -> tuple[torch.nn.Module, ...]:
+    """The modules of ``objects`` (and their submodules) with an ``_after_graph()`` method, each
+    once (module docstring, *Host-side summaries*)."""
+    out, seen = [], set()
+    for top in objects:
+        for _, m in top.named_modules():
+            if id(m) not in seen and callable(getattr(type(m), "_after_graph", None)):
+                seen.add(id(m))
+                out.append(m)
+    return tuple(out)
 
 
 def _settings(*objects: torch.nn.Module) -> tuple:
@@ -186,9 +213,11 @@ class _Graph:
         msg = f"loss: {self.loss_name} {why}; running its chunks eagerly"
         warnings.warn(msg, RuntimeWarning, stacklevel=5)
 
-    def __call__(self, *args, flat: tuple = ()) -> tuple:
+    def __call__(self, *args, flat: tuple = (), after: tuple = ()) -> tuple:
         """Run the steps; ``flat`` lists ``(module, name)`` of the 0-d float64 buffers, fed to
-        the graph as 1-d views and put back after it (module docstring)."""
+        the graph as 1-d views and put back after it; ``after`` the modules whose
+        ``_after_graph()`` re-reads their host-side summaries after a graph ran (module
+        docstring)."""
         if self.fn is _steps:
             return _steps(*args)
         if self.first and self.zero_dim:
@@ -215,6 +244,8 @@ class _Graph:
                 m._buffers[k] = x
         if out is None:
             return _steps(*args)
+        for m in after:
+            m._after_graph()
         if self.first:
             _COMPILE_SECONDS[self.key] = time.perf_counter() - t0
             _LOSS_COMPILED.setdefault(self.loss_name, True)
@@ -289,6 +320,7 @@ def _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, ho
     name = type(loss).__name__
     # the 0-d float64 buffers, seen by the graphs through 1-d views (module docstring)
     flat = tuple((m, k) for m, k, param in _zero_dim_float64(*modules) if not param)
+    after = _with_after_graph(*modules)
     graphs = {}  # chunk length -> its graph, resolved once per run (the key's hash is not free)
     validate = getattr(env, "validate", False)
     yield start, obs, None
@@ -308,13 +340,13 @@ def _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, ho
         try:
             if n == chunk:
                 args = (env, policy, loss, hook, theta, alpha, obs, u_pol, u_env)
-                obs, done, early = graph(*args, flat=flat)
+                obs, done, early = graph(*args, flat=flat, after=after)
                 _check_done(done, early, t + n, steps)
             else:
                 for k in range(n):
                     args = (env, policy, loss, hook, theta, alpha, obs)
                     ue = None if u_env is None else u_env[k : k + 1]
-                    obs, done, _ = graph(*args, u_pol[k : k + 1], ue, flat=flat)
+                    obs, done, _ = graph(*args, u_pol[k : k + 1], ue, flat=flat, after=after)
                     _check_done(done, None, t + k + 1, steps)
         finally:
             if validate:

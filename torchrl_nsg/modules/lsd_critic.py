@@ -147,6 +147,20 @@ are forced (float64, ``switch_rcond`` 1e-13): the estimate rests on G's smallest
 directions, so a visited span that drops numerically collinear directions is a truncation, not
 the same estimator; not done.
 
+**Compiled chunks.** Inside ``run_online(compile=True)``'s traced steps
+(:mod:`torchrl_nsg._compiled`) no host read may happen, so the per-learner phase bookkeeping
+above runs in its masked form (``torchrl_nsg._tracing``): the host-side summaries (some learner
+fresh, tracked, in the subspace phase, with a deficient span; every learner tracked) are read as
+"maybe", the rank-two step, the switch check and the accumulate-phase solve (both of its
+branches, ``G⁻¹B`` and ``pinv(G)B``) are formed for every learner, and each learner keeps the
+result of its own phase (``torch.where``; a learner whose ``pinv`` is not kept gets that of a
+zero matrix). Each learner changes phase at the same steps and by the same tests as in the eager
+step, so the numbers are the eager ones to rounding (the 2×2 capacitance arithmetic runs as
+tensor ops: the same IEEE operations). The cost is every branch at every step (the inverses of
+the switch check and of the solve, the SVD of the ``pinv``), where the eager step pays for a
+check only at its scheduled steps and for a solve only in the accumulate phase. After each
+chunk the summaries are re-read from the buffers (``_after_graph``).
+
 Two faces, one recursion: :meth:`LSDCritic.step` consumes one transition of every learner from
 plain tensors (no TensorDict, no validation, buffers updated in place), :meth:`LSDCritic.update`
 validates a ``[*pop, T]`` TensorDict once and runs the same private step body T times, then
@@ -171,6 +185,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_nsg._tracing import host_any, tracing
 from torchrl_nsg._validation import (
     check_float_dtype,
     check_in_range,
@@ -354,6 +369,10 @@ class LSDCritic(nn.Module):
     solved_at: torch.Tensor
     recursive: torch.Tensor
     subspace: torch.Tensor
+    #: host-side summaries of the buffers, not settings of a compiled graph (torchrl_nsg._compiled's
+    #: key; a traced step does not read them, module docstring, *Compiled chunks*).
+    _not_graph_settings = ("_maybe_fresh", "_all_full", "_any_tracked", "_all_tracked")
+    _not_graph_settings += ("_any_sub", "_dirty")
 
     def __init__(
         self,
@@ -478,10 +497,16 @@ class LSDCritic(nn.Module):
         self._any_sub = bool(self.subspace.any())
         self._dirty = True
 
+    def _after_graph(self) -> None:
+        """After a compiled chunk (torchrl_nsg._compiled), whose traced steps leave the host-side
+        summaries alone: re-read them from the buffers."""
+        self._sync_flags()
+
     def _views(self) -> _Flat:
         f = self._flat
         bufs = self._buffers
-        if f is not None and f.bufs is bufs and f.version == bufs.version:
+        traced = tracing()  # (traced: built afresh, no memo, no host workspace)
+        if not traced and f is not None and f.bufs is bufs and f.version == bufs.version:
             return f
         if not isinstance(bufs, _Buffers):  # replaced wholesale (an old pickle): count again
             bufs = self.__dict__["_buffers"] = _Buffers(bufs)
@@ -498,7 +523,7 @@ class LSDCritic(nn.Module):
         mix = torch.tensor(mix, **kw).expand(N, 5, 3).contiguous()
         f.one = N == 1
         f.skinv = f.kinv_host = None
-        if N <= _HOST_MAX and A.device.type == "cpu" and A.dtype == torch.float64:
+        if not traced and N <= _HOST_MAX and A.device.type == "cpu" and A.dtype == torch.float64:
             f.skinv = torch.zeros(N, 2, 2, dtype=A.dtype)
             f.kinv_host = f.skinv.numpy().reshape(4 * N)
         if f.one:
@@ -516,6 +541,8 @@ class LSDCritic(nn.Module):
             f.sel, f.sd = (N, 1, 1), 1
             f.mm, f.addmm, f.iaddmm = torch.bmm, torch.baddbmm, torch.Tensor.baddbmm_
         f.sMT = f.sM.mT
+        if traced:
+            return f
         f.bufs, f.version = bufs, bufs.version
         self._flat = f
         return f
@@ -585,21 +612,25 @@ class LSDCritic(nn.Module):
         rebound."""
         lam, beta, e = self.lam, self.beta, self.n_features
         c, z, g, n = f.sc, f.sz, f.sg, f.n
+        # traced (module docstring, *Compiled chunks*): the host-side summaries are read as
+        # "maybe" (some learner fresh, tracked, in the subspace phase, with a deficient span;
+        # not all tracked) and the masked forms run for every learner
+        traced = tracing()
         if lam == 0.0:  # the λ = 0 and β = 1 special cases below are the same numbers
             z.copy_(x)
         else:
             z.mul_(lam).add_(x, alpha=1.0 - lam)
-        if self._maybe_fresh:  # a learner is fresh only before its first transition
+        if traced or self._maybe_fresh:  # a learner is fresh only before its first transition
             fresh = n == 0
-            if bool(fresh.any()):
+            if host_any(fresh):
                 f.z.copy_(torch.where(fresh[:, None], x, f.z))
                 f.c.copy_(torch.where(fresh[:, None], x, f.c))
                 n.masked_fill_(fresh, 1.0)
-                if not self._all_full:
+                if traced or not self._all_full:
                     self._grow_span(f, x, fresh)
             self._maybe_fresh = False
-        tracked = self._any_tracked
-        if tracked and f.one:  # n and w = βn/(βn + 1) as floats (the same IEEE operations)
+        tracked = traced or self._any_tracked
+        if tracked and f.one and not traced:  # n, w = βn/(βn + 1) as floats (the same IEEE ops)
             nf = f.sn.item()
             m = c / nf  # the mean c/n before this transition
             bn = nf * beta
@@ -622,7 +653,11 @@ class LSDCritic(nn.Module):
         if tracked:  # rows Uᵀ = [x; x - m], Vᵀ, (x - z)ᵀ: one product of [x; m; z], then V₂
             R = f.mm(f.smix, torch.stack([xn, m, z], f.sd))  # [N, 5, e]
             rows = R.unbind(f.sd)  # rows[1] = x - m, rows[3] = V₂ (zero so far)
-            torch.mul(rows[1], -w if self.sign == "plus" else w, out=rows[3])
+            wv = -w if self.sign == "plus" else w
+            if traced:  # (a traced out= must be contiguous; the same product)
+                rows[3].copy_(rows[1] * wv)
+            else:
+                torch.mul(rows[1], wv, out=rows[3])
             Ut, Vt, dz = R.split_with_sizes((2, 2, 1), f.sd)
         else:
             dz = (xn - z).unsqueeze(-2)
@@ -630,10 +665,10 @@ class LSDCritic(nn.Module):
         f.iaddmm(f.sA, xcol, dz, beta=beta)
         f.iaddmm(f.sB, xcol, f.sgrow, beta=beta)
         f.steps.add_(1)
-        self.__dict__["_dirty"] = True  # (plain attributes: no nn.Module.__setattr__ per step)
+        self._set_dirty(True)
         if not self._can_recurse:
             return
-        q = None if self._all_full else self._new_direction(f, xn)
+        q = None if not traced and self._all_full else self._new_direction(f, xn)
         if tracked:
             self._low_rank(f, xn, Ut, Vt)
         if q is not None:
@@ -641,14 +676,14 @@ class LSDCritic(nn.Module):
             f.P.sub_(q.unsqueeze(-1) * q.unsqueeze(-2))
             f.rank.add_(new)
             f.P.masked_fill_((new & (f.rank == e))[:, None, None], 0.0)
-            self._all_full = bool((f.rank == e).all())
-            if self._any_sub:  # the span grew: switch check now, on the new span
+            if not traced:
+                self._all_full = bool((f.rank == e).all())
+            if traced or self._any_sub:  # the span grew: switch check now, on the new span
                 self._fall_back(f, f.sub & new)
-        if self._any_sub:  # ‖M‖_F halved since its inverse: invert afresh (module docstring)
+        if traced or self._any_sub:  # ‖M‖_F halved since its inverse: invert afresh
             shrunk = f.sub & (4.0 * f.M.pow(2).sum((-1, -2)) <= f.m_norm)
-            if bool(shrunk.any()):
-                self._fall_back(f, shrunk)
-        if not self._all_tracked:
+            self._fall_back(f, shrunk)  # (module docstring)
+        if traced or not self._all_tracked:
             self._check(f)
 
     def _new_direction(self, f: _Flat, xn: torch.Tensor) -> torch.Tensor | None:
@@ -658,7 +693,7 @@ class LSDCritic(nn.Module):
         r = P @ xn.unsqueeze(-1)
         nr = torch.linalg.vector_norm(r, dim=(-1, -2))
         new = (f.rank < self.n_features) & (nr > _SPAN_RTOL * torch.linalg.vector_norm(xn, dim=-1))
-        if not bool(new.any()):
+        if not host_any(new):
             return None
         r = (P @ r).squeeze(-1)  # projected twice only when the span grows
         nr = torch.linalg.vector_norm(r, dim=-1)
@@ -675,7 +710,8 @@ class LSDCritic(nn.Module):
         f.P.sub_(q.unsqueeze(-1) * q.unsqueeze(-2))
         f.rank.add_(new)
         f.P.masked_fill_((new & (f.rank == self.n_features))[:, None, None], 0.0)
-        self._all_full = bool((f.rank == self.n_features).all())
+        if not tracing():
+            self._all_full = bool((f.rank == self.n_features).all())
 
     def _low_rank(self, f: _Flat, xn: torch.Tensor, Ut: torch.Tensor, Vt: torch.Tensor) -> None:
         """Woodbury rank-two update of ``M = (G + μP)⁻¹`` and Ω for the tracked learners
@@ -694,7 +730,8 @@ class LSDCritic(nn.Module):
         VM = mm(Vt, M)  # VᵀM [N, 2, e]
         if beta != 1.0:
             MUt, VM = MUt / beta, VM / beta  # M̃ = M/β
-        decay = self._any_sub and beta < 1.0
+        traced = tracing()  # (traced: every learner, masked below; module docstring)
+        decay = (traced or self._any_sub) and beta < 1.0
         if decay:  # (βG + μP)⁻¹ = M/β - (1-β)/(βμ) P; P = 0 (exact zeros) in rank two
             cP = ((1.0 - beta) / (beta * f.smu)) * f.sP
             MUt = MUt - mm(Ut, cP.mT)
@@ -702,7 +739,7 @@ class LSDCritic(nn.Module):
         MU = MUt.mT
         Kinv, good = self._capacitance(f, mm(Vt, MU))  # K = I₂ + VᵀM̃U [N, 2, 2]
         Omnew = addmm(Om, MU, mm(Kinv, mm(Vt, Om)), alpha=-1.0)  # Ω - M̃U K⁻¹ VᵀΩ
-        tr = None if self._all_tracked else f.rec | f.sub
+        tr = None if not traced and self._all_tracked else f.rec | f.sub
         if tr is not None:
             good = tr if good is None else good & tr
         if good is None and not decay:
@@ -749,7 +786,7 @@ class LSDCritic(nn.Module):
             # ‖K‖₁ ‖K‖_∞ (‖K⁻¹‖₁ = ‖adj K‖₁/|det| = ‖K‖_∞/|det|)
             knorms = torch.maximum(a00 + a10, a01 + a11) * torch.maximum(a00 + a01, a10 + a11)
             good = torch.isfinite(det) & (det.abs() >= rc * knorms)
-            if bool(good.all()):
+            if not host_any(~good):
                 safe, good = det, None
             else:
                 safe = torch.where(good, det, 1.0)
@@ -790,52 +827,80 @@ class LSDCritic(nn.Module):
 
     def _fall_back(self, f: _Flat, lost: torch.Tensor) -> None:
         """Send the learners ``lost [N]`` back to accumulate-and-solve, re-checked at once."""
-        if not bool(lost.any()):
+        if not host_any(lost):
             return
         f.rec.masked_fill_(lost, False)
         f.sub.masked_fill_(lost, False)
         f.next_check.copy_(torch.where(lost, f.steps, f.next_check))
         f.gap.masked_fill_(lost, self.check_every)
         f.solved_at.masked_fill_(lost, _NEVER)
+        if tracing():
+            return
         tracked = f.rec | f.sub
         self._any_tracked = bool(tracked.any())
         self._all_tracked = False
         self._any_sub = bool(f.sub.any())
 
     def _check(self, f: _Flat) -> None:
-        """The switch check of the untracked learners that are due (module docstring)."""
+        """The switch check of the untracked learners that are due (module docstring).
+
+        Eager, on the due learners gathered (``index_copy`` back); traced, on every learner,
+        each result kept only where due (``torch.where``: the same numbers for the due ones)."""
         steps = f.steps
         due = steps >= f.next_check
-        if self._any_tracked:
+        traced = tracing()
+        if traced or self._any_tracked:
             due = due & ~(f.rec | f.sub)
-        if not bool(due.any()):
+        if not host_any(due):
             return
         e = self.n_features
-        idx = due.nonzero().squeeze(-1)
+        if traced:
+            idx = None
+
+            def take(t: torch.Tensor) -> torch.Tensor:
+                return t
+
+            def put(t: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+                return torch.where(due.view(-1, *([1] * (t.ndim - 1))), new, t)
+
+            def put_(t: torch.Tensor, new: torch.Tensor) -> None:
+                t.copy_(put(t, new))
+        else:
+            idx = due.nonzero().squeeze(-1)
+
+            def take(t: torch.Tensor) -> torch.Tensor:
+                return t[idx]
+
+            def put(t: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+                return t.index_copy(0, idx, new)
+
+            def put_(t: torch.Tensor, new: torch.Tensor) -> None:
+                t.index_copy_(0, idx, new)
+
         G = self._system(f, idx)
-        full = f.rank[idx] == e
-        if not bool(full.all()):
+        full = take(f.rank) == e
+        if host_any(~full):
             mu = torch.linalg.matrix_norm(G, ord=1)
             mu = torch.where(full | (mu <= 0) | ~torch.isfinite(mu), 1.0, mu)
-            G = G + mu[:, None, None] * f.P[idx]
+            G = G + mu[:, None, None] * take(f.P)  # (P = 0 where full: G itself)
         else:
-            mu = torch.ones_like(f.mu[idx])
+            mu = torch.ones_like(take(f.mu))
         Ginv, ok = self._inverse_check(G)
         okm = ok[:, None, None]
-        f.M.index_copy_(0, idx, torch.where(okm, Ginv, f.M[idx]))
+        put_(f.M, torch.where(okm, Ginv, take(f.M)))
         om = f.omega.view(f.B.shape)  # [N, e, d]
-        self._set_omega(f, om.index_copy(0, idx, torch.where(okm, Ginv @ f.B[idx], om[idx])))
-        f.mu.index_copy_(0, idx, torch.where(ok, mu, f.mu[idx]))
-        f.m_norm.index_copy_(0, idx, torch.where(ok, Ginv.pow(2).sum((-1, -2)), f.m_norm[idx]))
-        f.rec.index_copy_(0, idx, ok & full)
-        f.sub.index_copy_(0, idx, ok & ~full)
-        st = steps[idx]
-        gap = f.gap[idx]
-        f.next_check.index_copy_(0, idx, torch.where(ok, f.next_check[idx], st + gap))
+        self._set_omega(f, put(om, torch.where(okm, Ginv @ take(f.B), take(om))))
+        put_(f.mu, torch.where(ok, mu, take(f.mu)))
+        put_(f.m_norm, torch.where(ok, Ginv.pow(2).sum((-1, -2)), take(f.m_norm)))
+        put_(f.rec, ok & full)
+        put_(f.sub, ok & ~full)
+        st = take(steps)
+        gap = take(f.gap)
+        put_(f.next_check, torch.where(ok, take(f.next_check), st + gap))
         gap = torch.where(ok, self.check_every, (2 * gap).clamp_max(_MAX_GAP))
-        f.gap.index_copy_(0, idx, gap)
-        f.failed_at.index_copy_(0, idx, torch.where(ok, f.failed_at[idx], st))
-        if bool(ok.any()):
+        put_(f.gap, gap)
+        put_(f.failed_at, torch.where(ok, take(f.failed_at), st))
+        if not traced and bool(ok.any()):
             tracked = f.rec | f.sub
             self._any_tracked = True
             self._all_tracked = bool(tracked.all())
@@ -875,25 +940,41 @@ class LSDCritic(nn.Module):
         bufs = self._buffers
         if not self._dirty:
             return bufs["omega"]
+        traced = tracing()  # (traced: every learner, masked; module docstring)
         f = self._flat
-        if self._all_tracked and f is not None and f.bufs is bufs and f.version == bufs.version:
+        if (
+            not traced
+            and self._all_tracked
+            and f is not None
+            and f.bufs is bufs
+            and f.version == bufs.version
+        ):
             # every learner tracked (the common case, at no cost beyond the check below)
             if math.isfinite(float(f.M.sum()) + float(f.omega.sum())):
-                self.__dict__["_dirty"] = False
+                self._set_dirty(False)
                 return bufs["omega"]
         f = self._views()
-        if self._any_tracked:
+        if traced:
+            fin = torch.isfinite(f.M.sum((-1, -2)) + f.omega.sum((-1, -2)))
+            self._fall_back(f, (f.rec | f.sub) & ~fin)
+        elif self._any_tracked:
             # a sum is finite only if every term is (an overflowing sum only re-solves); one
             # sum over all learners first, per learner only when it is not finite
             if not math.isfinite(float(f.M.sum()) + float(f.omega.sum())):
                 fin = torch.isfinite(f.M.sum((-1, -2)) + f.omega.sum((-1, -2)))
                 if not bool(fin.all()):
                     self._fall_back(f, (f.rec | f.sub) & ~fin)
-        if not self._all_tracked:
+        if traced or not self._all_tracked:
             stale = f.steps - f.solved_at >= self.refresh_every
-            if self._any_tracked:
+            if traced or self._any_tracked:
                 stale = stale & ~(f.rec | f.sub)
-            if bool(stale.all()):  # (one learner, or none tracked: no gathers, no scatter)
+            if traced:  # every learner solved, kept where stale
+                with torch.no_grad():
+                    sel = stale[:, None, None]
+                    omega = torch.where(sel, self._solve(f, None, stale), f.omega.view(f.B.shape))
+                self._set_omega(f, omega)
+                f.solved_at.copy_(torch.where(stale, f.steps, f.solved_at))
+            elif bool(stale.all()):  # (one learner, or none tracked: no gathers, no scatter)
                 with torch.no_grad():
                     self._set_omega(f, self._solve(f, None))
                 f.solved_at.copy_(f.steps)
@@ -903,18 +984,37 @@ class LSDCritic(nn.Module):
                     omega = f.omega.view(f.B.shape).index_copy(0, idx, self._solve(f, idx))
                 self._set_omega(f, omega)
                 f.solved_at.index_copy_(0, idx, f.steps[idx])
-        self.__dict__["_dirty"] = False
+        self._set_dirty(False)
         return self._buffers["omega"]
 
-    def _solve(self, f: _Flat, idx: torch.Tensor | None) -> torch.Tensor:
+    def _set_dirty(self, value: bool) -> None:
+        """Whether Ω may be out of date (a plain attribute: no ``nn.Module.__setattr__``)."""
+        self.__dict__["_dirty"] = value
+
+    def _solve(
+        self, f: _Flat, idx: torch.Tensor | None, used: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Accumulate-phase estimate ``G⁻¹B`` (well conditioned) or ``pinv(G)B`` ``[k, e, d]``
         of the learners ``idx`` (``None``: all, ``[N, e, d]``); a failed switch check at this
         step, or a rank-deficient visited span, goes straight to ``pinv`` (G is known to fail the
         condition test). When every learner takes the same branch, its one product runs on the
         buffers as they are (no gathered copy of B, no product that is thrown away: in the
         ``pinv`` branch the inverse's ``G⁻¹B`` is not formed); the numbers are those of the
-        general path, which forms the same products on the same shapes."""
+        general path, which forms the same products on the same shapes.
+
+        Traced (``idx = None``): both branches for every learner, each learner's kept (the
+        general path's numbers); ``used [N]`` marks the learners whose result is kept, the
+        others' ``pinv`` is of a zero matrix (no SVD of a matrix whose result is discarded)."""
         pinv = torch.linalg.pinv
+        if tracing():
+            G, B = self._system(f, None), f.B
+            known_bad = f.failed_at == f.steps
+            if self._can_recurse:
+                known_bad = known_bad | (f.rank < self.n_features)
+            Ginv, ok = self._inverse_check(G)
+            bad = (known_bad | ~ok)[:, None, None]
+            Gp = torch.where(bad if used is None else bad & used[:, None, None], G, 0.0)
+            return torch.where(bad, pinv(Gp, rtol=self.pinv_rtol) @ B, Ginv @ B)
         if idx is None:
             G, B = self._system(f, None), f.B
             known_bad = f.failed_at == f.steps

@@ -28,6 +28,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 
+from torchrl_nsg._tracing import host_any, tracing
 from torchrl_nsg._validation import check_slice, tensordict_entry
 from torchrl_nsg.modules.actor_adapter import as_score_policy
 from torchrl_nsg.modules.lsd_critic import LSDCritic, resolve_lsd_critic
@@ -85,7 +86,7 @@ def flag_faults(
         if ok.ndim > npop + nrest:
             ok = ok.all(-1)
         bad = ~ok if bad is None else bad | ~ok
-    if not bool(bad.any()):
+    if not host_any(bad):  # (traced: the mask, all False when every entry is finite)
         return None
     per_learner = bad.flatten(npop).any(-1) if nrest else bad
     faulted.logical_or_(per_learner.reshape(faulted.shape))
@@ -152,6 +153,8 @@ class LSDStreamingLoss(ExactReferenceHooks, StreamingLoss):
     #: the buffer whose dtype the statistics have (each loss names one).
     _stat_buffer: str
     lsd_critic: LSDCritic
+    #: host-side summaries, not settings of a compiled graph (torchrl_nsg._compiled's key).
+    _not_graph_settings = ("_any_fault",)
 
     # ----- construction --------------------------------------------------------------------------
     @staticmethod
@@ -249,12 +252,21 @@ class LSDStreamingLoss(ExactReferenceHooks, StreamingLoss):
         bad = flag_faults(self._buffers["faulted"], self._npop, self._nrest, x, xn, psi, r)
         if bad is None:
             return x, xn, psi
-        self.__dict__["_any_fault"] = True
+        if not tracing():  # (traced: re-read after the chunk, _after_graph)
+            self.__dict__["_any_fault"] = True
         m = bad.unsqueeze(-1)
         return torch.where(m, 0.0, x), torch.where(m, 0.0, xn), torch.where(m, 0.0, psi)
 
+    def _after_graph(self) -> None:
+        """After a compiled chunk (torchrl_nsg._compiled), whose traced steps leave the host's
+        fault summary alone: re-read it from the ``faulted`` buffer at the next use."""
+        self.__dict__.pop("_any_fault", None)
+
     def _any_faulted(self) -> bool:
-        """Whether a learner is faulted (kept on the host, re-read after a load)."""
+        """Whether a learner is faulted (kept on the host, re-read after a load; ``True`` while
+        tracing: the callers' masked form changes nothing for learners that are not)."""
+        if tracing():
+            return True
         c = self.__dict__
         any_fault = c.get("_any_fault")
         if any_fault is None:

@@ -83,6 +83,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 
+from torchrl_nsg._tracing import host_finite
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.modules.lsd_critic import LSDCritic
 from torchrl_nsg.modules.score_policy import ScorePolicy
@@ -325,8 +326,9 @@ class LSLSDPGLoss(LSDStreamingLoss):
         else:
             inc = (u * r.unsqueeze(-1)).unsqueeze(-1)
             chk = inc.sum() + phin.sum()
-        # a sum is finite only if every term is (an overflowing sum only takes the slow path)
-        if not math.isfinite(chk.item()):
+        # a sum is finite only if every term is (an overflowing sum only takes the slow path;
+        # traced: always the masked containment, the same numbers when every entry is finite)
+        if not host_finite(chk):
             cphi, cphin, cpsi = self._contain(phi, phin, psi, r)
         else:
             cphi, cphin, cpsi = phi, phin, psi

@@ -125,6 +125,7 @@ from tensordict.nn import ProbabilisticTensorDictSequential
 from tensordict.utils import NestedKey
 
 from torchrl_nsg._lms import GainMonitor, check_max_gain
+from torchrl_nsg._tracing import host_finite
 from torchrl_nsg._validation import check_in_range, check_positive
 from torchrl_nsg.exact import analyze, differential_action_values, weighted_least_squares
 from torchrl_nsg.modules.lsd_critic import LSDCritic
@@ -587,9 +588,10 @@ class NSGLoss(LSDStreamingLoss):
             chk = u if self.baseline == "b" else torch.cat([u, xn], -1)
         else:
             chk = torch.cat([psi, x, xn, r1], -1)
-        # a sum is finite only if every term is (an overflowing sum only takes the slow path)
+        # a sum is finite only if every term is (an overflowing sum only takes the slow path;
+        # traced: always the masked containment, the same numbers when every entry is finite)
         cx, cxn, cpsi = x, xn, psi
-        if not math.isfinite(chk.sum().item()):
+        if not host_finite(chk.sum()):
             cx, cxn, cpsi = self._contain(x, xn, psi, r)
         critic = self._critic
         if self.train_critic:
