@@ -6,14 +6,18 @@
   chunks end, records, checkpoint/resume, the 0-d float64 buffers swapped for 1-d views) with
   ``torch.compile`` replaced by the identity, so that these run eagerly in milliseconds.
 * ``TORCHRL_NSG_TEST_COMPILE=1`` only (compiling takes tens of seconds): the compiled chunks of
-  NTD equal an eager loop fed the same pre-drawn uniforms to 1e-10; torch's dropped in-place
-  writes to 0-d float64 inputs, the reason such buffers enter the graphs as 1-d views; NTD,
-  GPOMDP, Kimura's and Konda's AC without a population dim, and GPOMDP's and Konda's
-  populations, trace into one graph equal to the chunk path bit for bit (``aot_eager``).
+  NTD, LSLSD-PG:b* and NSG equal an eager loop fed the same pre-drawn uniforms (1e-10, 1e-8);
+  torch's dropped in-place writes to 0-d float64 inputs, the reason such buffers enter the
+  graphs as 1-d views; NTD, GPOMDP, Kimura's and Konda's AC without a population dim, and
+  GPOMDP's and Konda's populations, trace into one graph equal to the chunk path bit for bit
+  (``aot_eager``); LSLSD-PG (each baseline) and NSG (both estimators), whose LSD critic runs its
+  masked phases when traced, at populations (), (1,) and (10,), to 1e-10 (relative), with the
+  same phases, and an eager run after them equal too.
 """
 
 from __future__ import annotations
 
+import math
 import os
 
 import pytest
@@ -430,3 +434,121 @@ def test_traced_losses_equal_their_chunk_path(name: str, pop: tuple[int, ...], m
     assert (runs[0][1].theta - setup()[1].theta).abs().max() > 1e-3  # θ moved
     _assert_same(*runs[1], *runs[0], atol=0)
     torch._dynamo.reset()
+
+
+def _rel_diff(a: torch.Tensor, ref: torch.Tensor) -> float:
+    """Largest |a − ref| relative to ref's scale max(1, max|ref|); NaN where ref is NaN is equal;
+    inf for a NaN pattern or a non-float tensor that differs."""
+    if not ref.is_floating_point():
+        return 0.0 if torch.equal(a, ref) else math.inf
+    if not torch.equal(a.isnan(), ref.isnan()):
+        return math.inf
+    if not ref.numel():
+        return 0.0
+    d = (a - ref).nan_to_num(0.0).abs().max().item()
+    return d / max(1.0, ref.nan_to_num(0.0).abs().max().item())
+
+
+def _lsd_setup(name: str, pop: tuple[int, ...], seed: int = 0):
+    """LSLSD-PG (``lslsd_<baseline>``) or NSG (``nsg``: least squares, ``nsg_gradient``) with
+    forgetting on random_mdp(5) (e = d = 5), population ``pop``."""
+    from torchrl_nsg.objectives import LSLSDPGLoss, NSGLoss
+
+    mdp = random_mdp(S, batch_shape=pop, generator=torch.Generator().manual_seed(seed))
+    policy = SigmoidPolicy(S, population_shape=pop, theta0=mdp.theta0)
+    if name.startswith("lslsd_"):
+        loss = LSLSDPGLoss(policy, baseline=name[len("lslsd_") :], beta=0.99)
+    else:
+        est = "gradient" if name == "nsg_gradient" else "least_squares"
+        loss = NSGLoss(policy, estimator=est, iota=1.0, beta=0.99)
+    return FiniteMDPEnv.from_mdp(mdp, seed=seed + 1), policy, loss
+
+
+@pytest.mark.skipif(
+    os.environ.get("TORCHRL_NSG_TEST_COMPILE") != "1",
+    reason="traces with dynamo (tens of seconds each); set TORCHRL_NSG_TEST_COMPILE=1",
+)
+@pytest.mark.parametrize(
+    ("name", "pop"),
+    [(name, pop) for name in ("lslsd_none", "lslsd_b", "lslsd_b_star", "nsg")
+     for pop in ((), (1,), (10,))] + [("nsg_gradient", (N,))],
+)  # fmt: skip
+def test_traced_lsd_losses_equal_their_chunk_path(name: str, pop: tuple[int, ...], monkeypatch):
+    """LSLSD-PG and NSG trace into one graph (no fall-back to eager chunks) whose run, by AOT
+    autograd with eager kernels (``aot_eager``), equals the chunk path with ``torch.compile``
+    replaced by the identity: every learner in the same phase (the critic's int and bool
+    buffers equal: the same switch steps, checks and fall-backs) and the float state to 1e-10
+    relative. The traced critic runs the masked form of its phases (lsd_critic.py, *Compiled
+    chunks*: every learner's rank-two step, check and solve, each learner keeping its own),
+    the eager one the gathered or host-side forms: the same operations per learner (measured
+    ≤ 5e-15 over these 38 steps), where a phase decided differently would differ by O(1).
+    After the chunks, 12 eager steps equal too: the host-side summaries that the eager step
+    reads were re-read from the buffers after each graph (``_after_graph``)."""
+    real = torch.compile
+    runs = []
+    for identity in (True, False):
+        monkeypatch.setattr(compiled, "_CACHE", {})
+        monkeypatch.setattr(compiled, "_LOSS_COMPILED", {})
+        if identity:
+            monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
+        else:
+            monkeypatch.setattr(
+                compiled.torch, "compile",
+                lambda fn, **kwargs: real(fn, backend="aot_eager", fullgraph=True, dynamic=False),
+            )  # fmt: skip
+        env, policy, loss = _lsd_setup(name, pop)
+        gen = torch.Generator().manual_seed(7)
+        with torch.no_grad():  # 9 chunks of 4 steps, then 2 single steps: both graphs
+            run_online(env, loss, steps=38, lr=LR, generator=gen, compile=True, chunk=4)
+            mid = (policy.theta.clone(), {k: v.clone() for k, v in loss.state_dict().items()})
+            run_online(env, loss, steps=12, lr=LR, generator=gen)  # eager, after the chunks
+        runs.append((mid, (policy.theta.clone(), loss.state_dict())))
+    assert compiled.compiled_losses() == {type(loss).__name__: True}
+    start = _lsd_setup(name, pop)[1].theta
+    assert (runs[0][0][0] - start).abs().max() > 1e-3  # θ moved
+    crit = runs[0][0][1]
+    assert crit["lsd_critic.steps"].min() == 38
+    for k in range(2):  # after the compiled chunks, then after the eager steps
+        (th, sd), (th_ref, sd_ref) = runs[1][k], runs[0][k]
+        diffs = {key: _rel_diff(sd[key], ref) for key, ref in sd_ref.items()}
+        diffs["theta"] = _rel_diff(th, th_ref)
+        worst = max(diffs, key=diffs.get)
+        assert diffs[worst] <= 1e-10, (k, worst, diffs[worst])
+    torch._dynamo.reset()
+
+
+@pytest.mark.skipif(
+    os.environ.get("TORCHRL_NSG_TEST_COMPILE") != "1",
+    reason="compiles with inductor (minutes); set TORCHRL_NSG_TEST_COMPILE=1",
+)
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:torch.*")
+# inductor's lowering of torch.diagonal calls a deprecated check of torch's own
+@pytest.mark.filterwarnings("ignore::FutureWarning:torch.*")
+@pytest.mark.parametrize("name", ["lslsd_b_star", "nsg"])
+def test_compiled_lsd_losses_equal_eager_fed_same_uniforms(name: str) -> None:
+    """LSLSD-PG:b* and NSG (least squares) on random_mdp(5), N = 3, K = 4, 38 steps (both
+    graphs run), compiled by inductor: equal to the eager loop fed the same uniforms, every
+    learner in the same phase, θ and the float state to 1e-8 relative. Inductor rounds products
+    and sums differently from eager (≈1e-16 per operation); the critic's solves amplify it by
+    their condition (switch_rcond = 1e-8 bounds the rank-two phase's, pinv's cutoff 1e-10 the
+    accumulate phase's): measured ≤ 4e-11 here (LSLSD-PG:b*'s Ω). LSLSD-PG's baseline weight υ
+    = (X + ϱI)⁻¹y, X singular (lslsd_pg.py), amplifies X's rounding by up to 1/ϱ in X's null
+    space (which no observed pair sees: ρ and ∇̂R are not affected): 1e-10/ϱ = 1e-2 (measured
+    1e-6), as bench/bench_step.py's Konda AC. An action flip or another phase would be
+    O(α) = 5e-2 in θ or O(1)."""
+    env, policy, loss = _lsd_setup(name, (N,))
+    with torch.no_grad():
+        run_online(env, loss, steps=38, lr=LR, generator=torch.Generator().manual_seed(7),
+                   compile=True, chunk=4)  # fmt: skip
+    assert compiled.compiled_losses().get(type(loss).__name__) is True
+    env2, policy2, loss2 = _lsd_setup(name, (N,))
+    _reference(env2, policy2, loss2, 38, [4] * 9 + [2], torch.Generator().manual_seed(7))
+    assert (policy.theta - _lsd_setup(name, (N,))[1].theta).abs().max() > 1e-3  # θ moved
+    assert torch.equal(env.state, env2.state)
+    ref = {"theta": policy2.theta, **loss2.state_dict()}
+    got = {"theta": policy.theta, **loss.state_dict()}
+    diffs = {key: _rel_diff(got[key], r) for key, r in ref.items()}
+    ups = diffs.pop("upsilon", 0.0)
+    worst = max(diffs, key=diffs.get)
+    assert diffs[worst] <= 1e-8, (worst, diffs[worst])
+    assert ups <= 1e-10 / loss.ridge, ups
