@@ -20,14 +20,18 @@ Loops timed side by side in one run (sizes and loops interleaved in every repeat
 * ``numpy`` (NTD, N = 1 only) — the same NTD step as a plain numpy loop, one learner;
 * ``max_gain``, ``fisher``, ``both`` — the package's NTD with the stability options
   (``max_gain=1``, ``max_fisher_norm=0.05``, both): their cost per step against ``package``;
-* ``compiled`` (``--compile``; NTD, GPOMDP, Kimura's AC, Konda's AC) —
+* ``compiled`` (``--compile``; NTD, GPOMDP, Kimura's AC, Konda's AC, LSLSD-PG:b*, NSG) —
   ``run_online(..., compile=True)``: chunks of 16 steps per ``torch.compile``d call (inductor),
   the chunk's uniforms drawn up front; its compile time (the first call of the 16-step graph)
   is printed apart, and before timing, each compiled loop's run of 32 steps is checked against
   the same run with ``torch.compile`` replaced by the identity (the eager step fed the same
   draws): the largest difference of θ and of the loss's state (relative to each tensor's
   scale, at least 1) is printed, and the bench stops if it exceeds 1e-10 (Konda's AC, whose
-  ridge solves amplify rounding: 1e-2) or if the loss fell back to eager chunks.
+  ridge solves amplify rounding, and LSLSD-PG:b*, whose baseline weight υ does: 1e-2; NSG,
+  whose eigenvalue cutoff 1e-12 does: 1e-4) or if the loss fell back to eager chunks. The LSD
+  critic of LSLSD-PG:b* and NSG runs every learner's phase branches in a compiled chunk
+  (lsd_critic.py, *Compiled chunks*): their compiled step pays an inverse per check and per
+  solve and an SVD per solve at every step.
 
 Estimators: ``ntd`` (NTD's gradient estimator, Table 3.1, TD(0) critic), ``gpomdp`` (no
 baseline), ``kimura`` (TD(0) critic, policy trace λ), ``konda`` (LSTD(0) baseline solved every
@@ -37,7 +41,9 @@ numpy(1) in learner-steps/s.
 
 Usage: ``python bench/bench_step.py --steps 1600 --sizes 0 1 10 100 1000 --threads 1 [--compile]``
 (with ``--compile``, a ``--steps`` that is a multiple of 16 times only the 16-step graph; a
-cold inductor cache compiles each algorithm and size for a minute or more).
+cold inductor cache compiles each algorithm and size for a minute or more; LSLSD-PG:b* and NSG,
+whose traced critic is large, for ten minutes or more on a busy 2-core machine: ``--chunk 4``
+builds a 4-step graph instead).
 """
 
 from __future__ import annotations
@@ -515,7 +521,14 @@ CHUNK = 16
 #: such a difference by up to 1/ϱ (measured on random_mdp(5): the LSTD critic's A differs by
 #: 7e-15 after 4 steps, its v by 6e-7; ŵ reaches 7e3), hence its tolerance 1e-10/ϱ.
 CHECK_STEPS = 2 * CHUNK
+#: LSLSD-PG:b*'s baseline weight υ = (X + ϱI)⁻¹y, X singular, amplifies X's rounding by up to
+#: 1/ϱ (ϱ = RIDGE) in X's null space, which no observed pair sees: 1e-10/ϱ as Konda's. NSG's
+#: early ŵ = Ā⁺b̄ on rank-deficient statistics keeps eigenvalues down to RCOND = 1e-12 of the
+#: largest, which amplify the graph's rounding by up to 1/RCOND (measured with --chunk 4 at
+#: N = 10 after 8 steps, d = 20: the critic's Ω differs by 1e-10, ŵ ≈ 1e5 by 2e-7 and θ by
+#: 7e-7, relative): 1e-16/RCOND.
 CHECK_ATOL = {"ntd": 1e-10, "gpomdp": 1e-10, "kimura": 1e-10, "konda": 1e-10 / RIDGE_K}
+CHECK_ATOL.update({"lslsd_bstar": 1e-10 / RIDGE, "nsg": 1e-16 / RCOND})
 #: (loop, N) -> seconds of the first call of the K-step graph (trace + inductor compile).
 COMPILE_SECONDS: dict[tuple[str, int], float] = {}
 #: (loop, N) -> the largest relative difference of θ and the loss's state against the chunk path.
@@ -547,16 +560,18 @@ def _check_compiled(algo: str, n: int) -> float:
         if not identity and not compiled.compiled_losses().get(type(loss).__name__):
             raise SystemExit(f"{algo}/compiled N={n}: {type(loss).__name__} ran eagerly")
     (th, sd), (th_ref, sd_ref) = runs
-    diff = 0.0
+    diff, worst = 0.0, "theta"
     for k, ref in {"theta": th_ref, **sd_ref}.items():
         got = th if k == "theta" else sd[k]
         if ref.is_floating_point() and ref.numel():  # relative to the tensor's scale (≥ 1)
             scale = max(1.0, ref.abs().max().item())
-            diff = max(diff, (got - ref).abs().max().item() / scale)
-        elif not torch.equal(got, ref):
-            diff = math.inf
+            d = (got - ref).abs().max().item() / scale
+        else:
+            d = 0.0 if torch.equal(got, ref) else math.inf
+        if not d <= diff:
+            diff, worst = d, k
     if not diff <= CHECK_ATOL[algo]:
-        raise SystemExit(f"{algo}/compiled N={n}: differs from eager by {diff:.3g}")
+        raise SystemExit(f"{algo}/compiled N={n}: differs from eager by {diff:.3g} ({worst})")
     return diff
 
 
@@ -581,14 +596,14 @@ def compiled_loop(algo: str) -> Callable[[int], Callable[[int], None]]:
     return build
 
 
-COMPILED = ("ntd", "gpomdp", "kimura", "konda")
+COMPILED = ("ntd", "gpomdp", "kimura", "konda", "lslsd_bstar", "nsg")
 LOOPS.update({f"{a}/compiled": compiled_loop(a) for a in COMPILED})
 #: loops run only when asked for (``--compile``)
 OPT_IN = {f"{a}/compiled": "compile" for a in COMPILED}
 
 
 def main() -> None:
-    global S
+    global S, CHUNK, CHECK_STEPS
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument(
@@ -596,6 +611,11 @@ def main() -> None:
         help="population sizes N (0: one learner without a population dim)",
     )  # fmt: skip
     parser.add_argument("--states", type=int, default=S, help="states of the random MDPs")
+    parser.add_argument(
+        "--chunk", type=int, default=CHUNK,
+        help="steps per compiled graph (a smaller one compiles faster; it pays the graph call's "
+        "overhead over fewer steps)",
+    )  # fmt: skip
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--loops", nargs="+", default=None, choices=list(LOOPS))
@@ -604,6 +624,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     S = args.states
+    CHUNK, CHECK_STEPS = args.chunk, 2 * args.chunk
     if args.loops is None:
         args.loops = [k for k in LOOPS if k not in OPT_IN or getattr(args, OPT_IN[k])]
     torch.set_num_threads(args.threads)
