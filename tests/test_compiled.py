@@ -480,10 +480,16 @@ def test_traced_lsd_losses_equal_their_chunk_path(name: str, pop: tuple[int, ...
     buffers equal: the same switch steps, checks and fall-backs) and the float state to 1e-10
     relative. The traced critic runs the masked form of its phases (lsd_critic.py, *Compiled
     chunks*: every learner's rank-two step, check and solve, each learner keeping its own),
-    the eager one the gathered or host-side forms: the same operations per learner (measured
-    ≤ 5e-15 over these 38 steps), where a phase decided differently would differ by O(1).
-    After the chunks, 12 eager steps equal too: the host-side summaries that the eager step
-    reads were re-read from the buffers after each graph (``_after_graph``)."""
+    the eager one the gathered or host-side forms: the same operations per learner, which round
+    alike but for a few (measured ≤ 5e-15 in the critic's state over these 38 steps), where a
+    phase decided differently would differ by O(1). Two solves amplify such a difference:
+    LSLSD-PG's baseline weight υ = (X + ϱI)⁻¹y, X singular, by up to 1/ϱ in X's null space
+    (which no observed pair sees): 1e-10/ϱ (measured 1e-7 at N = 10); NSG's early ŵ = Ā⁺b̄ on
+    rank-deficient statistics, whose kept eigenvalues reach rcond = 1e-12 of the largest, by up
+    to 1/rcond, and θ with it, and every statistic of the steps after (built from ψ(θ)):
+    1e-16/rcond for NSG's whole state (measured 2e-6 at N = 10). After the chunks, 12 eager
+    steps equal too: the host-side summaries that the eager step reads were re-read from the
+    buffers after each graph (``_after_graph``)."""
     real = torch.compile
     runs = []
     for identity in (True, False):
@@ -508,12 +514,18 @@ def test_traced_lsd_losses_equal_their_chunk_path(name: str, pop: tuple[int, ...
     assert (runs[0][0][0] - start).abs().max() > 1e-3  # θ moved
     crit = runs[0][0][1]
     assert crit["lsd_critic.steps"].min() == 38
+    amplified = 1e-16 / loss.rcond if name == "nsg" else 1e-10 / getattr(loss, "ridge", 1.0)
     for k in range(2):  # after the compiled chunks, then after the eager steps
         (th, sd), (th_ref, sd_ref) = runs[1][k], runs[0][k]
         diffs = {key: _rel_diff(sd[key], ref) for key, ref in sd_ref.items()}
         diffs["theta"] = _rel_diff(th, th_ref)
-        worst = max(diffs, key=diffs.get)
-        assert diffs[worst] <= 1e-10, (k, worst, diffs[worst])
+        tol = dict.fromkeys(diffs, 1e-10)
+        if name.startswith("lslsd"):
+            tol["upsilon"] = amplified
+        elif name == "nsg":
+            tol = dict.fromkeys(diffs, amplified)
+        bad = {key: d for key, d in diffs.items() if not d <= tol[key]}
+        assert not bad, (k, bad)
     torch._dynamo.reset()
 
 
