@@ -31,7 +31,8 @@ envs:
     seeds: [0, 1, 2]
 # The lr grids of ppo and lslsd_pg are extended: on CartPole their sweeps chose the grid's end
 # (ppo 0.003 of [0.00025, 0.001, 0.003], then the middle of the grid with 0.01; lslsd_pg 0.0003
-# of [0.0003, 0.001, 0.003], then 0.0001 of the grid with 0.0001, so 0.00003 was added too).
+# of [0.0003, 0.001, 0.003], then 0.0001 of the grid with 0.0001, so 0.00003 was added too; ntd
+# 0.001 of [0.001, 0.003, 0.01], so both NTD grids start at 0.0003).
 algos:
   a2c:
     num_envs: 8
@@ -40,10 +41,12 @@ algos:
     lr_sweep: [0.00025, 0.001, 0.003, 0.01]
   ntd:
     num_envs: 8
+    lr_sweep: [0.0003, 0.001, 0.003, 0.01]
     alpha_w: 0.08
     alpha_v: 0.8
   extended_ntd:
     num_envs: 8
+    lr_sweep: [0.0003, 0.001, 0.003, 0.01]
     alpha_w: 0.08
     alpha_v: 0.8
     alpha_b: 0.008
