@@ -673,6 +673,7 @@ def sigmoid_logit_terms(
     if stationary is not None:
         d = stationary
     batch = torch.broadcast_shapes(P_pi.shape[:-2], d.shape[:-1])
+    del P_pi  # the factors hold their own copy; freed here, not at return (fewer fresh pages)
     d = d.expand(*batch, S)
     r_pi = (pi * rbar).sum(-1)
     rho = (d * r_pi).sum(-1)
@@ -695,12 +696,21 @@ def sigmoid_logit_terms(
         # d(s') g(s', t) = d(t) c_t D(t, s'), the right-hand side the reversed solve works on
         # (column-major view of a contiguous product: what LAPACK reads without a copy)
         gd = (dc.unsqueeze(-1) * D).transpose(-1, -2)  # [..., s', t]
+        if S > 1:  # h is solved: every later solve has |S| columns and reads the factor matrix
+            fac.drop_elimination()
         L = fac.solve_reversed_fundamental(dcl, gd)
+        del gd
+        if not hessian:
+            del fac  # the factors are not read again: released before the NSG solve's buffers
         out["lsd"] = L
     if "nsg" in natural:
         out["nsg"] = _nsg_logit(d, dc, L, delta, rcond)
     if hessian:
-        rhs = torch.diag_embed(c * delta) - grad.unsqueeze(-2)
+        # column t: e_t c_t Δ_t - 1 g_t, the subtractions of ``diag_embed(c Δ) - 1 gᵀ`` (0 - g
+        # off the diagonal, c Δ - g on it) without the diagonal matrix
+        rhs = torch.zeros(*batch, S, S, dtype=grad.dtype, device=grad.device)
+        rhs.sub_(grad.unsqueeze(-2))
+        rhs.diagonal(dim1=-2, dim2=-1).copy_(c * delta - grad)
         X = _fundamental_factored(fac, d, rhs)
         # dc (L Δ + D X) + diag(dc (π₁ - π₀) Δ), symmetrized, in place: the same operations on
         # the same operands, in L's (column-major) layout, which the products with Φ read
@@ -739,19 +749,27 @@ def _nsg_logit(
     stacked[..., S, :] = sq
     col = stacked.norm(dim=-2)
     col = torch.where(col > 0, col, torch.ones_like(col))
-    # Xs = X / col, column-major (what LAPACK reads without a reordering copy)
-    Xs = torch.empty(*top.shape[:-2], S, 2 * S, dtype=top.dtype, device=top.device).mT
-    Xt = Xs[..., :S, :]  # the scaled upper block √d L / col (a view)
+    batch, dtype, device = L.shape[:-2], L.dtype, L.device
+    # the scaled upper block √d L / col, column-major (the layout of the QR buffer below and of
+    # the products of the refinement); the stacked buffer is released once it is read
+    Xt = torch.empty(*batch, S, S, dtype=dtype, device=device).mT
     torch.div(top, col.unsqueeze(-2), out=Xt)
+    del stacked, top
     bottom = sq / col  # the scaled lower block's diagonal
+    # Xs = X / col, column-major (what LAPACK reads without a reordering copy), factored in
+    # place: geqrf on its own output buffer (no copy of the whole design)
+    Xs = torch.empty(*batch, S, 2 * S, dtype=dtype, device=device).mT
+    Xs[..., :S, :].copy_(Xt)
     Xb = Xs[..., S:, :]
     Xb.zero_()
     Xb.diagonal(dim1=-2, dim2=-1).copy_(bottom)
-    a = torch.geqrf(Xs)[0]
+    tau = torch.empty(*batch, S, dtype=dtype, device=device)
+    a = torch.geqrf(Xs, out=(Xs, tau))[0]
     # R (upper triangle of a, the Householder vectors below it are never read by the triangular
     # solves), in a column-major matrix of its own
-    R = torch.empty(*top.shape[:-2], S, S, dtype=top.dtype, device=top.device).mT
+    R = torch.empty(*batch, S, S, dtype=dtype, device=device).mT
     R.copy_(a[..., :S, :])
+    del a, Xs, Xb, tau
     diag = R.diagonal(dim1=-2, dim2=-1).abs()
     full = (diag > rcond * diag.amax(-1, keepdim=True)).all(-1)
     all_full = bool(full.all())
@@ -773,6 +791,7 @@ def _nsg_logit(
     w = z / col
     if not all_full:
         bad = (~full).nonzero(as_tuple=True)
+        top = d.sqrt().unsqueeze(-1) * L  # the same products as the stacked buffer's
         X = torch.cat([top, torch.diag_embed(sq)], -2)  # [..., 2S, S]
         y = torch.cat([torch.zeros_like(target), target], -1)  # [..., 2S]
         ones = torch.ones(X[bad].shape[:-1], dtype=X.dtype, device=X.device)

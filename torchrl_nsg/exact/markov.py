@@ -121,7 +121,8 @@ class _Factors:
     factors held in one matrix (:meth:`matrix`, built on first use)."""
 
     def __init__(self, A: torch.Tensor, exit_mass: torch.Tensor, batch: torch.Size) -> None:
-        self.A, self.exit_mass, self.batch = A, exit_mass, batch
+        self.A: torch.Tensor | None = A
+        self.exit_mass, self.batch = exit_mass, batch
         self.n_out = math.prod(batch)
         self._matrix: torch.Tensor | None = None
 
@@ -144,6 +145,14 @@ class _Factors:
             self._matrix = M.reshape(*self.batch, S, S)
         return self._matrix
 
+    def drop_elimination(self) -> None:
+        """Build :meth:`matrix` and release the batch-innermost elimination ``A`` it was read
+        from: for callers whose remaining solves all have several right-hand sides (which read only
+        the matrix), so that the two full-size copies are not alive at once. Single-column solves
+        (:meth:`_substitute`) are unavailable afterwards."""
+        self.matrix()
+        self.A = None
+
     def _substitute(self, b: torch.Tensor, *, upper: bool) -> torch.Tensor:
         """``upper⁻¹ b`` (``upper=True``) or ``lower⁻¹ b`` for ``b[S, B]`` (batch innermost, in
         place), column by column in the order of LAPACK's unblocked triangular solves."""
@@ -162,11 +171,14 @@ class _Factors:
             rows[S - 1].div_(s[S - 1])
         return b
 
-    def solve(self, b: torch.Tensor) -> torch.Tensor:
+    def solve(self, b: torch.Tensor, *, overwrite: bool = False) -> torch.Tensor:
         """Solve ``(I - P) x = b`` with ``x[..., 0, :] = 0``, for a consistent ``b[..., S, k]``
-        (``dᵀb = 0``); batch dims broadcast. Two triangular solves."""
-        S = self.A.shape[0]
+        (``dᵀb = 0``); batch dims broadcast. Two triangular solves. ``overwrite``: ``b`` is a
+        temporary of the caller and the solves may run in it (:func:`_solve_triangular`)."""
+        S = self.exit_mass.shape[0]
         if b.shape[-1] == 1 and b.shape[:-2] == self.batch:
+            if self.A is None:
+                raise RuntimeError("_Factors.solve: one column after drop_elimination")
             x = b.reshape(self.n_out, S).T.contiguous()  # [S, B]
             self._substitute(x, upper=True)
             x[0] = 0.0  # x_0 = 0: state 0's reduced equation is not used
@@ -175,8 +187,11 @@ class _Factors:
             # it down a per-learner path
             return x.T.contiguous().view(b.shape)
         M = self.matrix()
-        bt = torch.linalg.solve_triangular(M, b, upper=True, unitriangular=True)
-        bt = bt.clone() if bt is b else bt
+        if overwrite:
+            bt = _solve_triangular(M, b, upper=True, unitriangular=True)
+        else:
+            bt = torch.linalg.solve_triangular(M, b, upper=True, unitriangular=True)
+            bt = bt.clone() if bt is b else bt
         bt[..., 0, :] = 0.0
         return _solve_triangular(M, bt, upper=False)
 
@@ -226,8 +241,16 @@ def _fundamental_factored(factors: _Factors, d: torch.Tensor, rhs: torch.Tensor)
     differentiable): ``x = y - 1dᵀy + 1dᵀrhs`` with ``(I - P) y = rhs - 1dᵀrhs``."""
     dd = d.unsqueeze(-1)
     c = (dd * rhs).sum(-2, keepdim=True)
-    y = factors.solve(rhs - c)
-    return y - (dd * y).sum(-2, keepdim=True) + c
+    if rhs.shape[-1] > 1:
+        # rhs - 1dᵀrhs written in the column-major layout of the triangular solves, which then
+        # run in it (no copy into a solve buffer)
+        shape = torch.broadcast_shapes(rhs.shape, c.shape)
+        b = torch.empty(*shape[:-2], shape[-1], shape[-2], dtype=rhs.dtype, device=rhs.device).mT
+        y = factors.solve(torch.sub(rhs, c, out=b), overwrite=True)
+    else:
+        y = factors.solve(rhs - c)
+    # y - 1dᵀy + 1dᵀrhs in place (y is a temporary of the solve)
+    return y.sub_((dd * y).sum(-2, keepdim=True)).add_(c)
 
 
 def _gth(P: torch.Tensor) -> torch.Tensor:
