@@ -851,3 +851,43 @@ def test_in_place_factor_matrix_solves_and_hessian_equal_the_out_of_place_formul
     H = H + torch.diag_embed(dc * (pi[..., 1] - pi[..., 0]) * delta)
     H_ref = 0.5 * (H + H.transpose(-1, -2))
     assert torch.equal(out["hessian"], H_ref) and out["hessian"].stride() == H_ref.stride()
+
+
+def test_solves_run_in_their_right_hand_side_and_equal_the_out_of_place_formulas():
+    """``_fundamental_factored`` (|S| columns written in the solves' layout, solved in place and
+    centred in place), ``solve_reversed_fundamental(overwrite=True)`` (run in the caller's
+    column-major temporary) and the solves after ``drop_elimination`` equal the out-of-place
+    formulas bit for bit (same operations on the same operands); a single column needs the
+    released elimination and is refused."""
+    from torchrl_nsg.envs.generators import random_mdp
+    from torchrl_nsg.exact.markov import _factorize, _fundamental_factored
+
+    m = random_mdp(9, batch_shape=(6,), generator=torch.Generator().manual_seed(3))
+    u = 4 * torch.randn(6, 9, generator=torch.Generator().manual_seed(4), dtype=DTYPE)
+    pi = torch.stack([torch.sigmoid(u), torch.sigmoid(-u)], -1)
+    P_pi = policy_chain(m.P, pi)
+    d, fac = _factorize(P_pi, stationary=True)
+    dd = d.unsqueeze(-1)
+    rhs = torch.randn(6, 9, 9, generator=torch.Generator().manual_seed(5), dtype=DTYPE)
+    c = (dd * rhs).sum(-2, keepdim=True)
+    y = fac.solve(rhs - c)
+    x_ref = y - (dd * y).sum(-2, keepdim=True) + c
+    assert torch.equal(_fundamental_factored(fac, d, rhs), x_ref)
+    g = (dd * rhs).mT.contiguous().mT  # column-major, as the NSG step's right-hand side
+    MT = fac.matrix().mT
+    cg = g.sum(-2, keepdim=True)
+    z = torch.linalg.solve_triangular(MT, torch.addcmul(g, dd, cg, value=-1.0), upper=True)
+    z[..., 0, :] = 0.0
+    z = torch.linalg.solve_triangular(MT, z, upper=False, unitriangular=True)
+    L_ref = torch.addcdiv(cg - z.sum(-2, keepdim=True), z, dd)
+    g_row = (dd * rhs).contiguous()
+    assert torch.equal(fac.solve_reversed_fundamental(d, g_row), L_ref)
+    assert torch.equal(g_row, dd * rhs)  # not overwritten by default
+    L = fac.solve_reversed_fundamental(d, g, overwrite=True)
+    assert torch.equal(L, L_ref) and L.data_ptr() == g.data_ptr()
+    _, fac2 = _factorize(P_pi)
+    fac2.drop_elimination()
+    assert fac2.A is None
+    assert torch.equal(_fundamental_factored(fac2, d, rhs), x_ref)
+    with pytest.raises(RuntimeError, match="one column"):
+        fac2.solve(rhs[..., :1] - c[..., :1])

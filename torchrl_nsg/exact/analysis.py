@@ -698,7 +698,7 @@ def sigmoid_logit_terms(
         gd = (dc.unsqueeze(-1) * D).transpose(-1, -2)  # [..., s', t]
         if S > 1:  # h is solved: every later solve has |S| columns and reads the factor matrix
             fac.drop_elimination()
-        L = fac.solve_reversed_fundamental(dcl, gd)
+        L = fac.solve_reversed_fundamental(dcl, gd, overwrite=True)
         del gd
         if not hessian:
             del fac  # the factors are not read again: released before the NSG solve's buffers

@@ -195,12 +195,15 @@ class _Factors:
         bt[..., 0, :] = 0.0
         return _solve_triangular(M, bt, upper=False)
 
-    def solve_reversed_fundamental(self, d: torch.Tensor, rhs_d: torch.Tensor) -> torch.Tensor:
+    def solve_reversed_fundamental(
+        self, d: torch.Tensor, rhs_d: torch.Tensor, *, overwrite: bool = False
+    ) -> torch.Tensor:
         """:func:`fundamental_solve` for the time reversal ``Q = diag(d)⁻¹ Pᵀ diag(d)`` of ``P``
         (the backward chain of :func:`torchrl_nsg.exact.log_stationary_derivative`), with the
         right-hand side given scaled by d: ``x`` with ``(I - Q + 1dᵀ) x = rhs`` for
         ``rhs_d = diag(d) rhs`` ``[..., S, k]``; ``d[..., S] > 0`` stationary for ``P`` (hence
-        for Q). As :func:`_fundamental_factored`: ``x = y - 1dᵀy + 1dᵀrhs`` with
+        for Q). ``overwrite``: ``rhs_d`` is a temporary of the caller that the solves may run
+        in. As :func:`_fundamental_factored`: ``x = y - 1dᵀy + 1dᵀrhs`` with
         ``(I - Q) y = rhs - 1dᵀrhs``, ``y[..., 0, :] = 0``.
 
         GTH's elimination of ``Q`` is that of ``P`` reversed: censoring commutes with time
@@ -216,10 +219,14 @@ class _Factors:
         MT = self.matrix().mT
         dd = d.unsqueeze(-1)
         c = rhs_d.sum(-2, keepdim=True)  # dᵀrhs
-        z = _solve_triangular(MT, torch.addcmul(rhs_d, dd, c, value=-1.0), upper=True)
+        if overwrite and rhs_d.shape == torch.broadcast_shapes(rhs_d.shape, dd.shape):
+            z = rhs_d.addcmul_(dd, c, value=-1.0)  # the caller's temporary: no new buffer
+        else:
+            z = torch.addcmul(rhs_d, dd, c, value=-1.0)
+        z = _solve_triangular(MT, z, upper=True)
         z[..., 0, :] = 0.0
-        z = _solve_triangular(MT, z, upper=False, unitriangular=True)  # D y
-        return torch.addcdiv(c - z.sum(-2, keepdim=True), z, dd)
+        z = _solve_triangular(MT, z, upper=False, unitriangular=True)  # D y, a temporary
+        return torch.addcdiv(c - z.sum(-2, keepdim=True), z, dd, out=z)
 
 
 def _factorize(
