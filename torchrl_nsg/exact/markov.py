@@ -121,7 +121,8 @@ class _Factors:
     factors held in one matrix (:meth:`matrix`, built on first use)."""
 
     def __init__(self, A: torch.Tensor, exit_mass: torch.Tensor, batch: torch.Size) -> None:
-        self.A, self.exit_mass, self.batch = A, exit_mass, batch
+        self.A: torch.Tensor | None = A
+        self.exit_mass, self.batch = exit_mass, batch
         self.n_out = math.prod(batch)
         self._matrix: torch.Tensor | None = None
 
@@ -144,6 +145,14 @@ class _Factors:
             self._matrix = M.reshape(*self.batch, S, S)
         return self._matrix
 
+    def drop_elimination(self) -> None:
+        """Build :meth:`matrix` and release the batch-innermost elimination ``A`` it was read
+        from: for callers whose remaining solves all have several right-hand sides (which read only
+        the matrix), so that the two full-size copies are not alive at once. Single-column solves
+        (:meth:`_substitute`) are unavailable afterwards."""
+        self.matrix()
+        self.A = None
+
     def _substitute(self, b: torch.Tensor, *, upper: bool) -> torch.Tensor:
         """``upper⁻¹ b`` (``upper=True``) or ``lower⁻¹ b`` for ``b[S, B]`` (batch innermost, in
         place), column by column in the order of LAPACK's unblocked triangular solves."""
@@ -162,11 +171,14 @@ class _Factors:
             rows[S - 1].div_(s[S - 1])
         return b
 
-    def solve(self, b: torch.Tensor) -> torch.Tensor:
+    def solve(self, b: torch.Tensor, *, overwrite: bool = False) -> torch.Tensor:
         """Solve ``(I - P) x = b`` with ``x[..., 0, :] = 0``, for a consistent ``b[..., S, k]``
-        (``dᵀb = 0``); batch dims broadcast. Two triangular solves."""
-        S = self.A.shape[0]
+        (``dᵀb = 0``); batch dims broadcast. Two triangular solves. ``overwrite``: ``b`` is a
+        temporary of the caller and the solves may run in it (:func:`_solve_triangular`)."""
+        S = self.exit_mass.shape[0]
         if b.shape[-1] == 1 and b.shape[:-2] == self.batch:
+            if self.A is None:
+                raise RuntimeError("_Factors.solve: one column after drop_elimination")
             x = b.reshape(self.n_out, S).T.contiguous()  # [S, B]
             self._substitute(x, upper=True)
             x[0] = 0.0  # x_0 = 0: state 0's reduced equation is not used
@@ -175,17 +187,23 @@ class _Factors:
             # it down a per-learner path
             return x.T.contiguous().view(b.shape)
         M = self.matrix()
-        bt = torch.linalg.solve_triangular(M, b, upper=True, unitriangular=True)
-        bt = bt.clone() if bt is b else bt
+        if overwrite:
+            bt = _solve_triangular(M, b, upper=True, unitriangular=True)
+        else:
+            bt = torch.linalg.solve_triangular(M, b, upper=True, unitriangular=True)
+            bt = bt.clone() if bt is b else bt
         bt[..., 0, :] = 0.0
         return _solve_triangular(M, bt, upper=False)
 
-    def solve_reversed_fundamental(self, d: torch.Tensor, rhs_d: torch.Tensor) -> torch.Tensor:
+    def solve_reversed_fundamental(
+        self, d: torch.Tensor, rhs_d: torch.Tensor, *, overwrite: bool = False
+    ) -> torch.Tensor:
         """:func:`fundamental_solve` for the time reversal ``Q = diag(d)⁻¹ Pᵀ diag(d)`` of ``P``
         (the backward chain of :func:`torchrl_nsg.exact.log_stationary_derivative`), with the
         right-hand side given scaled by d: ``x`` with ``(I - Q + 1dᵀ) x = rhs`` for
         ``rhs_d = diag(d) rhs`` ``[..., S, k]``; ``d[..., S] > 0`` stationary for ``P`` (hence
-        for Q). As :func:`_fundamental_factored`: ``x = y - 1dᵀy + 1dᵀrhs`` with
+        for Q). ``overwrite``: ``rhs_d`` is a temporary of the caller that the solves may run
+        in. As :func:`_fundamental_factored`: ``x = y - 1dᵀy + 1dᵀrhs`` with
         ``(I - Q) y = rhs - 1dᵀrhs``, ``y[..., 0, :] = 0``.
 
         GTH's elimination of ``Q`` is that of ``P`` reversed: censoring commutes with time
@@ -201,10 +219,14 @@ class _Factors:
         MT = self.matrix().mT
         dd = d.unsqueeze(-1)
         c = rhs_d.sum(-2, keepdim=True)  # dᵀrhs
-        z = _solve_triangular(MT, torch.addcmul(rhs_d, dd, c, value=-1.0), upper=True)
+        if overwrite and rhs_d.shape == torch.broadcast_shapes(rhs_d.shape, dd.shape):
+            z = rhs_d.addcmul_(dd, c, value=-1.0)  # the caller's temporary: no new buffer
+        else:
+            z = torch.addcmul(rhs_d, dd, c, value=-1.0)
+        z = _solve_triangular(MT, z, upper=True)
         z[..., 0, :] = 0.0
-        z = _solve_triangular(MT, z, upper=False, unitriangular=True)  # D y
-        return torch.addcdiv(c - z.sum(-2, keepdim=True), z, dd)
+        z = _solve_triangular(MT, z, upper=False, unitriangular=True)  # D y, a temporary
+        return torch.addcdiv(c - z.sum(-2, keepdim=True), z, dd, out=z)
 
 
 def _factorize(
@@ -226,8 +248,16 @@ def _fundamental_factored(factors: _Factors, d: torch.Tensor, rhs: torch.Tensor)
     differentiable): ``x = y - 1dᵀy + 1dᵀrhs`` with ``(I - P) y = rhs - 1dᵀrhs``."""
     dd = d.unsqueeze(-1)
     c = (dd * rhs).sum(-2, keepdim=True)
-    y = factors.solve(rhs - c)
-    return y - (dd * y).sum(-2, keepdim=True) + c
+    if rhs.shape[-1] > 1:
+        # rhs - 1dᵀrhs written in the column-major layout of the triangular solves, which then
+        # run in it (no copy into a solve buffer)
+        shape = torch.broadcast_shapes(rhs.shape, c.shape)
+        b = torch.empty(*shape[:-2], shape[-1], shape[-2], dtype=rhs.dtype, device=rhs.device).mT
+        y = factors.solve(torch.sub(rhs, c, out=b), overwrite=True)
+    else:
+        y = factors.solve(rhs - c)
+    # y - 1dᵀy + 1dᵀrhs in place (y is a temporary of the solve)
+    return y.sub_((dd * y).sum(-2, keepdim=True)).add_(c)
 
 
 def _gth(P: torch.Tensor) -> torch.Tensor:
