@@ -384,6 +384,25 @@ def test_compiled_ntd_equals_eager_fed_same_uniforms() -> None:
     torch.testing.assert_close(out["w"][-1], loss2.w, rtol=0, atol=1e-10)
 
 
+_REAL_COMPILE = torch.compile
+
+
+def _patch_compile(monkeypatch, identity: bool) -> None:
+    """Fresh graph caches, and ``torch.compile`` as the identity (the eager chunk path) or as
+    ``aot_eager`` with one full graph (the traced path)."""
+    monkeypatch.setattr(compiled, "_CACHE", {})
+    monkeypatch.setattr(compiled, "_LOSS_COMPILED", {})
+    if identity:
+        monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
+    else:
+        monkeypatch.setattr(
+            compiled.torch, "compile",
+            lambda fn, **kwargs: _REAL_COMPILE(
+                fn, backend="aot_eager", fullgraph=True, dynamic=False
+            ),
+        )  # fmt: skip
+
+
 @pytest.mark.skipif(
     os.environ.get("TORCHRL_NSG_TEST_COMPILE") != "1",
     reason="traces with dynamo (seconds each); set TORCHRL_NSG_TEST_COMPILE=1",
@@ -413,18 +432,9 @@ def test_traced_losses_equal_their_chunk_path(name: str, pop: tuple[int, ...], m
         }[name]()
         return FiniteMDPEnv.from_mdp(mdp, seed=1), policy, loss
 
-    real = torch.compile
     runs = []
     for identity in (True, False):
-        monkeypatch.setattr(compiled, "_CACHE", {})
-        monkeypatch.setattr(compiled, "_LOSS_COMPILED", {})
-        if identity:
-            monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
-        else:
-            monkeypatch.setattr(
-                compiled.torch, "compile",
-                lambda fn, **kwargs: real(fn, backend="aot_eager", fullgraph=True, dynamic=False),
-            )  # fmt: skip
+        _patch_compile(monkeypatch, identity)
         env, policy, loss = setup()
         with torch.no_grad():  # 9 chunks of 4 steps, then 2 single steps: both graphs
             run_online(env, loss, steps=38, lr=LR, generator=torch.Generator().manual_seed(7),
@@ -490,18 +500,9 @@ def test_traced_lsd_losses_equal_their_chunk_path(name: str, pop: tuple[int, ...
     1e-16/rcond for NSG's whole state (measured 2e-6 at N = 10). After the chunks, 12 eager
     steps equal too: the host-side summaries that the eager step reads were re-read from the
     buffers after each graph (``_after_graph``)."""
-    real = torch.compile
     runs = []
     for identity in (True, False):
-        monkeypatch.setattr(compiled, "_CACHE", {})
-        monkeypatch.setattr(compiled, "_LOSS_COMPILED", {})
-        if identity:
-            monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
-        else:
-            monkeypatch.setattr(
-                compiled.torch, "compile",
-                lambda fn, **kwargs: real(fn, backend="aot_eager", fullgraph=True, dynamic=False),
-            )  # fmt: skip
+        _patch_compile(monkeypatch, identity)
         env, policy, loss = _lsd_setup(name, pop)
         gen = torch.Generator().manual_seed(7)
         with torch.no_grad():  # 9 chunks of 4 steps, then 2 single steps: both graphs
