@@ -32,7 +32,8 @@ envs:
 # The lr grids of ppo and lslsd_pg are extended: on CartPole their sweeps chose the grid's end
 # (ppo 0.003 of [0.00025, 0.001, 0.003], then the middle of the grid with 0.01; lslsd_pg 0.0003
 # of [0.0003, 0.001, 0.003], then 0.0001 of the grid with 0.0001, so 0.00003 was added too; ntd
-# 0.001 of [0.001, 0.003, 0.01], so both NTD grids start at 0.0003).
+# 0.001 of [0.001, 0.003, 0.01], so both NTD grids start at 0.0003; extended_ntd then 0.01 of
+# [0.0003, 0.001, 0.003, 0.01], so its grid ends at 0.03).
 algos:
   a2c:
     num_envs: 8
@@ -46,7 +47,7 @@ algos:
     alpha_v: 0.8
   extended_ntd:
     num_envs: 8
-    lr_sweep: [0.0003, 0.001, 0.003, 0.01]
+    lr_sweep: [0.0003, 0.001, 0.003, 0.01, 0.03]
     alpha_w: 0.08
     alpha_v: 0.8
     alpha_b: 0.008
