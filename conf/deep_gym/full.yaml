@@ -33,7 +33,8 @@ envs:
 # (ppo 0.003 of [0.00025, 0.001, 0.003], then the middle of the grid with 0.01; lslsd_pg 0.0003
 # of [0.0003, 0.001, 0.003], then 0.0001 of the grid with 0.0001, so 0.00003 was added too; ntd
 # 0.001 of [0.001, 0.003, 0.01], so both NTD grids start at 0.0003; extended_ntd then 0.01 of
-# [0.0003, 0.001, 0.003, 0.01], so its grid ends at 0.03).
+# [0.0003, 0.001, 0.003, 0.01], so its grid ends at 0.03; nsg 1.0 of [0.1, 0.3, 1.0], so its
+# grid ends at 3.0).
 algos:
   a2c:
     num_envs: 8
@@ -58,6 +59,7 @@ algos:
       beta: 0.992
   nsg:
     num_envs: 8
+    lr_sweep: [0.1, 0.3, 1.0, 3.0]
     options:
       alpha_w: 0.4
       lsd_beta: 0.992
