@@ -320,10 +320,7 @@ class SigmoidPolicy(FinitePolicy):
         """One logit evaluation for both: a = 1 iff U > π(a₀|s) (the draw of
         :meth:`FinitePolicy.sample`, bit for bit; U is ``uniform [*batch]`` when given) and
         ψ = (1[a=0] − π(a₀|s)) φ(s), written as σ(−u)φ or −σ(u)φ like :meth:`scores`."""
-        theta = self._parameters["theta"]
-        if observation.shape != self._chain_shape:  # else _theta_for(observation) is θ itself
-            theta = self._theta_for(observation)
-        u = (observation * theta).sum(-1)  # logits()
+        u = self.logits(observation)
         p0 = nn.functional.logsigmoid(u).exp_()
         if uniform is None:  # the draw of torch.rand(u.shape, dtype=u.dtype, ...), parsed faster
             uniform = _uniform_like(u, generator)
