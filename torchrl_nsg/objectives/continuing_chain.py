@@ -113,13 +113,16 @@ class ContinuingChainLoss(torch.nn.Module):
             raise ValueError(f"reset_reward: must be finite, got {reset_reward}")
         self.loss, self.policy = loss, policy
         self.reset_reward = float(reset_reward)
-        #: the chains' shape: () for one chain, (N,) for N.
-        self.chain_shape = chains
         n = chains[0] if chains else 1
         # per chain: a final observation awaiting its reset one, and the queued transitions
         self._pending: list[torch.Tensor | None] = [None] * n
         self._queue: list[Transition | None] = [None] * n
         self.reset_transitions = 0
+
+    @property
+    def chain_shape(self) -> tuple[int, ...]:
+        """The chains' shape, the wrapped loss's: () for one chain, (N,) for N."""
+        return tuple(getattr(self.loss, "chain_shape", ()))
 
     @property
     def dtype(self) -> torch.dtype:
