@@ -102,6 +102,25 @@ def test_four_behaviours_exact_blocks(name, seq, expected):
     assert (masks.nonzero().flatten() + 1).tolist() == [k * b for b in expected]
 
 
+def test_c_init_high_reads_a_falling_start_as_a_decrease():
+    """ĉ starts far above c_max and falls slowly (100·0.99ⁿ). From c₋₁ = c_max the first
+    blocks read as increases (c₋₁ doubles 1 -> 2 -> 4 -> 8 while ĉ ≈ 99-96): χ passes χ_max
+    at block 4 and a unit is added although ĉ falls throughout. From ``c_init`` = 1000 the
+    same blocks read as decreases (c₋₁ halves 1000 -> 500 -> 250 -> 125, decision
+    "decreasing" at block 4) and no unit is added in 100 blocks; ``c_init`` = c_max is the
+    default bit for bit."""
+    seq = 100 * 0.99**n
+    assert _add_blocks(_run_blocks(HiddenUnitAdjuster(1, C_MAX, CHI_MAX, E_MAX), seq)) == [4]
+    high = HiddenUnitAdjuster(1, C_MAX, CHI_MAX, E_MAX, c_init=1000.0)
+    assert high.c_prev.item() == 1000.0
+    assert _add_blocks(_run_blocks(high, seq)) == []
+    same = HiddenUnitAdjuster(1, C_MAX, CHI_MAX, E_MAX, c_init=C_MAX)
+    default = HiddenUnitAdjuster(1, C_MAX, CHI_MAX, E_MAX)
+    seq2 = 3 * ALT
+    assert torch.equal(_run_blocks(same, seq2), _run_blocks(default, seq2))
+    assert same.state_dict().keys() == default.state_dict().keys()
+
+
 def test_noisy_flat_population_rates():
     """I.i.d. noise, 2000 learners x 200 blocks, χ_max = 5, e_max = 10, ±10% Gaussian noise
     around 0.3 (small) and 3 (large), c_max = 1. Flat large: the deadline adds a unit every
@@ -315,6 +334,8 @@ def test_driven_by_step_into_policy():
         ({"c_max": 0.0}, "c_max"),
         ({"c_max": -1.0}, "c_max"),
         ({"c_max": math.inf}, "c_max"),
+        ({"c_init": 0.0}, "c_init"),
+        ({"c_init": math.nan}, "c_init"),
         ({"chi_max": 0}, "chi_max"),
         ({"e_max": 0}, "e_max"),
         ({"e_max": "3"}, "e_max"),

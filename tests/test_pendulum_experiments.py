@@ -287,7 +287,8 @@ def test_compile_enters_the_hash_only_when_on():
     old = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
     for name in ("figure", "algos", "tail", "hold_seconds", "compile", *READINGS):
         old.pop(name, None)
-    a_old = {f.name: getattr(a, f.name) for f in fields(a) if f.name not in READINGS}
+    # c_init came later than these checkpoints: at its default it is not hashed either
+    a_old = {f.name: getattr(a, f.name) for f in fields(a) if f.name not in {*READINGS, "c_init"}}
     assert setting_hash(cfg, [a]) == run_hash({**old, "settings": [a_old]})
     on = setting_hash(tiny(compile=True), [a])
     assert (
@@ -338,6 +339,25 @@ def test_reading_fields_reach_the_run(name):
     assert setting_hash(*_reading(name, READINGS[name][1])) != setting_hash(
         tiny(), [PendulumAlgoConfig(rbf=[3, 3])]
     )
+
+
+def test_c_init_enters_the_hash_only_when_set():
+    """Algorithm 3's ``c_init`` (added after checkpoints existed): ``None`` keeps the hash of
+    a setting without the field, a value binds it."""
+    from dataclasses import fields
+
+    a = PendulumAlgoConfig(algo="extended_ntd", rbf=[3, 3], adjust_hidden=True, max_hidden=12)
+    cfg = tiny()
+    old = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+    for name in ("figure", "algos", "tail", "hold_seconds", "compile", *READINGS):
+        old.pop(name, None)
+    skip = {*READINGS, "c_init"}
+    a_old = {f.name: getattr(a, f.name) for f in fields(a) if f.name not in skip}
+    assert setting_hash(cfg, [a]) == run_hash({**old, "settings": [a_old]})
+    high = PendulumAlgoConfig(**{**a_old, "c_init": 10.0})
+    assert setting_hash(cfg, [high]) != setting_hash(cfg, [a])
+    with pytest.raises(ValueError, match=r"^c_init:"):
+        PendulumAlgoConfig(c_init=-1.0)
 
 
 def test_reading_fields_reach_env_and_policy():

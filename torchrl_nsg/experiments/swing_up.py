@@ -142,7 +142,8 @@ class PendulumAlgoConfig(StabilityConfig):
 
     ``alpha_w`` is NTD's α̃_w (normalized by E‖ψ‖); ``angle`` is NAC's ε in radians (0: update
     at every episode end); ``alpha_b``, ``lam_b`` are extended NTD's; ``k``, ``c_max``,
-    ``chi_max``, ``e_max`` Algorithm 3's (with ``adjust_hidden``). ``velocity_scale`` (the
+    ``chi_max``, ``e_max`` Algorithm 3's (with ``adjust_hidden``; ``c_init`` its initial c₋₁,
+    ``None``: c_max). ``velocity_scale`` (the
     reward's v_s; ``None``: :attr:`PendulumConfig.velocity_scale`) and ``policy_velocity_scale``
     (ẋ/v_p at the policy's input; ``None``: unscaled; docs/design.md, *Pendulum readings*) are
     per learner, so both readings of one algorithm train as one population. The stability
@@ -169,6 +170,7 @@ class PendulumAlgoConfig(StabilityConfig):
     c_max: float = 0.05
     chi_max: int = 5
     e_max: int = 20
+    c_init: float | None = None
     velocity_scale: float | None = None
     policy_velocity_scale: float | None = None
 
@@ -185,7 +187,7 @@ class PendulumAlgoConfig(StabilityConfig):
         for name in ("lam_w", "lam_v", "lam_b"):
             check_in_range(name, getattr(self, name), 0.0, 1.0)
         check_in_range("angle", self.angle, 0.0, math.pi)
-        for name in ("velocity_scale", "policy_velocity_scale"):
+        for name in ("velocity_scale", "policy_velocity_scale", "c_init"):
             if getattr(self, name) is not None:
                 check_positive(name, getattr(self, name))
         super().__post_init__()  # the stability options
@@ -317,7 +319,7 @@ _PROTOCOL_READINGS = {
     "init_angle_noise": 0.0,
     "init_velocity_noise": 0.0,
 }
-_SETTING_READINGS = {"policy_velocity_scale": None}
+_SETTING_READINGS = {"policy_velocity_scale": None, "c_init": None}
 
 
 def setting_hash(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]) -> str:
@@ -439,7 +441,12 @@ def build_population(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     adjuster = None
     if a.adjust_hidden:
         adjuster = HiddenUnitAdjuster(
-            k=a.k, c_max=a.c_max, chi_max=a.chi_max, e_max=a.e_max, population_shape=(N,)
+            k=a.k,
+            c_max=a.c_max,
+            chi_max=a.chi_max,
+            e_max=a.e_max,
+            population_shape=(N,),
+            c_init=a.c_init,
         )
     return env, policy, loss, adjuster, alpha_theta
 

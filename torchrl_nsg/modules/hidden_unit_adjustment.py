@@ -106,13 +106,18 @@ class HiddenUnitAdjuster(nn.Module):
     Args:
         k: block length in steps (integer ≥ 1); ĉ is averaged over each block.
         c_max: level of ĉ above which a flat criterion calls for a unit, and the initial c₋₁
-            (> 0).
+            (> 0) unless ``c_init`` is given.
         chi_max: walk boundary: χ_max + 1 net steps up (down) decide "increasing" ("decreasing")
             (integer ≥ 1).
         e_max: deadline: e_max + 1 blocks without a walk decision mean "does not change"
             (integer ≥ 1).
         population_shape: leading dims of independent learners (``()``: a single learner).
         dtype: floating dtype of c and c₋₁ (float64 by default).
+        c_init: the initial c₋₁ (> 0; ``None``: c_max, the reading of the module docstring).
+            The thesis does not say where c₋₁ starts. A high start (above the first blocks'
+            ĉ) makes the first blocks read as decreases, so an early ĉ that is large but falling
+            adds no unit at block χ_max + 1 (the last paragraph of *Choosing the
+            meta-parameters*); c₋₁ then halves per block until it meets ĉ.
 
     Buffers (all ``[*population]``, in ``state_dict``): ``chi``, ``e``, ``t`` (long), ``c_prev``
     (c₋₁), ``c`` (running sum of the current block), and the counters ``units_added``,
@@ -140,10 +145,12 @@ class HiddenUnitAdjuster(nn.Module):
         *,
         population_shape: Sequence[int] = (),
         dtype: torch.dtype = torch.float64,
+        c_init: float | None = None,
     ) -> None:
         super().__init__()
         self.k = check_int("k", k, 1, strict=False)
         self.c_max = check_positive("c_max", c_max)
+        self.c_init = self.c_max if c_init is None else check_positive("c_init", c_init)
         self.chi_max = check_int("chi_max", chi_max, 1, strict=False)
         self.e_max = check_int("e_max", e_max, 1, strict=False)
         check_float_dtype("dtype", dtype)
@@ -153,7 +160,7 @@ class HiddenUnitAdjuster(nn.Module):
         self.register_buffer("chi", torch.zeros(pop, dtype=long))
         self.register_buffer("e", torch.zeros(pop, dtype=long))
         self.register_buffer("t", torch.zeros(pop, dtype=long))
-        self.register_buffer("c_prev", torch.full(pop, self.c_max, dtype=dtype))
+        self.register_buffer("c_prev", torch.full(pop, self.c_init, dtype=dtype))
         self.register_buffer("c", torch.zeros(pop, dtype=dtype))
         self.register_buffer("units_added", torch.zeros(pop, dtype=long))
         self.register_buffer("capacity_hits", torch.zeros(pop, dtype=long))
@@ -162,7 +169,8 @@ class HiddenUnitAdjuster(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"k={self.k}, c_max={self.c_max}, chi_max={self.chi_max}, e_max={self.e_max}, "
-            f"population_shape={tuple(self.population_shape)}"
+            + (f"c_init={self.c_init}, " if self.c_init != self.c_max else "")
+            + f"population_shape={tuple(self.population_shape)}"
         )
 
     # ----- input checks ----------------------------------------------------------------------
