@@ -379,6 +379,76 @@ def test_the_configs_compose():
     assert full.algos["ntd"].alpha_w == pytest.approx(8 * one.algos["ntd"].alpha_w)
 
 
+#: run-cache file names of shipped configs' runs: (config, env, algorithm, seed, lr of a sweep run
+#: or None for a table run, the file name). A change of ``run_key`` or of a config's fields'
+#: defaults that changes them makes every finished run of a benchmark's cache a miss.
+PINNED_RUNS = [
+    ("deep_gym", "cartpole", "a2c", 0, None, "CartPole-v1__a2c__seed0__1506adc7bdd370cb.pt"),
+    ("deep_gym", "cartpole", "ppo", 0, None, "CartPole-v1__ppo__seed0__7cd0f4a79501b80b.pt"),
+    ("deep_gym", "cartpole", "ntd", 0, None, "CartPole-v1__ntd__seed0__70df85de4286ad25.pt"),
+    (
+        "deep_gym",
+        "cartpole",
+        "extended_ntd",
+        0,
+        None,
+        "CartPole-v1__extended_ntd__seed0__b281a38b47e489d7.pt",
+    ),
+    (
+        "deep_gym",
+        "cartpole",
+        "lslsd_pg",
+        0,
+        None,
+        "CartPole-v1__lslsd_pg__seed0__1343b78ee03b9309.pt",
+    ),
+    ("deep_gym", "cartpole", "nsg", 0, None, "CartPole-v1__nsg__seed0__70909aaa79583244.pt"),
+    (
+        "deep_gym/full",
+        "cartpole",
+        "ppo",
+        100,
+        0.003,
+        "CartPole-v1__ppo__seed100__3fcd3f84b9710621.pt",
+    ),
+    ("deep_gym/full", "acrobot", "nsg", 100, 1.0, "Acrobot-v1__nsg__seed100__f0fc1bca9f71c41d.pt"),
+    (
+        "deep_gym/full",
+        "cartpole",
+        "extended_ntd",
+        0,
+        None,
+        "CartPole-v1__extended_ntd__seed0__88bc2ad1b6ac9662.pt",
+    ),
+    (
+        "deep_gym/full",
+        "pendulum",
+        "lslsd_pg",
+        0,
+        None,
+        "Pendulum-v1__lslsd_pg__seed0__6509ecb69c61b875.pt",
+    ),
+]
+
+
+@pytest.mark.parametrize(("config", "env", "algo", "seed", "lr", "name"), PINNED_RUNS)
+def test_run_cache_file_names_of_the_shipped_configs_are_pinned(
+    tmp_path, monkeypatch, config, env, algo, seed, lr, name
+):
+    """A table run (the env's frames) or a sweep run (``sweep.frames_fraction`` of them) of
+    ``conf/<config>.yaml`` goes through the run cache into the file pinned here: the same
+    configs keep their finished runs across changes of the code around them."""
+    import torchrl_nsg.experiments.deep_gym as dg
+
+    cfg = _compose(config)
+    task, acfg = cfg.envs[env], cfg.algos[algo]
+    kw = {} if lr is None else {"frames": round(task.frames * cfg.sweep.frames_fraction)}
+    empty = RunResult(torch.zeros(0, dtype=torch.long), torch.zeros(0), 0, 0.0)
+    monkeypatch.setattr(dg, "train_one", lambda *args, **kwargs: empty)
+    dg._train(cfg, task, acfg, seed, acfg.lr if lr is None else lr, None, "", tmp_path, **kw)
+    assert [p.name for p in tmp_path.iterdir()] == [name]
+
+
 @pytest.mark.parametrize("algo", ["ntd", "extended_ntd", "nsg"])
 def test_stable_defaults_and_their_faithful_configs(algo):
     """The LMS-type estimators' default configs bound the gain (max_gain = 1); ``<algo>_faithful``
