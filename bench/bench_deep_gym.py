@@ -1,6 +1,6 @@
 """Frames per second of every deep-gym algorithm, one env against ``num_envs`` envs side by side.
 
-Each algorithm of ``torchrl_nsg.experiments.deep_gym`` (its ``conf/deep_gym/algo/<name>.yaml``
+Each algorithm of ``torchrl_nsg.gym_learners`` (its ``conf/deep_gym/algo/<name>.yaml``
 settings, the CartPole task of ``conf/deep_gym/env/cartpole.yaml``) trains ``--frames`` frames
 from seed 0 once with one env and once with ``--num-envs`` envs (gymnasium's ``SyncVectorEnv``,
 the same ``frames_per_batch`` in total, so the same number of actor updates per frame), in turn,
@@ -23,12 +23,7 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from torchrl_nsg.experiments.deep_gym import (
-    ALGORITHMS,
-    DeepAlgoConfig,
-    GymTaskConfig,
-    train_one,
-)
+from torchrl_nsg.gym_learners import ALGORITHMS, DeepAlgoConfig, GymTaskConfig, train_one
 
 CONF = Path(__file__).parents[1] / "conf" / "deep_gym"
 

@@ -1,7 +1,8 @@
-"""The deep-policy benchmark (torchrl_nsg/experiments/deep_gym.py, trainers/deep_gym.py): every
-algorithm trains on gymnasium's CartPole through a Collector, NTD moves the actor's own
-parameters by exactly lr·ŵ, the measures on known episode records, the configs compose and bad
-values are refused naming the field."""
+"""The deep-policy benchmark (torchrl_nsg/gym_learners.py, torchrl_nsg/experiments/deep_gym.py,
+trainers/deep_gym.py): every algorithm trains on gymnasium's CartPole through a Collector, NTD
+moves the actor's own parameters by exactly lr·ŵ, the measures on known episode records, the
+configs compose, bad values are refused naming the field, and the run cache keeps its file
+names."""
 
 from __future__ import annotations
 
@@ -15,17 +16,19 @@ import torch
 
 from torchrl_nsg.episodic import curve, final_return, frames_to_threshold
 from torchrl_nsg.experiments.deep_gym import (
-    ALGORITHMS,
-    DeepAlgoConfig,
     DeepGymConfig,
     DeepGymLoggerConfig,
-    GymTaskConfig,
-    RunResult,
     SweepConfig,
-    build,
     check_builds,
     run,
     sweep_score,
+)
+from torchrl_nsg.gym_learners import (
+    ALGORITHMS,
+    DeepAlgoConfig,
+    GymTaskConfig,
+    RunResult,
+    build,
     train_one,
 )
 from torchrl_nsg.modules import RandomFourierFeatures

@@ -145,7 +145,7 @@ class LSLSDPGLoss(LSDStreamingLoss):
     transition of the slice, so the critic sees the chain jump there; to make the reset one more
     transition of the chain (reward of the experiment's choosing, ψ = 0), feed it through the
     per-step face (:meth:`step` with a :class:`~torchrl_nsg.objectives.common.Transition`), as
-    ``experiments/deep_gym.py`` does.
+    ``torchrl_nsg/gym_learners.py`` does.
 
     Output keys (``out_keys``): ``loss_actor`` (scalar); per learner ``pg_estimate``
     ``[*pop, d]``, ``pg_norm`` ``[*pop]``, ``baseline_param`` υ ``[*pop, e + 1]`` (zeros for

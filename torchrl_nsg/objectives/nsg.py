@@ -267,7 +267,7 @@ class NSGLoss(LSDStreamingLoss):
     ``next_observation`` key is the per-step face's); ``done`` is not read: the task is read as
     continuing; on an episodic env the step from the final observation to the reset one is not
     a transition of the slice (the critic sees the chain jump), unless it is fed as one through
-    :meth:`step` (ψ = 0, as ``experiments/deep_gym.py`` does).
+    :meth:`step` (ψ = 0, as ``torchrl_nsg/gym_learners.py`` does).
 
     Output keys (``out_keys``): ``loss_actor`` (scalar); per learner ``nsg_estimate`` ŵ
     ``[*pop, d]``, ``nsg_norm`` ``[*pop]``, ``reward_estimate`` R̂ ``[*pop]``, ``baseline_param`` υ
