@@ -43,6 +43,7 @@ MODULES = [
     "torchrl_nsg.envs.pendulum",
     "torchrl_nsg.training",
     "torchrl_nsg.populations",
+    "torchrl_nsg.gym_learners",
     "torchrl_nsg._lms",
     "torchrl_nsg._tracing",
 ]
