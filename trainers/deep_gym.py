@@ -1,6 +1,6 @@
 """Deep-policy benchmark: NTD, extended NTD, LSLSD-PG:b* and model-free NSG on MLP actors against
-TorchRL's A2C and PPO on gymnasium tasks (see conf/deep_gym.yaml and
-torchrl_nsg/experiments/deep_gym.py).
+TorchRL's A2C and PPO on gymnasium tasks (see conf/deep_gym.yaml,
+torchrl_nsg/experiments/deep_gym.py and, for one learner, torchrl_nsg/gym_learners.py).
 
 python trainers/deep_gym.py                          # reduced: CartPole, all algorithms, 2 seeds
 python trainers/deep_gym.py --config-name deep_gym/full   # CartPole 100k x 5, Acrobot 150k x 3,
