@@ -96,7 +96,8 @@ def _check_finite(name: str, value: float) -> float:
 
 @dataclass
 class GymTaskConfig:
-    """One gymnasium task: its id, frame budget, seeds, and the return threshold of the table."""
+    """One gymnasium task: its id, frame budget, observation and reward scales, and the seeds
+    and return threshold of the benchmark's table (``experiments/deep_gym.py``)."""
 
     #: gymnasium id (``CartPole-v1``, ``Acrobot-v1``, ``Pendulum-v1``, or another classic task).
     env_id: str = "CartPole-v1"
@@ -129,8 +130,8 @@ class DeepAlgoConfig:
 
     Fields under "TorchRL losses" are read by ``a2c``/``ppo``, those under "streaming
     estimators" by the NTD family; ``options`` passes further keyword arguments to the
-    estimator's loss (for estimators added later; checked by building every learner before any
-    run starts)."""
+    estimator's loss (for estimators added later; the benchmark checks them by building every
+    learner before any run starts)."""
 
     #: key of :data:`ALGORITHMS`.
     algo: str = "ppo"
