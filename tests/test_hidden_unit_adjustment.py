@@ -166,6 +166,29 @@ def test_population_matches_scalar_reference():
     assert torch.equal(adj.nonfinite_blocks, expected_faults)
 
 
+def test_per_learner_constants_equal_separate_learners():
+    """c_max and c_init one per learner ([4]: a sweep of Algorithm 3's constants as one
+    population) give each learner the walk, the adds and the c₋₁ of a single learner with its
+    own constants, bit for bit. All four see the same noisy flat ĉ ≈ 0.5 (±30 %), so the
+    constants alone tell them apart: a deadline adds a unit only while c₋₁ ≥ c_max."""
+    g = _gen(3)
+    B, c_max, c_init = 200, [0.05, 0.5, 2.0, 0.05], [0.05, 0.5, 2.0, 50.0]
+    seq = (0.5 * (1 + 0.3 * torch.randn(B, 1, generator=g, dtype=DTYPE))).abs().expand(B, 4)
+    pop = HiddenUnitAdjuster(1, c_max, 2, 6, population_shape=(4,), c_init=c_init)
+    masks = _run_blocks(pop, seq)
+    for i in range(4):
+        one = HiddenUnitAdjuster(1, c_max[i], 2, 6, c_init=None if i < 3 else c_init[i])
+        assert torch.equal(_run_blocks(one, seq[:, i]), masks[:, i]), i
+        assert torch.equal(one.c_prev, pop.c_prev[i]) and torch.equal(one.chi, pop.chi[i])
+    adds = masks.sum(0).tolist()
+    # the constants matter here: fewer deadline adds as c_max rises (c_max = 2 above ĉ adds
+    # only by the walk's exits, 7 of them), and the high start skips the early "increases"
+    assert adds[0] > adds[1] > adds[2] > 0 and adds[3] < adds[0], adds
+    assert "c_max_" not in pop.state_dict()  # a setting, not state: checkpoints unchanged
+    with pytest.raises(ValueError, match=r"^c_max\[1\]"):
+        HiddenUnitAdjuster(1, [0.1, 0.0], 2, 6, population_shape=(2,))
+
+
 def test_step_equals_block_every_k_steps():
     """step() on per-step |B̂| == accumulating the k steps in order (as ExtendedNTDLoss's
     criterion_sum does, divided by its float count) and calling block(): identical masks at

@@ -360,6 +360,29 @@ def test_c_init_enters_the_hash_only_when_set():
         PendulumAlgoConfig(c_init=-1.0)
 
 
+def test_alg3_constants_sweep_as_one_population():
+    """Settings of Algorithm 3 that differ only in c_max / c_init train as one population:
+    the adjuster gets them per learner (setting-major), c_init None read as that setting's
+    c_max; settings without c_init keep a float c_max (the adjuster as before)."""
+    kw = dict(algo="extended_ntd", rbf=[3, 3], adjust_hidden=True, n_hidden=2, max_hidden=4)
+    algos = {
+        "a": PendulumAlgoConfig(**kw, c_max=0.05),
+        "b": PendulumAlgoConfig(**kw, c_max=0.5),
+        "c": PendulumAlgoConfig(**kw, c_max=0.05, c_init=10.0),
+    }
+    assert group_settings(algos) == [["a", "b", "c"]]
+    cfg = tiny()
+    R = cfg.runs
+    *_, adj, _alpha = build_population(cfg, list(algos.values()))
+    want = torch.tensor([0.05, 0.5, 0.05], dtype=torch.float64).repeat_interleave(R)
+    assert torch.equal(adj.c_max, want)
+    want_init = torch.tensor([0.05, 0.5, 10.0], dtype=torch.float64).repeat_interleave(R)
+    assert torch.equal(adj.c_prev, want_init)
+    *_, one, _ = build_population(cfg, [algos["a"]])
+    assert one.c_max == 0.05
+    assert torch.equal(one.c_prev, torch.full((R,), 0.05, dtype=torch.float64))
+
+
 def test_reading_fields_reach_env_and_policy():
     """The readings arrive where they act: the env's start perturbation, the policy's σ map and
     bounds, and one ẋ input factor per learner (settings that differ only in

@@ -280,11 +280,13 @@ class PendulumConfig:
 #: per-learner fields of every setting: the reward's and the policy input's velocity scales.
 _PER_LEARNER = ("velocity_scale", "policy_velocity_scale")
 _NTD_FAMILY = ("beta", "alpha_theta", "alpha_w", "lam_w", *_PER_LEARNER)
+#: Algorithm 3's level constants (HiddenUnitAdjuster takes them per learner)
+_ALG3 = ("c_max", "c_init")
 #: fields that may differ between the settings of one population (per-learner values).
 SWEEPABLE = {
     "ntd": _NTD_FAMILY,
-    "extended_ntd": _NTD_FAMILY,
-    "extended_ntd_star": _NTD_FAMILY,
+    "extended_ntd": (*_NTD_FAMILY, *_ALG3),
+    "extended_ntd_star": (*_NTD_FAMILY, *_ALG3),
     "kimura_ac": ("alpha_theta", "lam_w", *_PER_LEARNER),
     "nac": _PER_LEARNER,
 }
@@ -440,13 +442,16 @@ def build_population(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]):
     alpha_theta = torch.as_tensor(sweep("alpha_theta"), dtype=policy.theta.dtype).expand(N)
     adjuster = None
     if a.adjust_hidden:
+        c_init = None  # c_max unless a setting starts c₋₁ elsewhere
+        if any(s.c_init is not None for s in settings):
+            c_init = per_setting([s.c_max if s.c_init is None else s.c_init for s in settings], R)
         adjuster = HiddenUnitAdjuster(
             k=a.k,
-            c_max=a.c_max,
+            c_max=sweep("c_max"),
             chi_max=a.chi_max,
             e_max=a.e_max,
             population_shape=(N,),
-            c_init=a.c_init,
+            c_init=c_init,
         )
     return env, policy, loss, adjuster, alpha_theta
 

@@ -90,12 +90,13 @@ unchanged, adds no unit and is counted in ``nonfinite_blocks``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 from torch import nn
 
-from torchrl_nsg._validation import check_float_dtype, check_int, check_positive, check_shape
+from torchrl_nsg._validation import check_float_dtype, check_int, check_shape, per_learner
 
 __all__ = ["HiddenUnitAdjuster"]
 
@@ -106,14 +107,16 @@ class HiddenUnitAdjuster(nn.Module):
     Args:
         k: block length in steps (integer ≥ 1); ĉ is averaged over each block.
         c_max: level of ĉ above which a flat criterion calls for a unit, and the initial c₋₁
-            (> 0) unless ``c_init`` is given.
+            unless ``c_init`` is given (finite, > 0; one number or one per learner
+            ``[*population]``).
         chi_max: walk boundary: χ_max + 1 net steps up (down) decide "increasing" ("decreasing")
             (integer ≥ 1).
         e_max: deadline: e_max + 1 blocks without a walk decision mean "does not change"
             (integer ≥ 1).
         population_shape: leading dims of independent learners (``()``: a single learner).
         dtype: floating dtype of c and c₋₁ (float64 by default).
-        c_init: the initial c₋₁ (> 0; ``None``: c_max, the reading of the module docstring).
+        c_init: the initial c₋₁ (finite, > 0, one number or one per learner; ``None``: c_max,
+            the reading of the module docstring).
             The thesis does not say where c₋₁ starts. A high start (above the first blocks'
             ĉ) makes the first blocks read as decreases, so an early ĉ that is large but falling
             adds no unit at block χ_max + 1 (the last paragraph of *Choosing the
@@ -149,28 +152,42 @@ class HiddenUnitAdjuster(nn.Module):
     ) -> None:
         super().__init__()
         self.k = check_int("k", k, 1, strict=False)
-        self.c_max = check_positive("c_max", c_max)
-        self.c_init = self.c_max if c_init is None else check_positive("c_init", c_init)
+        self.population_shape = check_shape("population_shape", population_shape)
+        pop = tuple(self.population_shape)
+        # one number, or one per learner (a sweep of Algorithm 3's constants is one population)
+        open_range = {"low_inclusive": False, "high_inclusive": False}
+        self.c_max = per_learner("c_max", c_max, 0.0, math.inf, self.population_shape, **open_range)
+        self.c_init = self.c_max
+        if c_init is not None:
+            self.c_init = per_learner(
+                "c_init", c_init, 0.0, math.inf, self.population_shape, **open_range
+            )
         self.chi_max = check_int("chi_max", chi_max, 1, strict=False)
         self.e_max = check_int("e_max", e_max, 1, strict=False)
         check_float_dtype("dtype", dtype)
-        self.population_shape = check_shape("population_shape", population_shape)
-        pop = tuple(self.population_shape)
+        if torch.is_tensor(self.c_max):  # per learner: a graph input, not a setting
+            self.register_buffer(
+                "c_max_", self.c_max.to(dtype).expand(pop).clone(), persistent=False
+            )
         long = torch.long
         self.register_buffer("chi", torch.zeros(pop, dtype=long))
         self.register_buffer("e", torch.zeros(pop, dtype=long))
         self.register_buffer("t", torch.zeros(pop, dtype=long))
-        self.register_buffer("c_prev", torch.full(pop, self.c_init, dtype=dtype))
+        c_init = torch.as_tensor(self.c_init, dtype=torch.float64)  # as torch.full rounds it
+        self.register_buffer("c_prev", c_init.to(dtype).expand(pop).clone())
         self.register_buffer("c", torch.zeros(pop, dtype=dtype))
         self.register_buffer("units_added", torch.zeros(pop, dtype=long))
         self.register_buffer("capacity_hits", torch.zeros(pop, dtype=long))
         self.register_buffer("nonfinite_blocks", torch.zeros(pop, dtype=long))
 
     def extra_repr(self) -> str:
+        def show(v) -> str:
+            return "per learner" if torch.is_tensor(v) else f"{v}"
+
+        init = "" if self.c_init is self.c_max else f"c_init={show(self.c_init)}, "
         return (
-            f"k={self.k}, c_max={self.c_max}, chi_max={self.chi_max}, e_max={self.e_max}, "
-            + (f"c_init={self.c_init}, " if self.c_init != self.c_max else "")
-            + f"population_shape={tuple(self.population_shape)}"
+            f"k={self.k}, c_max={show(self.c_max)}, chi_max={self.chi_max}, e_max={self.e_max}, "
+            f"{init}population_shape={tuple(self.population_shape)}"
         )
 
     # ----- input checks ----------------------------------------------------------------------
@@ -237,7 +254,7 @@ class HiddenUnitAdjuster(nn.Module):
         chi = torch.where(decided, torch.zeros_like(chi), chi)
         e = torch.where(decided, torch.zeros_like(e), e)
         deadline = e > self.e_max  # "c does not change", reading (f)
-        add_flat = deadline & (cp_new >= self.c_max)
+        add_flat = deadline & (cp_new >= self._buffers.get("c_max_", self.c_max))
         chi = torch.where(deadline, torch.zeros_like(chi), chi)
         e = torch.where(deadline, torch.zeros_like(e), e)
         self.chi.copy_(torch.where(valid, chi, self.chi))
