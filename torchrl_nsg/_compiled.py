@@ -71,6 +71,14 @@ end of the run, a later eager run) sees them right. The 0-d float64 swap below w
 buffer dict with ``dict.__setitem__`` (a module whose ``_buffers`` counts its rebindings, the
 LSD critic's, would otherwise make the count a guard that fails at every call).
 
+**Host code between chunks.** run_online's ``on_chunk(t, n)`` runs eagerly after every graph
+call (``n`` steps, ending at step ``t``), with the modules' buffers as the graph left them:
+host decisions that need a whole number of steps, e.g. Algorithm 3's at the end of a block of
+k steps (:func:`torchrl_nsg.episodic.run_episodes`; its step hook accumulates ĉ in the graph).
+Whatever it changes in place (θ, a policy's ``n_active``) is read by the next graph call: the
+graphs take buffers and parameters as inputs, guarded on shape, dtype and device, not on
+values, so a hidden unit added between chunks builds no new graph.
+
 **0-d float64 state.** torch 2.13's graph capture reads every 0-d float64 CPU input as a Python
 float (its fake tensor carries an ``item()`` symbol, which the "tensorify python scalars" pass
 specializes and then restarts the trace with the input as a constant), so an in-place update of
@@ -272,6 +280,7 @@ def compiled_chunks(
     stop: Callable[[int], bool],
     bar=None,
     hook: Callable[[Transition], torch.Tensor | None] | None = None,
+    on_chunk: Callable[[int, int], None] | None = None,
 ) -> Iterator[tuple[int, torch.Tensor, torch.Tensor | None]]:
     """Run steps ``start … steps − 1`` in compiled chunks (the caller has run
     ``loss.prepare`` for the env's chains); yields ``(t, observation, done)``
@@ -281,13 +290,16 @@ def compiled_chunks(
 
     ``alpha [*pop, 1...]`` is the runner's, updated in place (a record step may zero a
     learner's α between chunks); ``obs`` is the current observation
-    ``[*chains, *obs_shape]``; ``hook`` is run_online's ``step_hook``, traced into the graph.
+    ``[*chains, *obs_shape]``; ``hook`` is run_online's ``step_hook``, traced into the graph;
+    ``on_chunk(t, n)``, if given, runs eagerly after every graph call (a K-step chunk, or one
+    step of a shorter stretch) with ``n`` its steps and ``t`` the steps done (run_online's
+    ``on_chunk``).
     An env that reports ``done`` (an episodic task) is accepted when no chain is done before the
     run's last step (e.g. the pendulum figures, one run per episode): a chain done earlier
     raises ValueError after its chunk.
     """
     check_compilable(env)
-    return _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, hook)
+    return _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, hook, on_chunk)
 
 
 def check_compilable(env) -> None:
@@ -299,7 +311,7 @@ def check_compilable(env) -> None:
         )
 
 
-def _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, hook):
+def _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, hook, on_chunk):
     policy = loss.actor_network
     theta = policy.theta
     chains = torch.Size(env.batch_size)  # the runner prepared the loss for them
@@ -342,12 +354,16 @@ def _chunks(env, loss, alpha, obs, start, steps, generator, chunk, stop, bar, ho
                 args = (env, policy, loss, hook, theta, alpha, obs, u_pol, u_env)
                 obs, done, early = graph(*args, flat=flat, after=after)
                 _check_done(done, early, t + n, steps)
+                if on_chunk is not None:
+                    on_chunk(t + n, n)
             else:
                 for k in range(n):
                     args = (env, policy, loss, hook, theta, alpha, obs)
                     ue = None if u_env is None else u_env[k : k + 1]
                     obs, done, _ = graph(*args, u_pol[k : k + 1], ue, flat=flat, after=after)
                     _check_done(done, None, t + k + 1, steps)
+                    if on_chunk is not None:
+                        on_chunk(t + k + 1, 1)
         finally:
             if validate:
                 env.validate = True

@@ -136,6 +136,26 @@ class EpisodeStats(torch.nn.Module):
         return new
 
 
+class _AdjusterStepHook(torch.nn.Module):
+    """:func:`run_episodes`' step hook for an Algorithm 3 population in compiled chunks: the
+    :class:`EpisodeStats` step, then the adjuster's running sum c := c + |B̂(s_t)| of the live
+    learners after the warm-up (:meth:`~torchrl_nsg.modules.HiddenUnitAdjuster.accumulate`,
+    the value the eager per-step hook passes to ``step``: ĉ for a live learner, 0 for a stopped
+    one, ``[R]``), tensor ops only. The block ends' decisions run on the host between chunks
+    (run_online's ``on_chunk``)."""
+
+    def __init__(self, stats: EpisodeStats, adjuster: HiddenUnitAdjuster) -> None:
+        super().__init__()
+        self.stats, self.adjuster = stats, adjuster
+
+    def forward(self, tr) -> torch.Tensor:
+        new = self.stats(tr)
+        b, c = self.stats._buffers, self.adjuster._buffers["c"]
+        live = b["alive"] & b["learn"]  # in the warm-up c + 0 = c: the eager hook does not step
+        self.adjuster.accumulate(torch.where(live, b["criterion"], 0.0).to(c.dtype))
+        return new
+
+
 def run_episodes(
     env: PendulumSwingUpEnv,
     loss: StreamingLoss,
@@ -158,9 +178,19 @@ def run_episodes(
     ``env.episode_steps`` per-step updates (:func:`~torchrl_nsg.training.run_online`, θ := θ +
     α_θ·direction with ``alpha_theta [R]`` one per learner; α = 0 in the first
     ``warmup_episodes``, and for a learner ``stats`` has stopped). ``adjuster`` (Algorithm 3)
-    adds hidden units per learner from the step's criterion ĉ after the warm-up (a host
-    decision per step: such a population never runs compiled); ``compile`` runs each episode
-    as run_online's compiled chunks of ``chunk`` steps.
+    adds hidden units per learner from the step's criterion ĉ after the warm-up; ``compile``
+    runs each episode as run_online's compiled chunks of ``chunk`` steps.
+
+    Algorithm 3 under ``compile``: its state changes only by c := c + |B̂| between block ends,
+    so the chunks' step hook accumulates c in the graph and the decision (and the new units)
+    runs on the host after the chunk that ends a block (run_online's ``on_chunk``;
+    :meth:`~torchrl_nsg.modules.HiddenUnitAdjuster.advance`): the same additions and decisions
+    as the eager per-step hook on the same criteria, and a unit added at a block end acts from
+    the next step, as eagerly. That needs every block end to be a chunk's last step: ``k``
+    (``adjuster.k``) and the episode's steps multiples of ``chunk`` (and the adjuster's step
+    count too, as it is when it starts at 0); otherwise such a population runs eagerly, with
+    its per-step host decision, as before (e.g. k = 1000, 1000-step episodes and chunks of 8
+    compile; k = 5 or 10-step episodes do not).
 
     Every ``checkpoint_every`` episodes (and at the end) the whole state (loss with its
     policy and critics, adjuster, env, the stop bookkeeping, records, the global RNG, the
@@ -226,23 +256,40 @@ def run_episodes(
 
         bar = tqdm(total=episodes, initial=start, desc=desc, leave=False, mininterval=1.0)
     T = env.episode_steps
-    on_step = None
-    if adjuster is not None:  # Algorithm 3: a host decision per step, so never compiled
+    on_step = on_chunk = None
+    hook: torch.nn.Module = stats
+    compiled = compile
+    if adjuster is not None:  # Algorithm 3 (docstring): in chunks when blocks end on their ends
+        compiled = (
+            compile
+            and adjuster.k % chunk == 0
+            and T % chunk == 0
+            and bool((adjuster.t % chunk == 0).all())
+        )
+        if compiled:
+            hook = _AdjusterStepHook(stats, adjuster)
 
-        def on_step(t: int, tr) -> None:
-            if bool(stats.learn):
-                add = adjuster.step(torch.where(alive, stats.criterion, 0.0)) & alive
-                if bool(add.any()):
-                    adjuster.apply(policy, add)
+            def on_chunk(t: int, n: int) -> None:
+                if learning:
+                    add = adjuster.advance(n) & alive
+                    if bool(add.any()):
+                        adjuster.apply(policy, add)
 
-    compiled = compile and adjuster is None
+        else:
+
+            def on_step(t: int, tr) -> None:
+                if bool(stats.learn):
+                    add = adjuster.step(torch.where(alive, stats.criterion, 0.0)) & alive
+                    if bool(add.any()):
+                        adjuster.apply(policy, add)
+
     for episode in range(start, episodes):
-        learn = episode >= warmup_episodes
+        learn = learning = episode >= warmup_episodes
         stats.begin(episode, learn)
         lr = alpha_theta * alive if learn else torch.zeros_like(alpha_theta)
         run_online(
-            env, loss, steps=T, lr=lr, step_hook=stats, on_step=on_step, compile=compiled,
-            chunk=chunk,
+            env, loss, steps=T, lr=lr, step_hook=hook, on_step=on_step, on_chunk=on_chunk,
+            compile=compiled, chunk=chunk,
         )  # fmt: skip
         reward_sum = stats.reward_sum
         rec["reward"].append(reward_sum / T)

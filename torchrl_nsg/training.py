@@ -714,7 +714,7 @@ def _learn_step(
 
 
 def _check_run_args(env, loss, steps, record_every, max_abs_theta, checkpoint_every, log_every,
-                    chunk, compile, on_step, step_hook) -> tuple:  # fmt: skip
+                    chunk, compile, on_step, step_hook, on_chunk=None) -> tuple:  # fmt: skip
     """:func:`run_online`'s checks of its plain arguments, env and loss, in the order a bad
     call meets them; returns ``steps, record_every, record_at, max_abs_theta,
     checkpoint_every, log_every, chunk`` as checked."""
@@ -743,6 +743,12 @@ def _check_run_args(env, loss, steps, record_every, max_abs_theta, checkpoint_ev
             )
     if step_hook is not None and not callable(step_hook):
         raise ValueError(f"step_hook: expected a callable or None, got {type(step_hook).__name__}")
+    if on_chunk is not None and (not compile or not callable(on_chunk)):
+        raise ValueError(
+            "on_chunk: a callable, called between compiled chunks (compile=True; the eager "
+            f"loop's per-step hook is on_step), got {type(on_chunk).__name__} with "
+            f"compile={compile!r}"
+        )
     if not isinstance(loss, StreamingLoss):
         raise ValueError(f"loss: expected a StreamingLoss, got {type(loss).__name__}")
     for name in ("reset_tensors", "step_tensors"):
@@ -764,11 +770,11 @@ class _OnlineRun:
          self.checkpoint_every, log_every, self.chunk) = _check_run_args(
             env, loss, kw["steps"], kw["record_every"], kw["max_abs_theta"],
             kw["checkpoint_every"], kw["log_every"], kw["chunk"], kw["compile"], kw["on_step"],
-            kw["step_hook"],
+            kw["step_hook"], kw["on_chunk"],
         )  # fmt: skip
         self.env, self.loss, self.policy = env, loss, loss.actor_network
         self.generator, self.on_step = kw["generator"], kw["on_step"]
-        self.step_hook = kw["step_hook"]
+        self.step_hook, self.on_chunk = kw["step_hook"], kw["on_chunk"]
         pop = self.policy.population_shape
         flat = type(self.policy).apply_direction_ is ScorePolicy.apply_direction_
         theta = self.policy.theta
@@ -905,6 +911,7 @@ class _OnlineRun:
         chunks = compiled_chunks(
             self.env, self.loss, self.alpha, self.obs, start, steps, self.generator, self.chunk,
             lambda t: saved(t) or (recorded(t) and not light), bar, self.step_hook,
+            self.on_chunk,
         )  # fmt: skip
         noted = start
         for t, now, done in chunks:
@@ -960,6 +967,7 @@ def run_online(
     desc: str | None = None,
     on_step: Callable[[int, Transition], torch.Tensor | None] | None = None,
     step_hook: Callable[[Transition], torch.Tensor | None] | None = None,
+    on_chunk: Callable[[int, int], None] | None = None,
     compile: bool = False,
     chunk: int = 16,
     num_threads: int | None = 1,
@@ -997,6 +1005,13 @@ def run_online(
             reads, no branching on tensor values; e.g. the pendulum figures' reward sums); it
             may return a bool ``[*pop]`` mask of learners to stop for good. An ``nn.Module``
             hook keys the compiled graphs by its plain settings, as the loss does.
+        on_chunk: optional ``fn(t, n)`` called eagerly after each graph call of the compiled
+            path (``compile=True`` only): ``n`` steps (a chunk of K, or one step of a shorter
+            stretch) ending at step ``t``, e.g. Algorithm 3's decision at a block end from the
+            sums a ``step_hook`` accumulated in the graph
+            (:func:`~torchrl_nsg.episodic.run_episodes`). It may change the modules' state in
+            place (θ, a policy's active units): the next chunk reads it (no recompilation).
+            Chunks end where they would without it.
         compile, chunk: ``compile=True`` runs ``chunk`` = K consecutive steps as one
             ``torch.compile``d graph (:mod:`torchrl_nsg._compiled`: the chunk's random numbers
             drawn up front, so other bits than the eager default, the same to rounding given the
@@ -1020,7 +1035,8 @@ def run_online(
     (``steps``, ``record_every``, ``checkpoint_every``, ``log_every``, ``chunk``,
     ``num_threads``) when not integers or out of range, ``lr`` and ``max_abs_theta`` out of
     range, a ``checkpoint_path`` that is not a writable file path, an env without
-    ``get_run_state`` when checkpoints are asked for; when resuming, a checkpoint that cannot
+    ``get_run_state`` when checkpoints are asked for, an ``on_chunk`` without ``compile`` (or
+    an ``on_step`` with it); when resuming, a checkpoint that cannot
     be read, of another config, of a longer run, of another population shape, or whose loss
     or env state does not fit (``checkpoint_path``). A NaN observation, reward or score of
     one learner met during the run is not refused: that learner is flagged ``diverged`` and
@@ -1042,7 +1058,8 @@ def run_online(
         steps=steps, lr=lr, generator=generator, record=record, record_every=record_every,
         max_abs_theta=max_abs_theta, checkpoint_path=checkpoint_path,
         checkpoint_every=checkpoint_every, config=config, logger=logger, log_every=log_every,
-        log_prefix=log_prefix, on_step=on_step, step_hook=step_hook, compile=compile, chunk=chunk,
+        log_prefix=log_prefix, on_step=on_step, step_hook=step_hook, on_chunk=on_chunk,
+        compile=compile, chunk=chunk,
     )  # fmt: skip
     with threads(num_threads):
         run = _OnlineRun(env, loss, kw)

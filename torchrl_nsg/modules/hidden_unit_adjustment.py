@@ -82,6 +82,15 @@ exit time (above). c₋₁ starts at c_max, so the first blocks read a ĉ above 
 increase (c₋₁ at most doubles per block): a ĉ starting above 2^χ_max c_max adds a unit at block
 χ_max + 1 even if it then decreases. The thesis gives no values.
 
+**Compiled chunks.** Between block ends the state changes only by c := c + |B̂| and
+t := t + 1, so a run of steps can be split at its block ends: :meth:`~HiddenUnitAdjuster.accumulate`
+(the addition alone, tensor ops only: traced into a compiled chunk of
+``run_online(..., compile=True)``) once per step, then :meth:`~HiddenUnitAdjuster.advance`
+(t := t + n and, at a block end, the decision; on the host) once per chunk, gives
+:meth:`~HiddenUnitAdjuster.step`'s numbers bit for bit, provided every block end is a chunk's
+last step (``advance`` refuses n that crosses one). :meth:`~HiddenUnitAdjuster.step_sum` takes
+the sum of n steps' |B̂| at once (the same decisions to the rounding of the sum).
+
 **Populations.** Every buffer is ``[*population]``; learners' walks are independent and updated
 together by elementwise tensor operations (no loop over learners). A non-finite block mean
 (a numerical fault, or ``criterion()`` with no step consumed) leaves that learner's walk
@@ -135,6 +144,9 @@ class HiddenUnitAdjuster(nn.Module):
         >>> add.tolist(), adj.apply(policy, add).tolist(), policy.n_active.tolist()
         ([True, False], [True, False], [3, 2])
     """
+
+    #: settings the traced :meth:`accumulate` does not read (not part of a compiled graph's key)
+    _not_graph_settings = ("k", "c_max", "c_init", "chi_max", "e_max")
 
     def __init__(
         self,
@@ -206,6 +218,65 @@ class HiddenUnitAdjuster(nn.Module):
         add = self._block(self.c / self.k, done)
         self.c.masked_fill_(done, 0.0)
         return add
+
+    @torch.no_grad()
+    def step_sum(self, abs_b_sum: torch.Tensor, n: int) -> torch.Tensor:
+        """``n`` time steps of Algorithm 3 at once, given the sum of their |B̂(s_t, ŵ)|
+        ``abs_b_sum [*population]``: c := c + Σ|B̂|, t := t + n, and the decision if the n-th
+        step ends a block (:meth:`advance`).
+
+        The same decisions as ``n`` calls of :meth:`step` on the summands, to the rounding of
+        the sum (c := c + Σ|B̂| instead of n additions in order). ``n`` must not cross a block
+        end (a block end strictly before the n-th step would need its own decision): refused
+        with a ValueError naming ``n``, before any state changes. Returns the add mask
+        ``[*population]`` (all False unless a block ended).
+        """
+        self._check_advance(n)
+        abs_b_sum = self._check_values("abs_b_sum", abs_b_sum)
+        self.accumulate(abs_b_sum)
+        return self.advance(n)
+
+    def accumulate(self, abs_b: torch.Tensor) -> None:
+        """c := c + |B̂(s_t, ŵ)| for ``abs_b [*population]`` (same dtype and device as ``c``):
+        the running-sum half of :meth:`step`, without its checks and without counting the
+        step (:meth:`advance` does). Tensor ops only, no host read, so that a compiled chunk
+        traces it into its graph (``run_episodes(..., compile=True)``): n calls followed by
+        ``advance(n)`` are n calls of :meth:`step` bit for bit (the same additions in the same
+        order)."""
+        self.c.add_(abs_b)
+
+    @torch.no_grad()
+    def advance(self, n: int) -> torch.Tensor:
+        """Count ``n`` steps whose |B̂| :meth:`accumulate` has already added to ``c``:
+        t := t + n, and if the n-th step ends a block (t ≡ 0 mod k) the walk's decision on
+        c/k for those learners (as :meth:`step`), then c := 0 there.
+
+        ``n`` (integer ≥ 1) must not cross a block end: t + m ≡ 0 mod k for some m < n is
+        refused with a ValueError naming ``n`` before any state changes (every block end must
+        fall on a call's last step, e.g. a chunk of ``run_online(..., compile=True)`` whose
+        length divides k). Returns the add mask ``[*population]`` (all False unless a block
+        ended).
+        """
+        n = self._check_advance(n)
+        self.t.add_(n)
+        done = self.t.remainder(self.k) == 0  # [*pop]
+        if not bool(done.any()):  # no block ends: _block would change nothing
+            return torch.zeros_like(done)
+        add = self._block(self.c / self.k, done)
+        self.c.masked_fill_(done, 0.0)
+        return add
+
+    def _check_advance(self, n: int) -> int:
+        """``n`` as an int ≥ 1 that does not cross a block end for any learner."""
+        n = check_int("n", n, 1, strict=False)
+        # a block end at t + m for some 1 <= m < n: the last block end at or before t + n - 1
+        # lies after t
+        if n > 1 and bool(((self.t + (n - 1)) // self.k > self.t // self.k).any()):
+            raise ValueError(
+                f"n: {n} steps from t = {int(self.t.max())} cross a block end (k = {self.k}); "
+                "every block end must be the last of the steps counted at once"
+            )
+        return n
 
     @torch.no_grad()
     def block(self, c_mean: torch.Tensor) -> torch.Tensor:
