@@ -206,6 +206,23 @@ def test_chunked_alg3_equals_eager_fed_the_same_noise(eager_chunks, monkeypatch,
         assert torch.equal(hidden[-1][~live], 2 + (at[~live] - 1) * 16 // k // 2)
 
 
+def test_chunked_alg3_resume_equals_uninterrupted(eager_chunks, tmp_path):
+    """Through the chunk path (``torch.compile`` as the identity): stop after 2 of 4 episodes
+    and resume from the checkpoint (the adjuster's walk and sums with it): the records equal
+    those of a straight run exactly, hidden units included."""
+    a = _alg3()
+    torch.manual_seed(0)
+    straight = train_setting(_tiny(compile=True), a)
+    ckpt = tmp_path / "ck.pt"
+    torch.manual_seed(0)
+    train_setting(_tiny(episodes=2, checkpoint_every=1, compile=True), a, ckpt)
+    torch.manual_seed(123)  # the resumed run restores the RNG itself
+    resumed = train_setting(_tiny(checkpoint_every=1, compile=True), a, ckpt)
+    for key in RECORDS:
+        torch.testing.assert_close(resumed[key], straight[key], rtol=0, atol=0, equal_nan=True)
+    assert (straight["hidden"][-1] == 5).all()
+
+
 def test_alg3_whose_blocks_do_not_end_on_chunk_ends_runs_eagerly(eager_chunks, monkeypatch):
     """k = 12 with chunks of 8 (a block end inside a chunk): ``compile=True`` runs that
     population eagerly (no chunk draws), its records the eager default's exactly."""
@@ -234,6 +251,7 @@ def test_compiled_alg3_equals_the_identity_path(monkeypatch):
     between chunks build no new graph: one graph (8 steps; no shorter stretch) for the run."""
     monkeypatch.setattr(compiled, "_CACHE", {})
     monkeypatch.setattr(compiled, "_COMPILE_SECONDS", {})
+    monkeypatch.setattr(compiled, "_LOSS_COMPILED", {})
     a = _alg3()
     torch._dynamo.reset()
     frames = torch._dynamo.utils.counters["stats"]["unique_graphs"]
@@ -241,10 +259,8 @@ def test_compiled_alg3_equals_the_identity_path(monkeypatch):
     real = train_setting(_tiny(compile=True), a)
     assert compiled.compiled_losses().get("ExtendedNTDLoss") is True
     assert len(compiled.compile_times()) == 1
+    # a recompilation (a guard failing on the grown policy) would capture a second graph
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - frames == 1
-    assert torch._dynamo.utils.counters["recompiles"] == {} or not any(
-        torch._dynamo.utils.counters["recompiles"].values()
-    )
     monkeypatch.setattr(compiled.torch, "compile", lambda fn, **kwargs: fn)
     monkeypatch.setattr(compiled, "_CACHE", {})
     torch.manual_seed(0)

@@ -55,8 +55,10 @@ the swing-up policy* when it is live and holds in at least half of the last ``ta
 rounding). ``compile`` runs each episode as run_online's compiled chunks of :data:`CHUNK` steps
 (:mod:`torchrl_nsg._compiled`): other random draws (a chunk's action noise is drawn up front),
 so it is part of the checkpoints' hash and does not reproduce an eager run's numbers. Compiled:
-the NTD family and Kimura's AC; Algorithm 3 stays eager, NAC's per-episode solve runs its chunks
-eagerly (with a warning). bench/bench_pendulum.py measures both.
+the NTD family and Kimura's AC, and Algorithm 3 when its blocks end on chunk ends (``k`` a
+multiple of :data:`CHUNK`, and the episode's steps too: ĉ is summed in the graph, the decision
+runs between chunks; otherwise that setting runs eagerly); NAC's per-episode solve runs its
+chunks eagerly (with a warning). bench/bench_pendulum.py measures both.
 
 **Outputs** (``run``): ``<figure>.png`` (average reward per episode, rotations per episode and,
 when relevant, hidden units and ĉ(π)), ``<figure>.csv`` (per setting and episode: mean/std of the
