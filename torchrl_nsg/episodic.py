@@ -270,7 +270,7 @@ def run_episodes(
             hook = _AdjusterStepHook(stats, adjuster)
 
             def on_chunk(t: int, n: int) -> None:
-                if learning:
+                if learn:  # this episode's (the loop's variable)
                     add = adjuster.advance(n) & alive
                     if bool(add.any()):
                         adjuster.apply(policy, add)
@@ -284,7 +284,7 @@ def run_episodes(
                         adjuster.apply(policy, add)
 
     for episode in range(start, episodes):
-        learn = learning = episode >= warmup_episodes
+        learn = episode >= warmup_episodes
         stats.begin(episode, learn)
         lr = alpha_theta * alive if learn else torch.zeros_like(alpha_theta)
         run_online(
