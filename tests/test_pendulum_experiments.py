@@ -341,6 +341,24 @@ def test_reading_fields_reach_the_run(name):
     )
 
 
+def test_compiled_alg3_is_bound_apart():
+    """Algorithm 3 under compile=True ran eagerly before it compiled: its compiled checkpoints
+    carry a marker in the hash, the other settings' compiled hashes are unchanged."""
+    from dataclasses import fields
+
+    a = PendulumAlgoConfig(algo="extended_ntd", rbf=[3, 3], adjust_hidden=True, max_hidden=12)
+    cfg = tiny(compile=True)
+    old = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+    for name in ("figure", "algos", "tail", "hold_seconds", "compile", *READINGS):
+        old.pop(name, None)
+    a_old = {f.name: getattr(a, f.name) for f in fields(a) if f.name not in {*READINGS, "c_init"}}
+    before = run_hash({**old, "compile_chunk": CHUNK, "settings": [a_old]})
+    marked = run_hash(
+        {**old, "compile_chunk": CHUNK, "compile_adjuster": True, "settings": [a_old]}
+    )
+    assert setting_hash(cfg, [a]) == marked != before
+
+
 def test_c_init_enters_the_hash_only_when_set():
     """Algorithm 3's ``c_init`` (added after checkpoints existed): ``None`` keeps the hash of
     a setting without the field, a value binds it."""

@@ -337,6 +337,10 @@ def setting_hash(cfg: PendulumConfig, settings: list[PendulumAlgoConfig]) -> str
     # before the option existed
     if protocol.pop("compile"):
         protocol["compile_chunk"] = CHUNK
+        if any(s.adjust_hidden for s in settings):
+            # Algorithm 3 ran eagerly under compile=True before it compiled: its compiled
+            # checkpoints are bound apart from those
+            protocol["compile_adjuster"] = True
     for name, default in _PROTOCOL_READINGS.items():
         if protocol[name] == default:
             del protocol[name]
