@@ -32,6 +32,7 @@ import math
 import torch
 from torch import nn
 
+from torchrl_nsg._tracing import tracing
 from torchrl_nsg._validation import per_learner
 
 __all__ = ["GainMonitor", "check_max_gain"]
@@ -63,7 +64,9 @@ class GainMonitor(nn.Module):
     Buffers (in ``state_dict``, so checkpoints keep them): ``gain [*pop]`` the last step's
     uncapped gain a·mean|fᵀz|, ``peak [*pop]`` its largest value since :meth:`reset`,
     ``capped [*pop]`` (long) the number of capped steps and ``steps`` (0-d long) the steps seen
-    since :meth:`reset`.
+    since :meth:`reset`. Eager steps count ``steps`` on the host and add the count to the
+    buffer when it is read (``monitor.steps``, :meth:`capped_share`, ``state_dict``; a tensor
+    op per step less); traced steps (compiled chunks) add to the buffer itself.
 
     Examples:
         >>> import torch
@@ -72,7 +75,13 @@ class GainMonitor(nn.Module):
         >>> rate = m.rate(0.1, f, f, npop=1)  # gains 0.1·1 and 0.1·25
         >>> [round(x, 4) for x in rate.tolist()], m.gain.tolist(), m.capped.tolist()
         ([0.1, 0.04], [0.1, 2.5], [0, 1])
+        >>> _ = m.rate(0.1, f, f, npop=1)
+        >>> m.steps.item(), m.state_dict()["steps"].item(), m.capped_share().tolist()
+        (2, 2, [0.0, 1.0])
     """
+
+    #: host-side state, not settings of a compiled graph (torchrl_nsg._compiled)
+    _not_graph_settings = ("_host_steps", "_a_tensor")
 
     def __init__(
         self, max_gain: float, population_shape: torch.Size | tuple = (), dtype=torch.float64
@@ -80,40 +89,81 @@ class GainMonitor(nn.Module):
         super().__init__()
         pop = torch.Size(population_shape)
         self.max_gain = check_max_gain(max_gain, pop)
+        # rate()'s constants as tensors of the gains' dtype (non-persistent buffers: they move
+        # with the module and stay out of the state_dict); a Python number costs a wrap per op
         if torch.is_tensor(self.max_gain):  # per learner: a graph input, not a setting
-            self.register_buffer("inv_max_gain", (1.0 / self.max_gain).to(dtype), persistent=False)
+            inv = (1.0 / self.max_gain).to(dtype)
         else:
-            self.inv_max_gain = 1.0 / self.max_gain
+            inv = torch.tensor(1.0 / self.max_gain, dtype=dtype)
+        self.register_buffer("inv_max_gain", inv, persistent=False)
+        self.register_buffer("one", torch.ones((), dtype=dtype), persistent=False)
+        #: max_gain = 1: g·(1/max_gain) is g itself, bit for bit (no product)
+        self.unit = not torch.is_tensor(self.max_gain) and self.max_gain == 1.0
         self.register_buffer("gain", torch.zeros(pop, dtype=dtype))
         self.register_buffer("peak", torch.zeros(pop, dtype=dtype))
         self.register_buffer("capped", torch.zeros(pop, dtype=torch.long))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+        self._host_steps = 0  # eager steps not yet added to the ``steps`` buffer
+        self._a_tensor = None  # (a, dtype, a as a 0-d tensor) of the last number ``a``
 
     def extra_repr(self) -> str:
         per = torch.is_tensor(self.max_gain)
         return f"max_gain={'per learner' if per else self.max_gain}"
 
+    def __getattr__(self, name: str):
+        if name == "steps":  # the buffer, with the host-side count added
+            self._sync_steps()
+        return super().__getattr__(name)
+
+    def _sync_steps(self) -> None:
+        dd = self.__dict__
+        if dd.get("_host_steps"):
+            self._buffers["steps"].add_(dd["_host_steps"])
+            dd["_host_steps"] = 0
+
     def rate(
         self, a: float | torch.Tensor, f: torch.Tensor, z: torch.Tensor, npop: int
     ) -> torch.Tensor:
         """The bounded step a·min(1, max_gain/g) ``[*pop]`` for the step a (a number or
-        ``[*pop]``), the regressor ``f`` and trace ``z`` ``[*pop, *rest, e]``; records g."""
-        b = self._buffers
+        ``[*pop]``), the regressor ``f`` and trace ``z`` ``[*pop, *rest, e]``; records g.
+
+        Computed as a / max(1, g·(1/max_gain)); for a number ``a`` as
+        max(1, g·(1/max_gain))⁻¹·a (Python's ``a / tensor``)."""
+        b, dd = self._buffers, self.__dict__
+        number = not torch.is_tensor(a)
+        at = a
+        traced = tracing()
+        if number and not traced:  # the number as a tensor (the same product, no wrap per op)
+            cached = dd["_a_tensor"]
+            if cached is None or cached[0] != a or cached[1] is not b["gain"].dtype:
+                cached = dd["_a_tensor"] = (
+                    a,
+                    b["gain"].dtype,
+                    torch.tensor(a, dtype=b["gain"].dtype),
+                )
+            at = cached[2]
         g = torch.linalg.vecdot(f, z).abs_()
         if g.ndim > npop:
             g = g.flatten(npop).mean(-1)
-        g = torch.mul(g, a, out=b["gain"])
+        g = torch.mul(g, at, out=b["gain"])
         torch.maximum(b["peak"], g, out=b["peak"])
-        over = g * (b["inv_max_gain"] if "inv_max_gain" in b else self.inv_max_gain)
-        b["capped"].add_(over > 1.0)
-        b["steps"].add_(1)
-        return a / over.clamp_min_(1.0)
+        over = g if dd["unit"] else g * b["inv_max_gain"]
+        b["capped"].add_(torch.gt(over, b["one"]))
+        if traced:
+            b["steps"].add_(1)
+        else:
+            dd["_host_steps"] += 1
+        over = torch.clamp_min(over, 1.0) if dd["unit"] else over.clamp_min_(1.0)
+        if number:
+            return over.reciprocal_().mul_(at)
+        return torch.div(a, over, out=over)
 
     def reset(self) -> None:
         """Restart the peak and the capped share (e.g. at an episode's start)."""
         self.peak.zero_()
         self.capped.zero_()
-        self.steps.zero_()
+        self._buffers["steps"].zero_()
+        self.__dict__["_host_steps"] = 0
 
     def capped_share(self) -> torch.Tensor:
         """Share of the steps since :meth:`reset` whose gain was capped ``[*pop]`` (NaN
@@ -129,3 +179,12 @@ class GainMonitor(nn.Module):
             f"{prefix}gain_peak": self.peak.clone(),
             f"{prefix}capped_share": self.capped_share(),
         }
+
+    def _save_to_state_dict(self, destination, prefix: str, keep_vars: bool) -> None:
+        self._sync_steps()
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+
+    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
+        if prefix + "steps" in state_dict:  # the saved count is whole
+            self.__dict__["_host_steps"] = 0
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

@@ -346,7 +346,8 @@ class NTDLoss(StreamingLoss):
                 b["pending"].copy_(w).mul_(self._alpha_const * self.iota)
             w.add_(inc, alpha=self._alpha_const)
         else:
-            alpha = self._step_size(psi_t)
+            # (the buffer itself without normalize_step: _step_size's lookup costs per step)
+            alpha = self._step_size(psi_t) if self.normalize_step else b["step_size"]
             if mon is not None:  # max_gain: α_w·|ψ_tᵀz_w| ≤ max_gain (torchrl_nsg._lms)
                 alpha = mon.rate(alpha, psi_t, z, self._npop)
             if self.iota != 0.0:
