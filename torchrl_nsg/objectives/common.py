@@ -408,23 +408,25 @@ class StreamingLoss(LossConventions, LossModule):
         took in the transitions' scores ψ ``[*pop, *rest, d]``, one tensor per time step, in
         order); without it, :meth:`direction` itself."""
         w = self.direction()
-        if self.max_fisher_norm is None:
+        dd = self.__dict__
+        if dd.get("max_fisher_norm") is None:  # (not LossModule's __getattr__: every step)
             return w
         b = self._buffers
-        npop = len(self.actor_network.population_shape)
-        m, n, a = b["fisher_sum"], b["fisher_weight"], self.__dict__["fisher_weight_step"]
+        m, n, c2, a = b["fisher_sum"], b["fisher_weight"], b["fisher_c2"], dd["fisher_weight_step"]
         ww = torch.linalg.vecdot(w, w)
         inv_ww = ww.clamp_min(torch.finfo(w.dtype).tiny).reciprocal_()
         for psi in scores:
             if psi.ndim != w.ndim:
+                npop = len(self.actor_network.population_shape)
                 q = torch.linalg.vecdot(
                     psi, w.reshape(*w.shape[:-1], *[1] * (psi.ndim - w.ndim), -1)
                 )
                 q = q.square_().flatten(npop).mean(-1)
             else:
                 q = torch.linalg.vecdot(psi, w).square_()
-            m.lerp_(q.mul_(inv_ww), a)  # the Rayleigh quotient (ψᵀd)²/‖d‖²
-            n.lerp_(b["fisher_c2"], a)
+            # m := lerp(m, (ψᵀd)²/‖d‖², 1 − ρ) (the Rayleigh quotient) and n := lerp(n, c², 1 − ρ)
+            # in one call (the two lerp_ kernels, one dispatch)
+            torch._foreach_lerp_((m, n), (q.mul_(inv_ww), c2), a)
         # min(1, c/‖d‖_F̂)² = min(1, c²·n₁/(m‖d‖²)) with n = c²·n₁; m = 0 gives 1, a NaN
         # direction stays NaN
         scale = torch.div(n, m * ww, out=b["fisher_scale"]).clamp_max_(1.0).sqrt_()
