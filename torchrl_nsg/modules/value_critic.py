@@ -419,7 +419,7 @@ class TDLambdaValueCritic(LinearValueCritic):
             b["v"].add_(inc, alpha=self.alpha_v)
         else:  # max_gain: α_v·|φ(s_t)ᵀz_v| ≤ max_gain (torchrl_nsg._lms)
             rate = mon.rate(self.alpha_v, features, z, len(self.population_shape))
-            b["v"].add_(rate.unsqueeze(-1) * inc)
+            b["v"].add_(inc.mul_(rate.unsqueeze(-1)))  # (inc is this step's temporary)
 
 
 class LSTDLambdaValueCritic(LinearValueCritic):

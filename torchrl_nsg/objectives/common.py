@@ -429,7 +429,8 @@ class StreamingLoss(LossConventions, LossModule):
             torch._foreach_lerp_((m, n), (q.mul_(inv_ww), c2), a)
         # min(1, c/‖d‖_F̂)² = min(1, c²·n₁/(m‖d‖²)) with n = c²·n₁; m = 0 gives 1, a NaN
         # direction stays NaN
-        scale = torch.div(n, m * ww, out=b["fisher_scale"]).clamp_max_(1.0).sqrt_()
+        scale = torch.mul(m, ww, out=b["fisher_scale"])
+        scale = torch.div(n, scale, out=scale).clamp_max_(1.0).sqrt_()
         return w * scale.unsqueeze(-1)
 
     def _stability_outputs(self) -> dict[str, torch.Tensor]:

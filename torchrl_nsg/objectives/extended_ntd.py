@@ -303,7 +303,7 @@ class ExtendedNTDLoss(NTDLoss):
             mon = dd["_b_gain"]
             if mon is not None:  # max_gain: α_b·|φ(s_t)ᵀz_b| ≤ max_gain (torchrl_nsg._lms)
                 rate = mon.rate(self.alpha_b, phi, z_b, self._npop).unsqueeze(-1)
-                b.add_(rate * self._mean(delta_b.unsqueeze(-1) * z_b, 1))
+                b.add_(self._mean(delta_b.unsqueeze(-1) * z_b, 1).mul_(rate))
             elif dd["_nrest_b"] == 0:
                 b.addcmul_(delta_b.unsqueeze(-1), z_b, value=self.alpha_b)
             else:

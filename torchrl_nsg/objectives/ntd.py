@@ -352,7 +352,7 @@ class NTDLoss(StreamingLoss):
                 alpha = mon.rate(alpha, psi_t, z, self._npop)
             if self.iota != 0.0:
                 b["pending"].copy_((alpha * self.iota).unsqueeze(-1) * w)
-            w.add_(alpha.unsqueeze(-1) * inc)
+            w.add_(inc.mul_(alpha.unsqueeze(-1)))  # (inc is this step's temporary)
         return delta_w
 
     def _least_squares_step(
