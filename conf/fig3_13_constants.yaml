@@ -10,9 +10,10 @@ defaults:
 
 figure: fig3_13
 runs: 10
-episodes: 300
+episodes: 1000
 tail: 50
 compile_env: true
+compile: true
 algos:
   c_max_005:
     algo: extended_ntd

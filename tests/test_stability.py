@@ -161,6 +161,83 @@ _GOLDEN: dict[str, str] = {
 }
 
 
+#: the option-on runs pinned (``_GOLDEN_ON``): the losses with an LMS recursion under a gain
+#: bound that binds here (0.5), every score-based loss under a Fisher length that binds
+#: (0.05), and both together on NTD; the pendulum learners under the bound.
+_ON = {
+    "max_gain": ("ntd", "ntd_normalized", "extended_ntd", "kimura_ac", "nsg_gradient"),
+    "max_fisher_norm": ("ntd", "extended_ntd", "kimura_ac", "gpomdp", "lslsd_b_star", "nsg"),
+}
+_ON_VALUES = {"max_gain": 0.5, "max_fisher_norm": 0.05}
+
+
+def _on_runs() -> dict[str, tuple]:
+    """key -> (loss name or ``pendulum_<algo>``, face, options) of every pinned option-on run."""
+    runs = {}
+    for option, names in _ON.items():
+        for name in names:
+            for face in ("runner", "torchrl"):
+                runs[f"{name}/{face}/{option}"] = (name, face, {option: _ON_VALUES[option]})
+    for face in ("runner", "torchrl"):
+        runs[f"ntd/{face}/both"] = ("ntd", face, dict(_ON_VALUES))
+    for algo in ("ntd", "extended_ntd_star"):
+        runs[f"pendulum_{algo}/max_gain"] = (f"pendulum_{algo}", None, {"max_gain": 1.0})
+    return runs
+
+
+def _on_digest(name: str, face: str | None, options: dict) -> str:
+    if name.startswith("pendulum_"):
+        return _digest(_pendulum(name.removeprefix("pendulum_"), 60, **options))
+    return _digest(_finite(FINITE[name], 40, face, **options))
+
+
+#: digests of the option-on runs, produced by commit 1543335 (before the options' per-step
+#: cost was cut; ``python tests/test_stability.py --on`` prints those of the installed package):
+#: the cheaper steps compute the same numbers.
+_GOLDEN_ON: dict[str, str] = {
+    "ntd/runner/max_gain": "f1506934647978f5",
+    "ntd/torchrl/max_gain": "f8d6baa34c078f4f",
+    "ntd_normalized/runner/max_gain": "701cca0eb66c1be5",
+    "ntd_normalized/torchrl/max_gain": "946cc9e9c80325fe",
+    "extended_ntd/runner/max_gain": "5462f108659d8505",
+    "extended_ntd/torchrl/max_gain": "09cc2c637e881b6d",
+    "kimura_ac/runner/max_gain": "4c20e19868a37164",
+    "kimura_ac/torchrl/max_gain": "8ce8af5db1bfa6cd",
+    "nsg_gradient/runner/max_gain": "05ec33e6a7241e1b",
+    "nsg_gradient/torchrl/max_gain": "229b80821a930cc1",
+    "ntd/runner/max_fisher_norm": "5358b34981e43792",
+    "ntd/torchrl/max_fisher_norm": "5d209a7f68f55bb7",
+    "extended_ntd/runner/max_fisher_norm": "2f2de6a54fef2308",
+    "extended_ntd/torchrl/max_fisher_norm": "3c48fbc4a2158c1c",
+    "kimura_ac/runner/max_fisher_norm": "99e07deb8a09d5e8",
+    "kimura_ac/torchrl/max_fisher_norm": "76d7a50f704a8c5c",
+    "gpomdp/runner/max_fisher_norm": "0748b679dbab86b3",
+    "gpomdp/torchrl/max_fisher_norm": "8e7c56663223a0c9",
+    "lslsd_b_star/runner/max_fisher_norm": "06faaa55df8f29e0",
+    "lslsd_b_star/torchrl/max_fisher_norm": "61a70a08893ec6c1",
+    "nsg/runner/max_fisher_norm": "7a3c7539545aa9fe",
+    "nsg/torchrl/max_fisher_norm": "79f1b0806a4e382a",
+    "ntd/runner/both": "8b2bfe70dd9e9a48",
+    "ntd/torchrl/both": "c60115806697e285",
+    "pendulum_ntd/max_gain": "1a1b11164ffc06c7",
+    "pendulum_extended_ntd_star/max_gain": "33ce3c23f5a95f4d",
+}
+
+
+@pytest.mark.parametrize("key", sorted(_GOLDEN_ON))
+def test_options_on_are_pinned_bit_for_bit(key: str) -> None:
+    assert _on_digest(*_on_runs()[key]) == _GOLDEN_ON[key]
+
+
+def test_option_on_runs_are_all_pinned_and_bound() -> None:
+    """Every option-on run is pinned, and its option changes the run (it binds: the pin is not
+    the option-off run's)."""
+    assert sorted(_GOLDEN_ON) == sorted(_on_runs())
+    for key, (name, face, _) in _on_runs().items():
+        off = f"{name}/{face}" if face else name
+        assert _GOLDEN_ON[key] != _GOLDEN[off], key
+
+
 @pytest.mark.parametrize("key", sorted(_GOLDEN))
 def test_options_off_are_the_thesis_recursions_bit_for_bit(key: str) -> None:
     name, _, face = key.partition("/")
@@ -425,5 +502,11 @@ def test_bounded_gain_keeps_ntd_finite_on_a_deep_policy() -> None:
 
 
 if __name__ == "__main__":  # print the digests of the installed package (see the docstring)
-    for k, v in _all_digests().items():
-        print(f'    "{k}": "{v}",')
+    import sys
+
+    if "--on" in sys.argv:
+        for k, run in _on_runs().items():
+            print(f'    "{k}": "{_on_digest(*run)}",')
+    else:
+        for k, v in _all_digests().items():
+            print(f'    "{k}": "{v}",')
