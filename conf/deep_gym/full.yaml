@@ -34,7 +34,8 @@ envs:
 # of [0.0003, 0.001, 0.003], then 0.0001 of the grid with 0.0001, so 0.00003 was added too; ntd
 # 0.001 of [0.001, 0.003, 0.01], so both NTD grids start at 0.0003; extended_ntd then 0.01 of
 # [0.0003, 0.001, 0.003, 0.01], so its grid ends at 0.03; nsg 1.0 of [0.1, 0.3, 1.0], so its
-# grid ends at 3.0; on Acrobot ntd chose 0.01, so its grid ends at 0.03).
+# grid ends at 3.0; on Acrobot ntd chose 0.01, so its grid ends at 0.03, and extended_ntd 0.03,
+# so its grid ends at 0.1).
 algos:
   a2c:
     num_envs: 8
@@ -48,7 +49,7 @@ algos:
     alpha_v: 0.8
   extended_ntd:
     num_envs: 8
-    lr_sweep: [0.0003, 0.001, 0.003, 0.01, 0.03]
+    lr_sweep: [0.0003, 0.001, 0.003, 0.01, 0.03, 0.1]
     alpha_w: 0.08
     alpha_v: 0.8
     alpha_b: 0.008
