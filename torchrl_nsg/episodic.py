@@ -156,6 +156,56 @@ class _AdjusterStepHook(torch.nn.Module):
         return new
 
 
+def _adjuster_hooks(
+    stats: EpisodeStats,
+    adjuster: HiddenUnitAdjuster,
+    policy,
+    *,
+    compile: bool,
+    chunk: int,
+    episode_steps: int,
+) -> tuple:
+    """``(step_hook, on_step, on_chunk, compiled)`` of :func:`run_episodes` for an Algorithm 3
+    population: the adjuster adds hidden units per learner from the step's criterion ĉ, for the
+    live learners (``stats.alive``) of a learning episode (``stats.learn``).
+
+    Eagerly, ``on_step`` does it per step (:meth:`~torchrl_nsg.modules.HiddenUnitAdjuster.step`,
+    a host decision). Under ``compile`` its state changes only by c := c + |B̂| between block
+    ends, so the chunks' step hook accumulates c in the graph (:class:`_AdjusterStepHook`) and
+    the decision (and the new units) runs on the host after the chunk that ends a block
+    (run_online's ``on_chunk``; :meth:`~torchrl_nsg.modules.HiddenUnitAdjuster.advance`): the
+    same additions and decisions as the eager per-step hook on the same criteria, and a unit
+    added at a block end acts from the next step, as eagerly. That needs every block end to be
+    a chunk's last step: ``k`` (``adjuster.k``) and ``episode_steps`` multiples of ``chunk``
+    (and the adjuster's step count too, as it is when it starts at 0); otherwise such a
+    population runs eagerly, with its per-step host decision (e.g. k = 1000, 1000-step
+    episodes and chunks of 8 compile; k = 5 or 10-step episodes do not)."""
+    alive = stats.alive
+    compiled = (
+        compile
+        and adjuster.k % chunk == 0
+        and episode_steps % chunk == 0
+        and bool((adjuster.t % chunk == 0).all())
+    )
+    if compiled:
+
+        def on_chunk(t: int, n: int) -> None:
+            if bool(stats.learn):
+                add = adjuster.advance(n) & alive
+                if bool(add.any()):
+                    adjuster.apply(policy, add)
+
+        return _AdjusterStepHook(stats, adjuster), None, on_chunk, True
+
+    def on_step(t: int, tr) -> None:
+        if bool(stats.learn):
+            add = adjuster.step(torch.where(alive, stats.criterion, 0.0)) & alive
+            if bool(add.any()):
+                adjuster.apply(policy, add)
+
+    return stats, on_step, None, False
+
+
 def run_episodes(
     env: PendulumSwingUpEnv,
     loss: StreamingLoss,
@@ -181,16 +231,8 @@ def run_episodes(
     adds hidden units per learner from the step's criterion ĉ after the warm-up; ``compile``
     runs each episode as run_online's compiled chunks of ``chunk`` steps.
 
-    Algorithm 3 under ``compile``: its state changes only by c := c + |B̂| between block ends,
-    so the chunks' step hook accumulates c in the graph and the decision (and the new units)
-    runs on the host after the chunk that ends a block (run_online's ``on_chunk``;
-    :meth:`~torchrl_nsg.modules.HiddenUnitAdjuster.advance`): the same additions and decisions
-    as the eager per-step hook on the same criteria, and a unit added at a block end acts from
-    the next step, as eagerly. That needs every block end to be a chunk's last step: ``k``
-    (``adjuster.k``) and the episode's steps multiples of ``chunk`` (and the adjuster's step
-    count too, as it is when it starts at 0); otherwise such a population runs eagerly, with
-    its per-step host decision, as before (e.g. k = 1000, 1000-step episodes and chunks of 8
-    compile; k = 5 or 10-step episodes do not).
+    Algorithm 3 under ``compile`` runs in chunks when its blocks end on chunk ends, eagerly
+    otherwise (:func:`_adjuster_hooks`).
 
     Every ``checkpoint_every`` episodes (and at the end) the whole state (loss with its
     policy and critics, adjuster, env, the stop bookkeeping, records, the global RNG, the
@@ -256,33 +298,11 @@ def run_episodes(
 
         bar = tqdm(total=episodes, initial=start, desc=desc, leave=False, mininterval=1.0)
     T = env.episode_steps
-    on_step = on_chunk = None
-    hook: torch.nn.Module = stats
-    compiled = compile
-    if adjuster is not None:  # Algorithm 3 (docstring): in chunks when blocks end on their ends
-        compiled = (
-            compile
-            and adjuster.k % chunk == 0
-            and T % chunk == 0
-            and bool((adjuster.t % chunk == 0).all())
+    hook, on_step, on_chunk, compiled = stats, None, None, compile
+    if adjuster is not None:
+        hook, on_step, on_chunk, compiled = _adjuster_hooks(
+            stats, adjuster, policy, compile=compile, chunk=chunk, episode_steps=T
         )
-        if compiled:
-            hook = _AdjusterStepHook(stats, adjuster)
-
-            def on_chunk(t: int, n: int) -> None:
-                if learn:  # this episode's (the loop's variable)
-                    add = adjuster.advance(n) & alive
-                    if bool(add.any()):
-                        adjuster.apply(policy, add)
-
-        else:
-
-            def on_step(t: int, tr) -> None:
-                if bool(stats.learn):
-                    add = adjuster.step(torch.where(alive, stats.criterion, 0.0)) & alive
-                    if bool(add.any()):
-                        adjuster.apply(policy, add)
-
     for episode in range(start, episodes):
         learn = episode >= warmup_episodes
         stats.begin(episode, learn)
