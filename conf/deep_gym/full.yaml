@@ -35,32 +35,34 @@ envs:
 # 0.001 of [0.001, 0.003, 0.01], so both NTD grids start at 0.0003; extended_ntd then 0.01 of
 # [0.0003, 0.001, 0.003, 0.01], so its grid ends at 0.03; nsg 1.0 of [0.1, 0.3, 1.0], so its
 # grid ends at 3.0; on Acrobot ntd chose 0.01, so its grid ends at 0.03, and extended_ntd 0.03,
-# so its grid ends at 0.1).
+# so its grid ends at 0.1; on Pendulum a2c, ntd and extended_ntd chose 0.0003, lslsd_pg 0.00003
+# and nsg 0.1, the low ends, so their grids start one step lower).
 algos:
   a2c:
     num_envs: 8
+    lr_sweep: [0.0001, 0.0003, 0.001, 0.003]
   ppo:
     num_envs: 8
     lr_sweep: [0.00025, 0.001, 0.003, 0.01]
   ntd:
     num_envs: 8
-    lr_sweep: [0.0003, 0.001, 0.003, 0.01, 0.03]
+    lr_sweep: [0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03]
     alpha_w: 0.08
     alpha_v: 0.8
   extended_ntd:
     num_envs: 8
-    lr_sweep: [0.0003, 0.001, 0.003, 0.01, 0.03, 0.1]
+    lr_sweep: [0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03, 0.1]
     alpha_w: 0.08
     alpha_v: 0.8
     alpha_b: 0.008
   lslsd_pg:
     num_envs: 8
-    lr_sweep: [0.00003, 0.0001, 0.0003, 0.001, 0.003]
+    lr_sweep: [0.00001, 0.00003, 0.0001, 0.0003, 0.001, 0.003]
     options:
       beta: 0.992
   nsg:
     num_envs: 8
-    lr_sweep: [0.1, 0.3, 1.0, 3.0]
+    lr_sweep: [0.03, 0.1, 0.3, 1.0, 3.0]
     options:
       alpha_w: 0.4
       lsd_beta: 0.992
