@@ -16,6 +16,7 @@ import os
 
 import pytest
 import torch
+from chunk_helpers import chunked_then_replayed
 
 import torchrl_nsg._compiled as compiled
 from torchrl_nsg.envs import FiniteMDPEnv, random_mdp
@@ -165,33 +166,18 @@ def test_chunked_alg3_equals_eager_fed_the_same_noise(eager_chunks, monkeypatch,
     same additions and decisions on the same numbers. ``k`` = one or two chunks per block;
     ``stop``: a θ bound that stops some learners at the first learning step (their ĉ counts 0
     and they get no unit, as eagerly)."""
-    drawn: list[torch.Tensor] = []
-    draws = GaussianMLPPolicy.chunk_draws
-
-    def record(self, n, chains, generator=None):
-        out = draws(self, n, chains, generator)
-        drawn.extend(out.unbind(0))
-        return out
-
     a = _alg3(k=k, alpha_theta=1e-4 if stop else 0.01)
     kw: dict = dict(runs=6)
     if stop:  # between the learners' 3rd and 4th initial max |θ| (seeded)
         _, policy, *_ = build_population(_tiny(**kw), [a])
         s = policy.theta.detach().abs().amax(-1).sort().values
         kw["theta_limit"] = float((s[2] + s[3]) / 2)
-    monkeypatch.setattr(GaussianMLPPolicy, "chunk_draws", record)
-    torch.manual_seed(0)
-    chunked = train_setting(_tiny(compile=True, **kw), a)
-    assert len(drawn) == 4 * 16 and CHUNK == 8
-    sample = GaussianMLPPolicy.sample_with_score
-    fed = iter(drawn)
-    monkeypatch.setattr(
-        GaussianMLPPolicy,
-        "sample_with_score",
-        lambda self, obs, generator=None, noise=None: sample(self, obs, None, next(fed)),
+    chunked, eager, n_drawn = chunked_then_replayed(
+        monkeypatch,
+        lambda: train_setting(_tiny(compile=True, **kw), a),
+        lambda: train_setting(_tiny(**kw), a),
     )
-    torch.manual_seed(0)
-    eager = train_setting(_tiny(**kw), a)
+    assert n_drawn == 4 * 16 and CHUNK == 8
     for key in RECORDS:
         torch.testing.assert_close(chunked[key], eager[key], rtol=0, atol=0, equal_nan=True)
     hidden, live = chunked["hidden"], chunked["alive"][-1]

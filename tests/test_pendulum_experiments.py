@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from chunk_helpers import chunked_then_replayed
 
 import torchrl_nsg._compiled as compiled
 from torchrl_nsg.episodic import EpisodeStats
@@ -190,30 +191,14 @@ def test_compiled_chunks_equal_eager_fed_the_same_noise(eager_chunks, monkeypatc
     the same standard normals, for every record; and it differs from the eager default (other
     draws). Exact: both paths run the same ops on the same numbers. ``off``: with every reading
     off its default."""
-    drawn: list[torch.Tensor] = []
-    draws = GaussianMLPPolicy.chunk_draws
-
-    def record(self, n, chains, generator=None):
-        out = draws(self, n, chains, generator)
-        drawn.extend(out.unbind(0))
-        return out
-
-    monkeypatch.setattr(GaussianMLPPolicy, "chunk_draws", record)
     a = PendulumAlgoConfig(algo=algo, rbf=[3, 3], alpha_theta=0.01, **(_OFF_SETTING if off else {}))
     protocol = _OFF_PROTOCOL if off else {}
-    torch.manual_seed(0)
-    chunked = train_setting(tiny(compile=True, **protocol), a)
-    assert len(drawn) == 4 * 10 and CHUNK == 8
-    sample = GaussianMLPPolicy.sample_with_score
-    fed = iter(drawn)
-    monkeypatch.setattr(
-        GaussianMLPPolicy,
-        "sample_with_score",
-        lambda self, obs, generator=None, noise=None: sample(self, obs, None, next(fed)),
+    chunked, eager, n_drawn = chunked_then_replayed(
+        monkeypatch,
+        lambda: train_setting(tiny(compile=True, **protocol), a),
+        lambda: train_setting(tiny(**protocol), a),
     )
-    torch.manual_seed(0)
-    eager = train_setting(tiny(**protocol), a)
-    monkeypatch.setattr(GaussianMLPPolicy, "sample_with_score", sample)
+    assert n_drawn == 4 * 10 and CHUNK == 8
     torch.manual_seed(0)
     default = train_setting(tiny(**protocol), a)
     for k in ("reward", "rotations", "alive", "hidden", "criterion", "upright", "diverged_at"):
