@@ -64,9 +64,7 @@ class GainMonitor(nn.Module):
     Buffers (in ``state_dict``, so checkpoints keep them): ``gain [*pop]`` the last step's
     uncapped gain a·mean|fᵀz|, ``peak [*pop]`` its largest value since :meth:`reset`,
     ``capped [*pop]`` (long) the number of capped steps and ``steps`` (0-d long) the steps seen
-    since :meth:`reset`. Eager steps count ``steps`` on the host and add the count to the
-    buffer when it is read (``monitor.steps``, :meth:`capped_share`, ``state_dict``; a tensor
-    op per step less); traced steps (compiled chunks) add to the buffer itself.
+    since :meth:`reset`.
 
     Examples:
         >>> import torch
@@ -81,7 +79,7 @@ class GainMonitor(nn.Module):
     """
 
     #: host-side state, not settings of a compiled graph (torchrl_nsg._compiled)
-    _not_graph_settings = ("_host_steps", "_a_tensor")
+    _not_graph_settings = ("_a_tensor",)
 
     def __init__(
         self, max_gain: float, population_shape: torch.Size | tuple = (), dtype=torch.float64
@@ -103,23 +101,11 @@ class GainMonitor(nn.Module):
         self.register_buffer("peak", torch.zeros(pop, dtype=dtype))
         self.register_buffer("capped", torch.zeros(pop, dtype=torch.long))
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
-        self._host_steps = 0  # eager steps not yet added to the ``steps`` buffer
         self._a_tensor = None  # (a, dtype, a as a 0-d tensor) of the last number ``a``
 
     def extra_repr(self) -> str:
         per = torch.is_tensor(self.max_gain)
         return f"max_gain={'per learner' if per else self.max_gain}"
-
-    def __getattr__(self, name: str):
-        if name == "steps":  # the buffer, with the host-side count added
-            self._sync_steps()
-        return super().__getattr__(name)
-
-    def _sync_steps(self) -> None:
-        dd = self.__dict__
-        if dd.get("_host_steps"):
-            self._buffers["steps"].add_(dd["_host_steps"])
-            dd["_host_steps"] = 0
 
     def rate(
         self, a: float | torch.Tensor, f: torch.Tensor, z: torch.Tensor, npop: int
@@ -149,10 +135,7 @@ class GainMonitor(nn.Module):
         torch.maximum(b["peak"], g, out=b["peak"])
         over = g if dd["unit"] else g * b["inv_max_gain"]
         b["capped"].add_(torch.gt(over, b["one"]))
-        if traced:
-            b["steps"].add_(1)
-        else:
-            dd["_host_steps"] += 1
+        b["steps"].add_(1)
         over = torch.clamp_min(over, 1.0) if dd["unit"] else over.clamp_min_(1.0)
         if number:
             return over.reciprocal_().mul_(at)
@@ -162,8 +145,7 @@ class GainMonitor(nn.Module):
         """Restart the peak and the capped share (e.g. at an episode's start)."""
         self.peak.zero_()
         self.capped.zero_()
-        self._buffers["steps"].zero_()
-        self.__dict__["_host_steps"] = 0
+        self.steps.zero_()
 
     def capped_share(self) -> torch.Tensor:
         """Share of the steps since :meth:`reset` whose gain was capped ``[*pop]`` (NaN
@@ -179,12 +161,3 @@ class GainMonitor(nn.Module):
             f"{prefix}gain_peak": self.peak.clone(),
             f"{prefix}capped_share": self.capped_share(),
         }
-
-    def _save_to_state_dict(self, destination, prefix: str, keep_vars: bool) -> None:
-        self._sync_steps()
-        super()._save_to_state_dict(destination, prefix, keep_vars)
-
-    def _load_from_state_dict(self, state_dict, prefix: str, *args, **kwargs) -> None:
-        if prefix + "steps" in state_dict:  # the saved count is whole
-            self.__dict__["_host_steps"] = 0
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
