@@ -247,9 +247,10 @@ def test_compiled_chunks_equal_the_identity_path(monkeypatch, algo, loss, off):
 
 
 def test_algorithm_3_stays_eager_under_compile(eager_chunks, monkeypatch):
-    """Algorithm 3's populations run eagerly under ``compile=True`` (swing_up's *Speed*: a
-    host decision per step): no chunk draws, and the records are the eager default's exactly,
-    ĉ(π) and the hidden units included."""
+    """An Algorithm 3 population whose blocks do not end on chunk ends (``tiny``'s 10-step
+    episodes against chunks of 8; episodic.run_episodes) runs eagerly under ``compile=True``:
+    no chunk draws, and the records are the eager default's exactly, ĉ(π) and the hidden
+    units included (the compiled case: tests/test_alg3_chunks.py)."""
     monkeypatch.setattr(GaussianMLPPolicy, "chunk_draws", lambda *a, **k: pytest.fail("drawn"))
     a = growing_alg3(alpha_theta=0.01)
     torch.manual_seed(0)
